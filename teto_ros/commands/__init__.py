@@ -1,0 +1,1 @@
+"""Subcommands of ``teto``: each module defines ``register(subparsers)``."""
