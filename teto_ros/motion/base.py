@@ -1,0 +1,291 @@
+"""Estimator interface, output types and the backend registry.
+
+Every motion backend (``classical``, ``teto``, ...) subclasses :class:`Estimator` and
+registers itself with :func:`register_backend`. A caller does::
+
+    est = get_backend("classical", **cfg)
+    est.reset(width, height)
+    ids = est.add_queries([[10.0, 20.0]], t_ns=t0)      # optional user queries
+    out = est.step(stack, t_ns)                          # stack: (H, W, B) float32
+    out.flow, out.flow_ref, out.tracks, out.timing
+
+Contract (see docs/ARCHITECTURE.md and docs/motion.md):
+
+- ``step`` is called with event stacks in increasing time order. ``out.flow`` is the
+  dense flow (H, W, 2) float32 in pixels, (dx, dy), from the previous output time to
+  ``out.t_ns`` (zeros on the first step). ``out.flow_ref`` is the flow accumulated from
+  the reference time ``out.t_ref_ns`` to ``out.t_ns`` (``None`` when the backend does not
+  provide one). ``out.tracks`` holds the current query set at ``out.t_ns``.
+  ``out.timing`` maps stage names to seconds (at least ``"total"``).
+- Queries are owned by a :class:`teto_ros.motion.queries.QueryManager` (``est.queries``);
+  ``add_queries`` / ``remove_queries`` delegate to it and re-seeding is done by it.
+
+Backends are imported lazily by name (``_LAZY_BACKENDS``) so a failing import of one
+backend (e.g. the learned one without its torch model files) never breaks the others.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from teto_ros.motion.queries import QueryManager
+
+__all__ = [
+    "MotionInputError",
+    "BackendError",
+    "TrackSet",
+    "MotionOutput",
+    "Estimator",
+    "register_backend",
+    "get_backend",
+    "available_backends",
+    "check_stack",
+    "accumulate_flow",
+    "Timer",
+]
+
+
+class MotionInputError(ValueError):
+    """Bad input to an estimator (wrong stack shape/dtype, bad query coordinates, ...)."""
+
+
+class BackendError(ValueError):
+    """Unknown backend name, or a backend that failed to import / construct."""
+
+
+# --------------------------------------------------------------------------- types
+
+
+@dataclass
+class TrackSet:
+    """Tracks of the current query set at one time.
+
+    ids (N,) uint32, xy (N, 2) float32 (x = column, y = row, pixels), visible (N,) bool,
+    confidence (N,) float32 in [0, 1], age (N,) uint32 (number of steps since the query
+    was added).
+    """
+
+    ids: np.ndarray
+    xy: np.ndarray
+    visible: np.ndarray
+    confidence: np.ndarray
+    age: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.ids = np.ascontiguousarray(self.ids, dtype=np.uint32).reshape(-1)
+        n = self.ids.shape[0]
+        self.xy = np.ascontiguousarray(self.xy, dtype=np.float32).reshape(n, 2)
+        self.visible = np.ascontiguousarray(self.visible, dtype=bool).reshape(n)
+        self.confidence = np.ascontiguousarray(self.confidence, dtype=np.float32).reshape(n)
+        self.age = np.ascontiguousarray(self.age, dtype=np.uint32).reshape(n)
+
+    @classmethod
+    def empty(cls) -> "TrackSet":
+        return cls(
+            ids=np.zeros(0, np.uint32),
+            xy=np.zeros((0, 2), np.float32),
+            visible=np.zeros(0, bool),
+            confidence=np.zeros(0, np.float32),
+            age=np.zeros(0, np.uint32),
+        )
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def select(self, ids) -> "TrackSet":
+        """The subset with the given ids (in the order given; unknown ids are dropped)."""
+        ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
+        pos = {int(i): k for k, i in enumerate(self.ids)}
+        idx = np.array([pos[int(i)] for i in ids if int(i) in pos], dtype=np.int64)
+        return TrackSet(self.ids[idx], self.xy[idx], self.visible[idx], self.confidence[idx], self.age[idx])
+
+    def copy(self) -> "TrackSet":
+        return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(), self.confidence.copy(), self.age.copy())
+
+
+@dataclass
+class MotionOutput:
+    """One estimator output (see module docstring for the meaning of each field)."""
+
+    t_ns: int
+    flow: np.ndarray
+    flow_ref: np.ndarray | None
+    t_ref_ns: int
+    tracks: TrackSet
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def check_stack(stack, width: int | None = None, height: int | None = None, where: str = "stack") -> np.ndarray:
+    """Validate an event stack and return it as a (H, W, B) float32 array.
+
+    A (H, W) array is accepted as a one-bin stack. Raises :class:`MotionInputError`.
+    """
+    arr = np.asarray(stack)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    if arr.ndim != 3:
+        raise MotionInputError(f"{where}: expected an (H, W, B) event stack, got shape {arr.shape}")
+    if arr.shape[2] < 1:
+        raise MotionInputError(f"{where}: event stack has no bins (shape {arr.shape})")
+    if height is not None and width is not None and arr.shape[:2] != (height, width):
+        raise MotionInputError(
+            f"{where}: stack is {arr.shape[1]}x{arr.shape[0]} (WxH) but the estimator was reset to {width}x{height}"
+        )
+    if not np.issubdtype(arr.dtype, np.number):
+        raise MotionInputError(f"{where}: stack dtype {arr.dtype} is not numeric")
+    return np.asarray(arr, dtype=np.float32)
+
+
+def accumulate_flow(flow_ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Compose flow from the reference time with the newest step flow.
+
+    ``flow_ref`` maps a pixel p at t_ref to p + flow_ref(p) at the previous output time;
+    ``flow`` maps q at the previous output time to q + flow(q). The result maps p at t_ref
+    to the current time: ``flow_ref(p) + flow(p + flow_ref(p))`` (bilinear sampling, with
+    border clamping).
+    """
+    import cv2
+
+    h, w = flow.shape[:2]
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+    mx = gx + flow_ref[..., 0]
+    my = gy + flow_ref[..., 1]
+    sampled = cv2.remap(
+        np.ascontiguousarray(flow, dtype=np.float32), mx, my, interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return (flow_ref + sampled).astype(np.float32, copy=False)
+
+
+class Timer:
+    """Collects stage timings: ``with timer("stage"): ...``; ``timer.timing`` dict (seconds)."""
+
+    def __init__(self) -> None:
+        self.timing: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+        self._stage: str | None = None
+        self._ts = 0.0
+
+    def __call__(self, stage: str) -> "Timer":
+        self._stage = stage
+        return self
+
+    def __enter__(self) -> "Timer":
+        self._ts = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self._stage is not None
+        self.timing[self._stage] = self.timing.get(self._stage, 0.0) + time.perf_counter() - self._ts
+        self._stage = None
+
+    def finish(self) -> dict[str, float]:
+        self.timing["total"] = time.perf_counter() - self._t0
+        return self.timing
+
+
+# --------------------------------------------------------------------------- interface
+
+
+class Estimator(ABC):
+    """Base class of every motion backend.
+
+    Subclasses set ``name``, implement :meth:`reset` (calling ``super().reset``) and
+    :meth:`step`. Query handling: ``self.queries`` is a :class:`QueryManager`; a backend
+    propagates ``self.queries.xy`` each step, calls ``self.queries.update(...)`` with the
+    new positions/visibility/confidence and then ``self.queries.reseed(...)``, and returns
+    ``self.queries.trackset()``.
+    """
+
+    name: str = "base"
+
+    def __init__(self, queries: QueryManager | None = None, **query_cfg) -> None:
+        self.queries: QueryManager = queries if queries is not None else QueryManager(**query_cfg)
+        self.width: int | None = None
+        self.height: int | None = None
+
+    # -- lifecycle
+    @abstractmethod
+    def reset(self, width: int, height: int) -> None:
+        """Forget all state for a new stream of the given geometry (keeps no queries)."""
+        width, height = int(width), int(height)
+        if width <= 0 or height <= 0:
+            raise MotionInputError(f"{self.name}.reset: bad geometry {width}x{height}")
+        self.width, self.height = width, height
+        self.queries.reset(width, height)
+
+    @abstractmethod
+    def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None) -> MotionOutput:
+        """Process the event stack ending at ``t_ns`` and return the output for ``t_ns``."""
+
+    # -- queries
+    def add_queries(self, xy, t_ns: int | None = None) -> np.ndarray:
+        """Add user queries (N, 2) (x, y) pixels; returns their ids (uint32)."""
+        return self.queries.add(xy, t_ns=t_ns, user=True)
+
+    def remove_queries(self, ids) -> int:
+        """Remove queries by id; returns how many were removed."""
+        return self.queries.remove(ids)
+
+    def _require_reset(self) -> None:
+        if self.width is None or self.height is None:
+            raise MotionInputError(f"{self.name}: step() called before reset(width, height)")
+
+
+# --------------------------------------------------------------------------- registry
+
+_REGISTRY: dict[str, Callable[..., Estimator]] = {}
+# Backends imported on demand, by name -> module. A module registers itself on import.
+_LAZY_BACKENDS: dict[str, str] = {
+    "classical": "teto_ros.motion.classical",
+    "teto": "teto_ros.motion.teto_backend",
+}
+_IMPORT_ERRORS: dict[str, str] = {}
+
+
+def register_backend(name: str):
+    """Class/factory decorator: ``@register_backend("classical") class Classical(Estimator)``."""
+
+    def deco(factory):
+        _REGISTRY[name] = factory
+        if isinstance(factory, type) and getattr(factory, "name", "base") == "base":
+            factory.name = name
+        return factory
+
+    return deco
+
+
+def _try_import(name: str) -> None:
+    if name in _REGISTRY or name not in _LAZY_BACKENDS:
+        return
+    try:
+        importlib.import_module(_LAZY_BACKENDS[name])
+    except Exception as exc:  # a broken backend must not break the others
+        _IMPORT_ERRORS[name] = f"{type(exc).__name__}: {exc}"
+
+
+def available_backends() -> list[str]:
+    """Names of the backends that import cleanly (tries every known lazy backend)."""
+    for name in _LAZY_BACKENDS:
+        _try_import(name)
+    return sorted(_REGISTRY)
+
+
+def get_backend(name: str, **cfg) -> Estimator:
+    """Construct the backend ``name`` with keyword configuration ``cfg``."""
+    _try_import(name)
+    if name not in _REGISTRY:
+        if name in _IMPORT_ERRORS:
+            raise BackendError(f"motion backend {name!r} failed to import: {_IMPORT_ERRORS[name]}")
+        known = sorted(set(_REGISTRY) | set(_LAZY_BACKENDS))
+        raise BackendError(f"unknown motion backend {name!r}; known: {', '.join(known)}")
+    return _REGISTRY[name](**cfg)
