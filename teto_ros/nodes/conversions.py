@@ -1,0 +1,556 @@
+"""Message conversions for the tracker's outputs, usable with and without rclpy.
+
+Everything here is a pure function over numpy arrays; messages are built through a
+*factory* so that the same code makes rclpy messages (the live node) and rosbags
+dataclasses (``teto track``, the demo recorder):
+
+    factory(typename, **fields) -> message      # missing fields take their defaults
+    factory.u8(buffer) -> value for a uint8[] field (array.array('B') / numpy uint8)
+
+:class:`RosbagsFactory` needs only rosbags; :class:`RclpyFactory` imports the rclpy
+message packages lazily (this module itself never imports rclpy at import time, so the
+ROS-free tests and ``teto track`` can use it).
+
+Layouts (documented in docs/nodes.md):
+
+* ``~/flow``: sensor_msgs/Image ``32FC2``, row-major, channel 0 = dx, channel 1 = dy,
+  little endian, ``step = 8 * width``; pixels per output interval.
+* ``~/motion_mask``: ``mono8``, 0 or 255.
+* ``~/flow_viz``, ``~/event_frame``, ``~/tracks_viz``: ``rgb8``.
+* ``~/tracks``: sensor_msgs/PointCloud2, ``height = 1``, ``width = number of tracks``,
+  ``point_step = 24``, fields (name, offset, datatype): id (0, UINT32), x (4, FLOAT32),
+  y (8, FLOAT32), visible (12, UINT8), confidence (16, FLOAT32), age (20, UINT32; number of
+  outputs since the track was seeded). x, y are pixel coordinates (column, row; pixel
+  centres at integers).
+"""
+
+from __future__ import annotations
+
+import array
+import importlib
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+
+class ConversionError(ValueError):
+    """A message could not be converted (wrong encoding, size, missing field ...)."""
+
+
+# --------------------------------------------------------------------------- time stamps
+
+NS_PER_S = 1_000_000_000
+
+
+def split_ns(t_ns: int) -> tuple[int, int]:
+    """ns since epoch -> (sec, nanosec) as builtin_interfaces/Time wants (nanosec in [0, 1e9))."""
+    t_ns = int(t_ns)
+    sec, nsec = divmod(t_ns, NS_PER_S)
+    if not (-(2**31) <= sec < 2**31):
+        raise ConversionError(f"time stamp {t_ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
+    return int(sec), int(nsec)
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time-like object (``sec``, ``nanosec``) -> int ns."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+# --------------------------------------------------------------------------- images
+
+# encoding -> (numpy dtype, channels)
+IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
+    "mono8": ("u1", 1),
+    "8UC1": ("u1", 1),
+    "mono16": ("<u2", 1),
+    "16UC1": ("<u2", 1),
+    "rgb8": ("u1", 3),
+    "bgr8": ("u1", 3),
+    "8UC3": ("u1", 3),
+    "rgba8": ("u1", 4),
+    "bgra8": ("u1", 4),
+    "8UC4": ("u1", 4),
+    "32FC1": ("<f4", 1),
+    "32FC2": ("<f4", 2),
+    "32FC3": ("<f4", 3),
+}
+
+
+def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
+    """Field values of a sensor_msgs/Image holding ``array_hw`` (H, W[, C]) in ``encoding``.
+
+    Returns dict(height, width, encoding, is_bigendian, step, data) with ``data`` a
+    contiguous little-endian ``bytes``-compatible numpy uint8 view.
+    """
+    if encoding not in IMAGE_ENCODINGS:
+        raise ConversionError(f"image encoding {encoding!r} is not supported (known: {sorted(IMAGE_ENCODINGS)})")
+    dt, ch = IMAGE_ENCODINGS[encoding]
+    a = np.asarray(array_hw)
+    if a.ndim == 2 and ch == 1:
+        pass
+    elif a.ndim == 3 and a.shape[2] == ch:
+        pass
+    else:
+        raise ConversionError(f"array of shape {a.shape} does not match encoding {encoding!r} ({ch} channel(s))")
+    a = np.ascontiguousarray(a, dtype=np.dtype(dt))
+    h, w = a.shape[:2]
+    return {
+        "height": int(h),
+        "width": int(w),
+        "encoding": encoding,
+        "is_bigendian": False,
+        "step": int(w * ch * a.dtype.itemsize),
+        "data": a.reshape(-1).view(np.uint8),
+    }
+
+
+def image_to_array(msg: Any) -> np.ndarray:
+    """A sensor_msgs/Image-like object -> numpy (H, W[, C]) in its own encoding (no colour change).
+
+    Honours ``step`` padding and ``is_bigendian``; raises :class:`ConversionError` naming the
+    problem for unknown encodings or short data.
+    """
+    enc = str(msg.encoding)
+    if enc not in IMAGE_ENCODINGS:
+        raise ConversionError(f"image encoding {enc!r} is not supported (known: {sorted(IMAGE_ENCODINGS)})")
+    dt, ch = IMAGE_ENCODINGS[enc]
+    dtype = np.dtype(dt)
+    if msg.is_bigendian and dtype.itemsize > 1:
+        dtype = dtype.newbyteorder(">")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row = w * ch * dtype.itemsize
+    if h == 0 or w == 0:
+        raise ConversionError(f"image has zero size ({w}x{h})")
+    if step < row:
+        raise ConversionError(f"image step {step} is smaller than width*channels*size = {row} ({enc}, {w}x{h})")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    if buf.size < step * (h - 1) + row:
+        raise ConversionError(f"image data has {buf.size} bytes, {enc} {w}x{h} step {step} needs {step * h}")
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row), strides=(step, 1))
+    out = np.ascontiguousarray(rows).view(dtype).reshape((h, w, ch) if ch > 1 else (h, w))
+    return out.astype(dtype.newbyteorder("="), copy=False)
+
+
+def image_to_rgb(msg: Any) -> np.ndarray:
+    """A camera image -> (H, W, 3) uint8 RGB (for overlays)."""
+    a = image_to_array(msg)
+    enc = str(msg.encoding)
+    if enc in ("rgb8", "8UC3"):
+        return a
+    if enc == "bgr8":
+        return a[..., ::-1].copy()
+    if enc in ("rgba8", "8UC4"):
+        return a[..., :3].copy()
+    if enc == "bgra8":
+        return a[..., 2::-1].copy()
+    if a.ndim == 2:
+        if a.dtype == np.uint16:
+            a = (a >> 8).astype(np.uint8)
+        elif a.dtype != np.uint8:
+            lo, hi = float(np.nanmin(a)), float(np.nanmax(a))
+            a = ((a - lo) / max(hi - lo, 1e-9) * 255).astype(np.uint8)
+        return np.repeat(a[..., None], 3, axis=2)
+    raise ConversionError(f"cannot show image encoding {enc!r} as RGB")
+
+
+def flow_fields(flow: np.ndarray) -> dict[str, Any]:
+    """(H, W, 2) float flow -> Image fields in ``32FC2``."""
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[2] != 2:
+        raise ConversionError(f"flow must be (H, W, 2), got shape {flow.shape}")
+    return image_fields(flow.astype(np.float32, copy=False), "32FC2")
+
+
+def mask_fields(mask: np.ndarray) -> dict[str, Any]:
+    """(H, W) bool mask -> Image fields in ``mono8`` with 0 / 255."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ConversionError(f"mask must be (H, W), got shape {mask.shape}")
+    return image_fields(np.where(mask.astype(bool), np.uint8(255), np.uint8(0)), "mono8")
+
+
+# --------------------------------------------------------------------------- tracks (PointCloud2)
+
+POINTFIELD_INT8, POINTFIELD_UINT8, POINTFIELD_INT16, POINTFIELD_UINT16 = 1, 2, 3, 4
+POINTFIELD_INT32, POINTFIELD_UINT32, POINTFIELD_FLOAT32, POINTFIELD_FLOAT64 = 5, 6, 7, 8
+_POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
+
+# (name, offset, datatype) in the order published
+TRACK_FIELDS: tuple[tuple[str, int, int], ...] = (
+    ("id", 0, POINTFIELD_UINT32),
+    ("x", 4, POINTFIELD_FLOAT32),
+    ("y", 8, POINTFIELD_FLOAT32),
+    ("visible", 12, POINTFIELD_UINT8),
+    ("confidence", 16, POINTFIELD_FLOAT32),
+    ("age", 20, POINTFIELD_UINT32),
+)
+TRACK_POINT_STEP = 24
+TRACK_DTYPE = np.dtype(
+    {
+        "names": [f[0] for f in TRACK_FIELDS],
+        "formats": [_POINTFIELD_DTYPES[f[2]] for f in TRACK_FIELDS],
+        "offsets": [f[1] for f in TRACK_FIELDS],
+        "itemsize": TRACK_POINT_STEP,
+    }
+)
+
+
+def tracks_to_records(tracks: Any) -> np.ndarray:
+    """A TrackSet-like object (ids, xy, visible, confidence, age) -> TRACK_DTYPE records."""
+    ids = np.asarray(tracks.ids).reshape(-1)
+    n = ids.shape[0]
+    xy = np.asarray(tracks.xy, dtype=np.float32).reshape(n, 2) if n else np.zeros((0, 2), np.float32)
+    rec = np.zeros(n, dtype=TRACK_DTYPE)
+    rec["id"] = ids
+    rec["x"] = xy[:, 0]
+    rec["y"] = xy[:, 1]
+    for name, default in (("visible", 1), ("confidence", 1.0), ("age", 0)):
+        val = getattr(tracks, name, None)
+        rec[name] = default if val is None else np.asarray(val).reshape(-1)
+    return rec
+
+
+def cloud_fields(records: np.ndarray) -> dict[str, Any]:
+    """TRACK_DTYPE records -> PointCloud2 field values (``fields`` as (name, offset, datatype, count))."""
+    records = np.ascontiguousarray(records, dtype=TRACK_DTYPE)
+    n = int(records.shape[0])
+    return {
+        "height": 1,
+        "width": n,
+        "fields": [(name, off, dt, 1) for name, off, dt in TRACK_FIELDS],
+        "is_bigendian": False,
+        "point_step": TRACK_POINT_STEP,
+        "row_step": TRACK_POINT_STEP * n,
+        "data": records.view(np.uint8).reshape(-1),
+        "is_dense": True,
+    }
+
+
+def cloud_to_records(msg: Any, required: Sequence[str] = ("id", "x", "y")) -> np.ndarray:
+    """Any PointCloud2-like object -> structured numpy array with its fields (by name).
+
+    Works for arbitrary field order / offsets / point_step (not only ours). Raises
+    :class:`ConversionError` if a required field is missing or the data is short.
+    """
+    fields = list(msg.fields)
+    names, formats, offsets = [], [], []
+    for f in fields:
+        if int(f.datatype) not in _POINTFIELD_DTYPES:
+            raise ConversionError(f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
+        dt = np.dtype(_POINTFIELD_DTYPES[int(f.datatype)])
+        if msg.is_bigendian:
+            dt = dt.newbyteorder(">")
+        count = max(int(getattr(f, "count", 1) or 1), 1)
+        names.append(str(f.name))
+        formats.append(dt if count == 1 else (dt, (count,)))
+        offsets.append(int(f.offset))
+    for r in required:
+        if r not in names:
+            raise ConversionError(f"PointCloud2 has no field {r!r} (fields: {names})")
+    step = int(msg.point_step)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    n = int(msg.width) * int(msg.height)
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    if buf.size < n * step:
+        raise ConversionError(f"PointCloud2 data has {buf.size} bytes, {n} points x {step} need {n * step}")
+    return np.frombuffer(buf[: n * step].tobytes(), dtype=dtype, count=n)
+
+
+# --------------------------------------------------------------------------- markers
+
+
+def track_colors(ids: np.ndarray) -> np.ndarray:
+    """Stable pseudo-random (N, 3) float colours in [0.2, 1] from track ids (golden-ratio hues)."""
+    ids = np.asarray(ids, dtype=np.uint64)
+    hue = (ids.astype(np.float64) * 0.6180339887498949) % 1.0
+    h6 = hue * 6.0
+    i = np.floor(h6).astype(int) % 6
+    f = h6 - np.floor(h6)
+    v, s = 1.0, 0.8
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    table = np.stack(
+        [
+            np.stack([np.full_like(f, v), t, np.full_like(f, p)], -1),
+            np.stack([q, np.full_like(f, v), np.full_like(f, p)], -1),
+            np.stack([np.full_like(f, p), np.full_like(f, v), t], -1),
+            np.stack([np.full_like(f, p), q, np.full_like(f, v)], -1),
+            np.stack([t, np.full_like(f, p), np.full_like(f, v)], -1),
+            np.stack([np.full_like(f, v), np.full_like(f, p), q], -1),
+        ],
+        0,
+    )
+    return table[i, np.arange(len(ids))] if len(ids) else np.zeros((0, 3))
+
+
+# --------------------------------------------------------------------------- factories
+
+
+def _split_type(typename: str) -> tuple[str, str]:
+    parts = typename.split("/")
+    if len(parts) == 3:
+        return parts[0], parts[2]
+    if len(parts) == 2:
+        return parts[0], parts[1]
+    raise ConversionError(f"bad message type name {typename!r} (want pkg/msg/Name)")
+
+
+def _full_type(typename: str) -> str:
+    pkg, name = _split_type(typename)
+    return f"{pkg}/msg/{name}"
+
+
+class RosbagsFactory:
+    """Builds rosbags dataclass messages; unspecified fields get type defaults."""
+
+    _BASE_NUMPY = {
+        "bool": np.bool_, "byte": np.uint8, "char": np.uint8, "int8": np.int8, "uint8": np.uint8,
+        "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32,
+        "int64": np.int64, "uint64": np.uint64, "float32": np.float32, "float64": np.float64,
+    }
+
+    def __init__(self, typestore: Any = None):
+        if typestore is None:
+            try:
+                from teto_ros.io.typestore import get_typestore
+
+                typestore = get_typestore()
+            except Exception:  # the bag module is optional for pure conversions
+                from rosbags.typesys import Stores, get_typestore as _gt
+
+                typestore = _gt(Stores.ROS2_HUMBLE)
+        self.typestore = typestore
+
+    def u8(self, buf: Any) -> np.ndarray:
+        return np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray) else buf.view(np.uint8).reshape(-1)
+
+    def _default(self, node: tuple) -> Any:
+        from rosbags.interfaces import Nodetype
+
+        kind, detail = node
+        if kind == Nodetype.BASE:
+            base = detail[0]
+            if base == "string" or base == "wstring":
+                return ""
+            if base == "bool":
+                return False
+            if base.startswith("float"):
+                return 0.0
+            return 0
+        if kind == Nodetype.NAME:
+            return self(detail)
+        if kind == Nodetype.ARRAY:
+            sub, length = detail
+            if sub[0] == Nodetype.BASE and sub[1][0] in self._BASE_NUMPY:
+                return np.zeros(length, dtype=self._BASE_NUMPY[sub[1][0]])
+            return [self._default(sub) for _ in range(length)]
+        if kind == Nodetype.SEQUENCE:
+            sub, _ = detail
+            if sub[0] == Nodetype.BASE and sub[1][0] in self._BASE_NUMPY:
+                return np.zeros(0, dtype=self._BASE_NUMPY[sub[1][0]])
+            return []
+        raise ConversionError(f"unknown field node {node!r}")
+
+    def __call__(self, typename: str, **fields: Any) -> Any:
+        full = _full_type(typename)
+        if full not in self.typestore.types:
+            raise ConversionError(f"message type {full} is not in the typestore")
+        cls = self.typestore.types[full]
+        _, fdefs = self.typestore.fielddefs[full]
+        kwargs = {}
+        for name, node in fdefs:
+            if name in fields:
+                kwargs[name] = fields.pop(name)
+            else:
+                kwargs[name] = self._default(node)
+        if fields:
+            raise ConversionError(f"{full} has no field(s) {sorted(fields)}")
+        return cls(**kwargs)
+
+    def serialize(self, msg: Any, typename: str) -> bytes:
+        return bytes(self.typestore.serialize_cdr(msg, _full_type(typename)))
+
+
+class RclpyFactory:
+    """Builds rclpy messages from the installed Python message packages (imported lazily)."""
+
+    byte_as_bytes = True  # rclpy represents the ROS ``byte`` type as a 1-byte bytes object
+
+    def __init__(self) -> None:
+        self._classes: dict[str, type] = {}
+
+    def cls(self, typename: str) -> type:
+        c = self._classes.get(typename)
+        if c is None:
+            pkg, name = _split_type(typename)
+            try:
+                c = getattr(importlib.import_module(f"{pkg}.msg"), name)
+            except (ImportError, AttributeError) as exc:
+                raise ConversionError(f"message type {typename} is not importable: {exc}") from exc
+            self._classes[typename] = c
+        return c
+
+    def u8(self, buf: Any) -> array.array:
+        out = array.array("B")
+        out.frombytes(memoryview(np.ascontiguousarray(np.frombuffer(buf, dtype=np.uint8))))
+        return out
+
+    def __call__(self, typename: str, **fields: Any) -> Any:
+        return self.cls(typename)(**fields)
+
+
+# --------------------------------------------------------------------------- builders
+
+
+def make_time(factory: Any, t_ns: int) -> Any:
+    sec, nsec = split_ns(t_ns)
+    return factory("builtin_interfaces/msg/Time", sec=sec, nanosec=nsec)
+
+
+def make_header(factory: Any, t_ns: int, frame_id: str) -> Any:
+    return factory("std_msgs/msg/Header", stamp=make_time(factory, t_ns), frame_id=str(frame_id))
+
+
+def make_image(factory: Any, fields: Mapping[str, Any], t_ns: int, frame_id: str) -> Any:
+    f = dict(fields)
+    f["data"] = factory.u8(f["data"])
+    return factory("sensor_msgs/msg/Image", header=make_header(factory, t_ns, frame_id), **f)
+
+
+def make_flow_image(factory: Any, flow: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    return make_image(factory, flow_fields(flow), t_ns, frame_id)
+
+
+def make_mask_image(factory: Any, mask: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    return make_image(factory, mask_fields(mask), t_ns, frame_id)
+
+
+def make_rgb_image(factory: Any, rgb: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    return make_image(factory, image_fields(rgb, "rgb8"), t_ns, frame_id)
+
+
+def make_track_cloud(factory: Any, tracks: Any, t_ns: int, frame_id: str) -> Any:
+    f = cloud_fields(tracks_to_records(tracks))
+    pfs = [
+        factory("sensor_msgs/msg/PointField", name=n, offset=int(o), datatype=int(d), count=int(c))
+        for n, o, d, c in f.pop("fields")
+    ]
+    f["data"] = factory.u8(f["data"])
+    return factory("sensor_msgs/msg/PointCloud2", header=make_header(factory, t_ns, frame_id), fields=pfs, **f)
+
+
+def make_track_markers(
+    factory: Any,
+    tracks: Any,
+    t_ns: int,
+    frame_id: str,
+    history: Mapping[int, np.ndarray] | None = None,
+    scale: float = 0.001,
+    point_size: float = 4.0,
+    lifetime_s: float = 0.5,
+) -> Any:
+    """MarkerArray: a DELETEALL, one POINTS marker (visible tracks, coloured by id) and one
+    LINE_LIST marker with the recent trail of each track when ``history`` is given
+    (``{id: (K, 2) xy}``). Pixel coordinates are scaled by ``scale`` (metres per pixel),
+    x right, y down, z = 0, in ``frame_id``."""
+    rec = tracks_to_records(tracks)
+    header = make_header(factory, t_ns, frame_id)
+    lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
+    lifetime = factory("builtin_interfaces/msg/Duration", sec=lsec, nanosec=lnsec)
+    identity = factory(
+        "geometry_msgs/msg/Pose",
+        position=factory("geometry_msgs/msg/Point", x=0.0, y=0.0, z=0.0),
+        orientation=factory("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+
+    def color(c, a=1.0):
+        return factory("std_msgs/msg/ColorRGBA", r=float(c[0]), g=float(c[1]), b=float(c[2]), a=float(a))
+
+    def point(x, y):
+        return factory("geometry_msgs/msg/Point", x=float(x) * scale, y=float(y) * scale, z=0.0)
+
+    markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3)]
+    vis = rec[rec["visible"] > 0]
+    cols = track_colors(vis["id"])
+    markers.append(
+        factory(
+            "visualization_msgs/msg/Marker",
+            header=header, ns="tracks", id=1, type=8, action=0, pose=identity,
+            scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale, y=point_size * scale, z=0.0),
+            color=color((1, 1, 1)), lifetime=lifetime,
+            points=[point(x, y) for x, y in zip(vis["x"].tolist(), vis["y"].tolist())],
+            colors=[color(c) for c in cols],
+        )
+    )
+    if history:
+        pts, pcols = [], []
+        for tid, c in zip(vis["id"].tolist(), cols):
+            h = history.get(int(tid))
+            if h is None or len(h) < 2:
+                continue
+            h = np.asarray(h, dtype=np.float64)
+            for a, b in zip(h[:-1], h[1:]):
+                pts += [point(*a), point(*b)]
+                pcols += [color(c, 0.8), color(c, 0.8)]
+        markers.append(
+            factory(
+                "visualization_msgs/msg/Marker",
+                header=header, ns="tracks", id=2, type=5, action=0, pose=identity,
+                scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale * 0.4, y=0.0, z=0.0),
+                color=color((1, 1, 1)), lifetime=lifetime, points=pts, colors=pcols,
+            )
+        )
+    return factory("visualization_msgs/msg/MarkerArray", markers=markers)
+
+
+DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
+
+
+def diagnostic_level(level: int) -> Any:
+    """DiagnosticStatus.level is a ``byte``: rclpy wants bytes, rosbags an int."""
+    return bytes([int(level)])
+
+
+def make_diagnostics(
+    factory: Any,
+    t_ns: int,
+    name: str,
+    hardware_id: str,
+    level: int,
+    message: str,
+    values: Mapping[str, Any] | Iterable[tuple[str, Any]],
+) -> Any:
+    items = values.items() if isinstance(values, Mapping) else values
+    kvs = [factory("diagnostic_msgs/msg/KeyValue", key=str(k), value=_fmt(v)) for k, v in items]
+    status = factory(
+        "diagnostic_msgs/msg/DiagnosticStatus",
+        level=diagnostic_level(level) if getattr(factory, "byte_as_bytes", False) else int(level),
+        name=name, message=message, hardware_id=hardware_id, values=kvs,
+    )
+    return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""), status=[status])
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+@dataclass
+class OutputTopic:
+    """One published output: relative topic name and message type."""
+
+    name: str
+    msgtype: str
+
+
+# every output the tracker publishes (relative to the node's private namespace)
+OUTPUT_TOPICS: tuple[OutputTopic, ...] = (
+    OutputTopic("flow", "sensor_msgs/msg/Image"),
+    OutputTopic("flow_viz", "sensor_msgs/msg/Image"),
+    OutputTopic("motion_mask", "sensor_msgs/msg/Image"),
+    OutputTopic("tracks", "sensor_msgs/msg/PointCloud2"),
+    OutputTopic("tracks_markers", "visualization_msgs/msg/MarkerArray"),
+    OutputTopic("tracks_viz", "sensor_msgs/msg/Image"),
+    OutputTopic("event_frame", "sensor_msgs/msg/Image"),
+)
