@@ -1,0 +1,142 @@
+"""EventBuffer: wrap-around, latest(n), time windows, capacity bound, order counting."""
+
+import numpy as np
+import pytest
+
+from teto_ros.events.buffer import EventBuffer, EventBufferError
+from teto_ros.events.types import EVENT_DTYPE, make_events
+
+
+def _ev(t):
+    t = np.asarray(t, dtype=np.int64)
+    return make_events(t % 7, t % 5, t % 2, t)
+
+
+def test_empty():
+    b = EventBuffer(10)
+    assert len(b) == 0 and b.total == 0 and b.t_last is None and b.t_first is None
+    assert b.latest(5).shape == (0,) and b.latest(5).dtype == EVENT_DTYPE
+    assert b.index_of_time(100) == 0
+    assert len(b.window_before(100, 3)) == 0 and len(b.window_after(100, 3)) == 0
+
+
+def test_append_latest_and_wraparound_many_small_packets():
+    b = EventBuffer(10, slack=3)
+    for start in range(0, 100, 4):  # packets of 4: forces many compactions
+        b.append(_ev(np.arange(start, start + 4)))
+        held = b.view()
+        assert len(held) == min(10, start + 4)
+        # always the newest events, in order, contiguous
+        np.testing.assert_array_equal(held["t"], np.arange(start + 4 - len(held), start + 4))
+        assert held.flags.c_contiguous
+    assert b.total == 100 and len(b) == 10 and b.dropped == 90
+    assert b.compactions > 0
+    np.testing.assert_array_equal(b.latest(3)["t"], [97, 98, 99])
+    np.testing.assert_array_equal(b.latest(50)["t"], np.arange(90, 100))
+    assert b.t_last == 99 and b.t_first == 90
+    # the other fields travel with t
+    lat = b.latest(10)
+    np.testing.assert_array_equal(lat["x"], lat["t"] % 7)
+    np.testing.assert_array_equal(lat["polarity"], lat["t"] % 2)
+
+
+def test_capacity_bound_and_memory_bound():
+    b = EventBuffer(1000)
+    assert b.nbytes == (1000 + 250) * EVENT_DTYPE.itemsize
+    for i in range(50):
+        b.append(_ev(np.arange(i * 137, (i + 1) * 137)))
+        assert len(b) <= 1000
+    np.testing.assert_array_equal(b.view()["t"], np.arange(50 * 137 - 1000, 50 * 137))
+
+
+def test_packet_larger_than_capacity_and_equal():
+    b = EventBuffer(8)
+    b.append(_ev(np.arange(3)))
+    b.append(_ev(np.arange(3, 23)))  # 20 > capacity: keep the last 8
+    np.testing.assert_array_equal(b.view()["t"], np.arange(15, 23))
+    b.append(_ev(np.arange(23, 31)))  # exactly capacity
+    np.testing.assert_array_equal(b.view()["t"], np.arange(23, 31))
+    assert b.total == 31
+
+
+def test_packet_bigger_than_slack_but_smaller_than_capacity():
+    b = EventBuffer(10, slack=2)
+    b.append(_ev(np.arange(9)))
+    b.append(_ev(np.arange(9, 16)))  # 7 > slack: compaction keeps 3 then adds 7
+    np.testing.assert_array_equal(b.view()["t"], np.arange(6, 16))
+    b.append(_ev(np.arange(16, 17)))
+    np.testing.assert_array_equal(b.view()["t"], np.arange(7, 17))
+
+
+def test_tiny_slack_compaction_path():
+    b = EventBuffer(500, slack=1)
+    b.append(_ev(np.arange(500)))
+    b.append(_ev(np.arange(500, 502)))
+    np.testing.assert_array_equal(b.view()["t"], np.arange(2, 502))
+
+
+def test_time_windows():
+    b = EventBuffer(100)
+    t = np.array([10, 20, 20, 30, 40, 50, 60])
+    b.append(_ev(t))
+    assert b.index_of_time(5) == 0
+    assert b.index_of_time(20) == 3  # t <= 20: 10, 20, 20
+    assert b.index_of_time(25) == 3
+    assert b.index_of_time(60) == 7 and b.index_of_time(1000) == 7
+    np.testing.assert_array_equal(b.window_before(20, 2)["t"], [20, 20])
+    np.testing.assert_array_equal(b.window_before(20, 10)["t"], [10, 20, 20])
+    np.testing.assert_array_equal(b.window_before(45, 3)["t"], [20, 30, 40])
+    np.testing.assert_array_equal(b.window_after(20, 2)["t"], [30, 40])
+    np.testing.assert_array_equal(b.window_after(45, 10)["t"], [50, 60])  # shorter: not arrived yet
+    assert len(b.window_after(60, 5)) == 0
+    assert len(b.window_before(5, 5)) == 0
+
+
+def test_time_windows_after_wrap():
+    b = EventBuffer(6, slack=2)
+    for s in range(0, 30, 3):
+        b.append(_ev(np.arange(s, s + 3) * 10))
+    # held: t = 240..290
+    np.testing.assert_array_equal(b.view()["t"], np.arange(24, 30) * 10)
+    assert b.index_of_time(255) == 2
+    np.testing.assert_array_equal(b.window_before(255, 5)["t"], [240, 250])
+    np.testing.assert_array_equal(b.window_after(255, 2)["t"], [260, 270])
+
+
+def test_views_and_copies():
+    b = EventBuffer(4, slack=1)
+    b.append(_ev([1, 2, 3]))
+    kept = b.latest(2, copy=True)
+    b.append(_ev([4, 5, 6, 7]))
+    np.testing.assert_array_equal(kept["t"], [2, 3])
+    np.testing.assert_array_equal(b.latest(2)["t"], [6, 7])
+
+
+def test_out_of_order_counted_not_sorted():
+    b = EventBuffer(100)
+    b.append(_ev([1, 2, 5, 4, 6]))  # one inside the packet
+    b.append(_ev([3, 7]))  # one across the packet boundary (3 < 6)
+    assert b.out_of_order == 2
+    np.testing.assert_array_equal(b.view()["t"], [1, 2, 5, 4, 6, 3, 7])  # kept as given
+
+
+def test_clear():
+    b = EventBuffer(5)
+    b.append(_ev([1, 2, 3]))
+    b.clear()
+    assert len(b) == 0 and b.total == 3 and b.t_last is None
+    b.append(_ev([9]))
+    np.testing.assert_array_equal(b.view()["t"], [9])
+
+
+def test_bad_input():
+    with pytest.raises(EventBufferError, match="capacity"):
+        EventBuffer(0)
+    b = EventBuffer(5)
+    with pytest.raises(EventBufferError, match="EVENT_DTYPE"):
+        b.append(np.zeros(3, dtype=np.int64))
+    with pytest.raises(EventBufferError, match="EVENT_DTYPE"):
+        b.append([1, 2])
+    with pytest.raises(EventBufferError, match="n must be"):
+        b.latest(-1)
+    assert issubclass(EventBufferError, ValueError)
