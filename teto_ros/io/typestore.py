@@ -1,0 +1,163 @@
+"""Message type registration for reading and writing bags without a ROS install.
+
+rosbags ships the standard ROS 2 / ROS 1 message types but none of the event-camera
+ones. They are registered here from their field lists (see
+``shared/docs/event_formats.md``):
+
+- ``event_camera_msgs/msg/EventPacket`` (the ROS 2 standard) and the same fields under
+  the older name ``event_array_msgs/msg/EventArray``;
+- the legacy per-event arrays ``dvs_msgs/msg/Event``+``EventArray`` and
+  ``prophesee_event_msgs/msg/Event``+``EventArray`` (ROS 2 flavour with
+  ``builtin_interfaces/Time ts``, ROS 1 flavour with ``time ts`` and a ROS 1 Header).
+
+ROS 1 spellings without ``/msg/`` (``dvs_msgs/EventArray``) are accepted everywhere a
+type name is taken (:func:`normalize_msgtype`).
+
+:func:`get_typestore` returns a *fresh* store each call so that a bag may register the
+definitions it carries without touching anybody else's store; :func:`default_typestore`
+is a shared, read-only-by-convention instance for serialising/deserialising known types.
+"""
+
+from __future__ import annotations
+
+import functools
+
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg
+from rosbags.typesys import get_typestore as _rosbags_typestore
+from rosbags.typesys.store import Typestore
+
+__all__ = [
+    "EVENT_PACKET_TYPES",
+    "LEGACY_EVENT_ARRAY_TYPES",
+    "EVENT_MSGTYPES",
+    "TypeRegistrationError",
+    "get_typestore",
+    "default_typestore",
+    "normalize_msgtype",
+    "is_event_msgtype",
+    "register_definition",
+    "Typestore",
+]
+
+#: Base rosbags stores (ROS 2 Jazzy definitions of the standard types; ROS 1 Noetic).
+ROS2_BASE = Stores.ROS2_JAZZY
+ROS1_BASE = Stores.ROS1_NOETIC
+
+EVENT_PACKET_MSG = """\
+std_msgs/Header header
+uint32 height
+uint32 width
+uint64 seq
+uint64 time_base
+string encoding
+bool is_bigendian
+uint8[] events
+"""
+
+LEGACY_EVENT_MSG_ROS2 = """\
+uint16 x
+uint16 y
+builtin_interfaces/Time ts
+bool polarity
+"""
+
+LEGACY_EVENT_MSG_ROS1 = """\
+uint16 x
+uint16 y
+time ts
+bool polarity
+"""
+
+EVENT_PACKET_TYPES = frozenset({"event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray"})
+LEGACY_EVENT_ARRAY_TYPES = frozenset({"dvs_msgs/msg/EventArray", "prophesee_event_msgs/msg/EventArray"})
+EVENT_MSGTYPES = EVENT_PACKET_TYPES | LEGACY_EVENT_ARRAY_TYPES
+
+
+class TypeRegistrationError(ValueError):
+    """A message definition could not be parsed or conflicts with a known type."""
+
+
+def normalize_msgtype(name: str) -> str:
+    """``pkg/Type`` (ROS 1 spelling) -> ``pkg/msg/Type``; ``pkg/msg/Type`` unchanged."""
+    if not isinstance(name, str) or not name or name.count("/") not in (1, 2):
+        raise TypeRegistrationError(f"invalid message type name {name!r} (expected 'pkg/msg/Type' or 'pkg/Type')")
+    parts = name.split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name
+
+
+def is_event_msgtype(name: str) -> bool:
+    """True for any of the registered event message types (either spelling)."""
+    try:
+        return normalize_msgtype(name) in EVENT_MSGTYPES
+    except TypeRegistrationError:
+        return False
+
+
+def _event_types(ros1: bool) -> dict:
+    header = "std_msgs/Header header"
+    legacy_event = LEGACY_EVENT_MSG_ROS1 if ros1 else LEGACY_EVENT_MSG_ROS2
+    types: dict = {}
+    for name in sorted(EVENT_PACKET_TYPES):
+        types.update(get_types_from_msg(EVENT_PACKET_MSG, name))
+    for pkg in ("dvs_msgs", "prophesee_event_msgs"):
+        types.update(get_types_from_msg(legacy_event, f"{pkg}/msg/Event"))
+        array = f"{header}\nuint32 height\nuint32 width\n{pkg}/Event[] events\n"
+        types.update(get_types_from_msg(array, f"{pkg}/msg/EventArray"))
+    return types
+
+
+def get_typestore(ros1: bool = False) -> Typestore:
+    """A new rosbags typestore with all standard types plus the event-camera types.
+
+    ``ros1=True`` gives the ROS 1 (Noetic) flavour used for ROS 1 bags.
+    """
+    store = _rosbags_typestore(ROS1_BASE if ros1 else ROS2_BASE)
+    store.register(_event_types(ros1))
+    return store
+
+
+@functools.lru_cache(maxsize=2)
+def default_typestore(ros1: bool = False) -> Typestore:
+    """A shared store (do not register into it; use :func:`get_typestore` for that)."""
+    return get_typestore(ros1)
+
+
+def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = "ros2msg") -> bool:
+    """Register the types of one stored message definition into ``store``.
+
+    ``fmt`` is ``"ros2msg"``/``"msg"``/``"ros1msg"`` (concatenated .msg text with
+    ``MSG: pkg/Type`` separators) or ``"ros2idl"``/``"idl"``/``"omgidl"``. Types the store
+    already knows are kept as they are (the store's definition wins). Returns True when
+    ``msgtype`` is known afterwards. Raises :class:`TypeRegistrationError` when the text
+    cannot be parsed.
+    """
+    msgtype = normalize_msgtype(msgtype)
+    if not msgdef or not msgdef.strip():
+        return msgtype in store.fielddefs
+    fmt = (fmt or "").lower()
+    try:
+        if fmt in ("ros2idl", "idl", "omgidl") or msgdef.lstrip("=\n").startswith("IDL: "):
+            types = get_types_from_idl(_strip_idl_separators(msgdef))
+        else:
+            types = get_types_from_msg(msgdef, msgtype)
+    except Exception as exc:  # rosbags raises several parser error types
+        raise TypeRegistrationError(f"cannot parse the {fmt or 'msg'} definition of {msgtype}: {exc}") from exc
+    new = {k: v for k, v in types.items() if k not in store.fielddefs}
+    if new:
+        try:
+            store.register(new)
+        except Exception as exc:
+            raise TypeRegistrationError(f"cannot register the definition of {msgtype}: {exc}") from exc
+    return msgtype in store.fielddefs
+
+
+def _strip_idl_separators(text: str) -> str:
+    """rosbag2's ``ros2idl`` schema: IDL files joined by ``=====\\nIDL: pkg/msg/Type`` lines."""
+    out = []
+    for line in text.splitlines():
+        if line.startswith("IDL: ") or (line and set(line) == {"="}):
+            continue
+        out.append(line)
+    return "\n".join(out) + "\n"
