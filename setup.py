@@ -1,0 +1,34 @@
+"""ament_python build of teto_ros (``colcon build`` or ``pip install .``)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "teto_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*", "ros_deps", "ros_deps.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.py"))),
+    ],
+    # Runtime Python deps are pinned in requirements.txt (rosdep keys in package.xml);
+    # not repeated here so that colcon on a system ROS does not try to pip-resolve them.
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="teto_ros maintainers",
+    maintainer_email="teto-ros@example.com",
+    description="Live event-camera motion estimation (TETO) for ROS 2.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "tracker_node = teto_ros.nodes.tracker_node:main",
+            "bag_player = teto_ros.nodes.bag_player:main",
+            "teto = teto_ros.cli:main",
+        ],
+    },
+)
