@@ -1,0 +1,260 @@
+"""The TETO exponential event stack (paper Sec. 3 and appendix: N = 300 000, B = 10).
+
+Definition implemented here
+---------------------------
+Given the events *before* time t (oldest first), keep the most recent ``n``. Stack ``b``
+(``b = 1..B``, output channel ``b - 1``) holds the most recent ``n // 2**(B - b)`` events
+(floor division; channel ``B - 1`` holds all ``n``, channel 0 the newest ``n // 2**(B-1)``),
+each accumulated into a one-channel polarity image:
+
+- ``mode="sum"``: ``+1`` per ON event, ``-1`` per OFF event, summed per pixel;
+- ``mode="latest"``: the polarity (``+1``/``-1``) of the newest event at that pixel within the
+  stack, 0 where the stack has no event at that pixel.
+
+Fewer than ``n`` events: stack ``b`` takes the ``min(count, n // 2**(B-b))`` most recent
+events, so the stacks stay nested suffixes; the largest stacks then all hold every event
+and are equal. No events: all zeros.
+
+Output: ``(H, W, B)`` float32, C-contiguous (channels last, as the paper writes
+``E_t in R^{H x W x B}``). ``np.transpose(out, (2, 0, 1))`` gives the channels-first view.
+
+Algorithm (one pass, no per-event Python)
+-----------------------------------------
+Because stacks are nested suffixes, channel ``c`` = sum of events in the newest ``s_c``
+events. The events of the age segment ``[s_{j-1}, s_j)`` (newest-first rank) contribute to
+channels ``j..B-1``; expanding every event into its channels costs
+``sum_c s_c ~= 2 n`` entries (each older half contributes one entry, the next quarter two,
+...). These (flat index, weight) pairs are scattered with one C scatter-add
+(scipy's ``coo_todense``, falling back to ``np.add.at``) straight into the zeroed float32
+output, event-major so each event touches one cache line. ``mode="latest"`` first keeps
+only the newest event of each pixel (an order-independent scatter/gather with a fix-up
+pass, see :func:`latest_per_pixel`), because the newest event of a pixel inside a suffix
+is the newest event of that pixel overall whenever the suffix contains one.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+
+try:  # C scatter-add into a dense array (part of scipy, which the project pins)
+    from scipy.sparse._sparsetools import coo_todense as _coo_todense
+except Exception:  # pragma: no cover - exercised only without scipy
+    _coo_todense = None
+
+
+class RepresentationError(ValueError):
+    """Bad input to an event representation (stack, mask, rendering)."""
+
+
+MODES = ("sum", "latest")
+
+
+def _check_events(events, what: str) -> np.ndarray:
+    if not isinstance(events, np.ndarray) or events.dtype.names is None:
+        got = events.dtype if isinstance(events, np.ndarray) else type(events).__name__
+        raise RepresentationError(f"{what}: expected a structured event array (EVENT_DTYPE), got {got}")
+    missing = [f for f in ("x", "y", "polarity") if f not in events.dtype.names]
+    if missing:
+        raise RepresentationError(f"{what}: event array lacks field(s) {missing}")
+    if events.ndim != 1:
+        raise RepresentationError(f"{what}: expected a 1-D event array, got shape {events.shape}")
+    return events
+
+
+def _check_geometry(width, height, what: str) -> tuple[int, int]:
+    width, height = int(width), int(height)
+    if width < 1 or height < 1 or width > 65536 or height > 65536:
+        raise RepresentationError(f"{what}: bad sensor geometry {width}x{height}")
+    return width, height
+
+
+def pixel_index(events: np.ndarray, width: int, height: int, what: str = "events", scale: int = 1) -> np.ndarray:
+    """Flat pixel index ``(y * width + x) * scale`` of every event (int32, or int64 if large).
+
+    Raises :class:`RepresentationError` naming the first event outside the sensor.
+    """
+    width, height = _check_geometry(width, height, what)
+    _check_events(events, what)
+    n = events.shape[0]
+    dt = np.int32 if width * height * scale < 2**31 else np.int64
+    if n == 0:
+        return np.empty(0, dtype=dt)
+    x = events["x"]
+    y = events["y"]
+    if int(x.max()) >= width or int(y.max()) >= height:
+        bad = np.flatnonzero((x >= width) | (y >= height))[0]
+        raise RepresentationError(
+            f"{what}: event {bad} at (x={int(x[bad])}, y={int(y[bad])}) is outside the {width}x{height} sensor"
+        )
+    pix = y.astype(dt)
+    pix *= width * scale
+    if scale == 1:
+        pix += x
+    else:
+        pix += x.astype(dt) * scale
+    return pix
+
+
+def latest_per_pixel(pix: np.ndarray, npix: int, key: np.ndarray | None = None) -> np.ndarray:
+    """Boolean mask marking, for every pixel present in ``pix``, its newest event.
+
+    "Newest" is the largest ``key`` (e.g. event times; ties go to the later index in
+    practice), or the largest index when ``key`` is None. Exactly one event per distinct
+    pixel is marked. Works whatever order numpy applies duplicate fancy-index writes in:
+    a scatter/gather is followed by fix-up passes until no event beats its pixel's
+    recorded winner (one check in the usual sequential case).
+    """
+    n = pix.shape[0]
+    win = np.empty(npix, dtype=np.int64 if n >= 2**31 else np.int32)
+    ar = np.arange(n, dtype=win.dtype)
+    win[pix] = ar
+    cur = win[pix]
+    while True:
+        if key is None:
+            better = ar > cur
+        else:
+            kc = key[cur]
+            better = (key > kc) | ((key == kc) & (ar > cur))
+        if not better.any():
+            break
+        sel = np.flatnonzero(better)
+        win[pix[sel]] = ar[sel]
+        cur = win[pix]
+    return cur == ar
+
+
+def stack_sizes(n: int = 300_000, bins: int = 10, count: int | None = None) -> list[int]:
+    """Events per stack, channel 0 (newest, smallest) first: ``min(count, n // 2**(B-1-c))``."""
+    n, bins = int(n), int(bins)
+    sizes = [n >> (bins - 1 - c) for c in range(bins)]
+    if count is not None:
+        sizes = [min(int(count), s) for s in sizes]
+    return sizes
+
+
+def stack_times(events: np.ndarray, n: int = 300_000, bins: int = 10) -> np.ndarray:
+    """``(B, 2)`` int64 ``[t_first, t_last]`` (ns) of the events in each stack.
+
+    A stack with no event gets ``[t_newest, t_newest]``; no events at all is an error.
+    """
+    _check_events(events, "stack_times")
+    if events.shape[0] == 0:
+        raise RepresentationError("stack_times: no events")
+    ev = events[-int(n):]
+    t = ev["t"]
+    out = np.empty((int(bins), 2), dtype=np.int64)
+    out[:, 1] = t[-1]
+    for c, s in enumerate(stack_sizes(n, bins, len(ev))):
+        out[c, 0] = t[len(ev) - s] if s > 0 else t[-1]
+    return out
+
+
+def _zero(out: np.ndarray) -> None:
+    if out.flags.c_contiguous and out.nbytes > (1 << 20):
+        ctypes.memset(out.ctypes.data, 0, out.nbytes)  # non-temporal stores: ~2.5x numpy's fill
+    else:
+        out.fill(0)
+
+
+_ZEROS: dict = {}
+
+
+def _zeros_cached(n: int, dtype) -> np.ndarray:
+    dtype = np.dtype(dtype)
+    z = _ZEROS.get(dtype)
+    if z is None or z.shape[0] < n:
+        z = np.zeros(max(n, 1 << 16), dtype=dtype)
+        z.setflags(write=False)
+        _ZEROS[dtype] = z
+    return z[:n]
+
+
+def scatter_add(flat_out: np.ndarray, idx: np.ndarray, weights: np.ndarray) -> None:
+    """``flat_out[idx] += weights`` with duplicates accumulated (C loop, no Python per entry)."""
+    if idx.shape[0] == 0:
+        return
+    if _coo_todense is not None and flat_out.flags.c_contiguous and weights.dtype == flat_out.dtype:
+        idx = np.ascontiguousarray(idx)
+        _coo_todense(1, flat_out.shape[0], idx.shape[0], _zeros_cached(idx.shape[0], idx.dtype), idx,
+                     np.ascontiguousarray(weights), flat_out, 0)
+    else:  # pragma: no cover - fallback without scipy
+        np.add.at(flat_out, idx, weights.astype(flat_out.dtype, copy=False))
+
+
+def exp_stack(
+    events: np.ndarray,
+    width: int,
+    height: int,
+    n: int = 300_000,
+    bins: int = 10,
+    mode: str = "sum",
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """The exponential event stack ``(H, W, B)`` float32 of the newest ``n`` of ``events``.
+
+    ``events``: EVENT_DTYPE array, oldest first (the events before the stack time t).
+    ``out``: optional preallocated ``(H, W, B)`` float32 C-contiguous array to fill
+    (avoids fresh-page faults; it is zeroed first). See the module doc for the definition.
+    """
+    what = "exp_stack"
+    _check_events(events, what)
+    width, height = _check_geometry(width, height, what)
+    n, bins = int(n), int(bins)
+    if n < 1:
+        raise RepresentationError(f"{what}: n must be >= 1, got {n}")
+    if not 1 <= bins <= 30:
+        raise RepresentationError(f"{what}: bins must be in 1..30, got {bins}")
+    if mode not in MODES:
+        raise RepresentationError(f"{what}: mode must be one of {MODES}, got {mode!r}")
+    shape = (height, width, bins)
+    if out is None:
+        out = np.empty(shape, dtype=np.float32)
+    elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise RepresentationError(
+            f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}"
+        )
+    _zero(out)
+    ev = events[-n:] if events.shape[0] > n else events
+    count = ev.shape[0]
+    if count == 0:
+        return out
+    pix = pixel_index(ev, width, height, what)
+    w = ev["polarity"].astype(np.float32)
+    w *= 2.0
+    w -= 1.0
+    if mode == "latest":
+        keep = latest_per_pixel(pix, width * height)
+    if width * height * bins >= 2**31:
+        pix = pix.astype(np.int64)
+    pixb = pix
+    pixb *= bins  # flat index of channel 0 in the (H, W, B) output
+    sizes = stack_sizes(n, bins, count)
+    # age segments, oldest first: segment j = events with newest-first rank in [s_{j-1}, s_j)
+    segs = []
+    for j in range(bins - 1, -1, -1):
+        hi = count - (sizes[j - 1] if j > 0 else 0)
+        lo = count - sizes[j]
+        if hi <= lo:
+            continue
+        p, ww = pixb[lo:hi], w[lo:hi]
+        if mode == "latest":
+            k = keep[lo:hi]
+            p, ww = p[k], ww[k]
+        if p.shape[0]:
+            segs.append((j, p, ww))
+    total = sum(p.shape[0] * (bins - j) for j, p, _ in segs)
+    idx = np.empty(total, dtype=pixb.dtype)
+    wts = np.empty(total, dtype=np.float32)
+    o = 0
+    for j, p, ww in segs:
+        m = p.shape[0] * (bins - j)
+        iv = idx[o:o + m].reshape(p.shape[0], bins - j)  # event-major: one row per event
+        wv = wts[o:o + m].reshape(p.shape[0], bins - j)
+        for c in range(j, bins):  # column writes: fast strided loops (broadcasting would not be)
+            np.add(p, c, out=iv[:, c - j])
+            wv[:, c - j] = ww
+        o += m
+    scatter_add(out.reshape(-1), idx, wts)
+    return out
