@@ -1,0 +1,626 @@
+"""The tracking pipeline shared by ``tracker_node`` and ``teto track`` (ROS-free).
+
+    event messages -> StreamDecoder -> TimeSync + EventBuffer -> (event-time clock)
+        -> exp_stack -> Estimator.step -> motion mask / renderings -> PipelineOutput
+
+Time: the output clock runs on *event* (sensor) time, so replay at any rate, pauses and
+sim time all give the same outputs. Output k is due at ``t0 + k / rate`` (``t0`` = time
+of the first event after a (re)start) once an event at or after that time has arrived.
+Each output is stamped with the ROS time of its event time (sensor time mapped through
+:class:`teto_ros.events.timesync.TimeSync`); the raw sensor time is kept too.
+
+Two ways to drive it:
+
+* offline (``teto track``, tests): ``push_message`` then ``process_due()`` — every due
+  output in order, nothing dropped;
+* live (the node): a subscription thread calls ``push_message`` (decode on arrival, cheap),
+  a worker thread calls ``process_latest()``, which takes only the newest due output and
+  counts the older due ones as ``dropped_outputs`` (coalescing under overload).
+
+Robustness: bad packets are counted by the decoder (``faults``) and never raise; a
+geometry change re-initialises buffer, clock and estimator; sensor time jumping backwards
+by more than ``backward_reset_ms`` (publisher restart, bag loop) restarts the stream
+(``time_resets``); a forward gap longer than ``max_gap_s`` re-synchronises the clock
+instead of producing a burst of outputs over the gap (``clock_resyncs``).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field, fields as dc_fields
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from teto_ros.events.types import EVENT_DTYPE
+
+
+class PipelineConfigError(ValueError):
+    """A pipeline parameter is out of range or of the wrong type."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: type, default, range (inclusive) or choices, and a description.
+
+    The node declares its ROS parameters from this table (with descriptors and ranges),
+    ``config/tracker.yaml`` lists the same names, and :meth:`PipelineConfig.validate`
+    enforces the same rules.
+    """
+
+    name: str
+    type: type
+    default: Any
+    description: str
+    min: float | None = None
+    max: float | None = None
+    step: float | None = None
+    choices: tuple[str, ...] | None = None
+    restart: bool = True  # changing it at run time re-initialises the pipeline
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("backend", str, "classical", "motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint)",
+              choices=("classical", "teto")),
+    ParamSpec("checkpoint", str, "", "path of the TETO checkpoint (backend 'teto'); empty = none"),
+    ParamSpec("device", str, "auto", "torch device for learned backends: auto, cpu, cuda, cuda:N"),
+    ParamSpec("n_events", int, 300_000, "N: number of most recent events per stack (paper: 300000)",
+              min=1_000, max=10_000_000, step=1),
+    ParamSpec("bins", int, 10, "B: temporal bins with exponentially growing event counts (paper: 10)",
+              min=1, max=16, step=1),
+    ParamSpec("stack_mode", str, "sum", "per-bin accumulation: 'sum' of polarities or 'latest' polarity",
+              choices=("sum", "latest")),
+    ParamSpec("rate_hz", float, 30.0, "output rate in event time (Hz)", min=0.5, max=1000.0),
+    ParamSpec("buffer_events", int, 0, "rolling buffer capacity in events; 0 = automatic (2 N)",
+              min=0, max=100_000_000, step=1),
+    ParamSpec("max_tracks", int, 256, "maximum number of tracked query points", min=0, max=20_000, step=1),
+    ParamSpec("seeding", str, "grid", "automatic query seeding: grid, corners or none",
+              choices=("grid", "corners", "none")),
+    ParamSpec("grid_spacing", float, 0.0, "seed spacing / minimum distance between tracks in px; 0 = from max_tracks",
+              min=0.0, max=1000.0),
+    ParamSpec("reseed_every", int, 1, "re-seed dead tracks every this many outputs", min=1, max=10_000, step=1),
+    ParamSpec("min_confidence", float, 0.3, "a seeded track whose confidence stays below this dies",
+              min=0.0, max=1.0),
+    ParamSpec("mask_enabled", bool, True, "compute the event motion mask", restart=False),
+    ParamSpec("mask_n_wide", int, 10_000, "motion mask wide window (events; paper: 10000)",
+              min=10, max=10_000_000, step=1),
+    ParamSpec("mask_n_narrow", int, 1_000, "motion mask narrow window (events; paper: 1000)",
+              min=1, max=10_000_000, step=1),
+    ParamSpec("render_events", int, 30_000, "events shown in ~/event_frame (most recent)",
+              min=100, max=10_000_000, step=1, restart=False),
+    ParamSpec("history_length", int, 10, "outputs kept per track for trails in overlays/markers",
+              min=0, max=1000, step=1, restart=False),
+    ParamSpec("max_gap_s", float, 1.0, "event-time gap after which the output clock re-synchronises (s)",
+              min=0.01, max=3600.0),
+    ParamSpec("backward_reset_ms", float, 10.0, "sensor time going back more than this restarts the stream (ms)",
+              min=0.0, max=1e6),
+)
+PARAMS: dict[str, ParamSpec] = {p.name: p for p in PARAM_SPECS}
+
+
+def validate_value(name: str, value: Any) -> Any:
+    """Check one parameter; returns the value converted to its type or raises PipelineConfigError."""
+    spec = PARAMS.get(name)
+    if spec is None:
+        raise PipelineConfigError(f"unknown tracker parameter {name!r}; known: {', '.join(PARAMS)}")
+    if spec.type is bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise PipelineConfigError(f"parameter {name!r} must be a bool, got {value!r}")
+        return bool(value)
+    if spec.type is int:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise PipelineConfigError(f"parameter {name!r} must be an integer, got {value!r}")
+        value = int(value)
+    elif spec.type is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise PipelineConfigError(f"parameter {name!r} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise PipelineConfigError(f"parameter {name!r} must be finite, got {value!r}")
+    elif spec.type is str:
+        if not isinstance(value, str):
+            raise PipelineConfigError(f"parameter {name!r} must be a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise PipelineConfigError(f"parameter {name!r} must be one of {list(spec.choices)}, got {value!r}")
+    if spec.min is not None and value < spec.min:
+        raise PipelineConfigError(f"parameter {name!r} = {value} is below its minimum {spec.min}")
+    if spec.max is not None and value > spec.max:
+        raise PipelineConfigError(f"parameter {name!r} = {value} is above its maximum {spec.max}")
+    return value
+
+
+@dataclass
+class PipelineConfig:
+    backend: str = "classical"
+    checkpoint: str = ""
+    device: str = "auto"
+    n_events: int = 300_000
+    bins: int = 10
+    stack_mode: str = "sum"
+    rate_hz: float = 30.0
+    buffer_events: int = 0
+    max_tracks: int = 256
+    seeding: str = "grid"
+    grid_spacing: float = 0.0
+    reseed_every: int = 1
+    min_confidence: float = 0.3
+    mask_enabled: bool = True
+    mask_n_wide: int = 10_000
+    mask_n_narrow: int = 1_000
+    render_events: int = 30_000
+    history_length: int = 10
+    max_gap_s: float = 1.0
+    backward_reset_ms: float = 10.0
+    # extra keyword arguments for the backend constructor (not a ROS parameter)
+    backend_options: dict = field(default_factory=dict)
+
+    def validate(self) -> "PipelineConfig":
+        for f in dc_fields(self):
+            if f.name == "backend_options":
+                if not isinstance(self.backend_options, dict):
+                    raise PipelineConfigError("backend_options must be a mapping")
+                continue
+            setattr(self, f.name, validate_value(f.name, getattr(self, f.name)))
+        if self.mask_n_narrow > self.mask_n_wide:
+            raise PipelineConfigError(
+                f"mask_n_narrow ({self.mask_n_narrow}) must not exceed mask_n_wide ({self.mask_n_wide})"
+            )
+        if self.buffer_events and self.buffer_events < self.n_events:
+            raise PipelineConfigError(f"buffer_events ({self.buffer_events}) must be 0 or >= n_events ({self.n_events})")
+        return self
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any] | None = None, **overrides: Any) -> "PipelineConfig":
+        """Build from a mapping (e.g. the ``ros__parameters`` of config/tracker.yaml); unknown keys are errors."""
+        merged = dict(values or {})
+        merged.update(overrides)
+        known = {f.name for f in dc_fields(cls)}
+        unknown = sorted(set(merged) - known)
+        if unknown:
+            raise PipelineConfigError(f"unknown tracker parameter(s) {unknown}; known: {', '.join(sorted(known))}")
+        return cls(**merged).validate()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dc_fields(self) if f.name != "backend_options"}
+
+    @property
+    def capacity(self) -> int:
+        return int(self.buffer_events) if self.buffer_events else int(2 * max(self.n_events, self.mask_n_wide * 2))
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+class LatencyWindow:
+    """Rolling window of durations (seconds) with percentiles."""
+
+    def __init__(self, size: int = 1000) -> None:
+        self._d: collections.deque[float] = collections.deque(maxlen=size)
+        self.count = 0
+
+    def add(self, seconds: float) -> None:
+        self._d.append(float(seconds))
+        self.count += 1
+
+    def percentile(self, q: float) -> float:
+        if not self._d:
+            return float("nan")
+        return float(np.percentile(np.fromiter(self._d, float), q))
+
+    def summary_ms(self) -> dict[str, float]:
+        return {"p50_ms": self.percentile(50) * 1e3, "p95_ms": self.percentile(95) * 1e3, "n": self.count}
+
+
+LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end")
+
+
+@dataclass
+class PipelineOutput:
+    """Everything computed for one output time."""
+
+    index: int  # output number since the pipeline was created
+    t_sensor_ns: int  # event (sensor) time of the output
+    t_ros_ns: int  # its ROS time (TimeSync)
+    width: int
+    height: int
+    motion: Any  # teto_ros.motion.base.MotionOutput
+    n_events: int  # events in the stack
+    mask: np.ndarray | None = None  # (H, W) bool
+    event_frame: np.ndarray | None = None  # (H, W, 3) uint8
+    flow_viz: np.ndarray | None = None  # (H, W, 3) uint8
+    tracks_viz: np.ndarray | None = None  # (H, W, 3) uint8
+    history: dict[int, np.ndarray] = field(default_factory=dict)  # id -> (K, 2) recent positions
+    timing: dict[str, float] = field(default_factory=dict)  # seconds
+    arrival: float | None = None  # time.perf_counter() when the message that made it due arrived
+
+    @property
+    def flow(self) -> np.ndarray:
+        return self.motion.flow
+
+    @property
+    def tracks(self) -> Any:
+        return self.motion.tracks
+
+
+RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz")
+
+
+# --------------------------------------------------------------------------- adapters to the event core
+
+
+def _header_stamp_ns(msg: Any) -> int | None:
+    try:
+        st = msg.header.stamp
+        return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+    except AttributeError:
+        return None
+
+
+def _geometry(msg: Any) -> tuple[int, int] | None:
+    w, h = getattr(msg, "width", None), getattr(msg, "height", None)
+    if w is None or h is None:
+        return None
+    return int(w), int(h)
+
+
+class TrackingPipeline:
+    """Buffer -> stacks -> estimator -> mask -> outputs, on an event-time clock (thread-safe)."""
+
+    def __init__(self, config: PipelineConfig | None = None, estimator: Any = None,
+                 width: int | None = None, height: int | None = None) -> None:
+        from teto_ros.events.buffer import EventBuffer
+        from teto_ros.events.codecs import StreamDecoder
+        from teto_ros.events.timesync import TimeSync
+
+        self._EventBuffer = EventBuffer
+        self._StreamDecoder = StreamDecoder
+        self._TimeSync = TimeSync
+        self.config = (config or PipelineConfig()).validate()
+        self._lock = threading.RLock()
+        self._estimator = estimator if estimator is not None else self._make_estimator()
+        self._own_estimator = estimator is None
+        self.decoder = StreamDecoder()
+        self.timesync = TimeSync()
+        self.buffer = EventBuffer(self.config.capacity)
+        self.width: int | None = None
+        self.height: int | None = None
+        self._generation = 0  # bumped on every stream (re)start
+        self._est_generation = -1
+        self._next_tick: int | None = None
+        self._due_arrival: float | None = None
+        self._outputs = 0
+        self._history: dict[int, collections.deque] = {}
+        self.latest_image: np.ndarray | None = None  # camera frame for overlays (RGB)
+        self.last_error: str | None = None
+        self.last_sensor_ns: int | None = None
+        self.last_ros_ns: int | None = None
+        # counters
+        self.messages = 0
+        self.events_in = 0
+        self.bytes_in = 0
+        self.dropped_outputs = 0
+        self.time_resets = 0
+        self.clock_resyncs = 0
+        self.geometry_changes = 0
+        self.pipeline_faults: collections.Counter = collections.Counter()
+        self.latency = {k: LatencyWindow() for k in LATENCY_STAGES}
+        if width is not None and height is not None:
+            self._start_stream(int(width), int(height))
+
+    # ------------------------------------------------------------------ construction
+    def _make_estimator(self) -> Any:
+        from teto_ros.motion.base import get_backend
+
+        c = self.config
+        cfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
+                   reseed_every=c.reseed_every)
+        if c.grid_spacing > 0:
+            cfg["min_distance"] = c.grid_spacing
+        if c.backend == "teto":
+            cfg.update(checkpoint=c.checkpoint or None, device=c.device)
+        cfg.update(c.backend_options)
+        return get_backend(c.backend, **cfg)
+
+    @property
+    def estimator(self) -> Any:
+        return self._estimator
+
+    def reconfigure(self, config: PipelineConfig) -> None:
+        """Apply a new configuration; restarts the stream if a 'restart' parameter changed."""
+        config = config.validate()
+        with self._lock:
+            old = self.config
+            changed = {k for k, v in config.as_dict().items() if old.as_dict()[k] != v}
+            self.config = config
+            if not changed:
+                return
+            if any(PARAMS[k].restart for k in changed):
+                if changed & {"backend", "checkpoint", "device", "max_tracks", "seeding", "grid_spacing",
+                              "reseed_every", "min_confidence"} and self._own_estimator:
+                    self._estimator = self._make_estimator()
+                self.buffer = self._EventBuffer(config.capacity)
+                if self.width is not None:
+                    self._start_stream(self.width, self.height)
+
+    # ------------------------------------------------------------------ input
+    def _start_stream(self, width: int, height: int) -> None:
+        self.width, self.height = width, height
+        self.buffer.clear()
+        self._next_tick = None
+        self._due_arrival = None
+        self._history.clear()
+        self._generation += 1
+
+    def push_message(self, msg: Any, arrival: float | None = None) -> int:
+        """Decode one event message (EventPacket / EventArray / legacy array) and buffer it.
+
+        Never raises for bad packets: the decoder counts them. Returns the number of CD
+        events added.
+        """
+        arrival = time.perf_counter() if arrival is None else arrival
+        t0 = time.perf_counter()
+        with self._lock:
+            self.messages += 1
+            try:
+                self.bytes_in += len(getattr(msg, "events", b"")) if hasattr(msg, "encoding") else 0
+            except TypeError:
+                pass
+            geom = _geometry(msg)
+            try:
+                decoded = self.decoder.decode_message(msg)
+            except Exception as exc:  # the decoder should never raise; be safe anyway
+                self.pipeline_faults[f"decoder_exception:{type(exc).__name__}"] += 1
+                return 0
+            events = getattr(decoded, "events", None)
+            if geom is not None and geom[0] > 0 and geom[1] > 0 and geom != (self.width, self.height):
+                if self.width is not None:
+                    self.geometry_changes += 1
+                self._start_stream(*geom)
+            if events is None or len(events) == 0:
+                self.latency["decode"].add(time.perf_counter() - t0)
+                return 0
+            stamp = _header_stamp_ns(msg)
+            if stamp is not None:
+                self.timesync.update(stamp, int(events["t"][0]))
+            n = self._append(events, arrival)
+            self.latency["decode"].add(time.perf_counter() - t0)
+            return n
+
+    def push_events(self, events: np.ndarray, width: int, height: int, stamp_ns: int | None = None,
+                    arrival: float | None = None) -> int:
+        """Buffer already decoded events (EVENT_DTYPE); ``stamp_ns`` feeds the TimeSync."""
+        if events.dtype != EVENT_DTYPE:
+            raise PipelineConfigError(f"push_events: events must have EVENT_DTYPE, got {events.dtype}")
+        arrival = time.perf_counter() if arrival is None else arrival
+        with self._lock:
+            if (width, height) != (self.width, self.height):
+                if self.width is not None:
+                    self.geometry_changes += 1
+                self._start_stream(int(width), int(height))
+            if len(events) == 0:
+                return 0
+            if stamp_ns is not None:
+                self.timesync.update(int(stamp_ns), int(events["t"][0]))
+            return self._append(events, arrival)
+
+    def _append(self, events: np.ndarray, arrival: float) -> int:
+        c = self.config
+        t_first, t_end = int(events["t"][0]), int(events["t"][-1])
+        t_last = self.buffer.t_last if len(self.buffer) else None
+        if t_last is not None and t_first < t_last - int(c.backward_reset_ms * 1e6):
+            self.time_resets += 1
+            self._start_stream(self.width, self.height)
+            t_last = None
+        elif t_last is not None and t_first < t_last:
+            self.pipeline_faults["time_backwards_small"] += 1
+        self.buffer.append(events)
+        self.events_in += len(events)
+        t_last = max(t_end, t_last) if t_last is not None else t_end
+        if self._next_tick is None:
+            self._next_tick = t_first + c.period_ns
+        elif t_last - self._next_tick > int(c.max_gap_s * 1e9):
+            self.clock_resyncs += 1
+            # skip the gap: the next output is the newest full period
+            self._next_tick = t_last
+        if self._due_arrival is None and t_last >= self._next_tick:
+            self._due_arrival = arrival
+        return len(events)
+
+    def set_image(self, rgb: np.ndarray | None) -> None:
+        """The latest camera frame (H, W, 3 uint8 RGB) for overlays; None to forget it."""
+        self.latest_image = rgb
+
+    # ------------------------------------------------------------------ clock
+    def due_count(self) -> int:
+        with self._lock:
+            if self._next_tick is None or not len(self.buffer):
+                return 0
+            t_last = int(self.buffer.t_last)
+            if t_last < self._next_tick:
+                return 0
+            return 1 + (t_last - self._next_tick) // self.config.period_ns
+
+    def _take_tick(self, latest: bool) -> tuple[int, np.ndarray, int, float | None, int] | None:
+        """Under the lock: choose the output time, advance the clock, copy the events needed."""
+        with self._lock:
+            n_due = self.due_count()
+            if n_due == 0:
+                return None
+            period = self.config.period_ns
+            tick = self._next_tick + (n_due - 1) * period if latest else self._next_tick
+            if latest and n_due > 1:
+                self.dropped_outputs += n_due - 1
+            self._next_tick = tick + period
+            arrival = self._due_arrival
+            self._due_arrival = None
+            if self.buffer.t_last >= self._next_tick:
+                self._due_arrival = arrival  # already due again (burst): same arrival time
+            c = self.config
+            need = max(c.n_events, c.mask_n_wide + c.mask_n_narrow, c.render_events)
+            window = np.array(self.buffer.window_before(tick, need), copy=True)
+            return tick, window, self._generation, arrival, n_due
+
+    def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
+        """Offline driving: produce every due output in order."""
+        outs = []
+        while True:
+            out = self._process(latest=False, render=render)
+            if out is None:
+                return outs
+            outs.append(out)
+
+    def process_latest(self, render: Iterable[str] = RENDERABLE) -> PipelineOutput | None:
+        """Live driving: produce the newest due output; older due ones are dropped (counted)."""
+        return self._process(latest=True, render=render)
+
+    # ------------------------------------------------------------------ compute
+    def _process(self, latest: bool, render: Iterable[str]) -> PipelineOutput | None:
+        took = self._take_tick(latest)
+        if took is None:
+            return None
+        tick, window, generation, arrival, _ = took
+        render = set(render)
+        c = self.config
+        w, h = self.width, self.height
+        t_start = time.perf_counter()
+        timing: dict[str, float] = {}
+        if generation != self._est_generation:
+            self._estimator.reset(w, h)
+            self._est_generation = generation
+        from teto_ros.events.stack import exp_stack
+
+        stack_events = window[-c.n_events:] if len(window) > c.n_events else window
+        t0 = time.perf_counter()
+        stack = exp_stack(stack_events, w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode)
+        timing["stack"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            motion = self._estimator.step(stack, tick, events=stack_events)
+        except Exception as exc:  # count and carry on: the node must stay up
+            self.pipeline_faults[f"estimator:{type(exc).__name__}"] += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return None
+        timing["estimate"] = time.perf_counter() - t0
+        mask = None
+        if c.mask_enabled and "mask" in render:
+            t0 = time.perf_counter()
+            mask = self._mask(window, tick, w, h)
+            timing["mask"] = time.perf_counter() - t0
+        self._update_history(motion.tracks)
+        history = {k: np.asarray(v, np.float32) for k, v in self._history.items()}
+        t0 = time.perf_counter()
+        event_frame = flow_viz = tracks_viz = None
+        if "event_frame" in render or "tracks_viz" in render:
+            from teto_ros.events.render import event_frame_rgb
+
+            ev = window[-c.render_events:]
+            event_frame = event_frame_rgb(ev, w, h)
+        if "flow_viz" in render:
+            from teto_ros.motion.flowviz import flow_to_rgb
+
+            flow_viz = flow_to_rgb(motion.flow)
+        if "tracks_viz" in render:
+            from teto_ros.motion.flowviz import draw_tracks
+
+            base = self.latest_image
+            if base is None or base.shape[:2] != (h, w):
+                base = event_frame
+            tracks_viz = draw_tracks(np.array(base, copy=True), motion.tracks, history=history)
+        if render & {"event_frame", "flow_viz", "tracks_viz"}:
+            timing["render"] = time.perf_counter() - t0
+        timing["total"] = time.perf_counter() - t_start
+        for k, v in timing.items():
+            self.latency[k].add(v)
+        with self._lock:
+            t_ros = int(self.timesync.to_ros(tick))
+            self.last_sensor_ns, self.last_ros_ns = tick, t_ros
+            index = self._outputs
+            self._outputs += 1
+        if "event_frame" not in render:
+            event_frame = None
+        return PipelineOutput(
+            index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=w, height=h, motion=motion,
+            n_events=int(len(stack_events)), mask=mask, event_frame=event_frame, flow_viz=flow_viz,
+            tracks_viz=tracks_viz, history=history, timing=timing, arrival=arrival,
+        )
+
+    def _mask(self, window: np.ndarray, tick: int, w: int, h: int) -> np.ndarray:
+        """Causal event motion mask at ``tick`` from events before it (see docs/nodes.md)."""
+        from teto_ros.events import mask as mask_mod
+
+        c = self.config
+        causal = getattr(mask_mod, "motion_mask_causal", None)
+        if causal is not None:
+            return np.asarray(causal(window, tick, w, h, n_wide=c.mask_n_wide, n_narrow=c.mask_n_narrow), bool)
+        # fallback: split the most recent events into "before" and "after" a pivot so
+        # that the after-side holds exactly n_wide events (the live node never sees the future)
+        n_w = min(c.mask_n_wide, len(window) // 2)
+        before, after = window[: len(window) - n_w], window[len(window) - n_w:]
+        return np.asarray(mask_mod.motion_mask(before, after, w, h, n_wide=c.mask_n_wide,
+                                               n_narrow=c.mask_n_narrow), bool)
+
+    def _update_history(self, tracks: Any) -> None:
+        k = self.config.history_length
+        if k <= 0:
+            self._history.clear()
+            return
+        ids = np.asarray(tracks.ids).tolist()
+        live = set(ids)
+        for dead in [i for i in self._history if i not in live]:
+            del self._history[dead]
+        for i, (x, y), v in zip(ids, np.asarray(tracks.xy).tolist(), np.asarray(tracks.visible).tolist()):
+            d = self._history.get(i)
+            if d is None:
+                d = self._history[i] = collections.deque(maxlen=k)
+            if v:
+                d.append((x, y))
+
+    # ------------------------------------------------------------------ reporting
+    @property
+    def outputs(self) -> int:
+        return self._outputs
+
+    def faults(self) -> dict[str, int]:
+        """Decoder faults by kind plus pipeline faults."""
+        out: dict[str, int] = {}
+        dec = getattr(self.decoder, "faults", None)
+        if dec:
+            out.update({str(k): int(v) for k, v in dict(dec).items()})
+        for k, v in self.pipeline_faults.items():
+            out[k] = out.get(k, 0) + int(v)
+        return out
+
+    @property
+    def lost_messages(self) -> int:
+        return int(getattr(self.decoder, "lost_messages", 0))
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            s: dict[str, Any] = {
+                "messages": self.messages,
+                "events_in": self.events_in,
+                "bytes_in": self.bytes_in,
+                "outputs": self._outputs,
+                "dropped_outputs": self.dropped_outputs,
+                "lost_messages": self.lost_messages,
+                "faults_total": int(sum(self.faults().values())),
+                "faults": self.faults(),
+                "time_resets": self.time_resets,
+                "clock_resyncs": self.clock_resyncs,
+                "geometry_changes": self.geometry_changes,
+                "width": self.width,
+                "height": self.height,
+                "backend": getattr(self._estimator, "name", self.config.backend),
+                "last_sensor_time_ns": self.last_sensor_ns,
+                "last_ros_time_ns": self.last_ros_ns,
+            }
+        for k, lw in self.latency.items():
+            s[f"latency_{k}"] = lw.summary_ms()
+        return s
