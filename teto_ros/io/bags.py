@@ -286,7 +286,7 @@ class _McapSource:
         topics = sorted({c.topic for c in conns})
         try:
             for _schema, channel, message in self._reader.iter_messages(
-                topics=topics, start_time=start, end_time=stop, log_time_order=True
+                topics=topics, starting_at=start, ending_before=stop, log_time_order=True
             ):
                 conn = by_id.get(channel.id)
                 if conn is None:

@@ -145,12 +145,35 @@ def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = 
     except Exception as exc:  # rosbags raises several parser error types
         raise TypeRegistrationError(f"cannot parse the {fmt or 'msg'} definition of {msgtype}: {exc}") from exc
     new = {k: v for k, v in types.items() if k not in store.fielddefs}
+    missing = sorted(set(_referenced(new)) - set(new) - set(store.fielddefs))
+    if missing:
+        raise TypeRegistrationError(
+            f"the definition of {msgtype} refers to unknown type(s) {', '.join(missing)}"
+        )
     if new:
         try:
             store.register(new)
         except Exception as exc:
             raise TypeRegistrationError(f"cannot register the definition of {msgtype}: {exc}") from exc
     return msgtype in store.fielddefs
+
+
+def _referenced(types: dict) -> list[str]:
+    """Type names referenced by fields (directly or as array/sequence elements)."""
+    out = []
+
+    def walk(desc):
+        kind, rest = desc
+        name = getattr(kind, "name", str(kind))
+        if name == "NAME":
+            out.append(rest)
+        elif name in ("ARRAY", "SEQUENCE"):
+            walk(rest[0])
+
+    for _consts, fields in types.values():
+        for _fname, desc in fields:
+            walk(desc)
+    return out
 
 
 def _strip_idl_separators(text: str) -> str:

@@ -1,0 +1,466 @@
+"""Bag reading/writing: round trips (MCAP, sqlite3, ROS 1), ros2idl MCAP, odd metadata,
+atomic writes and clear errors. ROS-free; small synthetic bags in tmp_path."""
+
+from __future__ import annotations
+
+import shutil
+from io import BytesIO
+
+import numpy as np
+import pytest
+import yaml
+
+from teto_ros.events.types import make_events
+from teto_ros.io import msgs
+from teto_ros.io.bags import (
+    BagError,
+    BagFormatError,
+    BagWriteError,
+    BagWriter,
+    UnknownTopicError,
+    UnknownTypeError,
+    open_bag,
+    qos_profile,
+)
+from teto_ros.io.typestore import (
+    TypeRegistrationError,
+    get_typestore,
+    is_event_msgtype,
+    normalize_msgtype,
+    register_definition,
+)
+
+EV = "event_camera_msgs/msg/EventPacket"
+IMG = "sensor_msgs/msg/Image"
+T0 = 1_700_000_000_000_000_000
+
+
+def _payload(i: int) -> bytes:
+    return bytes((np.arange(10 + i, dtype=np.uint8) * (i + 3)).tolist())
+
+
+def _image(i: int) -> np.ndarray:
+    return (np.arange(12, dtype=np.uint8).reshape(3, 4) + 10 * i).astype(np.uint8)
+
+
+def _write_sample(path, storage="mcap", n=4):
+    with BagWriter(path, storage=storage) as w:
+        w.add_topic("/event_camera/events", EV, qos="sensor")
+        w.add_topic("/camera/image", IMG, qos="reliable")
+        st = w.typestore
+        for i in range(n):
+            t = T0 + i * 1_000_000
+            w.write("/event_camera/events", t, msgs.event_packet(_payload(i), 640, 480, "evt3", seq=i, stamp_ns=t, frame_id="cam", store=st))
+            if i % 2 == 0:
+                w.write("/camera/image", t + 500, msgs.image(_image(i), stamp_ns=t + 500, frame_id="cam", store=st))
+    return path
+
+
+# ----------------------------------------------------------------------------- typestore
+
+
+def test_typestore_names_and_registration():
+    assert normalize_msgtype("dvs_msgs/EventArray") == "dvs_msgs/msg/EventArray"
+    assert normalize_msgtype(EV) == EV
+    with pytest.raises(TypeRegistrationError):
+        normalize_msgtype("nope")
+    assert is_event_msgtype("event_array_msgs/EventArray")
+    assert is_event_msgtype("prophesee_event_msgs/msg/EventArray")
+    assert not is_event_msgtype(IMG)
+    st = get_typestore()
+    for name in (EV, "event_array_msgs/msg/EventArray", "dvs_msgs/msg/Event", "dvs_msgs/msg/EventArray",
+                 "prophesee_event_msgs/msg/Event", "prophesee_event_msgs/msg/EventArray"):
+        assert name in st.fielddefs, name
+    fields = [f[0] for f in st.fielddefs[EV][1]]
+    assert fields == ["header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events"]
+    # ROS 1 flavour: Header with seq, Event.ts is a time
+    st1 = get_typestore(ros1=True)
+    assert [f[0] for f in st1.fielddefs["std_msgs/msg/Header"][1]][0] == "seq"
+    # a fresh store each call: registering into one leaves the next untouched
+    assert register_definition(st, "teto_test_msgs/msg/Foo", "int32 a\nfloat64[] b\n")
+    assert "teto_test_msgs/msg/Foo" not in get_typestore().fielddefs
+    with pytest.raises(TypeRegistrationError):
+        register_definition(st, "teto_test_msgs/msg/Bad", "int32 a b c\n%%%\n")
+    with pytest.raises(TypeRegistrationError, match="unknown type"):
+        register_definition(st, "teto_test_msgs/msg/Ref", "other_msgs/Missing m\n")
+
+
+# ----------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_rosbag2_round_trip(tmp_path, storage):
+    bag = _write_sample(tmp_path / "bag", storage)
+    ext = "mcap" if storage == "mcap" else "db3"
+    assert sorted(p.name for p in bag.iterdir()) == sorted(["metadata.yaml", f"bag_0.{ext}"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]  # no temp dirs left
+    for target in (bag, bag / f"bag_0.{ext}"):  # the directory and the storage file itself
+        with open_bag(target) as r:
+            assert r.storage == storage
+            assert [(t.name, t.msgtype, t.count) for t in r.topics] == [
+                ("/event_camera/events", EV, 4),
+                ("/camera/image", IMG, 2),
+            ]
+            ev_q = r.topic("/event_camera/events").qos_profiles[0]
+            assert (ev_q["reliability"], ev_q["history"], ev_q["depth"], ev_q["durability"]) == (
+                "best_effort", "keep_last", 1000, "volatile")
+            assert r.topic("/camera/image").qos_profiles[0]["reliability"] == "reliable"
+            assert r.start_ns == T0
+            assert r.end_ns == T0 + 3_000_000
+            assert r.duration_ns == 3_000_000
+            assert r.message_count == 6
+            got = list(r.messages())
+            assert [(g[0], g[2]) for g in got] == [
+                ("/event_camera/events", T0), ("/camera/image", T0 + 500),
+                ("/event_camera/events", T0 + 1_000_000),
+                ("/event_camera/events", T0 + 2_000_000), ("/camera/image", T0 + 2_000_500),
+                ("/event_camera/events", T0 + 3_000_000),
+            ]  # fmt: skip
+            evs = [g[3] for g in got if g[0] == "/event_camera/events"]
+            for i, m in enumerate(evs):
+                assert m.seq == i and m.width == 640 and m.height == 480 and m.encoding == "evt3"
+                assert m.events.dtype == np.uint8 and bytes(m.events) == _payload(i)
+                assert msgs.time_to_ns(m.header.stamp) == T0 + i * 1_000_000
+                assert m.header.frame_id == "cam"
+                assert np.frombuffer(m.events[: len(m.events) // 2 * 2], "<u2").size == len(m.events) // 2
+            imgs = [g[3] for g in got if g[0] == "/camera/image"]
+            assert [img.encoding for img in imgs] == ["mono8", "mono8"]
+            np.testing.assert_array_equal(msgs.image_to_numpy(imgs[1]), _image(2))
+            # topic and time filters (start inclusive, stop exclusive)
+            sel = list(r.messages(topics=["/camera/image"]))
+            assert [s[2] for s in sel] == [T0 + 500, T0 + 2_000_500]
+            sel = list(r.messages(start_ns=T0 + 1_000_000, stop_ns=T0 + 3_000_000))
+            assert [s[2] for s in sel] == [T0 + 1_000_000, T0 + 2_000_000, T0 + 2_000_500]
+            # raw bytes deserialise to the same message
+            topic, msgtype, t, raw = next(r.raw_messages("/event_camera/events"))
+            assert isinstance(raw, (bytes, memoryview)) and bytes(r.deserialize(raw, msgtype).events) == _payload(0)
+
+
+def test_written_mcap_metadata_is_what_rosbag2_expects(tmp_path):
+    from mcap.reader import make_reader
+
+    bag = _write_sample(tmp_path / "b", "mcap")
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 8 and meta["storage_identifier"] == "mcap"
+    assert meta["relative_file_paths"] == ["b_0.mcap"] and meta["message_count"] == 6
+    assert meta["duration"]["nanoseconds"] == 3_000_000
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == T0
+    tm = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    ev = tm["/event_camera/events"]
+    assert ev["message_count"] == 4 and ev["topic_metadata"]["serialization_format"] == "cdr"
+    assert ev["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
+    qos = ev["topic_metadata"]["offered_qos_profiles"]
+    assert isinstance(qos, str)  # v8: a YAML string with integer enums
+    (q,) = yaml.safe_load(qos)
+    assert (q["history"], q["depth"], q["reliability"], q["durability"], q["liveliness"]) == (1, 1000, 2, 2, 1)
+    with open(bag / "b_0.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        s = schemas[EV]
+        assert s.encoding == "ros2msg"
+        text = s.data.decode()
+        assert text.startswith("std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\n")
+        assert "uint8[] events" in text and "MSG: std_msgs/Header" in text and "MSG: builtin_interfaces/Time" in text
+        chans = {c.topic: c for c in summary.channels.values()}
+        assert chans["/event_camera/events"].message_encoding == "cdr"
+        (cq,) = yaml.safe_load(chans["/event_camera/events"].metadata["offered_qos_profiles"])
+        assert cq["reliability"] == 2 and cq["depth"] == 1000
+        assert summary.statistics.message_count == 6
+
+
+def test_rosbags_anyreader_reads_our_bags(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    for storage in ("mcap", "sqlite3"):
+        bag = _write_sample(tmp_path / storage, storage)
+        with AnyReader([bag], default_typestore=get_typestore()) as r:
+            conns = [c for c in r.connections if c.topic == "/event_camera/events"]
+            got = [r.deserialize(raw, c.msgtype) for c, _t, raw in r.messages(connections=conns)]
+        assert [m.seq for m in got] == [0, 1, 2, 3]
+        assert bytes(got[3].events) == _payload(3)
+
+
+def test_ros1_round_trip(tmp_path):
+    path = tmp_path / "r1.bag"
+    ev = make_events([1, 2, 3], [4, 5, 6], [1, 0, 1], [T0 + 10, T0 + 20, T0 + 1_000_000_030])
+    with BagWriter(path, storage="rosbag1") as w:
+        st = w.typestore
+        w.add_topic("/events", EV)
+        w.add_topic("/dvs/events", "dvs_msgs/EventArray")  # ROS 1 spelling accepted
+        w.add_topic("/image", IMG)
+        w.write("/events", T0, msgs.event_packet(_payload(2), 346, 260, "evt3", seq=7, stamp_ns=T0, store=st))
+        w.write("/dvs/events", T0 + 5, msgs.legacy_event_array(ev, 346, 260, stamp_ns=T0 + 5, store=st))
+        w.write("/image", T0 + 9, msgs.image(_image(1), stamp_ns=T0 + 9, store=st))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r1.bag"]
+    with open_bag(path) as r:
+        assert r.storage == "rosbag1"
+        assert [(t.name, t.msgtype, t.count) for t in r.topics] == [
+            ("/events", EV, 1), ("/dvs/events", "dvs_msgs/msg/EventArray", 1), ("/image", IMG, 1)]
+        assert [t.name for t in r.event_topics] == ["/events", "/dvs/events"]
+        assert (r.start_ns, r.end_ns, r.duration_ns) == (T0, T0 + 9, 9)
+        got = {topic: (t, m) for topic, _mt, t, m in r.messages()}
+    t, m = got["/events"]
+    assert t == T0 and m.seq == 7 and bytes(m.events) == _payload(2) and m.width == 346
+    _, d = got["/dvs/events"]
+    back = msgs.legacy_event_array_to_numpy(d)
+    np.testing.assert_array_equal(back, ev)
+    np.testing.assert_array_equal(msgs.image_to_numpy(got["/image"][1]), _image(1))
+
+
+def test_legacy_event_array_in_mcap(tmp_path):
+    ev = make_events([0, 639], [0, 479], [0, 1], [5, T0])
+    with BagWriter(tmp_path / "b") as w:
+        w.add_topic("/p", "prophesee_event_msgs/msg/EventArray")
+        w.write("/p", 1, msgs.legacy_event_array(ev, 640, 480, msgtype="prophesee_event_msgs/msg/EventArray", store=w.typestore))
+    with open_bag(tmp_path / "b") as r:
+        (_, _, _, m), = list(r.messages())
+    np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(m), ev)
+
+
+# ----------------------------------------------------------------------------- odd bags
+
+IDL_SCHEMA = """\
+================================================================================
+IDL: teto_test_msgs/msg/Sample
+module teto_test_msgs {
+  module msg {
+    struct Sample {
+      uint32 count;
+      double value;
+      string label;
+      sequence<uint8> blob;
+    };
+  };
+};
+"""
+
+
+def _write_idl_mcap(path):
+    """An MCAP as `ros2 bag record` may write it: a ros2idl schema (here for a custom type)."""
+    from mcap.writer import Writer
+
+    store = get_typestore()
+    assert register_definition(store, "teto_test_msgs/msg/Sample", IDL_SCHEMA, "ros2idl")
+    cls = store.types["teto_test_msgs/msg/Sample"]
+    bio = BytesIO()
+    w = Writer(bio)
+    w.start(profile="ros2", library="test")
+    sid = w.register_schema("teto_test_msgs/msg/Sample", "ros2idl", IDL_SCHEMA.encode())
+    cid = w.register_channel("/sample", "cdr", sid, metadata={"offered_qos_profiles": ""})
+    ev_def, _ = store.generate_msgdef(EV, ros_version=2)
+    sid2 = w.register_schema(EV, "ros2msg", ev_def.encode())
+    cid2 = w.register_channel("/event_camera/events", "cdr", sid2)
+    for i in range(3):
+        m = cls(count=i, value=i * 0.5, label=f"s{i}", blob=np.arange(i, dtype=np.uint8))
+        data = bytes(store.serialize_cdr(m, "teto_test_msgs/msg/Sample"))
+        w.add_message(cid, log_time=100 + i, data=data, publish_time=100 + i)
+        pk = msgs.event_packet(_payload(i), 64, 48, "evt3", seq=i, store=store)
+        w.add_message(cid2, log_time=100 + i, data=bytes(store.serialize_cdr(pk, EV)), publish_time=100 + i)
+    w.finish()
+    path.write_bytes(bio.getvalue())
+    return path
+
+
+def test_mcap_with_ros2idl_schema(tmp_path):
+    path = _write_idl_mcap(tmp_path / "rec.mcap")
+    with open_bag(path) as r:
+        assert {t.name: t.count for t in r.topics} == {"/sample": 3, "/event_camera/events": 3}
+        got = list(r.messages(topics="/sample"))
+        assert [(m.count, m.value, m.label, m.blob.tolist()) for *_x, m in got] == [
+            (0, 0.0, "s0", []), (1, 0.5, "s1", [0]), (2, 1.0, "s2", [0, 1])]
+        evs = [m for *_x, m in r.messages(topics=["/event_camera/events"])]
+        assert [bytes(m.events) for m in evs] == [_payload(i) for i in range(3)]
+
+
+def test_empty_storage_identifier_and_missing_metadata(tmp_path):
+    bag = _write_sample(tmp_path / "b", "mcap")
+    meta_path = bag / "metadata.yaml"
+    meta = yaml.safe_load(meta_path.read_text())
+    meta["rosbag2_bagfile_information"]["storage_identifier"] = ""
+    meta_path.write_text(yaml.safe_dump(meta))
+    with open_bag(bag) as r:
+        assert r.storage == "mcap" and r.message_count == 6
+        assert [m.seq for t, _, _, m in r.messages() if t == "/event_camera/events"] == [0, 1, 2, 3]
+    meta_path.unlink()  # no metadata.yaml at all: the storage file is found by suffix
+    with open_bag(bag) as r:
+        assert r.message_count == 6
+
+
+def test_split_bag_is_merged_in_time_order(tmp_path):
+    """Two storage files in one directory (no metadata): messages merge by log time."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for path, offs in ((a, 0), (b, 1)):
+        with BagWriter(path) as w:
+            w.add_topic("/x", "std_msgs/msg/UInt32", qos="reliable")
+            cls = w.typestore.types["std_msgs/msg/UInt32"]
+            for i in range(3):
+                w.write("/x", 10 * i + offs, cls(data=10 * i + offs))
+    d = tmp_path / "split"
+    d.mkdir()
+    shutil.copy(a / "a_0.mcap", d / "split_0.mcap")
+    shutil.copy(b / "b_0.mcap", d / "split_1.mcap")
+    with open_bag(d) as r:
+        assert r.topics[0].count == 6
+        assert [m.data for *_x, m in r.messages()] == [0, 1, 10, 11, 20, 21]
+        assert (r.start_ns, r.end_ns) == (0, 21)
+
+
+# ----------------------------------------------------------------------------- atomic writes
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "rosbag1"])
+def test_atomic_write_leaves_nothing_on_failure(tmp_path, storage):
+    target = tmp_path / ("bag.bag" if storage == "rosbag1" else "bag")
+    with pytest.raises(RuntimeError, match="boom"):
+        with BagWriter(target, storage=storage) as w:
+            w.add_topic("/e", EV)
+            w.write("/e", 5, msgs.event_packet(b"\x00\x01", 4, 4, store=w.typestore))
+            assert not target.exists()  # nothing at the target while writing
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+    # a message that cannot be serialised: clear error naming the topic, nothing left behind
+    with pytest.raises(BagWriteError, match="/e"):
+        with BagWriter(target, storage=storage) as w:
+            w.add_topic("/e", EV)
+            w.write("/e", 5, object())
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_writer_argument_errors(tmp_path):
+    _write_sample(tmp_path / "b")
+    with pytest.raises(BagWriteError, match="exists already"):
+        BagWriter(tmp_path / "b")
+    with pytest.raises(BagWriteError, match="storage"):
+        BagWriter(tmp_path / "c", storage="zip")
+    with BagWriter(tmp_path / "c") as w:
+        with pytest.raises(BagWriteError, match="unknown message type"):
+            w.add_topic("/u", "nope_msgs/msg/Nope")
+        w.add_topic("/u", "nope_msgs/msg/Nope", msgdef="int8 a\n")
+        with pytest.raises(BagWriteError, match="was not added"):
+            w.write("/other", 1, b"")
+        with pytest.raises(BagWriteError, match="unknown QoS preset"):
+            w.add_topic("/v", EV, qos="fast")
+        with pytest.raises(BagWriteError, match="integer"):
+            w.write("/u", 1.5, w.typestore.types["nope_msgs/msg/Nope"](a=1))
+        w.write("/u", 1, w.typestore.types["nope_msgs/msg/Nope"](a=-3))
+    with open_bag(tmp_path / "c") as r:  # the custom definition travelled with the bag
+        assert [m.a for *_x, m in r.messages()] == [-3]
+    # overwrite=True replaces the old bag atomically
+    with BagWriter(tmp_path / "b", overwrite=True) as w:
+        w.add_topic("/only", "std_msgs/msg/UInt32")
+    with open_bag(tmp_path / "b") as r:
+        assert [t.name for t in r.topics] == ["/only"] and r.message_count == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b", "c"]
+
+
+def test_qos_profile_presets():
+    q = qos_profile("sensor")
+    assert (q["reliability"], q["history"], q["depth"], q["durability"]) == ("best_effort", "keep_last", 1000, "volatile")
+    q = qos_profile({"reliability": "best_effort", "depth": 5})
+    assert (q["reliability"], q["depth"], q["history"]) == ("best_effort", 5, "keep_last")
+    with pytest.raises(BagWriteError):
+        qos_profile({"speed": 3})
+
+
+# ----------------------------------------------------------------------------- read errors
+
+
+def test_read_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing"):
+        open_bag(tmp_path / "missing")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello world, not a bag at all")
+    with pytest.raises(BagFormatError, match="junk.mcap"):
+        open_bag(junk)
+    empty = tmp_path / "empty.db3"
+    empty.write_bytes(b"")
+    with pytest.raises(BagFormatError, match="empty"):
+        open_bag(empty)
+    bag = _write_sample(tmp_path / "good")
+    data = (bag / "good_0.mcap").read_bytes()
+    trunc = tmp_path / "trunc.mcap"
+    trunc.write_bytes(data[: len(data) // 2])
+    with pytest.raises(BagFormatError, match="trunc.mcap"):
+        r = open_bag(trunc)
+        list(r.messages())
+    db = _write_sample(tmp_path / "gooddb", "sqlite3") / "gooddb_0.db3"
+    bad_db = tmp_path / "bad.db3"
+    bad_db.write_bytes(db.read_bytes()[:100])
+    with pytest.raises(BagFormatError, match="bad.db3"):
+        open_bag(bad_db)
+    bad_meta = tmp_path / "badmeta"
+    bad_meta.mkdir()
+    (bad_meta / "metadata.yaml").write_text("rosbag2_bagfile_information: [1, 2\n")
+    with pytest.raises(BagFormatError, match="metadata"):
+        open_bag(bad_meta)
+    nothing = tmp_path / "nothing"
+    nothing.mkdir()
+    with pytest.raises(BagFormatError, match="not a rosbag2 directory"):
+        open_bag(nothing)
+    assert issubclass(BagFormatError, ValueError) and issubclass(UnknownTopicError, BagError)
+
+
+def test_unknown_topic_and_type(tmp_path):
+    bag = _write_sample(tmp_path / "b")
+    with open_bag(bag) as r:
+        with pytest.raises(UnknownTopicError, match=r"/nope.*/event_camera/events"):
+            list(r.messages(topics=["/nope"]))
+        with pytest.raises(UnknownTopicError, match="/nope"):
+            r.topic("/nope")
+    # a sqlite3 bag that stores no definitions of a type nobody knows
+    with BagWriter(tmp_path / "c", storage="sqlite3") as w:
+        w.add_topic("/u", "nope_msgs/msg/Nope", msgdef="int8 a\n")
+        w.write("/u", 1, w.typestore.types["nope_msgs/msg/Nope"](a=1))
+    import sqlite3
+
+    con = sqlite3.connect(tmp_path / "c" / "c_0.db3")
+    con.execute("DELETE FROM message_definitions")
+    con.commit()
+    con.close()
+    with open_bag(tmp_path / "c") as r:
+        assert r.topics[0].msgtype == "nope_msgs/msg/Nope"
+        assert len(list(r.raw_messages())) == 1  # raw access still works
+        with pytest.raises(UnknownTypeError, match="nope_msgs/msg/Nope"):
+            list(r.messages())
+
+
+# ----------------------------------------------------------------------------- message helpers
+
+
+def test_image_helpers_round_trip_and_step_padding():
+    for arr, enc in (
+        (np.arange(6, dtype=np.uint8).reshape(2, 3), "mono8"),
+        (np.arange(24, dtype=np.uint8).reshape(2, 4, 3), "rgb8"),
+        (np.arange(6, dtype=np.uint16).reshape(2, 3) * 1000, "mono16"),
+        (np.linspace(-1, 1, 12, dtype=np.float32).reshape(2, 3, 2), "32FC2"),
+    ):
+        m = msgs.image(arr, stamp_ns=1_500_000_000)
+        assert m.encoding == enc and m.step == arr.shape[1] * arr.itemsize * (arr.shape[2] if arr.ndim == 3 else 1)
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1, 500_000_000)
+        np.testing.assert_array_equal(msgs.image_to_numpy(m), arr)
+    with pytest.raises(ValueError, match="channel"):
+        msgs.image(np.zeros((2, 3), np.uint8), encoding="bgr8")
+    # padded rows (step > width * bytes)
+    m = msgs.image(np.zeros((2, 3), np.uint8))
+    m.step = 4
+    m.data = np.array([1, 2, 3, 99, 4, 5, 6, 99], np.uint8)
+    np.testing.assert_array_equal(msgs.image_to_numpy(m), [[1, 2, 3], [4, 5, 6]])
+
+
+def test_pointcloud2_and_time_helpers():
+    pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("id", "<u4")])
+    pts["x"], pts["id"] = [1.5, -2, 3], [7, 8, 9]
+    m = msgs.pointcloud2(pts, frame_id="map")
+    assert [(f.name, f.offset, f.datatype) for f in m.fields] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("id", 12, 6)]
+    assert (m.point_step, m.row_step, m.width, m.height) == (16, 48, 3, 1)
+    back = msgs.pointcloud2_to_numpy(m)
+    np.testing.assert_array_equal(back["x"], pts["x"])
+    np.testing.assert_array_equal(back["id"], pts["id"])
+    t = msgs.time_msg(-1)
+    assert (t.sec, t.nanosec) == (-1, 999_999_999) and msgs.time_to_ns(t) == -1
+    pk = msgs.event_packet(np.array([1, 2], dtype="<u2"), 10, 20, seq=3, time_base=9)
+    assert bytes(pk.events) == b"\x01\x00\x02\x00" and (pk.seq, pk.time_base, pk.is_bigendian) == (3, 9, False)
+    with pytest.raises(ValueError, match="width"):
+        msgs.event_packet(b"", -1, 2)
