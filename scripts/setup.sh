@@ -90,7 +90,13 @@ if [ "$FORCE" = 1 ] || [ "$(cat "$PIP_STAMP" 2>/dev/null)" != "$pip_hash" ]; the
     req_args=()
     for r in "${REQS[@]}"; do [ -f "$r" ] && req_args+=(-r "$r"); done
     # torch==2.13.0 is pinned: pip takes the local CPU wheel (find-links) where there is one.
-    "$PY" -m pip install --quiet --disable-pip-version-check "${req_args[@]}"
+    # (the machine's pip config may name local indexes that lack a package: drop that noise)
+    set +e
+    "$PY" -m pip install --quiet --disable-pip-version-check "${req_args[@]}" 2>&1 \
+        | grep -v -e 'is ignored: it is neither a file nor a directory'
+    rc=${PIPESTATUS[0]}
+    set -e
+    [ "$rc" = 0 ] || die "pip install failed (exit $rc)"
     echo "$pip_hash" | write_atomic "$PIP_STAMP"
 else
     log "pip: up to date"

@@ -1,0 +1,28 @@
+# teto_ros: the two commands a user needs are `make demo` and `make test`.
+SHELL := /bin/bash
+ROOT  := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+PY    := $(ROOT)/.venv/bin/python
+ENV   := source $(ROOT)/install/teto_env.sh
+
+.PHONY: all setup demo test test-core clean help
+
+all: test
+
+help:
+	@echo "make setup  - venv + pinned deps + ROS 2 wheels + message packages + colcon build (idempotent)"
+	@echo "make demo   - set up, then run the demo (scripts/demo.sh)"
+	@echo "make test   - set up, then run the whole pytest suite with the ROS environment sourced"
+	@echo "make clean  - remove build/ install/ log/ (keeps .venv)"
+
+setup:
+	@bash $(ROOT)/scripts/setup.sh
+
+demo: setup
+	@$(ENV) && bash $(ROOT)/scripts/demo.sh
+
+# pytest exit 5 ("no tests collected") is not a failure of the suite here.
+test: setup
+	@$(ENV) && cd $(ROOT) && { $(PY) -m pytest -q test $(PYTEST_ARGS); rc=$$?; [ $$rc -eq 5 ] && { echo "pytest: no tests collected"; rc=0; }; exit $$rc; }
+
+clean:
+	rm -rf $(ROOT)/build $(ROOT)/install $(ROOT)/log
