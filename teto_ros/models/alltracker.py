@@ -1,0 +1,245 @@
+"""The AllTracker architecture (Harley et al., ICCV 2025), own implementation.
+
+Parameter names and shapes equal those of the official checkpoint
+(``torch.load("alltracker.pth")["model"]``, model ``Net(16)``), so it loads strictly::
+
+    model = AllTracker()
+    model.load_state_dict(torch.load(path, weights_only=True)["model"], strict=True)
+
+Layout: ``cnn`` (ConvNeXt encoder, 1/8 stride) -> ``dot_conv`` (384 -> 2*128: flow
+features and context features); per window of S=16 frames the query-frame (anchor)
+features are correlated against every frame (5-level pyramid, radius 4 -> 405-d), and
+``update_block`` refines flow/visibility/confidence at 1/8 resolution for K iterations;
+``flow_head`` / ``visconf_head`` give the updates and ``upsample_weight`` the convex
+8x upsampling masks. ``time_emb`` (1, 16, 128) is a buffer stored in the checkpoint.
+
+Inputs of :meth:`forward_sliding` are RGB frames in [0, 255] (normalised with the
+ImageNet mean/std and replicate-padded to multiples of 64, as the reference does).
+:meth:`track_fmaps` runs the same sliding-window computation on already encoded
+features; TETO (``teto_ros.models.teto``) uses it with its own front end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from teto_ros.models.alltracker_blocks import (
+    ConvNeXtEncoder,
+    CorrPyramid,
+    Padder,
+    UpdateBlock,
+    sincos_time_embedding,
+)
+
+__all__ = ["AllTracker", "IMAGENET_MEAN", "IMAGENET_STD", "VIS_THRESHOLD", "window_starts"]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# the reference evaluation (test_dense_on_sparse.py): visible = visibility * confidence > 0.6
+VIS_THRESHOLD = 0.6
+
+
+def window_starts(T: int, S: int = 16, stride: int = 8) -> list[int]:
+    """Start frames of the sliding windows covering T frames (last one may need padding)."""
+    starts = [0]
+    while starts[-1] + S < T:
+        starts.append(starts[-1] + stride)
+    return starts
+
+
+class AllTracker(nn.Module):
+    def __init__(
+        self,
+        seqlen: int = 16,
+        in_channels: int = 3,
+        corr_levels: int = 5,
+        corr_radius: int = 4,
+        num_blocks: int = 3,
+        dim: int = 128,
+        hdim: int = 128,
+    ) -> None:
+        super().__init__()
+        self.seqlen = int(seqlen)
+        self.in_channels = int(in_channels)
+        self.dim = int(dim)
+        self.hdim = int(hdim)
+        self.corr_levels = int(corr_levels)
+        self.corr_radius = int(corr_radius)
+        self.corr_channels = self.corr_levels * (2 * self.corr_radius + 1) ** 2
+        self.cnn = ConvNeXtEncoder(in_channels=self.in_channels)
+        self.dot_conv = nn.Conv2d(384, 2 * dim, kernel_size=1)
+        self.upsample_weight = nn.Sequential(
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 64 * 9, 1, padding=0)
+        )
+        self.flow_head = nn.Sequential(
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 2, 3, padding=1)
+        )
+        self.visconf_head = nn.Sequential(
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 2, 3, padding=1)
+        )
+        self.update_block = UpdateBlock(self.corr_channels, num_blocks, cdim=dim, hdim=hdim, pdim=2)
+        self.register_buffer("time_emb", sincos_time_embedding(dim, self.seqlen))
+
+    # ------------------------------------------------------------------ front end
+    def normalize(self, images: torch.Tensor) -> torch.Tensor:
+        """RGB in [0, 255] (..., 3, H, W) -> ImageNet-normalised."""
+        shape = [1] * (images.ndim - 3) + [3, 1, 1]
+        mean = torch.as_tensor(IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(shape)
+        std = torch.as_tensor(IMAGENET_STD, device=images.device, dtype=images.dtype).view(shape)
+        return (images / 255.0 - mean) / std
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Padded encoder input (N, C, Hp, Wp) -> features (N, 2*dim, Hp/8, Wp/8)."""
+        return self.dot_conv(self.cnn(x))
+
+    def encode_images(self, images: torch.Tensor, padder: Padder) -> torch.Tensor:
+        """RGB [0, 255] (N, 3, H, W) -> features."""
+        return self.encode(padder.pad(self.normalize(images)))
+
+    # ------------------------------------------------------------------ core
+    def fetch_time_embed(self, t: int, dtype) -> torch.Tensor:
+        S = self.time_emb.shape[1]
+        if t == S:
+            return self.time_emb.to(dtype)
+        if t == 1:
+            return self.time_emb[:, 1:2].to(dtype)
+        emb = F.interpolate(self.time_emb.float().permute(0, 2, 1), size=t, mode="linear").permute(0, 2, 1)
+        return emb.to(dtype)
+
+    @staticmethod
+    def coords_grid(n: int, h: int, w: int, device, dtype) -> torch.Tensor:
+        ys, xs = torch.meshgrid(
+            torch.arange(h, device=device, dtype=dtype), torch.arange(w, device=device, dtype=dtype), indexing="ij"
+        )
+        return torch.stack([xs, ys], dim=0)[None].expand(n, 2, h, w)
+
+    @staticmethod
+    def upsample_data(data: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(N, 2, h, w) -> (N, 2, 8h, 8w): convex combination of 3x3 neighbours (of 8*data)."""
+        n, c, h, w = data.shape
+        m = torch.softmax(mask.view(n, 1, 9, 8, 8, h, w), dim=2)
+        up = F.unfold(8 * data, [3, 3], padding=1).view(n, c, 9, 1, 1, h, w)
+        up = torch.sum(m * up, dim=2)  # n, c, 8, 8, h, w
+        return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, 8 * h, 8 * w).to(data.dtype)
+
+    def forward_window(self, fmap_anchor, fmaps2, visconfs8, flows8, iters: int = 4, keep_all: bool = False):
+        """One window: anchor features (B, C, h, w) vs window features (B, S, C, h, w).
+
+        ``flows8`` / ``visconfs8`` (B*S, 2, h, w) initialise the 1/8 estimates. Returns
+        (flow_predictions, visconf_predictions (logits) at padded full resolution, one per
+        iteration if ``keep_all`` else only the last, flows8, visconfs8).
+        """
+        B, S, C, h, w = fmaps2.shape
+        dtype = fmaps2.dtype
+        fmap1 = fmap_anchor.unsqueeze(1).expand(B, S, C, h, w).reshape(B * S, C, h, w)
+        fmap2 = fmaps2.reshape(B * S, C, h, w)
+        corr_fn = CorrPyramid(fmap1, fmap2, self.corr_levels, self.corr_radius)
+        coords1 = self.coords_grid(B * S, h, w, fmap1.device, dtype)
+        flowfeat, ctxfeat = torch.split(fmap1, [self.dim, self.dim], dim=1)
+        temb = self.fetch_time_embed(S, ctxfeat.dtype).reshape(1, S, self.dim, 1, 1).expand(B, S, self.dim, 1, 1)
+        ctxfeat = ctxfeat + temb.reshape(B * S, self.dim, 1, 1)
+        visconfs8 = visconfs8.reshape(B * S, 2, h, w)
+        flows8 = flows8.reshape(B * S, 2, h, w)
+        flow_preds, visconf_preds = [], []
+        for it in range(iters):
+            flows8 = flows8.detach()
+            coords2 = (coords1 + flows8).detach()
+            corr = corr_fn(coords2).to(dtype)
+            flowfeat = self.update_block(flowfeat, ctxfeat, visconfs8, corr, flows8, S)
+            flows8 = flows8 + self.flow_head(flowfeat)
+            visconfs8 = visconfs8 + self.visconf_head(flowfeat)
+            if keep_all or it == iters - 1:
+                weight = 0.25 * self.upsample_weight(flowfeat)
+                flow_preds.append(self.upsample_data(flows8, weight))
+                visconf_preds.append(self.upsample_data(visconfs8, weight))
+        return flow_preds, visconf_preds, flows8, visconfs8
+
+    # ------------------------------------------------------------------ sliding windows
+    def track_fmaps(self, fmaps: torch.Tensor, padder: Padder, iters: int = 4, stride: int | None = None,
+                    keep_all: bool = False):
+        """Sliding-window tracking from the first frame, on encoded features.
+
+        ``fmaps`` (B, T, C, h, w), T >= 2. Semantics of the reference ``forward_sliding``:
+        windows of S frames every ``stride`` (= S/2) frames; each window starts from the
+        previous window's 1/8 estimates (its second half, then the last one repeated); a
+        frame's output comes from the first window that covers it; the tail is padded with
+        the last frame. T == 2 is two-frame optical flow. Returns (flows (B, T, 2, H, W),
+        visconfs (B, T, 2, H, W) after the sigmoid; channel 0 visibility, 1 confidence)
+        and, when ``keep_all``, the list of per-window, per-iteration predictions.
+        """
+        B, T, C, h, w = fmaps.shape
+        S = self.seqlen
+        stride = S // 2 if stride is None else int(stride)
+        if stride != S // 2:
+            raise ValueError(f"AllTracker.track_fmaps: stride must be S/2 = {S // 2}, got {stride}")
+        if T < 2:
+            raise ValueError(f"AllTracker.track_fmaps: need at least 2 frames, got {T}")
+        H, W = padder.ht, padder.wd
+        dtype = fmaps.dtype
+        dev = fmaps.device
+        anchor = fmaps[:, 0]
+        all_preds = []
+        if T == 2:
+            zeros = torch.zeros((B, 2, h, w), dtype=dtype, device=dev)
+            fp, vp, _, _ = self.forward_window(anchor, fmaps[:, 1:2], zeros, zeros, iters, keep_all)
+            flows = padder.unpad(fp[-1]).reshape(B, 1, 2, H, W)
+            vis = padder.unpad(torch.sigmoid(vp[-1])).reshape(B, 1, 2, H, W)
+            zero_flow = torch.zeros_like(flows)
+            one_vis = torch.ones_like(vis)
+            if keep_all:
+                all_preds.append((fp, vp))
+            out = (torch.cat([zero_flow, flows], 1), torch.cat([one_vis, vis], 1))
+            return (*out, all_preds) if keep_all else out
+        starts = window_starts(T, S, stride)
+        Tpad = starts[-1] + S
+        if Tpad > T:
+            fmaps = torch.cat([fmaps, fmaps[:, -1:].expand(B, Tpad - T, C, h, w)], dim=1)
+        full_flows = torch.zeros((B, Tpad, 2, H, W), dtype=dtype, device=dev)
+        full_vis = torch.zeros((B, Tpad, 2, H, W), dtype=dtype, device=dev)
+        flows8 = visconfs8 = None
+        filled = 0
+        for ii, ind in enumerate(starts):
+            if ii == 0:
+                flows8 = torch.zeros((B, S, 2, h, w), dtype=dtype, device=dev)
+                visconfs8 = torch.zeros((B, S, 2, h, w), dtype=dtype, device=dev)
+            else:
+                flows8, visconfs8 = self.shift_init(flows8, visconfs8, stride)
+            fp, vp, f8, v8 = self.forward_window(anchor, fmaps[:, ind : ind + S], visconfs8, flows8, iters, keep_all)
+            flows8 = f8.reshape(B, S, 2, h, w)
+            visconfs8 = v8.reshape(B, S, 2, h, w)
+            if keep_all:
+                all_preds.append((fp, vp))
+            fl = padder.unpad(fp[-1]).reshape(B, S, 2, H, W)
+            vc = padder.unpad(torch.sigmoid(vp[-1])).reshape(B, S, 2, H, W)
+            new = ind + S - filled
+            full_flows[:, filled : ind + S] = fl[:, S - new :]
+            full_vis[:, filled : ind + S] = vc[:, S - new :]
+            filled = ind + S
+        out = (full_flows[:, :T], full_vis[:, :T])
+        return (*out, all_preds) if keep_all else out
+
+    def shift_init(self, flows8: torch.Tensor, visconfs8: torch.Tensor, stride: int):
+        """Initial 1/8 estimates of the next window from the previous one's (B, S, 2, h, w)."""
+        S = self.seqlen
+        half = S // 2
+
+        def shift(x):
+            return torch.cat([x[:, stride : stride + half], x[:, stride + half - 1 : stride + half].expand(-1, half, -1, -1, -1)], 1)
+
+        return shift(flows8), shift(visconfs8)
+
+    def forward_sliding(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False):
+        """RGB video (B, T, 3, H, W) in [0, 255] -> (flows, visconfs) from frame 0 (see :meth:`track_fmaps`)."""
+        B, T, C, H, W = images.shape
+        if C != 3:
+            raise ValueError(f"AllTracker.forward_sliding: expected 3 colour channels, got {C}")
+        padder = Padder(H, W)
+        fmaps = self.encode_images(images.reshape(B * T, C, H, W), padder)
+        fmaps = fmaps.reshape(B, T, *fmaps.shape[1:])
+        return self.track_fmaps(fmaps, padder, iters, keep_all=keep_all)
+
+    def forward(self, images: torch.Tensor, iters: int = 4):
+        return self.forward_sliding(images, iters)

@@ -1,0 +1,196 @@
+"""Checkpoints: the TETO format and the official AllTracker format.
+
+TETO checkpoint (a weights-only torch file; safetensors is not available here)::
+
+    {"format": "teto_ros", "version": 1,
+     "config": {"B": 10, "N": 300000, "input_size": [384, 512], "variant": "concentnet",
+                "seqlen": 16, "iters": 4, "base_channels": 16, "extra": {...}},
+     "model": state_dict}
+
+Loading always uses ``torch.load(..., weights_only=True)``, validates the header, builds
+the model from the config and compares every key and shape before a strict
+``load_state_dict``; any mismatch raises :class:`CheckpointError` naming the file and the
+offending keys. Files are written atomically (temp file + ``os.replace``).
+
+Official AllTracker checkpoint: ``{"model": state_dict}`` (``alltracker.pth``), loaded
+strictly into :class:`teto_ros.models.alltracker.AllTracker` without conversion.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from teto_ros.models.alltracker import AllTracker
+from teto_ros.models.teto import TETO, ModelConfigError, TETOConfig
+
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "VERSION",
+    "check_state_dict",
+    "save_teto_checkpoint",
+    "load_teto_checkpoint",
+    "read_checkpoint_config",
+    "save_alltracker_checkpoint",
+    "load_alltracker_checkpoint",
+    "load_alltracker_state_dict",
+]
+
+FORMAT = "teto_ros"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, malformed, or does not match the model."""
+
+
+def _fmt_list(items, n=5) -> str:
+    items = list(items)
+    s = ", ".join(items[:n])
+    return s + (f", ... ({len(items)} in all)" if len(items) > n else "")
+
+
+def check_state_dict(model: torch.nn.Module, sd: dict, where: str = "state dict") -> None:
+    """Raise CheckpointError unless ``sd`` has exactly the model's keys with the same shapes."""
+    if not isinstance(sd, dict):
+        raise CheckpointError(f"{where}: expected a state dict (mapping), got {type(sd).__name__}")
+    own = model.state_dict()
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    shapes = [
+        f"{k} {tuple(sd[k].shape)} != model {tuple(own[k].shape)}"
+        for k in own
+        if k in sd and (not torch.is_tensor(sd[k]) or tuple(sd[k].shape) != tuple(own[k].shape))
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {_fmt_list(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_fmt_list(unexpected)}")
+    if shapes:
+        problems.append(f"shape mismatch: {_fmt_list(shapes, 3)}")
+    if problems:
+        raise CheckpointError(f"{where} does not match the model: " + "; ".join(problems))
+
+
+def _atomic_save(obj, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _load(path: str | os.PathLike, map_location="cpu"):
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # unpickling errors, truncated files, non-tensor objects
+        raise CheckpointError(f"{path}: cannot be read as a weights-only torch file ({type(exc).__name__}: {exc})") from exc
+
+
+def _strip_prefix(sd: dict, prefix: str = "module.") -> dict:
+    if sd and all(isinstance(k, str) and k.startswith(prefix) for k in sd):
+        return {k[len(prefix):]: v for k, v in sd.items()}
+    return sd
+
+
+def save_teto_checkpoint(path, model: TETO, extra: dict | None = None) -> Path:
+    """Write ``model`` (with its config) as a TETO checkpoint; returns the path."""
+    cfg = model.config.to_dict()
+    if extra:
+        cfg["extra"] = {**cfg.get("extra", {}), **extra}
+    sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    return _atomic_save({"format": FORMAT, "version": VERSION, "config": cfg, "model": sd}, path)
+
+
+def _header(obj, path) -> dict:
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        got = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
+        hint = " (an official AllTracker file? use load_alltracker_checkpoint)" if isinstance(obj, dict) and "model" in obj else ""
+        raise CheckpointError(f"{path}: not a teto_ros checkpoint (format {got!r}){hint}")
+    ver = obj.get("version")
+    if not isinstance(ver, int) or ver > VERSION or ver < 1:
+        raise CheckpointError(f"{path}: unsupported checkpoint version {ver!r} (this code reads 1..{VERSION})")
+    cfg = obj.get("config")
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{path}: checkpoint has no config header")
+    if "model" not in obj:
+        raise CheckpointError(f"{path}: checkpoint has no 'model' state dict")
+    return cfg
+
+
+def read_checkpoint_config(path) -> TETOConfig:
+    """The config header of a TETO checkpoint."""
+    obj = _load(path)
+    try:
+        return TETOConfig.from_dict(_header(obj, path))
+    except ModelConfigError as exc:
+        raise CheckpointError(f"{path}: bad config header: {exc}") from exc
+
+
+def load_teto_checkpoint(path, map_location="cpu", expect: dict | None = None) -> TETO:
+    """Build a TETO model from a checkpoint and load its weights strictly.
+
+    ``expect``: config values the caller needs (e.g. ``{"B": 10, "variant": "concentnet"}``);
+    a checkpoint whose header disagrees is refused.
+    """
+    obj = _load(path, map_location)
+    cfg_d = _header(obj, path)
+    try:
+        cfg = TETOConfig.from_dict(cfg_d)
+    except (ModelConfigError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad config header: {exc}") from exc
+    for k, v in (expect or {}).items():
+        have = getattr(cfg, k, cfg.extra.get(k))
+        if k == "input_size":
+            have, v = tuple(have), tuple(v)
+        if have != v:
+            raise CheckpointError(f"{path}: checkpoint config {k}={have!r} but {v!r} is required")
+    model = TETO(cfg)
+    sd = _strip_prefix(obj["model"])
+    check_state_dict(model, sd, where=f"{path}")
+    model.load_state_dict(sd, strict=True)
+    return model
+
+
+def save_alltracker_checkpoint(path, model: AllTracker) -> Path:
+    """Write ``{"model": state_dict}`` (the official AllTracker layout)."""
+    sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    return _atomic_save({"model": sd}, path)
+
+
+def load_alltracker_state_dict(path, map_location="cpu") -> dict:
+    """The state dict of an official AllTracker checkpoint (``{"model": sd}`` or a bare sd)."""
+    obj = _load(path, map_location)
+    if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
+        sd = obj["model"]
+    elif isinstance(obj, dict) and obj and all(torch.is_tensor(v) for v in obj.values()):
+        sd = obj
+    else:
+        raise CheckpointError(f"{path}: no AllTracker state dict (expected {{'model': state_dict}})")
+    return _strip_prefix(sd)
+
+
+def load_alltracker_checkpoint(path, map_location="cpu", seqlen: int = 16) -> AllTracker:
+    """An :class:`AllTracker` with the official weights from ``path`` (strict)."""
+    sd = load_alltracker_state_dict(path, map_location)
+    if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
+        seqlen = int(sd["time_emb"].shape[1])
+    model = AllTracker(seqlen=seqlen)
+    check_state_dict(model, sd, where=f"{path}")
+    model.load_state_dict(sd, strict=True)
+    return model
