@@ -464,3 +464,21 @@ def test_pointcloud2_and_time_helpers():
     assert bytes(pk.events) == b"\x01\x00\x02\x00" and (pk.seq, pk.time_base, pk.is_bigendian) == (3, 9, False)
     with pytest.raises(ValueError, match="width"):
         msgs.event_packet(b"", -1, 2)
+
+
+def test_zstd_mcap_round_trip(tmp_path):
+    payload = bytes(20_000)  # compresses well
+    sizes = {}
+    for comp in (None, "zstd"):
+        path = tmp_path / f"b_{comp}"
+        with BagWriter(path, compression=comp) as w:
+            w.add_topic("/e", EV)
+            for i in range(5):
+                w.write("/e", i, msgs.event_packet(payload, 8, 8, seq=i, store=w.typestore))
+        sizes[comp] = (path / f"{path.name}_0.mcap").stat().st_size
+        with open_bag(path) as r:
+            got = [m for *_x, m in r.messages()]
+        assert [m.seq for m in got] == list(range(5)) and all(bytes(m.events) == payload for m in got)
+    assert sizes["zstd"] < sizes[None] // 10
+    with pytest.raises(BagWriteError, match="only supported"):
+        BagWriter(tmp_path / "x", storage="sqlite3", compression="zstd")

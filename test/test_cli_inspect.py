@@ -72,7 +72,7 @@ def test_inspect_human_readable(tmp_path, capsys):
     bag = _evt3_bag(tmp_path / "b", _events(), storage="sqlite3")
     rc, out, err = _run(["inspect", str(bag), "--no-decode"], capsys)
     assert rc == 0, err
-    assert "Storage:   sqlite3" in out
+    assert "Storage:   sqlite3  (" in out
     assert "/event_camera/events  [event_camera_msgs/msg/EventPacket]  3 msgs" in out
     assert "best_effort, keep_last(1000), volatile" in out
     assert "encoding evt3, geometry 64x48, lost messages 1" in out

@@ -102,12 +102,30 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
         return {
             "bag": str(reader.path),
             "storage": reader.storage,
+            "size_bytes": _size(reader.path),
             "messages": reader.message_count,
             "start_ns": reader.start_ns,
             "end_ns": reader.end_ns,
             "duration_ns": reader.duration_ns,
             "topics": topics,
         }
+
+
+def _size(path) -> int:
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_dir():
+        return sum(f.stat().st_size for f in p.iterdir() if f.is_file())
+    return p.stat().st_size
+
+
+def _fmt_size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{n} B"
+        n /= 1024
+    return str(n)
 
 
 def _fmt_time(ns: int) -> str:
@@ -119,7 +137,7 @@ def _fmt_time(ns: int) -> str:
 
 def _print_human(d: dict[str, Any], out) -> None:
     print(f"Bag:       {d['bag']}", file=out)
-    print(f"Storage:   {d['storage']}", file=out)
+    print(f"Storage:   {d['storage']}  ({_fmt_size(d['size_bytes'])})", file=out)
     print(f"Duration:  {d['duration_ns'] * 1e-9:.6f} s", file=out)
     print(f"Start:     {_fmt_time(d['start_ns'])} ({d['start_ns']} ns)", file=out)
     print(f"End:       {_fmt_time(d['end_ns'])} ({d['end_ns']} ns)", file=out)

@@ -655,7 +655,8 @@ class BagWriter:
     bytes. The bag appears at ``path`` only when the writer closes without error; it is
     written into ``<path>.tmp-XXXX`` beside it meanwhile and removed on error. A rosbag2
     bag is a directory ``path/`` holding ``metadata.yaml`` and ``<name>_0.mcap|db3``; a ROS 1
-    bag is the single file ``path`` (give it the ``.bag`` suffix).
+    bag is the single file ``path`` (give it the ``.bag`` suffix). ``compression="zstd"``
+    compresses MCAP chunks (read by ros2 bag, rosbags and the mcap library alike).
     """
 
     def __init__(
@@ -664,10 +665,17 @@ class BagWriter:
         storage: str = "mcap",
         typestore: Typestore | None = None,
         overwrite: bool = False,
+        compression: str | None = None,
     ):
         self.path = Path(path)
         if storage not in ("mcap", "sqlite3", "rosbag1"):
             raise BagWriteError(f"unknown storage {storage!r}; expected 'mcap', 'sqlite3' or 'rosbag1'")
+        if compression not in (None, "", "none", "zstd"):
+            raise BagWriteError(f"unknown compression {compression!r}; expected None or 'zstd'")
+        compression = None if compression in (None, "", "none") else compression
+        if compression and storage != "mcap":
+            raise BagWriteError(f"compression={compression!r} is only supported for storage='mcap' (chunk compression)")
+        self.compression = compression
         self.storage = storage
         if self.path.exists() and not overwrite:
             raise BagWriteError(f"{self.path} exists already (pass overwrite=True to replace it)")
@@ -692,6 +700,10 @@ class BagWriter:
                 self._stem_dir = self._tmp / f"{self.path.name}_0"
                 plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
                 self._writer = Writer(self._stem_dir, version=8, storage_plugin=plugin)
+                if compression == "zstd":  # zstd-compressed MCAP chunks, as ros2 bag's zstd presets
+                    from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+                    self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             self._writer.open()
         except BaseException:
             shutil.rmtree(self._tmp, ignore_errors=True)
