@@ -233,6 +233,8 @@ class PipelineOutput:
     motion: Any  # teto_ros.motion.base.MotionOutput
     n_events: int  # events in the stack
     mask: np.ndarray | None = None  # (H, W) bool
+    mask_t_sensor_ns: int = 0  # the causal mask describes a slightly earlier time (see docs/nodes.md)
+    mask_t_ros_ns: int = 0
     event_frame: np.ndarray | None = None  # (H, W, 3) uint8
     flow_viz: np.ndarray | None = None  # (H, W, 3) uint8
     tracks_viz: np.ndarray | None = None  # (H, W, 3) uint8
@@ -317,12 +319,13 @@ class TrackingPipeline:
     # ------------------------------------------------------------------ construction
     def _make_estimator(self) -> Any:
         from teto_ros.motion.base import get_backend
+        from teto_ros.motion.queries import QueryManager
 
         c = self.config
-        cfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
-                   reseed_every=c.reseed_every)
-        if c.grid_spacing > 0:
-            cfg["min_distance"] = c.grid_spacing
+        queries = QueryManager(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
+                               reseed_every=c.reseed_every,
+                               min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
+        cfg: dict[str, Any] = dict(queries=queries)
         if c.backend == "teto":
             cfg.update(checkpoint=c.checkpoint or None, device=c.device)
         cfg.update(c.backend_options)
@@ -508,10 +511,10 @@ class TrackingPipeline:
             self.last_error = f"{type(exc).__name__}: {exc}"
             return None
         timing["estimate"] = time.perf_counter() - t0
-        mask = None
+        mask, mask_t = None, None
         if c.mask_enabled and "mask" in render:
             t0 = time.perf_counter()
-            mask = self._mask(window, tick, w, h)
+            mask, mask_t = self._mask(window, tick, w, h)
             timing["mask"] = time.perf_counter() - t0
         self._update_history(motion.tracks)
         history = {k: np.asarray(v, np.float32) for k, v in self._history.items()}
@@ -540,6 +543,7 @@ class TrackingPipeline:
             self.latency[k].add(v)
         with self._lock:
             t_ros = int(self.timesync.to_ros(tick))
+            mask_ros = int(self.timesync.to_ros(mask_t)) if mask_t is not None else t_ros
             self.last_sensor_ns, self.last_ros_ns = tick, t_ros
             index = self._outputs
             self._outputs += 1
@@ -547,24 +551,21 @@ class TrackingPipeline:
             event_frame = None
         return PipelineOutput(
             index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=w, height=h, motion=motion,
-            n_events=int(len(stack_events)), mask=mask, event_frame=event_frame, flow_viz=flow_viz,
+            n_events=int(len(stack_events)), mask=mask, mask_t_sensor_ns=mask_t if mask_t is not None else int(tick),
+            mask_t_ros_ns=mask_ros, event_frame=event_frame, flow_viz=flow_viz,
             tracks_viz=tracks_viz, history=history, timing=timing, arrival=arrival,
         )
 
-    def _mask(self, window: np.ndarray, tick: int, w: int, h: int) -> np.ndarray:
-        """Causal event motion mask at ``tick`` from events before it (see docs/nodes.md)."""
-        from teto_ros.events import mask as mask_mod
+    def _mask(self, window: np.ndarray, tick: int, w: int, h: int) -> tuple[np.ndarray, int | None]:
+        """Causal event motion mask from the events before ``tick``: the paper's two-scale mask
+        at the delayed centre ``t_c`` whose after-windows are already held (see
+        teto_ros.events.mask.motion_mask_causal). Returns (mask, t_c)."""
+        from teto_ros.events.mask import motion_mask_causal
 
         c = self.config
-        causal = getattr(mask_mod, "motion_mask_causal", None)
-        if causal is not None:
-            return np.asarray(causal(window, tick, w, h, n_wide=c.mask_n_wide, n_narrow=c.mask_n_narrow), bool)
-        # fallback: split the most recent events into "before" and "after" a pivot so
-        # that the after-side holds exactly n_wide events (the live node never sees the future)
-        n_w = min(c.mask_n_wide, len(window) // 2)
-        before, after = window[: len(window) - n_w], window[len(window) - n_w:]
-        return np.asarray(mask_mod.motion_mask(before, after, w, h, n_wide=c.mask_n_wide,
-                                               n_narrow=c.mask_n_narrow), bool)
+        recent = window[-(c.mask_n_wide * 2 + 1):]
+        mask, t_c = motion_mask_causal(recent, w, h, n_wide=c.mask_n_wide, n_narrow=c.mask_n_narrow)
+        return np.asarray(mask, bool), (None if t_c is None else int(t_c))
 
     def _update_history(self, tracks: Any) -> None:
         k = self.config.history_length

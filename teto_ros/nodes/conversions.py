@@ -530,6 +530,62 @@ def make_diagnostics(
     return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""), status=[status])
 
 
+def tracker_diagnostics(
+    stats: Mapping[str, Any],
+    prev: Mapping[str, Any] | None,
+    dt_s: float,
+    published: Mapping[str, int] | None = None,
+    last_error: str | None = None,
+) -> tuple[int, str, list[tuple[str, Any]], dict[str, Any]]:
+    """The tracker's diagnostic status from :meth:`TrackingPipeline.stats` (ROS-free, shared
+    by the node and ``teto track``). ``prev`` is the dict this function returned last time
+    (None at first). Returns (level, message, key/values, new prev)."""
+    prev = prev or {"events_in": 0, "lost_messages": 0, "dropped_outputs": 0, "faults_total": 0}
+    level, msgs = DIAG_OK, []
+    for key, what in (("lost_messages", "event messages lost"), ("dropped_outputs", "outputs dropped (overload)"),
+                      ("faults_total", "faults")):
+        d = int(stats[key]) - int(prev[key])
+        if d > 0:
+            level = DIAG_WARN
+            msgs.append(f"{d} {what}")
+    if stats["messages"] == 0:
+        msgs.append("no events yet")
+    offset = None
+    if stats.get("last_sensor_time_ns") is not None and stats.get("last_ros_time_ns") is not None:
+        offset = int(stats["last_ros_time_ns"]) - int(stats["last_sensor_time_ns"])
+    vals: list[tuple[str, Any]] = [
+        ("events_per_s", (int(stats["events_in"]) - int(prev["events_in"])) / max(dt_s, 1e-9)),
+        ("events_in", stats["events_in"]),
+        ("messages", stats["messages"]),
+        ("lost_messages", stats["lost_messages"]),
+        ("outputs", stats["outputs"]),
+        ("dropped_outputs", stats["dropped_outputs"]),
+        ("faults", stats["faults_total"]),
+        ("time_resets", stats["time_resets"]),
+        ("clock_resyncs", stats["clock_resyncs"]),
+        ("geometry_changes", stats["geometry_changes"]),
+        ("width", stats["width"]),
+        ("height", stats["height"]),
+        ("backend", stats["backend"]),
+        ("last_output_sensor_time_ns", stats.get("last_sensor_time_ns")),
+        ("last_output_ros_time_ns", stats.get("last_ros_time_ns")),
+        ("sensor_to_ros_offset_ns", offset),
+    ]
+    for k, v in sorted(dict(stats.get("faults", {})).items()):
+        vals.append((f"fault_{k}", v))
+    for stage in ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end"):
+        lat = stats.get(f"latency_{stage}")
+        if lat:
+            vals.append((f"{stage}_latency_p50_ms", lat["p50_ms"]))
+            vals.append((f"{stage}_latency_p95_ms", lat["p95_ms"]))
+    for k, v in (published or {}).items():
+        vals.append((f"published_{k}", v))
+    if last_error:
+        vals.append(("last_error", last_error))
+    new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs", "faults_total")}
+    return level, "; ".join(msgs) or "ok", vals, new_prev
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"

@@ -1,0 +1,259 @@
+"""The ROS-free tracking pipeline: event-time clock, coalescing, restarts, stamps, config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teto_ros.events.types import EVENT_DTYPE
+from teto_ros.motion.pipeline import (
+    PARAM_SPECS,
+    PipelineConfig,
+    PipelineConfigError,
+    TrackingPipeline,
+    validate_value,
+)
+
+pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not written yet")
+pytest.importorskip("teto_ros.events.timesync", reason="teto_ros.events.timesync not written yet")
+
+from teto_ros.motion.base import Estimator, MotionOutput  # noqa: E402
+
+W, H = 64, 48
+MS = 1_000_000
+
+
+class StubEstimator(Estimator):
+    """Records what the pipeline hands it; flow = (t_ns - t_prev) / 1e6 in x (known answer)."""
+
+    name = "stub"
+
+    def __init__(self):
+        super().__init__(max_queries=4, seeding="grid")
+        self.calls = []
+        self.resets = []
+        self.t_prev = None
+
+    def reset(self, width, height):
+        super().reset(width, height)
+        self.resets.append((width, height))
+        self.t_prev = None
+
+    def step(self, stack, t_ns, events=None):
+        self._require_reset()
+        self.calls.append((int(t_ns), stack.shape, 0 if events is None else len(events),
+                           None if events is None or not len(events) else int(events["t"][-1])))
+        flow = np.zeros((self.height, self.width, 2), np.float32)
+        if self.t_prev is not None:
+            flow[..., 0] = (t_ns - self.t_prev) / 1e6
+        self.t_prev = t_ns
+        self.queries.update(self.queries.xy + np.float32([1.0, 0.0]))
+        self.queries.reseed(t_ns=t_ns)
+        return MotionOutput(t_ns=int(t_ns), flow=flow, flow_ref=None, t_ref_ns=int(t_ns),
+                            tracks=self.queries.trackset(), timing={"total": 0.0})
+
+
+def events_between(t0_ns, t1_ns, n, seed=0, w=W, h=H):
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["x"] = rng.integers(0, w, n)
+    ev["y"] = rng.integers(0, h, n)
+    ev["polarity"] = rng.integers(0, 2, n)
+    ev["t"] = np.sort(rng.integers(t0_ns, t1_ns, n))
+    return ev
+
+
+def small_config(**kw):
+    base = dict(n_events=2_000, bins=4, rate_hz=100.0, mask_n_wide=200, mask_n_narrow=20, render_events=500)
+    base.update(kw)
+    return PipelineConfig.from_mapping(base)
+
+
+def packets(t0, t1, per_ms=100, step_ms=1, seed=0):
+    """1 ms packets of uniformly timed events over [t0, t1) ns."""
+    out = []
+    for k, ts in enumerate(range(t0, t1, step_ms * MS)):
+        out.append(events_between(ts, ts + step_ms * MS, per_ms * step_ms, seed=seed + k))
+    return out
+
+
+def test_offline_clock_outputs_at_exact_ticks_and_known_flow():
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    t0 = 5_000 * MS
+    outs = []
+    for pk in packets(t0, t0 + 100 * MS):
+        p.push_events(pk, W, H, stamp_ns=int(pk["t"][0]) + 7_000_000_000)
+        outs += p.process_due(render=("mask", "event_frame", "flow_viz", "tracks_viz"))
+    first_t = int(packets(t0, t0 + MS)[0]["t"][0])
+    # 100 Hz over ~100 ms of events: ticks at first_t + 10 ms * k while an event at/after it has arrived
+    expect = [first_t + 10 * MS * k for k in range(1, 11) if first_t + 10 * MS * k <= p.buffer.t_last]
+    assert [o.t_sensor_ns for o in outs] == expect
+    assert [o.index for o in outs] == list(range(len(expect)))
+    assert p.dropped_outputs == 0
+    # every stack was built from events at or before the tick only, at most N of them
+    for (t, shape, n, t_ev_last), o in zip(est.calls, outs):
+        assert shape == (H, W, 4) and 0 < n <= 2_000 and t_ev_last <= t
+    # known answer from the stub: 10 ms between outputs -> flow x = 10
+    assert outs[0].flow[..., 0].max() == 0.0
+    np.testing.assert_allclose(outs[1].flow[..., 0], 10.0)
+    # stamps: header offset 7 s is recovered exactly (EMA of a constant offset)
+    for o in outs:
+        assert o.t_ros_ns == o.t_sensor_ns + 7_000_000_000
+    o = outs[-1]
+    assert o.mask.shape == (H, W) and o.mask.dtype == bool
+    assert o.event_frame.shape == (H, W, 3) and o.event_frame.dtype == np.uint8
+    assert o.flow_viz.shape == (H, W, 3) and o.tracks_viz.shape == (H, W, 3)
+    assert o.mask_t_sensor_ns <= o.t_sensor_ns
+    # tracks advance by one pixel per output in the stub; history keeps the trail
+    assert len(o.tracks) == 4
+    trail = o.history[int(o.tracks.ids[0])]
+    assert trail.shape[1] == 2 and np.all(np.diff(trail[:, 0]) == 1.0)
+
+
+def test_lazy_rendering_skips_unrequested_images():
+    p = TrackingPipeline(small_config(), estimator=StubEstimator())
+    p.push_events(events_between(0, 30 * MS, 3000), W, H)
+    outs = p.process_due(render=())
+    assert len(outs) >= 2
+    assert all(o.mask is None and o.event_frame is None and o.flow_viz is None and o.tracks_viz is None
+               for o in outs)
+    assert "render" not in outs[0].timing and "stack" in outs[0].timing
+
+
+def test_live_coalescing_counts_dropped_outputs():
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    p.push_events(events_between(0, 1 * MS, 100), W, H)
+    assert p.due_count() == 0 and p.process_latest() is None
+    # a burst covering 55 ms -> 5 ticks due; live mode computes only the newest
+    p.push_events(events_between(1 * MS, 56 * MS, 5000, seed=1), W, H)
+    t_first = int(events_between(0, 1 * MS, 100)["t"][0])
+    n_due = p.due_count()
+    assert n_due == (p.buffer.t_last - (t_first + 10 * MS)) // (10 * MS) + 1
+    out = p.process_latest(render=())
+    assert out.t_sensor_ns == t_first + 10 * MS * n_due
+    assert p.dropped_outputs == n_due - 1
+    assert p.process_latest() is None
+    assert len(est.calls) == 1
+
+
+def test_geometry_change_and_time_reset_restart_the_stream():
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    p.push_events(events_between(100 * MS, 130 * MS, 3000), W, H)
+    assert len(p.process_due(render=())) >= 2
+    assert est.resets == [(W, H)]
+    # new geometry: buffer cleared, estimator reset to the new size
+    p.push_events(events_between(130 * MS, 160 * MS, 3000, w=32, h=16), 32, 16)
+    outs = p.process_due(render=())
+    assert outs and outs[0].motion.flow.shape == (16, 32, 2)
+    assert est.resets[-1] == (32, 16) and p.geometry_changes == 1
+    # sensor time jumps back by 100 ms (publisher restart / bag loop)
+    n_before = p.outputs
+    p.push_events(events_between(20 * MS, 50 * MS, 3000, w=32, h=16), 32, 16)
+    assert p.time_resets == 1
+    outs = p.process_due(render=())
+    assert outs and outs[0].t_sensor_ns < 60 * MS and p.outputs > n_before
+    assert len(est.resets) == 3
+
+
+def test_forward_gap_resyncs_instead_of_bursting():
+    p = TrackingPipeline(small_config(max_gap_s=0.05), estimator=StubEstimator())
+    p.push_events(events_between(0, 25 * MS, 1000), W, H)
+    n1 = len(p.process_due(render=()))
+    p.push_events(events_between(10_000 * MS, 10_001 * MS, 100), W, H)  # 10 s later
+    outs = p.process_due(render=())
+    assert p.clock_resyncs == 1
+    assert len(outs) == 1 and outs[0].t_sensor_ns == p.buffer.t_last
+    assert n1 == 2
+
+
+def test_stats_and_faults_from_messages():
+    """Messages go through the real StreamDecoder; garbage is counted, never raised."""
+    from teto_ros.events.codecs import encode_evt3
+
+    class Stamp:
+        def __init__(self, ns):
+            self.sec, self.nanosec = divmod(ns, 1_000_000_000)
+
+    class Header:
+        def __init__(self, ns):
+            self.stamp, self.frame_id = Stamp(ns), "cam"
+
+    class Packet:
+        def __init__(self, payload, seq, stamp_ns, encoding="evt3", width=W, height=H):
+            self.header, self.width, self.height, self.seq = Header(stamp_ns), width, height, seq
+            self.time_base, self.encoding, self.is_bigendian = 0, encoding, False
+            self.events = np.frombuffer(payload, np.uint8)
+
+    p = TrackingPipeline(small_config(), estimator=StubEstimator())
+    ev = events_between(1_000 * MS, 1_040 * MS, 4000)
+    payload = encode_evt3(ev)
+    p.push_message(Packet(payload, 0, 50_000_000_000))
+    p.push_message(Packet(b"\x01\x02\x03", 1, 50_010_000_000))  # odd byte count
+    p.push_message(Packet(payload[:100], 5, 50_020_000_000, encoding="nonsense"))  # seq gap + unknown encoding
+    s = p.stats()
+    assert s["messages"] == 3 and s["events_in"] == 4000
+    assert s["faults_total"] >= 2 and s["lost_messages"] >= 3
+    outs = p.process_due(render=())
+    assert len(outs) >= 3
+    # ROS time of the output = stamp of the first message + (t - first sensor time)
+    o = outs[0]
+    assert o.t_ros_ns == 50_000_000_000 + (o.t_sensor_ns - int(ev["t"][0]))
+
+
+def test_config_validation_messages():
+    assert PipelineConfig().validate().n_events == 300_000
+    with pytest.raises(PipelineConfigError, match="'bins' = 0 is below its minimum 1"):
+        PipelineConfig.from_mapping({"bins": 0})
+    with pytest.raises(PipelineConfigError, match="must be one of"):
+        PipelineConfig.from_mapping({"backend": "magic"})
+    with pytest.raises(PipelineConfigError, match="unknown tracker parameter"):
+        PipelineConfig.from_mapping({"nonsense": 1})
+    with pytest.raises(PipelineConfigError, match="must be an integer"):
+        validate_value("n_events", 3.5)
+    with pytest.raises(PipelineConfigError, match="must not exceed"):
+        PipelineConfig.from_mapping({"mask_n_narrow": 20_000})
+    with pytest.raises(PipelineConfigError, match="finite"):
+        validate_value("rate_hz", float("nan"))
+    assert validate_value("rate_hz", 30) == 30.0
+    assert {s.name for s in PARAM_SPECS} >= {"backend", "checkpoint", "n_events", "bins", "rate_hz", "max_tracks",
+                                             "grid_spacing", "reseed_every", "mask_n_wide", "mask_n_narrow"}
+
+
+def test_reconfigure_restarts_with_new_rate():
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    p.push_events(events_between(0, 50 * MS, 3000), W, H)
+    assert len(p.process_due(render=())) >= 4
+    p.reconfigure(small_config(rate_hz=50.0))
+    p.push_events(events_between(50 * MS, 100 * MS, 3000, seed=3), W, H)
+    outs = p.process_due(render=())
+    assert len(outs) >= 2
+    assert np.all(np.diff([o.t_sensor_ns for o in outs]) == 20 * MS)
+
+
+def test_classical_backend_through_pipeline_on_simulated_translation():
+    """The real default backend: flow between outputs matches a known translation (sim GT)."""
+    sim = pytest.importorskip("teto_ros.sim", reason="simulator not available")
+    pytest.importorskip("teto_ros.motion.classical", reason="classical backend not available")
+    scene = sim.make_scene("ego_only", width=160, height=120, seed=1)
+    res = sim.simulate(scene, 0.25)
+    p = TrackingPipeline(PipelineConfig.from_mapping(dict(n_events=30_000, rate_hz=30.0, max_tracks=32,
+                                                          mask_n_wide=2_000, mask_n_narrow=200)))
+    ev = res.events
+    outs = []
+    for chunk in np.array_split(ev, 50):
+        p.push_events(chunk, 160, 120)
+        outs += p.process_due(render=("mask",))
+    assert len(outs) >= 5
+    from teto_ros.eval.flow import flow_metrics
+
+    epes, mags = [], []
+    for a, b in zip(outs[2:-1], outs[3:]):
+        gt = res.gt.flow(a.t_sensor_ns, b.t_sensor_ns)
+        epes.append(flow_metrics(b.flow, gt)["epe"])
+        mags.append(float(np.linalg.norm(gt, axis=2).mean()))
+    # much better than predicting zero motion
+    assert np.mean(epes) < 0.6 * np.mean(mags), (epes, mags)

@@ -1,0 +1,291 @@
+"""``teto track BAG --out OUT.mcap``: the tracker offline, on the same core pipeline as the node.
+
+Reads the bag's event topic (and an image topic for overlays, if any), runs
+:class:`teto_ros.motion.pipeline.TrackingPipeline` on the event-time clock without dropping
+anything, and writes the node's topics (``/tracker_node/flow`` 32FC2, ``.../flow_viz``,
+``.../motion_mask``, ``.../tracks`` PointCloud2, ``.../tracks_markers``, ``.../tracks_viz``,
+``.../event_frame``, ``/diagnostics``) with the same message types and stamps into a bag:
+``OUT.mcap`` gives one MCAP file, any other name a rosbag2 directory. ``--video OUT.mp4``
+also writes the side-by-side overlay video (events | tracks | flow).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from teto_ros.motion.pipeline import PARAMS, PipelineConfig, TrackingPipeline
+from teto_ros.nodes import conversions as cv
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image",)
+
+
+def default_params_file() -> Path | None:
+    """config/tracker.yaml of a source checkout, or the installed share/teto_ros/config one."""
+    here = Path(__file__).resolve().parents[2] / "config" / "tracker.yaml"
+    if here.is_file():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        p = Path(get_package_share_directory("teto_ros")) / "config" / "tracker.yaml"
+        return p if p.is_file() else None
+    except Exception:
+        return None
+
+
+def load_params(path: str | os.PathLike | None) -> dict[str, Any]:
+    """The ``ros__parameters`` of the tracker YAML (any node name key)."""
+    if path is None:
+        return {}
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"tracker parameter file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{p}: not valid YAML ({exc})") from None
+    for key in ("tracker_node", "/tracker_node", "/**"):
+        if isinstance(data.get(key), dict) and "ros__parameters" in data[key]:
+            return dict(data[key]["ros__parameters"] or {})
+    if len(data) == 1:
+        (v,) = data.values()
+        if isinstance(v, dict) and "ros__parameters" in v:
+            return dict(v["ros__parameters"] or {})
+    raise ValueError(f"{p}: no tracker_node: ros__parameters: section")
+
+
+def _pick_topic(reader, topic: str | None) -> Any:
+    if topic:
+        info = reader.topic(topic)
+        if not info.is_event_topic:
+            raise ValueError(f"{reader.path}: topic {topic} has type {info.msgtype}, not an event message type")
+        return info
+    evs = reader.event_topics
+    if not evs:
+        raise ValueError(f"{reader.path}: no event topic; topics are: "
+                         + ", ".join(f"{t.name} [{t.msgtype}]" for t in reader.topics))
+    if len(evs) > 1:
+        raise ValueError(f"{reader.path}: several event topics ({', '.join(t.name for t in evs)}): choose with --topic")
+    return evs[0]
+
+
+class _OutputBag:
+    """BagWriter for the node's topics; a ``.mcap`` target becomes a single file (atomic)."""
+
+    def __init__(self, out: str | os.PathLike, node: str) -> None:
+        from teto_ros.io.bags import BagWriter
+
+        self.out = Path(out)
+        if not self.out.parent.is_dir():
+            raise FileNotFoundError(f"output directory {self.out.parent} does not exist")
+        self.single = self.out.suffix == ".mcap"
+        if self.single:
+            self._tmp = Path(tempfile.mkdtemp(prefix=self.out.name + ".tmp-", dir=self.out.parent))
+            self.writer = BagWriter(self._tmp / "bag", storage="mcap")
+        else:
+            self._tmp = None
+            self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
+        self.factory = cv.RosbagsFactory(self.writer.typestore)
+        self.topics = {t.name: f"/{node}/{t.name}" for t in cv.OUTPUT_TOPICS}
+        for t in cv.OUTPUT_TOPICS:
+            self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
+        self.writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos="reliable")
+
+    def write(self, name: str, t_ns: int, msg: Any) -> None:
+        self.writer.write(self.topics.get(name, name), max(int(t_ns), 0), msg)
+
+    def close(self) -> Path:
+        path = self.writer.close()
+        if self.single:
+            files = list(Path(path).glob("*.mcap"))
+            os.replace(files[0], self.out)
+            shutil.rmtree(self._tmp, ignore_errors=True)
+        return self.out
+
+    def abort(self) -> None:
+        self.writer.abort()
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+def write_output(bag: _OutputBag, out: Any, frame_id: str, marker_scale: float = 0.001) -> None:
+    """Write one PipelineOutput as the node would publish it."""
+    f = bag.factory
+    t = out.t_ros_ns
+    bag.write("flow", t, cv.make_flow_image(f, out.flow, t, frame_id))
+    bag.write("tracks", t, cv.make_track_cloud(f, out.tracks, t, frame_id))
+    bag.write("tracks_markers", t, cv.make_track_markers(f, out.tracks, t, frame_id, history=out.history,
+                                                         scale=marker_scale))
+    for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame), ("tracks_viz", out.tracks_viz)):
+        if img is not None:
+            bag.write(name, t, cv.make_rgb_image(f, img, t, frame_id))
+    if out.mask is not None:
+        bag.write("motion_mask", t, cv.make_mask_image(f, out.mask, out.mask_t_ros_ns, frame_id))
+
+
+def run_track(
+    bag: str | os.PathLike,
+    out: str | os.PathLike,
+    backend: str | None = None,
+    rate: float | None = None,
+    video: str | os.PathLike | None = None,
+    topic: str | None = None,
+    image_topic: str | None = None,
+    params_file: str | os.PathLike | None = "default",
+    overrides: dict[str, Any] | None = None,
+    node: str = "tracker_node",
+    progress: bool = True,
+    max_outputs: int | None = None,
+) -> dict[str, Any]:
+    """Run the pipeline over ``bag`` and write the outputs; returns a summary dict."""
+    from teto_ros.io.bags import open_bag
+    from teto_ros.nodes.report import VIDEO_LABELS, VideoComposer
+
+    params = load_params(default_params_file() if params_file == "default" else params_file)
+    values = {k: v for k, v in params.items() if k in PARAMS}
+    if backend is not None:
+        values["backend"] = backend
+    if rate is not None:
+        values["rate_hz"] = float(rate)
+    values.update(overrides or {})
+    config = PipelineConfig.from_mapping(values)
+    marker_scale = float(params.get("marker_scale", 0.001))
+    wall0 = time.perf_counter()
+    with open_bag(bag) as reader:
+        ev = _pick_topic(reader, topic)
+        img_topic = None
+        if image_topic not in ("", "none"):
+            if image_topic is not None:
+                info = reader.topic(image_topic)
+                if info.msgtype not in IMAGE_TYPES:
+                    raise ValueError(f"{reader.path}: image topic {image_topic} has type {info.msgtype}")
+                img_topic = image_topic
+            else:
+                imgs = [t for t in reader.topics if t.msgtype in IMAGE_TYPES]
+                img_topic = imgs[0].name if imgs else None
+        pipeline = TrackingPipeline(config)
+        obag = _OutputBag(out, node)
+        composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
+        topics = [ev.name] + ([img_topic] if img_topic else [])
+        total = sum(reader.topic(t).count for t in topics)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, unit="msg", desc="teto track", file=sys.stderr, dynamic_ncols=True)
+        frame_id = ""
+        next_diag = None
+        diag_prev = None
+        n_out = 0
+        try:
+            for tname, _, _, msg in reader.messages(topics):
+                if bar is not None:
+                    bar.update(1)
+                if tname == img_topic:
+                    try:
+                        pipeline.set_image(cv.image_to_rgb(msg))
+                    except cv.ConversionError:
+                        pipeline.pipeline_faults["bad_image"] += 1
+                    continue
+                if not frame_id:
+                    frame_id = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
+                pipeline.push_message(msg)
+                for o in pipeline.process_due():
+                    write_output(obag, o, frame_id, marker_scale)
+                    if composer is not None:
+                        composer.add([o.event_frame, o.tracks_viz, o.flow_viz])
+                    n_out += 1
+                    if next_diag is None or o.t_sensor_ns >= next_diag:
+                        level, message, vals, diag_prev = cv.tracker_diagnostics(
+                            pipeline.stats(), diag_prev, 1.0, None, pipeline.last_error)
+                        obag.write("/diagnostics", o.t_ros_ns, cv.make_diagnostics(
+                            obag.factory, o.t_ros_ns, f"{node}: tracking", frame_id or "event_camera", level,
+                            message, vals))
+                        next_diag = o.t_sensor_ns + 1_000_000_000
+                    if max_outputs is not None and n_out >= max_outputs:
+                        break
+                if max_outputs is not None and n_out >= max_outputs:
+                    break
+            stats = pipeline.stats()
+            if pipeline.last_sensor_ns is not None:
+                level, message, vals, _ = cv.tracker_diagnostics(stats, diag_prev, 1.0, None, pipeline.last_error)
+                obag.write("/diagnostics", pipeline.last_ros_ns, cv.make_diagnostics(
+                    obag.factory, pipeline.last_ros_ns, f"{node}: tracking", frame_id or "event_camera", level,
+                    message, vals))
+            if n_out == 0:
+                why = f" (last error: {pipeline.last_error})" if pipeline.last_error else ""
+                raise ValueError(f"{reader.path}: no output was produced from {ev.name}: "
+                                 f"{stats['events_in']} events in {stats['messages']} messages{why}")
+            counts = obag.writer.counts
+            out_path = obag.close()
+            video_path = composer.close() if composer is not None else None
+        except BaseException:
+            obag.abort()
+            if composer is not None:
+                composer.abort()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+    wall = time.perf_counter() - wall0
+    return {
+        "bag": str(bag),
+        "out": str(out_path),
+        "video": str(video_path) if video_path else None,
+        "event_topic": ev.name,
+        "image_topic": img_topic,
+        "backend": stats["backend"],
+        "rate_hz": config.rate_hz,
+        "outputs": n_out,
+        "messages_written": counts,
+        "events_in": stats["events_in"],
+        "lost_messages": stats["lost_messages"],
+        "faults": stats["faults"],
+        "wall_s": wall,
+        "outputs_per_s_wall": n_out / wall if wall > 0 else None,
+        "latency_ms": {k: stats[f"latency_{k}"] for k in ("stack", "estimate", "mask", "render", "total")},
+    }
+
+
+def _run(args) -> int:
+    overrides = {}
+    if args.checkpoint:
+        overrides["checkpoint"] = args.checkpoint
+    s = run_track(args.bag, args.out, backend=args.backend, rate=args.rate, video=args.video, topic=args.topic,
+                  image_topic=args.image_topic, params_file=args.params or "default", overrides=overrides,
+                  progress=not args.no_progress, max_outputs=args.max_outputs)
+    if args.json:
+        print(json.dumps(s, indent=1, default=str))
+    else:
+        print(f"teto track: {s['outputs']} outputs ({s['backend']}, {s['rate_hz']:g} Hz event time) from "
+              f"{s['event_topic']} -> {s['out']}" + (f", video {s['video']}" if s["video"] else ""))
+        print(f"  {s['events_in']} events, {s['outputs_per_s_wall']:.1f} outputs/s wall, estimate p50 "
+              f"{s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages {s['lost_messages']}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("track", help="run the tracker offline on a bag, writing the node's topics to a bag",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("bag", help="input bag (rosbag2 dir, .db3, .mcap, ROS 1 .bag)")
+    p.add_argument("--out", required=True, help="output bag: NAME.mcap (single file) or a rosbag2 directory")
+    p.add_argument("--backend", help="motion backend (default: from the parameter file, 'classical')")
+    p.add_argument("--rate", type=float, help="output rate in Hz of event time (default 30)")
+    p.add_argument("--video", help="also write an overlay video (events | tracks | flow), mp4")
+    p.add_argument("--topic", help="event topic (default: the bag's only event topic)")
+    p.add_argument("--image-topic", help="image topic for overlays (default: the first Image topic; 'none': off)")
+    p.add_argument("--params", help="tracker parameter YAML (default: config/tracker.yaml)")
+    p.add_argument("--checkpoint", help="TETO checkpoint (backend teto)")
+    p.add_argument("--max-outputs", type=int, help="stop after this many outputs")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)

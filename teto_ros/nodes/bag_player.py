@@ -1,0 +1,192 @@
+"""``bag_player``: play a rosbag2 (sqlite3 / MCAP) or ROS 1 bag with its recorded timing.
+
+Publishes the bag's event topics with driver-like QoS (BEST_EFFORT, KEEP_LAST(1000),
+VOLATILE) and its image topics (RELIABLE, KEEP_LAST(10), which best-effort and reliable
+subscribers both receive). Messages are published as the stored serialised bytes (no
+deserialisation), so playback costs almost nothing per message.
+
+Parameters: ``bag`` (path, required), ``rate`` (time factor, 1.0 = recorded speed),
+``loop``, ``start_offset_s`` (skip the first seconds), ``topics`` (comma-separated; empty = every
+event and image topic), ``wait_for_subscribers_s`` (wait up to this long for a subscriber
+of the first event topic before starting, so the first messages are not lost to
+discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import threading
+import time
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from teto_ros.io.typestore import is_event_msgtype
+
+
+class BagPlayerError(ValueError):
+    """Bad bag_player parameters (missing bag, unknown topics, ...)."""
+
+
+def message_class(msgtype: str) -> type:
+    parts = msgtype.split("/")
+    pkg, name = parts[0], parts[-1]
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError) as exc:
+        raise BagPlayerError(f"message type {msgtype} is not importable in this ROS environment: {exc}") from exc
+
+
+def driver_qos() -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def image_qos() -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+class BagPlayer(Node):
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("bag_player", **kwargs)
+        pos = FloatingPointRange(from_value=0.01, to_value=1000.0, step=0.0)
+        self.declare_parameter("bag", "", ParameterDescriptor(description="bag to play (dir, .db3, .mcap, .bag)",
+                                                              read_only=True))
+        self.declare_parameter("rate", 1.0, ParameterDescriptor(description="playback time factor",
+                                                                floating_point_range=[pos], read_only=True))
+        self.declare_parameter("loop", False, ParameterDescriptor(description="play again when done", read_only=True))
+        self.declare_parameter("start_offset_s", 0.0, ParameterDescriptor(
+            description="skip this many seconds from the start of the bag", read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e7, step=0.0)]))
+        self.declare_parameter("topics", "", ParameterDescriptor(
+            description="comma-separated topics to play; empty = every event and image topic", read_only=True))
+        self.declare_parameter("wait_for_subscribers_s", 5.0, ParameterDescriptor(
+            description="wait up to this long for an event-topic subscriber before playing", read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]))
+        self.declare_parameter("exit_on_end", True, ParameterDescriptor(
+            description="shut down when the bag is done (ignored with loop)", read_only=True))
+        from teto_ros.io.bags import open_bag
+
+        path = self.get_parameter("bag").value
+        if not path:
+            raise BagPlayerError("parameter 'bag' is empty: give the bag to play (-p bag:=PATH)")
+        self.reader = open_bag(path)
+        wanted = [t.strip() for t in str(self.get_parameter("topics").value).split(",") if t.strip()]
+        if wanted:
+            for t in wanted:
+                self.reader.topic(t)  # raises naming the known topics
+            infos = [self.reader.topic(t) for t in wanted]
+        else:
+            infos = [t for t in self.reader.topics
+                     if is_event_msgtype(t.msgtype) or t.msgtype in ("sensor_msgs/msg/Image",
+                                                                     "sensor_msgs/msg/CompressedImage")]
+        if not infos:
+            raise BagPlayerError(f"{path}: nothing to play (topics: {[t.name for t in self.reader.topics]})")
+        self.pubs = {}
+        for info in infos:
+            qos = driver_qos() if is_event_msgtype(info.msgtype) else image_qos()
+            self.pubs[info.name] = (self.create_publisher(message_class(info.msgtype), info.name, qos), info.msgtype)
+        self.event_topics = [i.name for i in infos if is_event_msgtype(i.msgtype)]
+        self.rate = float(self.get_parameter("rate").value)
+        self.loop = bool(self.get_parameter("loop").value)
+        self.offset_ns = int(float(self.get_parameter("start_offset_s").value) * 1e9)
+        self.published = {name: 0 for name in self.pubs}
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._play, name="bag_player", daemon=True)
+        self.get_logger().info(
+            f"playing {path} at rate {self.rate}: " + ", ".join(f"{i.name} [{i.msgtype}] {i.count}" for i in infos)
+        )
+        self._thread.start()
+
+    def _wait_for_subscribers(self) -> None:
+        limit = float(self.get_parameter("wait_for_subscribers_s").value)
+        if limit <= 0 or not self.event_topics:
+            return
+        t_end = time.monotonic() + limit
+        pub = self.pubs[self.event_topics[0]][0]
+        while time.monotonic() < t_end and not self._stop.is_set():
+            if pub.get_subscription_count() > 0:
+                time.sleep(0.3)  # let the other side finish matching
+                return
+            time.sleep(0.05)
+
+    def _play(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            while not self._stop.is_set():
+                self._play_once()
+                if not self.loop:
+                    break
+        except Exception as exc:
+            if rclpy.ok():
+                self.get_logger().error(f"playback failed: {type(exc).__name__}: {exc}")
+        finally:
+            self.done.set()
+
+    def _play_once(self) -> None:
+        start = self.reader.start_ns + self.offset_ns
+        convert = self.reader.is_ros1
+        t_bag0 = None
+        t_wall0 = time.monotonic()
+        for topic, msgtype, t_log, data in self.reader.raw_messages(list(self.pubs), start_ns=start):
+            if self._stop.is_set():
+                return
+            if t_bag0 is None:
+                t_bag0 = t_log
+                t_wall0 = time.monotonic()
+            target = t_wall0 + (t_log - t_bag0) / 1e9 / self.rate
+            delay = target - time.monotonic()
+            if delay > 0:
+                if self._stop.wait(delay):
+                    return
+            if convert:
+                data = self.reader.typestore.ros1_to_cdr(data, msgtype)
+            self.pubs[topic][0].publish(bytes(data))
+            self.published[topic] += 1
+        total = sum(self.published.values())
+        self.get_logger().info(f"bag done: {total} messages published " + str(self.published))
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.reader.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=argv)
+    node = None
+    rc = 0
+    try:
+        node = BagPlayer()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+            if node.done.is_set() and bool(node.get_parameter("exit_on_end").value) and not node.loop:
+                time.sleep(0.2)  # let the last best-effort samples leave
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"bag_player: error: {exc}", file=sys.stderr)
+        rc = 2
+    finally:
+        if node is not None:
+            node.shutdown()
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

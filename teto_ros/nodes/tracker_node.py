@@ -1,0 +1,303 @@
+"""``tracker_node``: live event-camera motion estimation (thin rclpy shell around
+:class:`teto_ros.motion.pipeline.TrackingPipeline`).
+
+Subscribes to the event topic (BEST_EFFORT, KEEP_LAST(1000), like the drivers) and,
+optionally, a camera image for overlays. The subscription callback only decodes and
+buffers (cheap, in order); a worker thread runs the estimator on the newest due output
+(older due outputs are coalesced and counted as dropped), so the subscription never
+blocks. Outputs run on an event-time clock and are stamped with the ROS time of their
+event time (sensor time mapped through TimeSync). Everything is published under ``~/``
+(remappable); images are only rendered when someone subscribes. Diagnostics go to
+``/diagnostics`` at 1 Hz. See docs/nodes.md.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from teto_ros.motion.pipeline import (
+    PARAM_SPECS,
+    PARAMS,
+    PipelineConfig,
+    PipelineConfigError,
+    TrackingPipeline,
+    validate_value,
+)
+from teto_ros.nodes import conversions as cv
+
+EVENT_TYPES = {
+    "event_camera_msgs/msg/EventPacket": ("event_camera_msgs.msg", "EventPacket"),
+    "event_array_msgs/msg/EventArray": ("event_array_msgs.msg", "EventArray"),
+    "dvs_msgs/msg/EventArray": ("dvs_msgs.msg", "EventArray"),
+    "prophesee_event_msgs/msg/EventArray": ("prophesee_event_msgs.msg", "EventArray"),
+}
+
+# node-level parameters (not part of the pipeline): name -> (default, description, read_only, extra)
+NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
+    "event_topic": ("/event_camera/events", "event topic to subscribe to", True),
+    "event_type": ("event_camera_msgs/msg/EventPacket",
+                   "event message type: " + ", ".join(EVENT_TYPES), True),
+    "image_topic": ("", "optional sensor_msgs/Image topic used as overlay background; empty = none", True),
+    "event_qos_depth": (1000, "KEEP_LAST depth of the BEST_EFFORT event subscription", True),
+    "frame_id": ("", "frame_id of the outputs; empty = the event messages' frame_id", False),
+    "marker_scale": (0.001, "metres per pixel in ~/tracks_markers", False),
+    "diagnostics_period_s": (1.0, "period of /diagnostics", True),
+    "output_qos_depth": (5, "KEEP_LAST depth of the RELIABLE output publishers", True),
+}
+
+SENSOR_QOS_DEPTH = 1000
+
+
+def event_qos(depth: int = SENSOR_QOS_DEPTH) -> QoSProfile:
+    """Driver-like QoS: BEST_EFFORT, KEEP_LAST(depth), VOLATILE."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def _descriptor(spec, read_only: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=read_only)
+    if spec.choices:
+        d.additional_constraints = "one of: " + ", ".join(spec.choices)
+    if spec.type is int and (spec.min is not None or spec.max is not None):
+        d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
+    elif spec.type is float and (spec.min is not None or spec.max is not None):
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
+    return d
+
+
+class TrackerNode(Node):
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("tracker_node", **kwargs)
+        # ---- parameters (descriptors with ranges; refused values raise at declaration)
+        values = {}
+        for spec in PARAM_SPECS:
+            values[spec.name] = self.declare_parameter(spec.name, spec.default, _descriptor(spec)).value
+        for name, (default, desc, ro) in NODE_PARAMS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(name=name, description=desc, read_only=ro))
+        self.config = PipelineConfig.from_mapping(values)  # cross-field checks; raises PipelineConfigError
+        event_type = self.get_parameter("event_type").value
+        if event_type not in EVENT_TYPES:
+            raise PipelineConfigError(f"parameter 'event_type' must be one of {list(EVENT_TYPES)}, got {event_type!r}")
+        self.pipeline = TrackingPipeline(self.config)
+        self.factory = cv.RclpyFactory()
+        self._frame_id = ""
+        self._stop = threading.Event()
+        self._due = threading.Event()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        # ---- subscriptions
+        self._events_group = MutuallyExclusiveCallbackGroup()
+        self._misc_group = MutuallyExclusiveCallbackGroup()
+        mod, cls = EVENT_TYPES[event_type]
+        msg_cls = getattr(__import__(mod, fromlist=[cls]), cls)
+        depth = int(self.get_parameter("event_qos_depth").value)
+        self.create_subscription(msg_cls, self.get_parameter("event_topic").value, self._on_events,
+                                 event_qos(depth), callback_group=self._events_group)
+        image_topic = self.get_parameter("image_topic").value
+        if image_topic:
+            from sensor_msgs.msg import Image
+
+            self.create_subscription(Image, image_topic, self._on_image,
+                                     QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT),
+                                     callback_group=self._misc_group)
+
+        # ---- publishers
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        out_depth = int(self.get_parameter("output_qos_depth").value)
+        out_qos = QoSProfile(depth=out_depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.pubs = {
+            t.name: self.create_publisher(self.factory.cls(t.msgtype), f"~/{t.name}", out_qos)
+            for t in cv.OUTPUT_TOPICS
+        }
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_t, self._diag_prev = time.monotonic(), None
+        self._published = {t.name: 0 for t in cv.OUTPUT_TOPICS}
+        self.create_timer(float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics,
+                          callback_group=self._misc_group)
+
+        self._worker = threading.Thread(target=self._work, name="tracker_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"tracker_node: backend {self.config.backend}, N={self.config.n_events} B={self.config.bins} "
+            f"rate {self.config.rate_hz} Hz, events from {self.get_parameter('event_topic').value} [{event_type}]"
+        )
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_events(self, msg: Any) -> None:
+        arrival = time.perf_counter()
+        if not self._frame_id:
+            try:
+                self._frame_id = str(msg.header.frame_id)
+            except AttributeError:
+                pass
+        self.pipeline.push_message(msg, arrival=arrival)
+        if self.pipeline.due_count() > 0:
+            self._due.set()
+
+    def _on_image(self, msg: Any) -> None:
+        try:
+            self.pipeline.set_image(cv.image_to_rgb(msg))
+        except cv.ConversionError as exc:
+            self.pipeline.pipeline_faults["bad_image"] += 1
+            self.get_logger().warning(f"image on {self.get_parameter('image_topic').value}: {exc}",
+                                      throttle_duration_sec=5.0)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {}
+        for p in params:
+            if p.name in PARAMS:
+                try:
+                    changes[p.name] = validate_value(p.name, p.value)
+                except PipelineConfigError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+            elif p.name == "marker_scale" and not (isinstance(p.value, float) and p.value > 0):
+                return SetParametersResult(successful=False, reason="parameter 'marker_scale' must be a float > 0")
+        if changes:
+            try:
+                new = PipelineConfig.from_mapping({**self.config.as_dict(), **changes},
+                                                  backend_options=self.config.backend_options)
+                if new.backend != self.config.backend or new.checkpoint != self.config.checkpoint:
+                    # construct first so that a failing backend is refused, not half-applied
+                    from teto_ros.motion.base import BackendError
+
+                    try:
+                        TrackingPipeline(new)
+                    except BackendError as exc:
+                        return SetParametersResult(successful=False, reason=str(exc))
+                self.pipeline.reconfigure(new)
+                self.config = new
+            except (PipelineConfigError, ValueError) as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ worker
+    def _wanted(self) -> set[str]:
+        want = set()
+        for name in ("motion_mask", "event_frame", "flow_viz", "tracks_viz"):
+            if self.pubs[name].get_subscription_count() > 0:
+                want.add("mask" if name == "motion_mask" else name)
+        return want
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._due.wait(0.05):
+                continue
+            self._due.clear()
+            while not self._stop.is_set():
+                try:
+                    out = self.pipeline.process_latest(render=self._wanted())
+                except Exception as exc:  # never let the worker die
+                    self.pipeline.pipeline_faults[f"worker:{type(exc).__name__}"] += 1
+                    self.get_logger().error(f"output failed: {type(exc).__name__}: {exc}",
+                                            throttle_duration_sec=5.0)
+                    break
+                if out is None:
+                    break
+                try:
+                    self._publish(out)
+                except Exception as exc:
+                    if not rclpy.ok():
+                        return
+                    self.pipeline.pipeline_faults[f"publish:{type(exc).__name__}"] += 1
+                    self.get_logger().error(f"publish failed: {type(exc).__name__}: {exc}",
+                                            throttle_duration_sec=5.0)
+
+    def _publish(self, out) -> None:
+        f = self.factory
+        frame = self.get_parameter("frame_id").value or self._frame_id
+        t = out.t_ros_ns
+        pubs = self.pubs
+
+        def has(name):
+            return pubs[name].get_subscription_count() > 0
+
+        if has("flow"):
+            pubs["flow"].publish(cv.make_flow_image(f, out.flow, t, frame))
+            self._published["flow"] += 1
+        if out.arrival is not None:
+            self.pipeline.latency["end_to_end"].add(time.perf_counter() - out.arrival)
+        if has("tracks"):
+            pubs["tracks"].publish(cv.make_track_cloud(f, out.tracks, t, frame))
+            self._published["tracks"] += 1
+        if has("tracks_markers"):
+            pubs["tracks_markers"].publish(cv.make_track_markers(
+                f, out.tracks, t, frame, history=out.history,
+                scale=float(self.get_parameter("marker_scale").value)))
+            self._published["tracks_markers"] += 1
+        for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame),
+                          ("tracks_viz", out.tracks_viz)):
+            if img is not None and has(name):
+                pubs[name].publish(cv.make_rgb_image(f, img, t, frame))
+                self._published[name] += 1
+        if out.mask is not None and has("motion_mask"):
+            pubs["motion_mask"].publish(cv.make_mask_image(f, out.mask, t, frame))
+            self._published["motion_mask"] += 1
+
+    # ------------------------------------------------------------------ diagnostics
+    def diagnostics_values(self) -> tuple[int, str, list[tuple[str, Any]]]:
+        now = time.monotonic()
+        dt = now - self._diag_t
+        self._diag_t = now
+        level, message, vals, self._diag_prev = cv.tracker_diagnostics(
+            self.pipeline.stats(), self._diag_prev, dt, self._published, self.pipeline.last_error)
+        return level, message, vals
+
+    def _publish_diagnostics(self) -> None:
+        level, message, vals = self.diagnostics_values()
+        now = self.get_clock().now().nanoseconds
+        self.diag_pub.publish(cv.make_diagnostics(self.factory, now, f"{self.get_name()}: tracking",
+                                                  self._frame_id or "event_camera", level, message, vals))
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self._due.set()
+        self._worker.join(timeout=5.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=argv)
+    node = None
+    rc = 0
+    try:
+        node = TrackerNode()
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (PipelineConfigError, ValueError) as exc:  # invalid parameters / backend: one clear line
+        print(f"tracker_node: error: {exc}", file=sys.stderr)
+        rc = 2
+    except Exception as exc:
+        # rclpy raises its own exception types for out-of-range parameters
+        if type(exc).__name__ in ("InvalidParameterValueException", "InvalidParameterTypeException",
+                                  "ParameterException", "ParameterUninitializedException"):
+            print(f"tracker_node: error: {exc}", file=sys.stderr)
+            rc = 2
+        else:
+            raise
+    finally:
+        if node is not None:
+            node.shutdown()
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
