@@ -381,10 +381,13 @@ def test_read_errors_are_clear(tmp_path):
     bag = _write_sample(tmp_path / "good")
     data = (bag / "good_0.mcap").read_bytes()
     trunc = tmp_path / "trunc.mcap"
-    trunc.write_bytes(data[: len(data) // 2])
+    trunc.write_bytes(data[:300])  # cut inside the only chunk: nothing readable
     with pytest.raises(BagFormatError, match="trunc.mcap"):
-        r = open_bag(trunc)
-        list(r.messages())
+        open_bag(trunc)
+    half = tmp_path / "half.mcap"
+    half.write_bytes(data[: len(data) // 2])  # the chunk survives, the summary is cut off
+    with open_bag(half) as r:
+        assert r.truncated and r.message_count == 6 and len(list(r.messages())) == 6
     db = _write_sample(tmp_path / "gooddb", "sqlite3") / "gooddb_0.db3"
     bad_db = tmp_path / "bad.db3"
     bad_db.write_bytes(db.read_bytes()[:100])
@@ -482,3 +485,39 @@ def test_zstd_mcap_round_trip(tmp_path):
     assert sizes["zstd"] < sizes[None] // 10
     with pytest.raises(BagWriteError, match="only supported"):
         BagWriter(tmp_path / "x", storage="sqlite3", compression="zstd")
+
+
+def test_mcap_without_summary_or_chunks(tmp_path):
+    """An interrupted recording (summary/footer missing, tail cut) and an unchunked MCAP read in order."""
+    from mcap.writer import Writer
+
+    store = get_typestore()
+    cls = store.types["std_msgs/msg/UInt32"]
+    msgdef, _ = store.generate_msgdef("std_msgs/msg/UInt32", ros_version=2)
+
+    def make(**kwargs):
+        bio = BytesIO()
+        w = Writer(bio, **kwargs)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("std_msgs/msg/UInt32", "ros2msg", msgdef.encode())
+        cid = w.register_channel("/n", "cdr", sid)
+        offsets = []
+        for i in range(5):
+            w.add_message(cid, log_time=50 + i, data=bytes(store.serialize_cdr(cls(data=i), "std_msgs/msg/UInt32")), publish_time=0)
+            offsets.append(bio.tell())
+        w.finish()
+        return bio.getvalue(), offsets
+
+    data, _ = make(use_chunking=False)
+    (tmp_path / "unchunked.mcap").write_bytes(data)
+    with open_bag(tmp_path / "unchunked.mcap") as r:
+        assert not r.truncated
+        assert r.topics[0].count == 5 and (r.start_ns, r.end_ns) == (50, 54)
+        assert [m.data for *_x, m in r.messages()] == [0, 1, 2, 3, 4]
+    # unchunked, cut in the middle of the 5th message record: the first 4 are read
+    data, offsets = make(use_chunking=False)
+    (tmp_path / "cut.mcap").write_bytes(data[: offsets[3] + 7])
+    with open_bag(tmp_path / "cut.mcap") as r:
+        assert r.truncated
+        assert r.topics[0].count == 4 and (r.start_ns, r.end_ns) == (50, 53)
+        assert [m.data for *_x, m in r.messages()] == [0, 1, 2, 3]

@@ -103,6 +103,7 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
             "bag": str(reader.path),
             "storage": reader.storage,
             "size_bytes": _size(reader.path),
+            "truncated": reader.truncated,
             "messages": reader.message_count,
             "start_ns": reader.start_ns,
             "end_ns": reader.end_ns,
@@ -142,6 +143,8 @@ def _print_human(d: dict[str, Any], out) -> None:
     print(f"Start:     {_fmt_time(d['start_ns'])} ({d['start_ns']} ns)", file=out)
     print(f"End:       {_fmt_time(d['end_ns'])} ({d['end_ns']} ns)", file=out)
     print(f"Messages:  {d['messages']}", file=out)
+    if d.get("truncated"):
+        print("WARNING:   a storage file has a damaged tail (interrupted recording?); read up to it", file=out)
     print("Topics:", file=out)
     for t in d["topics"]:
         rate = f", {t['rate_hz']:.1f} Hz" if t["rate_hz"] else ""

@@ -213,7 +213,11 @@ class _Conn:
 
 
 class _McapSource:
-    """One .mcap file, read with the mcap library (handles ros2msg and ros2idl schemas)."""
+    """One .mcap file, read with the mcap library (handles ros2msg and ros2idl schemas).
+
+    Files without a summary/index (an interrupted ``ros2 bag record``) are read linearly;
+    a truncated tail is tolerated (``truncated`` becomes True, reading stops there).
+    """
 
     storage = "mcap"
 
@@ -221,6 +225,7 @@ class _McapSource:
         from mcap.reader import make_reader
 
         self.path = path
+        self.truncated = False
         try:
             self._fh = open(path, "rb")
             magic = self._fh.read(8)
@@ -228,7 +233,10 @@ class _McapSource:
                 raise BagFormatError(f"{path}: not an MCAP file (bad magic {magic!r})")
             self._fh.seek(0)
             self._reader = make_reader(self._fh)
-            summary = self._reader.get_summary()
+            try:
+                summary = self._reader.get_summary()
+            except Exception:
+                summary = None  # footer/summary missing or damaged: read linearly
         except BagError:
             self.close()
             raise
@@ -238,24 +246,35 @@ class _McapSource:
         self.conns: list[_Conn] = []
         counts: dict[int, int] = {}
         self.start = self.end = None
-        if summary is None or summary.statistics is None:
-            # no summary (recording interrupted): one linear scan for counts and times
+        # Without chunk indexes the mcap library reads linearly and, asked for log-time
+        # order, sorts the whole file in memory: scan once (streaming) for counts, times and
+        # whether the file is already in log-time order (recorders write it so).
+        self._linear = summary is None or not summary.chunk_indexes
+        self._ordered = True
+        self._n_readable: int | None = None
+        if self._linear or summary.statistics is None:
             channels, schemas = {}, {}
-            try:
-                for schema, channel, message in self._reader.iter_messages(log_time_order=False):
-                    channels[channel.id] = channel
-                    if schema is not None:
-                        schemas[schema.id] = schema
-                    counts[channel.id] = counts.get(channel.id, 0) + 1
-                    t = message.log_time
-                    self.start = t if self.start is None else min(self.start, t)
-                    self.end = t if self.end is None else max(self.end, t)
-            except Exception as exc:
-                self.close()
-                raise BagFormatError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from exc
+            prev = None
+            n = 0
+            for schema, channel, message in self._scan():
+                n += 1
+                channels[channel.id] = channel
+                if schema is not None:
+                    schemas[schema.id] = schema
+                counts[channel.id] = counts.get(channel.id, 0) + 1
+                t = message.log_time
+                if prev is not None and t < prev:
+                    self._ordered = False
+                prev = t
+                self.start = t if self.start is None else min(self.start, t)
+                self.end = t if self.end is None else max(self.end, t)
+            if self.truncated:
+                self._n_readable = n
             if summary is not None:
                 channels.update(summary.channels)
                 schemas.update(summary.schemas)
+                if summary.statistics is not None and not self.truncated:
+                    counts = dict(summary.statistics.channel_message_counts) or counts
         else:
             channels, schemas = summary.channels, summary.schemas
             counts = dict(summary.statistics.channel_message_counts)
@@ -281,13 +300,48 @@ class _McapSource:
                 )
             )
 
+    def _linear_iter(self, topics=None, start=None, stop=None):
+        from mcap.reader import NonSeekingReader
+
+        self._fh.seek(0)
+        return NonSeekingReader(self._fh).iter_messages(
+            topics=topics, log_time_order=False, starting_at=start, ending_before=stop
+        )
+
+    def _scan(self):
+        """Every readable message, linearly; a damaged tail sets ``truncated``."""
+        it = self._linear_iter()
+        n = 0
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:
+                if n == 0:  # nothing readable at all: not just a cut-off tail
+                    self.close()
+                    raise BagFormatError(
+                        f"{self.path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})"
+                    ) from exc
+                self.truncated = True
+                return
+            n += 1
+            yield item
+
     def messages(self, conns: Sequence[_Conn], start, stop) -> Iterator[tuple[_Conn, int, bytes]]:
         by_id = {c.handle.id: c for c in conns}
         topics = sorted({c.topic for c in conns})
+        if self._linear and not self._ordered:
+            raise BagFormatError(
+                f"{self.path}: MCAP file has no index and its messages are not in log-time order; "
+                "re-index it (ros2 bag reindex / mcap recover) first"
+            )
+        if self._linear:
+            it = self._linear_iter(topics, start, stop)
+        else:
+            it = self._reader.iter_messages(topics=topics, starting_at=start, ending_before=stop, log_time_order=True)
         try:
-            for _schema, channel, message in self._reader.iter_messages(
-                topics=topics, starting_at=start, ending_before=stop, log_time_order=True
-            ):
+            for _schema, channel, message in it:
                 conn = by_id.get(channel.id)
                 if conn is None:
                     continue
@@ -300,6 +354,8 @@ class _McapSource:
         except BagError:
             raise
         except Exception as exc:
+            if self.truncated:
+                return  # the damaged tail found when opening
             raise BagFormatError(f"{self.path}: corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
 
     def close(self):
@@ -501,6 +557,8 @@ class BagReader:
         else:
             self._sources = [_open_file(path)]
         self.storage = self._sources[0].storage
+        #: True when a storage file had a damaged tail (interrupted recording); what precedes it is read
+        self.truncated = any(getattr(src, "truncated", False) for src in self._sources)
         self.is_ros1 = self.storage == "rosbag1"
         self.typestore: Typestore = get_typestore(ros1=self.is_ros1)
         self._type_ok: dict[str, bool] = {}
