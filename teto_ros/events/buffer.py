@@ -40,6 +40,13 @@ import numpy as np
 from teto_ros.events.types import EVENT_DTYPE
 
 
+def _copy(a: np.ndarray) -> np.ndarray:
+    """Copy of a contiguous EVENT_DTYPE slice as one memcpy (structured copies are slow)."""
+    out = np.empty(a.shape[0], dtype=EVENT_DTYPE)
+    out.view(np.uint8)[:] = np.ascontiguousarray(a).view(np.uint8)
+    return out
+
+
 class EventBufferError(ValueError):
     """Bad argument or input given to :class:`EventBuffer`."""
 
@@ -60,6 +67,9 @@ class EventBuffer:
         self._slack = slack
         # np.empty does not touch the pages: resident memory grows with use.
         self._store = np.empty(capacity + slack, dtype=EVENT_DTYPE)
+        # byte view for all copies: numpy copies the packed 13-byte structured dtype field by
+        # field (~50 M ev/s); a uint8 copy is a memcpy (~10x faster)
+        self._bytes = self._store.view(np.uint8)
         self._start = 0
         self._end = 0
         self._total = 0
@@ -136,24 +146,28 @@ class EventBuffer:
         if m == 0:
             return
         if self._check_order:
-            t = events["t"]
+            t = events["t"].copy()  # contiguous: faster compare than the 13-byte-strided field
             bad = int(np.count_nonzero(t[1:] < t[:-1])) if m > 1 else 0
             if self._end > self._start and int(t[0]) < int(self._store["t"][self._end - 1]):
                 bad += 1
             self._out_of_order += bad
         self._total += m
         cap = self._capacity
-        store = self._store
+        isz = EVENT_DTYPE.itemsize
         if m >= cap:
-            store[:cap] = events[m - cap:]
+            events = events[m - cap:]
+            m = cap
+        src = np.ascontiguousarray(events).view(np.uint8)
+        if m == cap:
+            self._bytes[:cap * isz] = src
             self._start, self._end = 0, cap
             return
-        if self._end + m > store.shape[0]:
+        if self._end + m > self._store.shape[0]:
             keep = min(self._end - self._start, cap - m)
             self._move_to_front(self._end - keep, keep)
             self._start, self._end = 0, keep
             self._compactions += 1
-        store[self._end:self._end + m] = events
+        self._bytes[self._end * isz:(self._end + m) * isz] = src
         self._end += m
         if self._end - self._start > cap:
             self._start = self._end - cap
@@ -162,15 +176,16 @@ class EventBuffer:
         """Move store[src:src+count] to store[0:count] in non-overlapping chunks."""
         if count <= 0 or src == 0:
             return
-        store = self._store
+        b = self._bytes
+        isz = EVENT_DTYPE.itemsize
         if src * 64 < count:  # tiny slack: one temporary copy beats many small chunks
-            store[:count] = store[src:src + count].copy()
+            b[:count * isz] = b[src * isz:(src + count) * isz].copy()
             return
         step = src  # chunks no longer than the shift never overlap their destination
         i = 0
         while i < count:
             j = min(i + step, count)
-            store[i:j] = store[src + i:src + j]
+            b[i * isz:j * isz] = b[(src + i) * isz:(src + j) * isz]
             i = j
 
     def clear(self) -> None:
@@ -181,7 +196,7 @@ class EventBuffer:
     def view(self, copy: bool = False) -> np.ndarray:
         """All held events, oldest first (a view unless ``copy``)."""
         out = self._store[self._start:self._end]
-        return out.copy() if copy else out
+        return _copy(out) if copy else out
 
     def latest(self, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` newest events (fewer if fewer are held), chronological, contiguous."""
@@ -190,7 +205,7 @@ class EventBuffer:
             raise EventBufferError(f"EventBuffer.latest: n must be >= 0, got {n}")
         n = min(n, self._end - self._start)
         out = self._store[self._end - n:self._end]
-        return out.copy() if copy else out
+        return _copy(out) if copy else out
 
     def index_of_time(self, t_ns: int) -> int:
         """Number of held events with ``t <= t_ns`` (0..len): the split index at time ``t_ns``.
@@ -210,7 +225,7 @@ class EventBuffer:
             raise EventBufferError(f"EventBuffer.window_before: n must be >= 0, got {n}")
         i = self._start + self.index_of_time(t_ns)
         out = self._store[max(self._start, i - n):i]
-        return out.copy() if copy else out
+        return _copy(out) if copy else out
 
     def window_after(self, t_ns: int, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` first events with ``t > t_ns`` (may be shorter: not yet arrived)."""
@@ -219,4 +234,4 @@ class EventBuffer:
             raise EventBufferError(f"EventBuffer.window_after: n must be >= 0, got {n}")
         i = self._start + self.index_of_time(t_ns)
         out = self._store[i:min(self._end, i + n)]
-        return out.copy() if copy else out
+        return _copy(out) if copy else out
