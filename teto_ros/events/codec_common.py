@@ -1,0 +1,116 @@
+"""Shared pieces of the event codecs: the error type, the result type and buffer helpers.
+
+Every decoder returns a :class:`Decoded` named tuple ``(events, triggers, faults)``:
+
+- ``events``: structured array of :data:`~teto_ros.events.types.EVENT_DTYPE`, stream order;
+- ``triggers``: structured array of :data:`~teto_ros.events.types.TRIGGER_DTYPE`;
+- ``faults``: a :class:`collections.Counter` of fault kind -> count for this call.
+
+Fault kinds used by the decoders (all counted, never raised unless ``strict``):
+
+``odd_byte_count``      payload length not a multiple of the word / record size (tail ignored)
+``out_of_bounds``       events with x >= width or y >= height (discarded)
+``reserved_words``      evt3 words of reserved types 0x1, 0x9, 0xB-0xD (ignored)
+``unsynced_words``      evt3 words dropped before the first TIME_HIGH + TIME_LOW pair
+``time_backwards``      decoded time decreased (see each decoder for what that means; kept)
+``invalid_events``      libcaer records whose valid bit is 0 (discarded)
+``unknown_encoding``    StreamDecoder: encoding string not known (message skipped)
+``bad_geometry``        StreamDecoder: zero width/height for an encoding that needs it (skipped)
+``empty_message``       StreamDecoder: message with an empty payload
+``bad_message``         StreamDecoder: message object lacking the needed fields (skipped)
+``lost_messages``       StreamDecoder: sum of seq gaps
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import NamedTuple
+
+import numpy as np
+
+from .types import EVENT_DTYPE, TRIGGER_DTYPE
+
+
+class DecodeError(ValueError):
+    """Bad event payload. The message names the encoding, what was wrong and where
+    (byte offset / word index, message seq when known)."""
+
+    def __init__(self, message: str, *, encoding: str | None = None, seq: int | None = None,
+                 offset: int | None = None, kind: str | None = None):
+        parts = []
+        if encoding is not None:
+            parts.append(f"encoding={encoding!r}")
+        if seq is not None:
+            parts.append(f"seq={seq}")
+        if offset is not None:
+            parts.append(f"byte offset {offset}")
+        where = (" (" + ", ".join(parts) + ")") if parts else ""
+        super().__init__(f"{message}{where}")
+        self.encoding = encoding
+        self.seq = seq
+        self.offset = offset
+        self.kind = kind
+
+
+class Decoded(NamedTuple):
+    events: np.ndarray
+    triggers: np.ndarray
+    faults: Counter
+
+
+def empty_decoded(faults: Counter | None = None) -> Decoded:
+    return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE),
+                   faults if faults is not None else Counter())
+
+
+def as_u8(payload) -> np.ndarray:
+    """A zero-copy uint8 view of any buffer (bytes, bytearray, memoryview, numpy array,
+    array.array('B'))."""
+    if isinstance(payload, np.ndarray):
+        if payload.dtype == np.uint8 and payload.ndim == 1:
+            return payload
+        return np.ascontiguousarray(payload).reshape(-1).view(np.uint8)
+    if payload is None:
+        return np.zeros(0, np.uint8)
+    if isinstance(payload, (list, tuple)):
+        return np.asarray(payload, dtype=np.uint8)
+    return np.frombuffer(payload, dtype=np.uint8)
+
+
+def view_words(buf: np.ndarray, itemsize: int, dtype, faults: Counter) -> tuple[np.ndarray, int]:
+    """View ``buf`` (uint8) as little-endian words of ``itemsize`` bytes; a tail that does not
+    fill a word is counted as ``odd_byte_count`` and ignored. Returns (words, tail_offset)."""
+    n = buf.shape[0] // itemsize
+    if n * itemsize != buf.shape[0]:
+        faults["odd_byte_count"] += 1
+    used = buf[: n * itemsize]
+    if used.ctypes.data % itemsize:  # misaligned view: copy (numpy handles it, but be safe/fast)
+        used = used.copy()
+    return used.view(dtype), n * itemsize
+
+
+def build_events(x, y, p, t) -> np.ndarray:
+    ev = np.empty(len(t), EVENT_DTYPE)
+    ev["x"] = x
+    ev["y"] = y
+    ev["polarity"] = p
+    ev["t"] = t
+    return ev
+
+
+def build_triggers(t, channel, edge) -> np.ndarray:
+    tr = np.empty(len(t), TRIGGER_DTYPE)
+    tr["t"] = t
+    tr["channel"] = channel
+    tr["edge"] = edge
+    return tr
+
+
+def count_backwards(t: np.ndarray, t_prev: int | None) -> int:
+    """Number of places where ``t`` decreases (including against ``t_prev``)."""
+    if t.shape[0] == 0:
+        return 0
+    n = int(np.count_nonzero(t[1:] < t[:-1]))
+    if t_prev is not None and t[0] < t_prev:
+        n += 1
+    return n

@@ -1,0 +1,296 @@
+"""Event payload codecs: the public entry points.
+
+- ``make_decoder(encoding, width, height) -> decoder`` with ``decode(payload, time_base) ->
+  Decoded(events, triggers, faults)``; evt3 decoders keep state across calls.
+- ``StreamDecoder``: one per topic, ``decode_message(msg)`` for EventPacket /
+  event_array_msgs EventArray objects or legacy per-event arrays; counts faults, never raises
+  unless ``strict=True``.
+- Encoders: ``Evt3Encoder``, ``encode_evt3``, ``encode_libcaer_cmp`` (+ ``encode_libcaer``,
+  ``encode_mono`` for tests and tools).
+
+The implementations live in :mod:`.evt3`, :mod:`.libcaer`, :mod:`.legacy`; see their module
+docs for the exact bit layouts and what each decoder does on bad input.
+
+StreamDecoder behaviour, per message:
+
+- ``seq`` gap (seq > last + 1): ``lost_messages += gap`` (also ``faults["lost_messages"]``), the
+  evt3 decoder keeps its clock but waits for a fresh TIME_HIGH + TIME_LOW (``resync``).
+  ``seq`` not increasing (<= last): counted as ``seq_reset``, the decoder is re-created (driver
+  restart / bag loop).
+- encoding or geometry change: decoder re-created (``reinit``).
+- empty payload: ``empty_message``; unknown encoding: ``unknown_encoding``; zero geometry for
+  evt3 / libcaer_cmp: ``bad_geometry``; object without the fields: ``bad_message``. Those
+  messages decode to nothing.
+- ``strict=True``: any fault of the kinds in ``STRICT_FAULTS`` raises :class:`DecodeError`
+  naming encoding, seq and (where it can be located) the byte offset.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .codec_common import DecodeError, Decoded, as_u8, empty_decoded
+from .evt3 import Evt3Decoder, Evt3Encoder, encode_evt3
+from .evt3 import EncodeError
+from .legacy import (LegacyArray, decode_legacy, is_legacy_msg, legacy_events_from_msg,
+                     parse_legacy_cdr, parse_legacy_ros1)
+from .libcaer import (LibcaerCmpDecoder, LibcaerDecoder, MonoDecoder, TriggerDecoder,
+                      encode_libcaer, encode_libcaer_cmp, encode_mono)
+from .timesync import TimeSync
+
+__all__ = [
+    "DecodeError", "EncodeError", "Decoded", "make_decoder", "StreamDecoder", "ENCODINGS",
+    "Evt3Decoder", "LibcaerCmpDecoder", "LibcaerDecoder", "MonoDecoder", "TriggerDecoder",
+    "Evt3Encoder", "encode_evt3", "encode_libcaer_cmp", "encode_libcaer", "encode_mono",
+    "LegacyArray", "parse_legacy_cdr", "parse_legacy_ros1", "legacy_events_from_msg",
+    "decode_legacy", "TimeSync",
+]
+
+ENCODINGS = {
+    "evt3": Evt3Decoder,
+    "libcaer_cmp": LibcaerCmpDecoder,
+    "libcaer": LibcaerDecoder,
+    "mono": MonoDecoder,
+    "trigger": TriggerDecoder,
+}
+NEEDS_GEOMETRY = ("evt3", "libcaer_cmp")
+
+# fault kinds that make a strict StreamDecoder raise
+STRICT_FAULTS = ("odd_byte_count", "unknown_encoding", "bad_geometry", "bad_message",
+                 "reserved_words", "out_of_bounds", "invalid_events", "time_backwards")
+
+
+def make_decoder(encoding: str, width: int = 0, height: int = 0):
+    """A decoder for ``encoding`` ("evt3", "libcaer_cmp", "libcaer", "mono", "trigger").
+    evt3 and libcaer_cmp need a positive geometry (DecodeError otherwise)."""
+    cls = ENCODINGS.get(str(encoding).strip().lower())
+    if cls is None:
+        raise DecodeError(f"unknown event encoding {encoding!r} (known: {', '.join(ENCODINGS)})",
+                          encoding=str(encoding), kind="unknown_encoding")
+    return cls(width, height)
+
+
+def _stamp_ns(msg) -> int | None:
+    try:
+        st = msg.header.stamp
+    except AttributeError:
+        return None
+    if hasattr(st, "nanosec"):
+        return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+    if hasattr(st, "nsecs"):
+        return int(st.secs) * 1_000_000_000 + int(st.nsecs)
+    return None
+
+
+def _locate(encoding: str, buf: np.ndarray, kind: str, width: int, height: int) -> int | None:
+    """Byte offset of the first offending word/record for strict-mode messages, if findable."""
+    if kind == "odd_byte_count":
+        rec = 2 if encoding in NEEDS_GEOMETRY else 8
+        return buf.shape[0] - buf.shape[0] % rec
+    if kind == "reserved_words" and encoding in NEEDS_GEOMETRY:
+        w = buf[: buf.shape[0] // 2 * 2].view("<u2") >> 12
+        if encoding == "evt3":
+            bad = np.flatnonzero(np.isin(w, (0x1, 0x9, 0xB, 0xC, 0xD)))
+        else:
+            bad = np.flatnonzero(w > 5)
+        return int(bad[0]) * 2 if bad.size else None
+    if encoding in ("libcaer", "mono") and kind in ("invalid_events", "out_of_bounds"):
+        q = buf[: buf.shape[0] // 8 * 8].view("<u8")
+        if encoding == "libcaer":
+            d = q & 0xFFFFFFFF
+            if kind == "invalid_events":
+                bad = np.flatnonzero((d & 1) == 0)
+            else:
+                bad = np.flatnonzero((((d >> 17) & 0x7FFF) >= width) | (((d >> 2) & 0x7FFF) >= height))
+        else:
+            bad = np.flatnonzero((((q >> 32) & 0xFFFF) >= width) | (((q >> 48) & 0x7FFF) >= height))
+        return int(bad[0]) * 8 if bad.size else None
+    return None
+
+
+class StreamDecoder:
+    """Decode the messages of one topic, in order. Never raises unless ``strict``."""
+
+    def __init__(self, strict: bool = False, alpha: float = 0.01):
+        self.strict = bool(strict)
+        self.faults: Counter = Counter()
+        self.lost_messages = 0
+        self.messages = 0
+        self.events_total = 0
+        self.triggers_total = 0
+        self.decoder = None
+        self.encoding: str | None = None
+        self.width = 0
+        self.height = 0
+        self.last_seq: int | None = None
+        self.last_stamp_ns: int | None = None
+        self.timesync = TimeSync(alpha)
+
+    # ------------------------------------------------------------------------------------
+    def _fault(self, faults: Counter, kind: str, n: int = 1, *, seq=None, offset=None,
+               detail: str = "") -> None:
+        faults[kind] += n
+        if self.strict and kind in STRICT_FAULTS:
+            self.faults.update(faults)
+            raise DecodeError(f"{kind.replace('_', ' ')}{': ' + detail if detail else ''}",
+                              encoding=self.encoding, seq=seq, offset=offset, kind=kind)
+
+    def reset(self) -> None:
+        """Forget decoder state and sequence tracking (counters are kept)."""
+        self.decoder = None
+        self.last_seq = None
+        self.timesync.reset()
+
+    def decode_message(self, msg) -> Decoded:
+        """Decode one EventPacket-like object or legacy EventArray object."""
+        self.messages += 1
+        if is_legacy_msg(msg):
+            return self._decode_legacy_msg(msg)
+        faults: Counter = Counter()
+        try:
+            encoding = str(msg.encoding).strip().lower()
+            width, height = int(msg.width), int(msg.height)
+            payload = msg.events
+            time_base = int(getattr(msg, "time_base", 0) or 0)
+        except (AttributeError, TypeError, ValueError) as exc:
+            self._fault(faults, "bad_message", detail=f"{type(msg).__name__}: {exc}")
+            self.faults.update(faults)
+            return empty_decoded(faults)
+        seq = getattr(msg, "seq", None)
+        seq = int(seq) if seq is not None else None
+        stamp = _stamp_ns(msg)
+
+        # -- decoder (re)initialisation
+        if encoding != self.encoding or width != self.width or height != self.height:
+            if self.decoder is not None:
+                faults["reinit"] += 1
+            self.decoder = None
+            self.encoding, self.width, self.height = encoding, width, height
+        if encoding not in ENCODINGS:
+            self._track_seq(seq, faults)
+            self._fault(faults, "unknown_encoding", seq=seq, detail=repr(encoding))
+            self.faults.update(faults)
+            return empty_decoded(faults)
+        if encoding in NEEDS_GEOMETRY and (width <= 0 or height <= 0):
+            self._track_seq(seq, faults)
+            self._fault(faults, "bad_geometry", seq=seq, detail=f"{width}x{height}")
+            self.faults.update(faults)
+            return empty_decoded(faults)
+        if self.decoder is None:
+            self.decoder = make_decoder(encoding, width, height)
+
+        self._track_seq(seq, faults)
+        buf = as_u8(payload)
+        if buf.shape[0] == 0:
+            faults["empty_message"] += 1
+            self.faults.update(faults)
+            if stamp is not None:
+                self._stamp_check(stamp)
+            return empty_decoded(faults)
+        out = self.decoder.decode(buf, time_base)
+        faults.update(out.faults)
+        if self.strict:
+            for kind in STRICT_FAULTS:
+                if out.faults.get(kind):
+                    off = _locate(encoding, buf, kind, width, height)
+                    self.faults.update(faults)
+                    raise DecodeError(f"{kind.replace('_', ' ')} ({out.faults[kind]}x)",
+                                      encoding=encoding, seq=seq, offset=off, kind=kind)
+        self.faults.update(faults)
+        self.events_total += out.events.shape[0]
+        self.triggers_total += out.triggers.shape[0]
+        if stamp is not None:
+            self._stamp_check(stamp)
+            t0 = self._first_time(out)
+            if t0 is not None:
+                self.timesync.update(stamp, t0)
+        return Decoded(out.events, out.triggers, faults)
+
+    def decode_legacy_raw(self, raw, fmt: str = "cdr") -> Decoded:
+        """Fast path for serialised legacy EventArray bytes (``fmt`` "cdr" or "ros1")."""
+        self.messages += 1
+        faults: Counter = Counter()
+        try:
+            la = parse_legacy_cdr(raw) if fmt == "cdr" else parse_legacy_ros1(raw)
+        except DecodeError as exc:
+            faults["bad_message"] += 1
+            self.faults.update(faults)
+            if self.strict:
+                raise
+            del exc
+            return empty_decoded(faults)
+        return self._finish_legacy(la.events, la.width, la.height, la.stamp_ns, faults)
+
+    # ------------------------------------------------------------------------------------
+    def _decode_legacy_msg(self, msg) -> Decoded:
+        faults: Counter = Counter()
+        try:
+            events = legacy_events_from_msg(msg)
+            width, height = int(getattr(msg, "width", 0)), int(getattr(msg, "height", 0))
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            self._fault(faults, "bad_message", detail=f"legacy {type(msg).__name__}: {exc}")
+            self.faults.update(faults)
+            return empty_decoded(faults)
+        return self._finish_legacy(events, width, height, _stamp_ns(msg), faults)
+
+    def _finish_legacy(self, events, width, height, stamp, faults) -> Decoded:
+        if self.encoding != "legacy":
+            self.encoding = "legacy"
+            self.decoder = None
+        self.width, self.height = width, height
+        if events.shape[0] == 0:
+            faults["empty_message"] += 1
+        out = decode_legacy(events, width, height)
+        faults.update(out.faults)
+        if self.strict and out.faults.get("out_of_bounds"):
+            self.faults.update(faults)
+            raise DecodeError(f"out of bounds ({out.faults['out_of_bounds']}x) for "
+                              f"{width}x{height}", encoding="legacy", kind="out_of_bounds")
+        self.faults.update(faults)
+        self.events_total += out.events.shape[0]
+        if stamp is not None:
+            self._stamp_check(stamp)
+        # legacy event times are ROS times already: offset 0
+        if out.events.shape[0] and stamp is not None:
+            self.timesync.update(stamp, stamp)
+        return Decoded(out.events, out.triggers, faults)
+
+    def _track_seq(self, seq, faults) -> None:
+        if seq is None:
+            return
+        if self.last_seq is not None:
+            if seq > self.last_seq + 1:
+                gap = seq - self.last_seq - 1
+                self.lost_messages += gap
+                faults["lost_messages"] += gap
+                if isinstance(self.decoder, Evt3Decoder):
+                    self.decoder.resync()
+            elif seq <= self.last_seq:
+                faults["seq_reset"] += 1
+                if self.decoder is not None:
+                    self.decoder = make_decoder(self.encoding, self.width, self.height)
+        self.last_seq = seq
+
+    def _stamp_check(self, stamp: int) -> None:
+        self.last_stamp_ns = stamp
+
+    @staticmethod
+    def _first_time(out: Decoded) -> int | None:
+        ts = []
+        if out.events.shape[0]:
+            ts.append(int(out.events["t"][0]))
+        if out.triggers.shape[0]:
+            ts.append(int(out.triggers["t"][0]))
+        return min(ts) if ts else None
+
+    def to_ros(self, t_sensor_ns):
+        """Map sensor time to ROS time with this topic's TimeSync."""
+        return self.timesync.to_ros(t_sensor_ns)
+
+    def stats(self) -> dict:
+        return {"messages": self.messages, "events": self.events_total,
+                "triggers": self.triggers_total, "lost_messages": self.lost_messages,
+                "encoding": self.encoding, "width": self.width, "height": self.height,
+                "faults": dict(self.faults)}

@@ -1,0 +1,510 @@
+"""Prophesee EVT 3.0: vectorised stateful decoder and encoder.
+
+Word layout (little-endian uint16, type = bits 15..12): see docs in event_formats.md.
+
+Decoder semantics (identical in :mod:`teto_ros.events.reference`):
+
+- A fresh decoder (or one reset after a seq gap) drops every non-time word until it has seen a
+  TIME_HIGH followed (later, possibly in a later message) by a TIME_LOW. Time words before that
+  point still update the clock. Dropped words are counted as ``unsynced_words``.
+- ``t_us = rollovers * 2^24 + (high << 12) + low``; a TIME_HIGH smaller than the previous one by
+  more than 10 counts one rollover; a smaller one within the tolerance sets the high bits anyway.
+- ADDR_Y sets y; ADDR_X emits (x, y, polarity bit 11); VECT_BASE_X sets base x and polarity;
+  VECT_12 / VECT_8 emit base_x + i for each set bit i, then base_x += 12 / 8 (uint16 wrap);
+  EXT_TRIGGER emits a trigger (edge bit 0, channel bits 11..8) at the current time.
+- CONTINUED_4 (0x7), OTHERS (0xE), CONTINUED_12 (0xF) are ignored silently; reserved types
+  (0x1, 0x9, 0xB, 0xC, 0xD) are ignored and counted as ``reserved_words``.
+- Events with x >= width or y >= height are discarded and counted as ``out_of_bounds``.
+- "Time going backwards" for evt3: a CD event whose time is smaller than the previous CD event's
+  time (also across messages). That happens with TIME_HIGH steps back within the tolerance or
+  TIME_LOW going back; the events are KEPT (as the sensor reported them) and counted as
+  ``time_backwards``.
+- ``t_ns = time_base + 1000 * t_us`` (time_base is 0 for evt3 in practice).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .codec_common import (DecodeError, Decoded, as_u8, build_events, build_triggers,
+                           count_backwards, view_words)
+from .types import EVENT_DTYPE, TRIGGER_DTYPE
+
+ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8 = 0x0, 0x2, 0x3, 0x4, 0x5
+TIME_LOW, TIME_HIGH, EXT_TRIGGER = 0x6, 0x8, 0xA
+RESERVED_TYPES = (0x1, 0x9, 0xB, 0xC, 0xD)
+ROLLOVER_TOLERANCE = 10
+_IGNORED = 0x7  # CONTINUED_4: used to blank words dropped before sync
+
+_RESERVED_BITS = np.uint16(sum(1 << k for k in RESERVED_TYPES))
+_LUT_TIME = np.zeros(16, bool)
+_LUT_TIME[[TIME_LOW, TIME_HIGH]] = True
+_LUT_EV = np.zeros(16, bool)
+_LUT_EV[[ADDR_X, VECT_12, VECT_8]] = True
+_LUT_VEC = np.zeros(16, bool)
+_LUT_VEC[[VECT_BASE_X, VECT_12, VECT_8]] = True
+_LUT_RES = np.zeros(16, bool)
+_LUT_RES[list(RESERVED_TYPES)] = True
+_LUT_INC = np.zeros(16, np.int32)
+_LUT_INC[VECT_12] = 12
+_LUT_INC[VECT_8] = 8
+_LUT_COMB = np.zeros(16, np.uint32)
+_LUT_COMB[[TIME_LOW, TIME_HIGH]] = 1
+_LUT_COMB[ADDR_Y] = 1 << 16
+CHUNK_WORDS = 1 << 15   # decode in cache-sized chunks; counters of one chunk fit in 16 bits
+# _BITPOS[m * 12 + k] = position of the k-th set bit of the 12-bit mask m
+_BITPOS = np.zeros(4096 * 12, np.int32)
+for _m in range(4096):
+    _pos = [_b for _b in range(12) if (_m >> _b) & 1]
+    _BITPOS[_m * 12:_m * 12 + len(_pos)] = _pos
+del _m, _pos
+_LUT_MASK = np.zeros(16, np.uint16)
+_LUT_MASK[ADDR_X] = 0  # ADDR_X handled apart
+_LUT_MASK[VECT_12] = 0xFFF
+_LUT_MASK[VECT_8] = 0xFF
+
+
+class Evt3Decoder:
+    """Stateful evt3 decoder: feed the messages of one topic in order."""
+
+    encoding = "evt3"
+
+    def __init__(self, width: int, height: int):
+        width, height = int(width), int(height)
+        if width <= 0 or height <= 0:
+            raise DecodeError(f"evt3 needs a positive geometry, got {width}x{height}",
+                              encoding="evt3", kind="bad_geometry")
+        self.width = width
+        self.height = height
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state (as after a seq gap): wait for TIME_HIGH + TIME_LOW again."""
+        self.synced = False
+        self.seen_high = False
+        self.high_raw = 0      # last TIME_HIGH payload (12 bits)
+        self.rollovers = 0
+        self.low = 0
+        self.y = 0
+        self.base_x = 0
+        self.vpol = 0
+        self.last_t_ns: int | None = None
+        self.total_events = 0
+
+    def resync(self) -> None:
+        """Keep the clock but require a fresh TIME_HIGH + TIME_LOW before trusting events."""
+        self.synced = False
+        self.seen_high = False
+
+    @property
+    def t_us(self) -> int:
+        return (self.rollovers << 24) + (self.high_raw << 12) + self.low
+
+    def decode(self, payload, time_base: int = 0) -> Decoded:
+        faults: Counter = Counter()
+        buf = as_u8(payload)
+        w, _ = view_words(buf, 2, "<u2", faults)
+        n = w.shape[0]
+        if n <= CHUNK_WORDS:
+            return self._decode_words(w, int(time_base), faults)
+        evs, trs = [], []
+        for a in range(0, n, CHUNK_WORDS):
+            d = self._decode_words(w[a:a + CHUNK_WORDS], int(time_base), faults)
+            if d.events.shape[0]:
+                evs.append(d.events)
+            if d.triggers.shape[0]:
+                trs.append(d.triggers)
+        return Decoded(np.concatenate(evs) if evs else np.zeros(0, EVENT_DTYPE),
+                       np.concatenate(trs) if trs else np.zeros(0, TRIGGER_DTYPE), faults)
+
+    def _decode_words(self, w: np.ndarray, time_base: int, faults: Counter) -> Decoded:
+        n = w.shape[0]
+        if n == 0:
+            return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
+        typ = w >> 12
+        is_time = ((typ - TIME_LOW) & 0xFFFD) == 0    # type 6 or 8 (uint16 wrap-around)
+
+        # ---- start-up synchronisation
+        if not self.synced:
+            tw = np.flatnonzero(is_time)
+            ttyp = typ[tw]
+            if self.seen_high:
+                cand = tw[ttyp == TIME_LOW]
+            else:
+                hpos = tw[ttyp == TIME_HIGH]
+                cand = tw[(ttyp == TIME_LOW) & (tw > hpos[0])] if hpos.size else tw[:0]
+                if hpos.size:
+                    self.seen_high = True
+            s = int(cand[0]) if cand.size else n
+            pre = ~is_time[:s]
+            nun = int(np.count_nonzero(pre))
+            if nun:
+                faults["unsynced_words"] += nun
+            typ = typ.copy()
+            typ[:s][pre] = _IGNORED
+            self.synced = s < n
+            if not self.synced:
+                # nothing but clock updates in this message
+                self._clock(w, typ, is_time)
+                return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
+
+        nres = int(np.count_nonzero((_RESERVED_BITS >> typ) & 1))
+        if nres:
+            faults["reserved_words"] += nres
+        has_vec = bool(np.any((typ - VECT_12) <= 1))
+
+        # ---- clock at every time word
+        t_all, tw = self._clock(w, typ, is_time)   # t_all[0] = clock before this message
+        t_all = t_all * 1000 + int(time_base)
+        # one cumsum counts both time words (low 16 bits) and ADDR_Y words (high 16 bits)
+        yw = np.flatnonzero(typ == ADDR_Y)
+        comb = is_time.astype(np.uint32)
+        comb[yw] = 1 << 16
+        cs = np.cumsum(comb, dtype=np.uint32)
+
+        # ---- y values
+        if yw.shape[0]:
+            yvals = np.empty(yw.shape[0] + 1, np.int64)
+            yvals[0] = self.y
+            yvals[1:] = w[yw] & 0x7FF
+            self.y = int(yvals[-1])
+        else:
+            yvals = np.array([self.y], np.int64)
+
+        # ---- event words
+        if has_vec:
+            ev_idx = np.flatnonzero((typ == ADDR_X) | ((typ - VECT_12) <= 1))
+        else:
+            ev_idx = np.flatnonzero(typ == ADDR_X)
+        if has_vec or np.any(typ == VECT_BASE_X):
+            vbase, vpol = self._vectors(w, typ)
+
+        if ev_idx.shape[0]:
+            c = cs[ev_idx]
+            ev_y = yvals[c >> 16]
+            ev_t = t_all[c & 0xFFFF]
+            ev_w = w[ev_idx]
+            if not has_vec:
+                x = ev_w & 0x7FF
+                p = (ev_w >> 11) & 1
+                y = ev_y
+                t = ev_t
+            else:
+                # per event word: base x, polarity, valid-bit mask (ADDR_X: mask 1)
+                vsel = (ev_w >> 12) != ADDR_X
+                xb = (ev_w & 0x7FF).astype(np.int32)
+                pw = ((ev_w >> 11) & 1).astype(np.uint8)
+                xb[vsel] = vbase
+                pw[vsel] = vpol
+                vw = ev_w[vsel]
+                mask = np.ones(ev_idx.shape[0], np.int32)
+                mask[vsel] = vw & (0xFFF >> (((vw >> 12) - VECT_12) << 2))
+                cnt = np.bitwise_count(mask)
+                start = np.cumsum(cnt, dtype=np.int32) - cnt
+                rep = np.repeat(np.arange(ev_idx.shape[0], dtype=np.int32), cnt)
+                # bit position of the k-th set bit of the word's mask, from a lookup table
+                g = (mask * 12 - start)[rep]
+                g += np.arange(rep.shape[0], dtype=np.int32)
+                x = (xb[rep] + _BITPOS[g]) & 0xFFFF
+                y = ev_y[rep]
+                p = pw[rep]
+                t = ev_t[rep]
+            keep = (x < self.width) & (y < self.height)
+            nk = int(np.count_nonzero(keep))
+            if nk != keep.shape[0]:
+                faults["out_of_bounds"] += keep.shape[0] - nk
+                x, y, p, t = x[keep], y[keep], p[keep], t[keep]
+            nb = count_backwards(t, self.last_t_ns)
+            if nb:
+                faults["time_backwards"] += nb
+            if t.shape[0]:
+                self.last_t_ns = int(t[-1])
+            events = build_events(x, y, p, t)
+        else:
+            events = np.zeros(0, EVENT_DTYPE)
+
+        self.total_events += events.shape[0]
+
+        # ---- triggers
+        tr_idx = np.flatnonzero(typ == EXT_TRIGGER)
+        if tr_idx.shape[0]:
+            trw = w[tr_idx]
+            triggers = build_triggers(t_all[cs[tr_idx] & 0xFFFF], (trw >> 8) & 0xF, trw & 1)
+        else:
+            triggers = np.zeros(0, TRIGGER_DTYPE)
+        return Decoded(events, triggers, faults)
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _clock(self, w, typ, is_time):
+        """Update the clock from the time words; return (t_us before/after each time word, idx)."""
+        tw = np.flatnonzero(is_time)
+        t_all = np.empty(tw.shape[0] + 1, np.int64)
+        t_all[0] = self.t_us
+        if tw.shape[0] == 0:
+            return t_all, tw
+        tv = (w[tw] & 0xFFF).astype(np.int64)
+        ish = typ[tw] == TIME_HIGH
+        hv = tv[ish]
+        hfull = np.empty(hv.shape[0] + 1, np.int64)
+        hfull[0] = (self.rollovers << 24) + (self.high_raw << 12)
+        if hv.shape[0]:
+            prev = np.empty(hv.shape[0], np.int64)
+            prev[0] = self.high_raw
+            prev[1:] = hv[:-1]
+            rolls = self.rollovers + np.cumsum(hv < prev - ROLLOVER_TOLERANCE, dtype=np.int32).astype(np.int64)
+            hfull[1:] = (rolls << 24) + (hv << 12)
+            self.high_raw = int(hv[-1])
+            self.rollovers = int(rolls[-1])
+        lv = np.empty(tv.shape[0] - hv.shape[0] + 1, np.int64)
+        lv[0] = self.low
+        lv[1:] = tv[~ish]
+        if lv.shape[0] > 1:
+            self.low = int(lv[-1])
+        ch = np.cumsum(ish, dtype=np.int32)
+        cl = np.arange(1, tw.shape[0] + 1, dtype=np.int32) - ch
+        t_all[1:] = hfull[ch] + lv[cl]
+        return t_all, tw
+
+    def _vectors(self, w, typ):
+        """Base x and polarity for each VECT_12/VECT_8 word; updates base/polarity state."""
+        vi = np.flatnonzero((typ - VECT_BASE_X) <= 2)      # types 3, 4, 5
+        vt = typ[vi]
+        vw = w[vi]
+        isb = vt == VECT_BASE_X
+        inc = _LUT_INC[vt]
+        csum = np.cumsum(inc, dtype=np.int32)              # inclusive
+        cinc = csum - inc                                   # increments before each word
+        bw = np.flatnonzero(isb)
+        key = np.empty(bw.shape[0] + 1, np.int32)
+        key[0] = self.base_x
+        key[1:] = (vw[bw] & 0x7FF).astype(np.int32) - cinc[bw]
+        pvals = np.empty(bw.shape[0] + 1, np.uint8)
+        pvals[0] = self.vpol
+        pvals[1:] = (vw[bw] >> 11) & 1
+        cb = np.cumsum(isb, dtype=np.int32)
+        if vi.shape[0]:
+            self.base_x = int((int(key[-1]) + int(csum[-1])) & 0xFFFF)
+            self.vpol = int(pvals[-1])
+        sel = np.flatnonzero(~isb)
+        cbs = cb[sel]
+        return (key[cbs] + cinc[sel]) & 0xFFFF, pvals[cbs]
+
+
+# ============================================================================ encoder
+class EncodeError(ValueError):
+    """Events that cannot be encoded (names the field and index)."""
+
+
+HIGH_STEP = 2048  # max forward TIME_HIGH step so decoders detect every rollover
+
+
+class Evt3Encoder:
+    """Stateful evt3 encoder producing a packetised stream.
+
+    ``encode(events, triggers=None) -> bytes`` for one packet; call it repeatedly for
+    consecutive packets (time words are only emitted when the time changes, ADDR_Y only when y
+    changes, also across packets). Events (and triggers) must be in non-decreasing time order,
+    times >= 0 ns, with ``x, y < 2048``. Event time is sensor time: ``t_us = t_ns // 1000``
+    (sub-µs parts are lost). Consecutive events with equal time, y and polarity and increasing x
+    (gaps < 12) of three or more become VECT_BASE_X + VECT_12 words (the last block VECT_8 when
+    it fits); others become ADDR_X. Within equal times, triggers follow the CD events of that
+    time in the packet... (they are merged by stable sort on time, events first).
+    The decoder's output order equals the input order.
+    """
+
+    def __init__(self):
+        self.started = False
+        self.high_full = 0   # (rollovers << 12) | high, in units of 4096 µs
+        self.low = 0
+        self.y = -1
+        self.last_t_us = 0
+
+    def encode(self, events, triggers=None) -> bytes:
+        ev = np.asarray(events) if events is not None else np.zeros(0, EVENT_DTYPE)
+        tr = np.asarray(triggers) if triggers is not None else np.zeros(0, TRIGGER_DTYPE)
+        ne, nt = ev.shape[0], tr.shape[0]
+        if ne + nt == 0:
+            return b""
+        et = ev["t"].astype(np.int64) // 1000 if ne else np.zeros(0, np.int64)
+        tt = tr["t"].astype(np.int64) // 1000 if nt else np.zeros(0, np.int64)
+        for name, arr in (("events", et), ("triggers", tt)):
+            if arr.shape[0]:
+                if arr[0] < 0:
+                    raise EncodeError(f"evt3 encoder: negative time in {name}[0]")
+                bad = np.flatnonzero(arr[1:] < arr[:-1])
+                if bad.size:
+                    raise EncodeError(f"evt3 encoder: {name} time decreases at index {bad[0] + 1}")
+                if arr[0] < self.last_t_us:
+                    raise EncodeError(f"evt3 encoder: {name}[0] earlier than the previous packet")
+        if ne:
+            ex = ev["x"].astype(np.int64)
+            ey = ev["y"].astype(np.int64)
+            ep = ev["polarity"].astype(np.int64)
+            for name, arr in (("x", ex), ("y", ey)):
+                bad = np.flatnonzero(arr >= 2048)
+                if bad.size:
+                    raise EncodeError(f"evt3 encoder: {name} >= 2048 at event {bad[0]}")
+            bad = np.flatnonzero(ep > 1)
+            if bad.size:
+                raise EncodeError(f"evt3 encoder: polarity not 0/1 at event {bad[0]}")
+        else:
+            ex = ey = ep = np.zeros(0, np.int64)
+
+        # ---- CD units: single ADDR_X or vector runs
+        if ne:
+            brk = np.ones(ne, bool)
+            brk[1:] = ((et[1:] != et[:-1]) | (ey[1:] != ey[:-1]) | (ep[1:] != ep[:-1])
+                       | (ex[1:] <= ex[:-1]) | (ex[1:] - ex[:-1] >= 12))
+            rs = np.flatnonzero(brk)                        # run starts
+            rl = np.diff(np.append(rs, ne))                 # run lengths
+            run_of = np.repeat(np.arange(rs.shape[0]), rl)
+            isvec_run = rl >= 3
+            isvec_ev = isvec_run[run_of]
+            # singles: each non-vector event is its own unit
+            # unit list: vector runs (one unit each) + single events; order by first event index
+            single_ev = np.flatnonzero(~isvec_ev)
+            vec_runs = np.flatnonzero(isvec_run)
+            u_first = np.concatenate([single_ev, rs[vec_runs]])
+            u_kind = np.concatenate([np.zeros(single_ev.shape[0], np.int8),
+                                     np.ones(vec_runs.shape[0], np.int8)])
+            u_ref = np.concatenate([single_ev, vec_runs])   # event index or run index
+            o = np.argsort(u_first, kind="stable")
+            u_first, u_kind, u_ref = u_first[o], u_kind[o], u_ref[o]
+            # vector blocks
+            vx0 = ex[rs]                                    # per run base x
+            blk = (ex - vx0[run_of]) // 12
+            bit = (ex - vx0[run_of]) % 12
+            nblk_run = np.zeros(rs.shape[0], np.int64)
+            last_in_run = np.append(rs, ne)[1:] - 1
+            nblk_run[isvec_run] = blk[last_in_run[isvec_run]] + 1
+            blk_off_run = np.cumsum(nblk_run) - nblk_run
+            gblk = blk_off_run[run_of[isvec_ev]] + blk[isvec_ev]
+            nblk_total = int(nblk_run.sum())
+            blk_bits = np.bincount(gblk, weights=(1 << bit[isvec_ev]).astype(np.float64),
+                                   minlength=nblk_total).astype(np.int64)
+            blk_run = np.repeat(np.arange(rs.shape[0]), nblk_run)
+            is_last_blk = np.zeros(nblk_total, bool)
+            if nblk_total:
+                is_last_blk[(blk_off_run + nblk_run - 1)[isvec_run]] = True
+            blk_word = np.where(is_last_blk & (blk_bits < 256),
+                                (VECT_8 << 12) | blk_bits, (VECT_12 << 12) | blk_bits)
+            cd_t = et[u_first]
+            cd_y = ey[u_first]
+            cd_payload_n = np.where(u_kind == 1, 1 + nblk_run[np.where(u_kind == 1, u_ref, 0)], 1)
+            cd_first_word = np.where(
+                u_kind == 1,
+                (VECT_BASE_X << 12) | (ep[u_first] << 11) | ex[u_first],
+                (ADDR_X << 12) | (ep[u_first] << 11) | ex[u_first])
+        else:
+            cd_t = cd_y = cd_payload_n = cd_first_word = u_kind = u_ref = np.zeros(0, np.int64)
+            blk_word = np.zeros(0, np.int64)
+            blk_off_run = np.zeros(0, np.int64)
+
+        nu_cd = cd_t.shape[0]
+        # ---- merge CD units and triggers by time (stable: CD first)
+        all_t = np.concatenate([cd_t, tt])
+        all_is_tr = np.concatenate([np.zeros(nu_cd, bool), np.ones(nt, bool)])
+        o = np.argsort(all_t, kind="stable")
+        ut = all_t[o]
+        uis_tr = all_is_tr[o]
+        ucd = np.where(uis_tr, -1, o)              # index into CD unit arrays
+        utr = np.where(uis_tr, o - nu_cd, -1)      # index into triggers
+        nu = ut.shape[0]
+
+        # ---- time words
+        hf = ut >> 12
+        lo = ut & 0xFFF
+        prev_hf = np.empty(nu, np.int64)
+        prev_lo = np.empty(nu, np.int64)
+        prev_hf[0] = self.high_full if self.started else 0
+        prev_lo[0] = self.low if self.started else -1
+        prev_hf[1:] = hf[:-1]
+        prev_lo[1:] = lo[:-1]
+        n_th = np.where(hf != prev_hf, -(-(hf - prev_hf) // HIGH_STEP), 0)
+        if not self.started:
+            n_th[0] = max(int(n_th[0]), 1)       # sync needs TIME_HIGH then TIME_LOW
+        n_tl = ((lo != prev_lo) | (n_th > 0 if not self.started else False)).astype(np.int64)
+        if not self.started:
+            n_tl[0] = 1
+        # ---- y words (CD units only)
+        n_y = np.zeros(nu, np.int64)
+        cd_pos = np.flatnonzero(~uis_tr)
+        if cd_pos.shape[0]:
+            yy = cd_y[ucd[cd_pos]]
+            py = np.empty_like(yy)
+            py[0] = self.y
+            py[1:] = yy[:-1]
+            n_y[cd_pos] = (yy != py).astype(np.int64)
+        n_pl = np.ones(nu, np.int64)
+        if cd_pos.shape[0]:
+            n_pl[cd_pos] = cd_payload_n[ucd[cd_pos]]
+        cnt = n_th + n_tl + n_y + n_pl
+        start = np.cumsum(cnt) - cnt
+        out = np.zeros(int(cnt.sum()), np.uint16)
+
+        # TIME_HIGH words (possibly several steps)
+        thu = np.flatnonzero(n_th)
+        if thu.shape[0]:
+            k = n_th[thu]
+            ru = np.repeat(thu, k)
+            j = np.arange(ru.shape[0]) - np.repeat(np.cumsum(k) - k, k) + 1   # 1..k
+            val = np.minimum(prev_hf[ru] + j * HIGH_STEP, hf[ru])
+            out[start[ru] + j - 1] = (TIME_HIGH << 12) | (val & 0xFFF)
+        tlu = np.flatnonzero(n_tl)
+        out[start[tlu] + n_th[tlu]] = (TIME_LOW << 12) | lo[tlu]
+        yu = np.flatnonzero(n_y)
+        if yu.shape[0]:
+            out[start[yu] + n_th[yu] + n_tl[yu]] = (ADDR_Y << 12) | cd_y[ucd[yu]]
+        p0 = start + n_th + n_tl + n_y
+        # payload first words
+        tru = np.flatnonzero(uis_tr)
+        if tru.shape[0]:
+            trs = tr[utr[tru]]
+            out[p0[tru]] = ((EXT_TRIGGER << 12) | ((trs["channel"].astype(np.int64) & 0xF) << 8)
+                            | (trs["edge"].astype(np.int64) & 1))
+        if cd_pos.shape[0]:
+            out[p0[cd_pos]] = cd_first_word[ucd[cd_pos]]
+            # vector block words
+            vu = cd_pos[u_kind[ucd[cd_pos]] == 1]
+            if vu.shape[0]:
+                runs = u_ref[ucd[vu]]
+                nb = cd_payload_n[ucd[vu]] - 1
+                rb = np.repeat(np.arange(vu.shape[0]), nb)
+                jb = np.arange(rb.shape[0]) - np.repeat(np.cumsum(nb) - nb, nb)
+                out[p0[vu][rb] + 1 + jb] = blk_word[blk_off_run[runs][rb] + jb]
+
+        # ---- state
+        self.started = True
+        self.high_full = int(hf[-1])
+        self.low = int(lo[-1])
+        if cd_pos.shape[0]:
+            self.y = int(cd_y[ucd[cd_pos[-1]]])
+        self.last_t_us = int(ut[-1])
+        return out.tobytes()
+
+    def encode_packets(self, events, triggers=None, events_per_packet: int = 1000) -> list[bytes]:
+        """Split a time-sorted stream into packets of ``events_per_packet`` CD events (triggers
+        go with the packet covering their time) and encode them in order."""
+        ev = np.asarray(events)
+        tr = np.asarray(triggers) if triggers is not None else np.zeros(0, TRIGGER_DTYPE)
+        cuts = list(range(0, ev.shape[0], max(1, int(events_per_packet)))) + [ev.shape[0]]
+        packets = []
+        tr_pos = 0
+        for i in range(len(cuts) - 1):
+            part = ev[cuts[i]:cuts[i + 1]]
+            last = i == len(cuts) - 2
+            if last:
+                tr_end = tr.shape[0]
+            else:
+                t_next = int(ev["t"][cuts[i + 1]]) // 1000
+                tr_end = int(np.searchsorted(tr["t"] // 1000, t_next, "left")) if tr.shape[0] else 0
+            packets.append(self.encode(part, tr[tr_pos:tr_end]))
+            tr_pos = tr_end
+        return packets
+
+
+def encode_evt3(events, triggers=None) -> bytes:
+    """Encode a time-sorted event array (and triggers) as one self-contained evt3 payload."""
+    return Evt3Encoder().encode(events, triggers)
