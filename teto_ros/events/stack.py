@@ -35,6 +35,7 @@ is the newest event of that pixel overall whenever the suffix contains one.
 from __future__ import annotations
 
 import ctypes
+import threading
 
 import numpy as np
 
@@ -107,7 +108,7 @@ def latest_per_pixel(pix: np.ndarray, npix: int, key: np.ndarray | None = None) 
     recorded winner (one check in the usual sequential case).
     """
     n = pix.shape[0]
-    win = np.empty(npix, dtype=np.int64 if n >= 2**31 else np.int32)
+    win = _scratch(npix, np.int64 if n >= 2**31 else np.int32)  # no reset needed: read only where written
     ar = np.arange(n, dtype=win.dtype)
     win[pix] = ar
     cur = win[pix]
@@ -159,6 +160,19 @@ def _zero(out: np.ndarray) -> None:
 
 
 _ZEROS: dict = {}
+_LOCAL = threading.local()
+
+
+def _scratch(n: int, dtype) -> np.ndarray:
+    """A per-thread reusable uninitialised array (avoids fresh-page faults on every call)."""
+    cache = getattr(_LOCAL, "cache", None)
+    if cache is None:
+        cache = _LOCAL.cache = {}
+    key = np.dtype(dtype)
+    a = cache.get(key)
+    if a is None or a.shape[0] < n:
+        a = cache[key] = np.empty(n, dtype=key)
+    return a[:n]
 
 
 def _zeros_cached(n: int, dtype) -> np.ndarray:
@@ -210,12 +224,13 @@ def exp_stack(
         raise RepresentationError(f"{what}: mode must be one of {MODES}, got {mode!r}")
     shape = (height, width, bins)
     if out is None:
-        out = np.empty(shape, dtype=np.float32)
+        out = np.zeros(shape, dtype=np.float32)  # calloc: the kernel zero-fills pages on first touch
     elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise RepresentationError(
             f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}"
         )
-    _zero(out)
+    else:
+        _zero(out)
     ev = events[-n:] if events.shape[0] > n else events
     count = ev.shape[0]
     if count == 0:
