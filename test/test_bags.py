@@ -207,6 +207,22 @@ def test_ros1_round_trip(tmp_path):
     back = msgs.legacy_event_array_to_numpy(d)
     np.testing.assert_array_equal(back, ev)
     np.testing.assert_array_equal(msgs.image_to_numpy(got["/image"][1]), _image(1))
+    # ROS 1 data converted to CDR (what a ROS 2 publisher needs), both ways
+    ros2 = get_typestore()
+    with open_bag(path) as r:
+        cdr = {topic: (mt, bytes(d)) for topic, mt, _t, d in r.raw_messages(cdr=True)}
+        native = {topic: bytes(d) for topic, _mt, _t, d in r.raw_messages()}
+        assert bytes(r.typestore.ros1_to_cdr(native["/events"], EV)) == cdr["/events"][1]
+    pk = ros2.deserialize_cdr(cdr["/events"][1], EV)
+    assert pk.seq == 7 and bytes(pk.events) == _payload(2) and msgs.time_to_ns(pk.header.stamp) == T0
+    np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(ros2.deserialize_cdr(cdr["/dvs/events"][1], cdr["/dvs/events"][0])), ev)
+    # CDR bytes (e.g. from an rclpy raw subscription) written into a ROS 1 bag
+    with BagWriter(tmp_path / "from_cdr.bag", storage="rosbag1") as w:
+        w.add_topic("/events", EV)
+        w.write("/events", T0, cdr["/events"][1])
+    with open_bag(tmp_path / "from_cdr.bag") as r:
+        (m,) = [m for *_x, m in r.messages()]
+    assert m.seq == 7 and bytes(m.events) == _payload(2) and m.header.frame_id == ""
 
 
 def test_legacy_event_array_in_mcap(tmp_path):

@@ -681,10 +681,26 @@ class BagReader:
         topics: Iterable[str] | str | None = None,
         start_ns: int | None = None,
         stop_ns: int | None = None,
+        cdr: bool = False,
     ) -> Iterator[tuple[str, str, int, bytes]]:
         """Like :meth:`messages` but yields the serialised bytes as stored: CDR for rosbag2,
-        ROS 1 serialisation for ROS 1 bags (both accepted by :meth:`deserialize`)."""
+        ROS 1 serialisation for ROS 1 bags (both accepted by :meth:`deserialize`).
+
+        ``cdr=True`` converts ROS 1 data to CDR (ROS 2 layout, header ``seq`` dropped), ready to
+        publish with rclpy (for rosbag2 it changes nothing). ``reader.typestore.ros1_to_cdr`` does
+        the same conversion per message.
+        """
+        convert = cdr and self.is_ros1
         for conn, t, data in self._iter(topics, start_ns, stop_ns):
+            if convert:
+                self.ensure_type(conn.msgtype)
+                try:
+                    data = self.typestore.ros1_to_cdr(data, conn.msgtype)
+                except Exception as exc:
+                    raise BagFormatError(
+                        f"{self.path}: cannot convert a {conn.msgtype} message on {conn.topic} to CDR "
+                        f"({type(exc).__name__}: {exc})"
+                    ) from exc
             yield conn.topic, conn.msgtype, t, data
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "is_event_msgtype",
     "register_definition",
     "Typestore",
+    "Ros1Typestore",
 ]
 
 #: Base rosbags stores (ROS 2 Jazzy definitions of the standard types; ROS 1 Noetic).
@@ -108,12 +109,45 @@ def _event_types(ros1: bool) -> dict:
     return types
 
 
+class Ros1Typestore(Typestore):
+    """A ROS 1 (Noetic) store whose byte-level conversions work.
+
+    rosbags converts ROS 1 <-> CDR with the *ROS 2* definitions (it drops/adds the ROS 1
+    ``Header.seq`` itself); on a ROS 1 store those conversions misread the header. This
+    store keeps a ROS 2 companion (``cdr_store``) for them, and registers new types into
+    both, so ``store.ros1_to_cdr(raw, type)`` gives CDR that ROS 2 subscribers understand.
+    """
+
+    def __init__(self) -> None:
+        import importlib
+
+        super().__init__(importlib.import_module(f"rosbags.typesys.stores.{ROS1_BASE.value}"))
+        self.cdr_store = _rosbags_typestore(ROS2_BASE)
+        self.cdr_store.register(_event_types(False))
+
+    def register(self, typs) -> None:
+        super().register(typs)
+        new = {k: v for k, v in typs.items() if k not in self.cdr_store.fielddefs}
+        if new:
+            self.cdr_store.register(new)
+
+    def ros1_to_cdr(self, raw, typename: str):
+        return self.cdr_store.ros1_to_cdr(raw, typename)
+
+    def cdr_to_ros1(self, raw, typename: str):
+        return self.cdr_store.cdr_to_ros1(raw, typename)
+
+
 def get_typestore(ros1: bool = False) -> Typestore:
     """A new rosbags typestore with all standard types plus the event-camera types.
 
-    ``ros1=True`` gives the ROS 1 (Noetic) flavour used for ROS 1 bags.
+    ``ros1=True`` gives the ROS 1 (Noetic) flavour used for ROS 1 bags (a
+    :class:`Ros1Typestore`: ``ros1_to_cdr``/``cdr_to_ros1`` convert correctly).
     """
-    store = _rosbags_typestore(ROS1_BASE if ros1 else ROS2_BASE)
+    if ros1:
+        store = Ros1Typestore()
+    else:
+        store = _rosbags_typestore(ROS2_BASE)
     store.register(_event_types(ros1))
     return store
 
