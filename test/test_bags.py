@@ -537,3 +537,21 @@ def test_mcap_without_summary_or_chunks(tmp_path):
         assert r.truncated
         assert r.topics[0].count == 4 and (r.start_ns, r.end_ns) == (50, 53)
         assert [m.data for *_x, m in r.messages()] == [0, 1, 2, 3]
+
+
+def test_unknown_type_from_ament_index(tmp_path, monkeypatch):
+    """On a ROS install the writer finds a custom type's .msg files (and the types they use)."""
+    share = tmp_path / "prefix" / "share"
+    (share / "my_msgs" / "msg").mkdir(parents=True)
+    (share / "my_msgs" / "msg" / "Track.msg").write_text("std_msgs/Header header\nmy_msgs/Point2[] points\nuint32 id\n")
+    (share / "my_msgs" / "msg" / "Point2.msg").write_text("float32 x\nfloat32 y\n")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "nowhere") + ":" + str(tmp_path / "prefix"))
+    with BagWriter(tmp_path / "b") as w:
+        w.add_topic("/tracks", "my_msgs/msg/Track", qos="reliable")
+        T, P = w.typestore.types["my_msgs/msg/Track"], w.typestore.types["my_msgs/msg/Point2"]
+        w.write("/tracks", 3, T(header=msgs.header(3, store=w.typestore), points=[P(x=1.5, y=-2.0)], id=9))
+        with pytest.raises(BagWriteError, match="ament index"):
+            w.add_topic("/x", "other_msgs/msg/Nothing")
+    with open_bag(tmp_path / "b") as r:  # the definition travelled with the bag
+        (m,) = [m for *_x, m in r.messages()]
+    assert m.id == 9 and (m.points[0].x, m.points[0].y) == (1.5, -2.0)

@@ -42,6 +42,7 @@ from teto_ros.io.typestore import (
     is_event_msgtype,
     normalize_msgtype,
     register_definition,
+    register_from_ament,
 )
 
 __all__ = [
@@ -625,10 +626,16 @@ class BagReader:
                     ok = register_definition(self.typestore, msgtype, text, fmt)
                 except TypeRegistrationError as exc:
                     raise UnknownTypeError(f"{self.path}: {exc}") from exc
+            if not ok and not self.is_ros1:  # old bags without definitions: try a ROS install
+                try:
+                    ok = register_from_ament(self.typestore, msgtype)
+                except TypeRegistrationError:
+                    ok = False
             self._type_ok[msgtype] = ok
         if not ok:
             raise UnknownTypeError(
-                f"{self.path}: message type {msgtype!r} is not stored in the bag and not known to the typestore; "
+                f"{self.path}: message type {msgtype!r} is not stored in the bag, not known to the typestore "
+                "and not in the ament index; "
                 "read it with raw_messages() or register it with teto_ros.io.typestore.register_definition"
             )
 
@@ -793,16 +800,24 @@ class BagWriter:
     ) -> None:
         """Declare a topic. ``qos``: "sensor" (BEST_EFFORT, KEEP_LAST(1000), VOLATILE), "reliable",
         "static", a dict of QoS fields, or a list of such dicts. ``msgdef``: a .msg definition for a
-        type the typestore does not know."""
+        type the typestore does not know (otherwise it is looked up in the ament index)."""
         self._check_open()
         if not isinstance(name, str) or not name.startswith("/"):
             raise BagWriteError(f"topic name {name!r} must be an absolute name starting with '/'")
         if name in self._conns:
             raise BagWriteError(f"topic {name} was added already")
         msgtype = normalize_msgtype(msgtype)
+        if msgtype not in self.typestore.fielddefs and msgdef is None:
+            try:  # on a ROS install: the package's own .msg files
+                register_from_ament(self.typestore, msgtype)
+            except TypeRegistrationError as exc:
+                raise BagWriteError(f"topic {name}: {exc}") from exc
         if msgtype not in self.typestore.fielddefs:
             if msgdef is None:
-                raise BagWriteError(f"unknown message type {msgtype!r} for topic {name}; pass msgdef= to define it")
+                raise BagWriteError(
+                    f"unknown message type {msgtype!r} for topic {name}: not in the typestore nor in the "
+                    "ament index (AMENT_PREFIX_PATH); pass msgdef= to define it"
+                )
             register_definition(self.typestore, msgtype, msgdef, "ros1msg" if self.storage == "rosbag1" else "ros2msg")
         if self.storage == "rosbag1":
             latching = 1 if qos == "static" else None

@@ -36,6 +36,8 @@ __all__ = [
     "normalize_msgtype",
     "is_event_msgtype",
     "register_definition",
+    "register_from_ament",
+    "find_ament_msg_file",
     "Typestore",
     "Ros1Typestore",
 ]
@@ -189,6 +191,47 @@ def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = 
             store.register(new)
         except Exception as exc:
             raise TypeRegistrationError(f"cannot register the definition of {msgtype}: {exc}") from exc
+    return msgtype in store.fielddefs
+
+
+def find_ament_msg_file(msgtype: str, prefixes: str | None = None):
+    """``<prefix>/share/<pkg>/msg/<Type>.msg`` of ``msgtype`` on AMENT_PREFIX_PATH (None if absent)."""
+    import os
+    from pathlib import Path
+
+    pkg, kind, name = normalize_msgtype(msgtype).split("/")
+    paths = prefixes if prefixes is not None else os.environ.get("AMENT_PREFIX_PATH", "")
+    for prefix in [p for p in paths.split(os.pathsep) if p]:
+        f = Path(prefix) / "share" / pkg / kind / f"{name}.msg"
+        if f.is_file():
+            return f
+    return None
+
+
+def register_from_ament(store: Typestore, msgtype: str, prefixes: str | None = None) -> bool:
+    """Register ``msgtype`` (and the types it uses) from the .msg files of a ROS install.
+
+    Looks in ``share/<pkg>/msg/`` under each prefix of ``AMENT_PREFIX_PATH`` (or ``prefixes``).
+    Returns True when ``msgtype`` is known afterwards; False when a definition is missing.
+    """
+    msgtype = normalize_msgtype(msgtype)
+    pending = [msgtype]
+    collected: dict = {}
+    while pending:
+        name = pending.pop()
+        if name in store.fielddefs or name in collected:
+            continue
+        f = find_ament_msg_file(name, prefixes)
+        if f is None:
+            return False
+        try:
+            types = get_types_from_msg(f.read_text(), name)
+        except Exception as exc:
+            raise TypeRegistrationError(f"cannot parse {f} ({exc})") from exc
+        collected.update(types)
+        pending.extend(r for r in _referenced(types) if r not in store.fielddefs and r not in collected)
+    if collected:
+        store.register(collected)
     return msgtype in store.fielddefs
 
 
