@@ -52,6 +52,10 @@ class DecodeError(ValueError):
         self.kind = kind
 
 
+class EncodeError(ValueError):
+    """Events that cannot be encoded (the message names the field and index)."""
+
+
 class Decoded(NamedTuple):
     events: np.ndarray
     triggers: np.ndarray

@@ -31,9 +31,8 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import DecodeError, Decoded, as_u8, empty_decoded
+from .codec_common import DecodeError, Decoded, EncodeError, as_u8, empty_decoded
 from .evt3 import Evt3Decoder, Evt3Encoder, encode_evt3
-from .evt3 import EncodeError
 from .legacy import (LegacyArray, decode_legacy, is_legacy_msg, legacy_events_from_msg,
                      parse_legacy_cdr, parse_legacy_ros1)
 from .libcaer import (LibcaerCmpDecoder, LibcaerDecoder, MonoDecoder, TriggerDecoder,

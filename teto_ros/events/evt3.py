@@ -28,7 +28,7 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (DecodeError, Decoded, as_u8, build_events, build_triggers,
+from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
                            count_backwards, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -293,10 +293,6 @@ class Evt3Decoder:
 
 
 # ============================================================================ encoder
-class EncodeError(ValueError):
-    """Events that cannot be encoded (names the field and index)."""
-
-
 HIGH_STEP = 2048  # max forward TIME_HIGH step so decoders detect every rollover
 
 

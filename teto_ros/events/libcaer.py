@@ -32,7 +32,7 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (DecodeError, Decoded, as_u8, build_events, build_triggers,
+from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
                            count_backwards, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -275,10 +275,6 @@ class TriggerDecoder(_FixedRecordDecoder):
 
 
 # ============================================================================ encoders
-class EncodeError(ValueError):
-    """Events that cannot be encoded (names the field and index)."""
-
-
 def encode_libcaer_cmp(events, time_base: int) -> bytes:
     """Encode one libcaer_cmp message. ``events`` time-sorted, ``time_base <= t <
     time_base + 2^24 µs``; x, y < 2048. Runs of >= 3 events with equal time, x and polarity
