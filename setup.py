@@ -1,10 +1,23 @@
 """ament_python build of teto_ros (``colcon build`` or ``pip install .``)."""
 
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
 
 PACKAGE = "teto_ros"
+
+
+def tree_data_files(src: str, dest: str) -> list[tuple[str, list[str]]]:
+    """data_files entries installing every file under src (e.g. rosbag2 folders) below dest."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(src):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        files = sorted(os.path.join(dirpath, f) for f in filenames if not f.startswith("."))
+        if files:
+            out.append((os.path.normpath(os.path.join(dest, os.path.relpath(dirpath, src))), files))
+    return out
+
 
 setup(
     name=PACKAGE,
@@ -15,7 +28,11 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.py"))),
+        # small sample bags made by `teto simulate` (share/teto_ros/bags/<bag>/...)
+        *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
+    # non-Python files inside the package (e.g. default configs, small checkpoints)
+    package_data={PACKAGE: ["**/*.yaml", "**/*.json", "**/*.pt", "**/*.npz"]},
     # Runtime Python deps are pinned in requirements.txt (rosdep keys in package.xml);
     # not repeated here so that colcon on a system ROS does not try to pip-resolve them.
     install_requires=["setuptools"],

@@ -131,6 +131,7 @@ mapfile -t DEP_PKGS < <(cd "$ROOT" && for d in ros_deps/*/; do [ -f "$d/package.
 colcon_build() {
     (
         cd "$ROOT"
+        unset PYTHONDONTWRITEBYTECODE  # the install gets its .pyc files
         "$VENV/bin/colcon" --log-base "$LOGDIR" build \
             --merge-install --build-base "$BUILD" --install-base "$INSTALL" \
             --paths "$@" \
@@ -154,7 +155,7 @@ else
 fi
 
 # 4b. teto_ros (stamp: everything that goes into its install; untracked new files count)
-mapfile -t PKG_INPUTS < <(cd "$ROOT" && { find teto_ros config launch resource -type f \
+mapfile -t PKG_INPUTS < <(cd "$ROOT" && { find teto_ros config launch resource bags -type f \
     ! -name '*.pyc' ! -path '*/__pycache__/*' 2>/dev/null; \
     echo package.xml; echo setup.py; echo setup.cfg; } | LC_ALL=C sort)
 pkg_hash="$(cd "$ROOT" && hash_files "${PKG_INPUTS[@]}")-$msg_hash"

@@ -163,6 +163,12 @@ def test_share_has_package_xml_config_and_launch(built):
         assert got == expected, f"share/teto_ros/{sub}: installed {got}, sources have {expected}"
         for name in expected:
             assert (share / sub / name).read_bytes() == (REPO / sub / name).read_bytes()
+    # bundled sample bags: the whole tree under share/teto_ros/bags
+    expected_bags = sorted(str(p.relative_to(REPO / "bags")) for p in (REPO / "bags").rglob("*")
+                           if p.is_file() and not p.name.startswith(".")) if (REPO / "bags").is_dir() else []
+    got_bags = sorted(str(p.relative_to(share / "bags")) for p in (share / "bags").rglob("*")
+                      if p.is_file()) if (share / "bags").is_dir() else []
+    assert got_bags == expected_bags
 
 
 def test_tests_are_not_installed(built):
