@@ -155,15 +155,23 @@ def accumulate_flow(flow_ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """
     import cv2
 
-    h, w = flow.shape[:2]
-    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-    mx = gx + flow_ref[..., 0]
-    my = gy + flow_ref[..., 1]
-    sampled = cv2.remap(
-        np.ascontiguousarray(flow, dtype=np.float32), mx, my, interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return (flow_ref + sampled).astype(np.float32, copy=False)
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    flow_ref = np.ascontiguousarray(flow_ref, dtype=np.float32)
+    if flow.shape != flow_ref.shape or flow.ndim != 3 or flow.shape[2] != 2:
+        raise MotionInputError(f"accumulate_flow: shapes {flow_ref.shape} and {flow.shape} must be equal (H, W, 2)")
+    if hasattr(cv2, "WARP_RELATIVE_MAP"):  # OpenCV >= 4.10: map = offsets, no grid needed
+        sampled = cv2.remap(
+            flow, flow_ref, None, interpolation=cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    else:  # pragma: no cover - older OpenCV
+        h, w = flow.shape[:2]
+        gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+        sampled = cv2.remap(
+            flow, gx + flow_ref[..., 0], gy + flow_ref[..., 1], interpolation=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    return flow_ref + sampled
 
 
 class Timer:

@@ -1,0 +1,93 @@
+"""The classical backend on synthetic stacks with a known translation."""
+
+import cv2
+import numpy as np
+import pytest
+
+from teto_ros.motion.base import MotionInputError, get_backend
+from teto_ros.motion.classical import stack_to_image
+
+W, H = 160, 120
+
+
+def _pattern(seed=0):
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.random((H + 40, W + 40)).astype(np.float32), (0, 0), 2.0)
+    gx = cv2.Sobel(big, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(big, cv2.CV_32F, 0, 1)
+    return np.sqrt(gx * gx + gy * gy)  # edge-like "event" magnitude
+
+
+def _stack_at(base, dx, dy, bins=10):
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    img = cv2.warpAffine(base, m, (base.shape[1], base.shape[0]), flags=cv2.INTER_LINEAR)[20 : 20 + H, 20 : 20 + W]
+    # nested stacks: larger bins hold more events -> scale up
+    return np.stack([img * (2.0 ** (b - bins + 1)) for b in range(bins)], axis=2).astype(np.float32)
+
+
+def test_constant_translation_flow_tracks_and_reference():
+    base = _pattern()
+    est = get_backend("classical", max_queries=20, seeding="grid", ref_interval_s=None)
+    est.reset(W, H)
+    user = est.add_queries([[80.0, 60.0]])
+    v = np.array([2.0, -1.0])
+    outs = [est.step(_stack_at(base, *(v * k)), int(k * 33_333_333)) for k in range(4)]
+    o0, o = outs[0], outs[-1]
+    np.testing.assert_array_equal(o0.flow, 0)
+    assert o.flow.shape == (H, W, 2) and o.flow.dtype == np.float32
+    inner = o.flow[15:-15, 15:-15].reshape(-1, 2)
+    np.testing.assert_allclose(np.median(inner, axis=0), v, atol=0.25)
+    # flow from the reference (first output) accumulates 3 steps
+    assert o.t_ref_ns == 0
+    np.testing.assert_allclose(np.median(o.flow_ref[20:-20, 20:-20].reshape(-1, 2), axis=0), 3 * v, atol=0.5)
+    # the user query moved with the pattern and stays confident
+    tr = o.tracks.select(user)
+    np.testing.assert_allclose(tr.xy[0], [80 + 3 * v[0], 60 + 3 * v[1]], atol=0.6)
+    assert tr.visible[0] and tr.confidence[0] > 0.5 and tr.age[0] == 4
+    assert len(o.tracks) <= 21
+    assert {"image", "flow", "tracks", "accumulate", "total"} <= set(o.timing)
+
+
+def test_downscaled_processing_upsamples_flow():
+    base = _pattern(1)
+    est = get_backend("classical", max_proc_width=80, max_queries=0)
+    est.reset(W, H)
+    assert est.proc_size == (80, 60)
+    est.step(_stack_at(base, 0, 0), 0)
+    o = est.step(_stack_at(base, 4.0, 2.0), 33_000_000)
+    assert o.flow.shape == (H, W, 2)
+    np.testing.assert_allclose(np.median(o.flow[20:-20, 20:-20].reshape(-1, 2), axis=0), [4.0, 2.0], atol=0.5)
+
+
+def test_reference_moves_every_interval():
+    est = get_backend("classical", ref_interval_s=0.05, max_queries=0)
+    est.reset(W, H)
+    z = np.zeros((H, W, 10), np.float32)
+    t_refs = [est.step(z, int(t * 1e6)).t_ref_ns for t in (0, 30, 60, 90)]
+    assert t_refs == [0, 0, 60_000_000, 60_000_000]
+
+
+def test_empty_stacks_give_zero_flow_and_bad_input_errors():
+    est = get_backend("classical")
+    with pytest.raises(MotionInputError, match="before reset"):
+        est.step(np.zeros((H, W, 10), np.float32), 0)
+    est.reset(W, H)
+    o = est.step(np.zeros((H, W, 10), np.float32), 0)
+    o = est.step(np.zeros((H, W, 10), np.float32), 10)
+    assert np.abs(o.flow).max() == 0
+    with pytest.raises(MotionInputError, match="reset to"):
+        est.step(np.zeros((10, 10, 10), np.float32), 20)
+    with pytest.raises(MotionInputError, match="before the previous output"):
+        est.step(np.zeros((H, W, 10), np.float32), 5)
+    with pytest.raises(MotionInputError, match="unknown option"):
+        get_backend("classical", dis_presett="fast")
+    with pytest.raises(MotionInputError, match="bin index"):
+        stack_to_image(np.zeros((4, 4, 3), np.float32), bins=(5,))
+
+
+def test_stack_to_image_is_uint8_and_scale_invariant():
+    st = _stack_at(_pattern(2), 0, 0)
+    a = stack_to_image(st)
+    b = stack_to_image(st * 7.0)
+    assert a.dtype == np.uint8 and a.shape == (H, W)
+    assert np.abs(a.astype(int) - b.astype(int)).max() <= 1

@@ -1,0 +1,231 @@
+"""``classical`` backend: weight-free, real-time dense flow and tracks on a CPU.
+
+Per step (see docs/motion.md for the measurements behind every choice):
+
+1. **Image from the stack.** Some ``bins`` of the exponential event stack (by default
+   the 2nd to 4th largest: the most recent N/8, N/4 and N/2 events) are taken as absolute
+   polarity sums, area-downscaled to the processing resolution (width <=
+   ``max_proc_width``), compressed with ``tanh(x / mean_nonzero(x))`` (so a few hot
+   pixels do not dominate), averaged, Gaussian-blurred (``blur_sigma``) and quantised to
+   uint8. Fixed-count windows keep the motion blur of this image roughly constant
+   whatever the speed.
+2. **Dense flow** between the previous and the current image with OpenCV DIS
+   (``dis_preset``, plus ``refine_iters`` variational refinement iterations), upsampled
+   bilinearly to the sensor resolution.
+3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
+   the reference moves to the current output every ``ref_interval_s`` (None: never,
+   until :meth:`reset_reference`).
+4. **Tracks** are advanced by the bilinearly sampled flow. A backward DIS flow (cheap:
+   ULTRAFAST at ``fb_scale`` of the processing resolution) gives the forward-backward
+   error e = |f(x) + b(x + f(x))|; confidence = exp(-(e / fb_sigma)^2 / 2) and a track is
+   visible while e < ``fb_thresh`` + 0.1 |f| and it is inside the image. Dead seeded
+   tracks are re-seeded by the :class:`~teto_ros.motion.queries.QueryManager`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from teto_ros.motion.base import (
+    Estimator,
+    MotionInputError,
+    MotionOutput,
+    Timer,
+    accumulate_flow,
+    check_stack,
+    register_backend,
+)
+
+__all__ = ["ClassicalEstimator", "stack_to_image"]
+
+_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+def stack_to_image(stack: np.ndarray, bins=(-4, -3, -2), size: tuple[int, int] | None = None, blur_sigma: float = 1.0):
+    """The concentrated uint8 image the classical backend computes flow on.
+
+    ``stack`` (H, W, B); ``bins`` indices into B (negative from the end); ``size`` (w, h)
+    processing resolution (None: native).
+    """
+    h, w, nb = stack.shape
+    acc = None
+    for b in bins:
+        if not -nb <= b < nb:
+            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nb} bins")
+        x = np.abs(stack[:, :, b])
+        if size is not None and size != (w, h):
+            x = cv2.resize(x, size, interpolation=cv2.INTER_AREA)
+        nz = x > 0
+        cnt = int(np.count_nonzero(nz))
+        scale = float(x.sum()) / cnt if cnt else 1.0
+        y = np.tanh(x * (1.0 / scale))
+        acc = y if acc is None else acc + y
+    acc *= 255.0 / len(bins)
+    if blur_sigma > 0:
+        acc = cv2.GaussianBlur(acc, (0, 0), blur_sigma)
+    return np.clip(acc, 0, 255).astype(np.uint8)
+
+
+def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of an (h, w, C) field at (N, 2) float positions (border clamped)."""
+    if xy.shape[0] == 0:
+        return np.zeros((0, field.shape[2]), np.float32)
+    mx = np.ascontiguousarray(xy[:, 0:1], dtype=np.float32)
+    my = np.ascontiguousarray(xy[:, 1:2], dtype=np.float32)
+    out = cv2.remap(field, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(xy.shape[0], field.shape[2])
+
+
+@register_backend("classical")
+class ClassicalEstimator(Estimator):
+    name = "classical"
+
+    def __init__(
+        self,
+        bins=(-4, -3, -2),
+        blur_sigma: float = 1.0,
+        max_proc_width: int = 640,
+        dis_preset: str = "ultrafast",
+        refine_iters: int = 5,
+        fb_check: bool = True,
+        fb_scale: float = 0.5,
+        fb_thresh: float = 3.0,
+        fb_sigma: float = 1.5,
+        ref_interval_s: float | None = 1.0,
+        max_queries: int = 256,
+        seeding: str = "grid",
+        min_confidence: float = 0.3,
+        patience: int = 3,
+        queries=None,
+        **unknown,
+    ) -> None:
+        if unknown:
+            raise MotionInputError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
+        if dis_preset not in _PRESETS:
+            raise MotionInputError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
+        bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
+        if not bins:
+            raise MotionInputError("classical: bins must name at least one stack bin")
+        if int(max_proc_width) < 16:
+            raise MotionInputError(f"classical: max_proc_width must be >= 16, got {max_proc_width}")
+        super().__init__(
+            queries=queries,
+            max_queries=max_queries,
+            seeding=seeding,
+            min_confidence=min_confidence,
+            patience=patience,
+        )
+        self.bins = bins
+        self.blur_sigma = float(blur_sigma)
+        self.max_proc_width = int(max_proc_width)
+        self.dis_preset = dis_preset
+        self.refine_iters = int(refine_iters)
+        self.fb_check = bool(fb_check)
+        self.fb_scale = float(fb_scale)
+        self.fb_thresh = float(fb_thresh)
+        self.fb_sigma = float(fb_sigma)
+        self.ref_interval_ns = None if ref_interval_s is None else int(float(ref_interval_s) * 1e9)
+        self._dis = None
+        self._dis_b = None
+        self._prev = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self, width: int, height: int) -> None:
+        super().reset(width, height)
+        pw = min(self.max_proc_width, self.width)
+        ph = max(8, int(round(self.height * pw / self.width)))
+        self.proc_size = (pw, ph)
+        self._sx = self.width / pw
+        self._sy = self.height / ph
+        self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
+        self._dis.setVariationalRefinementIterations(self.refine_iters)
+        self._dis_b = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self.fb_size = (max(8, int(round(pw * self.fb_scale))), max(8, int(round(ph * self.fb_scale))))
+        self._prev = None
+        self._t_prev = None
+        self._flow_ref_p = None
+        self.t_ref_ns = None
+
+    def reset_reference(self) -> None:
+        """Make the next output the new reference time of ``flow_ref``."""
+        self._flow_ref_p = None
+        self.t_ref_ns = None
+
+    # ------------------------------------------------------------------ helpers
+    def _upsample(self, flow_p: np.ndarray) -> np.ndarray:
+        if self.proc_size == (self.width, self.height):
+            return flow_p.copy()
+        f = cv2.resize(flow_p, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        f[..., 0] *= self._sx
+        f[..., 1] *= self._sy
+        return f
+
+    # ------------------------------------------------------------------ step
+    def step(self, stack: np.ndarray, t_ns: int, events=None) -> MotionOutput:
+        self._require_reset()
+        t_ns = int(t_ns)
+        if self._t_prev is not None and t_ns < self._t_prev:
+            raise MotionInputError(f"classical: step time {t_ns} ns is before the previous output {self._t_prev} ns")
+        stack = check_stack(stack, self.width, self.height, where="classical.step")
+        timer = Timer()
+        pw, ph = self.proc_size
+        with timer("image"):
+            img = stack_to_image(stack, self.bins, self.proc_size, self.blur_sigma)
+        first = self._prev is None
+        with timer("flow"):
+            if first:
+                flow_p = np.zeros((ph, pw, 2), np.float32)
+            else:
+                flow_p = self._dis.calc(self._prev, img, None)
+        q = self.queries
+        n = len(q)
+        with timer("tracks"):
+            if n and not first:
+                xy_p = q.xy * np.array([1.0 / self._sx, 1.0 / self._sy], np.float32)
+                d_p = _sample(flow_p, xy_p)
+                new_xy = q.xy + d_p * np.array([self._sx, self._sy], np.float32)
+                if self.fb_check:
+                    fbw, fbh = self.fb_size
+                    a = cv2.resize(self._prev, self.fb_size, interpolation=cv2.INTER_AREA)
+                    b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
+                    back = self._dis_b.calc(b, a, None)
+                    k = np.array([fbw / pw, fbh / ph], np.float32)
+                    bwd = _sample(back, (xy_p + d_p) * k) / k  # in processing pixels
+                    err_p = np.linalg.norm(d_p + bwd, axis=1)
+                    err = err_p * float(np.sqrt(self._sx * self._sy))  # sensor pixels
+                    mag = np.linalg.norm(d_p, axis=1) * float(np.sqrt(self._sx * self._sy))
+                    conf = np.exp(-0.5 * (err / self.fb_sigma) ** 2).astype(np.float32)
+                    vis = err < self.fb_thresh + 0.1 * mag
+                else:
+                    conf = np.ones(n, np.float32)
+                    vis = np.ones(n, bool)
+                q.update(new_xy, vis, conf)
+            elif n:
+                q.update(q.xy, q.visible, q.confidence)
+            q.reseed(image=self._seed_image(img) if q.seeding == "corners" else None, t_ns=t_ns)
+        with timer("accumulate"):
+            if self._flow_ref_p is None or (
+                self.ref_interval_ns is not None and t_ns - self.t_ref_ns >= self.ref_interval_ns
+            ):
+                self._flow_ref_p = np.zeros((ph, pw, 2), np.float32)
+                self.t_ref_ns = t_ns
+            else:
+                self._flow_ref_p = accumulate_flow(self._flow_ref_p, flow_p)
+            flow = self._upsample(flow_p)
+            flow_ref = self._upsample(self._flow_ref_p)
+        self._prev = img
+        self._t_prev = t_ns
+        return MotionOutput(
+            t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns), tracks=q.trackset(),
+            timing=timer.finish(),
+        )
+
+    def _seed_image(self, img: np.ndarray) -> np.ndarray:
+        if self.proc_size == (self.width, self.height):
+            return img
+        return cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)

@@ -1,0 +1,155 @@
+"""Flow and track renderings: Middlebury/Baker colour wheel and a track overlay.
+
+- :func:`flow_to_rgb` maps a flow field (H, W, 2) to RGB with the colour wheel of Baker
+  et al. ("A Database and Evaluation Methodology for Optical Flow", 2011): hue = flow
+  direction, saturation = magnitude / ``max_mag`` (white = no motion); magnitudes beyond
+  ``max_mag`` are darkened. Written from the published description.
+- :func:`draw_tracks` draws a :class:`~teto_ros.motion.base.TrackSet` (filled dots for
+  visible tracks, small grey dots for occluded ones) and optional trails from a
+  :class:`TrackHistory`.
+
+All drawing is vectorised numpy (no Python loop over pixels or tracks).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+__all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "track_colors", "TrackHistory", "draw_tracks"]
+
+
+class FlowVizError(ValueError):
+    """Bad input to a rendering function."""
+
+
+def color_wheel() -> np.ndarray:
+    """The 55-entry RGB colour wheel (float64 in [0, 1]): red-yellow-green-cyan-blue-magenta."""
+    segs = [(15, (1, 0, 0), (1, 1, 0)), (6, (1, 1, 0), (0, 1, 0)), (4, (0, 1, 0), (0, 1, 1)),
+            (11, (0, 1, 1), (0, 0, 1)), (13, (0, 0, 1), (1, 0, 1)), (6, (1, 0, 1), (1, 0, 0))]
+    parts = []
+    for n, a, b in segs:
+        f = (np.arange(n) / n)[:, None]
+        parts.append((1 - f) * np.array(a, float) + f * np.array(b, float))
+    return np.concatenate(parts, axis=0)
+
+
+_WHEEL = color_wheel()
+
+
+def flow_to_rgb(flow, max_mag: float | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 colour-wheel rendering of ``flow`` (H, W, 2).
+
+    ``max_mag``: magnitude shown fully saturated (None: the largest finite magnitude in
+    ``flow``). Non-finite flow is drawn black.
+    """
+    f = np.asarray(flow, dtype=np.float32)
+    if f.ndim != 3 or f.shape[2] != 2:
+        raise FlowVizError(f"flow_to_rgb: expected an (H, W, 2) flow, got shape {f.shape}")
+    u = f[..., 0]
+    v = f[..., 1]
+    bad = ~(np.isfinite(u) & np.isfinite(v))
+    u = np.where(bad, 0, u)
+    v = np.where(bad, 0, v)
+    mag = np.sqrt(u * u + v * v)
+    if max_mag is None:
+        max_mag = float(mag.max()) if mag.size else 0.0
+    elif not (max_mag > 0 and np.isfinite(max_mag)):
+        raise FlowVizError(f"flow_to_rgb: max_mag must be a positive number, got {max_mag}")
+    rad = mag / max(float(max_mag), 1e-9)
+    ncols = _WHEEL.shape[0]
+    ang = np.arctan2(-v, -u) / np.pi  # in [-1, 1]
+    fk = (ang + 1.0) * 0.5 * (ncols - 1)
+    k0 = np.floor(fk).astype(np.int64) % ncols
+    k1 = (k0 + 1) % ncols
+    w = (fk - np.floor(fk))[..., None]
+    col = (1 - w) * _WHEEL[k0] + w * _WHEEL[k1]
+    r = rad[..., None]
+    inside = r <= 1
+    col = np.where(inside, 1 - r * (1 - col), col * 0.75)
+    col[bad] = 0
+    return np.clip(np.round(col * 255), 0, 255).astype(np.uint8)
+
+
+def track_colors(ids) -> np.ndarray:
+    """A stable bright RGB uint8 colour per track id (N, 3)."""
+    ids = np.asarray(ids, dtype=np.uint64).reshape(-1)
+    h = (ids * np.uint64(2654435761)) % np.uint64(55)
+    return np.round(_WHEEL[h.astype(np.int64)] * 255).astype(np.uint8)
+
+
+class TrackHistory:
+    """The last ``maxlen`` track sets, for trails: ``hist.push(out.tracks)``."""
+
+    def __init__(self, maxlen: int = 20) -> None:
+        self.sets: deque = deque(maxlen=max(1, int(maxlen)))
+
+    def push(self, trackset) -> None:
+        self.sets.append(trackset.copy())
+
+    def __len__(self) -> int:
+        return len(self.sets)
+
+    def segments(self):
+        """(starts (M, 2), ends (M, 2), ids (M,)) for consecutive visible positions of each id."""
+        starts, ends, seg_ids = [], [], []
+        sets = list(self.sets)
+        for a, b in zip(sets[:-1], sets[1:]):  # loop over history steps, vectorised over tracks
+            if len(a) == 0 or len(b) == 0:
+                continue
+            order = np.argsort(a.ids)
+            pos = np.searchsorted(a.ids[order], b.ids)
+            pos = np.clip(pos, 0, len(a) - 1)
+            ia = order[pos]
+            ok = (a.ids[ia] == b.ids) & a.visible[ia] & b.visible
+            starts.append(a.xy[ia[ok]])
+            ends.append(b.xy[ok])
+            seg_ids.append(b.ids[ok])
+        if not starts:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.uint32)
+        return np.concatenate(starts), np.concatenate(ends), np.concatenate(seg_ids)
+
+
+def _stamp(img: np.ndarray, xy: np.ndarray, colors: np.ndarray, radius: int) -> None:
+    """Draw filled disks of ``radius`` at (N, 2) positions with (N, 3) colours, in place."""
+    if xy.shape[0] == 0:
+        return
+    h, w = img.shape[:2]
+    r = int(radius)
+    oy, ox = np.mgrid[-r : r + 1, -r : r + 1]
+    keep = ox * ox + oy * oy <= r * r + r * 0.5
+    ox, oy = ox[keep], oy[keep]
+    c = np.round(xy).astype(np.int64)
+    px = c[:, 0:1] + ox[None, :]
+    py = c[:, 1:2] + oy[None, :]
+    ok = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    cols = np.broadcast_to(colors[:, None, :], px.shape + (3,))
+    img[py[ok], px[ok]] = cols[ok]
+
+
+def draw_tracks(image_rgb, trackset, history: TrackHistory | None = None, radius: int = 3,
+                show_occluded: bool = True) -> np.ndarray:
+    """A copy of ``image_rgb`` (H, W, 3) uint8 (or (H, W) grey) with the tracks drawn."""
+    img = np.asarray(image_rgb)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise FlowVizError(f"draw_tracks: expected an (H, W, 3) image, got shape {img.shape}")
+    out = np.ascontiguousarray(img, dtype=np.uint8).copy()
+    if history is not None and len(history) > 1:
+        s, e, ids = history.segments()
+        if ids.size:
+            length = np.linalg.norm(e - s, axis=1)
+            steps = int(min(64, max(2, np.ceil(length.max()) + 1)))
+            f = np.linspace(0.0, 1.0, steps, dtype=np.float32)
+            pts = s[:, None, :] + (e - s)[:, None, :] * f[None, :, None]
+            cols = np.repeat(track_colors(ids), steps, axis=0)
+            _stamp(out, pts.reshape(-1, 2), cols, 0)
+    if len(trackset):
+        vis = trackset.visible
+        _stamp(out, trackset.xy[vis], track_colors(trackset.ids[vis]), radius)
+        if show_occluded and (~vis).any():
+            n = int((~vis).sum())
+            _stamp(out, trackset.xy[~vis], np.full((n, 3), 128, np.uint8), max(1, radius // 2))
+    return out
