@@ -71,6 +71,8 @@ def test_typestore_names_and_registration():
     for name in (EV, "event_array_msgs/msg/EventArray", "dvs_msgs/msg/Event", "dvs_msgs/msg/EventArray",
                  "prophesee_event_msgs/msg/Event", "prophesee_event_msgs/msg/EventArray"):
         assert name in st.fielddefs, name
+    # the type hash rosidl computes for the message package (ros2 bag checks it)
+    assert st.hash_rihs01(EV) == "RIHS01_d6fa176260b1f37e5a40845305315e150a0f18191241eb64f407442aa29844aa"
     fields = [f[0] for f in st.fielddefs[EV][1]]
     assert fields == ["header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events"]
     # ROS 1 flavour: Header with seq, Event.ts is a time
@@ -237,19 +239,49 @@ def test_legacy_event_array_in_mcap(tmp_path):
 
 # ----------------------------------------------------------------------------- odd bags
 
-IDL_SCHEMA = """\
-================================================================================
+SEP = "=" * 80
+IDL_SCHEMA = f"""\
+{SEP}
 IDL: teto_test_msgs/msg/Sample
-module teto_test_msgs {
-  module msg {
-    struct Sample {
+// generated from rosidl_adapter/resource/msg.idl.em
+// with input from teto_test_msgs/msg/Sample.msg
+
+#include "std_msgs/msg/Header.idl"
+#include "teto_test_msgs/msg/Point.idl"
+
+module teto_test_msgs {{
+  module msg {{
+    @verbatim (language="comment", text=
+      "A sample, as rosidl writes it.")
+    struct Sample {{
+      std_msgs::msg::Header header;
+
       uint32 count;
+
       double value;
+
       string label;
+
       sequence<uint8> blob;
-    };
-  };
-};
+
+      teto_test_msgs::msg::Point where;
+    }};
+  }};
+}};
+
+{SEP}
+IDL: teto_test_msgs/msg/Point
+// generated from rosidl_adapter/resource/msg.idl.em
+
+module teto_test_msgs {{
+  module msg {{
+    struct Point {{
+      float x;
+
+      float y;
+    }};
+  }};
+}};
 """
 
 
@@ -269,7 +301,9 @@ def _write_idl_mcap(path):
     sid2 = w.register_schema(EV, "ros2msg", ev_def.encode())
     cid2 = w.register_channel("/event_camera/events", "cdr", sid2)
     for i in range(3):
-        m = cls(count=i, value=i * 0.5, label=f"s{i}", blob=np.arange(i, dtype=np.uint8))
+        pt = store.types["teto_test_msgs/msg/Point"](x=float(i), y=-1.0)
+        m = cls(header=msgs.header(100 + i, "f", store), count=i, value=i * 0.5, label=f"s{i}",
+                blob=np.arange(i, dtype=np.uint8), where=pt)
         data = bytes(store.serialize_cdr(m, "teto_test_msgs/msg/Sample"))
         w.add_message(cid, log_time=100 + i, data=data, publish_time=100 + i)
         pk = msgs.event_packet(_payload(i), 64, 48, "evt3", seq=i, store=store)
@@ -284,8 +318,8 @@ def test_mcap_with_ros2idl_schema(tmp_path):
     with open_bag(path) as r:
         assert {t.name: t.count for t in r.topics} == {"/sample": 3, "/event_camera/events": 3}
         got = list(r.messages(topics="/sample"))
-        assert [(m.count, m.value, m.label, m.blob.tolist()) for *_x, m in got] == [
-            (0, 0.0, "s0", []), (1, 0.5, "s1", [0]), (2, 1.0, "s2", [0, 1])]
+        assert [(m.count, m.value, m.label, m.blob.tolist(), m.where.x, m.header.stamp.nanosec) for *_x, m in got] == [
+            (0, 0.0, "s0", [], 0.0, 100), (1, 0.5, "s1", [0], 1.0, 101), (2, 1.0, "s2", [0, 1], 2.0, 102)]
         evs = [m for *_x, m in r.messages(topics=["/event_camera/events"])]
         assert [bytes(m.events) for m in evs] == [_payload(i) for i in range(3)]
 

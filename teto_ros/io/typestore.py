@@ -175,7 +175,9 @@ def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = 
     fmt = (fmt or "").lower()
     try:
         if fmt in ("ros2idl", "idl", "omgidl") or msgdef.lstrip("=\n").startswith("IDL: "):
-            types = get_types_from_idl(_strip_idl_separators(msgdef))
+            types = {}
+            for section in _idl_sections(msgdef):
+                types.update(get_types_from_idl(section))
         else:
             types = get_types_from_msg(msgdef, msgtype)
     except Exception as exc:  # rosbags raises several parser error types
@@ -253,11 +255,20 @@ def _referenced(types: dict) -> list[str]:
     return out
 
 
-def _strip_idl_separators(text: str) -> str:
-    """rosbag2's ``ros2idl`` schema: IDL files joined by ``=====\\nIDL: pkg/msg/Type`` lines."""
-    out = []
+def _idl_sections(text: str) -> list[str]:
+    """rosbag2's ``ros2idl`` schema: IDL files joined by ``=====`` + ``IDL: pkg/msg/Type`` lines.
+
+    Each file is parsed on its own; preprocessor lines (``#include``) are dropped, the
+    included definitions being part of the same schema (or already in the store).
+    """
+    sections: list[list[str]] = [[]]
     for line in text.splitlines():
-        if line.startswith("IDL: ") or (line and set(line) == {"="}):
+        if line and set(line) == {"="}:
             continue
-        out.append(line)
-    return "\n".join(out) + "\n"
+        if line.startswith("IDL: "):
+            sections.append([])
+            continue
+        if line.lstrip().startswith("#"):
+            continue
+        sections[-1].append(line)
+    return ["\n".join(sec) + "\n" for sec in sections if any(x.strip() for x in sec)]
