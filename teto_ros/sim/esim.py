@@ -29,6 +29,7 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
+import torch
 
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.sim.groundtruth import GroundTruth
@@ -216,6 +217,17 @@ def simulate(
     t0, t1 = float(t_start_s), float(t_end_s)
     if not (math.isfinite(t0) and math.isfinite(t1)) or t1 <= t0 or t0 < 0:
         raise SimConfigError(f"simulate: need 0 <= t_start_s < t_end_s, got {t0}, {t1}")
+    # torch's intra-op threads spin badly on a busy machine for these small kernels: render
+    # single-threaded and restore the caller's setting afterwards.
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _simulate(scene, cfg, t0, t1, progress, render_frames)
+    finally:
+        torch.set_num_threads(n_threads)
+
+
+def _simulate(scene, cfg, t0, t1, progress, render_frames) -> SimResult:
     seed = scene.seed if cfg.seed is None else int(cfg.seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 424242]))
     wall0 = time.perf_counter()

@@ -71,8 +71,8 @@ def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: in
     tex_to_norm = np.array([[2.0 / max(tw - 1, 1), 0.0, -1.0], [0.0, 2.0 / max(th - 1, 1), -1.0]])
     theta = compose_affine(tex_to_norm, compose_affine(inv, out_to_img))
     with torch.no_grad():
-        th_t = torch.from_numpy(theta).to(torch.float64)[None]
-        grid = F.affine_grid(th_t, [1, tex.shape[1], h, w], align_corners=True).to(torch.float32)
+        th_t = torch.from_numpy(theta.astype(np.float32))[None]
+        grid = F.affine_grid(th_t, [1, tex.shape[1], h, w], align_corners=True)
         if w == 1 or h == 1:  # affine_grid puts a single row/column at 0: place it at the pixel itself
             ys, xs = np.mgrid[y0 : y0 + h, x0 : x0 + w].astype(np.float64)
             u = inv[0, 0] * xs + inv[0, 1] * ys + inv[0, 2]
