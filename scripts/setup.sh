@@ -173,6 +173,20 @@ else
     log "colcon: teto_ros up to date"
 fi
 
+# --- 4c. a minimal `ros2` (run / pkg) when there is no real one ------------------------
+real_ros2="$(PATH="${PATH//$INSTALL\/bin:/}" command -v ros2 || true)"
+if [ -z "$real_ros2" ]; then
+    mkdir -p "$INSTALL/bin"
+    write_atomic "$INSTALL/bin/ros2" <<EOF
+#!/usr/bin/env bash
+# teto_ros shim (scripts/ros2_shim.py): ros2 run / ros2 pkg without a system ROS 2
+exec "$PY" "$ROOT/scripts/ros2_shim.py" "\$@"
+EOF
+    chmod +x "$INSTALL/bin/ros2"
+elif [ -f "$INSTALL/bin/ros2" ]; then
+    rm -f "$INSTALL/bin/ros2"  # a real ros2 exists: do not shadow it
+fi
+
 # --- 5. install/teto_env.sh ----------------------------------------------------------
 PYVER="$("$PY" -c 'import sys; print(f"python{sys.version_info[0]}.{sys.version_info[1]}")')"
 {

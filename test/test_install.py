@@ -382,3 +382,24 @@ def test_colcon_workspace_crawl_sees_only_teto_ros(tmp_path):
     named = run("--paths", *(str(REPO / "ros_deps" / p) for p in MSG_PACKAGES))
     assert named.returncode == 0, named.stderr
     assert sorted(named.stdout.split()) == sorted(MSG_PACKAGES)
+
+
+def test_ros2_shim_run_and_pkg_resolve_like_ros2(built, tmp_path):
+    prefix, env = built
+    shim = [sys.executable, str(REPO / "scripts" / "ros2_shim.py")]
+    run = lambda *a: subprocess.run([*shim, *a], cwd=tmp_path, env=env,  # noqa: E731
+                                    capture_output=True, text=True, timeout=120)
+    out = run("pkg", "prefix", "teto_ros")
+    assert out.returncode == 0 and Path(out.stdout.strip()) == prefix, out.stderr
+    out = run("pkg", "executables", "teto_ros")
+    assert out.stdout.split("\n")[:-1] == [f"teto_ros {e}" for e in sorted(console_scripts())]
+    from teto_ros import __version__
+
+    out = run("run", "teto_ros", "teto", "--version")
+    assert out.returncode == 0 and out.stdout.strip() == f"teto_ros {__version__}", out.stderr
+    out = run("run", "teto_ros", "no_such_exe")
+    assert out.returncode == 2 and "no executable 'no_such_exe' in package 'teto_ros'" in out.stderr
+    out = run("run", "no_such_pkg", "x")
+    assert out.returncode == 2 and "package 'no_such_pkg' not found in the ament index" in out.stderr
+    out = run("launch", "teto_ros", "tracker.launch.py")
+    assert out.returncode == 2 and "needs a real ROS 2 install" in out.stderr
