@@ -39,11 +39,11 @@ def event_count_image(
     if dtype.type not in _COUNT_DTYPES:
         raise RepresentationError(f"{what}: dtype must be an integer type, got {dtype}")
     _check_events(events, what)
-    if polarity is not None:
-        if polarity not in (0, 1):
-            raise RepresentationError(f"{what}: polarity must be None, 0 or 1, got {polarity!r}")
-        events = events[events["polarity"] == polarity] if polarity == 0 else events[events["polarity"] != 0]
+    if polarity is not None and polarity not in (0, 1):
+        raise RepresentationError(f"{what}: polarity must be None, 0 or 1, got {polarity!r}")
     pix = pixel_index(events, width, height, what)
+    if polarity is not None:  # filter the indices, not the (slow to copy) structured events
+        pix = pix[(events["polarity"] != 0) == bool(polarity)]
     counts = np.bincount(pix, minlength=width * height)
     hi = np.iinfo(dtype).max
     if counts.shape[0] and int(counts.max()) > hi:
