@@ -589,3 +589,37 @@ def test_unknown_type_from_ament_index(tmp_path, monkeypatch):
     with open_bag(tmp_path / "b") as r:  # the definition travelled with the bag
         (m,) = [m for *_x, m in r.messages()]
     assert m.id == 9 and (m.points[0].x, m.points[0].y) == (1.5, -2.0)
+
+
+def _ros_or_skip():
+    try:
+        from event_camera_msgs.msg import EventPacket
+        from rclpy.serialization import deserialize_message, serialize_message
+        from sensor_msgs.msg import Image
+    except Exception as exc:  # no ROS environment (source install/teto_env.sh)
+        pytest.skip(f"rclpy / event_camera_msgs not importable: {exc}")
+    return EventPacket, Image, serialize_message, deserialize_message
+
+
+def test_bytes_interoperate_with_rclpy(tmp_path):
+    """Our CDR is byte-identical to rclpy's; a bag recorded from rclpy raw bytes reads back."""
+    EventPacket, Image, serialize_message, deserialize_message = _ros_or_skip()
+    m = EventPacket()
+    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 5, 7, "cam"
+    m.width, m.height, m.seq, m.time_base, m.encoding = 640, 480, 3, 11, "evt3"
+    m.events = bytes(range(7))
+    raw = serialize_message(m)
+    st = get_typestore()
+    ours = msgs.event_packet(bytes(range(7)), 640, 480, "evt3", seq=3, time_base=11, stamp_ns=5_000_000_007, frame_id="cam", store=st)
+    assert bytes(st.serialize_cdr(ours, EV)) == raw
+    with BagWriter(tmp_path / "rec") as w:  # what the recorder node does with raw=True subscriptions
+        w.add_topic("/e", EV)
+        w.add_topic("/i", IMG, qos="reliable")
+        w.write("/e", 1, raw)
+        w.write("/i", 2, msgs.image(_image(3), stamp_ns=2, store=w.typestore))
+    with open_bag(tmp_path / "rec") as r:
+        got = {t: d for t, _mt, _tl, d in r.raw_messages()}
+    back = deserialize_message(bytes(got["/e"]), EventPacket)
+    assert (back.seq, back.time_base, back.width, bytes(back.events)) == (3, 11, 640, bytes(range(7)))
+    img = deserialize_message(bytes(got["/i"]), Image)
+    assert (img.encoding, img.width, img.height, bytes(img.data)) == ("mono8", 4, 3, _image(3).tobytes())
