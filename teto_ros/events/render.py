@@ -77,19 +77,19 @@ def time_surface(
     if t_ref_ns is None:
         t_ref_ns = int(t.max())
     t_ref_ns = int(t_ref_ns)
-    sel = t <= t_ref_ns
-    if not sel.all():
-        events = events[sel]
-        t = events["t"]
-    if events.shape[0] == 0:
-        return out.reshape(height, width)
     pix = pixel_index(events, width, height, what)
+    pol = events["polarity"]
     t = np.ascontiguousarray(t)
+    sel = t <= t_ref_ns
+    if not sel.all():  # filter the fields, not the (slow to copy) structured events
+        pix, t, pol = pix[sel], t[sel], pol[sel]
+    if t.shape[0] == 0:
+        return out.reshape(height, width)
     win = latest_per_pixel(pix, width * height, key=t)
     p = pix[win]
     val = np.exp((t[win] - t_ref_ns).astype(np.float64) / tau).astype(np.float32)
     if signed:
-        val[events["polarity"][win] == 0] *= -1.0
+        val[pol[win] == 0] *= -1.0
     out[p] = val
     return out.reshape(height, width)
 
