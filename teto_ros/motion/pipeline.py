@@ -289,7 +289,8 @@ class TrackingPipeline:
         self._estimator = estimator if estimator is not None else self._make_estimator()
         self._own_estimator = estimator is None
         self.decoder = StreamDecoder()
-        self.timesync = TimeSync()
+        # the decoder keeps the topic's TimeSync (fed by every message); push_events feeds it too
+        self.timesync = getattr(self.decoder, "timesync", None) or TimeSync()
         self.buffer = EventBuffer(self.config.capacity)
         self.width: int | None = None
         self.height: int | None = None
@@ -299,6 +300,7 @@ class TrackingPipeline:
         self._due_arrival: float | None = None
         self._outputs = 0
         self._history: dict[int, collections.deque] = {}
+        self._track_history = None  # flowviz.TrackHistory for overlay trails (made on first use)
         self.latest_image: np.ndarray | None = None  # camera frame for overlays (RGB)
         self.last_error: str | None = None
         self.last_sensor_ns: int | None = None
@@ -359,6 +361,7 @@ class TrackingPipeline:
         self._next_tick = None
         self._due_arrival = None
         self._history.clear()
+        self._track_history = None
         self._generation += 1
 
     def push_message(self, msg: Any, arrival: float | None = None) -> int:
@@ -389,9 +392,10 @@ class TrackingPipeline:
             if events is None or len(events) == 0:
                 self.latency["decode"].add(time.perf_counter() - t0)
                 return 0
-            stamp = _header_stamp_ns(msg)
-            if stamp is not None:
-                self.timesync.update(stamp, int(events["t"][0]))
+            if getattr(self.decoder, "timesync", None) is not self.timesync:
+                stamp = _header_stamp_ns(msg)
+                if stamp is not None:
+                    self.timesync.update(stamp, int(events["t"][0]))
             n = self._append(events, arrival)
             self.latency["decode"].add(time.perf_counter() - t0)
             return n
@@ -517,6 +521,12 @@ class TrackingPipeline:
             mask, mask_t = self._mask(window, tick, w, h)
             timing["mask"] = time.perf_counter() - t0
         self._update_history(motion.tracks)
+        if "tracks_viz" in render or self._track_history is not None:
+            if self._track_history is None:
+                from teto_ros.motion.flowviz import TrackHistory
+
+                self._track_history = TrackHistory(max(2, c.history_length))
+            self._track_history.push(motion.tracks)
         history = {k: np.asarray(v, np.float32) for k, v in self._history.items()}
         t0 = time.perf_counter()
         event_frame = flow_viz = tracks_viz = None
@@ -535,15 +545,15 @@ class TrackingPipeline:
             base = self.latest_image
             if base is None or base.shape[:2] != (h, w):
                 base = event_frame
-            tracks_viz = draw_tracks(np.array(base, copy=True), motion.tracks, history=history)
+            tracks_viz = draw_tracks(base, motion.tracks, history=self._track_history)
         if render & {"event_frame", "flow_viz", "tracks_viz"}:
             timing["render"] = time.perf_counter() - t0
         timing["total"] = time.perf_counter() - t_start
         for k, v in timing.items():
             self.latency[k].add(v)
         with self._lock:
-            t_ros = int(self.timesync.to_ros(tick))
-            mask_ros = int(self.timesync.to_ros(mask_t)) if mask_t is not None else t_ros
+            t_ros = self._to_ros(tick)
+            mask_ros = self._to_ros(mask_t) if mask_t is not None else t_ros
             self.last_sensor_ns, self.last_ros_ns = tick, t_ros
             index = self._outputs
             self._outputs += 1
@@ -555,6 +565,12 @@ class TrackingPipeline:
             mask_t_ros_ns=mask_ros, event_frame=event_frame, flow_viz=flow_viz,
             tracks_viz=tracks_viz, history=history, timing=timing, arrival=arrival,
         )
+
+    def _to_ros(self, t_sensor_ns: int) -> int:
+        """Sensor -> ROS time; identity while no header stamp has been seen (push_events without stamps)."""
+        if not getattr(self.timesync, "initialized", True):
+            return int(t_sensor_ns)
+        return int(self.timesync.to_ros(int(t_sensor_ns)))
 
     def _mask(self, window: np.ndarray, tick: int, w: int, h: int) -> tuple[np.ndarray, int | None]:
         """Causal event motion mask from the events before ``tick``: the paper's two-scale mask

@@ -22,7 +22,7 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -54,6 +54,8 @@ NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
     "marker_scale": (0.001, "metres per pixel in ~/tracks_markers", False),
     "diagnostics_period_s": (1.0, "period of /diagnostics", True),
     "output_qos_depth": (5, "KEEP_LAST depth of the RELIABLE output publishers", True),
+    "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
+                            "own worker thread anyway), >1 = MultiThreadedExecutor", True),
 }
 
 SENSOR_QOS_DEPTH = 1000
@@ -272,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     rc = 0
     try:
         node = TrackerNode()
-        executor = MultiThreadedExecutor(num_threads=3)
+        threads = int(node.get_parameter("executor_threads").value)
+        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

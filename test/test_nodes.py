@@ -1,0 +1,179 @@
+"""tracker_node over real DDS: QoS, every output topic, stamps, bad input, parameters, shutdown."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
+pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
+pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
+
+from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
+
+from teto_ros.nodes import conversions as cv  # noqa: E402
+from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
+
+W, H = 240, 180
+SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200, render_events=5_000,
+             max_tracks=24)
+OFFSET_NS = 1_700_000_000_000_000_000  # ROS time = sensor time + OFFSET_NS for the synthetic driver
+
+
+def _publisher(h: Harness):
+    from event_camera_msgs.msg import EventPacket
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                     durability=DurabilityPolicy.VOLATILE)  # what the drivers offer
+    return h.node.create_publisher(EventPacket, "/event_camera/events", qos), EventPacket
+
+
+def _drive(h, pub, cls, stream, seconds, until=None, mutate=None):
+    """Publish 1 ms packets in real time (driver-like) for up to ``seconds`` or until ``until()``."""
+    t_end = time.monotonic() + seconds
+    t0 = time.monotonic()
+    k = 0
+    while time.monotonic() < t_end:
+        pk = stream.next_packet()
+        pk.stamp_ns = pk.t_first_ns + OFFSET_NS
+        msg = fill_event_packet(cls(), pk)
+        if mutate is not None:
+            msg = mutate(k, msg)
+        if msg is not None:
+            pub.publish(msg)
+        k += 1
+        if until is not None and k % 20 == 0 and until():
+            return k
+        lag = t0 + k * 1e-3 - time.monotonic()
+        if lag > 0:
+            time.sleep(lag)
+    return k
+
+
+def test_best_effort_driver_reaches_node_and_every_output_is_published():
+    h = Harness(domain=71)
+    proc = start_node("tracker_node", 71, SMALL)
+    try:
+        topics = h.subscribe_outputs()
+        pub, cls = _publisher(h)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0), "tracker never subscribed"
+        stream = SyntheticStream(W, H, rate_eps=400_000, seed=1)
+        _drive(h, pub, cls, stream, 12.0,
+               until=lambda: all(h.count(t) >= 3 for t in topics) and h.count("/diagnostics") >= 1)
+        missing = [t for t in topics + ["/diagnostics"] if h.count(t) == 0]
+        assert not missing, f"no messages on {missing}; node output:\n{proc.stdout.read1() if proc.poll() else ''}"
+        flow = h.msgs("/tracker_node/flow")[-1]
+        assert (flow.encoding, flow.width, flow.height, flow.step) == ("32FC2", W, H, 8 * W)
+        assert np.isfinite(cv.image_to_array(flow)).all()
+        mask = h.msgs("/tracker_node/motion_mask")[-1]
+        assert mask.encoding == "mono8" and set(np.unique(cv.image_to_array(mask))) <= {0, 255}
+        for name in ("flow_viz", "tracks_viz", "event_frame"):
+            m = h.msgs(f"/tracker_node/{name}")[-1]
+            assert (m.encoding, m.width, m.height) == ("rgb8", W, H)
+        cloud = h.msgs("/tracker_node/tracks")[-1]
+        assert [f.name for f in cloud.fields] == ["id", "x", "y", "visible", "confidence", "age"]
+        rec = cv.cloud_to_records(cloud)
+        assert 0 < len(rec) <= 24 and (rec["x"] >= 0).all() and (rec["x"] < W).all()
+        assert h.msgs("/tracker_node/tracks_markers")[-1].markers[0].action == 3
+        # stamps are ROS times of event times on the 30 Hz event clock (TimeSync offset ~ OFFSET_NS;
+        # it moves by microseconds when evt3 resynchronises after lost packets)
+        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
+        assert all(abs(s - OFFSET_NS - 1e9) < 100e9 for s in st)
+        d = np.diff(st)
+        period = round(1e9 / 30.0)
+        assert (d > 0).all() and np.all(np.abs(d - np.round(d / period) * period) < 0.5e6), d
+        assert cloud.header.frame_id == "event_camera"
+        assert h.wait_for(lambda: "events_in" in h.diag_values(), 3.0)
+        dv = h.diag_values()
+        assert int(dv["events_in"]) > 0 and int(dv["outputs"]) > 0 and dv["backend"] == "classical"
+        assert abs(int(dv["sensor_to_ros_offset_ns"]) - OFFSET_NS) < 2_000_000
+        assert float(dv["end_to_end_latency_p50_ms"]) > 0
+    finally:
+        rc, out = stop_node(proc, signal.SIGINT)
+        h.close()
+    assert rc == 0, out
+
+
+def test_bad_input_counted_node_stays_up_and_parameters_validated():
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    h = Harness(domain=72)
+    proc = start_node("tracker_node", 72, SMALL)
+    try:
+        h.subscribe_outputs()
+        pub, cls = _publisher(h)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0)
+        stream = SyntheticStream(W, H, rate_eps=300_000, seed=2)
+        rng = np.random.default_rng(0)
+
+        def mutate(k, msg):
+            import array
+
+            if k % 50 == 10:  # garbage payload, odd length
+                msg.events = array.array("B", rng.integers(0, 256, 333).astype(np.uint8).tobytes())
+            elif k % 50 == 20:
+                msg.encoding = "bogus"
+            elif k % 50 == 30:
+                msg.width = 0  # inconsistent geometry
+            elif k % 50 == 40:
+                return None  # dropped -> seq gap
+            return msg
+
+        _drive(h, pub, cls, stream, 4.0, mutate=mutate)
+        # sensor time goes back (camera restart): a fresh stream 0.5 s earlier
+        restart = SyntheticStream(W, H, rate_eps=300_000, seed=3, t0_sensor_ns=stream.t - 500_000_000)
+        n_flow = h.count("/tracker_node/flow")
+        _drive(h, pub, cls, restart, 3.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 5)
+        assert proc.poll() is None, "node died on bad input"
+        assert h.count("/tracker_node/flow") > n_flow, "no outputs after the restart"
+        assert h.wait_for(lambda: int(h.diag_values().get("time_resets", 0)) >= 1, 3.0)
+        dv = h.diag_values()
+        assert int(dv["faults"]) > 0 and int(dv["lost_messages"]) > 0, dv
+
+        # parameters at run time: refused with a reason, or accepted
+        cli = h.node.create_client(SetParameters, "/tracker_node/set_parameters")
+        assert cli.wait_for_service(timeout_sec=5.0)
+
+        def set_param(name, ptype, **val):
+            req = SetParameters.Request()
+            req.parameters = [Parameter(name=name, value=ParameterValue(type=ptype, **val))]
+            fut = cli.call_async(req)
+            assert h.wait_for(fut.done, 5.0)
+            return fut.result().results[0]
+
+        r = set_param("bins", ParameterType.PARAMETER_INTEGER, integer_value=0)
+        assert not r.successful and "bins" in r.reason
+        r = set_param("backend", ParameterType.PARAMETER_STRING, string_value="magic")
+        assert not r.successful and "backend" in r.reason
+        r = set_param("mask_n_narrow", ParameterType.PARAMETER_INTEGER, integer_value=5_000)
+        assert not r.successful and "mask_n_narrow" in r.reason
+        r = set_param("rate_hz", ParameterType.PARAMETER_DOUBLE, double_value=15.0)
+        assert r.successful, r.reason
+        n_flow = h.count("/tracker_node/flow")
+        _drive(h, pub, cls, restart, 3.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 4)
+        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[n_flow + 1:]]
+        d = np.diff(st)[1:]
+        p15 = round(1e9 / 15.0)
+        assert len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6) and d.min() > 0.5 * p15, d
+    finally:
+        rc, out = stop_node(proc, signal.SIGTERM)
+        h.close()
+    assert rc == 0, out
+
+
+@pytest.mark.parametrize("params, needle", [({"bins": 0}, "bins"), ({"backend": "magic"}, "backend"),
+                                            ({"mask_n_narrow": 50_000}, "mask_n_narrow")])
+def test_invalid_startup_parameters_refused(params, needle):
+    proc = start_node("tracker_node", 73, params)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 2, out
+    assert needle in out and "error" in out.lower()

@@ -1,0 +1,133 @@
+"""Helpers for the ROS tests (no tests here; imported by test_nodes*.py after their skip checks)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "tracks_viz", "event_frame")
+
+
+def node_env(domain: int) -> dict:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def start_node(module: str, domain: int, params: dict | None = None) -> subprocess.Popen:
+    args = [sys.executable, "-m", f"teto_ros.nodes.{module}", "--ros-args"]
+    for k, v in (params or {}).items():
+        if isinstance(v, bool):
+            v = "true" if v else "false"
+        args += ["-p", f"{k}:={v}"]
+    return subprocess.Popen(args, env=node_env(domain), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def stop_node(proc: subprocess.Popen, sig, timeout: float = 10.0) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        return -999, out
+    return proc.returncode, out
+
+
+class Harness:
+    """An rclpy context on its own domain with a node spinning in a background thread."""
+
+    def __init__(self, domain: int, name: str = "test_harness") -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain,
+                   signal_handler_options=rclpy.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.received: dict[str, list] = defaultdict(list)
+        self.lock = threading.Lock()
+        self._stop = False
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:
+                if self._stop:
+                    return
+                raise
+
+    def subscribe(self, topic: str, msg_cls, reliable: bool = True, depth: int = 50) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE if reliable
+                         else ReliabilityPolicy.BEST_EFFORT)
+
+        def cb(msg, topic=topic):
+            with self.lock:
+                self.received[topic].append((time.monotonic(), msg))
+
+        self.node.create_subscription(msg_cls, topic, cb, qos)
+
+    def subscribe_outputs(self, ns: str = "/tracker_node") -> list[str]:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import Image, PointCloud2
+        from visualization_msgs.msg import MarkerArray
+
+        types = {"tracks": PointCloud2, "tracks_markers": MarkerArray}
+        topics = []
+        for name in OUTPUTS:
+            t = f"{ns}/{name}"
+            self.subscribe(t, types.get(name, Image))
+            topics.append(t)
+        self.subscribe("/diagnostics", DiagnosticArray, depth=10)
+        return topics
+
+    def count(self, topic: str) -> int:
+        with self.lock:
+            return len(self.received.get(topic, []))
+
+    def msgs(self, topic: str) -> list:
+        with self.lock:
+            return [m for _, m in self.received.get(topic, [])]
+
+    def wait_for(self, cond, timeout: float, step: float = 0.05) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if cond():
+                return True
+            time.sleep(step)
+        return cond()
+
+    def diag_values(self) -> dict[str, str]:
+        for d in reversed(self.msgs("/diagnostics")):
+            for st in d.status:
+                if "tracking" in st.name:
+                    return {kv.key: kv.value for kv in st.values}
+        return {}
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(timeout=2.0)
+        try:
+            self.node.destroy_node()
+        finally:
+            self.rclpy.try_shutdown(context=self.context)
