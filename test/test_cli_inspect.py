@@ -131,3 +131,21 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         w.add_topic("/x", "std_msgs/msg/UInt32")
     rc, out, err = _run(["events", "stats", str(tmp_path / "noev")], capsys)
     assert rc == 1 and "no event topic" in err
+
+
+def test_events_stats_legacy_dvs_in_ros1_bag(tmp_path, capsys):
+    pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not available yet")
+    ev = make_events([1, 2, 3], [4, 5, 6], [1, 0, 1], [10, 20, 1_000_000_030])
+    with BagWriter(tmp_path / "r1.bag", storage="rosbag1") as w:
+        w.add_topic("/dvs/events", "dvs_msgs/EventArray")
+        for i in range(3):
+            w.write("/dvs/events", 100 + i, msgs.legacy_event_array(ev, 346, 260, stamp_ns=100 + i, store=w.typestore))
+    rc, out, err = _run(["events", "stats", str(tmp_path / "r1.bag"), "--json"], capsys)
+    assert rc == 0, err
+    d = json.loads(out)
+    assert (d["messages"], d["width"], d["height"], d["msgtype"]) == (3, 346, 260, "dvs_msgs/msg/EventArray")
+    assert (d["events_on"], d["events_off"], d["sum_x"], d["sum_y"]) == (6, 3, 18, 45)
+    assert d["sum_t_ns"] == 3 * (10 + 20 + 1_000_000_030)
+    assert (d["t_first_ns"], d["t_last_ns"]) == (10, 1_000_000_030)
+    rc, out, err = _run(["events", "stats", str(tmp_path / "r1.bag")], capsys)
+    assert rc == 0 and "events:    9  (ON 6, OFF 3)" in out and "event rate: 9.0 ev/s" in out

@@ -220,8 +220,9 @@ def _print_human(d: dict[str, Any], out) -> None:
     print(f"sum x/y:   {d['sum_x']} / {d['sum_y']}", file=out)
     print(f"sum t ns:  {d['sum_t_ns']}  (mod 2^64: {d['sum_t_ns_mod_2_64']})", file=out)
     print(f"t first/last ns: {d['t_first_ns']} / {d['t_last_ns']}", file=out)
-    rate = d["event_rate_hz"]
-    print(f"event rate: {rate / 1e6:.3f} Mev/s" if rate else "event rate: -", file=out)
+    from teto_ros.commands.inspect import fmt_rate
+
+    print(f"event rate: {fmt_rate(d['event_rate_hz'])}", file=out)
     print(f"faults:    {d['faults'] or 'none'}", file=out)
 
 

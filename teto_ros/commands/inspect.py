@@ -129,6 +129,17 @@ def _fmt_size(n: int) -> str:
     return str(n)
 
 
+def fmt_rate(rate: float | None) -> str:
+    """Event rate for people: ev/s, kev/s or Mev/s."""
+    if not rate:
+        return "-"
+    if rate >= 1e6:
+        return f"{rate / 1e6:.3f} Mev/s"
+    if rate >= 1e3:
+        return f"{rate / 1e3:.3f} kev/s"
+    return f"{rate:.1f} ev/s"
+
+
 def _fmt_time(ns: int) -> str:
     try:
         return _dt.datetime.fromtimestamp(ns * 1e-9, tz=_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
@@ -154,8 +165,7 @@ def _print_human(d: dict[str, Any], out) -> None:
             encs = ", ".join(ev.get("encodings") or []) or "-"
             print(f"      encoding {encs}, geometry {ev['width']}x{ev['height']}, lost messages {ev['lost_messages']}", file=out)
             if "events" in ev:
-                rate = ev.get("event_rate_hz")
-                rate_s = f"{rate / 1e6:.3f} Mev/s" if rate else "-"
+                rate_s = fmt_rate(ev.get("event_rate_hz"))
                 print(
                     f"      events {ev['events']} (ON {ev['events_on']}, OFF {ev['events_off']}), rate {rate_s}, "
                     f"triggers {ev['triggers_rising']} rising / {ev['triggers_falling']} falling, "
