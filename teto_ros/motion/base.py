@@ -101,9 +101,19 @@ class TrackSet:
     def select(self, ids) -> "TrackSet":
         """The subset with the given ids (in the order given; unknown ids are dropped)."""
         ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
-        pos = {int(i): k for k, i in enumerate(self.ids)}
-        idx = np.array([pos[int(i)] for i in ids if int(i) in pos], dtype=np.int64)
+        idx = self.index_of(ids)
+        idx = idx[idx >= 0]
         return TrackSet(self.ids[idx], self.xy[idx], self.visible[idx], self.confidence[idx], self.age[idx])
+
+    def index_of(self, ids) -> np.ndarray:
+        """Positions (int64) of ``ids`` in this set, -1 for ids not present."""
+        ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
+        if len(self) == 0:
+            return np.full(ids.shape[0], -1, np.int64)
+        order = np.argsort(self.ids, kind="stable")
+        p = np.clip(np.searchsorted(self.ids[order], ids), 0, len(self) - 1)
+        idx = order[p]
+        return np.where(self.ids[idx] == ids, idx, -1).astype(np.int64)
 
     def copy(self) -> "TrackSet":
         return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(), self.confidence.copy(), self.age.copy())

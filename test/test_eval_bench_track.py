@@ -1,0 +1,66 @@
+"""`teto bench track`: option parsing, CLI registration and a tiny known-answer run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from teto_ros.bench import track as bt
+from teto_ros.motion.base import Estimator, MotionOutput, register_backend
+
+
+@register_backend("_zero_flow_for_bench_test")
+class _Zero(Estimator):
+    def reset(self, width, height):
+        super().reset(width, height)
+
+    def step(self, stack, t_ns, events=None):
+        q = self.queries
+        if len(q):
+            q.update(q.xy, np.ones(len(q), bool), np.ones(len(q), np.float32))
+        z = np.zeros((self.height, self.width, 2), np.float32)
+        return MotionOutput(int(t_ns), z, None, int(t_ns), q.trackset(), {"total": 0.0})
+
+
+def test_parsers():
+    assert bt._parse_sizes("640x480, 1280x720") == [(640, 480), (1280, 720)]
+    with pytest.raises(bt.TrackBenchError, match="WIDTHxHEIGHT"):
+        bt._parse_sizes("640by480")
+    with pytest.raises(bt.TrackBenchError, match="too small"):
+        bt._parse_sizes("8x8")
+    assert bt._parse_opts(["max_proc_width=320", "dis_preset=fast", "bins=[-2,-1]"]) == {
+        "max_proc_width": 320, "dis_preset": "fast", "bins": [-2, -1]}
+    with pytest.raises(bt.TrackBenchError, match="KEY=VALUE"):
+        bt._parse_opts(["oops"])
+
+
+def test_zero_backend_epe_equals_gt_magnitude():
+    from teto_ros.sim import make_scene, simulate
+
+    r = bt.run_size("_zero_flow_for_bench_test", {"seeding": "none"}, "ego_objects", 64, 48, 3, 0.1, 30.0, 0.05,
+                    5000, 10, 9, 4)
+    assert r["n_outputs"] == 4 and r["size"] == "64x48"
+    # recompute the ground truth independently: EPE of a zero flow is the mean GT magnitude
+    res = simulate(make_scene("ego_objects", width=64, height=48, seed=3), 0.15, render_frames=False)
+    t = res.gt.sensor_t0_ns + int(0.05e9) + int(round(1e9 / 30)) * np.arange(4)
+    mags = [np.linalg.norm(res.gt.flow(int(a), int(b)), axis=-1).mean() for a, b in zip(t[:-1], t[1:])]
+    assert r["flow"]["all"]["epe"] == pytest.approx(float(np.mean(mags)), rel=1e-5)
+    assert r["flow"]["all"]["n"] == 3 * 64 * 48
+    assert r["flow_ref"] is None
+    for key in ("delta_avg", "aj", "oa"):
+        assert 0.0 <= r["tap"][key] <= 1.0
+    assert r["speed"]["outputs_per_s"] > 0 and r["speed"]["target_hz"] is None
+
+
+def test_cli_classical_tiny(capsys):
+    from teto_ros.cli import main
+
+    rc = main(["bench", "track", "--json", "--sizes", "64x48", "--duration", "0.1", "--warmup", "0.05",
+               "--n-events", "5000", "--queries", "9", "--moving-queries", "4"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    res = out["results"][0]
+    assert out["target"] == "track" and out["backend"] == "classical"
+    assert res["flow"]["all"]["epe"] < 3.0  # slow simulated motion: well under the GT magnitude scale
+    assert set(res["speed"]["stages_ms_median"]) >= {"image", "flow", "tracks", "total"}
+    assert "live" not in out

@@ -1,0 +1,286 @@
+"""``teto bench track``: accuracy and speed of a motion backend on simulated ground truth.
+
+For each requested size, a scene (``teto_ros.sim.make_scene``: ego-motion plus independent
+objects by default) is simulated; events are fed through the rolling
+:class:`~teto_ros.events.buffer.EventBuffer` and turned into exponential stacks
+(:func:`~teto_ros.events.stack.exp_stack`) at the output rate (default 30 Hz); the backend
+steps on each stack. Reported (one JSON object):
+
+- ``flow``: EPE, angular error, 1 px / 3 px outlier percentages of the step flow (between
+  consecutive outputs) against ``gt.flow``, over all pixels and over the moving-object mask
+  (pixel-weighted over all steps); ``flow_ref`` the same for the accumulated flow;
+- ``tap`` / ``tap_moving`` / ``tap_256``: TAP-Vid delta_1..16, delta_avg, OA, AJ for user
+  queries placed at two query frames (the first output and the middle one; frames after
+  each query frame only), for all queries, for queries starting on moving objects, and
+  for all queries with coordinates rescaled to 256x256 as TAP-Vid does;
+- ``speed``: estimator outputs/s and per-step latency (median, p95, per stage), the
+  stack-building time and the outputs/s of stack + step together.
+
+``--live`` adds the JSON of the node engineer's ``python -m teto_ros.nodes.live_bench
+--json`` (events through the real node); it is skipped cleanly without rclpy.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+TARGET_HZ = {(640, 480): 30.0, (1280, 720): 15.0}
+
+
+class TrackBenchError(ValueError):
+    """Bad option given to ``teto bench track``."""
+
+
+def _parse_sizes(text: str) -> list[tuple[int, int]]:
+    sizes = []
+    for part in str(text).split(","):
+        part = part.strip().lower()
+        if not part:
+            continue
+        try:
+            w, h = part.split("x")
+            w, h = int(w), int(h)
+        except ValueError:
+            raise TrackBenchError(f"--sizes: {part!r} is not WIDTHxHEIGHT (e.g. 640x480)") from None
+        if w < 32 or h < 32:
+            raise TrackBenchError(f"--sizes: {part!r} is too small (at least 32x32)")
+        sizes.append((w, h))
+    if not sizes:
+        raise TrackBenchError("--sizes: no size given")
+    return sizes
+
+
+def _parse_opts(items) -> dict:
+    cfg = {}
+    for item in items or []:
+        if "=" not in item:
+            raise TrackBenchError(f"--opt: expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            cfg[k] = json.loads(v)
+        except json.JSONDecodeError:
+            cfg[k] = v
+    return cfg
+
+
+def _query_points(gt, t_ns: int, w: int, h: int, n_grid: int, n_moving: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Grid queries plus queries sampled on the moving-object mask at ``t_ns``; (xy, on_moving)."""
+    nx = max(1, int(round(np.sqrt(n_grid * w / h))))
+    ny = max(1, int(round(n_grid / nx)))
+    xs = (np.arange(nx) + 0.5) * (w / nx)
+    ys = (np.arange(ny) + 0.5) * (h / ny)
+    gx, gy = np.meshgrid(xs, ys)
+    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    mask = gt.moving_mask(t_ns)
+    yy, xx = np.nonzero(mask[4:-4, 4:-4])
+    if n_moving > 0 and yy.size:
+        pick = rng.choice(yy.size, size=min(n_moving, yy.size), replace=False)
+        mov = np.stack([xx[pick] + 4.0, yy[pick] + 4.0], axis=1)
+    else:
+        mov = np.zeros((0, 2))
+    xy = np.concatenate([grid, mov]).astype(np.float32)
+    xi = np.clip(np.round(xy).astype(np.int64), 0, [w - 1, h - 1])
+    return xy, mask[xi[:, 1], xi[:, 0]]
+
+
+def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
+             warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int, chunk_ms: float = 1.0) -> dict:
+    from teto_ros.eval.flow import flow_metrics, mean_reports
+    from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
+    from teto_ros.events.buffer import EventBuffer
+    from teto_ros.events.stack import exp_stack
+    from teto_ros.motion.base import get_backend
+    from teto_ros.sim import make_scene, simulate
+
+    t0 = time.perf_counter()
+    scene = make_scene(scene_name, width=w, height=h, seed=seed)
+    res = simulate(scene, warmup + duration, render_frames=False)
+    sim_s = time.perf_counter() - t0
+    ev, gt = res.events, res.gt
+    base = int(gt.sensor_t0_ns)
+    period = int(round(1e9 / rate))
+    times = base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
+    times = times[times <= base + int((warmup + duration) * 1e9)]
+    if times.size < 3:
+        raise TrackBenchError(f"--duration {duration} s at {rate} Hz gives fewer than 3 outputs")
+
+    est = get_backend(backend, **cfg)
+    est.reset(w, h)
+    rng = np.random.default_rng(seed)
+    qframes = [0, len(times) // 2]
+    batches = []  # (frame, ids, xy0, on_moving)
+
+    buf = EventBuffer(capacity=max(2 * n_events, 1_000_000))
+    chunk = max(1, int(chunk_ms * 1e6))
+    ev_t = ev["t"]
+    pos = 0
+    flows_all, flows_mov, ref_all, ref_mov = [], [], [], []
+    step_s, stack_s, stages = [], [], {}
+    track_xy = {}
+    track_vis = {}
+    prev_t = None
+    for k, t in enumerate(times):
+        # feed the events up to t in ~chunk_ms packets (as a driver publishes them)
+        end = int(np.searchsorted(ev_t, t, side="right"))
+        if end > pos:
+            cuts = np.searchsorted(ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk, int(t) + 1, chunk)) + pos
+            for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
+                if b > a:
+                    buf.append(ev[a:b])
+            pos = end
+        if k in qframes:
+            xy0, on_mov = _query_points(gt, int(t), w, h, n_grid, n_moving, rng)
+            ids = est.add_queries(xy0, t_ns=int(t))
+            batches.append((k, ids, xy0, on_mov))
+        ts = time.perf_counter()
+        stack = exp_stack(buf.window_before(int(t), n_events), w, h, n=n_events, bins=bins)
+        stack_s.append(time.perf_counter() - ts)
+        ts = time.perf_counter()
+        out = est.step(stack, int(t))
+        step_s.append(time.perf_counter() - ts)
+        for name, v in out.timing.items():
+            stages.setdefault(name, []).append(v)
+        tr = out.tracks
+        for _, ids, _, _ in batches:
+            idx = tr.index_of(ids)
+            if len(tr):
+                xy = np.where(idx[:, None] >= 0, tr.xy[np.maximum(idx, 0)], np.nan)
+                vis = np.where(idx >= 0, tr.visible[np.maximum(idx, 0)], False)
+            else:
+                xy = np.full((len(ids), 2), np.nan, np.float32)
+                vis = np.zeros(len(ids), bool)
+            track_xy.setdefault(int(ids[0]), []).append(xy)
+            track_vis.setdefault(int(ids[0]), []).append(vis)
+        if prev_t is not None:
+            g = gt.flow(int(prev_t), int(t))
+            m = gt.moving_mask(int(prev_t))
+            flows_all.append(flow_metrics(out.flow, g))
+            flows_mov.append(flow_metrics(out.flow, g, m))
+            if out.flow_ref is not None and out.t_ref_ns < int(t):
+                gr = gt.flow(int(out.t_ref_ns), int(t))
+                mr = gt.moving_mask(int(out.t_ref_ns))
+                ref_all.append(flow_metrics(out.flow_ref, gr))
+                ref_mov.append(flow_metrics(out.flow_ref, gr, mr))
+        prev_t = t
+
+    # TAP metrics per query batch (one "video" each), then averaged like TAP-Vid
+    per_all, per_mov, per_256 = [], [], []
+    for k, ids, xy0, on_mov in batches:
+        ft = times[k:]
+        gxy, gvis = gt.tracks(xy0, int(times[k]), ft)
+        pxy = np.stack(track_xy[int(ids[0])], axis=1)
+        pvis = np.stack(track_vis[int(ids[0])], axis=1)
+        qf = np.zeros(len(ids), np.int64)
+        per_all.append(tap_metrics(qf, gxy, gvis, pxy, pvis))
+        per_256.append(tap_metrics(qf, gxy, gvis, pxy, pvis, image_size=(w, h), eval_size=(256, 256)))
+        if on_mov.any():
+            per_mov.append(tap_metrics(qf[on_mov], gxy[on_mov], gvis[on_mov], pxy[on_mov], pvis[on_mov]))
+
+    steps = np.array(step_s[1:])  # the first step has no flow to compute
+    stacks = np.array(stack_s[1:])
+    both = steps + stacks
+    target = TARGET_HZ.get((w, h))
+    ops = float(1.0 / steps.mean())
+    return {
+        "size": f"{w}x{h}",
+        "scene": scene_name,
+        "seed": seed,
+        "events": int(ev.shape[0]),
+        "event_rate_mev_s": round(float(ev.shape[0]) / (warmup + duration) / 1e6, 3),
+        "sim_s": round(sim_s, 2),
+        "n_outputs": int(times.size),
+        "flow": {"all": mean_reports(flows_all), "moving": mean_reports(flows_mov)},
+        "flow_ref": {"all": mean_reports(ref_all), "moving": mean_reports(ref_mov)} if ref_all else None,
+        "tap": tap_metrics_mean(per_all),
+        "tap_moving": tap_metrics_mean(per_mov) if per_mov else None,
+        "tap_256": tap_metrics_mean(per_256),
+        "n_queries": int(sum(len(b[1]) for b in batches)),
+        "n_queries_moving": int(sum(int(b[3].sum()) for b in batches)),
+        "speed": {
+            "outputs_per_s": round(ops, 2),
+            "step_ms_median": round(1000 * float(np.median(steps)), 2),
+            "step_ms_p95": round(1000 * float(np.percentile(steps, 95)), 2),
+            "stack_ms_median": round(1000 * float(np.median(stacks)), 2),
+            "stack_plus_step_outputs_per_s": round(float(1.0 / both.mean()), 2),
+            "stages_ms_median": {k: round(1000 * float(np.median(v[1:])), 2) for k, v in stages.items()},
+            "target_hz": target,
+            "target_met": None if target is None else bool(ops >= target),
+        },
+    }
+
+
+def _live(timeout_s: float) -> dict:
+    if importlib.util.find_spec("rclpy") is None:
+        return {"skipped": "rclpy is not importable in this environment"}
+    if importlib.util.find_spec("teto_ros.nodes.live_bench") is None:
+        return {"skipped": "teto_ros.nodes.live_bench is not available"}
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "teto_ros.nodes.live_bench", "--json"],
+            capture_output=True, text=True, timeout=timeout_s,
+        )
+    except subprocess.TimeoutExpired:
+        return {"error": f"live_bench timed out after {timeout_s:.0f} s"}
+    if proc.returncode != 0:
+        return {"error": f"live_bench exited {proc.returncode}", "stderr_tail": proc.stderr[-2000:]}
+    lines = [ln for ln in proc.stdout.strip().splitlines() if ln.strip()]
+    try:
+        return json.loads(lines[-1]) if lines else {"error": "live_bench printed nothing"}
+    except json.JSONDecodeError:
+        try:
+            return json.loads(proc.stdout)
+        except json.JSONDecodeError:
+            return {"error": "live_bench output is not JSON", "stdout_tail": proc.stdout[-2000:]}
+
+
+def run(args) -> int:
+    sizes = _parse_sizes(args.sizes)
+    cfg = _parse_opts(args.opt)
+    if args.duration <= 0 or args.rate <= 0:
+        raise TrackBenchError("--duration and --rate must be positive")
+    results = []
+    for w, h in sizes:
+        results.append(
+            run_size(args.backend, cfg, args.scene, w, h, args.seed, args.duration, args.rate, args.warmup,
+                     args.n_events, args.bins, args.queries, args.moving_queries)
+        )
+    report = {
+        "target": "track",
+        "backend": args.backend,
+        "backend_options": cfg,
+        "rate_hz": args.rate,
+        "duration_s": args.duration,
+        "n_events": args.n_events,
+        "bins": args.bins,
+        "results": results,
+    }
+    if args.live:
+        report["live"] = _live(args.live_timeout)
+    print(json.dumps(report, indent=None if args.json else 2, allow_nan=True))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("track", help="motion-backend accuracy (flow EPE/AE, TAP) and speed on simulated GT")
+    p.add_argument("--json", action="store_true", help="print one JSON line (default: indented JSON)")
+    p.add_argument("--backend", default="classical", help="motion backend (default classical)")
+    p.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option (JSON value), repeatable")
+    p.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WIDTHxHEIGHT list")
+    p.add_argument("--scene", default="ego_objects", help="simulator scene preset")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=0.6, help="seconds of outputs per size (default 0.6)")
+    p.add_argument("--warmup", type=float, default=0.1, help="seconds simulated before the first output")
+    p.add_argument("--rate", type=float, default=30.0, help="output rate in Hz (default 30)")
+    p.add_argument("--n-events", type=int, default=300_000, help="events per stack (default 300000)")
+    p.add_argument("--bins", type=int, default=10, help="stack bins (default 10)")
+    p.add_argument("--queries", type=int, default=96, help="grid queries per query frame")
+    p.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects per query frame")
+    p.add_argument("--live", action="store_true", help="also run python -m teto_ros.nodes.live_bench --json")
+    p.add_argument("--live-timeout", type=float, default=300.0)
+    p.set_defaults(func=run)
