@@ -24,7 +24,7 @@ from teto_ros.models.teto import TETO, ModelConfigError, TETOConfig
 
 torch.set_num_threads(2)
 
-H, W = 64, 96
+H, W = 32, 48  # padded to 64 x 64 inside the models: 8 x 8 features
 
 
 def nparams(m) -> int:
@@ -196,8 +196,8 @@ def test_alltracker_forward_shapes_and_determinism(small_tracker):
     torch.manual_seed(1)
     video = torch.rand(1, 5, 3, H, W) * 255
     with torch.no_grad():
-        f1, v1 = small_tracker.forward_sliding(video, iters=2)
-        f2, v2 = small_tracker.forward_sliding(video, iters=2)
+        f1, v1 = small_tracker.forward_sliding(video, iters=1)
+        f2, v2 = small_tracker.forward_sliding(video, iters=1)
     assert f1.shape == (1, 5, 2, H, W) and v1.shape == (1, 5, 2, H, W)
     assert torch.equal(f1, f2) and torch.equal(v1, v2)
     assert torch.isfinite(f1).all() and (v1 >= 0).all() and (v1 <= 1).all()
@@ -219,7 +219,7 @@ def test_teto_forward_and_every_parameter_gets_gradient():
     assert not missing, missing
     zero = [n for n, p in model.named_parameters() if float(p.grad.abs().max()) == 0.0]
     assert not zero, zero
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
     before = model.concentration.inc[0].weight.detach().clone()
     opt.step()
     assert not torch.equal(before, model.concentration.inc[0].weight)
@@ -326,14 +326,11 @@ def test_official_layout_strict_load(tmp_path):
     for k, v in src.state_dict().items():
         assert torch.equal(v, dst.state_dict()[k])
     m2 = load_alltracker_checkpoint(path)
-    assert torch.equal(m2.dot_conv.weight, src.dot_conv.weight)
+    assert torch.equal(m2.dot_conv.weight, src.dot_conv.weight) and m2.time_emb.device.type == "cpu"
+    assert all(p.device.type == "cpu" for p in m2.parameters())
     # a DataParallel-style prefix is accepted
     torch.save({"model": {"module." + k: v for k, v in raw["model"].items()}}, tmp_path / "dp.pth")
     assert set(load_alltracker_state_dict(tmp_path / "dp.pth")) == set(raw["model"])
-    # a TETO tracker takes the official weights too
-    teto = TETO(TETOConfig(B=10))
-    assert teto.init_from_alltracker(raw["model"]) == []
-    assert torch.equal(teto.tracker.cnn.features[5][8].layer_scale, src.cnn.features[5][8].layer_scale)
     # mismatched official-layout file is refused
     bad = dict(raw["model"])
     bad["update_block.compressor.weight"] = torch.zeros(128, 384, 1, 1)

@@ -160,10 +160,11 @@ def load_teto_checkpoint(path, map_location="cpu", expect: dict | None = None) -
             have, v = tuple(have), tuple(v)
         if have != v:
             raise CheckpointError(f"{path}: checkpoint config {k}={have!r} but {v!r} is required")
-    model = TETO(cfg)
+    with torch.device("meta"):  # no wasted random init: every tensor comes from the file
+        model = TETO(cfg)
     sd = _strip_prefix(obj["model"])
     check_state_dict(model, sd, where=f"{path}")
-    model.load_state_dict(sd, strict=True)
+    model.load_state_dict(sd, strict=True, assign=True)
     return model
 
 
@@ -190,7 +191,8 @@ def load_alltracker_checkpoint(path, map_location="cpu", seqlen: int = 16) -> Al
     sd = load_alltracker_state_dict(path, map_location)
     if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
         seqlen = int(sd["time_emb"].shape[1])
-    model = AllTracker(seqlen=seqlen)
+    with torch.device("meta"):
+        model = AllTracker(seqlen=seqlen)
     check_state_dict(model, sd, where=f"{path}")
-    model.load_state_dict(sd, strict=True)
+    model.load_state_dict(sd, strict=True, assign=True)
     return model
