@@ -55,6 +55,22 @@ write_atomic() {
     mv -f "$tmp" "$dest"
 }
 
+# One set-up at a time per checkout (several shells / make targets may start it at once).
+LOCK="${TMPDIR:-/tmp}/teto_setup.$(echo "$ROOT" | sha256sum | cut -c1-16).lock"
+exec 9>"$LOCK"
+if command -v flock >/dev/null 2>&1; then
+    flock -w 1800 9 || die "another scripts/setup.sh holds $LOCK for 30 min"
+fi
+
+can_apt() { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; }
+APT_UPDATED=0
+apt_install() {
+    can_apt || return 1
+    log "installing system packages: $*"
+    if [ "$APT_UPDATED" = 0 ]; then apt-get update -qq; APT_UPDATED=1; fi
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
+}
+
 # --- 0. system tools -------------------------------------------------------------------
 need_apt=()
 command -v cmake >/dev/null 2>&1 || need_apt+=(cmake)
@@ -63,19 +79,20 @@ command -v git >/dev/null 2>&1 || need_apt+=(git)
 if [ ! -x "$VENV/bin/python" ] && ! command -v "$PY_NEW" >/dev/null 2>&1; then
     need_apt+=(python3.11 python3.11-venv python3.11-dev)
 fi
-if [ ${#need_apt[@]} -gt 0 ] && [ "$DO_BUILD" = 1 -o ! -x "$VENV/bin/python" ]; then
-    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-        log "installing system packages: ${need_apt[*]}"
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
-    else
-        die "missing system tools: ${need_apt[*]} (install them, e.g. apt-get install ${need_apt[*]})"
-    fi
+if [ ${#need_apt[@]} -gt 0 ]; then
+    apt_install "${need_apt[@]}" \
+        || die "missing system tools: ${need_apt[*]} (install them, e.g. apt-get install ${need_apt[*]})"
 fi
 
 # --- 1. venv ---------------------------------------------------------------------------
 if [ ! -x "$VENV/bin/python" ]; then
     log "creating $VENV with $PY_NEW"
-    "$PY_NEW" -m venv "$VENV"
+    if ! "$PY_NEW" -m venv "$VENV"; then
+        # Debian's python3.11 without ensurepip: add python3.11-venv and retry
+        rm -rf "$VENV"
+        apt_install python3.11-venv || die "'$PY_NEW -m venv' failed: install python3.11-venv"
+        "$PY_NEW" -m venv "$VENV"
+    fi
 fi
 PY="$VENV/bin/python"
 # colcon must never crawl into the venv (it carries share/*/package.xml of the wheels)
@@ -104,7 +121,10 @@ fi
 
 # --- 3. fix the wheels' CMake include paths ---------------------------------------------
 read -r PY_INC NP_INC < <("$PY" -c 'import sysconfig, numpy; print(sysconfig.get_paths()["include"], numpy.get_include())')
-[ -f "$PY_INC/Python.h" ] || die "Python.h not found in $PY_INC: install the Python 3.11 development headers (e.g. apt-get install python3.11-dev)"
+if [ ! -f "$PY_INC/Python.h" ] && [ "$DO_BUILD" = 1 ]; then
+    apt_install python3.11-dev || true
+    [ -f "$PY_INC/Python.h" ] || die "Python.h not found in $PY_INC: install the Python 3.11 development headers (e.g. apt-get install python3.11-dev)"
+fi
 BAD_PY_INC=/opt/python/cp311-cp311/include/python3.11
 BAD_NP_INC=/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include
 mapfile -t bad_files < <(grep -rlF -e "$BAD_PY_INC" -e "$BAD_NP_INC" "$VENV/share" --include='*.cmake' 2>/dev/null || true)
