@@ -1,0 +1,123 @@
+"""bag_player + tracker_node as separate processes over real DDS (loopback)."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
+pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
+pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
+
+from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
+
+from teto_ros.nodes import conversions as cv  # noqa: E402
+from teto_ros.nodes.synthetic import SyntheticStream  # noqa: E402
+
+W, H = 200, 150
+EPOCH = 1_750_000_000_000_000_000
+
+
+def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
+    """A driver-like recording: evt3 EventPackets + rgb8 camera frames at 30 Hz."""
+    from teto_ros.io.bags import BagWriter
+
+    stream = SyntheticStream(W, H, rate_eps=rate, packet_ms=packet_ms, seed=5, t0_sensor_ns=2_000_000_000)
+    with BagWriter(path, storage=storage) as w:
+        f = cv.RosbagsFactory(w.typestore)
+        w.add_topic("/event_camera/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
+        w.add_topic("/camera/image_raw", "sensor_msgs/msg/Image", qos="reliable")
+        n_ev = n_img = 0
+        next_img = stream.t
+        while stream.t < 2_000_000_000 + seconds * 1e9:
+            if stream.t >= next_img:
+                img = np.full((H, W, 3), 60, np.uint8)
+                img[:, (n_img * 3) % W] = 255
+                t = EPOCH + stream.t
+                w.write("/camera/image_raw", t, cv.make_rgb_image(f, img, t, "camera"))
+                n_img += 1
+                next_img += 33_333_333
+            pk = stream.next_packet()
+            t = EPOCH + pk.t_first_ns
+            msg = f("event_camera_msgs/msg/EventPacket", header=cv.make_header(f, t, "event_camera"),
+                    height=H, width=W, seq=pk.seq, time_base=0, encoding="evt3", is_bigendian=False,
+                    events=np.frombuffer(pk.payload, np.uint8))
+            w.write("/event_camera/events", t, msg)
+            n_ev += 1
+    return n_ev, n_img
+
+
+def test_bag_player_and_tracker_over_dds(tmp_path):
+    bag = tmp_path / "drive"
+    make_bag(bag)
+    h = Harness(domain=74)
+    tracker = start_node("tracker_node", 74, dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000,
+                                                  mask_n_narrow=200, render_events=5_000, max_tracks=16,
+                                                  image_topic="/camera/image_raw"))
+    player = None
+    try:
+        topics = h.subscribe_outputs()
+        from sensor_msgs.msg import Image
+
+        h.subscribe("/camera/image_raw", Image, reliable=False)
+        # wait until the tracker's publishers are up before starting the bag
+        assert h.wait_for(lambda: h.node.count_publishers("/tracker_node/flow") > 0, 15.0)
+        time.sleep(0.5)
+        player = start_node("bag_player", 74, dict(bag=str(bag), rate=1.0, wait_for_subscribers_s=10.0))
+        player.communicate(timeout=30)
+        assert player.returncode == 0
+        assert h.wait_for(lambda: all(h.count(t) > 0 for t in topics), 5.0)
+        missing = [t for t in topics if h.count(t) == 0]
+        assert not missing, f"nothing on {missing}"
+        assert h.count("/camera/image_raw") > 20
+        flows = h.msgs("/tracker_node/flow")
+        assert len(flows) >= 10
+        # stamps = bag epoch + sensor time of the outputs (the recorded header stamps)
+        st = np.array([cv.stamp_to_ns(m.header.stamp) for m in flows])
+        assert ((st > EPOCH + 2_000_000_000) & (st < EPOCH + 3_600_000_000)).all()
+        # the overlay uses the camera frame (grey 60 background, not the black event frame)
+        viz = cv.image_to_array(h.msgs("/tracker_node/tracks_viz")[-1])
+        assert np.median(viz) == 60
+        assert h.wait_for(lambda: int(h.diag_values().get("messages", 0)) > 100, 3.0)
+    finally:
+        if player is not None and player.poll() is None:
+            stop_node(player, signal.SIGINT)
+        rc, out = stop_node(tracker, signal.SIGINT)
+        h.close()
+    assert rc == 0, out
+
+
+def test_bag_player_timing_rate_offset_and_driver_qos(tmp_path):
+    from event_camera_msgs.msg import EventPacket
+
+    bag = tmp_path / "drive_sqlite"
+    n_ev, _ = make_bag(bag, seconds=1.0, storage="sqlite3", packet_ms=10.0, rate=100_000)
+    h = Harness(domain=75)
+    # a best-effort subscriber, like the tracker's
+    h.subscribe("/event_camera/events", EventPacket, reliable=False, depth=1000)
+    player = start_node("bag_player", 75, dict(bag=str(bag), rate=2.0, start_offset_s=0.5,
+                                               wait_for_subscribers_s=10.0))
+    try:
+        from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+        infos = []
+        assert h.wait_for(lambda: bool(infos.extend(h.node.get_publishers_info_by_topic("/event_camera/events"))
+                                       or infos), 15.0)
+        assert infos[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+        assert infos[0].qos_profile.durability == DurabilityPolicy.VOLATILE
+        out, _ = player.communicate(timeout=30)
+        assert player.returncode == 0, out
+        got = h.received["/event_camera/events"]
+        # offset 0.5 s of a 1 s bag of 10 ms packets -> the last ~50 packets, at twice the speed
+        assert 45 <= len(got) <= 51, len(got)
+        span = got[-1][0] - got[0][0]
+        assert 0.15 < span < 0.5, span
+        seqs = [m.seq for _, m in got]
+        assert seqs == sorted(seqs) and seqs[-1] == n_ev - 1
+    finally:
+        if player.poll() is None:
+            player.kill()
+        h.close()
