@@ -623,3 +623,18 @@ def test_bytes_interoperate_with_rclpy(tmp_path):
     assert (back.seq, back.time_base, back.width, bytes(back.events)) == (3, 11, 640, bytes(range(7)))
     img = deserialize_message(bytes(got["/i"]), Image)
     assert (img.encoding, img.width, img.height, bytes(img.data)) == ("mono8", 4, 3, _image(3).tobytes())
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "rosbag1"])
+def test_interleaved_streams_of_one_reader(tmp_path, storage):
+    """Two message streams of one open bag consumed in lock step (several MCAP chunks)."""
+    path = tmp_path / ("b.bag" if storage == "rosbag1" else "b")
+    with BagWriter(path, storage=storage) as w:
+        w.add_topic("/a", EV)
+        w.add_topic("/b", EV)
+        for i in range(700):
+            w.write("/a", 2 * i, msgs.event_packet(bytes(1024), 1, 1, seq=i, store=w.typestore))
+            w.write("/b", 2 * i + 1, msgs.event_packet(bytes(1024), 1, 1, seq=10_000 + i, store=w.typestore))
+    with open_bag(path) as r:
+        pairs = list(zip(r.messages("/a"), r.messages("/b")))
+    assert [(a[3].seq, b[3].seq) for a, b in pairs] == [(i, 10_000 + i) for i in range(700)]

@@ -301,11 +301,12 @@ class _McapSource:
                 )
             )
 
-    def _linear_iter(self, topics=None, start=None, stop=None):
+    def _linear_iter(self, topics=None, start=None, stop=None, fh=None):
         from mcap.reader import NonSeekingReader
 
-        self._fh.seek(0)
-        return NonSeekingReader(self._fh).iter_messages(
+        fh = fh if fh is not None else self._fh
+        fh.seek(0)
+        return NonSeekingReader(fh).iter_messages(
             topics=topics, log_time_order=False, starting_at=start, ending_before=stop
         )
 
@@ -337,10 +338,16 @@ class _McapSource:
                 f"{self.path}: MCAP file has no index and its messages are not in log-time order; "
                 "re-index it (ros2 bag reindex / mcap recover) first"
             )
+        # each stream gets its own file handle, so several may be consumed interleaved
+        from mcap.reader import make_reader
+
+        fh = open(self.path, "rb")
         if self._linear:
-            it = self._linear_iter(topics, start, stop)
+            it = self._linear_iter(topics, start, stop, fh=fh)
         else:
-            it = self._reader.iter_messages(topics=topics, starting_at=start, ending_before=stop, log_time_order=True)
+            it = make_reader(fh).iter_messages(
+                topics=topics, starting_at=start, ending_before=stop, log_time_order=True
+            )
         try:
             for _schema, channel, message in it:
                 conn = by_id.get(channel.id)
@@ -358,6 +365,8 @@ class _McapSource:
             if self.truncated:
                 return  # the damaged tail found when opening
             raise BagFormatError(f"{self.path}: corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
+        finally:
+            fh.close()
 
     def close(self):
         fh = getattr(self, "_fh", None)
