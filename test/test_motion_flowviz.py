@@ -57,6 +57,9 @@ def test_draw_tracks_dots_and_trails():
     assert out[0, 0].max() == 0
     s, e, ids = hist.segments()
     np.testing.assert_array_equal(ids, [5])  # track 6 became invisible: no segment
+    # the same trail from a {id: positions} mapping
+    out2 = draw_tracks(img, t1, history={5: np.array([[5, 5], [15, 5]], np.float32)}, radius=2)
+    np.testing.assert_array_equal(out2[5, 10], c5)
     grey = draw_tracks(np.zeros((20, 30), np.uint8), t1)
     assert grey.shape == (20, 30, 3)
     with pytest.raises(FlowVizError):

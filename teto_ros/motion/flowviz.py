@@ -14,6 +14,7 @@ All drawing is vectorised numpy (no Python loop over pixels or tracks).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -111,6 +112,32 @@ class TrackHistory:
         return np.concatenate(starts), np.concatenate(ends), np.concatenate(seg_ids)
 
 
+class _Segments:
+    def __init__(self, s, e, ids):
+        self._seg = (s, e, ids)
+
+    def __len__(self) -> int:
+        return 2
+
+    def segments(self):
+        return self._seg
+
+
+def _segments_from_mapping(history: Mapping) -> _Segments:
+    """Trails from ``{id: (K, 2) positions, oldest first}`` (the pipeline's history form)."""
+    starts, ends, ids = [], [], []
+    for tid, pts in history.items():  # loop over tracks' trails (a few hundred), not pixels
+        p = np.asarray(pts, np.float32).reshape(-1, 2)
+        if p.shape[0] > 1:
+            starts.append(p[:-1])
+            ends.append(p[1:])
+            ids.append(np.full(p.shape[0] - 1, int(tid), np.uint32))
+    if not starts:
+        z = np.zeros((0, 2), np.float32)
+        return _Segments(z, z, np.zeros(0, np.uint32))
+    return _Segments(np.concatenate(starts), np.concatenate(ends), np.concatenate(ids))
+
+
 def _stamp(img: np.ndarray, xy: np.ndarray, colors: np.ndarray, radius: int) -> None:
     """Draw filled disks of ``radius`` at (N, 2) positions with (N, 3) colours, in place."""
     if xy.shape[0] == 0:
@@ -128,15 +155,20 @@ def _stamp(img: np.ndarray, xy: np.ndarray, colors: np.ndarray, radius: int) -> 
     img[py[ok], px[ok]] = cols[ok]
 
 
-def draw_tracks(image_rgb, trackset, history: TrackHistory | None = None, radius: int = 3,
-                show_occluded: bool = True) -> np.ndarray:
-    """A copy of ``image_rgb`` (H, W, 3) uint8 (or (H, W) grey) with the tracks drawn."""
+def draw_tracks(image_rgb, trackset, history=None, radius: int = 3, show_occluded: bool = True) -> np.ndarray:
+    """A copy of ``image_rgb`` (H, W, 3) uint8 (or (H, W) grey) with the tracks drawn.
+
+    ``history``: a :class:`TrackHistory`, or a mapping ``{id: (K, 2) recent positions,
+    oldest first}``; trails are drawn 1 px wide in each track's colour.
+    """
     img = np.asarray(image_rgb)
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     if img.ndim != 3 or img.shape[2] != 3:
         raise FlowVizError(f"draw_tracks: expected an (H, W, 3) image, got shape {img.shape}")
     out = np.ascontiguousarray(img, dtype=np.uint8).copy()
+    if isinstance(history, Mapping):
+        history = _segments_from_mapping(history)
     if history is not None and len(history) > 1:
         s, e, ids = history.segments()
         if ids.size:
