@@ -125,6 +125,26 @@ def test_setup_py_declares_the_three_executables():
     }
 
 
+def test_package_xml_is_format_3_with_the_runtime_dependencies():
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / "package.xml"))
+    pkg.validate()
+    assert (pkg.name, pkg.package_format, pkg.version) == ("teto_ros", 3, "0.1.0")
+    assert [e.content for e in pkg.exports if e.tagname == "build_type"] == ["ament_python"]
+    exec_deps = {d.name for d in pkg.exec_depends}
+    for name in ("rclpy", "std_msgs", "sensor_msgs", "visualization_msgs", "diagnostic_msgs",
+                 "builtin_interfaces", "event_camera_msgs", "python3-numpy", "python3-scipy", "python3-yaml"):
+        assert name in exec_deps, f"package.xml lacks <exec_depend>{name}</exec_depend>"
+    from teto_ros import __version__
+
+    assert __version__ == pkg.version
+    for name in MSG_PACKAGES:
+        dep = parse_package(str(REPO / "ros_deps" / name / "package.xml"))
+        dep.validate()
+        assert dep.name == name and "rosidl_interface_packages" in [g.name for g in dep.member_of_groups]
+
+
 def test_ament_index_marker(built):
     prefix, _ = built
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "teto_ros"
