@@ -333,6 +333,8 @@ def test_empty_storage_identifier_and_missing_metadata(tmp_path):
     with open_bag(bag) as r:
         assert r.storage == "mcap" and r.message_count == 6
         assert [m.seq for t, _, _, m in r.messages() if t == "/event_camera/events"] == [0, 1, 2, 3]
+    with open_bag(meta_path) as r:  # metadata.yaml given instead of its directory
+        assert r.path == bag and r.message_count == 6
     meta_path.unlink()  # no metadata.yaml at all: the storage file is found by suffix
     with open_bag(bag) as r:
         assert r.message_count == 6
@@ -402,6 +404,15 @@ def test_writer_argument_errors(tmp_path):
         w.add_topic("/only", "std_msgs/msg/UInt32")
     with open_bag(tmp_path / "b") as r:
         assert [t.name for t in r.topics] == ["/only"] and r.message_count == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b", "c"]
+    # a writer dropped without close(): warned about, nothing left behind
+    w = BagWriter(tmp_path / "dropped")
+    w.add_topic("/x", "std_msgs/msg/UInt32")
+    with pytest.warns(ResourceWarning, match="never closed"):
+        del w
+        import gc
+
+        gc.collect()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b", "c"]
 
 

@@ -560,6 +560,8 @@ class BagReader:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"bag not found: {path}")
+        if path.name == "metadata.yaml" and path.is_file():
+            path = path.parent  # the bag directory was meant
         self.path = path
         meta_qos: dict = {}
         if path.is_dir():
@@ -929,6 +931,11 @@ class BagWriter:
     def __del__(self):  # a writer dropped without close() leaves nothing behind
         try:
             if not self._closed:
+                import warnings
+
+                warnings.warn(
+                    f"BagWriter({self.path}) was never closed: the bag is discarded", ResourceWarning, stacklevel=2
+                )
                 self.abort()
         except Exception:
             pass
