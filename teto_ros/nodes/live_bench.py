@@ -1,0 +1,219 @@
+"""``python -m teto_ros.nodes.live_bench --json``: the tracker under live load over real DDS.
+
+For each geometry (default 640x480 and 1280x720) this starts ``tracker_node`` as a
+subprocess (default parameters, i.e. config/tracker.yaml's values), publishes synthetic
+evt3 ``event_camera_msgs/EventPacket`` traffic at ``--rate`` events/s (default 5 M) in
+``--packet-ms`` packets with driver QoS (BEST_EFFORT, KEEP_LAST(1000)), paced in real time,
+and subscribes to ``~/flow`` only (so, lazily, nothing else is rendered). Packets are
+generated and encoded before the clock starts. Each packet is stamped with the wall clock
+at publication, so a flow message's stamp (the ROS time of its event time, through the
+node's TimeSync) is when its last events were published; end-to-end latency is
+``receive time - stamp`` (packet published -> flow received; the packet aggregation time
+itself is not included). Also reported: outputs/s received, the input rate actually
+achieved, and the node's own diagnostics (dropped outputs, lost messages, stage latencies).
+
+Prints one JSON object (used by ``teto bench track --live``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _percentiles(values) -> dict:
+    if not len(values):
+        return {"p50": None, "p95": None, "n": 0}
+    a = np.asarray(values, float)
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    args = [sys.executable, "-m", "teto_ros.nodes.tracker_node", "--ros-args"]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    return subprocess.Popen(args, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
+            params: dict, warmup: float = 1.0) -> dict:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from event_camera_msgs.msg import EventPacket
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet
+
+    # ---- traffic, made before the clock starts
+    t_gen = time.perf_counter()
+    stream = SyntheticStream(width, height, rate_eps=rate, packet_ms=packet_ms, seed=0)
+    n_packets = int(round((duration + warmup) * 1000.0 / packet_ms))
+    packets = [stream.next_packet() for _ in range(n_packets)]
+    msgs = [fill_event_packet(EventPacket(), pk) for pk in packets]
+    gen_s = time.perf_counter() - t_gen
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    node = rclpy.create_node("teto_live_bench", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    flows: list[tuple[int, int]] = []
+    diags: list[dict] = []
+    lock = threading.Lock()
+
+    def on_flow(msg):
+        now = time.time_ns()
+        with lock:
+            flows.append((now, msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec))
+
+    def on_diag(msg):
+        for st in msg.status:
+            if "tracking" in st.name:
+                diags.append({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(Image, "/tracker_node/flow", on_flow,
+                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    pub = node.create_publisher(EventPacket, "/event_camera/events",
+                                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                                           reliability=ReliabilityPolicy.BEST_EFFORT,
+                                           durability=DurabilityPolicy.VOLATILE))
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set() and ctx.ok():
+            ex.spin_once(timeout_sec=0.05)
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    proc = _start_tracker(domain, params)
+    result: dict = {"width": width, "height": height, "target_events_per_s": rate, "packet_ms": packet_ms,
+                    "duration_s": duration, "traffic_generation_s": gen_s}
+    try:
+        t_end = time.monotonic() + 30.0
+        while time.monotonic() < t_end and (pub.get_subscription_count() == 0
+                                            or node.count_subscribers("/event_camera/events") == 0):
+            if proc.poll() is not None:
+                raise RuntimeError(f"tracker_node exited early: {proc.stdout.read()}")
+            time.sleep(0.05)
+        while time.monotonic() < t_end and node.count_publishers("/tracker_node/flow") == 0:
+            time.sleep(0.05)
+        time.sleep(1.0)  # finish matching
+        period = packet_ms / 1000.0
+        t0 = time.monotonic()
+        t_warm = t0 + warmup
+        sent_ev = 0
+        n_warm_flows = None
+        t_meas0 = None
+        late = 0
+        for k, (pk, msg) in enumerate(zip(packets, msgs)):
+            target = t0 + k * period
+            d = target - time.monotonic()
+            if d > 0:
+                time.sleep(d)
+            elif d < -0.05:
+                late += 1
+            now_ns = time.time_ns()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
+            pub.publish(msg)
+            if t_meas0 is None and time.monotonic() >= t_warm:
+                t_meas0 = time.monotonic()
+                t_meas0_ns = time.time_ns()
+                with lock:
+                    n_warm_flows = len(flows)
+            if t_meas0 is not None:
+                sent_ev += pk.n_events
+        t_pub_end = time.monotonic()
+        time.sleep(1.0)  # let the last outputs arrive
+        with lock:
+            got = list(flows)
+        meas = [(r, s) for r, s in got if s >= t_meas0_ns]
+        span = t_pub_end - t_meas0
+        lat = [(r - s) / 1e6 for r, s in meas]
+        result.update({
+            "achieved_events_per_s": sent_ev / span if span > 0 else None,
+            "packets_sent": len(packets),
+            "packets_late_over_50ms": late,
+            "outputs": len(meas),
+            "outputs_per_s": len(meas) / span if span > 0 else None,
+            "end_to_end_latency_ms": _percentiles(lat),
+            "warmup_outputs": n_warm_flows,
+        })
+        if diags:
+            d = diags[-1]
+
+            def num(key):
+                try:
+                    return float(d[key])
+                except (KeyError, ValueError):
+                    return None
+
+            result["node"] = {k: num(k) for k in (
+                "events_per_s", "lost_messages", "dropped_outputs", "outputs", "faults", "messages",
+                "decode_latency_p50_ms", "stack_latency_p50_ms", "estimate_latency_p50_ms",
+                "estimate_latency_p95_ms", "total_latency_p50_ms", "total_latency_p95_ms",
+                "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms")}
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+        result["tracker_exit_code"] = proc.returncode
+        stop.set()
+        spinner.join(timeout=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m teto_ros.nodes.live_bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print JSON (always JSON; kept for symmetry)")
+    ap.add_argument("--rate", type=float, default=5e6, help="events per second (default 5e6)")
+    ap.add_argument("--duration", type=float, default=3.0, help="measured seconds per geometry (default 3)")
+    ap.add_argument("--packet-ms", type=float, default=1.0, help="event time per packet (default 1 ms, driver-like)")
+    ap.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WxH list")
+    ap.add_argument("--backend", default="classical")
+    ap.add_argument("--domain", type=int, default=int(os.environ.get("TETO_BENCH_DOMAIN", "91")))
+    ap.add_argument("--param", action="append", default=[], help="extra tracker parameter NAME:=VALUE")
+    args = ap.parse_args(argv)
+    try:
+        import rclpy  # noqa: F401
+        import event_camera_msgs.msg  # noqa: F401
+    except ImportError as exc:
+        print(json.dumps({"skipped": f"ROS environment not available ({exc}); source install/teto_env.sh"}))
+        return 0
+    params = {"backend": args.backend}
+    for p in args.param:
+        k, _, v = p.partition(":=")
+        params[k] = v
+    results = []
+    for i, size in enumerate(args.sizes.split(",")):
+        w, h = (int(v) for v in size.lower().split("x"))
+        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params))
+    print(json.dumps({"target": "track_live", "backend": args.backend, "cpu_count": os.cpu_count(),
+                      "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
