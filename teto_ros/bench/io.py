@@ -306,42 +306,44 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
 
     cap = args.buffer_capacity
     pk = [ev[bounds[i]:bounds[i + 1]] for i in range(bounds.shape[0] - 1)]
-    passes = 2  # twice through the stream: the buffer fills, then compacts while full
+    passes = 2  # steady state: twice more through the stream while full (compacting)
+
+    def one_pass(b):
+        t0 = time.perf_counter()
+        for p in pk:
+            b.append(p)
+        return time.perf_counter() - t0
 
     def fill(slack=None):
         b = EventBuffer(cap, slack=slack)
-        t0 = time.perf_counter()
-        for _ in range(passes):
-            for p in pk:
-                b.append(p)
-        return b, time.perf_counter() - t0
+        cold = one_pass(b)  # from empty: includes first-touch page faults of the storage
+        steady = sum(one_pass(b) for _ in range(passes))
+        return b, cold, steady
 
-    appended = passes * ev.shape[0]
-    variants = {}
+    variants, colds = {}, {}
     for label, slack in (("slack=capacity/4 (default)", None), ("slack=capacity", cap)):
-        runs = []
-        for _ in range(2):
-            b, dt = fill(slack)
-            runs.append(dt)
-            del b
-        variants[label] = round(appended / min(runs) / 1e6, 1)
-    b, dt = fill()
+        b, cold, steady = fill(slack)
+        variants[label] = round(passes * ev.shape[0] / steady / 1e6, 1)
+        colds[label] = round(ev.shape[0] / cold / 1e6, 1)
+        if slack is None:
+            compactions = b.compactions
+        del b
     res = {
         "capacity": cap,
-        "packets_appended": passes * len(pk),
+        "packets_per_pass": len(pk),
         "mean_packet_events": round(ev.shape[0] / max(len(pk), 1), 1),
-        "events_appended": int(appended),
+        "events_appended_steady": int(passes * ev.shape[0]),
         "mev_s": variants["slack=capacity/4 (default)"],
         "variants_mev_s": variants,
-        "compactions": b.compactions,
-        "unit": "M events/s (best of 2)",
+        "cold_first_fill_mev_s": colds,
+        "compactions": compactions,
+        "unit": "M events/s, steady state (buffer full, compacting), after one cold fill pass",
     }
     res.update(_judge_high(res["mev_s"], "append_mev_s"))
     # memory: tracemalloc sees numpy's data allocations; RSS shows resident pages
-    del b
     rss0 = _rss_mb()
     tracemalloc.start()
-    b, _ = fill()
+    b, _, _ = fill()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss1 = _rss_mb()
@@ -377,6 +379,7 @@ def run(args) -> dict:
             "numpy": np.__version__,
             "machine": platform.machine(),
             "cpu_count": os.cpu_count(),
+            "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
             **pin,
         },
         "stream": {
@@ -402,6 +405,8 @@ def run(args) -> dict:
     report["all_pass"] = bool(all(report[k].get("pass", False) for k in items))
     report["all_goals_met"] = bool(all(report[k].get("goal_met", False) for k in items))
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
+    if hasattr(os, "getloadavg"):
+        report["host"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
     return report
 
 
