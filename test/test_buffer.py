@@ -140,3 +140,20 @@ def test_bad_input():
     with pytest.raises(EventBufferError, match="n must be"):
         b.latest(-1)
     assert issubclass(EventBufferError, ValueError)
+
+
+def test_synthetic_bench_stream_through_buffer():
+    from teto_ros.bench.io import packet_bounds, synthetic_stream
+
+    ev = synthetic_stream(20_000, 64, 48, seed=1)
+    assert ev.shape == (20_000,) and ev.dtype == EVENT_DTYPE
+    t = ev["t"]
+    assert np.all(np.diff(t) >= 0) and np.all(t % 1000 == 0)  # sorted, µs timestamps
+    assert ev["x"].max() < 64 and ev["y"].max() < 48
+    b = packet_bounds(t, 100_000)
+    assert b[0] == 0 and b[-1] == 20_000 and np.all(np.diff(b) > 0)
+    buf = EventBuffer(5_000)
+    for i in range(len(b) - 1):
+        buf.append(ev[b[i]:b[i + 1]])
+    assert buf.out_of_order == 0 and buf.total == 20_000
+    np.testing.assert_array_equal(buf.view(), ev[-5_000:])
