@@ -53,13 +53,17 @@ _LUT_INC[VECT_8] = 8
 _LUT_COMB = np.zeros(16, np.uint32)
 _LUT_COMB[[TIME_LOW, TIME_HIGH]] = 1
 _LUT_COMB[ADDR_Y] = 1 << 16
-CHUNK_WORDS = 1 << 15   # decode in cache-sized chunks; counters of one chunk fit in 16 bits
+CHUNK_WORDS = 1 << 15
+_VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 # _BITPOS[m * 12 + k] = position of the k-th set bit of the 12-bit mask m
-_BITPOS = np.zeros(4096 * 12, np.int32)
+_BITPOS = np.zeros(4096 * 12, np.uint16)
 for _m in range(4096):
     _pos = [_b for _b in range(12) if (_m >> _b) & 1]
     _BITPOS[_m * 12:_m * 12 + len(_pos)] = _pos
 del _m, _pos
+_LUT_VMASK = np.zeros(16, np.uint16)
+_LUT_VMASK[VECT_12] = 0xFFF
+_LUT_VMASK[VECT_8] = 0xFF
 _LUT_MASK = np.zeros(16, np.uint16)
 _LUT_MASK[ADDR_X] = 0  # ADDR_X handled apart
 _LUT_MASK[VECT_12] = 0xFFF
@@ -150,86 +154,111 @@ class Evt3Decoder:
                 self._clock(w, typ, is_time)
                 return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
 
-        nres = int(np.count_nonzero((_RESERVED_BITS >> typ) & 1))
+        hist = np.bincount(typ, minlength=16)
+        nres = int(hist[0x1] + hist[0x9] + hist[0xB] + hist[0xC] + hist[0xD])
         if nres:
             faults["reserved_words"] += nres
-        has_vec = bool(np.any((typ - VECT_12) <= 1))
+        n_vec = int(hist[VECT_BASE_X] + hist[VECT_12] + hist[VECT_8])
 
         # ---- clock at every time word
-        t_all, tw = self._clock(w, typ, is_time)   # t_all[0] = clock before this message
-        t_all = t_all * 1000 + int(time_base)
+        t_all = self._clock(w, typ, is_time, int(hist[TIME_HIGH]))  # [0] = clock before
+        t_all *= 1000
+        t_all += int(time_base)
         # one cumsum counts both time words (low 16 bits) and ADDR_Y words (high 16 bits)
-        yw = np.flatnonzero(typ == ADDR_Y)
         comb = is_time.astype(np.uint32)
-        comb[yw] = 1 << 16
-        cs = np.cumsum(comb, dtype=np.uint32)
-
-        # ---- y values
-        if yw.shape[0]:
+        if hist[ADDR_Y]:
+            yw = np.flatnonzero(typ == ADDR_Y)
+            comb[yw] = 1 << 16
             yvals = np.empty(yw.shape[0] + 1, np.int64)
             yvals[0] = self.y
             yvals[1:] = w[yw] & 0x7FF
             self.y = int(yvals[-1])
         else:
             yvals = np.array([self.y], np.int64)
+        cs = np.cumsum(comb, dtype=np.uint32)
 
         # ---- event words
-        if has_vec:
-            ev_idx = np.flatnonzero((typ == ADDR_X) | ((typ - VECT_12) <= 1))
-        else:
-            ev_idx = np.flatnonzero(typ == ADDR_X)
-        if has_vec or np.any(typ == VECT_BASE_X):
-            vbase, vpol = self._vectors(w, typ)
-
-        if ev_idx.shape[0]:
-            c = cs[ev_idx]
-            ev_y = yvals[c >> 16]
-            ev_t = t_all[c & 0xFFFF]
-            ev_w = w[ev_idx]
-            if not has_vec:
+        events = None
+        if n_vec == 0:
+            if hist[ADDR_X]:
+                ev_idx = np.flatnonzero(typ == ADDR_X)
+                c = cs[ev_idx]
+                ev_w = w[ev_idx]
+                y = yvals[c >> 16]
+                t = t_all[c & 0xFFFF]
                 x = ev_w & 0x7FF
                 p = (ev_w >> 11) & 1
-                y = ev_y
-                t = ev_t
-            else:
-                # per event word: base x, polarity, valid-bit mask (ADDR_X: mask 1)
-                vsel = (ev_w >> 12) != ADDR_X
-                xb = (ev_w & 0x7FF).astype(np.int32)
-                pw = ((ev_w >> 11) & 1).astype(np.uint8)
-                xb[vsel] = vbase
-                pw[vsel] = vpol
-                vw = ev_w[vsel]
-                mask = np.ones(ev_idx.shape[0], np.int32)
-                mask[vsel] = vw & (0xFFF >> (((vw >> 12) - VECT_12) << 2))
-                cnt = np.bitwise_count(mask)
-                start = np.cumsum(cnt, dtype=np.int32) - cnt
-                rep = np.repeat(np.arange(ev_idx.shape[0], dtype=np.int32), cnt)
-                # bit position of the k-th set bit of the word's mask, from a lookup table
-                g = (mask * 12 - start)[rep]
-                g += np.arange(rep.shape[0], dtype=np.int32)
-                x = (xb[rep] + _BITPOS[g]) & 0xFFFF
-                y = ev_y[rep]
-                p = pw[rep]
-                t = ev_t[rep]
-            keep = (x < self.width) & (y < self.height)
-            nk = int(np.count_nonzero(keep))
-            if nk != keep.shape[0]:
-                faults["out_of_bounds"] += keep.shape[0] - nk
-                x, y, p, t = x[keep], y[keep], p[keep], t[keep]
-            nb = count_backwards(t, self.last_t_ns)
-            if nb:
-                faults["time_backwards"] += nb
-            if t.shape[0]:
-                self.last_t_ns = int(t[-1])
-            events = build_events(x, y, p, t)
+                if ev_idx.shape[0] and (x.max() >= self.width or y.max() >= self.height):
+                    keep = (x < self.width) & (y < self.height)
+                    faults["out_of_bounds"] += keep.shape[0] - int(np.count_nonzero(keep))
+                    x, y, p, t = x[keep], y[keep], p[keep], t[keep]
+                events = build_events(x, y, p, t)
         else:
+            # words of types 2..5 (ADDR_X, VECT_BASE_X, VECT_12, VECT_8), in order
+            xi = np.flatnonzero((typ - ADDR_X) <= 3)
+            xw = w[xi]
+            xt = xw >> 12
+            isb = xt == VECT_BASE_X
+            inc = _LUT_INC[xt]
+            csum = np.cumsum(inc, dtype=np.int32)             # inclusive
+            csum -= inc                                        # increments before each word
+            bw = np.flatnonzero(isb)
+            key = np.empty(bw.shape[0] + 1, np.int32)          # base_x - increments so far
+            key[0] = self.base_x
+            bwv = xw[bw]
+            key[1:] = (bwv & 0x7FF) - csum[bw]
+            pk = np.empty(bw.shape[0] + 1, np.uint8)
+            pk[0] = self.vpol
+            pk[1:] = (bwv >> 11) & 1
+            cb = np.cumsum(isb, dtype=np.int32)
+            last = xi.shape[0] - 1
+            self.base_x = int((int(key[cb[last]]) + int(csum[last]) + int(inc[last])) & 0xFFFF)
+            self.vpol = int(pk[-1])
+            es = np.flatnonzero(~isb)                          # event words in the subset
+            if es.shape[0]:
+                ew = xw[es]
+                et = xt[es]
+                is_ax = et == ADDR_X
+                cbe = cb[es]
+                xb = np.where(is_ax, ew & 0x7FF, (key[cbe] + csum[es]) & 0xFFFF)
+                pw = np.where(is_ax, (ew >> 11) & 1, pk[cbe])
+                mask = (ew & _LUT_VMASK[et]) | is_ax            # ADDR_X: mask 1
+                c = cs[xi[es]]
+                # per-word template events, then one gather expands the vectors
+                tmpl = build_events(xb, yvals[c >> 16], pw, t_all[c & 0xFFFF])
+                cnt = np.bitwise_count(mask)
+                start = np.cumsum(cnt, dtype=np.int32)
+                start -= cnt
+                rep = np.repeat(np.arange(es.shape[0], dtype=np.int32), cnt)
+                events = np.take(tmpl.view(_VOID), rep).view(EVENT_DTYPE)   # fast raw gather
+                # bit position of the k-th set bit of the word's mask, from a lookup table
+                gk = (mask * 12 - start)[rep]
+                gk += np.arange(rep.shape[0], dtype=np.int32)
+                xs = events["x"]
+                xs += _BITPOS[gk]
+                if (xb.max() + 11 >= self.width) or (tmpl["y"].max() >= self.height):
+                    keep = (xs < self.width) & (events["y"] < self.height)
+                    nk = int(np.count_nonzero(keep))
+                    if nk != keep.shape[0]:
+                        faults["out_of_bounds"] += keep.shape[0] - nk
+                        events = events.view(_VOID)[keep].view(EVENT_DTYPE)
+        if events is None:
             events = np.zeros(0, EVENT_DTYPE)
-
+        if events.shape[0]:
+            t = events["t"]
+            # events take their times from t_all in order: a monotonic clock (and a previous
+            # event not later than it) means no event goes backwards; else count exactly
+            if (t_all.shape[0] > 1 and bool(np.any(t_all[1:] < t_all[:-1]))) or (
+                    self.last_t_ns is not None and self.last_t_ns > t_all[0]):
+                nb = count_backwards(t, self.last_t_ns)
+                if nb:
+                    faults["time_backwards"] += nb
+            self.last_t_ns = int(t[-1])
         self.total_events += events.shape[0]
 
         # ---- triggers
-        tr_idx = np.flatnonzero(typ == EXT_TRIGGER)
-        if tr_idx.shape[0]:
+        if hist[EXT_TRIGGER]:
+            tr_idx = np.flatnonzero(typ == EXT_TRIGGER)
             trw = w[tr_idx]
             triggers = build_triggers(t_all[cs[tr_idx] & 0xFFFF], (trw >> 8) & 0xF, trw & 1)
         else:
@@ -237,14 +266,21 @@ class Evt3Decoder:
         return Decoded(events, triggers, faults)
 
     # -- helpers -------------------------------------------------------------------------------
-    def _clock(self, w, typ, is_time):
-        """Update the clock from the time words; return (t_us before/after each time word, idx)."""
+    def _clock(self, w, typ, is_time, n_high=None):
+        """Update the clock from the time words; return t_us before each message (index 0) and
+        after each time word (index k = k-th time word)."""
         tw = np.flatnonzero(is_time)
         t_all = np.empty(tw.shape[0] + 1, np.int64)
         t_all[0] = self.t_us
         if tw.shape[0] == 0:
-            return t_all, tw
-        tv = (w[tw] & 0xFFF).astype(np.int64)
+            return t_all
+        tv = w[tw] & 0xFFF
+        if n_high == 0:                       # common case: only TIME_LOW words
+            t_all[1:] = tv
+            t_all[1:] += (self.rollovers << 24) + (self.high_raw << 12)
+            self.low = int(tv[-1])
+            return t_all
+        tv = tv.astype(np.int64)
         ish = typ[tw] == TIME_HIGH
         hv = tv[ish]
         hfull = np.empty(hv.shape[0] + 1, np.int64)
@@ -265,32 +301,7 @@ class Evt3Decoder:
         ch = np.cumsum(ish, dtype=np.int32)
         cl = np.arange(1, tw.shape[0] + 1, dtype=np.int32) - ch
         t_all[1:] = hfull[ch] + lv[cl]
-        return t_all, tw
-
-    def _vectors(self, w, typ):
-        """Base x and polarity for each VECT_12/VECT_8 word; updates base/polarity state."""
-        vi = np.flatnonzero((typ - VECT_BASE_X) <= 2)      # types 3, 4, 5
-        vt = typ[vi]
-        vw = w[vi]
-        isb = vt == VECT_BASE_X
-        inc = _LUT_INC[vt]
-        csum = np.cumsum(inc, dtype=np.int32)              # inclusive
-        cinc = csum - inc                                   # increments before each word
-        bw = np.flatnonzero(isb)
-        key = np.empty(bw.shape[0] + 1, np.int32)
-        key[0] = self.base_x
-        key[1:] = (vw[bw] & 0x7FF).astype(np.int32) - cinc[bw]
-        pvals = np.empty(bw.shape[0] + 1, np.uint8)
-        pvals[0] = self.vpol
-        pvals[1:] = (vw[bw] >> 11) & 1
-        cb = np.cumsum(isb, dtype=np.int32)
-        if vi.shape[0]:
-            self.base_x = int((int(key[-1]) + int(csum[-1])) & 0xFFFF)
-            self.vpol = int(pvals[-1])
-        sel = np.flatnonzero(~isb)
-        cbs = cb[sel]
-        return (key[cbs] + cinc[sel]) & 0xFFFF, pvals[cbs]
-
+        return t_all
 
 # ============================================================================ encoder
 HIGH_STEP = 2048  # max forward TIME_HIGH step so decoders detect every rollover

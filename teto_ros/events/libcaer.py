@@ -38,9 +38,10 @@ from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 C_TIME_HIGH, C_TIME_LOW, C_ADDR_X, C_ADDR_Y, C_VECT_BASE_Y, C_VECT_8 = 0, 1, 2, 3, 4, 5
 CHUNK_WORDS = 1 << 15
+_VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 
 # _BITPOS8[m * 8 + k] = position of the k-th set bit of the 8-bit mask m (m = 0x100: ADDR_Y)
-_BITPOS8 = np.zeros(257 * 8, np.int32)
+_BITPOS8 = np.zeros(257 * 8, np.uint16)
 for _m in range(256):
     _pos = [_b for _b in range(8) if (_m >> _b) & 1]
     _BITPOS8[_m * 8:_m * 8 + len(_pos)] = _pos
@@ -157,7 +158,12 @@ class LibcaerCmpDecoder:
         ev_t = t_all[c & 0xFFFF]
         ev_w = w[ev_idx]
         if not has_vec:
-            x, y, p, t = ev_x, ev_w & 0x7FF, (ev_w >> 11) & 1, ev_t
+            x, y, p = ev_x, ev_w & 0x7FF, (ev_w >> 11) & 1
+            if x.max() >= self.width or y.max() >= self.height:
+                keep = (x < self.width) & (y < self.height)
+                faults["out_of_bounds"] += keep.shape[0] - int(np.count_nonzero(keep))
+                x, y, p, ev_t = x[keep], y[keep], p[keep], ev_t[keep]
+            events = build_events(x, y, p, ev_t)
         else:
             vsel = (ev_w >> 12) == C_VECT_8
             yb = (ev_w & 0x7FF).astype(np.int32)
@@ -167,23 +173,30 @@ class LibcaerCmpDecoder:
             mask = np.full(ev_idx.shape[0], 0x100, np.int32)
             mask[vsel] = ev_w[vsel] & 0xFF
             cnt = np.bitwise_count(mask)
-            start = np.cumsum(cnt, dtype=np.int32) - cnt
+            start = np.cumsum(cnt, dtype=np.int32)
+            start -= cnt
             rep = np.repeat(np.arange(ev_idx.shape[0], dtype=np.int32), cnt)
+            tmpl = build_events(ev_x, yb, pw, ev_t)
+            events = np.take(tmpl.view(_VOID), rep).view(EVENT_DTYPE)
             g = (mask * 8 - start)[rep]
             g += np.arange(rep.shape[0], dtype=np.int32)
-            y = (yb[rep] + _BITPOS8[g]) & 0xFFFF
-            x, p, t = ev_x[rep], pw[rep], ev_t[rep]
-        keep = (x < self.width) & (y < self.height)
-        nk = int(np.count_nonzero(keep))
-        if nk != keep.shape[0]:
-            faults["out_of_bounds"] += keep.shape[0] - nk
-            x, y, p, t = x[keep], y[keep], p[keep], t[keep]
-        nb = count_backwards(t, self.last_t_ns)
-        if nb:
-            faults["time_backwards"] += nb
-        if t.shape[0]:
+            ys = events["y"]
+            ys += _BITPOS8[g]
+            if ev_x.max() >= self.width or yb.max() + 7 >= self.height:
+                keep = (events["x"] < self.width) & (ys < self.height)
+                nk = int(np.count_nonzero(keep))
+                if nk != keep.shape[0]:
+                    faults["out_of_bounds"] += keep.shape[0] - nk
+                    events = events.view(_VOID)[keep].view(EVENT_DTYPE)
+        if events.shape[0]:
+            t = events["t"]
+            if (t_all.shape[0] > 1 and bool(np.any(t_all[1:] < t_all[:-1]))) or (
+                    self.last_t_ns is not None and self.last_t_ns > int(t[0])):
+                nb = count_backwards(t, self.last_t_ns)
+                if nb:
+                    faults["time_backwards"] += nb
             self.last_t_ns = int(t[-1])
-        return Decoded(build_events(x, y, p, t), np.zeros(0, TRIGGER_DTYPE), faults)
+        return Decoded(events, np.zeros(0, TRIGGER_DTYPE), faults)
 
 
 class _FixedRecordDecoder:
