@@ -144,3 +144,19 @@ def test_errors():
     with pytest.raises(RepresentationError, match="outside"):
         pixel_index(make_events([0], [3], [1], [0]), 4, 3)
     assert issubclass(RepresentationError, ValueError)
+
+
+def test_torch_variant_matches():
+    torch = pytest.importorskip("torch")
+    from teto_ros.events.stack import exp_stack_torch
+
+    rng = np.random.default_rng(5)
+    w, h, m = 11, 6, 900
+    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m), np.arange(m))
+    for mode in ("sum", "latest"):
+        ref = exp_stack(ev, w, h, n=640, bins=7, mode=mode)
+        got = exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode)
+        assert got.dtype == torch.float32 and tuple(got.shape) == (7, h, w)
+        np.testing.assert_array_equal(got.numpy(), np.transpose(ref, (2, 0, 1)))
+        np.testing.assert_array_equal(exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode, layout="HWB").numpy(), ref)
+    assert not exp_stack_torch(ev[:0], w, h, n=8, bins=3).any()

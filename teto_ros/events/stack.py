@@ -273,3 +273,56 @@ def exp_stack(
         o += m
     scatter_add(out.reshape(-1), idx, wts)
     return out
+
+
+def exp_stack_torch(
+    events: np.ndarray,
+    width: int,
+    height: int,
+    n: int = 300_000,
+    bins: int = 10,
+    mode: str = "sum",
+    device="cpu",
+    layout: str = "BHW",
+):
+    """The same stack as :func:`exp_stack` as a float32 torch tensor on ``device``.
+
+    ``layout="BHW"`` (default, channels first as a model takes it) or ``"HWB"``. The index
+    work is done in numpy; the scatter-add (``index_add_``) runs on ``device``, so on a GPU
+    the dense stack never crosses the bus. On CPU :func:`exp_stack` is faster.
+    """
+    import torch
+
+    what = "exp_stack_torch"
+    _check_events(events, what)
+    width, height = _check_geometry(width, height, what)
+    n, bins = int(n), int(bins)
+    if n < 1 or not 1 <= bins <= 30:
+        raise RepresentationError(f"{what}: need n >= 1 and bins in 1..30, got n={n}, bins={bins}")
+    if mode not in MODES:
+        raise RepresentationError(f"{what}: mode must be one of {MODES}, got {mode!r}")
+    if layout not in ("BHW", "HWB"):
+        raise RepresentationError(f"{what}: layout must be 'BHW' or 'HWB', got {layout!r}")
+    hw = width * height
+    out = torch.zeros(bins * hw, dtype=torch.float32, device=device)
+    ev = events[-n:] if events.shape[0] > n else events
+    count = ev.shape[0]
+    if count:
+        pix = pixel_index(ev, width, height, what).astype(np.int64)
+        w = ev["polarity"].astype(np.float32) * 2.0 - 1.0
+        keep = latest_per_pixel(pix, hw) if mode == "latest" else None
+        idx_parts, w_parts = [], []
+        for c, s in enumerate(stack_sizes(n, bins, count)):  # channel-major: c * H*W + pixel
+            if s == 0:
+                continue
+            p, ww = pix[count - s:], w[count - s:]
+            if keep is not None:
+                k = keep[count - s:]
+                p, ww = p[k], ww[k]
+            idx_parts.append(p + c * hw)
+            w_parts.append(ww)
+        if idx_parts:
+            idx = torch.from_numpy(np.concatenate(idx_parts)).to(device)
+            out.index_add_(0, idx, torch.from_numpy(np.concatenate(w_parts)).to(device))
+    out = out.view(bins, height, width)
+    return out if layout == "BHW" else out.permute(1, 2, 0).contiguous()
