@@ -130,7 +130,7 @@ def _rss_mb() -> float:
         with open("/proc/self/status") as fh:
             for line in fh:
                 if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                    return int(line.split()[1]) * 1024 / 1e6
     except OSError:
         pass
     return float("nan")
@@ -350,9 +350,10 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
     mem = {
         "capacity": cap,
         "held": len(b),
-        "tracemalloc_peak_mb": round(peak / 2**20, 1),
+        "tracemalloc_peak_mb": round(peak / 1e6, 1),
         "rss_delta_mb": round(rss1 - rss0, 1),
-        "storage_mb": round(b.nbytes / 2**20, 1),
+        "units": "MB = 1e6 bytes",
+        "storage_mb": round(b.nbytes / 1e6, 1),
         "bytes_per_held_event": round(b.nbytes / cap, 2),
     }
     scale = cap / 10_000_000
