@@ -43,9 +43,16 @@ def test_packet_bounds():
     assert packet_bounds(np.zeros(0, np.int64), 0, 1000) == []
 
 
-def test_simulated_bag_round_trip(tmp_path):
+@pytest.mark.parametrize("compress", [False, True])
+def test_simulated_bag_round_trip(tmp_path, compress):
     res = simulate(make_scene("ego_objects", 96, 72, seed=2, speed=6.0), 0.03, frame_rate=100.0, contrast_on=0.1, contrast_off=0.1)
-    out = write_sim_bag(res, tmp_path / "b")
+    out = write_sim_bag(res, tmp_path / "b", compress=compress)
+    if compress:
+        from mcap.reader import make_reader
+
+        with open(next(out.glob("*.mcap")), "rb") as f:
+            chunks = make_reader(f).get_summary().chunk_indexes
+        assert chunks and all(c.compression == "zstd" for c in chunks)
     topics, ev, meta, imgs, dec = read_stream(out)
     assert set(topics) == {EVENT_TOPIC, IMAGE_TOPIC}
     assert topics[EVENT_TOPIC].msgtype == "event_camera_msgs/msg/EventPacket"

@@ -35,6 +35,7 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="scale on all scene motions")
     p.add_argument("--packet-us", type=int, default=1000, help="event packet length in microseconds")
     p.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"])
+    p.add_argument("--compress", action="store_true", help="zstd-compressed MCAP chunks (smaller bag)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at --out")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -80,6 +81,7 @@ def run(args) -> int:
         images=args.frame_rate > 0,
         overwrite=args.overwrite,
         progress=progress,
+        compress=args.compress,
     )
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     summary = {

@@ -85,11 +85,14 @@ def write_sim_bag(
     overwrite: bool = False,
     progress: bool = False,
     frame_id: str = "camera",
+    compress: bool = False,
 ) -> Path:
     """Write ``result`` (a :class:`~teto_ros.sim.esim.SimResult`) to the bag directory ``out``.
 
     Returns the bag path. Raises ``ValueError`` subclasses (from the bag writer) for a bad
-    target, e.g. an existing ``out`` without ``overwrite``.
+    target, e.g. an existing ``out`` without ``overwrite``. ``compress`` (MCAP only): rewrite
+    the file with zstd-compressed chunks (standard MCAP; ``ros2 bag`` and the project's reader
+    read it; rosbag2's own ``compression_*`` fields stay empty).
     """
     from teto_ros.io.bags import BagWriter
     from teto_ros.io.msgs import event_packet, image
@@ -133,6 +136,9 @@ def write_sim_bag(
         flush_images(2**62)
     if bar is not None:
         bar.close()
+    if compress and storage == "mcap":
+        for f in sorted(out.glob("*.mcap")):
+            recompress_mcap(f)
     gt.extra.update(
         {
             "epoch_ns": int(epoch_ns),
@@ -146,3 +152,44 @@ def write_sim_bag(
     )
     gt.save(out / GT_FILENAME)
     return out
+
+
+def recompress_mcap(path) -> Path:
+    """Rewrite an MCAP file in place (atomically) with zstd-compressed chunks, keeping the header,
+    schemas, channels (with their QoS metadata), messages (times, sequence) and metadata records."""
+    import os
+    import tempfile
+
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with open(path, "rb") as fin, os.fdopen(fd, "wb") as fout:
+            reader = make_reader(fin)
+            header = reader.get_header()
+            summary = reader.get_summary()
+            writer = Writer(fout, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+            writer.start(profile=header.profile, library=header.library)
+            schema_ids, channel_ids = {}, {}
+            for sid, sc in sorted(summary.schemas.items()):
+                schema_ids[sid] = writer.register_schema(sc.name, sc.encoding, sc.data)
+            for cid, ch in sorted(summary.channels.items()):
+                channel_ids[cid] = writer.register_channel(
+                    ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
+                )
+            for _schema, ch, msg in reader.iter_messages(log_time_order=False):
+                writer.add_message(
+                    channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, sequence=msg.sequence
+                )
+            for md in reader.iter_metadata():
+                writer.add_metadata(md.name, dict(md.metadata))
+            writer.finish()
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
