@@ -99,6 +99,18 @@ class StreamingTracker:
         self.committed = None  # (flows8, visconfs8) (1, S, 2, h, w) of the last complete window
         self.committed_start = -1
 
+    def restart_from_last(self) -> None:
+        """Make the newest frame the anchor (its features are reused: no extra encoder pass)."""
+        if self.n == 0:
+            return
+        last = self.frames[-1]
+        self.anchor = last
+        self.frames = [last]
+        self.base = 0
+        self.n = 1
+        self.committed = None
+        self.committed_start = -1
+
     @property
     def frames_since_anchor(self) -> int:
         return self.n
