@@ -204,3 +204,22 @@ def test_legacy_truncated_raw():
     assert out.faults["bad_message"] == 1
     out = sd.decode_legacy_raw(raw)                  # x = 9 >= width 4
     assert out.faults["out_of_bounds"] == 3 and out.events.shape == (0,)
+
+
+def test_fuzz_never_raises_and_counts():
+    rng = np.random.default_rng(42)
+    sd = StreamDecoder()
+    encs = ["evt3", "libcaer_cmp", "libcaer", "mono", "trigger", "evt2", ""]
+    for i in range(300):
+        n = 0 if i % 25 == 0 else int(rng.integers(0, 400))
+        raw = rng.integers(0, 256, n).astype(np.uint8)
+        m = pkt(raw, int(rng.integers(0, 50)), encoding=str(rng.choice(encs)),
+                width=int(rng.choice([0, 1, 640, 5000])), height=int(rng.choice([0, 1, 480])),
+                time_base=int(rng.integers(0, 1 << 62)))
+        out = sd.decode_message(m)
+        assert out.events.dtype.names == ("x", "y", "polarity", "t")
+        if out.events.shape[0] and m.width > 0 and m.encoding in ("evt3", "libcaer_cmp"):
+            assert out.events["x"].max() < m.width and out.events["y"].max() < m.height
+    assert sd.messages == 300
+    assert sd.faults["unknown_encoding"] > 0 and sd.faults["bad_geometry"] > 0
+    assert sd.faults["odd_byte_count"] > 0 and sd.faults["empty_message"] > 0

@@ -18,6 +18,7 @@ StreamDecoder behaviour, per message:
   ``seq`` not increasing (<= last): counted as ``seq_reset``, the decoder is re-created (driver
   restart / bag loop).
 - encoding or geometry change: decoder re-created (``reinit``).
+- ``is_bigendian`` set: counted as ``is_bigendian``, decoded as little endian anyway.
 - empty payload: ``empty_message``; unknown encoding: ``unknown_encoding``; zero geometry for
   evt3 / libcaer_cmp: ``bad_geometry``; object without the fields: ``bad_message``. Those
   messages decode to nothing.
@@ -181,6 +182,8 @@ class StreamDecoder:
             self.decoder = make_decoder(encoding, width, height)
 
         self._track_seq(seq, faults)
+        if getattr(msg, "is_bigendian", False):
+            faults["is_bigendian"] += 1      # never seen in practice; decoded as little endian
         buf = as_u8(payload)
         if buf.shape[0] == 0:
             faults["empty_message"] += 1
