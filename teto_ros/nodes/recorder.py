@@ -7,12 +7,14 @@ the ROS graph and writes them into a rosbag2 MCAP with :class:`teto_ros.io.bags.
 
 Parameters: ``out`` (bag directory to write), ``topics`` (comma-separated; default: every
 tracker_node output plus /diagnostics), ``duration_s`` (0 = until stopped), ``reliable``
-(subscribe RELIABLE, default true; best-effort otherwise).
+(subscribe RELIABLE, default true; best-effort otherwise), ``ready_file`` (written once every
+topic is subscribed, so a script can start the data flow then).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 import time
 from typing import Any
@@ -41,6 +43,7 @@ class Recorder(Node):
         topics = self.declare_parameter("topics", ",".join(DEFAULT_TOPICS)).value
         self.duration_s = float(self.declare_parameter("duration_s", 0.0).value)
         reliable = bool(self.declare_parameter("reliable", True).value)
+        self.ready_file = str(self.declare_parameter("ready_file", "").value)
         if not out:
             raise ValueError("recorder: parameter 'out' (bag path to write) is empty")
         self.wanted = [t.strip() for t in str(topics).split(",") if t.strip()]
@@ -59,6 +62,9 @@ class Recorder(Node):
             self.done = True
         missing = [t for t in self.wanted if t not in self.subs]
         if not missing:
+            if self.ready_file and not os.path.exists(self.ready_file):
+                with open(self.ready_file, "w") as fh:  # tells scripts that every topic is subscribed
+                    fh.write(",".join(self.subs) + "\n")
             return
         graph = dict(self.get_topic_names_and_types())
         for topic in missing:

@@ -96,6 +96,7 @@ class VideoComposer:
             self._tmp.unlink(missing_ok=True)
             return None
         self._writer.release()
+        os.chmod(self._tmp, 0o644)
         os.replace(self._tmp, self.path)
         return self.path
 
@@ -145,6 +146,10 @@ def read_outputs(bag: str | os.PathLike, video: str | os.PathLike | None = None,
                 if not topic.startswith(ns + "/"):
                     continue
                 name = topic[len(ns) + 1:]
+                if name == "tracks_markers":  # MarkerArray has no header
+                    if msg.markers:
+                        stamps[name].append(cv.stamp_to_ns(msg.markers[0].header.stamp))
+                    continue
                 t = cv.stamp_to_ns(msg.header.stamp)
                 stamps[name].append(t)
                 if name == "flow" and keep_flow:

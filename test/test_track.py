@@ -1,0 +1,135 @@
+"""`teto track` (offline pipeline -> bag of the node's topics + video) and the report (ROS-free)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
+
+from teto_ros.cli import main as cli_main  # noqa: E402
+from teto_ros.commands.track import run_track  # noqa: E402
+from teto_ros.io.bags import BagWriter, open_bag  # noqa: E402
+from teto_ros.nodes import conversions as cv  # noqa: E402
+from teto_ros.nodes.synthetic import SyntheticStream  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+W, H = 160, 120
+EPOCH = 1_750_000_000_000_000_000
+SMALL = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_events=3_000, max_tracks=16)
+
+
+def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
+    stream = SyntheticStream(W, H, rate_eps=200_000, packet_ms=2.0, seed=9, t0_sensor_ns=3_000_000_000)
+    with BagWriter(path, storage=storage) as w:
+        f = cv.RosbagsFactory(w.typestore)
+        w.add_topic("/dvs/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
+        if with_images:
+            w.add_topic("/cam/image", "sensor_msgs/msg/Image", qos="reliable")
+        k = 0
+        while stream.t < 3_000_000_000 + seconds * 1e9:
+            pk = stream.next_packet()
+            t = EPOCH + pk.t_first_ns
+            if with_images and k % 17 == 0:
+                w.write("/cam/image", t, cv.make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t, "cam"))
+            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket", header=cv.make_header(f, t, "dvs"),
+                                         height=H, width=W, seq=pk.seq, encoding="evt3",
+                                         events=np.frombuffer(pk.payload, np.uint8)))
+            k += 1
+
+
+def test_track_writes_node_topics_to_single_mcap_and_video(tmp_path):
+    bag = tmp_path / "in_bag"
+    make_bag(bag)
+    out = tmp_path / "tracked.mcap"
+    video = tmp_path / "tracked.mp4"
+    s = run_track(bag, out, video=video, progress=False, overrides=SMALL, rate=30.0)
+    assert out.is_file() and video.is_file()
+    assert s["event_topic"] == "/dvs/events" and s["image_topic"] == "/cam/image"
+    n = s["outputs"]
+    assert 7 <= n <= 9  # 0.3 s at 30 Hz of event time (first output one period after the first event)
+    with open_bag(out) as r:
+        types = {t.name: t.msgtype for t in r.topics}
+        counts = {t.name: t.count for t in r.topics}
+        expect = {f"/tracker_node/{t.name}": t.msgtype for t in cv.OUTPUT_TOPICS}
+        expect["/diagnostics"] = "diagnostic_msgs/msg/DiagnosticArray"
+        assert types == expect
+        assert all(counts[f"/tracker_node/{t.name}"] == n for t in cv.OUTPUT_TOPICS)
+        stamps, log_times = [], []
+        for topic, _, t_log, msg in r.messages(["/tracker_node/flow", "/tracker_node/tracks"]):
+            if topic.endswith("/flow"):
+                flow = cv.image_to_array(msg)
+                assert flow.shape == (H, W, 2) and flow.dtype == np.float32
+                stamps.append(cv.stamp_to_ns(msg.header.stamp))
+                log_times.append(t_log)
+                assert msg.header.frame_id == "dvs"
+            else:
+                rec = cv.cloud_to_records(msg)
+                assert 0 < len(rec) <= 16
+    st = np.array(stamps)
+    assert np.array_equal(st, log_times)
+    # stamps = bag epoch + output sensor times on the 30 Hz event clock (TimeSync EMA: within 1 us, as
+    # evt3 times are whole microseconds while the synthetic stamps are not)
+    d = np.diff(st)
+    assert np.all(np.abs(d - round(1e9 / 30)) < 1_000), d
+    assert st[0] > EPOCH + 3_000_000_000 and st[-1] < EPOCH + 3_400_000_000
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
+    ok, frame = cap.read()
+    assert ok and frame.shape == (H, 3 * W, 3)
+    # no temporary files left beside the outputs
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in_bag", "tracked.mcap", "tracked.mp4"]
+
+
+def test_track_cli_directory_output_sqlite_input_and_errors(tmp_path, capsys):
+    bag = tmp_path / "in_sqlite"
+    make_bag(bag, seconds=0.15, with_images=False, storage="sqlite3")
+    params = tmp_path / "p.yaml"
+    params.write_text("tracker_node:\n  ros__parameters:\n" + "".join(f"    {k}: {v}\n" for k, v in SMALL.items()))
+    out_dir = tmp_path / "out_dir"
+    rc = cli_main(["track", str(bag), "--out", str(out_dir), "--params", str(params), "--rate", "60",
+                   "--no-progress"])
+    assert rc == 0
+    assert "outputs" in capsys.readouterr().out
+    assert (out_dir / "metadata.yaml").is_file()
+    with open_bag(out_dir) as r:
+        assert r.topic("/tracker_node/flow").count >= 7  # 0.15 s at 60 Hz
+    # errors: one clear line, exit 1, nothing left behind
+    assert cli_main(["track", str(tmp_path / "nope"), "--out", str(tmp_path / "x.mcap")]) == 1
+    assert "not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracker_node:\n  ros__parameters:\n    bins: 0\n")
+    assert cli_main(["track", str(bag), "--out", str(tmp_path / "y.mcap"), "--params", str(bad)]) == 1
+    assert "bins" in capsys.readouterr().err
+    assert cli_main(["track", str(bag), "--out", str(tmp_path / "z.mcap"), "--topic", "/nope",
+                     "--no-progress"]) == 1
+    assert "/nope" in capsys.readouterr().err
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["bad.yaml", "in_sqlite", "out_dir", "p.yaml"]
+
+
+def test_track_and_report_against_sample_ground_truth(tmp_path):
+    sample = ROOT / "bags" / "sample"
+    if not (sample / "ground_truth.json").is_file():
+        pytest.skip(f"sample bag with ground truth not found at {sample}")
+    from teto_ros.nodes.report import format_summary, summarize
+
+    out = tmp_path / "s.mcap"
+    s = run_track(sample, out, progress=False, max_outputs=5, image_topic="none",
+                  overrides=dict(mask_n_wide=10_000))
+    assert s["outputs"] == 5 and s["image_topic"] is None
+    rep = summarize(out, gt_dir=sample, video=tmp_path / "v.mp4")
+    assert rep["outputs"] == 5 and rep["video_frames"] == 5
+    assert rep["output_rate_hz_event_time"] == pytest.approx(30.0, rel=1e-6)
+    acc = rep["accuracy"]
+    assert acc["flow"]["pairs"] == 4
+    epe = acc["flow"]["all"]["epe"]
+    assert np.isfinite(epe) and 0 <= epe < 3.0
+    tap = acc["tap"]
+    assert tap["queries"] > 0 and tap["frames"] == 5 and 0.0 <= tap["delta_avg"] <= 1.0
+    text = format_summary(rep)
+    assert "flow EPE" in text and "delta_avg" in text
