@@ -87,10 +87,10 @@ def view_words(buf: np.ndarray, itemsize: int, dtype, faults: Counter) -> tuple[
     n = buf.shape[0] // itemsize
     if n * itemsize != buf.shape[0]:
         faults["odd_byte_count"] += 1
-    used = buf[: n * itemsize]
-    if used.ctypes.data % itemsize:  # misaligned view: copy (numpy handles it, but be safe/fast)
-        used = used.copy()
-    return used.view(dtype), n * itemsize
+    words = buf[: n * itemsize].view(dtype)
+    if not words.flags.aligned:      # misaligned buffer: one copy keeps the decoders fast
+        words = words.copy()
+    return words, n * itemsize
 
 
 def build_events(x, y, p, t) -> np.ndarray:

@@ -54,6 +54,7 @@ _LUT_COMB = np.zeros(16, np.uint32)
 _LUT_COMB[[TIME_LOW, TIME_HIGH]] = 1
 _LUT_COMB[ADDR_Y] = 1 << 16
 CHUNK_WORDS = 1 << 15
+_KOFF = 1 << 20   # keeps packed vector keys positive (chunk increments < 2^20)
 _VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 # _BITPOS[m * 12 + k] = position of the k-th set bit of the 12-bit mask m
 _BITPOS = np.zeros(4096 * 12, np.uint16)
@@ -154,14 +155,14 @@ class Evt3Decoder:
                 self._clock(w, typ, is_time)
                 return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
 
-        hist = np.bincount(typ, minlength=16)
-        nres = int(hist[0x1] + hist[0x9] + hist[0xB] + hist[0xC] + hist[0xD])
+        hist = np.bincount(typ, minlength=16).tolist()
+        nres = hist[0x1] + hist[0x9] + hist[0xB] + hist[0xC] + hist[0xD]
         if nres:
             faults["reserved_words"] += nres
-        n_vec = int(hist[VECT_BASE_X] + hist[VECT_12] + hist[VECT_8])
+        n_vec = hist[VECT_BASE_X] + hist[VECT_12] + hist[VECT_8]
 
         # ---- clock at every time word
-        t_all = self._clock(w, typ, is_time, int(hist[TIME_HIGH]))  # [0] = clock before
+        t_all = self._clock(w, typ, is_time, hist[TIME_HIGH])  # [0] = clock before
         t_all *= 1000
         t_all += int(time_base)
         # one cumsum counts both time words (low 16 bits) and ADDR_Y words (high 16 bits)
@@ -203,25 +204,24 @@ class Evt3Decoder:
             csum = np.cumsum(inc, dtype=np.int32)             # inclusive
             csum -= inc                                        # increments before each word
             bw = np.flatnonzero(isb)
-            key = np.empty(bw.shape[0] + 1, np.int32)          # base_x - increments so far
-            key[0] = self.base_x
-            bwv = xw[bw]
-            key[1:] = (bwv & 0x7FF) - csum[bw]
-            pk = np.empty(bw.shape[0] + 1, np.uint8)
-            pk[0] = self.vpol
-            pk[1:] = (bwv >> 11) & 1
+            # per VECT_BASE_X: (polarity << 24) | (x - increments so far + 2^20); index 0 = state
+            key = np.empty(bw.shape[0] + 1, np.int32)
+            key[0] = (self.vpol << 24) | (self.base_x + _KOFF)
+            bwv = xw[bw].astype(np.int32)
+            key[1:] = ((bwv & 0x800) << 13) + (bwv & 0x7FF) + _KOFF - csum[bw]
             cb = np.cumsum(isb, dtype=np.int32)
             last = xi.shape[0] - 1
-            self.base_x = int((int(key[cb[last]]) + int(csum[last]) + int(inc[last])) & 0xFFFF)
-            self.vpol = int(pk[-1])
+            klast = int(key[cb[last]])
+            self.base_x = ((klast & 0xFFFFFF) - _KOFF + int(csum[last]) + int(inc[last])) & 0xFFFF
+            self.vpol = klast >> 24
             es = np.flatnonzero(~isb)                          # event words in the subset
             if es.shape[0]:
                 ew = xw[es]
                 et = xt[es]
                 is_ax = et == ADDR_X
-                cbe = cb[es]
-                xb = np.where(is_ax, ew & 0x7FF, (key[cbe] + csum[es]) & 0xFFFF)
-                pw = np.where(is_ax, (ew >> 11) & 1, pk[cbe])
+                ke = key[cb[es]]
+                xb = np.where(is_ax, ew & 0x7FF, ((ke & 0xFFFFFF) + csum[es] - _KOFF) & 0xFFFF)
+                pw = np.where(is_ax, (ew >> 11) & 1, ke >> 24)
                 mask = (ew & _LUT_VMASK[et]) | is_ax            # ADDR_X: mask 1
                 c = cs[xi[es]]
                 # per-word template events, then one gather expands the vectors
