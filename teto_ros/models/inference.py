@@ -99,6 +99,22 @@ class StreamingTracker:
         self.committed = None  # (flows8, visconfs8) (1, S, 2, h, w) of the last complete window
         self.committed_start = -1
 
+    def prime(self, features: list[torch.Tensor]) -> None:
+        """Start the stream from already encoded frames (features[0] is the anchor) as if they
+        had been pushed, without window updates (benchmarks use it to reach the steady state;
+        the next push runs a normal step)."""
+        if not features or self.padder is None:
+            raise ValueError("StreamingTracker.prime: needs a padder (set by push or assign) and >= 1 frame")
+        self.anchor = features[0]
+        ind = window_starts(len(features) + 1, self.S, self.stride)[-1]
+        if ind != 0:
+            raise ValueError(f"StreamingTracker.prime: at most {self.S - 1} frames (one window)")
+        self.frames = list(features)
+        self.base = 0
+        self.n = len(features)
+        self.committed = None
+        self.committed_start = -1
+
     def restart_from_last(self) -> None:
         """Make the newest frame the anchor (its features are reused: no extra encoder pass)."""
         if self.n == 0:
