@@ -38,22 +38,10 @@ RESERVED_TYPES = (0x1, 0x9, 0xB, 0xC, 0xD)
 ROLLOVER_TOLERANCE = 10
 _IGNORED = 0x7  # CONTINUED_4: used to blank words dropped before sync
 
-_RESERVED_BITS = np.uint16(sum(1 << k for k in RESERVED_TYPES))
-_LUT_TIME = np.zeros(16, bool)
-_LUT_TIME[[TIME_LOW, TIME_HIGH]] = True
-_LUT_EV = np.zeros(16, bool)
-_LUT_EV[[ADDR_X, VECT_12, VECT_8]] = True
-_LUT_VEC = np.zeros(16, bool)
-_LUT_VEC[[VECT_BASE_X, VECT_12, VECT_8]] = True
-_LUT_RES = np.zeros(16, bool)
-_LUT_RES[list(RESERVED_TYPES)] = True
 _LUT_INC = np.zeros(16, np.int32)
 _LUT_INC[VECT_12] = 12
 _LUT_INC[VECT_8] = 8
-_LUT_COMB = np.zeros(16, np.uint32)
-_LUT_COMB[[TIME_LOW, TIME_HIGH]] = 1
-_LUT_COMB[ADDR_Y] = 1 << 16
-CHUNK_WORDS = 1 << 15
+CHUNK_WORDS = 1 << 15   # decode in cache-sized chunks; per-chunk counters fit in 16 bits
 _KOFF = 1 << 20   # keeps packed vector keys positive (chunk increments < 2^20)
 _VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 # _BITPOS[m * 12 + k] = position of the k-th set bit of the 12-bit mask m
@@ -65,11 +53,6 @@ del _m, _pos
 _LUT_VMASK = np.zeros(16, np.uint16)
 _LUT_VMASK[VECT_12] = 0xFFF
 _LUT_VMASK[VECT_8] = 0xFF
-_LUT_MASK = np.zeros(16, np.uint16)
-_LUT_MASK[ADDR_X] = 0  # ADDR_X handled apart
-_LUT_MASK[VECT_12] = 0xFFF
-_LUT_MASK[VECT_8] = 0xFF
-
 
 class Evt3Decoder:
     """Stateful evt3 decoder: feed the messages of one topic in order."""
@@ -229,11 +212,11 @@ class Evt3Decoder:
                 cnt = np.bitwise_count(mask)
                 start = np.cumsum(cnt, dtype=np.int32)
                 start -= cnt
-                rep = np.repeat(np.arange(es.shape[0], dtype=np.int32), cnt)
-                events = np.take(tmpl.view(_VOID), rep).view(EVENT_DTYPE)   # fast raw gather
+                # repeat each word's template record once per set bit (raw void records: fast)
+                events = np.repeat(tmpl.view(_VOID), cnt).view(EVENT_DTYPE)
                 # bit position of the k-th set bit of the word's mask, from a lookup table
-                gk = (mask * 12 - start)[rep]
-                gk += np.arange(rep.shape[0], dtype=np.int32)
+                gk = np.repeat(mask * 12 - start, cnt)
+                gk += np.arange(gk.shape[0], dtype=np.int32)
                 xs = events["x"]
                 xs += _BITPOS[gk]
                 if (xb.max() + 11 >= self.width) or (tmpl["y"].max() >= self.height):
