@@ -223,3 +223,14 @@ def test_fuzz_never_raises_and_counts():
     assert sd.messages == 300
     assert sd.faults["unknown_encoding"] > 0 and sd.faults["bad_geometry"] > 0
     assert sd.faults["odd_byte_count"] > 0 and sd.faults["empty_message"] > 0
+
+
+def test_legacy_time_backwards_counted_and_kept():
+    ts = _legacy_store(False)
+    E, A = ts.types["dvs_msgs/msg/Event"], ts.types["dvs_msgs/msg/EventArray"]
+    T, H = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
+    evs = [E(x=1, y=1, ts=T(sec=2, nanosec=0), polarity=True),
+           E(x=2, y=1, ts=T(sec=1, nanosec=0), polarity=False)]
+    m = A(header=H(stamp=T(sec=3, nanosec=0), frame_id=""), height=4, width=4, events=evs)
+    out = StreamDecoder().decode_message(m)
+    assert out.faults["time_backwards"] == 1 and out.events["t"].tolist() == [2 * 10**9, 10**9]

@@ -24,6 +24,16 @@ StreamDecoder behaviour, per message:
   messages decode to nothing.
 - ``strict=True``: any fault of the kinds in ``STRICT_FAULTS`` raises :class:`DecodeError`
   naming encoding, seq and (where it can be located) the byte offset.
+
+"Time going backwards" (fault ``time_backwards``; the events are always KEPT, in stream order):
+
+| encoding | counted when |
+| --- | --- |
+| evt3 | a CD event is earlier than the previous CD event of the topic (TIME_HIGH stepping back within the 10-unit rollover tolerance, TIME_LOW stepping back) |
+| libcaer_cmp | a CD event is earlier than the previous one (inside the message or against the previous message's last event) |
+| libcaer | a message's first event is earlier than the previous message's last event (decreases inside a message are rollovers: +2^31 us) |
+| mono, trigger | an event is earlier than the previous one (also across messages) |
+| legacy arrays | an event is earlier than the previous one (also across messages) |
 """
 
 from __future__ import annotations
@@ -32,7 +42,8 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import DecodeError, Decoded, EncodeError, as_u8, empty_decoded
+from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, count_backwards,
+                           empty_decoded)
 from .evt3 import Evt3Decoder, Evt3Encoder, encode_evt3
 from .legacy import (LegacyArray, decode_legacy, is_legacy_msg, legacy_events_from_msg,
                      parse_legacy_cdr, parse_legacy_ros1)
@@ -127,6 +138,7 @@ class StreamDecoder:
         self.last_seq: int | None = None
         self.last_stamp_ns: int | None = None
         self.timesync = TimeSync(alpha)
+        self._legacy_last_t: int | None = None
 
     # ------------------------------------------------------------------------------------
     def _fault(self, faults: Counter, kind: str, n: int = 1, *, seq=None, offset=None,
@@ -246,6 +258,11 @@ class StreamDecoder:
             faults["empty_message"] += 1
         out = decode_legacy(events, width, height)
         faults.update(out.faults)
+        if out.events.shape[0]:
+            nb = count_backwards(out.events["t"], self._legacy_last_t)
+            if nb:
+                faults["time_backwards"] += nb
+            self._legacy_last_t = int(out.events["t"][-1])
         if self.strict and out.faults.get("out_of_bounds"):
             self.faults.update(faults)
             raise DecodeError(f"out of bounds ({out.faults['out_of_bounds']}x) for "

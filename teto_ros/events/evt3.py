@@ -297,11 +297,12 @@ class Evt3Encoder:
     consecutive packets (time words are only emitted when the time changes, ADDR_Y only when y
     changes, also across packets). Events (and triggers) must be in non-decreasing time order,
     times >= 0 ns, with ``x, y < 2048``. Event time is sensor time: ``t_us = t_ns // 1000``
-    (sub-µs parts are lost). Consecutive events with equal time, y and polarity and increasing x
-    (gaps < 12) of three or more become VECT_BASE_X + VECT_12 words (the last block VECT_8 when
-    it fits); others become ADDR_X. Within equal times, triggers follow the CD events of that
-    time in the packet... (they are merged by stable sort on time, events first).
-    The decoder's output order equals the input order.
+    (sub-µs parts are lost). Runs of three or more consecutive events with equal time, y and
+    polarity and increasing x (gaps < 12) become VECT_BASE_X + VECT_12 words (the last block
+    VECT_8 when it fits); the others become ADDR_X. Triggers are merged in by time (stable:
+    at equal times after the CD events of the packet). Forward time jumps are written as
+    TIME_HIGH steps of at most 2048 units so every rollover is seen by a decoder. The decoder's
+    output order equals the input order.
     """
 
     def __init__(self):
