@@ -122,7 +122,7 @@ def test_large_payload_chunks_equal_one_shot():
     a = Evt3Decoder(1280, 720).decode(ws.tobytes())
     old = evt3.CHUNK_WORDS
     try:
-        evt3.CHUNK_WORDS = 1 << 20
+        evt3.CHUNK_WORDS = 777          # other chunk boundaries: state must carry over exactly
         b = Evt3Decoder(1280, 720).decode(ws.tobytes())
     finally:
         evt3.CHUNK_WORDS = old

@@ -121,3 +121,21 @@ def test_trigger_encoding():
     out = make_decoder("trigger").decode(q.tobytes(), 1000)
     assert out.triggers.tolist() == [(1030, 2, 1), (1040, 5, 0)]
     assert out.events.shape == (0,)
+
+
+def test_libcaer_cmp_large_message_chunked_equals_one_shot():
+    from teto_ros.events import libcaer
+    rng = np.random.default_rng(8)
+    n = 60_000
+    ev = make_events(rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n),
+                     TB + np.sort(rng.integers(0, 10_000_000, n)) * 1000)
+    raw = encode_libcaer_cmp(ev, TB)
+    assert len(raw) // 2 > libcaer.CHUNK_WORDS
+    a = make_decoder("libcaer_cmp", 640, 480).decode(raw, TB)
+    old = libcaer.CHUNK_WORDS
+    try:
+        libcaer.CHUNK_WORDS = 777
+        b = make_decoder("libcaer_cmp", 640, 480).decode(raw, TB)
+    finally:
+        libcaer.CHUNK_WORDS = old
+    assert np.array_equal(a.events, ev) and np.array_equal(b.events, ev)
