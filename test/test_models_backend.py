@@ -94,3 +94,18 @@ def test_cpu_degradation(ckpt, caplog):
     assert "skipped" not in o2.timing
     assert o0.flow.shape == o2.flow.shape == (H, W, 2)  # outputs at the sensor resolution
     assert est.stream.frames_since_anchor == 2
+
+
+def test_bench_model_registration_and_sizes():
+    import argparse
+
+    from teto_ros.bench import model as bench_model
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="target")
+    bench_model.register(sub)
+    args = parser.parse_args(["model", "--json", "--sizes", "384x512,480x640", "--device", "cpu"])
+    assert args.func is bench_model.run and args.json and args.device == "cpu"
+    assert bench_model._parse_sizes(args.sizes) == [(384, 512), (480, 640)]
+    with pytest.raises(ValueError, match="HEIGHTxWIDTH"):
+        bench_model._parse_sizes("384by512")
