@@ -298,18 +298,21 @@ def _ego_motion(rng, w, h, k, speed):
     )
 
 
-def _object(rng, i, w, h, k, speed, tex_seed):
+def _object(rng, i, n, w, h, k, speed, tex_seed, base_phi):
     a = k * rng.uniform(45, 95)
     b = a * rng.uniform(0.55, 1.0)
-    cx = rng.uniform(0.25, 0.75) * w
-    cy = rng.uniform(0.25, 0.75) * h
-    ang = rng.uniform(0, 2 * np.pi)
-    v = speed * k * rng.uniform(40, 110)
+    # centres spread on a jittered ellipse around the frame centre; drift roughly across the
+    # frame (towards the centre +- 60 deg) so objects pass each other and occlude; bounded wobble
+    phi = base_phi + 2 * np.pi * (i + rng.uniform(-0.2, 0.2)) / max(n, 1)
+    cx = 0.5 * w + np.cos(phi) * rng.uniform(0.15, 0.28) * w
+    cy = 0.5 * h + np.sin(phi) * rng.uniform(0.15, 0.28) * h
+    ang = math.atan2(0.5 * h - cy, 0.5 * w - cx) + rng.uniform(-np.pi / 3, np.pi / 3)
+    v = speed * k * rng.uniform(15, 45)
     motion = AffineMotion(
         pivot=(float(cx), float(cy)),
         velocity=(v * math.cos(ang), v * math.sin(ang)),
-        amplitude=(speed * k * rng.uniform(15, 40), speed * k * rng.uniform(15, 40)),
-        frequency_hz=float(rng.uniform(0.4, 0.9)),
+        amplitude=(speed * k * rng.uniform(30, 70), speed * k * rng.uniform(30, 70)),
+        frequency_hz=float(rng.uniform(0.3, 0.6)),
         phase=(float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(0, 2 * np.pi))),
         omega=speed * float(rng.choice([-1, 1]) * rng.uniform(0.2, 0.8)),
         rot_amplitude=speed * float(rng.uniform(0.0, 0.1)),
@@ -380,6 +383,7 @@ def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, s
         n_obj = int(overrides.get("n_objects", int(rng.integers(2, 4))))
         if n_obj < 0 or n_obj > 15:
             raise SceneError(f"make_scene: n_objects must be in 0..15, got {n_obj}")
+        base_phi = float(rng.uniform(0, 2 * np.pi))
         for i in range(n_obj):
-            layers.append(_object(rng, i, width, height, k, obj_speed, tex_seeds[1 + i]))
+            layers.append(_object(rng, i, n_obj, width, height, k, obj_speed, tex_seeds[1 + i], base_phi))
     return Scene(width=width, height=height, layers=layers, name=name, seed=seed, meta={"overrides": dict(overrides)})
