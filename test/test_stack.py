@@ -160,3 +160,21 @@ def test_torch_variant_matches():
         np.testing.assert_array_equal(got.numpy(), np.transpose(ref, (2, 0, 1)))
         np.testing.assert_array_equal(exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode, layout="HWB").numpy(), ref)
     assert not exp_stack_torch(ev[:0], w, h, n=8, bins=3).any()
+
+
+def test_exp_stacker_equals_exp_stack_over_sliding_windows():
+    from teto_ros.events.stack import ExpStacker
+
+    rng = np.random.default_rng(9)
+    w, h, m = 13, 9, 3000
+    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m), np.arange(m))
+    for mode in ("sum", "latest"):
+        st = ExpStacker(w, h, n=512, bins=6, mode=mode)
+        assert st.shape == (h, w, 6)
+        for a in (0, 400, 450, 2000, 2990):  # overlapping, disjoint and short windows
+            got = st(ev[a:a + 700])
+            assert not got.flags.writeable
+            np.testing.assert_array_equal(got, exp_stack(ev[a:a + 700], w, h, n=512, bins=6, mode=mode))
+        assert not st(ev[:0]).any()
+    with pytest.raises(RepresentationError, match="outside"):
+        st(make_events([w], [0], [1], [0]))

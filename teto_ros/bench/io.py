@@ -293,7 +293,7 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
 
 # --------------------------------------------------------------------- representation benches
 def _bench_exp_stack(args, buf, w: int, h: int) -> dict:
-    from teto_ros.events.stack import exp_stack
+    from teto_ros.events.stack import ExpStacker, exp_stack
 
     n, bins = 300_000, 10
     ev = buf.latest(n)
@@ -301,6 +301,12 @@ def _bench_exp_stack(args, buf, w: int, h: int) -> dict:
     reused = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins, out=out), args.repeats)
     fresh = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins), max(5, args.repeats // 3))
     latest = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins, mode="latest", out=out), max(5, args.repeats // 3))
+    stacker = ExpStacker(w, h, n=n, bins=bins)
+    held = buf.view()
+    step = max(1, (held.shape[0] - n) // 16)
+    wins = [held[i:i + n] for i in range(0, max(1, held.shape[0] - n), step)][:16]  # sliding windows
+    it = iter(range(10**9))
+    stk = _timed(lambda: stacker(wins[next(it) % len(wins)]), max(5, args.repeats // 3))
     # floor: zeroing the (H, W, B) float32 output alone
     from teto_ros.events.stack import _zero
 
@@ -310,6 +316,9 @@ def _bench_exp_stack(args, buf, w: int, h: int) -> dict:
     res["fresh_output"] = _ms_stats(fresh)
     res["latest_mode"] = _ms_stats(latest)
     res["zero_output_floor"] = _ms_stats(zero)
+    res["exp_stacker_sliding"] = _ms_stats(stk)
+    res["exp_stacker_sliding"]["note"] = "ExpStacker (clears only its previous entries) over sliding windows"
+
     res.update(_judge_low(res["median_ms"], "exp_stack_ms"))
     res["p95_within_limit"] = bool(res["p95_ms"] <= GOALS["exp_stack_ms"][1])
     _log(args, f"exp_stack: median {res['median_ms']} ms, p95 {res['p95_ms']} ms")

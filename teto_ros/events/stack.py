@@ -197,23 +197,7 @@ def scatter_add(flat_out: np.ndarray, idx: np.ndarray, weights: np.ndarray) -> N
         np.add.at(flat_out, idx, weights.astype(flat_out.dtype, copy=False))
 
 
-def exp_stack(
-    events: np.ndarray,
-    width: int,
-    height: int,
-    n: int = 300_000,
-    bins: int = 10,
-    mode: str = "sum",
-    out: np.ndarray | None = None,
-) -> np.ndarray:
-    """The exponential event stack ``(H, W, B)`` float32 of the newest ``n`` of ``events``.
-
-    ``events``: EVENT_DTYPE array, oldest first (the events before the stack time t).
-    ``out``: optional preallocated ``(H, W, B)`` float32 C-contiguous array to fill
-    (avoids fresh-page faults; it is zeroed first). See the module doc for the definition.
-    """
-    what = "exp_stack"
-    _check_events(events, what)
+def _check_params(what: str, width, height, n, bins, mode) -> tuple[int, int, int, int]:
     width, height = _check_geometry(width, height, what)
     n, bins = int(n), int(bins)
     if n < 1:
@@ -222,20 +206,16 @@ def exp_stack(
         raise RepresentationError(f"{what}: bins must be in 1..30, got {bins}")
     if mode not in MODES:
         raise RepresentationError(f"{what}: mode must be one of {MODES}, got {mode!r}")
-    shape = (height, width, bins)
-    if out is None:
-        out = np.zeros(shape, dtype=np.float32)  # calloc: the kernel zero-fills pages on first touch
-    elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-        raise RepresentationError(
-            f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}"
-        )
-    else:
-        _zero(out)
+    return width, height, n, bins
+
+
+def _stack_entries(events, width: int, height: int, n: int, bins: int, mode: str, what: str):
+    """(flat index into the (H, W, B) output, float32 weight) pairs of the stack, event-major."""
     ev = events[-n:] if events.shape[0] > n else events
     count = ev.shape[0]
-    if count == 0:
-        return out
     pix = pixel_index(ev, width, height, what)
+    if count == 0:
+        return pix, np.empty(0, dtype=np.float32)
     w = ev["polarity"].astype(np.float32)
     w *= 2.0
     w -= 1.0
@@ -271,8 +251,74 @@ def exp_stack(
             np.add(p, c, out=iv[:, c - j])
             wv[:, c - j] = ww
         o += m
+    return idx, wts
+
+
+def exp_stack(
+    events: np.ndarray,
+    width: int,
+    height: int,
+    n: int = 300_000,
+    bins: int = 10,
+    mode: str = "sum",
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """The exponential event stack ``(H, W, B)`` float32 of the newest ``n`` of ``events``.
+
+    ``events``: EVENT_DTYPE array, oldest first (the events before the stack time t).
+    ``out``: optional preallocated ``(H, W, B)`` float32 C-contiguous array to fill
+    (avoids fresh-page faults; it is zeroed first). See the module doc for the definition.
+    For repeated stacks of one stream, :class:`ExpStacker` is faster.
+    """
+    what = "exp_stack"
+    _check_events(events, what)
+    width, height, n, bins = _check_params(what, width, height, n, bins, mode)
+    shape = (height, width, bins)
+    if out is None:
+        out = np.zeros(shape, dtype=np.float32)  # calloc: the kernel zero-fills pages on first touch
+    elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise RepresentationError(
+            f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}"
+        )
+    else:
+        _zero(out)
+    idx, wts = _stack_entries(events, width, height, n, bins, mode, what)
     scatter_add(out.reshape(-1), idx, wts)
     return out
+
+
+class ExpStacker:
+    """Repeated :func:`exp_stack` for one geometry, clearing only what it wrote last time.
+
+    ``stacker(events)`` returns a **read-only** ``(H, W, B)`` float32 view of the stacker's own
+    output, valid until the next call (copy it to keep it). Instead of zeroing the whole
+    37 MB output (a full memory pass), the entries written by the previous call are reset
+    (about ``2 n`` scattered writes to lines that are usually still cached), which is what
+    makes it faster when memory bandwidth is the limit. The values equal ``exp_stack``'s.
+    """
+
+    def __init__(self, width: int, height: int, n: int = 300_000, bins: int = 10, mode: str = "sum") -> None:
+        self.width, self.height, self.n, self.bins = _check_params("ExpStacker", width, height, n, bins, mode)
+        self.mode = mode
+        self._out = np.zeros((self.height, self.width, self.bins), dtype=np.float32)
+        self._flat = self._out.reshape(-1)
+        self._written: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self._out.shape
+
+    def __call__(self, events: np.ndarray) -> np.ndarray:
+        what = "ExpStacker"
+        _check_events(events, what)
+        idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins, self.mode, what)
+        if self._written is not None:
+            self._flat[self._written] = 0.0
+        scatter_add(self._flat, idx, wts)
+        self._written = idx
+        view = self._out.view()
+        view.flags.writeable = False
+        return view
 
 
 def exp_stack_torch(
