@@ -335,3 +335,53 @@ def test_ground_truth_save_load(tmp_path):
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(GroundTruthError, match="not valid JSON"):
         load_ground_truth(tmp_path / "bad.json")
+
+
+# --------------------------------------------------------------------------- generator, by hand
+
+
+def _gen(h=1, w=1, **kw):
+    from teto_ros.sim.esim import EventGenerator, SimConfig
+
+    cfg = SimConfig(**{**dict(contrast_sigma=0.0, refractory_s=0.0, noise_rate_hz=0.0), **kw}).validate()
+    return EventGenerator(h, w, cfg, np.random.default_rng(0))
+
+
+def test_generator_multiple_crossings_per_step_hand_computed():
+    g = _gen(contrast_on=0.2, contrast_off=0.2)
+    g.reset(np.zeros(1), 0.0)
+    idx, pol, t = g.step(np.array([1.0]), 1e-3)  # 5 ON crossings at 0.2, 0.4, ... 1.0 ms
+    np.testing.assert_array_equal(pol, [1] * 5)
+    np.testing.assert_allclose(t, [0.2e-3, 0.4e-3, 0.6e-3, 0.8e-3, 1.0e-3], atol=1e-12)
+    g = _gen(contrast_on=0.2, contrast_off=0.2)
+    g.reset(np.zeros(1), 0.0)
+    _, pol, t = g.step(np.array([-0.5]), 1e-3)  # OFF at -0.2, -0.4: 0.4 ms, 0.8 ms; ref -> -0.4
+    np.testing.assert_array_equal(pol, [0, 0])
+    np.testing.assert_allclose(t, [0.4e-3, 0.8e-3], atol=1e-12)
+    _, pol, t = g.step(np.array([0.0]), 2e-3)  # back up: ON at -0.2 (1.6 ms) and 0.0 (2.0 ms)
+    np.testing.assert_array_equal(pol, [1, 1])
+    np.testing.assert_allclose(t, [1.6e-3, 2.0e-3], atol=1e-12)
+    _, _, t = g.step(np.array([0.15]), 3e-3)  # below the next level 0.2: nothing
+    assert t.size == 0
+
+
+def test_generator_refractory_hand_computed():
+    # crossings every 0.1 ms over 1 ms (10 of them); refractory 0.25 ms keeps 0.1, 0.4, 0.7, 1.0 ms
+    g = _gen(contrast_on=0.1, contrast_off=0.1, refractory_s=0.25e-3)
+    g.reset(np.zeros(1), 0.0)
+    _, _, t = g.step(np.array([1.0]), 1e-3)
+    np.testing.assert_allclose(t, [0.1e-3, 0.4e-3, 0.7e-3, 1.0e-3], atol=1e-9)
+    # the dead time carries over to the next step: next crossings 1.1, 1.2, ...; first allowed >= 1.25 ms
+    _, _, t = g.step(np.array([2.0]), 2e-3)
+    np.testing.assert_allclose(t, [1.3e-3, 1.6e-3, 1.9e-3], atol=1e-9)
+
+
+def test_per_pixel_contrast_spread():
+    g = _gen(h=100, w=100, contrast_on=0.2, contrast_off=0.3, contrast_sigma=0.04)
+    assert abs(g.c_on.mean() - 0.2) < 0.003 and abs(g.c_on.std() - 0.04) < 0.003
+    assert abs(g.c_off.mean() - 0.3) < 0.003 and g.c_on.min() >= 0.01
+    g.reset(np.zeros(10_000), 0.0)
+    idx, pol, _ = g.step(np.ones(10_000), 1e-3)
+    counts = np.bincount(idx, minlength=10_000)
+    np.testing.assert_array_equal(counts, np.floor(1.0 / g.c_on))
+    assert np.all(pol == 1)
