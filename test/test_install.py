@@ -423,3 +423,31 @@ def test_ros2_shim_run_and_pkg_resolve_like_ros2(built, tmp_path):
     assert out.returncode == 2 and "package 'no_such_pkg' not found in the ament index" in out.stderr
     out = run("launch", "teto_ros", "tracker.launch.py")
     assert out.returncode == 2 and "needs a real ROS 2 install" in out.stderr
+
+
+def test_teto_env_sh_from_a_bare_environment(tmp_path):
+    """install/teto_env.sh alone (in an `env -i` shell) gives rclpy, the messages and the executables."""
+    env_sh = REPO / "install" / "teto_env.sh"
+    if not env_sh.is_file():
+        pytest.skip(f"{env_sh} not generated: run scripts/setup.sh")
+    script = f"""
+set -eu
+. "{env_sh}"
+. "{env_sh}"   # sourcing twice adds nothing twice
+python -c 'import rclpy; from event_camera_msgs.msg import EventPacket; from dvs_msgs.msg import EventArray; print("import-ok")'
+command -v tracker_node bag_player teto
+teto --version
+echo "PATH=$PATH"
+echo "RMW=$RMW_IMPLEMENTATION RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
+"""
+    out = subprocess.run(["env", "-i", f"HOME={tmp_path}", "PATH=/usr/bin:/bin", "bash", "-c", script],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    assert "import-ok" in lines
+    install = REPO / "install"
+    for exe in ("tracker_node", "bag_player", "teto"):
+        assert str(install / "lib" / "teto_ros" / exe) in lines
+    path = next(line for line in lines if line.startswith("PATH=")).removeprefix("PATH=").split(":")
+    assert len(path) == len(set(path)), f"duplicate PATH entries after sourcing twice: {path}"
+    assert "RMW=rmw_fastrtps_cpp RANGE=LOCALHOST" in lines
