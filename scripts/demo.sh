@@ -11,7 +11,8 @@
 #      (flow EPE, TAP delta_avg). The summary is also written to out/summary.txt / .json.
 #
 # Environment knobs: TETO_DEMO_BAG (default bags/sample), TETO_DEMO_RATE (playback rate,
-# default 1.0), TETO_DEMO_DOMAIN (ROS_DOMAIN_ID, default 42), TETO_DEMO_OUT (default out).
+# default 0.25: slow motion, so that a 2-core CPU estimates and renders most of the 30 Hz
+# outputs; 1.0 = real time, the node then coalesces what it cannot keep up with), TETO_DEMO_DOMAIN (ROS_DOMAIN_ID, default 42), TETO_DEMO_OUT (default out).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -26,7 +27,7 @@ export ROS_DOMAIN_ID="${TETO_DEMO_DOMAIN:-42}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 PY="$ROOT/.venv/bin/python"
 BAG="${TETO_DEMO_BAG:-bags/sample}"
-RATE="${TETO_DEMO_RATE:-1.0}"
+RATE="${TETO_DEMO_RATE:-0.25}"
 OUT="${TETO_DEMO_OUT:-out}"
 
 echo "== teto_ros demo: bag_player -> tracker_node -> recorder over DDS (domain $ROS_DOMAIN_ID) =="

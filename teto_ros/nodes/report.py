@@ -136,6 +136,7 @@ def read_outputs(bag: str | os.PathLike, video: str | os.PathLike | None = None,
         diags: list[dict[str, str]] = []
         frames: dict[int, dict[str, np.ndarray]] = defaultdict(dict)
         composer = VideoComposer(video, fps, VIDEO_LABELS) if video else None
+        panels = [p for p in VIDEO_PANELS if f"{ns}/{p}" in counts]
         flushed = -1
         try:
             for topic, _, _, msg in reader.messages():
@@ -156,14 +157,15 @@ def read_outputs(bag: str | os.PathLike, video: str | os.PathLike | None = None,
                     flows[t] = cv.image_to_array(msg)
                 elif name == "tracks":
                     tracks[t] = cv.cloud_to_records(msg)
-                elif composer is not None and name in VIDEO_PANELS:
+                elif composer is not None and name in VIDEO_PANELS and t > flushed:
                     frames[t][name] = cv.image_to_array(msg)
-                    # frames arrive grouped by stamp; write those older than the newest stamp
-                    done = [s for s in frames if s < t and s > flushed]
-                    for s in sorted(done):
-                        composer.add([frames[s].get(p) for p in VIDEO_PANELS])
-                        del frames[s]
-                        flushed = s
+                    # a frame is written once all its panels are in (recorders interleave topics);
+                    # older incomplete frames are written first, in stamp order
+                    if all(p in frames[t] for p in panels):
+                        for s in sorted(k for k in frames if k <= t):
+                            composer.add([frames[s].get(p) for p in VIDEO_PANELS])
+                            del frames[s]
+                        flushed = t
             if composer is not None:
                 for s in sorted(frames):
                     composer.add([frames[s].get(p) for p in VIDEO_PANELS])
