@@ -385,3 +385,19 @@ def test_per_pixel_contrast_spread():
     counts = np.bincount(idx, minlength=10_000)
     np.testing.assert_array_equal(counts, np.floor(1.0 / g.c_on))
     assert np.all(pol == 1)
+
+
+def test_objects_only_events_fire_on_the_moving_objects():
+    """Static background: (noise-free) events come only from where the GT mask says objects are."""
+    sc = make_scene("objects_only", 160, 120, seed=1, speed=3.0)
+    res = simulate(sc, 0.1, noise_rate_hz=0.0, frame_rate=0)
+    gt = res.gt
+    ev = res.events
+    assert ev.size > 2000
+    union = np.zeros((120, 160), bool)
+    for t in np.linspace(gt.t_start_ns, gt.t_end_ns, 21).astype(np.int64):
+        union |= gt.moving_mask(int(t))
+    union = cv2.dilate(union.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    inside = union[ev["y"], ev["x"]].mean()
+    assert inside > 0.995, inside
+    assert union.mean() < 0.6
