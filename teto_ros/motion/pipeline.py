@@ -538,7 +538,15 @@ class TrackingPipeline:
         if "flow_viz" in render:
             from teto_ros.motion.flowviz import flow_to_rgb
 
-            flow_viz = flow_to_rgb(motion.flow)
+            # the colour wheel is rendered at <= 320 px wide and upscaled (nearest): 4-16x cheaper
+            step = max(1, w // 320)
+            if step > 1:
+                import cv2
+
+                small = flow_to_rgb(np.ascontiguousarray(motion.flow[::step, ::step]))
+                flow_viz = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+            else:
+                flow_viz = flow_to_rgb(motion.flow)
         if "tracks_viz" in render:
             from teto_ros.motion.flowviz import draw_tracks
 

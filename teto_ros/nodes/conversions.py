@@ -367,6 +367,15 @@ class RosbagsFactory:
             raise ConversionError(f"{full} has no field(s) {sorted(fields)}")
         return cls(**kwargs)
 
+    def points(self, xyz: np.ndarray) -> list:
+        """geometry_msgs/Point list from an (N, 3) array (fast path, no per-field defaults)."""
+        cls = self.typestore.types["geometry_msgs/msg/Point"]
+        return [cls(x, y, z) for x, y, z in np.asarray(xyz, np.float64).tolist()]
+
+    def colors(self, rgba: np.ndarray) -> list:
+        cls = self.typestore.types["std_msgs/msg/ColorRGBA"]
+        return [cls(r, g, b, a) for r, g, b, a in np.asarray(rgba, np.float64).tolist()]
+
     def serialize(self, msg: Any, typename: str) -> bytes:
         return bytes(self.typestore.serialize_cdr(msg, _full_type(typename)))
 
@@ -397,6 +406,14 @@ class RclpyFactory:
 
     def __call__(self, typename: str, **fields: Any) -> Any:
         return self.cls(typename)(**fields)
+
+    def points(self, xyz: np.ndarray) -> list:
+        cls = self.cls("geometry_msgs/msg/Point")
+        return [cls(x=x, y=y, z=z) for x, y, z in np.asarray(xyz, np.float64).tolist()]
+
+    def colors(self, rgba: np.ndarray) -> list:
+        cls = self.cls("std_msgs/msg/ColorRGBA")
+        return [cls(r=r, g=g, b=b, a=a) for r, g, b, a in np.asarray(rgba, np.float32).tolist()]
 
 
 # --------------------------------------------------------------------------- builders
@@ -466,38 +483,44 @@ def make_track_markers(
     def color(c, a=1.0):
         return factory("std_msgs/msg/ColorRGBA", r=float(c[0]), g=float(c[1]), b=float(c[2]), a=float(a))
 
-    def point(x, y):
-        return factory("geometry_msgs/msg/Point", x=float(x) * scale, y=float(y) * scale, z=0.0)
+    def xyz(xy):
+        xy = np.asarray(xy, np.float64).reshape(-1, 2) * scale
+        return np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1)
 
     markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3)]
     vis = rec[rec["visible"] > 0]
     cols = track_colors(vis["id"])
+    rgba = np.concatenate([cols, np.ones((len(cols), 1))], axis=1) if len(cols) else np.zeros((0, 4))
     markers.append(
         factory(
             "visualization_msgs/msg/Marker",
             header=header, ns="tracks", id=1, type=8, action=0, pose=identity,
             scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale, y=point_size * scale, z=0.0),
             color=color((1, 1, 1)), lifetime=lifetime,
-            points=[point(x, y) for x, y in zip(vis["x"].tolist(), vis["y"].tolist())],
-            colors=[color(c) for c in cols],
+            points=factory.points(xyz(np.stack([vis["x"], vis["y"]], axis=1))),
+            colors=factory.colors(rgba),
         )
     )
     if history:
-        pts, pcols = [], []
-        for tid, c in zip(vis["id"].tolist(), cols):
+        segs, seg_cols = [], []
+        for tid, c in zip(vis["id"].tolist(), rgba):
             h = history.get(int(tid))
             if h is None or len(h) < 2:
                 continue
             h = np.asarray(h, dtype=np.float64)
-            for a, b in zip(h[:-1], h[1:]):
-                pts += [point(*a), point(*b)]
-                pcols += [color(c, 0.8), color(c, 0.8)]
+            # LINE_LIST: consecutive pairs of points are segments
+            segs.append(np.stack([h[:-1], h[1:]], axis=1).reshape(-1, 2))
+            seg_cols.append(np.repeat(c[None, :], 2 * (len(h) - 1), axis=0))
+        pts = np.concatenate(segs) if segs else np.zeros((0, 2))
+        pcols = np.concatenate(seg_cols) if seg_cols else np.zeros((0, 4))
+        pcols[:, 3] = 0.8
         markers.append(
             factory(
                 "visualization_msgs/msg/Marker",
                 header=header, ns="tracks", id=2, type=5, action=0, pose=identity,
                 scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale * 0.4, y=0.0, z=0.0),
-                color=color((1, 1, 1)), lifetime=lifetime, points=pts, colors=pcols,
+                color=color((1, 1, 1)), lifetime=lifetime, points=factory.points(xyz(pts)),
+                colors=factory.colors(pcols),
             )
         )
     return factory("visualization_msgs/msg/MarkerArray", markers=markers)
