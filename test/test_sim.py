@@ -401,3 +401,19 @@ def test_objects_only_events_fire_on_the_moving_objects():
     inside = union[ev["y"], ev["x"]].mean()
     assert inside > 0.995, inside
     assert union.mean() < 0.6
+
+
+def test_tracks_with_per_query_times():
+    sc = make_scene("ego_objects", 160, 120, seed=4)
+    gt = _gt(sc)
+    times = np.array([0, 300_000_000, 600_000_000])
+    q = np.array([[300_000_000, 40.0, 30.0], [0, 80.0, 60.0], [300_000_000, 100.5, 20.25]])
+    xy, vis = gt.tracks_queries(q, times)
+    a, va = gt.tracks(q[[0, 2], 1:], 300_000_000, times)
+    b, vb = gt.tracks(q[[1], 1:], 0, times)
+    np.testing.assert_array_equal(xy[[0, 2]], a)
+    np.testing.assert_array_equal(xy[[1]], b)
+    np.testing.assert_array_equal(vis[[0, 2]], va)
+    np.testing.assert_allclose(xy[0, 1], [40.0, 30.0], atol=1e-4)  # at its own query time
+    with pytest.raises(GroundTruthError, match=r"\(Q, 3\)"):
+        gt.tracks_queries(np.zeros((2, 2)), times)

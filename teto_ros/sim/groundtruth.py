@@ -156,6 +156,22 @@ class GroundTruth:
             vis[:, j] = inframe & ~covered
         return xy, vis
 
+    def tracks_queries(self, queries, times_ns):
+        """Tracks of queries with their own query times: ``queries`` (Q, 3) rows
+        ``(t_query_ns, x, y)``; returns ``(xy (Q, T, 2) float32, visible (Q, T) bool)`` at ``times_ns``.
+        Each query follows the layer visible at it at its own query time."""
+        qa = np.asarray(queries, dtype=np.float64)
+        if qa.ndim != 2 or qa.shape[1] != 3:
+            raise GroundTruthError(f"tracks_queries: queries must have shape (Q, 3) [t_ns, x, y], got {qa.shape}")
+        tq = np.asarray(queries)[:, 0].astype(np.int64) if qa.shape[0] else np.zeros(0, np.int64)
+        times = np.asarray(times_ns, dtype=np.int64).reshape(-1)
+        xy = np.zeros((qa.shape[0], times.shape[0], 2), np.float32)
+        vis = np.zeros((qa.shape[0], times.shape[0]), bool)
+        for t in np.unique(tq):
+            sel = tq == t
+            xy[sel], vis[sel] = self.tracks(qa[sel, 1:3], int(t), times)
+        return xy, vis
+
     # -- persistence ------------------------------------------------------------------
     def to_dict(self) -> dict:
         return {
