@@ -21,8 +21,8 @@ def test_empty():
 
 
 def test_append_latest_and_wraparound_many_small_packets():
-    b = EventBuffer(10, slack=3)
-    for start in range(0, 100, 4):  # packets of 4: forces many compactions
+    b = EventBuffer(10)
+    for start in range(0, 100, 4):  # packets of 4: wrap the ring many times
         b.append(_ev(np.arange(start, start + 4)))
         held = b.view()
         assert len(held) == min(10, start + 4)
@@ -30,7 +30,7 @@ def test_append_latest_and_wraparound_many_small_packets():
         np.testing.assert_array_equal(held["t"], np.arange(start + 4 - len(held), start + 4))
         assert held.flags.c_contiguous
     assert b.total == 100 and len(b) == 10 and b.dropped == 90
-    assert b.compactions > 0
+    assert b.wrap_copies > 0
     np.testing.assert_array_equal(b.latest(3)["t"], [97, 98, 99])
     np.testing.assert_array_equal(b.latest(50)["t"], np.arange(90, 100))
     assert b.t_last == 99 and b.t_first == 90
@@ -42,7 +42,7 @@ def test_append_latest_and_wraparound_many_small_packets():
 
 def test_capacity_bound_and_memory_bound():
     b = EventBuffer(1000)
-    assert b.nbytes == (1000 + 250) * EVENT_DTYPE.itemsize
+    assert b.nbytes == 1000 * EVENT_DTYPE.itemsize
     for i in range(50):
         b.append(_ev(np.arange(i * 137, (i + 1) * 137)))
         assert len(b) <= 1000
@@ -59,20 +59,53 @@ def test_packet_larger_than_capacity_and_equal():
     assert b.total == 31
 
 
-def test_packet_bigger_than_slack_but_smaller_than_capacity():
-    b = EventBuffer(10, slack=2)
+def test_packet_crossing_the_wrap_point():
+    b = EventBuffer(10)
     b.append(_ev(np.arange(9)))
-    b.append(_ev(np.arange(9, 16)))  # 7 > slack: compaction keeps 3 then adds 7
+    b.append(_ev(np.arange(9, 16)))  # 1 slot at the end, 6 wrap to the front
     np.testing.assert_array_equal(b.view()["t"], np.arange(6, 16))
     b.append(_ev(np.arange(16, 17)))
     np.testing.assert_array_equal(b.view()["t"], np.arange(7, 17))
+    assert b.t_first == 7 and b.t_last == 16
 
 
-def test_tiny_slack_compaction_path():
-    b = EventBuffer(500, slack=1)
-    b.append(_ev(np.arange(500)))
-    b.append(_ev(np.arange(500, 502)))
-    np.testing.assert_array_equal(b.view()["t"], np.arange(2, 502))
+def test_views_when_contiguous_copies_when_wrapped():
+    b = EventBuffer(10)
+    b.append(_ev(np.arange(8)))
+    v = b.latest(5)
+    assert np.shares_memory(v, b._store) and b.wrap_copies == 0
+    b.append(_ev(np.arange(8, 12)))  # head now at slot 2: held data = slots 2..9, 0..1
+    w = b.latest(5)  # slots 7..9, 0..1: crosses the wrap point
+    assert not np.shares_memory(w, b._store) and b.wrap_copies == 1
+    np.testing.assert_array_equal(w["t"], np.arange(7, 12))
+    np.testing.assert_array_equal(b.latest(2)["t"], [10, 11])  # slots 0..1: a view again
+    assert np.shares_memory(b.latest(2), b._store)
+    c = b.latest(2, copy=True)
+    assert not np.shares_memory(c, b._store)
+
+
+def test_random_packets_against_list_model():
+    rng = np.random.default_rng(7)
+    for cap in (1, 7, 64):
+        b = EventBuffer(cap)
+        allt = np.zeros(0, np.int64)
+        t0 = 0
+        for _ in range(60):
+            m = int(rng.integers(0, 2 * cap + 2))
+            t = t0 + np.cumsum(rng.integers(0, 3, m))  # sorted with ties
+            t0 = int(t[-1]) if m else t0
+            b.append(_ev(t))
+            allt = np.concatenate([allt, t])[-cap:]
+            np.testing.assert_array_equal(b.view()["t"], allt)
+            if len(allt):
+                for q in (allt[0] - 1, allt[len(allt) // 2], allt[-1], allt[-1] + 1):
+                    i = int(np.searchsorted(allt, q, side="right"))
+                    assert b.index_of_time(q) == i
+                    np.testing.assert_array_equal(b.window_before(q, 3)["t"], allt[max(0, i - 3):i])
+                    np.testing.assert_array_equal(b.window_after(q, 3)["t"], allt[i:i + 3])
+                k = int(rng.integers(0, cap + 2))
+                np.testing.assert_array_equal(b.latest(k)["t"], allt[len(allt) - min(k, len(allt)):])
+        assert b.out_of_order == 0
 
 
 def test_time_windows():
@@ -93,7 +126,7 @@ def test_time_windows():
 
 
 def test_time_windows_after_wrap():
-    b = EventBuffer(6, slack=2)
+    b = EventBuffer(6)
     for s in range(0, 30, 3):
         b.append(_ev(np.arange(s, s + 3) * 10))
     # held: t = 240..290
@@ -104,7 +137,7 @@ def test_time_windows_after_wrap():
 
 
 def test_views_and_copies():
-    b = EventBuffer(4, slack=1)
+    b = EventBuffer(4)
     b.append(_ev([1, 2, 3]))
     kept = b.latest(2, copy=True)
     b.append(_ev([4, 5, 6, 7]))

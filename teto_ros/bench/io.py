@@ -26,7 +26,7 @@ GOALS = {
     "exp_stack_ms": (2.0, 5.0),  # lower is better
     "motion_mask_ms": (5.0, 5.0),
     "append_mev_s": (200.0, 50.0),  # keep up with a 50 Mev/s sensor using a fraction of a core
-    "buffer_mb": (1.3 * 13 * 10, 2.0 * 13 * 10),  # MB per 10 M events: 1.3x / 2x of 13 B/event
+    "buffer_mb": (1.1 * 13 * 10, 2.0 * 13 * 10),  # MB per 10 M events: 1.1x / 2x of 13 B/event
 }
 
 
@@ -346,7 +346,7 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
 
     cap = args.buffer_capacity
     pk = [ev[bounds[i]:bounds[i + 1]] for i in range(bounds.shape[0] - 1)]
-    passes = 2  # steady state: twice more through the stream while full (compacting)
+    passes = 2  # steady state: twice more through the stream while full (wrapping)
 
     def one_pass(b):
         t0 = _now()
@@ -354,31 +354,24 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
             b.append(p)
         return _since(t0)
 
-    def fill(slack=None):
-        b = EventBuffer(cap, slack=slack)
+    def fill():
+        b = EventBuffer(cap)
         cold = one_pass(b)  # from empty: includes first-touch page faults of the storage
         steady = sum(one_pass(b) for _ in range(passes))
         return b, cold, steady
 
-    variants, colds = {}, {}
-    for label, slack in (("slack=capacity/4 (default)", None), ("slack=capacity", cap)):
-        b, cold, steady = fill(slack)
-        variants[label] = round(passes * ev.shape[0] / steady / 1e6, 1)
-        colds[label] = round(ev.shape[0] / cold / 1e6, 1)
-        if slack is None:
-            compactions = b.compactions
-        del b
+    b, cold, steady = fill()
     res = {
         "capacity": cap,
+        "layout": "ring, copy on wrapped reads",
         "packets_per_pass": len(pk),
         "mean_packet_events": round(ev.shape[0] / max(len(pk), 1), 1),
         "events_appended_steady": int(passes * ev.shape[0]),
-        "mev_s": variants["slack=capacity/4 (default)"],
-        "variants_mev_s": variants,
-        "cold_first_fill_mev_s": colds,
-        "compactions": compactions,
-        "unit": f"M events/s ({_CLOCK['name']} clock), steady state (buffer full, compacting), after one cold fill",
+        "mev_s": round(passes * ev.shape[0] / steady / 1e6, 1),
+        "cold_first_fill_mev_s": round(ev.shape[0] / cold / 1e6, 1),
+        "unit": f"M events/s ({_CLOCK['name']} clock), steady state (buffer full, wrapping), after one cold fill",
     }
+    del b
     res.update(_judge_high(res["mev_s"], "append_mev_s"))
     # memory: tracemalloc sees numpy's data allocations; RSS shows resident pages
     rss0 = _rss_mb()

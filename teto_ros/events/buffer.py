@@ -1,25 +1,29 @@
 """Rolling buffer of the most recent decoded events.
 
-:class:`EventBuffer` keeps the newest ``capacity`` events of one stream in a single
-structured array (:data:`~teto_ros.events.types.EVENT_DTYPE`) so that the newest ``n``
-events are always one contiguous slice (a view, no copy).
+:class:`EventBuffer` keeps the newest ``capacity`` events of one stream in one structured
+array (:data:`~teto_ros.events.types.EVENT_DTYPE`) used as a ring.
 
-Storage layout ("linear buffer with slack, compacted on overflow")
-------------------------------------------------------------------
-The storage has ``capacity + slack`` slots. Packets are copied to the end of the live
-region. When a packet does not fit behind it, the newest ``capacity - len(packet)`` events
-are moved to the front (one ``memmove`` of at most ``capacity`` events) and the packet is
-written after them. A compaction happens at most once per ``slack`` appended events, so
-an append costs amortised ``1 + capacity / slack`` event copies and no per-event Python;
-memory is bounded by ``(capacity + slack) * 13`` bytes. The default ``slack`` is
-``capacity // 4`` (1.25x memory, <= 5 copies per event, measured by ``teto bench io``).
+Storage layout ("ring, copy on wrapped reads")
+----------------------------------------------
+The storage has exactly ``capacity`` slots; a packet is copied once (two memcpys when it
+crosses the end of the storage) and overwrites the oldest events. So an append costs one
+13-byte copy per event, no per-event Python, and memory is bounded by ``capacity * 13``
+bytes (10 M events: 130 MB). A read (:meth:`latest`, :meth:`view`, :meth:`window_before`,
+:meth:`window_after`) whose range is contiguous in the storage returns a *view*; one that
+crosses the wrap point returns a fresh contiguous *copy* (two memcpys; counted in
+:attr:`wrap_copies`). For ``n``-event reads that happens with probability about
+``n / capacity`` per read. (Measured against a linear buffer compacted on overflow, which
+keeps every read a view: that design moves ``capacity / slack`` extra events per appended
+event and needs ``(1 + slack/capacity)`` the memory; the ring appends ~3x faster on the dev
+machine, see ``teto bench io``.)
 
 Views
 -----
-:meth:`latest`, :meth:`window_before`, :meth:`window_after` and :meth:`view` return views
-into the storage: they are valid until the next :meth:`append`/:meth:`clear`. Pass
-``copy=True`` (or call ``.copy()``) to keep them longer. The buffer is not thread-safe:
-appends and reads must come from one thread, or be guarded by the caller's lock.
+Treat every returned array as valid only until the next :meth:`append`/:meth:`clear`
+(a view's slots get overwritten); pass ``copy=True`` to always get an independent copy.
+All copies go through a ``uint8`` view: numpy copies the packed 13-byte structured dtype
+field by field (~50 M ev/s), a byte copy is a memcpy (~10x faster). The buffer is not
+thread-safe: appends and reads must come from one thread, or be guarded by the caller's lock.
 
 Time order
 ----------
@@ -52,39 +56,28 @@ class EventBufferError(ValueError):
 
 
 class EventBuffer:
-    """The most recent ``capacity`` events of one stream, contiguous, in arrival order."""
+    """The most recent ``capacity`` events of one stream, in arrival order (a ring)."""
 
-    def __init__(self, capacity: int, slack: int | None = None, check_order: bool = True) -> None:
+    def __init__(self, capacity: int, check_order: bool = True) -> None:
         capacity = int(capacity)
         if capacity < 1:
             raise EventBufferError(f"EventBuffer: capacity must be >= 1, got {capacity}")
-        if slack is None:
-            slack = max(capacity // 4, 1)
-        slack = int(slack)
-        if slack < 1:
-            raise EventBufferError(f"EventBuffer: slack must be >= 1, got {slack}")
         self._capacity = capacity
-        self._slack = slack
         # np.empty does not touch the pages: resident memory grows with use.
-        self._store = np.empty(capacity + slack, dtype=EVENT_DTYPE)
-        # byte view for all copies: numpy copies the packed 13-byte structured dtype field by
-        # field (~50 M ev/s); a uint8 copy is a memcpy (~10x faster)
-        self._bytes = self._store.view(np.uint8)
-        self._start = 0
-        self._end = 0
+        self._store = np.empty(capacity, dtype=EVENT_DTYPE)
+        self._bytes = self._store.view(np.uint8)  # all copies go through this byte view
+        self._times = self._store["t"]  # strided view, no copy
+        self._head = 0  # next slot to write
+        self._count = 0
         self._total = 0
         self._out_of_order = 0
-        self._compactions = 0
+        self._wrap_copies = 0
         self._check_order = bool(check_order)
 
     # ------------------------------------------------------------------ properties
     @property
     def capacity(self) -> int:
         return self._capacity
-
-    @property
-    def slack(self) -> int:
-        return self._slack
 
     @property
     def total(self) -> int:
@@ -94,7 +87,7 @@ class EventBuffer:
     @property
     def dropped(self) -> int:
         """Events appended but no longer held (pushed out by newer ones or cleared)."""
-        return self._total - len(self)
+        return self._total - self._count
 
     @property
     def out_of_order(self) -> int:
@@ -102,37 +95,41 @@ class EventBuffer:
         return self._out_of_order
 
     @property
-    def compactions(self) -> int:
-        """How many times the live region was moved to the front of the storage."""
-        return self._compactions
+    def wrap_copies(self) -> int:
+        """Reads that crossed the ring's wrap point and were returned as copies."""
+        return self._wrap_copies
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the (virtual) storage allocation: (capacity + slack) * itemsize."""
+        """Bytes of the (virtual) storage allocation: capacity * itemsize."""
         return self._store.nbytes
 
     @property
     def t_last(self) -> int | None:
         """Time (ns) of the newest held event, None when empty."""
-        if self._end == self._start:
+        if self._count == 0:
             return None
-        return int(self._store["t"][self._end - 1])
+        return int(self._times[(self._head - 1) % self._capacity])
 
     @property
     def t_first(self) -> int | None:
         """Time (ns) of the oldest held event, None when empty."""
-        if self._end == self._start:
+        if self._count == 0:
             return None
-        return int(self._store["t"][self._start])
+        return int(self._times[self._start()])
 
     def __len__(self) -> int:
-        return self._end - self._start
+        return self._count
 
     def __repr__(self) -> str:
         return (
             f"EventBuffer(capacity={self._capacity}, len={len(self)}, total={self._total}, "
             f"t_first={self.t_first}, t_last={self.t_last})"
         )
+
+    def _start(self) -> int:
+        """Storage slot of the oldest held event."""
+        return (self._head - self._count) % self._capacity
 
     # ------------------------------------------------------------------ writing
     def append(self, events: np.ndarray) -> None:
@@ -148,7 +145,7 @@ class EventBuffer:
         if self._check_order:
             t = events["t"].copy()  # contiguous: faster compare than the 13-byte-strided field
             bad = int(np.count_nonzero(t[1:] < t[:-1])) if m > 1 else 0
-            if self._end > self._start and int(t[0]) < int(self._store["t"][self._end - 1]):
+            if self._count and int(t[0]) < int(self._times[(self._head - 1) % self._capacity]):
                 bad += 1
             self._out_of_order += bad
         self._total += m
@@ -158,54 +155,49 @@ class EventBuffer:
             events = events[m - cap:]
             m = cap
         src = np.ascontiguousarray(events).view(np.uint8)
-        if m == cap:
-            self._bytes[:cap * isz] = src
-            self._start, self._end = 0, cap
-            return
-        if self._end + m > self._store.shape[0]:
-            keep = min(self._end - self._start, cap - m)
-            self._move_to_front(self._end - keep, keep)
-            self._start, self._end = 0, keep
-            self._compactions += 1
-        self._bytes[self._end * isz:(self._end + m) * isz] = src
-        self._end += m
-        if self._end - self._start > cap:
-            self._start = self._end - cap
-
-    def _move_to_front(self, src: int, count: int) -> None:
-        """Move store[src:src+count] to store[0:count] in non-overlapping chunks."""
-        if count <= 0 or src == 0:
-            return
-        b = self._bytes
-        isz = EVENT_DTYPE.itemsize
-        if src * 64 < count:  # tiny slack: one temporary copy beats many small chunks
-            b[:count * isz] = b[src * isz:(src + count) * isz].copy()
-            return
-        step = src  # chunks no longer than the shift never overlap their destination
-        i = 0
-        while i < count:
-            j = min(i + step, count)
-            b[i * isz:j * isz] = b[(src + i) * isz:(src + j) * isz]
-            i = j
+        h = self._head
+        first = min(m, cap - h)
+        self._bytes[h * isz:(h + first) * isz] = src[:first * isz]
+        if first < m:
+            self._bytes[:(m - first) * isz] = src[first * isz:]
+        self._head = (h + m) % cap
+        self._count = min(cap, self._count + m)
 
     def clear(self) -> None:
         """Drop every held event (``total`` keeps counting what was ever appended)."""
-        self._start = self._end = 0
+        self._head = self._count = 0
 
     # ------------------------------------------------------------------ reading
+    def _slice(self, lo: int, hi: int, copy: bool) -> np.ndarray:
+        """Held events ``lo..hi`` (0 = oldest): a view if contiguous in storage, else a copy."""
+        n = hi - lo
+        if n <= 0:
+            return self._store[:0].copy() if copy else self._store[:0]
+        cap = self._capacity
+        a = (self._start() + lo) % cap
+        if a + n <= cap:
+            out = self._store[a:a + n]
+            return _copy(out) if copy else out
+        self._wrap_copies += 1
+        isz = EVENT_DTYPE.itemsize
+        out = np.empty(n, dtype=EVENT_DTYPE)
+        ob = out.view(np.uint8)
+        first = cap - a
+        ob[:first * isz] = self._bytes[a * isz:]
+        ob[first * isz:] = self._bytes[:(n - first) * isz]
+        return out
+
     def view(self, copy: bool = False) -> np.ndarray:
-        """All held events, oldest first (a view unless ``copy``)."""
-        out = self._store[self._start:self._end]
-        return _copy(out) if copy else out
+        """All held events, oldest first (see the module doc on views and copies)."""
+        return self._slice(0, self._count, copy)
 
     def latest(self, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` newest events (fewer if fewer are held), chronological, contiguous."""
         n = int(n)
         if n < 0:
             raise EventBufferError(f"EventBuffer.latest: n must be >= 0, got {n}")
-        n = min(n, self._end - self._start)
-        out = self._store[self._end - n:self._end]
-        return _copy(out) if copy else out
+        n = min(n, self._count)
+        return self._slice(self._count - n, self._count, copy)
 
     def index_of_time(self, t_ns: int) -> int:
         """Number of held events with ``t <= t_ns`` (0..len): the split index at time ``t_ns``.
@@ -213,25 +205,34 @@ class EventBuffer:
         ``view()[:i]`` are the events at or before ``t_ns``, ``view()[i:]`` those after.
         A binary search: it assumes the held times are sorted (see :attr:`out_of_order`).
         """
-        times = self._store["t"][self._start:self._end]  # strided view, no copy
-        # bisect on the view: O(log n) element reads; np.searchsorted would copy the
-        # strided field (O(n)) first.
-        return bisect.bisect_right(times, int(t_ns))
+        t_ns = int(t_ns)
+        if self._count == 0:
+            return 0
+        cap = self._capacity
+        s0 = self._start()
+        end = s0 + self._count
+        times = self._times
+        # bisect on strided views: O(log n) element reads (np.searchsorted would copy the
+        # strided field, O(n)). Wrapped: the held data is times[s0:cap] then times[0:end-cap].
+        if end <= cap:
+            return bisect.bisect_right(times, t_ns, s0, end) - s0
+        n1 = cap - s0
+        if int(times[0]) <= t_ns:
+            return n1 + bisect.bisect_right(times, t_ns, 0, end - cap)
+        return bisect.bisect_right(times, t_ns, s0, cap) - s0
 
     def window_before(self, t_ns: int, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` most recent events with ``t <= t_ns`` (fewer if fewer are held)."""
         n = int(n)
         if n < 0:
             raise EventBufferError(f"EventBuffer.window_before: n must be >= 0, got {n}")
-        i = self._start + self.index_of_time(t_ns)
-        out = self._store[max(self._start, i - n):i]
-        return _copy(out) if copy else out
+        i = self.index_of_time(t_ns)
+        return self._slice(max(0, i - n), i, copy)
 
     def window_after(self, t_ns: int, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` first events with ``t > t_ns`` (may be shorter: not yet arrived)."""
         n = int(n)
         if n < 0:
             raise EventBufferError(f"EventBuffer.window_after: n must be >= 0, got {n}")
-        i = self._start + self.index_of_time(t_ns)
-        out = self._store[i:min(self._end, i + n)]
-        return _copy(out) if copy else out
+        i = self.index_of_time(t_ns)
+        return self._slice(i, min(self._count, i + n), copy)
