@@ -26,6 +26,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -329,62 +330,65 @@ EVENT_PACKET_FIELDS = {
 }
 
 
-def _import_msgs(built):
-    prefix, env = built
-    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-    for p in reversed(paths):
-        if p not in sys.path:
-            sys.path.insert(1, p)
-    try:
-        import event_array_msgs.msg as eam
-        import event_camera_msgs.msg as ecm
-        import dvs_msgs.msg as dvs
+def _run_checks(built, tmp_path, code: str) -> None:
+    """Run check code in a fresh interpreter with the build's environment (the message
+    packages' libraries must be on LD_LIBRARY_PATH when the process starts)."""
+    _, env = built
+    script = tmp_path / "checks.py"
+    script.write_text(textwrap.dedent(code) + "\nprint('checks-ok')\n")
+    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.splitlines()[-1:] == ["checks-ok"], out.stdout + out.stderr
+
+
+def test_message_fields_match_event_formats(built, tmp_path):
+    _run_checks(built, tmp_path, f"""
+        import dvs_msgs.msg as dvs, event_array_msgs.msg as eam, event_camera_msgs.msg as ecm
         import prophesee_event_msgs.msg as pem
-    except ImportError as exc:  # pragma: no cover - environment problem
-        pytest.fail(f"message packages not importable although the build fixture found them: {exc}")
-    return ecm, eam, dvs, pem
+        fields = {EVENT_PACKET_FIELDS!r}
+        assert ecm.EventPacket.get_fields_and_field_types() == fields, ecm.EventPacket.get_fields_and_field_types()
+        assert eam.EventArray.get_fields_and_field_types() == fields, eam.EventArray.get_fields_and_field_types()
+        event = {{"x": "uint16", "y": "uint16", "ts": "builtin_interfaces/Time", "polarity": "boolean"}}
+        array = {{"header": "std_msgs/Header", "height": "uint32", "width": "uint32"}}
+        for mod, pkg in ((dvs, "dvs_msgs"), (pem, "prophesee_event_msgs")):
+            assert mod.Event.get_fields_and_field_types() == event, pkg
+            assert mod.EventArray.get_fields_and_field_types() == {{**array, "events": f"sequence<{{pkg}}/Event>"}}, pkg
+    """)
 
 
-def test_message_fields_match_event_formats(built):
-    ecm, eam, dvs, pem = _import_msgs(built)
-    assert ecm.EventPacket.get_fields_and_field_types() == EVENT_PACKET_FIELDS
-    assert eam.EventArray.get_fields_and_field_types() == EVENT_PACKET_FIELDS
-    event = {"x": "uint16", "y": "uint16", "ts": "builtin_interfaces/Time", "polarity": "boolean"}
-    array = {"header": "std_msgs/Header", "height": "uint32", "width": "uint32"}
-    for mod, pkg in ((dvs, "dvs_msgs"), (pem, "prophesee_event_msgs")):
-        assert mod.Event.get_fields_and_field_types() == event
-        assert mod.EventArray.get_fields_and_field_types() == {**array, "events": f"sequence<{pkg}/Event>"}
+def test_event_packet_cdr_round_trip(built, tmp_path):
+    _run_checks(built, tmp_path, """
+        import importlib.util
+        from event_camera_msgs.msg import EventPacket
+        from rclpy.serialization import deserialize_message, serialize_message
 
-
-def test_event_packet_cdr_round_trip(built):
-    ecm, *_ = _import_msgs(built)
-    from rclpy.serialization import deserialize_message, serialize_message
-
-    msg = ecm.EventPacket()
-    msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = 1700000000, 123456789, "cam"
-    msg.height, msg.width, msg.seq, msg.time_base = 720, 1280, 2**40 + 3, 2**63 + 5
-    msg.encoding, msg.is_bigendian = "evt3", False
-    payload = bytes(range(256)) * 3
-    msg.events = payload
-    raw = serialize_message(msg)
-    # CDR header (4) + stamp (8) + frame_id (4 + 4 incl. NUL) + h, w (8) + seq, time_base (16)
-    # + encoding (4 + 5 incl. NUL) + bool (1) + pad to 4 (2) + uint8[] (4 + 768)
-    assert len(raw) == 4 + 8 + 8 + 8 + 16 + (4 + 5) + 1 + 2 + 4 + len(payload)
-    back = deserialize_message(raw, ecm.EventPacket)
-    assert bytes(back.events) == payload
-    assert (back.height, back.width, back.seq, back.time_base, back.encoding) == (720, 1280, 2**40 + 3, 2**63 + 5, "evt3")
-    assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (1700000000, 123456789, "cam")
-    # the same bytes through the project's rosbags typestore (field-compatible definitions)
-    if importlib.util.find_spec("teto_ros.io.typestore") is None:
-        return
-    from teto_ros.io.typestore import get_typestore
-
-    typestore = get_typestore()
-    for name in ("event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray"):
-        other = typestore.deserialize_cdr(raw, name)
-        assert bytes(other.events) == payload
-        assert (other.height, other.width, other.seq, other.time_base, other.encoding) == (
+        msg = EventPacket()
+        msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = 1700000000, 123456789, "cam"
+        msg.height, msg.width, msg.seq, msg.time_base = 720, 1280, 2**40 + 3, 2**63 + 5
+        msg.encoding, msg.is_bigendian = "evt3", False
+        payload = bytes(range(256)) * 3
+        msg.events = payload
+        raw = serialize_message(msg)
+        # CDR header (4) + stamp (8) + frame_id (4 + 4 incl. NUL) + h, w (8) + seq, time_base (16)
+        # + encoding (4 + 5 incl. NUL) + bool (1) + pad to 4 (2) + uint8[] (4 + 768)
+        assert len(raw) == 4 + 8 + 8 + 8 + 16 + (4 + 5) + 1 + 2 + 4 + len(payload), len(raw)
+        back = deserialize_message(raw, EventPacket)
+        assert bytes(back.events) == payload
+        assert (back.height, back.width, back.seq, back.time_base, back.encoding) == (
             720, 1280, 2**40 + 3, 2**63 + 5, "evt3")
+        assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (
+            1700000000, 123456789, "cam")
+        # the same bytes through the project's rosbags typestore (field-compatible definitions)
+        if importlib.util.find_spec("teto_ros.io.typestore") is not None:
+            from teto_ros.io.typestore import get_typestore
+
+            typestore = get_typestore()
+            for name in ("event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray"):
+                other = typestore.deserialize_cdr(raw, name)
+                assert bytes(other.events) == payload, name
+                assert (other.height, other.width, other.seq, other.time_base, other.encoding) == (
+                    720, 1280, 2**40 + 3, 2**63 + 5, "evt3"), name
+    """)
 
 
 def test_colcon_workspace_crawl_sees_only_teto_ros(tmp_path):
