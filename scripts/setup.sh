@@ -157,7 +157,9 @@ colcon_build() {
             --paths "$@" \
             --cmake-args -DBUILD_TESTING=OFF -DPython3_EXECUTABLE="$PY" \
             --event-handlers console_cohesion- console_start_end+ console_stderr+ summary+ \
-            < /dev/null
+            < /dev/null 2>&1 \
+            | { grep -v "in the environment variable AMENT_PREFIX_PATH doesn't contain any 'local_setup" || true; }
+        # (the venv is an ament prefix without colcon's local_setup files: that warning is noise)
     ) || die "colcon build failed: see $LOGDIR/latest_build"
 }
 
