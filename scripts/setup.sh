@@ -75,7 +75,6 @@ apt_install() {
 need_apt=()
 command -v cmake >/dev/null 2>&1 || need_apt+=(cmake)
 command -v g++ >/dev/null 2>&1 || need_apt+=(g++)
-command -v git >/dev/null 2>&1 || need_apt+=(git)
 if [ ! -x "$VENV/bin/python" ] && ! command -v "$PY_NEW" >/dev/null 2>&1; then
     need_apt+=(python3.11 python3.11-venv python3.11-dev)
 fi
