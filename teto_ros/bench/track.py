@@ -89,27 +89,43 @@ def _query_points(gt, t_ns: int, w: int, h: int, n_grid: int, n_moving: int, rng
     return xy, mask[xi[:, 1], xi[:, 0]]
 
 
-def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
-             warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int, chunk_ms: float = 1.0) -> dict:
-    from teto_ros.eval.flow import flow_metrics, mean_reports
-    from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
-    from teto_ros.events.buffer import EventBuffer
-    from teto_ros.events.stack import exp_stack
-    from teto_ros.motion.base import get_backend
+def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float, warmup: float) -> dict:
+    """Simulate one scene once; returns events, ground truth and the output times."""
     from teto_ros.sim import make_scene, simulate
 
     t0 = time.perf_counter()
     scene = make_scene(scene_name, width=w, height=h, seed=seed)
     res = simulate(scene, warmup + duration, render_frames=False)
     sim_s = time.perf_counter() - t0
-    ev, gt = res.events, res.gt
+    gt = res.gt
     base = int(gt.sensor_t0_ns)
     period = int(round(1e9 / rate))
     times = base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
     times = times[times <= base + int((warmup + duration) * 1e9)]
     if times.size < 3:
         raise TrackBenchError(f"--duration {duration} s at {rate} Hz gives fewer than 3 outputs")
+    return {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt, "times": times,
+            "sim_s": sim_s, "span_s": warmup + duration}
 
+
+def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
+             warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int, chunk_ms: float = 1.0) -> dict:
+    """Simulate and evaluate one backend configuration (see :func:`evaluate`)."""
+    case = simulate_case(scene_name, w, h, seed, duration, rate, warmup)
+    return evaluate(backend, cfg, case, n_events, bins, n_grid, n_moving, chunk_ms)
+
+
+def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_grid: int, n_moving: int,
+             chunk_ms: float = 1.0) -> dict:
+    """Run ``backend`` with options ``cfg`` over a simulated ``case`` and measure it."""
+    from teto_ros.eval.flow import flow_metrics, mean_reports
+    from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
+    from teto_ros.events.buffer import EventBuffer
+    from teto_ros.events.stack import exp_stack
+    from teto_ros.motion.base import get_backend
+
+    ev, gt, times = case["events"], case["gt"], case["times"]
+    w, h, seed = case["w"], case["h"], case["seed"]
     est = get_backend(backend, **cfg)
     est.reset(w, h)
     rng = np.random.default_rng(seed)
@@ -189,11 +205,12 @@ def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int
     ops = float(1.0 / steps.mean())
     return {
         "size": f"{w}x{h}",
-        "scene": scene_name,
+        "scene": case["scene"],
         "seed": seed,
+        "backend_options": dict(cfg),
         "events": int(ev.shape[0]),
-        "event_rate_mev_s": round(float(ev.shape[0]) / (warmup + duration) / 1e6, 3),
-        "sim_s": round(sim_s, 2),
+        "event_rate_mev_s": round(float(ev.shape[0]) / case["span_s"] / 1e6, 3),
+        "sim_s": round(case["sim_s"], 2),
         "n_outputs": int(times.size),
         "flow": {"all": mean_reports(flows_all), "moving": mean_reports(flows_mov)},
         "flow_ref": {"all": mean_reports(ref_all), "moving": mean_reports(ref_mov)} if ref_all else None,
@@ -244,12 +261,22 @@ def run(args) -> int:
     cfg = _parse_opts(args.opt)
     if args.duration <= 0 or args.rate <= 0:
         raise TrackBenchError("--duration and --rate must be positive")
+    variants = [cfg]
+    for text in args.variant or []:
+        try:
+            v = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise TrackBenchError(f"--variant: {text!r} is not a JSON object ({exc})") from None
+        if not isinstance(v, dict):
+            raise TrackBenchError(f"--variant: {text!r} is not a JSON object")
+        variants.append({**cfg, **v})
     results = []
     for w, h in sizes:
-        results.append(
-            run_size(args.backend, cfg, args.scene, w, h, args.seed, args.duration, args.rate, args.warmup,
-                     args.n_events, args.bins, args.queries, args.moving_queries)
-        )
+        case = simulate_case(args.scene, w, h, args.seed, args.duration, args.rate, args.warmup)
+        for v in variants:
+            results.append(evaluate(args.backend, v, case, args.n_events, args.bins, args.queries,
+                                    args.moving_queries))
+        del case
     report = {
         "target": "track",
         "backend": args.backend,
@@ -271,6 +298,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON line (default: indented JSON)")
     p.add_argument("--backend", default="classical", help="motion backend (default classical)")
     p.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option (JSON value), repeatable")
+    p.add_argument("--variant", action="append", metavar="JSON",
+                   help="extra backend options to compare on the same simulation, e.g. '{\"max_proc_width\": 320}'")
     p.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WIDTHxHEIGHT list")
     p.add_argument("--scene", default="ego_objects", help="simulator scene preset")
     p.add_argument("--seed", type=int, default=0)

@@ -17,8 +17,9 @@ Per step (see docs/motion.md for the measurements behind every choice):
    until :meth:`reset_reference`).
 4. **Tracks** are advanced by the bilinearly sampled flow. A backward DIS flow (cheap:
    ULTRAFAST at ``fb_scale`` of the processing resolution) gives the forward-backward
-   error e = |f(x) + b(x + f(x))|; confidence = exp(-(e / fb_sigma)^2 / 2) and a track is
-   visible while e < ``fb_thresh`` + 0.1 |f| and it is inside the image. Dead seeded
+   error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
+   exp(-(e / fb_sigma)^2 / 2) and a track is visible while e < ``fb_thresh`` + 0.1 |f| and
+   it is inside the image. Dead seeded
    tracks are re-seeded by the :class:`~teto_ros.motion.queries.QueryManager`.
 """
 
@@ -142,6 +143,7 @@ class ClassicalEstimator(Estimator):
         self.proc_size = (pw, ph)
         self._sx = self.width / pw
         self._sy = self.height / ph
+        self._scale = np.array([self._sx, self._sy], np.float32)
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
         self._dis.setVariationalRefinementIterations(self.refine_iters)
         self._dis_b = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
@@ -160,10 +162,8 @@ class ClassicalEstimator(Estimator):
     def _upsample(self, flow_p: np.ndarray) -> np.ndarray:
         if self.proc_size == (self.width, self.height):
             return flow_p.copy()
-        f = cv2.resize(flow_p, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
-        f[..., 0] *= self._sx
-        f[..., 1] *= self._sy
-        return f
+        # scale at the processing resolution (4x fewer values than after the resize)
+        return cv2.resize(flow_p * self._scale, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
     # ------------------------------------------------------------------ step
     def step(self, stack: np.ndarray, t_ns: int, events=None) -> MotionOutput:
@@ -196,9 +196,8 @@ class ClassicalEstimator(Estimator):
                     back = self._dis_b.calc(b, a, None)
                     k = np.array([fbw / pw, fbh / ph], np.float32)
                     bwd = _sample(back, (xy_p + d_p) * k) / k  # in processing pixels
-                    err_p = np.linalg.norm(d_p + bwd, axis=1)
-                    err = err_p * float(np.sqrt(self._sx * self._sy))  # sensor pixels
-                    mag = np.linalg.norm(d_p, axis=1) * float(np.sqrt(self._sx * self._sy))
+                    err = np.linalg.norm(d_p + bwd, axis=1)  # processing pixels
+                    mag = np.linalg.norm(d_p, axis=1)
                     conf = np.exp(-0.5 * (err / self.fb_sigma) ** 2).astype(np.float32)
                     vis = err < self.fb_thresh + 0.1 * mag
                 else:
