@@ -137,7 +137,7 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
     ev_t = ev["t"]
     pos = 0
     flows_all, flows_mov, ref_all, ref_mov = [], [], [], []
-    step_s, stack_s, stages = [], [], {}
+    step_s, step_cpu, stack_s, stages = [], [], [], {}
     track_xy = {}
     track_vis = {}
     prev_t = None
@@ -157,9 +157,10 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
         ts = time.perf_counter()
         stack = exp_stack(buf.window_before(int(t), n_events), w, h, n=n_events, bins=bins)
         stack_s.append(time.perf_counter() - ts)
-        ts = time.perf_counter()
+        ts, tc = time.perf_counter(), time.process_time()
         out = est.step(stack, int(t))
         step_s.append(time.perf_counter() - ts)
+        step_cpu.append(time.process_time() - tc)
         for name, v in out.timing.items():
             stages.setdefault(name, []).append(v)
         tr = out.tracks
@@ -223,6 +224,8 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             "outputs_per_s": round(ops, 2),
             "step_ms_median": round(1000 * float(np.median(steps)), 2),
             "step_ms_p95": round(1000 * float(np.percentile(steps, 95)), 2),
+            "step_cpu_ms_median": round(1000 * float(np.median(step_cpu[1:])), 2),
+            "load_average_1min": round(_loadavg(), 2),
             "stack_ms_median": round(1000 * float(np.median(stacks)), 2),
             "stack_plus_step_outputs_per_s": round(float(1.0 / both.mean()), 2),
             "stages_ms_median": {k: round(1000 * float(np.median(v[1:])), 2) for k, v in stages.items()},
@@ -230,6 +233,15 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             "target_met": None if target is None else bool(ops >= target),
         },
     }
+
+
+def _loadavg() -> float:
+    try:
+        import os
+
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):
+        return float("nan")
 
 
 def _live(timeout_s: float) -> dict:

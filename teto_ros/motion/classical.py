@@ -3,7 +3,7 @@
 Per step (see docs/motion.md for the measurements behind every choice):
 
 1. **Image from the stack.** Some ``bins`` of the exponential event stack (by default
-   the 2nd to 4th largest: the most recent N/8, N/4 and N/2 events) are taken as absolute
+   the 2nd and 3rd largest: the most recent N/4 and N/2 events) are taken as absolute
    polarity sums, area-downscaled to the processing resolution (width <=
    ``max_proc_width``), compressed with ``tanh(x / mean_nonzero(x))`` (so a few hot
    pixels do not dominate), averaged, Gaussian-blurred (``blur_sigma``) and quantised to
@@ -47,7 +47,7 @@ _PRESETS = {
 }
 
 
-def stack_to_image(stack: np.ndarray, bins=(-4, -3, -2), size: tuple[int, int] | None = None, blur_sigma: float = 1.0):
+def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | None = None, blur_sigma: float = 1.0):
     """The concentrated uint8 image the classical backend computes flow on.
 
     ``stack`` (H, W, B); ``bins`` indices into B (negative from the end); ``size`` (w, h)
@@ -88,14 +88,14 @@ class ClassicalEstimator(Estimator):
 
     def __init__(
         self,
-        bins=(-4, -3, -2),
+        bins=(-3, -2),
         blur_sigma: float = 1.0,
         max_proc_width: int = 640,
         dis_preset: str = "ultrafast",
         refine_iters: int = 5,
         fb_check: bool = True,
         fb_scale: float = 0.5,
-        fb_thresh: float = 3.0,
+        fb_thresh: float = 5.0,
         fb_sigma: float = 1.5,
         ref_interval_s: float | None = 1.0,
         max_queries: int = 256,
