@@ -34,6 +34,11 @@ def test_parsers():
         bt._parse_opts(["oops"])
 
 
+def test_finite_makes_strict_json():
+    assert bt._finite({"a": [float("nan"), 1.0], "b": {"c": float("inf")}, "d": 2}) == {
+        "a": [None, 1.0], "b": {"c": None}, "d": 2}
+
+
 def test_zero_backend_epe_equals_gt_magnitude():
     from teto_ros.sim import make_scene, simulate
 

@@ -235,6 +235,17 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
     }
 
 
+def _finite(obj):
+    """NaN/inf -> None so the output is strict JSON (undefined metrics print as null)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 def _loadavg() -> float:
     try:
         import os
@@ -301,7 +312,7 @@ def run(args) -> int:
     }
     if args.live:
         report["live"] = _live(args.live_timeout)
-    print(json.dumps(report, indent=None if args.json else 2, allow_nan=True))
+    print(json.dumps(_finite(report), indent=None if args.json else 2, allow_nan=False))
     return 0
 
 
