@@ -11,6 +11,7 @@ tracker_node:
     marker_scale: 0.001  # metres per pixel in ~/tracks_markers
     diagnostics_period_s: 1.0  # /diagnostics period
     output_qos_depth: 5  # RELIABLE KEEP_LAST depth of the outputs
+    drain_max: 500  # queued event messages taken per callback without the executor (0 = off; ~8x the message rate)
     executor_threads: 1  # 1 = SingleThreadedExecutor (estimation runs in its own worker thread), >1 = MultiThreadedExecutor
     backend: "classical"  # motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint) {classical, teto}
     checkpoint: ""  # path of the TETO checkpoint (backend 'teto'); empty = none

@@ -125,7 +125,10 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
             return msg
 
         _drive(h, pub, cls, stream, 4.0, mutate=mutate)
-        # sensor time goes back (camera restart): a fresh stream 0.5 s earlier
+        # the driver restarts: a new publisher, seq from 0, sensor time 0.5 s earlier
+        h.node.destroy_publisher(pub)
+        pub, cls = _publisher(h)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
         restart = SyntheticStream(W, H, rate_eps=300_000, seed=3, t0_sensor_ns=stream.t - 500_000_000)
         n_flow = h.count("/tracker_node/flow")
         _drive(h, pub, cls, restart, 3.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 5)
@@ -154,12 +157,22 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         assert not r.successful and "mask_n_narrow" in r.reason
         r = set_param("rate_hz", ParameterType.PARAMETER_DOUBLE, double_value=15.0)
         assert r.successful, r.reason
+        # a clean restart of the driver (garbage evt3 words above may have decoded to wild times that
+        # the TimeSync EMA is still averaging out; a restart resets it): check the new rate
+        h.node.destroy_publisher(pub)
+        pub, cls = _publisher(h)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
+        clean = SyntheticStream(W, H, rate_eps=300_000, seed=4, t0_sensor_ns=restart.t - 500_000_000)
         n_flow = h.count("/tracker_node/flow")
-        _drive(h, pub, cls, restart, 3.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 4)
-        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[n_flow + 1:]]
+        _drive(h, pub, cls, clean, 8.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 9)
+        # the newest outputs come from the clean stream (older ones of the previous stream may still
+        # have been in flight when it started)
+        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[-5:]]
         d = np.diff(st)[1:]
         p15 = round(1e9 / 15.0)
-        assert len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6) and d.min() > 0.5 * p15, d
+        allst = [(cv.stamp_to_ns(m.header.stamp) - OFFSET_NS) / 1e9 for m in h.msgs("/tracker_node/flow")]
+        assert len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6) and d.min() > 0.5 * p15, (
+            d, n_flow, allst, h.diag_values())
     finally:
         rc, out = stop_node(proc, signal.SIGTERM)
         h.close()
@@ -177,3 +190,44 @@ def test_invalid_startup_parameters_refused(params, needle):
             proc.kill()
     assert proc.returncode == 2, out
     assert needle in out and "error" in out.lower()
+
+
+def test_legacy_dvs_event_arrays_by_parameter():
+    """event_type:=dvs_msgs/msg/EventArray: per-event legacy arrays (times are ROS times already)."""
+    dvs = pytest.importorskip("dvs_msgs.msg", reason="dvs_msgs is not importable")
+    from builtin_interfaces.msg import Time
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    h = Harness(domain=76)
+    proc = start_node("tracker_node", 76, dict(SMALL, event_type="dvs_msgs/msg/EventArray", n_events=5_000,
+                                               mask_n_wide=500, mask_n_narrow=50, event_topic="/dvs/events"))
+    try:
+        h.subscribe("/tracker_node/flow", __import__("sensor_msgs.msg", fromlist=["Image"]).Image)
+        pub = h.node.create_publisher(dvs.EventArray, "/dvs/events",
+                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0)
+        stream = SyntheticStream(W, H, rate_eps=40_000, packet_ms=5.0, seed=4)
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 8.0 and h.count("/tracker_node/flow") < 5:
+            ev = stream.events(200, stream.t, stream.t + 5_000_000)
+            stream.t += 5_000_000
+            msg = dvs.EventArray(width=W, height=H)
+            msg.header.stamp = Time(sec=int(ev["t"][0] // 10**9), nanosec=int(ev["t"][0] % 10**9))
+            msg.events = [dvs.Event(x=int(x), y=int(y), polarity=bool(p),
+                                    ts=Time(sec=int(t // 10**9), nanosec=int(t % 10**9)))
+                          for x, y, p, t in zip(ev["x"].tolist(), ev["y"].tolist(), ev["polarity"].tolist(),
+                                                ev["t"].tolist())]
+            pub.publish(msg)
+            k += 1
+            time.sleep(max(0.0, t0 + k * 0.005 - time.monotonic()))
+        assert h.count("/tracker_node/flow") >= 3
+        flow = h.msgs("/tracker_node/flow")[-1]
+        assert (flow.width, flow.height) == (W, H)
+        # legacy times are ROS times: stamps equal the event times of the outputs (offset 0)
+        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
+        assert all(1_000_000_000 < s < stream.t + 1 for s in st)
+    finally:
+        rc, out = stop_node(proc, signal.SIGINT)
+        h.close()
+    assert rc == 0, out

@@ -121,3 +121,11 @@ def test_bag_player_timing_rate_offset_and_driver_qos(tmp_path):
         if player.poll() is None:
             player.kill()
         h.close()
+
+
+def test_bag_player_refuses_bad_parameters(tmp_path):
+    for params, needle in (({"bag": str(tmp_path / "missing")}, "not found"), ({}, "'bag' is empty")):
+        proc = start_node("bag_player", 77, params)
+        out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 2, out
+        assert needle in out

@@ -177,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"bag_player: error: {exc}", file=sys.stderr)
         rc = 2
+    except Exception:
+        if node is None or rclpy.ok():
+            raise
+        # else: a signal shut the context down while spinning: a clean stop
     finally:
         if node is not None:
             node.shutdown()

@@ -108,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr)
         rc = 2
+    except Exception:
+        if node is None or rclpy.ok():
+            raise
+        # else: a signal shut the context down while spinning: a clean stop
     finally:
         if node is not None:
             try:

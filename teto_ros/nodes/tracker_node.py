@@ -54,6 +54,8 @@ NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
     "marker_scale": (0.001, "metres per pixel in ~/tracks_markers", False),
     "diagnostics_period_s": (1.0, "period of /diagnostics", True),
     "output_qos_depth": (5, "KEEP_LAST depth of the RELIABLE output publishers", True),
+    "drain_max": (500, "event messages taken per callback straight from the subscription queue "
+                       "(0 = one message per callback through the executor)", True),
     "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
                             "own worker thread anyway), >1 = MultiThreadedExecutor", True),
 }
@@ -104,8 +106,11 @@ class TrackerNode(Node):
         mod, cls = EVENT_TYPES[event_type]
         msg_cls = getattr(__import__(mod, fromlist=[cls]), cls)
         depth = int(self.get_parameter("event_qos_depth").value)
-        self.create_subscription(msg_cls, self.get_parameter("event_topic").value, self._on_events,
-                                 event_qos(depth), callback_group=self._events_group)
+        self._event_cls = msg_cls
+        self._drain_max = int(self.get_parameter("drain_max").value)
+        self._events_sub = self.create_subscription(msg_cls, self.get_parameter("event_topic").value,
+                                                    self._on_events, event_qos(depth),
+                                                    callback_group=self._events_group)
         image_topic = self.get_parameter("image_topic").value
         if image_topic:
             from sensor_msgs.msg import Image
@@ -145,6 +150,21 @@ class TrackerNode(Node):
             except AttributeError:
                 pass
         self.pipeline.push_message(msg, arrival=arrival)
+        # Drain what else is queued without going back through the executor: rclpy's per-callback
+        # overhead limits a callback-per-message subscriber to ~1.4k msg/s here; taking the queued
+        # messages directly reaches ~10k msg/s (measured, docs/nodes.md). Bounded per callback.
+        n = 0
+        while n < self._drain_max:
+            try:
+                with self._events_sub.handle as h:
+                    got = h.take_message(self._event_cls, False)
+            except Exception:  # API not available / subscription destroyed: fall back to callbacks
+                self._drain_max = 0
+                break
+            if got is None:
+                break
+            self.pipeline.push_message(got[0], arrival=time.perf_counter())
+            n += 1
         if self.pipeline.due_count() > 0:
             self._due.set()
 
@@ -285,7 +305,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = 2
     except Exception as exc:
         # rclpy raises its own exception types for out-of-range parameters
-        if type(exc).__name__ in ("InvalidParameterValueException", "InvalidParameterTypeException",
+        if node is not None and not rclpy.ok():
+            pass  # a signal shut the context down while the executor was waiting: a clean stop
+        elif type(exc).__name__ in ("InvalidParameterValueException", "InvalidParameterTypeException",
                                   "ParameterException", "ParameterUninitializedException"):
             print(f"tracker_node: error: {exc}", file=sys.stderr)
             rc = 2
