@@ -9,6 +9,16 @@ import pytest
 from teto_ros.events.codecs import StreamDecoder
 from teto_ros.events.reference import Evt3ReferenceDecoder
 
+@pytest.fixture(autouse=True, params=["numpy", "numba"])
+def decode_backend(request, monkeypatch):
+    """Every test here runs on both decoder backends (the default backend is switched)."""
+    from teto_ros.events import codec_common, codec_kernels
+    if request.param == "numba" and not codec_kernels.available():
+        pytest.skip(f"numba backend unavailable: {codec_kernels.error()}")
+    monkeypatch.setattr(codec_common, "DEFAULT_BACKEND", request.param)
+    return request.param
+
+
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
 
 PACKET_DEF = """std_msgs/Header header

@@ -23,6 +23,7 @@ Fault kinds used by the decoders (all counted, never raised unless ``strict``):
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from typing import NamedTuple
 
@@ -52,6 +53,53 @@ class DecodeError(ValueError):
         self.kind = kind
 
 
+# ---------------------------------------------------------------- decode backends
+BACKENDS = ("auto", "numba", "numpy")
+#: backend used when a decoder is made with ``backend=None`` (env ``TETO_DECODE_BACKEND``)
+DEFAULT_BACKEND = os.environ.get("TETO_DECODE_BACKEND", "auto")
+_I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
+KERNEL_FAULTS = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
+                 "time_backwards")   # order of the numba kernels' fault array
+
+
+def resolve_backend(backend: str | None, encoding: str) -> str:
+    """``"numba"`` or ``"numpy"`` for a decoder of ``encoding``.
+
+    "auto": numba when it imports and the kernels compile/load, else numpy; "numba": numba or a
+    :class:`DecodeError` saying why it is unavailable; "numpy": the vectorised numpy decoder.
+    None means :data:`DEFAULT_BACKEND`."""
+    b = DEFAULT_BACKEND if backend is None else backend
+    name = str(b).strip().lower()
+    if name not in BACKENDS:
+        src = " (from TETO_DECODE_BACKEND)" if backend is None else ""
+        raise DecodeError(f"unknown decode backend {b!r}{src}; known: {', '.join(BACKENDS)}",
+                          encoding=encoding, kind="bad_backend")
+    if name == "numpy":
+        return "numpy"
+    from . import codec_kernels
+    if codec_kernels.load() is None:
+        if name == "numba":
+            raise DecodeError(f"decode backend 'numba' unavailable: {codec_kernels.error()}",
+                              encoding=encoding, kind="bad_backend")
+        return "numpy"
+    return "numba"
+
+
+def check_time_base(time_base, encoding: str) -> int:
+    """``int(time_base)``; DecodeError when it does not fit int64 nanoseconds (a uint64
+    EventPacket field beyond 2^63 - 1 is not a usable time)."""
+    tb = int(time_base)
+    if not _I64_MIN <= tb <= _I64_MAX:
+        raise DecodeError(f"time_base {tb} outside the int64 ns range", encoding=encoding,
+                          kind="bad_time_base")
+    return tb
+
+
+def kernel_faults(fa: np.ndarray) -> Counter:
+    """Counter of the non-zero entries of a numba kernel's fault array."""
+    return Counter({k: v for k, v in zip(KERNEL_FAULTS, fa.tolist()) if v})
+
+
 class EncodeError(ValueError):
     """Events that cannot be encoded (the message names the field and index)."""
 
@@ -72,7 +120,8 @@ def as_u8(payload) -> np.ndarray:
     array.array('B'))."""
     if isinstance(payload, np.ndarray):
         if payload.dtype == np.uint8 and payload.ndim == 1:
-            return payload
+            # a strided view (e.g. arr[::2]) cannot be re-viewed as words: one copy
+            return payload if payload.flags.c_contiguous else np.ascontiguousarray(payload)
         return np.ascontiguousarray(payload).reshape(-1).view(np.uint8)
     if payload is None:
         return np.zeros(0, np.uint8)

@@ -20,8 +20,10 @@ StreamDecoder behaviour, per message:
 - encoding or geometry change: decoder re-created (``reinit``).
 - ``is_bigendian`` set: counted as ``is_bigendian``, decoded as little endian anyway.
 - empty payload: ``empty_message``; unknown encoding: ``unknown_encoding``; zero geometry for
-  evt3 / libcaer_cmp: ``bad_geometry``; object without the fields: ``bad_message``. Those
-  messages decode to nothing.
+  evt3 / libcaer_cmp: ``bad_geometry``; object without the fields (or a ``time_base`` beyond
+  int64): ``bad_message``. Those messages decode to nothing.
+- ``backend`` ("auto" | "numba" | "numpy", see :func:`make_decoder`) is resolved once in the
+  constructor (a bad name raises there, never in ``decode_message``).
 - ``strict=True``: any fault of the kinds in ``STRICT_FAULTS`` raises :class:`DecodeError`
   naming encoding, seq and (where it can be located) the byte offset.
 
@@ -42,8 +44,8 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, count_backwards,
-                           empty_decoded)
+from .codec_common import (BACKENDS, DecodeError, Decoded, EncodeError, as_u8, count_backwards,
+                           check_time_base, empty_decoded, resolve_backend)
 from .evt3 import Evt3Decoder, Evt3Encoder, encode_evt3
 from .legacy import (LegacyArray, decode_legacy, is_legacy_msg, legacy_events_from_msg,
                      parse_legacy_cdr, parse_legacy_ros1)
@@ -56,7 +58,7 @@ __all__ = [
     "Evt3Decoder", "LibcaerCmpDecoder", "LibcaerDecoder", "MonoDecoder", "TriggerDecoder",
     "Evt3Encoder", "encode_evt3", "encode_libcaer_cmp", "encode_libcaer", "encode_mono",
     "LegacyArray", "parse_legacy_cdr", "parse_legacy_ros1", "legacy_events_from_msg",
-    "decode_legacy", "TimeSync",
+    "decode_legacy", "TimeSync", "BACKENDS", "decode_backend",
 ]
 
 ENCODINGS = {
@@ -73,14 +75,27 @@ STRICT_FAULTS = ("odd_byte_count", "unknown_encoding", "bad_geometry", "bad_mess
                  "reserved_words", "out_of_bounds", "invalid_events", "time_backwards")
 
 
-def make_decoder(encoding: str, width: int = 0, height: int = 0):
+def make_decoder(encoding: str, width: int = 0, height: int = 0, backend: str | None = None):
     """A decoder for ``encoding`` ("evt3", "libcaer_cmp", "libcaer", "mono", "trigger").
-    evt3 and libcaer_cmp need a positive geometry (DecodeError otherwise)."""
+    evt3 and libcaer_cmp need a positive geometry (DecodeError otherwise).
+
+    ``backend`` ("auto" | "numba" | "numpy"; None = ``codec_common.DEFAULT_BACKEND``, i.e.
+    env ``TETO_DECODE_BACKEND`` or "auto") picks the evt3 / libcaer_cmp implementation: a
+    compiled numba kernel (default when numba is importable) or the vectorised numpy decoder.
+    Results are identical. The other encodings always use numpy (the name is still checked).
+    The chosen implementation is ``decoder.backend``."""
     cls = ENCODINGS.get(str(encoding).strip().lower())
     if cls is None:
         raise DecodeError(f"unknown event encoding {encoding!r} (known: {', '.join(ENCODINGS)})",
                           encoding=str(encoding), kind="unknown_encoding")
-    return cls(width, height)
+    return cls(width, height, backend=backend)
+
+
+def decode_backend(backend: str | None = None) -> str:
+    """The implementation ("numba" or "numpy") evt3 / libcaer_cmp decoders get for
+    ``backend`` (see :func:`make_decoder`); DecodeError for an unknown name or an unavailable
+    explicit "numba"."""
+    return resolve_backend(backend, "evt3")
 
 
 def _stamp_ns(msg) -> int | None:
@@ -124,8 +139,9 @@ def _locate(encoding: str, buf: np.ndarray, kind: str, width: int, height: int) 
 class StreamDecoder:
     """Decode the messages of one topic, in order. Never raises unless ``strict``."""
 
-    def __init__(self, strict: bool = False, alpha: float = 0.01):
+    def __init__(self, strict: bool = False, alpha: float = 0.01, backend: str | None = None):
         self.strict = bool(strict)
+        self.backend = resolve_backend(backend, "evt3")   # resolved once: never raises later
         self.faults: Counter = Counter()
         self.lost_messages = 0
         self.messages = 0
@@ -165,8 +181,8 @@ class StreamDecoder:
             encoding = str(msg.encoding).strip().lower()
             width, height = int(msg.width), int(msg.height)
             payload = msg.events
-            time_base = int(getattr(msg, "time_base", 0) or 0)
-        except (AttributeError, TypeError, ValueError) as exc:
+            time_base = check_time_base(getattr(msg, "time_base", 0) or 0, encoding)
+        except (AttributeError, TypeError, ValueError) as exc:   # DecodeError: bad time_base
             self._fault(faults, "bad_message", detail=f"{type(msg).__name__}: {exc}")
             self.faults.update(faults)
             return empty_decoded(faults)
@@ -191,7 +207,7 @@ class StreamDecoder:
             self.faults.update(faults)
             return empty_decoded(faults)
         if self.decoder is None:
-            self.decoder = make_decoder(encoding, width, height)
+            self.decoder = make_decoder(encoding, width, height, backend=self.backend)
 
         self._track_seq(seq, faults)
         if getattr(msg, "is_bigendian", False):
@@ -289,7 +305,8 @@ class StreamDecoder:
             elif seq <= self.last_seq:
                 faults["seq_reset"] += 1
                 if self.decoder is not None:
-                    self.decoder = make_decoder(self.encoding, self.width, self.height)
+                    self.decoder = make_decoder(self.encoding, self.width, self.height,
+                                                backend=self.backend)
         self.last_seq = seq
 
     def _stamp_check(self, stamp: int) -> None:

@@ -29,7 +29,8 @@ from collections import Counter
 import numpy as np
 
 from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
-                           count_backwards, view_words)
+                           check_time_base, count_backwards, kernel_faults, resolve_backend,
+                           view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8 = 0x0, 0x2, 0x3, 0x4, 0x5
@@ -54,31 +55,71 @@ _LUT_VMASK = np.zeros(16, np.uint16)
 _LUT_VMASK[VECT_12] = 0xFFF
 _LUT_VMASK[VECT_8] = 0xFF
 
+class _Slot:
+    """A decoder state variable stored in the decoder's int64 state array ``_st`` (so the
+    numba kernel can update it in place and the attribute API stays the same)."""
+
+    def __init__(self, index: int, kind=int):
+        self.index, self.kind = index, kind
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        return self.kind(obj._st[self.index])
+
+    def __set__(self, obj, value) -> None:
+        obj._st[self.index] = int(value)
+
+
 class Evt3Decoder:
-    """Stateful evt3 decoder: feed the messages of one topic in order."""
+    """Stateful evt3 decoder: feed the messages of one topic in order.
+
+    ``backend``: "auto" (numba kernel when importable, else numpy), "numba" or "numpy";
+    None = :data:`codec_common.DEFAULT_BACKEND` (env ``TETO_DECODE_BACKEND``, default "auto").
+    Both backends give identical results (events, triggers, faults, state)."""
 
     encoding = "evt3"
+    # state: [synced, seen_high, high_raw, rollovers, low, y, base_x, vpol, has_last, last_t_ns]
+    synced = _Slot(0, bool)
+    seen_high = _Slot(1, bool)
+    high_raw = _Slot(2)      # last TIME_HIGH payload (12 bits)
+    rollovers = _Slot(3)
+    low = _Slot(4)
+    y = _Slot(5)
+    base_x = _Slot(6)
+    vpol = _Slot(7)
 
-    def __init__(self, width: int, height: int):
+    def __init__(self, width: int, height: int, backend: str | None = None):
         width, height = int(width), int(height)
         if width <= 0 or height <= 0:
             raise DecodeError(f"evt3 needs a positive geometry, got {width}x{height}",
                               encoding="evt3", kind="bad_geometry")
         self.width = width
         self.height = height
+        self.backend = resolve_backend(backend, "evt3")
+        self._kern = None
+        if self.backend == "numba":
+            from . import codec_kernels
+            self._kern = codec_kernels.load()["evt3_decode"]
+            self._fa = np.zeros(5, np.int64)
         self.reset()
+
+    @property
+    def last_t_ns(self) -> int | None:
+        return int(self._st[9]) if self._st[8] else None
+
+    @last_t_ns.setter
+    def last_t_ns(self, value) -> None:
+        if value is None:
+            self._st[8] = 0
+            self._st[9] = 0
+        else:
+            self._st[8] = 1
+            self._st[9] = int(value)
 
     def reset(self) -> None:
         """Forget all state (as after a seq gap): wait for TIME_HIGH + TIME_LOW again."""
-        self.synced = False
-        self.seen_high = False
-        self.high_raw = 0      # last TIME_HIGH payload (12 bits)
-        self.rollovers = 0
-        self.low = 0
-        self.y = 0
-        self.base_x = 0
-        self.vpol = 0
-        self.last_t_ns: int | None = None
+        self._st = np.zeros(10, np.int64)
         self.total_events = 0
 
     def resync(self) -> None:
@@ -91,8 +132,13 @@ class Evt3Decoder:
         return (self.rollovers << 24) + (self.high_raw << 12) + self.low
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
-        faults: Counter = Counter()
         buf = as_u8(payload)
+        time_base = check_time_base(time_base, "evt3")
+        if self._kern is not None:        # numba: one compiled pass, state in self._st
+            ev, tr, anyf = self._kern(buf, self._st, self.width, self.height, time_base, self._fa)
+            self.total_events += ev.shape[0]
+            return Decoded(ev, tr, kernel_faults(self._fa) if anyf else Counter())
+        faults: Counter = Counter()
         w, _ = view_words(buf, 2, "<u2", faults)
         n = w.shape[0]
         if n <= CHUNK_WORDS:

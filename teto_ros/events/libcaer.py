@@ -32,8 +32,9 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
-                           count_backwards, view_words)
+from .codec_common import (BACKENDS, DecodeError, Decoded, EncodeError, as_u8, build_events,
+                           build_triggers, check_time_base, count_backwards, kernel_faults,
+                           resolve_backend, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 C_TIME_HIGH, C_TIME_LOW, C_ADDR_X, C_ADDR_Y, C_VECT_BASE_Y, C_VECT_8 = 0, 1, 2, 3, 4, 5
@@ -48,29 +49,55 @@ for _m in range(256):
 del _m, _pos
 
 
+_NO_TRIGGERS = np.zeros(0, TRIGGER_DTYPE)
+_NO_TRIGGERS.flags.writeable = False     # shared empty result (nothing to write anyway)
+
+
 def _empty(faults) -> Decoded:
     return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
 
 
 class LibcaerCmpDecoder:
-    """libcaer_cmp: each ``decode`` call is self-contained (one message)."""
+    """libcaer_cmp: each ``decode`` call is self-contained (one message); only the last event
+    time carries over (for ``time_backwards``). ``backend``: "auto" | "numba" | "numpy" (see
+    :class:`~teto_ros.events.evt3.Evt3Decoder`)."""
 
     encoding = "libcaer_cmp"
 
-    def __init__(self, width: int, height: int):
+    def __init__(self, width: int, height: int, backend: str | None = None):
         width, height = int(width), int(height)
         if width <= 0 or height <= 0:
             raise DecodeError(f"libcaer_cmp needs a positive geometry, got {width}x{height}",
                               encoding="libcaer_cmp", kind="bad_geometry")
         self.width, self.height = width, height
-        self.last_t_ns: int | None = None
+        self.backend = resolve_backend(backend, "libcaer_cmp")
+        self._kern = None
+        if self.backend == "numba":
+            from . import codec_kernels
+            self._kern = codec_kernels.load()["cmp_decode"]
+            self._fa = np.zeros(5, np.int64)
+        self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
+
+    @property
+    def last_t_ns(self) -> int | None:
+        return int(self._last[1]) if self._last[0] else None
+
+    @last_t_ns.setter
+    def last_t_ns(self, value) -> None:
+        self._last[0] = 0 if value is None else 1
+        self._last[1] = 0 if value is None else int(value)
 
     def reset(self) -> None:
         self.last_t_ns = None
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
+        buf = as_u8(payload)
+        time_base = check_time_base(time_base, "libcaer_cmp")
+        if self._kern is not None:        # numba: one compiled pass
+            ev, anyf = self._kern(buf, self._last, self.width, self.height, time_base, self._fa)
+            return Decoded(ev, _NO_TRIGGERS, kernel_faults(self._fa) if anyf else Counter())
         faults: Counter = Counter()
-        w, _ = view_words(as_u8(payload), 2, "<u2", faults)
+        w, _ = view_words(buf, 2, "<u2", faults)
         # message-local state: high, low, x, base_y, polarity
         self._st = [0, 0, 0, 0, 0]
         n = w.shape[0]
@@ -202,9 +229,13 @@ class LibcaerCmpDecoder:
 class _FixedRecordDecoder:
     encoding = ""
 
-    def __init__(self, width: int = 0, height: int = 0):
+    def __init__(self, width: int = 0, height: int = 0, backend: str | None = None):
         self.width, self.height = int(width), int(height)
         self.last_t_ns: int | None = None
+        if backend is not None and str(backend).strip().lower() not in BACKENDS:
+            raise DecodeError(f"unknown decode backend {backend!r}; known: {', '.join(BACKENDS)}",
+                              encoding=self.encoding, kind="bad_backend")
+        self.backend = "numpy"     # fixed-size records: already a few whole-array numpy ops
 
     def reset(self) -> None:
         self.last_t_ns = None
@@ -225,6 +256,7 @@ class LibcaerDecoder(_FixedRecordDecoder):
     encoding = "libcaer"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
+        time_base = check_time_base(time_base, self.encoding)
         faults: Counter = Counter()
         rec, _ = view_words(as_u8(payload), 8, np.dtype([("d", "<u4"), ("ts", "<i4")]), faults)
         if rec.shape[0] == 0:
@@ -233,7 +265,7 @@ class LibcaerDecoder(_FixedRecordDecoder):
         ts = rec["ts"].astype(np.int64)
         roll = np.zeros(ts.shape[0], np.int64)
         roll[1:] = np.cumsum(ts[1:] < ts[:-1])
-        t = int(time_base) + 1000 * (ts + (roll << 31))
+        t = time_base + 1000 * (ts + (roll << 31))
         valid = (d & 1).astype(bool)
         x = (d >> 17) & 0x7FFF
         y = (d >> 2) & 0x7FFF
@@ -254,11 +286,12 @@ class MonoDecoder(_FixedRecordDecoder):
     encoding = "mono"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
+        time_base = check_time_base(time_base, self.encoding)
         faults: Counter = Counter()
         q, _ = view_words(as_u8(payload), 8, "<u8", faults)
         if q.shape[0] == 0:
             return _empty(faults)
-        t = int(time_base) + (q & 0xFFFFFFFF).astype(np.int64)
+        t = time_base + (q & 0xFFFFFFFF).astype(np.int64)
         x = (q >> 32) & 0xFFFF
         y = (q >> 48) & 0x7FFF
         p = q >> 63
@@ -275,9 +308,10 @@ class TriggerDecoder(_FixedRecordDecoder):
     encoding = "trigger"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
+        time_base = check_time_base(time_base, self.encoding)
         faults: Counter = Counter()
         q, _ = view_words(as_u8(payload), 8, "<u8", faults)
-        t = int(time_base) + (q & 0xFFFFFFFF).astype(np.int64)
+        t = time_base + (q & 0xFFFFFFFF).astype(np.int64)
         nb = count_backwards(t, self.last_t_ns)
         if nb:
             faults["time_backwards"] += nb

@@ -1,0 +1,361 @@
+"""Optional numba kernels for the evt3 and libcaer_cmp decoders (one pass over the words).
+
+Imported lazily by :func:`load` (so ``import teto_ros.events.codecs`` does not pay for numba);
+the numpy decoders in :mod:`.evt3` / :mod:`.libcaer` are the fallback when numba is missing or
+fails to load. The kernels implement exactly the semantics of the per-word reference decoders
+in :mod:`.reference` (sync, rollover tolerance, triggers, reserved words, geometry filter,
+fault counting, state across messages) and are tested against them.
+
+Why numba: the numpy decoders need tens of numpy calls per ~1 ms packet (~4-5 k events), so
+per-call overhead caps them at ~15-20 M events/s on one core; one compiled pass does ~10x
+better (measured numbers in the commit message / docs).
+
+Kernel interface (all integers int64):
+
+- ``evt3_decode(buf uint8[:], st int64[10], width, height, time_base, faults int64[5])
+  -> (events, triggers, any_fault)``; ``st`` is the decoder state, updated in place:
+  ``[synced, seen_high, high_raw, rollovers, low, y, base_x, vpol, has_last, last_t_ns]``.
+- ``cmp_decode(buf uint8[:], st int64[2], width, height, time_base, faults int64[5])
+  -> (events, any_fault)``; ``st = [has_last, last_t_ns]``.
+- ``faults`` (zeroed by the kernel): counts in the order of :data:`FAULT_NAMES`.
+
+Compiled with ``cache=True``: the cache lives in ``__pycache__`` beside this file, or, when
+that is not writable, in ``$NUMBA_CACHE_DIR`` (set here to ``~/.cache/teto_ros/numba`` if the
+package directory is read-only and the variable is unset).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from .types import EVENT_DTYPE, TRIGGER_DTYPE
+
+FAULT_NAMES = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
+               "time_backwards")
+
+_STATE = {"kernels": None, "error": None, "compile_s": None}
+
+
+def _ensure_cache_dir() -> None:
+    """Give numba a writable cache dir when the package directory is read-only."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    here = os.path.dirname(os.path.abspath(__file__))
+    pyc = os.path.join(here, "__pycache__")
+    if os.access(pyc if os.path.isdir(pyc) else here, os.W_OK):
+        return
+    fallback = os.path.join(os.path.expanduser("~"), ".cache", "teto_ros", "numba")
+    try:
+        os.makedirs(fallback, exist_ok=True)
+        os.environ["NUMBA_CACHE_DIR"] = fallback
+    except OSError:
+        pass   # numba falls back to its own user-wide locator (or no cache)
+
+
+def _build():
+    _ensure_cache_dir()
+    import numba
+    from numba import njit
+
+    if os.environ.get("NUMBA_CACHE_DIR") and numba.config.CACHE_DIR != os.environ["NUMBA_CACHE_DIR"]:
+        numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]   # numba imported earlier
+
+    EV = EVENT_DTYPE
+    TR = TRIGGER_DTYPE
+    POPC = np.array([bin(m).count("1") for m in range(4096)], np.int64)
+
+    def jit(fn):
+        try:
+            return njit(cache=True, nogil=True)(fn)
+        except Exception:   # no usable cache locator: compile without cache
+            return njit(cache=False, nogil=True)(fn)
+
+    @jit
+    def evt3_decode(buf, st, width, height, time_base, faults):
+        nb = buf.shape[0]
+        n = nb // 2
+        for i in range(5):
+            faults[i] = 0
+        if n * 2 != nb:
+            faults[0] = 1
+        # pass 1: upper bounds on events and triggers
+        ne = 0
+        ntr = 0
+        for i in range(n):
+            hi = np.int64(buf[2 * i + 1])
+            typ = hi >> 4
+            if typ == 2:
+                ne += 1
+            elif typ == 4:
+                ne += POPC[((hi & 0xF) << 8) | np.int64(buf[2 * i])]
+            elif typ == 5:
+                ne += POPC[np.int64(buf[2 * i])]
+            elif typ == 10:
+                ntr += 1
+        ev = np.empty(ne + 12, EV)      # + slack: vector bits are stored before the check
+        tr = np.empty(ntr, TR)
+        synced = st[0]
+        seen_high = st[1]
+        high = st[2]
+        roll = st[3]
+        low = st[4]
+        y = st[5]
+        base_x = st[6]
+        vpol = st[7]
+        has_last = st[8]
+        last_t = st[9]
+        t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
+        k = 0
+        kt = 0
+        oob = 0
+        res = 0
+        uns = 0
+        back = 0
+        for i in range(n):
+            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            typ = w >> 12
+            if typ == 8:                                   # TIME_HIGH
+                h = w & 0xFFF
+                if h < high and high - h > 10:
+                    roll += 1
+                high = h
+                seen_high = 1
+                t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
+            elif typ == 6:                                 # TIME_LOW
+                low = w & 0xFFF
+                if synced == 0 and seen_high != 0:
+                    synced = 1
+                t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
+            elif synced == 0:
+                uns += 1
+            elif typ == 2:                                 # ADDR_X
+                x = w & 0x7FF
+                if x < width and y < height:
+                    r = ev[k]
+                    r.x = x
+                    r.y = y
+                    r.polarity = (w >> 11) & 1
+                    r.t = t
+                    k += 1
+                    if has_last != 0 and t < last_t:
+                        back += 1
+                    last_t = t
+                    has_last = 1
+                else:
+                    oob += 1
+            elif typ == 0:                                 # ADDR_Y
+                y = w & 0x7FF
+            elif typ == 4 or typ == 5:                     # VECT_12 / VECT_8
+                nbits = 12 if typ == 4 else 8
+                m = w & ((1 << nbits) - 1)
+                if m != 0:
+                    if y >= height:
+                        oob += POPC[m]
+                    else:
+                        kept = 0
+                        if base_x + nbits <= width and base_x + nbits <= 0x10000:   # all inside
+                            for b in range(nbits):
+                                r = ev[k]
+                                r.x = base_x + b
+                                r.y = y
+                                r.polarity = vpol
+                                r.t = t
+                                k += (m >> b) & 1
+                            kept = POPC[m]
+                        else:
+                            for b in range(nbits):
+                                bit = (m >> b) & 1
+                                x = (base_x + b) & 0xFFFF
+                                r = ev[k]
+                                r.x = x
+                                r.y = y
+                                r.polarity = vpol
+                                r.t = t
+                                keep = bit if x < width else 0
+                                k += keep
+                                kept += keep
+                                oob += bit - keep
+                        if kept != 0:
+                            if has_last != 0 and t < last_t:
+                                back += 1
+                            last_t = t
+                            has_last = 1
+                base_x = (base_x + nbits) & 0xFFFF
+            elif typ == 3:                                 # VECT_BASE_X
+                base_x = w & 0x7FF
+                vpol = (w >> 11) & 1
+            elif typ == 10:                                # EXT_TRIGGER
+                q = tr[kt]
+                q.t = t
+                q.channel = (w >> 8) & 0xF
+                q.edge = w & 1
+                kt += 1
+            elif typ == 1 or typ == 9 or typ == 11 or typ == 12 or typ == 13:
+                res += 1
+            # 0x7, 0xE, 0xF: ignored
+        st[0] = synced
+        st[1] = seen_high
+        st[2] = high
+        st[3] = roll
+        st[4] = low
+        st[5] = y
+        st[6] = base_x
+        st[7] = vpol
+        st[8] = has_last
+        st[9] = last_t
+        faults[1] = oob
+        faults[2] = res
+        faults[3] = uns
+        faults[4] = back
+        anyf = faults[0] + oob + res + uns + back
+        return ev[:k], tr[:kt], anyf
+
+    @jit
+    def cmp_decode(buf, st, width, height, time_base, faults):
+        nb = buf.shape[0]
+        n = nb // 2
+        for i in range(5):
+            faults[i] = 0
+        if n * 2 != nb:
+            faults[0] = 1
+        ne = 0
+        for i in range(n):
+            hi = np.int64(buf[2 * i + 1])
+            typ = hi >> 4
+            if typ == 3:
+                ne += 1
+            elif typ == 5:
+                ne += POPC[np.int64(buf[2 * i])]
+        ev = np.empty(ne + 8, EV)
+        has_last = st[0]
+        last_t = st[1]
+        high = 0
+        low = 0
+        x = 0
+        base_y = 0
+        vpol = 0
+        t = time_base
+        k = 0
+        oob = 0
+        res = 0
+        back = 0
+        for i in range(n):
+            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            typ = w >> 12
+            if typ == 3:                                   # ADDR_Y: emit
+                yy = w & 0x7FF
+                if x < width and yy < height:
+                    r = ev[k]
+                    r.x = x
+                    r.y = yy
+                    r.polarity = (w >> 11) & 1
+                    r.t = t
+                    k += 1
+                    if has_last != 0 and t < last_t:
+                        back += 1
+                    last_t = t
+                    has_last = 1
+                else:
+                    oob += 1
+            elif typ == 1:                                 # TIME_LOW
+                low = w & 0xFFF
+                t = time_base + 1000 * ((high << 12) | low)
+            elif typ == 2:                                 # ADDR_X
+                x = w & 0x7FF
+            elif typ == 5:                                 # VECT_8
+                m = w & 0xFF
+                if m != 0:
+                    if x >= width:
+                        oob += POPC[m]
+                    else:
+                        kept = 0
+                        if base_y + 8 <= height and base_y + 8 <= 0x10000:
+                            for b in range(8):
+                                r = ev[k]
+                                r.x = x
+                                r.y = base_y + b
+                                r.polarity = vpol
+                                r.t = t
+                                k += (m >> b) & 1
+                            kept = POPC[m]
+                        else:
+                            for b in range(8):
+                                bit = (m >> b) & 1
+                                yy = (base_y + b) & 0xFFFF
+                                r = ev[k]
+                                r.x = x
+                                r.y = yy
+                                r.polarity = vpol
+                                r.t = t
+                                keep = bit if yy < height else 0
+                                k += keep
+                                kept += keep
+                                oob += bit - keep
+                        if kept != 0:
+                            if has_last != 0 and t < last_t:
+                                back += 1
+                            last_t = t
+                            has_last = 1
+                base_y = (base_y + 8) & 0xFFFF
+            elif typ == 0:                                 # TIME_HIGH
+                high = w & 0xFFF
+                t = time_base + 1000 * ((high << 12) | low)
+            elif typ == 4:                                 # VECT_BASE_Y
+                base_y = w & 0x7FF
+                vpol = (w >> 11) & 1
+            else:
+                res += 1
+        st[0] = has_last
+        st[1] = last_t
+        faults[1] = oob
+        faults[2] = res
+        faults[4] = back
+        anyf = faults[0] + oob + res + back
+        return ev[:k], anyf
+
+    return {"evt3_decode": evt3_decode, "cmp_decode": cmp_decode}
+
+
+def _warm(k) -> None:
+    """Compile (or load from the cache) every specialisation the decoders use: read-only
+    (bytes) and writable (numpy) payload buffers."""
+    st10 = np.zeros(10, np.int64)
+    st2 = np.zeros(2, np.int64)
+    fa = np.zeros(5, np.int64)
+    raw = np.array([0x8001, 0x6002, 0x0003, 0x2004, 0x3010, 0x4FFF, 0x5001, 0xA101], "<u2").tobytes()
+    for buf in (np.frombuffer(raw, np.uint8), np.frombuffer(raw, np.uint8).copy()):
+        k["evt3_decode"](buf, st10, 64, 64, 0, fa)
+        k["cmp_decode"](buf, st2, 64, 64, 0, fa)
+
+
+def load():
+    """The compiled kernels (dict), or None when numba is unavailable (see :func:`error`)."""
+    if _STATE["kernels"] is None and _STATE["error"] is None:
+        t0 = time.perf_counter()
+        try:
+            k = _build()
+            _warm(k)
+        except Exception as exc:   # ImportError, or numba failing on this platform
+            _STATE["error"] = f"{type(exc).__name__}: {exc}"
+            return None
+        _STATE["compile_s"] = time.perf_counter() - t0
+        _STATE["kernels"] = k
+    return _STATE["kernels"]
+
+
+def available() -> bool:
+    return load() is not None
+
+
+def error() -> str | None:
+    """Why numba kernels are unavailable (None when they loaded)."""
+    load()
+    return _STATE["error"]
+
+
+def compile_seconds() -> float | None:
+    """Seconds the first :func:`load` took (import + compile or cache load + warm-up)."""
+    return _STATE["compile_s"]
