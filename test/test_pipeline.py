@@ -257,3 +257,24 @@ def test_classical_backend_through_pipeline_on_simulated_translation():
         mags.append(float(np.linalg.norm(gt, axis=2).mean()))
     # much better than predicting zero motion
     assert np.mean(epes) < 0.6 * np.mean(mags), (epes, mags)
+
+
+def test_teto_backend_plugs_into_the_pipeline():
+    """The learned backend through the same pipeline (random weights: shapes/plumbing only)."""
+    pytest.importorskip("torch", reason="torch not installed")
+    pytest.importorskip("teto_ros.motion.teto_backend", reason="teto backend not available")
+    from teto_ros.motion.base import BackendError
+
+    with pytest.raises(BackendError, match="checkpoint"):
+        TrackingPipeline(PipelineConfig.from_mapping(dict(backend="teto")))
+    cfg = PipelineConfig.from_mapping(dict(backend="teto", n_events=5_000, rate_hz=30.0, mask_n_wide=500,
+                                           mask_n_narrow=50, render_events=500, max_tracks=8),
+                                      backend_options={"allow_random_weights": True})
+    p = TrackingPipeline(cfg)
+    outs = []
+    for k in range(8):
+        p.push_events(events_between(k * 5 * MS, (k + 1) * 5 * MS, 1000, seed=k, w=96, h=64), 96, 64)
+        outs += p.process_due(render=("mask",))
+    assert len(outs) == 1 and p.last_error is None
+    assert outs[0].flow.shape == (64, 96, 2) and np.isfinite(outs[0].flow).all()
+    assert 0 < len(outs[0].tracks) <= 8

@@ -329,7 +329,7 @@ class TrackingPipeline:
                                min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
         cfg: dict[str, Any] = dict(queries=queries)
         if c.backend == "teto":
-            cfg.update(checkpoint=c.checkpoint or None, device=c.device)
+            cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
         cfg.update(c.backend_options)
         return get_backend(c.backend, **cfg)
 
