@@ -244,12 +244,18 @@ def test_teto_no_concentnet_variant():
     assert nparams(model) == nparams(rgb) + 96 * 7 * 16
 
 
-def test_teto_config_validation():
+@pytest.fixture(scope="module")
+def teto_small():
+    torch.manual_seed(0)
+    return TETO(TETOConfig(B=10, seqlen=4, input_size=(64, 96))).eval()
+
+
+def test_teto_config_validation(teto_small):
     with pytest.raises(ModelConfigError, match="variant"):
         TETOConfig(variant="bogus")
     with pytest.raises(ModelConfigError, match="seqlen"):
         TETOConfig(seqlen=5)
-    m = TETO(TETOConfig(B=10, seqlen=4))
+    m = teto_small
     with pytest.raises(ModelConfigError, match="expected"):
         m(torch.zeros(1, 3, 8, H, W))
 
@@ -257,9 +263,8 @@ def test_teto_config_validation():
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def test_teto_checkpoint_round_trip(tmp_path):
-    torch.manual_seed(0)
-    model = TETO(TETOConfig(B=10, seqlen=4, input_size=(64, 96))).eval()
+def test_teto_checkpoint_round_trip(tmp_path, teto_small):
+    model = teto_small
     path = save_teto_checkpoint(tmp_path / "teto.pt", model, extra={"note": "unit test"})
     assert not list(tmp_path.glob(".*tmp"))  # atomic write leaves no temp file
     raw = torch.load(path, weights_only=True)
@@ -278,8 +283,8 @@ def test_teto_checkpoint_round_trip(tmp_path):
     assert torch.equal(a, b)
 
 
-def test_teto_checkpoint_refusals(tmp_path):
-    model = TETO(TETOConfig(B=10, seqlen=4))
+def test_teto_checkpoint_refusals(tmp_path, teto_small):
+    model = teto_small
     path = save_teto_checkpoint(tmp_path / "teto.pt", model)
     with pytest.raises(CheckpointError, match="B=10 but 8"):
         load_teto_checkpoint(path, expect={"B": 8})
