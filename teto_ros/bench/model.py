@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 __all__ = ["register", "run"]
@@ -163,8 +164,7 @@ def run(args) -> int:
             entry["stream_latency_s"] = entry["stream_frame_s"]  # output of frame t right after frame t
             del fm, feats, stream
         result["sizes"].append(entry)
-        if not args.json:
-            print(f"# {entry}", flush=True)
+        print(f"# bench model {entry['size']}: {json.dumps(entry)}", file=sys.stderr, flush=True)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
