@@ -149,9 +149,11 @@ def test_geometry_change_and_time_reset_restart_the_stream():
     outs = p.process_due(render=())
     assert outs and outs[0].motion.flow.shape == (16, 32, 2)
     assert est.resets[-1] == (32, 16) and p.geometry_changes == 1
-    # sensor time jumps back by 100 ms (publisher restart / bag loop)
+    # sensor time jumps back by 100 ms (publisher restart / bag loop): confirmed by the next message
     n_before = p.outputs
-    p.push_events(events_between(20 * MS, 50 * MS, 3000, w=32, h=16), 32, 16)
+    p.push_events(events_between(20 * MS, 35 * MS, 1500, w=32, h=16), 32, 16)
+    assert p.time_resets == 0  # one message is not enough (could be garbage)
+    p.push_events(events_between(35 * MS, 50 * MS, 1500, w=32, h=16, seed=1), 32, 16)
     assert p.time_resets == 1
     outs = p.process_due(render=())
     assert outs and outs[0].t_sensor_ns < 60 * MS and p.outputs > n_before
@@ -163,10 +165,32 @@ def test_forward_gap_resyncs_instead_of_bursting():
     p.push_events(events_between(0, 25 * MS, 1000), W, H)
     n1 = len(p.process_due(render=()))
     p.push_events(events_between(10_000 * MS, 10_001 * MS, 100), W, H)  # 10 s later
+    assert p.process_due(render=()) == [] and p.clock_resyncs == 0  # held until confirmed
+    p.push_events(events_between(10_001 * MS, 10_002 * MS, 100, seed=1), W, H)
     outs = p.process_due(render=())
     assert p.clock_resyncs == 1
-    assert len(outs) == 1 and outs[0].t_sensor_ns == p.buffer.t_last
+    assert len(outs) == 1 and 10_000 * MS < outs[0].t_sensor_ns <= p.buffer.t_last
     assert n1 == 2
+
+
+def test_single_wild_time_message_is_rejected_not_reset():
+    """One message with garbage times (forward or backward) must not restart tracking."""
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    base = 10_000 * MS
+    outs = []
+    for k in range(40):
+        t0 = base + k * MS
+        if k == 15:
+            t0 += 100_000 * MS  # corrupt time words: +100 s
+        elif k == 25:
+            t0 -= 5_000 * MS  # corrupt time words: -5 s
+        p.push_events(events_between(t0, t0 + MS, 100, seed=k), W, H)
+        outs += p.process_due(render=())
+    assert p.time_resets == 0 and p.clock_resyncs == 0
+    assert p.pipeline_faults["time_jump_rejected"] == 2 and p.pipeline_faults["events_rejected"] == 200
+    assert len(est.resets) == 1 and len(outs) == 3
+    assert np.all(np.diff([o.t_sensor_ns for o in outs]) == 10 * MS)
 
 
 def test_stats_and_faults_from_messages():

@@ -21,7 +21,9 @@ Robustness: bad packets are counted by the decoder (``faults``) and never raise;
 geometry change re-initialises buffer, clock and estimator; sensor time jumping backwards
 by more than ``backward_reset_ms`` (publisher restart, bag loop) restarts the stream
 (``time_resets``); a forward gap longer than ``max_gap_s`` re-synchronises the clock
-instead of producing a burst of outputs over the gap (``clock_resyncs``).
+instead of producing a burst of outputs over the gap (``clock_resyncs``). Either jump must
+be confirmed by the next message, otherwise the jumping message is dropped as garbage
+(``time_jump_rejected``).
 """
 
 from __future__ import annotations
@@ -301,6 +303,7 @@ class TrackingPipeline:
         self._outputs = 0
         self._history: dict[int, collections.deque] = {}
         self._track_history = None  # flowviz.TrackHistory for overlay trails (made on first use)
+        self._suspect: tuple | None = None  # a message whose time jump awaits confirmation
         self.latest_image: np.ndarray | None = None  # camera frame for overlays (RGB)
         self.last_error: str | None = None
         self.last_sensor_ns: int | None = None
@@ -362,6 +365,7 @@ class TrackingPipeline:
         self._due_arrival = None
         self._history.clear()
         self._track_history = None
+        self._suspect = None
         self._generation += 1
 
     def push_message(self, msg: Any, arrival: float | None = None) -> int:
@@ -418,9 +422,34 @@ class TrackingPipeline:
             return self._append(events, arrival)
 
     def _append(self, events: np.ndarray, arrival: float) -> int:
+        """Buffer one message's events, with a one-message confirmation of time jumps.
+
+        A message whose first event is more than ``max_gap_s`` ahead of the newest buffered
+        event, or more than ``backward_reset_ms`` behind it, is held back: if the next message
+        continues from it, the jump is real (restart / gap) and both are applied; if the next
+        message continues the old timeline, the held one was garbage (e.g. corrupt evt3 time
+        words) and is dropped (``time_jump_rejected``), so one bad packet cannot reset tracking.
+        """
         c = self.config
         t_first, t_end = int(events["t"][0]), int(events["t"][-1])
         t_last = self.buffer.t_last if len(self.buffer) else None
+        back_ns, gap_ns = int(c.backward_reset_ms * 1e6), int(c.max_gap_s * 1e9)
+        if self._suspect is not None:
+            sus_events, sus_end, sus_arrival = self._suspect
+            self._suspect = None
+            if sus_end - back_ns <= t_first <= sus_end + gap_ns:  # confirmed: the stream jumped
+                self._apply(sus_events, sus_arrival, t_last)
+                return self._apply(events, arrival, self.buffer.t_last)
+            self.pipeline_faults["time_jump_rejected"] += 1
+            self.pipeline_faults["events_rejected"] += len(sus_events)
+        if t_last is not None and (t_first > t_last + gap_ns or t_first < t_last - back_ns):
+            self._suspect = (events, t_end, arrival)
+            return 0
+        return self._apply(events, arrival, t_last)
+
+    def _apply(self, events: np.ndarray, arrival: float, t_last: int | None) -> int:
+        c = self.config
+        t_first, t_end = int(events["t"][0]), int(events["t"][-1])
         if t_last is not None and t_first < t_last - int(c.backward_reset_ms * 1e6):
             self.time_resets += 1
             self._start_stream(self.width, self.height)
