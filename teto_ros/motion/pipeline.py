@@ -297,7 +297,7 @@ class TrackingPipeline:
         self.width: int | None = None
         self.height: int | None = None
         self._generation = 0  # bumped on every stream (re)start
-        self._est_generation = -1
+        self._est_generation: tuple = (None, -1)  # (estimator object id, stream generation) last reset
         self._next_tick: int | None = None
         self._due_arrival: float | None = None
         self._outputs = 0
@@ -483,7 +483,7 @@ class TrackingPipeline:
                 return 0
             return 1 + (t_last - self._next_tick) // self.config.period_ns
 
-    def _take_tick(self, latest: bool) -> tuple[int, np.ndarray, int, float | None, int] | None:
+    def _take_tick(self, latest: bool) -> tuple | None:
         """Under the lock: choose the output time, advance the clock, copy the events needed."""
         with self._lock:
             n_due = self.due_count()
@@ -501,7 +501,7 @@ class TrackingPipeline:
             c = self.config
             need = max(c.n_events, c.mask_n_wide + c.mask_n_narrow, c.render_events)
             window = np.array(self.buffer.window_before(tick, need), copy=True)
-            return tick, window, self._generation, arrival, n_due
+            return tick, window, self._generation, arrival, n_due, self.width, self.height, c
 
     def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
         """Offline driving: produce every due output in order."""
@@ -521,15 +521,14 @@ class TrackingPipeline:
         took = self._take_tick(latest)
         if took is None:
             return None
-        tick, window, generation, arrival, _ = took
+        tick, window, generation, arrival, _, w, h, c = took  # consistent snapshot taken under the lock
         render = set(render)
-        c = self.config
-        w, h = self.width, self.height
         t_start = time.perf_counter()
         timing: dict[str, float] = {}
-        if generation != self._est_generation:
-            self._estimator.reset(w, h)
-            self._est_generation = generation
+        est = self._estimator  # reconfigure() may swap it from another thread meanwhile
+        if (id(est), generation) != self._est_generation:
+            est.reset(w, h)
+            self._est_generation = (id(est), generation)
         from teto_ros.events.stack import exp_stack
 
         stack_events = window[-c.n_events:] if len(window) > c.n_events else window
@@ -538,7 +537,7 @@ class TrackingPipeline:
         timing["stack"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
-            motion = self._estimator.step(stack, tick, events=stack_events)
+            motion = est.step(stack, tick, events=stack_events)
         except Exception as exc:  # count and carry on: the node must stay up
             self.pipeline_faults[f"estimator:{type(exc).__name__}"] += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
