@@ -302,3 +302,19 @@ def test_teto_backend_plugs_into_the_pipeline():
     assert len(outs) == 1 and p.last_error is None
     assert outs[0].flow.shape == (64, 96, 2) and np.isfinite(outs[0].flow).all()
     assert 0 < len(outs[0].tracks) <= 8
+
+
+def test_overlay_uses_camera_frame_stamped_at_or_before_the_output():
+    p = TrackingPipeline(small_config(), estimator=StubEstimator())
+    for k, t in enumerate((5 * MS, 12 * MS, 40 * MS)):  # ROS = sensor time here (no header stamps)
+        p.set_image(np.full((H, W, 3), 10 * (k + 1), np.uint8), stamp_ns=t)
+    p.push_events(events_between(0, 25 * MS, 2000), W, H)
+    outs = p.process_due(render=("tracks_viz",))
+    first = int(events_between(0, 25 * MS, 2000)["t"][0])
+    assert [o.t_sensor_ns for o in outs] == [first + 10 * MS, first + 20 * MS]
+    # output at ~10 ms -> frame stamped 5 ms (value 10); at ~20 ms -> frame stamped 12 ms (value 20)
+    assert [int(np.median(o.tracks_viz)) for o in outs] == [10, 20]
+    p.set_image(None)
+    p.push_events(events_between(25 * MS, 35 * MS, 500, seed=2), W, H)
+    out = p.process_due(render=("tracks_viz", "event_frame"))[0]
+    assert np.array_equal(np.median(out.tracks_viz), np.median(out.event_frame))  # falls back to events

@@ -192,7 +192,7 @@ def run_track(
                     bar.update(1)
                 if tname == img_topic:
                     try:
-                        pipeline.set_image(cv.image_to_rgb(msg))
+                        pipeline.set_image(cv.image_to_rgb(msg), cv.stamp_to_ns(msg.header.stamp))
                     except cv.ConversionError:
                         pipeline.pipeline_faults["bad_image"] += 1
                     continue

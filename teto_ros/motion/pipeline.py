@@ -304,7 +304,8 @@ class TrackingPipeline:
         self._history: dict[int, collections.deque] = {}
         self._track_history = None  # flowviz.TrackHistory for overlay trails (made on first use)
         self._suspect: tuple | None = None  # a message whose time jump awaits confirmation
-        self.latest_image: np.ndarray | None = None  # camera frame for overlays (RGB)
+        self.latest_image: np.ndarray | None = None  # newest camera frame for overlays (RGB)
+        self._images: collections.deque = collections.deque(maxlen=8)  # (ROS stamp ns or None, rgb)
         self.last_error: str | None = None
         self.last_sensor_ns: int | None = None
         self.last_ros_ns: int | None = None
@@ -469,9 +470,25 @@ class TrackingPipeline:
             self._due_arrival = arrival
         return len(events)
 
-    def set_image(self, rgb: np.ndarray | None) -> None:
-        """The latest camera frame (H, W, 3 uint8 RGB) for overlays; None to forget it."""
+    def set_image(self, rgb: np.ndarray | None, stamp_ns: int | None = None) -> None:
+        """A camera frame (H, W, 3 uint8 RGB) for overlays, with its header stamp (ROS time);
+        None forgets them. Overlays use the newest frame stamped at or before the output's ROS
+        time (the newest one when no stamps are given)."""
+        if rgb is None:
+            self.latest_image = None
+            self._images.clear()
+            return
         self.latest_image = rgb
+        self._images.append((None if stamp_ns is None else int(stamp_ns), rgb))
+
+    def _image_for(self, t_ros_ns: int) -> np.ndarray | None:
+        best = None
+        for stamp, img in list(self._images):
+            if stamp is None or stamp <= t_ros_ns:
+                best = img
+        if best is None and self._images:  # every frame is newer: take the oldest
+            best = self._images[0][1]
+        return best
 
     # ------------------------------------------------------------------ clock
     def due_count(self) -> int:
@@ -578,7 +595,7 @@ class TrackingPipeline:
         if "tracks_viz" in render:
             from teto_ros.motion.flowviz import draw_tracks
 
-            base = self.latest_image
+            base = self._image_for(self._to_ros(tick))
             if base is None or base.shape[:2] != (h, w):
                 base = event_frame
             tracks_viz = draw_tracks(base, motion.tracks, history=self._track_history)

@@ -170,7 +170,7 @@ class TrackerNode(Node):
 
     def _on_image(self, msg: Any) -> None:
         try:
-            self.pipeline.set_image(cv.image_to_rgb(msg))
+            self.pipeline.set_image(cv.image_to_rgb(msg), cv.stamp_to_ns(msg.header.stamp))
         except cv.ConversionError as exc:
             self.pipeline.pipeline_faults["bad_image"] += 1
             self.get_logger().warning(f"image on {self.get_parameter('image_topic').value}: {exc}",
