@@ -187,7 +187,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m teto_ros.nodes.live_bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print JSON (always JSON; kept for symmetry)")
+    ap.add_argument("--json", action="store_true", help="print the JSON on one line (default: indented)")
     ap.add_argument("--rate", type=float, default=5e6, help="events per second (default 5e6)")
     ap.add_argument("--duration", type=float, default=3.0, help="measured seconds per geometry (default 3)")
     ap.add_argument("--packet-ms", type=float, default=1.0, help="event time per packet (default 1 ms, driver-like)")
@@ -210,8 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     for i, size in enumerate(args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params))
-    print(json.dumps({"target": "track_live", "backend": args.backend, "cpu_count": os.cpu_count(),
-                      "results": results}, indent=1))
+    report = {"target": "track_live", "backend": args.backend, "cpu_count": os.cpu_count(), "results": results}
+    # --json: one line (callers parse the last line); otherwise indented
+    print(json.dumps(report) if args.json else json.dumps(report, indent=1))
     return 0
 
 
