@@ -231,3 +231,23 @@ def test_legacy_dvs_event_arrays_by_parameter():
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()
     assert rc == 0, out
+
+
+def test_live_bench_runs_and_reports_json():
+    """The live benchmark end to end on a tiny load (numbers are not asserted, only their presence)."""
+    import json
+    import subprocess
+    import sys
+
+    from test_nodes_support import ROOT, node_env
+
+    proc = subprocess.run([sys.executable, "-m", "teto_ros.nodes.live_bench", "--json", "--sizes", "160x120",
+                           "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", "78",
+                           "--param", "n_events:=20000"],
+                          cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads(proc.stdout.strip().splitlines()[-1])
+    (r,) = rep["results"]
+    assert (r["width"], r["height"], r["tracker_exit_code"]) == (160, 120, 0)
+    assert r["outputs"] > 0 and r["outputs_per_s"] > 0 and r["end_to_end_latency_ms"]["p50"] > 0
+    assert r["achieved_events_per_s"] > 0 and "estimate_latency_p50_ms" in r["node"]
