@@ -91,3 +91,16 @@ def test_stack_to_image_is_uint8_and_scale_invariant():
     b = stack_to_image(st * 7.0)
     assert a.dtype == np.uint8 and a.shape == (H, W)
     assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+
+
+def test_corner_seeding_and_reset_reference():
+    base = _pattern(3)
+    est = get_backend("classical", max_queries=15, seeding="corners", ref_interval_s=None)
+    est.reset(W, H)
+    o = est.step(_stack_at(base, 0, 0), 0)
+    assert 0 < len(o.tracks) <= 15
+    assert (o.tracks.xy[:, 0] >= 0).all() and (o.tracks.xy[:, 0] <= W - 1).all()
+    est.step(_stack_at(base, 1.0, 0), 10)
+    est.reset_reference()
+    o = est.step(_stack_at(base, 2.0, 0), 20)
+    assert o.t_ref_ns == 20 and np.abs(o.flow_ref).max() == 0
