@@ -195,9 +195,15 @@ def test_rclpy_messages():
     pytest.importorskip("diagnostic_msgs.msg", reason="diagnostic_msgs is not importable")
     d = cv.make_diagnostics(f, 1, "n", "h", cv.DIAG_ERROR, "m", {"k": "v"})
     assert d.status[0].level == bytes([2])
-    # a rclpy message serialises to the same CDR as the rosbags one
+    # the rclpy message's CDR reads back through the rosbags typestore with the same content
+    # (bytes may differ only in alignment padding, which Fast-CDR leaves uninitialised)
     from rclpy.serialization import serialize_message
 
     rb = cv.RosbagsFactory()
-    assert serialize_message(img) == rb.serialize(cv.make_flow_image(rb, flow, 3_000_000_001, "cam"),
-                                                  "sensor_msgs/msg/Image")
+    back = rb.typestore.deserialize_cdr(serialize_message(img), "sensor_msgs/msg/Image")
+    ref = cv.make_flow_image(rb, flow, 3_000_000_001, "cam")
+    for name in ("height", "width", "encoding", "is_bigendian", "step"):
+        assert getattr(back, name) == getattr(ref, name)
+    assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (3, 1, "cam")
+    np.testing.assert_array_equal(back.data, ref.data)
+    assert len(serialize_message(img)) == len(rb.serialize(ref, "sensor_msgs/msg/Image"))

@@ -318,3 +318,15 @@ def test_overlay_uses_camera_frame_stamped_at_or_before_the_output():
     p.push_events(events_between(25 * MS, 35 * MS, 500, seed=2), W, H)
     out = p.process_due(render=("tracks_viz", "event_frame"))[0]
     assert np.array_equal(np.median(out.tracks_viz), np.median(out.event_frame))  # falls back to events
+
+
+def test_skip_due_when_nobody_listens_then_restart_estimator():
+    est = StubEstimator()
+    p = TrackingPipeline(small_config(), estimator=est)
+    p.push_events(events_between(0, 35 * MS, 2000), W, H)
+    assert p.skip_due() == 3 and p.idle_skipped == 3 and p.due_count() == 0 and est.calls == []
+    p.push_events(events_between(35 * MS, 60 * MS, 2000, seed=1), W, H)
+    outs = p.process_due(render=())
+    assert len(outs) == 2 and len(est.resets) == 1
+    assert outs[0].flow[..., 0].max() == 0.0  # restarted: no flow across the idle gap
+    assert p.stats()["idle_skipped_outputs"] == 3 and p.dropped_outputs == 0

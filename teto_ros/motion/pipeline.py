@@ -314,6 +314,7 @@ class TrackingPipeline:
         self.events_in = 0
         self.bytes_in = 0
         self.dropped_outputs = 0
+        self.idle_skipped = 0  # outputs not computed because nobody subscribed
         self.time_resets = 0
         self.clock_resyncs = 0
         self.geometry_changes = 0
@@ -520,6 +521,20 @@ class TrackingPipeline:
             window = np.array(self.buffer.window_before(tick, need), copy=True)
             return tick, window, self._generation, arrival, n_due, self.width, self.height, c
 
+    def skip_due(self) -> int:
+        """Consume the due outputs without computing them (nobody listens: the node is lazy).
+        The estimator restarts at the next computed output. Returns how many were skipped."""
+        with self._lock:
+            n = self.due_count()
+            if n:
+                self._next_tick += n * self.config.period_ns
+                self._due_arrival = None
+                self.idle_skipped += n
+                self._generation += 1
+                self._history.clear()
+                self._track_history = None
+            return n
+
     def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
         """Offline driving: produce every due output in order."""
         outs = []
@@ -679,6 +694,7 @@ class TrackingPipeline:
                 "bytes_in": self.bytes_in,
                 "outputs": self._outputs,
                 "dropped_outputs": self.dropped_outputs,
+                "idle_skipped_outputs": self.idle_skipped,
                 "lost_messages": self.lost_messages,
                 "faults_total": int(sum(self.faults().values())),
                 "faults": self.faults(),

@@ -583,6 +583,7 @@ def tracker_diagnostics(
         ("lost_messages", stats["lost_messages"]),
         ("outputs", stats["outputs"]),
         ("dropped_outputs", stats["dropped_outputs"]),
+        ("idle_skipped_outputs", stats.get("idle_skipped_outputs", 0)),
         ("faults", stats["faults_total"]),
         ("time_resets", stats["time_resets"]),
         ("clock_resyncs", stats["clock_resyncs"]),

@@ -217,6 +217,9 @@ class TrackerNode(Node):
             if not self._due.wait(0.05):
                 continue
             self._due.clear()
+            if not any(pub.get_subscription_count() > 0 for pub in self.pubs.values()):
+                self.pipeline.skip_due()  # lazy: nobody listens, compute nothing
+                continue
             while not self._stop.is_set():
                 try:
                     out = self.pipeline.process_latest(render=self._wanted())
