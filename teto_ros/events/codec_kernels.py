@@ -65,7 +65,14 @@ def _build():
 
     EV = EVENT_DTYPE
     TR = TRIGGER_DTYPE
-    POPC = np.array([bin(m).count("1") for m in range(4096)], np.int64)
+    POPC = np.bitwise_count(np.arange(4096, dtype=np.uint16)).astype(np.int64)
+    # events a word can emit, indexed by the whole 16-bit word (count pass without branches)
+    wv = np.arange(1 << 16, dtype=np.uint16)
+    wt = wv >> 12
+    CNT3 = np.where(wt == 2, 1, np.where(wt == 4, POPC[wv & 0xFFF], np.where(
+        wt == 5, POPC[wv & 0xFF], 0))).astype(np.uint8)          # evt3: ADDR_X, VECT_12, VECT_8
+    CNTC = np.where(wt == 3, 1, np.where(wt == 5, POPC[wv & 0xFF], 0)).astype(np.uint8)  # cmp
+    del wv, wt
 
     def jit(fn):
         try:
@@ -81,20 +88,13 @@ def _build():
             faults[i] = 0
         if n * 2 != nb:
             faults[0] = 1
-        # pass 1: upper bounds on events and triggers
+        # pass 1 (branch-free): upper bounds on events and triggers
         ne = 0
         ntr = 0
         for i in range(n):
-            hi = np.int64(buf[2 * i + 1])
-            typ = hi >> 4
-            if typ == 2:
-                ne += 1
-            elif typ == 4:
-                ne += POPC[((hi & 0xF) << 8) | np.int64(buf[2 * i])]
-            elif typ == 5:
-                ne += POPC[np.int64(buf[2 * i])]
-            elif typ == 10:
-                ntr += 1
+            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            ne += CNT3[w]
+            ntr += (w >> 12) == 10
         ev = np.empty(ne + 12, EV)      # + slack: vector bits are stored before the check
         tr = np.empty(ntr, TR)
         synced = st[0]
@@ -107,49 +107,46 @@ def _build():
         vpol = st[7]
         has_last = st[8]
         last_t = st[9]
-        t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
         k = 0
         kt = 0
         oob = 0
         res = 0
         uns = 0
         back = 0
-        for i in range(n):
+        i = 0
+        # start-up: only time words count until TIME_HIGH then TIME_LOW
+        while synced == 0 and i < n:
             w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
             typ = w >> 12
-            if typ == 8:                                   # TIME_HIGH
+            if typ == 8:
                 h = w & 0xFFF
                 if h < high and high - h > 10:
                     roll += 1
                 high = h
                 seen_high = 1
-                t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
+            elif typ == 6:
+                low = w & 0xFFF
+                if seen_high != 0:
+                    synced = 1
+            else:
+                uns += 1
+            i += 1
+        t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
+        # synced: one switch per word (most frequent types first)
+        while i < n:
+            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            i += 1
+            typ = w >> 12
+            if typ == 0:                                   # ADDR_Y
+                y = w & 0x7FF
+            elif typ == 3:                                 # VECT_BASE_X
+                base_x = w & 0x7FF
+                vpol = (w >> 11) & 1
             elif typ == 6:                                 # TIME_LOW
                 low = w & 0xFFF
-                if synced == 0 and seen_high != 0:
-                    synced = 1
                 t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
-            elif synced == 0:
-                uns += 1
-            elif typ == 2:                                 # ADDR_X
-                x = w & 0x7FF
-                if x < width and y < height:
-                    r = ev[k]
-                    r.x = x
-                    r.y = y
-                    r.polarity = (w >> 11) & 1
-                    r.t = t
-                    k += 1
-                    if has_last != 0 and t < last_t:
-                        back += 1
-                    last_t = t
-                    has_last = 1
-                else:
-                    oob += 1
-            elif typ == 0:                                 # ADDR_Y
-                y = w & 0x7FF
-            elif typ == 4 or typ == 5:                     # VECT_12 / VECT_8
-                nbits = 12 if typ == 4 else 8
+            elif typ == 5 or typ == 4:                     # VECT_8 / VECT_12
+                nbits = 8 if typ == 5 else 12
                 m = w & ((1 << nbits) - 1)
                 if m != 0:
                     if y >= height:
@@ -184,9 +181,28 @@ def _build():
                             last_t = t
                             has_last = 1
                 base_x = (base_x + nbits) & 0xFFFF
-            elif typ == 3:                                 # VECT_BASE_X
-                base_x = w & 0x7FF
-                vpol = (w >> 11) & 1
+            elif typ == 2:                                 # ADDR_X
+                x = w & 0x7FF
+                if x < width and y < height:
+                    r = ev[k]
+                    r.x = x
+                    r.y = y
+                    r.polarity = (w >> 11) & 1
+                    r.t = t
+                    k += 1
+                    if has_last != 0 and t < last_t:
+                        back += 1
+                    last_t = t
+                    has_last = 1
+                else:
+                    oob += 1
+            elif typ == 8:                                 # TIME_HIGH
+                h = w & 0xFFF
+                if h < high and high - h > 10:
+                    roll += 1
+                high = h
+                seen_high = 1
+                t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
             elif typ == 10:                                # EXT_TRIGGER
                 q = tr[kt]
                 q.t = t
@@ -223,12 +239,7 @@ def _build():
             faults[0] = 1
         ne = 0
         for i in range(n):
-            hi = np.int64(buf[2 * i + 1])
-            typ = hi >> 4
-            if typ == 3:
-                ne += 1
-            elif typ == 5:
-                ne += POPC[np.int64(buf[2 * i])]
+            ne += CNTC[np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)]
         ev = np.empty(ne + 8, EV)
         has_last = st[0]
         last_t = st[1]
@@ -260,11 +271,11 @@ def _build():
                     has_last = 1
                 else:
                     oob += 1
+            elif typ == 2:                                 # ADDR_X
+                x = w & 0x7FF
             elif typ == 1:                                 # TIME_LOW
                 low = w & 0xFFF
                 t = time_base + 1000 * ((high << 12) | low)
-            elif typ == 2:                                 # ADDR_X
-                x = w & 0x7FF
             elif typ == 5:                                 # VECT_8
                 m = w & 0xFF
                 if m != 0:

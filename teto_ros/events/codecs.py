@@ -1,7 +1,7 @@
 """Event payload codecs: the public entry points.
 
-- ``make_decoder(encoding, width, height) -> decoder`` with ``decode(payload, time_base) ->
-  Decoded(events, triggers, faults)``; evt3 decoders keep state across calls.
+- ``make_decoder(encoding, width, height, backend=None) -> decoder`` with ``decode(payload,
+  time_base) -> Decoded(events, triggers, faults)``; evt3 decoders keep state across calls.
 - ``StreamDecoder``: one per topic, ``decode_message(msg)`` for EventPacket /
   event_array_msgs EventArray objects or legacy per-event arrays; counts faults, never raises
   unless ``strict=True``.
@@ -10,6 +10,17 @@
 
 The implementations live in :mod:`.evt3`, :mod:`.libcaer`, :mod:`.legacy`; see their module
 docs for the exact bit layouts and what each decoder does on bad input.
+
+Backends (evt3, libcaer_cmp): ``backend="auto"`` (default; env ``TETO_DECODE_BACKEND``) uses
+the numba kernels of :mod:`.codec_kernels` when numba imports (one compiled pass per message,
+state in an int64 array), else the vectorised numpy decoders; "numba" / "numpy" force one.
+Both give identical events, triggers, faults and state (tested against the per-word reference
+decoders). The first numba decoder of a process loads the kernels: ~1-2.5 s from the on-disk
+cache, ~5-15 s when compiling (first run after install / source change). Measured on one core
+(~1 ms packets, ~4.6 k events each, 1280x720): numba ~140-150 M ev/s when each packet's output
+is dropped after use (streaming), ~70-100 M ev/s when every output is kept (then fresh-memory
+page faults, ~2.4 us per 4 KiB page on this machine, cost about as much as decoding); numpy
+~15-21 M ev/s.
 
 StreamDecoder behaviour, per message:
 
