@@ -1,6 +1,8 @@
 """Decoder backends (numba kernel / numpy): selection and fallback, identical results and state
 on random streams (both == per-word reference), buffer kinds, time_base range, numba cache dir."""
 
+from collections import Counter
+
 import numpy as np
 import pytest
 
@@ -174,3 +176,33 @@ def test_cache_dir_fallback_when_package_read_only(monkeypatch, tmp_path):
     monkeypatch.setenv("NUMBA_CACHE_DIR", "/somewhere/else")     # a user setting is kept
     codec_kernels._ensure_cache_dir()
     assert codec_kernels.os.environ["NUMBA_CACHE_DIR"] == "/somewhere/else"
+
+
+@pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])
+@pytest.mark.parametrize("geometry", [(640, 480), (0, 0)])
+def test_libcaer_equals_reference_across_messages(backend, geometry):
+    from teto_ros.events.libcaer import LibcaerDecoder
+    from teto_ros.events.reference import LibcaerReferenceDecoder
+    rng = np.random.default_rng(7)
+    dec, ref = LibcaerDecoder(*geometry, backend=backend), LibcaerReferenceDecoder(*geometry)
+    assert dec.backend == backend
+    seen = Counter()
+    for j in range(5):
+        n = 400
+        rec = np.zeros(n, np.dtype([("d", "<u4"), ("ts", "<i4")]))
+        rec["d"] = ((rng.integers(0, 700, n) << 17) | (rng.integers(0, 520, n) << 2)
+                    | (rng.integers(0, 2, n) << 1) | (rng.random(n) < 0.9))
+        ts = np.sort(rng.integers(-(1 << 31), (1 << 31) - 1, n))
+        ts = np.roll(ts, int(rng.integers(0, n)))             # a rollover inside the message
+        rec["ts"] = ts if j != 3 else ts[::-1]                # many decreases in message 3
+        raw = rec.tobytes() + (b"\x00" * 3 if j == 2 else b"")
+        tb = 10**18 + j
+        o, r = dec.decode(raw, tb), ref.decode(raw, tb)
+        assert np.array_equal(o.events, r.events) and o.faults == r.faults
+        assert dec.last_t_ns == r.events["t"][-1] == ref.last_t
+        seen.update(o.faults)
+    assert {"invalid_events", "odd_byte_count", "time_backwards"} <= set(seen)
+    assert ("out_of_bounds" in seen) == (geometry[0] > 0)
+    assert o.triggers.shape == (0,)
+    dec.reset()
+    assert dec.last_t_ns is None

@@ -59,7 +59,7 @@ BACKENDS = ("auto", "numba", "numpy")
 DEFAULT_BACKEND = os.environ.get("TETO_DECODE_BACKEND", "auto")
 _I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
 KERNEL_FAULTS = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
-                 "time_backwards")   # order of the numba kernels' fault array
+                 "time_backwards", "invalid_events")   # order of the numba kernels' fault array
 
 
 def resolve_backend(backend: str | None, encoding: str) -> str:

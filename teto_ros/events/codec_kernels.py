@@ -1,4 +1,4 @@
-"""Optional numba kernels for the evt3 and libcaer_cmp decoders (one pass over the words).
+"""Optional numba kernels for the evt3, libcaer_cmp and libcaer decoders (one pass over the words).
 
 Imported lazily by :func:`load` (so ``import teto_ros.events.codecs`` does not pay for numba);
 the numpy decoders in :mod:`.evt3` / :mod:`.libcaer` are the fallback when numba is missing or
@@ -17,7 +17,9 @@ Kernel interface (all integers int64):
   ``[synced, seen_high, high_raw, rollovers, low, y, base_x, vpol, has_last, last_t_ns]``.
 - ``cmp_decode(buf uint8[:], st int64[2], width, height, time_base, faults int64[5])
   -> (events, any_fault)``; ``st = [has_last, last_t_ns]``.
-- ``faults`` (zeroed by the kernel): counts in the order of :data:`FAULT_NAMES`.
+- ``libcaer_decode(buf uint8[:], st int64[2], width, height, time_base, faults)
+  -> (events, any_fault)``; ``st = [has_last, last_t_ns]``; zero geometry: no bounds check.
+- ``faults`` (int64[6], zeroed by the kernel): counts in the order of :data:`FAULT_NAMES`.
 
 Compiled with ``cache=True``: the cache lives in ``__pycache__`` beside this file, or, when
 that is not writable, in ``$NUMBA_CACHE_DIR`` (set here to ``~/.cache/teto_ros/numba`` if the
@@ -34,7 +36,7 @@ import numpy as np
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 FAULT_NAMES = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
-               "time_backwards")
+               "time_backwards", "invalid_events")   # == codec_common.KERNEL_FAULTS
 
 _STATE = {"kernels": None, "error": None, "compile_s": None}
 
@@ -84,7 +86,7 @@ def _build():
     def evt3_decode(buf, st, width, height, time_base, faults):
         nb = buf.shape[0]
         n = nb // 2
-        for i in range(5):
+        for i in range(faults.shape[0]):
             faults[i] = 0
         if n * 2 != nb:
             faults[0] = 1
@@ -233,7 +235,7 @@ def _build():
     def cmp_decode(buf, st, width, height, time_base, faults):
         nb = buf.shape[0]
         n = nb // 2
-        for i in range(5):
+        for i in range(faults.shape[0]):
             faults[i] = 0
         if n * 2 != nb:
             faults[0] = 1
@@ -327,7 +329,58 @@ def _build():
         anyf = faults[0] + oob + res + back
         return ev[:k], anyf
 
-    return {"evt3_decode": evt3_decode, "cmp_decode": cmp_decode}
+    @jit
+    def libcaer_decode(buf, st, width, height, time_base, faults):
+        nb = buf.shape[0]
+        n = nb // 8
+        for i in range(faults.shape[0]):
+            faults[i] = 0
+        if n * 8 != nb:
+            faults[0] = 1
+        ev = np.empty(n, EV)
+        check = width > 0 and height > 0
+        roll = 0
+        prev = 0
+        k = 0
+        inval = 0
+        oob = 0
+        for i in range(n):
+            o = 8 * i
+            d = (np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16)
+                 | (np.int64(buf[o + 3]) << 24))
+            ts = (np.int64(buf[o + 4]) | (np.int64(buf[o + 5]) << 8) | (np.int64(buf[o + 6]) << 16)
+                  | (np.int64(buf[o + 7]) << 24))
+            if ts >= 0x80000000:
+                ts -= 0x100000000                          # int32
+            if i > 0 and ts < prev:                        # rollover: +2^31 us
+                roll += 1
+            prev = ts
+            if (d & 1) == 0:
+                inval += 1
+                continue
+            x = (d >> 17) & 0x7FFF
+            y = (d >> 2) & 0x7FFF
+            if check and (x >= width or y >= height):
+                oob += 1
+                continue
+            r = ev[k]
+            r.x = x
+            r.y = y
+            r.polarity = (d >> 1) & 1
+            r.t = time_base + 1000 * (ts + (roll << 31))
+            k += 1
+        back = 0
+        if k > 0:
+            if st[0] != 0 and ev[0].t < st[1]:
+                back = 1
+            st[0] = 1
+            st[1] = ev[k - 1].t
+        faults[1] = oob
+        faults[4] = back
+        faults[5] = inval
+        return ev[:k], faults[0] + oob + back + inval
+
+    return {"evt3_decode": evt3_decode, "cmp_decode": cmp_decode, "libcaer_decode": libcaer_decode}
 
 
 def _warm(k) -> None:
@@ -335,11 +388,12 @@ def _warm(k) -> None:
     (bytes) and writable (numpy) payload buffers."""
     st10 = np.zeros(10, np.int64)
     st2 = np.zeros(2, np.int64)
-    fa = np.zeros(5, np.int64)
+    fa = np.zeros(len(FAULT_NAMES), np.int64)
     raw = np.array([0x8001, 0x6002, 0x0003, 0x2004, 0x3010, 0x4FFF, 0x5001, 0xA101], "<u2").tobytes()
     for buf in (np.frombuffer(raw, np.uint8), np.frombuffer(raw, np.uint8).copy()):
         k["evt3_decode"](buf, st10, 64, 64, 0, fa)
         k["cmp_decode"](buf, st2, 64, 64, 0, fa)
+        k["libcaer_decode"](buf, st2, 64, 64, 0, fa)
 
 
 def load():

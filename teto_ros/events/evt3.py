@@ -28,7 +28,7 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
+from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
                            check_time_base, count_backwards, kernel_faults, resolve_backend,
                            view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
@@ -101,7 +101,7 @@ class Evt3Decoder:
         if self.backend == "numba":
             from . import codec_kernels
             self._kern = codec_kernels.load()["evt3_decode"]
-            self._fa = np.zeros(5, np.int64)
+            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
         self.reset()
 
     @property

@@ -32,7 +32,7 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (BACKENDS, DecodeError, Decoded, EncodeError, as_u8, build_events,
+from .codec_common import (BACKENDS, KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events,
                            build_triggers, check_time_base, count_backwards, kernel_faults,
                            resolve_backend, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
@@ -75,7 +75,7 @@ class LibcaerCmpDecoder:
         if self.backend == "numba":
             from . import codec_kernels
             self._kern = codec_kernels.load()["cmp_decode"]
-            self._fa = np.zeros(5, np.int64)
+            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
         self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
 
     @property
@@ -251,12 +251,36 @@ class _FixedRecordDecoder:
 
 
 class LibcaerDecoder(_FixedRecordDecoder):
-    """libcaer: uint32 data + int32 µs timestamp per event; in-message rollover adds 2^31 µs."""
+    """libcaer: uint32 data + int32 µs timestamp per event; in-message rollover adds 2^31 µs.
+    ``backend``: "auto" | "numba" | "numpy" (see :class:`~teto_ros.events.evt3.Evt3Decoder`)."""
 
     encoding = "libcaer"
 
+    def __init__(self, width: int = 0, height: int = 0, backend: str | None = None):
+        self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
+        self.width, self.height = int(width), int(height)
+        self.backend = resolve_backend(backend, "libcaer")
+        self._kern = None
+        if self.backend == "numba":
+            from . import codec_kernels
+            self._kern = codec_kernels.load()["libcaer_decode"]
+            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
+
+    @property
+    def last_t_ns(self) -> int | None:
+        return int(self._last[1]) if self._last[0] else None
+
+    @last_t_ns.setter
+    def last_t_ns(self, value) -> None:
+        self._last[0] = 0 if value is None else 1
+        self._last[1] = 0 if value is None else int(value)
+
     def decode(self, payload, time_base: int = 0) -> Decoded:
         time_base = check_time_base(time_base, self.encoding)
+        if self._kern is not None:        # numba: one compiled pass
+            ev, anyf = self._kern(as_u8(payload), self._last, self.width, self.height, time_base,
+                                  self._fa)
+            return Decoded(ev, _NO_TRIGGERS, kernel_faults(self._fa) if anyf else Counter())
         faults: Counter = Counter()
         rec, _ = view_words(as_u8(payload), 8, np.dtype([("d", "<u4"), ("ts", "<i4")]), faults)
         if rec.shape[0] == 0:

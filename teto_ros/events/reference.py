@@ -145,3 +145,44 @@ def decode_libcaer_cmp_reference(payload, time_base: int = 0, width: int = 1 << 
         else:
             faults["reserved_words"] += 1
     return Decoded(build_events(xs, ys, ps, ts), build_triggers([], [], []), faults)
+
+
+class LibcaerReferenceDecoder:
+    """libcaer records one at a time (semantics of :class:`~teto_ros.events.libcaer.LibcaerDecoder`):
+    each decrease of ts adds 2^31 µs (counted over all records, valid or not), invalid records
+    and (with a non-zero geometry) out-of-bounds events are dropped, and ``time_backwards`` counts
+    a message whose first event is earlier than the previous message's last event."""
+
+    def __init__(self, width: int = 0, height: int = 0):
+        self.width, self.height = int(width), int(height)
+        self.last_t = None
+
+    def decode(self, payload, time_base: int = 0) -> Decoded:
+        faults = Counter()
+        b = bytes(as_u8(payload))
+        if len(b) % 8:
+            faults["odd_byte_count"] += 1
+        xs, ys, ps, ts = [], [], [], []
+        roll, prev = 0, None
+        for i in range(len(b) // 8):
+            d = int.from_bytes(b[8 * i:8 * i + 4], "little")
+            ts_us = int.from_bytes(b[8 * i + 4:8 * i + 8], "little", signed=True)
+            if prev is not None and ts_us < prev:
+                roll += 1
+            prev = ts_us
+            if not d & 1:
+                faults["invalid_events"] += 1
+                continue
+            x, y = (d >> 17) & 0x7FFF, (d >> 2) & 0x7FFF
+            if self.width > 0 and self.height > 0 and (x >= self.width or y >= self.height):
+                faults["out_of_bounds"] += 1
+                continue
+            xs.append(x)
+            ys.append(y)
+            ps.append((d >> 1) & 1)
+            ts.append(time_base + 1000 * (ts_us + (roll << 31)))
+        if ts:
+            if self.last_t is not None and ts[0] < self.last_t:
+                faults["time_backwards"] += 1
+            self.last_t = ts[-1]
+        return Decoded(build_events(xs, ys, ps, ts), build_triggers([], [], []), faults)
