@@ -15,7 +15,7 @@ from teto_ros.motion.base import BackendError, MotionInputError, get_backend  # 
 
 torch.set_num_threads(2)
 H, W = 32, 48
-NO_DEGRADE = dict(cpu_max_side=0, cpu_max_rate_hz=0)
+NO_DEGRADE = dict(cpu_max_side=0, cpu_max_rate_hz=0, adaptive_rate=False)
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_reanchor_moves_reference(ckpt):
 def test_cpu_degradation(ckpt, caplog):
     with caplog.at_level(logging.WARNING, logger="teto_ros.motion.teto"):
         est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=24, cpu_max_rate_hz=5.0,
-                          max_queries=0)
+                          adaptive_rate=False, max_queries=0)
         est.reset(W, H)
     assert (est.proc_w, est.proc_h) == (24, 16)
     assert any("degraded" in r.getMessage() for r in caplog.records)
@@ -94,6 +94,18 @@ def test_cpu_degradation(ckpt, caplog):
     assert "skipped" not in o2.timing
     assert o0.flow.shape == o2.flow.shape == (H, W, 2)  # outputs at the sensor resolution
     assert est.stream.frames_since_anchor == 2
+
+
+def test_adaptive_rate_skips_while_model_is_slower(ckpt):
+    est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=0, cpu_max_rate_hz=0, max_queries=0)
+    assert est.adaptive_rate  # default on a CPU
+    est.reset(W, H)
+    s = stacks(3, seed=3)
+    est.step(s[0], 0)
+    assert est._last_cost_ns > 0
+    o1 = est.step(s[1], 1)  # 1 ns of event time later: faster than the model ran
+    o2 = est.step(s[2], 10**12)  # 1000 s later: runs
+    assert o1.timing.get("skipped") == 1.0 and "skipped" not in o2.timing
 
 
 def test_bench_model_registration_and_sizes():

@@ -4,9 +4,11 @@ Per step (one event stack (H, W, B) at ``t_ns``):
 
 1. Optional degradation (configured; automatic on a CPU): the stack is area-resized so
    its longer side is at most ``max_side`` (``cpu_max_side`` on a CPU), and model runs
-   are limited to ``max_rate_hz`` (``cpu_max_rate_hz`` on a CPU) in event time; a step
-   that comes too early is answered without running the model (zero step flow, tracks
-   held, ``timing["skipped"] = 1``). A warning says so once.
+   are limited to ``max_rate_hz`` (``cpu_max_rate_hz`` on a CPU) in event time and, with
+   ``adaptive_rate`` (default on a CPU), to one per wall-clock duration of the previous
+   run (so a slow device lags by at most one run instead of without bound); a step that
+   comes too early is answered without running the model (zero step flow, tracks held,
+   ``timing["skipped"] = 1``). A warning says so once.
 2. :class:`~teto_ros.models.inference.StreamingTracker`: one encoder pass for the new
    stack plus one window update (K iterations over the current window of 16 frames,
    windows every 8 frames, as the reference sliding inference); the output for the
@@ -91,6 +93,7 @@ class TetoEstimator(Estimator):
         max_rate_hz: float | None = None,
         cpu_max_side: int = 320,
         cpu_max_rate_hz: float = 5.0,
+        adaptive_rate: bool | None = None,
         model=None,
         queries=None,
         **query_cfg,
@@ -138,6 +141,10 @@ class TetoEstimator(Estimator):
         self.max_side = int(max_side) if max_side else (int(cpu_max_side) if on_cpu and cpu_max_side else None)
         rate = max_rate_hz if max_rate_hz else (cpu_max_rate_hz if on_cpu else None)
         self.min_interval_ns = int(1e9 / float(rate)) if rate else 0
+        # adaptive: never start a model run before event time has advanced by the wall time
+        # the previous run took (so a slow device lags by at most one run, not without bound)
+        self.adaptive_rate = on_cpu if adaptive_rate is None else bool(adaptive_rate)
+        self._last_cost_ns = 0
         self._warned = False
         log.info("teto backend: device %s, K=%d, window %d/stride %d%s", self.device, self.iters,
                  self.model.seqlen, self.model.seqlen // 2, " (random weights)" if self.random_weights else "")
@@ -161,6 +168,8 @@ class TetoEstimator(Estimator):
             degraded.append(f"resolution {width}x{height} -> {self.proc_w}x{self.proc_h}")
         if self.min_interval_ns:
             degraded.append(f"model rate <= {1e9 / self.min_interval_ns:.1f} Hz")
+        if self.adaptive_rate:
+            degraded.append("steps skipped while the model is slower than the event stream")
         if degraded and not self._warned:
             log.warning("teto backend on %s: degraded to keep up (%s); configure max_side / max_rate_hz",
                         self.device, ", ".join(degraded))
@@ -231,8 +240,8 @@ class TetoEstimator(Estimator):
             raise MotionInputError(f"teto.step: stack has {stack.shape[2]} bins but the model expects B={self.bins}")
         t_ns = int(t_ns)
         zeros = np.zeros((self.height, self.width, 2), np.float32)
-        if (self._last_run_ns is not None and self.min_interval_ns
-                and t_ns - self._last_run_ns < self.min_interval_ns):
+        gap = max(self.min_interval_ns, self._last_cost_ns if self.adaptive_rate else 0)
+        if self._last_run_ns is not None and gap and t_ns - self._last_run_ns < gap:
             timing = timer.finish()
             timing["skipped"] = 1.0
             return MotionOutput(t_ns, zeros, self._flow_ref_full.copy(), int(self.t_ref_ns), self.queries.trackset(), timing)
@@ -241,8 +250,10 @@ class TetoEstimator(Estimator):
             x = self._prepare(stack)
             self._sync_anchor_points()
         first = self.t_ref_ns is None
+        t_model = time.perf_counter()
         with timer("model"):
             flow_t, vc_t = self.stream.push(x)
+        self._last_cost_ns = int((time.perf_counter() - t_model) * 1e9)
         with timer("post"):
             F_new = flow_t.permute(1, 2, 0).numpy()
             vc = vc_t.permute(1, 2, 0).numpy()
