@@ -133,6 +133,7 @@ def run(args) -> int:
             _sync(device)
             _reset_peak(device)
             rss0 = _rss_mb("VmRSS")
+            c0 = time.process_time()
             t0 = time.perf_counter()
             fm = model.embed(stacks, padder)
             _sync(device)
@@ -141,6 +142,7 @@ def run(args) -> int:
             _sync(device)
             t2 = time.perf_counter()
             entry["forward_window_s"] = round(t2 - t0, 4)
+            entry["forward_window_cpu_s"] = round(time.process_time() - c0, 3)  # all threads
             entry["encode_16_s"] = round(t1 - t0, 4)
             entry["update_window_s"] = round(t2 - t1, 4)
             entry["frames_per_s_batch"] = round(S / (t2 - t0), 3)
@@ -154,14 +156,17 @@ def run(args) -> int:
             feats = [fm[i : i + 1] for i in range(S - 1)]
             stream.prime(feats)
             _reset_peak(device)
+            c3 = time.process_time()
             t3 = time.perf_counter()
             stream.push(stacks[S - 1])
             _sync(device)
             t4 = time.perf_counter()
             entry["stream_frame_s"] = round(t4 - t3, 4)
+            entry["stream_frame_cpu_s"] = round(time.process_time() - c3, 3)
             entry["stream_peak_mem_mb"] = round(_peak_mb(device) or -1, 1)
             entry["stream_max_rate_hz"] = round(1.0 / (t4 - t3), 3)
             entry["stream_latency_s"] = entry["stream_frame_s"]  # output of frame t right after frame t
+            entry["load_avg_1min"] = round(os.getloadavg()[0], 2)  # other jobs inflate wall times
             del fm, feats, stream
         result["sizes"].append(entry)
         print(f"# bench model {entry['size']}: {json.dumps(entry)}", file=sys.stderr, flush=True)
