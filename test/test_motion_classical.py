@@ -104,3 +104,24 @@ def test_corner_seeding_and_reset_reference():
     est.reset_reference()
     o = est.step(_stack_at(base, 2.0, 0), 20)
     assert o.t_ref_ns == 20 and np.abs(o.flow_ref).max() == 0
+
+
+def test_auto_bins_pick_the_stacks_around_one_output_period():
+    from teto_ros.events.types import make_events
+
+    # 1000 events, one per ms: stack c (of 10) holds 1000 // 2**(9 - c) events = that many ms
+    n = 1000
+    ev = make_events(np.zeros(n), np.zeros(n), np.ones(n), np.arange(n) * 1_000_000)
+    est = get_backend("classical")
+    # period 33 ms: spans 1, 3, 6, 14, 30, 61, ... ms -> channel 5 (61 ms) is the first >= 33
+    assert est._auto_bins(ev, 10, 33_000_000) == (4 - 10, 5 - 10)
+    assert est._auto_bins(ev, 10, 10**12) == (-2, -1)  # slow stream: the two largest
+    assert est._auto_bins(ev, 10, 1) == (-10, -9)
+    with pytest.raises(MotionInputError, match="'auto'"):
+        get_backend("classical", bins="best")
+    a = get_backend("classical", bins="auto", max_queries=0)
+    a.reset(W, H)
+    st = _stack_at(_pattern(4), 0, 0)
+    a.step(st, 0, events=ev)
+    a.step(st, 33_000_000, events=ev)
+    assert a.last_bins == (-6, -5)

@@ -155,10 +155,11 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             ids = est.add_queries(xy0, t_ns=int(t))
             batches.append((k, ids, xy0, on_mov))
         ts = time.perf_counter()
-        stack = exp_stack(buf.window_before(int(t), n_events), w, h, n=n_events, bins=bins)
+        window = buf.window_before(int(t), n_events)
+        stack = exp_stack(window, w, h, n=n_events, bins=bins)
         stack_s.append(time.perf_counter() - ts)
         ts, tc = time.perf_counter(), time.process_time()
-        out = est.step(stack, int(t))
+        out = est.step(stack, int(t), events=window)
         step_s.append(time.perf_counter() - ts)
         step_cpu.append(time.process_time() - tc)
         for name, v in out.timing.items():

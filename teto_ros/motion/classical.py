@@ -109,6 +109,11 @@ class ClassicalEstimator(Estimator):
             raise MotionInputError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
         if dis_preset not in _PRESETS:
             raise MotionInputError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
+        self.auto_bins = isinstance(bins, str)
+        if self.auto_bins:
+            if bins != "auto":
+                raise MotionInputError(f"classical: bins must be 'auto' or a list of stack bin indices, got {bins!r}")
+            bins = (-3, -2)  # used until event times are known
         bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
         if not bins:
             raise MotionInputError("classical: bins must name at least one stack bin")
@@ -131,6 +136,7 @@ class ClassicalEstimator(Estimator):
         self.fb_thresh = float(fb_thresh)
         self.fb_sigma = float(fb_sigma)
         self.ref_interval_ns = None if ref_interval_s is None else int(float(ref_interval_s) * 1e9)
+        self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
         self._prev = None
@@ -175,7 +181,11 @@ class ClassicalEstimator(Estimator):
         timer = Timer()
         pw, ph = self.proc_size
         with timer("image"):
-            img = stack_to_image(stack, self.bins, self.proc_size, self.blur_sigma)
+            bins = self.bins
+            if self.auto_bins and events is not None and self._t_prev is not None:
+                bins = self._auto_bins(events, stack.shape[2], t_ns - self._t_prev)
+            self.last_bins = bins
+            img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
         first = self._prev is None
         with timer("flow"):
             if first:
@@ -223,6 +233,27 @@ class ClassicalEstimator(Estimator):
             t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns), tracks=q.trackset(),
             timing=timer.finish(),
         )
+
+    @staticmethod
+    def _auto_bins(events, nbins: int, period_ns: int) -> tuple[int, int]:
+        """The pair of nested stacks (c-1, c) whose time spans straddle the output period.
+
+        Stack c of the exponential stack holds the newest ``len(events) // 2**(B-1-c)``
+        events; its span is ``t_last - t_first`` of those. The measured best image is made
+        of the two stacks around one output period of events (docs/motion.md).
+        """
+        try:
+            t = events["t"]
+        except (KeyError, ValueError, IndexError, TypeError):
+            return (-3, -2)
+        n = int(t.shape[0])
+        if n < 2 or period_ns <= 0 or nbins < 2:
+            return (-3, -2) if nbins >= 3 else (max(-nbins, -2), -1)
+        counts = np.maximum(1, n // (2 ** np.arange(nbins - 1, -1, -1)))  # channel c -> events
+        spans = int(t[-1]) - t[n - counts].astype(np.int64)
+        c = int(np.searchsorted(spans, period_ns))  # first channel spanning >= one period
+        c = min(max(c, 1), nbins - 1)
+        return (c - 1 - nbins, c - nbins)
 
     def _seed_image(self, img: np.ndarray) -> np.ndarray:
         if self.proc_size == (self.width, self.height):
