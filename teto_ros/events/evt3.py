@@ -1,4 +1,5 @@
-"""Prophesee EVT 3.0: vectorised stateful decoder and encoder.
+"""Prophesee EVT 3.0: stateful decoder (numba kernel from :mod:`.codec_kernels` by default,
+vectorised numpy fallback; ``backend=``) and encoder.
 
 Word layout (little-endian uint16, type = bits 15..12): see docs in event_formats.md.
 

@@ -1,5 +1,6 @@
 """iniVation libcaer encodings (libcaer_cmp, libcaer), the deprecated mono encoding and the
-trigger encoding: vectorised decoders, plus the libcaer_cmp encoder.
+trigger encoding: vectorised decoders, plus the libcaer_cmp encoder. libcaer_cmp and libcaer
+also have numba kernels (:mod:`.codec_kernels`, used by default; ``backend=``).
 
 libcaer_cmp (16-bit little-endian words, type = bits 15..12), self-contained per message:
   0 TIME_HIGH [11:0] dt bits 23..12, 1 TIME_LOW [11:0] dt bits 11..0, 2 ADDR_X [10:0] x,
