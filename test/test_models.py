@@ -230,12 +230,12 @@ def test_teto_no_concentnet_variant():
     model = TETO(TETOConfig(B=10, seqlen=4, variant="no_concentnet"))
     assert model.concentration is None
     stem = model.tracker.cnn.features[0][0]
-    assert stem.weight.shape == (96, 10, 4, 4) and float(stem.weight.abs().max()) == 0.0
+    assert stem.weight.shape == (96, 10, 4, 4) and float(stem.weight.detach().abs().max()) == 0.0
     # init from RGB AllTracker weights: everything but the stem weight is loaded
     rgb = AllTracker(seqlen=4)
     skipped = model.init_from_alltracker(rgb.state_dict())
     assert skipped == ["cnn.features.0.0.weight"]
-    assert float(stem.weight.abs().max()) == 0.0
+    assert float(stem.weight.detach().abs().max()) == 0.0
     assert torch.equal(stem.bias, rgb.cnn.features[0][0].bias)
     assert torch.equal(model.tracker.dot_conv.weight, rgb.dot_conv.weight)
     with torch.no_grad():
