@@ -282,9 +282,51 @@ def exp_stack(
         )
     else:
         _zero(out)
+    kernels = _kernels()
+    if kernels is not None:
+        ev = _kernel_events(events, width, height, n, what)
+        st = _kernel_state(width, height, bins)
+        st.run(kernels, mode, ev, np.asarray(stack_sizes(n, bins, ev.shape[0]), np.int64), out.reshape(-1),
+               clear_previous=False)
+        return out
     idx, wts = _stack_entries(events, width, height, n, bins, mode, what)
     scatter_add(out.reshape(-1), idx, wts)
     return out
+
+
+def _kernels():
+    """The numba stack kernels (see :mod:`.stack_kernels`), or None: then the numpy path runs.
+
+    ``TETO_STACK_BACKEND=numpy`` forces the numpy path (used by the tests to compare both).
+    """
+    import os
+
+    if os.environ.get("TETO_STACK_BACKEND", "auto") == "numpy":
+        return None
+    from . import stack_kernels
+
+    return stack_kernels.load()
+
+
+def _kernel_events(events, width: int, height: int, n: int, what: str) -> np.ndarray:
+    ev = events[-n:] if events.shape[0] > n else events
+    pixel_index(ev[:0], width, height, what)  # dtype checks
+    if ev.shape[0] and (int(ev["x"].max()) >= width or int(ev["y"].max()) >= height):
+        pixel_index(ev, width, height, what)  # raises the out-of-bounds error with details
+    return ev
+
+
+def _kernel_state(width: int, height: int, bins: int):
+    from .stack_kernels import KernelStacker
+
+    cache = getattr(_LOCAL, "kstate", None)
+    if cache is None:
+        cache = _LOCAL.kstate = {}
+    st = cache.get((width, height, bins))
+    if st is None:
+        cache.clear()  # one geometry per thread at a time: bounded memory
+        st = cache[(width, height, bins)] = KernelStacker(width, height, bins)
+    return st
 
 
 class ExpStacker:
@@ -303,6 +345,7 @@ class ExpStacker:
         self._out = np.zeros((self.height, self.width, self.bins), dtype=np.float32)
         self._flat = self._out.reshape(-1)
         self._written: np.ndarray | None = None
+        self._kstate = None  # numba path state (touched pixels of the previous call)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -311,11 +354,27 @@ class ExpStacker:
     def __call__(self, events: np.ndarray) -> np.ndarray:
         what = "ExpStacker"
         _check_events(events, what)
-        idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins, self.mode, what)
-        if self._written is not None:
-            self._flat[self._written] = 0.0
-        scatter_add(self._flat, idx, wts)
-        self._written = idx
+        kernels = _kernels()
+        if kernels is not None:
+            from .stack_kernels import KernelStacker
+
+            if self._written is not None:  # switched from the numpy path: clear its entries
+                self._flat[self._written] = 0.0
+                self._written = None
+            if self._kstate is None:
+                self._kstate = KernelStacker(self.width, self.height, self.bins)
+            ev = _kernel_events(events, self.width, self.height, self.n, what)
+            self._kstate.run(kernels, self.mode, ev, np.asarray(stack_sizes(self.n, self.bins, ev.shape[0]), np.int64),
+                             self._flat, clear_previous=True)
+        else:
+            idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins, self.mode, what)
+            if self._kstate is not None and self._kstate.m:
+                self._out.fill(0.0)
+                self._kstate = None
+            if self._written is not None:
+                self._flat[self._written] = 0.0
+            scatter_add(self._flat, idx, wts)
+            self._written = idx
         view = self._out.view()
         view.flags.writeable = False
         return view

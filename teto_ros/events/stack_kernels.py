@@ -1,0 +1,122 @@
+"""Optional numba kernels for the exponential event stack (see :mod:`.stack` for the definition).
+
+Why: the numpy path expands every event into its ~2 channels and scatter-adds ~2 n entries,
+then (without :class:`~.stack.ExpStacker`) zeroes the whole 37 MB output; on one core that is
+~8-14 ms for N = 300 000, B = 10 at 1280x720, above the 5 ms limit. These kernels do one
+pass over the events writing only the *smallest* stack of each event, remember which pixels
+they touched, and then run the per-pixel prefix sum over channels only on those pixels, so
+the cost is O(n), independent of H x W x B. The numpy path stays as the fallback and the
+two are tested against each other.
+
+Loaded lazily by :func:`load` with the same cache-dir rule as the decoder kernels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .codec_kernels import _ensure_cache_dir
+
+_STATE: dict = {"kernels": None, "error": None}
+
+
+def _build():
+    _ensure_cache_dir()
+    from numba import njit
+
+    # ``mark`` (uint8, one per pixel, all zero between calls) flags the pixels touched in this
+    # call; they are listed in ``touched`` and their marks are reset before returning.
+
+    @njit(cache=True, nogil=True)
+    def stack_sum(x, y, pol, width, sizes, out, mark, touched):
+        """out (flat H*W*B float32, zero where it will be written) += stack; returns #touched."""
+        count = x.shape[0]
+        bins = sizes.shape[0]
+        one = np.float32(1.0)
+        m = 0
+        # segment c (newest-first ranks [sizes[c-1], sizes[c])) has smallest stack c
+        for c in range(bins - 1, -1, -1):
+            lo = count - sizes[c]
+            hi = count - (sizes[c - 1] if c > 0 else 0)
+            for i in range(lo, hi):
+                pix = np.int64(y[i]) * width + np.int64(x[i])
+                if mark[pix] == 0:
+                    mark[pix] = 1
+                    touched[m] = pix
+                    m += 1
+                out[pix * bins + c] += one if pol[i] else -one
+        for k in range(m):  # channel c = sum of the segments 0..c (nested suffixes)
+            pix = touched[k]
+            mark[pix] = 0
+            base = pix * bins
+            for c in range(1, bins):
+                out[base + c] += out[base + c - 1]
+        return m
+
+    @njit(cache=True, nogil=True)
+    def stack_latest(x, y, pol, width, sizes, out, mark, touched):
+        """Per-pixel newest polarity in every stack that holds the pixel's newest event."""
+        count = x.shape[0]
+        bins = sizes.shape[0]
+        m = 0
+        c = 0
+        for r in range(count):  # newest first
+            while sizes[c] <= r:
+                c += 1
+            i = count - 1 - r
+            pix = np.int64(y[i]) * width + np.int64(x[i])
+            if mark[pix] == 0:
+                mark[pix] = 1
+                touched[m] = pix
+                m += 1
+                v = np.float32(1.0) if pol[i] else np.float32(-1.0)
+                base = pix * bins
+                for j in range(c, bins):
+                    out[base + j] = v
+        for k in range(m):
+            mark[touched[k]] = 0
+        return m
+
+    @njit(cache=True, nogil=True)
+    def clear(out, touched, m, bins):
+        for k in range(m):
+            base = touched[k] * bins
+            for c in range(bins):
+                out[base + c] = 0.0
+
+    return {"sum": stack_sum, "latest": stack_latest, "clear": clear}
+
+
+def load():
+    """The kernels dict, or None when numba is unavailable (reason in :func:`error`)."""
+    if _STATE["kernels"] is None and _STATE["error"] is None:
+        try:
+            _STATE["kernels"] = _build()
+        except Exception as exc:  # pragma: no cover - depends on the environment
+            _STATE["error"] = f"{type(exc).__name__}: {exc}"
+    return _STATE["kernels"]
+
+
+def error():
+    return _STATE["error"]
+
+
+class KernelStacker:
+    """Reusable state for the kernels: pixel marks, the touched list, the last output."""
+
+    def __init__(self, width: int, height: int, bins: int) -> None:
+        self.width, self.height, self.bins = int(width), int(height), int(bins)
+        self.mark = np.zeros(self.width * self.height, dtype=np.uint8)  # all zero between calls
+        self.touched = np.zeros(0, dtype=np.int64)
+        self.m = 0
+
+    def run(self, kernels, mode: str, ev: np.ndarray, sizes: np.ndarray, flat_out: np.ndarray,
+            clear_previous: bool) -> None:
+        """Write the stack of ``ev`` into ``flat_out`` (zeroed, or holding our previous output)."""
+        if clear_previous and self.m:
+            kernels["clear"](flat_out, self.touched, self.m, self.bins)
+        self.m = 0
+        if self.touched.shape[0] < ev.shape[0]:
+            self.touched = np.zeros(max(ev.shape[0], 1024), dtype=np.int64)
+        self.m = int(kernels[mode](ev["x"], ev["y"], ev["polarity"], self.width, sizes, flat_out,
+                                   self.mark, self.touched))
