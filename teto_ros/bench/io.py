@@ -224,27 +224,36 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
     _log(args, f"{name}: encoded {ev.shape[0]} events into {len(payloads)} packets in {res['encode_s']} s")
 
     # ---- fast decoder over the whole stream, packet by packet, fresh decoder per run
-    def run_all():
-        dec = codecs.make_decoder(name, w, h)
+    # Timed runs consume each packet's output before decoding the next one (as the node and
+    # the bag path do: decode, append to the rolling buffer, drop); the "kept" figure also
+    # keeps every output alive, which mostly measures first-touch page faults of fresh memory.
+    def run_all(keep: bool = True, backend=None):
+        dec = codecs.make_decoder(name, w, h, backend=backend) if backend else codecs.make_decoder(name, w, h)
         n = 0
         outs = []
         for p, tb in zip(payloads, time_bases):
             d = dec.decode(p, tb)
             n += d.events.shape[0]
-            outs.append(d.events)
+            if keep:
+                outs.append(d.events)
         return n, outs
 
     n_dec, outs = run_all()  # warm-up + correctness
     decoded = np.concatenate(outs) if outs else np.zeros(0, EVENT_DTYPE)
     res["round_trip_ok"] = bool(decoded.shape == ev.shape and np.array_equal(decoded, ev))
     del decoded, outs
-    runs, walls = [], []
+    runs, walls, kept = [], [], []
     for _ in range(args.decode_runs):
         t0 = _now()
-        run_all()
+        run_all(keep=False)
         wall, cpu = _both_since(t0)
         runs.append(cpu if _CLOCK["name"] == "cpu" else wall)
         walls.append(wall)
+        t0 = _now()
+        run_all(keep=True)
+        wall_k, cpu_k = _both_since(t0)
+        kept.append(cpu_k if _CLOCK["name"] == "cpu" else wall_k)
+    res["backend"] = getattr(codecs.make_decoder(name, w, h), "backend", "numpy")
     best = min(runs)
     med = float(np.median(runs))
     res["events"] = int(n_dec)
@@ -252,6 +261,12 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
     res["best_mev_s"] = round(n_dec / best / 1e6, 2)
     res["wall_mev_s"] = round(n_dec / float(np.median(walls)) / 1e6, 2)
     res["runs_s"] = [round(r, 4) for r in runs]
+    res["mev_s_outputs_kept"] = round(n_dec / float(np.median(kept)) / 1e6, 2)
+    if res["backend"] != "numpy":  # the pure-numpy fallback, same data, one run, side by side
+        t0 = _now()
+        run_all(keep=False, backend="numpy")
+        wall, cpu = _both_since(t0)
+        res["numpy_backend_mev_s"] = round(n_dec / (cpu if _CLOCK["name"] == "cpu" else wall) / 1e6, 2)
 
     # ---- reference decoder on a subset (first packets up to ref_events), extrapolated
     k = int(np.searchsorted(bounds, min(args.ref_events, ev.shape[0]), side="left"))

@@ -298,6 +298,7 @@ class TrackingPipeline:
         self.height: int | None = None
         self._generation = 0  # bumped on every stream (re)start
         self._est_generation: tuple = (None, -1)  # (estimator object id, stream generation) last reset
+        self._stacker: tuple | None = None  # ((w, h, n, bins, mode), ExpStacker) of the last output
         self._next_tick: int | None = None
         self._due_arrival: float | None = None
         self._outputs = 0
@@ -518,7 +519,7 @@ class TrackingPipeline:
                 self._due_arrival = arrival  # already due again (burst): same arrival time
             c = self.config
             need = max(c.n_events, c.mask_n_wide + c.mask_n_narrow, c.render_events)
-            window = np.array(self.buffer.window_before(tick, need), copy=True)
+            window = self.buffer.window_before(tick, need, copy=True)
             return tick, window, self._generation, arrival, n_due, self.width, self.height, c
 
     def skip_due(self) -> int:
@@ -561,11 +562,16 @@ class TrackingPipeline:
         if (id(est), generation) != self._est_generation:
             est.reset(w, h)
             self._est_generation = (id(est), generation)
-        from teto_ros.events.stack import exp_stack
-
         stack_events = window[-c.n_events:] if len(window) > c.n_events else window
         t0 = time.perf_counter()
-        stack = exp_stack(stack_events, w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode)
+        # one reusable stacker per geometry: it clears only what it wrote last time; its output
+        # is valid until the next output is computed (estimators do not keep the stack)
+        key = (w, h, c.n_events, c.bins, c.stack_mode)
+        if self._stacker is None or self._stacker[0] != key:
+            from teto_ros.events.stack import ExpStacker
+
+            self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode))
+        stack = self._stacker[1](stack_events)
         timing["stack"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
