@@ -10,7 +10,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
    uint8. Fixed-count windows keep the motion blur of this image roughly constant
    whatever the speed.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
-   (``dis_preset``, plus ``refine_iters`` variational refinement iterations), upsampled
+   (``dis_preset``, default ULTRAFAST, plus ``refine_iters`` = 2 variational refinement
+   iterations), upsampled
    bilinearly to the sensor resolution.
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
@@ -92,7 +93,7 @@ class ClassicalEstimator(Estimator):
         blur_sigma: float = 1.0,
         max_proc_width: int = 640,
         dis_preset: str = "ultrafast",
-        refine_iters: int = 5,
+        refine_iters: int = 2,
         fb_check: bool = True,
         fb_scale: float = 0.5,
         fb_thresh: float = 5.0,
@@ -167,7 +168,7 @@ class ClassicalEstimator(Estimator):
     # ------------------------------------------------------------------ helpers
     def _upsample(self, flow_p: np.ndarray) -> np.ndarray:
         if self.proc_size == (self.width, self.height):
-            return flow_p.copy()
+            return flow_p  # fresh arrays every step (DIS output / accumulate_flow result): no copy
         # scale at the processing resolution (4x fewer values than after the resize)
         return cv2.resize(flow_p * self._scale, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
@@ -227,6 +228,8 @@ class ClassicalEstimator(Estimator):
                 self._flow_ref_p = accumulate_flow(self._flow_ref_p, flow_p)
             flow = self._upsample(flow_p)
             flow_ref = self._upsample(self._flow_ref_p)
+            if flow_ref is self._flow_ref_p:  # kept for the next step: the caller gets a copy
+                flow_ref = flow_ref.copy()
         self._prev = img
         self._t_prev = t_ns
         return MotionOutput(
