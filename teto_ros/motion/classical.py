@@ -11,17 +11,19 @@ Per step (see docs/motion.md for the measurements behind every choice):
    whatever the speed.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
    (``dis_preset``, default ULTRAFAST, plus ``refine_iters`` = 2 variational refinement
-   iterations), upsampled
-   bilinearly to the sensor resolution.
+   iterations), upsampled bilinearly to the sensor resolution.
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
    until :meth:`reset_reference`).
 4. **Tracks** are advanced by the bilinearly sampled flow. A backward DIS flow (cheap:
    ULTRAFAST at ``fb_scale`` of the processing resolution) gives the forward-backward
    error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
-   exp(-(e / fb_sigma)^2 / 2) and a track is visible while e < ``fb_thresh`` + 0.1 |f| and
-   it is inside the image. Dead seeded
-   tracks are re-seeded by the :class:`~teto_ros.motion.queries.QueryManager`.
+   exp(-(e / fb_sigma)^2 / 2), and a track is visible while e < ``fb_thresh`` + 0.1 |f|
+   and it is inside the image. Dead seeded tracks are re-seeded by the
+   :class:`~teto_ros.motion.queries.QueryManager`.
+
+``bins="auto"`` chooses, per step, the two nested stacks whose time spans straddle one
+output period (from the event times passed as ``step(..., events=...)``).
 """
 
 from __future__ import annotations
