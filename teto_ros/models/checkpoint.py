@@ -19,11 +19,11 @@ strictly into :class:`teto_ros.models.alltracker.AllTracker` without conversion.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from teto_ros.io.atomic import atomic_file
 from teto_ros.models.alltracker import AllTracker
 from teto_ros.models.teto import TETO, ModelConfigError, TETOConfig
 
@@ -79,16 +79,8 @@ def check_state_dict(model: torch.nn.Module, sd: dict, where: str = "state dict"
 
 def _atomic_save(obj, path: str | os.PathLike) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path) as f:
+        torch.save(obj, f)
     return path
 
 

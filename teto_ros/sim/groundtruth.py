@@ -13,12 +13,11 @@ it (the background contains everything). Points outside the frame ([-0.5, W-0.5)
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from teto_ros.io.atomic import atomic_file
 from teto_ros.sim.scene import Scene, SceneError, compose_affine, invert_affine
 
 GT_FILENAME = "ground_truth.json"
@@ -214,17 +213,8 @@ class GroundTruth:
         path = Path(path)
         if path.is_dir():
             path = path / GT_FILENAME
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".gt-", suffix=".json", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=1)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_file(path, "w") as f:
+            json.dump(self.to_dict(), f, indent=1)
         return path
 
 

@@ -157,39 +157,30 @@ def write_sim_bag(
 def recompress_mcap(path) -> Path:
     """Rewrite an MCAP file in place (atomically) with zstd-compressed chunks, keeping the header,
     schemas, channels (with their QoS metadata), messages (times, sequence) and metadata records."""
-    import os
-    import tempfile
-
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
+    from teto_ros.io.atomic import atomic_file
+
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with open(path, "rb") as fin, os.fdopen(fd, "wb") as fout:
-            reader = make_reader(fin)
-            header = reader.get_header()
-            summary = reader.get_summary()
-            writer = Writer(fout, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
-            writer.start(profile=header.profile, library=header.library)
-            schema_ids, channel_ids = {}, {}
-            for sid, sc in sorted(summary.schemas.items()):
-                schema_ids[sid] = writer.register_schema(sc.name, sc.encoding, sc.data)
-            for cid, ch in sorted(summary.channels.items()):
-                channel_ids[cid] = writer.register_channel(
-                    ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
-                )
-            for _schema, ch, msg in reader.iter_messages(log_time_order=False):
-                writer.add_message(
-                    channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, sequence=msg.sequence
-                )
-            for md in reader.iter_metadata():
-                writer.add_metadata(md.name, dict(md.metadata))
-            writer.finish()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with open(path, "rb") as fin, atomic_file(path) as fout:
+        reader = make_reader(fin)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        writer = Writer(fout, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+        writer.start(profile=header.profile, library=header.library)
+        schema_ids, channel_ids = {}, {}
+        for sid, sc in sorted(summary.schemas.items()):
+            schema_ids[sid] = writer.register_schema(sc.name, sc.encoding, sc.data)
+        for cid, ch in sorted(summary.channels.items()):
+            channel_ids[cid] = writer.register_channel(
+                ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
+            )
+        for _schema, ch, msg in reader.iter_messages(log_time_order=False):
+            writer.add_message(
+                channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, sequence=msg.sequence
+            )
+        for md in reader.iter_metadata():
+            writer.add_metadata(md.name, dict(md.metadata))
+        writer.finish()
     return path
