@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .codec_common import DecodeError, Decoded, as_u8, build_events
+from .codec_common import DecodeError, Decoded, as_u8
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 LEGACY_TYPES = ("dvs_msgs/msg/EventArray", "prophesee_event_msgs/msg/EventArray",

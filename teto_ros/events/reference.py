@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections import Counter
 
-import numpy as np
 
 from .codec_common import Decoded, as_u8, build_events, build_triggers
 

@@ -21,7 +21,6 @@ features; TETO (``teto_ros.models.teto``) uses it with its own front end.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F

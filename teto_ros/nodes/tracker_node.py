@@ -13,7 +13,6 @@ event time (sensor time mapped through TimeSync). Everything is published under 
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
