@@ -3,7 +3,7 @@
 For each requested size, a scene (``teto_ros.sim.make_scene``: ego-motion plus independent
 objects by default) is simulated; events are fed through the rolling
 :class:`~teto_ros.events.buffer.EventBuffer` and turned into exponential stacks
-(:func:`~teto_ros.events.stack.exp_stack`) at the output rate (default 30 Hz); the backend
+(:class:`~teto_ros.events.stack.ExpStacker`, as the pipeline) at the output rate (default 30 Hz); the backend
 steps on each stack. Reported (one JSON object):
 
 - ``flow``: EPE, angular error, 1 px / 3 px outlier percentages of the step flow (between
@@ -121,13 +121,14 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
     from teto_ros.eval.flow import flow_metrics, mean_reports
     from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
     from teto_ros.events.buffer import EventBuffer
-    from teto_ros.events.stack import exp_stack
+    from teto_ros.events.stack import ExpStacker
     from teto_ros.motion.base import get_backend
 
     ev, gt, times = case["events"], case["gt"], case["times"]
     w, h, seed = case["w"], case["h"], case["seed"]
     est = get_backend(backend, **cfg)
     est.reset(w, h)
+    stacker = ExpStacker(w, h, n=n_events, bins=bins)  # as the pipeline stacks
     rng = np.random.default_rng(seed)
     qframes = [0, len(times) // 2]
     batches = []  # (frame, ids, xy0, on_moving)
@@ -156,7 +157,7 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             batches.append((k, ids, xy0, on_mov))
         ts = time.perf_counter()
         window = buf.window_before(int(t), n_events)
-        stack = exp_stack(window, w, h, n=n_events, bins=bins)
+        stack = stacker(window)
         stack_s.append(time.perf_counter() - ts)
         ts, tc = time.perf_counter(), time.process_time()
         out = est.step(stack, int(t), events=window)
