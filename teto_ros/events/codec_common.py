@@ -104,6 +104,22 @@ class EncodeError(ValueError):
     """Events that cannot be encoded (the message names the field and index)."""
 
 
+def encoder_fields(ev: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, polarity of ``ev`` as int64, checked for what the 11-bit address words and the
+    polarity bit can carry; raises :class:`EncodeError` naming ``who`` and the first bad event."""
+    ex = ev["x"].astype(np.int64)
+    ey = ev["y"].astype(np.int64)
+    ep = ev["polarity"].astype(np.int64)
+    for name, arr in (("x", ex), ("y", ey)):
+        bad = np.flatnonzero(arr >= 2048)
+        if bad.size:
+            raise EncodeError(f"{who}: {name} >= 2048 at event {bad[0]}")
+    bad = np.flatnonzero(ep > 1)
+    if bad.size:
+        raise EncodeError(f"{who}: polarity not 0/1 at event {bad[0]}")
+    return ex, ey, ep
+
+
 class Decoded(NamedTuple):
     events: np.ndarray
     triggers: np.ndarray

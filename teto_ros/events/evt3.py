@@ -30,7 +30,7 @@ from collections import Counter
 import numpy as np
 
 from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
-                           check_time_base, count_backwards, kernel_faults, resolve_backend,
+                           check_time_base, encoder_fields, count_backwards, kernel_faults, resolve_backend,
                            view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -377,16 +377,7 @@ class Evt3Encoder:
                 if arr[0] < self.last_t_us:
                     raise EncodeError(f"evt3 encoder: {name}[0] earlier than the previous packet")
         if ne:
-            ex = ev["x"].astype(np.int64)
-            ey = ev["y"].astype(np.int64)
-            ep = ev["polarity"].astype(np.int64)
-            for name, arr in (("x", ex), ("y", ey)):
-                bad = np.flatnonzero(arr >= 2048)
-                if bad.size:
-                    raise EncodeError(f"evt3 encoder: {name} >= 2048 at event {bad[0]}")
-            bad = np.flatnonzero(ep > 1)
-            if bad.size:
-                raise EncodeError(f"evt3 encoder: polarity not 0/1 at event {bad[0]}")
+            ex, ey, ep = encoder_fields(ev, "evt3 encoder")
         else:
             ex = ey = ep = np.zeros(0, np.int64)
 

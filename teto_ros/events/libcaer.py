@@ -34,7 +34,7 @@ from collections import Counter
 import numpy as np
 
 from .codec_common import (BACKENDS, KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events,
-                           build_triggers, check_time_base, count_backwards, kernel_faults,
+                           build_triggers, check_time_base, count_backwards, encoder_fields, kernel_faults,
                            resolve_backend, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -365,16 +365,7 @@ def encode_libcaer_cmp(events, time_base: int) -> bytes:
         raise EncodeError(f"libcaer_cmp encoder: time decreases at event {bad[0] + 1}")
     if dt[-1] >= 1 << 24:
         raise EncodeError("libcaer_cmp encoder: message spans more than 2^24 µs")
-    ex = ev["x"].astype(np.int64)
-    ey = ev["y"].astype(np.int64)
-    ep = ev["polarity"].astype(np.int64)
-    for name, arr in (("x", ex), ("y", ey)):
-        bad = np.flatnonzero(arr >= 2048)
-        if bad.size:
-            raise EncodeError(f"libcaer_cmp encoder: {name} >= 2048 at event {bad[0]}")
-    bad = np.flatnonzero(ep > 1)
-    if bad.size:
-        raise EncodeError(f"libcaer_cmp encoder: polarity not 0/1 at event {bad[0]}")
+    ex, ey, ep = encoder_fields(ev, "libcaer_cmp encoder")
 
     brk = np.ones(n, bool)
     brk[1:] = ((dt[1:] != dt[:-1]) | (ex[1:] != ex[:-1]) | (ep[1:] != ep[:-1])
