@@ -41,7 +41,7 @@ from teto_ros.motion.base import (
     register_backend,
 )
 
-__all__ = ["ClassicalEstimator", "stack_to_image"]
+__all__ = ["ClassicalEstimator", "stack_planes_from_events", "stack_to_image"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -57,11 +57,60 @@ def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | Non
     processing resolution (None: native).
     """
     h, w, nb = stack.shape
-    acc = None
+    planes = []
     for b in bins:
         if not -nb <= b < nb:
             raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nb} bins")
-        x = np.abs(stack[:, :, b])
+        planes.append(np.abs(stack[:, :, b]))
+    return _planes_to_image(planes, size, blur_sigma)
+
+
+def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int, nbins: int, mode: str,
+                             bins=(-3, -2)) -> list[np.ndarray]:
+    """``|stack[:, :, b]|`` for each b in ``bins`` of the (n, nbins, mode) exponential stack of
+    ``events`` (:func:`teto_ros.events.stack.exp_stack`), computed from the events alone.
+
+    Equal to the stack's planes (the per-pixel sums of +-1 are exact integers in float32):
+    channel c holds the newest ``min(count, n >> (nbins - 1 - c))`` of the last n events;
+    ``sum`` sums polarities (ON +1, OFF -1), ``latest`` keeps the latest polarity per pixel, so
+    its absolute value is 1 wherever the channel has an event. Costs one ``bincount`` of the
+    largest requested channel's events instead of writing all ``nbins`` channels of ``n`` events.
+    """
+    if mode not in ("sum", "latest"):
+        raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
+    ev = events[-int(n):] if events.shape[0] > int(n) else events
+    count = int(ev.shape[0])
+    idx = []
+    for b in bins:
+        if not -nbins <= b < nbins:
+            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nbins} bins")
+        idx.append(b % nbins)
+    sizes = {c: min(count, int(n) >> (nbins - 1 - c)) for c in idx}
+    s_max = max(sizes.values()) if sizes else 0
+    recent = ev[count - s_max:]
+    x, y = recent["x"], recent["y"]
+    if s_max and (int(x.max()) >= width or int(y.max()) >= height):
+        bad = int(np.flatnonzero((x >= width) | (y >= height))[0])
+        raise MotionInputError(f"classical: event {count - s_max + bad} at (x={int(x[bad])}, y={int(y[bad])}) "
+                               f"is outside the {width}x{height} sensor")
+    pix = y.astype(np.int64) * width + x
+    w = None if mode == "latest" else recent["polarity"].astype(np.float64) * 2.0 - 1.0
+    npx = width * height
+    out = []
+    for c in idx:
+        k = s_max - sizes[c]  # the channel's events are recent[k:]
+        if mode == "latest":
+            plane = (np.bincount(pix[k:], minlength=npx) > 0).astype(np.float32)
+        else:
+            plane = np.abs(np.bincount(pix[k:], weights=w[k:], minlength=npx)).astype(np.float32)
+        out.append(plane.reshape(height, width))
+    return out
+
+
+def _planes_to_image(planes, size: tuple[int, int] | None, blur_sigma: float) -> np.ndarray:
+    acc = None
+    for x in planes:
+        h, w = x.shape
         if size is not None and size != (w, h):
             x = cv2.resize(x, size, interpolation=cv2.INTER_AREA)
         nz = x > 0
@@ -69,7 +118,7 @@ def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | Non
         scale = float(x.sum()) / cnt if cnt else 1.0
         y = np.tanh(x * (1.0 / scale))
         acc = y if acc is None else acc + y
-    acc *= 255.0 / len(bins)
+    acc *= 255.0 / len(planes)
     if blur_sigma > 0:
         acc = cv2.GaussianBlur(acc, (0, 0), blur_sigma)
     return np.clip(acc, 0, 255).astype(np.uint8)
@@ -175,20 +224,40 @@ class ClassicalEstimator(Estimator):
         return cv2.resize(flow_p * self._scale, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
     # ------------------------------------------------------------------ step
-    def step(self, stack: np.ndarray, t_ns: int, events=None) -> MotionOutput:
+    # step(None, t, events=..., stack_spec=(n, bins, mode)) builds the same image from the events
+    # without the full stack (TrackingPipeline uses it: a 10-channel stack of N events is most of
+    # the cost of a step, and only two of its channels are used)
+    events_only = True
+
+    def step(self, stack: np.ndarray | None, t_ns: int, events=None, stack_spec=None) -> MotionOutput:
+        """``stack`` (H, W, B); or ``stack=None`` with ``events`` (the stack's events) and
+        ``stack_spec=(n, bins, mode)``: the image is made from the events, equal to the stack's."""
         self._require_reset()
         t_ns = int(t_ns)
         if self._t_prev is not None and t_ns < self._t_prev:
             raise MotionInputError(f"classical: step time {t_ns} ns is before the previous output {self._t_prev} ns")
-        stack = check_stack(stack, self.width, self.height, where="classical.step")
+        if stack is None:
+            if events is None or stack_spec is None:
+                raise MotionInputError("classical.step: without a stack, events and stack_spec=(n, bins, mode) "
+                                       "are needed")
+            n_stack, nbins, mode = int(stack_spec[0]), int(stack_spec[1]), str(stack_spec[2])
+            if events.shape[0] == 0:
+                raise MotionInputError("classical.step: no events to build the image from")
+        else:
+            stack = check_stack(stack, self.width, self.height, where="classical.step")
+            nbins = stack.shape[2]
         timer = Timer()
         pw, ph = self.proc_size
         with timer("image"):
             bins = self.bins
             if self.auto_bins and events is not None and self._t_prev is not None:
-                bins = self._auto_bins(events, stack.shape[2], t_ns - self._t_prev)
+                bins = self._auto_bins(events, nbins, t_ns - self._t_prev)
             self.last_bins = bins
-            img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
+            if stack is None:
+                planes = stack_planes_from_events(events, self.width, self.height, n_stack, nbins, mode, bins)
+                img = _planes_to_image(planes, self.proc_size, self.blur_sigma)
+            else:
+                img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
         first = self._prev is None
         with timer("flow"):
             if first:

@@ -564,18 +564,27 @@ class TrackingPipeline:
             self._est_generation = (id(est), generation)
         stack_events = window[-c.n_events:] if len(window) > c.n_events else window
         t0 = time.perf_counter()
-        # one reusable stacker per geometry: it clears only what it wrote last time; its output
-        # is valid until the next output is computed (estimators do not keep the stack)
-        key = (w, h, c.n_events, c.bins, c.stack_mode)
-        if self._stacker is None or self._stacker[0] != key:
-            from teto_ros.events.stack import ExpStacker
+        # An estimator with ``events_only`` (classical) builds the few stack channels it uses from
+        # the events itself, equal to the stack's: the full (H, W, B) stack is not built at all.
+        events_only = bool(getattr(est, "events_only", False)) and len(stack_events) > 0
+        if events_only:
+            stack = None
+        else:
+            # one reusable stacker per geometry: it clears only what it wrote last time; its output
+            # is valid until the next output is computed (estimators do not keep the stack)
+            key = (w, h, c.n_events, c.bins, c.stack_mode)
+            if self._stacker is None or self._stacker[0] != key:
+                from teto_ros.events.stack import ExpStacker
 
-            self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode))
-        stack = self._stacker[1](stack_events)
+                self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode))
+            stack = self._stacker[1](stack_events)
         timing["stack"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
-            motion = est.step(stack, tick, events=stack_events)
+            if events_only:
+                motion = est.step(None, tick, events=stack_events, stack_spec=(c.n_events, c.bins, c.stack_mode))
+            else:
+                motion = est.step(stack, tick, events=stack_events)
         except Exception as exc:  # count and carry on: the node must stay up
             self.pipeline_faults[f"estimator:{type(exc).__name__}"] += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
