@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import array
 import importlib
+import struct
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -634,3 +635,176 @@ OUTPUT_TOPICS: tuple[OutputTopic, ...] = (
     OutputTopic("tracks_viz", "sensor_msgs/msg/Image"),
     OutputTopic("event_frame", "sensor_msgs/msg/Image"),
 )
+
+
+# --------------------------------------------------------------------------- raw EventPacket intake
+#
+# The live node takes event_camera_msgs/EventPacket as serialised CDR bytes (rclpy
+# ``raw=True``) and parses the few fixed fields itself: no Python message object and no
+# copy of the payload per packet (``events`` is a zero-copy numpy view of the bytes).
+#
+#   std_msgs/Header header   (builtin_interfaces/Time stamp: int32 sec, uint32 nanosec; string frame_id)
+#   uint32 height, uint32 width, uint64 seq, uint64 time_base, string encoding,
+#   bool is_bigendian, uint8[] events
+#
+# CDR: a 4-byte encapsulation header (0x00 0x01 = XCDR1 little endian, 0x00 0x07 = XCDR2
+# little endian; 0x00 0x00 / 0x00 0x06 big endian), then the fields aligned to their size
+# relative to the byte after the header (XCDR2 aligns 8-byte values to 4 only); strings are
+# uint32 length (including the NUL) + bytes; sequences uint32 count + items.
+
+EVENT_PACKET_TYPE = "event_camera_msgs/msg/EventPacket"
+
+# encapsulation id (2nd byte) -> (struct byte order, alignment of 8-byte values)
+_CDR_KINDS = {0x01: ("<", 8), 0x07: ("<", 4), 0x00: (">", 8), 0x06: (">", 4)}
+
+
+class CdrError(ConversionError):
+    """Serialised bytes that are not a well-formed message of the expected type."""
+
+
+class _Stamp:
+    __slots__ = ("sec", "nanosec")
+
+    def __init__(self, sec: int, nanosec: int) -> None:
+        self.sec, self.nanosec = sec, nanosec
+
+
+class _Header:
+    __slots__ = ("stamp", "frame_id")
+
+    def __init__(self, stamp: _Stamp, frame_id: str) -> None:
+        self.stamp, self.frame_id = stamp, frame_id
+
+
+class EventPacketView:
+    """The fields of one EventPacket parsed from CDR (attribute access like the rclpy message).
+
+    ``events`` is a read-only uint8 numpy view into the serialised bytes (no copy).
+    """
+
+    __slots__ = ("header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events")
+
+    def __repr__(self) -> str:
+        return (f"EventPacketView(seq={self.seq}, {self.width}x{self.height}, encoding={self.encoding!r}, "
+                f"time_base={self.time_base}, {self.events.shape[0]} bytes)")
+
+
+_STRINGS: dict[bytes, str] = {}  # frame_id / encoding bytes -> str (a stream repeats the same few)
+
+
+def _cdr_string(raw, off: int, u32, what: str) -> tuple[str, int]:
+    """(string, offset after it) of a CDR string whose uint32 length is at ``off`` (buffer offsets)."""
+    n_total = len(raw)
+    if off + 4 > n_total:
+        raise CdrError(f"EventPacket CDR: truncated before the length of {what} at byte {off} ({n_total} bytes)")
+    (n,) = u32.unpack_from(raw, off)
+    end = off + 4 + n
+    if end > n_total:
+        raise CdrError(f"EventPacket CDR: {what} length {n} at byte {off} runs past the end ({n_total} bytes)")
+    b = bytes(raw[off + 4:end])
+    s = _STRINGS.get(b)
+    if s is None:
+        if n and b[-1:] != b"\0":
+            raise CdrError(f"EventPacket CDR: {what} at byte {off} is not NUL-terminated")
+        s = b.rstrip(b"\0").decode("utf-8", "replace")
+        if len(_STRINGS) < 256:
+            _STRINGS[b] = s
+    return s, end
+
+
+_STRUCTS: dict[str, tuple] = {
+    order: (struct.Struct(order + "iI"), struct.Struct(order + "I"), struct.Struct(order + "II"),
+            struct.Struct(order + "QQ"))
+    for order in "<>"
+}
+
+
+def parse_event_packet_cdr(raw) -> EventPacketView:
+    """Parse serialised (CDR) ``event_camera_msgs/msg/EventPacket`` bytes.
+
+    ``raw``: bytes / bytearray / memoryview / uint8 array of the whole serialised message
+    (as rclpy gives with ``raw=True``). Raises :class:`CdrError` naming what is wrong and
+    the byte offset. The payload is not copied.
+    """
+    if isinstance(raw, np.ndarray):
+        raw = memoryview(np.ascontiguousarray(raw, np.uint8)).cast("B")
+    n_total = len(raw)
+    if n_total < 4 + 8 + 4:
+        raise CdrError(f"EventPacket CDR: message too short ({n_total} bytes)")
+    kind = _CDR_KINDS.get(raw[1]) if raw[0] == 0 else None
+    if kind is None:
+        raise CdrError(f"EventPacket CDR: unsupported encapsulation {bytes(raw[0:2]).hex()} at byte 0 "
+                       f"(expected 0001/0007 little endian or 0000/0006 big endian)")
+    order, align8 = kind
+    s_time, s_u32, s_2u32, s_2u64 = _STRUCTS[order]
+    base = 4  # CDR alignment is relative to the byte after the encapsulation header
+    sec, nanosec = s_time.unpack_from(raw, base)
+    frame_id, off = _cdr_string(raw, base + 8, s_u32, "header.frame_id")
+    off = base + ((off - base + 3) & ~3)
+    if off + 8 > n_total:
+        raise CdrError(f"EventPacket CDR: truncated in height/width at byte {off} ({n_total} bytes)")
+    height, width = s_2u32.unpack_from(raw, off)
+    off += 8
+    off = base + ((off - base + align8 - 1) & ~(align8 - 1))
+    if off + 16 > n_total:
+        raise CdrError(f"EventPacket CDR: truncated in seq/time_base at byte {off} ({n_total} bytes)")
+    seq, time_base = s_2u64.unpack_from(raw, off)
+    off += 16  # 4-aligned already
+    encoding, off = _cdr_string(raw, off, s_u32, "encoding")
+    if off + 1 > n_total:
+        raise CdrError(f"EventPacket CDR: truncated before is_bigendian at byte {off} ({n_total} bytes)")
+    is_bigendian = raw[off] != 0
+    off = base + ((off + 1 - base + 3) & ~3)
+    if off + 4 > n_total:
+        raise CdrError(f"EventPacket CDR: truncated before the events length at byte {off} ({n_total} bytes)")
+    (n,) = s_u32.unpack_from(raw, off)
+    off += 4
+    if off + n > n_total:
+        raise CdrError(f"EventPacket CDR: events length {n} at byte {off - 4} runs past the end ({n_total} bytes)")
+    m = EventPacketView()
+    m.header = _Header(_Stamp(sec, nanosec), frame_id)
+    m.height, m.width, m.seq, m.time_base = height, width, seq, time_base
+    m.encoding, m.is_bigendian = encoding, is_bigendian
+    m.events = np.frombuffer(raw, np.uint8, count=n, offset=off)
+    return m
+
+
+def patch_stamp_cdr(buf: bytearray, t_ns: int) -> None:
+    """Overwrite ``header.stamp`` (the first field of any message starting with a std_msgs/Header)
+    of serialised little/big-endian CDR bytes in place."""
+    if len(buf) < 12 or buf[0] != 0 or buf[1] not in _CDR_KINDS:
+        raise CdrError(f"patch_stamp_cdr: not CDR with a header ({bytes(buf[:2]).hex()}, {len(buf)} bytes)")
+    sec, nsec = split_ns(t_ns)
+    _STRUCTS[_CDR_KINDS[buf[1]][0]][0].pack_into(buf, 4, sec, nsec)
+
+
+def stamp_from_cdr(raw) -> int:
+    """``header.stamp`` in ns of serialised CDR bytes of a message starting with a std_msgs/Header."""
+    if len(raw) < 12 or raw[0] != 0 or raw[1] not in _CDR_KINDS:
+        raise CdrError(f"stamp_from_cdr: not CDR with a header ({bytes(raw[:2]).hex()}, {len(raw)} bytes)")
+    sec, nsec = _STRUCTS[_CDR_KINDS[raw[1]][0]][0].unpack_from(raw, 4)
+    return sec * NS_PER_S + nsec
+
+
+def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
+    """A sensor_msgs/Image serialised as XCDR1 little endian (what rclpy publishes as raw bytes),
+    from :func:`image_fields`-style fields: one copy of the pixels, no message object.
+
+    Layout: encapsulation 00 01 00 00; stamp (int32, uint32); frame_id; uint32 height, width;
+    encoding; uint8 is_bigendian; (4-aligned) uint32 step; uint32 data length + bytes.
+    """
+    sec, nsec = split_ns(t_ns)
+    data = np.ascontiguousarray(np.asarray(fields["data"]).reshape(-1)).view(np.uint8)
+    fid = str(frame_id).encode("utf-8") + b"\0"
+    enc = str(fields["encoding"]).encode("ascii") + b"\0"
+    head = bytearray(b"\x00\x01\x00\x00")
+    head += struct.pack("<iII", sec, nsec, len(fid)) + fid
+    head += bytes(-(len(head) - 4) % 4)
+    head += struct.pack("<III", int(fields["height"]), int(fields["width"]), len(enc)) + enc
+    head.append(1 if fields.get("is_bigendian") else 0)
+    head += bytes(-(len(head) - 4) % 4)
+    head += struct.pack("<II", int(fields["step"]), data.shape[0])
+    out = np.empty(len(head) + data.shape[0], np.uint8)
+    out[:len(head)] = np.frombuffer(bytes(head), np.uint8)
+    out[len(head):] = data
+    return out.tobytes()

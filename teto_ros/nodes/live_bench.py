@@ -5,8 +5,11 @@ subprocess (default parameters, i.e. config/tracker.yaml's values), publishes sy
 evt3 ``event_camera_msgs/EventPacket`` traffic at ``--rate`` events/s (default 5 M) in
 ``--packet-ms`` packets with driver QoS (BEST_EFFORT, KEEP_LAST(1000)), paced in real time,
 and subscribes to ``~/flow`` only (so, lazily, nothing else is rendered). Packets are
-generated and encoded before the clock starts. Each packet is stamped with the wall clock
-at publication, so a flow message's stamp (the ROS time of its event time, through the
+generated, encoded and serialised to CDR before the clock starts, so that publishing costs
+about what a C++ driver's does (per packet only the header stamp is patched into the bytes;
+``--typed`` publishes rclpy message objects instead, the costlier harness of the first
+measurements); flow messages are taken as bytes and only their stamp is read. Each packet
+is stamped with the wall clock at publication, so a flow message's stamp (the ROS time of its event time, through the
 node's TimeSync) is when its last events were published; end-to-end latency is
 ``receive time - stamp`` (packet published -> flow received; the packet aggregation time
 itself is not included). Also reported: outputs/s received, the input rate actually
@@ -50,7 +53,7 @@ def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
 
 
 def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
-            params: dict, warmup: float = 1.0) -> dict:
+            params: dict, warmup: float = 1.0, typed: bool = False) -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from event_camera_msgs.msg import EventPacket
@@ -58,6 +61,9 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
+    from rclpy.serialization import serialize_message
+
+    from teto_ros.nodes.conversions import patch_stamp_cdr, stamp_from_cdr
     from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet
 
     # ---- traffic, made before the clock starts
@@ -66,6 +72,9 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     n_packets = int(round((duration + warmup) * 1000.0 / packet_ms))
     packets = [stream.next_packet() for _ in range(n_packets)]
     msgs = [fill_event_packet(EventPacket(), pk) for pk in packets]
+    if not typed:
+        # serialised once, like a C++ driver's buffers: per packet only the stamp is patched
+        msgs = [bytearray(serialize_message(m)) for m in msgs]
     gen_s = time.perf_counter() - t_gen
 
     ctx = rclpy.Context()
@@ -79,8 +88,12 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
 
     def on_flow(msg):
         now = time.time_ns()
+        if typed:
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        else:
+            stamp = stamp_from_cdr(msg)  # raw subscription: the stamp only, no image conversion
         with lock:
-            flows.append((now, msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec))
+            flows.append((now, stamp))
 
     def on_diag(msg):
         for st in msg.status:
@@ -88,7 +101,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 diags.append({kv.key: kv.value for kv in st.values})
 
     node.create_subscription(Image, "/tracker_node/flow", on_flow,
-                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=not typed)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     pub = node.create_publisher(EventPacket, "/event_camera/events",
                                 QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -104,7 +117,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     spinner.start()
     proc = _start_tracker(domain, params)
     result: dict = {"width": width, "height": height, "target_events_per_s": rate, "packet_ms": packet_ms,
-                    "duration_s": duration, "traffic_generation_s": gen_s}
+                    "duration_s": duration, "traffic_generation_s": gen_s,
+                    "publisher": "typed" if typed else "cdr"}
     try:
         t_end = time.monotonic() + 30.0
         while time.monotonic() < t_end and (pub.get_subscription_count() == 0
@@ -130,8 +144,12 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             elif d < -0.05:
                 late += 1
             now_ns = time.time_ns()
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
-            pub.publish(msg)
+            if typed:
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
+                pub.publish(msg)
+            else:
+                patch_stamp_cdr(msg, now_ns)
+                pub.publish(bytes(msg))
             if t_meas0 is None and time.monotonic() >= t_warm:
                 t_meas0 = time.monotonic()
                 t_meas0_ns = time.time_ns()
@@ -168,7 +186,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 "events_per_s", "lost_messages", "dropped_outputs", "outputs", "faults", "messages",
                 "decode_latency_p50_ms", "stack_latency_p50_ms", "estimate_latency_p50_ms",
                 "estimate_latency_p95_ms", "total_latency_p50_ms", "total_latency_p95_ms",
-                "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms")}
+                "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "intake_callbacks", "intake_taken")}
+            result["node"]["faults_by_kind"] = {k[len("fault_"):]: num(k) for k in d if k.startswith("fault_")}
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
@@ -194,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WxH list")
     ap.add_argument("--backend", default="classical")
     ap.add_argument("--domain", type=int, default=int(os.environ.get("TETO_BENCH_DOMAIN", "91")))
+    ap.add_argument("--typed", action="store_true",
+                    help="publish rclpy message objects and deserialise every flow image (the costlier harness of "
+                         "earlier measurements) instead of pre-serialised CDR bytes and stamp-only flow parsing")
     ap.add_argument("--param", action="append", default=[], help="extra tracker parameter NAME:=VALUE")
     args = ap.parse_args(argv)
     try:
@@ -209,8 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for i, size in enumerate(args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
-        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params))
-    report = {"target": "track_live", "backend": args.backend, "cpu_count": os.cpu_count(), "results": results}
+        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
+                               typed=args.typed))
+    report = {"target": "track_live", "backend": args.backend, "params": params, "cpu_count": os.cpu_count(), "results": results}
     # --json: one line (callers parse the last line); otherwise indented
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))
     return 0

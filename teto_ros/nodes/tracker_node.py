@@ -55,6 +55,17 @@ NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
     "output_qos_depth": (5, "KEEP_LAST depth of the RELIABLE output publishers", True),
     "drain_max": (500, "event messages taken per callback straight from the subscription queue "
                        "(0 = one message per callback through the executor)", True),
+    "intake_hold_ms": (50.0, "the event callback keeps taking messages (polling the subscription every "
+                             "0.25 ms) for up to this long before it returns to the executor; 0 = return as soon "
+                             "as the queue is empty. Going back through rclpy's executor for every 1 ms packet "
+                             "costs more CPU (and GIL) than handling the packet", True),
+    "raw_intake": (True, "event_camera_msgs/EventPacket only: take the serialised CDR bytes and parse them "
+                         "directly (no rclpy message object, payload not copied); false = typed rclpy messages. "
+                         "Unparsable bytes fall back to rclpy deserialisation (counted as fault cdr_fallback)", True),
+    "gil_switch_interval_ms": (0.0, "Python thread switch interval (sys.setswitchinterval) in ms; 0 = Python's default "
+                                    "(5 ms). Shorter lets the estimation worker get the GIL back sooner after each "
+                                    "native call (OpenCV, numba, numpy) while the intake thread is busy", True),
+    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads); -1 = OpenCV's default (one per core)", True),
     "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
                             "own worker thread anyway), >1 = MultiThreadedExecutor", True),
 }
@@ -89,6 +100,7 @@ class TrackerNode(Node):
         for name, (default, desc, ro) in NODE_PARAMS.items():
             self.declare_parameter(name, default, ParameterDescriptor(name=name, description=desc, read_only=ro))
         self.config = PipelineConfig.from_mapping(values)  # cross-field checks; raises PipelineConfigError
+        self._apply_threading()
         event_type = self.get_parameter("event_type").value
         if event_type not in EVENT_TYPES:
             raise PipelineConfigError(f"parameter 'event_type' must be one of {list(EVENT_TYPES)}, got {event_type!r}")
@@ -107,9 +119,16 @@ class TrackerNode(Node):
         depth = int(self.get_parameter("event_qos_depth").value)
         self._event_cls = msg_cls
         self._drain_max = int(self.get_parameter("drain_max").value)
+        self._raw = bool(self.get_parameter("raw_intake").value) and event_type == cv.EVENT_PACKET_TYPE
+        self._intake_callbacks = 0  # event callbacks run by the executor
+        self._intake_taken = 0  # messages taken inside them (drained / polled)
+        self._hold_s = float(self.get_parameter("intake_hold_ms").value) / 1000.0
+        if not 0.0 <= self._hold_s <= 1.0:
+            raise PipelineConfigError(f"parameter 'intake_hold_ms' must be in [0, 1000], got {self._hold_s * 1e3}")
         self._events_sub = self.create_subscription(msg_cls, self.get_parameter("event_topic").value,
-                                                    self._on_events, event_qos(depth),
-                                                    callback_group=self._events_group)
+                                                    self._on_events_raw if self._raw else self._on_events,
+                                                    event_qos(depth), callback_group=self._events_group,
+                                                    raw=self._raw)
         image_topic = self.get_parameter("image_topic").value
         if image_topic:
             from sensor_msgs.msg import Image
@@ -140,6 +159,20 @@ class TrackerNode(Node):
             f"rate {self.config.rate_hz} Hz, events from {self.get_parameter('event_topic').value} [{event_type}]"
         )
 
+    def _apply_threading(self) -> None:
+        gil_ms = float(self.get_parameter("gil_switch_interval_ms").value)
+        if not (gil_ms == 0.0 or 0.01 <= gil_ms <= 100.0):
+            raise PipelineConfigError(f"parameter 'gil_switch_interval_ms' must be 0 or in [0.01, 100], got {gil_ms}")
+        if gil_ms > 0:
+            sys.setswitchinterval(gil_ms / 1000.0)
+        cv_threads = int(self.get_parameter("cv_threads").value)
+        if cv_threads < -1 or cv_threads > 256:
+            raise PipelineConfigError(f"parameter 'cv_threads' must be -1 or in [0, 256], got {cv_threads}")
+        if cv_threads >= 0:
+            import cv2
+
+            cv2.setNumThreads(cv_threads)
+
     # ------------------------------------------------------------------ callbacks
     def _on_events(self, msg: Any) -> None:
         arrival = time.perf_counter()
@@ -149,23 +182,62 @@ class TrackerNode(Node):
             except AttributeError:
                 pass
         self.pipeline.push_message(msg, arrival=arrival)
-        # Drain what else is queued without going back through the executor: rclpy's per-callback
-        # overhead limits a callback-per-message subscriber to ~1.4k msg/s here; taking the queued
-        # messages directly reaches ~10k msg/s (measured, docs/nodes.md). Bounded per callback.
+        self._drain(False, self.pipeline.push_message)
+
+    def _drain(self, raw: bool, push) -> None:
+        """Take what else is queued without going back through the executor, and keep polling for
+        up to ``intake_hold_ms``: rclpy's per-callback overhead limits a callback-per-message
+        subscriber to ~1.4k msg/s here; taking the queued messages directly reaches ~10k msg/s
+        (measured, docs/nodes.md). Bounded per callback by ``drain_max`` messages."""
         n = 0
+        self._intake_callbacks += 1
+        t_end = time.perf_counter() + self._hold_s
         while n < self._drain_max:
             try:
-                with self._events_sub.handle as h:
-                    got = h.take_message(self._event_cls, False)
-            except Exception:  # API not available / subscription destroyed: fall back to callbacks
+                handle = self._events_sub.handle
+                with handle:  # (its __enter__ returns None in this rclpy: call take on the handle itself)
+                    got = handle.take_message(self._event_cls, raw)
+            except Exception as exc:  # API not available / subscription destroyed: fall back to callbacks
                 self._drain_max = 0
+                self.get_logger().warning(f"event drain disabled (one message per callback): "
+                                          f"{type(exc).__name__}: {exc}")
                 break
             if got is None:
-                break
-            self.pipeline.push_message(got[0], arrival=time.perf_counter())
+                if self.pipeline.due_count() > 0:
+                    self._due.set()
+                if self._stop.is_set() or time.perf_counter() >= t_end:
+                    break
+                time.sleep(0.00025)
+                continue
+            push(got[0], arrival=time.perf_counter())
             n += 1
+            self._intake_taken += 1
+            if not self._due.is_set() and self.pipeline.due_count() > 0:
+                self._due.set()  # wake the worker now, not at the end of the callback
         if self.pipeline.due_count() > 0:
             self._due.set()
+
+    def _push_raw(self, raw: bytes, arrival: float | None = None) -> None:
+        try:
+            msg = cv.parse_event_packet_cdr(raw)
+        except cv.ConversionError:
+            # not what the parser expects (another CDR variant?): let rclpy deserialise it
+            from rclpy.serialization import deserialize_message
+
+            self.pipeline.pipeline_faults["cdr_fallback"] += 1
+            try:
+                msg = deserialize_message(raw, self._event_cls)
+            except Exception:
+                self.pipeline.pipeline_faults["bad_cdr"] += 1
+                return
+        if not self._frame_id:
+            self._frame_id = str(msg.header.frame_id)
+        self.pipeline.push_message(msg, arrival=arrival)
+
+    def _on_events_raw(self, raw: bytes) -> None:
+        """Raw intake (``raw_intake``): serialised bytes in, parsed without a message object."""
+        self._push_raw(raw, time.perf_counter())
+        self._drain(True, self._push_raw)
 
     def _on_image(self, msg: Any) -> None:
         try:
@@ -247,8 +319,10 @@ class TrackerNode(Node):
         def has(name):
             return pubs[name].get_subscription_count() > 0
 
+        # images go out as CDR bytes built here (one copy of the pixels, no rclpy message object:
+        # measured 0.5 vs 1.5 ms for a 640x480 flow, 1.2 vs 3.7 ms at 1280x720)
         if has("flow"):
-            pubs["flow"].publish(cv.make_flow_image(f, out.flow, t, frame))
+            pubs["flow"].publish(cv.image_cdr(cv.flow_fields(out.flow), t, frame))
             self._published["flow"] += 1
         if out.arrival is not None:
             self.pipeline.latency["end_to_end"].add(time.perf_counter() - out.arrival)
@@ -263,10 +337,10 @@ class TrackerNode(Node):
         for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame),
                           ("tracks_viz", out.tracks_viz)):
             if img is not None and has(name):
-                pubs[name].publish(cv.make_rgb_image(f, img, t, frame))
+                pubs[name].publish(cv.image_cdr(cv.image_fields(img, "rgb8"), t, frame))
                 self._published[name] += 1
         if out.mask is not None and has("motion_mask"):
-            pubs["motion_mask"].publish(cv.make_mask_image(f, out.mask, t, frame))
+            pubs["motion_mask"].publish(cv.image_cdr(cv.mask_fields(out.mask), t, frame))
             self._published["motion_mask"] += 1
 
     # ------------------------------------------------------------------ diagnostics
@@ -276,6 +350,7 @@ class TrackerNode(Node):
         self._diag_t = now
         level, message, vals, self._diag_prev = cv.tracker_diagnostics(
             self.pipeline.stats(), self._diag_prev, dt, self._published, self.pipeline.last_error)
+        vals = list(vals) + [("intake_callbacks", self._intake_callbacks), ("intake_taken", self._intake_taken)]
         return level, message, vals
 
     def _publish_diagnostics(self) -> None:
