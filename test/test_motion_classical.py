@@ -125,3 +125,55 @@ def test_auto_bins_pick_the_stacks_around_one_output_period():
     a.step(st, 0, events=ev)
     a.step(st, 33_000_000, events=ev)
     assert a.last_bins == (-6, -5)
+
+
+def _stripe_events(w, h, n, seed=0):
+    from teto_ros.nodes.synthetic import SyntheticStream
+
+    s = SyntheticStream(w, h, seed=seed)
+    ev = s.events(n, s.t, s.t + 60_000_000)
+    return ev
+
+
+@pytest.mark.parametrize("mode", ["sum", "latest"])
+def test_planes_from_events_equal_the_stack_channels(mode):
+    from teto_ros.events.stack import exp_stack
+    from teto_ros.motion.classical import stack_planes_from_events
+
+    w, h = 96, 64
+    ev = _stripe_events(w, h, 30_000)
+    for n, nb in ((20_000, 10), (20_000, 4), (50_000, 6)):  # 50 000 > count: channels clipped to the count
+        st = exp_stack(ev, w, h, n=n, bins=nb, mode=mode)
+        for bins in ((-3, -2), (-1,), (0, 2, -1)):
+            planes = stack_planes_from_events(ev, w, h, n, nb, mode, bins)
+            for b, p in zip(bins, planes):
+                assert p.dtype == np.float32 and np.array_equal(p, np.abs(st[:, :, b])), (n, nb, b)
+    bad = ev.copy()
+    bad["x"][-1] = w
+    with pytest.raises(MotionInputError, match="outside the 96x64 sensor"):
+        stack_planes_from_events(bad, w, h, 20_000, 10, mode)
+    with pytest.raises(MotionInputError, match="out of range"):
+        stack_planes_from_events(ev, w, h, 20_000, 4, mode, (-5,))
+
+
+@pytest.mark.parametrize("size", [(96, 64), (200, 120)])
+def test_events_only_step_equals_stack_step(size):
+    """step(None, events=..., stack_spec=...) gives bit-identical outputs to step(stack)."""
+    from teto_ros.events.stack import exp_stack
+
+    w, h = size
+    ev = _stripe_events(w, h, 80_000, seed=3)
+    a = get_backend("classical", max_proc_width=100)
+    b = get_backend("classical", max_proc_width=100)
+    a.reset(w, h)
+    b.reset(w, h)
+    n, nb = 20_000, 10
+    for k in range(4):
+        win = ev[: 20_000 + 15_000 * k][-n:]
+        t = int(win["t"][-1])
+        oa = a.step(exp_stack(win, w, h, n=n, bins=nb), t, events=win)
+        ob = b.step(None, t, events=win, stack_spec=(n, nb, "sum"))
+        assert np.array_equal(oa.flow, ob.flow) and np.array_equal(oa.flow_ref, ob.flow_ref)
+        assert np.array_equal(oa.tracks.xy, ob.tracks.xy) and np.array_equal(oa.tracks.visible, ob.tracks.visible)
+    with pytest.raises(MotionInputError, match="stack_spec"):
+        b.step(None, t + 1, events=win)

@@ -330,3 +330,26 @@ def test_skip_due_when_nobody_listens_then_restart_estimator():
     assert len(outs) == 2 and len(est.resets) == 1
     assert outs[0].flow[..., 0].max() == 0.0  # restarted: no flow across the idle gap
     assert p.stats()["idle_skipped_outputs"] == 3 and p.dropped_outputs == 0
+
+
+def test_classical_events_only_path_equals_the_stacked_path():
+    """The pipeline skips the full stack for an events_only estimator: outputs are identical."""
+    from teto_ros.nodes.synthetic import SyntheticStream
+
+    cfg = dict(n_events=20_000, mask_n_wide=2_000, mask_n_narrow=200, render_events=2_000, max_tracks=16)
+    pa, pb = TrackingPipeline(PipelineConfig(**cfg)), TrackingPipeline(PipelineConfig(**cfg))
+    pb.estimator.events_only = False  # instance override: the ExpStacker path
+    assert pa.estimator.events_only is True
+    s = SyntheticStream(120, 90, rate_eps=600_000, seed=7)
+    outs_a, outs_b = [], []
+    for _ in range(200):
+        ev = s.events(600, s.t, s.t + 1_000_000)
+        s.t += 1_000_000
+        pa.push_events(ev, 120, 90)
+        pb.push_events(ev, 120, 90)
+        outs_a += pa.process_due(render=())
+        outs_b += pb.process_due(render=())
+    assert len(outs_a) == len(outs_b) >= 5
+    for oa, ob in zip(outs_a, outs_b):
+        assert oa.t_sensor_ns == ob.t_sensor_ns and np.array_equal(oa.flow, ob.flow)
+        assert np.array_equal(oa.tracks.xy, ob.tracks.xy)
