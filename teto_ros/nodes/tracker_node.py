@@ -382,8 +382,8 @@ def main(argv: list[str] | None = None) -> int:
         rc = 2
     except Exception as exc:
         # rclpy raises its own exception types for out-of-range parameters
-        if node is not None and not rclpy.ok():
-            pass  # a signal shut the context down while the executor was waiting: a clean stop
+        if not rclpy.ok():
+            pass  # a signal shut the context down (while the node was being built or spinning): a clean stop
         elif type(exc).__name__ in ("InvalidParameterValueException", "InvalidParameterTypeException",
                                   "ParameterException", "ParameterUninitializedException"):
             print(f"tracker_node: error: {exc}", file=sys.stderr)
