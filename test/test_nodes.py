@@ -83,6 +83,10 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         # it moves by microseconds when evt3 resynchronises after lost packets)
         st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(abs(s - OFFSET_NS - 1e9) < 100e9 for s in st)
+        # the causal mask describes an earlier time than its output and is stamped with it
+        # (as `teto track` writes it), never with an output's flow stamp
+        mst = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/motion_mask")]
+        assert mst and not set(mst) & set(st)
         d = np.diff(st)
         period = round(1e9 / 30.0)
         assert (d > 0).all() and np.all(np.abs(d - np.round(d / period) * period) < 0.5e6), d

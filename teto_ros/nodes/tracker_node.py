@@ -340,7 +340,8 @@ class TrackerNode(Node):
                 pubs[name].publish(cv.image_cdr(cv.image_fields(img, "rgb8"), t, frame))
                 self._published[name] += 1
         if out.mask is not None and has("motion_mask"):
-            pubs["motion_mask"].publish(cv.image_cdr(cv.mask_fields(out.mask), t, frame))
+            # stamped with the time the (causal) mask describes, as `teto track` writes it
+            pubs["motion_mask"].publish(cv.image_cdr(cv.mask_fields(out.mask), int(out.mask_t_ros_ns or t), frame))
             self._published["motion_mask"] += 1
 
     # ------------------------------------------------------------------ diagnostics
