@@ -151,6 +151,7 @@ IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
     "8UC3": ("u1", 3),
     "rgba8": ("u1", 4),
     "bgra8": ("u1", 4),
+    "8UC4": ("u1", 4),
     "32FC1": ("<f4", 1),
     "32FC2": ("<f4", 2),
     "32FC3": ("<f4", 3),

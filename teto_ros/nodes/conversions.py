@@ -34,6 +34,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from teto_ros.io.msgs import IMAGE_ENCODINGS  # encoding -> (numpy dtype, channels), shared with io
+
 
 class ConversionError(ValueError):
     """A message could not be converted (wrong encoding, size, missing field ...)."""
@@ -60,22 +62,6 @@ def stamp_to_ns(stamp: Any) -> int:
 
 # --------------------------------------------------------------------------- images
 
-# encoding -> (numpy dtype, channels)
-IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
-    "mono8": ("u1", 1),
-    "8UC1": ("u1", 1),
-    "mono16": ("<u2", 1),
-    "16UC1": ("<u2", 1),
-    "rgb8": ("u1", 3),
-    "bgr8": ("u1", 3),
-    "8UC3": ("u1", 3),
-    "rgba8": ("u1", 4),
-    "bgra8": ("u1", 4),
-    "8UC4": ("u1", 4),
-    "32FC1": ("<f4", 1),
-    "32FC2": ("<f4", 2),
-    "32FC3": ("<f4", 3),
-}
 
 
 def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
