@@ -22,11 +22,12 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from teto_ros.io.typestore import is_event_msgtype
+from teto_ros.nodes.runner import run_node
 
 
 class BagPlayerError(ValueError):
@@ -160,11 +161,7 @@ class BagPlayer(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    node = None
-    rc = 0
-    try:
-        node = BagPlayer()
+    def spin(node) -> None:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok():
@@ -172,25 +169,9 @@ def main(argv: list[str] | None = None) -> int:
             if node.done.is_set() and bool(node.get_parameter("exit_on_end").value) and not node.loop:
                 time.sleep(0.2)  # let the last best-effort samples leave
                 break
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"bag_player: error: {exc}", file=sys.stderr)
-        rc = 2
-    except Exception:
-        if node is None or rclpy.ok():
-            raise
-        # else: a signal shut the context down while spinning: a clean stop
-    finally:
-        if node is not None:
-            node.shutdown()
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return rc
 
+    return run_node("bag_player", argv, BagPlayer, spin, close=lambda n: n.shutdown(),
+                    user_errors=(ValueError, FileNotFoundError))
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv))

@@ -20,11 +20,12 @@ import time
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from teto_ros.nodes.conversions import OUTPUT_TOPICS
+from teto_ros.nodes.runner import run_node
 
 DEFAULT_TOPICS = [f"/tracker_node/{t.name}" for t in OUTPUT_TOPICS] + ["/diagnostics"]
 
@@ -94,38 +95,19 @@ class Recorder(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    node = None
-    rc = 0
-    try:
-        node = Recorder()
+    def spin(node) -> None:
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         while rclpy.ok() and not node.done:
             ex.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
-        rc = 2
-    except Exception:
-        if node is None or rclpy.ok():
-            raise
-        # else: a signal shut the context down while spinning: a clean stop
-    finally:
-        if node is not None:
-            try:
-                node.close()
-            except Exception as exc:
-                print(f"recorder: error: could not write the bag: {exc}", file=sys.stderr)
-                rc = 1
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return rc
 
+    def close(node) -> None:
+        try:
+            node.close()
+        except Exception as exc:
+            raise RuntimeError(f"could not write the bag: {exc}") from exc
+
+    return run_node("recorder", argv, Recorder, spin, close=close)
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv))

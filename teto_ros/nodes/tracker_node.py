@@ -21,7 +21,7 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -34,6 +34,7 @@ from teto_ros.motion.pipeline import (
     validate_value,
 )
 from teto_ros.nodes import conversions as cv
+from teto_ros.nodes.runner import run_node
 
 EVENT_TYPES = {
     "event_camera_msgs/msg/EventPacket": ("event_camera_msgs.msg", "EventPacket"),
@@ -367,40 +368,15 @@ class TrackerNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    node = None
-    rc = 0
-    try:
-        node = TrackerNode()
+    def spin(node) -> None:
         threads = int(node.get_parameter("executor_threads").value)
         executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (PipelineConfigError, ValueError) as exc:  # invalid parameters / backend: one clear line
-        print(f"tracker_node: error: {exc}", file=sys.stderr)
-        rc = 2
-    except Exception as exc:
-        # rclpy raises its own exception types for out-of-range parameters
-        if not rclpy.ok():
-            pass  # a signal shut the context down (while the node was being built or spinning): a clean stop
-        elif type(exc).__name__ in ("InvalidParameterValueException", "InvalidParameterTypeException",
-                                  "ParameterException", "ParameterUninitializedException"):
-            print(f"tracker_node: error: {exc}", file=sys.stderr)
-            rc = 2
-        else:
-            raise
-    finally:
-        if node is not None:
-            node.shutdown()
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return rc
 
+    # invalid parameters / backend: one clear line, exit 2
+    return run_node("tracker_node", argv, TrackerNode, spin, close=lambda n: n.shutdown(),
+                    user_errors=(PipelineConfigError, ValueError))
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv))
