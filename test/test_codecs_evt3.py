@@ -10,14 +10,8 @@ from teto_ros.events.reference import Evt3ReferenceDecoder, decode_evt3_referenc
 from teto_ros.events.types import EVENT_DTYPE, TRIGGER_DTYPE, make_events
 
 
-@pytest.fixture(autouse=True, params=["numpy", "numba"])
-def decode_backend(request, monkeypatch):
-    """Every test here runs on both decoder backends (the default backend is switched)."""
-    from teto_ros.events import codec_common, codec_kernels
-    if request.param == "numba" and not codec_kernels.available():
-        pytest.skip(f"numba backend unavailable: {codec_kernels.error()}")
-    monkeypatch.setattr(codec_common, "DEFAULT_BACKEND", request.param)
-    return request.param
+# every test here runs on both decoder backends (fixture in conftest.py)
+pytestmark = pytest.mark.usefixtures("decode_backend")
 
 
 def words(*ws) -> bytes:

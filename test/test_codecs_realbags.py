@@ -9,39 +9,19 @@ import pytest
 from teto_ros.events.codecs import StreamDecoder
 from teto_ros.events.reference import Evt3ReferenceDecoder
 
-@pytest.fixture(autouse=True, params=["numpy", "numba"])
-def decode_backend(request, monkeypatch):
-    """Every test here runs on both decoder backends (the default backend is switched)."""
-    from teto_ros.events import codec_common, codec_kernels
-    if request.param == "numba" and not codec_kernels.available():
-        pytest.skip(f"numba backend unavailable: {codec_kernels.error()}")
-    monkeypatch.setattr(codec_common, "DEFAULT_BACKEND", request.param)
-    return request.param
+# every test here runs on both decoder backends (fixture in conftest.py)
+pytestmark = pytest.mark.usefixtures("decode_backend")
 
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
-
-PACKET_DEF = """std_msgs/Header header
-uint32 height
-uint32 width
-uint64 seq
-uint64 time_base
-string encoding
-bool is_bigendian
-uint8[] events
-"""
-
 
 def _messages(name):
     if not (DATA / name).is_dir():
         pytest.skip(f"real bag {name} not found under {DATA} (shared data absent)")
     from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    types = {}
-    for t in ("event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray"):
-        types.update(get_types_from_msg(PACKET_DEF, t))
-    store.register(types)
+
+    from teto_ros.io.typestore import get_typestore  # EventPacket / EventArray registered by name
+    store = get_typestore()
     with Reader(DATA / name) as reader:
         return [store.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()]
 

@@ -13,14 +13,8 @@ from teto_ros.events.timesync import TimeSync, TimeSyncError
 from teto_ros.events.types import make_events
 
 
-@pytest.fixture(autouse=True, params=["numpy", "numba"])
-def decode_backend(request, monkeypatch):
-    """Every test here runs on both decoder backends (the default backend is switched)."""
-    from teto_ros.events import codec_common, codec_kernels
-    if request.param == "numba" and not codec_kernels.available():
-        pytest.skip(f"numba backend unavailable: {codec_kernels.error()}")
-    monkeypatch.setattr(codec_common, "DEFAULT_BACKEND", request.param)
-    return request.param
+# every test here runs on both decoder backends (fixture in conftest.py)
+pytestmark = pytest.mark.usefixtures("decode_backend")
 
 
 @dataclass
