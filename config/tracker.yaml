@@ -13,11 +13,14 @@ tracker_node:
     output_qos_depth: 5  # RELIABLE KEEP_LAST depth of the outputs
     drain_max: 500  # queued event messages taken per callback without the executor (0 = off; ~8x the message rate)
     intake_hold_ms: 50.0  # the event callback keeps polling for messages this long before returning to the executor
+    estimator_process: true  # the estimator runs in its own process (false = a thread of this one)
+    intake_poll_ms: 2.0  # poll interval of the empty queue while holding (ms)
     raw_intake: true  # EventPacket as CDR bytes parsed without a message object (false = typed rclpy messages)
     gil_switch_interval_ms: 0.0  # sys.setswitchinterval in ms; 0 = Python's default (5 ms)
     cv_threads: -1  # cv2.setNumThreads; -1 = OpenCV's default
     executor_threads: 1  # 1 = SingleThreadedExecutor (estimation runs in its own worker thread), >1 = MultiThreadedExecutor
     backend: "classical"  # motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint) {classical, teto}
+    backend_options: "{}"  # JSON object of backend options; '{"refine_iters": 1, "bins": [-3, -2]}' = classical's more accurate, slower setting
     checkpoint: ""  # path of the TETO checkpoint (backend 'teto'); empty = none
     device: "auto"  # torch device for learned backends: auto, cpu, cuda, cuda:N
     n_events: 300000  # N: number of most recent events per stack (paper: 300000) [1000 .. 1e+07]

@@ -177,3 +177,47 @@ def test_events_only_step_equals_stack_step(size):
         assert np.array_equal(oa.tracks.xy, ob.tracks.xy) and np.array_equal(oa.tracks.visible, ob.tracks.visible)
     with pytest.raises(MotionInputError, match="stack_spec"):
         b.step(None, t + 1, events=win)
+
+
+@pytest.mark.parametrize("mode", ["sum", "latest"])
+def test_plane_maker_kernel_equals_numpy_planes(mode, monkeypatch):
+    """The numba PlaneMaker gives exactly stack_planes_from_events' planes, call after call
+    (its scratch is left zero), and refuses out-of-sensor events the same way."""
+    from teto_ros.motion.classical import PlaneMaker, stack_planes_from_events
+
+    w, h = 96, 64
+    pm = PlaneMaker(w, h)
+    if not pm.uses_kernel:
+        pytest.skip("numba kernels unavailable")
+    for seed, (n, nb, bins) in enumerate(((20_000, 10, (-3, -2)), (20_000, 4, (-1,)), (50_000, 6, (0, 2, -1)),
+                                          (20_000, 10, (-3, -2)))):
+        ev = _stripe_events(w, h, 30_000, seed=seed)
+        want = stack_planes_from_events(ev, w, h, n, nb, mode, bins)
+        got = pm.planes(ev, n, nb, mode, bins)
+        for a, b in zip(got, want):
+            assert a.dtype == np.float32 and np.array_equal(a, b), (n, nb, bins)
+        assert not pm._scratch.any()
+    bad = _stripe_events(w, h, 1000)
+    bad["y"][-1] = h
+    with pytest.raises(MotionInputError, match="outside the 96x64 sensor"):
+        pm.planes(bad, 1000, 10, mode, (-3, -2))
+    monkeypatch.setenv("TETO_STACK_BACKEND", "numpy")
+    assert not PlaneMaker(w, h).uses_kernel
+
+
+def test_plane_maker_saturates_a_hot_pixel_at_int16():
+    """The one documented difference: a pixel's net count saturates at 32767 (tanh(x / mean) is
+    1.0 there either way)."""
+    from teto_ros.events.types import EVENT_DTYPE
+    from teto_ros.motion.classical import PlaneMaker, stack_planes_from_events
+
+    pm = PlaneMaker(8, 8)
+    if not pm.uses_kernel:
+        pytest.skip("numba kernels unavailable")
+    ev = np.zeros(40_000, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["polarity"], ev["t"] = 3, 5, 1, np.arange(40_000)
+    ref = stack_planes_from_events(ev, 8, 8, 40_000, 1, "sum", (-1,))[0]
+    got = pm.planes(ev, 40_000, 1, "sum", (-1,))[0]
+    assert ref[5, 3] == 40_000 and got[5, 3] == 32_767
+    ref[5, 3] = 32_767
+    assert np.array_equal(got, ref)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 
@@ -91,15 +92,22 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         period = round(1e9 / 30.0)
         assert (d > 0).all() and np.all(np.abs(d - np.round(d / period) * period) < 0.5e6), d
         assert cloud.header.frame_id == "event_camera"
-        assert h.wait_for(lambda: "events_in" in h.diag_values(), 3.0)
+        # (a /diagnostics message from before the first output may be the newest one: wait for one after)
+        assert h.wait_for(lambda: int(h.diag_values().get("outputs", 0)) > 0, 3.0)
         dv = h.diag_values()
         assert int(dv["events_in"]) > 0 and int(dv["outputs"]) > 0 and dv["backend"] == "classical"
         assert abs(int(dv["sensor_to_ros_offset_ns"]) - OFFSET_NS) < 2_000_000
         assert float(dv["end_to_end_latency_p50_ms"]) > 0
+        # the estimator runs in a child process of the node (estimator_process, the default)
+        kids = open(f"/proc/{proc.pid}/task/{proc.pid}/children").read().split()
+        est_kids = [k for k in kids
+                    if b"teto_ros.motion.remote" in open(f"/proc/{k}/cmdline", "rb").read()]
+        assert len(est_kids) == 1, kids
     finally:
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()
     assert rc == 0, out
+    assert not os.path.exists(f"/proc/{est_kids[0]}"), "the estimator process outlived the node"
 
 
 def test_bad_input_counted_node_stays_up_and_parameters_validated():

@@ -84,7 +84,7 @@ def test_offline_clock_outputs_at_exact_ticks_and_known_flow():
     outs = []
     for pk in packets(t0, t0 + 100 * MS):
         p.push_events(pk, W, H, stamp_ns=int(pk["t"][0]) + 7_000_000_000)
-        outs += p.process_due(render=("mask", "event_frame", "flow_viz", "tracks_viz"))
+        outs += p.process_due(render=("mask", "event_frame", "flow_viz", "tracks_viz", "history"))
     first_t = int(packets(t0, t0 + MS)[0]["t"][0])
     # 100 Hz over ~100 ms of events: ticks at first_t + 10 ms * k while an event at/after it has arrived
     expect = [first_t + 10 * MS * k for k in range(1, 11) if first_t + 10 * MS * k <= p.buffer.t_last]
@@ -353,3 +353,43 @@ def test_classical_events_only_path_equals_the_stacked_path():
     for oa, ob in zip(outs_a, outs_b):
         assert oa.t_sensor_ns == ob.t_sensor_ns and np.array_equal(oa.flow, ob.flow)
         assert np.array_equal(oa.tracks.xy, ob.tracks.xy)
+
+
+def test_a_slow_estimator_does_not_move_the_output_grid():
+    """Outputs left behind (a slow first step, a busy worker) are coalesced on the same 1/rate
+    grid; only a pause of the stream itself re-synchronises."""
+    p = TrackingPipeline(small_config(max_gap_s=0.05), estimator=StubEstimator())
+    t0 = 1_000 * MS
+    pks = packets(t0, t0 + 300 * MS)
+    for pk in pks:  # 300 ms of events, nothing computed meanwhile (> max_gap_s behind)
+        p.push_events(pk, W, H)
+    first = int(pks[0]["t"][0])
+    out = p.process_latest(render=())
+    assert p.clock_resyncs == 0 and p.dropped_outputs > 20
+    assert (out.t_sensor_ns - first) % (10 * MS) == 0 and out.t_sensor_ns <= p.buffer.t_last
+    # a real pause of the stream (200 ms without events) skips to the first tick after it
+    p.push_events(events_between(t0 + 500 * MS, t0 + 501 * MS, 100), W, H)
+    p.push_events(events_between(t0 + 501 * MS, t0 + 502 * MS, 100, seed=1), W, H)
+    outs = p.process_due(render=())
+    assert p.clock_resyncs == 1 and len(outs) == 0 or all((o.t_sensor_ns - first) % (10 * MS) == 0 for o in outs)
+    p.push_events(events_between(t0 + 502 * MS, t0 + 530 * MS, 500, seed=2), W, H)
+    outs += p.process_due(render=())
+    assert outs and all((o.t_sensor_ns - first) % (10 * MS) == 0 for o in outs)
+    assert outs[0].t_sensor_ns >= t0 + 500 * MS
+
+
+def test_backend_options_parameter_is_a_json_object_and_rebuilds_the_estimator():
+    from teto_ros.motion.pipeline import parse_backend_options
+
+    cfg = PipelineConfig.from_mapping({"backend_options": '{"refine_iters": 1, "bins": [-3, -2]}'})
+    assert cfg.backend_options == {"refine_iters": 1, "bins": [-3, -2]}
+    assert validate_value("backend_options", "{}") == "{}"
+    for bad, msg in (("{nope", "not valid JSON"), ("[1, 2]", "must be a JSON object")):
+        with pytest.raises(PipelineConfigError, match=msg):
+            validate_value("backend_options", bad)
+    assert parse_backend_options("") == {}
+    p = TrackingPipeline(PipelineConfig())
+    est = p.estimator
+    assert (est.bins, est.refine_iters) == ((-3,), 0)  # the classical defaults (docs/motion.md)
+    p.reconfigure(PipelineConfig.from_mapping({"backend_options": '{"refine_iters": 1, "bins": [-3, -2]}'}))
+    assert p.estimator is not est and (p.estimator.bins, p.estimator.refine_iters) == ((-3, -2), 1)

@@ -173,6 +173,7 @@ def run_track(
                 imgs = [t for t in reader.topics if t.msgtype in IMAGE_TYPES]
                 img_topic = imgs[0].name if imgs else None
         pipeline = TrackingPipeline(config)
+        pipeline.want_flow_ref = False  # like the node: the output topics hold no accumulated flow
         obag = _OutputBag(out, node)
         composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
         topics = [ev.name] + ([img_topic] if img_topic else [])

@@ -84,7 +84,40 @@ def _build():
             for c in range(bins):
                 out[base + c] = 0.0
 
-    return {"sum": stack_sum, "latest": stack_latest, "clear": clear}
+    @njit(cache=True, nogil=True)
+    def channel_planes(x, y, pol, width, starts, latest, scratch, out):
+        """``|value|`` planes of nested stack channels, straight from the events.
+
+        Channel j holds the events ``[starts[j], n)`` (nested suffixes: the newest events); its
+        value at a pixel is the polarity sum (``latest``: 1 wherever it has an event).
+        ``scratch`` (H*W, C) int16 or int32 is zero between calls (one cache line holds a
+        pixel's C channels; int16 halves the randomly written memory, and a value saturates at
+        +-32767, where ``tanh`` of the normalised value is 1.0 anyway) and is left zero; ``out`` (C, H*W) float32 receives ``|value|``. Both passes
+        are O(n) + O(H*W) with sequential access in the second (measured faster than clearing
+        only the touched pixels, whose random reads are memory-latency bound).
+        (Downscaling in this pass instead of cv2.resize afterwards was measured no faster.)
+        """
+        n = x.shape[0]
+        nc = starts.shape[0]
+        lim = np.iinfo(scratch.dtype).max
+        for i in range(n):
+            pix = np.int64(y[i]) * width + np.int64(x[i])
+            v = 1 if (latest or pol[i]) else -1
+            for j in range(nc):
+                if i >= starts[j]:
+                    if latest:
+                        scratch[pix, j] = 1
+                    else:
+                        s = scratch[pix, j] + v
+                        if -lim <= s <= lim:  # saturate (int16: a pixel with > 32767 net events)
+                            scratch[pix, j] = s
+        npx = scratch.shape[0]
+        for p in range(npx):
+            for j in range(nc):
+                out[j, p] = np.float32(abs(scratch[p, j]))
+                scratch[p, j] = 0
+
+    return {"sum": stack_sum, "latest": stack_latest, "clear": clear, "channel_planes": channel_planes}
 
 
 def load():

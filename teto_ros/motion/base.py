@@ -225,6 +225,10 @@ class Estimator(ABC):
     """
 
     name: str = "base"
+    # False: the caller does not use ``out.flow_ref`` (the live node never publishes it), so a
+    # backend may skip composing it and return None; when it is wanted again the reference
+    # restarts at that output. Backends that get it for free ignore this.
+    want_flow_ref: bool = True
 
     def __init__(self, queries: QueryManager | None = None, **query_cfg) -> None:
         self.queries: QueryManager = queries if queries is not None else QueryManager(**query_cfg)
@@ -244,6 +248,12 @@ class Estimator(ABC):
     @abstractmethod
     def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None) -> MotionOutput:
         """Process the event stack ending at ``t_ns`` and return the output for ``t_ns``."""
+
+    def events_needed(self, n: int, nbins: int) -> int:
+        """How many of the newest of the stack's ``n`` events ``step`` reads (``events=``); a
+        backend that reads fewer (``classical``: its largest stack channel) says so, and the
+        pipeline copies only those out of the buffer."""
+        return int(n)
 
     # -- queries
     def add_queries(self, xy, t_ns: int | None = None) -> np.ndarray:

@@ -3,18 +3,24 @@
 Per step (see docs/motion.md for the measurements behind every choice):
 
 1. **Image from the stack.** Some ``bins`` of the exponential event stack (by default
-   the 2nd and 3rd largest: the most recent N/4 and N/2 events) are taken as absolute
-   polarity sums, area-downscaled to the processing resolution (width <=
+   ``(-3,)``, the 3rd largest: the most recent N/4 events; ``(-3, -2)`` adds N/2) are taken
+   as absolute polarity sums (built straight from the events by :class:`PlaneMaker`),
+   area-downscaled to the processing resolution (width <=
    ``max_proc_width``), compressed with ``tanh(x / mean_nonzero(x))`` (so a few hot
    pixels do not dominate), averaged, Gaussian-blurred (``blur_sigma``) and quantised to
    uint8. Fixed-count windows keep the motion blur of this image roughly constant
    whatever the speed.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
-   (``dis_preset``, default ULTRAFAST, plus ``refine_iters`` = 2 variational refinement
+   (``dis_preset``, default ULTRAFAST, ``refine_iters`` = 0 variational refinement
    iterations), upsampled bilinearly to the sensor resolution.
+
+   The defaults are the real-time setting chosen for the live node on a 2-core CPU;
+   ``bins=(-3, -2), refine_iters=1`` (parameter ``backend_options``) is the more accurate
+   one: 640x480 flow EPE 0.72 instead of 0.88 px at ~1.6x the cost per output, with TAP
+   about equal (docs/motion.md has the sweep).
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
-   until :meth:`reset_reference`).
+   until :meth:`reset_reference`). Skipped while ``want_flow_ref`` is False (the node).
 4. **Tracks** are advanced by the bilinearly sampled flow. A backward DIS flow (cheap:
    ULTRAFAST at ``fb_scale`` of the processing resolution) gives the forward-backward
    error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
@@ -80,12 +86,9 @@ def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int
         raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
     ev = events[-int(n):] if events.shape[0] > int(n) else events
     count = int(ev.shape[0])
-    idx = []
-    for b in bins:
-        if not -nbins <= b < nbins:
-            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nbins} bins")
-        idx.append(b % nbins)
-    sizes = {c: min(count, int(n) >> (nbins - 1 - c)) for c in idx}
+    pairs = _channel_sizes(count, n, nbins, bins)
+    idx = [c for c, _ in pairs]
+    sizes = dict(pairs)
     s_max = max(sizes.values()) if sizes else 0
     recent = ev[count - s_max:]
     x, y = recent["x"], recent["y"]
@@ -107,21 +110,87 @@ def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int
     return out
 
 
+def _channel_sizes(count: int, n: int, nbins: int, bins) -> list[tuple[int, int]]:
+    """(channel index c, newest events it holds) for each of ``bins``; validates the indices."""
+    out = []
+    for b in bins:
+        if not -nbins <= b < nbins:
+            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nbins} bins")
+        c = b % nbins
+        out.append((c, min(count, int(n) >> (nbins - 1 - c))))
+    return out
+
+
+class PlaneMaker:
+    """``|stack[:, :, b]|`` planes for the classical image, built from the events by one numba
+    kernel (``channel_planes`` in :mod:`teto_ros.events.stack_kernels`) into reused buffers.
+
+    Equal to :func:`stack_planes_from_events` (tested; except that a pixel's value saturates
+    at +-32767 net events, where the image's ``tanh`` is 1.0 either way) at about half its
+    cost (docs/motion.md: no float64 ``bincount`` weights, no fresh full-resolution arrays
+    per call, int16 scratch). Falls back to that numpy path when numba is unavailable or
+    ``TETO_STACK_BACKEND=numpy``. The planes returned are valid until the next call.
+    """
+
+    def __init__(self, width: int, height: int) -> None:
+        import os
+
+        from teto_ros.events import stack_kernels
+
+        self.width, self.height = int(width), int(height)
+        self._k = None if os.environ.get("TETO_STACK_BACKEND", "auto") == "numpy" else stack_kernels.load()
+        self._scratch = None
+        self._out = None
+
+    @property
+    def uses_kernel(self) -> bool:
+        return self._k is not None
+
+    def planes(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> list[np.ndarray]:
+        """One float32 (H, W) plane per entry of ``bins`` (see :func:`stack_planes_from_events`)."""
+        if self._k is None:
+            return stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
+        if mode not in ("sum", "latest"):
+            raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
+        ev = events[-int(n):] if events.shape[0] > int(n) else events
+        sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
+        s_max = max(sz for _, sz in sizes)
+        recent = ev[ev.shape[0] - s_max:]
+        x, y = recent["x"], recent["y"]
+        if s_max and (int(x.max()) >= self.width or int(y.max()) >= self.height):
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
+        nc = len(sizes)
+        npx = self.width * self.height
+        if self._scratch is None or self._scratch.shape[1] != nc:
+            self._scratch = np.zeros((npx, nc), np.int16)  # zero between calls (the kernel clears it)
+            self._out = np.empty((nc, npx), np.float32)
+        starts = np.array([s_max - sz for _, sz in sizes], np.int64)
+        self._k["channel_planes"](x, y, recent["polarity"], self.width, starts, mode == "latest",
+                                  self._scratch, self._out)
+        return [self._out[j].reshape(self.height, self.width) for j in range(nc)]
+
+
 def _planes_to_image(planes, size: tuple[int, int] | None, blur_sigma: float) -> np.ndarray:
+    """The uint8 image of non-negative float32 planes. Works in place: the planes are consumed
+    (every caller passes fresh or scratch arrays; in-place saves ~1 ms per step at 640x480)."""
     acc = None
     for x in planes:
         h, w = x.shape
         if size is not None and size != (w, h):
             x = cv2.resize(x, size, interpolation=cv2.INTER_AREA)
-        nz = x > 0
-        cnt = int(np.count_nonzero(nz))
+        cnt = int(np.count_nonzero(x))  # x >= 0: nonzero = positive
         scale = float(x.sum()) / cnt if cnt else 1.0
-        y = np.tanh(x * (1.0 / scale))
-        acc = y if acc is None else acc + y
+        np.multiply(x, 1.0 / scale, out=x)
+        np.tanh(x, out=x)
+        if acc is None:
+            acc = x
+        else:
+            acc += x
     acc *= 255.0 / len(planes)
     if blur_sigma > 0:
         acc = cv2.GaussianBlur(acc, (0, 0), blur_sigma)
-    return np.clip(acc, 0, 255).astype(np.uint8)
+    np.clip(acc, 0, 255, out=acc)
+    return acc.astype(np.uint8)
 
 
 def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -140,11 +209,11 @@ class ClassicalEstimator(Estimator):
 
     def __init__(
         self,
-        bins=(-3, -2),
+        bins=(-3,),
         blur_sigma: float = 1.0,
         max_proc_width: int = 640,
         dis_preset: str = "ultrafast",
-        refine_iters: int = 2,
+        refine_iters: int = 0,
         fb_check: bool = True,
         fb_scale: float = 0.5,
         fb_thresh: float = 5.0,
@@ -210,6 +279,7 @@ class ClassicalEstimator(Estimator):
         self._t_prev = None
         self._flow_ref_p = None
         self.t_ref_ns = None
+        self._planes = PlaneMaker(self.width, self.height)
 
     def reset_reference(self) -> None:
         """Make the next output the new reference time of ``flow_ref``."""
@@ -254,7 +324,7 @@ class ClassicalEstimator(Estimator):
                 bins = self._auto_bins(events, nbins, t_ns - self._t_prev)
             self.last_bins = bins
             if stack is None:
-                planes = stack_planes_from_events(events, self.width, self.height, n_stack, nbins, mode, bins)
+                planes = self._planes.planes(events, n_stack, nbins, mode, bins)
                 img = _planes_to_image(planes, self.proc_size, self.blur_sigma)
             else:
                 img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
@@ -289,24 +359,38 @@ class ClassicalEstimator(Estimator):
             elif n:
                 q.update(q.xy, q.visible, q.confidence)
             q.reseed(image=self._seed_image(img) if q.seeding == "corners" else None, t_ns=t_ns)
-        with timer("accumulate"):
-            if self._flow_ref_p is None or (
-                self.ref_interval_ns is not None and t_ns - self.t_ref_ns >= self.ref_interval_ns
-            ):
-                self._flow_ref_p = np.zeros((ph, pw, 2), np.float32)
-                self.t_ref_ns = t_ns
-            else:
-                self._flow_ref_p = accumulate_flow(self._flow_ref_p, flow_p)
+        flow_ref = None
+        if self.want_flow_ref:
+            with timer("accumulate"):
+                if self._flow_ref_p is None or (
+                    self.ref_interval_ns is not None and t_ns - self.t_ref_ns >= self.ref_interval_ns
+                ):
+                    self._flow_ref_p = np.zeros((ph, pw, 2), np.float32)
+                    self.t_ref_ns = t_ns
+                else:
+                    self._flow_ref_p = accumulate_flow(self._flow_ref_p, flow_p)
+                flow_ref = self._upsample(self._flow_ref_p)
+                if flow_ref is self._flow_ref_p:  # kept for the next step: the caller gets a copy
+                    flow_ref = flow_ref.copy()
+        else:  # not wanted (the node): no composition; the reference restarts when it is wanted again
+            self._flow_ref_p = None
+            self.t_ref_ns = t_ns
+        with timer("upsample"):
             flow = self._upsample(flow_p)
-            flow_ref = self._upsample(self._flow_ref_p)
-            if flow_ref is self._flow_ref_p:  # kept for the next step: the caller gets a copy
-                flow_ref = flow_ref.copy()
         self._prev = img
         self._t_prev = t_ns
         return MotionOutput(
             t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns), tracks=q.trackset(),
             timing=timer.finish(),
         )
+
+    def events_needed(self, n: int, nbins: int) -> int:
+        """How many of the newest events ``step(None, ..., stack_spec=(n, nbins, mode))`` reads:
+        its largest channel (N/2 with the default bins), or all n with ``bins="auto"``."""
+        valid = [b % nbins for b in self.bins if -nbins <= b < nbins]
+        if self.auto_bins or not valid:
+            return int(n)
+        return int(n) >> (nbins - 1 - max(valid))
 
     @staticmethod
     def _auto_bins(events, nbins: int, period_ns: int) -> tuple[int, int]:

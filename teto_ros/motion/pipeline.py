@@ -20,8 +20,9 @@ Two ways to drive it:
 Robustness: bad packets are counted by the decoder (``faults``) and never raise; a
 geometry change re-initialises buffer, clock and estimator; sensor time jumping backwards
 by more than ``backward_reset_ms`` (publisher restart, bag loop) restarts the stream
-(``time_resets``); a forward gap longer than ``max_gap_s`` re-synchronises the clock
-instead of producing a burst of outputs over the gap (``clock_resyncs``). Either jump must
+(``time_resets``); a forward gap longer than ``max_gap_s`` between events re-synchronises the
+clock (on the same 1/rate grid) instead of producing a burst of outputs over the gap
+(``clock_resyncs``). Either jump must
 be confirmed by the next message, otherwise the jumping message is dropped as garbage
 (``time_jump_rejected``).
 """
@@ -67,6 +68,9 @@ class ParamSpec:
 PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("backend", str, "classical", "motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint)",
               choices=("classical", "teto")),
+    ParamSpec("backend_options", str, "{}",
+              "backend-specific options as a JSON object, e.g. '{\"refine_iters\": 1, \"bins\": [-3, -2]}' for the "
+              "classical backend's more accurate, slower setting (docs/motion.md); '{}' = the backend's defaults"),
     ParamSpec("checkpoint", str, "", "path of the TETO checkpoint (backend 'teto'); empty = none"),
     ParamSpec("device", str, "auto", "torch device for learned backends: auto, cpu, cuda, cuda:N"),
     ParamSpec("n_events", int, 300_000, "N: number of most recent events per stack (paper: 300000)",
@@ -125,12 +129,27 @@ def validate_value(name: str, value: Any) -> Any:
     elif spec.type is str:
         if not isinstance(value, str):
             raise PipelineConfigError(f"parameter {name!r} must be a string, got {value!r}")
+        if name == "backend_options":
+            parse_backend_options(value)
         if spec.choices and value not in spec.choices:
             raise PipelineConfigError(f"parameter {name!r} must be one of {list(spec.choices)}, got {value!r}")
     if spec.min is not None and value < spec.min:
         raise PipelineConfigError(f"parameter {name!r} = {value} is below its minimum {spec.min}")
     if spec.max is not None and value > spec.max:
         raise PipelineConfigError(f"parameter {name!r} = {value} is above its maximum {spec.max}")
+    return value
+
+
+def parse_backend_options(text: str) -> dict:
+    """The ``backend_options`` parameter: a JSON object -> dict (PipelineConfigError otherwise)."""
+    import json
+
+    try:
+        value = json.loads(text or "{}")
+    except ValueError as exc:
+        raise PipelineConfigError(f"parameter 'backend_options' is not valid JSON ({exc}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise PipelineConfigError(f"parameter 'backend_options' must be a JSON object, got {text!r}")
     return value
 
 
@@ -179,6 +198,8 @@ class PipelineConfig:
         """Build from a mapping (e.g. the ``ros__parameters`` of config/tracker.yaml); unknown keys are errors."""
         merged = dict(values or {})
         merged.update(overrides)
+        if isinstance(merged.get("backend_options"), str):  # the ROS / YAML form: a JSON object
+            merged["backend_options"] = parse_backend_options(merged["backend_options"])
         known = {f.name for f in dc_fields(cls)}
         unknown = sorted(set(merged) - known)
         if unknown:
@@ -220,7 +241,8 @@ class LatencyWindow:
         return {"p50_ms": self.percentile(50) * 1e3, "p95_ms": self.percentile(95) * 1e3, "n": self.count}
 
 
-LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end")
+# "publish" (messages built and handed to the middleware) is recorded by the node
+LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end", "publish")
 
 
 @dataclass
@@ -240,7 +262,7 @@ class PipelineOutput:
     event_frame: np.ndarray | None = None  # (H, W, 3) uint8
     flow_viz: np.ndarray | None = None  # (H, W, 3) uint8
     tracks_viz: np.ndarray | None = None  # (H, W, 3) uint8
-    history: dict[int, np.ndarray] = field(default_factory=dict)  # id -> (K, 2) recent positions
+    history: dict[int, np.ndarray] = field(default_factory=dict)  # id -> (K, 2) recent positions (render "history")
     timing: dict[str, float] = field(default_factory=dict)  # seconds
     arrival: float | None = None  # time.perf_counter() when the message that made it due arrived
 
@@ -253,7 +275,8 @@ class PipelineOutput:
         return self.motion.tracks
 
 
-RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz")
+# what ``render`` may ask for; "history" = the per-track trails snapshot (``PipelineOutput.history``)
+RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz", "history")
 
 
 # --------------------------------------------------------------------------- adapters to the event core
@@ -278,7 +301,10 @@ class TrackingPipeline:
     """Buffer -> stacks -> estimator -> mask -> outputs, on an event-time clock (thread-safe)."""
 
     def __init__(self, config: PipelineConfig | None = None, estimator: Any = None,
-                 width: int | None = None, height: int | None = None) -> None:
+                 width: int | None = None, height: int | None = None, estimator_process: bool = False) -> None:
+        """``estimator_process``: run the backend in a child process
+        (:class:`teto_ros.motion.remote.ProcessEstimator`; the live node does, so that message
+        intake and estimation do not share an interpreter); outputs are the same."""
         from teto_ros.events.buffer import EventBuffer
         from teto_ros.events.codecs import StreamDecoder
         from teto_ros.events.timesync import TimeSync
@@ -288,6 +314,8 @@ class TrackingPipeline:
         self._TimeSync = TimeSync
         self.config = (config or PipelineConfig()).validate()
         self._lock = threading.RLock()
+        self.estimator_process = bool(estimator_process)
+        self._retired: list = []  # replaced estimators, closed by the compute thread when it is done with them
         self._estimator = estimator if estimator is not None else self._make_estimator()
         self._own_estimator = estimator is None
         self.decoder = StreamDecoder()
@@ -321,6 +349,9 @@ class TrackingPipeline:
         self.geometry_changes = 0
         self.pipeline_faults: collections.Counter = collections.Counter()
         self.latency = {k: LatencyWindow() for k in LATENCY_STAGES}
+        # False: outputs carry no accumulated flow (``motion.flow_ref`` None) and the estimator
+        # skips composing it; the node sets this (it publishes no flow_ref)
+        self.want_flow_ref = True
         if width is not None and height is not None:
             self._start_stream(int(width), int(height))
 
@@ -330,14 +361,26 @@ class TrackingPipeline:
         from teto_ros.motion.queries import QueryManager
 
         c = self.config
-        queries = QueryManager(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
-                               reseed_every=c.reseed_every,
-                               min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
-        cfg: dict[str, Any] = dict(queries=queries)
+        qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
+                    reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
+        cfg: dict[str, Any] = {}
         if c.backend == "teto":
             cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
         cfg.update(c.backend_options)
-        return get_backend(c.backend, **cfg)
+        if self.estimator_process:
+            from teto_ros.motion.remote import ProcessEstimator
+
+            return ProcessEstimator(c.backend, options=cfg, query_cfg=qcfg)
+        return get_backend(c.backend, queries=QueryManager(**qcfg), **cfg)
+
+    def close(self) -> None:
+        """Release the estimator's resources (its child process with ``estimator_process``)."""
+        with self._lock:
+            ests = self._retired + ([self._estimator] if self._own_estimator else [])
+            self._retired = []
+        for est in ests:
+            if hasattr(est, "close"):
+                est.close()
 
     @property
     def estimator(self) -> Any:
@@ -349,12 +392,15 @@ class TrackingPipeline:
         with self._lock:
             old = self.config
             changed = {k for k, v in config.as_dict().items() if old.as_dict()[k] != v}
+            if config.backend_options != old.backend_options:
+                changed.add("backend_options")
             self.config = config
             if not changed:
                 return
             if any(PARAMS[k].restart for k in changed):
-                if changed & {"backend", "checkpoint", "device", "max_tracks", "seeding", "grid_spacing",
-                              "reseed_every", "min_confidence"} and self._own_estimator:
+                if changed & {"backend", "backend_options", "checkpoint", "device", "max_tracks", "seeding",
+                              "grid_spacing", "reseed_every", "min_confidence"} and self._own_estimator:
+                    self._retired.append(self._estimator)  # may be mid-step in the compute thread
                     self._estimator = self._make_estimator()
                 self.buffer = self._EventBuffer(config.capacity)
                 if self.width is not None:
@@ -461,13 +507,16 @@ class TrackingPipeline:
             self.pipeline_faults["time_backwards_small"] += 1
         self.buffer.append(events)
         self.events_in += len(events)
+        gap = t_last is not None and t_first - t_last > int(c.max_gap_s * 1e9)  # the stream paused
         t_last = max(t_end, t_last) if t_last is not None else t_end
         if self._next_tick is None:
             self._next_tick = t_first + c.period_ns
-        elif t_last - self._next_tick > int(c.max_gap_s * 1e9):
+        elif gap and t_first > self._next_tick:
+            # skip the gap, on the same grid: the next output is the first tick at or after the
+            # stream resumed. (Only a pause of the *stream* does this: outputs left behind by a
+            # slow estimator are coalesced by process_latest or all computed by process_due.)
             self.clock_resyncs += 1
-            # skip the gap: the next output is the newest full period
-            self._next_tick = t_last
+            self._next_tick += -(-(t_first - self._next_tick) // c.period_ns) * c.period_ns
         if self._due_arrival is None and t_last >= self._next_tick:
             self._due_arrival = arrival
         return len(events)
@@ -518,9 +567,14 @@ class TrackingPipeline:
             if self.buffer.t_last >= self._next_tick:
                 self._due_arrival = arrival  # already due again (burst): same arrival time
             c = self.config
-            need = max(c.n_events, c.mask_n_wide + c.mask_n_narrow, c.render_events)
+            est = self._estimator
+            n_stack = c.n_events
+            if getattr(est, "events_only", False):  # copy only the newest events the estimator reads
+                n_stack = min(c.n_events, max(1, int(est.events_needed(c.n_events, c.bins))))
+            need = max(n_stack, 2 * c.mask_n_wide + 1, c.render_events)
             window = self.buffer.window_before(tick, need, copy=True)
-            return tick, window, self._generation, arrival, n_due, self.width, self.height, c
+            n_held = min(c.n_events, self.buffer.index_of_time(tick))  # events in the stack at tick
+            return tick, window, self._generation, arrival, n_held, self.width, self.height, c
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
@@ -554,14 +608,21 @@ class TrackingPipeline:
         took = self._take_tick(latest)
         if took is None:
             return None
-        tick, window, generation, arrival, _, w, h, c = took  # consistent snapshot taken under the lock
+        tick, window, generation, arrival, n_held, w, h, c = took  # consistent snapshot taken under the lock
         render = set(render)
+        if self._retired:
+            with self._lock:
+                old, self._retired = self._retired, []
+            for e in old:
+                if hasattr(e, "close"):
+                    e.close()
         t_start = time.perf_counter()
         timing: dict[str, float] = {}
         est = self._estimator  # reconfigure() may swap it from another thread meanwhile
         if (id(est), generation) != self._est_generation:
             est.reset(w, h)
             self._est_generation = (id(est), generation)
+        est.want_flow_ref = self.want_flow_ref
         stack_events = window[-c.n_events:] if len(window) > c.n_events else window
         t0 = time.perf_counter()
         # An estimator with ``events_only`` (classical) builds the few stack channels it uses from
@@ -602,7 +663,8 @@ class TrackingPipeline:
 
                 self._track_history = TrackHistory(max(2, c.history_length))
             self._track_history.push(motion.tracks)
-        history = {k: np.asarray(v, np.float32) for k, v in self._history.items()}
+        history = ({k: np.asarray(v, np.float32) for k, v in self._history.items()}
+                   if "history" in render else {})
         t0 = time.perf_counter()
         event_frame = flow_viz = tracks_viz = None
         if "event_frame" in render or "tracks_viz" in render:
@@ -644,7 +706,7 @@ class TrackingPipeline:
             event_frame = None
         return PipelineOutput(
             index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=w, height=h, motion=motion,
-            n_events=int(len(stack_events)), mask=mask, mask_t_sensor_ns=mask_t if mask_t is not None else int(tick),
+            n_events=int(n_held), mask=mask, mask_t_sensor_ns=mask_t if mask_t is not None else int(tick),
             mask_t_ros_ns=mask_ros, event_frame=event_frame, flow_viz=flow_viz,
             tracks_viz=tracks_viz, history=history, timing=timing, arrival=arrival,
         )

@@ -584,7 +584,9 @@ def tracker_diagnostics(
     ]
     for k, v in sorted(dict(stats.get("faults", {})).items()):
         vals.append((f"fault_{k}", v))
-    for stage in ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end"):
+    from teto_ros.motion.pipeline import LATENCY_STAGES
+
+    for stage in LATENCY_STAGES:
         lat = stats.get(f"latency_{stage}")
         if lat:
             vals.append((f"{stage}_latency_p50_ms", lat["p50_ms"]))

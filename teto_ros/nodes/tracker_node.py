@@ -3,9 +3,10 @@
 
 Subscribes to the event topic (BEST_EFFORT, KEEP_LAST(1000), like the drivers) and,
 optionally, a camera image for overlays. The subscription callback only decodes and
-buffers (cheap, in order); a worker thread runs the estimator on the newest due output
-(older due outputs are coalesced and counted as dropped), so the subscription never
-blocks. Outputs run on an event-time clock and are stamped with the ROS time of their
+buffers (cheap, in order); a worker thread runs the estimator (by default in a child
+process, :mod:`teto_ros.motion.remote`) on the newest due output (older due outputs are
+coalesced and counted as dropped), so the subscription never blocks; a publisher thread
+sends each output while the next one is computed. Outputs run on an event-time clock and are stamped with the ROS time of their
 event time (sensor time mapped through TimeSync). Everything is published under ``~/``
 (remappable); images are only rendered when someone subscribes. Diagnostics go to
 ``/diagnostics`` at 1 Hz. See docs/nodes.md.
@@ -13,6 +14,7 @@ event time (sensor time mapped through TimeSync). Everything is published under 
 
 from __future__ import annotations
 
+import queue
 import sys
 import threading
 import time
@@ -57,16 +59,22 @@ NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
     "drain_max": (500, "event messages taken per callback straight from the subscription queue "
                        "(0 = one message per callback through the executor)", True),
     "intake_hold_ms": (50.0, "the event callback keeps taking messages (polling the subscription every "
-                             "0.25 ms) for up to this long before it returns to the executor; 0 = return as soon "
+                             "intake_poll_ms) for up to this long before it returns to the executor; 0 = return as soon "
                              "as the queue is empty. Going back through rclpy's executor for every 1 ms packet "
                              "costs more CPU (and GIL) than handling the packet", True),
+    "estimator_process": (True, "run the motion estimator in its own process (teto_ros.motion.remote): the event "
+                                "intake and the estimator then do not share one Python interpreter, which made every "
+                                "estimator stage ~1.7x slower (docs/nodes.md); outputs are the same. false = a thread", True),
+    "intake_poll_ms": (2.0, "while holding (intake_hold_ms), how often the empty subscription queue is polled (ms); "
+                            "each poll wakes the interpreter, so shorter costs CPU for at most this much latency", True),
     "raw_intake": (True, "event_camera_msgs/EventPacket only: take the serialised CDR bytes and parse them "
                          "directly (no rclpy message object, payload not copied); false = typed rclpy messages. "
                          "Unparsable bytes fall back to rclpy deserialisation (counted as fault cdr_fallback)", True),
     "gil_switch_interval_ms": (0.0, "Python thread switch interval (sys.setswitchinterval) in ms; 0 = Python's default "
                                     "(5 ms). Shorter lets the estimation worker get the GIL back sooner after each "
                                     "native call (OpenCV, numba, numpy) while the intake thread is busy", True),
-    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads); -1 = OpenCV's default (one per core)", True),
+    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads) of this process (with estimator_process the "
+                     "estimator's own process keeps OpenCV's default); -1 = OpenCV's default (one per core)", True),
     "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
                             "own worker thread anyway), >1 = MultiThreadedExecutor", True),
 }
@@ -105,7 +113,9 @@ class TrackerNode(Node):
         event_type = self.get_parameter("event_type").value
         if event_type not in EVENT_TYPES:
             raise PipelineConfigError(f"parameter 'event_type' must be one of {list(EVENT_TYPES)}, got {event_type!r}")
-        self.pipeline = TrackingPipeline(self.config)
+        self.pipeline = TrackingPipeline(self.config,
+                                         estimator_process=bool(self.get_parameter("estimator_process").value))
+        self.pipeline.want_flow_ref = False  # no topic carries the accumulated flow: do not compose it
         self.factory = cv.RclpyFactory()
         self._frame_id = ""
         self._stop = threading.Event()
@@ -126,6 +136,9 @@ class TrackerNode(Node):
         self._hold_s = float(self.get_parameter("intake_hold_ms").value) / 1000.0
         if not 0.0 <= self._hold_s <= 1.0:
             raise PipelineConfigError(f"parameter 'intake_hold_ms' must be in [0, 1000], got {self._hold_s * 1e3}")
+        self._poll_s = float(self.get_parameter("intake_poll_ms").value) / 1000.0
+        if not 0.00001 <= self._poll_s <= 0.1:
+            raise PipelineConfigError(f"parameter 'intake_poll_ms' must be in [0.01, 100], got {self._poll_s * 1e3}")
         self._events_sub = self.create_subscription(msg_cls, self.get_parameter("event_topic").value,
                                                     self._on_events_raw if self._raw else self._on_events,
                                                     event_qos(depth), callback_group=self._events_group,
@@ -153,6 +166,9 @@ class TrackerNode(Node):
         self.create_timer(float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics,
                           callback_group=self._misc_group)
 
+        self._pubq: queue.Queue = queue.Queue(maxsize=1)  # computed outputs waiting to be published
+        self._publisher = threading.Thread(target=self._publish_loop, name="tracker_publisher", daemon=True)
+        self._publisher.start()
         self._worker = threading.Thread(target=self._work, name="tracker_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -208,7 +224,7 @@ class TrackerNode(Node):
                     self._due.set()
                 if self._stop.is_set() or time.perf_counter() >= t_end:
                     break
-                time.sleep(0.00025)
+                time.sleep(self._poll_s)
                 continue
             push(got[0], arrival=time.perf_counter())
             n += 1
@@ -260,14 +276,15 @@ class TrackerNode(Node):
                 return SetParametersResult(successful=False, reason="parameter 'marker_scale' must be a float > 0")
         if changes:
             try:
-                new = PipelineConfig.from_mapping({**self.config.as_dict(), **changes},
-                                                  backend_options=self.config.backend_options)
-                if new.backend != self.config.backend or new.checkpoint != self.config.checkpoint:
+                keep = {} if "backend_options" in changes else {"backend_options": self.config.backend_options}
+                new = PipelineConfig.from_mapping({**self.config.as_dict(), **changes}, **keep)
+                if (new.backend, new.checkpoint, new.backend_options) != (
+                        self.config.backend, self.config.checkpoint, self.config.backend_options):
                     # construct first so that a failing backend is refused, not half-applied
                     from teto_ros.motion.base import BackendError
 
                     try:
-                        TrackingPipeline(new)
+                        TrackingPipeline(new).close()  # in this process: only checks that it builds
                     except BackendError as exc:
                         return SetParametersResult(successful=False, reason=str(exc))
                 self.pipeline.reconfigure(new)
@@ -279,9 +296,9 @@ class TrackerNode(Node):
     # ------------------------------------------------------------------ worker
     def _wanted(self) -> set[str]:
         want = set()
-        for name in ("motion_mask", "event_frame", "flow_viz", "tracks_viz"):
+        for name in ("motion_mask", "event_frame", "flow_viz", "tracks_viz", "tracks_markers"):
             if self.pubs[name].get_subscription_count() > 0:
-                want.add("mask" if name == "motion_mask" else name)
+                want.add({"motion_mask": "mask", "tracks_markers": "history"}.get(name, name))
         return want
 
     def _work(self) -> None:
@@ -302,14 +319,30 @@ class TrackerNode(Node):
                     break
                 if out is None:
                     break
-                try:
-                    self._publish(out)
-                except Exception as exc:
-                    if not rclpy.ok():
-                        return
-                    self.pipeline.pipeline_faults[f"publish:{type(exc).__name__}"] += 1
-                    self.get_logger().error(f"publish failed: {type(exc).__name__}: {exc}",
-                                            throttle_duration_sec=5.0)
+                # hand over to the publisher thread: the next output is computed while this one is
+                # serialised and sent (blocks while the previous one is still being published)
+                while not self._stop.is_set():
+                    try:
+                        self._pubq.put(out, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+
+    def _publish_loop(self) -> None:
+        while True:
+            out = self._pubq.get()
+            if out is None:
+                return
+            try:
+                t0 = time.perf_counter()
+                self._publish(out)
+                self.pipeline.latency["publish"].add(time.perf_counter() - t0)
+            except Exception as exc:
+                if not rclpy.ok():
+                    return
+                self.pipeline.pipeline_faults[f"publish:{type(exc).__name__}"] += 1
+                self.get_logger().error(f"publish failed: {type(exc).__name__}: {exc}",
+                                        throttle_duration_sec=5.0)
 
     def _publish(self, out) -> None:
         f = self.factory
@@ -365,6 +398,12 @@ class TrackerNode(Node):
         self._stop.set()
         self._due.set()
         self._worker.join(timeout=5.0)
+        try:  # the output being handed over is published, then the publisher stops
+            self._pubq.put(None, timeout=5.0)
+        except queue.Full:
+            pass
+        self._publisher.join(timeout=5.0)
+        self.pipeline.close()
 
 
 def main(argv: list[str] | None = None) -> int:
