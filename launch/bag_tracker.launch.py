@@ -1,6 +1,10 @@
 """Launch bag_player on a bag plus tracker_node on its events (parameters from the installed YAML).
 
     ros2 launch teto_ros bag_tracker.launch.py bag:=/path/to/bag [rate:=1.0] [loop:=false]
+        [dds_profile:=/path/to/fastdds.xml]
+
+Both nodes get ``dds_profile`` (default: the installed config/fastdds_shm.xml) as
+FASTDDS_DEFAULT_PROFILES_FILE; see docs/nodes.md.
 """
 
 import os
@@ -20,11 +24,14 @@ def generate_launch_description():
         DeclareLaunchArgument("loop", default_value="false", description="loop the bag"),
         DeclareLaunchArgument("tracker_params", default_value=os.path.join(share, "config", "tracker.yaml")),
         DeclareLaunchArgument("player_params", default_value=os.path.join(share, "config", "bag_player.yaml")),
+        DeclareLaunchArgument("dds_profile", default_value=os.path.join(share, "config", "fastdds_shm.xml"),
+                              description="Fast DDS XML profile of both nodes (large messages over shared memory)"),
         Node(
             package="teto_ros",
             executable="bag_player",
             name="bag_player",
             output="screen",
+            additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
             parameters=[LaunchConfiguration("player_params"),
                         {"bag": LaunchConfiguration("bag"),
                          "rate": LaunchConfiguration("rate"),
@@ -35,6 +42,7 @@ def generate_launch_description():
             executable="tracker_node",
             name="tracker_node",
             output="screen",
+            additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
             parameters=[LaunchConfiguration("tracker_params")],
         ),
     ])

@@ -1,6 +1,10 @@
 """Launch tracker_node alone, with parameters from the installed config/tracker.yaml.
 
     ros2 launch teto_ros tracker.launch.py [params_file:=/path/to/tracker.yaml] [events:=/my/events]
+        [dds_profile:=/path/to/fastdds.xml]
+
+``dds_profile`` (default: the installed config/fastdds_shm.xml, shared memory with a 64 MB
+segment) becomes tracker_node's FASTDDS_DEFAULT_PROFILES_FILE; see docs/nodes.md.
 """
 
 import os
@@ -13,8 +17,11 @@ from launch_ros.actions import Node
 
 
 def generate_launch_description():
-    default_params = os.path.join(get_package_share_directory("teto_ros"), "config", "tracker.yaml")
+    share = get_package_share_directory("teto_ros")
+    default_params = os.path.join(share, "config", "tracker.yaml")
     return LaunchDescription([
+        DeclareLaunchArgument("dds_profile", default_value=os.path.join(share, "config", "fastdds_shm.xml"),
+                              description="Fast DDS XML profile of tracker_node (large images over shared memory)"),
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="tracker_node parameter file"),
         DeclareLaunchArgument("events", default_value="/event_camera/events",
@@ -25,6 +32,7 @@ def generate_launch_description():
             name="tracker_node",
             output="screen",
             emulate_tty=True,
+            additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
             parameters=[LaunchConfiguration("params_file"),
                         {"event_topic": LaunchConfiguration("events")}],
         ),

@@ -25,6 +25,8 @@ fi
 export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 export ROS_DOMAIN_ID="${TETO_DEMO_DOMAIN:-42}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# large images over shared memory (64 MB segment), as the launch files do; see docs/nodes.md
+export FASTDDS_DEFAULT_PROFILES_FILE="${FASTDDS_DEFAULT_PROFILES_FILE:-$ROOT/config/fastdds_shm.xml}"
 PY="$ROOT/.venv/bin/python"
 BAG="${TETO_DEMO_BAG:-bags/sample}"
 RATE="${TETO_DEMO_RATE:-0.25}"

@@ -4,7 +4,9 @@ For each geometry (default 640x480 and 1280x720) this starts ``tracker_node`` as
 subprocess (default parameters, i.e. config/tracker.yaml's values), publishes synthetic
 evt3 ``event_camera_msgs/EventPacket`` traffic at ``--rate`` events/s (default 5 M) in
 ``--packet-ms`` packets with driver QoS (BEST_EFFORT, KEEP_LAST(1000)), paced in real time,
-and subscribes to ``~/flow`` only (so, lazily, nothing else is rendered). Packets are
+while a client *process* of its own (like a real consumer) subscribes to ``~/flow`` only
+(``--topic``; so, lazily, nothing else is rendered). Three processes, then: publisher
+(this one), tracker_node (with its estimator process) and client. Packets are
 generated, encoded and serialised to CDR before the clock starts, so that publishing costs
 about what a C++ driver's does (per packet only the header stamp is patched into the bytes;
 ``--typed`` publishes rclpy message objects instead, the costlier harness of the first
@@ -12,7 +14,8 @@ measurements); flow messages are taken as bytes and only their stamp is read. Ea
 is stamped with the wall clock at publication, so a flow message's stamp (the ROS time of its event time, through the
 node's TimeSync) is when its last events were published; end-to-end latency is
 ``receive time - stamp`` (packet published -> flow received; the packet aggregation time
-itself is not included). Also reported: outputs/s received, the input rate actually
+itself is not included). Both the publisher and tracker_node use ``--dds-profile``
+(default config/fastdds_shm.xml, as the launch files do). Also reported: outputs/s received, the input rate actually
 achieved, and the node's own diagnostics (dropped outputs, lost messages, stage latencies).
 
 Prints one JSON object (used by ``teto bench track --live``).
@@ -40,9 +43,12 @@ def _percentiles(values) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
 
 
+DDS_PROFILE = Path(__file__).resolve().parents[2] / "config" / "fastdds_shm.xml"
+
+
 def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
     root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ)
+    env = dict(os.environ)  # FASTDDS_DEFAULT_PROFILES_FILE (set by main) included
     env["ROS_DOMAIN_ID"] = str(domain)
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -52,18 +58,77 @@ def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
     return subprocess.Popen(args, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
-            params: dict, warmup: float = 1.0, typed: bool = False) -> dict:
+def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
+    """The client side, in its own process (``--receive``): subscribes to ``/tracker_node/TOPIC``
+    and ``/diagnostics``, records (receive time, stamp) per output until SIGINT/SIGTERM, then
+    writes them as JSON to ``out_path``. A process of its own, like a real consumer: sharing the
+    traffic generator's interpreter (GIL) would delay its callbacks and inflate the latencies."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image, PointCloud2
+
+    from teto_ros.io.atomic import atomic_file
+    from teto_ros.nodes.conversions import stamp_from_cdr
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    ctx = rclpy.Context()
+    rclpy.init(args=[], context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    node = rclpy.create_node("teto_live_bench_client", context=ctx)
+    flows: list[tuple[int, int]] = []
+    diags: list[dict] = []
+
+    def on_out(msg):
+        now = time.time_ns()
+        if typed:
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        else:
+            stamp = stamp_from_cdr(msg)  # raw subscription: the stamp only, no image conversion
+        flows.append((now, stamp))
+
+    def on_diag(msg):
+        for st in msg.status:
+            if "tracking" in st.name:
+                diags.append({kv.key: kv.value for kv in st.values})
+
+    out_cls = {"flow": Image, "tracks": PointCloud2}[topic]
+    node.create_subscription(out_cls, f"/tracker_node/{topic}", on_out,
+                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=not typed)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    while not stop.is_set() and ctx.ok():
+        ex.spin_once(timeout_sec=0.05)
+    with atomic_file(out_path, "w") as fh:
+        json.dump({"outputs": flows, "diagnostics": diags}, fh)
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+    return 0
+
+
+def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    args = [sys.executable, "-m", "teto_ros.nodes.live_bench", "--receive", topic, "--domain", str(domain),
+            "--out", out_path] + (["--typed"] if typed else [])
+    return subprocess.Popen(args, env=env, cwd=root, stdin=subprocess.DEVNULL)
+
+
+def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
+            params: dict, warmup: float = 1.0, typed: bool = False, topic: str = "flow") -> dict:
+    import tempfile
+
+    import rclpy
     from event_camera_msgs.msg import EventPacket
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Image
-
     from rclpy.serialization import serialize_message
 
-    from teto_ros.nodes.conversions import patch_stamp_cdr, stamp_from_cdr
+    from teto_ros.nodes.conversions import patch_stamp_cdr
     from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet
 
     # ---- traffic, made before the clock starts
@@ -78,31 +143,10 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     gen_s = time.perf_counter() - t_gen
 
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    rclpy.init(args=[], context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
     node = rclpy.create_node("teto_live_bench", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    flows: list[tuple[int, int]] = []
-    diags: list[dict] = []
-    lock = threading.Lock()
-
-    def on_flow(msg):
-        now = time.time_ns()
-        if typed:
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        else:
-            stamp = stamp_from_cdr(msg)  # raw subscription: the stamp only, no image conversion
-        with lock:
-            flows.append((now, stamp))
-
-    def on_diag(msg):
-        for st in msg.status:
-            if "tracking" in st.name:
-                diags.append({kv.key: kv.value for kv in st.values})
-
-    node.create_subscription(Image, "/tracker_node/flow", on_flow,
-                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=not typed)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     pub = node.create_publisher(EventPacket, "/event_camera/events",
                                 QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                                            reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -116,9 +160,12 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     spinner = threading.Thread(target=spin, daemon=True)
     spinner.start()
     proc = _start_tracker(domain, params)
+    rec_dir = tempfile.TemporaryDirectory(prefix="teto_live_bench_")
+    rec_path = os.path.join(rec_dir.name, "client.json")
+    receiver = _start_receiver(topic, domain, rec_path, typed)
     result: dict = {"width": width, "height": height, "target_events_per_s": rate, "packet_ms": packet_ms,
                     "duration_s": duration, "traffic_generation_s": gen_s,
-                    "publisher": "typed" if typed else "cdr"}
+                    "publisher": "typed" if typed else "cdr", "topic": topic}
     try:
         t_end = time.monotonic() + 30.0
         while time.monotonic() < t_end and (pub.get_subscription_count() == 0
@@ -126,14 +173,16 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             if proc.poll() is not None:
                 raise RuntimeError(f"tracker_node exited early: {proc.stdout.read()}")
             time.sleep(0.05)
-        while time.monotonic() < t_end and node.count_publishers("/tracker_node/flow") == 0:
+        while time.monotonic() < t_end and (node.count_publishers(f"/tracker_node/{topic}") == 0
+                                            or node.count_subscribers(f"/tracker_node/{topic}") == 0):
+            if receiver.poll() is not None:
+                raise RuntimeError("the client process exited early")
             time.sleep(0.05)
         time.sleep(1.0)  # finish matching
         period = packet_ms / 1000.0
         t0 = time.monotonic()
         t_warm = t0 + warmup
         sent_ev = 0
-        n_warm_flows = None
         t_meas0 = None
         late = 0
         for k, (pk, msg) in enumerate(zip(packets, msgs)):
@@ -153,14 +202,16 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             if t_meas0 is None and time.monotonic() >= t_warm:
                 t_meas0 = time.monotonic()
                 t_meas0_ns = time.time_ns()
-                with lock:
-                    n_warm_flows = len(flows)
             if t_meas0 is not None:
                 sent_ev += pk.n_events
         t_pub_end = time.monotonic()
         time.sleep(1.0)  # let the last outputs arrive
-        with lock:
-            got = list(flows)
+        receiver.send_signal(signal.SIGINT)
+        receiver.wait(timeout=15)
+        with open(rec_path) as fh:
+            client = json.load(fh)
+        got = [tuple(v) for v in client["outputs"]]
+        diags = client["diagnostics"]
         meas = [(r, s) for r, s in got if s >= t_meas0_ns]
         span = t_pub_end - t_meas0
         lat = [(r - s) / 1e6 for r, s in meas]
@@ -171,7 +222,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             "outputs": len(meas),
             "outputs_per_s": len(meas) / span if span > 0 else None,
             "end_to_end_latency_ms": _percentiles(lat),
-            "warmup_outputs": n_warm_flows,
+            "warmup_outputs": sum(1 for _, s in got if s < t_meas0_ns),
         })
         if diags:
             d = diags[-1]
@@ -186,7 +237,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 "events_per_s", "lost_messages", "dropped_outputs", "outputs", "faults", "messages",
                 "decode_latency_p50_ms", "stack_latency_p50_ms", "estimate_latency_p50_ms",
                 "estimate_latency_p95_ms", "total_latency_p50_ms", "total_latency_p95_ms",
-                "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "intake_callbacks", "intake_taken")}
+                "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "publish_latency_p50_ms",
+                "publish_latency_p95_ms", "intake_callbacks", "intake_taken")}
             result["node"]["faults_by_kind"] = {k[len("fault_"):]: num(k) for k in d if k.startswith("fault_")}
     finally:
         if proc.poll() is None:
@@ -197,6 +249,10 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             proc.kill()
             out, _ = proc.communicate()
         result["tracker_exit_code"] = proc.returncode
+        if receiver.poll() is None:
+            receiver.kill()
+            receiver.wait()
+        rec_dir.cleanup()
         stop.set()
         spinner.join(timeout=2.0)
         node.destroy_node()
@@ -216,14 +272,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--typed", action="store_true",
                     help="publish rclpy message objects and deserialise every flow image (the costlier harness of "
                          "earlier measurements) instead of pre-serialised CDR bytes and stamp-only flow parsing")
+    ap.add_argument("--topic", choices=("flow", "tracks"), default="flow",
+                    help="the one output topic subscribed and timed (default flow: a W x H x 8-byte image per output; "
+                         "tracks: a small PointCloud2, so the cost of moving the flow image through DDS is left out)")
+    ap.add_argument("--dds-profile", default=str(DDS_PROFILE),
+                    help="Fast DDS XML profile for the publisher and tracker_node (default: config/fastdds_shm.xml, "
+                         "as the launch files use; 'none' = Fast DDS defaults, a 512 KB shared-memory segment)")
+    ap.add_argument("--receive", metavar="TOPIC", help=argparse.SUPPRESS)  # internal: the client process
+    ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--param", action="append", default=[], help="extra tracker parameter NAME:=VALUE")
     args = ap.parse_args(argv)
+    if args.dds_profile != "none":  # read when the first participant is made: before rclpy.init
+        os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = args.dds_profile
+    else:
+        os.environ.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
     try:
         import rclpy  # noqa: F401
         import event_camera_msgs.msg  # noqa: F401
     except ImportError as exc:
         print(json.dumps({"skipped": f"ROS environment not available ({exc}); source install/teto_env.sh"}))
         return 0
+    if args.receive:
+        return receive(args.receive, args.domain, args.out, typed=args.typed)
     params = {"backend": args.backend}
     for p in args.param:
         k, _, v = p.partition(":=")
@@ -232,8 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     for i, size in enumerate(args.sizes.split(",")):
         w, h = (int(v) for v in size.lower().split("x"))
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
-                               typed=args.typed))
-    report = {"target": "track_live", "backend": args.backend, "params": params, "cpu_count": os.cpu_count(), "results": results}
+                               typed=args.typed, topic=args.topic))
+    report = {"target": "track_live", "backend": args.backend, "params": params, "cpu_count": os.cpu_count(),
+              "dds_profile": args.dds_profile, "results": results}
     # --json: one line (callers parse the last line); otherwise indented
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))
     return 0
