@@ -221,3 +221,13 @@ def test_plane_maker_saturates_a_hot_pixel_at_int16():
     assert ref[5, 3] == 40_000 and got[5, 3] == 32_767
     ref[5, 3] = 32_767
     assert np.array_equal(got, ref)
+
+
+def test_warmup_leaves_a_usable_estimator():
+    est = get_backend("classical")
+    est.warmup()
+    est.reset(96, 64)
+    ev = _stripe_events(96, 64, 30_000)
+    out = est.step(None, int(ev["t"][-1]), events=ev, stack_spec=(20_000, 10, "sum"))
+    assert out.flow.shape == (64, 96, 2) and not out.flow.any()  # first step of the real stream
+    assert len(out.tracks) and int(out.tracks.ids.min()) == 0  # warming up took no track ids

@@ -249,6 +249,11 @@ class Estimator(ABC):
     def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None) -> MotionOutput:
         """Process the event stack ending at ``t_ns`` and return the output for ``t_ns``."""
 
+    def warmup(self) -> None:
+        """Load / compile what the first real step would (kernels, OpenCV objects), so that
+        the first output of a live stream is not late. May leave the estimator reset to a
+        tiny stream: call :meth:`reset` before real use. Default: nothing."""
+
     def events_needed(self, n: int, nbins: int) -> int:
         """How many of the newest of the stack's ``n`` events ``step`` reads (``events=``); a
         backend that reads fewer (``classical``: its largest stack channel) says so, and the

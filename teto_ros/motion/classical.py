@@ -384,6 +384,25 @@ class ClassicalEstimator(Estimator):
             timing=timer.finish(),
         )
 
+    def warmup(self) -> None:
+        """Two steps on a tiny synthetic stream: loads the numba kernel and runs DIS once. The
+        queries are set aside meanwhile (track ids are never reused: warming up takes none)."""
+        from teto_ros.events.types import EVENT_DTYPE
+        from teto_ros.motion.queries import QueryManager
+
+        rng = np.random.default_rng(0)
+        ev = np.zeros(2_000, EVENT_DTYPE)
+        ev["x"], ev["y"] = rng.integers(0, 64, ev.size), rng.integers(0, 48, ev.size)
+        ev["polarity"], ev["t"] = rng.integers(0, 2, ev.size), np.arange(ev.size) * 1_000
+        real, self.queries = self.queries, QueryManager(max_queries=4)
+        try:
+            self.reset(64, 48)
+            for k in (1, 2):
+                self.step(None, int(ev["t"][-1]) + k, events=ev, stack_spec=(2_000, 10, "sum"))
+        finally:
+            self.queries = real
+        self.reset(64, 48)
+
     def events_needed(self, n: int, nbins: int) -> int:
         """How many of the newest events ``step(None, ..., stack_spec=(n, nbins, mode))`` reads:
         its largest channel (N/2 with the default bins), or all n with ``bins="auto"``."""

@@ -321,6 +321,7 @@ def _serve(sock: socket.socket) -> None:
             if op == "init":
                 _, backend, options, qcfg = cmd
                 est = get_backend(backend, queries=QueryManager(**qcfg), **options)
+                est.warmup()  # kernels loaded and compiled now, not at the first live output
                 reply = {"events_only": bool(getattr(est, "events_only", False)), "name": est.name}
             elif op == "reset":
                 _, w, h, out_size = cmd
