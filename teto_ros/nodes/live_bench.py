@@ -14,7 +14,9 @@ measurements); flow messages are taken as bytes and only their stamp is read. Ea
 is stamped with the wall clock at publication, so a flow message's stamp (the ROS time of its event time, through the
 node's TimeSync) is when its last events were published; end-to-end latency is
 ``receive time - stamp`` (packet published -> flow received; the packet aggregation time
-itself is not included). Both the publisher and tracker_node use ``--dds-profile``
+itself is not included). Rates: ``outputs_per_s`` = outputs received / wall time of the
+measured publishing (at most ``floor(30 * span) / span``, 29.67 for 3 s, for an exact 30 Hz
+node) and ``output_rate_hz`` = (n - 1) / (last - first output stamp). Both the publisher and tracker_node use ``--dds-profile``
 (default config/fastdds_shm.xml, as the launch files do). Also reported: outputs/s received, the input rate actually
 achieved, and the node's own diagnostics (dropped outputs, lost messages, stage latencies).
 
@@ -220,7 +222,12 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             "packets_sent": len(packets),
             "packets_late_over_50ms": late,
             "outputs": len(meas),
+            # received outputs / wall span of the measured publishing: an exact 30 Hz node scores
+            # at most floor(30 * span) / span (the tick after the last packet is never due)
             "outputs_per_s": len(meas) / span if span > 0 else None,
+            # the rate of the output stamps themselves: (n - 1) / (last - first stamp)
+            "output_rate_hz": ((len(meas) - 1) * 1e9 / (meas[-1][1] - meas[0][1])
+                               if len(meas) > 1 and meas[-1][1] > meas[0][1] else None),
             "end_to_end_latency_ms": _percentiles(lat),
             "warmup_outputs": sum(1 for _, s in got if s < t_meas0_ns),
         })
