@@ -263,3 +263,6 @@ def test_live_bench_runs_and_reports_json():
     assert (r["width"], r["height"], r["tracker_exit_code"]) == (160, 120, 0)
     assert r["outputs"] > 0 and r["outputs_per_s"] > 0 and r["end_to_end_latency_ms"]["p50"] > 0
     assert r["achieved_events_per_s"] > 0 and "estimate_latency_p50_ms" in r["node"]
+    # the client is its own process; the stamps of the received outputs run at the 30 Hz clock
+    assert rep["dds_profile"].endswith("fastdds_shm.xml") and 20 < r["output_rate_hz"] <= 30.5
+    assert r["node"]["lost_messages"] == 0
