@@ -45,19 +45,26 @@ def _percentiles(values) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
 
 
-DDS_PROFILE = Path(__file__).resolve().parents[2] / "config" / "fastdds_shm.xml"
+ROOT = Path(__file__).resolve().parents[2]
+DDS_PROFILE = ROOT / "config" / "fastdds_shm.xml"
+
+
+def _child_env(domain: int) -> dict:
+    """This environment (FASTDDS_DEFAULT_PROFILES_FILE, set by main, included) for a child
+    process on ``domain`` that imports this checkout's teto_ros."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return env
 
 
 def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
-    root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ)  # FASTDDS_DEFAULT_PROFILES_FILE (set by main) included
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args = [sys.executable, "-m", "teto_ros.nodes.tracker_node", "--ros-args"]
     for k, v in params.items():
         args += ["-p", f"{k}:={v}"]
-    return subprocess.Popen(args, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(args, env=_child_env(domain), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
 
 
 def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
@@ -112,12 +119,9 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
 
 
 def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
-    root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     args = [sys.executable, "-m", "teto_ros.nodes.live_bench", "--receive", topic, "--domain", str(domain),
             "--out", out_path] + (["--typed"] if typed else [])
-    return subprocess.Popen(args, env=env, cwd=root, stdin=subprocess.DEVNULL)
+    return subprocess.Popen(args, env=_child_env(domain), cwd=ROOT, stdin=subprocess.DEVNULL)
 
 
 def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
