@@ -167,6 +167,14 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         assert not r.successful and "backend" in r.reason
         r = set_param("mask_n_narrow", ParameterType.PARAMETER_INTEGER, integer_value=5_000)
         assert not r.successful and "mask_n_narrow" in r.reason
+        r = set_param("backend_options", ParameterType.PARAMETER_STRING, string_value="{not json")
+        assert not r.successful and "backend_options" in r.reason and "JSON" in r.reason
+        r = set_param("backend_options", ParameterType.PARAMETER_STRING, string_value='{"warp_speed": 9}')
+        assert not r.successful and "warp_speed" in r.reason  # the backend refuses unknown options
+        # a valid change rebuilds the estimator (a new estimator process) while the node runs on
+        r = set_param("backend_options", ParameterType.PARAMETER_STRING,
+                      string_value='{"refine_iters": 1, "bins": [-3, -2]}')
+        assert r.successful, r.reason
         r = set_param("rate_hz", ParameterType.PARAMETER_DOUBLE, double_value=15.0)
         assert r.successful, r.reason
         # a clean restart of the driver (garbage evt3 words above may have decoded to wild times that
