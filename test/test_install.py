@@ -5,7 +5,7 @@ for the message packages it depends on). Then:
 
 - teto_ros is in the ament index of that prefix and resolves like ``ros2 run`` does;
 - ``lib/teto_ros/<exe>`` exists and is executable for every console script in setup.py;
-- ``share/teto_ros`` holds package.xml and every config/*.yaml and launch/*.py;
+- ``share/teto_ros`` holds package.xml and every config/*.yaml, config/*.xml and launch/*.py;
 - the installed ``teto`` runs and imports the INSTALLED package;
 - every node executable starts (appears in the ROS graph) and exits 0 on SIGINT.
 
@@ -178,7 +178,8 @@ def test_share_has_package_xml_config_and_launch(built):
     prefix, _ = built
     share = prefix / "share" / "teto_ros"
     assert (share / "package.xml").read_bytes() == (REPO / "package.xml").read_bytes()
-    for sub, pattern in (("config", "*.yaml"), ("launch", "*.py")):
+    # (config/*.xml: the launch files' default dds_profile is the installed fastdds_shm.xml)
+    for sub, pattern in (("config", "*.yaml"), ("config", "*.xml"), ("launch", "*.py")):
         expected = sorted(p.name for p in (REPO / sub).glob(pattern))
         got = sorted(p.name for p in (share / sub).glob(pattern)) if (share / sub).is_dir() else []
         assert got == expected, f"share/teto_ros/{sub}: installed {got}, sources have {expected}"
@@ -238,21 +239,12 @@ def _graph_nodes(domain_id: int, timeout_s: float, proc: subprocess.Popen) -> se
         rclpy.shutdown(context=ctx)
 
 
-EVENT_PACKET_MSG = """std_msgs/Header header
-uint32 height
-uint32 width
-uint64 seq
-uint64 time_base
-string encoding
-bool is_bigendian
-uint8[] events
-"""
-
-
 def _tiny_event_bag(path: Path) -> Path:
     """A 3-message rosbag2 (sqlite3) with event_camera_msgs/EventPacket on /event_camera/events."""
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from teto_ros.io.typestore import EVENT_PACKET_MSG
 
     name = "event_camera_msgs/msg/EventPacket"
     ts = get_typestore(Stores.ROS2_HUMBLE)
