@@ -355,6 +355,33 @@ def test_classical_events_only_path_equals_the_stacked_path():
         assert np.array_equal(oa.tracks.xy, ob.tracks.xy)
 
 
+def test_each_output_counts_latency_from_the_packet_that_completed_it():
+    """A burst makes several outputs due at once: each one's ``arrival`` is that of the first
+    packet whose events reached its tick, not that of the packet that completed an earlier one."""
+    p = TrackingPipeline(small_config(), estimator=StubEstimator())
+    pks = packets(0, 60 * MS)
+    first = int(pks[0]["t"][0])
+    arrivals = {}
+    for k, pk in enumerate(pks):  # packet k "arrives" at k seconds
+        before = p.buffer.t_last if len(p.buffer) else None
+        p.push_events(pk, W, H, arrival=float(k))
+        for j in range(1, 7):  # the packet that first reaches each tick of the 10 ms grid
+            tick = first + 10 * MS * j
+            if (before is None or before < tick) and p.buffer.t_last >= tick:
+                arrivals[tick] = float(k)
+    outs = p.process_due(render=())  # 5 outputs due at once, each with its own packet
+    assert [o.t_sensor_ns for o in outs] == sorted(t for t in arrivals if t <= p.buffer.t_last)
+    assert [o.arrival for o in outs] == [arrivals[o.t_sensor_ns] for o in outs]
+    assert len(set(o.arrival for o in outs)) == len(outs) >= 5
+    # live coalescing: the newest tick is computed, with the arrival of the packet that reached it
+    for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100)):
+        p.push_events(pk, W, H, arrival=100.0 + k)
+    out = p.process_latest(render=())
+    k_reach = next(k for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100)) if pk["t"][-1] >= out.t_sensor_ns)
+    assert out.arrival == 100.0 + k_reach and p.dropped_outputs >= 2
+    assert len(p._arrivals) == 0  # nothing kept for ticks already taken
+
+
 def test_a_slow_estimator_does_not_move_the_output_grid():
     """Outputs left behind (a slow first step, a busy worker) are coalesced on the same 1/rate
     grid; only a pause of the stream itself re-synchronises."""

@@ -328,7 +328,9 @@ class TrackingPipeline:
         self._est_generation: tuple = (None, -1)  # (estimator object id, stream generation) last reset
         self._stacker: tuple | None = None  # ((w, h, n, bins, mode), ExpStacker) of the last output
         self._next_tick: int | None = None
-        self._due_arrival: float | None = None
+        # (newest event time, arrival) of the first packet to reach each tick not yet taken:
+        # an output's latency counts from the packet that completed it
+        self._arrivals: collections.deque = collections.deque(maxlen=4096)
         self._outputs = 0
         self._history: dict[int, collections.deque] = {}
         self._track_history = None  # flowviz.TrackHistory for overlay trails (made on first use)
@@ -411,7 +413,7 @@ class TrackingPipeline:
         self.width, self.height = width, height
         self.buffer.clear()
         self._next_tick = None
-        self._due_arrival = None
+        self._arrivals.clear()
         self._history.clear()
         self._track_history = None
         self._suspect = None
@@ -517,8 +519,11 @@ class TrackingPipeline:
             # slow estimator are coalesced by process_latest or all computed by process_due.)
             self.clock_resyncs += 1
             self._next_tick += -(-(t_first - self._next_tick) // c.period_ns) * c.period_ns
-        if self._due_arrival is None and t_last >= self._next_tick:
-            self._due_arrival = arrival
+        if t_last >= self._next_tick:
+            step = (t_last - self._next_tick) // c.period_ns  # the newest tick this packet reached
+            arr = self._arrivals
+            if not arr or step > (arr[-1][0] - self._next_tick) // c.period_ns:
+                arr.append((t_last, arrival))  # the first packet to reach it
         return len(events)
 
     def set_image(self, rgb: np.ndarray | None, stamp_ns: int | None = None) -> None:
@@ -562,10 +567,7 @@ class TrackingPipeline:
             if latest and n_due > 1:
                 self.dropped_outputs += n_due - 1
             self._next_tick = tick + period
-            arrival = self._due_arrival
-            self._due_arrival = None
-            if self.buffer.t_last >= self._next_tick:
-                self._due_arrival = arrival  # already due again (burst): same arrival time
+            arrival = self._arrival_of(tick)
             c = self.config
             est = self._estimator
             n_stack = c.n_events
@@ -576,6 +578,21 @@ class TrackingPipeline:
             n_held = min(c.n_events, self.buffer.index_of_time(tick))  # events in the stack at tick
             return tick, window, self._generation, arrival, n_held, self.width, self.height, c
 
+    def _arrival_of(self, tick: int) -> float | None:
+        """(Under the lock.) The arrival time of the first packet whose events reached ``tick``:
+        when a burst makes several outputs due at once, each output counts its latency from the
+        packet that completed it, not from the one that completed an earlier output. Entries of
+        ticks before the next one are dropped."""
+        arr = self._arrivals
+        arrival = None
+        for t_last, a in arr:
+            if t_last >= tick:
+                arrival = a
+                break
+        while arr and arr[0][0] < self._next_tick:
+            arr.popleft()
+        return arrival
+
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
         The estimator restarts at the next computed output. Returns how many were skipped."""
@@ -583,7 +600,7 @@ class TrackingPipeline:
             n = self.due_count()
             if n:
                 self._next_tick += n * self.config.period_ns
-                self._due_arrival = None
+                self._arrivals.clear()
                 self.idle_skipped += n
                 self._generation += 1
                 self._history.clear()
