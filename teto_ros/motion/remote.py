@@ -275,7 +275,8 @@ class ProcessEstimator(Estimator):
                     raise MotionInputError(f"{self.name}.step: events must have EVENT_DTYPE, got {events.dtype}")
                 n_ev = int(events.shape[0])
                 self._ensure("_ev", n_ev * EVENT_DTYPE.itemsize)
-                self._ev.array(EVENT_DTYPE, n_ev)[:] = events
+                # as bytes: numpy copies the packed 13-byte dtype field by field (~15x slower)
+                self._ev.array(np.uint8, n_ev * EVENT_DTYPE.itemsize)[:] = np.ascontiguousarray(events).view(np.uint8)
             stack_shape = None
             if stack is not None:
                 stack = np.ascontiguousarray(stack, dtype=np.float32)
