@@ -17,7 +17,8 @@ tracker_node:
     intake_poll_ms: 2.0  # poll interval of the empty queue while holding (ms)
     raw_intake: true  # EventPacket as CDR bytes parsed without a message object (false = typed rclpy messages)
     gil_switch_interval_ms: 0.0  # sys.setswitchinterval in ms; 0 = Python's default (5 ms)
-    cv_threads: -1  # cv2.setNumThreads; -1 = OpenCV's default
+    cv_threads: -1  # cv2.setNumThreads of the node and the estimator process; -1 = OpenCV's default
+    keep_freed_memory: true  # glibc malloc keeps freed memory for reuse (no page faults on the per-output buffers)
     executor_threads: 1  # 1 = SingleThreadedExecutor (estimation runs in its own worker thread), >1 = MultiThreadedExecutor
     backend: "classical"  # motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint) {classical, teto}
     backend_options: "{}"  # JSON object of backend options; '{"refine_iters": 1, "bins": [-3, -2]}' = classical's more accurate, slower setting

@@ -103,6 +103,9 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         est_kids = [k for k in kids
                     if b"teto_ros.motion.remote" in open(f"/proc/{k}/cmdline", "rb").read()]
         assert len(est_kids) == 1, kids
+        # keep_freed_memory (default true) reaches the estimator process through its environment
+        env = open(f"/proc/{est_kids[0]}/environ", "rb").read().split(b"\0")
+        assert b"MALLOC_TRIM_THRESHOLD_=%d" % (512 << 20) in env and b"MALLOC_MMAP_THRESHOLD_=%d" % (32 << 20) in env
     finally:
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()

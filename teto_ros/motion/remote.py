@@ -373,6 +373,9 @@ def _serve(sock: socket.socket) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when we stop
+    from teto_ros.runtime import apply_cv_threads_env
+
+    apply_cv_threads_env()  # the node's cv_threads (malloc settings come with the environment)
     sock = socket.socket(fileno=int(argv[0]))
     try:
         _serve(sock)

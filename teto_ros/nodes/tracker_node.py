@@ -14,6 +14,7 @@ event time (sensor time mapped through TimeSync). Everything is published under 
 
 from __future__ import annotations
 
+import os
 import queue
 import sys
 import threading
@@ -27,6 +28,7 @@ from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from teto_ros import runtime
 from teto_ros.motion.pipeline import (
     PARAM_SPECS,
     PARAMS,
@@ -73,8 +75,12 @@ NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
     "gil_switch_interval_ms": (0.0, "Python thread switch interval (sys.setswitchinterval) in ms; 0 = Python's default "
                                     "(5 ms). Shorter lets the estimation worker get the GIL back sooner after each "
                                     "native call (OpenCV, numba, numpy) while the intake thread is busy", True),
-    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads) of this process (with estimator_process the "
-                     "estimator's own process keeps OpenCV's default); -1 = OpenCV's default (one per core)", True),
+    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads) of this process and of the estimator process; "
+                     "-1 = OpenCV's default (one per core)", True),
+    "keep_freed_memory": (True, "glibc malloc keeps freed memory for reuse (mallopt M_MMAP_THRESHOLD 32 MB, "
+                                "M_TRIM_THRESHOLD 512 MB, also exported to the estimator process) instead of "
+                                "returning it to the kernel, so the multi-MB buffers of every output are not "
+                                "page-faulted in again each time; false = glibc's defaults", True),
     "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
                             "own worker thread anyway), >1 = MultiThreadedExecutor", True),
 }
@@ -189,6 +195,10 @@ class TrackerNode(Node):
             import cv2
 
             cv2.setNumThreads(cv_threads)
+            os.environ[runtime.CV_THREADS_ENV] = str(cv_threads)  # for the estimator process
+        if bool(self.get_parameter("keep_freed_memory").value):
+            applied, line = runtime.keep_freed_memory()  # before the estimator process starts
+            (self.get_logger().info if applied else self.get_logger().warning)(line)
 
     # ------------------------------------------------------------------ callbacks
     def _on_events(self, msg: Any) -> None:

@@ -1,0 +1,80 @@
+"""Process-level settings for the live path (ROS-free): memory reuse and OpenCV threads.
+
+``keep_freed_memory()``: by default glibc's malloc gives freed memory back to the kernel
+(heap trimming above ``M_TRIM_THRESHOLD``; big blocks as their own ``mmap``), so each new
+multi-MB buffer of an output (a 640x480 flow is 2.4 MB; images, CDR messages and the
+estimator's intermediates are similar) is faulted in page by page again, at every output.
+On the VMs these numbers come from, a page fault is expensive: a DDS client that takes one
+2.4 MB image per output spent 8-10 ms of CPU per message with the defaults and 5-6 ms with
+freed memory kept (docs/nodes.md). Keeping it costs resident memory up to the peak the
+process reached, which a real-time process wants anyway (no allocation stalls later).
+
+The settings are glibc's ``mallopt`` parameters, applied to this process and exported as
+``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` so that child processes (the
+estimator process of :mod:`teto_ros.motion.remote`) start with them. Values the user
+exported already are kept. Elsewhere than glibc it does nothing and says so.
+
+``CV_THREADS_ENV``: the estimator process applies ``cv2.setNumThreads`` from this variable
+(the node's ``cv_threads`` parameter sets it for its children).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+__all__ = ["CV_THREADS_ENV", "KEEP_MMAP_THRESHOLD", "KEEP_TRIM_THRESHOLD", "apply_cv_threads_env",
+           "keep_freed_memory"]
+
+# glibc <malloc.h>
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+KEEP_MMAP_THRESHOLD = 32 << 20  # glibc's largest allowed value on 64-bit: blocks below it come from the heap
+KEEP_TRIM_THRESHOLD = 512 << 20  # the heap is trimmed only when this much is free at its top
+CV_THREADS_ENV = "TETO_CV_THREADS"
+
+
+def _libc():
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt  # noqa: B018 - glibc only
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def keep_freed_memory() -> tuple[bool, str]:
+    """Make malloc keep freed memory for reuse in this process and its future children.
+
+    Returns (applied, a one-line description for the log)."""
+    libc = _libc()
+    if libc is None:
+        return False, "keep_freed_memory: not glibc, malloc left as it is"
+    wanted = {}
+    for var, opt, default in (("MALLOC_MMAP_THRESHOLD_", _M_MMAP_THRESHOLD, KEEP_MMAP_THRESHOLD),
+                              ("MALLOC_TRIM_THRESHOLD_", _M_TRIM_THRESHOLD, KEEP_TRIM_THRESHOLD)):
+        raw = os.environ.get(var)
+        try:
+            value = int(raw) if raw is not None else default
+        except ValueError:
+            return False, f"keep_freed_memory: {var}={raw!r} is not an integer, malloc left as it is"
+        if libc.mallopt(ctypes.c_int(opt), ctypes.c_int(value)) != 1:
+            return False, f"keep_freed_memory: glibc refused {var[:-1]}={value}, malloc left as it is"
+        os.environ[var] = str(value)
+        wanted[var[7:-1].lower()] = value
+    return True, ("keep_freed_memory: malloc keeps freed memory (" +
+                  ", ".join(f"{k} {v >> 20} MB" for k, v in wanted.items()) + ")")
+
+
+def apply_cv_threads_env() -> int | None:
+    """``cv2.setNumThreads`` from ``$TETO_CV_THREADS`` when set (an integer >= 0); returns it."""
+    raw = os.environ.get(CV_THREADS_ENV)
+    if raw is None or raw == "":
+        return None
+    n = int(raw)
+    if n < 0:
+        raise ValueError(f"{CV_THREADS_ENV} must be an integer >= 0, got {raw!r}")
+    import cv2
+
+    cv2.setNumThreads(n)
+    return n
