@@ -223,6 +223,38 @@ def test_plane_maker_saturates_a_hot_pixel_at_int16():
     assert np.array_equal(got, ref)
 
 
+@pytest.mark.parametrize("mode", ["sum", "latest"])
+def test_plane_maker_image_equals_the_planes_path_bit_for_bit(mode):
+    """PlaneMaker.image (counts while scattering, tanh from a lookup table, one pass) gives the
+    uint8 image of _planes_to_image(planes) exactly: one and several channels, blur on and
+    off, a saturated hot pixel, call after call (the scratch is left zero); downscaled it is
+    the planes path itself."""
+    from teto_ros.events.types import EVENT_DTYPE
+    from teto_ros.motion.classical import PlaneMaker, _planes_to_image
+
+    w, h = 96, 64
+    pm = PlaneMaker(w, h)
+    if not pm.uses_kernel:
+        pytest.skip("numba kernels unavailable")
+    for seed, (n, nb, bins, sigma) in enumerate(((20_000, 10, (-3,), 1.0), (20_000, 10, (-3, -2), 1.0),
+                                                 (50_000, 6, (0, 2, -1), 0.0), (20_000, 4, (-1,), 2.5))):
+        ev = _stripe_events(w, h, 30_000, seed=seed)
+        want = _planes_to_image([p.copy() for p in pm.planes(ev, n, nb, mode, bins)], (w, h), sigma)
+        got = pm.image(ev, n, nb, mode, bins, (w, h), sigma)
+        assert got.dtype == np.uint8 and got.shape == (h, w) and got.any()
+        assert np.array_equal(got, want), (n, nb, bins, sigma)
+        assert not pm._scratch.any()
+    hot = np.zeros(40_000, EVENT_DTYPE)
+    hot["x"], hot["y"], hot["polarity"], hot["t"] = 3, 5, 1, np.arange(40_000)
+    hot["x"][::7] = np.arange(hot["x"][::7].size) % w  # a few other pixels, so the scale is not the hot one's
+    want = _planes_to_image([p.copy() for p in pm.planes(hot, 40_000, 1, mode, (-1,))], None, 1.0)
+    assert np.array_equal(pm.image(hot, 40_000, 1, mode, (-1,), None, 1.0), want)
+    ev = _stripe_events(w, h, 30_000, seed=9)
+    small = pm.image(ev, 20_000, 10, mode, (-3, -2), (48, 32), 1.0)
+    assert np.array_equal(small, _planes_to_image([p.copy() for p in pm.planes(ev, 20_000, 10, mode, (-3, -2))],
+                                                  (48, 32), 1.0))
+
+
 def test_warmup_leaves_a_usable_estimator():
     est = get_backend("classical")
     est.warmup()

@@ -117,7 +117,57 @@ def _build():
                 out[j, p] = np.float32(abs(scratch[p, j]))
                 scratch[p, j] = 0
 
-    return {"sum": stack_sum, "latest": stack_latest, "clear": clear, "channel_planes": channel_planes}
+    @njit(cache=True, nogil=True)
+    def channel_counts(x, y, pol, width, starts, latest, scratch, stats):
+        """The scatter of :func:`channel_planes` (same values, same saturation) leaving the
+        values in ``scratch``; ``stats`` (C, 3) int64 receives per channel the number of
+        nonzero pixels, the sum of ``|value|`` and an upper bound of ``|value|`` (the largest
+        ``|value|`` reached on the way), kept up to date while scattering: no pass over the
+        pixels here."""
+        n = x.shape[0]
+        nc = starts.shape[0]
+        lim = np.iinfo(scratch.dtype).max
+        for j in range(nc):
+            stats[j, 0] = 0
+            stats[j, 1] = 0
+            stats[j, 2] = 0
+        for i in range(n):
+            pix = np.int64(y[i]) * width + np.int64(x[i])
+            v = 1 if (latest or pol[i]) else -1
+            for j in range(nc):
+                if i >= starts[j]:
+                    old = np.int64(scratch[pix, j])
+                    if latest:
+                        s = np.int64(1)
+                    else:
+                        s = old + v
+                        if s < -lim or s > lim:  # saturate (int16: a pixel with > 32767 net events)
+                            continue
+                    scratch[pix, j] = s
+                    a_old = old if old >= 0 else -old
+                    a_new = s if s >= 0 else -s
+                    stats[j, 0] += (1 if a_new else 0) - (1 if a_old else 0)
+                    stats[j, 1] += a_new - a_old
+                    if a_new > stats[j, 2]:
+                        stats[j, 2] = a_new
+
+    @njit(cache=True, nogil=True)
+    def lut_image(scratch, luts, k, out):
+        """``out[p] = (sum_j luts[j, |scratch[p, j]|]) * k`` in float32 (the classical image
+        before its blur: the LUTs hold tanh of the normalised values), and ``scratch`` is
+        left zero. One sequential pass over the pixels."""
+        npx = scratch.shape[0]
+        nc = scratch.shape[1]
+        for p in range(npx):
+            acc = np.float32(0.0)
+            for j in range(nc):
+                c = np.int64(scratch[p, j])
+                acc = acc + luts[j, c if c >= 0 else -c]
+                scratch[p, j] = 0
+            out[p] = acc * k
+
+    return {"sum": stack_sum, "latest": stack_latest, "clear": clear, "channel_planes": channel_planes,
+            "channel_counts": channel_counts, "lut_image": lut_image}
 
 
 def load():

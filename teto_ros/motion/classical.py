@@ -169,6 +169,51 @@ class PlaneMaker:
                                   self._scratch, self._out)
         return [self._out[j].reshape(self.height, self.width) for j in range(nc)]
 
+    def image(self, events: np.ndarray, n: int, nbins: int, mode: str, bins, size: tuple[int, int] | None,
+              blur_sigma: float) -> np.ndarray:
+        """The classical uint8 image, equal to ``_planes_to_image(self.planes(...), size, blur_sigma)``
+        (tested bit for bit; the per-channel sum of ``|value|`` is exact here, in float32 there
+        only below 2**24).
+
+        At the sensor resolution the planes are never made: the kernel counts while it
+        scatters, ``tanh`` of the normalised values comes from a lookup table of the few
+        integer values present, and one pass writes the image (about 6 fewer passes over the
+        full-resolution float32 planes; the image step of a 640x480 output goes from ~3.2 to
+        ~2.1 ms, docs/motion.md). Downscaled (``size`` other than the sensor's) or without the
+        kernel: the planes path."""
+        native = size is None or tuple(size) == (self.width, self.height)
+        if self._k is None or not native:
+            return _planes_to_image(self.planes(events, n, nbins, mode, bins), size, blur_sigma)
+        if mode not in ("sum", "latest"):
+            raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
+        ev = events[-int(n):] if events.shape[0] > int(n) else events
+        sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
+        s_max = max(sz for _, sz in sizes)
+        recent = ev[ev.shape[0] - s_max:]
+        x, y = recent["x"], recent["y"]
+        if s_max and (int(x.max()) >= self.width or int(y.max()) >= self.height):
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
+        nc = len(sizes)
+        npx = self.width * self.height
+        if self._scratch is None or self._scratch.shape[1] != nc:
+            self._scratch = np.zeros((npx, nc), np.int16)
+            self._out = np.empty((nc, npx), np.float32)
+        starts = np.array([s_max - sz for _, sz in sizes], np.int64)
+        stats = np.zeros((nc, 3), np.int64)
+        self._k["channel_counts"](x, y, recent["polarity"], self.width, starts, mode == "latest",
+                                  self._scratch, stats)
+        luts = np.empty((nc, int(stats[:, 2].max()) + 1), np.float32)
+        for j in range(nc):
+            cnt = int(stats[j, 0])
+            scale = float(stats[j, 1]) / cnt if cnt else 1.0
+            v = luts[j]
+            v[:] = np.arange(v.shape[0], dtype=np.float32)
+            np.multiply(v, 1.0 / scale, out=v)  # the same float32 operations as _planes_to_image
+            np.tanh(v, out=v)
+        acc = self._out[0]
+        self._k["lut_image"](self._scratch, luts, np.float32(255.0 / nc), acc)
+        return _finish_image(acc.reshape(self.height, self.width), blur_sigma)
+
 
 def _planes_to_image(planes, size: tuple[int, int] | None, blur_sigma: float) -> np.ndarray:
     """The uint8 image of non-negative float32 planes. Works in place: the planes are consumed
@@ -187,6 +232,11 @@ def _planes_to_image(planes, size: tuple[int, int] | None, blur_sigma: float) ->
         else:
             acc += x
     acc *= 255.0 / len(planes)
+    return _finish_image(acc, blur_sigma)
+
+
+def _finish_image(acc: np.ndarray, blur_sigma: float) -> np.ndarray:
+    """Blur, clip and quantise the float32 image (``acc`` is consumed)."""
     if blur_sigma > 0:
         acc = cv2.GaussianBlur(acc, (0, 0), blur_sigma)
     np.clip(acc, 0, 255, out=acc)
@@ -324,8 +374,7 @@ class ClassicalEstimator(Estimator):
                 bins = self._auto_bins(events, nbins, t_ns - self._t_prev)
             self.last_bins = bins
             if stack is None:
-                planes = self._planes.planes(events, n_stack, nbins, mode, bins)
-                img = _planes_to_image(planes, self.proc_size, self.blur_sigma)
+                img = self._planes.image(events, n_stack, nbins, mode, bins, self.proc_size, self.blur_sigma)
             else:
                 img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
         first = self._prev is None
