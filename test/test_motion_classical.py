@@ -249,6 +249,11 @@ def test_plane_maker_image_equals_the_planes_path_bit_for_bit(mode):
     hot["x"][::7] = np.arange(hot["x"][::7].size) % w  # a few other pixels, so the scale is not the hot one's
     want = _planes_to_image([p.copy() for p in pm.planes(hot, 40_000, 1, mode, (-1,))], None, 1.0)
     assert np.array_equal(pm.image(hot, 40_000, 1, mode, (-1,), None, 1.0), want)
+    bad = _stripe_events(w, h, 1000)
+    bad["x"][-3] = w
+    with pytest.raises(MotionInputError, match="outside the 96x64 sensor"):
+        pm.image(bad, 1000, 10, mode, (-3, -2), None, 1.0)
+    assert not pm._scratch.any()  # left clean for the next call
     ev = _stripe_events(w, h, 30_000, seed=9)
     small = pm.image(ev, 20_000, 10, mode, (-3, -2), (48, 32), 1.0)
     assert np.array_equal(small, _planes_to_image([p.copy() for p in pm.planes(ev, 20_000, 10, mode, (-3, -2))],

@@ -118,12 +118,13 @@ def _build():
                 scratch[p, j] = 0
 
     @njit(cache=True, nogil=True)
-    def channel_counts(x, y, pol, width, starts, latest, scratch, stats):
+    def channel_counts(x, y, pol, width, height, starts, latest, scratch, stats):
         """The scatter of :func:`channel_planes` (same values, same saturation) leaving the
         values in ``scratch``; ``stats`` (C, 3) int64 receives per channel the number of
         nonzero pixels, the sum of ``|value|`` and an upper bound of ``|value|`` (the largest
         ``|value|`` reached on the way), kept up to date while scattering: no pass over the
-        pixels here."""
+        pixels here. Returns -1, or the index of the first event outside the sensor (then
+        ``scratch`` is cleared again and nothing else is valid)."""
         n = x.shape[0]
         nc = starts.shape[0]
         lim = np.iinfo(scratch.dtype).max
@@ -132,6 +133,9 @@ def _build():
             stats[j, 1] = 0
             stats[j, 2] = 0
         for i in range(n):
+            if x[i] >= width or y[i] >= height:
+                scratch[:] = 0
+                return i
             pix = np.int64(y[i]) * width + np.int64(x[i])
             v = 1 if (latest or pol[i]) else -1
             for j in range(nc):
@@ -150,6 +154,7 @@ def _build():
                     stats[j, 1] += a_new - a_old
                     if a_new > stats[j, 2]:
                         stats[j, 2] = a_new
+        return -1
 
     @njit(cache=True, nogil=True)
     def lut_image(scratch, luts, k, out):

@@ -190,9 +190,6 @@ class PlaneMaker:
         sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
         s_max = max(sz for _, sz in sizes)
         recent = ev[ev.shape[0] - s_max:]
-        x, y = recent["x"], recent["y"]
-        if s_max and (int(x.max()) >= self.width or int(y.max()) >= self.height):
-            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
         nc = len(sizes)
         npx = self.width * self.height
         if self._scratch is None or self._scratch.shape[1] != nc:
@@ -200,8 +197,10 @@ class PlaneMaker:
             self._out = np.empty((nc, npx), np.float32)
         starts = np.array([s_max - sz for _, sz in sizes], np.int64)
         stats = np.zeros((nc, 3), np.int64)
-        self._k["channel_counts"](x, y, recent["polarity"], self.width, starts, mode == "latest",
-                                  self._scratch, stats)
+        bad = self._k["channel_counts"](recent["x"], recent["y"], recent["polarity"], self.width, self.height,
+                                        starts, mode == "latest", self._scratch, stats)  # checks the bounds too
+        if bad >= 0:
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
         luts = np.empty((nc, int(stats[:, 2].max()) + 1), np.float32)
         for j in range(nc):
             cnt = int(stats[j, 0])
