@@ -277,3 +277,5 @@ def test_live_bench_runs_and_reports_json():
     # the client is its own process; the stamps of the received outputs run at the 30 Hz clock
     assert rep["dds_profile"].endswith("fastdds_shm.xml") and 20 < r["output_rate_hz"] <= 30.5
     assert r["node"]["lost_messages"] == 0
+    # the node's events/s is taken from the reports during the traffic, not the last one (after it)
+    assert 0.7 * 200000 < r["node"]["events_per_s"] < 1.3 * 200000

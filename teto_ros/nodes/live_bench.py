@@ -101,7 +101,9 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     def on_diag(msg):
         for st in msg.status:
             if "tracking" in st.name:
-                diags.append({kv.key: kv.value for kv in st.values})
+                rec = {kv.key: kv.value for kv in st.values}
+                rec["_received_ns"] = time.time_ns()
+                diags.append(rec)
 
     out_cls = {"flow": Image, "tracks": PointCloud2}[topic]
     node.create_subscription(out_cls, f"/tracker_node/{topic}", on_out,
@@ -251,6 +253,13 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "publish_latency_p50_ms",
                 "publish_latency_p95_ms", "intake_callbacks", "intake_taken")}
             result["node"]["faults_by_kind"] = {k[len("fault_"):]: num(k) for k in d if k.startswith("fault_")}
+            # events/s is a 1 Hz rate: the last report may come after publishing ended, so take
+            # the median of the reports received while the measured traffic was flowing (the
+            # warm-up before it runs at the same rate)
+            t_end_ns = t_meas0_ns + int(span * 1e9)
+            rates = sorted(float(r["events_per_s"]) for r in diags
+                           if "events_per_s" in r and t_meas0_ns <= r.get("_received_ns", 0) <= t_end_ns)
+            result["node"]["events_per_s"] = rates[len(rates) // 2] if rates else None
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
