@@ -69,3 +69,17 @@ def test_cli_classical_tiny(capsys):
     assert res["flow"]["all"]["epe"] < 3.0  # slow simulated motion: well under the GT magnitude scale
     assert set(res["speed"]["stages_ms_median"]) >= {"image", "flow", "tracks", "total"}
     assert "live" not in out
+    # the machine is recorded with the figures (a VM host can change between runs)
+    assert out["host"]["cpu_count"] >= 1 and out["host"]["cpu_model"]
+
+
+def test_cpu_model_reads_proc_cpuinfo(tmp_path, monkeypatch):
+    import builtins
+
+    from teto_ros import bench
+
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Example CPU 9000 @ 3.0GHz\n")
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: real_open(fake if f == "/proc/cpuinfo" else f, *a, **k))
+    assert bench.cpu_model() == "Example CPU 9000 @ 3.0GHz"

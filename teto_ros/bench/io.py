@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import sys
 import time
 import tracemalloc
 
 import numpy as np
 
+from teto_ros.bench import host_info
 from teto_ros.events.types import EVENT_DTYPE
 
 GOALS = {
@@ -424,14 +424,7 @@ def run(args) -> dict:
     dur_s = (int(t[-1]) - int(t[0])) / 1e9
     report: dict = {
         "target": "io",
-        "host": {
-            "python": platform.python_version(),
-            "numpy": np.__version__,
-            "machine": platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
-            **pin,
-        },
+        "host": {**host_info(), **pin},
         "stream": {
             "events": int(ev.shape[0]),
             "width": w,

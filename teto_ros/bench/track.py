@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from teto_ros.bench import host_info
+
 TARGET_HZ = {(640, 480): 30.0, (1280, 720): 15.0}
 
 
@@ -304,6 +306,7 @@ def run(args) -> int:
         del case
     report = {
         "target": "track",
+        "host": host_info(),
         "backend": args.backend,
         "backend_options": cfg,
         "rate_hz": args.rate,

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from teto_ros.bench import cpu_model
+
 
 def _percentiles(values) -> dict:
     if not len(values):
@@ -324,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
                                typed=args.typed, topic=args.topic))
     report = {"target": "track_live", "backend": args.backend, "params": params, "cpu_count": os.cpu_count(),
+              "cpu_model": cpu_model(),
               "dds_profile": args.dds_profile, "results": results}
     # --json: one line (callers parse the last line); otherwise indented
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))
