@@ -622,7 +622,14 @@ def test_bytes_interoperate_with_rclpy(tmp_path):
     raw = serialize_message(m)
     st = get_typestore()
     ours = msgs.event_packet(bytes(range(7)), 640, 480, "evt3", seq=3, time_base=11, stamp_ns=5_000_000_007, frame_id="cam", store=st)
-    assert bytes(st.serialize_cdr(ours, EV)) == raw
+    ours_raw = bytes(st.serialize_cdr(ours, EV))
+    # byte-identical except the alignment padding, which Fast CDR (rclpy) leaves uninitialised
+    # and rosbags zeroes: CDR header 4 + stamp 8 + frame_id (4 + 4) + h, w 8 + seq, time_base 16
+    # + encoding (4 + 5) + is_bigendian 1 = 54, then 2 bytes of padding before the uint8[] length
+    assert len(ours_raw) == len(raw) == 56 + 4 + 7
+    padding = {54, 55}
+    assert [i for i in range(len(raw)) if ours_raw[i] != raw[i] and i not in padding] == []
+    assert ours_raw[54:56] == b"\0\0"
     with BagWriter(tmp_path / "rec") as w:  # what the recorder node does with raw=True subscriptions
         w.add_topic("/e", EV)
         w.add_topic("/i", IMG, qos="reliable")
