@@ -108,8 +108,15 @@ def test_track_cli_directory_output_sqlite_input_and_errors(tmp_path, capsys):
     assert cli_main(["track", str(bag), "--out", str(tmp_path / "z.mcap"), "--topic", "/nope",
                      "--no-progress"]) == 1
     assert "/nope" in capsys.readouterr().err
+    # a recording shorter than one output period: the error says so, and nothing is written
+    short = tmp_path / "short"
+    make_bag(short, seconds=0.02, with_images=False)  # 20 ms of events, period 33.3 ms at 30 Hz
+    assert cli_main(["track", str(short), "--out", str(tmp_path / "s.mcap"), "--params", str(params),
+                     "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "no output was produced" in err and "before the first output is due" in err and "33.3 ms" in err
     left = sorted(p.name for p in tmp_path.iterdir())
-    assert left == ["bad.yaml", "in_sqlite", "out_dir", "p.yaml"]
+    assert left == ["bad.yaml", "in_sqlite", "out_dir", "p.yaml", "short"]
 
 
 def test_track_and_report_against_sample_ground_truth(tmp_path):

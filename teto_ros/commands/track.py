@@ -224,6 +224,11 @@ def run_track(
                     message, vals))
             if n_out == 0:
                 why = f" (last error: {pipeline.last_error})" if pipeline.last_error else ""
+                due, t_last = pipeline.next_due_sensor_ns, pipeline.buffer.t_last
+                if not why and due is not None and t_last is not None and t_last < due:
+                    why = (f"; the events end {(due - t_last) / 1e6:.1f} ms of event time before the first "
+                           f"output is due (one period, {1e3 / config.rate_hz:.1f} ms at --rate "
+                           f"{config.rate_hz:g}, after the first event)")
                 raise ValueError(f"{reader.path}: no output was produced from {ev.name}: "
                                  f"{stats['events_in']} events in {stats['messages']} messages{why}")
             counts = obag.writer.counts

@@ -777,6 +777,12 @@ class TrackingPipeline:
         return out
 
     @property
+    def next_due_sensor_ns(self) -> int | None:
+        """Event time at which the next output becomes due (None before the first events)."""
+        with self._lock:
+            return self._next_tick
+
+    @property
     def lost_messages(self) -> int:
         return int(getattr(self.decoder, "lost_messages", 0))
 
