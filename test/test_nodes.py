@@ -276,6 +276,7 @@ def test_live_bench_runs_and_reports_json():
     assert r["achieved_events_per_s"] > 0 and "estimate_latency_p50_ms" in r["node"]
     # the client is its own process; the stamps of the received outputs run at the 30 Hz clock
     assert rep["dds_profile"].endswith("fastdds_shm.xml") and 20 < r["output_rate_hz"] <= 30.5
+    assert rep["host"]["cpu_count"] >= 1 and rep["host"]["cpu_model"]
     assert r["node"]["lost_messages"] == 0
     # the node's events/s is taken from the reports during the traffic, not the last one (after it)
     assert 0.7 * 200000 < r["node"]["events_per_s"] < 1.3 * 200000

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teto_ros.bench import cpu_model
+from teto_ros.bench import host_info
 
 
 def _percentiles(values) -> dict:
@@ -249,7 +249,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                     return None
 
             result["node"] = {k: num(k) for k in (
-                "events_per_s", "lost_messages", "dropped_outputs", "outputs", "faults", "messages",
+                "lost_messages", "dropped_outputs", "outputs", "faults", "messages",
                 "decode_latency_p50_ms", "stack_latency_p50_ms", "estimate_latency_p50_ms",
                 "estimate_latency_p95_ms", "total_latency_p50_ms", "total_latency_p95_ms",
                 "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "publish_latency_p50_ms",
@@ -325,8 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         w, h = (int(v) for v in size.lower().split("x"))
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
                                typed=args.typed, topic=args.topic))
-    report = {"target": "track_live", "backend": args.backend, "params": params, "cpu_count": os.cpu_count(),
-              "cpu_model": cpu_model(),
+    report = {"target": "track_live", "host": host_info(), "backend": args.backend, "params": params,
               "dds_profile": args.dds_profile, "results": results}
     # --json: one line (callers parse the last line); otherwise indented
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))
