@@ -146,25 +146,30 @@ class PlaneMaker:
     def uses_kernel(self) -> bool:
         return self._k is not None
 
-    def planes(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> list[np.ndarray]:
-        """One float32 (H, W) plane per entry of ``bins`` (see :func:`stack_planes_from_events`)."""
-        if self._k is None:
-            return stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
+    def _channels(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> tuple[np.ndarray, np.ndarray]:
+        """The kernels' inputs: the most recent events any channel reads and, per channel, the
+        index in them where its events start; (re)allocates the scratch for that many channels."""
         if mode not in ("sum", "latest"):
             raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
         ev = events[-int(n):] if events.shape[0] > int(n) else events
         sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
         s_max = max(sz for _, sz in sizes)
-        recent = ev[ev.shape[0] - s_max:]
-        x, y = recent["x"], recent["y"]
-        if s_max and (int(x.max()) >= self.width or int(y.max()) >= self.height):
-            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
         nc = len(sizes)
-        npx = self.width * self.height
         if self._scratch is None or self._scratch.shape[1] != nc:
-            self._scratch = np.zeros((npx, nc), np.int16)  # zero between calls (the kernel clears it)
+            npx = self.width * self.height
+            self._scratch = np.zeros((npx, nc), np.int16)  # zero between calls (the kernels clear it)
             self._out = np.empty((nc, npx), np.float32)
-        starts = np.array([s_max - sz for _, sz in sizes], np.int64)
+        return ev[ev.shape[0] - s_max:], np.array([s_max - sz for _, sz in sizes], np.int64)
+
+    def planes(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> list[np.ndarray]:
+        """One float32 (H, W) plane per entry of ``bins`` (see :func:`stack_planes_from_events`)."""
+        if self._k is None:
+            return stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
+        recent, starts = self._channels(events, n, nbins, mode, bins)
+        x, y = recent["x"], recent["y"]
+        if len(recent) and (int(x.max()) >= self.width or int(y.max()) >= self.height):
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
+        nc = len(starts)
         self._k["channel_planes"](x, y, recent["polarity"], self.width, starts, mode == "latest",
                                   self._scratch, self._out)
         return [self._out[j].reshape(self.height, self.width) for j in range(nc)]
@@ -184,18 +189,8 @@ class PlaneMaker:
         native = size is None or tuple(size) == (self.width, self.height)
         if self._k is None or not native:
             return _planes_to_image(self.planes(events, n, nbins, mode, bins), size, blur_sigma)
-        if mode not in ("sum", "latest"):
-            raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
-        ev = events[-int(n):] if events.shape[0] > int(n) else events
-        sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
-        s_max = max(sz for _, sz in sizes)
-        recent = ev[ev.shape[0] - s_max:]
-        nc = len(sizes)
-        npx = self.width * self.height
-        if self._scratch is None or self._scratch.shape[1] != nc:
-            self._scratch = np.zeros((npx, nc), np.int16)
-            self._out = np.empty((nc, npx), np.float32)
-        starts = np.array([s_max - sz for _, sz in sizes], np.int64)
+        recent, starts = self._channels(events, n, nbins, mode, bins)
+        nc = len(starts)
         stats = np.zeros((nc, 3), np.int64)
         bad = self._k["channel_counts"](recent["x"], recent["y"], recent["polarity"], self.width, self.height,
                                         starts, mode == "latest", self._scratch, stats)  # checks the bounds too
