@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from teto_ros.motion.base import TrackSet
-from teto_ros.motion.flowviz import FlowVizError, TrackHistory, color_wheel, draw_tracks, flow_to_rgb, track_colors
+from teto_ros.motion.flowviz import (FlowVizError, TrackHistory, _flow_to_rgb_numpy, _kernel, color_wheel, draw_tracks,
+                                     flow_to_rgb, track_colors)
 
 
 def test_color_wheel_layout():
@@ -39,6 +40,23 @@ def test_flow_to_rgb_known_colours():
         flow_to_rgb(np.zeros((3, 3)))
     with pytest.raises(FlowVizError):
         flow_to_rgb(f, max_mag=0)
+
+
+@pytest.mark.parametrize("max_mag", [None, 2.0])
+def test_flow_to_rgb_kernel_equals_numpy_definition(max_mag):
+    if _kernel() is None:
+        pytest.skip("numba unavailable: flow_to_rgb is the numpy definition itself")
+    rng = np.random.default_rng(3)
+    f = (rng.standard_normal((61, 83, 2)) * 3).astype(np.float32)
+    f[5, 5, 0], f[6, 6, 1], f[7, 7] = np.nan, np.inf, 0.0
+    f[8, 8] = [1.0, 0.0]  # exact wheel entries and the saturation boundary
+    f[9, 9] = [0.0, -2.0]
+    for flow in (f, f[::2, ::3]):  # contiguous and strided
+        a, b = flow_to_rgb(flow, max_mag), _flow_to_rgb_numpy(flow, max_mag)
+        d = np.abs(a.astype(int) - b.astype(int))
+        assert a.dtype == np.uint8 and a.shape == b.shape and d.max() <= 1 and (d > 0).mean() < 1e-3
+    assert flow_to_rgb(np.zeros((0, 4, 2), np.float32)).shape == (0, 4, 3)
+    np.testing.assert_array_equal(flow_to_rgb(np.zeros((2, 2, 2), np.float32)), np.full((2, 2, 3), 255, np.uint8))
 
 
 def test_draw_tracks_dots_and_trails():
