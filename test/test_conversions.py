@@ -207,3 +207,38 @@ def test_rclpy_messages():
     assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (3, 1, "cam")
     np.testing.assert_array_equal(back.data, ref.data)
     assert len(serialize_message(img)) == len(rb.serialize(ref, "sensor_msgs/msg/Image"))
+
+
+def test_track_markers_cdr_equals_the_message():
+    """The CDR builder gives exactly the MarkerArray that make_track_markers builds: rclpy reads
+    the bytes back equal (all fields, nested) to the message object, with and without trails,
+    with no visible track, and the rosbags typestore reads them too."""
+    pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
+    vm = pytest.importorskip("visualization_msgs.msg", reason="visualization_msgs is not importable")
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    f = cv.RclpyFactory()
+    hist = {7: np.array([[0.0, 1.0], [2.5, 3.0], [4.0, 4.5]]), 4_000_000_000: np.array([[1.0, 1.0], [2.0, 2.0]])}
+    none_visible = _TS(ids=np.array([1], np.uint32), xy=np.zeros((1, 2), np.float32), visible=np.array([False]),
+                       confidence=np.zeros(1, np.float32), age=np.zeros(1, np.uint32))
+    cases = [(_tracks(), None), (_tracks(), hist), (none_visible, hist), (_tracks(), {})]
+    for tracks, history in cases:
+        kw = dict(history=history, scale=0.01, point_size=3.0, lifetime_s=0.25)
+        ref = cv.make_track_markers(f, tracks, 3_000_000_001, "cam_optical", **kw)
+        raw = cv.track_markers_cdr(tracks, 3_000_000_001, "cam_optical", **kw)
+        back = deserialize_message(raw, vm.MarkerArray)
+        assert back == ref
+        assert len(raw) == len(serialize_message(ref))  # same layout, padding included
+    assert len(back.markers) == 2 and len(back.markers[1].points) == 2  # {} history: no trail marker
+    rb = cv.RosbagsFactory()
+    ros = rb.typestore.deserialize_cdr(raw, "visualization_msgs/msg/MarkerArray")
+    assert [m.id for m in ros.markers] == [0, 1] and ros.markers[1].points[0].x == pytest.approx(0.015)
+    assert cv.track_markers_cdr_matches(f)  # the node's start-up check passes on the installed type
+
+    class _OtherFactory(cv.RclpyFactory):  # a Marker built differently from the CDR layout
+        def __call__(self, typename, **fields):
+            if typename == "visualization_msgs/msg/Marker":
+                fields["text"] = "x"
+            return super().__call__(typename, **fields)
+
+    assert not cv.track_markers_cdr_matches(_OtherFactory())

@@ -443,6 +443,37 @@ def make_track_cloud(factory: Any, tracks: Any, t_ns: int, frame_id: str) -> Any
     return factory("sensor_msgs/msg/PointCloud2", header=make_header(factory, t_ns, frame_id), fields=pfs, **f)
 
 
+def _marker_geometry(tracks: Any, history: Mapping[int, np.ndarray] | None, scale: float):
+    """What the markers of :func:`make_track_markers` hold: (points (N, 3) float64 metres,
+    colours (N, 4) float32) of the visible tracks and, with ``history``, of the trail segments
+    (``None`` without history)."""
+    rec = tracks_to_records(tracks)
+
+    def xyz(xy):
+        xy = np.asarray(xy, np.float64).reshape(-1, 2) * scale
+        return np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1)
+
+    vis = rec[rec["visible"] > 0]
+    cols = track_colors(vis["id"])
+    rgba = np.concatenate([cols, np.ones((len(cols), 1))], axis=1) if len(cols) else np.zeros((0, 4))
+    dots = (xyz(np.stack([vis["x"], vis["y"]], axis=1)), rgba.astype(np.float32))
+    if not history:
+        return dots, None
+    segs, seg_cols = [], []
+    for tid, c in zip(vis["id"].tolist(), rgba):
+        h = history.get(int(tid))
+        if h is None or len(h) < 2:
+            continue
+        h = np.asarray(h, dtype=np.float64)
+        # LINE_LIST: consecutive pairs of points are segments
+        segs.append(np.stack([h[:-1], h[1:]], axis=1).reshape(-1, 2))
+        seg_cols.append(np.repeat(c[None, :], 2 * (len(h) - 1), axis=0))
+    pts = np.concatenate(segs) if segs else np.zeros((0, 2))
+    pcols = np.concatenate(seg_cols) if seg_cols else np.zeros((0, 4))
+    pcols[:, 3] = 0.8
+    return dots, (xyz(pts), pcols.astype(np.float32))
+
+
 def make_track_markers(
     factory: Any,
     tracks: Any,
@@ -456,8 +487,9 @@ def make_track_markers(
     """MarkerArray: a DELETEALL, one POINTS marker (visible tracks, coloured by id) and one
     LINE_LIST marker with the recent trail of each track when ``history`` is given
     (``{id: (K, 2) xy}``). Pixel coordinates are scaled by ``scale`` (metres per pixel),
-    x right, y down, z = 0, in ``frame_id``."""
-    rec = tracks_to_records(tracks)
+    x right, y down, z = 0, in ``frame_id``. :func:`track_markers_cdr` builds the same
+    message as CDR bytes."""
+    (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     header = make_header(factory, t_ns, frame_id)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
     lifetime = factory("builtin_interfaces/msg/Duration", sec=lsec, nanosec=lnsec)
@@ -466,51 +498,145 @@ def make_track_markers(
         position=factory("geometry_msgs/msg/Point", x=0.0, y=0.0, z=0.0),
         orientation=factory("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0),
     )
+    white = factory("std_msgs/msg/ColorRGBA", r=1.0, g=1.0, b=1.0, a=1.0)
 
-    def color(c, a=1.0):
-        return factory("std_msgs/msg/ColorRGBA", r=float(c[0]), g=float(c[1]), b=float(c[2]), a=float(a))
-
-    def xyz(xy):
-        xy = np.asarray(xy, np.float64).reshape(-1, 2) * scale
-        return np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1)
+    def marker(mid, mtype, width, height, pts, cols):
+        return factory(
+            "visualization_msgs/msg/Marker",
+            header=header, ns="tracks", id=mid, type=mtype, action=0, pose=identity,
+            scale=factory("geometry_msgs/msg/Vector3", x=width, y=height, z=0.0),
+            color=white, lifetime=lifetime, points=factory.points(pts), colors=factory.colors(cols),
+        )
 
     markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3)]
-    vis = rec[rec["visible"] > 0]
-    cols = track_colors(vis["id"])
-    rgba = np.concatenate([cols, np.ones((len(cols), 1))], axis=1) if len(cols) else np.zeros((0, 4))
-    markers.append(
-        factory(
-            "visualization_msgs/msg/Marker",
-            header=header, ns="tracks", id=1, type=8, action=0, pose=identity,
-            scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale, y=point_size * scale, z=0.0),
-            color=color((1, 1, 1)), lifetime=lifetime,
-            points=factory.points(xyz(np.stack([vis["x"], vis["y"]], axis=1))),
-            colors=factory.colors(rgba),
-        )
-    )
-    if history:
-        segs, seg_cols = [], []
-        for tid, c in zip(vis["id"].tolist(), rgba):
-            h = history.get(int(tid))
-            if h is None or len(h) < 2:
-                continue
-            h = np.asarray(h, dtype=np.float64)
-            # LINE_LIST: consecutive pairs of points are segments
-            segs.append(np.stack([h[:-1], h[1:]], axis=1).reshape(-1, 2))
-            seg_cols.append(np.repeat(c[None, :], 2 * (len(h) - 1), axis=0))
-        pts = np.concatenate(segs) if segs else np.zeros((0, 2))
-        pcols = np.concatenate(seg_cols) if seg_cols else np.zeros((0, 4))
-        pcols[:, 3] = 0.8
-        markers.append(
-            factory(
-                "visualization_msgs/msg/Marker",
-                header=header, ns="tracks", id=2, type=5, action=0, pose=identity,
-                scale=factory("geometry_msgs/msg/Vector3", x=point_size * scale * 0.4, y=0.0, z=0.0),
-                color=color((1, 1, 1)), lifetime=lifetime, points=factory.points(xyz(pts)),
-                colors=factory.colors(pcols),
-            )
-        )
+    markers.append(marker(1, 8, point_size * scale, point_size * scale, dots, dot_cols))
+    if trail is not None:
+        markers.append(marker(2, 5, point_size * scale * 0.4, 0.0, *trail))
     return factory("visualization_msgs/msg/MarkerArray", markers=markers)
+
+
+def track_markers_cdr(
+    tracks: Any,
+    t_ns: int,
+    frame_id: str,
+    history: Mapping[int, np.ndarray] | None = None,
+    scale: float = 0.001,
+    point_size: float = 4.0,
+    lifetime_s: float = 0.5,
+) -> bytes:
+    """:func:`make_track_markers` serialised as XCDR1 little endian, with the
+    visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates and
+    mesh_file included), without message objects: ~1 ms instead of ~30 ms (build and
+    serialise) for 256 tracks with 10-step trails. ``tracker_node`` checks it against the
+    installed message type at start and uses message objects if they differ."""
+    (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
+    sec, nsec = split_ns(t_ns)
+    lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
+    w = _CdrWriter()
+    w.u32(2 if trail is None else 3)
+
+    def marker(mid, mtype, action, pose, scl, color, life, pts, cols):
+        w.header(sec, nsec, frame_id)
+        w.string("tracks")
+        w.i32s((mid, mtype, action))
+        w.f64s(pose)
+        w.f64s(scl)
+        w.f32s(color)
+        w.i32s(life)
+        w.u8(0)  # frame_locked
+        w.seq(pts, 8)
+        w.seq(cols, 4)
+        w.string("")  # texture_resource
+        w.header(0, 0, "")  # texture: sensor_msgs/CompressedImage
+        w.string("")
+        w.u32(0)
+        w.u32(0)  # uv_coordinates
+        w.string("")  # text
+        w.string("")  # mesh_resource
+        w.string("")  # mesh_file.filename
+        w.u32(0)  # mesh_file.data
+        w.u8(0)  # mesh_use_embedded_materials
+
+    none3, none4 = np.zeros((0, 3)), np.zeros((0, 4), np.float32)
+    identity = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    marker(0, 0, 3, identity, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (0, 0), none3, none4)  # DELETEALL
+    ps = point_size * scale
+    marker(1, 8, 0, identity, (ps, ps, 0.0), (1.0, 1.0, 1.0, 1.0), (lsec, lnsec), dots, dot_cols)
+    if trail is not None:
+        marker(2, 5, 0, identity, (ps * 0.4, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0), (lsec, lnsec), *trail)
+    return w.bytes()
+
+
+def track_markers_cdr_matches(factory: Any) -> bool:
+    """Whether :func:`track_markers_cdr` gives the installed visualization_msgs/MarkerArray
+    (read back with rclpy, equal to :func:`make_track_markers` with ``factory``, trails
+    included). False on any difference or error: the caller then publishes message objects."""
+    try:
+        from rclpy.serialization import deserialize_message
+
+        class _T:
+            ids = np.array([3, 9], np.uint32)
+            xy = np.array([[1.0, 2.0], [3.5, 4.5]], np.float32)
+            visible = np.array([True, True])
+            confidence = np.array([1.0, 0.5], np.float32)
+            age = np.array([1, 2], np.uint32)
+
+        hist = {3: np.array([[0.0, 0.0], [1.0, 2.0]])}
+        ref = make_track_markers(factory, _T, 1_000_000_007, "f", history=hist)
+        back = deserialize_message(track_markers_cdr(_T, 1_000_000_007, "f", history=hist), type(ref))
+        return bool(back == ref)
+    except Exception:
+        return False
+
+
+class _CdrWriter:
+    """Little-endian XCDR1 (encapsulation 00 01): values aligned to their size relative to
+    the byte after the 4-byte header; sequences are a uint32 count, then the items (aligned
+    only when there is at least one, as Fast CDR writes them)."""
+
+    def __init__(self) -> None:
+        self._parts: list = [b"\x00\x01\x00\x00"]
+        self._n = 0
+
+    def _put(self, b, align: int) -> None:
+        pad = -self._n % align
+        if pad:
+            self._parts.append(bytes(pad))
+        self._parts.append(b)
+        self._n += pad + len(b)
+
+    def u8(self, v: int) -> None:
+        self._put(bytes((v,)), 1)
+
+    def u32(self, v: int) -> None:
+        self._put(struct.pack("<I", v), 4)
+
+    def i32s(self, vs) -> None:
+        self._put(struct.pack(f"<{len(vs)}i", *vs), 4)
+
+    def f32s(self, vs) -> None:
+        self._put(struct.pack(f"<{len(vs)}f", *vs), 4)
+
+    def f64s(self, vs) -> None:
+        self._put(struct.pack(f"<{len(vs)}d", *vs), 8)
+
+    def string(self, s: str) -> None:
+        b = s.encode("utf-8") + b"\0"
+        self.u32(len(b))
+        self._put(b, 1)
+
+    def header(self, sec: int, nsec: int, frame_id: str) -> None:
+        self._put(struct.pack("<iI", sec, nsec), 4)
+        self.string(frame_id)
+
+    def seq(self, items: np.ndarray, align: int) -> None:
+        """A sequence of fixed-size structs given as a 2-D array (one row per item)."""
+        self.u32(items.shape[0])
+        if items.shape[0]:
+            self._put(np.ascontiguousarray(items, "<f8" if align == 8 else "<f4").tobytes(), align)
+
+    def bytes(self) -> bytes:
+        return b"".join(self._parts)
 
 
 DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
