@@ -242,3 +242,14 @@ def test_track_markers_cdr_equals_the_message():
             return super().__call__(typename, **fields)
 
     assert not cv.track_markers_cdr_matches(_OtherFactory())
+
+
+def test_track_markers_cdr_is_what_rosbags_serialises(rb):
+    """ROS-free: the bytes equal the rosbags typestore's serialisation of make_track_markers
+    (which zeroes the padding too), so `teto track` writes the bytes the node publishes."""
+    hist = {7: np.array([[0.0, 1.0], [2.5, 3.0]])}
+    for history in (None, hist):
+        ref = cv.make_track_markers(rb, _tracks(), 5_000_000_123, "cam", history=history, scale=0.02)
+        raw = cv.track_markers_cdr(_tracks(), 5_000_000_123, "cam", history=history, scale=0.02)
+        assert bytes(rb.typestore.serialize_cdr(ref, "visualization_msgs/msg/MarkerArray")) == raw
+    assert cv.track_markers_cdr_matches(rb)

@@ -17,6 +17,7 @@ import shutil
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,7 @@ class _OutputBag:
             self._tmp = None
             self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
         self.factory = cv.RosbagsFactory(self.writer.typestore)
+        self.markers_cdr = cv.track_markers_cdr_matches(self.factory)  # as the node publishes them
         self.topics = {t.name: f"/{node}/{t.name}" for t in cv.OUTPUT_TOPICS}
         for t in cv.OUTPUT_TOPICS:
             self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
@@ -123,8 +125,8 @@ def write_output(bag: _OutputBag, out: Any, frame_id: str, marker_scale: float =
     t = out.t_ros_ns
     bag.write("flow", t, cv.make_flow_image(f, out.flow, t, frame_id))
     bag.write("tracks", t, cv.make_track_cloud(f, out.tracks, t, frame_id))
-    bag.write("tracks_markers", t, cv.make_track_markers(f, out.tracks, t, frame_id, history=out.history,
-                                                         scale=marker_scale))
+    build = cv.track_markers_cdr if bag.markers_cdr else partial(cv.make_track_markers, f)
+    bag.write("tracks_markers", t, build(out.tracks, t, frame_id, history=out.history, scale=marker_scale))
     for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame), ("tracks_viz", out.tracks_viz)):
         if img is not None:
             bag.write(name, t, cv.make_rgb_image(f, img, t, frame_id))

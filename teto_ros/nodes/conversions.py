@@ -508,7 +508,8 @@ def make_track_markers(
             color=white, lifetime=lifetime, points=factory.points(pts), colors=factory.colors(cols),
         )
 
-    markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3)]
+    # identity pose on the DELETEALL too: rclpy's default quaternion is w = 1, rosbags' w = 0
+    markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3, pose=identity)]
     markers.append(marker(1, 8, point_size * scale, point_size * scale, dots, dot_cols))
     if trail is not None:
         markers.append(marker(2, 5, point_size * scale * 0.4, 0.0, *trail))
@@ -568,12 +569,11 @@ def track_markers_cdr(
 
 
 def track_markers_cdr_matches(factory: Any) -> bool:
-    """Whether :func:`track_markers_cdr` gives the installed visualization_msgs/MarkerArray
-    (read back with rclpy, equal to :func:`make_track_markers` with ``factory``, trails
-    included). False on any difference or error: the caller then publishes message objects."""
+    """Whether :func:`track_markers_cdr` gives the MarkerArray of ``factory``'s message types:
+    for a :class:`RosbagsFactory` the bytes its typestore serialises (padding zeroed alike),
+    for rclpy the message read back equal to :func:`make_track_markers` (trails included).
+    False on any difference or error: the caller then uses message objects."""
     try:
-        from rclpy.serialization import deserialize_message
-
         class _T:
             ids = np.array([3, 9], np.uint32)
             xy = np.array([[1.0, 2.0], [3.5, 4.5]], np.float32)
@@ -583,8 +583,12 @@ def track_markers_cdr_matches(factory: Any) -> bool:
 
         hist = {3: np.array([[0.0, 0.0], [1.0, 2.0]])}
         ref = make_track_markers(factory, _T, 1_000_000_007, "f", history=hist)
-        back = deserialize_message(track_markers_cdr(_T, 1_000_000_007, "f", history=hist), type(ref))
-        return bool(back == ref)
+        raw = track_markers_cdr(_T, 1_000_000_007, "f", history=hist)
+        if isinstance(factory, RosbagsFactory):
+            return bytes(factory.typestore.serialize_cdr(ref, "visualization_msgs/msg/MarkerArray")) == raw
+        from rclpy.serialization import deserialize_message
+
+        return bool(deserialize_message(raw, type(ref)) == ref)
     except Exception:
         return False
 
