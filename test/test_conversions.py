@@ -241,7 +241,10 @@ def test_track_markers_cdr_equals_the_message():
                 fields["text"] = "x"
             return super().__call__(typename, **fields)
 
-    assert not cv.track_markers_cdr_matches(_OtherFactory())
+    other = _OtherFactory()
+    assert not cv.track_markers_cdr_matches(other)
+    build, as_cdr = cv.track_markers_builder(other)  # message objects instead
+    assert not as_cdr and build(_tracks(), 1, "cam").markers[1].text == "x"
 
 
 def test_track_markers_cdr_is_what_rosbags_serialises(rb):
@@ -253,3 +256,5 @@ def test_track_markers_cdr_is_what_rosbags_serialises(rb):
         raw = cv.track_markers_cdr(_tracks(), 5_000_000_123, "cam", history=history, scale=0.02)
         assert bytes(rb.typestore.serialize_cdr(ref, "visualization_msgs/msg/MarkerArray")) == raw
     assert cv.track_markers_cdr_matches(rb)
+    build, as_cdr = cv.track_markers_builder(rb)
+    assert as_cdr and build(_tracks(), 5_000_000_123, "cam", history=hist, scale=0.02) == raw

@@ -17,7 +17,6 @@ import shutil
 import sys
 import tempfile
 import time
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -96,7 +95,7 @@ class _OutputBag:
             self._tmp = None
             self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
         self.factory = cv.RosbagsFactory(self.writer.typestore)
-        self.markers_cdr = cv.track_markers_cdr_matches(self.factory)  # as the node publishes them
+        self.build_markers, _ = cv.track_markers_builder(self.factory)  # the bytes the node publishes
         self.topics = {t.name: f"/{node}/{t.name}" for t in cv.OUTPUT_TOPICS}
         for t in cv.OUTPUT_TOPICS:
             self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
@@ -125,8 +124,8 @@ def write_output(bag: _OutputBag, out: Any, frame_id: str, marker_scale: float =
     t = out.t_ros_ns
     bag.write("flow", t, cv.make_flow_image(f, out.flow, t, frame_id))
     bag.write("tracks", t, cv.make_track_cloud(f, out.tracks, t, frame_id))
-    build = cv.track_markers_cdr if bag.markers_cdr else partial(cv.make_track_markers, f)
-    bag.write("tracks_markers", t, build(out.tracks, t, frame_id, history=out.history, scale=marker_scale))
+    bag.write("tracks_markers", t, bag.build_markers(out.tracks, t, frame_id, history=out.history,
+                                                     scale=marker_scale))
     for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame), ("tracks_viz", out.tracks_viz)):
         if img is not None:
             bag.write(name, t, cv.make_rgb_image(f, img, t, frame_id))

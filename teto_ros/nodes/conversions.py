@@ -27,6 +27,7 @@ Layouts (documented in docs/nodes.md):
 from __future__ import annotations
 
 import array
+import functools
 import importlib
 import struct
 from dataclasses import dataclass
@@ -527,7 +528,7 @@ def track_markers_cdr(
 ) -> bytes:
     """:func:`make_track_markers` serialised as XCDR1 little endian, with the
     visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates and
-    mesh_file included), without message objects: ~1 ms instead of ~30 ms (build and
+    mesh_file included), without message objects: ~2.5 ms instead of ~33 ms (build and
     serialise) for 256 tracks with 10-step trails. ``tracker_node`` checks it against the
     installed message type at start and uses message objects if they differ."""
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
@@ -591,6 +592,15 @@ def track_markers_cdr_matches(factory: Any) -> bool:
         return bool(deserialize_message(raw, type(ref)) == ref)
     except Exception:
         return False
+
+
+def track_markers_builder(factory: Any) -> tuple[Any, bool]:
+    """``(build, as_cdr)``: ``build(tracks, t_ns, frame_id, history=..., scale=...)`` gives the
+    MarkerArray as CDR bytes where :func:`track_markers_cdr_matches` ``factory``'s types, else as
+    message objects of ``factory``."""
+    if track_markers_cdr_matches(factory):
+        return track_markers_cdr, True
+    return functools.partial(make_track_markers, factory), False
 
 
 class _CdrWriter:

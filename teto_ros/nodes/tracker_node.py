@@ -19,7 +19,6 @@ import queue
 import sys
 import threading
 import time
-from functools import partial
 from typing import Any
 
 import rclpy
@@ -172,8 +171,8 @@ class TrackerNode(Node):
         self._published = {t.name: 0 for t in cv.OUTPUT_TOPICS}
         # ~/tracks_markers as CDR bytes (~2.5 instead of ~33 ms for 256 tracks with trails) where
         # the builder matches the installed Marker definition; message objects otherwise
-        self._markers_cdr = cv.track_markers_cdr_matches(self.factory)
-        if not self._markers_cdr:
+        self._build_markers, as_cdr = cv.track_markers_builder(self.factory)
+        if not as_cdr:
             self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker differs from "
                                       "the CDR builder's layout; publishing message objects (slower)")
         self.create_timer(float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics,
@@ -381,9 +380,8 @@ class TrackerNode(Node):
             pubs["tracks"].publish(cv.make_track_cloud(f, out.tracks, t, frame))
             self._published["tracks"] += 1
         if has("tracks_markers"):
-            build = cv.track_markers_cdr if self._markers_cdr else partial(cv.make_track_markers, f)
-            pubs["tracks_markers"].publish(build(out.tracks, t, frame, history=out.history,
-                                                 scale=float(self.get_parameter("marker_scale").value)))
+            pubs["tracks_markers"].publish(self._build_markers(
+                out.tracks, t, frame, history=out.history, scale=float(self.get_parameter("marker_scale").value)))
             self._published["tracks_markers"] += 1
         for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame),
                           ("tracks_viz", out.tracks_viz)):
