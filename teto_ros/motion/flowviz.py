@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "track_colors", "TrackHistory", "draw_tracks"]
+__all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "warm", "track_colors", "TrackHistory", "draw_tracks"]
 
 
 class FlowVizError(ValueError):
@@ -97,6 +97,14 @@ def _kernel():
         except Exception as exc:  # pragma: no cover - depends on the environment
             _KERNEL["error"] = f"{type(exc).__name__}: {exc}"
     return _KERNEL["fn"]
+
+
+def warm() -> None:
+    """Compile (first run) or load from numba's cache the colour-wheel kernel now, for the
+    array layouts :func:`flow_to_rgb` passes, so that the first live rendering does not
+    stall (~1 s to compile, ~50 ms to load)."""
+    flow_to_rgb(np.zeros((2, 2, 2), np.float32))
+    flow_to_rgb(np.zeros((2, 2, 2), np.float32), max_mag=1.0)
 
 
 def flow_to_rgb(flow, max_mag: float | None = None) -> np.ndarray:

@@ -318,6 +318,12 @@ class TrackerNode(Node):
         return want
 
     def _work(self) -> None:
+        try:  # the ~/flow_viz kernel compiled or loaded before the first output, not during it
+            from teto_ros.motion import flowviz
+
+            flowviz.warm()
+        except Exception as exc:  # rendering then compiles on first use; nothing else depends on it
+            self.get_logger().warning(f"flow_viz kernel warm-up failed: {type(exc).__name__}: {exc}")
         while not self._stop.is_set():
             if not self._due.wait(0.05):
                 continue
