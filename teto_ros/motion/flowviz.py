@@ -102,7 +102,7 @@ def _kernel():
 def warm() -> None:
     """Compile (first run) or load from numba's cache the colour-wheel kernel now, for the
     array layouts :func:`flow_to_rgb` passes, so that the first live rendering does not
-    stall (~1 s to compile, ~50 ms to load)."""
+    stall (measured: 1.35 s to compile, 0.4 s to load from the cache)."""
     flow_to_rgb(np.zeros((2, 2, 2), np.float32))
     flow_to_rgb(np.zeros((2, 2, 2), np.float32), max_mag=1.0)
 
