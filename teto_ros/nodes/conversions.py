@@ -634,6 +634,10 @@ class _CdrWriter:
     def f64s(self, vs) -> None:
         self._put(struct.pack(f"<{len(vs)}d", *vs), 8)
 
+    def raw(self, buf) -> None:
+        """Bytes as they are (a bytes-like object, kept by reference until :meth:`bytes`)."""
+        self._put(buf, 1)
+
     def string(self, s: str) -> None:
         b = s.encode("utf-8") + b"\0"
         self.u32(len(b))
@@ -923,13 +927,13 @@ def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
     """
     sec, nsec = split_ns(t_ns)
     data = np.ascontiguousarray(np.asarray(fields["data"]).reshape(-1)).view(np.uint8)
-    fid = str(frame_id).encode("utf-8") + b"\0"
-    enc = str(fields["encoding"]).encode("ascii") + b"\0"
-    head = bytearray(b"\x00\x01\x00\x00")
-    head += struct.pack("<iII", sec, nsec, len(fid)) + fid
-    head += bytes(-(len(head) - 4) % 4)
-    head += struct.pack("<III", int(fields["height"]), int(fields["width"]), len(enc)) + enc
-    head.append(1 if fields.get("is_bigendian") else 0)
-    head += bytes(-(len(head) - 4) % 4)
-    head += struct.pack("<II", int(fields["step"]), data.shape[0])
-    return b"".join((head, memoryview(data)))  # the one copy (a 640x480 flow: ~0.7 instead of ~1.6 ms)
+    w = _CdrWriter()
+    w.header(sec, nsec, str(frame_id))
+    w.u32(int(fields["height"]))
+    w.u32(int(fields["width"]))
+    w.string(str(fields["encoding"]).encode("ascii").decode())  # encodings are ASCII: refuse others
+    w.u8(1 if fields.get("is_bigendian") else 0)
+    w.u32(int(fields["step"]))
+    w.u32(data.shape[0])
+    w.raw(memoryview(data))  # not copied here: bytes() joins it once (a 640x480 flow: ~0.7 instead of ~1.6 ms)
+    return w.bytes()
