@@ -1,5 +1,8 @@
 """``teto track BAG --out OUT.mcap``: the tracker offline, on the same core pipeline as the node.
 
+``BAG`` may also be a dataset sequence (:func:`teto_ros.datasets.open_source`), streamed as
+the same event messages.
+
 Reads the bag's event topic (and an image topic for overlays, if any), runs
 :class:`teto_ros.motion.pipeline.TrackingPipeline` on the event-time clock without dropping
 anything, and writes the node's topics (``/tracker_node/flow`` 32FC2, ``.../flow_viz``,
@@ -148,7 +151,7 @@ def run_track(
     max_outputs: int | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline over ``bag`` and write the outputs; returns a summary dict."""
-    from teto_ros.io.bags import open_bag
+    from teto_ros.datasets import open_source
     from teto_ros.nodes.report import VIDEO_LABELS, VideoComposer
 
     params = load_params(default_params_file() if params_file == "default" else params_file)
@@ -161,7 +164,7 @@ def run_track(
     config = PipelineConfig.from_mapping(values)
     marker_scale = float(params.get("marker_scale", 0.001))
     wall0 = time.perf_counter()
-    with open_bag(bag) as reader:
+    with open_source(bag) as reader:
         ev = _pick_topic(reader, topic)
         img_topic = None
         if image_topic not in ("", "none"):
@@ -283,7 +286,8 @@ def _run(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("track", help="run the tracker offline on a bag, writing the node's topics to a bag",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("bag", help="input bag (rosbag2 dir, .db3, .mcap, ROS 1 .bag)")
+    p.add_argument("bag", help="input bag (rosbag2 dir, .db3, .mcap, ROS 1 .bag) or a dataset "
+                   "sequence (dataset:LAYOUT:FOLDER, or a folder in a recognised layout)")
     p.add_argument("--out", required=True, help="output bag: NAME.mcap (single file) or a rosbag2 directory")
     p.add_argument("--backend", help="motion backend (default: from the parameter file, 'classical')")
     p.add_argument("--rate", type=float, help="output rate in Hz of event time (default 30)")

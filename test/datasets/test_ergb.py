@@ -1,0 +1,208 @@
+"""BS-ERGB / HS-ERGB reader on sequences in the exact layouts, written here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from teto_ros.datasets import detect_layout, open_source
+from teto_ros.datasets.ergb import KNOWN_BROKEN, ErgbError, decode_fixed_point, open_ergb
+from teto_ros.datasets.source import EVENT_TOPIC, IMAGE_TOPIC, DatasetSource, packetize
+from teto_ros.events.codecs import StreamDecoder
+from teto_ros.events.types import make_events
+
+W, H = 8, 6
+
+
+def _frame(i: int) -> np.ndarray:
+    """An RGB frame whose channels differ (so that a BGR/RGB swap shows)."""
+    img = np.zeros((H, W, 3), np.uint8)
+    img[..., 0] = 10 + i  # R
+    img[..., 1] = 100
+    img[..., 2] = 200  # B
+    return img
+
+
+def write_ergb(root: Path, layout: str, n_frames: int, t0_us: int = 1_000_000,
+               dt_us: int = 1000, events: dict | None = None) -> Path:
+    """A sequence folder: frames, timestamp.txt, one npz per interval in the layout's numbering.
+
+    ``events``: {interval i: (x32, y32, t_us, p)} raw arrays; default one event per interval.
+    """
+    img_dir, ev_dir, keys, off = {
+        "bs_ergb": ("images", "events", ("x", "y", "timestamp", "polarity"), 0),
+        "hs_ergb": ("images_corrected", "events_aligned", ("x", "y", "t", "p"), 1),
+    }[layout]
+    (root / img_dir).mkdir(parents=True)
+    (root / ev_dir).mkdir()
+    times = [t0_us + k * dt_us for k in range(n_frames)]
+    for k in range(n_frames):
+        cv2.imwrite(str(root / img_dir / f"{k:06d}.png"), _frame(k)[..., ::-1])
+    (root / img_dir / "timestamp.txt").write_text("".join(f"{t:.1f}\n" for t in times))
+    events = events or {}
+    files = range(n_frames) if off else range(n_frames - 1)  # HS: file 0 = before frame 0
+    for n in files:
+        i = n - off
+        j = max(i, 0)
+        x, y, t, p = events.get(i, ([j % W * 32], [j % H * 32], [t0_us + i * dt_us + 10], [1]))
+        np.savez(root / ev_dir / f"{n:06d}.npz", **{
+            keys[0]: np.asarray(x, np.uint16), keys[1]: np.asarray(y, np.uint16),
+            keys[2]: np.asarray(t, np.int64), keys[3]: np.asarray(p, np.int8)})
+    return root
+
+
+def test_decode_fixed_point_rounding_and_wrap():
+    raw = np.array([0, 5 * 32 + 15, 5 * 32 + 17, 65535, 65536 - 20], np.uint16)
+    # 5.47 -> 5, 5.53 -> 6, -1/32 -> 0, -20/32 = -0.625 -> -1
+    assert decode_fixed_point(raw).tolist() == [0, 5, 6, 0, -1]
+    assert decode_fixed_point(np.array([-64, 64], np.int32)).tolist() == [-2, 2]
+
+
+@pytest.mark.parametrize("layout", ["bs_ergb", "hs_ergb"])
+def test_sequence_geometry_times_images(tmp_path, layout):
+    seq = open_ergb(write_ergb(tmp_path / "s", layout, 4), layout)
+    assert len(seq) == 4 and (seq.width, seq.height) == (W, H)
+    assert [seq.image_time_ns(i) for i in range(4)] == [1_000_000_000 + k * 1_000_000
+                                                        for k in range(4)]
+    img = seq.image(2)
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    assert img[0, 0].tolist() == [12, 100, 200]  # RGB, not the file's BGR
+    with pytest.raises(IndexError):
+        seq.events_between(3)  # 4 frames -> 3 intervals
+
+
+def test_bs_and_hs_opposite_file_conventions(tmp_path):
+    x32 = [3 * 32 + 15, 6 * 32 + 17, 8 * 32, 65535 - 40]  # 3, 7 (rounded up), 8 = W: out, -1: out
+    ev = {1: (x32, [2 * 32] * 4, [1_001_100, 1_001_200, 1_001_300, 1_001_400], [1, 0, 1, -1])}
+    bs = open_ergb(write_ergb(tmp_path / "bs", "bs_ergb", 3, events=ev), "bs_ergb")
+    hs = open_ergb(write_ergb(tmp_path / "hs", "hs_ergb", 3, events=ev), "hs_ergb")
+    assert bs.event_file(1).name == "000001.npz"
+    assert hs.event_file(1).name == "000002.npz"  # HS: file n holds frames n-1 -> n
+    for seq in (bs, hs):
+        e = seq.events_between(1)
+        assert e["x"].tolist() == [3, 7] and e["y"].tolist() == [2, 2]
+        assert e["polarity"].tolist() == [1, 0]
+        assert e["t"].tolist() == [1_001_100_000, 1_001_200_000]  # µs -> ns
+        e0 = seq.events_between(0)
+        assert e0["x"].tolist() == [0] and e0["t"].tolist() == [1_000_010_000]
+
+
+def test_hs_extra_frames_ignored(tmp_path):
+    root = write_ergb(tmp_path / "hs", "hs_ergb", 3)
+    cv2.imwrite(str(root / "images_corrected" / "000003.png"), _frame(3))
+    assert len(open_ergb(root, "hs_ergb")) == 3  # frame times decide
+
+
+def test_known_broken_skipped(tmp_path):
+    # HS-ERGB 'confetti' file 14 is on the list: interval 13 reads empty
+    seq = open_ergb(write_ergb(tmp_path / "confetti", "hs_ergb", 16), "hs_ergb")
+    assert 14 in KNOWN_BROKEN["hs_ergb"]["confetti"]
+    (seq.root / "events_aligned" / "000014.npz").write_bytes(b"garbage")
+    assert seq.is_skipped(13) and not seq.is_skipped(12)
+    assert seq.events_between(13).shape == (0,) and seq.skipped == [14]
+    assert seq.events_between(12).shape == (1,)
+    # an explicit list replaces the default one
+    seq2 = open_ergb(seq.root, "hs_ergb", known_broken={})
+    with pytest.raises(ErgbError, match="000014.npz: corrupted"):
+        seq2.events_between(13)
+
+
+def test_corrupted_files_clear_errors(tmp_path):
+    root = write_ergb(tmp_path / "s", "bs_ergb", 4)
+    (root / "events" / "000001.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    seq = open_ergb(root, "bs_ergb")
+    with pytest.raises(ErgbError, match=r"events/000001.npz: corrupted event file"):
+        seq.events_between(1)
+    np.savez(root / "events" / "000002.npz", x=np.zeros(2, np.uint16), y=np.zeros(2, np.uint16))
+    with pytest.raises(ErgbError, match="000002.npz: no key.s. timestamp, polarity"):
+        seq.events_between(2)
+    np.savez(root / "events" / "000000.npz", x=np.zeros(2, np.uint16), y=np.zeros(1, np.uint16),
+             timestamp=np.zeros(2), polarity=np.zeros(2))
+    with pytest.raises(ErgbError, match="different lengths"):
+        seq.events_between(0)
+    (root / "images" / "000003.png").write_bytes(b"\x89PNG broken")
+    with pytest.raises(ErgbError, match="000003.png: not a readable PNG"):
+        seq.image(3)
+    (root / "images" / "timestamp.txt").write_text("1000\nabc\n")
+    with pytest.raises(ErgbError, match=r"timestamp.txt:2: not a time stamp"):
+        open_ergb(root, "bs_ergb")
+    with pytest.raises(ErgbError, match="no images_corrected/"):
+        open_ergb(root, "hs_ergb")
+
+
+def test_packetize():
+    ev = make_events([1, 2, 3, 4], [0] * 4, [1] * 4, [0, 999_999, 1_000_000, 3_500_000])
+    assert [p["x"].tolist() for p in packetize(ev, 1_000_000)] == [[1, 2], [3], [4]]
+    assert packetize(ev[:0], 1_000_000) == []
+
+
+def test_source_streams_events_and_frames(tmp_path):
+    rng = np.random.default_rng(0)
+    ev = {}
+    for i in range(3):
+        n = 500
+        t = np.sort(rng.integers(1_000_000 + i * 1000, 1_000_000 + (i + 1) * 1000, n))
+        ev[i] = (rng.integers(0, W * 32, n), rng.integers(0, H * 32, n), t, rng.integers(0, 2, n))
+    root = write_ergb(tmp_path / "s", "bs_ergb", 4, events=ev)
+    assert detect_layout(root) == "bs_ergb"
+    seq = open_ergb(root, "bs_ergb")
+    want = np.concatenate([seq.events_between(i) for i in range(3)])
+    with open_source(root) as src:
+        assert isinstance(src, DatasetSource)
+        assert [t.name for t in src.topics] == [EVENT_TOPIC, IMAGE_TOPIC]
+        assert [t.name for t in src.event_topics] == [EVENT_TOPIC]
+        dec = StreamDecoder(strict=True)
+        got, frames, last = [], [], -1
+        for topic, msgtype, t, msg in src.messages():
+            assert t >= last
+            last = t
+            if topic == IMAGE_TOPIC:
+                frames.append(t)
+                continue
+            assert msg.encoding == "mono" and msg.width == W
+            got.append(dec.decode_message(msg).events)
+    got = np.concatenate(got)
+    assert np.array_equal(got, want)
+    assert frames == [seq.image_time_ns(i) for i in range(4)]
+    assert dec.lost_messages == 0
+    with pytest.raises(ErgbError, match="no images_corrected/"):  # wrong layout named
+        open_source(f"dataset:hs_ergb:{root}")
+
+
+def write_sim_as_ergb(root: Path, layout: str, res) -> Path:
+    """A simulator result in an ERGB layout: its frames, and its events ×32 per interval."""
+    ft_us = res.frame_times_ns // 1000
+    ev = {}
+    for i in range(len(ft_us) - 1):
+        lo, hi = np.searchsorted(res.events["t"], res.frame_times_ns[i:i + 2])
+        e = res.events[lo:hi]
+        ev[i] = (e["x"].astype(np.int64) * 32, e["y"].astype(np.int64) * 32, e["t"] // 1000,
+                 e["polarity"])
+    img_dir = {"bs_ergb": "images", "hs_ergb": "images_corrected"}[layout]
+    write_ergb(root, layout, len(ft_us), events=ev)
+    for k, f in enumerate(res.frames):
+        cv2.imwrite(str(root / img_dir / f"{k:06d}.png"), f[..., ::-1])
+    (root / img_dir / "timestamp.txt").write_text("".join(f"{t}\n" for t in ft_us))
+    return root
+
+
+def test_teto_track_runs_on_an_ergb_sequence(tmp_path):
+    from teto_ros.commands.track import run_track
+    from teto_ros.io.bags import open_bag
+    from teto_ros.sim import make_scene, simulate
+
+    res = simulate(make_scene("ego_objects", 160, 120, seed=1), 0.3)
+    root = write_sim_as_ergb(tmp_path / "seq", "hs_ergb", res)
+    small = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_events=3_000,
+                 max_tracks=16)
+    s = run_track(root, tmp_path / "out.mcap", progress=False, overrides=small, rate=30.0)
+    assert s["event_topic"] == EVENT_TOPIC and s["image_topic"] == IMAGE_TOPIC
+    n_in = len(res.events[(res.events["t"] >= res.frame_times_ns[0])
+                          & (res.events["t"] < res.frame_times_ns[-1])])
+    assert s["events_in"] == n_in and s["lost_messages"] == 0
+    assert 7 <= s["outputs"] <= 9
+    with open_bag(tmp_path / "out.mcap") as r:
+        assert r.topic("/tracker_node/flow").count == s["outputs"]
