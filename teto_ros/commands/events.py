@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from teto_ros.commands import partial
 from teto_ros.io.bags import BagReader, TopicInfo, UnknownTopicError, open_bag
 
 __all__ = ["register", "EventStats", "event_stats", "pick_event_topic"]
@@ -188,7 +189,8 @@ def event_stats(
         stats = EventStats()
         seq_prev = None
         my_lost = 0
-        for _topic, _type, t_log, msg in reader.messages([info.name], start_ns, stop_ns):
+        stream = reader.messages([info.name], start_ns, stop_ns, on_error="skip")
+        for _topic, _type, t_log, msg in stream:
             stats.add_message(msg, t_log)
             seq = getattr(msg, "seq", None)
             if seq is not None:
@@ -204,6 +206,8 @@ def event_stats(
             lost = stats.faults.get("lost_messages", my_lost)
         out = stats.as_dict(lost_messages=int(lost))
         out.update({"bag": str(reader.path), "topic": info.name, "msgtype": info.msgtype})
+        read_counts = None if max_messages is not None else {info.name: stats.messages}
+        out["read"] = reader.read_report(read_counts)
         return out
     finally:
         if own:
@@ -232,7 +236,8 @@ def _cmd_stats(args) -> int:
         print(json.dumps(d, sort_keys=False))
     else:
         _print_human(d, sys.stdout)
-    return 0
+    sys.stdout.flush()
+    return partial.finish(d["read"], args.allow_partial, "events stats")
 
 
 def register(sub) -> None:
@@ -243,4 +248,5 @@ def register(sub) -> None:
     s.add_argument("--topic", default=None, help="event topic (default: the only event topic)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--max-messages", type=int, default=None, help="stop after this many messages")
+    partial.add_allow_partial(s)
     s.set_defaults(func=_cmd_stats)

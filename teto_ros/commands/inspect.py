@@ -13,6 +13,7 @@ import json
 import sys
 from typing import Any
 
+from teto_ros.commands import partial
 from teto_ros.io.bags import BagReader, open_bag
 
 __all__ = ["register", "inspect_bag"]
@@ -36,7 +37,7 @@ def _headers_only(reader: BagReader, topic: str) -> dict[str, Any]:
     prev = None
     n = 0
     payload = 0
-    for _t, _type, _tl, msg in reader.messages([topic]):
+    for _t, _type, _tl, msg in reader.messages([topic], on_error="skip"):
         n += 1
         enc = getattr(msg, "encoding", "legacy_event_array")
         if enc not in encodings:
@@ -67,6 +68,7 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
     with open_bag(path) as reader:
         dur_s = reader.duration_ns * 1e-9
         topics = []
+        read_counts: dict[str, int] = {}
         for t in reader.topics:
             entry: dict[str, Any] = {
                 "name": t.name,
@@ -94,9 +96,10 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
                             "event_rate_hz", "lost_messages", "faults", "fault_count", "payload_bytes",
                         )
                     }  # fmt: skip
+                    read_counts[t.name] = st["messages"]
                 else:
                     ev = _headers_only(reader, t.name)
-                    ev.pop("messages")
+                    read_counts[t.name] = ev.pop("messages")
                 entry["events"] = ev
             topics.append(entry)
         return {
@@ -104,6 +107,7 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
             "storage": reader.storage,
             "size_bytes": _size(reader.path),
             "truncated": reader.truncated,
+            "read": reader.read_report(read_counts),
             "messages": reader.message_count,
             "start_ns": reader.start_ns,
             "end_ns": reader.end_ns,
@@ -180,7 +184,9 @@ def _cmd(args) -> int:
         print(json.dumps(d))
     else:
         _print_human(d, sys.stdout)
-    return 0
+    sys.stdout.flush()
+    # inspect describes what is there: damage is reported, never an error
+    return partial.finish(d["read"], True, "inspect")
 
 
 def register(sub) -> None:

@@ -25,6 +25,7 @@ from typing import Any
 
 import yaml
 
+from teto_ros.commands import partial
 from teto_ros.motion.pipeline import PARAMS, PipelineConfig, TrackingPipeline
 from teto_ros.nodes import conversions as cv
 
@@ -191,8 +192,10 @@ def run_track(
         next_diag = None
         diag_prev = None
         n_out = 0
+        read_counts = dict.fromkeys(topics, 0)
         try:
-            for tname, _, _, msg in reader.messages(topics):
+            for tname, _, _, msg in reader.messages(topics, on_error="skip"):
+                read_counts[tname] += 1
                 if bar is not None:
                     bar.update(1)
                 if tname == img_topic:
@@ -236,6 +239,7 @@ def run_track(
                 raise ValueError(f"{reader.path}: no output was produced from {ev.name}: "
                                  f"{stats['events_in']} events in {stats['messages']} messages{why}")
             counts = obag.writer.counts
+            read = reader.read_report(read_counts if max_outputs is None else None)
             out_path = obag.close()
             video_path = composer.close() if composer is not None else None
         except BaseException:
@@ -263,6 +267,7 @@ def run_track(
         "wall_s": wall,
         "outputs_per_s_wall": n_out / wall if wall > 0 else None,
         "latency_ms": {k: stats[f"latency_{k}"] for k in ("stack", "estimate", "mask", "render", "total")},
+        "read": read,
     }
 
 
@@ -280,7 +285,8 @@ def _run(args) -> int:
               f"{s['event_topic']} -> {s['out']}" + (f", video {s['video']}" if s["video"] else ""))
         print(f"  {s['events_in']} events, {s['outputs_per_s_wall']:.1f} outputs/s wall, estimate p50 "
               f"{s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages {s['lost_messages']}")
-    return 0
+    sys.stdout.flush()
+    return partial.finish(s["read"], args.allow_partial, "track")
 
 
 def register(sub) -> None:
@@ -299,4 +305,5 @@ def register(sub) -> None:
     p.add_argument("--max-outputs", type=int, help="stop after this many outputs")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    partial.add_allow_partial(p)
     p.set_defaults(func=_run)

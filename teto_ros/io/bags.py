@@ -227,6 +227,8 @@ class _McapSource:
 
         self.path = path
         self.truncated = False
+        #: what could not be read: dicts with file, reason, byte offset, bytes_unread
+        self.damage: list[dict] = []
         try:
             self._fh = open(path, "rb")
             magic = self._fh.read(8)
@@ -314,6 +316,7 @@ class _McapSource:
         """Every readable message, linearly; a damaged tail sets ``truncated``."""
         it = self._linear_iter()
         n = 0
+        good_pos = 0
         while True:
             try:
                 item = next(it)
@@ -326,11 +329,22 @@ class _McapSource:
                         f"{self.path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})"
                     ) from exc
                 self.truncated = True
+                size = self.path.stat().st_size
+                self.damage.append({
+                    "file": str(self.path),
+                    "reason": f"damaged or cut-off MCAP tail ({type(exc).__name__}: {exc})",
+                    "offset": int(good_pos),
+                    "bytes_unread": int(max(0, size - good_pos)),
+                    "messages_read": n,
+                })
                 return
             n += 1
+            good_pos = self._fh.tell()
             yield item
 
-    def messages(self, conns: Sequence[_Conn], start, stop) -> Iterator[tuple[_Conn, int, bytes]]:
+    def messages(
+        self, conns: Sequence[_Conn], start, stop, skip: bool = False
+    ) -> Iterator[tuple[_Conn, int, bytes]]:
         by_id = {c.handle.id: c for c in conns}
         topics = sorted({c.topic for c in conns})
         if self._linear and not self._ordered:
@@ -348,8 +362,10 @@ class _McapSource:
             it = make_reader(fh).iter_messages(
                 topics=topics, starting_at=start, ending_before=stop, log_time_order=True
             )
+        n = 0
         try:
             for _schema, channel, message in it:
+                n += 1
                 conn = by_id.get(channel.id)
                 if conn is None:
                     continue
@@ -364,7 +380,10 @@ class _McapSource:
         except Exception as exc:
             if self.truncated:
                 return  # the damaged tail found when opening
-            raise BagFormatError(f"{self.path}: corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
+            reason = f"corrupt MCAP data ({type(exc).__name__}: {exc})"
+            if not skip:
+                raise BagFormatError(f"{self.path}: {reason}") from exc
+            self.damage.append(_stop_record(self.path, reason, n))
         finally:
             fh.close()
 
@@ -384,6 +403,7 @@ class _Rosbag2Source:
         from rosbags.rosbag2 import Reader
 
         self.path = path
+        self.damage: list[dict] = []
         try:
             self._reader = Reader(path)
             self._reader.open()
@@ -409,15 +429,20 @@ class _Rosbag2Source:
                 )
             )
 
-    def messages(self, conns, start, stop):
+    def messages(self, conns, start, stop, skip: bool = False):
         by_id = {c.handle.id: c for c in conns}
+        n = 0
         try:
             for conn, t, data in self._reader.messages(connections=[c.handle for c in conns], start=start, stop=stop):
+                n += 1
                 yield by_id[conn.id], t, data
         except BagError:
             raise
         except Exception as exc:
-            raise BagFormatError(f"{self.path}: corrupt bag data ({type(exc).__name__}: {exc})") from exc
+            reason = f"corrupt bag data ({type(exc).__name__}: {exc})"
+            if not skip:
+                raise BagFormatError(f"{self.path}: {reason}") from exc
+            self.damage.append(_stop_record(self.path, reason, n))
 
     def close(self):
         r = getattr(self, "_reader", None)
@@ -434,6 +459,7 @@ class _Ros1Source:
         from rosbags.rosbag1 import Reader
 
         self.path = path
+        self.damage: list[dict] = []
         try:
             self._reader = Reader(path)
             self._reader.open()
@@ -455,13 +481,18 @@ class _Ros1Source:
             for c in r.connections
         ]
 
-    def messages(self, conns, start, stop):
+    def messages(self, conns, start, stop, skip: bool = False):
         by_id = {c.handle.id: c for c in conns}
+        n = 0
         try:
             for conn, t, data in self._reader.messages(connections=[c.handle for c in conns], start=start, stop=stop):
+                n += 1
                 yield by_id[conn.id], t, data
         except Exception as exc:
-            raise BagFormatError(f"{self.path}: corrupt ROS 1 bag data ({type(exc).__name__}: {exc})") from exc
+            reason = f"corrupt ROS 1 bag data ({type(exc).__name__}: {exc})"
+            if not skip:
+                raise BagFormatError(f"{self.path}: {reason}") from exc
+            self.damage.append(_stop_record(self.path, reason, n))
 
     def close(self):
         r = getattr(self, "_reader", None)
@@ -470,6 +501,12 @@ class _Ros1Source:
                 r.close()
             except Exception:
                 pass
+
+
+def _stop_record(path: Path, reason: str, n: int) -> dict:
+    """A :attr:`BagReader.damage` entry for corrupt data that ended a stream."""
+    return {"file": str(path), "reason": reason + "; reading stopped there", "offset": None,
+            "bytes_unread": None, "messages_read": n}
 
 
 def _sniff(path: Path) -> str:
@@ -500,8 +537,36 @@ def _open_file(path: Path):
     return _Ros1Source(path)
 
 
-def _open_dir(path: Path) -> tuple[list, dict]:
-    """Storage sources of a rosbag2 directory, plus the metadata topics' QoS (by topic)."""
+def _meta_list(info: dict, key: str, meta_path: Path) -> list:
+    """``info[key]`` of a rosbag2 metadata mapping as a list (missing/empty: ``[]``).
+
+    Raises:
+        BagFormatError: the key holds something other than a list, naming file and key.
+    """
+    value = info.get(key)
+    if value is None or value == "":
+        return []
+    if not isinstance(value, list):
+        raise BagFormatError(
+            f"{meta_path}: invalid rosbag2 metadata: {key} must be a list, "
+            f"got {type(value).__name__}"
+        )
+    return value
+
+
+def _expected_counts(info: dict) -> dict[str, int]:
+    """Message counts per topic that ``metadata.yaml`` claims (entries it cannot read: none)."""
+    out: dict[str, int] = {}
+    for t in info.get("topics_with_message_count") or []:
+        try:
+            out[str(t["topic_metadata"]["name"])] = int(t["message_count"])
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
+
+
+def _open_dir(path: Path) -> tuple[list, dict, dict]:
+    """Storage sources of a rosbag2 directory, the metadata topics' QoS and message counts."""
     meta_path = path / "metadata.yaml"
     info: dict = {}
     if meta_path.exists():
@@ -515,17 +580,17 @@ def _open_dir(path: Path) -> tuple[list, dict]:
     storage_id = str(info.get("storage_identifier") or "")
     compression = str(info.get("compression_mode") or "").lower()
     meta_qos = {}
-    for t in info.get("topics_with_message_count") or []:
+    for t in _meta_list(info, "topics_with_message_count", meta_path):
         try:
             md = t["topic_metadata"]
             meta_qos[md["name"]] = _parse_qos_text(md.get("offered_qos_profiles", ""))
         except (KeyError, TypeError):
             continue
     if info and storage_id == "sqlite3" or (info and compression not in ("", "none")):
-        return [_Rosbag2Source(path)], meta_qos
+        return [_Rosbag2Source(path)], meta_qos, _expected_counts(info)
     # mcap, empty or unknown storage identifier, or no metadata.yaml: open the files themselves
     files: list[Path] = []
-    for rel in info.get("relative_file_paths") or []:
+    for rel in _meta_list(info, "relative_file_paths", meta_path):
         p = path / Path(str(rel)).name
         if p.exists():
             files.append(p)
@@ -545,7 +610,7 @@ def _open_dir(path: Path) -> tuple[list, dict]:
         for s in sources:
             s.close()
         raise
-    return sources, meta_qos
+    return sources, meta_qos, _expected_counts(info)
 
 
 class BagReader:
@@ -564,8 +629,13 @@ class BagReader:
             path = path.parent  # the bag directory was meant
         self.path = path
         meta_qos: dict = {}
+        #: message counts by topic as metadata.yaml claims them (empty without one)
+        self.expected_counts: dict[str, int] = {}
+        #: messages skipped by ``messages(on_error="skip")``, by topic, and the first reason each
+        self.skipped: dict[str, int] = {}
+        self.skip_reasons: dict[str, str] = {}
         if path.is_dir():
-            self._sources, meta_qos = _open_dir(path)
+            self._sources, meta_qos, self.expected_counts = _open_dir(path)
         else:
             self._sources = [_open_file(path)]
         self.storage = self._sources[0].storage
@@ -662,8 +732,47 @@ class BagReader:
                 f"{self.path}: cannot deserialise a {msgtype} message ({type(exc).__name__}: {exc})"
             ) from exc
 
+    # -- damage
+    @property
+    def damage(self) -> list[dict]:
+        """What the storage files could not give: one dict per damaged file or stop.
+
+        Keys: ``file``, ``reason``, ``offset`` (byte where reading stopped, or None),
+        ``bytes_unread`` (or None) and ``messages_read`` (messages before the damage).
+        """
+        return [d for src in self._sources for d in src.damage]
+
+    def read_report(self, read_counts: dict[str, int] | None = None) -> dict[str, Any]:
+        """What a pass over the bag could not read, for commands to print and put in JSON.
+
+        Args:
+            read_counts: messages read per topic by the caller (compared with the counts that
+                ``metadata.yaml`` claims, where it has them).
+
+        Returns:
+            ``{"complete", "truncated", "damage", "skipped_messages", "skip_reasons",
+            "missing_messages"}``; ``complete`` is False when anything was cut off, skipped
+            or missing.
+        """
+        missing: dict[str, int] = {}
+        if read_counts is not None:
+            for topic, n in read_counts.items():
+                exp = self.expected_counts.get(topic)
+                if exp is not None and exp > n + self.skipped.get(topic, 0):
+                    missing[topic] = exp - n - self.skipped.get(topic, 0)
+        damage = self.damage
+        skipped = {k: v for k, v in self.skipped.items() if v}
+        return {
+            "complete": not (self.truncated or damage or skipped or missing),
+            "truncated": bool(self.truncated),
+            "damage": damage,
+            "skipped_messages": skipped,
+            "skip_reasons": dict(self.skip_reasons),
+            "missing_messages": missing,
+        }
+
     # -- streaming
-    def _iter(self, topics, start_ns, stop_ns) -> Iterator[tuple[_Conn, int, bytes]]:
+    def _iter(self, topics, start_ns, stop_ns, skip=False) -> Iterator[tuple[_Conn, int, bytes]]:
         if isinstance(topics, str):
             topics = [topics]
         if topics is not None:
@@ -678,7 +787,7 @@ class BagReader:
         for src in self._sources:
             conns = [c for c in src.conns if topics is None or c.topic in wanted]
             if conns:
-                streams.append(src.messages(conns, start_ns, stop_ns))
+                streams.append(src.messages(conns, start_ns, stop_ns, skip=skip))
         if len(streams) == 1:
             return streams[0]
         return heapq.merge(*streams, key=lambda item: item[1])
@@ -688,11 +797,32 @@ class BagReader:
         topics: Iterable[str] | str | None = None,
         start_ns: int | None = None,
         stop_ns: int | None = None,
+        on_error: str = "raise",
     ) -> Iterator[tuple[str, str, int, Any]]:
-        """Stream ``(topic, msgtype, t_log_ns, msg)`` in log-time order; ``start_ns`` <= t < ``stop_ns``."""
-        it = self._iter(topics, start_ns, stop_ns)
+        """Stream ``(topic, msgtype, t_log_ns, msg)`` in log-time order.
+
+        Only messages with ``start_ns`` <= t < ``stop_ns`` come. ``on_error="skip"``: a message that does not deserialise is skipped and counted in
+        ``skipped`` (by topic, first reason in ``skip_reasons``), and corrupt storage data
+        ends the stream quietly, recorded in :attr:`damage`; "raise" (default) raises
+        :class:`BagFormatError` for both.
+        """
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+        skip = on_error == "skip"
+        it = self._iter(topics, start_ns, stop_ns, skip=skip)
         for conn, t, data in it:
-            yield conn.topic, conn.msgtype, t, self.deserialize(data, conn.msgtype)
+            if not skip:
+                yield conn.topic, conn.msgtype, t, self.deserialize(data, conn.msgtype)
+                continue
+            try:
+                msg = self.deserialize(data, conn.msgtype)
+            except UnknownTypeError:
+                raise
+            except BagFormatError as exc:
+                self.skipped[conn.topic] = self.skipped.get(conn.topic, 0) + 1
+                self.skip_reasons.setdefault(conn.topic, f"{exc} (log time {t} ns)")
+                continue
+            yield conn.topic, conn.msgtype, t, msg
 
     def raw_messages(
         self,
