@@ -151,7 +151,7 @@ def test_buffer_kinds_misaligned_strided_readonly(backend):
 def test_time_base_out_of_range(backend):
     for enc in ("evt3", "libcaer_cmp", "libcaer", "mono"):
         d = make_decoder(enc, 64, 64, backend)
-        with pytest.raises(DecodeError, match="time_base .* outside the int64"):
+        with pytest.raises(DecodeError, match=r"time_base .* beyond 2\^62 ns: event times would"):
             d.decode(words(0x8000, 0x6001), 1 << 63)
     # StreamDecoder counts it and carries on
     from types import SimpleNamespace as NS

@@ -65,12 +65,12 @@ def test_sync_drops_until_time_high_then_low():
     assert out.events.tolist() == [(4, 3, 1, ((2 << 12) + 9) * 1000)]
 
 
-def test_rollover_tolerance_and_state_across_messages():
+def test_rollover_threshold_and_state_across_messages():
     d = Evt3Decoder(64, 64)
     a = d.decode(words(TH(4090), TL(1), AY(1), AX(1, 1)))
-    # goes back by 5 (< tolerance): no rollover, time goes backwards (counted, kept)
+    # goes back by 5 (< 2048): no rollover, time goes backwards (counted, kept)
     b = d.decode(words(TH(4085), AX(2, 1)))
-    # next message: back by much more than 10 -> one rollover
+    # next message: back by 4082 >= 2048 -> one rollover
     c = d.decode(words(TH(3), AX(3, 1), TL(0), AX(4, 1)))
     assert a.events["t"].tolist() == [((4090 << 12) + 1) * 1000]
     assert b.events["t"].tolist() == [((4085 << 12) + 1) * 1000]

@@ -57,7 +57,9 @@ class DecodeError(ValueError):
 BACKENDS = ("auto", "numba", "numpy")
 #: backend used when a decoder is made with ``backend=None`` (env ``TETO_DECODE_BACKEND``)
 DEFAULT_BACKEND = os.environ.get("TETO_DECODE_BACKEND", "auto")
-_I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
+#: |time_base| limit: 2^62 ns (146 years) leaves int64 room for the offsets a decoder adds
+#: (libcaer: 2^31 µs per in-message rollover), so event times never wrap
+TIME_BASE_LIMIT = 1 << 62
 KERNEL_FAULTS = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
                  "time_backwards", "invalid_events")   # order of the numba kernels' fault array
 
@@ -86,12 +88,23 @@ def resolve_backend(backend: str | None, encoding: str) -> str:
 
 
 def check_time_base(time_base, encoding: str) -> int:
-    """``int(time_base)``; DecodeError when it does not fit int64 nanoseconds (a uint64
-    EventPacket field beyond 2^63 - 1 is not a usable time)."""
+    """``int(time_base)``, checked against :data:`TIME_BASE_LIMIT`.
+
+    Args:
+        time_base: the message's ``time_base`` (ns).
+        encoding: for the error message.
+
+    Returns:
+        The time base as an int.
+
+    Raises:
+        DecodeError: ``|time_base|`` is 2^62 ns or more (a uint64 field near 2^64, or one so
+            close to the int64 limit that event times would wrap).
+    """
     tb = int(time_base)
-    if not _I64_MIN <= tb <= _I64_MAX:
-        raise DecodeError(f"time_base {tb} outside the int64 ns range", encoding=encoding,
-                          kind="bad_time_base")
+    if not -TIME_BASE_LIMIT < tb < TIME_BASE_LIMIT:
+        raise DecodeError(f"time_base {tb} ns is beyond 2^62 ns: event times would overflow "
+                          "int64", encoding=encoding, kind="bad_time_base")
     return tb
 
 

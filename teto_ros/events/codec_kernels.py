@@ -3,7 +3,7 @@
 Imported lazily by :func:`load` (so ``import teto_ros.events.codecs`` does not pay for numba);
 the numpy decoders in :mod:`.evt3` / :mod:`.libcaer` are the fallback when numba is missing or
 fails to load. The kernels implement exactly the semantics of the per-word reference decoders
-in :mod:`.reference` (sync, rollover tolerance, triggers, reserved words, geometry filter,
+in :mod:`.reference` (sync, rollover threshold, triggers, reserved words, geometry filter,
 fault counting, state across messages) and are tested against them.
 
 Why numba: the numpy decoders need tens of numpy calls per ~1 ms packet (~4-5 k events), so
@@ -122,7 +122,7 @@ def _build():
             typ = w >> 12
             if typ == 8:
                 h = w & 0xFFF
-                if h < high and high - h > 10:
+                if high - h >= 2048:                       # evt3.ROLLOVER_MIN_DROP
                     roll += 1
                 high = h
                 seen_high = 1
@@ -200,7 +200,7 @@ def _build():
                     oob += 1
             elif typ == 8:                                 # TIME_HIGH
                 h = w & 0xFFF
-                if h < high and high - h > 10:
+                if high - h >= 2048:                       # evt3.ROLLOVER_MIN_DROP
                     roll += 1
                 high = h
                 seen_high = 1

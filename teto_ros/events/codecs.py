@@ -42,7 +42,7 @@ StreamDecoder behaviour, per message:
 
 | encoding | counted when |
 | --- | --- |
-| evt3 | a CD event is earlier than the previous CD event of the topic (TIME_HIGH stepping back within the 10-unit rollover tolerance, TIME_LOW stepping back) |
+| evt3 | a CD event is earlier than the previous CD event of the topic (TIME_HIGH stepping back by less than 2048, i.e. not a rollover; TIME_LOW stepping back) |
 | libcaer_cmp | a CD event is earlier than the previous one (inside the message or against the previous message's last event) |
 | libcaer | a message's first event is earlier than the previous message's last event (decreases inside a message are rollovers: +2^31 us) |
 | mono, trigger | an event is earlier than the previous one (also across messages) |

@@ -9,7 +9,10 @@ Decoder semantics (identical in :mod:`teto_ros.events.reference`):
   TIME_HIGH followed (later, possibly in a later message) by a TIME_LOW. Time words before that
   point still update the clock. Dropped words are counted as ``unsynced_words``.
 - ``t_us = rollovers * 2^24 + (high << 12) + low``; a TIME_HIGH smaller than the previous one by
-  more than 10 counts one rollover; a smaller one within the tolerance sets the high bits anyway.
+  at least ``ROLLOVER_MIN_DROP`` (2048, half the 12-bit range: the wrapped step forward is then at
+  most 2048 units, the encoder's largest step) counts one rollover; a smaller step back sets the
+  high bits anyway (time goes back: a sensor restart, a bit error or a corrupted word is never
+  read as 16.8 s of time passing).
 - ADDR_Y sets y; ADDR_X emits (x, y, polarity bit 11); VECT_BASE_X sets base x and polarity;
   VECT_12 / VECT_8 emit base_x + i for each set bit i, then base_x += 12 / 8 (uint16 wrap);
   EXT_TRIGGER emits a trigger (edge bit 0, channel bits 11..8) at the current time.
@@ -17,7 +20,7 @@ Decoder semantics (identical in :mod:`teto_ros.events.reference`):
   (0x1, 0x9, 0xB, 0xC, 0xD) are ignored and counted as ``reserved_words``.
 - Events with x >= width or y >= height are discarded and counted as ``out_of_bounds``.
 - "Time going backwards" for evt3: a CD event whose time is smaller than the previous CD event's
-  time (also across messages). That happens with TIME_HIGH steps back within the tolerance or
+  time (also across messages). That happens with TIME_HIGH steps back of less than 2048 or
   TIME_LOW going back; the events are KEPT (as the sensor reported them) and counted as
   ``time_backwards``.
 - ``t_ns = time_base + 1000 * t_us`` (time_base is 0 for evt3 in practice).
@@ -37,7 +40,8 @@ from .types import EVENT_DTYPE, TRIGGER_DTYPE
 ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8 = 0x0, 0x2, 0x3, 0x4, 0x5
 TIME_LOW, TIME_HIGH, EXT_TRIGGER = 0x6, 0x8, 0xA
 RESERVED_TYPES = (0x1, 0x9, 0xB, 0xC, 0xD)
-ROLLOVER_TOLERANCE = 10
+#: a TIME_HIGH this much below the previous one is a rollover; a smaller drop is time going back
+ROLLOVER_MIN_DROP = 2048
 _IGNORED = 0x7  # CONTINUED_4: used to blank words dropped before sync
 
 _LUT_INC = np.zeros(16, np.int32)
@@ -319,7 +323,7 @@ class Evt3Decoder:
             prev = np.empty(hv.shape[0], np.int64)
             prev[0] = self.high_raw
             prev[1:] = hv[:-1]
-            rolls = self.rollovers + np.cumsum(hv < prev - ROLLOVER_TOLERANCE, dtype=np.int32).astype(np.int64)
+            rolls = self.rollovers + np.cumsum(prev - hv >= ROLLOVER_MIN_DROP, dtype=np.int32).astype(np.int64)
             hfull[1:] = (rolls << 24) + (hv << 12)
             self.high_raw = int(hv[-1])
             self.rollovers = int(rolls[-1])

@@ -54,7 +54,7 @@ class Evt3ReferenceDecoder:
             typ = w >> 12
             if typ == 0x8:
                 h = w & 0xFFF
-                if h < self.high_raw and self.high_raw - h > 10:
+                if self.high_raw - h >= 2048:  # evt3.ROLLOVER_MIN_DROP
                     self.rollovers += 1
                 self.high_raw = h
                 self.seen_high = True

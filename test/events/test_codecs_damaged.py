@@ -1,0 +1,89 @@
+"""Decoders on damaged streams: restarts and corrupted time words are never read as clock
+rollovers, time arithmetic never wraps (issue 10, item 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teto_ros.events.codecs import Evt3Decoder, Evt3Encoder, StreamDecoder
+from teto_ros.events.reference import Evt3ReferenceDecoder
+from teto_ros.events.types import make_events
+from teto_ros.io import msgs
+
+pytestmark = pytest.mark.usefixtures("decode_backend")
+
+
+def words(*ws) -> bytes:
+    return np.array(ws, "<u2").tobytes()
+
+
+def TH(v):
+    return 0x8000 | v
+
+
+def TL(v):
+    return 0x6000 | v
+
+
+def AX(x, p=1):
+    return 0x2000 | (p << 11) | x
+
+
+AY = 0x0000 | 1
+
+
+def test_time_high_dropping_less_than_half_the_range_is_no_rollover():
+    for drop in (11, 100, 2047):
+        d, ref = Evt3Decoder(64, 64), Evt3ReferenceDecoder(64, 64)
+        pay = words(TH(3000), TL(5), AY, AX(1), TH(3000 - drop), AX(2))
+        out, r = d.decode(pay), ref.decode(pay)
+        assert out.events["t"].tolist() == r.events["t"].tolist() == [
+            ((3000 << 12) + 5) * 1000, (((3000 - drop) << 12) + 5) * 1000]
+        assert out.faults["time_backwards"] == r.faults["time_backwards"] == 1
+    d = Evt3Decoder(64, 64)  # a drop of 2048 or more is a rollover (wrapped step <= 2048)
+    out = d.decode(words(TH(3000), TL(5), AY, AX(1), TH(3000 - 2048), AX(2)))
+    assert out.events["t"].tolist()[1] == ((1 << 24) + ((3000 - 2048) << 12) + 5) * 1000
+    assert out.faults["time_backwards"] == 0
+
+
+def _stream(n_packets, restart_every):
+    """1 ms evt3 packets of 0.3 s data whose sensor clock restarts every ``restart_every``."""
+    pk = []
+    per = 200
+    enc = Evt3Encoder()
+    for i in range(n_packets):
+        if i % restart_every == 0:
+            enc = Evt3Encoder()
+        j = i % restart_every
+        t = (j * 1_000_000 + np.arange(per) * 5_000).astype(np.int64)
+        pk.append(enc.encode(make_events(np.arange(per) % 64, np.arange(per) % 48,
+                                         np.arange(per) % 2, t)))
+    return pk
+
+
+def test_restarting_sensor_clock_counts_faults_and_no_rollovers():
+    sd = StreamDecoder()
+    t_max = 0
+    for i, p in enumerate(_stream(300, 50)):
+        out = sd.decode_message(msgs.event_packet(p, 64, 48, "evt3", seq=i))
+        if out.events.shape[0]:
+            t_max = max(t_max, int(out.events["t"].max()))
+    assert sd.decoder.rollovers == 0
+    assert t_max < 50_000_000  # every segment is 50 ms of sensor time (was 84 s)
+    assert sd.faults["time_backwards"] == 5  # one per restart
+
+
+def test_time_base_near_the_int64_limit_is_a_bad_message_not_a_wrap():
+    ev = make_events([1, 2], [1, 1], [1, 0], [0, 1000])
+    from teto_ros.events.codecs import encode_libcaer
+    for tb in ((1 << 63) - 1000, 1 << 62, (1 << 64) - 1):
+        sd = StreamDecoder()
+        msg = msgs.event_packet(encode_libcaer(ev, 0), 64, 48, "libcaer", time_base=tb)
+        out = sd.decode_message(msg)
+        assert out.events.shape[0] == 0 and sd.faults["bad_message"] == 1
+    sd = StreamDecoder()  # the largest accepted time base decodes without wrapping
+    tb = (1 << 62) - 1
+    out = sd.decode_message(msgs.event_packet(encode_libcaer(ev, 0), 64, 48, "libcaer",
+                                              time_base=tb))
+    assert out.events["t"].tolist() == [tb, tb + 1000]
