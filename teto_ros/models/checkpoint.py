@@ -19,6 +19,8 @@ strictly into :class:`teto_ros.models.alltracker.AllTracker` without conversion.
 from __future__ import annotations
 
 import os
+import pickle
+import re
 from pathlib import Path
 
 import torch
@@ -91,7 +93,29 @@ def _load(path: str | os.PathLike, map_location="cpu"):
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # unpickling errors, truncated files, non-tensor objects
-        raise CheckpointError(f"{path}: cannot be read as a weights-only torch file ({type(exc).__name__}: {exc})") from exc
+        raise CheckpointError(f"{path}: {_refusal(exc)}") from None
+
+
+# what torch's weights-only unpickler names when it refuses an object
+_GLOBAL_RE = re.compile(r"unsupported (?:GLOBAL|global:?)\s*(?:GLOBAL\s*)?([\w.]+)", re.I)
+
+
+def _refusal(exc: Exception) -> str:
+    """One line saying why a weights-only load failed.
+
+    torch's message runs to several lines and suggests ``weights_only=False`` ("will likely
+    succeed"), which would run whatever code the file carries: never repeated here.
+    """
+    text = str(exc)
+    if isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" in text:
+        m = _GLOBAL_RE.search(text)
+        what = f"the Python object {m.group(1)}" if m else "a Python object"
+        return (f"refused: the file holds {what}, not only tensors and plain containers; "
+                "a weights-only load never runs such code (use a checkpoint written by "
+                "teto_ros or torch.save of a state dict)")
+    first = text.strip().splitlines()[0] if text.strip() else ""
+    first = first.split(". ")[0]
+    return f"not a readable torch file ({type(exc).__name__}: {first})"
 
 
 def _strip_prefix(sd: dict, prefix: str = "module.") -> dict:
