@@ -147,5 +147,8 @@ def test_events_stats_legacy_dvs_in_ros1_bag(tmp_path, capsys):
     assert (d["events_on"], d["events_off"], d["sum_x"], d["sum_y"]) == (6, 3, 18, 45)
     assert d["sum_t_ns"] == 3 * (10 + 20 + 1_000_000_030)
     assert (d["t_first_ns"], d["t_last_ns"]) == (10, 1_000_000_030)
+    # each message replays the same 1 s: the active span is 3 s (the steps back are the two
+    # time jumps), so 3 ev/s
+    assert d["time_jumps"] == 2 and d["event_span_ns"] == 3 * (1_000_000_030 - 10)
     rc, out, err = _run(["events", "stats", str(tmp_path / "r1.bag")], capsys)
-    assert rc == 0 and "events:    9  (ON 6, OFF 3)" in out and "event rate: 9.0 ev/s" in out
+    assert rc == 0 and "events:    9  (ON 6, OFF 3)" in out and "event rate: 3.0 ev/s" in out

@@ -87,3 +87,25 @@ def test_time_base_near_the_int64_limit_is_a_bad_message_not_a_wrap():
     out = sd.decode_message(msgs.event_packet(encode_libcaer(ev, 0), 64, 48, "libcaer",
                                               time_base=tb))
     assert out.events["t"].tolist() == [tb, tb + 1000]
+
+
+def test_events_stats_span_of_a_restarting_stream(tmp_path, capsys):
+    import json
+
+    from teto_ros import cli
+    from teto_ros.io.bags import BagWriter
+
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        w.add_topic("/ev", "event_camera_msgs/msg/EventPacket")
+        for i, p in enumerate(_stream(300, 50)):
+            w.write("/ev", 10**18 + i * 10**6,
+                    msgs.event_packet(p, 64, 48, "evt3", seq=i, store=w.typestore))
+    assert cli.main(["events", "stats", str(bag), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["time_jumps"] == 5 and d["faults"]["time_backwards"] == 5
+    # six 50 ms segments of 200 events 5 us apart per 1 ms packet: 0.3 s minus the steps
+    # left out at the restarts (was 84 s)
+    assert d["event_span_ns"] == 6 * (50 * 1_000_000 - 1_000_000 + 199 * 5_000)
+    assert d["event_rate_hz"] == pytest.approx(d["events"] / (d["event_span_ns"] * 1e-9))
+    assert d["t_min_ns"] == 0 and d["t_max_ns"] == 49_000_000 + 199 * 5_000

@@ -117,3 +117,22 @@ def test_truncated_mcap_warns_and_exits_incomplete(tmp_path, capsys, repo_root):
     assert rc == 0 and "warning:" in err
     rc, out, err = _run(["inspect", str(bag)], capsys)  # inspect describes: warns, exits 0
     assert rc == 0 and "warning:" in err
+
+
+def test_alternating_encoding_is_warned_about(tmp_path, capsys):
+    pk = _packets(40)
+    bag = tmp_path / "alt"
+    from teto_ros.events.codecs import encode_libcaer_cmp
+
+    with BagWriter(bag) as w:
+        w.add_topic(TOPIC, EV, qos="sensor")
+        ev = make_events([1, 2, 3], [1, 1, 1], [1, 0, 1], [0, 0, 0])
+        for i, p in enumerate(pk):
+            t = T0 + i * 1_000_000
+            enc, pay = ("evt3", p) if i % 2 == 0 else ("libcaer_cmp", encode_libcaer_cmp(ev, 0))
+            w.write(TOPIC, t, msgs.event_packet(pay, 64, 48, enc, seq=i, stamp_ns=t,
+                                                store=w.typestore))
+    rc, out, err = _run(["events", "stats", str(bag), "--json"], capsys)
+    d = json.loads(out)
+    assert rc == 0 and d["faults"]["reinit"] == 39
+    assert "warning: faults in the event stream: reinit 39 (encoding or geometry changed" in err

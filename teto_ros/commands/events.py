@@ -20,6 +20,12 @@ from teto_ros.io.bags import BagReader, TopicInfo, UnknownTopicError, open_bag
 __all__ = ["register", "EventStats", "event_stats", "pick_event_topic"]
 
 _MASK32 = np.int64(0xFFFFFFFF)
+#: a step between consecutive events larger than this forward, or ``JUMP_BACK_NS`` back, is a
+#: discontinuity (a restart, a corrupted time word): it counts in ``time_jumps``, not in
+#: ``active_span_ns``; backward as the pipeline's backward_reset_ms, forward long enough
+#: that a quiet scene is not cut out
+JUMP_FORWARD_NS = 10_000_000_000
+JUMP_BACK_NS = 10_000_000
 
 
 def _exact_sum_i64(a: np.ndarray) -> int:
@@ -70,6 +76,10 @@ class EventStats:
         self.sum_trigger_t_ns = 0
         self.sum_trigger_channel = 0
         self.faults: Counter = Counter()
+        self.t_min_ns: int | None = None
+        self.t_max_ns: int | None = None
+        self.active_span_ns = 0
+        self.time_jumps = 0
         self.t_log_first_ns: int | None = None
         self.t_log_last_ns: int | None = None
         self.payload_bytes = 0
@@ -102,9 +112,11 @@ class EventStats:
             self.sum_x += int(events["x"].sum(dtype=np.int64))
             self.sum_y += int(events["y"].sum(dtype=np.int64))
             self.sum_t_ns += _exact_sum_i64(events["t"])
+            t = events["t"]
+            self._steps(t)
             if self.t_first_ns is None:
-                self.t_first_ns = int(events["t"][0])
-            self.t_last_ns = int(events["t"][-1])
+                self.t_first_ns = int(t[0])
+            self.t_last_ns = int(t[-1])
         m = int(triggers.shape[0])
         if m:
             rising = int(np.count_nonzero(triggers["edge"]))
@@ -115,12 +127,34 @@ class EventStats:
         if faults:
             self.faults.update({k: int(v) for k, v in dict(faults).items() if v})
 
+    def _steps(self, t: np.ndarray) -> None:
+        """Time range, active span and discontinuities of one message's event times."""
+        lo, hi = int(t.min()), int(t.max())
+        self.t_min_ns = lo if self.t_min_ns is None else min(lo, self.t_min_ns)
+        self.t_max_ns = hi if self.t_max_ns is None else max(hi, self.t_max_ns)
+        steps = np.diff(t)
+        if self.t_last_ns is not None:
+            steps = np.concatenate(([int(t[0]) - self.t_last_ns], steps))
+        ok = (steps >= 0) & (steps <= JUMP_FORWARD_NS)
+        self.active_span_ns += int(steps[ok].sum(dtype=np.int64))
+        self.time_jumps += int(np.count_nonzero((steps > JUMP_FORWARD_NS) | (steps < -JUMP_BACK_NS)))
+
     def as_dict(self, lost_messages: int = 0) -> dict[str, Any]:
+        """The totals as the JSON dictionary of ``teto events stats``.
+
+        Args:
+            lost_messages: the decoder's count of seq gaps.
+
+        Returns:
+            Counts, exact sums, times and faults; ``event_span_ns`` is the active span (the
+            sum of the steps between consecutive events, discontinuities left out: see
+            ``time_jumps``), ``event_rate_hz`` events per second of it.
+        """
         faults = {k: v for k, v in sorted(self.faults.items()) if k != "lost_messages"}
         n = self.events_on + self.events_off
         span = None
         if self.t_first_ns is not None and self.t_last_ns is not None:
-            span = self.t_last_ns - self.t_first_ns
+            span = self.active_span_ns
         return {
             "messages": self.messages,
             "encoding": self.encodings[0] if len(self.encodings) == 1 else (self.encodings or [None])[0],
@@ -142,6 +176,9 @@ class EventStats:
             "t_last_ns": self.t_last_ns,
             "event_span_ns": span,
             "event_rate_hz": (n / (span * 1e-9)) if span else None,
+            "t_min_ns": self.t_min_ns,
+            "t_max_ns": self.t_max_ns,
+            "time_jumps": self.time_jumps,
             "lost_messages": int(lost_messages),
             "faults": faults,
             "fault_count": int(sum(faults.values())),
@@ -237,7 +274,7 @@ def _cmd_stats(args) -> int:
     else:
         _print_human(d, sys.stdout)
     sys.stdout.flush()
-    return partial.finish(d["read"], args.allow_partial, "events stats")
+    return partial.finish(d["read"], args.allow_partial, "events stats", faults=d["faults"])
 
 
 def register(sub) -> None:

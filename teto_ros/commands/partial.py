@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-__all__ = ["EXIT_INCOMPLETE", "add_allow_partial", "warnings_for", "finish"]
+__all__ = ["EXIT_INCOMPLETE", "add_allow_partial", "warnings_for", "fault_warning", "finish"]
 
 #: exit status of a command whose input was damaged (without ``--allow-partial``)
 EXIT_INCOMPLETE = 3
@@ -55,7 +55,37 @@ def warnings_for(report: dict[str, Any]) -> list[str]:
     return lines
 
 
-def finish(report: dict[str, Any], allow_partial: bool, command: str, stream=None) -> int:
+#: what a decoder fault kind means for the user's numbers
+_FAULT_MEANING = {
+    "reinit": "encoding or geometry changed: decoder state restarted, words until the next "
+              "time words dropped",
+    "unsynced_words": "words dropped while waiting for time words",
+    "time_backwards": "event times went back",
+    "seq_reset": "seq went back (publisher restart or bag loop)",
+    "bad_message": "messages unusable",
+    "out_of_bounds": "events outside the sensor dropped",
+}
+
+
+def fault_warning(faults: dict[str, int]) -> str | None:
+    """One line summing up decoder / pipeline faults, or None when there are none.
+
+    Args:
+        faults: fault kind -> count (``lost_messages`` is reported elsewhere and left out).
+
+    Returns:
+        ``"faults: reinit 299 (meaning), ..."`` or None.
+    """
+    items = [(k, int(v)) for k, v in sorted(faults.items()) if v and k != "lost_messages"]
+    if not items:
+        return None
+    parts = [f"{k} {v}" + (f" ({_FAULT_MEANING[k]})" if k in _FAULT_MEANING else "")
+             for k, v in items]
+    return "faults in the event stream: " + ", ".join(parts)
+
+
+def finish(report: dict[str, Any], allow_partial: bool, command: str, stream=None,
+           faults: dict[str, int] | None = None) -> int:
     """Print the warnings of ``report`` on stderr and return the exit status.
 
     Args:
@@ -63,6 +93,8 @@ def finish(report: dict[str, Any], allow_partial: bool, command: str, stream=Non
         allow_partial: the user passed ``--allow-partial``.
         command: the command's name for the messages (``"events stats"``).
         stream: where to print (default ``sys.stderr``).
+        faults: decoder / pipeline faults, warned about in one line (never an error: the
+            input was read completely, its content is damaged).
 
     Returns:
         0 when the read was complete or partial results are allowed, else
@@ -70,6 +102,9 @@ def finish(report: dict[str, Any], allow_partial: bool, command: str, stream=Non
     """
     out = sys.stderr if stream is None else stream
     lines = warnings_for(report)
+    fw = fault_warning(faults or {})
+    if fw is not None:
+        print(f"teto {command}: warning: {fw}", file=out)
     for line in lines:
         print(f"teto {command}: warning: {line}", file=out)
     if report.get("complete", True):

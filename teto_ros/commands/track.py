@@ -18,7 +18,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from typing import Any
 import yaml
 
 from teto_ros.commands import partial
+from teto_ros.io.atomic import make_temp_dir
 from teto_ros.motion.pipeline import PARAMS, PipelineConfig, TrackingPipeline
 from teto_ros.nodes import conversions as cv
 
@@ -93,7 +93,7 @@ class _OutputBag:
             raise FileNotFoundError(f"output directory {self.out.parent} does not exist")
         self.single = self.out.suffix == ".mcap"
         if self.single:
-            self._tmp = Path(tempfile.mkdtemp(prefix=self.out.name + ".tmp-", dir=self.out.parent))
+            self._tmp = make_temp_dir(self.out)  # temporaries of killed runs are removed
             self.writer = BagWriter(self._tmp / "bag", storage="mcap")
         else:
             self._tmp = None
@@ -286,7 +286,7 @@ def _run(args) -> int:
         print(f"  {s['events_in']} events, {s['outputs_per_s_wall']:.1f} outputs/s wall, estimate p50 "
               f"{s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages {s['lost_messages']}")
     sys.stdout.flush()
-    return partial.finish(s["read"], args.allow_partial, "track")
+    return partial.finish(s["read"], args.allow_partial, "track", faults=s["faults"])
 
 
 def register(sub) -> None:
