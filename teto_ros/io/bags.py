@@ -18,8 +18,8 @@ Everything streams: no call loads a whole bag. Messages come in log-time order a
 Writing (:class:`BagWriter`) produces rosbag2 MCAP (default) or sqlite3 bags with full
 message definitions (``ros2msg``) and offered QoS profiles in the format rosbag2 uses
 (metadata version 8, read by Humble .. Kilted ``ros2 bag``), or ROS 1 bags. Bags are
-written atomically: into ``<path>.tmp-XXXX`` beside the target, renamed on close, removed
-on error.
+written atomically: into ``<path>.tmp-<pid>-XXXX`` beside the target, renamed on close,
+removed on error (and by the next writer of the same path if the process was killed).
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from __future__ import annotations
 import heapq
 import os
 import shutil
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 
 import yaml
 
+from teto_ros.io.atomic import make_temp_dir
 from teto_ros.io.typestore import (
     TypeRegistrationError,
     Typestore,
@@ -905,7 +905,7 @@ class BagWriter:
             raise BagWriteError(f"{self.path}: parent directory {self.path.parent} does not exist")
         self.overwrite = overwrite
         self.typestore = typestore if typestore is not None else get_typestore(ros1=storage == "rosbag1")
-        self._tmp = Path(tempfile.mkdtemp(prefix=f"{self.path.name}.tmp-", dir=self.path.parent))
+        self._tmp = make_temp_dir(self.path)  # stale temporaries of killed writers go first
         self._conns: dict[str, Any] = {}
         self._types: dict[str, str] = {}
         self._counts: dict[str, int] = {}
