@@ -123,6 +123,18 @@ class DatasetSource:
         names = ", ".join(f"{t.name} [{t.msgtype}]" for t in self.topics)
         raise UnknownTopicError(f"{self.path}: no topic {name!r}; topics are: {names}")
 
+    def read_report(self, read_counts: dict[str, int] | None = None) -> dict[str, Any]:
+        """What a pass could not read (:meth:`BagReader.read_report`): nothing.
+
+        Args:
+            read_counts: ignored (a file that cannot be read raises instead).
+
+        Returns:
+            A complete report.
+        """
+        return {"complete": True, "truncated": False, "damage": [], "skipped_messages": {},
+                "skip_reasons": {}, "missing_messages": {}}
+
     @property
     def event_topics(self) -> list[TopicInfo]:
         """The event topic (one)."""
@@ -147,6 +159,7 @@ class DatasetSource:
         topics: Iterable[str] | str | None = None,
         start_ns: int | None = None,
         stop_ns: int | None = None,
+        on_error: str = "raise",
     ) -> Iterator[tuple[str, str, int, Any]]:
         """Stream ``(topic, msgtype, t_ns, msg)`` in time order; ``start_ns`` <= t < ``stop_ns``.
 
@@ -154,6 +167,8 @@ class DatasetSource:
             topics: topic names to read (default: all).
             start_ns: first time to yield.
             stop_ns: stop before this time.
+            on_error: accepted for :meth:`BagReader.messages` compatibility; a dataset
+                file that cannot be read always raises.
 
         Returns:
             An iterator of ``(topic, msgtype, t_ns, msg)``; at equal times an image comes
