@@ -1,0 +1,61 @@
+"""Helpers of the frame-interpolation tests: small simulated scenes with exact ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teto_ros.sim.scene import AffineMotion, Layer, Scene
+from teto_ros.vfi.base import Interval
+
+W, H = 160, 120
+
+
+def translating_scene(velocity=(300.0, -150.0), width=W, height=H, seed=3) -> Scene:
+    """A textured background translating at ``velocity`` px/s: the flow is known exactly."""
+    bg = Layer(
+        name="background",
+        kind="background",
+        texture={"kind": "mixed", "seed": seed, "cell": 10.0},
+        motion=AffineMotion(pivot=(width / 2, height / 2), velocity=tuple(velocity)),
+    )
+    return Scene(width=width, height=height, layers=[bg])
+
+
+def occlusion_scene(width=W, height=H) -> Scene:
+    """A static textured background with a fast textured disc passing in front of it."""
+    bg = Layer(
+        name="background",
+        kind="background",
+        texture={"kind": "mixed", "seed": 5, "cell": 8.0},
+        motion=AffineMotion(pivot=(width / 2, height / 2)),
+    )
+    obj = Layer(
+        name="object0",
+        kind="object",
+        texture={"kind": "checker", "seed": 9, "cell": 6.0},
+        motion=AffineMotion(pivot=(40.0, 60.0), velocity=(800.0, 0.0)),
+        center=(40.0, 60.0),
+        size=(22.0, 22.0),
+        shape_n=2.0,
+        independent=True,
+    )
+    return Scene(width=width, height=height, layers=[bg, obj])
+
+
+def interval_of(res, i: int = 1) -> Interval:
+    """The interval between frames i and i + 1 of a simulation, with context events."""
+    ev, ft = res.events, res.frame_times_ns
+    t0, t1 = int(ft[i]), int(ft[i + 1])
+    t = ev["t"]
+    a, b = np.searchsorted(t, t0, side="left"), np.searchsorted(t, t1, side="right")
+    return Interval(
+        res.frames[i],
+        res.frames[i + 1],
+        t0,
+        t1,
+        ev[a:b],
+        res.gt.width,
+        res.gt.height,
+        events_before=ev[:a],
+        events_after=ev[b:],
+    )
