@@ -18,7 +18,8 @@ def register(sub) -> None:
             "masks and tracks). Prints a JSON summary."
         ),
     )
-    p.add_argument("--out", required=True, help="bag directory to write (e.g. bags/sample)")
+    p.add_argument("--out", required=True,
+                   help="bag directory to write (e.g. bags/sample); --corpus: the corpus folder")
     p.add_argument("--scene", default="ego_objects", help="scene preset: ego_objects, ego_only, objects_only, static")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
@@ -38,10 +39,58 @@ def register(sub) -> None:
     p.add_argument("--compress", action="store_true", help="zstd-compressed MCAP chunks (smaller bag)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at --out")
     p.add_argument("--no-progress", action="store_true")
+    c = p.add_argument_group(
+        "training corpus",
+        "--corpus N writes N scenes (seeds, presets, textures, speeds, object counts, contrast "
+        "and noise varied per scene; see teto_ros/train/corpus.py) into --out/scene_XXXX (bag + "
+        "ground_truth.json + scene cache) and --out/manifest.json; --seed is the corpus seed, "
+        "--width/--height the sensor; --scene, --duration, --frame-rate, --objects, --speed and "
+        "the contrast options are drawn per scene. Rerunning with the same arguments keeps the "
+        "scenes already written.",
+    )
+    c.add_argument("--corpus", type=int, default=None, metavar="N",
+                   help="number of scenes of a training corpus")
+    c.add_argument("--corpus-frames", type=int, default=48,
+                   help="RGB frames per corpus scene (default 48)")
+    c.add_argument("--frame-rate-range", type=float, nargs=2, default=(20.0, 170.0),
+                   metavar=("LO", "HI"), help="corpus RGB frame rates, log-uniform (20 170)")
+    c.add_argument("--corpus-warmup", type=float, default=0.2,
+                   help="seconds of events before each scene's first frame (default 0.2)")
+    c.add_argument("--val", type=int, default=0,
+                   help="the last VAL corpus scenes form the validation split")
+    c.add_argument("--no-bag", action="store_true",
+                   help="corpus: write only the scene cache and ground truth")
     p.set_defaults(func=run)
 
 
+def run_corpus(args) -> int:
+    """``teto simulate --corpus N --out DIR``: a training corpus of simulated scenes."""
+    from teto_ros.train.corpus import corpus_summary, scene_specs, write_corpus
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"--out {out}: parent directory {out.parent} does not exist")
+    if out.exists() and any(out.iterdir()) and not (out / "manifest.json").exists():
+        raise ValueError(f"--out {out} is a non-empty folder without a corpus manifest.json")
+    specs = scene_specs(args.corpus, seed=args.seed, width=args.width, height=args.height,
+                        fps_range=args.frame_rate_range, frames=args.corpus_frames, n_val=args.val,
+                        warmup_s=args.corpus_warmup)
+    progress = not args.no_progress and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    manifest = write_corpus(out, specs, write_bag=not args.no_bag, storage=args.storage,
+                            progress=progress)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    summary = {"out": str(out), **corpus_summary(manifest), "width": args.width,
+               "height": args.height, "wall_s": round(time.perf_counter() - t0, 2), "bytes": size}
+    print(json.dumps(summary))
+    return 0
+
+
 def run(args) -> int:
+    if args.corpus is not None:
+        return run_corpus(args)
     from teto_ros.sim import make_scene, simulate
     from teto_ros.sim.record import write_sim_bag
 

@@ -1,0 +1,312 @@
+"""Teachers for distillation: dense tracks from frame 0 of a batch's window, on the student's
+(event) crop grid.
+
+One interface (:class:`Teacher`), chosen in the training config by ``make_teacher(cfg)``:
+
+- ``frames``: weight-free. Dense optical flow between consecutive RGB frames (OpenCV's DIS,
+  Kroeger et al. 2016), chained over the window; a step is consistent when the forward and the
+  backward flow cancel (Sundaram et al. 2010: ``|f + b|^2 <= a (|f|^2 + |b|^2) + b0``). A
+  point stays visible while every step so far is consistent and it stays inside the crop;
+  its confidence decays with the accumulated forward-backward error.
+- ``oracle``: the simulator's exact tracks (ground truth incl. occlusion), for upper bounds and
+  ablations only.
+- ``alltracker``: the frozen AllTracker on the RGB frames from a local checkpoint (not
+  available yet: the config factory refuses it with a clear error until it lands).
+
+:class:`CachedTeacher` stores any teacher's outputs per sample on disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from teto_ros.io.atomic import atomic_file
+
+# forward-backward consistency (Sundaram, Brox, Keutzer, ECCV 2010; as in UnFlow, Meister 2018)
+FB_ALPHA = 0.01
+FB_BETA = 0.5  # px^2
+# confidence = exp(-sum of squared forward-backward errors / (2 sigma^2)) over the chain
+CONF_SIGMA_PX = 1.0
+
+
+class TeacherError(ValueError):
+    """A teacher that cannot run on the given config or batch (names what is missing)."""
+
+
+@dataclass
+class TeacherOutput:
+    """What a teacher returns for a batch (the interface shared with the losses).
+
+    Attributes:
+        flow: ``(Bt, T, 2, H, W)`` float32 displacement from frame 0 to frame t (crop pixels).
+        vis: ``(Bt, T, H, W)`` float32 in [0, 1].
+        conf: ``(Bt, T, H, W)`` float32 in [0, 1].
+    """
+
+    flow: torch.Tensor
+    vis: torch.Tensor
+    conf: torch.Tensor
+
+
+class Teacher(Protocol):
+    """``teacher(batch) -> TeacherOutput`` for a batch of
+    :func:`~teto_ros.train.data.collate_samples`."""
+
+    name: str
+
+    def __call__(self, batch: dict) -> TeacherOutput:
+        """Dense tracks of the batch's frame-0 pixels."""
+        ...
+
+
+def _grey_u8(rgb: torch.Tensor) -> np.ndarray:
+    """(T, 3, H, W) float [0, 255] -> (T, H, W) uint8 luminance (Rec. 601)."""
+    w = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float32).view(1, 3, 1, 1)
+    g = (rgb.float() * w).sum(1).round().clamp(0, 255)
+    return g.to(torch.uint8).numpy()
+
+
+def _sample(field: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Bilinear samples of an (H, W, 2) float32 field at float positions (H, W) each."""
+    import cv2
+
+    return cv2.remap(
+        field, px, py, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+
+
+class FramesTeacher:
+    """Weight-free RGB teacher: chained DIS flow with forward-backward visibility.
+
+    Args:
+        preset: DIS preset, ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default).
+        fb_alpha: relative forward-backward tolerance.
+        fb_beta: absolute forward-backward tolerance (px^2).
+        conf_sigma: px scale of the confidence decay.
+    """
+
+    name = "frames"
+    PRESETS = ("ultrafast", "fast", "medium")
+
+    def __init__(
+        self,
+        preset: str = "medium",
+        fb_alpha: float = FB_ALPHA,
+        fb_beta: float = FB_BETA,
+        conf_sigma: float = CONF_SIGMA_PX,
+    ):
+        import cv2
+
+        if preset not in self.PRESETS:
+            raise TeacherError(
+                f"frames teacher: preset must be one of {self.PRESETS}, got {preset!r}"
+            )
+        self.config = {
+            "preset": preset,
+            "fb_alpha": float(fb_alpha),
+            "fb_beta": float(fb_beta),
+            "conf_sigma": float(conf_sigma),
+        }
+        self._dis = cv2.DISOpticalFlow_create(
+            getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}")
+        )
+
+    def flow_pair(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(H, W, 2) float32 flow from grey image ``a`` to ``b``."""
+        return self._dis.calc(a, b, None)
+
+    def track(self, rgb: torch.Tensor):
+        """Chained tracks of every frame-0 pixel of one window.
+
+        Args:
+            rgb: ``(T, 3, H, W)`` float in [0, 255].
+
+        Returns:
+            ``(flow (T, 2, H, W), vis (T, H, W), conf (T, H, W))`` float32 numpy arrays.
+        """
+        grey = _grey_u8(rgb)
+        t, h, w = grey.shape
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        px, py = xx.copy(), yy.copy()
+        alive = np.ones((h, w), bool)
+        err_sum = np.zeros((h, w), np.float32)
+        flow = np.zeros((t, 2, h, w), np.float32)
+        vis = np.zeros((t, h, w), np.float32)
+        conf = np.zeros((t, h, w), np.float32)
+        vis[0] = conf[0] = 1.0
+        a, b0, s2 = (
+            self.config["fb_alpha"],
+            self.config["fb_beta"],
+            2.0 * self.config["conf_sigma"] ** 2,
+        )
+        for k in range(1, t):
+            fw = self.flow_pair(grey[k - 1], grey[k])
+            bw = self.flow_pair(grey[k], grey[k - 1])
+            f = _sample(fw, px, py)  # (H, W, 2) at the chained positions in frame k-1
+            nx, ny = px + f[..., 0], py + f[..., 1]
+            bk = _sample(bw, nx, ny)
+            err = ((f + bk) ** 2).sum(-1)
+            ok = err <= a * ((f**2).sum(-1) + (bk**2).sum(-1)) + b0
+            inside = (nx >= -0.5) & (nx <= w - 0.5) & (ny >= -0.5) & (ny <= h - 0.5)
+            alive &= ok & inside
+            err_sum += err
+            px, py = nx, ny
+            flow[k, 0], flow[k, 1] = px - xx, py - yy
+            vis[k] = alive
+            conf[k] = alive * np.exp(-err_sum / s2)
+        return flow, vis, conf
+
+    def __call__(self, batch: dict) -> TeacherOutput:
+        """Tracks of every sample of ``batch`` (uses ``batch["rgb"]``)."""
+        rgb = batch["rgb"]
+        outs = [self.track(rgb[i]) for i in range(rgb.shape[0])]
+        return TeacherOutput(*(torch.from_numpy(np.stack([o[j] for o in outs])) for j in range(3)))
+
+
+class OracleTeacher:
+    """The simulator's exact tracks of every frame-0 pixel of the crop (vis: not occluded and
+    inside the crop; conf 1). For upper bounds and ablations only."""
+
+    name = "oracle"
+
+    def __init__(self):
+        self.config = {}
+
+    def track(self, gt, crop, times_ns):
+        """Exact tracks of the crop's frame-0 pixels.
+
+        Args:
+            gt: the scene's :class:`~teto_ros.sim.GroundTruth`.
+            crop: ``(x0, y0, w, h)`` event crop.
+            times_ns: ``(T,)`` frame times (sensor time).
+
+        Returns:
+            ``(flow (T, 2, h, w), vis (T, h, w), conf (T, h, w))`` float32 numpy arrays.
+        """
+        x0, y0, w, h = (int(v) for v in crop)
+        times = np.asarray(times_ns, np.int64)
+        yy, xx = np.mgrid[0:h, 0:w]
+        xy0 = np.stack([xx.ravel() + x0, yy.ravel() + y0], 1).astype(np.float64)
+        xy, v = gt.tracks(xy0, int(times[0]), times)  # (Q, T, 2), (Q, T)
+        inside = (
+            (xy[..., 0] >= x0 - 0.5)
+            & (xy[..., 0] < x0 + w - 0.5)
+            & (xy[..., 1] >= y0 - 0.5)
+            & (xy[..., 1] < y0 + h - 0.5)
+        )
+        disp = (xy - xy0[:, None, :].astype(np.float32)).reshape(h, w, len(times), 2)
+        flow = np.ascontiguousarray(disp.transpose(2, 3, 0, 1), dtype=np.float32)
+        vis = np.ascontiguousarray(
+            (v & inside).reshape(h, w, -1).transpose(2, 0, 1), dtype=np.float32
+        )
+        return flow, vis, np.ones_like(vis)
+
+    def __call__(self, batch: dict) -> TeacherOutput:
+        """Tracks of every sample of ``batch`` (its ``gt``, ``meta`` crops, ``times_ns``)."""
+        outs = []
+        for i, (g, meta) in enumerate(zip(batch["gt"], batch["meta"])):
+            if not g or g.get("ground_truth") is None:
+                raise TeacherError(
+                    f"oracle teacher: sample {i} (scene {meta.get('scene')!r}) has no simulator "
+                    f"ground truth; use the frames or alltracker teacher for recorded bags"
+                )
+            outs.append(self.track(g["ground_truth"], meta["crop"], batch["times_ns"][i].numpy()))
+        return TeacherOutput(*(torch.from_numpy(np.stack([o[j] for o in outs])) for j in range(3)))
+
+
+class CachedTeacher:
+    """Any teacher, with its outputs stored per sample in ``cache_dir`` (``.npz`` keyed by the
+    teacher's name and config and the sample's scene, frames and crop); computed once.
+
+    Args:
+        teacher: the teacher to cache.
+        cache_dir: folder of the cache files (created).
+    """
+
+    def __init__(self, teacher, cache_dir):
+        self.teacher = teacher
+        self.name = teacher.name
+        self.config = dict(getattr(teacher, "config", {}))
+        self.dir = Path(cache_dir)
+
+    def key(self, meta: dict) -> str:
+        """The cache key of one sample."""
+        d = {
+            "teacher": self.name,
+            "config": self.config,
+            "scene": meta["scene"],
+            "frames": list(meta["frame_indices"]),
+            "crop": list(meta["crop"]),
+        }
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:20]
+
+    def __call__(self, batch: dict) -> TeacherOutput:
+        """Cached outputs, computing (and storing) the missing samples in one teacher call."""
+        n = len(batch["meta"])
+        paths = [self.dir / f"{self.key(m)}.npz" for m in batch["meta"]]
+        got: list = [None] * n
+        for i, p in enumerate(paths):
+            if p.exists():
+                with np.load(p) as z:
+                    got[i] = (z["flow"], z["vis"], z["conf"])
+        todo = [i for i in range(n) if got[i] is None]
+        if todo:
+            sub = {k: _take(v, todo) for k, v in batch.items()}
+            out = self.teacher(sub)
+            for j, i in enumerate(todo):
+                got[i] = (out.flow[j].numpy(), out.vis[j].numpy(), out.conf[j].numpy())
+                with atomic_file(paths[i]) as f:
+                    np.savez(f, flow=got[i][0], vis=got[i][1], conf=got[i][2])
+        return TeacherOutput(*(torch.from_numpy(np.stack([g[j] for g in got])) for j in range(3)))
+
+
+def _take(v, idx):
+    if v is None:
+        return None
+    if isinstance(v, torch.Tensor):
+        return v[idx]
+    return [v[i] for i in idx]
+
+
+TEACHERS = ("alltracker", "frames", "oracle")
+
+
+def make_teacher(cfg: dict):
+    """The teacher a config names.
+
+    Args:
+        cfg: ``{"name": "frames" | "oracle" | "alltracker", ...options}``; ``cache_dir``
+            (any teacher) wraps it in a :class:`CachedTeacher`. ``frames`` options:
+            ``preset``, ``fb_alpha``, ``fb_beta``, ``conf_sigma``.
+
+    Returns:
+        A :class:`Teacher`.
+    """
+    if not isinstance(cfg, dict) or "name" not in cfg:
+        raise TeacherError(
+            f"teacher config must be a mapping with a 'name' ({', '.join(TEACHERS)}), got {cfg!r}"
+        )
+    opts = {k: v for k, v in cfg.items() if k not in ("name", "cache_dir")}
+    name = cfg["name"]
+    try:
+        if name == "frames":
+            teacher = FramesTeacher(**opts)
+        elif name == "oracle":
+            teacher = OracleTeacher(**opts)
+        elif name == "alltracker":
+            raise TeacherError("teacher 'alltracker' is not available yet in this version; "
+                               "use 'frames' (weight-free) or 'oracle' (simulated scenes)")
+        else:
+            raise TeacherError(f"teacher.name must be one of {', '.join(TEACHERS)}, got {name!r}")
+    except TypeError as exc:
+        raise TeacherError(f"teacher {name!r}: bad options {sorted(opts)} ({exc})") from None
+    if cfg.get("cache_dir"):
+        teacher = CachedTeacher(teacher, cfg["cache_dir"])
+    return teacher
