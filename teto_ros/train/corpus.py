@@ -265,6 +265,215 @@ def _existing_entry(d: Path, spec: dict) -> dict | None:
     }
 
 
+# image encodings a training frame can come from (-> RGB uint8)
+_RGB_FROM = {
+    "rgb8": None,
+    "bgr8": (2, 1, 0),
+    "rgba8": None,
+    "bgra8": (2, 1, 0),
+    "mono8": "grey",
+    "8UC3": None,
+    "8UC1": "grey",
+}
+
+
+def _rgb8(arr: np.ndarray, encoding: str, where: str) -> np.ndarray:
+    if encoding not in _RGB_FROM:
+        raise DataError(
+            f"{where}: image encoding {encoding!r} is not an 8-bit colour or grey "
+            f"image ({', '.join(_RGB_FROM)})"
+        )
+    how = _RGB_FROM[encoding]
+    if how == "grey":
+        return np.repeat(arr[..., None], 3, 2)
+    arr = arr[..., :3]
+    return np.ascontiguousarray(arr[..., list(how)] if how else arr)
+
+
+def pick_image_topic(reader, topic: str | None = None):
+    """The image topic of a bag: ``topic`` if given (must be ``sensor_msgs/msg/Image``), else
+    the only Image topic. Raises :class:`DataError` naming the bag's topics otherwise."""
+    images = [t for t in reader.topics if t.msgtype == "sensor_msgs/msg/Image"]
+    listing = ", ".join(f"{t.name} [{t.msgtype}]" for t in reader.topics) or "none"
+    if topic is not None:
+        hit = [t for t in reader.topics if t.name == topic]
+        if not hit:
+            raise DataError(f"{reader.path}: no topic {topic}; topics are: {listing}")
+        if hit[0].msgtype != "sensor_msgs/msg/Image":
+            raise DataError(
+                f"{reader.path}: topic {topic} has type {hit[0].msgtype}, "
+                f"not sensor_msgs/msg/Image"
+            )
+        return hit[0]
+    if not images:
+        raise DataError(
+            f"{reader.path}: no image topic (sensor_msgs/msg/Image) in the bag; training "
+            f"needs events and RGB frames from aligned sensors; topics are: {listing}"
+        )
+    if len(images) > 1:
+        raise DataError(
+            f"{reader.path}: several image topics ({', '.join(t.name for t in images)}); "
+            f"choose one with --image-topic"
+        )
+    return images[0]
+
+
+def import_bag(
+    bag,
+    scene_dir,
+    *,
+    event_topic: str | None = None,
+    image_topic: str | None = None,
+    sensor_map: SensorMap | None = None,
+) -> dict:
+    """Decode a recorded bag's event and image topics into a scene cache.
+
+    Frame times are the images' header stamps mapped into the events' sensor time by the
+    decoder's time sync (the offset ``header.stamp - sensor time`` of the event packets), so
+    stacks and frames line up as they did on the rig.
+
+    Args:
+        bag: a bag path (any format ``teto inspect`` reads).
+        scene_dir: the scene folder to write (the cache files).
+        event_topic: the event topic (default: the only one).
+        image_topic: the image topic (default: the only ``sensor_msgs/msg/Image`` topic).
+        sensor_map: event -> RGB pixel map; default: same field of view
+            (:meth:`SensorMap.from_sizes`, refused when the aspect ratios differ).
+
+    Returns:
+        The manifest entry (``name``, ``path``, ``split`` to be set by the caller, counts).
+    """
+    from teto_ros.commands.events import pick_event_topic
+    from teto_ros.events.codecs import StreamDecoder
+    from teto_ros.io.bags import BagError, open_bag
+    from teto_ros.io.msgs import MessageBuildError, image_to_numpy
+
+    where = str(bag)
+    with open_bag(bag) as reader:
+        try:
+            ev_info = pick_event_topic(reader, event_topic)
+        except BagError as exc:
+            raise DataError(str(exc)) from None
+        im_info = pick_image_topic(reader, image_topic)
+        dec = StreamDecoder()
+        chunks, size = [], None
+        for _t, _ty, _tl, msg in reader.messages([ev_info.name]):
+            d = dec.decode_message(msg)
+            if d.events.size:
+                chunks.append(d.events)
+            if dec.width and size is None:
+                size = (int(dec.width), int(dec.height))
+        if not chunks or size is None:
+            raise DataError(f"{where}: topic {ev_info.name} holds no events")
+        events = np.concatenate(chunks)
+        if np.any(np.diff(events["t"]) < 0):
+            events = events[np.argsort(events["t"], kind="stable")]
+        frames, stamps, shape = [], [], None
+        for _t, _ty, _tl, msg in reader.messages([im_info.name]):
+            try:
+                arr = image_to_numpy(msg)
+            except MessageBuildError as exc:
+                raise DataError(f"{where}: topic {im_info.name}: {exc}") from None
+            rgb = _rgb8(arr, str(msg.encoding), f"{where}: topic {im_info.name}")
+            if shape is not None and rgb.shape != shape:
+                raise DataError(
+                    f"{where}: topic {im_info.name}: image {len(frames)} is "
+                    f"{rgb.shape[1]}x{rgb.shape[0]}, the first was {shape[1]}x{shape[0]}"
+                )
+            shape = rgb.shape
+            frames.append(rgb)
+            stamps.append(
+                int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            )
+        if len(frames) < 2:
+            raise DataError(
+                f"{where}: topic {im_info.name} holds {len(frames)} image(s); need >= 2"
+            )
+        if not dec.timesync.initialized:
+            raise DataError(f"{where}: no event packet gave a time reference")
+        times = np.asarray(dec.timesync.to_sensor(np.asarray(stamps, np.int64)), np.int64)
+    order = np.argsort(times, kind="stable")
+    times, frames = times[order], np.stack(frames)[order]
+    keep = np.r_[True, np.diff(times) > 0]  # duplicate stamps: the first image
+    write_scene_cache(
+        scene_dir,
+        events,
+        frames[keep],
+        times[keep],
+        size,
+        sensor_map=sensor_map,
+        source={
+            "bag": str(Path(bag).resolve()),
+            "event_topic": ev_info.name,
+            "image_topic": im_info.name,
+        },
+    )
+    name = Path(scene_dir).name
+    return {
+        "name": name,
+        "path": name,
+        "n_events": int(events.size),
+        "n_frames": int(keep.sum()),
+        "width": size[0],
+        "height": size[1],
+        "source_bag": str(bag),
+    }
+
+
+def import_bags(
+    bags,
+    out,
+    *,
+    split: str = "train",
+    event_topic=None,
+    image_topic=None,
+    sensor_map=None,
+    log=None,
+) -> dict:
+    """Import recorded bags as scenes of the corpus ``out`` (created or extended).
+
+    Args:
+        bags: bag paths.
+        out: corpus folder.
+        split: the split of the imported scenes.
+        event_topic: see :func:`import_bag`.
+        image_topic: see :func:`import_bag`.
+        sensor_map: see :func:`import_bag`.
+        log: optional callable receiving one line per bag.
+
+    Returns:
+        The manifest.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        manifest = load_manifest(out)
+    except DataError:
+        if (out / "manifest.json").exists():
+            raise
+        manifest = {"format": CORPUS_FORMAT, "created_by": "teto corpus import", "scenes": []}
+    names = {s["name"] for s in manifest["scenes"]}
+    for bag in bags:
+        base = Path(bag).name.split(".")[0] or "bag"
+        name, k = base, 1
+        while name in names:
+            name, k = f"{base}_{k}", k + 1
+        entry = import_bag(
+            bag,
+            out / name,
+            event_topic=event_topic,
+            image_topic=image_topic,
+            sensor_map=sensor_map,
+        )
+        entry["split"] = split
+        manifest["scenes"].append(entry)
+        names.add(name)
+        save_manifest(out, manifest)
+        if log is not None:
+            log(f"{bag} -> {name}: {entry['n_events']} events, {entry['n_frames']} frames")
+    return manifest
+
+
 def corpus_summary(manifest: dict) -> dict:
     """Counts of a manifest: scenes per split, frames, events, frame-rate range."""
     sc = manifest["scenes"]
@@ -280,4 +489,12 @@ def corpus_summary(manifest: dict) -> dict:
     }
 
 
-__all__ = ["corpus_summary", "load_manifest", "scene_specs", "simulate_scene", "write_corpus"]
+__all__ = [
+    "corpus_summary",
+    "import_bag",
+    "import_bags",
+    "load_manifest",
+    "scene_specs",
+    "simulate_scene",
+    "write_corpus",
+]

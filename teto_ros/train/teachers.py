@@ -10,8 +10,9 @@ One interface (:class:`Teacher`), chosen in the training config by ``make_teache
   its confidence decays with the accumulated forward-backward error.
 - ``oracle``: the simulator's exact tracks (ground truth incl. occlusion), for upper bounds and
   ablations only.
-- ``alltracker``: the frozen AllTracker on the RGB frames from a local checkpoint (not
-  available yet: the config factory refuses it with a clear error until it lands).
+- ``alltracker``: the frozen AllTracker (the paper's teacher) on the RGB frames from a local
+  official checkpoint (``alltracker.pth`` or the tiny layout), 4 iterations, sliding windows
+  of 16 frames every 8; visibility = vis * conf as the reference evaluation uses it.
 
 :class:`CachedTeacher` stores any teacher's outputs per sample on disk.
 """
@@ -221,6 +222,56 @@ class OracleTeacher:
         return TeacherOutput(*(torch.from_numpy(np.stack([o[j] for o in outs])) for j in range(3)))
 
 
+class AllTrackerTeacher:
+    """The frozen AllTracker on the batch's RGB frames (paper: the teacher).
+
+    Args:
+        checkpoint: local official checkpoint (``{"model": state_dict}``), loaded strictly by
+            :func:`teto_ros.models.checkpoint.load_alltracker_checkpoint`.
+        iters: refinement iterations K (paper: 4).
+        device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available).
+        bf16: bfloat16 autocast on CUDA (ignored on CPU).
+    """
+
+    name = "alltracker"
+
+    def __init__(self, checkpoint=None, iters: int = 4, device: str = "auto", bf16: bool = True):
+        from teto_ros.models.checkpoint import CheckpointError, load_alltracker_checkpoint
+
+        if not checkpoint:
+            raise TeacherError("alltracker teacher: give teacher.checkpoint, a local AllTracker "
+                               "checkpoint (alltracker.pth or alltracker_tiny.pth); nothing is "
+                               "downloaded")
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise TeacherError(f"alltracker teacher: checkpoint {path} does not exist")
+        if int(iters) < 1:
+            raise TeacherError(f"alltracker teacher: iters must be >= 1, got {iters}")
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        try:
+            model = load_alltracker_checkpoint(path)
+        except CheckpointError as exc:
+            raise TeacherError(f"alltracker teacher: {exc}") from None
+        self.model = model.to(device).eval().requires_grad_(False)
+        self.device = torch.device(device)
+        self.iters, self.bf16 = int(iters), bool(bf16)
+        st = path.stat()
+        self.config = {"checkpoint": str(path.resolve()), "size": st.st_size,
+                       "mtime_ns": st.st_mtime_ns, "iters": self.iters}
+
+    @torch.no_grad()
+    def __call__(self, batch: dict) -> TeacherOutput:
+        """Tracks of the batch's frame-0 pixels from its ``rgb`` (``(Bt, T, 3, H, W)``)."""
+        rgb = batch["rgb"].to(self.device, torch.float32)
+        cuda = self.device.type == "cuda"
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda and self.bf16):
+            flows, visconfs = self.model.forward_sliding(rgb, iters=self.iters)
+        flows, visconfs = flows.float().cpu(), visconfs.float().clamp(0, 1).cpu()
+        conf = visconfs[:, :, 1].contiguous()
+        return TeacherOutput(flows.contiguous(), (visconfs[:, :, 0] * conf).contiguous(), conf)
+
+
 class CachedTeacher:
     """Any teacher, with its outputs stored per sample in ``cache_dir`` (``.npz`` keyed by the
     teacher's name and config and the sample's scene, frames and crop); computed once.
@@ -284,7 +335,8 @@ def make_teacher(cfg: dict):
     Args:
         cfg: ``{"name": "frames" | "oracle" | "alltracker", ...options}``; ``cache_dir``
             (any teacher) wraps it in a :class:`CachedTeacher`. ``frames`` options:
-            ``preset``, ``fb_alpha``, ``fb_beta``, ``conf_sigma``.
+            ``preset``, ``fb_alpha``, ``fb_beta``, ``conf_sigma``; ``alltracker`` options:
+            ``checkpoint`` (required), ``iters``, ``device``, ``bf16``.
 
     Returns:
         A :class:`Teacher`.
@@ -301,8 +353,7 @@ def make_teacher(cfg: dict):
         elif name == "oracle":
             teacher = OracleTeacher(**opts)
         elif name == "alltracker":
-            raise TeacherError("teacher 'alltracker' is not available yet in this version; "
-                               "use 'frames' (weight-free) or 'oracle' (simulated scenes)")
+            teacher = AllTrackerTeacher(**opts)
         else:
             raise TeacherError(f"teacher.name must be one of {', '.join(TEACHERS)}, got {name!r}")
     except TypeError as exc:

@@ -1,0 +1,70 @@
+"""``teto corpus import``: a recorded (here: simulated) bag decoded into a scene cache that
+equals the simulator's own arrays; refusals of bags that cannot train."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from teto_ros.cli import main as teto_main
+from teto_ros.sim import make_scene, simulate
+from teto_ros.sim.record import write_sim_bag
+from teto_ros.train.corpus import import_bag
+from teto_ros.train.data import CorpusDataset, DataError, SceneCache, SensorMap, load_manifest
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bags")
+    res = simulate(make_scene("ego_objects", width=48, height=32, seed=1), 0.2, frame_rate=50)
+    write_sim_bag(res, d / "rig")
+    return d, res
+
+
+def test_import_round_trip(sim, tmp_path, capsys):
+    d, res = sim
+    out = tmp_path / "corpus"
+    assert teto_main(["corpus", "import", str(d / "rig"), str(d / "rig"), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scenes"] == 2 and summary["train"] == 2
+    man = load_manifest(out)
+    assert [s["name"] for s in man["scenes"]] == ["rig", "rig_1"]
+    c = SceneCache(out / "rig")
+    assert np.array_equal(np.asarray(c.events), res.events)  # decoded evt3 = simulated events
+    assert np.array_equal(np.asarray(c.frames), res.frames)
+    assert c.frame_times_ns.tolist() == res.frame_times_ns.tolist()  # stamps -> sensor time
+    assert c.sensor_map.is_identity and c.info["source"]["image_topic"] == "/camera/image_raw"
+    ds = CorpusDataset(out, T=3, crop_hw=(16, 16), n_events=100, bins=3)
+    assert len(ds) > 0 and ds[0].gt is None  # recorded scenes carry no ground truth
+
+
+def test_import_refusals(sim, tmp_path):
+    d, res = sim
+    write_sim_bag(res, d / "events_only", images=False)
+    with pytest.raises(DataError, match="no image topic"):
+        import_bag(d / "events_only", tmp_path / "a")
+    with pytest.raises(DataError, match="no topic /nope"):
+        import_bag(d / "rig", tmp_path / "a", image_topic="/nope")
+    with pytest.raises(DataError, match="not sensor_msgs/msg/Image"):
+        import_bag(d / "rig", tmp_path / "a", image_topic="/event_camera/events")
+    from teto_ros.io.bags import BagWriter
+    from teto_ros.io.msgs import image
+
+    with BagWriter(d / "images_only") as bw:
+        bw.add_topic("/camera/image_raw", "sensor_msgs/msg/Image")
+        for k in range(3):
+            bw.write("/camera/image_raw", k, image(res.frames[k], "rgb8", stamp_ns=k))
+    with pytest.raises(DataError, match="no event topic"):
+        import_bag(d / "images_only", tmp_path / "b")
+    # an explicit map is kept; mismatched aspect ratios without one are refused
+    import_bag(d / "rig", tmp_path / "m", sensor_map=SensorMap(1.0, 1.0, 0.0, 0.0))
+    assert SceneCache(tmp_path / "m").sensor_map.is_identity
+    # RGB of another aspect ratio than the events without an explicit map: refused
+    from teto_ros.train.data import write_scene_cache
+
+    with pytest.raises(DataError, match="different aspect ratios"):
+        write_scene_cache(
+            tmp_path / "c", res.events, np.zeros((2, 64, 48, 3), np.uint8), [1, 2], (48, 32)
+        )
