@@ -29,7 +29,8 @@ def test_alltracker_teacher_matches_the_model(ckpt):
     out = teacher({"rgb": rgb})
     with torch.no_grad():
         flows, visconfs = model.forward_sliding(rgb, iters=4)
-    assert out.flow.shape == (1, 3, 2, 64, 64) and out.vis.shape == out.conf.shape == (1, 3, 64, 64)
+    assert out.flow.shape == (1, 3, 2, 64, 64)
+    assert out.vis.shape == out.conf.shape == (1, 3, 64, 64)
     assert torch.allclose(out.flow, flows, atol=1e-4)
     assert torch.allclose(out.conf, visconfs[:, :, 1], atol=1e-5)
     assert torch.allclose(out.vis, visconfs[:, :, 0] * visconfs[:, :, 1], atol=1e-5)

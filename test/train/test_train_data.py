@@ -236,3 +236,32 @@ def test_refusals(tmp_path, corpus, capsys):
         teto_main(["simulate", "--corpus", "2", "--val", "3", "--out", str(tmp_path / "n")]) == 1
     )
     assert "--val must be in 0..2" in capsys.readouterr().err
+
+
+def test_bench_data_json(corpus, capsys):
+    out, _ = corpus
+    args = [
+        "bench",
+        "data",
+        "--json",
+        "--corpus",
+        str(out),
+        "--frames",
+        "3",
+        "--crop",
+        "16",
+        "24",
+        "--n-events",
+        "100",
+        "--bins",
+        "3",
+        "--samples",
+        "2",
+        "--teachers",
+        "oracle",
+    ]
+    assert teto_main(args) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["target"] == "data" and rep["items"] > 0 and rep["sample"]["n"] == 2
+    assert rep["sample"]["median_ms"] > 0 and set(rep["teachers"]) == {"oracle"}
+    assert rep["config"]["crop_hw"] == [16, 24] and "loadavg_1min_at_start" in rep["host"]
