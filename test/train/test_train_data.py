@@ -265,3 +265,15 @@ def test_bench_data_json(corpus, capsys):
     assert rep["target"] == "data" and rep["items"] > 0 and rep["sample"]["n"] == 2
     assert rep["sample"]["median_ms"] > 0 and set(rep["teachers"]) == {"oracle"}
     assert rep["config"]["crop_hw"] == [16, 24] and "loadavg_1min_at_start" in rep["host"]
+
+
+def test_dataset_pickles_without_the_arrays(corpus):
+    import pickle
+
+    out, _ = corpus
+    ds = CorpusDataset(out, T=3, crop_hw=(16, 24), n_events=200, bins=4)
+    a = ds[2]
+    blob = pickle.dumps(ds)
+    assert len(blob) < 20_000  # no event or frame arrays inside
+    b = pickle.loads(blob)[2]
+    assert torch.equal(a.stacks, b.stacks) and torch.equal(a.rgb, b.rgb) and a.meta == b.meta

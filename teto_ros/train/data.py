@@ -491,6 +491,13 @@ class CorpusDataset(torch.utils.data.Dataset):
             items.append((si, e.start, k))
         return items
 
+    def __getstate__(self) -> dict:
+        """Pickle without the opened caches and stackers (DataLoader workers under spawn and
+        torchrun ranks reopen the memory maps instead of copying the arrays)."""
+        state = dict(self.__dict__)
+        state["_caches"], state["_stackers"] = {}, {}
+        return state
+
     def set_epoch(self, epoch: int) -> None:
         """Draw new strides and crops (call once per epoch, as DistributedSampler does)."""
         self.epoch = int(epoch)
