@@ -170,3 +170,20 @@ def test_teachers_on_a_corpus_batch(tmp_path):
     vis = (oracle.vis[0, 3] > 0) & (frames.vis[0, 3] > 0)
     epe = (frames.flow[0, 3] - oracle.flow[0, 3]).norm(dim=0)[vis]
     assert float(vis.float().mean()) > 0.5 and float(epe.median()) < 0.5
+
+
+def test_frames_teacher_photometric_check_sees_occlusion():
+    # a static flat square over the moving texture: background points just left of it go
+    # under it by frame 4; the smooth DIS flow passes the forward-backward check there, the
+    # photometric check against frame 0 catches most of them
+    rgb = translating_rgb()
+    rgb[:, :, 16:32, 24:40] = 128.0
+    under = (slice(18, 30), slice(19, 23))  # x + 4 * 1.25 lands inside the square
+    free = (slice(18, 30), slice(2, 14))
+    photo = FramesTeacher()({"rgb": rgb[None]})
+    fb_only = FramesTeacher(photo_tol=0)({"rgb": rgb[None]})
+    assert float(fb_only.vis[0, 4][under].mean()) == 1.0
+    assert float(photo.vis[0, 4][under].mean()) < 0.75
+    assert float(photo.vis[0, 4][free].mean()) == 1.0
+    with pytest.raises(TeacherError, match="photo_sigma > 0"):
+        FramesTeacher(photo_sigma=0)

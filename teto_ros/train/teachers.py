@@ -5,9 +5,10 @@ One interface (:class:`Teacher`), chosen in the training config by ``make_teache
 
 - ``frames``: weight-free. Dense optical flow between consecutive RGB frames (OpenCV's DIS,
   Kroeger et al. 2016), chained over the window; a step is consistent when the forward and the
-  backward flow cancel (Sundaram et al. 2010: ``|f + b|^2 <= a (|f|^2 + |b|^2) + b0``). A
-  point stays visible while every step so far is consistent and it stays inside the crop;
-  its confidence decays with the accumulated forward-backward error.
+  backward flow cancel (Sundaram et al. 2010: ``|f + b|^2 <= a (|f|^2 + |b|^2) + b0``) and the
+  appearance at the chained position stays close to frame 0's (photometric check). A point
+  stays visible while every step so far passes and it stays inside the crop; its confidence
+  decays with the accumulated forward-backward error and the photometric error.
 - ``oracle``: the simulator's exact tracks (ground truth incl. occlusion), for upper bounds and
   ablations only.
 - ``alltracker``: the frozen AllTracker (the paper's teacher) on the RGB frames from a local
@@ -35,6 +36,13 @@ FB_ALPHA = 0.01
 FB_BETA = 0.5  # px^2
 # confidence = exp(-sum of squared forward-backward errors / (2 sigma^2)) over the chain
 CONF_SIGMA_PX = 1.0
+# photometric check against frame 0 (grey levels of Gaussian-blurred, sigma 1 px, images): a
+# track whose appearance departs by more than PHOTO_TOL is lost (occluded or drifted); the
+# confidence also carries exp(-(e / PHOTO_SIGMA)^2 / 2). Chosen on simulated ground truth
+# (docs/training_data.md): false-visible 3.6 -> 1.6 %, >1 px errors among confident points
+# 15 -> 9 %, for 94 instead of 99.5 % of the visible points kept visible.
+PHOTO_TOL = 20.0
+PHOTO_SIGMA = 10.0
 
 
 class TeacherError(ValueError):
@@ -91,6 +99,8 @@ class FramesTeacher:
         fb_alpha: relative forward-backward tolerance.
         fb_beta: absolute forward-backward tolerance (px^2).
         conf_sigma: px scale of the confidence decay.
+        photo_tol: photometric tolerance (grey levels; 0 switches the check off).
+        photo_sigma: grey-level scale of the photometric confidence.
     """
 
     name = "frames"
@@ -102,6 +112,8 @@ class FramesTeacher:
         fb_alpha: float = FB_ALPHA,
         fb_beta: float = FB_BETA,
         conf_sigma: float = CONF_SIGMA_PX,
+        photo_tol: float = PHOTO_TOL,
+        photo_sigma: float = PHOTO_SIGMA,
     ):
         import cv2
 
@@ -109,11 +121,18 @@ class FramesTeacher:
             raise TeacherError(
                 f"frames teacher: preset must be one of {self.PRESETS}, got {preset!r}"
             )
+        if photo_tol < 0 or (photo_tol > 0 and photo_sigma <= 0):
+            raise TeacherError(
+                f"frames teacher: need photo_tol >= 0 and photo_sigma > 0, got {photo_tol}, "
+                f"{photo_sigma}"
+            )
         self.config = {
             "preset": preset,
             "fb_alpha": float(fb_alpha),
             "fb_beta": float(fb_beta),
             "conf_sigma": float(conf_sigma),
+            "photo_tol": float(photo_tol),
+            "photo_sigma": float(photo_sigma),
         }
         self._dis = cv2.DISOpticalFlow_create(
             getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}")
@@ -132,7 +151,11 @@ class FramesTeacher:
         Returns:
             ``(flow (T, 2, H, W), vis (T, H, W), conf (T, H, W))`` float32 numpy arrays.
         """
+        import cv2
+
         grey = _grey_u8(rgb)
+        photo_tol, photo_sigma = self.config["photo_tol"], self.config["photo_sigma"]
+        blur = np.stack([cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0) for g in grey])
         t, h, w = grey.shape
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         px, py = xx.copy(), yy.copy()
@@ -157,11 +180,17 @@ class FramesTeacher:
             ok = err <= a * ((f**2).sum(-1) + (bk**2).sum(-1)) + b0
             inside = (nx >= -0.5) & (nx <= w - 0.5) & (ny >= -0.5) & (ny <= h - 0.5)
             alive &= ok & inside
+            photo = np.ones((h, w), np.float32)
+            if photo_tol > 0:  # appearance at the chained position vs frame 0
+                ik = cv2.remap(blur[k], nx, ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                pe = np.abs(ik - blur[0])
+                alive &= pe <= photo_tol
+                photo = np.exp(-0.5 * (pe / photo_sigma) ** 2)
             err_sum += err
             px, py = nx, ny
             flow[k, 0], flow[k, 1] = px - xx, py - yy
             vis[k] = alive
-            conf[k] = alive * np.exp(-err_sum / s2)
+            conf[k] = alive * np.exp(-err_sum / s2) * photo
         return flow, vis, conf
 
     def __call__(self, batch: dict) -> TeacherOutput:
@@ -239,9 +268,11 @@ class AllTrackerTeacher:
         from teto_ros.models.checkpoint import CheckpointError, load_alltracker_checkpoint
 
         if not checkpoint:
-            raise TeacherError("alltracker teacher: give teacher.checkpoint, a local AllTracker "
-                               "checkpoint (alltracker.pth or alltracker_tiny.pth); nothing is "
-                               "downloaded")
+            raise TeacherError(
+                "alltracker teacher: give teacher.checkpoint, a local AllTracker "
+                "checkpoint (alltracker.pth or alltracker_tiny.pth); nothing is "
+                "downloaded"
+            )
         path = Path(checkpoint)
         if not path.is_file():
             raise TeacherError(f"alltracker teacher: checkpoint {path} does not exist")
@@ -257,8 +288,12 @@ class AllTrackerTeacher:
         self.device = torch.device(device)
         self.iters, self.bf16 = int(iters), bool(bf16)
         st = path.stat()
-        self.config = {"checkpoint": str(path.resolve()), "size": st.st_size,
-                       "mtime_ns": st.st_mtime_ns, "iters": self.iters}
+        self.config = {
+            "checkpoint": str(path.resolve()),
+            "size": st.st_size,
+            "mtime_ns": st.st_mtime_ns,
+            "iters": self.iters,
+        }
 
     @torch.no_grad()
     def __call__(self, batch: dict) -> TeacherOutput:
