@@ -7,7 +7,7 @@
 #
 # Steps (each skipped when its stamp says nothing changed):
 #   1. .venv (python3.11 -m venv; an existing one is extended, never recreated)
-#   2. pip install requirements.txt + requirements-dev.txt + requirements-ros.txt
+#   2. pip install requirements.txt + requirements-dev.txt + requirements-ros.txt + requirements-vfi.txt
 #      (stamp: hash of the three files)
 #   3. rewrite the ROS wheels' hard-coded /opt/python/cp311-cp311 include paths in the
 #      venv's CMake exports to this machine's Python and numpy include dirs
@@ -98,7 +98,8 @@ PY="$VENV/bin/python"
 [ -f "$VENV/COLCON_IGNORE" ] || : > "$VENV/COLCON_IGNORE"
 
 # --- 2. pip ----------------------------------------------------------------------------
-REQS=("$ROOT/requirements.txt" "$ROOT/requirements-dev.txt" "$ROOT/requirements-ros.txt")
+REQS=("$ROOT/requirements.txt" "$ROOT/requirements-dev.txt" "$ROOT/requirements-ros.txt"
+      "$ROOT/requirements-vfi.txt")
 PIP_STAMP="$VENV/.teto_pip_stamp"
 pip_hash="$(hash_files "${REQS[@]}")-$("$PY" -c 'import sys; print(sys.version.split()[0])')"
 if [ "$FORCE" = 1 ] || [ "$(cat "$PIP_STAMP" 2>/dev/null)" != "$pip_hash" ]; then
