@@ -5,7 +5,9 @@ Wan2.1-Fun-V1.1-1.3B-InP in diffusers' ``WanTransformer3DModel`` (:mod:`.config`
 conversion and strict loading in :mod:`.convert`), trajectory-guided attention supervision
 (:mod:`.attention`), LoRA on the attention projections (:mod:`.lora`).
 
-This package needs the optional packages of ``requirements-vfi.txt`` (diffusers, peft,
+Importing this package registers the ``diffusion`` interpolator
+(``make_interpolator("diffusion", model_dir=...)``, :mod:`.interpolator`). It needs the
+optional packages of ``requirements-vfi.txt`` (diffusers, peft,
 transformers, safetensors); importing it does not import them, so the weight-free backends
 never depend on them. :func:`require` says clearly what is missing.
 """
@@ -30,3 +32,19 @@ def require() -> None:
             f"the diffusion (TETO-VFI) backend needs {', '.join(missing)}: "
             "pip install -r requirements-vfi.txt"
         )
+
+
+def _make_interpolator(**options):
+    """Build the ``diffusion`` backend (imports the heavy modules only when asked for)."""
+    from teto_ros.vfi.diffusion.interpolator import DiffusionInterpolator
+
+    return DiffusionInterpolator(**options)
+
+
+def _register() -> None:
+    from teto_ros.vfi.base import register_interpolator
+
+    register_interpolator("diffusion", _make_interpolator)
+
+
+_register()

@@ -265,4 +265,21 @@ def load_transformer(
     model = WanTransformer3DModel(**cfg)
     check_state_dict(model, state)
     model.load_state_dict(state, strict=True)
-    return model.to(dtype).eval()
+    cast_keeping_fp32(model, dtype)
+    return model.eval()
+
+
+def cast_keeping_fp32(model, dtype: torch.dtype) -> None:
+    """Cast parameters to ``dtype`` except the modules diffusers keeps in float32.
+
+    ``WanTransformer3DModel._keep_in_fp32_modules`` (RoPE, time embedder, modulation tables,
+    norms) stay float32, as ``from_pretrained(torch_dtype=...)`` would keep them.
+
+    Args:
+        model: the transformer.
+        dtype: the target dtype.
+    """
+    keep = set(getattr(model, "_keep_in_fp32_modules", None) or ())
+    for name, p in list(model.named_parameters()) + list(model.named_buffers()):
+        if p.is_floating_point() and not keep.intersection(name.split(".")):
+            p.data = p.data.to(dtype)
