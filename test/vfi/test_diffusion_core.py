@@ -11,6 +11,7 @@ import torch
 pytest.importorskip("diffusers", reason="diffusers is not installed (requirements-vfi.txt)")
 pytest.importorskip("peft", reason="peft is not installed (requirements-vfi.txt)")
 from diffusers import WanTransformer3DModel  # noqa: E402
+from diffusion_support import one_torch_thread  # noqa: E402, F401
 from safetensors.torch import save_file  # noqa: E402
 
 from teto_ros.vfi.diffusion import attention as A  # noqa: E402
@@ -23,15 +24,6 @@ from teto_ros.vfi.diffusion.convert import (  # noqa: E402
 from teto_ros.vfi.diffusion.lora import attach_lora, lora_modules  # noqa: E402
 
 CFG = tiny_transformer_config()
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: one intra-op thread (several on a loaded 2-core machine are 20x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _model(seed=0):

@@ -8,18 +8,11 @@ import torch
 pytest.importorskip("diffusers", reason="diffusers is not installed (requirements-vfi.txt)")
 pytest.importorskip("transformers", reason="transformers is not installed (requirements-vfi.txt)")
 
+from diffusion_support import one_torch_thread  # noqa: E402, F401
+
 from teto_ros.vfi.diffusion import latents as L  # noqa: E402
 from teto_ros.vfi.diffusion import pipeline as P  # noqa: E402
 from teto_ros.vfi.diffusion.tiny import build_tiny_model_dir, tiny_config  # noqa: E402
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: one intra-op thread (several on a loaded 2-core machine are 20x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,12 @@ import json
 import cv2
 import numpy as np
 import pytest
-import torch
 import yaml
 
 pytest.importorskip("diffusers", reason="diffusers is not installed (requirements-vfi.txt)")
 pytest.importorskip("peft", reason="peft is not installed (requirements-vfi.txt)")
+
+from diffusion_support import one_torch_thread  # noqa: E402, F401
 
 from teto_ros.cli import main  # noqa: E402
 from teto_ros.events.types import EVENT_DTYPE  # noqa: E402
@@ -24,15 +25,6 @@ from teto_ros.vfi.diffusion.train import CKPT_FORMAT, load_checkpoint  # noqa: E
 W, H = 96, 64
 FRAME_US = 10_000
 SPEED = 3  # px per frame
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: one intra-op thread (several on a loaded 2-core machine are 20x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _frame(t_frames: float) -> np.ndarray:
