@@ -8,6 +8,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
 
 pytest.importorskip("diffusers", reason="diffusers is not installed (requirements-vfi.txt)")
@@ -100,6 +101,19 @@ def test_train_vfi_one_step_checkpoint_log_and_resume(tmp_path, tiny_dir, capsys
     lines = (run / "log.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == [1, 2]
     assert "resumed from" in capsys.readouterr().out
+    # the trained adapters load into the interpolator (strict keys and shapes)
+    interp = make_interpolator("diffusion", model_dir=str(tiny_dir), lora=str(run / "last.pt"),
+                               steps=1, size=(64, 96), device="cpu",
+                               transformer_config=tiny_config())
+    ck2 = load_checkpoint(run / "last.pt")
+    got = interp.vm.transformer.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in ck2["lora"].items())
+    iv = Interval(_frame(0), _frame(1), 0, FRAME_US * 1000, _events(0), W, H)
+    assert interp.interpolate(iv, [FRAME_US * 500])[0].shape == (H, W, 3)
+    with pytest.raises(VfiError, match="not a teto_vfi_lora checkpoint"):
+        torch.save({"x": 1}, tmp_path / "bad.pt")
+        make_interpolator("diffusion", model_dir=str(tiny_dir), lora=str(tmp_path / "bad.pt"),
+                          device="cpu", transformer_config=tiny_config())
 
 
 def lora_modules_of_config():

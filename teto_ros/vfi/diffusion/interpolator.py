@@ -61,6 +61,7 @@ class DiffusionInterpolator(Interpolator):
         self.size = tuple(int(v) for v in (size or (480, 832)))
         if len(self.size) != 2 or any(v <= 0 or v % 16 for v in self.size):
             raise VfiError(f"diffusion: size must be [H, W], multiples of 16, got {size}")
+        from teto_ros.vfi.diffusion.convert import cast_keeping_fp32
         from teto_ros.vfi.diffusion.lora import attach_lora, load_lora_state_dict
         from teto_ros.vfi.diffusion.pipeline import load_vfi_model
         from teto_ros.vfi.diffusion.train import load_checkpoint
@@ -75,7 +76,8 @@ class DiffusionInterpolator(Interpolator):
                 ck = load_checkpoint(lora)
                 attach_lora(self.vm.transformer, int(ck["config"].get("lora_rank", 32)))
                 load_lora_state_dict(self.vm.transformer, ck["lora"], str(lora))
-                self.vm.transformer.to(dt)
+                cast_keeping_fp32(self.vm.transformer, dt)
+                self.vm.transformer.requires_grad_(False)
         except (FileNotFoundError, ValueError) as exc:
             raise VfiError(str(exc)) from None
         self.steps, self.strength, self.seed = int(steps), float(strength), int(seed)
