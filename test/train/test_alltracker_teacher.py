@@ -39,7 +39,7 @@ def test_alltracker_teacher_matches_the_model(ckpt):
 
 def test_alltracker_teacher_refusals(ckpt, tmp_path):
     path, model = ckpt
-    with pytest.raises(TeacherError, match="give teacher.checkpoint"):
+    with pytest.raises(TeacherError, match="give a local AllTracker checkpoint"):
         make_teacher({"name": "alltracker"})
     with pytest.raises(TeacherError, match="does not exist"):
         make_teacher({"name": "alltracker", "checkpoint": str(tmp_path / "none.pth")})

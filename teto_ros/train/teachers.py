@@ -269,9 +269,9 @@ class AllTrackerTeacher:
 
         if not checkpoint:
             raise TeacherError(
-                "alltracker teacher: give teacher.checkpoint, a local AllTracker "
-                "checkpoint (alltracker.pth or alltracker_tiny.pth); nothing is "
-                "downloaded"
+                "alltracker teacher: give a local AllTracker checkpoint (alltracker.pth or "
+                "alltracker_tiny.pth) as teacher.checkpoint (config) or --checkpoint "
+                "(teto curate); nothing is downloaded"
             )
         path = Path(checkpoint)
         if not path.is_file():
