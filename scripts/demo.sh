@@ -88,10 +88,10 @@ sed 's/^/   [recorder] /' "$OUT/recorder.log" | tail -n 3
 echo "-- rendering $OUT/demo.mp4 and scoring against the ground truth"
 GT_ARGS=()
 [ -e "$BAG/ground_truth.json" ] && GT_ARGS=(--gt "$BAG")
-"$PY" -m teto_ros.nodes.report "$OUT/demo_bag" "${GT_ARGS[@]}" --video "$OUT/demo.mp4" --json >"$OUT/summary.json"
+"$PY" -m teto_ros.eval.report "$OUT/demo_bag" "${GT_ARGS[@]}" --video "$OUT/demo.mp4" --json >"$OUT/summary.json"
 "$PY" - "$OUT/summary.json" <<'EOF' | tee "$OUT/summary.txt"
 import json, sys
-from teto_ros.nodes.report import format_summary
+from teto_ros.eval.report import format_summary
 print(format_summary(json.load(open(sys.argv[1]))))
 EOF
 echo "== demo done: $OUT/demo.mp4, $OUT/demo_bag, $OUT/summary.txt =="

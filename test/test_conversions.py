@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import messages as cv
 
 
 class _TS:

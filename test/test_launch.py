@@ -35,7 +35,7 @@ def _node_params(path: Path, node: str) -> dict:
 
 def test_tracker_yaml_matches_declared_parameters():
     params = _node_params(ROOT / "config" / "tracker.yaml", "tracker_node")
-    from teto_ros.nodes.conversions import OUTPUT_TOPICS  # noqa: F401  (module is ROS-free)
+    from teto_ros.contract.messages import OUTPUT_TOPICS  # noqa: F401  (module is ROS-free)
 
     # every pipeline parameter is in the file with a valid value of the declared type
     for name, spec in PARAMS.items():

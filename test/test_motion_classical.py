@@ -128,7 +128,7 @@ def test_auto_bins_pick_the_stacks_around_one_output_period():
 
 
 def _stripe_events(w, h, n, seed=0):
-    from teto_ros.nodes.synthetic import SyntheticStream
+    from teto_ros.sim.synthetic import SyntheticStream
 
     s = SyntheticStream(w, h, seed=seed)
     ev = s.events(n, s.t, s.t + 60_000_000)

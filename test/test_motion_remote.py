@@ -9,7 +9,7 @@ import pytest
 
 from teto_ros.motion.base import BackendError, MotionInputError, get_backend
 from teto_ros.motion.remote import ProcessEstimator
-from teto_ros.nodes.synthetic import SyntheticStream
+from teto_ros.sim.synthetic import SyntheticStream
 
 W, H = 120, 90
 OPTS = {"max_proc_width": 120}

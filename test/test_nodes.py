@@ -15,8 +15,8 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 
 from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
 
-from teto_ros.nodes import conversions as cv  # noqa: E402
-from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
+from teto_ros.contract import messages as cv  # noqa: E402
+from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
 
 W, H = 240, 180
 SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200, render_events=5_000,
@@ -264,7 +264,7 @@ def test_live_bench_runs_and_reports_json():
 
     from test_nodes_support import ROOT, node_env
 
-    proc = subprocess.run([sys.executable, "-m", "teto_ros.nodes.live_bench", "--json", "--sizes", "160x120",
+    proc = subprocess.run([sys.executable, "-m", "teto_ros.bench.live", "--json", "--sizes", "160x120",
                            "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", "78",
                            "--param", "n_events:=20000"],
                           cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=90)

@@ -14,8 +14,8 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 
 from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
 
-from teto_ros.nodes import conversions as cv  # noqa: E402
-from teto_ros.nodes.synthetic import SyntheticStream  # noqa: E402
+from teto_ros.contract import messages as cv  # noqa: E402
+from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
 W, H = 200, 150
 EPOCH = 1_750_000_000_000_000_000

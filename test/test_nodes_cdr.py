@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import messages as cv
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
 
@@ -168,7 +168,7 @@ def test_node_typed_intake_still_works():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
-    from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet
+    from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
     EventPacket, _, _ = _rclpy()
     h = Harness(domain=70)

@@ -334,7 +334,7 @@ def test_skip_due_when_nobody_listens_then_restart_estimator():
 
 def test_classical_events_only_path_equals_the_stacked_path():
     """The pipeline skips the full stack for an events_only estimator: outputs are identical."""
-    from teto_ros.nodes.synthetic import SyntheticStream
+    from teto_ros.sim.synthetic import SyntheticStream
 
     cfg = dict(n_events=20_000, mask_n_wide=2_000, mask_n_narrow=200, render_events=2_000, max_tracks=16)
     pa, pb = TrackingPipeline(PipelineConfig(**cfg)), TrackingPipeline(PipelineConfig(**cfg))

@@ -12,8 +12,8 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 from teto_ros.cli import main as cli_main  # noqa: E402
 from teto_ros.commands.track import run_track  # noqa: E402
 from teto_ros.io.bags import BagWriter, open_bag  # noqa: E402
-from teto_ros.nodes import conversions as cv  # noqa: E402
-from teto_ros.nodes.synthetic import SyntheticStream  # noqa: E402
+from teto_ros.contract import messages as cv  # noqa: E402
+from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 160, 120
@@ -123,7 +123,7 @@ def test_track_and_report_against_sample_ground_truth(tmp_path):
     sample = ROOT / "bags" / "sample"
     if not (sample / "ground_truth.json").is_file():
         pytest.skip(f"sample bag with ground truth not found at {sample}")
-    from teto_ros.nodes.report import format_summary, summarize
+    from teto_ros.eval.report import format_summary, summarize
 
     out = tmp_path / "s.mcap"
     s = run_track(sample, out, progress=False, max_outputs=5, image_topic="none",

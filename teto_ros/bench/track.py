@@ -16,7 +16,7 @@ steps on each stack. Reported (one JSON object):
 - ``speed``: estimator outputs/s and per-step latency (median, p95, per stage), the
   stack-building time and the outputs/s of stack + step together.
 
-``--live`` adds the JSON of the node engineer's ``python -m teto_ros.nodes.live_bench
+``--live`` adds the JSON of the node engineer's ``python -m teto_ros.bench.live
 --json`` (events through the real node); it is skipped cleanly without rclpy.
 """
 
@@ -262,11 +262,11 @@ def _loadavg() -> float:
 def _live(timeout_s: float) -> dict:
     if importlib.util.find_spec("rclpy") is None:
         return {"skipped": "rclpy is not importable in this environment"}
-    if importlib.util.find_spec("teto_ros.nodes.live_bench") is None:
-        return {"skipped": "teto_ros.nodes.live_bench is not available"}
+    if importlib.util.find_spec("teto_ros.bench.live") is None:
+        return {"skipped": "teto_ros.bench.live is not available"}
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "teto_ros.nodes.live_bench", "--json"],
+            [sys.executable, "-m", "teto_ros.bench.live", "--json"],
             capture_output=True, text=True, timeout=timeout_s,
         )
     except subprocess.TimeoutExpired:
@@ -338,6 +338,6 @@ def register(subparsers) -> None:
     p.add_argument("--bins", type=int, default=10, help="stack bins (default 10)")
     p.add_argument("--queries", type=int, default=96, help="grid queries per query frame")
     p.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects per query frame")
-    p.add_argument("--live", action="store_true", help="also run python -m teto_ros.nodes.live_bench --json")
+    p.add_argument("--live", action="store_true", help="also run python -m teto_ros.bench.live --json")
     p.add_argument("--live-timeout", type=float, default=300.0)
     p.set_defaults(func=run)

@@ -27,7 +27,7 @@ import yaml
 from teto_ros.commands import partial
 from teto_ros.io.atomic import make_temp_dir
 from teto_ros.motion.pipeline import PARAMS, PipelineConfig, TrackingPipeline
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import messages as cv
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image",)
 
@@ -153,7 +153,7 @@ def run_track(
 ) -> dict[str, Any]:
     """Run the pipeline over ``bag`` and write the outputs; returns a summary dict."""
     from teto_ros.datasets import open_source
-    from teto_ros.nodes.report import VIDEO_LABELS, VideoComposer
+    from teto_ros.eval.report import VIDEO_LABELS, VideoComposer
 
     params = load_params(default_params_file() if params_file == "default" else params_file)
     values = {k: v for k, v in params.items() if k in PARAMS}

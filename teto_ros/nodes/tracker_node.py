@@ -37,7 +37,7 @@ from teto_ros.motion.pipeline import (
     TrackingPipeline,
     validate_value,
 )
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import messages as cv
 from teto_ros.nodes.runner import run_node
 
 EVENT_TYPES = {

@@ -14,7 +14,7 @@ is the flow from the previous output time to its own, compared with ``gt.flow(t_
 is a query at the first output it appears in; TAP-Vid metrics (query_first) over the later
 output times, a track that has disappeared counting as predicted-occluded.
 
-``python -m teto_ros.nodes.report BAG [--gt SIM_BAG] [--video OUT.mp4] [--json]``
+``python -m teto_ros.eval.report BAG [--gt SIM_BAG] [--video OUT.mp4] [--json]``
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import messages as cv
 
 
 class ReportError(ValueError):
@@ -334,7 +334,7 @@ def _json_default(o):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m teto_ros.nodes.report", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m teto_ros.eval.report", description=__doc__.split("\n")[0])
     ap.add_argument("bag")
     ap.add_argument("--gt", help="simulated bag directory with ground_truth.json")
     ap.add_argument("--video", help="write the side-by-side overlay video here (mp4)")

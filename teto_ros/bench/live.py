@@ -1,4 +1,4 @@
-"""``python -m teto_ros.nodes.live_bench --json``: the tracker under live load over real DDS.
+"""``python -m teto_ros.bench.live --json``: the tracker under live load over real DDS.
 
 For each geometry (default 640x480 and 1280x720) this starts ``tracker_node`` as a
 subprocess (default parameters, i.e. config/tracker.yaml's values), publishes synthetic
@@ -81,7 +81,7 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     from sensor_msgs.msg import Image, PointCloud2
 
     from teto_ros.io.atomic import atomic_file
-    from teto_ros.nodes.conversions import stamp_from_cdr
+    from teto_ros.contract.messages import stamp_from_cdr
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -123,7 +123,7 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
 
 
 def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
-    args = [sys.executable, "-m", "teto_ros.nodes.live_bench", "--receive", topic, "--domain", str(domain),
+    args = [sys.executable, "-m", "teto_ros.bench.live", "--receive", topic, "--domain", str(domain),
             "--out", out_path] + (["--typed"] if typed else [])
     return subprocess.Popen(args, env=_child_env(domain), cwd=ROOT, stdin=subprocess.DEVNULL)
 
@@ -138,8 +138,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.serialization import serialize_message
 
-    from teto_ros.nodes.conversions import patch_stamp_cdr
-    from teto_ros.nodes.synthetic import SyntheticStream, fill_event_packet
+    from teto_ros.contract.messages import patch_stamp_cdr
+    from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
     # ---- traffic, made before the clock starts
     t_gen = time.perf_counter()
@@ -283,7 +283,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m teto_ros.nodes.live_bench", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m teto_ros.bench.live", description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print the JSON on one line (default: indented)")
     ap.add_argument("--rate", type=float, default=5e6, help="events per second (default 5e6)")
     ap.add_argument("--duration", type=float, default=3.0, help="measured seconds per geometry (default 3)")

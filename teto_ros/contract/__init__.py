@@ -1,0 +1,8 @@
+"""The node's contract, ROS-free: what ``tracker_node`` and ``teto track`` read and write.
+
+Parameters, topics and QoS presets, header stamps, message builders (objects and CDR),
+diagnostics and the EventPacket CDR parser live here, once; ``encode_output`` turns one
+pipeline output into the node's messages for either a CDR sink (the live node) or an object
+sink (bags). Nothing here imports rclpy (rclpy message classes are imported lazily by
+:class:`teto_ros.contract.messages.RclpyFactory` only when the node asks for them).
+"""
