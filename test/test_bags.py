@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import yaml
 
+from teto_ros.contract.messages import cloud_to_records, image_to_array
+from teto_ros.contract.stamps import stamp_to_ns
 from teto_ros.events.types import make_events
 from teto_ros.io import msgs
 from teto_ros.io.bags import (
@@ -122,12 +124,12 @@ def test_rosbag2_round_trip(tmp_path, storage):
             for i, m in enumerate(evs):
                 assert m.seq == i and m.width == 640 and m.height == 480 and m.encoding == "evt3"
                 assert m.events.dtype == np.uint8 and bytes(m.events) == _payload(i)
-                assert msgs.time_to_ns(m.header.stamp) == T0 + i * 1_000_000
+                assert stamp_to_ns(m.header.stamp) == T0 + i * 1_000_000
                 assert m.header.frame_id == "cam"
                 assert np.frombuffer(m.events[: len(m.events) // 2 * 2], "<u2").size == len(m.events) // 2
             imgs = [g[3] for g in got if g[0] == "/camera/image"]
             assert [img.encoding for img in imgs] == ["mono8", "mono8"]
-            np.testing.assert_array_equal(msgs.image_to_numpy(imgs[1]), _image(2))
+            np.testing.assert_array_equal(image_to_array(imgs[1]), _image(2))
             # topic and time filters (start inclusive, stop exclusive)
             sel = list(r.messages(topics=["/camera/image"]))
             assert [s[2] for s in sel] == [T0 + 500, T0 + 2_000_500]
@@ -208,7 +210,7 @@ def test_ros1_round_trip(tmp_path):
     _, d = got["/dvs/events"]
     back = msgs.legacy_event_array_to_numpy(d)
     np.testing.assert_array_equal(back, ev)
-    np.testing.assert_array_equal(msgs.image_to_numpy(got["/image"][1]), _image(1))
+    np.testing.assert_array_equal(image_to_array(got["/image"][1]), _image(1))
     # ROS 1 data converted to CDR (what a ROS 2 publisher needs), both ways
     ros2 = get_typestore()
     with open_bag(path) as r:
@@ -216,7 +218,7 @@ def test_ros1_round_trip(tmp_path):
         native = {topic: bytes(d) for topic, _mt, _t, d in r.raw_messages()}
         assert bytes(r.typestore.ros1_to_cdr(native["/events"], EV)) == cdr["/events"][1]
     pk = ros2.deserialize_cdr(cdr["/events"][1], EV)
-    assert pk.seq == 7 and bytes(pk.events) == _payload(2) and msgs.time_to_ns(pk.header.stamp) == T0
+    assert pk.seq == 7 and bytes(pk.events) == _payload(2) and stamp_to_ns(pk.header.stamp) == T0
     np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(ros2.deserialize_cdr(cdr["/dvs/events"][1], cdr["/dvs/events"][0])), ev)
     # CDR bytes (e.g. from an rclpy raw subscription) written into a ROS 1 bag
     with BagWriter(tmp_path / "from_cdr.bag", storage="rosbag1") as w:
@@ -503,14 +505,14 @@ def test_image_helpers_round_trip_and_step_padding():
         m = msgs.image(arr, stamp_ns=1_500_000_000)
         assert m.encoding == enc and m.step == arr.shape[1] * arr.itemsize * (arr.shape[2] if arr.ndim == 3 else 1)
         assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1, 500_000_000)
-        np.testing.assert_array_equal(msgs.image_to_numpy(m), arr)
+        np.testing.assert_array_equal(image_to_array(m), arr)
     with pytest.raises(ValueError, match="channel"):
         msgs.image(np.zeros((2, 3), np.uint8), encoding="bgr8")
     # padded rows (step > width * bytes)
     m = msgs.image(np.zeros((2, 3), np.uint8))
     m.step = 4
     m.data = np.array([1, 2, 3, 99, 4, 5, 6, 99], np.uint8)
-    np.testing.assert_array_equal(msgs.image_to_numpy(m), [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(image_to_array(m), [[1, 2, 3], [4, 5, 6]])
 
 
 def test_pointcloud2_and_time_helpers():
@@ -519,11 +521,11 @@ def test_pointcloud2_and_time_helpers():
     m = msgs.pointcloud2(pts, frame_id="map")
     assert [(f.name, f.offset, f.datatype) for f in m.fields] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("id", 12, 6)]
     assert (m.point_step, m.row_step, m.width, m.height) == (16, 48, 3, 1)
-    back = msgs.pointcloud2_to_numpy(m)
+    back = cloud_to_records(m)
     np.testing.assert_array_equal(back["x"], pts["x"])
     np.testing.assert_array_equal(back["id"], pts["id"])
     t = msgs.time_msg(-1)
-    assert (t.sec, t.nanosec) == (-1, 999_999_999) and msgs.time_to_ns(t) == -1
+    assert (t.sec, t.nanosec) == (-1, 999_999_999) and stamp_to_ns(t) == -1
     pk = msgs.event_packet(np.array([1, 2], dtype="<u2"), 10, 20, seq=3, time_base=9)
     assert bytes(pk.events) == b"\x01\x00\x02\x00" and (pk.seq, pk.time_base, pk.is_bigendian) == (3, 9, False)
     with pytest.raises(ValueError, match="width"):

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from teto_ros.motion.pipeline import PARAMS, PipelineConfig, validate_value
+from teto_ros.contract.params import NODE_PARAMS, PARAMS, PipelineConfig, validate_value
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,8 +35,6 @@ def _node_params(path: Path, node: str) -> dict:
 
 def test_tracker_yaml_matches_declared_parameters():
     params = _node_params(ROOT / "config" / "tracker.yaml", "tracker_node")
-    from teto_ros.contract.messages import OUTPUT_TOPICS  # noqa: F401  (module is ROS-free)
-
     # every pipeline parameter is in the file with a valid value of the declared type
     for name, spec in PARAMS.items():
         assert name in params, f"tracker.yaml lacks {name}"
@@ -46,10 +44,12 @@ def test_tracker_yaml_matches_declared_parameters():
     cfg = PipelineConfig.from_mapping({k: v for k, v in params.items() if k in PARAMS})
     assert (cfg.n_events, cfg.bins, cfg.rate_hz, cfg.mask_n_wide, cfg.mask_n_narrow) == (300_000, 10, 30.0,
                                                                                       10_000, 1_000)
-    node_only = set(params) - set(PARAMS)
-    tracker_src = (ROOT / "teto_ros" / "nodes" / "tracker_node.py").read_text()
-    for name in node_only:
-        assert f'"{name}"' in tracker_src, f"tracker.yaml has {name} which tracker_node does not declare"
+    # every other key is a node parameter of the table, with its type and default
+    assert set(params) == set(PARAMS) | set(NODE_PARAMS)
+    for name, spec in NODE_PARAMS.items():
+        assert type(params[name]) is spec.type and params[name] == spec.default, name
+    for name, spec in PARAMS.items():
+        assert params[name] == spec.default, name
     assert params["event_topic"] == "/event_camera/events"
 
 

@@ -99,7 +99,8 @@ def test_unknown_backend_and_close():
 
 
 def test_pipeline_with_estimator_process_matches_in_process():
-    from teto_ros.motion.pipeline import PipelineConfig, TrackingPipeline
+    from teto_ros.contract.params import PipelineConfig
+    from teto_ros.motion.pipeline import TrackingPipeline
 
     s = SyntheticStream(W, H, rate_eps=1e6, seed=2)
     evs = [s.events(1_000, s.t + k * 1_000_000, s.t + (k + 1) * 1_000_000) for k in range(120)]

@@ -15,7 +15,8 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 
 from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
 
-from teto_ros.contract import messages as cv  # noqa: E402
+from teto_ros.contract.messages import cloud_to_records, image_to_array  # noqa: E402
+from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
 
 W, H = 240, 180
@@ -69,24 +70,24 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         assert not missing, f"no messages on {missing}; node output:\n{proc.stdout.read1() if proc.poll() else ''}"
         flow = h.msgs("/tracker_node/flow")[-1]
         assert (flow.encoding, flow.width, flow.height, flow.step) == ("32FC2", W, H, 8 * W)
-        assert np.isfinite(cv.image_to_array(flow)).all()
+        assert np.isfinite(image_to_array(flow)).all()
         mask = h.msgs("/tracker_node/motion_mask")[-1]
-        assert mask.encoding == "mono8" and set(np.unique(cv.image_to_array(mask))) <= {0, 255}
+        assert mask.encoding == "mono8" and set(np.unique(image_to_array(mask))) <= {0, 255}
         for name in ("flow_viz", "tracks_viz", "event_frame"):
             m = h.msgs(f"/tracker_node/{name}")[-1]
             assert (m.encoding, m.width, m.height) == ("rgb8", W, H)
         cloud = h.msgs("/tracker_node/tracks")[-1]
         assert [f.name for f in cloud.fields] == ["id", "x", "y", "visible", "confidence", "age"]
-        rec = cv.cloud_to_records(cloud)
+        rec = cloud_to_records(cloud)
         assert 0 < len(rec) <= 24 and (rec["x"] >= 0).all() and (rec["x"] < W).all()
         assert h.msgs("/tracker_node/tracks_markers")[-1].markers[0].action == 3
         # stamps are ROS times of event times on the 30 Hz event clock (TimeSync offset ~ OFFSET_NS;
         # it moves by microseconds when evt3 resynchronises after lost packets)
-        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
+        st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(abs(s - OFFSET_NS - 1e9) < 100e9 for s in st)
         # the causal mask describes an earlier time than its output and is stamped with it
         # (as `teto track` writes it), never with an output's flow stamp
-        mst = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/motion_mask")]
+        mst = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/motion_mask")]
         assert mst and not set(mst) & set(st)
         d = np.diff(st)
         period = round(1e9 / 30.0)
@@ -190,10 +191,10 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         _drive(h, pub, cls, clean, 8.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 9)
         # the newest outputs come from the clean stream (older ones of the previous stream may still
         # have been in flight when it started)
-        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[-5:]]
+        st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[-5:]]
         d = np.diff(st)[1:]
         p15 = round(1e9 / 15.0)
-        allst = [(cv.stamp_to_ns(m.header.stamp) - OFFSET_NS) / 1e9 for m in h.msgs("/tracker_node/flow")]
+        allst = [(stamp_to_ns(m.header.stamp) - OFFSET_NS) / 1e9 for m in h.msgs("/tracker_node/flow")]
         assert len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6) and d.min() > 0.5 * p15, (
             d, n_flow, allst, h.diag_values())
     finally:
@@ -248,7 +249,7 @@ def test_legacy_dvs_event_arrays_by_parameter():
         flow = h.msgs("/tracker_node/flow")[-1]
         assert (flow.width, flow.height) == (W, H)
         # legacy times are ROS times: stamps equal the event times of the outputs (offset 0)
-        st = [cv.stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
+        st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(1_000_000_000 < s < stream.t + 1 for s in st)
     finally:
         rc, out = stop_node(proc, signal.SIGINT)

@@ -14,7 +14,13 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 
 from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
 
-from teto_ros.contract import messages as cv  # noqa: E402
+from teto_ros.contract.messages import (  # noqa: E402
+    RosbagsFactory,
+    image_to_array,
+    make_header,
+    make_rgb_image,
+)
+from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
 W, H = 200, 150
@@ -27,7 +33,7 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
 
     stream = SyntheticStream(W, H, rate_eps=rate, packet_ms=packet_ms, seed=5, t0_sensor_ns=2_000_000_000)
     with BagWriter(path, storage=storage) as w:
-        f = cv.RosbagsFactory(w.typestore)
+        f = RosbagsFactory(w.typestore)
         w.add_topic("/event_camera/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
         w.add_topic("/camera/image_raw", "sensor_msgs/msg/Image", qos="reliable")
         n_ev = n_img = 0
@@ -37,12 +43,12 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
                 img = np.full((H, W, 3), 60, np.uint8)
                 img[:, (n_img * 3) % W] = 255
                 t = EPOCH + stream.t
-                w.write("/camera/image_raw", t, cv.make_rgb_image(f, img, t, "camera"))
+                w.write("/camera/image_raw", t, make_rgb_image(f, img, t, "camera"))
                 n_img += 1
                 next_img += 33_333_333
             pk = stream.next_packet()
             t = EPOCH + pk.t_first_ns
-            msg = f("event_camera_msgs/msg/EventPacket", header=cv.make_header(f, t, "event_camera"),
+            msg = f("event_camera_msgs/msg/EventPacket", header=make_header(f, t, "event_camera"),
                     height=H, width=W, seq=pk.seq, time_base=0, encoding="evt3", is_bigendian=False,
                     events=np.frombuffer(pk.payload, np.uint8))
             w.write("/event_camera/events", t, msg)
@@ -76,10 +82,10 @@ def test_bag_player_and_tracker_over_dds(tmp_path):
         flows = h.msgs("/tracker_node/flow")
         assert len(flows) >= 10
         # stamps = bag epoch + sensor time of the outputs (the recorded header stamps)
-        st = np.array([cv.stamp_to_ns(m.header.stamp) for m in flows])
+        st = np.array([stamp_to_ns(m.header.stamp) for m in flows])
         assert ((st > EPOCH + 2_000_000_000) & (st < EPOCH + 3_600_000_000)).all()
         # the overlay uses the camera frame (grey 60 background, not the black event frame)
-        viz = cv.image_to_array(h.msgs("/tracker_node/tracks_viz")[-1])
+        viz = image_to_array(h.msgs("/tracker_node/tracks_viz")[-1])
         assert np.median(viz) == 60
         assert h.wait_for(lambda: int(h.diag_values().get("messages", 0)) > 100, 3.0)
     finally:

@@ -12,7 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teto_ros.contract import messages as cv
+from teto_ros.contract.cdr import image_cdr, patch_stamp_cdr, stamp_from_cdr
+from teto_ros.contract.errors import CdrError
+from teto_ros.contract.event_packet import parse_event_packet_cdr
+from teto_ros.contract.messages import (
+    RclpyFactory,
+    flow_fields,
+    image_fields,
+    make_flow_image,
+    make_mask_image,
+    make_rgb_image,
+    mask_fields,
+)
+from teto_ros.contract.topics import EVENT_PACKET_TYPE
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
 
@@ -53,14 +65,14 @@ def test_hand_made_layouts(order, align8, frame_len):
     payload = bytes(range(11))
     raw = _hand_cdr(order, align8, -5, 999_999_999, frame, 480, 640, 2**63 + 7, 12345678901234, b"evt3", True,
                     payload)
-    m = cv.parse_event_packet_cdr(raw)
+    m = parse_event_packet_cdr(raw)
     assert _fields(m) == (-5, 999_999_999, frame.decode(), 480, 640, 2**63 + 7, 12345678901234, "evt3", True,
                           payload)
     # zero copy: the payload is a read-only view into the bytes
     assert not m.events.flags.writeable and m.events.base is not None
     # accepted as bytearray, memoryview and a uint8 array too
     for alt in (bytearray(raw), memoryview(raw), np.frombuffer(raw, np.uint8)):
-        assert _fields(cv.parse_event_packet_cdr(alt)) == _fields(m)
+        assert _fields(parse_event_packet_cdr(alt)) == _fields(m)
 
 
 def test_known_offsets_xcdr1():
@@ -70,39 +82,39 @@ def test_known_offsets_xcdr1():
     assert struct.unpack_from("<QQ", raw, 4 + 24) == (5, 6)
     assert struct.unpack_from("<I", raw, 4 + 40) == (5,)
     assert struct.unpack_from("<I", raw, 4 + 52) == (2,) and raw[4 + 56:] == b"\x07\x08"
-    m = cv.parse_event_packet_cdr(raw)
+    m = parse_event_packet_cdr(raw)
     assert (m.height, m.width, m.seq, m.time_base, m.encoding, bytes(m.events)) == (3, 4, 5, 6, "mono", b"\x07\x08")
 
 
 def test_bad_bytes_raise_cdr_error_naming_the_place():
     raw = _hand_cdr("<", 8, 1, 2, b"cam", 3, 4, 5, 6, b"evt3", False, bytes(40))
-    cv.parse_event_packet_cdr(raw)
+    parse_event_packet_cdr(raw)
     for cut in range(len(raw) - 1):  # every truncation is refused cleanly
-        with pytest.raises(cv.CdrError, match="EventPacket CDR"):
-            cv.parse_event_packet_cdr(raw[:cut])
-    with pytest.raises(cv.CdrError, match="encapsulation 0003"):
-        cv.parse_event_packet_cdr(b"\x00\x03" + raw[2:])
+        with pytest.raises(CdrError, match="EventPacket CDR"):
+            parse_event_packet_cdr(raw[:cut])
+    with pytest.raises(CdrError, match="encapsulation 0003"):
+        parse_event_packet_cdr(b"\x00\x03" + raw[2:])
     big = bytearray(raw)
     struct.pack_into("<I", big, 4 + 8, 10**6)  # frame_id length past the end
-    with pytest.raises(cv.CdrError, match="frame_id length 1000000 at byte 12"):
-        cv.parse_event_packet_cdr(bytes(big))
+    with pytest.raises(CdrError, match="frame_id length 1000000 at byte 12"):
+        parse_event_packet_cdr(bytes(big))
     nonul = bytearray(raw)
     nonul[4 + 12 + 3] = ord("x")  # frame_id's NUL overwritten
-    with pytest.raises(cv.CdrError, match="not NUL-terminated"):
-        cv.parse_event_packet_cdr(bytes(nonul))
-    assert issubclass(cv.CdrError, ValueError)
+    with pytest.raises(CdrError, match="not NUL-terminated"):
+        parse_event_packet_cdr(bytes(nonul))
+    assert issubclass(CdrError, ValueError)
 
 
 def test_stamp_patch_round_trip():
     raw = bytearray(_hand_cdr("<", 8, 1, 2, b"cam", 3, 4, 5, 6, b"evt3", False, b"xy"))
     t = 1_765_000_000_123_456_789
-    cv.patch_stamp_cdr(raw, t)
-    assert cv.stamp_from_cdr(raw) == t
-    m = cv.parse_event_packet_cdr(bytes(raw))
+    patch_stamp_cdr(raw, t)
+    assert stamp_from_cdr(raw) == t
+    m = parse_event_packet_cdr(bytes(raw))
     assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, bytes(m.events)) == (
         1_765_000_000, 123_456_789, "cam", b"xy")
-    with pytest.raises(cv.CdrError):
-        cv.patch_stamp_cdr(bytearray(b"\x01\x02"), t)
+    with pytest.raises(CdrError):
+        patch_stamp_cdr(bytearray(b"\x01\x02"), t)
 
 
 # ---------------------------------------------------------------------------- against rclpy
@@ -132,7 +144,7 @@ def test_against_rclpy_serializer_hand_made():
         m.encoding, m.is_bigendian = enc, bool(k % 2)
         m.events = array.array("B", rng.integers(0, 256, n).astype(np.uint8).tobytes())
         raw = ser(m)
-        got = cv.parse_event_packet_cdr(raw)
+        got = parse_event_packet_cdr(raw)
         assert _fields(got) == _fields(m) == _fields(deser(raw, EventPacket)), (frame, enc, n)
 
 
@@ -147,15 +159,15 @@ def test_against_rclpy_on_real_bag_messages():
     checked = 0
     for name in names:
         with open_bag(DATA / name) as reader:
-            topics = [t.name for t in reader.topics if t.msgtype == cv.EVENT_PACKET_TYPE]
+            topics = [t.name for t in reader.topics if t.msgtype == EVENT_PACKET_TYPE]
             for i, (_, _, _, raw) in enumerate(reader.raw_messages(topics, cdr=True)):
                 if i >= 40:
                     break
-                got = cv.parse_event_packet_cdr(raw)
+                got = parse_event_packet_cdr(raw)
                 ref = deser(bytes(raw), EventPacket)
                 assert _fields(got) == _fields(ref), (name, i)
                 # and what this rclpy serialises from it parses the same
-                assert _fields(cv.parse_event_packet_cdr(ser(ref))) == _fields(ref)
+                assert _fields(parse_event_packet_cdr(ser(ref))) == _fields(ref)
                 checked += 1
     assert checked > 0
 
@@ -164,9 +176,9 @@ def test_node_typed_intake_still_works():
     """raw_intake:=false (the typed rclpy path) still tracks; the default raw path is covered by test_nodes.py."""
     _rclpy()
     pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
-    from test_nodes_support import Harness, start_node, stop_node
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
+    from test_nodes_support import Harness, start_node, stop_node
 
     from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
@@ -200,20 +212,20 @@ def test_image_cdr_against_rclpy():
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import Image
 
-    f = cv.RclpyFactory()
+    f = RclpyFactory()
     rng = np.random.default_rng(1)
     t = 1_700_000_000_987_654_321
-    cases = [(cv.make_flow_image, rng.standard_normal((5, 7, 2)).astype(np.float32), cv.flow_fields),
-             (cv.make_rgb_image, rng.integers(0, 256, (3, 4, 3)).astype(np.uint8),
-              lambda a: cv.image_fields(a, "rgb8")),
-             (cv.make_mask_image, rng.random((6, 5)) < 0.5, cv.mask_fields)]
+    cases = [(make_flow_image, rng.standard_normal((5, 7, 2)).astype(np.float32), flow_fields),
+             (make_rgb_image, rng.integers(0, 256, (3, 4, 3)).astype(np.uint8),
+              lambda a: image_fields(a, "rgb8")),
+             (make_mask_image, rng.random((6, 5)) < 0.5, mask_fields)]
     for make, arr, to_fields in cases:
         fields = to_fields(arr)
         for frame in ("", "a", "abc", "abcd", "event_camera"):
             ref = make(f, arr, t, frame)
-            raw = cv.image_cdr(fields, t, frame)
+            raw = image_cdr(fields, t, frame)
             got = deserialize_message(raw, Image)
             key = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.height, m.width,
                              m.encoding, m.is_bigendian, m.step, bytes(m.data))
             assert key(got) == key(ref)
-            assert len(raw) == len(serialize_message(ref)) and cv.stamp_from_cdr(raw) == t
+            assert len(raw) == len(serialize_message(ref)) and stamp_from_cdr(raw) == t

@@ -6,13 +6,8 @@ import numpy as np
 import pytest
 
 from teto_ros.events.types import EVENT_DTYPE
-from teto_ros.motion.pipeline import (
-    PARAM_SPECS,
-    PipelineConfig,
-    PipelineConfigError,
-    TrackingPipeline,
-    validate_value,
-)
+from teto_ros.contract.params import PARAM_SPECS, PipelineConfig, PipelineConfigError, validate_value
+from teto_ros.motion.pipeline import TrackingPipeline
 
 pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not written yet")
 pytest.importorskip("teto_ros.events.timesync", reason="teto_ros.events.timesync not written yet")
@@ -406,7 +401,7 @@ def test_a_slow_estimator_does_not_move_the_output_grid():
 
 
 def test_backend_options_parameter_is_a_json_object_and_rebuilds_the_estimator():
-    from teto_ros.motion.pipeline import parse_backend_options
+    from teto_ros.contract.params import parse_backend_options
 
     cfg = PipelineConfig.from_mapping({"backend_options": '{"refine_iters": 1, "bins": [-3, -2]}'})
     assert cfg.backend_options == {"refine_iters": 1, "bins": [-3, -2]}

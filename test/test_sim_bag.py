@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from teto_ros.sim import load_ground_truth, make_scene, simulate
-from teto_ros.sim.record import DEFAULT_EPOCH_NS, EVENT_TOPIC, IMAGE_TOPIC, packet_bounds, write_sim_bag
+from teto_ros.sim.record import (
+    DEFAULT_EPOCH_NS,
+    EVENT_TOPIC,
+    IMAGE_TOPIC,
+    packet_bounds,
+    write_sim_bag,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample"
@@ -22,7 +28,8 @@ def read_stream(path):
     """All events (decoded in order with one StreamDecoder), packets' (seq, stamp, first t), images."""
     dec = codecs.StreamDecoder(strict=True)
     evs, meta, imgs = [], [], []
-    from teto_ros.io.msgs import image_to_numpy, time_to_ns
+    from teto_ros.contract.messages import image_to_array
+    from teto_ros.contract.stamps import stamp_to_ns
 
     with bags.open_bag(path) as r:
         topics = {t.name: t for t in r.topics}
@@ -30,10 +37,10 @@ def read_stream(path):
             if topic == EVENT_TOPIC:
                 d = dec.decode_message(msg)
                 evs.append(d.events)
-                st = time_to_ns(msg.header.stamp)
+                st = stamp_to_ns(msg.header.stamp)
                 meta.append((int(msg.seq), st, t_log, int(d.events["t"][0]) if d.events.size else None, msg.encoding, int(msg.time_base)))
             elif topic == IMAGE_TOPIC:
-                imgs.append((time_to_ns(msg.header.stamp), image_to_numpy(msg), msg.encoding))
+                imgs.append((stamp_to_ns(msg.header.stamp), image_to_array(msg), msg.encoding))
     return topics, np.concatenate(evs) if evs else None, meta, imgs, dec
 
 

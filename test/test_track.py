@@ -11,8 +11,16 @@ pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not
 
 from teto_ros.cli import main as cli_main  # noqa: E402
 from teto_ros.commands.track import run_track  # noqa: E402
+from teto_ros.contract.messages import (  # noqa: E402
+    RosbagsFactory,
+    cloud_to_records,
+    image_to_array,
+    make_header,
+    make_rgb_image,
+)
+from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
+from teto_ros.contract.topics import OUTPUT_TOPICS  # noqa: E402
 from teto_ros.io.bags import BagWriter, open_bag  # noqa: E402
-from teto_ros.contract import messages as cv  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +32,7 @@ SMALL = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_event
 def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
     stream = SyntheticStream(W, H, rate_eps=200_000, packet_ms=2.0, seed=9, t0_sensor_ns=3_000_000_000)
     with BagWriter(path, storage=storage) as w:
-        f = cv.RosbagsFactory(w.typestore)
+        f = RosbagsFactory(w.typestore)
         w.add_topic("/dvs/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
         if with_images:
             w.add_topic("/cam/image", "sensor_msgs/msg/Image", qos="reliable")
@@ -33,8 +41,8 @@ def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
             pk = stream.next_packet()
             t = EPOCH + pk.t_first_ns
             if with_images and k % 17 == 0:
-                w.write("/cam/image", t, cv.make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t, "cam"))
-            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket", header=cv.make_header(f, t, "dvs"),
+                w.write("/cam/image", t, make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t, "cam"))
+            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket", header=make_header(f, t, "dvs"),
                                          height=H, width=W, seq=pk.seq, encoding="evt3",
                                          events=np.frombuffer(pk.payload, np.uint8)))
             k += 1
@@ -53,20 +61,20 @@ def test_track_writes_node_topics_to_single_mcap_and_video(tmp_path):
     with open_bag(out) as r:
         types = {t.name: t.msgtype for t in r.topics}
         counts = {t.name: t.count for t in r.topics}
-        expect = {f"/tracker_node/{t.name}": t.msgtype for t in cv.OUTPUT_TOPICS}
+        expect = {f"/tracker_node/{t.name}": t.msgtype for t in OUTPUT_TOPICS}
         expect["/diagnostics"] = "diagnostic_msgs/msg/DiagnosticArray"
         assert types == expect
-        assert all(counts[f"/tracker_node/{t.name}"] == n for t in cv.OUTPUT_TOPICS)
+        assert all(counts[f"/tracker_node/{t.name}"] == n for t in OUTPUT_TOPICS)
         stamps, log_times = [], []
         for topic, _, t_log, msg in r.messages(["/tracker_node/flow", "/tracker_node/tracks"]):
             if topic.endswith("/flow"):
-                flow = cv.image_to_array(msg)
+                flow = image_to_array(msg)
                 assert flow.shape == (H, W, 2) and flow.dtype == np.float32
-                stamps.append(cv.stamp_to_ns(msg.header.stamp))
+                stamps.append(stamp_to_ns(msg.header.stamp))
                 log_times.append(t_log)
                 assert msg.header.frame_id == "dvs"
             else:
-                rec = cv.cloud_to_records(msg)
+                rec = cloud_to_records(msg)
                 assert 0 < len(rec) <= 16
     st = np.array(stamps)
     assert np.array_equal(st, log_times)

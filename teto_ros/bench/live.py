@@ -80,8 +80,9 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image, PointCloud2
 
+    from teto_ros.contract.cdr import stamp_from_cdr
+    from teto_ros.contract.stamps import stamp_to_ns
     from teto_ros.io.atomic import atomic_file
-    from teto_ros.contract.messages import stamp_from_cdr
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -95,7 +96,7 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     def on_out(msg):
         now = time.time_ns()
         if typed:
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            stamp = stamp_to_ns(msg.header.stamp)
         else:
             stamp = stamp_from_cdr(msg)  # raw subscription: the stamp only, no image conversion
         flows.append((now, stamp))
@@ -138,7 +139,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.serialization import serialize_message
 
-    from teto_ros.contract.messages import patch_stamp_cdr
+    from teto_ros.contract.cdr import patch_stamp_cdr
+    from teto_ros.contract.stamps import split_ns
     from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
     # ---- traffic, made before the clock starts
@@ -204,7 +206,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 late += 1
             now_ns = time.time_ns()
             if typed:
-                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
+                msg.header.stamp.sec, msg.header.stamp.nanosec = split_ns(now_ns)
                 pub.publish(msg)
             else:
                 patch_stamp_cdr(msg, now_ns)
@@ -309,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         os.environ.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
     try:
-        import rclpy  # noqa: F401
         import event_camera_msgs.msg  # noqa: F401
+        import rclpy  # noqa: F401
     except ImportError as exc:
         print(json.dumps({"skipped": f"ROS environment not available ({exc}); source install/teto_env.sh"}))
         return 0

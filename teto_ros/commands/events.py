@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from teto_ros.commands import partial
-from teto_ros.io.bags import BagReader, TopicInfo, UnknownTopicError, open_bag
+from teto_ros.io.bags import BagReader, open_bag, pick_event_topic
 
 __all__ = ["register", "EventStats", "event_stats", "pick_event_topic"]
 
@@ -36,24 +36,6 @@ def _exact_sum_i64(a: np.ndarray) -> int:
     hi = (a >> 32).sum(dtype=np.int64)  # |hi| < 2**31: safe for < 2**32 elements
     lo = (a & _MASK32).astype(np.uint64).sum(dtype=np.uint64)  # < 2**32 each
     return int(hi) * (1 << 32) + int(lo)
-
-
-def pick_event_topic(reader: BagReader, topic: str | None = None) -> TopicInfo:
-    """The event topic to use: ``topic`` if given (must exist and carry events), else the only one."""
-    if topic is not None:
-        info = reader.topic(topic)
-        if not info.is_event_topic:
-            raise UnknownTopicError(
-                f"{reader.path}: topic {topic} has type {info.msgtype}, not an event message type"
-            )
-        return info
-    evs = reader.event_topics
-    if not evs:
-        raise UnknownTopicError(f"{reader.path}: no event topic in the bag; topics are: {reader._topic_list()}")
-    if len(evs) > 1:
-        names = ", ".join(f"{t.name} [{t.msgtype}]" for t in evs)
-        raise UnknownTopicError(f"{reader.path}: several event topics ({names}); choose one with --topic")
-    return evs[0]
 
 
 class EventStats:

@@ -25,9 +25,18 @@ from typing import Any
 import yaml
 
 from teto_ros.commands import partial
+from teto_ros.contract.diagnostics import DiagnosticsReporter
+from teto_ros.contract.errors import ConversionError
+from teto_ros.contract.messages import (
+    RosbagsFactory,
+    image_to_rgb,
+)
+from teto_ros.contract.output import OutputSink, encode_output
+from teto_ros.contract.stamps import stamp_to_ns
+from teto_ros.contract.topics import OUTPUT_TOPICS
 from teto_ros.io.atomic import make_temp_dir
-from teto_ros.motion.pipeline import PARAMS, PipelineConfig, TrackingPipeline
-from teto_ros.contract import messages as cv
+from teto_ros.contract.params import PARAMS, PipelineConfig
+from teto_ros.motion.pipeline import TrackingPipeline
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image",)
 
@@ -67,25 +76,11 @@ def load_params(path: str | os.PathLike | None) -> dict[str, Any]:
     raise ValueError(f"{p}: no tracker_node: ros__parameters: section")
 
 
-def _pick_topic(reader, topic: str | None) -> Any:
-    if topic:
-        info = reader.topic(topic)
-        if not info.is_event_topic:
-            raise ValueError(f"{reader.path}: topic {topic} has type {info.msgtype}, not an event message type")
-        return info
-    evs = reader.event_topics
-    if not evs:
-        raise ValueError(f"{reader.path}: no event topic; topics are: "
-                         + ", ".join(f"{t.name} [{t.msgtype}]" for t in reader.topics))
-    if len(evs) > 1:
-        raise ValueError(f"{reader.path}: several event topics ({', '.join(t.name for t in evs)}): choose with --topic")
-    return evs[0]
+class _OutputBag(OutputSink):
+    """The node's topics into a bag (:func:`encode_output` writes each output here); a
+    ``.mcap`` target becomes a single file (atomic)."""
 
-
-class _OutputBag:
-    """BagWriter for the node's topics; a ``.mcap`` target becomes a single file (atomic)."""
-
-    def __init__(self, out: str | os.PathLike, node: str) -> None:
+    def __init__(self, out: str | os.PathLike, node: str, marker_scale: float = 0.001) -> None:
         from teto_ros.io.bags import BagWriter
 
         self.out = Path(out)
@@ -98,12 +93,23 @@ class _OutputBag:
         else:
             self._tmp = None
             self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
-        self.factory = cv.RosbagsFactory(self.writer.typestore)
-        self.build_markers, _ = cv.track_markers_builder(self.factory)  # the bytes the node publishes
-        self.topics = {t.name: f"/{node}/{t.name}" for t in cv.OUTPUT_TOPICS}
-        for t in cv.OUTPUT_TOPICS:
+        # message objects (the bytes the node publishes for ~/tracks_markers, as it does)
+        super().__init__(RosbagsFactory(self.writer.typestore), marker_scale=marker_scale)
+        self.topics = {t.name: f"/{node}/{t.name}" for t in OUTPUT_TOPICS}
+        for t in OUTPUT_TOPICS:
             self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
         self.writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos="reliable")
+
+    @property
+    def frame_id(self) -> str:
+        return self._frame_id
+
+    @frame_id.setter
+    def frame_id(self, value: str) -> None:
+        self._frame_id = str(value)
+
+    def put(self, name: str, t_ns: int, msg: Any) -> None:
+        self.write(name, t_ns, msg)
 
     def write(self, name: str, t_ns: int, msg: Any) -> None:
         self.writer.write(self.topics.get(name, name), max(int(t_ns), 0), msg)
@@ -122,19 +128,97 @@ class _OutputBag:
             shutil.rmtree(self._tmp, ignore_errors=True)
 
 
-def write_output(bag: _OutputBag, out: Any, frame_id: str, marker_scale: float = 0.001) -> None:
-    """Write one PipelineOutput as the node would publish it."""
-    f = bag.factory
-    t = out.t_ros_ns
-    bag.write("flow", t, cv.make_flow_image(f, out.flow, t, frame_id))
-    bag.write("tracks", t, cv.make_track_cloud(f, out.tracks, t, frame_id))
-    bag.write("tracks_markers", t, bag.build_markers(out.tracks, t, frame_id, history=out.history,
-                                                     scale=marker_scale))
-    for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame), ("tracks_viz", out.tracks_viz)):
-        if img is not None:
-            bag.write(name, t, cv.make_rgb_image(f, img, t, frame_id))
-    if out.mask is not None:
-        bag.write("motion_mask", t, cv.make_mask_image(f, out.mask, out.mask_t_ros_ns, frame_id))
+def pipeline_config(params: dict[str, Any], backend: str | None = None, rate: float | None = None,
+                    overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    """The pipeline configuration of a run: the parameter file's pipeline parameters, then
+    ``--backend`` / ``--rate``, then ``overrides``.
+
+    Args:
+        params: the ``ros__parameters`` of the tracker YAML (node parameters are ignored).
+        backend: motion backend, or None to keep the file's.
+        rate: output rate in Hz of event time, or None.
+        overrides: further pipeline parameters.
+
+    Returns:
+        The validated :class:`PipelineConfig`.
+    """
+    values = {k: v for k, v in params.items() if k in PARAMS}
+    if backend is not None:
+        values["backend"] = backend
+    if rate is not None:
+        values["rate_hz"] = float(rate)
+    values.update(overrides or {})
+    return PipelineConfig.from_mapping(values)
+
+
+def pick_image_topic(reader: Any, image_topic: str | None) -> str | None:
+    """The overlay image topic: ``image_topic`` (checked), none for "" / "none", else the
+    bag's first sensor_msgs/Image topic (or None)."""
+    if image_topic in ("", "none"):
+        return None
+    if image_topic is not None:
+        info = reader.topic(image_topic)
+        if info.msgtype not in IMAGE_TYPES:
+            raise ValueError(f"{reader.path}: image topic {image_topic} has type {info.msgtype}")
+        return image_topic
+    imgs = [t for t in reader.topics if t.msgtype in IMAGE_TYPES]
+    return imgs[0].name if imgs else None
+
+
+class _Replay:
+    """One pass over the bag: messages into the pipeline, every due output into the bag."""
+
+    def __init__(self, pipeline: TrackingPipeline, obag: _OutputBag, composer: Any, node: str,
+                 max_outputs: int | None) -> None:
+        self.pipeline, self.obag, self.composer = pipeline, obag, composer
+        self.max_outputs = max_outputs
+        self.diag = DiagnosticsReporter(f"{node}: tracking")
+        self.next_diag: int | None = None
+        self.n_out = 0
+
+    def done(self) -> bool:
+        return self.max_outputs is not None and self.n_out >= self.max_outputs
+
+    def image(self, msg: Any) -> None:
+        try:
+            self.pipeline.set_image(image_to_rgb(msg), stamp_to_ns(msg.header.stamp))
+        except ConversionError:
+            self.pipeline.pipeline_faults["bad_image"] += 1
+
+    def events(self, msg: Any) -> None:
+        obag = self.obag
+        if not obag.frame_id:
+            obag.frame_id = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
+        self.pipeline.push_message(msg)
+        for o in self.pipeline.process_due():
+            encode_output(o, obag)
+            if self.composer is not None:
+                self.composer.add([o.event_frame, o.tracks_viz, o.flow_viz])
+            self.n_out += 1
+            if self.next_diag is None or o.t_sensor_ns >= self.next_diag:
+                self.diagnostics(o.t_ros_ns)  # 1 Hz of event time, like the node's timer
+                self.next_diag = o.t_sensor_ns + 1_000_000_000
+            if self.done():
+                break
+
+    def diagnostics(self, t_ros_ns: int) -> None:
+        p = self.pipeline
+        level, message, vals = self.diag.values(p.stats(), 1.0, None, p.last_error)
+        self.obag.write("/diagnostics", t_ros_ns, self.diag.message(
+            self.obag.factory, t_ros_ns, self.obag.frame_id or "event_camera", level, message, vals))
+
+    def no_output_error(self, reader: Any, topic: str, config: PipelineConfig) -> ValueError:
+        """Why nothing came out (last error, or events ending before the first output was due)."""
+        p = self.pipeline
+        stats = p.stats()
+        why = f" (last error: {p.last_error})" if p.last_error else ""
+        due, t_last = p.next_due_sensor_ns, p.buffer.t_last
+        if not why and due is not None and t_last is not None and t_last < due:
+            why = (f"; the events end {(due - t_last) / 1e6:.1f} ms of event time before the first "
+                   f"output is due (one period, {1e3 / config.rate_hz:.1f} ms at --rate "
+                   f"{config.rate_hz:g}, after the first event)")
+        return ValueError(f"{reader.path}: no output was produced from {topic}: "
+                          f"{stats['events_in']} events in {stats['messages']} messages{why}")
 
 
 def run_track(
@@ -151,47 +235,52 @@ def run_track(
     progress: bool = True,
     max_outputs: int | None = None,
 ) -> dict[str, Any]:
-    """Run the pipeline over ``bag`` and write the outputs; returns a summary dict."""
-    from teto_ros.datasets import open_source
+    """Run the pipeline over ``bag`` and write the node's topics to ``out``.
+
+    Args:
+        bag: input bag (rosbag2 directory, .db3, .mcap or ROS 1 .bag) or a dataset sequence
+            (:func:`teto_ros.datasets.open_source`).
+        out: output bag: ``NAME.mcap`` (one file) or a rosbag2 directory.
+        backend: motion backend (default: the parameter file's).
+        rate: output rate in Hz of event time (default: the parameter file's).
+        video: also write the overlay video here (mp4).
+        topic: event topic (default: the bag's only one).
+        image_topic: overlay image topic ("none": off; default: the first Image topic).
+        params_file: tracker parameter YAML; "default" = config/tracker.yaml, None = none.
+        overrides: further pipeline parameters.
+        node: node name of the output topics (``/NODE/flow``, ...).
+        progress: show a progress bar on stderr.
+        max_outputs: stop after this many outputs.
+
+    Returns:
+        A summary dict (outputs, messages written, events, faults, wall time, latencies).
+
+    Raises:
+        ValueError: bad parameters or topics, or no output at all (with the reason).
+        FileNotFoundError: a missing input, parameter file or output directory.
+    """
     from teto_ros.eval.report import VIDEO_LABELS, VideoComposer
+    from teto_ros.datasets import open_source
+    from teto_ros.io.bags import pick_event_topic
 
     params = load_params(default_params_file() if params_file == "default" else params_file)
-    values = {k: v for k, v in params.items() if k in PARAMS}
-    if backend is not None:
-        values["backend"] = backend
-    if rate is not None:
-        values["rate_hz"] = float(rate)
-    values.update(overrides or {})
-    config = PipelineConfig.from_mapping(values)
-    marker_scale = float(params.get("marker_scale", 0.001))
+    config = pipeline_config(params, backend, rate, overrides)
     wall0 = time.perf_counter()
     with open_source(bag) as reader:
-        ev = _pick_topic(reader, topic)
-        img_topic = None
-        if image_topic not in ("", "none"):
-            if image_topic is not None:
-                info = reader.topic(image_topic)
-                if info.msgtype not in IMAGE_TYPES:
-                    raise ValueError(f"{reader.path}: image topic {image_topic} has type {info.msgtype}")
-                img_topic = image_topic
-            else:
-                imgs = [t for t in reader.topics if t.msgtype in IMAGE_TYPES]
-                img_topic = imgs[0].name if imgs else None
+        ev = pick_event_topic(reader, topic)
+        img_topic = pick_image_topic(reader, image_topic)
         pipeline = TrackingPipeline(config)
         pipeline.want_flow_ref = False  # like the node: the output topics hold no accumulated flow
-        obag = _OutputBag(out, node)
+        obag = _OutputBag(out, node, marker_scale=float(params.get("marker_scale", 0.001)))
         composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
+        replay = _Replay(pipeline, obag, composer, node, max_outputs)
         topics = [ev.name] + ([img_topic] if img_topic else [])
-        total = sum(reader.topic(t).count for t in topics)
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, unit="msg", desc="teto track", file=sys.stderr, dynamic_ncols=True)
-        frame_id = ""
-        next_diag = None
-        diag_prev = None
-        n_out = 0
+            bar = tqdm(total=sum(reader.topic(t).count for t in topics), unit="msg", desc="teto track",
+                       file=sys.stderr, dynamic_ncols=True)
         read_counts = dict.fromkeys(topics, 0)
         try:
             for tname, _, _, msg in reader.messages(topics, on_error="skip"):
@@ -199,45 +288,16 @@ def run_track(
                 if bar is not None:
                     bar.update(1)
                 if tname == img_topic:
-                    try:
-                        pipeline.set_image(cv.image_to_rgb(msg), cv.stamp_to_ns(msg.header.stamp))
-                    except cv.ConversionError:
-                        pipeline.pipeline_faults["bad_image"] += 1
+                    replay.image(msg)
                     continue
-                if not frame_id:
-                    frame_id = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
-                pipeline.push_message(msg)
-                for o in pipeline.process_due():
-                    write_output(obag, o, frame_id, marker_scale)
-                    if composer is not None:
-                        composer.add([o.event_frame, o.tracks_viz, o.flow_viz])
-                    n_out += 1
-                    if next_diag is None or o.t_sensor_ns >= next_diag:
-                        level, message, vals, diag_prev = cv.tracker_diagnostics(
-                            pipeline.stats(), diag_prev, 1.0, None, pipeline.last_error)
-                        obag.write("/diagnostics", o.t_ros_ns, cv.make_diagnostics(
-                            obag.factory, o.t_ros_ns, f"{node}: tracking", frame_id or "event_camera", level,
-                            message, vals))
-                        next_diag = o.t_sensor_ns + 1_000_000_000
-                    if max_outputs is not None and n_out >= max_outputs:
-                        break
-                if max_outputs is not None and n_out >= max_outputs:
+                replay.events(msg)
+                if replay.done():
                     break
             stats = pipeline.stats()
             if pipeline.last_sensor_ns is not None:
-                level, message, vals, _ = cv.tracker_diagnostics(stats, diag_prev, 1.0, None, pipeline.last_error)
-                obag.write("/diagnostics", pipeline.last_ros_ns, cv.make_diagnostics(
-                    obag.factory, pipeline.last_ros_ns, f"{node}: tracking", frame_id or "event_camera", level,
-                    message, vals))
-            if n_out == 0:
-                why = f" (last error: {pipeline.last_error})" if pipeline.last_error else ""
-                due, t_last = pipeline.next_due_sensor_ns, pipeline.buffer.t_last
-                if not why and due is not None and t_last is not None and t_last < due:
-                    why = (f"; the events end {(due - t_last) / 1e6:.1f} ms of event time before the first "
-                           f"output is due (one period, {1e3 / config.rate_hz:.1f} ms at --rate "
-                           f"{config.rate_hz:g}, after the first event)")
-                raise ValueError(f"{reader.path}: no output was produced from {ev.name}: "
-                                 f"{stats['events_in']} events in {stats['messages']} messages{why}")
+                replay.diagnostics(pipeline.last_ros_ns)
+            if replay.n_out == 0:
+                raise replay.no_output_error(reader, ev.name, config)
             counts = obag.writer.counts
             read = reader.read_report(read_counts if max_outputs is None else None)
             out_path = obag.close()
@@ -251,6 +311,7 @@ def run_track(
             if bar is not None:
                 bar.close()
     wall = time.perf_counter() - wall0
+    n_out = replay.n_out
     return {
         "bag": str(bag),
         "out": str(out_path),

@@ -29,40 +29,33 @@ from __future__ import annotations
 import array
 import functools
 import importlib
-import struct
-from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from teto_ros.io.msgs import IMAGE_ENCODINGS  # encoding -> (numpy dtype, channels), shared with io
-
-
-class ConversionError(ValueError):
-    """A message could not be converted (wrong encoding, size, missing field ...)."""
-
-
-# --------------------------------------------------------------------------- time stamps
-
-NS_PER_S = 1_000_000_000
-
-
-def split_ns(t_ns: int) -> tuple[int, int]:
-    """ns since epoch -> (sec, nanosec) as builtin_interfaces/Time wants (nanosec in [0, 1e9))."""
-    t_ns = int(t_ns)
-    sec, nsec = divmod(t_ns, NS_PER_S)
-    if not (-(2**31) <= sec < 2**31):
-        raise ConversionError(f"time stamp {t_ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
-    return int(sec), int(nsec)
-
-
-def stamp_to_ns(stamp: Any) -> int:
-    """builtin_interfaces/Time-like object (``sec``, ``nanosec``) -> int ns."""
-    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
-
+from teto_ros.contract.cdr import CdrWriter
+from teto_ros.contract.errors import ConversionError
+from teto_ros.contract.stamps import NS_PER_S, split_ns
 
 # --------------------------------------------------------------------------- images
 
+# sensor_msgs/Image encoding -> (numpy dtype, channels)
+IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
+    "mono8": ("u1", 1),
+    "8UC1": ("u1", 1),
+    "mono16": ("<u2", 1),
+    "16UC1": ("<u2", 1),
+    "rgb8": ("u1", 3),
+    "bgr8": ("u1", 3),
+    "8UC3": ("u1", 3),
+    "rgba8": ("u1", 4),
+    "bgra8": ("u1", 4),
+    "8UC4": ("u1", 4),
+    "32FC1": ("<f4", 1),
+    "32FC2": ("<f4", 2),
+    "32FC3": ("<f4", 3),
+    "64FC1": ("<f8", 1),
+}
 
 
 def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
@@ -163,6 +156,8 @@ def mask_fields(mask: np.ndarray) -> dict[str, Any]:
 POINTFIELD_INT8, POINTFIELD_UINT8, POINTFIELD_INT16, POINTFIELD_UINT16 = 1, 2, 3, 4
 POINTFIELD_INT32, POINTFIELD_UINT32, POINTFIELD_FLOAT32, POINTFIELD_FLOAT64 = 5, 6, 7, 8
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
+# (numpy kind, itemsize) -> PointField datatype
+POINTFIELD_OF_DTYPE = {(np.dtype(d).kind, np.dtype(d).itemsize): k for k, d in _POINTFIELD_DTYPES.items()}
 
 # (name, offset, datatype) in the order published
 TRACK_FIELDS: tuple[tuple[str, int, int], ...] = (
@@ -304,7 +299,8 @@ class RosbagsFactory:
 
                 typestore = get_typestore()
             except Exception:  # the bag module is optional for pure conversions
-                from rosbags.typesys import Stores, get_typestore as _gt
+                from rosbags.typesys import Stores
+                from rosbags.typesys import get_typestore as _gt
 
                 typestore = _gt(Stores.ROS2_HUMBLE)
         self.typestore = typestore
@@ -534,7 +530,7 @@ def track_markers_cdr(
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     sec, nsec = split_ns(t_ns)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
-    w = _CdrWriter()
+    w = CdrWriter()
     w.u32(2 if trail is None else 3)
 
     def marker(mid, mtype, action, pose, scl, color, life, pts, cols):
@@ -601,339 +597,3 @@ def track_markers_builder(factory: Any) -> tuple[Any, bool]:
     if track_markers_cdr_matches(factory):
         return track_markers_cdr, True
     return functools.partial(make_track_markers, factory), False
-
-
-class _CdrWriter:
-    """Little-endian XCDR1 (encapsulation 00 01): values aligned to their size relative to
-    the byte after the 4-byte header; sequences are a uint32 count, then the items (aligned
-    only when there is at least one, as Fast CDR writes them)."""
-
-    def __init__(self) -> None:
-        self._parts: list = [b"\x00\x01\x00\x00"]
-        self._n = 0
-
-    def _put(self, b, align: int) -> None:
-        pad = -self._n % align
-        if pad:
-            self._parts.append(bytes(pad))
-        self._parts.append(b)
-        self._n += pad + len(b)
-
-    def u8(self, v: int) -> None:
-        self._put(bytes((v,)), 1)
-
-    def u32(self, v: int) -> None:
-        self._put(struct.pack("<I", v), 4)
-
-    def i32s(self, vs) -> None:
-        self._put(struct.pack(f"<{len(vs)}i", *vs), 4)
-
-    def f32s(self, vs) -> None:
-        self._put(struct.pack(f"<{len(vs)}f", *vs), 4)
-
-    def f64s(self, vs) -> None:
-        self._put(struct.pack(f"<{len(vs)}d", *vs), 8)
-
-    def raw(self, buf) -> None:
-        """Bytes as they are (a bytes-like object, kept by reference until :meth:`bytes`)."""
-        self._put(buf, 1)
-
-    def string(self, s: str) -> None:
-        b = s.encode("utf-8") + b"\0"
-        self.u32(len(b))
-        self._put(b, 1)
-
-    def header(self, sec: int, nsec: int, frame_id: str) -> None:
-        self._put(struct.pack("<iI", sec, nsec), 4)
-        self.string(frame_id)
-
-    def seq(self, items: np.ndarray, align: int) -> None:
-        """A sequence of fixed-size structs given as a 2-D array (one row per item)."""
-        self.u32(items.shape[0])
-        if items.shape[0]:
-            self._put(np.ascontiguousarray(items, "<f8" if align == 8 else "<f4").tobytes(), align)
-
-    def bytes(self) -> bytes:
-        return b"".join(self._parts)
-
-
-DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
-
-
-def diagnostic_level(level: int) -> Any:
-    """DiagnosticStatus.level is a ``byte``: rclpy wants bytes, rosbags an int."""
-    return bytes([int(level)])
-
-
-def make_diagnostics(
-    factory: Any,
-    t_ns: int,
-    name: str,
-    hardware_id: str,
-    level: int,
-    message: str,
-    values: Mapping[str, Any] | Iterable[tuple[str, Any]],
-) -> Any:
-    items = values.items() if isinstance(values, Mapping) else values
-    kvs = [factory("diagnostic_msgs/msg/KeyValue", key=str(k), value=_fmt(v)) for k, v in items]
-    status = factory(
-        "diagnostic_msgs/msg/DiagnosticStatus",
-        level=diagnostic_level(level) if getattr(factory, "byte_as_bytes", False) else int(level),
-        name=name, message=message, hardware_id=hardware_id, values=kvs,
-    )
-    return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""), status=[status])
-
-
-def tracker_diagnostics(
-    stats: Mapping[str, Any],
-    prev: Mapping[str, Any] | None,
-    dt_s: float,
-    published: Mapping[str, int] | None = None,
-    last_error: str | None = None,
-) -> tuple[int, str, list[tuple[str, Any]], dict[str, Any]]:
-    """The tracker's diagnostic status from :meth:`TrackingPipeline.stats` (ROS-free, shared
-    by the node and ``teto track``). ``prev`` is the dict this function returned last time
-    (None at first). Returns (level, message, key/values, new prev)."""
-    prev = prev or {"events_in": 0, "lost_messages": 0, "dropped_outputs": 0, "faults_total": 0}
-    level, msgs = DIAG_OK, []
-    for key, what in (("lost_messages", "event messages lost"), ("dropped_outputs", "outputs dropped (overload)"),
-                      ("faults_total", "faults")):
-        d = int(stats[key]) - int(prev[key])
-        if d > 0:
-            level = DIAG_WARN
-            msgs.append(f"{d} {what}")
-    if stats["messages"] == 0:
-        msgs.append("no events yet")
-    offset = None
-    if stats.get("last_sensor_time_ns") is not None and stats.get("last_ros_time_ns") is not None:
-        offset = int(stats["last_ros_time_ns"]) - int(stats["last_sensor_time_ns"])
-    vals: list[tuple[str, Any]] = [
-        ("events_per_s", (int(stats["events_in"]) - int(prev["events_in"])) / max(dt_s, 1e-9)),
-        ("events_in", stats["events_in"]),
-        ("messages", stats["messages"]),
-        ("lost_messages", stats["lost_messages"]),
-        ("outputs", stats["outputs"]),
-        ("dropped_outputs", stats["dropped_outputs"]),
-        ("idle_skipped_outputs", stats.get("idle_skipped_outputs", 0)),
-        ("faults", stats["faults_total"]),
-        ("time_resets", stats["time_resets"]),
-        ("clock_resyncs", stats["clock_resyncs"]),
-        ("geometry_changes", stats["geometry_changes"]),
-        ("width", stats["width"]),
-        ("height", stats["height"]),
-        ("backend", stats["backend"]),
-        ("last_output_sensor_time_ns", stats.get("last_sensor_time_ns")),
-        ("last_output_ros_time_ns", stats.get("last_ros_time_ns")),
-        ("sensor_to_ros_offset_ns", offset),
-    ]
-    for k, v in sorted(dict(stats.get("faults", {})).items()):
-        vals.append((f"fault_{k}", v))
-    from teto_ros.motion.pipeline import LATENCY_STAGES
-
-    for stage in LATENCY_STAGES:
-        lat = stats.get(f"latency_{stage}")
-        if lat:
-            vals.append((f"{stage}_latency_p50_ms", lat["p50_ms"]))
-            vals.append((f"{stage}_latency_p95_ms", lat["p95_ms"]))
-    for k, v in (published or {}).items():
-        vals.append((f"published_{k}", v))
-    if last_error:
-        vals.append(("last_error", last_error))
-    new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs", "faults_total")}
-    return level, "; ".join(msgs) or "ok", vals, new_prev
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
-
-
-@dataclass
-class OutputTopic:
-    """One published output: relative topic name and message type."""
-
-    name: str
-    msgtype: str
-
-
-# every output the tracker publishes (relative to the node's private namespace)
-OUTPUT_TOPICS: tuple[OutputTopic, ...] = (
-    OutputTopic("flow", "sensor_msgs/msg/Image"),
-    OutputTopic("flow_viz", "sensor_msgs/msg/Image"),
-    OutputTopic("motion_mask", "sensor_msgs/msg/Image"),
-    OutputTopic("tracks", "sensor_msgs/msg/PointCloud2"),
-    OutputTopic("tracks_markers", "visualization_msgs/msg/MarkerArray"),
-    OutputTopic("tracks_viz", "sensor_msgs/msg/Image"),
-    OutputTopic("event_frame", "sensor_msgs/msg/Image"),
-)
-
-
-# --------------------------------------------------------------------------- raw EventPacket intake
-#
-# The live node takes event_camera_msgs/EventPacket as serialised CDR bytes (rclpy
-# ``raw=True``) and parses the few fixed fields itself: no Python message object and no
-# copy of the payload per packet (``events`` is a zero-copy numpy view of the bytes).
-#
-#   std_msgs/Header header   (builtin_interfaces/Time stamp: int32 sec, uint32 nanosec; string frame_id)
-#   uint32 height, uint32 width, uint64 seq, uint64 time_base, string encoding,
-#   bool is_bigendian, uint8[] events
-#
-# CDR: a 4-byte encapsulation header (0x00 0x01 = XCDR1 little endian, 0x00 0x07 = XCDR2
-# little endian; 0x00 0x00 / 0x00 0x06 big endian), then the fields aligned to their size
-# relative to the byte after the header (XCDR2 aligns 8-byte values to 4 only); strings are
-# uint32 length (including the NUL) + bytes; sequences uint32 count + items.
-
-EVENT_PACKET_TYPE = "event_camera_msgs/msg/EventPacket"
-
-# encapsulation id (2nd byte) -> (struct byte order, alignment of 8-byte values)
-_CDR_KINDS = {0x01: ("<", 8), 0x07: ("<", 4), 0x00: (">", 8), 0x06: (">", 4)}
-
-
-class CdrError(ConversionError):
-    """Serialised bytes that are not a well-formed message of the expected type."""
-
-
-class _Stamp:
-    __slots__ = ("sec", "nanosec")
-
-    def __init__(self, sec: int, nanosec: int) -> None:
-        self.sec, self.nanosec = sec, nanosec
-
-
-class _Header:
-    __slots__ = ("stamp", "frame_id")
-
-    def __init__(self, stamp: _Stamp, frame_id: str) -> None:
-        self.stamp, self.frame_id = stamp, frame_id
-
-
-class EventPacketView:
-    """The fields of one EventPacket parsed from CDR (attribute access like the rclpy message).
-
-    ``events`` is a read-only uint8 numpy view into the serialised bytes (no copy).
-    """
-
-    __slots__ = ("header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events")
-
-    def __repr__(self) -> str:
-        return (f"EventPacketView(seq={self.seq}, {self.width}x{self.height}, encoding={self.encoding!r}, "
-                f"time_base={self.time_base}, {self.events.shape[0]} bytes)")
-
-
-_STRINGS: dict[bytes, str] = {}  # frame_id / encoding bytes -> str (a stream repeats the same few)
-
-
-def _cdr_string(raw, off: int, u32, what: str) -> tuple[str, int]:
-    """(string, offset after it) of a CDR string whose uint32 length is at ``off`` (buffer offsets)."""
-    n_total = len(raw)
-    if off + 4 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before the length of {what} at byte {off} ({n_total} bytes)")
-    (n,) = u32.unpack_from(raw, off)
-    end = off + 4 + n
-    if end > n_total:
-        raise CdrError(f"EventPacket CDR: {what} length {n} at byte {off} runs past the end ({n_total} bytes)")
-    b = bytes(raw[off + 4:end])
-    s = _STRINGS.get(b)
-    if s is None:
-        if n and b[-1:] != b"\0":
-            raise CdrError(f"EventPacket CDR: {what} at byte {off} is not NUL-terminated")
-        s = b.rstrip(b"\0").decode("utf-8", "replace")
-        if len(_STRINGS) < 256:
-            _STRINGS[b] = s
-    return s, end
-
-
-_STRUCTS: dict[str, tuple] = {
-    order: (struct.Struct(order + "iI"), struct.Struct(order + "I"), struct.Struct(order + "II"),
-            struct.Struct(order + "QQ"))
-    for order in "<>"
-}
-
-
-def parse_event_packet_cdr(raw) -> EventPacketView:
-    """Parse serialised (CDR) ``event_camera_msgs/msg/EventPacket`` bytes.
-
-    ``raw``: bytes / bytearray / memoryview / uint8 array of the whole serialised message
-    (as rclpy gives with ``raw=True``). Raises :class:`CdrError` naming what is wrong and
-    the byte offset. The payload is not copied.
-    """
-    if isinstance(raw, np.ndarray):
-        raw = memoryview(np.ascontiguousarray(raw, np.uint8)).cast("B")
-    n_total = len(raw)
-    if n_total < 4 + 8 + 4:
-        raise CdrError(f"EventPacket CDR: message too short ({n_total} bytes)")
-    kind = _CDR_KINDS.get(raw[1]) if raw[0] == 0 else None
-    if kind is None:
-        raise CdrError(f"EventPacket CDR: unsupported encapsulation {bytes(raw[0:2]).hex()} at byte 0 "
-                       f"(expected 0001/0007 little endian or 0000/0006 big endian)")
-    order, align8 = kind
-    s_time, s_u32, s_2u32, s_2u64 = _STRUCTS[order]
-    base = 4  # CDR alignment is relative to the byte after the encapsulation header
-    sec, nanosec = s_time.unpack_from(raw, base)
-    frame_id, off = _cdr_string(raw, base + 8, s_u32, "header.frame_id")
-    off = base + ((off - base + 3) & ~3)
-    if off + 8 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated in height/width at byte {off} ({n_total} bytes)")
-    height, width = s_2u32.unpack_from(raw, off)
-    off += 8
-    off = base + ((off - base + align8 - 1) & ~(align8 - 1))
-    if off + 16 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated in seq/time_base at byte {off} ({n_total} bytes)")
-    seq, time_base = s_2u64.unpack_from(raw, off)
-    off += 16  # 4-aligned already
-    encoding, off = _cdr_string(raw, off, s_u32, "encoding")
-    if off + 1 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before is_bigendian at byte {off} ({n_total} bytes)")
-    is_bigendian = raw[off] != 0
-    off = base + ((off + 1 - base + 3) & ~3)
-    if off + 4 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before the events length at byte {off} ({n_total} bytes)")
-    (n,) = s_u32.unpack_from(raw, off)
-    off += 4
-    if off + n > n_total:
-        raise CdrError(f"EventPacket CDR: events length {n} at byte {off - 4} runs past the end ({n_total} bytes)")
-    m = EventPacketView()
-    m.header = _Header(_Stamp(sec, nanosec), frame_id)
-    m.height, m.width, m.seq, m.time_base = height, width, seq, time_base
-    m.encoding, m.is_bigendian = encoding, is_bigendian
-    m.events = np.frombuffer(raw, np.uint8, count=n, offset=off)
-    return m
-
-
-def patch_stamp_cdr(buf: bytearray, t_ns: int) -> None:
-    """Overwrite ``header.stamp`` (the first field of any message starting with a std_msgs/Header)
-    of serialised little/big-endian CDR bytes in place."""
-    if len(buf) < 12 or buf[0] != 0 or buf[1] not in _CDR_KINDS:
-        raise CdrError(f"patch_stamp_cdr: not CDR with a header ({bytes(buf[:2]).hex()}, {len(buf)} bytes)")
-    sec, nsec = split_ns(t_ns)
-    _STRUCTS[_CDR_KINDS[buf[1]][0]][0].pack_into(buf, 4, sec, nsec)
-
-
-def stamp_from_cdr(raw) -> int:
-    """``header.stamp`` in ns of serialised CDR bytes of a message starting with a std_msgs/Header."""
-    if len(raw) < 12 or raw[0] != 0 or raw[1] not in _CDR_KINDS:
-        raise CdrError(f"stamp_from_cdr: not CDR with a header ({bytes(raw[:2]).hex()}, {len(raw)} bytes)")
-    sec, nsec = _STRUCTS[_CDR_KINDS[raw[1]][0]][0].unpack_from(raw, 4)
-    return sec * NS_PER_S + nsec
-
-
-def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
-    """A sensor_msgs/Image serialised as XCDR1 little endian (what rclpy publishes as raw bytes),
-    from :func:`image_fields`-style fields: one copy of the pixels, no message object.
-
-    Layout: encapsulation 00 01 00 00; stamp (int32, uint32); frame_id; uint32 height, width;
-    encoding; uint8 is_bigendian; (4-aligned) uint32 step; uint32 data length + bytes.
-    """
-    sec, nsec = split_ns(t_ns)
-    data = np.ascontiguousarray(np.asarray(fields["data"]).reshape(-1)).view(np.uint8)
-    w = _CdrWriter()
-    w.header(sec, nsec, str(frame_id))
-    w.u32(int(fields["height"]))
-    w.u32(int(fields["width"]))
-    w.string(str(fields["encoding"]).encode("ascii").decode())  # encodings are ASCII: refuse others
-    w.u8(1 if fields.get("is_bigendian") else 0)
-    w.u32(int(fields["step"]))
-    w.u32(data.shape[0])
-    w.raw(memoryview(data))  # not copied here: bytes() joins it once (a 640x480 flow: ~0.7 instead of ~1.6 ms)
-    return w.bytes()

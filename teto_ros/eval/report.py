@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from teto_ros.contract import messages as cv
+from teto_ros.contract.messages import cloud_to_records, image_to_array
+from teto_ros.contract.stamps import stamp_to_ns
 
 
 class ReportError(ValueError):
@@ -149,16 +150,16 @@ def read_outputs(bag: str | os.PathLike, video: str | os.PathLike | None = None,
                 name = topic[len(ns) + 1:]
                 if name == "tracks_markers":  # MarkerArray has no header
                     if msg.markers:
-                        stamps[name].append(cv.stamp_to_ns(msg.markers[0].header.stamp))
+                        stamps[name].append(stamp_to_ns(msg.markers[0].header.stamp))
                     continue
-                t = cv.stamp_to_ns(msg.header.stamp)
+                t = stamp_to_ns(msg.header.stamp)
                 stamps[name].append(t)
                 if name == "flow" and keep_flow:
-                    flows[t] = cv.image_to_array(msg)
+                    flows[t] = image_to_array(msg)
                 elif name == "tracks":
-                    tracks[t] = cv.cloud_to_records(msg)
+                    tracks[t] = cloud_to_records(msg)
                 elif composer is not None and name in VIDEO_PANELS and t > flushed:
-                    frames[t][name] = cv.image_to_array(msg)
+                    frames[t][name] = image_to_array(msg)
                     # a frame is written once all its panels are in (recorders interleave topics);
                     # older incomplete frames are written first, in stamp order
                     if all(p in frames[t] for p in panels):

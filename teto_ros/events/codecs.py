@@ -55,6 +55,8 @@ from collections import Counter
 
 import numpy as np
 
+from teto_ros.contract.stamps import header_stamp_ns
+
 from .codec_common import (BACKENDS, DecodeError, Decoded, EncodeError, as_u8, count_backwards,
                            check_time_base, empty_decoded, resolve_backend)
 from .evt3 import Evt3Decoder, Evt3Encoder, encode_evt3
@@ -107,18 +109,6 @@ def decode_backend(backend: str | None = None) -> str:
     ``backend`` (see :func:`make_decoder`); DecodeError for an unknown name or an unavailable
     explicit "numba"."""
     return resolve_backend(backend, "evt3")
-
-
-def _stamp_ns(msg) -> int | None:
-    try:
-        st = msg.header.stamp
-    except AttributeError:
-        return None
-    if hasattr(st, "nanosec"):
-        return int(st.sec) * 1_000_000_000 + int(st.nanosec)
-    if hasattr(st, "nsecs"):
-        return int(st.secs) * 1_000_000_000 + int(st.nsecs)
-    return None
 
 
 def _locate(encoding: str, buf: np.ndarray, kind: str, width: int, height: int) -> int | None:
@@ -199,7 +189,7 @@ class StreamDecoder:
             return empty_decoded(faults)
         seq = getattr(msg, "seq", None)
         seq = int(seq) if seq is not None else None
-        stamp = _stamp_ns(msg)
+        stamp = header_stamp_ns(msg)
 
         # -- decoder (re)initialisation
         if encoding != self.encoding or width != self.width or height != self.height:
@@ -274,7 +264,7 @@ class StreamDecoder:
             self._fault(faults, "bad_message", detail=f"legacy {type(msg).__name__}: {exc}")
             self.faults.update(faults)
             return empty_decoded(faults)
-        return self._finish_legacy(events, width, height, _stamp_ns(msg), faults)
+        return self._finish_legacy(events, width, height, header_stamp_ns(msg), faults)
 
     def _finish_legacy(self, events, width, height, stamp, faults) -> Decoded:
         if self.encoding != "legacy":

@@ -37,6 +37,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from teto_ros.contract.errors import ConversionError
+from teto_ros.contract.stamps import stamp_to_ns
+
 from .codec_common import DecodeError, Decoded, as_u8
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -144,14 +147,11 @@ def parse_legacy_ros1(raw) -> LegacyArray:
 
 
 def _time_ns(ts) -> int:
-    if hasattr(ts, "nanosec"):
-        return int(ts.sec) * 1_000_000_000 + int(ts.nanosec)
-    if hasattr(ts, "nsecs"):
-        return int(ts.secs) * 1_000_000_000 + int(ts.nsecs)
-    if hasattr(ts, "to_nsec"):
-        return int(ts.to_nsec())
-    raise DecodeError(f"event time stamp of type {type(ts).__name__} has no sec/nanosec",
-                      encoding="legacy", kind="bad_message")
+    try:
+        return stamp_to_ns(ts)
+    except ConversionError:
+        raise DecodeError(f"event time stamp of type {type(ts).__name__} has no sec/nanosec",
+                          encoding="legacy", kind="bad_message") from None
 
 
 def legacy_events_from_msg(msg) -> np.ndarray:

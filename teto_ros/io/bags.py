@@ -1069,3 +1069,34 @@ class BagWriter:
                 self.abort()
         except Exception:
             pass
+
+
+def pick_event_topic(reader: BagReader, topic: str | None = None) -> TopicInfo:
+    """The event topic to read (``teto events``, ``teto track``): the one asked for, else the only one.
+
+    Args:
+        reader: an open bag.
+        topic: the topic name; None or "" = the bag's only event topic.
+
+    Returns:
+        The topic's :class:`TopicInfo`.
+
+    Raises:
+        UnknownTopicError: ``topic`` is missing or carries no events, or there is no event topic,
+            or several without ``topic``.
+    """
+    if topic:
+        info = reader.topic(topic)
+        if not info.is_event_topic:
+            raise UnknownTopicError(
+                f"{reader.path}: topic {topic} has type {info.msgtype}, not an event message type"
+            )
+        return info
+    evs = reader.event_topics
+    if not evs:
+        listed = ", ".join(f"{t.name} [{t.msgtype}]" for t in reader.topics) or "none"
+        raise UnknownTopicError(f"{reader.path}: no event topic in the bag; topics are: {listed}")
+    if len(evs) > 1:
+        names = ", ".join(f"{t.name} [{t.msgtype}]" for t in evs)
+        raise UnknownTopicError(f"{reader.path}: several event topics ({names}); choose one with --topic")
+    return evs[0]

@@ -1,7 +1,9 @@
 """Build (and take apart) message objects as rosbags dataclasses, for writing bags.
 
 These are the offline counterparts of the rclpy messages the nodes publish: same field
-names, so code that fills a message works on both. All builders take times in integer
+names, so code that fills a message works on both. Reading messages back into arrays
+(``image_to_array``, ``cloud_to_records``), stamps and the image / PointField tables are
+the node's contract (:mod:`teto_ros.contract`). All builders take times in integer
 nanoseconds. Array payloads are passed as numpy arrays without per-element Python work
 (except the legacy per-event arrays, whose message format is one object per event).
 """
@@ -10,25 +12,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from teto_ros.contract.errors import ConversionError
+from teto_ros.contract.messages import IMAGE_ENCODINGS, POINTFIELD_OF_DTYPE
+from teto_ros.contract.stamps import split_ns, stamp_to_ns
 from teto_ros.io.typestore import Typestore, default_typestore, normalize_msgtype
 
 __all__ = [
     "msg_class",
     "time_msg",
-    "time_to_ns",
     "header",
     "event_packet",
     "legacy_event_array",
     "legacy_event_array_to_numpy",
     "image",
-    "image_to_numpy",
     "pointcloud2",
-    "pointcloud2_to_numpy",
     "IMAGE_ENCODINGS",
 ]
 
 
-class MessageBuildError(ValueError):
+class MessageBuildError(ConversionError):
     """Bad arguments for a message builder."""
 
 
@@ -44,16 +46,8 @@ def msg_class(msgtype: str, store: Typestore | None = None):
 
 def time_msg(t_ns: int, store: Typestore | None = None):
     """builtin_interfaces/msg/Time from integer ns (negative times floor to sec < 0)."""
-    t_ns = int(t_ns)
-    sec, nsec = divmod(t_ns, 1_000_000_000)
-    if not -(2**31) <= sec < 2**31:
-        raise MessageBuildError(f"time {t_ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
+    sec, nsec = split_ns(t_ns)
     return msg_class("builtin_interfaces/msg/Time", store)(sec=sec, nanosec=nsec)
-
-
-def time_to_ns(stamp) -> int:
-    """Integer ns of a Time (rosbags or rclpy: ``sec``/``nanosec``)."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def header(stamp_ns: int = 0, frame_id: str = "", store: Typestore | None = None):
@@ -136,27 +130,8 @@ def legacy_event_array_to_numpy(msg) -> np.ndarray:
         out["x"] = [e.x for e in evs]
         out["y"] = [e.y for e in evs]
         out["polarity"] = [1 if e.polarity else 0 for e in evs]
-        out["t"] = [int(e.ts.sec) * 1_000_000_000 + int(e.ts.nanosec) for e in evs]
+        out["t"] = [stamp_to_ns(e.ts) for e in evs]
     return out
-
-
-# name -> (numpy dtype, channels)
-IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
-    "mono8": ("u1", 1),
-    "8UC1": ("u1", 1),
-    "mono16": ("<u2", 1),
-    "16UC1": ("<u2", 1),
-    "rgb8": ("u1", 3),
-    "bgr8": ("u1", 3),
-    "8UC3": ("u1", 3),
-    "rgba8": ("u1", 4),
-    "bgra8": ("u1", 4),
-    "8UC4": ("u1", 4),
-    "32FC1": ("<f4", 1),
-    "32FC2": ("<f4", 2),
-    "32FC3": ("<f4", 3),
-    "64FC1": ("<f8", 1),
-}
 
 
 def image(
@@ -201,30 +176,6 @@ def image(
     )
 
 
-def image_to_numpy(msg) -> np.ndarray:
-    """(H, W) or (H, W, C) array of a sensor_msgs/Image (honours ``step`` padding)."""
-    if msg.encoding not in IMAGE_ENCODINGS:
-        raise MessageBuildError(f"image_to_numpy: unsupported encoding {msg.encoding!r}")
-    dtype, ch = IMAGE_ENCODINGS[msg.encoding]
-    dt = np.dtype(dtype)
-    if msg.is_bigendian and dt.itemsize > 1:
-        dt = dt.newbyteorder(">")
-    raw = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    row = msg.width * ch * dt.itemsize
-    if msg.step < row or raw.size < msg.step * msg.height:
-        raise MessageBuildError(
-            f"image_to_numpy: {msg.encoding} image {msg.width}x{msg.height} with step {msg.step} "
-            f"needs {msg.step * msg.height} bytes, has {raw.size}"
-        )
-    rows = raw[: msg.step * msg.height].reshape(msg.height, msg.step)[:, :row]
-    arr = np.ascontiguousarray(rows).view(dt).reshape(msg.height, msg.width, ch)
-    return arr[:, :, 0] if ch == 1 else arr
-
-
-_PF = {  # numpy kind/size -> PointField datatype
-    ("i", 1): 1, ("u", 1): 2, ("i", 2): 3, ("u", 2): 4, ("i", 4): 5, ("u", 4): 6, ("f", 4): 7, ("f", 8): 8,
-}  # fmt: skip
-_PF_INV = {v: k for k, v in _PF.items()}
 
 
 def pointcloud2(
@@ -246,9 +197,9 @@ def pointcloud2(
     for name in p.dtype.names:
         ft, off = p.dtype.fields[name][:2]
         key = (ft.kind, ft.itemsize)
-        if ft.shape or key not in _PF or (ft.itemsize > 1 and ft.byteorder == ">"):
+        if ft.shape or key not in POINTFIELD_OF_DTYPE or (ft.itemsize > 1 and ft.byteorder == ">"):
             raise MessageBuildError(f"pointcloud2: field {name!r} has unsupported dtype {ft}")
-        fields.append(pf_cls(name=name, offset=int(off), datatype=_PF[key], count=1))
+        fields.append(pf_cls(name=name, offset=int(off), datatype=POINTFIELD_OF_DTYPE[key], count=1))
     p = np.ascontiguousarray(p)
     return msg_class("sensor_msgs/msg/PointCloud2", store)(
         header=header(stamp_ns, frame_id, store),
@@ -261,23 +212,3 @@ def pointcloud2(
         data=p.view(np.uint8).reshape(-1),
         is_dense=True,
     )
-
-
-def pointcloud2_to_numpy(msg) -> np.ndarray:
-    """Structured array (height*width points) of a PointCloud2 (little-endian fields)."""
-    if msg.is_bigendian:
-        raise MessageBuildError("pointcloud2_to_numpy: big-endian clouds are not supported")
-    names, formats, offsets = [], [], []
-    for f in msg.fields:
-        if f.datatype not in _PF_INV:
-            raise MessageBuildError(f"pointcloud2_to_numpy: field {f.name!r} has unknown datatype {f.datatype}")
-        kind, size = _PF_INV[f.datatype]
-        names.append(f.name)
-        formats.append((f"<{kind}{size}", (f.count,)) if f.count > 1 else f"<{kind}{size}")
-        offsets.append(f.offset)
-    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": msg.point_step})
-    raw = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    n = msg.width * msg.height
-    if raw.size < n * msg.point_step:
-        raise MessageBuildError(f"pointcloud2_to_numpy: {n} points of {msg.point_step} bytes need more than {raw.size} bytes")
-    return raw[: n * msg.point_step].view(dt).copy()

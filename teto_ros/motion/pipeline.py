@@ -30,192 +30,16 @@ be confirmed by the next message, otherwise the jumping message is dropped as ga
 from __future__ import annotations
 
 import collections
-import math
 import threading
 import time
-from dataclasses import dataclass, field, fields as dc_fields
-from typing import Any, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Iterable
 
 import numpy as np
 
+from teto_ros.contract.params import PARAMS, PipelineConfig, PipelineConfigError
+from teto_ros.contract.stamps import header_stamp_ns
 from teto_ros.events.types import EVENT_DTYPE
-
-
-class PipelineConfigError(ValueError):
-    """A pipeline parameter is out of range or of the wrong type."""
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One parameter: type, default, range (inclusive) or choices, and a description.
-
-    The node declares its ROS parameters from this table (with descriptors and ranges),
-    ``config/tracker.yaml`` lists the same names, and :meth:`PipelineConfig.validate`
-    enforces the same rules.
-    """
-
-    name: str
-    type: type
-    default: Any
-    description: str
-    min: float | None = None
-    max: float | None = None
-    step: float | None = None
-    choices: tuple[str, ...] | None = None
-    restart: bool = True  # changing it at run time re-initialises the pipeline
-
-
-PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("backend", str, "classical", "motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint)",
-              choices=("classical", "teto")),
-    ParamSpec("backend_options", str, "{}",
-              "backend-specific options as a JSON object, e.g. '{\"refine_iters\": 1, \"bins\": [-3, -2]}' for the "
-              "classical backend's more accurate, slower setting (docs/motion.md); '{}' = the backend's defaults"),
-    ParamSpec("checkpoint", str, "", "path of the TETO checkpoint (backend 'teto'); empty = none"),
-    ParamSpec("device", str, "auto", "torch device for learned backends: auto, cpu, cuda, cuda:N"),
-    ParamSpec("n_events", int, 300_000, "N: number of most recent events per stack (paper: 300000)",
-              min=1_000, max=10_000_000, step=1),
-    ParamSpec("bins", int, 10, "B: temporal bins with exponentially growing event counts (paper: 10)",
-              min=1, max=16, step=1),
-    ParamSpec("stack_mode", str, "sum", "per-bin accumulation: 'sum' of polarities or 'latest' polarity",
-              choices=("sum", "latest")),
-    ParamSpec("rate_hz", float, 30.0, "output rate in event time (Hz)", min=0.5, max=1000.0),
-    ParamSpec("buffer_events", int, 0, "rolling buffer capacity in events; 0 = automatic (2 N)",
-              min=0, max=100_000_000, step=1),
-    ParamSpec("max_tracks", int, 256, "maximum number of tracked query points", min=0, max=20_000, step=1),
-    ParamSpec("seeding", str, "grid", "automatic query seeding: grid, corners or none",
-              choices=("grid", "corners", "none")),
-    ParamSpec("grid_spacing", float, 0.0, "seed spacing / minimum distance between tracks in px; 0 = from max_tracks",
-              min=0.0, max=1000.0),
-    ParamSpec("reseed_every", int, 1, "re-seed dead tracks every this many outputs", min=1, max=10_000, step=1),
-    ParamSpec("min_confidence", float, 0.3, "a seeded track whose confidence stays below this dies",
-              min=0.0, max=1.0),
-    ParamSpec("mask_enabled", bool, True, "compute the event motion mask", restart=False),
-    ParamSpec("mask_n_wide", int, 10_000, "motion mask wide window (events; paper: 10000)",
-              min=10, max=10_000_000, step=1),
-    ParamSpec("mask_n_narrow", int, 1_000, "motion mask narrow window (events; paper: 1000)",
-              min=1, max=10_000_000, step=1),
-    ParamSpec("render_events", int, 30_000, "events shown in ~/event_frame (most recent)",
-              min=100, max=10_000_000, step=1, restart=False),
-    ParamSpec("history_length", int, 10, "outputs kept per track for trails in overlays/markers",
-              min=0, max=1000, step=1, restart=False),
-    ParamSpec("max_gap_s", float, 1.0, "event-time gap after which the output clock re-synchronises (s)",
-              min=0.01, max=3600.0),
-    ParamSpec("backward_reset_ms", float, 10.0, "sensor time going back more than this restarts the stream (ms)",
-              min=0.0, max=1e6),
-)
-PARAMS: dict[str, ParamSpec] = {p.name: p for p in PARAM_SPECS}
-
-
-def validate_value(name: str, value: Any) -> Any:
-    """Check one parameter; returns the value converted to its type or raises PipelineConfigError."""
-    spec = PARAMS.get(name)
-    if spec is None:
-        raise PipelineConfigError(f"unknown tracker parameter {name!r}; known: {', '.join(PARAMS)}")
-    if spec.type is bool:
-        if not isinstance(value, (bool, np.bool_)):
-            raise PipelineConfigError(f"parameter {name!r} must be a bool, got {value!r}")
-        return bool(value)
-    if spec.type is int:
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise PipelineConfigError(f"parameter {name!r} must be an integer, got {value!r}")
-        value = int(value)
-    elif spec.type is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise PipelineConfigError(f"parameter {name!r} must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise PipelineConfigError(f"parameter {name!r} must be finite, got {value!r}")
-    elif spec.type is str:
-        if not isinstance(value, str):
-            raise PipelineConfigError(f"parameter {name!r} must be a string, got {value!r}")
-        if name == "backend_options":
-            parse_backend_options(value)
-        if spec.choices and value not in spec.choices:
-            raise PipelineConfigError(f"parameter {name!r} must be one of {list(spec.choices)}, got {value!r}")
-    if spec.min is not None and value < spec.min:
-        raise PipelineConfigError(f"parameter {name!r} = {value} is below its minimum {spec.min}")
-    if spec.max is not None and value > spec.max:
-        raise PipelineConfigError(f"parameter {name!r} = {value} is above its maximum {spec.max}")
-    return value
-
-
-def parse_backend_options(text: str) -> dict:
-    """The ``backend_options`` parameter: a JSON object -> dict (PipelineConfigError otherwise)."""
-    import json
-
-    try:
-        value = json.loads(text or "{}")
-    except ValueError as exc:
-        raise PipelineConfigError(f"parameter 'backend_options' is not valid JSON ({exc}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise PipelineConfigError(f"parameter 'backend_options' must be a JSON object, got {text!r}")
-    return value
-
-
-@dataclass
-class PipelineConfig:
-    backend: str = "classical"
-    checkpoint: str = ""
-    device: str = "auto"
-    n_events: int = 300_000
-    bins: int = 10
-    stack_mode: str = "sum"
-    rate_hz: float = 30.0
-    buffer_events: int = 0
-    max_tracks: int = 256
-    seeding: str = "grid"
-    grid_spacing: float = 0.0
-    reseed_every: int = 1
-    min_confidence: float = 0.3
-    mask_enabled: bool = True
-    mask_n_wide: int = 10_000
-    mask_n_narrow: int = 1_000
-    render_events: int = 30_000
-    history_length: int = 10
-    max_gap_s: float = 1.0
-    backward_reset_ms: float = 10.0
-    # extra keyword arguments for the backend constructor (not a ROS parameter)
-    backend_options: dict = field(default_factory=dict)
-
-    def validate(self) -> "PipelineConfig":
-        for f in dc_fields(self):
-            if f.name == "backend_options":
-                if not isinstance(self.backend_options, dict):
-                    raise PipelineConfigError("backend_options must be a mapping")
-                continue
-            setattr(self, f.name, validate_value(f.name, getattr(self, f.name)))
-        if self.mask_n_narrow > self.mask_n_wide:
-            raise PipelineConfigError(
-                f"mask_n_narrow ({self.mask_n_narrow}) must not exceed mask_n_wide ({self.mask_n_wide})"
-            )
-        if self.buffer_events and self.buffer_events < self.n_events:
-            raise PipelineConfigError(f"buffer_events ({self.buffer_events}) must be 0 or >= n_events ({self.n_events})")
-        return self
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any] | None = None, **overrides: Any) -> "PipelineConfig":
-        """Build from a mapping (e.g. the ``ros__parameters`` of config/tracker.yaml); unknown keys are errors."""
-        merged = dict(values or {})
-        merged.update(overrides)
-        if isinstance(merged.get("backend_options"), str):  # the ROS / YAML form: a JSON object
-            merged["backend_options"] = parse_backend_options(merged["backend_options"])
-        known = {f.name for f in dc_fields(cls)}
-        unknown = sorted(set(merged) - known)
-        if unknown:
-            raise PipelineConfigError(f"unknown tracker parameter(s) {unknown}; known: {', '.join(sorted(known))}")
-        return cls(**merged).validate()
-
-    def as_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dc_fields(self) if f.name != "backend_options"}
-
-    @property
-    def capacity(self) -> int:
-        return int(self.buffer_events) if self.buffer_events else int(2 * max(self.n_events, self.mask_n_wide * 2))
-
-    @property
-    def period_ns(self) -> int:
-        return int(round(1e9 / self.rate_hz))
 
 
 # --------------------------------------------------------------------------- statistics
@@ -280,14 +104,6 @@ RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz", "history")
 
 
 # --------------------------------------------------------------------------- adapters to the event core
-
-
-def _header_stamp_ns(msg: Any) -> int | None:
-    try:
-        st = msg.header.stamp
-        return int(st.sec) * 1_000_000_000 + int(st.nanosec)
-    except AttributeError:
-        return None
 
 
 def _geometry(msg: Any) -> tuple[int, int] | None:
@@ -400,8 +216,7 @@ class TrackingPipeline:
             if not changed:
                 return
             if any(PARAMS[k].restart for k in changed):
-                if changed & {"backend", "backend_options", "checkpoint", "device", "max_tracks", "seeding",
-                              "grid_spacing", "reseed_every", "min_confidence"} and self._own_estimator:
+                if any(PARAMS[k].rebuilds_estimator for k in changed) and self._own_estimator:
                     self._retired.append(self._estimator)  # may be mid-step in the compute thread
                     self._estimator = self._make_estimator()
                 self.buffer = self._EventBuffer(config.capacity)
@@ -448,7 +263,7 @@ class TrackingPipeline:
                 self.latency["decode"].add(time.perf_counter() - t0)
                 return 0
             if getattr(self.decoder, "timesync", None) is not self.timesync:
-                stamp = _header_stamp_ns(msg)
+                stamp = header_stamp_ns(msg)
                 if stamp is not None:
                     self.timesync.update(stamp, int(events["t"][0]))
             n = self._append(events, arrival)

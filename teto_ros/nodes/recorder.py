@@ -24,7 +24,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from teto_ros.contract.messages import OUTPUT_TOPICS
+from teto_ros.contract.topics import OUTPUT_TOPICS
 from teto_ros.nodes.runner import run_node
 
 DEFAULT_TOPICS = [f"/tracker_node/{t.name}" for t in OUTPUT_TOPICS] + ["/diagnostics"]

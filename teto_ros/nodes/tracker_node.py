@@ -22,80 +22,65 @@ import time
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from teto_ros import runtime
-from teto_ros.motion.pipeline import (
+from teto_ros.contract.diagnostics import DiagnosticsReporter
+from teto_ros.contract.errors import ConversionError
+from teto_ros.contract.event_packet import parse_event_packet_cdr
+from teto_ros.contract.messages import (
+    RclpyFactory,
+    image_to_rgb,
+)
+from teto_ros.contract.output import OutputSink, encode_output
+from teto_ros.contract.stamps import stamp_to_ns
+from teto_ros.contract.topics import (
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    EVENT_PACKET_TYPE,
+    EVENT_QOS,
+    EVENT_TYPES,
+    IMAGE_QOS,
+    OUTPUT_QOS,
+    OUTPUT_TOPICS,
+    QosPreset,
+)
+from teto_ros.contract.params import (
+    NODE_PARAM_SPECS,
     PARAM_SPECS,
     PARAMS,
+    ParamSpec,
     PipelineConfig,
     PipelineConfigError,
-    TrackingPipeline,
     validate_value,
 )
-from teto_ros.contract import messages as cv
+from teto_ros.motion.pipeline import TrackingPipeline
 from teto_ros.nodes.runner import run_node
 
-EVENT_TYPES = {
-    "event_camera_msgs/msg/EventPacket": ("event_camera_msgs.msg", "EventPacket"),
-    "event_array_msgs/msg/EventArray": ("event_array_msgs.msg", "EventArray"),
-    "dvs_msgs/msg/EventArray": ("dvs_msgs.msg", "EventArray"),
-    "prophesee_event_msgs/msg/EventArray": ("prophesee_event_msgs.msg", "EventArray"),
-}
-
-# node-level parameters (not part of the pipeline): name -> (default, description, read_only, extra)
-NODE_PARAMS: dict[str, tuple[Any, str, bool]] = {
-    "event_topic": ("/event_camera/events", "event topic to subscribe to", True),
-    "event_type": ("event_camera_msgs/msg/EventPacket",
-                   "event message type: " + ", ".join(EVENT_TYPES), True),
-    "image_topic": ("", "optional sensor_msgs/Image topic used as overlay background; empty = none", True),
-    "event_qos_depth": (1000, "KEEP_LAST depth of the BEST_EFFORT event subscription", True),
-    "frame_id": ("", "frame_id of the outputs; empty = the event messages' frame_id", False),
-    "marker_scale": (0.001, "metres per pixel in ~/tracks_markers", False),
-    "diagnostics_period_s": (1.0, "period of /diagnostics", True),
-    "output_qos_depth": (5, "KEEP_LAST depth of the RELIABLE output publishers", True),
-    "drain_max": (500, "event messages taken per callback straight from the subscription queue "
-                       "(0 = one message per callback through the executor)", True),
-    "intake_hold_ms": (50.0, "the event callback keeps taking messages (polling the subscription every "
-                             "intake_poll_ms) for up to this long before it returns to the executor; 0 = return as soon "
-                             "as the queue is empty. Going back through rclpy's executor for every 1 ms packet "
-                             "costs more CPU (and GIL) than handling the packet", True),
-    "estimator_process": (True, "run the motion estimator in its own process (teto_ros.motion.remote): the event "
-                                "intake and the estimator then do not share one Python interpreter, which made every "
-                                "estimator stage ~1.7x slower (docs/nodes.md); outputs are the same. false = a thread", True),
-    "intake_poll_ms": (2.0, "while holding (intake_hold_ms), how often the empty subscription queue is polled (ms); "
-                            "each poll wakes the interpreter, so shorter costs CPU for at most this much latency", True),
-    "raw_intake": (True, "event_camera_msgs/EventPacket only: take the serialised CDR bytes and parse them "
-                         "directly (no rclpy message object, payload not copied); false = typed rclpy messages. "
-                         "Unparsable bytes fall back to rclpy deserialisation (counted as fault cdr_fallback)", True),
-    "gil_switch_interval_ms": (0.0, "Python thread switch interval (sys.setswitchinterval) in ms; 0 = Python's default "
-                                    "(5 ms). Shorter lets the estimation worker get the GIL back sooner after each "
-                                    "native call (OpenCV, numba, numpy) while the intake thread is busy", True),
-    "cv_threads": (-1, "OpenCV worker threads (cv2.setNumThreads) of this process and of the estimator process; "
-                     "-1 = OpenCV's default (one per core)", True),
-    "keep_freed_memory": (True, "glibc malloc keeps freed memory for reuse (mallopt M_MMAP_THRESHOLD 32 MB, "
-                                "M_TRIM_THRESHOLD 512 MB, also exported to the estimator process) instead of "
-                                "returning it to the kernel, so the multi-MB buffers of every output are not "
-                                "page-faulted in again each time; false = glibc's defaults", True),
-    "executor_threads": (1, "callback threads: 1 = SingleThreadedExecutor (fastest in rclpy; estimation has its "
-                            "own worker thread anyway), >1 = MultiThreadedExecutor", True),
-}
-
-SENSOR_QOS_DEPTH = 1000
+def qos_profile(preset: QosPreset, depth: int | None = None) -> QoSProfile:
+    """The rclpy QoSProfile of a contract preset (KEEP_LAST(depth), ``depth`` overriding its own)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(preset.depth if depth is None else depth),
+                      reliability=getattr(ReliabilityPolicy, preset.reliability.upper()),
+                      durability=getattr(DurabilityPolicy, preset.durability.upper()))
 
 
-def event_qos(depth: int = SENSOR_QOS_DEPTH) -> QoSProfile:
+def event_qos(depth: int = EVENT_QOS.depth) -> QoSProfile:
     """Driver-like QoS: BEST_EFFORT, KEEP_LAST(depth), VOLATILE."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
+    return qos_profile(EVENT_QOS, depth)
 
 
-def _descriptor(spec, read_only: bool = False) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=read_only)
+def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """The ROS parameter descriptor of a table entry (description, read-only, range, choices)."""
+    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=spec.read_only)
     if spec.choices:
         d.additional_constraints = "one of: " + ", ".join(spec.choices)
     if spec.type is int and (spec.min is not None or spec.max is not None):
@@ -105,6 +90,35 @@ def _descriptor(spec, read_only: bool = False) -> ParameterDescriptor:
     return d
 
 
+class _NodeSink(OutputSink):
+    """:func:`encode_output` for the node: builds only what someone subscribes to, publishes,
+    counts what was sent and records the end-to-end latency after the flow."""
+
+    def __init__(self, node: "TrackerNode") -> None:
+        super().__init__(node.factory, images_as_cdr=True)
+        self._node = node
+
+    @property
+    def frame_id(self) -> str:
+        node = self._node
+        return node.get_parameter("frame_id").value or node._frame_id
+
+    @property
+    def marker_scale(self) -> float:
+        return float(self._node.get_parameter("marker_scale").value)
+
+    def wants(self, name: str) -> bool:
+        return self._node.pubs[name].get_subscription_count() > 0
+
+    def put(self, name: str, t_ns: int, msg: Any) -> None:
+        self._node.pubs[name].publish(msg)
+        self._node._published[name] += 1
+
+    def flow_sent(self, output: Any) -> None:
+        if output.arrival is not None:
+            self._node.pipeline.latency["end_to_end"].add(time.perf_counter() - output.arrival)
+
+
 class TrackerNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("tracker_node", **kwargs)
@@ -112,8 +126,9 @@ class TrackerNode(Node):
         values = {}
         for spec in PARAM_SPECS:
             values[spec.name] = self.declare_parameter(spec.name, spec.default, _descriptor(spec)).value
-        for name, (default, desc, ro) in NODE_PARAMS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(name=name, description=desc, read_only=ro))
+        for spec in NODE_PARAM_SPECS:  # descriptions and read-only flags only: the node checks the values
+            self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
+                name=spec.name, description=spec.description, read_only=spec.read_only))
         self.config = PipelineConfig.from_mapping(values)  # cross-field checks; raises PipelineConfigError
         self._apply_threading()
         event_type = self.get_parameter("event_type").value
@@ -122,7 +137,7 @@ class TrackerNode(Node):
         self.pipeline = TrackingPipeline(self.config,
                                          estimator_process=bool(self.get_parameter("estimator_process").value))
         self.pipeline.want_flow_ref = False  # no topic carries the accumulated flow: do not compose it
-        self.factory = cv.RclpyFactory()
+        self.factory = RclpyFactory()
         self._frame_id = ""
         self._stop = threading.Event()
         self._due = threading.Event()
@@ -136,7 +151,7 @@ class TrackerNode(Node):
         depth = int(self.get_parameter("event_qos_depth").value)
         self._event_cls = msg_cls
         self._drain_max = int(self.get_parameter("drain_max").value)
-        self._raw = bool(self.get_parameter("raw_intake").value) and event_type == cv.EVENT_PACKET_TYPE
+        self._raw = bool(self.get_parameter("raw_intake").value) and event_type == EVENT_PACKET_TYPE
         self._intake_callbacks = 0  # event callbacks run by the executor
         self._intake_taken = 0  # messages taken inside them (drained / polled)
         self._hold_s = float(self.get_parameter("intake_hold_ms").value) / 1000.0
@@ -154,25 +169,26 @@ class TrackerNode(Node):
             from sensor_msgs.msg import Image
 
             self.create_subscription(Image, image_topic, self._on_image,
-                                     QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT),
+                                     qos_profile(IMAGE_QOS),
                                      callback_group=self._misc_group)
 
         # ---- publishers
         from diagnostic_msgs.msg import DiagnosticArray
 
         out_depth = int(self.get_parameter("output_qos_depth").value)
-        out_qos = QoSProfile(depth=out_depth, reliability=ReliabilityPolicy.RELIABLE)
+        out_qos = qos_profile(OUTPUT_QOS, out_depth)
         self.pubs = {
             t.name: self.create_publisher(self.factory.cls(t.msgtype), f"~/{t.name}", out_qos)
-            for t in cv.OUTPUT_TOPICS
+            for t in OUTPUT_TOPICS
         }
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._diag_t, self._diag_prev = time.monotonic(), None
-        self._published = {t.name: 0 for t in cv.OUTPUT_TOPICS}
-        # ~/tracks_markers as CDR bytes (~2.5 instead of ~33 ms for 256 tracks with trails) where
-        # the builder matches the installed Marker definition; message objects otherwise
-        self._build_markers, as_cdr = cv.track_markers_builder(self.factory)
-        if not as_cdr:
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos_profile(DIAGNOSTICS_QOS))
+        self._diag_t = time.monotonic()
+        self._diag = DiagnosticsReporter(f"{self.get_name()}: tracking")
+        self._published = {t.name: 0 for t in OUTPUT_TOPICS}
+        # images as CDR bytes (one copy of the pixels, no rclpy message object); ~/tracks_markers
+        # too where the builder matches the installed Marker definition, message objects otherwise
+        self._sink = _NodeSink(self)
+        if not self._sink.markers_as_cdr:
             self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker differs from "
                                       "the CDR builder's layout; publishing message objects (slower)")
         self.create_timer(float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics,
@@ -252,8 +268,8 @@ class TrackerNode(Node):
 
     def _push_raw(self, raw: bytes, arrival: float | None = None) -> None:
         try:
-            msg = cv.parse_event_packet_cdr(raw)
-        except cv.ConversionError:
+            msg = parse_event_packet_cdr(raw)
+        except ConversionError:
             # not what the parser expects (another CDR variant?): let rclpy deserialise it
             from rclpy.serialization import deserialize_message
 
@@ -274,8 +290,8 @@ class TrackerNode(Node):
 
     def _on_image(self, msg: Any) -> None:
         try:
-            self.pipeline.set_image(cv.image_to_rgb(msg), cv.stamp_to_ns(msg.header.stamp))
-        except cv.ConversionError as exc:
+            self.pipeline.set_image(image_to_rgb(msg), stamp_to_ns(msg.header.stamp))
+        except ConversionError as exc:
             self.pipeline.pipeline_faults["bad_image"] += 1
             self.get_logger().warning(f"image on {self.get_parameter('image_topic').value}: {exc}",
                                       throttle_duration_sec=5.0)
@@ -367,53 +383,23 @@ class TrackerNode(Node):
                                         throttle_duration_sec=5.0)
 
     def _publish(self, out) -> None:
-        f = self.factory
-        frame = self.get_parameter("frame_id").value or self._frame_id
-        t = out.t_ros_ns
-        pubs = self.pubs
-
-        def has(name):
-            return pubs[name].get_subscription_count() > 0
-
-        # images go out as CDR bytes built here (one copy of the pixels, no rclpy message object:
-        # measured 0.5 vs 1.5 ms for a 640x480 flow, 1.2 vs 3.7 ms at 1280x720)
-        if has("flow"):
-            pubs["flow"].publish(cv.image_cdr(cv.flow_fields(out.flow), t, frame))
-            self._published["flow"] += 1
-        if out.arrival is not None:
-            self.pipeline.latency["end_to_end"].add(time.perf_counter() - out.arrival)
-        if has("tracks"):
-            pubs["tracks"].publish(cv.make_track_cloud(f, out.tracks, t, frame))
-            self._published["tracks"] += 1
-        if has("tracks_markers"):
-            pubs["tracks_markers"].publish(self._build_markers(
-                out.tracks, t, frame, history=out.history, scale=float(self.get_parameter("marker_scale").value)))
-            self._published["tracks_markers"] += 1
-        for name, img in (("flow_viz", out.flow_viz), ("event_frame", out.event_frame),
-                          ("tracks_viz", out.tracks_viz)):
-            if img is not None and has(name):
-                pubs[name].publish(cv.image_cdr(cv.image_fields(img, "rgb8"), t, frame))
-                self._published[name] += 1
-        if out.mask is not None and has("motion_mask"):
-            # stamped with the time the (causal) mask describes, as `teto track` writes it
-            pubs["motion_mask"].publish(cv.image_cdr(cv.mask_fields(out.mask), int(out.mask_t_ros_ns or t), frame))
-            self._published["motion_mask"] += 1
+        encode_output(out, self._sink)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics_values(self) -> tuple[int, str, list[tuple[str, Any]]]:
         now = time.monotonic()
         dt = now - self._diag_t
         self._diag_t = now
-        level, message, vals, self._diag_prev = cv.tracker_diagnostics(
-            self.pipeline.stats(), self._diag_prev, dt, self._published, self.pipeline.last_error)
+        level, message, vals = self._diag.values(self.pipeline.stats(), dt, self._published,
+                                                 self.pipeline.last_error)
         vals = list(vals) + [("intake_callbacks", self._intake_callbacks), ("intake_taken", self._intake_taken)]
         return level, message, vals
 
     def _publish_diagnostics(self) -> None:
         level, message, vals = self.diagnostics_values()
         now = self.get_clock().now().nanoseconds
-        self.diag_pub.publish(cv.make_diagnostics(self.factory, now, f"{self.get_name()}: tracking",
-                                                  self._frame_id or "event_camera", level, message, vals))
+        self.diag_pub.publish(self._diag.message(self.factory, now, self._frame_id or "event_camera",
+                                                 level, message, vals))
 
     def shutdown(self) -> None:
         self._stop.set()

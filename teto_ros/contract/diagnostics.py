@@ -1,0 +1,144 @@
+"""The tracker's ``/diagnostics``: health policy (levels and messages) and the message."""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+from teto_ros.contract.messages import make_header
+
+DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
+
+
+def diagnostic_level(level: int) -> Any:
+    """DiagnosticStatus.level is a ``byte``: rclpy wants bytes, rosbags an int."""
+    return bytes([int(level)])
+
+
+def make_diagnostics(
+    factory: Any,
+    t_ns: int,
+    name: str,
+    hardware_id: str,
+    level: int,
+    message: str,
+    values: Mapping[str, Any] | Iterable[tuple[str, Any]],
+) -> Any:
+    items = values.items() if isinstance(values, Mapping) else values
+    kvs = [factory("diagnostic_msgs/msg/KeyValue", key=str(k), value=_fmt(v)) for k, v in items]
+    status = factory(
+        "diagnostic_msgs/msg/DiagnosticStatus",
+        level=diagnostic_level(level) if getattr(factory, "byte_as_bytes", False) else int(level),
+        name=name, message=message, hardware_id=hardware_id, values=kvs,
+    )
+    return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""), status=[status])
+
+
+def tracker_diagnostics(
+    stats: Mapping[str, Any],
+    prev: Mapping[str, Any] | None,
+    dt_s: float,
+    published: Mapping[str, int] | None = None,
+    last_error: str | None = None,
+) -> tuple[int, str, list[tuple[str, Any]], dict[str, Any]]:
+    """The tracker's diagnostic status from :meth:`TrackingPipeline.stats` (ROS-free, shared
+    by the node and ``teto track``). ``prev`` is the dict this function returned last time
+    (None at first). Returns (level, message, key/values, new prev)."""
+    prev = prev or {"events_in": 0, "lost_messages": 0, "dropped_outputs": 0, "faults_total": 0}
+    level, msgs = DIAG_OK, []
+    for key, what in (("lost_messages", "event messages lost"), ("dropped_outputs", "outputs dropped (overload)"),
+                      ("faults_total", "faults")):
+        d = int(stats[key]) - int(prev[key])
+        if d > 0:
+            level = DIAG_WARN
+            msgs.append(f"{d} {what}")
+    if stats["messages"] == 0:
+        msgs.append("no events yet")
+    offset = None
+    if stats.get("last_sensor_time_ns") is not None and stats.get("last_ros_time_ns") is not None:
+        offset = int(stats["last_ros_time_ns"]) - int(stats["last_sensor_time_ns"])
+    vals: list[tuple[str, Any]] = [
+        ("events_per_s", (int(stats["events_in"]) - int(prev["events_in"])) / max(dt_s, 1e-9)),
+        ("events_in", stats["events_in"]),
+        ("messages", stats["messages"]),
+        ("lost_messages", stats["lost_messages"]),
+        ("outputs", stats["outputs"]),
+        ("dropped_outputs", stats["dropped_outputs"]),
+        ("idle_skipped_outputs", stats.get("idle_skipped_outputs", 0)),
+        ("faults", stats["faults_total"]),
+        ("time_resets", stats["time_resets"]),
+        ("clock_resyncs", stats["clock_resyncs"]),
+        ("geometry_changes", stats["geometry_changes"]),
+        ("width", stats["width"]),
+        ("height", stats["height"]),
+        ("backend", stats["backend"]),
+        ("last_output_sensor_time_ns", stats.get("last_sensor_time_ns")),
+        ("last_output_ros_time_ns", stats.get("last_ros_time_ns")),
+        ("sensor_to_ros_offset_ns", offset),
+    ]
+    for k, v in sorted(dict(stats.get("faults", {})).items()):
+        vals.append((f"fault_{k}", v))
+    from teto_ros.motion.pipeline import LATENCY_STAGES
+
+    for stage in LATENCY_STAGES:
+        lat = stats.get(f"latency_{stage}")
+        if lat:
+            vals.append((f"{stage}_latency_p50_ms", lat["p50_ms"]))
+            vals.append((f"{stage}_latency_p95_ms", lat["p95_ms"]))
+    for k, v in (published or {}).items():
+        vals.append((f"published_{k}", v))
+    if last_error:
+        vals.append(("last_error", last_error))
+    new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs", "faults_total")}
+    return level, "; ".join(msgs) or "ok", vals, new_prev
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+class DiagnosticsReporter:
+    """The tracker's ``/diagnostics`` over time (the node and ``teto track`` alike): keeps
+    the counts of the previous report, so each report says what went wrong since the last.
+
+    Args:
+        name: ``DiagnosticStatus.name`` (e.g. ``"tracker_node: tracking"``).
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._prev: dict[str, Any] | None = None
+
+    def values(self, stats: Mapping[str, Any], dt_s: float, published: Mapping[str, int] | None = None,
+               last_error: str | None = None) -> tuple[int, str, list[tuple[str, Any]]]:
+        """Level, message and key/values of a report now (see :func:`tracker_diagnostics`).
+
+        Args:
+            stats: :meth:`TrackingPipeline.stats`.
+            dt_s: seconds since the previous report (for ``events_per_s``).
+            published: messages sent per output topic, if counted.
+            last_error: the pipeline's last error, if any.
+
+        Returns:
+            ``(level, message, values)``.
+        """
+        level, message, vals, self._prev = tracker_diagnostics(stats, self._prev, dt_s, published, last_error)
+        return level, message, vals
+
+    def message(self, factory: Any, t_ns: int, hardware_id: str, level: int, message: str,
+                values: Iterable[tuple[str, Any]]) -> Any:
+        """The DiagnosticArray of one report (from :meth:`values`), stamped ``t_ns``.
+
+        Args:
+            factory: the message factory.
+            t_ns: header stamp (ns).
+            hardware_id: ``DiagnosticStatus.hardware_id`` (the camera's frame id).
+            level: ``DIAG_*`` level.
+            message: the status message.
+            values: key/value pairs.
+
+        Returns:
+            A diagnostic_msgs/DiagnosticArray of ``factory``.
+        """
+        return make_diagnostics(factory, t_ns, self.name, hardware_id, level, message, values)

@@ -1,0 +1,116 @@
+"""One pipeline output -> the node's output messages, for the live node and for bags alike.
+
+:func:`encode_output` is the only place that decides which message each output topic
+carries, its stamp and its frame: ``tracker_node`` calls it with a sink that publishes
+(images as CDR bytes, :func:`teto_ros.contract.cdr.image_cdr`), ``teto track`` with one that
+writes a bag (message objects). Both give the same messages (tested byte for byte).
+
+A sink is an :class:`OutputSink`: a message factory, the frame id and marker scale to use,
+whether images are built as CDR bytes, ``wants(topic)`` (the node: is anyone subscribed)
+and ``put(topic, t_ns, msg)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from teto_ros.contract.cdr import image_cdr
+from teto_ros.contract.messages import (
+    flow_fields,
+    image_fields,
+    make_image,
+    make_track_cloud,
+    mask_fields,
+    track_markers_builder,
+)
+
+# the overlay images of a PipelineOutput, in the order they are sent
+RGB_OUTPUTS = ("flow_viz", "event_frame", "tracks_viz")
+
+
+class OutputSink:
+    """Where :func:`encode_output` sends the messages of one output.
+
+    Subclasses implement :meth:`put` and may override :meth:`wants`, :meth:`flow_sent` and
+    the ``frame_id`` / ``marker_scale`` attributes (the node reads them from parameters).
+
+    Args:
+        factory: a message factory (:class:`teto_ros.contract.messages.RclpyFactory` or
+            :class:`teto_ros.contract.messages.RosbagsFactory`); builds the PointCloud2 and,
+            where the CDR builder does not match its types, the MarkerArray.
+        frame_id: ``header.frame_id`` of every output message.
+        marker_scale: metres per pixel in ``tracks_markers``.
+        images_as_cdr: build the images as serialised CDR bytes instead of message objects.
+    """
+
+    def __init__(self, factory: Any, frame_id: str = "", marker_scale: float = 0.001,
+                 images_as_cdr: bool = False) -> None:
+        self.factory = factory
+        self._frame_id = str(frame_id)
+        self._marker_scale = float(marker_scale)
+        self.images_as_cdr = bool(images_as_cdr)
+        # ~/tracks_markers as CDR bytes where the builder matches the factory's Marker type
+        self.build_markers, self.markers_as_cdr = track_markers_builder(factory)
+
+    @property
+    def frame_id(self) -> str:
+        """``header.frame_id`` of the messages."""
+        return self._frame_id
+
+    @property
+    def marker_scale(self) -> float:
+        """Metres per pixel in ``tracks_markers``."""
+        return self._marker_scale
+
+    def wants(self, name: str) -> bool:
+        """Whether output topic ``name`` (relative, e.g. ``"flow"``) is to be built at all."""
+        return True
+
+    def put(self, name: str, t_ns: int, msg: Any) -> None:
+        """Send one message (an object or CDR bytes) on output topic ``name``."""
+        raise NotImplementedError
+
+    def flow_sent(self, output: Any) -> None:
+        """Called right after the flow step (the node records its end-to-end latency here)."""
+
+    def image(self, fields: Any, t_ns: int) -> Any:
+        """A sensor_msgs/Image from :func:`~teto_ros.contract.messages.image_fields`-style
+        fields, as CDR bytes or a message object (``images_as_cdr``)."""
+        if self.images_as_cdr:
+            return image_cdr(fields, t_ns, self.frame_id)
+        return make_image(self.factory, fields, t_ns, self.frame_id)
+
+
+def encode_output(output: Any, sink: OutputSink) -> None:
+    """Build and send the messages of one pipeline output.
+
+    Topics in order: ``flow`` (32FC2), ``tracks`` (PointCloud2), ``tracks_markers``, the
+    rgb8 overlays that were rendered (``flow_viz``, ``event_frame``, ``tracks_viz``) and
+    ``motion_mask`` (mono8, stamped with the time the causal mask describes). Every message
+    is stamped with ``output.t_ros_ns`` unless noted; a topic the sink does not want is not
+    built.
+
+    Args:
+        output: a :class:`teto_ros.motion.pipeline.PipelineOutput` (or anything with its
+            fields ``t_ros_ns``, ``flow``, ``tracks``, ``history``, ``mask``,
+            ``mask_t_ros_ns`` and the overlay images).
+        sink: where the messages go; ``put`` gets the output time ``t_ros_ns`` for every
+            topic (the log time of a bag).
+    """
+    t = int(output.t_ros_ns)
+    if sink.wants("flow"):
+        sink.put("flow", t, sink.image(flow_fields(output.flow), t))
+    sink.flow_sent(output)
+    if sink.wants("tracks"):
+        sink.put("tracks", t, make_track_cloud(sink.factory, output.tracks, t, sink.frame_id))
+    if sink.wants("tracks_markers"):
+        sink.put("tracks_markers", t, sink.build_markers(
+            output.tracks, t, sink.frame_id, history=output.history, scale=float(sink.marker_scale)))
+    for name in RGB_OUTPUTS:
+        img = getattr(output, name)
+        if img is not None and sink.wants(name):
+            sink.put(name, t, sink.image(image_fields(img, "rgb8"), t))
+    if output.mask is not None and sink.wants("motion_mask"):
+        # stamped with the time the mask describes; sent (and logged in a bag) at the output time
+        t_mask = int(output.mask_t_ros_ns or t)
+        sink.put("motion_mask", t, sink.image(mask_fields(output.mask), t_mask))
