@@ -374,7 +374,7 @@ def test_each_output_counts_latency_from_the_packet_that_completed_it():
     out = p.process_latest(render=())
     k_reach = next(k for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100)) if pk["t"][-1] >= out.t_sensor_ns)
     assert out.arrival == 100.0 + k_reach and p.dropped_outputs >= 2
-    assert len(p._arrivals) == 0  # nothing kept for ticks already taken
+    assert len(p.clock._arrivals) == 0  # nothing kept for ticks already taken
 
 
 def test_a_slow_estimator_does_not_move_the_output_grid():

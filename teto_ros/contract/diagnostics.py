@@ -6,6 +6,10 @@ from typing import Any, Iterable, Mapping
 
 from teto_ros.contract.messages import make_header
 
+# pipeline stages whose latency percentiles are reported ("publish": messages built and handed
+# to the middleware, recorded by the node; "end_to_end": packet arrival -> flow published)
+LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end", "publish")
+
 DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
 
 
@@ -77,8 +81,6 @@ def tracker_diagnostics(
     ]
     for k, v in sorted(dict(stats.get("faults", {})).items()):
         vals.append((f"fault_{k}", v))
-    from teto_ros.motion.pipeline import LATENCY_STAGES
-
     for stage in LATENCY_STAGES:
         lat = stats.get(f"latency_{stage}")
         if lat:

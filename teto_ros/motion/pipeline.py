@@ -40,33 +40,10 @@ import numpy as np
 from teto_ros.contract.params import PARAMS, PipelineConfig, PipelineConfigError
 from teto_ros.contract.stamps import header_stamp_ns
 from teto_ros.events.types import EVENT_DTYPE
-
-
-# --------------------------------------------------------------------------- statistics
-
-
-class LatencyWindow:
-    """Rolling window of durations (seconds) with percentiles."""
-
-    def __init__(self, size: int = 1000) -> None:
-        self._d: collections.deque[float] = collections.deque(maxlen=size)
-        self.count = 0
-
-    def add(self, seconds: float) -> None:
-        self._d.append(float(seconds))
-        self.count += 1
-
-    def percentile(self, q: float) -> float:
-        if not self._d:
-            return float("nan")
-        return float(np.percentile(np.fromiter(self._d, float), q))
-
-    def summary_ms(self) -> dict[str, float]:
-        return {"p50_ms": self.percentile(50) * 1e3, "p95_ms": self.percentile(95) * 1e3, "n": self.count}
-
-
-# "publish" (messages built and handed to the middleware) is recorded by the node
-LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end", "publish")
+from teto_ros.motion.base import Estimator, StackSpec
+from teto_ros.motion.clock import EventClock, Tick
+from teto_ros.motion.rendering import OVERLAYS, OverlayRenderer, Overlays, TrackTrails
+from teto_ros.motion.stats import LATENCY_STAGES, LatencyWindow
 
 
 @dataclass
@@ -113,6 +90,50 @@ def _geometry(msg: Any) -> tuple[int, int] | None:
     return int(w), int(h)
 
 
+def make_estimator(config: PipelineConfig, process: bool = False) -> Estimator:
+    """The estimator a configuration asks for, with its QueryManager.
+
+    Args:
+        config: the pipeline configuration (backend, options, query seeding).
+        process: run it in a child process (:class:`teto_ros.motion.remote.ProcessEstimator`).
+
+    Returns:
+        The estimator (not reset).
+
+    Raises:
+        BackendError: the backend does not exist or cannot be built (bad options:
+            :class:`~teto_ros.motion.base.BackendOptionError`).
+    """
+    from teto_ros.motion.base import get_backend
+    from teto_ros.motion.queries import QueryManager
+
+    c = config
+    qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
+                reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
+    cfg: dict[str, Any] = {}
+    if c.backend == "teto":
+        cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
+    cfg.update(c.backend_options)
+    if process:
+        from teto_ros.motion.remote import ProcessEstimator
+
+        return ProcessEstimator(c.backend, options=cfg, query_cfg=qcfg)
+    return get_backend(c.backend, queries=QueryManager(**qcfg), **cfg)
+
+
+@dataclass(frozen=True)
+class _Work:
+    """What one output is computed from, taken under the lock (a consistent snapshot)."""
+
+    tick: Tick
+    window: np.ndarray  # a copy of the newest events up to the tick (stack, mask, event frame)
+    generation: int  # stream generation: the estimator is reset when it changes
+    n_held: int  # events in the stack at the tick
+    width: int
+    height: int
+    config: PipelineConfig
+
+
 class TrackingPipeline:
     """Buffer -> stacks -> estimator -> mask -> outputs, on an event-time clock (thread-safe)."""
 
@@ -143,13 +164,10 @@ class TrackingPipeline:
         self._generation = 0  # bumped on every stream (re)start
         self._est_generation: tuple = (None, -1)  # (estimator object id, stream generation) last reset
         self._stacker: tuple | None = None  # ((w, h, n, bins, mode), ExpStacker) of the last output
-        self._next_tick: int | None = None
-        # (newest event time, arrival) of the first packet to reach each tick not yet taken:
-        # an output's latency counts from the packet that completed it
-        self._arrivals: collections.deque = collections.deque(maxlen=4096)
+        self.clock = EventClock(self.config.period_ns)
         self._outputs = 0
-        self._history: dict[int, collections.deque] = {}
-        self._track_history = None  # flowviz.TrackHistory for overlay trails (made on first use)
+        self._trails = TrackTrails(self.config.history_length)  # ~/tracks_markers trails
+        self._renderer = OverlayRenderer(self.config.history_length)
         self._suspect: tuple | None = None  # a message whose time jump awaits confirmation
         self.latest_image: np.ndarray | None = None  # newest camera frame for overlays (RGB)
         self._images: collections.deque = collections.deque(maxlen=8)  # (ROS stamp ns or None, rgb)
@@ -174,22 +192,8 @@ class TrackingPipeline:
             self._start_stream(int(width), int(height))
 
     # ------------------------------------------------------------------ construction
-    def _make_estimator(self) -> Any:
-        from teto_ros.motion.base import get_backend
-        from teto_ros.motion.queries import QueryManager
-
-        c = self.config
-        qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
-                    reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
-        cfg: dict[str, Any] = {}
-        if c.backend == "teto":
-            cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
-        cfg.update(c.backend_options)
-        if self.estimator_process:
-            from teto_ros.motion.remote import ProcessEstimator
-
-            return ProcessEstimator(c.backend, options=cfg, query_cfg=qcfg)
-        return get_backend(c.backend, queries=QueryManager(**qcfg), **cfg)
+    def _make_estimator(self) -> Estimator:
+        return make_estimator(self.config, process=self.estimator_process)
 
     def close(self) -> None:
         """Release the estimator's resources (its child process with ``estimator_process``)."""
@@ -197,8 +201,7 @@ class TrackingPipeline:
             ests = self._retired + ([self._estimator] if self._own_estimator else [])
             self._retired = []
         for est in ests:
-            if hasattr(est, "close"):
-                est.close()
+            est.close()
 
     @property
     def estimator(self) -> Any:
@@ -213,6 +216,8 @@ class TrackingPipeline:
             if config.backend_options != old.backend_options:
                 changed.add("backend_options")
             self.config = config
+            self.clock.period_ns = config.period_ns
+            self._trails.length = self._renderer.history_length = config.history_length
             if not changed:
                 return
             if any(PARAMS[k].restart for k in changed):
@@ -227,10 +232,9 @@ class TrackingPipeline:
     def _start_stream(self, width: int, height: int) -> None:
         self.width, self.height = width, height
         self.buffer.clear()
-        self._next_tick = None
-        self._arrivals.clear()
-        self._history.clear()
-        self._track_history = None
+        self.clock.restart(self.config.period_ns)
+        self._trails.clear()
+        self._renderer.clear()
         self._suspect = None
         self._generation += 1
 
@@ -326,19 +330,8 @@ class TrackingPipeline:
         self.events_in += len(events)
         gap = t_last is not None and t_first - t_last > int(c.max_gap_s * 1e9)  # the stream paused
         t_last = max(t_end, t_last) if t_last is not None else t_end
-        if self._next_tick is None:
-            self._next_tick = t_first + c.period_ns
-        elif gap and t_first > self._next_tick:
-            # skip the gap, on the same grid: the next output is the first tick at or after the
-            # stream resumed. (Only a pause of the *stream* does this: outputs left behind by a
-            # slow estimator are coalesced by process_latest or all computed by process_due.)
+        if self.clock.advance(t_first, t_last, arrival, gap):
             self.clock_resyncs += 1
-            self._next_tick += -(-(t_first - self._next_tick) // c.period_ns) * c.period_ns
-        if t_last >= self._next_tick:
-            step = (t_last - self._next_tick) // c.period_ns  # the newest tick this packet reached
-            arr = self._arrivals
-            if not arr or step > (arr[-1][0] - self._next_tick) // c.period_ns:
-                arr.append((t_last, arrival))  # the first packet to reach it
         return len(events)
 
     def set_image(self, rgb: np.ndarray | None, stamp_ns: int | None = None) -> None:
@@ -362,64 +355,42 @@ class TrackingPipeline:
         return best
 
     # ------------------------------------------------------------------ clock
-    def due_count(self) -> int:
-        with self._lock:
-            if self._next_tick is None or not len(self.buffer):
-                return 0
-            t_last = int(self.buffer.t_last)
-            if t_last < self._next_tick:
-                return 0
-            return 1 + (t_last - self._next_tick) // self.config.period_ns
+    def _t_last(self) -> int | None:
+        return int(self.buffer.t_last) if len(self.buffer) else None
 
-    def _take_tick(self, latest: bool) -> tuple | None:
+    def due_count(self) -> int:
+        """How many outputs are due now (events at or after their tick have arrived)."""
+        with self._lock:
+            return self.clock.due_count(self._t_last())
+
+    def _take_tick(self, latest: bool) -> _Work | None:
         """Under the lock: choose the output time, advance the clock, copy the events needed."""
         with self._lock:
-            n_due = self.due_count()
-            if n_due == 0:
+            tick = self.clock.take(self._t_last(), latest)
+            if tick is None:
                 return None
-            period = self.config.period_ns
-            tick = self._next_tick + (n_due - 1) * period if latest else self._next_tick
-            if latest and n_due > 1:
-                self.dropped_outputs += n_due - 1
-            self._next_tick = tick + period
-            arrival = self._arrival_of(tick)
+            self.dropped_outputs += tick.dropped
             c = self.config
             est = self._estimator
             n_stack = c.n_events
-            if getattr(est, "events_only", False):  # copy only the newest events the estimator reads
+            if est.events_only:  # copy only the newest events the estimator reads
                 n_stack = min(c.n_events, max(1, int(est.events_needed(c.n_events, c.bins))))
             need = max(n_stack, 2 * c.mask_n_wide + 1, c.render_events)
-            window = self.buffer.window_before(tick, need, copy=True)
-            n_held = min(c.n_events, self.buffer.index_of_time(tick))  # events in the stack at tick
-            return tick, window, self._generation, arrival, n_held, self.width, self.height, c
-
-    def _arrival_of(self, tick: int) -> float | None:
-        """(Under the lock.) The arrival time of the first packet whose events reached ``tick``:
-        when a burst makes several outputs due at once, each output counts its latency from the
-        packet that completed it, not from the one that completed an earlier output. Entries of
-        ticks before the next one are dropped."""
-        arr = self._arrivals
-        arrival = None
-        for t_last, a in arr:
-            if t_last >= tick:
-                arrival = a
-                break
-        while arr and arr[0][0] < self._next_tick:
-            arr.popleft()
-        return arrival
+            t = tick.t_sensor_ns
+            return _Work(tick=tick, window=self.buffer.window_before(t, need, copy=True),
+                         generation=self._generation, n_held=min(c.n_events, self.buffer.index_of_time(t)),
+                         width=self.width, height=self.height, config=c)
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
         The estimator restarts at the next computed output. Returns how many were skipped."""
         with self._lock:
-            n = self.due_count()
+            n = self.clock.skip(self._t_last())
             if n:
-                self._next_tick += n * self.config.period_ns
-                self._arrivals.clear()
                 self.idle_skipped += n
                 self._generation += 1
-                self._history.clear()
-                self._track_history = None
+                self._trails.clear()
+                self._renderer.clear()
             return n
 
     def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
@@ -437,29 +408,49 @@ class TrackingPipeline:
 
     # ------------------------------------------------------------------ compute
     def _process(self, latest: bool, render: Iterable[str]) -> PipelineOutput | None:
-        took = self._take_tick(latest)
-        if took is None:
+        """One output, phase by phase: take a tick (under the lock), then without the lock
+        estimate, mask, render, and stamp the output."""
+        work = self._take_tick(latest)
+        if work is None:
             return None
-        tick, window, generation, arrival, n_held, w, h, c = took  # consistent snapshot taken under the lock
         render = set(render)
+        self._close_retired()
+        t_start = time.perf_counter()
+        timing: dict[str, float] = {}
+        motion = self._estimate(work, timing)
+        if motion is None:
+            return None
+        mask, mask_t = self._motion_mask(work, render, timing)
+        history = self._update_trails(motion.tracks, render)
+        overlays = self._render(work, motion, render, timing)
+        timing["total"] = time.perf_counter() - t_start
+        for k, v in timing.items():
+            self.latency[k].add(v)
+        return self._output(work, motion, mask, mask_t, history, overlays, timing)
+
+    def _close_retired(self) -> None:
+        """Close the estimators replaced by reconfigure() (this thread is done with them)."""
         if self._retired:
             with self._lock:
                 old, self._retired = self._retired, []
             for e in old:
-                if hasattr(e, "close"):
-                    e.close()
-        t_start = time.perf_counter()
-        timing: dict[str, float] = {}
+                e.close()
+
+    def _estimate(self, work: _Work, timing: dict[str, float]) -> Any:
+        """Stack the events (unless the estimator builds its own input from them) and step the
+        estimator; None after an estimator error (counted, kept in ``last_error``)."""
+        c, w, h = work.config, work.width, work.height
         est = self._estimator  # reconfigure() may swap it from another thread meanwhile
-        if (id(est), generation) != self._est_generation:
+        if (id(est), work.generation) != self._est_generation:
             est.reset(w, h)
-            self._est_generation = (id(est), generation)
+            self._est_generation = (id(est), work.generation)
         est.want_flow_ref = self.want_flow_ref
+        window = work.window
         stack_events = window[-c.n_events:] if len(window) > c.n_events else window
         t0 = time.perf_counter()
         # An estimator with ``events_only`` (classical) builds the few stack channels it uses from
         # the events itself, equal to the stack's: the full (H, W, B) stack is not built at all.
-        events_only = bool(getattr(est, "events_only", False)) and len(stack_events) > 0
+        events_only = est.events_only and len(stack_events) > 0
         if events_only:
             stack = None
         else:
@@ -473,9 +464,11 @@ class TrackingPipeline:
             stack = self._stacker[1](stack_events)
         timing["stack"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        tick = work.tick.t_sensor_ns
         try:
             if events_only:
-                motion = est.step(None, tick, events=stack_events, stack_spec=(c.n_events, c.bins, c.stack_mode))
+                motion = est.step(None, tick, events=stack_events,
+                                  stack_spec=StackSpec(c.n_events, c.bins, c.stack_mode))
             else:
                 motion = est.step(stack, tick, events=stack_events)
         except Exception as exc:  # count and carry on: the node must stay up
@@ -483,64 +476,49 @@ class TrackingPipeline:
             self.last_error = f"{type(exc).__name__}: {exc}"
             return None
         timing["estimate"] = time.perf_counter() - t0
-        mask, mask_t = None, None
-        if c.mask_enabled and "mask" in render:
-            t0 = time.perf_counter()
-            mask, mask_t = self._mask(window, tick, w, h)
-            timing["mask"] = time.perf_counter() - t0
-        self._update_history(motion.tracks)
-        if "tracks_viz" in render or self._track_history is not None:
-            if self._track_history is None:
-                from teto_ros.motion.flowviz import TrackHistory
+        return motion
 
-                self._track_history = TrackHistory(max(2, c.history_length))
-            self._track_history.push(motion.tracks)
-        history = ({k: np.asarray(v, np.float32) for k, v in self._history.items()}
-                   if "history" in render else {})
+    def _motion_mask(self, work: _Work, render: set[str], timing: dict[str, float]
+                     ) -> tuple[np.ndarray | None, int | None]:
+        if not (work.config.mask_enabled and "mask" in render):
+            return None, None
         t0 = time.perf_counter()
-        event_frame = flow_viz = tracks_viz = None
-        if "event_frame" in render or "tracks_viz" in render:
-            from teto_ros.events.render import event_frame_rgb
+        mask, mask_t = self._mask(work.window, work.tick.t_sensor_ns, work.width, work.height)
+        timing["mask"] = time.perf_counter() - t0
+        return mask, mask_t
 
-            ev = window[-c.render_events:]
-            event_frame = event_frame_rgb(ev, w, h)
-        if "flow_viz" in render:
-            from teto_ros.motion.flowviz import flow_to_rgb
+    def _update_trails(self, tracks: Any, render: set[str]) -> dict[int, np.ndarray]:
+        """Advance the trails (markers and tracks_viz); the markers' snapshot if asked for."""
+        self._trails.update(tracks)
+        self._renderer.observe(tracks, render)
+        return self._trails.snapshot() if "history" in render else {}
 
-            # the colour wheel is rendered at <= 320 px wide and upscaled (nearest): 4-16x cheaper
-            step = max(1, w // 320)
-            if step > 1:
-                import cv2
-
-                small = flow_to_rgb(np.ascontiguousarray(motion.flow[::step, ::step]))
-                flow_viz = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
-            else:
-                flow_viz = flow_to_rgb(motion.flow)
-        if "tracks_viz" in render:
-            from teto_ros.motion.flowviz import draw_tracks
-
-            base = self._image_for(self._to_ros(tick))
-            if base is None or base.shape[:2] != (h, w):
-                base = event_frame
-            tracks_viz = draw_tracks(base, motion.tracks, history=self._track_history)
-        if render & {"event_frame", "flow_viz", "tracks_viz"}:
+    def _render(self, work: _Work, motion: Any, render: set[str], timing: dict[str, float]) -> Overlays:
+        t0 = time.perf_counter()
+        tick = work.tick.t_sensor_ns
+        overlays = self._renderer.render(
+            render, work.window[-work.config.render_events:], motion, work.width, work.height,
+            background=lambda: self._image_for(self._to_ros(tick)))
+        if render & set(OVERLAYS):
             timing["render"] = time.perf_counter() - t0
-        timing["total"] = time.perf_counter() - t_start
-        for k, v in timing.items():
-            self.latency[k].add(v)
+        return overlays
+
+    def _output(self, work: _Work, motion: Any, mask: np.ndarray | None, mask_t: int | None,
+                history: dict[int, np.ndarray], overlays: Overlays, timing: dict[str, float]) -> PipelineOutput:
+        """Stamp the output (sensor -> ROS time under the lock) and number it."""
+        tick = work.tick.t_sensor_ns
         with self._lock:
             t_ros = self._to_ros(tick)
             mask_ros = self._to_ros(mask_t) if mask_t is not None else t_ros
             self.last_sensor_ns, self.last_ros_ns = tick, t_ros
             index = self._outputs
             self._outputs += 1
-        if "event_frame" not in render:
-            event_frame = None
         return PipelineOutput(
-            index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=w, height=h, motion=motion,
-            n_events=int(n_held), mask=mask, mask_t_sensor_ns=mask_t if mask_t is not None else int(tick),
-            mask_t_ros_ns=mask_ros, event_frame=event_frame, flow_viz=flow_viz,
-            tracks_viz=tracks_viz, history=history, timing=timing, arrival=arrival,
+            index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=work.width, height=work.height,
+            motion=motion, n_events=int(work.n_held), mask=mask,
+            mask_t_sensor_ns=mask_t if mask_t is not None else int(tick), mask_t_ros_ns=mask_ros,
+            event_frame=overlays.event_frame, flow_viz=overlays.flow_viz, tracks_viz=overlays.tracks_viz,
+            history=history, timing=timing, arrival=work.tick.arrival,
         )
 
     def _to_ros(self, t_sensor_ns: int) -> int:
@@ -559,22 +537,6 @@ class TrackingPipeline:
         recent = window[-(c.mask_n_wide * 2 + 1):]
         mask, t_c = motion_mask_causal(recent, w, h, n_wide=c.mask_n_wide, n_narrow=c.mask_n_narrow)
         return np.asarray(mask, bool), (None if t_c is None else int(t_c))
-
-    def _update_history(self, tracks: Any) -> None:
-        k = self.config.history_length
-        if k <= 0:
-            self._history.clear()
-            return
-        ids = np.asarray(tracks.ids).tolist()
-        live = set(ids)
-        for dead in [i for i in self._history if i not in live]:
-            del self._history[dead]
-        for i, (x, y), v in zip(ids, np.asarray(tracks.xy).tolist(), np.asarray(tracks.visible).tolist()):
-            d = self._history.get(i)
-            if d is None:
-                d = self._history[i] = collections.deque(maxlen=k)
-            if v:
-                d.append((x, y))
 
     # ------------------------------------------------------------------ reporting
     @property
@@ -595,7 +557,7 @@ class TrackingPipeline:
     def next_due_sensor_ns(self) -> int | None:
         """Event time at which the next output becomes due (None before the first events)."""
         with self._lock:
-            return self._next_tick
+            return self.clock.next_tick
 
     @property
     def lost_messages(self) -> int:
