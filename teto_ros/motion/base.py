@@ -30,7 +30,7 @@ import importlib
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -39,8 +39,10 @@ from teto_ros.motion.queries import QueryManager
 __all__ = [
     "MotionInputError",
     "BackendError",
+    "BackendOptionError",
     "TrackSet",
     "MotionOutput",
+    "StackSpec",
     "Estimator",
     "register_backend",
     "get_backend",
@@ -57,6 +59,11 @@ class MotionInputError(ValueError):
 
 class BackendError(ValueError):
     """Unknown backend name, or a backend that failed to import / construct."""
+
+
+class BackendOptionError(BackendError, MotionInputError):
+    """A backend option that is unknown or out of range (every backend raises this one type;
+    it is both a :class:`BackendError` and a :class:`MotionInputError`)."""
 
 
 # --------------------------------------------------------------------------- types
@@ -129,6 +136,16 @@ class MotionOutput:
     t_ref_ns: int
     tracks: TrackSet
     timing: dict[str, float] = field(default_factory=dict)
+
+
+class StackSpec(NamedTuple):
+    """What stack the pipeline would have built: the newest ``n`` events in ``bins``
+    exponential bins, accumulated by ``mode`` ("sum" or "latest"). An ``events_only``
+    estimator gets this with the events instead of the stack."""
+
+    n: int
+    bins: int
+    mode: str
 
 
 # --------------------------------------------------------------------------- helpers
@@ -221,7 +238,12 @@ class Estimator(ABC):
     :meth:`step`. Query handling: ``self.queries`` is a :class:`QueryManager`; a backend
     propagates ``self.queries.xy`` each step, calls ``self.queries.update(...)`` with the
     new positions/visibility/confidence and then ``self.queries.reseed(...)``, and returns
-    ``self.queries.trackset()``.
+    ``self.queries.trackset()``. Bad options or inputs raise :class:`MotionInputError`; a
+    backend that cannot be built (missing weights, import failure) :class:`BackendError`.
+
+    Args:
+        queries: the query manager to use; None makes one from ``query_cfg``.
+        **query_cfg: :class:`QueryManager` keyword arguments.
     """
 
     name: str = "base"
@@ -229,6 +251,9 @@ class Estimator(ABC):
     # backend may skip composing it and return None; when it is wanted again the reference
     # restarts at that output. Backends that get it for free ignore this.
     want_flow_ref: bool = True
+    # True: the backend builds what it needs from the events; the pipeline then calls
+    # ``step(None, t_ns, events=..., stack_spec=StackSpec(...))`` and builds no stack
+    events_only: bool = False
 
     def __init__(self, queries: QueryManager | None = None, **query_cfg) -> None:
         self.queries: QueryManager = queries if queries is not None else QueryManager(**query_cfg)
@@ -238,7 +263,15 @@ class Estimator(ABC):
     # -- lifecycle
     @abstractmethod
     def reset(self, width: int, height: int) -> None:
-        """Forget all state for a new stream of the given geometry (keeps no queries)."""
+        """Forget all state for a new stream of the given geometry (keeps no queries).
+
+        Args:
+            width: image width in pixels (> 0).
+            height: image height in pixels (> 0).
+
+        Raises:
+            MotionInputError: a bad geometry.
+        """
         width, height = int(width), int(height)
         if width <= 0 or height <= 0:
             raise MotionInputError(f"{self.name}.reset: bad geometry {width}x{height}")
@@ -246,8 +279,25 @@ class Estimator(ABC):
         self.queries.reset(width, height)
 
     @abstractmethod
-    def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None) -> MotionOutput:
-        """Process the event stack ending at ``t_ns`` and return the output for ``t_ns``."""
+    def step(self, stack: np.ndarray | None, t_ns: int, events: np.ndarray | None = None,
+             stack_spec: StackSpec | None = None) -> MotionOutput:
+        """Process the event stack ending at ``t_ns`` and return the output for ``t_ns``.
+
+        Args:
+            stack: the (H, W, B) float32 event stack, or None for an ``events_only`` backend.
+            t_ns: the output time (ns of sensor time), increasing from call to call.
+            events: the stack's events (EVENT_DTYPE, oldest first), when the caller has them.
+            stack_spec: with ``stack=None``: the stack the events stand for.
+
+        Returns:
+            The :class:`MotionOutput` at ``t_ns``.
+
+        Raises:
+            MotionInputError: bad input (shape, geometry, time order).
+        """
+
+    def close(self) -> None:
+        """Release what the backend holds (a child process, device memory). Default: nothing."""
 
     def warmup(self) -> None:
         """Load / compile what the first real step would (kernels, OpenCV objects), so that
@@ -255,9 +305,18 @@ class Estimator(ABC):
         tiny stream: call :meth:`reset` before real use. Default: nothing."""
 
     def events_needed(self, n: int, nbins: int) -> int:
-        """How many of the newest of the stack's ``n`` events ``step`` reads (``events=``); a
-        backend that reads fewer (``classical``: its largest stack channel) says so, and the
-        pipeline copies only those out of the buffer."""
+        """How many of the newest of the stack's ``n`` events ``step`` reads (``events=``).
+
+        A backend that reads fewer (``classical``: its largest stack channel) says so, and the
+        pipeline copies only those out of the buffer.
+
+        Args:
+            n: events in the stack.
+            nbins: stack bins.
+
+        Returns:
+            The number of newest events read (``n`` by default).
+        """
         return int(n)
 
     # -- queries
@@ -314,7 +373,19 @@ def available_backends() -> list[str]:
 
 
 def get_backend(name: str, **cfg) -> Estimator:
-    """Construct the backend ``name`` with keyword configuration ``cfg``."""
+    """Construct the backend ``name``.
+
+    Args:
+        name: a registered backend ("classical", "teto", ...).
+        **cfg: the backend's keyword configuration (options and ``queries``).
+
+    Returns:
+        The estimator (call :meth:`Estimator.reset` before stepping it).
+
+    Raises:
+        BackendError: unknown name or a backend that failed to import or to build.
+        MotionInputError: bad options.
+    """
     _try_import(name)
     if name not in _REGISTRY:
         if name in _IMPORT_ERRORS:

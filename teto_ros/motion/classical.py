@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from teto_ros.motion.base import (
+    BackendOptionError,
     Estimator,
     MotionInputError,
     MotionOutput,
@@ -271,19 +272,19 @@ class ClassicalEstimator(Estimator):
         **unknown,
     ) -> None:
         if unknown:
-            raise MotionInputError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
+            raise BackendOptionError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
         if dis_preset not in _PRESETS:
-            raise MotionInputError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
+            raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
         self.auto_bins = isinstance(bins, str)
         if self.auto_bins:
             if bins != "auto":
-                raise MotionInputError(f"classical: bins must be 'auto' or a list of stack bin indices, got {bins!r}")
+                raise BackendOptionError(f"classical: bins must be 'auto' or a list of stack bin indices, got {bins!r}")
             bins = (-3, -2)  # used until event times are known
         bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
         if not bins:
-            raise MotionInputError("classical: bins must name at least one stack bin")
+            raise BackendOptionError("classical: bins must name at least one stack bin")
         if int(max_proc_width) < 16:
-            raise MotionInputError(f"classical: max_proc_width must be >= 16, got {max_proc_width}")
+            raise BackendOptionError(f"classical: max_proc_width must be >= 16, got {max_proc_width}")
         super().__init__(
             queries=queries,
             max_queries=max_queries,

@@ -36,16 +36,97 @@ import struct
 import subprocess
 import sys
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from teto_ros.events.types import EVENT_DTYPE
-from teto_ros.motion.base import BackendError, Estimator, MotionInputError, MotionOutput, TrackSet
+from teto_ros.motion.base import (
+    BackendError,
+    BackendOptionError,
+    Estimator,
+    MotionInputError,
+    MotionOutput,
+    StackSpec,
+    TrackSet,
+)
 
 __all__ = ["ProcessEstimator"]
 
-_ERRORS = {"MotionInputError": MotionInputError, "BackendError": BackendError}
+_ERRORS = {"MotionInputError": MotionInputError, "BackendError": BackendError,
+           "BackendOptionError": BackendOptionError}
+
+
+# --------------------------------------------------------------------------- commands
+# what the parent sends; the child answers ("ok", reply) or ("error", (type name, message))
+
+
+@dataclass(frozen=True)
+class Init:
+    """Build the estimator (reply: ``{"events_only": bool, "name": str}``)."""
+
+    backend: str
+    options: dict
+    query_cfg: dict
+
+
+@dataclass(frozen=True)
+class Reset:
+    """Reset to a stream of ``width`` x ``height``; with an fd, map the output buffer of ``out_size`` bytes."""
+
+    width: int
+    height: int
+    out_size: int
+
+
+@dataclass(frozen=True)
+class MapBuffer:
+    """Map the shared buffer ``which`` ("_ev" events, "_stack") of ``size`` bytes (fd attached)."""
+
+    which: str
+    size: int
+
+
+@dataclass(frozen=True)
+class EventsNeeded:
+    """``est.events_needed(n, nbins)`` (reply: int)."""
+
+    n: int
+    nbins: int
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step on what the shared buffers hold (reply: times, timing and tracks; the flows
+    are written to the output buffer)."""
+
+    t_ns: int
+    n_events: int
+    has_events: bool
+    stack_shape: tuple | None
+    stack_spec: StackSpec | None
+    want_flow_ref: bool
+
+
+@dataclass(frozen=True)
+class AddQueries:
+    """``est.add_queries(xy, t_ns)`` (reply: ids)."""
+
+    xy: np.ndarray
+    t_ns: int | None
+
+
+@dataclass(frozen=True)
+class RemoveQueries:
+    """``est.remove_queries(ids)`` (reply: count)."""
+
+    ids: np.ndarray
+
+
+@dataclass(frozen=True)
+class Close:
+    """Stop serving and exit."""
 _HDR = struct.Struct("<Q")
 
 
@@ -155,7 +236,7 @@ class ProcessEstimator(Estimator):
         self._sock = parent
         self._needed = {}
         try:
-            info = self._call(("init", self.backend, self.options, self.query_cfg))
+            info = self._call(Init(self.backend, self.options, self.query_cfg))
         except BaseException:  # e.g. an unknown backend or bad options: no child left behind
             self._kill()
             raise
@@ -172,7 +253,7 @@ class ProcessEstimator(Estimator):
         return BackendError(f"estimator process for backend {self.backend!r} died (exit code {code}); "
                             f"it restarts at the next step")
 
-    def _call(self, cmd: tuple, fds: list[int] | None = None) -> Any:
+    def _call(self, cmd: Any, fds: list[int] | None = None) -> Any:
         with self._lock:
             if self._sock is None:
                 self._start()
@@ -212,7 +293,7 @@ class ProcessEstimator(Estimator):
         with self._lock:
             if self._sock is not None and self._proc is not None and self._proc.poll() is None:
                 try:
-                    _send(self._sock, ("close",))
+                    _send(self._sock, Close())
                     self._proc.wait(timeout=5.0)
                 except (OSError, subprocess.TimeoutExpired):
                     pass
@@ -245,7 +326,7 @@ class ProcessEstimator(Estimator):
                 self._out.close()
             self._out = _Shm(out_bytes)
             fds.append(self._out.fd)
-        self._call(("reset", width, height, out_bytes if fds else 0), fds)
+        self._call(Reset(width, height, out_bytes if fds else 0), fds)
 
     def _ensure(self, which: str, nbytes: int) -> None:
         shm = getattr(self, which)
@@ -255,16 +336,16 @@ class ProcessEstimator(Estimator):
             shm.close()
         shm = _Shm(max(int(nbytes * 1.25), 1 << 20))
         setattr(self, which, shm)
-        self._call(("map", which, shm.size), [shm.fd])
+        self._call(MapBuffer(which, shm.size), [shm.fd])
 
     def events_needed(self, n: int, nbins: int) -> int:
         key = (int(n), int(nbins))
         if key not in self._needed:
-            self._needed[key] = int(self._call(("events_needed", key[0], key[1])))
+            self._needed[key] = int(self._call(EventsNeeded(key[0], key[1])))
         return self._needed[key]
 
     def step(self, stack: np.ndarray | None, t_ns: int, events: np.ndarray | None = None,
-             stack_spec=None) -> MotionOutput:
+             stack_spec: StackSpec | None = None) -> MotionOutput:
         self._require_reset()
         with self._lock:
             if self._sock is None:  # died last time: a fresh child, reset to this stream
@@ -283,8 +364,8 @@ class ProcessEstimator(Estimator):
                 stack_shape = stack.shape
                 self._ensure("_stack", stack.nbytes)
                 self._stack.array(np.float32, stack.size).reshape(stack.shape)[:] = stack
-            r = self._call(("step", int(t_ns), n_ev, events is not None, stack_shape,
-                            None if stack_spec is None else tuple(stack_spec), bool(self.want_flow_ref)))
+            r = self._call(Step(int(t_ns), n_ev, events is not None, stack_shape,
+                                None if stack_spec is None else StackSpec(*stack_spec), bool(self.want_flow_ref)))
             w, h = self.width, self.height
             npx2 = w * h * 2
             flow = self._out.array(np.float32, npx2).reshape(h, w, 2).copy()
@@ -295,79 +376,91 @@ class ProcessEstimator(Estimator):
                             tracks=TrackSet(ids, xy, vis, conf, age), timing=r["timing"])
 
     def add_queries(self, xy, t_ns: int | None = None) -> np.ndarray:
-        return np.asarray(self._call(("add_queries", np.asarray(xy, np.float32), t_ns)), np.uint32)
+        return np.asarray(self._call(AddQueries(np.asarray(xy, np.float32), t_ns)), np.uint32)
 
     def remove_queries(self, ids) -> int:
-        return int(self._call(("remove_queries", np.asarray(ids, np.uint32))))
+        return int(self._call(RemoveQueries(np.asarray(ids, np.uint32))))
 
 
 # --------------------------------------------------------------------------- child side
 
 
-def _serve(sock: socket.socket) -> None:
-    from teto_ros.motion.base import get_backend
-    from teto_ros.motion.queries import QueryManager
+class _Server:
+    """The child: one estimator, the shared buffers, one handler per command type."""
 
-    est = None
-    maps: dict[str, _Shm] = {}
-    while True:
-        try:
-            cmd, fds = _recv(sock, max_fds=4)
-        except EOFError:
-            return
-        op = cmd[0]
-        if op == "close":
-            return
-        try:
-            if op == "init":
-                _, backend, options, qcfg = cmd
-                est = get_backend(backend, queries=QueryManager(**qcfg), **options)
-                est.warmup()  # kernels loaded and compiled now, not at the first live output
-                reply = {"events_only": bool(getattr(est, "events_only", False)), "name": est.name}
-            elif op == "reset":
-                _, w, h, out_size = cmd
-                if fds:
-                    if "_out" in maps:
-                        maps["_out"].close()
-                    maps["_out"] = _Shm(out_size, fds[0])
-                est.reset(w, h)
-                reply = None
-            elif op == "map":
-                _, which, size = cmd
-                if which in maps:
-                    maps[which].close()
-                maps[which] = _Shm(size, fds[0])
-                reply = None
-            elif op == "events_needed":
-                reply = int(est.events_needed(cmd[1], cmd[2]))
-            elif op == "step":
-                _, t_ns, n_ev, has_events, stack_shape, stack_spec, want_ref = cmd
-                events = maps["_ev"].array(EVENT_DTYPE, n_ev) if has_events else None
-                stack = None
-                if stack_shape is not None:
-                    stack = maps["_stack"].array(np.float32, int(np.prod(stack_shape))).reshape(stack_shape)
-                est.want_flow_ref = want_ref
-                if stack_spec is not None:
-                    out = est.step(stack, t_ns, events=events, stack_spec=stack_spec)
-                else:
-                    out = est.step(stack, t_ns, events=events)
-                h, w = est.height, est.width
-                npx2 = w * h * 2
-                maps["_out"].array(np.float32, npx2).reshape(h, w, 2)[:] = out.flow
-                if out.flow_ref is not None:
-                    maps["_out"].array(np.float32, npx2, offset=npx2 * 4).reshape(h, w, 2)[:] = out.flow_ref
-                tr = out.tracks
-                reply = {"t_ns": int(out.t_ns), "t_ref_ns": int(out.t_ref_ns), "has_flow_ref": out.flow_ref is not None,
-                         "timing": dict(out.timing), "tracks": (tr.ids, tr.xy, tr.visible, tr.confidence, tr.age)}
-            elif op == "add_queries":
-                reply = est.add_queries(cmd[1], t_ns=cmd[2])
-            elif op == "remove_queries":
-                reply = est.remove_queries(cmd[1])
-            else:
-                raise BackendError(f"unknown command {op!r}")
-            _send(sock, ("ok", reply))
-        except Exception as exc:  # report and keep serving
-            _send(sock, ("error", (type(exc).__name__, str(exc))))
+    def __init__(self) -> None:
+        self.est: Estimator | None = None
+        self.maps: dict[str, _Shm] = {}
+        self.handlers = {Init: self.init, Reset: self.reset, MapBuffer: self.map, EventsNeeded: self.events_needed,
+                         Step: self.step, AddQueries: self.add_queries, RemoveQueries: self.remove_queries}
+
+    def _map(self, which: str, size: int, fd: int) -> None:
+        if which in self.maps:
+            self.maps[which].close()
+        self.maps[which] = _Shm(size, fd)
+
+    def init(self, cmd: Init, fds: list[int]) -> Any:
+        from teto_ros.motion.base import get_backend
+        from teto_ros.motion.queries import QueryManager
+
+        self.est = get_backend(cmd.backend, queries=QueryManager(**cmd.query_cfg), **cmd.options)
+        self.est.warmup()  # kernels loaded and compiled now, not at the first live output
+        return {"events_only": bool(self.est.events_only), "name": self.est.name}
+
+    def reset(self, cmd: Reset, fds: list[int]) -> Any:
+        if fds:
+            self._map("_out", cmd.out_size, fds[0])
+        self.est.reset(cmd.width, cmd.height)
+
+    def map(self, cmd: MapBuffer, fds: list[int]) -> Any:
+        self._map(cmd.which, cmd.size, fds[0])
+
+    def events_needed(self, cmd: EventsNeeded, fds: list[int]) -> Any:
+        return int(self.est.events_needed(cmd.n, cmd.nbins))
+
+    def step(self, cmd: Step, fds: list[int]) -> Any:
+        est, maps = self.est, self.maps
+        events = maps["_ev"].array(EVENT_DTYPE, cmd.n_events) if cmd.has_events else None
+        stack = None
+        if cmd.stack_shape is not None:
+            stack = maps["_stack"].array(np.float32, int(np.prod(cmd.stack_shape))).reshape(cmd.stack_shape)
+        est.want_flow_ref = cmd.want_flow_ref
+        out = est.step(stack, cmd.t_ns, events=events, stack_spec=cmd.stack_spec)
+        h, w = est.height, est.width
+        npx2 = w * h * 2
+        maps["_out"].array(np.float32, npx2).reshape(h, w, 2)[:] = out.flow
+        if out.flow_ref is not None:
+            maps["_out"].array(np.float32, npx2, offset=npx2 * 4).reshape(h, w, 2)[:] = out.flow_ref
+        tr = out.tracks
+        return {"t_ns": int(out.t_ns), "t_ref_ns": int(out.t_ref_ns), "has_flow_ref": out.flow_ref is not None,
+                "timing": dict(out.timing), "tracks": (tr.ids, tr.xy, tr.visible, tr.confidence, tr.age)}
+
+    def add_queries(self, cmd: AddQueries, fds: list[int]) -> Any:
+        return self.est.add_queries(cmd.xy, t_ns=cmd.t_ns)
+
+    def remove_queries(self, cmd: RemoveQueries, fds: list[int]) -> Any:
+        return self.est.remove_queries(cmd.ids)
+
+    def serve(self, sock: socket.socket) -> None:
+        while True:
+            try:
+                cmd, fds = _recv(sock, max_fds=4)
+            except EOFError:
+                return
+            if isinstance(cmd, Close):
+                return
+            try:
+                handler = self.handlers.get(type(cmd))
+                if handler is None:
+                    raise BackendError(f"unknown command {type(cmd).__name__}")
+                reply = handler(cmd, fds)
+                _send(sock, ("ok", reply))
+            except Exception as exc:  # report and keep serving
+                _send(sock, ("error", (type(exc).__name__, str(exc))))
+
+
+def _serve(sock: socket.socket) -> None:
+    _Server().serve(sock)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -387,4 +480,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the imported module's server, not this __main__ copy: the commands the parent pickles
+    # are teto_ros.motion.remote's classes, and the handlers are looked up by class
+    from teto_ros.motion import remote
+
+    sys.exit(remote.main())

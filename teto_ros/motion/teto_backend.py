@@ -41,9 +41,11 @@ import torch
 
 from teto_ros.motion.base import (
     BackendError,
+    BackendOptionError,
     Estimator,
     MotionInputError,
     MotionOutput,
+    StackSpec,
     Timer,
     check_stack,
     register_backend,
@@ -100,14 +102,14 @@ class TetoEstimator(Estimator):
     ) -> None:
         unknown = [k for k in query_cfg if k not in _QUERY_KEYS]
         if unknown:
-            raise BackendError(f"teto backend: unknown option(s) {', '.join(sorted(unknown))}")
+            raise BackendOptionError(f"teto backend: unknown option(s) {', '.join(sorted(unknown))}")
         super().__init__(queries=queries, **query_cfg)
         from teto_ros.models.inference import resolve_device
 
         try:
             self.device = resolve_device(device)
         except ValueError as exc:
-            raise BackendError(f"teto backend: {exc}") from exc
+            raise BackendOptionError(f"teto backend: {exc}") from exc
         self.random_weights = False
         if model is not None:
             self.model = model
@@ -134,7 +136,7 @@ class TetoEstimator(Estimator):
         self.model = self.model.to(self.device).eval()
         self.bins = int(self.model.config.B)
         if bins is not None and int(bins) != self.bins:
-            raise BackendError(f"teto backend: the model expects B={self.bins} bins but bins={bins} was configured")
+            raise BackendOptionError(f"teto backend: the model expects B={self.bins} bins but bins={bins} was configured")
         self.iters = int(iters or self.model.config.iters)
         self.reanchor_every = max(2, int(reanchor_every))
         on_cpu = self.device.type == "cpu"
@@ -232,7 +234,8 @@ class TetoEstimator(Estimator):
         return torch.from_numpy(np.ascontiguousarray(stack.transpose(2, 0, 1)))
 
     # ------------------------------------------------------------------ step
-    def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None) -> MotionOutput:
+    def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None,
+             stack_spec: StackSpec | None = None) -> MotionOutput:
         self._require_reset()
         timer = Timer()
         stack = check_stack(stack, self.width, self.height, where="teto.step")
