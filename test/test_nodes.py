@@ -263,10 +263,10 @@ def test_live_bench_runs_and_reports_json():
     import subprocess
     import sys
 
-    from test_nodes_support import ROOT, node_env
+    from test_nodes_support import ROOT, domain_id, node_env
 
     proc = subprocess.run([sys.executable, "-m", "teto_ros.bench.live", "--json", "--sizes", "160x120",
-                           "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", "78",
+                           "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", str(domain_id(78)),
                            "--param", "n_events:=20000"],
                           cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=90)
     assert proc.returncode == 0, proc.stderr[-3000:]

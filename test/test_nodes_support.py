@@ -14,9 +14,19 @@ ROOT = Path(__file__).resolve().parents[1]
 OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "tracks_viz", "event_frame")
 
 
+# Concurrent test runs on one machine (several checkouts) must not see each other's nodes: the
+# domain numbers the tests use (70-79) are moved into a block of their own per test process.
+_DOMAIN_BLOCK = 10 * (os.getpid() % 20)
+
+
+def domain_id(domain: int) -> int:
+    """The ROS domain this process uses for a test's ``domain`` number (1..200)."""
+    return 1 + (int(domain) - 70 + _DOMAIN_BLOCK) % 200
+
+
 def node_env(domain: int) -> dict:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
+    env["ROS_DOMAIN_ID"] = str(domain_id(domain))
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["PYTHONUNBUFFERED"] = "1"
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -55,7 +65,7 @@ class Harness:
 
         self.rclpy = rclpy
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain,
+        rclpy.init(context=self.context, domain_id=domain_id(domain),
                    signal_handler_options=rclpy.SignalHandlerOptions.NO)
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)

@@ -63,7 +63,7 @@ from teto_ros.contract.params import (
     PipelineConfigError,
     validate_value,
 )
-from teto_ros.motion.pipeline import TrackingPipeline
+from teto_ros.motion.pipeline import TrackingPipeline, make_estimator
 from teto_ros.nodes.runner import run_node
 
 def qos_profile(preset: QosPreset, depth: int | None = None) -> QoSProfile:
@@ -130,10 +130,16 @@ class TrackerNode(Node):
             self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
                 name=spec.name, description=spec.description, read_only=spec.read_only))
         self.config = PipelineConfig.from_mapping(values)  # cross-field checks; raises PipelineConfigError
-        self._apply_threading()
+        _check_process_tuning(self)
         event_type = self.get_parameter("event_type").value
         if event_type not in EVENT_TYPES:
             raise PipelineConfigError(f"parameter 'event_type' must be one of {list(EVENT_TYPES)}, got {event_type!r}")
+        self._event_type = event_type
+
+    def start(self) -> None:
+        """Build the pipeline (its estimator process), subscriptions, publishers and threads;
+        after :func:`tune_process`, whose settings the estimator process inherits."""
+        event_type = self._event_type
         self.pipeline = TrackingPipeline(self.config,
                                          estimator_process=bool(self.get_parameter("estimator_process").value))
         self.pipeline.want_flow_ref = False  # no topic carries the accumulated flow: do not compose it
@@ -141,7 +147,8 @@ class TrackerNode(Node):
         self._frame_id = ""
         self._stop = threading.Event()
         self._due = threading.Event()
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_on_set_parameters_callback(self._on_set_parameters)  # validates
+        self.add_post_set_parameters_callback(self._after_set_parameters)  # applies
 
         # ---- subscriptions
         self._events_group = MutuallyExclusiveCallbackGroup()
@@ -203,24 +210,6 @@ class TrackerNode(Node):
             f"tracker_node: backend {self.config.backend}, N={self.config.n_events} B={self.config.bins} "
             f"rate {self.config.rate_hz} Hz, events from {self.get_parameter('event_topic').value} [{event_type}]"
         )
-
-    def _apply_threading(self) -> None:
-        gil_ms = float(self.get_parameter("gil_switch_interval_ms").value)
-        if not (gil_ms == 0.0 or 0.01 <= gil_ms <= 100.0):
-            raise PipelineConfigError(f"parameter 'gil_switch_interval_ms' must be 0 or in [0.01, 100], got {gil_ms}")
-        if gil_ms > 0:
-            sys.setswitchinterval(gil_ms / 1000.0)
-        cv_threads = int(self.get_parameter("cv_threads").value)
-        if cv_threads < -1 or cv_threads > 256:
-            raise PipelineConfigError(f"parameter 'cv_threads' must be -1 or in [0, 256], got {cv_threads}")
-        if cv_threads >= 0:
-            import cv2
-
-            cv2.setNumThreads(cv_threads)
-            os.environ[runtime.CV_THREADS_ENV] = str(cv_threads)  # for the estimator process
-        if bool(self.get_parameter("keep_freed_memory").value):
-            applied, line = runtime.keep_freed_memory()  # before the estimator process starts
-            (self.get_logger().info if applied else self.get_logger().warning)(line)
 
     # ------------------------------------------------------------------ callbacks
     def _on_events(self, msg: Any) -> None:
@@ -296,34 +285,46 @@ class TrackerNode(Node):
             self.get_logger().warning(f"image on {self.get_parameter('image_topic').value}: {exc}",
                                       throttle_duration_sec=5.0)
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        changes = {}
-        for p in params:
-            if p.name in PARAMS:
-                try:
-                    changes[p.name] = validate_value(p.name, p.value)
-                except PipelineConfigError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
-            elif p.name == "marker_scale" and not (isinstance(p.value, float) and p.value > 0):
-                return SetParametersResult(successful=False, reason="parameter 'marker_scale' must be a float > 0")
-        if changes:
-            try:
-                keep = {} if "backend_options" in changes else {"backend_options": self.config.backend_options}
-                new = PipelineConfig.from_mapping({**self.config.as_dict(), **changes}, **keep)
-                if (new.backend, new.checkpoint, new.backend_options) != (
-                        self.config.backend, self.config.checkpoint, self.config.backend_options):
-                    # construct first so that a failing backend is refused, not half-applied
-                    from teto_ros.motion.base import BackendError
+    def _config_with(self, params) -> PipelineConfig | None:
+        """The pipeline configuration with the pipeline parameters among ``params`` changed
+        (None when there are none); raises PipelineConfigError / ValueError for bad values."""
+        changes = {p.name: validate_value(p.name, p.value) for p in params if p.name in PARAMS}
+        if not changes:
+            return None
+        keep = {} if "backend_options" in changes else {"backend_options": self.config.backend_options}
+        return PipelineConfig.from_mapping({**self.config.as_dict(), **changes}, **keep)
 
-                    try:
-                        TrackingPipeline(new).close()  # in this process: only checks that it builds
-                    except BackendError as exc:
-                        return SetParametersResult(successful=False, reason=str(exc))
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Validate a parameter change (nothing is applied here: see _after_set_parameters)."""
+        for p in params:
+            if p.name == "marker_scale" and not (isinstance(p.value, float) and p.value > 0):
+                return SetParametersResult(successful=False, reason="parameter 'marker_scale' must be a float > 0")
+        try:
+            new = self._config_with(params)
+            c = self.config
+            if new is not None and (new.backend, new.checkpoint, new.backend_options) != (
+                    c.backend, c.checkpoint, c.backend_options):
+                # a new estimator must build (bad options, missing weights): refused, not half-applied
+                from teto_ros.motion.base import BackendError
+
+                try:
+                    make_estimator(new).close()  # in this process: only checks that it builds
+                except BackendError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        except (PipelineConfigError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params) -> None:
+        """Apply an accepted change to the pipeline (node parameters are read where used)."""
+        try:
+            new = self._config_with(params)
+            if new is not None:
                 self.pipeline.reconfigure(new)
                 self.config = new
-            except (PipelineConfigError, ValueError) as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
+        except Exception as exc:  # validated before: only a failure to build can land here
+            self.pipeline.last_error = f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"parameter change not applied: {type(exc).__name__}: {exc}")
 
     # ------------------------------------------------------------------ worker
     def _wanted(self) -> set[str]:
@@ -413,6 +414,46 @@ class TrackerNode(Node):
         self.pipeline.close()
 
 
+def _check_process_tuning(node: Node) -> None:
+    """Refuse bad process-tuning parameters at start (PipelineConfigError)."""
+    gil_ms = float(node.get_parameter("gil_switch_interval_ms").value)
+    if not (gil_ms == 0.0 or 0.01 <= gil_ms <= 100.0):
+        raise PipelineConfigError(f"parameter 'gil_switch_interval_ms' must be 0 or in [0.01, 100], got {gil_ms}")
+    cv_threads = int(node.get_parameter("cv_threads").value)
+    if cv_threads < -1 or cv_threads > 256:
+        raise PipelineConfigError(f"parameter 'cv_threads' must be -1 or in [0, 256], got {cv_threads}")
+
+
+def tune_process(node: Node) -> None:
+    """Process-wide settings from the node's parameters: the thread switch interval, OpenCV
+    threads (also for the estimator process, through the environment) and glibc malloc
+    retention (before the estimator process starts, which inherits it)."""
+    gil_ms = float(node.get_parameter("gil_switch_interval_ms").value)
+    if gil_ms > 0:
+        sys.setswitchinterval(gil_ms / 1000.0)
+    cv_threads = int(node.get_parameter("cv_threads").value)
+    if cv_threads >= 0:
+        import cv2
+
+        cv2.setNumThreads(cv_threads)
+        os.environ[runtime.CV_THREADS_ENV] = str(cv_threads)  # for the estimator process
+    if bool(node.get_parameter("keep_freed_memory").value):
+        applied, line = runtime.keep_freed_memory()
+        (node.get_logger().info if applied else node.get_logger().warning)(line)
+
+
+def make_tracker_node(**kwargs: Any) -> TrackerNode:
+    """The node with its parameters checked, the process tuned, then started."""
+    node = TrackerNode(**kwargs)
+    try:
+        tune_process(node)
+        node.start()
+    except BaseException:
+        node.destroy_node()
+        raise
+    return node
+
+
 def main(argv: list[str] | None = None) -> int:
     def spin(node) -> None:
         threads = int(node.get_parameter("executor_threads").value)
@@ -421,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         executor.spin()
 
     # invalid parameters / backend: one clear line, exit 2
-    return run_node("tracker_node", argv, TrackerNode, spin, close=lambda n: n.shutdown(),
+    return run_node("tracker_node", argv, make_tracker_node, spin, close=lambda n: n.shutdown(),
                     user_errors=(PipelineConfigError, ValueError))
 
 if __name__ == "__main__":
