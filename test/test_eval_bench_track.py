@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from teto_ros.bench import parse_sizes
 from teto_ros.bench import track as bt
 from teto_ros.motion.base import Estimator, MotionOutput, register_backend
 
@@ -23,11 +24,11 @@ class _Zero(Estimator):
 
 
 def test_parsers():
-    assert bt._parse_sizes("640x480, 1280x720") == [(640, 480), (1280, 720)]
-    with pytest.raises(bt.TrackBenchError, match="WIDTHxHEIGHT"):
-        bt._parse_sizes("640by480")
-    with pytest.raises(bt.TrackBenchError, match="too small"):
-        bt._parse_sizes("8x8")
+    assert parse_sizes("640x480, 1280x720", min_side=32) == [(640, 480), (1280, 720)]
+    with pytest.raises(ValueError, match="WIDTHxHEIGHT"):
+        parse_sizes("640by480")
+    with pytest.raises(ValueError, match="too small"):
+        parse_sizes("8x8", min_side=32)
     assert bt._parse_opts(["max_proc_width=320", "dis_preset=fast", "bins=[-2,-1]"]) == {
         "max_proc_width": 320, "dis_preset": "fast", "bins": [-2, -1]}
     with pytest.raises(bt.TrackBenchError, match="KEY=VALUE"):

@@ -112,12 +112,13 @@ def test_bench_model_registration_and_sizes():
     import argparse
 
     from teto_ros.bench import model as bench_model
+    from teto_ros.bench import parse_sizes
 
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="target")
     bench_model.register(sub)
-    args = parser.parse_args(["model", "--json", "--sizes", "384x512,480x640", "--device", "cpu"])
+    args = parser.parse_args(["model", "--json", "--sizes", "512x384,640x480", "--device", "cpu"])
     assert args.func is bench_model.run and args.json and args.device == "cpu"
-    assert bench_model._parse_sizes(args.sizes) == [(384, 512), (480, 640)]
-    with pytest.raises(ValueError, match="HEIGHTxWIDTH"):
-        bench_model._parse_sizes("384by512")
+    assert parse_sizes(args.sizes) == [(512, 384), (640, 480)]  # WIDTHxHEIGHT like every bench
+    with pytest.raises(ValueError, match="WIDTHxHEIGHT"):
+        parse_sizes("512by384")

@@ -35,3 +35,43 @@ def host_info() -> dict:
         "cpu_count": os.cpu_count(),
         "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
     }
+
+
+MIB = 1 << 20  # every bench reports memory in MiB (2**20 bytes)
+
+
+def mib(nbytes: float) -> float:
+    """Bytes -> MiB (2**20 bytes), the memory unit of every bench JSON."""
+    return float(nbytes) / MIB
+
+
+def parse_sizes(text: str, min_side: int = 8, what: str = "--sizes") -> list[tuple[int, int]]:
+    """``"640x480,1280x720"`` -> ``[(640, 480), (1280, 720)]``: every bench takes sizes as
+    WIDTHxHEIGHT.
+
+    Args:
+        text: comma-separated ``WxH`` items.
+        min_side: the smallest width or height accepted.
+        what: the option's name in error messages.
+
+    Returns:
+        ``(width, height)`` pairs in the order given.
+
+    Raises:
+        ValueError: an item that is not ``WxH``, too small, or no item at all.
+    """
+    sizes = []
+    for part in str(text).split(","):
+        part = part.strip().lower()
+        if not part:
+            continue
+        try:
+            w, h = (int(v) for v in part.split("x"))
+        except ValueError:
+            raise ValueError(f"{what}: {part!r} is not WIDTHxHEIGHT (e.g. 640x480)") from None
+        if w < min_side or h < min_side:
+            raise ValueError(f"{what}: {part!r} is too small (at least {min_side}x{min_side})")
+        sizes.append((w, h))
+    if not sizes:
+        raise ValueError(f"{what}: no size given")
+    return sizes

@@ -18,7 +18,7 @@ import tracemalloc
 
 import numpy as np
 
-from teto_ros.bench import host_info
+from teto_ros.bench import host_info, mib
 from teto_ros.events.types import EVENT_DTYPE
 
 GOALS = {
@@ -26,7 +26,7 @@ GOALS = {
     "exp_stack_ms": (2.0, 5.0),  # lower is better
     "motion_mask_ms": (5.0, 5.0),
     "append_mev_s": (200.0, 50.0),  # keep up with a 50 Mev/s sensor using a fraction of a core
-    "buffer_mb": (1.1 * 13 * 10, 2.0 * 13 * 10),  # MB per 10 M events: 1.1x / 2x of 13 B/event
+    "buffer_mib": (mib(1.1 * 13 * 10_000_000), mib(2.0 * 13 * 10_000_000)),  # per 10 M events: 1.1x / 2x of 13 B/event
 }
 
 
@@ -153,12 +153,12 @@ def _judge_low(value: float, key: str) -> dict:
     return {"goal": goal, "limit": limit, "goal_met": bool(value <= goal), "pass": bool(value <= limit)}
 
 
-def _rss_mb() -> float:
+def _rss_mib() -> float:
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
                 if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) * 1024 / 1e6
+                    return mib(int(line.split()[1]) * 1024)  # the kernel reports kB (KiB)
     except OSError:
         pass
     return float("nan")
@@ -389,25 +389,25 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
     del b
     res.update(_judge_high(res["mev_s"], "append_mev_s"))
     # memory: tracemalloc sees numpy's data allocations; RSS shows resident pages
-    rss0 = _rss_mb()
+    rss0 = _rss_mib()
     tracemalloc.start()
     b, _, _ = fill()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    rss1 = _rss_mb()
+    rss1 = _rss_mib()
     mem = {
         "capacity": cap,
         "held": len(b),
-        "tracemalloc_peak_mb": round(peak / 1e6, 1),
-        "rss_delta_mb": round(rss1 - rss0, 1),
-        "units": "MB = 1e6 bytes",
-        "storage_mb": round(b.nbytes / 1e6, 1),
+        "tracemalloc_peak_mib": round(mib(peak), 1),
+        "rss_delta_mib": round(rss1 - rss0, 1),
+        "units": "MiB = 2**20 bytes",
+        "storage_mib": round(mib(b.nbytes), 1),
         "bytes_per_held_event": round(b.nbytes / cap, 2),
     }
     scale = cap / 10_000_000
-    mem.update(_judge_low(mem["tracemalloc_peak_mb"] / scale, "buffer_mb"))
+    mem.update(_judge_low(mem["tracemalloc_peak_mib"] / scale, "buffer_mib"))
     mem["note"] = "goal/limit are for 10 M events (scaled by capacity / 10 M for the judgement)"
-    _log(args, f"buffer: append {res['mev_s']} M ev/s, peak {mem['tracemalloc_peak_mb']} MB")
+    _log(args, f"buffer: append {res['mev_s']} M ev/s, peak {mem['tracemalloc_peak_mib']} MiB")
     return res, mem, b
 
 

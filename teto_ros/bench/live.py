@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teto_ros.bench import host_info
+from teto_ros.bench import host_info, parse_sizes
 
 
 def _percentiles(values) -> dict:
@@ -323,8 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         k, _, v = p.partition(":=")
         params[k] = v
     results = []
-    for i, size in enumerate(args.sizes.split(",")):
-        w, h = (int(v) for v in size.lower().split("x"))
+    for i, (w, h) in enumerate(parse_sizes(args.sizes, min_side=32)):
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
                                typed=args.typed, topic=args.topic))
     report = {"target": "track_live", "host": host_info(), "backend": args.backend, "params": params,

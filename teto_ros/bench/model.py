@@ -17,15 +17,17 @@ import os
 import sys
 import time
 
+from teto_ros.bench import mib, parse_sizes
+
 __all__ = ["register", "run"]
 
 
-def _rss_mb(field: str) -> float | None:
+def _rss_mib(field: str) -> float | None:
     try:
         with open("/proc/self/status") as f:
             for line in f:
                 if line.startswith(field + ":"):
-                    return int(line.split()[1]) / 1024.0
+                    return mib(int(line.split()[1]) * 1024)  # the kernel reports kB (KiB)
     except OSError:
         return None
     return None
@@ -45,13 +47,13 @@ def _reset_peak(device) -> None:
             pass
 
 
-def _peak_mb(device) -> float | None:
+def _peak_mib(device) -> float | None:
     import torch
 
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-        return torch.cuda.max_memory_allocated(device) / 2**20
-    return _rss_mb("VmHWM")
+        return mib(torch.cuda.max_memory_allocated(device))
+    return _rss_mib("VmHWM")
 
 
 def _sync(device) -> None:
@@ -59,24 +61,6 @@ def _sync(device) -> None:
 
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def _parse_sizes(text: str) -> list[tuple[int, int]]:
-    out = []
-    for tok in text.split(","):
-        tok = tok.strip().lower()
-        if not tok:
-            continue
-        try:
-            h, w = (int(v) for v in tok.split("x"))
-        except ValueError:
-            raise ValueError(f"bench model: bad size {tok!r}; expected HEIGHTxWIDTH, e.g. 384x512") from None
-        if h < 8 or w < 8:
-            raise ValueError(f"bench model: size {tok!r} too small")
-        out.append((h, w))
-    if not out:
-        raise ValueError("bench model: no sizes given")
-    return out
 
 
 def run(args) -> int:
@@ -89,7 +73,7 @@ def run(args) -> int:
     device = resolve_device(args.device)
     if args.threads:
         torch.set_num_threads(int(args.threads))
-    sizes = _parse_sizes(args.sizes)
+    sizes = parse_sizes(args.sizes, min_side=8)
     if args.checkpoint:
         from teto_ros.models.checkpoint import load_teto_checkpoint
 
@@ -123,8 +107,8 @@ def run(args) -> int:
         "sizes": [],
     }
     gen = torch.Generator().manual_seed(0)
-    for h, w in sizes:
-        entry = {"size": f"{h}x{w}", "padded": "x".join(str(v) for v in Padder(h, w).padded)}
+    for w, h in sizes:
+        entry = {"size": f"{w}x{h}", "padded": "x".join(str(v) for v in Padder(h, w).padded)}
         stacks = torch.rand(S, cfg.B, h, w, generator=gen).to(device)
         padder = Padder(h, w)
         with torch.no_grad(), autocast_context(device):
@@ -132,7 +116,7 @@ def run(args) -> int:
             model.embed(stacks[:1], padder)
             _sync(device)
             _reset_peak(device)
-            rss0 = _rss_mb("VmRSS")
+            rss0 = _rss_mib("VmRSS")
             c0 = time.process_time()
             t0 = time.perf_counter()
             fm = model.embed(stacks, padder)
@@ -146,9 +130,9 @@ def run(args) -> int:
             entry["encode_16_s"] = round(t1 - t0, 4)
             entry["update_window_s"] = round(t2 - t1, 4)
             entry["frames_per_s_batch"] = round(S / (t2 - t0), 3)
-            entry["peak_mem_mb"] = round(_peak_mb(device) or -1, 1)
+            entry["peak_mem_mib"] = round(_peak_mib(device) or -1, 1)
             if device.type != "cuda" and rss0 is not None:
-                entry["peak_mem_over_start_mb"] = round(entry["peak_mem_mb"] - rss0, 1)
+                entry["peak_mem_over_start_mib"] = round(entry["peak_mem_mib"] - rss0, 1)
             del fl, vc
             # streaming steady state: 15 frames already encoded, push the 16th
             stream = StreamingTracker(model, iters=iters, device=device)
@@ -163,7 +147,7 @@ def run(args) -> int:
             t4 = time.perf_counter()
             entry["stream_frame_s"] = round(t4 - t3, 4)
             entry["stream_frame_cpu_s"] = round(time.process_time() - c3, 3)
-            entry["stream_peak_mem_mb"] = round(_peak_mb(device) or -1, 1)
+            entry["stream_peak_mem_mib"] = round(_peak_mib(device) or -1, 1)
             entry["stream_max_rate_hz"] = round(1.0 / (t4 - t3), 3)
             entry["stream_latency_s"] = entry["stream_frame_s"]  # output of frame t right after frame t
             entry["load_avg_1min"] = round(os.getloadavg()[0], 2)  # other jobs inflate wall times
@@ -178,7 +162,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("model", help="TETO model forward / streaming cost and peak memory")
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA uses bf16 autocast)")
-    p.add_argument("--sizes", default="384x512,480x640", help="comma-separated HEIGHTxWIDTH list")
+    p.add_argument("--sizes", default="512x384,640x480", help="comma-separated WIDTHxHEIGHT list")
     p.add_argument("--iters", type=int, default=0, help="refinement iterations K (default: the model's, 4)")
     p.add_argument("--bins", type=int, default=10, help="event-stack bins B (random-weight model)")
     p.add_argument("--variant", default="concentnet", choices=["concentnet", "no_concentnet"])

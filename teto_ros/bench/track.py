@@ -30,32 +30,13 @@ import time
 
 import numpy as np
 
-from teto_ros.bench import host_info
+from teto_ros.bench import host_info, parse_sizes
 
 TARGET_HZ = {(640, 480): 30.0, (1280, 720): 15.0}
 
 
 class TrackBenchError(ValueError):
     """Bad option given to ``teto bench track``."""
-
-
-def _parse_sizes(text: str) -> list[tuple[int, int]]:
-    sizes = []
-    for part in str(text).split(","):
-        part = part.strip().lower()
-        if not part:
-            continue
-        try:
-            w, h = part.split("x")
-            w, h = int(w), int(h)
-        except ValueError:
-            raise TrackBenchError(f"--sizes: {part!r} is not WIDTHxHEIGHT (e.g. 640x480)") from None
-        if w < 32 or h < 32:
-            raise TrackBenchError(f"--sizes: {part!r} is too small (at least 32x32)")
-        sizes.append((w, h))
-    if not sizes:
-        raise TrackBenchError("--sizes: no size given")
-    return sizes
 
 
 def _parse_opts(items) -> dict:
@@ -284,7 +265,10 @@ def _live(timeout_s: float) -> dict:
 
 
 def run(args) -> int:
-    sizes = _parse_sizes(args.sizes)
+    try:
+        sizes = parse_sizes(args.sizes, min_side=32)
+    except ValueError as exc:
+        raise TrackBenchError(str(exc)) from None
     cfg = _parse_opts(args.opt)
     if args.duration <= 0 or args.rate <= 0:
         raise TrackBenchError("--duration and --rate must be positive")
