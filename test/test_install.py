@@ -146,12 +146,14 @@ def test_package_xml_is_format_3_with_the_runtime_dependencies():
         assert dep.name == name and "rosidl_interface_packages" in [g.name for g in dep.member_of_groups]
 
 
+@pytest.mark.ros
 def test_ament_index_marker(built):
     prefix, _ = built
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "teto_ros"
     assert marker.is_file(), f"{marker} missing: ros2 run cannot find teto_ros"
 
 
+@pytest.mark.ros
 def test_ros2_run_lookup_resolves_to_the_temp_prefix(built, monkeypatch):
     prefix, env = built
     from ament_index_python.packages import get_package_prefix, get_package_share_directory
@@ -161,6 +163,7 @@ def test_ros2_run_lookup_resolves_to_the_temp_prefix(built, monkeypatch):
     assert Path(get_package_share_directory("teto_ros")) == prefix / "share" / "teto_ros"
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("exe", sorted(console_scripts()))
 def test_executables_in_lib_pkg(built, exe):
     prefix, _ = built
@@ -174,6 +177,7 @@ def test_executables_in_lib_pkg(built, exe):
     assert not (prefix / "bin" / exe).exists(), f"{exe} was installed into bin/ instead of lib/teto_ros (setup.cfg)"
 
 
+@pytest.mark.ros
 def test_share_has_package_xml_config_and_launch(built):
     prefix, _ = built
     share = prefix / "share" / "teto_ros"
@@ -193,6 +197,7 @@ def test_share_has_package_xml_config_and_launch(built):
     assert got_bags == expected_bags
 
 
+@pytest.mark.ros
 def test_tests_are_not_installed(built):
     prefix, _ = built
     site = prefix / "lib" / PYVER / "site-packages"
@@ -201,6 +206,7 @@ def test_tests_are_not_installed(built):
     assert not (site / "ros_deps").exists()
 
 
+@pytest.mark.ros
 def test_installed_teto_runs_from_the_installed_package(built, tmp_path):
     prefix, env = built
     exe = prefix / "lib" / "teto_ros" / "teto"
@@ -274,6 +280,7 @@ def _node_args(exe: str, tmp_path: Path) -> list[str]:
 NODE_EXES = sorted(n for n, target in console_scripts().items() if target.startswith("teto_ros.nodes."))
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("exe", NODE_EXES)
 def test_node_starts_and_stops_cleanly_on_sigint(built, exe, tmp_path):
     prefix, env = built

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support import SHARED_DATA
 from teto_ros.events.codecs import StreamDecoder
 from teto_ros.events.reference import Evt3ReferenceDecoder
 
@@ -13,7 +14,7 @@ from teto_ros.events.reference import Evt3ReferenceDecoder
 pytestmark = pytest.mark.usefixtures("decode_backend")
 
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
+DATA = SHARED_DATA / "real_bags"
 
 def _messages(name):
     if not (DATA / name).is_dir():

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("teto_ros.motion.base")
 from teto_ros.models.checkpoint import save_teto_checkpoint  # noqa: E402
 from teto_ros.models.teto import TETO, TETOConfig  # noqa: E402
 from teto_ros.motion.base import BackendError, MotionInputError, get_backend  # noqa: E402

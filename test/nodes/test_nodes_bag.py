@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.ros  # every test here runs the node over DDS
 pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
-pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
 
-from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
+from support.ros import Harness, start_node, stop_node  # noqa: E402
 
 from teto_ros.contract.messages import (  # noqa: E402
     RosbagsFactory,

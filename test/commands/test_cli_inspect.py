@@ -80,7 +80,6 @@ def test_inspect_human_readable(tmp_path, capsys):
 
 
 def test_events_stats_known_answer(tmp_path, capsys):
-    pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not available yet")
     ev = _events()
     bag = _evt3_bag(tmp_path / "b", ev, seqs=(0, 1, 2))
     rc, out, err = _run(["events", "stats", str(bag), "--json"], capsys)
@@ -134,7 +133,6 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 
 def test_events_stats_legacy_dvs_in_ros1_bag(tmp_path, capsys):
-    pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not available yet")
     ev = make_events([1, 2, 3], [4, 5, 6], [1, 0, 1], [10, 20, 1_000_000_030])
     with BagWriter(tmp_path / "r1.bag", storage="rosbag1") as w:
         w.add_topic("/dvs/events", "dvs_msgs/EventArray")

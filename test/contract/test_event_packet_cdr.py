@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support import SHARED_DATA
 from teto_ros.contract.cdr import image_cdr, patch_stamp_cdr, stamp_from_cdr
 from teto_ros.contract.errors import CdrError
 from teto_ros.contract.event_packet import parse_event_packet_cdr
@@ -26,7 +27,7 @@ from teto_ros.contract.messages import (
 )
 from teto_ros.contract.topics import EVENT_PACKET_TYPE
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
+DATA = SHARED_DATA / "real_bags"
 
 
 def _fields(m) -> tuple:
@@ -129,6 +130,7 @@ def _rclpy():
     return msgs.EventPacket, serialize_message, deserialize_message
 
 
+@pytest.mark.ros
 def test_against_rclpy_serializer_hand_made():
     import array
 
@@ -148,6 +150,7 @@ def test_against_rclpy_serializer_hand_made():
         assert _fields(got) == _fields(m) == _fields(deser(raw, EventPacket)), (frame, enc, n)
 
 
+@pytest.mark.ros
 def test_against_rclpy_on_real_bag_messages():
     EventPacket, ser, deser = _rclpy()
     from teto_ros.io.bags import open_bag
@@ -172,13 +175,13 @@ def test_against_rclpy_on_real_bag_messages():
     assert checked > 0
 
 
+@pytest.mark.ros
 def test_node_typed_intake_still_works():
     """raw_intake:=false (the typed rclpy path) still tracks; the default raw path is covered by test_nodes.py."""
     _rclpy()
-    pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
-    from test_nodes_support import Harness, start_node, stop_node
+    from support.ros import Harness, start_node, stop_node
 
     from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
@@ -206,6 +209,7 @@ def test_node_typed_intake_still_works():
     assert rc == 0, out
 
 
+@pytest.mark.ros
 def test_image_cdr_against_rclpy():
     """Images the node publishes as bytes deserialise (rclpy) to what make_*_image builds, with the same size."""
     _rclpy()

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support import REPO_ROOT
 from teto_ros.sim import load_ground_truth, make_scene, simulate
 from teto_ros.sim.record import (
     DEFAULT_EPOCH_NS,
@@ -17,11 +18,11 @@ from teto_ros.sim.record import (
     write_sim_bag,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 SAMPLE = REPO / "bags" / "sample"
 
-bags = pytest.importorskip("teto_ros.io.bags", reason="teto_ros.io.bags (bag API) not available")
-codecs = pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not available")
+from teto_ros.io import bags
+from teto_ros.events import codecs
 
 
 def read_stream(path):

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
 
+from support import REPO_ROOT
 from teto_ros.cli import main as cli_main  # noqa: E402
 from teto_ros.commands.track import run_track  # noqa: E402
 from teto_ros.contract.messages import (  # noqa: E402
@@ -23,7 +23,7 @@ from teto_ros.contract.topics import OUTPUT_TOPICS  # noqa: E402
 from teto_ros.io.bags import BagWriter, open_bag  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 W, H = 160, 120
 EPOCH = 1_750_000_000_000_000_000
 SMALL = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_events=3_000, max_tracks=16)

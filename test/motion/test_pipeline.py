@@ -9,8 +9,6 @@ from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.contract.params import PARAM_SPECS, PipelineConfig, PipelineConfigError, validate_value
 from teto_ros.motion.pipeline import TrackingPipeline
 
-pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not written yet")
-pytest.importorskip("teto_ros.events.timesync", reason="teto_ros.events.timesync not written yet")
 
 from teto_ros.motion.base import Estimator, MotionOutput  # noqa: E402
 
@@ -255,8 +253,7 @@ def test_reconfigure_restarts_with_new_rate():
 
 def test_classical_backend_through_pipeline_on_simulated_translation():
     """The real default backend: flow between outputs matches a known translation (sim GT)."""
-    sim = pytest.importorskip("teto_ros.sim", reason="simulator not available")
-    pytest.importorskip("teto_ros.motion.classical", reason="classical backend not available")
+    from teto_ros import sim
     scene = sim.make_scene("ego_only", width=160, height=120, seed=1, speed=3.0)
     res = sim.simulate(scene, 0.25)
     p = TrackingPipeline(PipelineConfig.from_mapping(dict(n_events=30_000, rate_hz=20.0, max_tracks=32,
@@ -281,7 +278,6 @@ def test_classical_backend_through_pipeline_on_simulated_translation():
 def test_teto_backend_plugs_into_the_pipeline():
     """The learned backend through the same pipeline (random weights: shapes/plumbing only)."""
     pytest.importorskip("torch", reason="torch not installed")
-    pytest.importorskip("teto_ros.motion.teto_backend", reason="teto backend not available")
     from teto_ros.motion.base import BackendError
 
     with pytest.raises(BackendError, match="checkpoint"):

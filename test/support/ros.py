@@ -10,7 +10,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "tracks_viz", "event_frame")
 
 

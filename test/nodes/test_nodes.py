@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.ros  # every test here runs the node over DDS
 pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
-pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs not written yet")
 
-from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
+from support.ros import Harness, start_node, stop_node  # noqa: E402
 
 from teto_ros.contract.messages import cloud_to_records, image_to_array  # noqa: E402
 from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
@@ -263,7 +263,7 @@ def test_live_bench_runs_and_reports_json():
     import subprocess
     import sys
 
-    from test_nodes_support import ROOT, domain_id, node_env
+    from support.ros import ROOT, domain_id, node_env
 
     proc = subprocess.run([sys.executable, "-m", "teto_ros.bench.live", "--json", "--sizes", "160x120",
                            "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", str(domain_id(78)),

@@ -197,6 +197,7 @@ def test_factory_rejects_unknown(rb):
         rb("nope_msgs/msg/Nope")
 
 
+@pytest.mark.ros
 def test_rclpy_messages():
     pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
     pytest.importorskip("sensor_msgs.msg", reason="sensor_msgs is not importable")
@@ -228,6 +229,7 @@ def test_rclpy_messages():
     assert len(serialize_message(img)) == len(rb.serialize(ref, "sensor_msgs/msg/Image"))
 
 
+@pytest.mark.ros
 def test_track_markers_cdr_equals_the_message():
     """The CDR builder gives exactly the MarkerArray that make_track_markers builds: rclpy reads
     the bytes back equal (all fields, nested) to the message object, with and without trails,

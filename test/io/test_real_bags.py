@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from support import SHARED_DATA
 from teto_ros import cli
 from teto_ros.io.bags import open_bag
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
+REAL = SHARED_DATA / "real_bags"
 
 EXPECTED = {
     "test_data_evt3_trigger": {
@@ -76,7 +77,6 @@ def test_real_bag_reading(name, msgtype, count, start, duration, reliability):
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_events_stats_matches_upstream(name, capsys):
-    pytest.importorskip("teto_ros.events.codecs", reason="teto_ros.events.codecs (StreamDecoder) not available yet")
     bag = _bag(name)
     rc = cli.main(["events", "stats", str(bag), "--json"])
     out, err = capsys.readouterr()
