@@ -7,7 +7,6 @@ from __future__ import annotations
 import signal
 import struct
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

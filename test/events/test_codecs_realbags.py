@@ -1,7 +1,6 @@
 """Decoders on the real recordings (event_camera_codecs' test bags), read directly with rosbags:
 the checksums must equal the upstream test suite's (see shared/docs/event_formats.md)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
