@@ -4,9 +4,8 @@
 (heap trimming above ``M_TRIM_THRESHOLD``; big blocks as their own ``mmap``), so each new
 multi-MB buffer of an output (a 640x480 flow is 2.4 MB; images, CDR messages and the
 estimator's intermediates are similar) is faulted in page by page again, at every output.
-On the VMs these numbers come from, a page fault is expensive: a DDS client that takes one
-2.4 MB image per output spent 8-10 ms of CPU per message with the defaults and 5-6 ms with
-freed memory kept (docs/nodes.md). Keeping it costs resident memory up to the peak the
+On these VMs a page fault is expensive (the CPU cost per message with and without the
+setting is in docs/benchmarks.md, design measurements). Keeping it costs resident memory up to the peak the
 process reached, which a real-time process wants anyway (no allocation stalls later).
 
 The settings are glibc's ``mallopt`` parameters, applied to this process and exported as

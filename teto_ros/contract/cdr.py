@@ -115,5 +115,5 @@ def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
     w.u8(1 if fields.get("is_bigendian") else 0)
     w.u32(int(fields["step"]))
     w.u32(data.shape[0])
-    w.raw(memoryview(data))  # not copied here: bytes() joins it once (a 640x480 flow: ~0.7 instead of ~1.6 ms)
+    w.raw(memoryview(data))  # not copied here: bytes() joins it once
     return w.bytes()

@@ -524,9 +524,9 @@ def track_markers_cdr(
 ) -> bytes:
     """:func:`make_track_markers` serialised as XCDR1 little endian, with the
     visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates and
-    mesh_file included), without message objects: ~2.5 ms instead of ~33 ms (build and
-    serialise) for 256 tracks with 10-step trails. ``tracker_node`` checks it against the
-    installed message type at start and uses message objects if they differ."""
+    mesh_file included), without message objects (an order of magnitude cheaper than building
+    and serialising them: docs/benchmarks.md, design measurements). ``tracker_node`` checks it against the installed message type
+    at start and uses message objects if they differ."""
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     sec, nsec = split_ns(t_ns)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))

@@ -14,15 +14,15 @@ crosses the wrap point returns a fresh contiguous *copy* (two memcpys; counted i
 :attr:`wrap_copies`). For ``n``-event reads that happens with probability about
 ``n / capacity`` per read. (Measured against a linear buffer compacted on overflow, which
 keeps every read a view: that design moves ``capacity / slack`` extra events per appended
-event and needs ``(1 + slack/capacity)`` the memory; the ring appends ~3x faster on the dev
-machine, see ``teto bench io``.)
+event and needs ``(1 + slack/capacity)`` the memory; the ring appends faster, see
+``teto bench io``.)
 
 Views
 -----
 Treat every returned array as valid only until the next :meth:`append`/:meth:`clear`
 (a view's slots get overwritten); pass ``copy=True`` to always get an independent copy.
 All copies go through a ``uint8`` view: numpy copies the packed 13-byte structured dtype
-field by field (~50 M ev/s), a byte copy is a memcpy (~10x faster). The buffer is not
+field by field, a byte copy is a memcpy (much faster). The buffer is not
 thread-safe: appends and reads must come from one thread, or be guarded by the caller's lock.
 
 Time order

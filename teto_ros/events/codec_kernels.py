@@ -7,8 +7,7 @@ in :mod:`.reference` (sync, rollover threshold, triggers, reserved words, geomet
 fault counting, state across messages) and are tested against them.
 
 Why numba: the numpy decoders need tens of numpy calls per ~1 ms packet (~4-5 k events), so
-per-call overhead caps them at ~15-20 M events/s on one core; one compiled pass does ~10x
-better (measured numbers in the commit message / docs).
+per-call overhead caps them; one compiled pass does about ten times better (``teto bench io``).
 
 Kernel interface (all integers int64):
 

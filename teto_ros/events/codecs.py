@@ -15,12 +15,9 @@ Backends (evt3, libcaer_cmp): ``backend="auto"`` (default; env ``TETO_DECODE_BAC
 the numba kernels of :mod:`.codec_kernels` when numba imports (one compiled pass per message,
 state in an int64 array), else the vectorised numpy decoders; "numba" / "numpy" force one.
 Both give identical events, triggers, faults and state (tested against the per-word reference
-decoders). The first numba decoder of a process loads the kernels: ~1-2.5 s from the on-disk
-cache, ~5-15 s when compiling (first run after install / source change). Measured on one core
-(~1 ms packets, ~4.6 k events each, 1280x720): numba ~140-150 M ev/s when each packet's output
-is dropped after use (streaming), ~70-100 M ev/s when every output is kept (then fresh-memory
-page faults, ~2.4 us per 4 KiB page on this machine, cost about as much as decoding); numpy
-~15-21 M ev/s.
+decoders). The first numba decoder of a process loads the kernels from the on-disk cache, or
+compiles them (first run after install / source change). Speeds: ``teto bench io`` and
+docs/benchmarks.md, design measurements.
 
 StreamDecoder behaviour, per message:
 

@@ -154,7 +154,7 @@ def stack_times(events: np.ndarray, n: int = 300_000, bins: int = 10) -> np.ndar
 
 def _zero(out: np.ndarray) -> None:
     if out.flags.c_contiguous and out.nbytes > (1 << 20):
-        ctypes.memset(out.ctypes.data, 0, out.nbytes)  # non-temporal stores: ~2.5x numpy's fill
+        ctypes.memset(out.ctypes.data, 0, out.nbytes)  # non-temporal stores: faster than numpy's fill
     else:
         out.fill(0)
 

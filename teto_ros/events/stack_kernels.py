@@ -2,7 +2,7 @@
 
 Why: the numpy path expands every event into its ~2 channels and scatter-adds ~2 n entries,
 then (without :class:`~.stack.ExpStacker`) zeroes the whole 37 MB output; on one core that is
-~8-14 ms for N = 300 000, B = 10 at 1280x720, above the 5 ms limit. These kernels do one
+above the 5 ms limit for N = 300 000, B = 10 at 1280x720 (docs/benchmarks.md, design measurements). These kernels do one
 pass over the events writing only the *smallest* stack of each event, remember which pixels
 they touched, and then run the per-pixel prefix sum over channels only on those pixels, so
 the cost is O(n), independent of H x W x B. The numpy path stays as the fallback and the

@@ -16,8 +16,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
 
    The defaults are the real-time setting chosen for the live node on a 2-core CPU;
    ``bins=(-3, -2), refine_iters=1`` (parameter ``backend_options``) is the more accurate
-   one: 640x480 flow EPE 0.72 instead of 0.88 px at ~1.6x the cost per output, with TAP
-   about equal (docs/motion.md has the sweep).
+   one: lower flow EPE at a higher cost per output, with TAP about equal (docs/motion.md has
+   the sweep).
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
    until :meth:`reset_reference`). Skipped while ``want_flow_ref`` is False (the node).
@@ -184,8 +184,8 @@ class PlaneMaker:
         At the sensor resolution the planes are never made: the kernel counts while it
         scatters, ``tanh`` of the normalised values comes from a lookup table of the few
         integer values present, and one pass writes the image (about 6 fewer passes over the
-        full-resolution float32 planes; the image step of a 640x480 output goes from ~3.2 to
-        ~2.1 ms, docs/motion.md). Downscaled (``size`` other than the sensor's) or without the
+        full-resolution float32 planes; docs/motion.md has the image step's time). Downscaled
+        (``size`` other than the sensor's) or without the
         kernel: the planes path."""
         native = size is None or tuple(size) == (self.width, self.height)
         if self._k is None or not native:
@@ -212,7 +212,7 @@ class PlaneMaker:
 
 def _planes_to_image(planes, size: tuple[int, int] | None, blur_sigma: float) -> np.ndarray:
     """The uint8 image of non-negative float32 planes. Works in place: the planes are consumed
-    (every caller passes fresh or scratch arrays; in-place saves ~1 ms per step at 640x480)."""
+    (every caller passes fresh or scratch arrays; in place saves a full-image pass per step)."""
     acc = None
     for x in planes:
         h, w = x.shape

@@ -43,8 +43,8 @@ _KERNEL: dict = {"fn": None, "error": None}
 
 
 def _kernel():
-    """The numba colour-wheel kernel (one pass per pixel, ~3.5x faster than the numpy path it
-    mirrors operation for operation: 3.8 vs 13 ms at 320x240), or None without numba."""
+    """The numba colour-wheel kernel (one pass per pixel, faster than the numpy path it mirrors
+    operation for operation: docs/benchmarks.md, design measurements), or None without numba."""
     if _KERNEL["fn"] is None and _KERNEL["error"] is None:
         try:
             from teto_ros.events.codec_kernels import _ensure_cache_dir
@@ -102,7 +102,7 @@ def _kernel():
 def warm() -> None:
     """Compile (first run) or load from numba's cache the colour-wheel kernel now, for the
     array layouts :func:`flow_to_rgb` passes, so that the first live rendering does not
-    stall (measured: 1.35 s to compile, 0.4 s to load from the cache)."""
+    stall (compile and cache-load times: docs/benchmarks.md, design measurements)."""
     flow_to_rgb(np.zeros((2, 2, 2), np.float32))
     flow_to_rgb(np.zeros((2, 2, 2), np.float32), max_mag=1.0)
 

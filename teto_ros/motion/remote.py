@@ -1,9 +1,9 @@
 """Run a motion backend in its own process: :class:`ProcessEstimator` (ROS-free).
 
-Why: in the live node the event intake (rclpy take, CDR parse, decode: ~1000 messages/s)
-and the estimator share one interpreter. Measured on the 2-core machine (docs/nodes.md):
-every estimator stage, the pure-C OpenCV DIS included, ran ~1.7x slower inside the node
-than alone, while an identical estimator in a *separate* process kept its isolated speed
+Why: in the live node the event intake (rclpy take, CDR parse, decode: about a thousand
+messages/s) and the estimator share one interpreter. Measured on the 2-core machine
+(docs/nodes.md): every estimator stage, the pure-C OpenCV DIS included, ran markedly slower
+inside the node than alone, while an identical estimator in a *separate* process kept its isolated speed
 next to the running node. So the node runs the estimator in a child process and its worker
 thread only waits for it (without holding the GIL).
 
@@ -356,7 +356,7 @@ class ProcessEstimator(Estimator):
                     raise MotionInputError(f"{self.name}.step: events must have EVENT_DTYPE, got {events.dtype}")
                 n_ev = int(events.shape[0])
                 self._ensure("_ev", n_ev * EVENT_DTYPE.itemsize)
-                # as bytes: numpy copies the packed 13-byte dtype field by field (~15x slower)
+                # as bytes: numpy copies the packed 13-byte dtype field by field (far slower)
                 self._ev.array(np.uint8, n_ev * EVENT_DTYPE.itemsize)[:] = np.ascontiguousarray(events).view(np.uint8)
             stack_shape = None
             if stack is not None:

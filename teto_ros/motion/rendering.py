@@ -131,8 +131,8 @@ class OverlayRenderer:
 
 def flow_viz(flow: np.ndarray, width: int, height: int) -> np.ndarray:
     """The flow colour wheel image (H, W, 3) uint8, computed at most
-    :data:`FLOW_VIZ_MAX_WIDTH` wide and upscaled nearest-neighbour (4-16x cheaper at
-    camera sizes; docs/benchmarks.md)."""
+    :data:`FLOW_VIZ_MAX_WIDTH` wide and upscaled nearest-neighbour (several times cheaper at
+    camera sizes)."""
     from teto_ros.motion.flowviz import flow_to_rgb
 
     step = max(1, width // FLOW_VIZ_MAX_WIDTH)

@@ -225,8 +225,8 @@ class TrackerNode(Node):
     def _drain(self, raw: bool, push) -> None:
         """Take what else is queued without going back through the executor, and keep polling for
         up to ``intake_hold_ms``: rclpy's per-callback overhead limits a callback-per-message
-        subscriber to ~1.4k msg/s here; taking the queued messages directly reaches ~10k msg/s
-        (measured, docs/nodes.md). Bounded per callback by ``drain_max`` messages."""
+        subscriber far below what taking the queued messages directly reaches (docs/benchmarks.md, design measurements).
+        Bounded per callback by ``drain_max`` messages."""
         n = 0
         self._intake_callbacks += 1
         t_end = time.perf_counter() + self._hold_s
