@@ -125,7 +125,16 @@ def _strip_prefix(sd: dict, prefix: str = "module.") -> dict:
 
 
 def save_teto_checkpoint(path, model: TETO, extra: dict | None = None) -> Path:
-    """Write ``model`` (with its config) as a TETO checkpoint; returns the path."""
+    """Write ``model`` (with its config) as a TETO checkpoint (atomically).
+
+    Args:
+        path: the file to write.
+        model: the TETO model.
+        extra: values merged into the header's ``config.extra``.
+
+    Returns:
+        The path written.
+    """
     cfg = model.config.to_dict()
     if extra:
         cfg["extra"] = {**cfg.get("extra", {}), **extra}
@@ -150,7 +159,17 @@ def _header(obj, path) -> dict:
 
 
 def read_checkpoint_config(path) -> TETOConfig:
-    """The config header of a TETO checkpoint."""
+    """The config header of a TETO checkpoint (weights not built).
+
+    Args:
+        path: a TETO checkpoint file.
+
+    Returns:
+        Its :class:`TETOConfig`.
+
+    Raises:
+        CheckpointError: not a TETO checkpoint, or a bad header.
+    """
     obj = _load(path)
     try:
         return TETOConfig.from_dict(_header(obj, path))
@@ -161,8 +180,18 @@ def read_checkpoint_config(path) -> TETOConfig:
 def load_teto_checkpoint(path, map_location="cpu", expect: dict | None = None) -> TETO:
     """Build a TETO model from a checkpoint and load its weights strictly.
 
-    ``expect``: config values the caller needs (e.g. ``{"B": 10, "variant": "concentnet"}``);
-    a checkpoint whose header disagrees is refused.
+    Args:
+        path: a TETO checkpoint file (loaded with ``weights_only=True``).
+        map_location: torch device for the tensors.
+        expect: config values the caller needs (e.g. ``{"B": 10, "variant": "concentnet"}``);
+            a checkpoint whose header disagrees is refused.
+
+    Returns:
+        The :class:`TETO` model with the file's weights.
+
+    Raises:
+        CheckpointError: not a TETO checkpoint, a bad header, an unmet ``expect`` or a state
+            dict that does not match the model (names the keys).
     """
     obj = _load(path, map_location)
     cfg_d = _header(obj, path)
@@ -185,13 +214,32 @@ def load_teto_checkpoint(path, map_location="cpu", expect: dict | None = None) -
 
 
 def save_alltracker_checkpoint(path, model: AllTracker) -> Path:
-    """Write ``{"model": state_dict}`` (the official AllTracker layout)."""
+    """Write ``{"model": state_dict}`` (the official AllTracker layout), atomically.
+
+    Args:
+        path: the file to write.
+        model: the AllTracker model.
+
+    Returns:
+        The path written.
+    """
     sd = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     return _atomic_save({"model": sd}, path)
 
 
 def load_alltracker_state_dict(path, map_location="cpu") -> dict:
-    """The state dict of an official AllTracker checkpoint (``{"model": sd}`` or a bare sd)."""
+    """The state dict of an official AllTracker checkpoint.
+
+    Args:
+        path: ``{"model": state_dict}`` or a bare state dict.
+        map_location: torch device for the tensors.
+
+    Returns:
+        The state dict (``module.`` prefixes stripped).
+
+    Raises:
+        CheckpointError: the file holds no AllTracker state dict.
+    """
     obj = _load(path, map_location)
     if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
         sd = obj["model"]
@@ -203,7 +251,19 @@ def load_alltracker_state_dict(path, map_location="cpu") -> dict:
 
 
 def load_alltracker_checkpoint(path, map_location="cpu", seqlen: int = 16) -> AllTracker:
-    """An :class:`AllTracker` with the official weights from ``path`` (strict)."""
+    """An :class:`AllTracker` with the official weights from ``path`` (strict).
+
+    Args:
+        path: an official AllTracker checkpoint.
+        map_location: torch device for the tensors.
+        seqlen: window length, unless the file's ``time_emb`` says otherwise.
+
+    Returns:
+        The model with the file's weights.
+
+    Raises:
+        CheckpointError: no state dict, or one that does not match the model.
+    """
     sd = load_alltracker_state_dict(path, map_location)
     if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
         seqlen = int(sd["time_emb"].shape[1])

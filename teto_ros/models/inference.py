@@ -78,7 +78,14 @@ class RGBFrontEnd(torch.nn.Module):
 
 
 class StreamingTracker:
-    """Causal sliding-window tracking from an anchor (the first pushed frame)."""
+    """Causal sliding-window tracking from an anchor (the first pushed frame).
+
+    Args:
+        model: a TETO model (or anything with ``core``, an :class:`AllTracker`, and ``embed``).
+        iters: refinement iterations per window update.
+        device: torch device ("auto", "cpu", "cuda", ...).
+        autocast: use mixed precision where the device supports it.
+    """
 
     def __init__(self, model, iters: int = 4, device: str | torch.device = "cpu", autocast: bool = True) -> None:
         self.model = model
@@ -91,6 +98,7 @@ class StreamingTracker:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the stream: the next pushed frame is the new anchor."""
         self.n = 0  # frames pushed since the anchor
         self.padder: Padder | None = None
         self.anchor = None
@@ -129,12 +137,20 @@ class StreamingTracker:
 
     @property
     def frames_since_anchor(self) -> int:
+        """Frames pushed since the anchor (the anchor included)."""
         return self.n
 
     @torch.no_grad()
     def push(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Add one frame (C, H, W) (or (1, C, H, W)); returns (flow (2, H, W) from the
-        anchor, visconf (2, H, W) after the sigmoid) for this frame, float32 on the CPU."""
+        """Add one frame and track it from the anchor.
+
+        Args:
+            x: the frame's input (C, H, W) or (1, C, H, W) (an event stack for TETO).
+
+        Returns:
+            ``(flow, visconf)`` for this frame: flow (2, H, W) from the anchor and visibility /
+            confidence (2, H, W) after the sigmoid, float32 on the CPU.
+        """
         if x.ndim == 3:
             x = x[None]
         x = x.to(self.device, torch.float32)

@@ -69,10 +69,12 @@ class PipelineOutput:
 
     @property
     def flow(self) -> np.ndarray:
+        """The step flow (H, W, 2) float32 from the previous output."""
         return self.motion.flow
 
     @property
     def tracks(self) -> Any:
+        """The tracks (:class:`teto_ros.motion.base.TrackSet`) at this output."""
         return self.motion.tracks
 
 
@@ -135,13 +137,21 @@ class _Work:
 
 
 class TrackingPipeline:
-    """Buffer -> stacks -> estimator -> mask -> outputs, on an event-time clock (thread-safe)."""
+    """Buffer -> stacks -> estimator -> mask -> outputs, on an event-time clock (thread-safe).
+
+    Args:
+        config: the configuration (defaults: :class:`PipelineConfig`'s).
+        estimator: an estimator to use instead of building the configured one (the caller
+            owns it: :meth:`close` does not close it).
+        width: image width, to start the stream before the first message (with ``height``).
+        height: image height.
+        estimator_process: run the backend in a child process
+            (:class:`teto_ros.motion.remote.ProcessEstimator`; the live node does, so that
+            message intake and estimation do not share an interpreter); outputs are the same.
+    """
 
     def __init__(self, config: PipelineConfig | None = None, estimator: Any = None,
                  width: int | None = None, height: int | None = None, estimator_process: bool = False) -> None:
-        """``estimator_process``: run the backend in a child process
-        (:class:`teto_ros.motion.remote.ProcessEstimator`; the live node does, so that message
-        intake and estimation do not share an interpreter); outputs are the same."""
         from teto_ros.events.buffer import EventBuffer
         from teto_ros.events.codecs import StreamDecoder
         from teto_ros.events.timesync import TimeSync
@@ -204,11 +214,24 @@ class TrackingPipeline:
             est.close()
 
     @property
-    def estimator(self) -> Any:
+    def estimator(self) -> Estimator:
+        """The current estimator (reconfigure() may replace it)."""
         return self._estimator
 
     def reconfigure(self, config: PipelineConfig) -> None:
-        """Apply a new configuration; restarts the stream if a 'restart' parameter changed."""
+        """Apply a new configuration.
+
+        A change of a ``rebuilds_estimator`` parameter makes a new estimator (the old one is
+        closed by the compute thread when it is done with it); a change of a ``restart``
+        parameter restarts the stream.
+
+        Args:
+            config: the new configuration (validated here).
+
+        Raises:
+            PipelineConfigError: a bad value.
+            BackendError: the new estimator cannot be built.
+        """
         config = config.validate()
         with self._lock:
             old = self.config
@@ -241,8 +264,15 @@ class TrackingPipeline:
     def push_message(self, msg: Any, arrival: float | None = None) -> int:
         """Decode one event message (EventPacket / EventArray / legacy array) and buffer it.
 
-        Never raises for bad packets: the decoder counts them. Returns the number of CD
-        events added.
+        Never raises for bad packets: the decoder counts them.
+
+        Args:
+            msg: the message (rclpy, rosbags, or a parsed
+                :class:`~teto_ros.contract.event_packet.EventPacketView`).
+            arrival: when it arrived (``time.perf_counter()``; default now), for latencies.
+
+        Returns:
+            The number of CD events added.
         """
         arrival = time.perf_counter() if arrival is None else arrival
         t0 = time.perf_counter()
@@ -276,7 +306,21 @@ class TrackingPipeline:
 
     def push_events(self, events: np.ndarray, width: int, height: int, stamp_ns: int | None = None,
                     arrival: float | None = None) -> int:
-        """Buffer already decoded events (EVENT_DTYPE); ``stamp_ns`` feeds the TimeSync."""
+        """Buffer already decoded events.
+
+        Args:
+            events: EVENT_DTYPE events, in time order.
+            width: sensor width (a change restarts the stream).
+            height: sensor height.
+            stamp_ns: the message's header stamp (ROS time), fed to the TimeSync.
+            arrival: when they arrived (``time.perf_counter()``; default now).
+
+        Returns:
+            The number of events added (0 while a time jump awaits confirmation).
+
+        Raises:
+            PipelineConfigError: ``events`` does not have EVENT_DTYPE.
+        """
         if events.dtype != EVENT_DTYPE:
             raise PipelineConfigError(f"push_events: events must have EVENT_DTYPE, got {events.dtype}")
         arrival = time.perf_counter() if arrival is None else arrival
@@ -335,9 +379,15 @@ class TrackingPipeline:
         return len(events)
 
     def set_image(self, rgb: np.ndarray | None, stamp_ns: int | None = None) -> None:
-        """A camera frame (H, W, 3 uint8 RGB) for overlays, with its header stamp (ROS time);
-        None forgets them. Overlays use the newest frame stamped at or before the output's ROS
-        time (the newest one when no stamps are given)."""
+        """A camera frame for overlays.
+
+        Overlays use the newest frame stamped at or before the output's ROS time (the newest
+        one when no stamps are given).
+
+        Args:
+            rgb: (H, W, 3) uint8 RGB, or None to forget every frame.
+            stamp_ns: its header stamp (ROS time ns), if known.
+        """
         if rgb is None:
             self.latest_image = None
             self._images.clear()
@@ -394,7 +444,14 @@ class TrackingPipeline:
             return n
 
     def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
-        """Offline driving: produce every due output in order."""
+        """Offline driving: produce every due output in order (nothing dropped).
+
+        Args:
+            render: what to render besides flow and tracks: names from :data:`RENDERABLE`.
+
+        Returns:
+            The outputs, oldest first (empty when none is due).
+        """
         outs = []
         while True:
             out = self._process(latest=False, render=render)
@@ -403,7 +460,14 @@ class TrackingPipeline:
             outs.append(out)
 
     def process_latest(self, render: Iterable[str] = RENDERABLE) -> PipelineOutput | None:
-        """Live driving: produce the newest due output; older due ones are dropped (counted)."""
+        """Live driving: produce the newest due output; older due ones are dropped (counted).
+
+        Args:
+            render: what to render besides flow and tracks: names from :data:`RENDERABLE`.
+
+        Returns:
+            The output, or None when none is due (or the estimator failed: ``last_error``).
+        """
         return self._process(latest=True, render=render)
 
     # ------------------------------------------------------------------ compute
@@ -541,6 +605,7 @@ class TrackingPipeline:
     # ------------------------------------------------------------------ reporting
     @property
     def outputs(self) -> int:
+        """Outputs produced since the pipeline was made."""
         return self._outputs
 
     def faults(self) -> dict[str, int]:
@@ -561,9 +626,12 @@ class TrackingPipeline:
 
     @property
     def lost_messages(self) -> int:
-        return int(getattr(self.decoder, "lost_messages", 0))
+        """Event messages lost (sequence gaps seen by the decoder)."""
+        return int(self.decoder.lost_messages)
 
     def stats(self) -> dict[str, Any]:
+        """Counters, geometry, backend, last output times and latency percentiles per stage
+        (what ``/diagnostics`` reports; :func:`teto_ros.contract.diagnostics.tracker_diagnostics`)."""
         with self._lock:
             s: dict[str, Any] = {
                 "messages": self.messages,
