@@ -46,7 +46,7 @@ def run(args) -> int:
     import torch
 
     from teto_ros.bench import host_info
-    from teto_ros.bench.model import _peak_mb, _reset_peak, _sync
+    from teto_ros.bench.model import _peak_mib, _reset_peak, _sync
     from teto_ros.vfi.diffusion import require
     from teto_ros.vfi.diffusion.attention import TrajectoryQueries, install_trajectory_processor
     from teto_ros.vfi.diffusion.lora import attach_lora
@@ -89,7 +89,7 @@ def run(args) -> int:
     sample(vm, clip, args.steps, 1.0, torch.Generator().manual_seed(0))
     _sync(dev)
     infer_s = time.perf_counter() - t0
-    infer_peak = _peak_mb(dev)
+    infer_peak = _peak_mib(dev)
     # one training step: LoRA + attention loss at layer 18 (64 queries per direction)
     model = vm.transformer
     attach_lora(model)
@@ -127,9 +127,9 @@ def run(args) -> int:
         "size": [h, w], "targets": k, "latent_frames": k + 2,
         "tokens": int(n_t * gh * gw), "torch_threads": torch.get_num_threads(),
         "denoise_steps": args.steps, "denoise_steps_per_s": round(args.steps / infer_s, 3),
-        "denoise_peak_mb": None if infer_peak is None else round(infer_peak, 1),
+        "denoise_peak_mib": None if infer_peak is None else round(infer_peak, 1),
         "train_step_s_median": round(sorted(times)[1], 4),
-        "train_peak_mb": None if _peak_mb(dev) is None else round(_peak_mb(dev), 1),
+        "train_peak_mib": None if _peak_mib(dev) is None else round(_peak_mib(dev), 1),
     }
     print(json.dumps(report) if args.json else json.dumps(report, indent=2))
     return 0

@@ -346,7 +346,8 @@ def import_bag(
     from teto_ros.commands.events import pick_event_topic
     from teto_ros.events.codecs import StreamDecoder
     from teto_ros.io.bags import BagError, open_bag
-    from teto_ros.io.msgs import MessageBuildError, image_to_numpy
+    from teto_ros.contract.errors import ConversionError
+    from teto_ros.contract.messages import image_to_array
 
     where = str(bag)
     with open_bag(bag) as reader:
@@ -371,8 +372,8 @@ def import_bag(
         frames, stamps, shape = [], [], None
         for _t, _ty, _tl, msg in reader.messages([im_info.name]):
             try:
-                arr = image_to_numpy(msg)
-            except MessageBuildError as exc:
+                arr = image_to_array(msg)
+            except ConversionError as exc:
                 raise DataError(f"{where}: topic {im_info.name}: {exc}") from None
             rgb = _rgb8(arr, str(msg.encoding), f"{where}: topic {im_info.name}")
             if shape is not None and rgb.shape != shape:
