@@ -46,7 +46,7 @@ if COLCON is None:
 PYVER = f"python{sys.version_info[0]}.{sys.version_info[1]}"
 MSG_PACKAGES = ("event_camera_msgs", "event_array_msgs", "dvs_msgs", "prophesee_event_msgs")
 NODE_START_TIMEOUT_S = 60.0  # torch imports on 2 shared cores can be slow
-NODE_STOP_TIMEOUT_S = 10.0
+NODE_STOP_TIMEOUT_S = 30.0  # the node joins its worker, publisher and estimator process (5 s each at most)
 
 
 def console_scripts() -> dict[str, str]:

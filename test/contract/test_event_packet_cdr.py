@@ -180,7 +180,7 @@ def test_node_typed_intake_still_works():
     _rclpy()
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
-    from support.ros import Harness, start_node, stop_node
+    from support.ros import NODE_START_S, Harness, start_node, stop_node
 
     from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
@@ -193,7 +193,7 @@ def test_node_typed_intake_still_works():
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
         pub = h.node.create_publisher(EventPacket, "/event_camera/events", qos)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0), "tracker never subscribed"
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(160, 120, rate_eps=200_000, packet_ms=2.0, seed=5)
         t0, k = time.monotonic(), 0
         while time.monotonic() - t0 < 8.0 and h.count("/tracker_node/flow") < 3:

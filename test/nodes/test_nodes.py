@@ -13,7 +13,7 @@ pytestmark = pytest.mark.ros  # every test here runs the node over DDS
 pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
 
-from support.ros import Harness, start_node, stop_node  # noqa: E402
+from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 
 from teto_ros.contract.messages import cloud_to_records, image_to_array  # noqa: E402
 from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
@@ -62,7 +62,7 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
     try:
         topics = h.subscribe_outputs()
         pub, cls = _publisher(h)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0), "tracker never subscribed"
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(W, H, rate_eps=400_000, seed=1)
         _drive(h, pub, cls, stream, 12.0,
                until=lambda: all(h.count(t) >= 3 for t in topics) and h.count("/diagnostics") >= 1)
@@ -123,7 +123,7 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
     try:
         h.subscribe_outputs()
         pub, cls = _publisher(h)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=300_000, seed=2)
         rng = np.random.default_rng(0)
 
@@ -229,7 +229,7 @@ def test_legacy_dvs_event_arrays_by_parameter():
         h.subscribe("/tracker_node/flow", __import__("sensor_msgs.msg", fromlist=["Image"]).Image)
         pub = h.node.create_publisher(dvs.EventArray, "/dvs/events",
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 15.0)
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=40_000, packet_ms=5.0, seed=4)
         t0 = time.monotonic()
         k = 0

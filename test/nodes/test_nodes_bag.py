@@ -12,7 +12,7 @@ pytestmark = pytest.mark.ros  # every test here runs the node over DDS
 pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
 
-from support.ros import Harness, start_node, stop_node  # noqa: E402
+from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 
 from teto_ros.contract.messages import (  # noqa: E402
     RosbagsFactory,
@@ -70,7 +70,7 @@ def test_bag_player_and_tracker_over_dds(tmp_path):
 
         h.subscribe("/camera/image_raw", Image, reliable=False)
         # wait until the tracker's publishers are up before starting the bag
-        assert h.wait_for(lambda: h.node.count_publishers("/tracker_node/flow") > 0, 15.0)
+        assert h.wait_for(lambda: h.node.count_publishers("/tracker_node/flow") > 0, NODE_START_S)
         time.sleep(0.5)
         player = start_node("bag_player", 74, dict(bag=str(bag), rate=1.0, wait_for_subscribers_s=10.0))
         player.communicate(timeout=30)

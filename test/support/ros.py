@@ -19,6 +19,11 @@ OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "track
 _DOMAIN_BLOCK = 10 * (os.getpid() % 20)
 
 
+# how long a test waits for a freshly started node to subscribe: its start (estimator process,
+# kernels from the numba cache) takes seconds, and tens of seconds on a loaded shared machine
+NODE_START_S = 60.0
+
+
 def domain_id(domain: int) -> int:
     """The ROS domain this process uses for a test's ``domain`` number (1..200)."""
     return 1 + (int(domain) - 70 + _DOMAIN_BLOCK) % 200
