@@ -56,6 +56,17 @@ def _drive(h, pub, cls, stream, seconds, until=None, mutate=None):
     return k
 
 
+def _restart_driver(h, pub, stream, seconds, n_more):
+    """A driver restart: a new publisher; drive ``stream`` until ``n_more`` more flows arrived.
+    Returns (publisher, message class, flow count before)."""
+    h.node.destroy_publisher(pub)
+    pub, cls = _publisher(h)
+    assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
+    n_flow = h.count("/tracker_node/flow")
+    _drive(h, pub, cls, stream, seconds, until=lambda: h.count("/tracker_node/flow") > n_flow + n_more)
+    return pub, cls, n_flow
+
+
 def test_best_effort_driver_reaches_node_and_every_output_is_published():
     h = Harness(domain=71)
     proc = start_node("tracker_node", 71, SMALL)
@@ -142,12 +153,8 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
 
         _drive(h, pub, cls, stream, 4.0, mutate=mutate)
         # the driver restarts: a new publisher, seq from 0, sensor time 0.5 s earlier
-        h.node.destroy_publisher(pub)
-        pub, cls = _publisher(h)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
         restart = SyntheticStream(W, H, rate_eps=300_000, seed=3, t0_sensor_ns=stream.t - 500_000_000)
-        n_flow = h.count("/tracker_node/flow")
-        _drive(h, pub, cls, restart, 3.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 5)
+        pub, cls, n_flow = _restart_driver(h, pub, restart, 3.0, 5)
         assert proc.poll() is None, "node died on bad input"
         assert h.count("/tracker_node/flow") > n_flow, "no outputs after the restart"
         assert h.wait_for(lambda: int(h.diag_values().get("time_resets", 0)) >= 1, 3.0)
@@ -183,12 +190,8 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         assert r.successful, r.reason
         # a clean restart of the driver (garbage evt3 words above may have decoded to wild times that
         # the TimeSync EMA is still averaging out; a restart resets it): check the new rate
-        h.node.destroy_publisher(pub)
-        pub, cls = _publisher(h)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
         clean = SyntheticStream(W, H, rate_eps=300_000, seed=4, t0_sensor_ns=restart.t - 500_000_000)
-        n_flow = h.count("/tracker_node/flow")
-        _drive(h, pub, cls, clean, 8.0, until=lambda: h.count("/tracker_node/flow") > n_flow + 9)
+        pub, cls, n_flow = _restart_driver(h, pub, clean, 8.0, 9)
         # the newest outputs come from the clean stream (older ones of the previous stream may still
         # have been in flight when it started)
         st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[-5:]]

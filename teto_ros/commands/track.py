@@ -100,14 +100,6 @@ class _OutputBag(OutputSink):
             self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
         self.writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos="reliable")
 
-    @property
-    def frame_id(self) -> str:
-        return self._frame_id
-
-    @frame_id.setter
-    def frame_id(self, value: str) -> None:
-        self._frame_id = str(value)
-
     def put(self, name: str, t_ns: int, msg: Any) -> None:
         self.write(name, t_ns, msg)
 

@@ -471,16 +471,9 @@ def _marker_geometry(tracks: Any, history: Mapping[int, np.ndarray] | None, scal
     return dots, (xyz(pts), pcols.astype(np.float32))
 
 
-def make_track_markers(
-    factory: Any,
-    tracks: Any,
-    t_ns: int,
-    frame_id: str,
-    history: Mapping[int, np.ndarray] | None = None,
-    scale: float = 0.001,
-    point_size: float = 4.0,
-    lifetime_s: float = 0.5,
-) -> Any:
+def make_track_markers(factory: Any, tracks: Any, t_ns: int, frame_id: str,
+                       history: Mapping[int, np.ndarray] | None = None, scale: float = 0.001,
+                       point_size: float = 4.0, lifetime_s: float = 0.5) -> Any:
     """MarkerArray: a DELETEALL, one POINTS marker (visible tracks, coloured by id) and one
     LINE_LIST marker with the recent trail of each track when ``history`` is given
     (``{id: (K, 2) xy}``). Pixel coordinates are scaled by ``scale`` (metres per pixel),

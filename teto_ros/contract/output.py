@@ -31,8 +31,9 @@ RGB_OUTPUTS = ("flow_viz", "event_frame", "tracks_viz")
 class OutputSink:
     """Where :func:`encode_output` sends the messages of one output.
 
-    Subclasses implement :meth:`put` and may override :meth:`wants`, :meth:`flow_sent` and
-    the ``frame_id`` / ``marker_scale`` attributes (the node reads them from parameters).
+    Subclasses implement :meth:`put` and may override :meth:`wants` and :meth:`flow_sent`;
+    ``frame_id`` and ``marker_scale`` are plain attributes (the node sets them from its
+    parameters before each output).
 
     Args:
         factory: a message factory (:class:`teto_ros.contract.messages.RclpyFactory` or
@@ -46,21 +47,11 @@ class OutputSink:
     def __init__(self, factory: Any, frame_id: str = "", marker_scale: float = 0.001,
                  images_as_cdr: bool = False) -> None:
         self.factory = factory
-        self._frame_id = str(frame_id)
-        self._marker_scale = float(marker_scale)
+        self.frame_id = str(frame_id)
+        self.marker_scale = float(marker_scale)
         self.images_as_cdr = bool(images_as_cdr)
         # ~/tracks_markers as CDR bytes where the builder matches the factory's Marker type
         self.build_markers, self.markers_as_cdr = track_markers_builder(factory)
-
-    @property
-    def frame_id(self) -> str:
-        """``header.frame_id`` of the messages."""
-        return self._frame_id
-
-    @property
-    def marker_scale(self) -> float:
-        """Metres per pixel in ``tracks_markers``."""
-        return self._marker_scale
 
     def wants(self, name: str) -> bool:
         """Whether output topic ``name`` (relative, e.g. ``"flow"``) is to be built at all."""

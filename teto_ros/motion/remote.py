@@ -42,15 +42,8 @@ from typing import Any
 import numpy as np
 
 from teto_ros.events.types import EVENT_DTYPE
-from teto_ros.motion.base import (
-    BackendError,
-    BackendOptionError,
-    Estimator,
-    MotionInputError,
-    MotionOutput,
-    StackSpec,
-    TrackSet,
-)
+from teto_ros.motion.base import BackendError, BackendOptionError, Estimator, MotionInputError
+from teto_ros.motion.base import MotionOutput, StackSpec, TrackSet
 
 __all__ = ["ProcessEstimator"]
 

@@ -98,15 +98,6 @@ class _NodeSink(OutputSink):
         super().__init__(node.factory, images_as_cdr=True)
         self._node = node
 
-    @property
-    def frame_id(self) -> str:
-        node = self._node
-        return node.get_parameter("frame_id").value or node._frame_id
-
-    @property
-    def marker_scale(self) -> float:
-        return float(self._node.get_parameter("marker_scale").value)
-
     def wants(self, name: str) -> bool:
         return self._node.pubs[name].get_subscription_count() > 0
 
@@ -384,7 +375,10 @@ class TrackerNode(Node):
                                         throttle_duration_sec=5.0)
 
     def _publish(self, out) -> None:
-        encode_output(out, self._sink)
+        sink = self._sink
+        sink.frame_id = self.get_parameter("frame_id").value or self._frame_id
+        sink.marker_scale = float(self.get_parameter("marker_scale").value)
+        encode_output(out, sink)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics_values(self) -> tuple[int, str, list[tuple[str, Any]]]:
