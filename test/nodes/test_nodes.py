@@ -169,7 +169,7 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
             req = SetParameters.Request()
             req.parameters = [Parameter(name=name, value=ParameterValue(type=ptype, **val))]
             fut = cli.call_async(req)
-            assert h.wait_for(fut.done, 5.0)
+            assert h.wait_for(fut.done, 30.0)  # a valid change may start a new estimator process
             return fut.result().results[0]
 
         r = set_param("bins", ParameterType.PARAMETER_INTEGER, integer_value=0)
