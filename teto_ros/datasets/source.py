@@ -154,13 +154,9 @@ class DatasetSource:
         for t, rgb in self._images():
             yield int(t), 0, IMAGE_TOPIC, msgs.image(rgb, "rgb8", stamp_ns=int(t))
 
-    def messages(
-        self,
-        topics: Iterable[str] | str | None = None,
-        start_ns: int | None = None,
-        stop_ns: int | None = None,
-        on_error: str = "raise",
-    ) -> Iterator[tuple[str, str, int, Any]]:
+    def messages(self, topics: Iterable[str] | str | None = None, start_ns: int | None = None,
+                 stop_ns: int | None = None, on_error: str = "raise",
+                 ) -> Iterator[tuple[str, str, int, Any]]:
         """Stream ``(topic, msgtype, t_ns, msg)`` in time order; ``start_ns`` <= t < ``stop_ns``.
 
         Args:

@@ -380,16 +380,8 @@ class ExpStacker:
         return view
 
 
-def exp_stack_torch(
-    events: np.ndarray,
-    width: int,
-    height: int,
-    n: int = 300_000,
-    bins: int = 10,
-    mode: str = "sum",
-    device="cpu",
-    layout: str = "BHW",
-):
+def exp_stack_torch(events: np.ndarray, width: int, height: int, n: int = 300_000,
+                    bins: int = 10, mode: str = "sum", device="cpu", layout: str = "BHW"):
     """The same stack as :func:`exp_stack` as a float32 torch tensor on ``device``.
 
     ``layout="BHW"`` (default, channels first as a model takes it) or ``"HWB"``. The index
