@@ -205,3 +205,22 @@ def test_lora_attaches_to_the_named_modules_only():
     assert model.blocks[0].attn1.to_q.lora_A["teto_vfi"].weight.shape == (32, 144)
     with torch.no_grad():  # B starts at zero: the adapted model is the base model
         assert torch.equal(model(**_inputs())[0], ref)
+
+
+def test_attention_loss_trains_the_lora_adapters():
+    """A few AdamW steps on the attention loss alone lower it: the gradient reaches LoRA."""
+    model = _model()
+    attach_lora(model)
+    proc = A.install_trajectory_processor(model)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=3e-3)
+    qs = _queries()
+    losses = []
+    for _ in range(6):
+        proc.set_queries(qs)
+        model(**_inputs())
+        opt.zero_grad()
+        proc.loss.backward()
+        opt.step()
+        losses.append(proc.loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
