@@ -59,3 +59,19 @@ def interval_of(res, i: int = 1) -> Interval:
         events_before=ev[:a],
         events_after=ev[b:],
     )
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR (dB) of two uint8 images on [0, 1], optionally over a pixel mask."""
+    d = (a.astype(np.float64) - b.astype(np.float64)) / 255.0
+    if mask is not None:
+        d = d[mask]
+    return float(10.0 * np.log10(1.0 / max(np.mean(d**2), 1e-12)))
+
+
+def truth(res, times) -> list[np.ndarray]:
+    """The simulator's rendering of the scene at each time (ns): the true intermediate frames."""
+    from teto_ros.sim.render import Renderer
+
+    ren = Renderer(res.gt.scene)
+    return [ren.render_rgb8(res.gt.tau(t)) for t in times]

@@ -1,0 +1,136 @@
+"""The weight-free interpolation backends: splat, frame_flow, blend, nearest."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from vfi_support import interval_of, psnr, truth
+
+from teto_ros.vfi.base import Interval, make_interpolator, target_times
+from teto_ros.vfi.splat import event_activity, splat_compose
+from teto_ros.vfi.splat_kernels import forward_splat, forward_splat_numpy, load
+
+
+def test_kernel_equals_numpy_reference():
+    if load() is None:
+        pytest.skip("numba kernels unavailable")
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0, 255, (37, 53, 3)).astype(np.float32)
+    flow = rng.normal(0, 6, (37, 53, 2)).astype(np.float32)
+    flow[0, 0] = np.nan  # dropped
+    w = rng.uniform(0, 1, (37, 53)).astype(np.float32)
+    w[3, 4] = 0.0
+    a, n = forward_splat(img, flow, w)
+    ra, rn = forward_splat_numpy(img, flow, w)
+    np.testing.assert_allclose(a, ra, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(n, rn, rtol=1e-5, atol=1e-6)
+    # total weight is conserved for pixels landing fully inside
+    inside = np.isfinite(flow).all(axis=2)
+    gy, gx = np.mgrid[0:37, 0:53]
+    tx, ty = gx + flow[..., 0], gy + flow[..., 1]
+    inside &= (tx >= 0) & (tx <= 52) & (ty >= 0) & (ty <= 36)
+    assert n.sum() >= w[inside].sum() - 1e-3
+
+
+def test_integer_shift_splat_is_exact():
+    rng = np.random.default_rng(1)
+    img = rng.uniform(0, 255, (20, 30, 3)).astype(np.float32)
+    flow = np.zeros((20, 30, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 3.0, -2.0
+    a, n = forward_splat(img, flow)
+    out = a[:18, 3:] / n[:18, 3:, None]
+    np.testing.assert_allclose(out, img[2:, :27], atol=1e-3)
+    assert n[:18, 3:].min() == pytest.approx(1.0) and n[18:].max() == 0.0
+
+
+def test_identity_flows_give_the_input_frame():
+    rng = np.random.default_rng(2)
+    f = rng.integers(0, 256, (24, 32, 3)).astype(np.float32)
+    z = np.zeros((24, 32, 2), np.float32)
+    for tau in (0.25, 0.5, 0.9):
+        img, hole = splat_compose(f, f, tau, z, z)
+        assert not hole.any()
+        np.testing.assert_array_equal(np.rint(img), f)
+    g = rng.integers(0, 256, (24, 32, 3)).astype(np.float32)
+    img, _ = splat_compose(f, g, 0.0, z, z)  # tau 0: only frame 0 has weight
+    np.testing.assert_array_equal(np.rint(img), f)
+
+
+def test_translating_texture_with_true_flow_is_reconstructed(translating_sim):
+    res = translating_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    gts = truth(res, tg)
+    i0, i1 = iv.frame0.astype(np.float32), iv.frame1.astype(np.float32)
+    c = (slice(16, -16), slice(16, -16))
+    for t, gt in zip(tg, gts):
+        tau = float(iv.tau(t))
+        img, _ = splat_compose(i0, i1, tau, res.gt.flow(iv.t0_ns, t), res.gt.flow(iv.t1_ns, t))
+        out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        assert psnr(out[c], gt[c]) > 38.0  # bilinear splatting of the exact flow
+
+
+def _run(backend, iv, tg, **opts):
+    return make_interpolator(backend, **opts).interpolate(iv, tg)
+
+
+def test_splat_with_event_flow_on_a_translating_texture(translating_sim):
+    res = translating_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    gts = truth(res, tg)
+    c = (slice(16, -16), slice(16, -16))
+    score = {
+        b: np.mean([psnr(f[c], g[c]) for f, g in zip(_run(b, iv, tg), gts)])
+        for b in ("splat", "blend", "nearest")
+    }
+    assert score["splat"] > 33.0  # measured 35.3 (blend 18.7)
+    assert score["splat"] > score["blend"] + 10.0 and score["blend"] > score["nearest"]
+
+
+def test_occlusion_handled_better_than_blend_and_frame_flow(occlusion_sim):
+    res = occlusion_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    gts = truth(res, tg)
+    moving = [res.gt.moving_mask(t) for t in tg]
+    out = {b: _run(b, iv, tg) for b in ("splat", "blend", "frame_flow")}
+    out["splat_ungated"] = _run("splat", iv, tg, gate="none")
+    full = {b: np.mean([psnr(f, g) for f, g in zip(fr, gts)]) for b, fr in out.items()}
+    mov = {
+        b: np.mean([psnr(f, g, m) for f, g, m in zip(fr, gts, moving)]) for b, fr in out.items()
+    }
+    # measured: splat 29.6 / 25.2 dB (all / on the disc), blend 23.6 / 14.0, frame_flow 23.2 / 13.5
+    assert full["splat"] > full["blend"] + 4.0 and mov["splat"] > mov["blend"] + 8.0
+    assert full["splat"] > full["frame_flow"] + 4.0 and mov["splat"] > mov["frame_flow"] + 8.0
+    assert full["splat"] > full["splat_ungated"] + 6.0  # the event gating is what fixes it
+
+
+def test_boundary_targets_mono_frames_and_no_events(translating_sim):
+    iv = interval_of(translating_sim, 1)
+    for b in ("splat", "blend", "frame_flow", "nearest"):
+        f = _run(b, iv, [iv.t0_ns, iv.t1_ns])
+        np.testing.assert_array_equal(f[0], iv.frame0)
+        np.testing.assert_array_equal(f[1], iv.frame1)
+    mono = Interval(
+        iv.frame0[:, :, 1], iv.frame1[:, :, 1], iv.t0_ns, iv.t1_ns, iv.events, iv.width, iv.height
+    )
+    tm = (iv.t0_ns + iv.t1_ns) // 2
+    for b in ("splat", "blend", "frame_flow", "nearest"):
+        (f,) = _run(b, mono, [tm])
+        assert f.shape == mono.frame0.shape and f.dtype == np.uint8
+    still = Interval(iv.frame0, iv.frame0, iv.t0_ns, iv.t1_ns, None, iv.width, iv.height)
+    (f,) = _run("splat", still, [tm])
+    np.testing.assert_array_equal(f, iv.frame0)  # nothing happened: the frame itself
+
+
+def test_event_activity_sides():
+    from teto_ros.events.types import EVENT_DTYPE
+
+    ev = np.zeros(2, EVENT_DTYPE)
+    ev["x"], ev["y"], ev["t"] = [2, 7], [2, 7], [110, 190]
+    f = np.zeros((10, 10), np.uint8)
+    iv = Interval(f, f, 100, 200, ev, 10, 10)
+    before, after = event_activity(iv, np.array([150]), radius=1)
+    assert before[0, 2, 2] and before[0, 2, 3] and not before[0, 7, 7] and not before[0, 5, 5]
+    assert after[0, 7, 7] and not after[0, 2, 2]
