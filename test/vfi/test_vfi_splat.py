@@ -134,3 +134,23 @@ def test_event_activity_sides():
     before, after = event_activity(iv, np.array([150]), radius=1)
     assert before[0, 2, 2] and before[0, 2, 3] and not before[0, 7, 7] and not before[0, 5, 5]
     assert after[0, 7, 7] and not after[0, 2, 2]
+
+
+def test_compose_kernel_equals_numpy_reference():
+    from teto_ros.vfi.splat_kernels import compose, compose_numpy
+
+    if load() is None:
+        pytest.skip("numba kernels unavailable")
+    rng = np.random.default_rng(3)
+    h, w = 23, 31
+    i0 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    i1 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    acc = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    wsum = rng.uniform(0, 1, (h, w)).astype(np.float32)
+    wsum[rng.uniform(size=(h, w)) < 0.2] = 0.0  # holes
+    acc *= wsum[..., None]
+    before, after, keep = (rng.uniform(size=(h, w)) < p for p in (0.5, 0.5, 0.2))
+    args = (acc, wsum, i0, i1, 0.3, before, after, keep, 0.2, 4.0, 1e-8)
+    a, b = compose(*args), compose_numpy(*args)
+    assert np.abs(a.astype(int) - b.astype(int)).max() <= 1  # float32 rounding at .5
+    assert (a != b).mean() < 0.01

@@ -45,7 +45,7 @@ from teto_ros.vfi.base import (
     register_interpolator,
 )
 from teto_ros.vfi.flow import event_flows, motion_masks
-from teto_ros.vfi.splat_kernels import forward_splat
+from teto_ros.vfi.splat_kernels import compose, forward_splat
 
 __all__ = [
     "SplatInterpolator",
@@ -156,16 +156,35 @@ def splat_compose(
     ones = np.ones((h, w), np.float32)
     w0 = ones if w0 is None else w0
     w1 = ones if w1 is None else w1
-    a0, n0 = forward_splat(i0, f0t, (1.0 - tau) * w0)
-    a1, n1 = forward_splat(i1, f1t, tau * w1)
-    num, den = a0 + a1, n0 + n1
-    hole = den < HOLE_EPS
-    out = num / np.maximum(den, HOLE_EPS)[:, :, None]
+    acc = np.zeros(i0.shape, np.float32)
+    wsum = np.zeros((h, w), np.float32)
+    forward_splat(i0, f0t, (1.0 - tau) * w0, out=(acc, wsum))
+    forward_splat(i1, f1t, tau * w1, out=(acc, wsum))
+    hole = wsum < HOLE_EPS
+    out = acc / np.maximum(wsum, HOLE_EPS)[:, :, None]
     if hole.any():
         if fill is None:
             fill = (1.0 - tau) * i0 + tau * i1
         out[hole] = fill[hole]
     return out, hole
+
+
+def _splat_frame(
+    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, tolerance=(0.0, 0.0)
+) -> np.ndarray:
+    """Softmax splatting of both frames + hole filling + the event check, one uint8 frame."""
+    h, w = i0.shape[:2]
+    acc = np.zeros(i0.shape, np.float32)
+    wsum = np.zeros((h, w), np.float32)
+    forward_splat(i0, f0t, (1.0 - tau) * w0, out=(acc, wsum))
+    forward_splat(i1, f1t, tau * w1, out=(acc, wsum))
+    yes = np.ones((h, w), bool)
+    before = yes if before is None else np.ascontiguousarray(before)
+    after = yes if after is None else np.ascontiguousarray(after)
+    keep = np.zeros((h, w), bool) if keep is None else np.ascontiguousarray(keep)
+    return compose(
+        acc, wsum, i0, i1, tau, before, after, keep, tolerance[0], tolerance[1], HOLE_EPS
+    )
 
 
 def event_activity(
@@ -299,30 +318,19 @@ class SplatInterpolator(Interpolator):
         c2 = time.perf_counter()
         out = {}
         for k, (tt, tau) in enumerate(zip(inner, interval.tau(tk).tolist())):
-            # 4. softmax splatting of both frames, blended by proximity and coverage
-            img, _ = splat_compose(i0, i1, tau, f0t[k], f1t[k], w0, w1)
+            # 4. softmax splatting of both frames, blended by proximity and coverage; 5. where
+            # the events say a boundary frame is still / already valid, a splatted value more
+            # than a contrast step away from it is replaced by it (not inside the mask)
             if gated:
-                # 5. where the events say a boundary frame is still / already valid, a
-                # splatted value more than a contrast step away from it is replaced by it
-                keep = None
-                if self.use_mask:
-                    keep = cv2.dilate(masks[k].astype(np.uint8), ker) > 0
-                img = self._check(img, i0, ~before[k], keep)
-                img = self._check(img, i1, ~after[k], keep)
-            out[tt] = _to_frame(img, interval.frame0)
+                keep = cv2.dilate(masks[k].astype(np.uint8), ker) > 0 if self.use_mask else None
+                img = _splat_frame(
+                    i0, i1, tau, f0t[k], f1t[k], w0, w1, before[k], after[k], keep, self.tolerance
+                )
+            else:
+                img = _splat_frame(i0, i1, tau, f0t[k], f1t[k], w0, w1)
+            out[tt] = img[:, :, 0] if interval.mono else img
         c3 = time.perf_counter()
         return {"flow": c1 - c0, "weights": c2 - c1, "splat": c3 - c2}, out
-
-    def _check(self, img, anchor, where, keep) -> np.ndarray:
-        """``img`` with ``anchor`` at the pixels of ``where`` (and not ``keep``) where it is
-        off by more than the tolerance."""
-        ratio, absolute = self.tolerance
-        lo = anchor * (1.0 - ratio) - absolute
-        hi = anchor * (1.0 + ratio) + absolute
-        bad = ((img < lo) | (img > hi)).any(axis=2) & where
-        if keep is not None:
-            bad &= ~keep
-        return np.where(bad[..., None], anchor, img)
 
 
 def frame_flow(frame_a: np.ndarray, frame_b: np.ndarray) -> np.ndarray:
@@ -369,8 +377,8 @@ class FrameFlowInterpolator(Interpolator):
         for tt, tau in zip(t.tolist(), interval.tau(t).tolist()):
             b = _boundary_frame(interval, int(tt))
             if b is None:
-                img, _ = splat_compose(i0, i1, tau, tau * f01, (1.0 - tau) * f10, w0, w1)
-                b = _to_frame(img, interval.frame0)
+                img = _splat_frame(i0, i1, tau, tau * f01, (1.0 - tau) * f10, w0, w1)
+                b = img[:, :, 0] if interval.mono else img
             frames.append(b)
         return frames
 

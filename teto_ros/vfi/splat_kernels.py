@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-__all__ = ["forward_splat", "forward_splat_numpy", "load", "error"]
+__all__ = ["forward_splat", "forward_splat_numpy", "compose", "compose_numpy", "load", "error"]
 
 _STATE: dict = {"kernels": None, "error": None}
 
@@ -57,7 +57,43 @@ def _build():
                     for c in range(nc):
                         acc[yy, xx, c] += b * img[y, x, c]
 
-    return {"splat": splat}
+    @njit(cache=True, nogil=True)
+    def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps, out):
+        """out (uint8) = normalised splat (holes: the blend), then the event check against
+        i0 where ~before and against i1 where ~after (not where keep); see compose_numpy."""
+        h, w, nc = acc.shape
+        v = np.empty(nc, np.float32)
+        for y in range(h):
+            for x in range(w):
+                d = wsum[y, x]
+                if d >= eps:
+                    for c in range(nc):
+                        v[c] = acc[y, x, c] / d
+                else:
+                    for c in range(nc):
+                        v[c] = (1.0 - tau) * i0[y, x, c] + tau * i1[y, x, c]
+                if not keep[y, x]:
+                    for side in range(2):
+                        if side == 0 and before[y, x]:
+                            continue
+                        if side == 1 and after[y, x]:
+                            continue
+                        bad = False
+                        for c in range(nc):
+                            a = i0[y, x, c] if side == 0 else i1[y, x, c]
+                            if (
+                                v[c] < a * (1.0 - ratio) - absolute
+                                or v[c] > a * (1.0 + ratio) + absolute
+                            ):
+                                bad = True
+                        if bad:
+                            for c in range(nc):
+                                v[c] = i0[y, x, c] if side == 0 else i1[y, x, c]
+                for c in range(nc):
+                    r = np.floor(v[c] + 0.5)
+                    out[y, x, c] = 0 if r < 0 else (255 if r > 255 else np.uint8(r))
+
+    return {"splat": splat, "compose": compose}
 
 
 def load():
@@ -95,7 +131,7 @@ def _prepare(image, flow, weight):
     return np.ascontiguousarray(img), flow, weight
 
 
-def forward_splat_numpy(image, flow, weight=None):
+def forward_splat_numpy(image, flow, weight=None, out=None):
     """Reference implementation of :func:`forward_splat` (vectorised numpy, ``np.bincount``)."""
     img, flow, weight = _prepare(image, flow, weight)
     h, w, nc = img.shape
@@ -116,16 +152,23 @@ def forward_splat_numpy(image, flow, weight=None):
         wsum += np.bincount(idx, weights=bb, minlength=h * w)
         for c in range(nc):
             acc[:, c] += np.bincount(idx, weights=bb * src[inb, c], minlength=h * w)
-    return acc.reshape(h, w, nc).astype(np.float32), wsum.reshape(h, w).astype(np.float32)
+    acc = acc.reshape(h, w, nc).astype(np.float32)
+    wsum = wsum.reshape(h, w).astype(np.float32)
+    if out is not None:
+        out[0][...] += acc
+        out[1][...] += wsum
+        return out
+    return acc, wsum
 
 
-def forward_splat(image, flow, weight=None):
+def forward_splat(image, flow, weight=None, out=None):
     """Softmax / weighted forward splatting.
 
     Args:
         image: (H, W, C) or (H, W) source image (any numeric dtype; used as float32).
         flow: (H, W, 2) float32 (dx, dy): where each source pixel goes.
         weight: (H, W) non-negative importance weights (None: all 1); 0 or NaN drops a pixel.
+        out: optional ``(acc, wsum)`` float32 arrays to add into (C-contiguous).
 
     Returns:
         ``(acc, wsum)``: (H, W, C) float32 weighted sums and (H, W) float32 summed weights;
@@ -133,10 +176,69 @@ def forward_splat(image, flow, weight=None):
     """
     k = None if os.environ.get("TETO_SPLAT_BACKEND", "auto") == "numpy" else load()
     if k is None:
-        return forward_splat_numpy(image, flow, weight)
+        return forward_splat_numpy(image, flow, weight, out)
     img, flow, weight = _prepare(image, flow, weight)
     h, w, nc = img.shape
-    acc = np.zeros((h, w, nc), np.float32)
-    wsum = np.zeros((h, w), np.float32)
-    k["splat"](img, flow, weight, acc, wsum)
-    return acc, wsum
+    if out is None:
+        out = (np.zeros((h, w, nc), np.float32), np.zeros((h, w), np.float32))
+    k["splat"](img, flow, weight, out[0], out[1])
+    return out
+
+
+def compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
+    """Reference of the ``compose`` kernel: the (H, W, C) uint8 output frame.
+
+    ``acc / wsum`` where ``wsum >= eps``, the blend ``(1 - tau) i0 + tau i1`` in the holes;
+    then, outside ``keep``, where ``before`` is False a value further than
+    ``a (1 +- ratio) +- absolute`` from ``a = i0`` (any channel) becomes ``i0``, and likewise
+    with ``i1`` where ``after`` is False; rounded half up and clipped to [0, 255].
+    """
+    hole = wsum < eps
+    v = acc / np.where(hole, np.float32(1.0), wsum)[..., None]
+    v = np.where(hole[..., None], (1.0 - tau) * i0 + tau * i1, v).astype(np.float32)
+    for anchor, side in ((i0, before), (i1, after)):
+        lo = anchor * (1.0 - ratio) - absolute
+        hi = anchor * (1.0 + ratio) + absolute
+        bad = ((v < lo) | (v > hi)).any(axis=2) & ~side & ~keep
+        v = np.where(bad[..., None], anchor, v)
+    return np.clip(np.floor(v + 0.5), 0, 255).astype(np.uint8)
+
+
+def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
+    """The output frame from the splat sums and the event gating (see :func:`compose_numpy`).
+
+    Args:
+        acc: (H, W, C) float32 splat sums of both frames.
+        wsum: (H, W) float32 summed weights.
+        i0: frame 0, (H, W, C) float32.
+        i1: frame 1.
+        tau: normalised target time.
+        before: (H, W) bool, events before the target.
+        after: (H, W) bool, events after it.
+        keep: (H, W) bool, pixels never replaced.
+        ratio: relative tolerance.
+        absolute: absolute tolerance (levels).
+        eps: summed weight below which a pixel is a hole.
+
+    Returns:
+        (H, W, C) uint8.
+    """
+    k = None if os.environ.get("TETO_SPLAT_BACKEND", "auto") == "numpy" else load()
+    if k is None:
+        return compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps)
+    out = np.empty(acc.shape, np.uint8)
+    k["compose"](
+        acc,
+        wsum,
+        i0,
+        i1,
+        np.float32(tau),
+        before,
+        after,
+        keep,
+        np.float32(ratio),
+        np.float32(absolute),
+        np.float32(eps),
+        out,
+    )
+    return out

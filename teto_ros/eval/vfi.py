@@ -1,0 +1,282 @@
+"""Frame-interpolation metrics: PSNR, SSIM, LPIPS (local weights), and their averaging.
+
+- **PSNR** on [0, 1]: ``10 log10(1 / MSE)``, the MSE over all pixels and channels of one
+  frame (optionally a pixel mask); identical frames give ``inf`` (capped by ``max_db``).
+- **SSIM**: Wang et al. (2004) with an 11x11 Gaussian window (sigma 1.5), K1 = 0.01,
+  K2 = 0.03, data range 1, population (not sample) covariances, computed per channel on
+  RGB and averaged over channels, the map averaged over the interior (the 5 px border where
+  the window leaves the image is cropped). This is scikit-image's
+  ``structural_similarity(gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+  data_range=1, channel_axis=2)``, the variant most VFI papers report. ``channels="y"``
+  computes it on the BT.601 luma instead.
+- **LPIPS** (Zhang et al. 2018, v0.1, AlexNet): :class:`LPIPS` is written here (the ``lpips``
+  package needs torchvision); it loads the backbone from a local torchvision AlexNet state
+  dict (``alexnet-owt-7be5be79.pth`` layout, ``features.*``) and the linear heads from the
+  ``lpips`` package's ``weights/v0.1/alex.pth`` (``lin0.model.1.weight`` ...), strictly, and
+  refuses to run without them.
+
+Averaging (:func:`average`): ``per_sample`` (every frame counts once) or ``per_sequence``
+(the mean of each sequence's mean), as published protocols differ.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["MetricError", "psnr", "ssim", "average", "LPIPS"]
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+SSIM_K1, SSIM_K2 = 0.01, 0.03
+
+
+class MetricError(ValueError):
+    """Bad metric input (shapes, dtypes) or missing / wrong weights."""
+
+
+def _unit(img, what: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.dtype == np.uint8:
+        return a.astype(np.float64) / 255.0
+    if np.issubdtype(a.dtype, np.floating):
+        return a.astype(np.float64)
+    raise MetricError(f"{what}: expected uint8 or float images on [0, 1], got {a.dtype}")
+
+
+def _pair(a, b, what: str) -> tuple[np.ndarray, np.ndarray]:
+    x, y = _unit(a, what), _unit(b, what)
+    if x.shape != y.shape:
+        raise MetricError(f"{what}: image shapes differ: {x.shape} and {y.shape}")
+    if x.ndim == 2:
+        x, y = x[:, :, None], y[:, :, None]
+    if x.ndim != 3:
+        raise MetricError(f"{what}: expected (H, W) or (H, W, C) images, got {x.shape}")
+    return x, y
+
+
+def psnr(pred, target, mask=None, max_db: float = 100.0) -> float:
+    """PSNR (dB) of two frames on [0, 1] (uint8 frames are divided by 255).
+
+    Args:
+        pred: (H, W[, C]) uint8 or float frame.
+        target: the reference, same shape.
+        mask: optional (H, W) bool: only these pixels count.
+        max_db: the value for identical frames.
+
+    Returns:
+        The PSNR in dB.
+    """
+    x, y = _pair(pred, target, "psnr")
+    d = (x - y) ** 2
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        if m.shape != x.shape[:2]:
+            raise MetricError(
+                f"psnr: mask shape {m.shape} does not match the images {x.shape[:2]}"
+            )
+        if not m.any():
+            raise MetricError("psnr: the mask selects no pixel")
+        d = d[m]
+    mse = float(np.mean(d))
+    return max_db if mse <= 10.0 ** (-max_db / 10.0) else float(-10.0 * np.log10(mse))
+
+
+def ssim(pred, target, channels: str = "rgb") -> float:
+    """SSIM of two frames (the variant in the module docstring).
+
+    Args:
+        pred: (H, W[, 3]) uint8 or float frame on [0, 1].
+        target: the reference, same shape (at least 11x11).
+        channels: ``"rgb"`` (per channel, averaged) or ``"y"`` (BT.601 luma).
+
+    Returns:
+        The mean SSIM.
+    """
+    import cv2
+
+    x, y = _pair(pred, target, "ssim")
+    if channels == "y":
+        if x.shape[2] == 3:
+            w = np.array([0.299, 0.587, 0.114])
+            x, y = (x @ w)[:, :, None], (y @ w)[:, :, None]
+    elif channels != "rgb":
+        raise MetricError(f"ssim: channels must be 'rgb' or 'y', got {channels!r}")
+    h, w_ = x.shape[:2]
+    if min(h, w_) < SSIM_WINDOW:
+        raise MetricError(f"ssim: images of {w_}x{h} are smaller than the {SSIM_WINDOW}px window")
+    c1, c2 = SSIM_K1**2, SSIM_K2**2
+    k = (SSIM_WINDOW, SSIM_WINDOW)
+
+    def blur(a):
+        return cv2.GaussianBlur(a, k, SSIM_SIGMA, borderType=cv2.BORDER_REFLECT)
+
+    r = SSIM_WINDOW // 2
+    vals = []
+    for c in range(x.shape[2]):
+        a, b = x[:, :, c], y[:, :, c]
+        mx, my = blur(a), blur(b)
+        sxx = blur(a * a) - mx * mx
+        syy = blur(b * b) - my * my
+        sxy = blur(a * b) - mx * my
+        m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+        vals.append(float(m[r:-r, r:-r].mean()))
+    return float(np.mean(vals))
+
+
+def average(values, sequences=None, mode: str = "per_sample") -> float:
+    """Average per-frame metric values.
+
+    Args:
+        values: per-frame values.
+        sequences: the sequence id of each value (needed for ``per_sequence``).
+        mode: ``"per_sample"`` (plain mean) or ``"per_sequence"`` (mean of sequence means).
+
+    Returns:
+        The average (NaN for no values).
+    """
+    v = np.asarray(list(values), np.float64)
+    if v.size == 0:
+        return float("nan")
+    if mode == "per_sample":
+        return float(v.mean())
+    if mode != "per_sequence":
+        raise MetricError(f"average: mode must be 'per_sample' or 'per_sequence', got {mode!r}")
+    if sequences is None or len(sequences) != v.size:
+        raise MetricError("average: per_sequence needs one sequence id per value")
+    groups: dict = defaultdict(list)
+    for s, x in zip(sequences, v.tolist()):
+        groups[s].append(x)
+    return float(np.mean([np.mean(g) for g in groups.values()]))
+
+
+# ------------------------------------------------------------------------------ LPIPS
+
+_ALEX_CONVS = [  # (features index, in, out, kernel, stride, padding); ReLU after each
+    (0, 3, 64, 11, 4, 2),
+    (3, 64, 192, 5, 1, 2),
+    (6, 192, 384, 3, 1, 1),
+    (8, 384, 256, 3, 1, 1),
+    (10, 256, 256, 3, 1, 1),
+]
+_LPIPS_SHIFT = (-0.030, -0.088, -0.188)
+_LPIPS_SCALE = (0.458, 0.448, 0.450)
+
+
+def _load_state(path, what: str) -> dict:
+    import torch
+
+    if path is None or str(path) == "":
+        raise MetricError(
+            f"LPIPS: {what} weights are needed (a local file); none given. Nothing is downloaded."
+        )
+    p = Path(path)
+    if not p.is_file():
+        raise MetricError(f"LPIPS: {what} weights {p} not found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise MetricError(
+            f"LPIPS: cannot read {what} weights {p}: {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(state, dict):
+        raise MetricError(f"LPIPS: {p} holds a {type(state).__name__}, not a state dict")
+    return state
+
+
+def _check_keys(state: dict, want: dict, path) -> None:
+    missing = sorted(set(want) - set(state))
+    if missing:
+        raise MetricError(
+            f"LPIPS: {path} lacks key(s) {', '.join(missing[:6])}"
+            + (" ..." if len(missing) > 6 else "")
+        )
+    for k, shape in want.items():
+        if tuple(state[k].shape) != shape:
+            raise MetricError(
+                f"LPIPS: {path}: {k} has shape {tuple(state[k].shape)}, expected {shape}"
+            )
+
+
+class LPIPS:
+    """LPIPS v0.1 with the AlexNet backbone, from local weight files.
+
+    Args:
+        backbone: path of a torchvision AlexNet state dict (``features.N.weight/bias``; other
+            keys such as ``classifier.*`` are ignored).
+        heads: path of the ``lpips`` package's ``alex.pth`` (``linL.model.1.weight``,
+            shapes (1, C_L, 1, 1)).
+        device: torch device.
+    """
+
+    def __init__(self, backbone, heads, device: str = "cpu") -> None:
+        import torch
+
+        bb = _load_state(backbone, "AlexNet backbone")
+        want = {}
+        for idx, cin, cout, k, _, _ in _ALEX_CONVS:
+            want[f"features.{idx}.weight"] = (cout, cin, k, k)
+            want[f"features.{idx}.bias"] = (cout,)
+        _check_keys(bb, want, backbone)
+        hd = _load_state(heads, "LPIPS linear-head")
+        hwant = {f"lin{i}.model.1.weight": (1, c[2], 1, 1) for i, c in enumerate(_ALEX_CONVS)}
+        _check_keys(hd, hwant, heads)
+        extra = sorted(set(hd) - set(hwant))
+        if extra:
+            raise MetricError(f"LPIPS: {heads} has unexpected key(s) {', '.join(extra[:6])}")
+        self.device = torch.device(device)
+        self.convs = [
+            (
+                bb[f"features.{i}.weight"].float().to(self.device),
+                bb[f"features.{i}.bias"].float().to(self.device),
+                s,
+                p,
+            )
+            for i, _, _, _, s, p in _ALEX_CONVS
+        ]
+        self.heads = [
+            hd[f"lin{i}.model.1.weight"].float().to(self.device) for i in range(len(_ALEX_CONVS))
+        ]
+        self.shift = torch.tensor(_LPIPS_SHIFT, device=self.device).view(1, 3, 1, 1)
+        self.scale = torch.tensor(_LPIPS_SCALE, device=self.device).view(1, 3, 1, 1)
+
+    def _features(self, x):
+        import torch.nn.functional as F
+
+        feats = []
+        x = (x - self.shift) / self.scale
+        for j, (w, b, s, p) in enumerate(self.convs):
+            if j in (1, 2):  # max-pool 3/2 before conv2 and conv3 (torchvision AlexNet)
+                x = F.max_pool2d(x, 3, 2)
+            x = F.relu(F.conv2d(x, w, b, stride=s, padding=p))
+            feats.append(x)
+        return feats
+
+    def __call__(self, pred, target) -> float:
+        """LPIPS distance of two (H, W, 3) frames (uint8, or float on [0, 1])."""
+        import torch
+
+        x, y = _pair(pred, target, "lpips")
+        if x.shape[2] != 3:
+            raise MetricError(f"lpips: expects RGB frames, got {x.shape[2]} channel(s)")
+
+        def tens(a):
+            return (
+                torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
+                .float()
+                .to(self.device)
+                * 2.0
+                - 1.0
+            )
+
+        with torch.no_grad():
+            fx, fy = self._features(tens(x)), self._features(tens(y))
+            total = 0.0
+            for a, b, lin in zip(fx, fy, self.heads):
+                na = a / (a.pow(2).sum(1, keepdim=True).sqrt() + 1e-10)
+                nb = b / (b.pow(2).sum(1, keepdim=True).sqrt() + 1e-10)
+                d = torch.nn.functional.conv2d((na - nb) ** 2, lin)
+                total += float(d.mean())
+        return total
