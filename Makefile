@@ -4,13 +4,14 @@ ROOT  := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 PY    := $(ROOT)/.venv/bin/python
 ENV   := source $(ROOT)/install/teto_env.sh
 
-.PHONY: all setup demo test test-core clean help
+.PHONY: all setup demo demo-vfi test test-core clean help
 
 all: test
 
 help:
 	@echo "make setup  - venv + pinned deps + ROS 2 wheels + message packages + colcon build (idempotent)"
 	@echo "make demo   - set up, then run the demo (scripts/demo.sh)"
+	@echo "make demo-vfi - set up, then interpolate bags/sample x8 with its events: out/vfi_sample.{mcap,mp4}"
 	@echo "make test   - set up, then run the whole pytest suite with the ROS environment sourced"
 	@echo "make clean  - remove build/ install/ log/ (keeps .venv)"
 
@@ -19,6 +20,11 @@ setup:
 
 demo: setup
 	@$(ENV) && bash $(ROOT)/scripts/demo.sh
+
+# the sample bag's 5 Hz camera at 40 Hz from its events (splat backend), bag + side-by-side H.264
+demo-vfi: setup
+	@mkdir -p $(ROOT)/out && $(ENV) && cd $(ROOT) && teto interpolate bags/sample \
+		--out out/vfi_sample.mcap --factor 8 --video out/vfi_sample.mp4 --side-by-side
 
 # pytest exit 5 ("no tests collected") is not a failure of the suite here.
 test: setup

@@ -45,6 +45,7 @@ setup(
         "console_scripts": [
             "tracker_node = teto_ros.nodes.tracker_node:main",
             "bag_player = teto_ros.nodes.bag_player:main",
+            "interpolation_node = teto_ros.nodes.interpolation_node:main",
             "teto = teto_ros.cli:main",
         ],
     },

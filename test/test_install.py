@@ -122,6 +122,7 @@ def test_setup_py_declares_the_three_executables():
     assert console_scripts() == {
         "tracker_node": "teto_ros.nodes.tracker_node:main",
         "bag_player": "teto_ros.nodes.bag_player:main",
+        "interpolation_node": "teto_ros.nodes.interpolation_node:main",
         "teto": "teto_ros.cli:main",
     }
 

@@ -147,12 +147,14 @@ def run_interpolate(
     start_s: float | None = None,
     duration_s: float | None = None,
     progress: bool = True,
+    on_frame=None,
+    context_events: int = 20_000,
 ) -> dict[str, Any]:
     """Interpolate the images of ``bag`` and write ``out`` (and ``video``); returns a summary.
 
     Args:
         bag: input bag or dataset sequence.
-        out: output bag (``.mcap`` file or rosbag2 directory).
+        out: output bag (``.mcap`` file or rosbag2 directory); None: no bag.
         factor: K >= 1.
         video: optional .mp4 path (H.264).
         side_by_side: the video shows the input beside the output.
@@ -163,6 +165,9 @@ def run_interpolate(
         start_s: skip the images stamped less than this many seconds after the first one.
         duration_s: use the images within this many seconds after the start.
         progress: show a progress bar on stderr.
+        on_frame: optional ``callback(OutputFrame, encoding, frame_id)`` for every output
+            frame in order (``interpolation_node`` publishes them).
+        context_events: events awaited / kept beyond each interval's frames.
 
     Returns:
         The summary dictionary (counts, paths, timing, read report).
@@ -185,8 +190,10 @@ def run_interpolate(
         img_info, ev_info = pick_topics(reader, images_topic, events_topic)
         interp = make_interpolator(backend, **(backend_options or {}))
         decoder = StreamDecoder()
-        pipe = InterpolationPipeline(interp, factor, to_sensor=decoder.timesync.to_sensor)
-        obag = OutputBag(out)
+        pipe = InterpolationPipeline(interp, factor, to_sensor=decoder.timesync.to_sensor,
+                                     context_events=context_events)
+        obag = OutputBag(out) if out is not None else None
+        n_out = 0
         writer = None
         encoding = None
         frame_id = ""
@@ -212,9 +219,13 @@ def run_interpolate(
         pending: list = []  # video frames held until the frame rate is known
 
         def emit(frames) -> None:
-            nonlocal writer, last_input
+            nonlocal writer, last_input, n_out
             for f in frames:
-                obag.write(f.image, encoding, f.stamp_ns, frame_id)
+                n_out += 1
+                if obag is not None:
+                    obag.write(f.image, encoding, f.stamp_ns, frame_id)
+                if on_frame is not None:
+                    on_frame(f, encoding, frame_id)
                 if video is None:
                     continue
                 pending.append(f)
@@ -275,10 +286,11 @@ def run_interpolate(
             emit(pipe.finish())
             interp_s += time.perf_counter() - c
             read = reader.read_report(read_counts)
-            out_path = obag.close()
+            out_path = obag.close() if obag is not None else None
             video_path = writer.close() if writer is not None else None
         except BaseException:
-            obag.abort()
+            if obag is not None:
+                obag.abort()
             if writer is not None:
                 writer.abort()
             raise
@@ -287,10 +299,10 @@ def run_interpolate(
                 bar.close()
             interp.close()
     wall = time.perf_counter() - wall0
-    new = obag.count - n_in
+    new = n_out - n_in
     return {
         "bag": str(bag),
-        "out": str(out_path),
+        "out": str(out_path) if out_path else None,
         "video": str(video_path) if video_path else None,
         "image_topic": img_info.name,
         "event_topic": ev_info.name,
@@ -298,7 +310,7 @@ def run_interpolate(
         "backend": backend,
         "factor": int(factor),
         "input_frames": n_in,
-        "output_frames": obag.count,
+        "output_frames": n_out,
         "new_frames": new,
         "intervals": pipe.intervals_done,
         "events_in": int(decoder.events_total),

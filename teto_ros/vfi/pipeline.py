@@ -23,14 +23,32 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.vfi.base import Interpolator, Interval, VfiError
 
-__all__ = ["OutputFrame", "InterpolationPipeline"]
+__all__ = ["OutputFrame", "InterpolationPipeline", "NODE_PARAMS"]
+
+# interpolation_node's parameters (ROS-free, so config/interpolation.yaml is checked without ROS):
+# name -> (default, description)
+NODE_PARAMS: dict[str, tuple[Any, str]] = {
+    "bag": ("", "offline mode: the bag to read (empty: live mode)"),
+    "out_bag": ("", "offline mode: also write the frames to this bag (.mcap file or directory)"),
+    "video": ("", "offline mode: also write the frames as H.264 MP4 (empty: none)"),
+    "side_by_side": (False, "video: the input beside the interpolated frames"),
+    "factor": (4, "K: output frames per input frame interval (1..64)"),
+    "backend": ("splat", "interpolation backend: splat, blend, frame_flow, nearest, diffusion"),
+    "backend_options": ("{}", "backend options as a JSON object"),
+    "image_topic": ("/camera/image_raw", "input images (live; offline when the bag has several)"),
+    "event_topic": ("/event_camera/events", "input events (live; offline when several)"),
+    "event_type": ("event_camera_msgs/msg/EventPacket", "live event message type"),
+    "frame_id": ("", "frame_id of the outputs (empty: the input images')"),
+    "max_pending": (4, "live: images waiting for interpolation before the oldest is dropped"),
+    "diagnostics_period_s": (1.0, "period of /diagnostics (s)"),
+}
 
 
 @dataclass
