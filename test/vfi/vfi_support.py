@@ -44,21 +44,9 @@ def occlusion_scene(width=W, height=H) -> Scene:
 
 def interval_of(res, i: int = 1) -> Interval:
     """The interval between frames i and i + 1 of a simulation, with context events."""
-    ev, ft = res.events, res.frame_times_ns
-    t0, t1 = int(ft[i]), int(ft[i + 1])
-    t = ev["t"]
-    a, b = np.searchsorted(t, t0, side="left"), np.searchsorted(t, t1, side="right")
-    return Interval(
-        res.frames[i],
-        res.frames[i + 1],
-        t0,
-        t1,
-        ev[a:b],
-        res.gt.width,
-        res.gt.height,
-        events_before=ev[:a],
-        events_after=ev[b:],
-    )
+    from teto_ros.bench.vfi import sim_intervals
+
+    return sim_intervals(res)[i]
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:

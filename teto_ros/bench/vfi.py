@@ -30,7 +30,9 @@ SCENES = {
 }
 
 
-def _intervals(res):
+def sim_intervals(res, context: int = 20_000) -> list:
+    """The intervals between consecutive frames of a simulation, with ``context`` events on
+    each side (:class:`~teto_ros.vfi.base.Interval`)."""
     from teto_ros.vfi.base import Interval
 
     ev, ft = res.events, res.frame_times_ns
@@ -48,8 +50,8 @@ def _intervals(res):
                 ev[a:b],
                 res.gt.width,
                 res.gt.height,
-                events_before=ev[max(0, a - 20_000) : a],
-                events_after=ev[b : b + 20_000],
+                events_before=ev[max(0, a - context) : a],
+                events_after=ev[b : b + context],
             )
         )
     return out
@@ -73,7 +75,7 @@ def quality(width: int, height: int, duration: float, frame_rate: float, factors
     for sname, spec in SCENES.items():
         res = _simulate(spec, width, height, duration, frame_rate)
         ren = Renderer(res.gt.scene)
-        ivs = _intervals(res)
+        ivs = sim_intervals(res)
         sc = {
             "events": int(res.events.size),
             "frames": len(res.frame_times_ns),
@@ -112,7 +114,7 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
     from teto_ros.vfi.base import make_interpolator, target_times
 
     res = _simulate(SCENES["ego_objects_fast"], width, height, 0.1, 20.0)
-    ivs = _intervals(res)
+    ivs = sim_intervals(res)
     out = {
         "size": f"{width}x{height}",
         "factor": factor,
@@ -121,13 +123,14 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
     for m in ("splat", "frame_flow", "blend"):
         interp = make_interpolator(m)
         interp.interpolate(ivs[0], target_times(ivs[0].t0_ns, ivs[0].t1_ns, factor))  # warm up
-        best = None
+        best = best_cpu = None
         stages = None
         for _ in range(max(1, repeats)):
-            c = time.perf_counter()
+            c, p = time.perf_counter(), time.process_time()
             for iv in ivs:
                 interp.interpolate(iv, target_times(iv.t0_ns, iv.t1_ns, factor))
-            dt = time.perf_counter() - c
+            dt, dp = time.perf_counter() - c, time.process_time() - p
+            best_cpu = dp if best_cpu is None else min(best_cpu, dp)
             if best is None or dt < best:
                 best = dt
                 stages = dict(getattr(interp, "last_timing", {}) or {})
@@ -135,6 +138,9 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
         out[m] = {
             "new_frames_per_s": round(n / best, 2),
             "ms_per_interval": round(1e3 * best / len(ivs), 1),
+            # CPU seconds of this process (all threads): on a shared, overloaded machine the
+            # wall time measures the neighbours as much as the code
+            "new_frames_per_cpu_s": round(n / best_cpu, 2),
         }
         if stages:
             out[m]["last_interval_stages_ms"] = {k: round(1e3 * v, 1) for k, v in stages.items()}
@@ -150,15 +156,16 @@ def run(args) -> int:
     factors = [int(f) for f in args.factors.split(",")]
     wall = time.perf_counter()
     result = {"bench": "vfi", "host": host_info()}
-    result["quality"] = {
-        "size": f"{w}x{h}",
-        "duration_s": args.duration,
-        "frame_rate_hz": args.frame_rate,
-        "moving": "ground-truth independently-moving objects at each target (SSIM: their "
-        "bounding box)",
-        "ssim": "11x11 Gaussian sigma 1.5, RGB channels averaged (skimage gaussian_weights)",
-        "scenes": quality(w, h, args.duration, args.frame_rate, factors),
-    }
+    if not args.no_quality:
+        result["quality"] = {
+            "size": f"{w}x{h}",
+            "duration_s": args.duration,
+            "frame_rate_hz": args.frame_rate,
+            "moving": "ground-truth independently-moving objects at each target (SSIM: their "
+            "bounding box)",
+            "ssim": "11x11 Gaussian sigma 1.5, RGB channels averaged (skimage gaussian_weights)",
+            "scenes": quality(w, h, args.duration, args.frame_rate, factors),
+        }
     if not args.no_speed:
         result["speed"] = speed(sw, sh, max(factors), args.repeats)
     result["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
@@ -180,4 +187,5 @@ def register(subparsers) -> None:
     p.add_argument("--speed-size", default="970x625", help="WIDTHxHEIGHT of the speed run")
     p.add_argument("--repeats", type=int, default=2, help="timed repeats (best kept)")
     p.add_argument("--no-speed", action="store_true", help="skip the speed run")
+    p.add_argument("--no-quality", action="store_true", help="skip the quality runs")
     p.set_defaults(func=run)

@@ -15,14 +15,13 @@ sequence (:func:`teto_ros.datasets.open_source`).
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from teto_ros.commands import partial
+from teto_ros.commands.track import _OutputBag
 from teto_ros.vfi.base import VfiError
 
 OUTPUT_TOPIC = "/interpolation_node/image"
@@ -85,15 +84,16 @@ def pick_topics(reader, images_topic: str | None, events_topic: str | None):
     return img, ev
 
 
-class OutputBag:
+class OutputBag(_OutputBag):
     """The output bag: one Image topic; a ``.mcap`` target becomes a single file (atomic).
+    ``close`` / ``abort`` are ``teto track``'s.
 
     Args:
         out: ``NAME.mcap`` or a rosbag2 directory.
         topic: the image topic to write.
     """
 
-    def __init__(self, out, topic: str = OUTPUT_TOPIC) -> None:
+    def __init__(self, out, topic: str = OUTPUT_TOPIC) -> None:  # noqa: D107
         from teto_ros.io.atomic import make_temp_dir
         from teto_ros.io.bags import BagWriter
 
@@ -105,33 +105,18 @@ class OutputBag:
         target = self._tmp / "bag" if self.single else self.out
         self.writer = BagWriter(target, storage="mcap", overwrite=not self.single)
         self.topic = topic
+        self.topics = {}
         self.writer.add_topic(topic, IMAGE_TYPE, qos="reliable")
         self.count = 0
 
-    def write(self, image, encoding: str, stamp_ns: int, frame_id: str) -> None:
+    def write_image(self, image, encoding: str, stamp_ns: int, frame_id: str) -> None:
         """Write one frame as ``sensor_msgs/Image`` stamped (and logged) at ``stamp_ns``."""
         from teto_ros.io.msgs import image as image_msg
 
-        msg = image_msg(
-            image, encoding, stamp_ns=int(stamp_ns), frame_id=frame_id, store=self.writer.typestore
-        )
-        self.writer.write(self.topic, max(int(stamp_ns), 0), msg)
+        msg = image_msg(image, encoding, stamp_ns=int(stamp_ns), frame_id=frame_id,
+                        store=self.writer.typestore)
+        self.write(self.topic, int(stamp_ns), msg)
         self.count += 1
-
-    def close(self) -> Path:
-        """Finish the bag and move it into place."""
-        path = self.writer.close()
-        if self.single:
-            files = list(Path(path).glob("*.mcap"))
-            os.replace(files[0], self.out)
-            shutil.rmtree(self._tmp, ignore_errors=True)
-        return self.out
-
-    def abort(self) -> None:
-        """Drop what was written."""
-        self.writer.abort()
-        if self._tmp is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
 
 
 def run_interpolate(
@@ -223,7 +208,7 @@ def run_interpolate(
             for f in frames:
                 n_out += 1
                 if obag is not None:
-                    obag.write(f.image, encoding, f.stamp_ns, frame_id)
+                    obag.write_image(f.image, encoding, f.stamp_ns, frame_id)
                 if on_frame is not None:
                     on_frame(f, encoding, frame_id)
                 if video is None:
