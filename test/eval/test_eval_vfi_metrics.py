@@ -134,3 +134,42 @@ def test_lpips_refuses_without_or_with_wrong_weights(tmp_path):
     torch.save(bb, tmp_path / "badbb.pth")
     with pytest.raises(MetricError, match=r"features.3.weight has shape \(10, 64, 5, 5\)"):
         LPIPS(tmp_path / "badbb.pth", tmp_path / "alex.pth")
+
+
+def test_fid_from_stats_known_answer():
+    from teto_ros.eval.vfi import fid_from_stats
+
+    assert fid_from_stats([0, 0], np.eye(2), [1, 0], np.eye(2)) == pytest.approx(1.0)
+    # S1 = I, S2 = 4 I: Tr(I + 4I - 2 * 2I) = 2 * (1 + 4 - 4) = 2
+    assert fid_from_stats([0, 0], np.eye(2), [0, 0], 4 * np.eye(2)) == pytest.approx(2.0)
+
+
+def test_fid_loads_the_inception_layout_and_refuses_without(tmp_path):
+    from teto_ros.eval.vfi import FID, _inception_modules
+
+    torch.manual_seed(0)
+    net = _inception_modules()()
+    for m in net.modules():  # non-trivial BN statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    state = dict(net.state_dict())
+    state["fc.weight"], state["fc.bias"] = torch.zeros(1008, 2048), torch.zeros(1008)
+    assert (
+        "Mixed_7c.branch3x3dbl_3b.conv.weight" in state and "Conv2d_1a_3x3.bn.running_var" in state
+    )
+    torch.save(state, tmp_path / "inception.pth")
+    fid = FID(tmp_path / "inception.pth")
+    loaded = fid.model.state_dict()
+    for k, v in net.state_dict().items():  # every tensor in place (strict layout)
+        assert torch.equal(loaded[k], v), k
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (40, 48, 3)).astype(np.uint8) for _ in range(2)]
+    f = fid.features(frames)
+    assert f.shape == (2, 2048) and np.isfinite(f).all() and (f >= 0).all()  # after ReLU + pool
+    with pytest.raises(MetricError, match="Inception weights are needed"):
+        FID(None)
+    del state["Mixed_6b.branch1x1.conv.weight"]
+    torch.save(state, tmp_path / "bad.pth")
+    with pytest.raises(MetricError, match="missing .*Mixed_6b.branch1x1.conv.weight"):
+        FID(tmp_path / "bad.pth")

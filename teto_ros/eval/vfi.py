@@ -15,6 +15,10 @@
   ``lpips`` package's ``weights/v0.1/alex.pth`` (``lin0.model.1.weight`` ...), strictly, and
   refuses to run without them.
 
+- **FID** (:class:`FID`): pytorch-fid's Inception-v3 variant (written here), weights from a
+  local ``pt_inception-2015-12-05-6726825d.pth``, 2048-d pool features of frames resized to
+  299x299 (bilinear), Fréchet distance of their Gaussians.
+
 Averaging (:func:`average`): ``per_sample`` (every frame counts once) or ``per_sequence``
 (the mean of each sequence's mean), as published protocols differ.
 """
@@ -26,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MetricError", "psnr", "ssim", "average", "LPIPS"]
+__all__ = ["MetricError", "psnr", "ssim", "average", "LPIPS", "FID", "fid_from_stats"]
 
 SSIM_WINDOW = 11
 SSIM_SIGMA = 1.5
@@ -280,3 +284,240 @@ class LPIPS:
                 d = torch.nn.functional.conv2d((na - nb) ** 2, lin)
                 total += float(d.mean())
         return total
+
+
+# ------------------------------------------------------------------------------ FID
+
+
+def _inception_modules():
+    """The FID Inception-v3 (pytorch-fid's ``FIDInceptionA/C/E`` variant of torchvision's
+    Inception v3), as torch modules named like the ``pt_inception-2015-12-05`` weight file."""
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    class Conv(nn.Module):  # BasicConv2d: conv (no bias) + BN (eps 1e-3) + ReLU
+        def __init__(self, cin, cout, **kw):
+            super().__init__()
+            self.conv = nn.Conv2d(cin, cout, bias=False, **kw)
+            self.bn = nn.BatchNorm2d(cout, eps=0.001)
+
+        def forward(self, x):
+            return F.relu(self.bn(self.conv(x)))
+
+    def avg(x):
+        return F.avg_pool2d(x, 3, 1, 1, count_include_pad=False)
+
+    class A(nn.Module):
+        def __init__(self, cin, pool):
+            super().__init__()
+            self.branch1x1 = Conv(cin, 64, kernel_size=1)
+            self.branch5x5_1 = Conv(cin, 48, kernel_size=1)
+            self.branch5x5_2 = Conv(48, 64, kernel_size=5, padding=2)
+            self.branch3x3dbl_1 = Conv(cin, 64, kernel_size=1)
+            self.branch3x3dbl_2 = Conv(64, 96, kernel_size=3, padding=1)
+            self.branch3x3dbl_3 = Conv(96, 96, kernel_size=3, padding=1)
+            self.branch_pool = Conv(cin, pool, kernel_size=1)
+
+        def forward(self, x):
+            b5 = self.branch5x5_2(self.branch5x5_1(x))
+            bd = self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x)))
+            return torch.cat([self.branch1x1(x), b5, bd, self.branch_pool(avg(x))], 1)
+
+    class B(nn.Module):
+        def __init__(self, cin):
+            super().__init__()
+            self.branch3x3 = Conv(cin, 384, kernel_size=3, stride=2)
+            self.branch3x3dbl_1 = Conv(cin, 64, kernel_size=1)
+            self.branch3x3dbl_2 = Conv(64, 96, kernel_size=3, padding=1)
+            self.branch3x3dbl_3 = Conv(96, 96, kernel_size=3, stride=2)
+
+        def forward(self, x):
+            bd = self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x)))
+            return torch.cat([self.branch3x3(x), bd, F.max_pool2d(x, 3, 2)], 1)
+
+    class C(nn.Module):
+        def __init__(self, cin, c7):
+            super().__init__()
+            self.branch1x1 = Conv(cin, 192, kernel_size=1)
+            self.branch7x7_1 = Conv(cin, c7, kernel_size=1)
+            self.branch7x7_2 = Conv(c7, c7, kernel_size=(1, 7), padding=(0, 3))
+            self.branch7x7_3 = Conv(c7, 192, kernel_size=(7, 1), padding=(3, 0))
+            self.branch7x7dbl_1 = Conv(cin, c7, kernel_size=1)
+            self.branch7x7dbl_2 = Conv(c7, c7, kernel_size=(7, 1), padding=(3, 0))
+            self.branch7x7dbl_3 = Conv(c7, c7, kernel_size=(1, 7), padding=(0, 3))
+            self.branch7x7dbl_4 = Conv(c7, c7, kernel_size=(7, 1), padding=(3, 0))
+            self.branch7x7dbl_5 = Conv(c7, 192, kernel_size=(1, 7), padding=(0, 3))
+            self.branch_pool = Conv(cin, 192, kernel_size=1)
+
+        def forward(self, x):
+            b7 = self.branch7x7_3(self.branch7x7_2(self.branch7x7_1(x)))
+            bd = x
+            for i in range(1, 6):
+                bd = getattr(self, f"branch7x7dbl_{i}")(bd)
+            return torch.cat([self.branch1x1(x), b7, bd, self.branch_pool(avg(x))], 1)
+
+    class D(nn.Module):
+        def __init__(self, cin):
+            super().__init__()
+            self.branch3x3_1 = Conv(cin, 192, kernel_size=1)
+            self.branch3x3_2 = Conv(192, 320, kernel_size=3, stride=2)
+            self.branch7x7x3_1 = Conv(cin, 192, kernel_size=1)
+            self.branch7x7x3_2 = Conv(192, 192, kernel_size=(1, 7), padding=(0, 3))
+            self.branch7x7x3_3 = Conv(192, 192, kernel_size=(7, 1), padding=(3, 0))
+            self.branch7x7x3_4 = Conv(192, 192, kernel_size=3, stride=2)
+
+        def forward(self, x):
+            b3 = self.branch3x3_2(self.branch3x3_1(x))
+            b7 = x
+            for i in range(1, 5):
+                b7 = getattr(self, f"branch7x7x3_{i}")(b7)
+            return torch.cat([b3, b7, F.max_pool2d(x, 3, 2)], 1)
+
+    class E(nn.Module):
+        def __init__(self, cin, max_pool):
+            super().__init__()
+            self.max_pool = max_pool  # FIDInceptionE_2 (Mixed_7c) pools with max, E_1 with avg
+            self.branch1x1 = Conv(cin, 320, kernel_size=1)
+            self.branch3x3_1 = Conv(cin, 384, kernel_size=1)
+            self.branch3x3_2a = Conv(384, 384, kernel_size=(1, 3), padding=(0, 1))
+            self.branch3x3_2b = Conv(384, 384, kernel_size=(3, 1), padding=(1, 0))
+            self.branch3x3dbl_1 = Conv(cin, 448, kernel_size=1)
+            self.branch3x3dbl_2 = Conv(448, 384, kernel_size=3, padding=1)
+            self.branch3x3dbl_3a = Conv(384, 384, kernel_size=(1, 3), padding=(0, 1))
+            self.branch3x3dbl_3b = Conv(384, 384, kernel_size=(3, 1), padding=(1, 0))
+            self.branch_pool = Conv(cin, 192, kernel_size=1)
+
+        def forward(self, x):
+            b3 = self.branch3x3_1(x)
+            b3 = torch.cat([self.branch3x3_2a(b3), self.branch3x3_2b(b3)], 1)
+            bd = self.branch3x3dbl_2(self.branch3x3dbl_1(x))
+            bd = torch.cat([self.branch3x3dbl_3a(bd), self.branch3x3dbl_3b(bd)], 1)
+            p = F.max_pool2d(x, 3, 1, 1) if self.max_pool else avg(x)
+            return torch.cat([self.branch1x1(x), b3, bd, self.branch_pool(p)], 1)
+
+    class FIDInception(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.Conv2d_1a_3x3 = Conv(3, 32, kernel_size=3, stride=2)
+            self.Conv2d_2a_3x3 = Conv(32, 32, kernel_size=3)
+            self.Conv2d_2b_3x3 = Conv(32, 64, kernel_size=3, padding=1)
+            self.Conv2d_3b_1x1 = Conv(64, 80, kernel_size=1)
+            self.Conv2d_4a_3x3 = Conv(80, 192, kernel_size=3)
+            self.Mixed_5b, self.Mixed_5c, self.Mixed_5d = A(192, 32), A(256, 64), A(288, 64)
+            self.Mixed_6a = B(288)
+            self.Mixed_6b, self.Mixed_6c = C(768, 128), C(768, 160)
+            self.Mixed_6d, self.Mixed_6e = C(768, 160), C(768, 192)
+            self.Mixed_7a = D(768)
+            self.Mixed_7b, self.Mixed_7c = E(1280, False), E(2048, True)
+
+        def forward(self, x):  # x: B,3,H,W on [0, 1] -> B,2048 pool features
+            x = F.interpolate(x, size=(299, 299), mode="bilinear", align_corners=False)
+            x = 2.0 * x - 1.0
+            x = self.Conv2d_2b_3x3(self.Conv2d_2a_3x3(self.Conv2d_1a_3x3(x)))
+            x = F.max_pool2d(x, 3, 2)
+            x = F.max_pool2d(self.Conv2d_4a_3x3(self.Conv2d_3b_1x1(x)), 3, 2)
+            for name in ("5b", "5c", "5d", "6a", "6b", "6c", "6d", "6e", "7a", "7b", "7c"):
+                x = getattr(self, f"Mixed_{name}")(x)
+            return F.adaptive_avg_pool2d(x, 1).flatten(1)
+
+    return FIDInception
+
+
+def fid_from_stats(mu1, sigma1, mu2, sigma2) -> float:
+    """Fréchet distance of two Gaussians: ``|mu1 - mu2|^2 + Tr(S1 + S2 - 2 (S1 S2)^1/2)``.
+
+    Args:
+        mu1: (D,) mean of the first set's features.
+        sigma1: (D, D) covariance.
+        mu2: second mean.
+        sigma2: second covariance.
+
+    Returns:
+        The distance.
+    """
+    from scipy import linalg
+
+    mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
+    s1, s2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
+    covmean, _ = linalg.sqrtm(s1 @ s2, disp=False)
+    if not np.isfinite(covmean).all():  # singular product: offset the diagonals (pytorch-fid)
+        off = np.eye(s1.shape[0]) * 1e-6
+        covmean = linalg.sqrtm((s1 + off) @ (s2 + off))
+    covmean = np.real(covmean)
+    d = mu1 - mu2
+    return float(d @ d + np.trace(s1) + np.trace(s2) - 2.0 * np.trace(covmean))
+
+
+class FID:
+    """FID with the pytorch-fid Inception-v3 weights from a local file.
+
+    Args:
+        weights: path of ``pt_inception-2015-12-05-6726825d.pth`` (the pytorch-fid file;
+            its ``fc.*`` classifier keys are ignored); loaded strictly with
+            ``weights_only=True``. Nothing is downloaded.
+        device: torch device.
+    """
+
+    def __init__(self, weights, device: str = "cpu") -> None:
+        import torch
+
+        if weights is None or str(weights) == "":
+            raise MetricError(
+                "FID: Inception weights are needed (a local file, pytorch-fid's "
+                "pt_inception-2015-12-05-6726825d.pth); none given. Nothing is "
+                "downloaded."
+            )
+        p = Path(weights)
+        if not p.is_file():
+            raise MetricError(f"FID: Inception weights {p} not found")
+        try:
+            state = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise MetricError(f"FID: cannot read {p}: {type(exc).__name__}: {exc}") from None
+        state = {
+            k: v
+            for k, v in state.items()
+            if not k.startswith(("fc.", "AuxLogits.")) and not k.endswith("num_batches_tracked")
+        }
+        self.model = _inception_modules()()
+        want = {k for k in self.model.state_dict() if not k.endswith("num_batches_tracked")}
+        missing, extra = sorted(want - set(state)), sorted(set(state) - want)
+        if missing or extra:
+            raise MetricError(
+                f"FID: {p} does not hold the FID Inception: missing "
+                f"{missing[:4]}, unexpected {extra[:4]}"
+            )
+        for k in want:
+            if tuple(state[k].shape) != tuple(self.model.state_dict()[k].shape):
+                raise MetricError(
+                    f"FID: {p}: {k} has shape {tuple(state[k].shape)}, expected "
+                    f"{tuple(self.model.state_dict()[k].shape)}"
+                )
+        self.model.load_state_dict(state, strict=False)
+        self.device = torch.device(device)
+        self.model.eval().to(self.device)
+
+    def features(self, frames, batch: int = 8) -> np.ndarray:
+        """(N, 2048) pool features of (H, W, 3) frames (uint8 or float on [0, 1])."""
+        import torch
+
+        out = []
+        frames = list(frames)
+        with torch.no_grad():
+            for i in range(0, len(frames), batch):
+                x = np.stack([_unit(f, "fid") for f in frames[i : i + batch]])
+                if x.ndim != 4 or x.shape[3] != 3:
+                    raise MetricError(f"fid: expects (H, W, 3) frames, got {x.shape[1:]}")
+                t = torch.from_numpy(x.transpose(0, 3, 1, 2)).float().to(self.device)
+                out.append(self.model(t).cpu().numpy())
+        return np.concatenate(out).astype(np.float64)
+
+    def __call__(self, frames_a, frames_b) -> float:
+        """FID between two sets of frames (at least two each)."""
+        fa, fb = self.features(frames_a), self.features(frames_b)
+        if fa.shape[0] < 2 or fb.shape[0] < 2:
+            raise MetricError("fid: needs at least two frames per set")
+        return fid_from_stats(
+            fa.mean(0), np.cov(fa, rowvar=False), fb.mean(0), np.cov(fb, rowvar=False)
+        )
