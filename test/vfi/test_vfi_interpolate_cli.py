@@ -7,8 +7,9 @@ import pytest
 
 from teto_ros.cli import main
 from teto_ros.commands.interpolate import OUTPUT_TOPIC, run_interpolate
+from teto_ros.contract.messages import image_to_array
 from teto_ros.io.bags import BagWriter, open_bag
-from teto_ros.io.msgs import event_packet, image, image_to_numpy
+from teto_ros.io.msgs import event_packet, image
 from teto_ros.sim.record import DEFAULT_EPOCH_NS, make_evt3_encoder, write_sim_bag
 
 
@@ -44,7 +45,7 @@ def test_output_bag_layout_stamps_and_video(sim_bag, translating_sim, tmp_path):
     for j in range(3):  # every input frame unchanged at its own stamp
         m = msgs[4 * j][1]
         assert m.encoding == "rgb8" and m.header.frame_id == "camera"
-        np.testing.assert_array_equal(image_to_numpy(m), translating_sim.frames[j])
+        np.testing.assert_array_equal(image_to_array(m), translating_sim.frames[j])
     import av
 
     with av.open(str(video)) as c:

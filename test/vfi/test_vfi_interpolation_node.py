@@ -12,17 +12,18 @@ pytest.importorskip(
     "rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)"
 )
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
+pytestmark = pytest.mark.ros  # runs rclpy nodes
 
 from teto_ros.commands.interpolate import run_interpolate  # noqa: E402
+from teto_ros.contract.messages import image_to_array  # noqa: E402
 from teto_ros.io.bags import open_bag  # noqa: E402
-from teto_ros.io.msgs import image_to_numpy  # noqa: E402
 from teto_ros.sim.record import write_sim_bag  # noqa: E402
 
 
 def _frames(path):
     with open_bag(path) as r:
         return [
-            (int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec), image_to_numpy(m))
+            (int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec), image_to_array(m))
             for _, _, _, m in r.messages()
         ]
 
@@ -58,7 +59,8 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from teto_ros.nodes import conversions as cv
+    from teto_ros.contract import messages as cv
+    from teto_ros.contract.stamps import stamp_to_ns
     from teto_ros.nodes.interpolation_node import InterpolationNode, _image_qos
     from teto_ros.nodes.tracker_node import event_qos
     from teto_ros.sim.record import make_evt3_encoder
@@ -90,7 +92,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         src.create_subscription(
             f.cls("sensor_msgs/msg/Image"),
             "/vfi_live_test/interpolation_node/image",
-            lambda m: got.append(cv.stamp_to_ns(m.header.stamp)),
+            lambda m: got.append(stamp_to_ns(m.header.stamp)),
             _image_qos(),
         )
         ex = SingleThreadedExecutor()

@@ -157,9 +157,9 @@ def run_interpolate(
     Returns:
         The summary dictionary (counts, paths, timing, read report).
     """
+    from teto_ros.contract.messages import image_to_array
     from teto_ros.datasets import open_source
     from teto_ros.events.codecs import StreamDecoder
-    from teto_ros.io.msgs import image_to_numpy
     from teto_ros.vfi.base import make_interpolator
     from teto_ros.vfi.flow import default_window_events
     from teto_ros.vfi.pipeline import InterpolationPipeline
@@ -256,7 +256,7 @@ def run_interpolate(
                             f"{reader.path}: {tname} image {n_in} has encoding "
                             f"{msg.encoding!r}, the first had {encoding!r}"
                         )
-                    emit(pipe.push_frame(image_to_numpy(msg), stamp, where=f"{tname} "))
+                    emit(pipe.push_frame(image_to_array(msg), stamp, where=f"{tname} "))
                     stamps.append(stamp)
                     n_in += 1
                 c = time.perf_counter()

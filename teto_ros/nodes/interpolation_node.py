@@ -31,7 +31,9 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from teto_ros.nodes import conversions as cv
+from teto_ros.contract import diagnostics as diag
+from teto_ros.contract import messages as msgs
+from teto_ros.contract.stamps import stamp_to_ns
 from teto_ros.nodes.runner import run_node
 from teto_ros.vfi.pipeline import NODE_PARAMS as PARAMS
 
@@ -66,7 +68,7 @@ class InterpolationNode(Node):
             raise VfiError(f"interpolation_node: backend_options is not JSON: {exc}") from None
         if not isinstance(self.options, dict):
             raise VfiError("interpolation_node: backend_options must be a JSON object")
-        self.factory = cv.RclpyFactory()
+        self.factory = msgs.RclpyFactory()
         self.pub = self.create_publisher(
             self.factory.cls("sensor_msgs/msg/Image"), "~/image", _image_qos()
         )
@@ -99,8 +101,8 @@ class InterpolationNode(Node):
     def _publish(self, frame, encoding: str, frame_id: str) -> None:
         fid = self.p["frame_id"] or frame_id
         self.pub.publish(
-            cv.make_image(
-                self.factory, cv.image_fields(frame.image, encoding), frame.stamp_ns, fid
+            msgs.make_image(
+                self.factory, msgs.image_fields(frame.image, encoding), frame.stamp_ns, fid
             )
         )
         self.stats["frames_out"] += 1
@@ -150,8 +152,9 @@ class InterpolationNode(Node):
 
     # ------------------------------------------------------------------ live
     def _setup_live(self) -> None:
+        from teto_ros.contract.topics import EVENT_TYPES
         from teto_ros.events.codecs import StreamDecoder
-        from teto_ros.nodes.tracker_node import EVENT_TYPES, event_qos
+        from teto_ros.nodes.tracker_node import event_qos
         from teto_ros.vfi.base import VfiError, make_interpolator
         from teto_ros.vfi.pipeline import InterpolationPipeline
 
@@ -211,13 +214,13 @@ class InterpolationNode(Node):
             try:
                 if msg.encoding not in ("rgb8", "bgr8", "mono8"):
                     raise ValueError(f"image encoding {msg.encoding!r} is not rgb8, bgr8 or mono8")
-                img = cv.image_to_array(msg)
+                img = msgs.image_to_array(msg)
                 to_rgb(img, msg.encoding)
                 if self._encoding is None:
                     self._encoding, self._frame_id = msg.encoding, str(msg.header.frame_id)
                 c = time.perf_counter()
                 with self._lock:
-                    out = self.pipe.push_frame(img, cv.stamp_to_ns(msg.header.stamp))
+                    out = self.pipe.push_frame(img, stamp_to_ns(msg.header.stamp))
                     out += self.pipe.process_ready()
                 if len(out) > 1:
                     self.latency.append(time.perf_counter() - c)
@@ -247,12 +250,12 @@ class InterpolationNode(Node):
     def diagnostics_values(self) -> tuple[int, str, list[tuple[str, Any]]]:
         """(level, message, key/values) of the node's diagnostic status."""
         lat = np.asarray(self.latency) * 1e3 if self.latency else None
-        level, msg = cv.DIAG_OK, "ok"
+        level, msg = diag.DIAG_OK, "ok"
         if self.stats["faults"] or self.stats["dropped_images"]:
-            level = cv.DIAG_WARN
+            level = diag.DIAG_WARN
             msg = f"{self.stats['faults']} faults, {self.stats['dropped_images']} images dropped"
         if self.last_error and self.rc:
-            level, msg = cv.DIAG_ERROR, self.last_error
+            level, msg = diag.DIAG_ERROR, self.last_error
         vals = [(k, v) for k, v in self.stats.items()]
         vals += [
             ("mode", "bag" if self.p["bag"] else "live"),
@@ -268,7 +271,7 @@ class InterpolationNode(Node):
         level, message, vals = self.diagnostics_values()
         now = self.get_clock().now().nanoseconds
         self.diag_pub.publish(
-            cv.make_diagnostics(
+            diag.make_diagnostics(
                 self.factory,
                 now,
                 f"{self.get_name()}: interpolation",
