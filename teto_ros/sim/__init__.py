@@ -10,7 +10,15 @@ Public API (contract in docs/ARCHITECTURE.md and docs/simulator.md)::
 
 from teto_ros.sim.esim import EventGenerator, SimConfig, SimConfigError, SimResult, simulate
 from teto_ros.sim.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
-from teto_ros.sim.scene import PRESETS, AffineMotion, Layer, Scene, SceneError, make_scene
+from teto_ros.sim.scene import (
+    PRESETS,
+    AffineMotion,
+    Layer,
+    Scene,
+    SceneError,
+    make_scene,
+    make_sweep_scene,
+)
 
 __all__ = [
     "AffineMotion",
@@ -26,5 +34,6 @@ __all__ = [
     "SimResult",
     "load_ground_truth",
     "make_scene",
+    "make_sweep_scene",
     "simulate",
 ]

@@ -387,3 +387,91 @@ def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, s
         for i in range(n_obj):
             layers.append(_object(rng, i, n_obj, width, height, k, obj_speed, tex_seeds[1 + i], base_phi))
     return Scene(width=width, height=height, layers=layers, name=name, seed=seed, meta={"overrides": dict(overrides)})
+
+
+def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: float = 300.0,
+                     rotation: float = 0.0, zoom: float = 0.0, n_objects: int = 0,
+                     object_speed: float = 600.0, texture_cell: float = 28.0,
+                     texture: str = "mixed") -> Scene:
+    """A scene whose motion is given in pixels per second, for sweeps over speed and event rate.
+
+    The background translates at ``speed`` px/s in a random direction (with a +-15 % wobble so
+    the speed is not exactly constant), rotates about the frame centre at ``rotation`` rad/s and
+    zooms with a peak log-rate of ``zoom`` 1/s (``ln s = zoom / (2 pi f) sin(2 pi f tau)``,
+    f = 0.25 Hz: the zoom is bounded over long sequences). ``n_objects`` objects swing across the
+    frame centre (so they occlude the background and each other) with a peak speed of
+    ``object_speed`` px/s. ``texture_cell`` is the background feature size in px (smaller: more
+    edges, more events per pixel of motion). Unlike :func:`make_scene`, pixel quantities are
+    not scaled with the width.
+
+    Args:
+        width, height: sensor size in pixels.
+        seed: seeds directions, phases, object shapes and textures.
+        speed, rotation, zoom: background motion (px/s, rad/s, 1/s peak).
+        n_objects: independently moving occluders (0..15).
+        object_speed: their peak speed (px/s).
+        texture_cell: background feature size (px).
+        texture: background texture kind (:data:`teto_ros.sim.textures.KINDS`).
+
+    Returns:
+        The :class:`Scene` (name ``"sweep"``, its parameters in ``meta``).
+    """
+    width, height, seed = int(width), int(height), int(seed)
+    if width < 8 or height < 8:
+        raise SceneError(f"make_sweep_scene: size must be at least 8x8, got {width}x{height}")
+    if not 0 <= int(n_objects) <= 15:
+        raise SceneError(f"make_sweep_scene: n_objects must be in 0..15, got {n_objects}")
+    for name, v in (("speed", speed), ("object_speed", object_speed), ("texture_cell", texture_cell)):
+        if not (math.isfinite(float(v)) and float(v) >= 0):
+            raise SceneError(f"make_sweep_scene: {name} must be a finite number >= 0, got {v!r}")
+    if float(texture_cell) <= 0:
+        raise SceneError(f"make_sweep_scene: texture_cell must be > 0, got {texture_cell!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7002]))
+    tex_seeds = rng.integers(0, 2**31 - 1, size=16)
+    centre = (0.5 * (width - 1), 0.5 * (height - 1))
+    ang = float(rng.uniform(0, 2 * np.pi))
+    f_w = 0.5  # wobble frequency (Hz): peak extra speed 2 pi f a = 0.15 speed
+    a_w = 0.15 * float(speed) / (2 * np.pi * f_w)
+    f_zoom = 0.25
+    bg = AffineMotion(
+        pivot=centre,
+        velocity=(float(speed) * math.cos(ang), float(speed) * math.sin(ang)),
+        amplitude=(a_w * abs(math.sin(ang)), a_w * abs(math.cos(ang))),  # across the drift
+        frequency_hz=f_w,
+        phase=(float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(0, 2 * np.pi))),
+        omega=float(rotation),
+        zoom_amplitude=float(zoom) / (2 * np.pi * f_zoom),
+        zoom_frequency_hz=f_zoom if zoom else 0.0,
+    )
+    layers = [Layer(name="background", kind="background",
+                    texture={"kind": str(texture), "seed": int(tex_seeds[0]), "cell": float(texture_cell)},
+                    motion=bg, independent=False)]
+    kinds = ["checker", "blobs", "mixed"]
+    size0 = 0.09 * min(width, height) + 0.06 * max(width, height)
+    for i in range(int(n_objects)):
+        a = size0 * rng.uniform(0.8, 1.2)
+        b = a * rng.uniform(0.6, 1.0)
+        # start off-centre; swing through the frame centre: the objects cross and occlude
+        phi = 2 * np.pi * (i + rng.uniform(-0.2, 0.2)) / max(int(n_objects), 1)
+        swing = 0.3 * min(width, height) * rng.uniform(0.8, 1.2)
+        f = float(object_speed) / (2 * np.pi * swing) if object_speed else 0.0
+        cx = centre[0] + 0.12 * width * math.cos(phi)
+        cy = centre[1] + 0.12 * height * math.sin(phi)
+        dirn = phi + np.pi / 2 + rng.uniform(-0.4, 0.4)
+        motion = AffineMotion(
+            pivot=(float(cx), float(cy)),
+            amplitude=(swing * math.cos(dirn), swing * math.sin(dirn)),
+            frequency_hz=f,
+            phase=(float(i * 2.1), float(i * 2.1)),
+            omega=float(rng.choice([-1, 1]) * rng.uniform(0.2, 0.6)),
+        )
+        layers.append(Layer(
+            name=f"object{i}", kind="object",
+            texture={"kind": kinds[i % 3], "seed": int(tex_seeds[1 + i]), "cell": float(rng.uniform(10, 18))},
+            motion=motion, center=(float(cx), float(cy)), size=(float(a), float(b)),
+            shape_n=float(rng.choice([2.0, 4.0, 8.0])), angle=float(rng.uniform(0, np.pi)), independent=True,
+        ))
+    meta = {"sweep": {"speed": float(speed), "rotation": float(rotation), "zoom": float(zoom),
+                      "n_objects": int(n_objects), "object_speed": float(object_speed),
+                      "texture_cell": float(texture_cell), "texture": str(texture)}}
+    return Scene(width=width, height=height, layers=layers, name="sweep", seed=seed, meta=meta)

@@ -1,0 +1,393 @@
+"""The accuracy sweep of ``teto bench track --sweep quick|full`` (issue 12).
+
+Cells span event rate (texture density, contrast threshold, speed), speed, rotation, zoom and
+independently moving, occluding objects (:func:`teto_ros.sim.make_sweep_scene`). Every cell is
+simulated from its seed (events cached under ``--cache-dir``, never committed) and run through
+
+- our backend (the pipeline's path: events in ~1 ms packets into the rolling buffer, the
+  estimator's ``events_only`` step at the output rate), and
+- the peer a user would pick instead: dv-processing's ``EventFeatureLKTracker`` on
+  ``EdgeMapAccumulator`` frames at the same rate (pip ``dv-processing``,
+  ``requirements-bench.txt``; the cell reports ``"peer": {"skipped": ...}`` without it).
+
+Both are scored by the same metrics on the same queries: the peer's own corners at the query
+frames (``tap_peer_queries``); ours also on a grid plus points on moving objects
+(``tap``). Per cell: flow EPE / AE / 1 px and 3 px outliers and the flow *gain* (least-squares
+slope of predicted against true flow, ``sum(p.g) / sum(g.g)`` over all pixels and steps), the
+zero-flow EPE, TAP delta_avg / OA / AJ, and the always-visible (OA) and zero-motion (delta, AJ)
+baselines of each query set.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+# name, scene parameters (px/s, rad/s, 1/s), simulator contrast threshold
+_CELLS = (
+    ("slow20", dict(speed=20.0), 0.2),
+    ("ego80_sparse", dict(speed=80.0, texture_cell=48.0), 0.35),
+    ("ego150", dict(speed=150.0, texture_cell=40.0), 0.3),
+    ("ego300", dict(speed=300.0), 0.2),
+    ("ego300_rot_zoom", dict(speed=300.0, rotation=0.4, zoom=0.3), 0.2),
+    ("ego150_occluders600", dict(speed=150.0, texture_cell=40.0, n_objects=3, object_speed=600.0), 0.3),
+    ("ego600_dense", dict(speed=600.0), 0.2),
+    ("ego1500", dict(speed=1500.0, texture_cell=56.0), 0.45),
+    ("objects1500", dict(speed=0.0, n_objects=2, object_speed=1500.0), 0.2),
+)
+QUICK_CELLS = ("ego150", "ego150_occluders600", "ego600_dense")
+PROFILES = {
+    "quick": dict(width=320, height=240, duration=1.2, cells=QUICK_CELLS),
+    "full": dict(width=640, height=480, duration=2.0, cells=tuple(c[0] for c in _CELLS)),
+}
+CELLS = {name: (params, contrast) for name, params, contrast in _CELLS}
+
+
+class SweepError(ValueError):
+    """Bad sweep option (profile, cell name, cache directory)."""
+
+
+def default_cache_dir() -> Path:
+    """``$TETO_CACHE_DIR/sweep`` or ``~/.cache/teto_ros/sweep``: simulated cells, re-made from
+    their seed when absent."""
+    root = os.environ.get("TETO_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "teto_ros")
+    return Path(root) / "sweep"
+
+
+def simulate_cell(name: str, width: int, height: int, seed: int, duration: float, warmup: float, rate: float,
+                  cache_dir: Path | None = None) -> dict:
+    """Simulate (or load from the cache) one sweep cell; returns the case dict of
+    :func:`teto_ros.bench.track.evaluate` plus ``cell``, ``params``, ``contrast``, ``cached``.
+
+    Args:
+        name: a key of :data:`CELLS`.
+        width, height: sensor size.
+        seed: scene and simulator seed.
+        duration, warmup: seconds of outputs, seconds simulated before the first output.
+        rate: output rate (Hz).
+        cache_dir: where simulated events are kept (None: not cached).
+
+    Returns:
+        The case dict (events, ground truth, output times, ...).
+    """
+    from teto_ros.io.atomic import atomic_file
+    from teto_ros.sim import GroundTruth, SimConfig, make_sweep_scene, simulate
+
+    if name not in CELLS:
+        raise SweepError(f"sweep: unknown cell {name!r} (cells: {', '.join(CELLS)})")
+    params, contrast = CELLS[name]
+    scene = make_sweep_scene(width, height, seed=seed, **params)
+    cfg = SimConfig(contrast_on=contrast, contrast_off=contrast).validate()
+    span = warmup + duration
+    key = hashlib.sha1(json.dumps([scene.to_dict(), cfg.to_dict(), span], sort_keys=True).encode()).hexdigest()[:16]
+    path = None if cache_dir is None else Path(cache_dir) / f"{name}_{width}x{height}_s{seed}_{key}.npy"
+    t0 = time.perf_counter()
+    cached = path is not None and path.exists()
+    if cached:
+        events = np.load(path)
+        gt = GroundTruth(scene, cfg.sensor_t0_ns, cfg.sensor_t0_ns, cfg.sensor_t0_ns + int(round(span * 1e9)),
+                         sim_config=cfg.to_dict())
+    else:
+        res = simulate(scene, span, config=cfg, render_frames=False)
+        events, gt = res.events, res.gt
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_file(path, "wb") as fh:
+                np.save(fh, events)
+    base = int(gt.sensor_t0_ns)
+    period = int(round(1e9 / rate))
+    times = base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
+    times = times[times <= base + int(span * 1e9)]
+    return {"scene": "sweep", "cell": name, "params": dict(params), "contrast": contrast, "w": width, "h": height,
+            "seed": seed, "events": events, "gt": gt, "times": times, "sim_s": time.perf_counter() - t0,
+            "span_s": span, "cached": cached}
+
+
+def _feed(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
+    """Append the events up to ``t`` to ``buf`` in ~``chunk_ns`` packets; returns the new position."""
+    ev_t = ev["t"]
+    end = int(np.searchsorted(ev_t, t, side="right"))
+    if end > pos:
+        cuts = np.searchsorted(ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk_ns, int(t) + 1, chunk_ns)) + pos
+        for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
+            if b > a:
+                buf.append(ev[a:b])
+    return end
+
+
+def run_peer(case: dict, qframes) -> dict:
+    """dv-processing's EventFeatureLKTracker over ``case``: its corners at each of ``qframes``
+    (the query sets) and their tracks at every output.
+
+    The events up to each output time are given to the tracker, which makes frames at the
+    output rate by itself; its newest result is taken as the output (its ``timestamp`` is
+    the time the tracks are scored at). A track is visible while its id is tracked; a lost
+    track keeps its last position.
+    """
+    try:
+        import dv_processing as dv
+    except ImportError:
+        return {"skipped": "dv-processing is not installed (pip install -r requirements-bench.txt)"}
+    ev, times = case["events"], case["times"]
+    w, h = case["w"], case["h"]
+    rate = 1e9 / float(times[1] - times[0])
+    tracker = dv.features.EventFeatureLKTracker.RegularTracker((w, h))
+    tracker.setFramerate(int(round(rate)))
+    tracker.setAccumulator(dv.EdgeMapAccumulator((w, h)))
+    evl = ev[["x", "y", "polarity", "t"]].tolist()  # per-event Python only to fill dv's EventStore
+    ev_t = ev["t"]
+    pos = 0
+    outs, labels, step_s = [], [], []
+    for t in times:
+        end = int(np.searchsorted(ev_t, t, side="right"))
+        store = dv.EventStore()
+        for x, y, p, tt in evl[pos:end]:
+            store.push_back(tt // 1000, x, y, bool(p))
+        pos = end
+        ts = time.perf_counter()
+        tracker.accept(store)
+        last = None
+        while True:
+            r = tracker.runTracking()
+            if r is None:
+                break
+            last = r
+        step_s.append(time.perf_counter() - ts)
+        if last is None:
+            outs.append({})
+            labels.append(int(t))
+        else:
+            outs.append({int(k.class_id): k.pt for k in last.keypoints})
+            labels.append(int(last.timestamp) * 1000)
+    batches = []
+    for k in qframes:
+        ids = sorted(outs[k])
+        if not ids:
+            continue
+        xy = np.full((len(ids), len(times) - k, 2), np.nan, np.float64)
+        vis = np.zeros((len(ids), len(times) - k), bool)
+        last = np.array([outs[k][i] for i in ids], np.float64)
+        for j in range(k, len(times)):
+            cur = outs[j]
+            for n, i in enumerate(ids):  # ids: at most the tracker's max tracks (200)
+                p = cur.get(i)
+                if p is not None:
+                    last[n] = p
+                    vis[n, j - k] = True
+            xy[:, j - k] = last
+        batches.append({"frame": k, "xy0": xy[:, 0].copy(), "xy": xy, "vis": vis,
+                        "label_times": np.array(labels[k:], np.int64)})
+    lag = np.array(times, np.int64) - np.array(labels, np.int64)
+    return {"batches": batches, "step_ms_median": round(1000 * float(np.median(step_s[1:])), 2),
+            "step_ms_p95": round(1000 * float(np.percentile(step_s[1:], 95)), 2),
+            "label_lag_ms_median": round(float(np.median(lag)) / 1e6, 2)}
+
+
+def run_ours(case: dict, backend: str, cfg: dict, query_sets: list, n_events: int, bins: int,
+             chunk_ms: float = 1.0) -> dict:
+    """Our backend over ``case`` as the pipeline runs it; ``query_sets``: (frame, xy0 (Q, 2))
+    pairs. Returns flow sums and the tracks of each query set."""
+    from teto_ros.eval.flow import flow_metrics, mean_reports
+    from teto_ros.events.buffer import EventBuffer
+    from teto_ros.motion.base import get_backend
+
+    ev, gt, times = case["events"], case["gt"], case["times"]
+    w, h = case["w"], case["h"]
+    est = get_backend(backend, **cfg)
+    est.reset(w, h)
+    events_only = bool(getattr(est, "events_only", False))
+    need = int(est.events_needed(n_events, bins)) if events_only else n_events
+    buf = EventBuffer(capacity=max(2 * n_events, 1_000_000))
+    pos, prev_t = 0, None
+    flows, flows_mov = [], []
+    num = den = zero_epe = 0.0
+    n_px = 0
+    step_s = []
+    stack = None
+    if not events_only:
+        from teto_ros.events.stack import ExpStacker
+
+        stack = ExpStacker(w, h, n=n_events, bins=bins)
+    tracks = {i: ([], []) for i in range(len(query_sets))}
+    ids_of = {}
+    for k, t in enumerate(times):
+        pos = _feed(buf, ev, pos, int(t), max(1, int(chunk_ms * 1e6)))
+        for i, (frame, xy0) in enumerate(query_sets):
+            if frame == k:
+                ids_of[i] = est.add_queries(np.asarray(xy0, np.float32), t_ns=int(t))
+        window = buf.window_before(int(t), need)
+        ts = time.perf_counter()
+        if events_only:
+            out = est.step(None, int(t), events=window, stack_spec=(n_events, bins, "sum"))
+        else:
+            out = est.step(stack(window), int(t), events=window)
+        step_s.append(time.perf_counter() - ts)
+        tr = out.tracks
+        for i, ids in ids_of.items():
+            idx = tr.index_of(ids)
+            ok = idx >= 0
+            xy = np.where(ok[:, None], tr.xy[np.maximum(idx, 0)] if len(tr) else np.nan, np.nan)
+            vis = np.where(ok, tr.visible[np.maximum(idx, 0)] if len(tr) else False, False)
+            tracks[i][0].append(xy)
+            tracks[i][1].append(vis)
+        if prev_t is not None:
+            g = gt.flow(int(prev_t), int(t))
+            f = np.asarray(out.flow, np.float64)
+            flows.append(flow_metrics(f, g))
+            flows_mov.append(flow_metrics(f, g, gt.moving_mask(int(prev_t))))
+            num += float(np.sum(f * g))
+            den += float(np.sum(np.asarray(g, np.float64) ** 2))
+            zero_epe += float(np.sqrt((np.asarray(g, np.float64) ** 2).sum(-1)).sum())
+            n_px += g.shape[0] * g.shape[1]
+        prev_t = t
+    steps = np.array(step_s[1:])
+    res = {
+        "flow": {"all": mean_reports(flows), "moving": mean_reports(flows_mov)},
+        "gain": num / den if den else float("nan"),
+        "zero_flow_epe": zero_epe / n_px if n_px else float("nan"),
+        "step_ms_median": round(1000 * float(np.median(steps)), 2),
+        "step_ms_p95": round(1000 * float(np.percentile(steps, 95)), 2),
+        "tracks": {},
+    }
+    for i, (frame, _) in enumerate(query_sets):
+        if i in ids_of:
+            res["tracks"][i] = (np.stack(tracks[i][0], axis=1), np.stack(tracks[i][1], axis=1))
+    return res
+
+
+def score(gt, xy0: np.ndarray, t_query: int, times: np.ndarray, pred_xy, pred_vis) -> dict:
+    """TAP metrics of predicted tracks (N, T, 2)/(N, T) from query (t_query, xy0) against
+    ``gt`` at ``times`` (times[0] = the query frame), with the always-visible and zero-motion
+    baselines: ``{"tap", "always_visible_oa", "zero_motion"}``."""
+    from teto_ros.eval.tap import tap_metrics
+
+    gxy, gvis = gt.tracks(np.asarray(xy0, np.float32), int(t_query), np.asarray(times, np.int64))
+    qf = np.zeros(len(xy0), np.int64)
+    tap = tap_metrics(qf, gxy, gvis, pred_xy, pred_vis)
+    still = np.repeat(np.asarray(xy0, np.float64)[:, None], gxy.shape[1], axis=1)
+    allvis = np.ones_like(gvis)
+    zero = tap_metrics(qf, gxy, gvis, still, allvis)
+    return {"tap": tap, "always_visible_oa": zero["oa"],
+            "zero_motion": {"delta_avg": zero["delta_avg"], "aj": zero["aj"]}}
+
+
+def _mean_scores(scores: list[dict]) -> dict | None:
+    from teto_ros.eval.tap import tap_metrics_mean
+
+    if not scores:
+        return None
+    return {"tap": {k: v for k, v in tap_metrics_mean([s["tap"] for s in scores]).items()
+                    if k in ("delta_avg", "oa", "aj", "delta_1", "delta_4", "n_visible")},
+            "always_visible_oa": float(np.mean([s["always_visible_oa"] for s in scores])),
+            "zero_motion": {k: float(np.mean([s["zero_motion"][k] for s in scores])) for k in ("delta_avg", "aj")}}
+
+
+def evaluate_cell(case: dict, backend: str, variants: list[dict], n_events: int, bins: int, n_grid: int,
+                  n_moving: int, peer: bool = True) -> dict:
+    """One cell: the peer, then each variant of our backend, scored on the same queries."""
+    from teto_ros.bench.track import _query_points
+
+    times, gt = case["times"], case["gt"]
+    w, h = case["w"], case["h"]
+    qframes = [0, len(times) // 8]
+    rng = np.random.default_rng(case["seed"])
+    grid_sets = []
+    for k in qframes:
+        xy0, on_mov = _query_points(gt, int(times[k]), w, h, n_grid, n_moving, rng)
+        grid_sets.append((k, xy0, on_mov))
+    ev = case["events"]
+    out = {"cell": case["cell"], "size": f"{w}x{h}", "seed": case["seed"], "params": case["params"],
+           "contrast": case["contrast"], "events": int(ev.shape[0]),
+           "event_rate_mev_s": round(float(ev.shape[0]) / case["span_s"] / 1e6, 3),
+           "duration_s": round(float(times[-1] - times[0]) / 1e9, 3), "n_outputs": int(times.size),
+           "sim_s": round(case["sim_s"], 1), "cached": case["cached"]}
+    peer_sets = []
+    if peer:
+        p = run_peer(case, qframes)
+        if "skipped" in p:
+            out["peer"] = p
+        else:
+            scores = []
+            for b in p["batches"]:
+                k = b["frame"]
+                s = score(gt, b["xy0"], int(b["label_times"][0]), b["label_times"], b["xy"], b["vis"])
+                scores.append(s)
+                peer_sets.append((k, b["xy0"]))
+            out["peer"] = {"name": "dv-processing EventFeatureLKTracker (EdgeMapAccumulator, defaults)",
+                           "n_queries": int(sum(len(b["xy0"]) for b in p["batches"])),
+                           **(_mean_scores(scores) or {}),
+                           **{k: p[k] for k in ("step_ms_median", "step_ms_p95", "label_lag_ms_median")}}
+    out["ours"] = []
+    for cfg in variants:
+        sets = [(k, xy0) for k, xy0, _ in grid_sets] + peer_sets
+        r = run_ours(case, backend, cfg, sets, n_events, bins)
+        grid_scores, mov_scores, peer_scores = [], [], []
+        for i, (k, xy0) in enumerate(sets):
+            if i not in r["tracks"]:
+                continue
+            pxy, pvis = r["tracks"][i]
+            s = score(gt, xy0, int(times[k]), times[k:], pxy, pvis)
+            if i < len(grid_sets):
+                grid_scores.append(s)
+                on_mov = grid_sets[i][2]
+                if on_mov.any():
+                    mov_scores.append(score(gt, xy0[on_mov], int(times[k]), times[k:], pxy[on_mov], pvis[on_mov]))
+            else:
+                peer_scores.append(s)
+        out["ours"].append({
+            "backend": backend, "backend_options": dict(cfg),
+            "flow": r["flow"], "gain": round(r["gain"], 4), "zero_flow_epe": round(r["zero_flow_epe"], 3),
+            "tap": _mean_scores(grid_scores), "tap_moving": _mean_scores(mov_scores),
+            "tap_peer_queries": _mean_scores(peer_scores),
+            "step_ms_median": r["step_ms_median"], "step_ms_p95": r["step_ms_p95"],
+        })
+    return out
+
+
+def run_sweep(profile: str, backend: str, variants: list[dict], seed: int = 0, cells=None, rate: float = 30.0,
+              warmup: float = 0.1, n_events: int = 300_000, bins: int = 10, n_grid: int = 96,
+              n_moving: int = 32, peer: bool = True, cache_dir: Path | None = None, width: int | None = None,
+              height: int | None = None, duration: float | None = None, progress=None) -> dict:
+    """The whole sweep; one JSON-able dict (``cells`` list, one entry per cell).
+
+    Args:
+        profile: ``"quick"`` (320x240, 1.2 s, 3 cells: minutes) or ``"full"`` (640x480, 2 s,
+            every cell).
+        backend, variants: our backend and the option dicts to compare side by side.
+        seed: scene / simulator seed.
+        cells: cell names (None: the profile's).
+        rate, warmup, n_events, bins: output rate, warm-up seconds, stack N and B.
+        n_grid, n_moving: grid queries and queries on moving objects per query frame.
+        peer: also run dv-processing's tracker.
+        cache_dir: simulated events cache (None: :func:`default_cache_dir`).
+        width, height, duration: override the profile's.
+        progress: callable(str) told about each cell (None: quiet).
+
+    Returns:
+        The report.
+    """
+    if profile not in PROFILES:
+        raise SweepError(f"--sweep: profile must be one of {sorted(PROFILES)}, got {profile!r}")
+    prof = PROFILES[profile]
+    names = list(cells) if cells else list(prof["cells"])
+    bad = [c for c in names if c not in CELLS]
+    if bad:
+        raise SweepError(f"--cells: unknown cell(s) {bad} (cells: {', '.join(CELLS)})")
+    w, h = int(width or prof["width"]), int(height or prof["height"])
+    dur = float(duration or prof["duration"])
+    cache = default_cache_dir() if cache_dir is None else Path(cache_dir)
+    results = []
+    for name in names:
+        t0 = time.perf_counter()
+        case = simulate_cell(name, w, h, seed, dur, warmup, rate, cache)
+        results.append(evaluate_cell(case, backend, variants, n_events, bins, n_grid, n_moving, peer))
+        if progress is not None:
+            progress(f"sweep: {name} done in {time.perf_counter() - t0:.0f} s")
+        del case
+    return {"profile": profile, "size": f"{w}x{h}", "duration_s": dur, "seed": seed, "rate_hz": rate,
+            "n_events": n_events, "bins": bins, "cells": results}
