@@ -35,7 +35,11 @@ _CELLS = (
     ("ego150", dict(speed=150.0, texture_cell=40.0), 0.3),
     ("ego300", dict(speed=300.0), 0.2),
     ("ego300_rot_zoom", dict(speed=300.0, rotation=0.4, zoom=0.3), 0.2),
-    ("ego150_occluders600", dict(speed=150.0, texture_cell=40.0, n_objects=3, object_speed=600.0), 0.3),
+    (
+        "ego150_occluders600",
+        dict(speed=150.0, texture_cell=40.0, n_objects=3, object_speed=600.0),
+        0.3,
+    ),
     ("ego600_dense", dict(speed=600.0), 0.2),
     ("ego1500", dict(speed=1500.0, texture_cell=56.0), 0.45),
     ("objects1500", dict(speed=0.0, n_objects=2, object_speed=1500.0), 0.2),
@@ -55,12 +59,22 @@ class SweepError(ValueError):
 def default_cache_dir() -> Path:
     """``$TETO_CACHE_DIR/sweep`` or ``~/.cache/teto_ros/sweep``: simulated cells, re-made from
     their seed when absent."""
-    root = os.environ.get("TETO_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "teto_ros")
+    root = os.environ.get("TETO_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "teto_ros"
+    )
     return Path(root) / "sweep"
 
 
-def simulate_cell(name: str, width: int, height: int, seed: int, duration: float, warmup: float, rate: float,
-                  cache_dir: Path | None = None) -> dict:
+def simulate_cell(
+    name: str,
+    width: int,
+    height: int,
+    seed: int,
+    duration: float,
+    warmup: float,
+    rate: float,
+    cache_dir: Path | None = None,
+) -> dict:
     """Simulate (or load from the cache) one sweep cell; returns the case dict of
     :func:`teto_ros.bench.track.evaluate` plus ``cell``, ``params``, ``contrast``, ``cached``.
 
@@ -84,14 +98,25 @@ def simulate_cell(name: str, width: int, height: int, seed: int, duration: float
     scene = make_sweep_scene(width, height, seed=seed, **params)
     cfg = SimConfig(contrast_on=contrast, contrast_off=contrast).validate()
     span = warmup + duration
-    key = hashlib.sha1(json.dumps([scene.to_dict(), cfg.to_dict(), span], sort_keys=True).encode()).hexdigest()[:16]
-    path = None if cache_dir is None else Path(cache_dir) / f"{name}_{width}x{height}_s{seed}_{key}.npy"
+    key = hashlib.sha1(
+        json.dumps([scene.to_dict(), cfg.to_dict(), span], sort_keys=True).encode()
+    ).hexdigest()[:16]
+    path = (
+        None
+        if cache_dir is None
+        else Path(cache_dir) / f"{name}_{width}x{height}_s{seed}_{key}.npy"
+    )
     t0 = time.perf_counter()
     cached = path is not None and path.exists()
     if cached:
         events = np.load(path)
-        gt = GroundTruth(scene, cfg.sensor_t0_ns, cfg.sensor_t0_ns, cfg.sensor_t0_ns + int(round(span * 1e9)),
-                         sim_config=cfg.to_dict())
+        gt = GroundTruth(
+            scene,
+            cfg.sensor_t0_ns,
+            cfg.sensor_t0_ns,
+            cfg.sensor_t0_ns + int(round(span * 1e9)),
+            sim_config=cfg.to_dict(),
+        )
     else:
         res = simulate(scene, span, config=cfg, render_frames=False)
         events, gt = res.events, res.gt
@@ -101,19 +126,40 @@ def simulate_cell(name: str, width: int, height: int, seed: int, duration: float
                 np.save(fh, events)
     base = int(gt.sensor_t0_ns)
     period = int(round(1e9 / rate))
-    times = base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
+    times = (
+        base
+        + int(warmup * 1e9)
+        + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
+    )
     times = times[times <= base + int(span * 1e9)]
-    return {"scene": "sweep", "cell": name, "params": dict(params), "contrast": contrast, "w": width, "h": height,
-            "seed": seed, "events": events, "gt": gt, "times": times, "sim_s": time.perf_counter() - t0,
-            "span_s": span, "cached": cached}
+    return {
+        "scene": "sweep",
+        "cell": name,
+        "params": dict(params),
+        "contrast": contrast,
+        "w": width,
+        "h": height,
+        "seed": seed,
+        "events": events,
+        "gt": gt,
+        "times": times,
+        "sim_s": time.perf_counter() - t0,
+        "span_s": span,
+        "cached": cached,
+    }
 
 
 def _feed(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
-    """Append the events up to ``t`` to ``buf`` in ~``chunk_ns`` packets; returns the new position."""
+    """Append the events up to ``t`` to ``buf`` in ~``chunk_ns`` packets; returns the position."""
     ev_t = ev["t"]
     end = int(np.searchsorted(ev_t, t, side="right"))
     if end > pos:
-        cuts = np.searchsorted(ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk_ns, int(t) + 1, chunk_ns)) + pos
+        cuts = (
+            np.searchsorted(
+                ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk_ns, int(t) + 1, chunk_ns)
+            )
+            + pos
+        )
         for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
             if b > a:
                 buf.append(ev[a:b])
@@ -132,7 +178,9 @@ def run_peer(case: dict, qframes) -> dict:
     try:
         import dv_processing as dv
     except ImportError:
-        return {"skipped": "dv-processing is not installed (pip install -r requirements-bench.txt)"}
+        return {
+            "skipped": "dv-processing is not installed (pip install -r requirements-bench.txt)"
+        }
     ev, times = case["events"], case["times"]
     w, h = case["w"], case["h"]
     rate = 1e9 / float(times[1] - times[0])
@@ -166,7 +214,8 @@ def run_peer(case: dict, qframes) -> dict:
             labels.append(int(last.timestamp) * 1000)
     batches = []
     for k in qframes:
-        ids = sorted(outs[k])
+        # corners on the image (the tracker reports sub-pixel positions up to the border)
+        ids = sorted(i for i, (x, y) in outs[k].items() if 0 <= x <= w - 1 and 0 <= y <= h - 1)
         if not ids:
             continue
         xy = np.full((len(ids), len(times) - k, 2), np.nan, np.float64)
@@ -180,16 +229,33 @@ def run_peer(case: dict, qframes) -> dict:
                     last[n] = p
                     vis[n, j - k] = True
             xy[:, j - k] = last
-        batches.append({"frame": k, "xy0": xy[:, 0].copy(), "xy": xy, "vis": vis,
-                        "label_times": np.array(labels[k:], np.int64)})
+        batches.append(
+            {
+                "frame": k,
+                "xy0": xy[:, 0].copy(),
+                "xy": xy,
+                "vis": vis,
+                "label_times": np.array(labels[k:], np.int64),
+            }
+        )
     lag = np.array(times, np.int64) - np.array(labels, np.int64)
-    return {"batches": batches, "step_ms_median": round(1000 * float(np.median(step_s[1:])), 2),
-            "step_ms_p95": round(1000 * float(np.percentile(step_s[1:], 95)), 2),
-            "label_lag_ms_median": round(float(np.median(lag)) / 1e6, 2)}
+    return {
+        "batches": batches,
+        "step_ms_median": round(1000 * float(np.median(step_s[1:])), 2),
+        "step_ms_p95": round(1000 * float(np.percentile(step_s[1:], 95)), 2),
+        "label_lag_ms_median": round(float(np.median(lag)) / 1e6, 2),
+    }
 
 
-def run_ours(case: dict, backend: str, cfg: dict, query_sets: list, n_events: int, bins: int,
-             chunk_ms: float = 1.0) -> dict:
+def run_ours(
+    case: dict,
+    backend: str,
+    cfg: dict,
+    query_sets: list,
+    n_events: int,
+    bins: int,
+    chunk_ms: float = 1.0,
+) -> dict:
     """Our backend over ``case`` as the pipeline runs it; ``query_sets``: (frame, xy0 (Q, 2))
     pairs. Returns flow sums and the tracks of each query set."""
     from teto_ros.eval.flow import flow_metrics, mean_reports
@@ -272,8 +338,11 @@ def score(gt, xy0: np.ndarray, t_query: int, times: np.ndarray, pred_xy, pred_vi
     still = np.repeat(np.asarray(xy0, np.float64)[:, None], gxy.shape[1], axis=1)
     allvis = np.ones_like(gvis)
     zero = tap_metrics(qf, gxy, gvis, still, allvis)
-    return {"tap": tap, "always_visible_oa": zero["oa"],
-            "zero_motion": {"delta_avg": zero["delta_avg"], "aj": zero["aj"]}}
+    return {
+        "tap": tap,
+        "always_visible_oa": zero["oa"],
+        "zero_motion": {"delta_avg": zero["delta_avg"], "aj": zero["aj"]},
+    }
 
 
 def _mean_scores(scores: list[dict]) -> dict | None:
@@ -281,14 +350,29 @@ def _mean_scores(scores: list[dict]) -> dict | None:
 
     if not scores:
         return None
-    return {"tap": {k: v for k, v in tap_metrics_mean([s["tap"] for s in scores]).items()
-                    if k in ("delta_avg", "oa", "aj", "delta_1", "delta_4", "n_visible")},
-            "always_visible_oa": float(np.mean([s["always_visible_oa"] for s in scores])),
-            "zero_motion": {k: float(np.mean([s["zero_motion"][k] for s in scores])) for k in ("delta_avg", "aj")}}
+    return {
+        "tap": {
+            k: v
+            for k, v in tap_metrics_mean([s["tap"] for s in scores]).items()
+            if k in ("delta_avg", "oa", "aj", "delta_1", "delta_4", "n_visible")
+        },
+        "always_visible_oa": float(np.mean([s["always_visible_oa"] for s in scores])),
+        "zero_motion": {
+            k: float(np.mean([s["zero_motion"][k] for s in scores])) for k in ("delta_avg", "aj")
+        },
+    }
 
 
-def evaluate_cell(case: dict, backend: str, variants: list[dict], n_events: int, bins: int, n_grid: int,
-                  n_moving: int, peer: bool = True) -> dict:
+def evaluate_cell(
+    case: dict,
+    backend: str,
+    variants: list[dict],
+    n_events: int,
+    bins: int,
+    n_grid: int,
+    n_moving: int,
+    peer: bool = True,
+) -> dict:
     """One cell: the peer, then each variant of our backend, scored on the same queries."""
     from teto_ros.bench.track import _query_points
 
@@ -301,11 +385,19 @@ def evaluate_cell(case: dict, backend: str, variants: list[dict], n_events: int,
         xy0, on_mov = _query_points(gt, int(times[k]), w, h, n_grid, n_moving, rng)
         grid_sets.append((k, xy0, on_mov))
     ev = case["events"]
-    out = {"cell": case["cell"], "size": f"{w}x{h}", "seed": case["seed"], "params": case["params"],
-           "contrast": case["contrast"], "events": int(ev.shape[0]),
-           "event_rate_mev_s": round(float(ev.shape[0]) / case["span_s"] / 1e6, 3),
-           "duration_s": round(float(times[-1] - times[0]) / 1e9, 3), "n_outputs": int(times.size),
-           "sim_s": round(case["sim_s"], 1), "cached": case["cached"]}
+    out = {
+        "cell": case["cell"],
+        "size": f"{w}x{h}",
+        "seed": case["seed"],
+        "params": case["params"],
+        "contrast": case["contrast"],
+        "events": int(ev.shape[0]),
+        "event_rate_mev_s": round(float(ev.shape[0]) / case["span_s"] / 1e6, 3),
+        "duration_s": round(float(times[-1] - times[0]) / 1e9, 3),
+        "n_outputs": int(times.size),
+        "sim_s": round(case["sim_s"], 1),
+        "cached": case["cached"],
+    }
     peer_sets = []
     if peer:
         p = run_peer(case, qframes)
@@ -315,13 +407,17 @@ def evaluate_cell(case: dict, backend: str, variants: list[dict], n_events: int,
             scores = []
             for b in p["batches"]:
                 k = b["frame"]
-                s = score(gt, b["xy0"], int(b["label_times"][0]), b["label_times"], b["xy"], b["vis"])
+                s = score(
+                    gt, b["xy0"], int(b["label_times"][0]), b["label_times"], b["xy"], b["vis"]
+                )
                 scores.append(s)
                 peer_sets.append((k, b["xy0"]))
-            out["peer"] = {"name": "dv-processing EventFeatureLKTracker (EdgeMapAccumulator, defaults)",
-                           "n_queries": int(sum(len(b["xy0"]) for b in p["batches"])),
-                           **(_mean_scores(scores) or {}),
-                           **{k: p[k] for k in ("step_ms_median", "step_ms_p95", "label_lag_ms_median")}}
+            out["peer"] = {
+                "name": "dv-processing EventFeatureLKTracker (EdgeMapAccumulator, defaults)",
+                "n_queries": int(sum(len(b["xy0"]) for b in p["batches"])),
+                **(_mean_scores(scores) or {}),
+                **{k: p[k] for k in ("step_ms_median", "step_ms_p95", "label_lag_ms_median")},
+            }
     out["ours"] = []
     for cfg in variants:
         sets = [(k, xy0) for k, xy0, _ in grid_sets] + peer_sets
@@ -336,23 +432,47 @@ def evaluate_cell(case: dict, backend: str, variants: list[dict], n_events: int,
                 grid_scores.append(s)
                 on_mov = grid_sets[i][2]
                 if on_mov.any():
-                    mov_scores.append(score(gt, xy0[on_mov], int(times[k]), times[k:], pxy[on_mov], pvis[on_mov]))
+                    mov_scores.append(
+                        score(gt, xy0[on_mov], int(times[k]), times[k:], pxy[on_mov], pvis[on_mov])
+                    )
             else:
                 peer_scores.append(s)
-        out["ours"].append({
-            "backend": backend, "backend_options": dict(cfg),
-            "flow": r["flow"], "gain": round(r["gain"], 4), "zero_flow_epe": round(r["zero_flow_epe"], 3),
-            "tap": _mean_scores(grid_scores), "tap_moving": _mean_scores(mov_scores),
-            "tap_peer_queries": _mean_scores(peer_scores),
-            "step_ms_median": r["step_ms_median"], "step_ms_p95": r["step_ms_p95"],
-        })
+        out["ours"].append(
+            {
+                "backend": backend,
+                "backend_options": dict(cfg),
+                "flow": r["flow"],
+                "gain": round(r["gain"], 4),
+                "zero_flow_epe": round(r["zero_flow_epe"], 3),
+                "tap": _mean_scores(grid_scores),
+                "tap_moving": _mean_scores(mov_scores),
+                "tap_peer_queries": _mean_scores(peer_scores),
+                "step_ms_median": r["step_ms_median"],
+                "step_ms_p95": r["step_ms_p95"],
+            }
+        )
     return out
 
 
-def run_sweep(profile: str, backend: str, variants: list[dict], seed: int = 0, cells=None, rate: float = 30.0,
-              warmup: float = 0.1, n_events: int = 300_000, bins: int = 10, n_grid: int = 96,
-              n_moving: int = 32, peer: bool = True, cache_dir: Path | None = None, width: int | None = None,
-              height: int | None = None, duration: float | None = None, progress=None) -> dict:
+def run_sweep(
+    profile: str,
+    backend: str,
+    variants: list[dict],
+    seed: int = 0,
+    cells=None,
+    rate: float = 30.0,
+    warmup: float = 0.1,
+    n_events: int = 300_000,
+    bins: int = 10,
+    n_grid: int = 96,
+    n_moving: int = 32,
+    peer: bool = True,
+    cache_dir: Path | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    duration: float | None = None,
+    progress=None,
+) -> dict:
     """The whole sweep; one JSON-able dict (``cells`` list, one entry per cell).
 
     Args:
@@ -385,9 +505,19 @@ def run_sweep(profile: str, backend: str, variants: list[dict], seed: int = 0, c
     for name in names:
         t0 = time.perf_counter()
         case = simulate_cell(name, w, h, seed, dur, warmup, rate, cache)
-        results.append(evaluate_cell(case, backend, variants, n_events, bins, n_grid, n_moving, peer))
+        results.append(
+            evaluate_cell(case, backend, variants, n_events, bins, n_grid, n_moving, peer)
+        )
         if progress is not None:
             progress(f"sweep: {name} done in {time.perf_counter() - t0:.0f} s")
         del case
-    return {"profile": profile, "size": f"{w}x{h}", "duration_s": dur, "seed": seed, "rate_hz": rate,
-            "n_events": n_events, "bins": bins, "cells": results}
+    return {
+        "profile": profile,
+        "size": f"{w}x{h}",
+        "duration_s": dur,
+        "seed": seed,
+        "rate_hz": rate,
+        "n_events": n_events,
+        "bins": bins,
+        "cells": results,
+    }

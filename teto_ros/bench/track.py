@@ -308,17 +308,19 @@ def run(args) -> int:
 
 
 def _run_sweep(args, variants) -> int:
-    """``--sweep quick|full``: the accuracy sweep (:mod:`teto_ros.bench.sweep`) as one JSON object."""
+    """``--sweep quick|full``: the sweep of :mod:`teto_ros.bench.sweep`, one JSON object."""
     from teto_ros.bench.sweep import run_sweep
 
     cells = [c.strip() for c in args.cells.split(",") if c.strip()] if args.cells else None
     t0 = time.perf_counter()
-    report = run_sweep(args.sweep, args.backend, variants, seed=args.seed, cells=cells, rate=args.rate,
-                       warmup=args.warmup, n_events=args.n_events, bins=args.bins, n_grid=args.queries,
-                       n_moving=args.moving_queries, peer=not args.no_peer, cache_dir=args.cache_dir,
+    report = run_sweep(args.sweep, args.backend, variants, seed=args.seed, cells=cells,
+                       rate=args.rate, warmup=args.warmup, n_events=args.n_events, bins=args.bins,
+                       n_grid=args.queries, n_moving=args.moving_queries, peer=not args.no_peer,
+                       cache_dir=args.cache_dir,
                        progress=lambda m: print(m, file=sys.stderr, flush=True))
     report = {"target": "track", "sweep": args.sweep, "host": host_info(), "backend": args.backend,
-              "wall_s": round(time.perf_counter() - t0, 1), "load_average_1min_at_end": round(_loadavg(), 2),
+              "wall_s": round(time.perf_counter() - t0, 1),
+              "load_average_1min_at_end": round(_loadavg(), 2),
               **report}
     print(json.dumps(_finite(report), indent=None if args.json else 2, allow_nan=False))
     return 0
@@ -342,11 +344,14 @@ def register(subparsers) -> None:
     p.add_argument("--queries", type=int, default=96, help="grid queries per query frame")
     p.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects per query frame")
     p.add_argument("--sweep", choices=("quick", "full"),
-                   help="accuracy sweep over event rate, speed, rotation/zoom and occluders, beside "
-                        "dv-processing's tracker (docs/benchmarks.md); --sizes/--scene/--duration are ignored")
+                   help="accuracy sweep over event rate, speed, rotation/zoom and occluders, "
+                        "beside dv-processing's tracker (docs/benchmarks.md); --sizes, --scene "
+                        "and --duration are ignored")
     p.add_argument("--cells", help="--sweep: comma-separated cell names (default: the profile's)")
-    p.add_argument("--no-peer", action="store_true", help="--sweep: do not run dv-processing's tracker")
-    p.add_argument("--cache-dir", help="--sweep: simulated-events cache (default ~/.cache/teto_ros/sweep)")
+    p.add_argument("--no-peer", action="store_true",
+                   help="--sweep: do not run dv-processing's tracker")
+    p.add_argument("--cache-dir",
+                   help="--sweep: simulated-events cache (default ~/.cache/teto_ros/sweep)")
     p.add_argument("--live", action="store_true", help="also run python -m teto_ros.bench.live --json")
     p.add_argument("--live-timeout", type=float, default=300.0)
     p.set_defaults(func=run)

@@ -2,34 +2,40 @@
 
 Per step (see docs/motion.md for the measurements behind every choice):
 
-1. **Image from the stack.** Some ``bins`` of the exponential event stack (by default
-   ``(-3,)``, the 3rd largest: the most recent N/4 events; ``(-3, -2)`` adds N/2) are taken
-   as absolute polarity sums (built straight from the events by :class:`PlaneMaker`),
-   area-downscaled to the processing resolution (width <=
-   ``max_proc_width``), compressed with ``tanh(x / mean_nonzero(x))`` (so a few hot
-   pixels do not dominate), averaged, Gaussian-blurred (``blur_sigma``) and quantised to
-   uint8. Fixed-count windows keep the motion blur of this image roughly constant
-   whatever the speed.
+1. **Image from the events.** By default (``window="period"``) the image is made of the
+   events since the previous output (at least ``window_min_events``, at most
+   ``window_max_events``, default N/4): consecutive images share no event, whatever the event
+   rate. (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
+   exponential event stack, e.g. ``(-3,)`` the most recent N/4 events, span 250 ms at
+   0.3 M events/s; consecutive images then share most of their events, which pulls the flow
+   towards zero: gain 0.15-0.9 instead of 1, docs/benchmarks.md.) The events are taken as
+   absolute polarity sums (built straight from the events by :class:`PlaneMaker`),
+   area-downscaled to the processing resolution (width <= ``max_proc_width``), compressed with
+   ``tanh(x / mean_nonzero(x))`` (so a few hot pixels do not dominate), Gaussian-blurred
+   (``blur_sigma``) and quantised to uint8.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
    (``dis_preset``, default ULTRAFAST, ``refine_iters`` = 0 variational refinement
-   iterations), upsampled bilinearly to the sensor resolution.
-
-   The defaults are the real-time setting chosen for the live node on a 2-core CPU;
-   ``bins=(-3, -2), refine_iters=1`` (parameter ``backend_options``) is the more accurate
-   one: lower flow EPE at a higher cost per output, with TAP about equal (docs/motion.md has
-   the sweep).
+   iterations), upsampled bilinearly to the sensor resolution. An image shows its events at
+   their mean time, not at the output time: with ``time_correction`` the displacement is
+   rescaled by (output interval) / (difference of the images' mean event times), so the flow
+   describes the motion over the output interval.
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
    until :meth:`reset_reference`). Skipped while ``want_flow_ref`` is False (the node).
-4. **Tracks** are advanced by the bilinearly sampled flow. A backward DIS flow (cheap:
-   ULTRAFAST at ``fb_scale`` of the processing resolution) gives the forward-backward
-   error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
+4. **Tracks** are advanced by the bilinearly sampled flow (a query given after the previous
+   output moves by its share of the step only), then **re-anchored**: every
+   ``anchor_steps`` outputs the current image becomes a keyframe, and the flow from the
+   keyframe to the current image (DIS started from the chained flow) places each anchored
+   track, so track errors do not add up over the steps (``anchor_tol``: a track whose
+   anchored and chained positions disagree keeps the chained one). A backward DIS flow
+   (cheap: ULTRAFAST at ``fb_scale`` of the processing resolution) gives the
+   forward-backward error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
    exp(-(e / fb_sigma)^2 / 2), and a track is visible while e < ``fb_thresh`` + 0.1 |f|
    and it is inside the image. Dead seeded tracks are re-seeded by the
    :class:`~teto_ros.motion.queries.QueryManager`.
 
-``bins="auto"`` chooses, per step, the two nested stacks whose time spans straddle one
-output period (from the event times passed as ``step(..., events=...)``).
+``bins="auto"`` (with ``window="bins"``) chooses, per step, the two nested stacks whose time
+spans straddle one output period (from the event times passed as ``step(..., events=...)``).
 """
 
 from __future__ import annotations
@@ -254,7 +260,7 @@ class ClassicalEstimator(Estimator):
 
     def __init__(
         self,
-        bins=(-3,),
+        bins=None,
         blur_sigma: float = 1.0,
         max_proc_width: int = 640,
         dis_preset: str = "ultrafast",
@@ -269,12 +275,22 @@ class ClassicalEstimator(Estimator):
         min_confidence: float = 0.3,
         patience: int = 3,
         queries=None,
+        window: str | None = None,
+        window_max_events: int | None = None,
+        window_min_events: int = 2_000,
+        time_correction: bool = True,
+        anchor_steps: int = 8,
+        anchor_tol: float = 2.0,
         **unknown,
     ) -> None:
         if unknown:
             raise BackendOptionError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
         if dis_preset not in _PRESETS:
             raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
+        if window is None:  # naming stack bins asks for the fixed-count images
+            window = "period" if bins is None else "bins"
+        if bins is None:
+            bins = (-3,)
         self.auto_bins = isinstance(bins, str)
         if self.auto_bins:
             if bins != "auto":
@@ -302,6 +318,23 @@ class ClassicalEstimator(Estimator):
         self.fb_thresh = float(fb_thresh)
         self.fb_sigma = float(fb_sigma)
         self.ref_interval_ns = None if ref_interval_s is None else int(float(ref_interval_s) * 1e9)
+        if window not in ("period", "bins"):
+            raise BackendOptionError(f"classical: window must be 'period' or 'bins', got {window!r}")
+        if window_max_events is not None and int(window_max_events) < 1:
+            raise BackendOptionError(
+                f"classical: window_max_events must be >= 1, got {window_max_events}")
+        if int(window_min_events) < 1:
+            raise BackendOptionError(
+                f"classical: window_min_events must be >= 1, got {window_min_events}")
+        self.window = window
+        self.window_max_events = None if window_max_events is None else int(window_max_events)
+        self.window_min_events = int(window_min_events)
+        self.time_correction = bool(time_correction)
+        if int(anchor_steps) < 0 or float(anchor_tol) <= 0:
+            raise BackendOptionError("classical: need anchor_steps >= 0 and anchor_tol > 0, got "
+                                     f"{anchor_steps}, {anchor_tol}")
+        self.anchor_steps = int(anchor_steps)
+        self.anchor_tol = float(anchor_tol)
         self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
@@ -322,6 +355,10 @@ class ClassicalEstimator(Estimator):
         self.fb_size = (max(8, int(round(pw * self.fb_scale))), max(8, int(round(ph * self.fb_scale))))
         self._prev = None
         self._t_prev = None
+        self._c_prev = None  # event-time centroid of the previous image (ns)
+        self._kf = None  # the keyframe tracks are re-anchored against (see _anchor)
+        self._dis_kf = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
+        self._dis_kf.setVariationalRefinementIterations(self.refine_iters)
         self._flow_ref_p = None
         self.t_ref_ns = None
         self._planes = PlaneMaker(self.width, self.height)
@@ -363,28 +400,59 @@ class ClassicalEstimator(Estimator):
             nbins = stack.shape[2]
         timer = Timer()
         pw, ph = self.proc_size
+        centroid = None
         with timer("image"):
-            bins = self.bins
-            if self.auto_bins and events is not None and self._t_prev is not None:
-                bins = self._auto_bins(events, nbins, t_ns - self._t_prev)
-            self.last_bins = bins
-            if stack is None:
-                img = self._planes.image(events, n_stack, nbins, mode, bins, self.proc_size, self.blur_sigma)
+            if self.window == "period" and events is not None and len(events):
+                n_cap = n_stack if stack is None else int(len(events))
+                recent = self._period_window(events, n_cap)
+                centroid = t_ns + float(np.mean(recent["t"] - np.int64(t_ns)))
+                self.last_bins = ()
+                img = self._planes.image(recent, len(recent), 1, mode if stack is None else "sum",
+                                         (0,), self.proc_size, self.blur_sigma)
             else:
-                img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
+                bins = self.bins
+                if self.auto_bins and events is not None and self._t_prev is not None:
+                    bins = self._auto_bins(events, nbins, t_ns - self._t_prev)
+                self.last_bins = bins
+                if stack is None:
+                    img = self._planes.image(events, n_stack, nbins, mode, bins, self.proc_size,
+                                             self.blur_sigma)
+                else:
+                    img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
         first = self._prev is None
         with timer("flow"):
             if first:
                 flow_p = np.zeros((ph, pw, 2), np.float32)
             else:
                 flow_p = self._dis.calc(self._prev, img, None)
+        # the images describe the mean times of their events, not the output times: rescale
+        # the displacement to the output interval (unbiased whatever the event rate)
+        gain = 1.0
+        if (self.time_correction and not first and centroid is not None
+                and self._c_prev is not None):
+            span = centroid - self._c_prev
+            if span > 0:
+                gain = (t_ns - self._t_prev) / span
+                gain = gain if 0.25 <= gain <= 4.0 else 1.0
+        self.last_time_gain = gain
+        fb_flow = flow_p
+        if gain != 1.0:
+            flow_p = flow_p * np.float32(gain)
         q = self.queries
         n = len(q)
         with timer("tracks"):
             if n and not first:
                 xy_p = q.xy * np.array([1.0 / self._sx, 1.0 / self._sy], np.float32)
-                d_p = _sample(flow_p, xy_p)
-                new_xy = q.xy + d_p * np.array([self._sx, self._sy], np.float32)
+                d_p = _sample(fb_flow, xy_p)
+                move = d_p * np.float32(gain)
+                # a query given after the previous output moves by its share of the step
+                late = q.t_query_ns > self._t_prev
+                if late.any():
+                    frac = (t_ns - q.t_query_ns[late]) / max(1, t_ns - self._t_prev)
+                    move[late] *= np.clip(frac, 0.0, 1.0).astype(np.float32)[:, None]
+                new_xy = q.xy + move * np.array([self._sx, self._sy], np.float32)
+                if self._kf is not None:  # (timed as part of "tracks")
+                    new_xy = self._anchor(q.ids, new_xy, move, fb_flow, img, t_ns, centroid)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
                     a = cv2.resize(self._prev, self.fb_size, interpolation=cv2.INTER_AREA)
@@ -403,6 +471,8 @@ class ClassicalEstimator(Estimator):
             elif n:
                 q.update(q.xy, q.visible, q.confidence)
             q.reseed(image=self._seed_image(img) if q.seeding == "corners" else None, t_ns=t_ns)
+            if self.anchor_steps and (self._kf is None or self._kf["steps"] >= self.anchor_steps):
+                self._set_keyframe(img, t_ns, centroid)
         flow_ref = None
         if self.want_flow_ref:
             with timer("accumulate"):
@@ -423,6 +493,7 @@ class ClassicalEstimator(Estimator):
             flow = self._upsample(flow_p)
         self._prev = img
         self._t_prev = t_ns
+        self._c_prev = centroid
         return MotionOutput(
             t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns), tracks=q.trackset(),
             timing=timer.finish(),
@@ -447,9 +518,76 @@ class ClassicalEstimator(Estimator):
             self.queries = real
         self.reset(64, 48)
 
+    def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None) -> None:
+        """Make ``img`` the keyframe: every current track is anchored at its position now."""
+        q = self.queries
+        order = np.argsort(q.ids, kind="stable")
+        self._kf = {"img": img, "t": t_ns, "c": centroid, "steps": 0,
+                    "flow": np.zeros((self.proc_size[1], self.proc_size[0], 2), np.float32),
+                    "ids": q.ids[order].copy(), "ok": np.ones(len(q), bool),
+                    "xy": (q.xy[order] / self._scale).astype(np.float32)}
+
+    def _anchor(self, ids: np.ndarray, new_xy: np.ndarray, move: np.ndarray, step_flow: np.ndarray,
+                img: np.ndarray, t_ns: int, centroid: float | None) -> np.ndarray:
+        """Re-anchor tracks against the keyframe: positions from the flow keyframe -> now.
+
+        Chaining per-output flow adds every step's error to a track. Here the flow from the
+        keyframe (the image of up to ``anchor_steps`` outputs ago) to the current image is
+        estimated directly (DIS started from the chained flow, so large displacements are
+        fine) and an anchored track moves to its keyframe position plus that flow: the error
+        is that of one estimate, not of the sum of the steps. A track whose anchored position
+        is more than ``anchor_tol`` (+10 % of its step) from the chained one keeps the chained
+        position and is not anchored again until the next keyframe (occlusion, a failed
+        match). Positions in ``new_xy`` are sensor pixels, flows in processing pixels."""
+        kf = self._kf
+        kf["steps"] += 1
+        kf["flow"] = self._dis_kf.calc(kf["img"], img, accumulate_flow(kf["flow"], step_flow))
+        scale = 1.0
+        if (self.time_correction and centroid is not None and kf["c"] is not None
+                and centroid > kf["c"]):
+            scale = (t_ns - kf["t"]) / (centroid - kf["c"])
+            scale = scale if 0.25 <= scale <= 4.0 else 1.0
+        kids = kf["ids"]
+        if not kids.size:
+            return new_xy
+        pos = np.minimum(np.searchsorted(kids, ids), kids.size - 1)
+        has = (kids[pos] == ids) & kf["ok"][pos]
+        if not has.any():
+            return new_xy
+        a_xy = kf["xy"][pos[has]]
+        pred = (a_xy + np.float32(scale) * _sample(kf["flow"], a_xy)) * self._scale
+        step = np.linalg.norm(move[has], axis=1) * float(self._scale.max())
+        dev = np.linalg.norm(pred - new_xy[has], axis=1)
+        good = dev < self.anchor_tol + 0.1 * step
+        out = new_xy.copy()
+        rows = np.flatnonzero(has)
+        out[rows[good]] = pred[good]
+        kf["ok"][pos[has][~good]] = False
+        return out
+
+    def _period_window(self, events: np.ndarray, n_cap: int) -> np.ndarray:
+        """The events of the image: those since the previous output (all of one output period:
+        consecutive images share no event, so nothing pulls the flow towards zero), at least
+        ``window_min_events`` (sparse streams), at most ``window_max_events`` (default N/4:
+        dense streams get a shorter window, less motion blur)."""
+        cap = self.window_max_events
+        cap = max(1, int(n_cap) >> 2) if cap is None else cap
+        total = int(events.shape[0])
+        if self._t_prev is None:
+            count = cap
+        else:
+            count = total - int(np.searchsorted(events["t"], self._t_prev, side="right"))
+        count = min(max(count, self.window_min_events), cap, total)
+        return events[total - max(count, 1):]
+
     def events_needed(self, n: int, nbins: int) -> int:
         """How many of the newest events ``step(None, ..., stack_spec=(n, nbins, mode))`` reads:
-        its largest channel (N/2 with the default bins), or all n with ``bins="auto"``."""
+        the window cap with ``window="period"`` (N/4 by default); else the largest channel
+        (N/2 with bins (-3, -2)), or all n with ``bins="auto"``."""
+        if self.window == "period":
+            cap = self.window_max_events
+            cap = max(1, int(n) >> 2) if cap is None else cap
+            return max(min(int(n), cap), self.window_min_events)
         valid = [b % nbins for b in self.bins if -nbins <= b < nbins]
         if self.auto_bins or not valid:
             return int(n)

@@ -421,7 +421,8 @@ def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: 
         raise SceneError(f"make_sweep_scene: size must be at least 8x8, got {width}x{height}")
     if not 0 <= int(n_objects) <= 15:
         raise SceneError(f"make_sweep_scene: n_objects must be in 0..15, got {n_objects}")
-    for name, v in (("speed", speed), ("object_speed", object_speed), ("texture_cell", texture_cell)):
+    checks = (("speed", speed), ("object_speed", object_speed), ("texture_cell", texture_cell))
+    for name, v in checks:
         if not (math.isfinite(float(v)) and float(v) >= 0):
             raise SceneError(f"make_sweep_scene: {name} must be a finite number >= 0, got {v!r}")
     if float(texture_cell) <= 0:
@@ -444,7 +445,8 @@ def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: 
         zoom_frequency_hz=f_zoom if zoom else 0.0,
     )
     layers = [Layer(name="background", kind="background",
-                    texture={"kind": str(texture), "seed": int(tex_seeds[0]), "cell": float(texture_cell)},
+                    texture={"kind": str(texture), "seed": int(tex_seeds[0]),
+                             "cell": float(texture_cell)},
                     motion=bg, independent=False)]
     kinds = ["checker", "blobs", "mixed"]
     size0 = 0.09 * min(width, height) + 0.06 * max(width, height)
@@ -467,9 +469,11 @@ def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: 
         )
         layers.append(Layer(
             name=f"object{i}", kind="object",
-            texture={"kind": kinds[i % 3], "seed": int(tex_seeds[1 + i]), "cell": float(rng.uniform(10, 18))},
+            texture={"kind": kinds[i % 3], "seed": int(tex_seeds[1 + i]),
+                     "cell": float(rng.uniform(10, 18))},
             motion=motion, center=(float(cx), float(cy)), size=(float(a), float(b)),
-            shape_n=float(rng.choice([2.0, 4.0, 8.0])), angle=float(rng.uniform(0, np.pi)), independent=True,
+            shape_n=float(rng.choice([2.0, 4.0, 8.0])), angle=float(rng.uniform(0, np.pi)),
+            independent=True,
         ))
     meta = {"sweep": {"speed": float(speed), "rotation": float(rotation), "zoom": float(zoom),
                       "n_objects": int(n_objects), "object_speed": float(object_speed),

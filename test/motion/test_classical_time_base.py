@@ -1,0 +1,87 @@
+"""The classical backend's time base (issue 12): flow magnitude and tracks at any event rate.
+
+A synthetic constant-velocity scene: random dots translating at a known velocity, each firing
+events (random polarity, uniform times) on the pixel it covers; the event rate is set by the
+number of events per dot and second, independently of the motion.
+"""
+
+import numpy as np
+import pytest
+
+from teto_ros.events.types import EVENT_DTYPE
+from teto_ros.motion.base import get_backend
+
+W, H = 160, 120
+V = np.array([90.0, 45.0])  # px/s: 3 and 1.5 px per 30 Hz output
+RATE_HZ = 30.0
+PERIOD_NS = int(round(1e9 / RATE_HZ))
+
+
+def _dots_events(rate: float, duration: float, seed: int = 0) -> np.ndarray:
+    """Events of 2000 dots (start positions in a field larger than the frame) moving at V."""
+    rng = np.random.default_rng(seed)
+    n_dots = 2000
+    p0 = rng.uniform([-40, -30], [W + 10, H + 10], size=(n_dots, 2))
+    n = int(rate * duration)
+    t = np.sort(rng.uniform(0.0, duration, n))
+    k = rng.integers(0, n_dots, n)
+    jitter = rng.normal(0.0, 0.35, size=(n, 2))  # a dot covers about one pixel
+    xy = np.rint(p0[k] + V[None] * t[:, None] + jitter)
+    keep = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+    ev = np.zeros(int(keep.sum()), EVENT_DTYPE)
+    ev["x"], ev["y"] = xy[keep, 0], xy[keep, 1]
+    ev["polarity"] = rng.integers(0, 2, ev.size)
+    ev["t"] = (t[keep] * 1e9).astype(np.int64)
+    return ev
+
+
+def _run(ev: np.ndarray, n_outputs: int, queries=None, **opts):
+    est = get_backend("classical", max_queries=0, **opts)
+    est.reset(W, H)
+    times = PERIOD_NS * np.arange(3, 3 + n_outputs, dtype=np.int64)
+    flows, ids, tracks = [], None, []
+    for k, t in enumerate(times):
+        if k == 0 and queries is not None:
+            ids = est.add_queries(queries, t_ns=int(t))
+        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
+        out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+        if k:
+            flows.append(out.flow)
+        if ids is not None:
+            tracks.append(out.tracks.xy[out.tracks.index_of(ids)])
+    return np.stack(flows), (np.stack(tracks) if tracks else None), times
+
+
+def _gain(flows: np.ndarray) -> float:
+    """Least-squares slope of the flow against the true displacement, inner pixels."""
+    f = flows[:, 16:-16, 16:-16].reshape(-1, 2).astype(np.float64)
+    g = V / RATE_HZ
+    return float((f @ g).sum() / (len(f) * (g @ g)))
+
+
+@pytest.mark.parametrize("rate", [0.3e6, 1e6, 5e6])
+def test_flow_magnitude_is_right_at_every_event_rate(rate):
+    ev = _dots_events(rate, 0.45)
+    flows, _, _ = _run(ev, 10)
+    assert 0.97 <= _gain(flows) <= 1.03
+
+
+def test_fixed_count_images_were_biased_at_low_rates():
+    # the former default (the N/4 newest events: ~250 ms at 0.3 M ev/s, overlapping images)
+    # reports too short a flow; the per-period window does not
+    ev = _dots_events(0.3e6, 0.45)
+    old, _, _ = _run(ev, 10, bins=(-3,))
+    assert _gain(old) < 0.9
+
+
+def test_tracks_follow_the_dots_without_drift():
+    ev = _dots_events(1e6, 1.2, seed=1)
+    q = np.array([[40.0, 30.0], [80.0, 60.0], [60.0, 50.0], [30.0, 70.0]])
+    _, tracks, times = _run(ev, 30, queries=q)
+    dt = (times - times[0]) / 1e9
+    truth = q[None] + dt[:, None, None] * V[None, None]
+    err = np.linalg.norm(tracks - truth, axis=2)
+    assert err[0].max() < 1e-4  # a query given at the output time is not moved by that output
+    inside = (truth[..., 0] < W - 8) & (truth[..., 1] < H - 8)
+    assert np.median(err[inside]) < 0.5
+    assert err[inside].max() < 1.5
