@@ -75,6 +75,9 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
 
     cfg = dict(opts)
     if backend == "classical":
+        # fixed-count images (the newest ``window`` events of each centred window: see
+        # _STACK_BINS), not the per-output-period images of the live default (issue 12)
+        cfg.setdefault("window", "bins")
         cfg.setdefault("ref_interval_s", None)  # flow_ref from t0, never re-referenced
         cfg.setdefault("fb_check", False)
         cfg.setdefault("max_queries", 0)
