@@ -149,23 +149,6 @@ def simulate_cell(
     }
 
 
-def _feed(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
-    """Append the events up to ``t`` to ``buf`` in ~``chunk_ns`` packets; returns the position."""
-    ev_t = ev["t"]
-    end = int(np.searchsorted(ev_t, t, side="right"))
-    if end > pos:
-        cuts = (
-            np.searchsorted(
-                ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk_ns, int(t) + 1, chunk_ns)
-            )
-            + pos
-        )
-        for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
-            if b > a:
-                buf.append(ev[a:b])
-    return end
-
-
 def run_peer(case: dict, qframes) -> dict:
     """dv-processing's EventFeatureLKTracker over ``case``: its corners at each of ``qframes``
     (the query sets) and their tracks at every output.
@@ -258,6 +241,7 @@ def run_ours(
 ) -> dict:
     """Our backend over ``case`` as the pipeline runs it; ``query_sets``: (frame, xy0 (Q, 2))
     pairs. Returns flow sums and the tracks of each query set."""
+    from teto_ros.bench.track import feed_packets
     from teto_ros.eval.flow import flow_metrics, mean_reports
     from teto_ros.events.buffer import EventBuffer
     from teto_ros.motion.base import get_backend
@@ -282,7 +266,7 @@ def run_ours(
     tracks = {i: ([], []) for i in range(len(query_sets))}
     ids_of = {}
     for k, t in enumerate(times):
-        pos = _feed(buf, ev, pos, int(t), max(1, int(chunk_ms * 1e6)))
+        pos = feed_packets(buf, ev, pos, int(t), max(1, int(chunk_ms * 1e6)))
         for i, (frame, xy0) in enumerate(query_sets):
             if frame == k:
                 ids_of[i] = est.add_queries(np.asarray(xy0, np.float32), t_ns=int(t))

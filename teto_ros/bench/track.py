@@ -72,6 +72,20 @@ def _query_points(gt, t_ns: int, w: int, h: int, n_grid: int, n_moving: int, rng
     return xy, mask[xi[:, 1], xi[:, 0]]
 
 
+def feed_packets(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
+    """Append ``ev[pos:]`` up to time ``t`` to ``buf`` in ~``chunk_ns`` packets (as a driver
+    publishes them); returns the index of the first event not fed."""
+    ev_t = ev["t"]
+    end = int(np.searchsorted(ev_t, t, side="right"))
+    if end > pos:
+        grid = np.arange(int(ev_t[pos]) + chunk_ns, int(t) + 1, chunk_ns)
+        cuts = np.searchsorted(ev_t[pos:end], grid) + pos
+        for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
+            if b > a:
+                buf.append(ev[a:b])
+    return end
+
+
 def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float, warmup: float) -> dict:
     """Simulate one scene once; returns events, ground truth and the output times."""
     from teto_ros.sim import make_scene, simulate
@@ -118,7 +132,6 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
 
     buf = EventBuffer(capacity=max(2 * n_events, 1_000_000))
     chunk = max(1, int(chunk_ms * 1e6))
-    ev_t = ev["t"]
     pos = 0
     flows_all, flows_mov, ref_all, ref_mov = [], [], [], []
     step_s, step_cpu, stack_s, stages = [], [], [], {}
@@ -126,14 +139,7 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
     track_vis = {}
     prev_t = None
     for k, t in enumerate(times):
-        # feed the events up to t in ~chunk_ms packets (as a driver publishes them)
-        end = int(np.searchsorted(ev_t, t, side="right"))
-        if end > pos:
-            cuts = np.searchsorted(ev_t[pos:end], np.arange(int(ev_t[pos]) + chunk, int(t) + 1, chunk)) + pos
-            for a, b in zip(np.concatenate([[pos], cuts]), np.concatenate([cuts, [end]])):
-                if b > a:
-                    buf.append(ev[a:b])
-            pos = end
+        pos = feed_packets(buf, ev, pos, int(t), chunk)
         if k in qframes:
             xy0, on_mov = _query_points(gt, int(t), w, h, n_grid, n_moving, rng)
             ids = est.add_queries(xy0, t_ns=int(t))
