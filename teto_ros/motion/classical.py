@@ -278,6 +278,8 @@ class ClassicalEstimator(Estimator):
         window: str | None = None,
         window_max_events: int | None = None,
         window_min_events: int = 2_000,
+        sparse_fill: float = 0.1,
+        max_baseline: int = 6,
         time_correction: bool = True,
         anchor_steps: int = 8,
         anchor_tol: float = 2.0,
@@ -330,6 +332,11 @@ class ClassicalEstimator(Estimator):
         self.window_max_events = None if window_max_events is None else int(window_max_events)
         self.window_min_events = int(window_min_events)
         self.time_correction = bool(time_correction)
+        if float(sparse_fill) < 0 or int(max_baseline) < 1:
+            raise MotionInputError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
+                                   f"{sparse_fill}, {max_baseline}")
+        self.sparse_fill = float(sparse_fill)
+        self.max_baseline = int(max_baseline)
         if int(anchor_steps) < 0 or float(anchor_tol) <= 0:
             raise BackendOptionError("classical: need anchor_steps >= 0 and anchor_tol > 0, got "
                                      f"{anchor_steps}, {anchor_tol}")
@@ -401,14 +408,20 @@ class ClassicalEstimator(Estimator):
         timer = Timer()
         pw, ph = self.proc_size
         centroid = None
+        ref = None  # (image, centroid) of the earlier window of a long baseline (sparse streams)
         with timer("image"):
             if self.window == "period" and events is not None and len(events):
                 n_cap = n_stack if stack is None else int(len(events))
-                recent = self._period_window(events, n_cap)
+                recent, older = self._period_window(events, n_cap, t_ns)
                 centroid = t_ns + float(np.mean(recent["t"] - np.int64(t_ns)))
                 self.last_bins = ()
-                img = self._planes.image(recent, len(recent), 1, mode if stack is None else "sum",
-                                         (0,), self.proc_size, self.blur_sigma)
+                m_ = mode if stack is None else "sum"
+                img = self._planes.image(recent, len(recent), 1, m_, (0,), self.proc_size,
+                                         self.blur_sigma)
+                if older is not None:
+                    ref = (self._planes.image(older, len(older), 1, m_, (0,), self.proc_size,
+                                              self.blur_sigma),
+                           t_ns + float(np.mean(older["t"] - np.int64(t_ns))))
             else:
                 bins = self.bins
                 if self.auto_bins and events is not None and self._t_prev is not None:
@@ -420,20 +433,22 @@ class ClassicalEstimator(Estimator):
                 else:
                     img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
         first = self._prev is None
+        prev_img, c_prev = (self._prev, self._c_prev) if ref is None else ref
         with timer("flow"):
             if first:
                 flow_p = np.zeros((ph, pw, 2), np.float32)
             else:
-                flow_p = self._dis.calc(self._prev, img, None)
+                flow_p = self._dis.calc(prev_img, img, None)
         # the images describe the mean times of their events, not the output times: rescale
-        # the displacement to the output interval (unbiased whatever the event rate)
+        # the displacement to the output interval (unbiased whatever the event rate; with a
+        # long baseline, from several output intervals to one)
         gain = 1.0
-        if (self.time_correction and not first and centroid is not None
-                and self._c_prev is not None):
-            span = centroid - self._c_prev
+        if not first and centroid is not None and c_prev is not None and (
+                self.time_correction or ref is not None):
+            span = centroid - c_prev
             if span > 0:
                 gain = (t_ns - self._t_prev) / span
-                gain = gain if 0.25 <= gain <= 4.0 else 1.0
+                gain = gain if 0.1 <= gain <= 4.0 else 1.0
         self.last_time_gain = gain
         fb_flow = flow_p
         if gain != 1.0:
@@ -452,10 +467,11 @@ class ClassicalEstimator(Estimator):
                     move[late] *= np.clip(frac, 0.0, 1.0).astype(np.float32)[:, None]
                 new_xy = q.xy + move * np.array([self._sx, self._sy], np.float32)
                 if self._kf is not None:  # (timed as part of "tracks")
-                    new_xy = self._anchor(q.ids, new_xy, move, fb_flow, img, t_ns, centroid)
+                    step_flow = fb_flow if ref is None else flow_p  # one output interval
+                    new_xy = self._anchor(q.ids, new_xy, move, step_flow, img, t_ns, centroid)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
-                    a = cv2.resize(self._prev, self.fb_size, interpolation=cv2.INTER_AREA)
+                    a = cv2.resize(prev_img, self.fb_size, interpolation=cv2.INTER_AREA)
                     b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
                     back = self._dis_b.calc(b, a, None)
                     k = np.array([fbw / pw, fbh / ph], np.float32)
@@ -565,20 +581,37 @@ class ClassicalEstimator(Estimator):
         kf["ok"][pos[has][~good]] = False
         return out
 
-    def _period_window(self, events: np.ndarray, n_cap: int) -> np.ndarray:
-        """The events of the image: those since the previous output (all of one output period:
-        consecutive images share no event, so nothing pulls the flow towards zero), at least
-        ``window_min_events`` (sparse streams), at most ``window_max_events`` (default N/4:
-        dense streams get a shorter window, less motion blur)."""
+    def _period_window(self, events: np.ndarray, n_cap: int, t_ns: int):
+        """The events of the image and, for a sparse stream, of the earlier image to compare it
+        with: ``(recent, older or None)``.
+
+        Normally the events since the previous output (one output period: consecutive images
+        share no event, so nothing pulls the flow towards zero), at least
+        ``window_min_events``, at most ``window_max_events`` (default N/4: dense streams get a
+        shorter window, less motion blur). When one period holds fewer events than
+        ``sparse_fill`` x the processing pixels (a sparse, noisy image), the image spans the
+        last m periods (m <= ``max_baseline``, enough to reach that count) and is compared
+        with the m periods before them: a longer baseline with two disjoint windows, whose
+        displacement the time correction scales back to one output interval."""
         cap = self.window_max_events
         cap = max(1, int(n_cap) >> 2) if cap is None else cap
         total = int(events.shape[0])
         if self._t_prev is None:
-            count = cap
-        else:
-            count = total - int(np.searchsorted(events["t"], self._t_prev, side="right"))
+            return events[total - max(1, min(cap, total)):], None
+        t = events["t"]
+        count = total - int(np.searchsorted(t, self._t_prev, side="right"))
+        fill = self.sparse_fill * self.proc_size[0] * self.proc_size[1]
+        if self.max_baseline > 1 and count < fill:
+            m = int(min(self.max_baseline, np.ceil(fill / max(count, 1))))
+            period = t_ns - self._t_prev
+            lo = int(np.searchsorted(t, t_ns - m * period, side="right"))
+            lo2 = int(np.searchsorted(t, t_ns - 2 * m * period, side="right"))
+            recent = events[max(lo, total - cap):]
+            older = events[max(lo2, lo - cap):lo]
+            if len(older) >= max(self.window_min_events, len(recent) // 2):
+                return recent, older
         count = min(max(count, self.window_min_events), cap, total)
-        return events[total - max(count, 1):]
+        return events[total - max(count, 1):], None
 
     def events_needed(self, n: int, nbins: int) -> int:
         """How many of the newest events ``step(None, ..., stack_spec=(n, nbins, mode))`` reads:
