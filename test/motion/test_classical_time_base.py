@@ -85,3 +85,14 @@ def test_tracks_follow_the_dots_without_drift():
     inside = (truth[..., 0] < W - 8) & (truth[..., 1] < H - 8)
     assert np.median(err[inside]) < 0.5
     assert err[inside].max() < 1.5
+
+
+def test_sparse_streams_use_a_longer_baseline():
+    # 0.05 M ev/s: ~1 700 events per output on a 160x120 frame, below sparse_fill x pixels;
+    # two disjoint multi-period windows give a far better flow than one period's sparse image
+    ev = _dots_events(0.05e6, 0.6)
+    err = {}
+    for m in (6, 1):
+        flows, _, _ = _run(ev, 14, max_baseline=m)
+        err[m] = float(np.abs(flows[:, 16:-16, 16:-16] - V / RATE_HZ).mean())
+    assert err[6] < 0.5 < 0.7 < err[1]
