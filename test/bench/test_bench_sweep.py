@@ -89,3 +89,12 @@ def test_peer_runner_scores_dv_processing(tmp_path):
     assert b["xy"].shape == (len(b["xy0"]), len(case["times"]) - 3, 2)
     assert b["vis"][:, 0].all()
     assert (b["xy0"] >= 0).all() and (b["xy0"][:, 0] <= 95).all() and (b["xy0"][:, 1] <= 71).all()
+
+
+def test_step_cpu_reports_each_variant():
+    from teto_ros.bench.track import step_cpu
+
+    res = step_cpu("classical", [{}, {"anchor_steps": 0}], [(96, 72)], outputs=4)
+    rows = res["96x72"]
+    assert [r["backend_options"] for r in rows] == [{}, {"anchor_steps": 0}]
+    assert all(r["cpu_ms_median"] > 0 and r["cpu_ms_max"] >= r["cpu_ms_median"] for r in rows)

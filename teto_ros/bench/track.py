@@ -289,6 +289,11 @@ def run(args) -> int:
         variants.append({**cfg, **v})
     if args.sweep:
         return _run_sweep(args, variants)
+    if args.step_cpu:
+        report = {"target": "track", "step_cpu": step_cpu(args.backend, variants, sizes),
+                  "host": host_info(), "load_average_1min_at_end": round(_loadavg(), 2)}
+        print(json.dumps(_finite(report), indent=None if args.json else 2, allow_nan=False))
+        return 0
     results = []
     for w, h in sizes:
         case = simulate_case(args.scene, w, h, args.seed, args.duration, args.rate, args.warmup)
@@ -311,6 +316,56 @@ def run(args) -> int:
         report["live"] = _live(args.live_timeout)
     print(json.dumps(_finite(report), indent=None if args.json else 2, allow_nan=False))
     return 0
+
+
+def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
+             outputs: int = 14) -> dict:
+    """Estimator thread CPU time per output on the live bench's synthetic stream (what the
+    node's estimator process spends; far less sensitive to machine load than wall time).
+
+    Args:
+        backend: motion backend.
+        variants: option dicts, measured one after the other on the same events.
+        sizes: (w, h) pairs.
+        rate_mev_s: event rate of the synthetic stream.
+        outputs: outputs per measurement at 30 Hz (the first two are not counted).
+
+    Returns:
+        ``{"WxH": [{"backend_options", "cpu_ms_median", "cpu_ms_max", "wall_ms_median"}]}``.
+    """
+    from teto_ros.bench.io import synthetic_stream
+    from teto_ros.motion.base import get_backend
+
+    period = 33_333_333
+    res = {}
+    for w, h in sizes:
+        n_ev = int(rate_mev_s * 1e6 * (0.1 + outputs / 30.0)) + 1
+        ev = synthetic_stream(n_ev, w, h, rate_mev_s=rate_mev_s)
+        ev["t"] = ev["t"] * 1000  # us -> ns
+        rows = []
+        for cfg in variants:
+            est = get_backend(backend, **cfg)
+            est.want_flow_ref = False  # as the node
+            est.reset(w, h)
+            if not getattr(est, "events_only", False):
+                raise TrackBenchError(f"--step-cpu: backend {backend!r} needs stacks (events only)")
+            need = est.events_needed(300_000, 10)
+            t0 = int(ev["t"][0]) + 100_000_000
+            cpu, wall = [], []
+            for k in range(outputs):
+                t = t0 + k * period
+                end = int(np.searchsorted(ev["t"], t, side="right"))
+                win = ev[max(0, end - need):end]
+                a, b = time.thread_time(), time.perf_counter()
+                est.step(None, t, events=win, stack_spec=(300_000, 10, "sum"))
+                cpu.append(time.thread_time() - a)
+                wall.append(time.perf_counter() - b)
+            rows.append({"backend_options": dict(cfg),
+                         "cpu_ms_median": round(1000 * float(np.median(cpu[2:])), 2),
+                         "cpu_ms_max": round(1000 * float(np.max(cpu[2:])), 2),
+                         "wall_ms_median": round(1000 * float(np.median(wall[2:])), 2)})
+        res[f"{w}x{h}"] = rows
+    return res
 
 
 def _run_sweep(args, variants) -> int:
@@ -354,6 +409,9 @@ def register(subparsers) -> None:
                         "beside dv-processing's tracker (docs/benchmarks.md); --sizes, --scene "
                         "and --duration are ignored")
     p.add_argument("--cells", help="--sweep: comma-separated cell names (default: the profile's)")
+    p.add_argument("--step-cpu", action="store_true",
+                   help="estimator thread CPU time per output on a synthetic 5 M ev/s stream "
+                        "(each --variant, each --sizes; no simulation)")
     p.add_argument("--no-peer", action="store_true",
                    help="--sweep: do not run dv-processing's tracker")
     p.add_argument("--cache-dir",
