@@ -5,7 +5,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
 1. **Image from the events.** By default (``window="period"``) the image is made of the
    events since the previous output (at least ``window_min_events``, at most
    ``window_max_events``, default N/4): consecutive images share no event, whatever the event
-   rate. (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
+   rate. A sparse stream (an output period holding fewer than ``sparse_fill`` x the processing
+   pixels events) compares two disjoint windows of m <= ``max_baseline`` periods each instead. (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
    exponential event stack, e.g. ``(-3,)`` the most recent N/4 events, span 250 ms at
    0.3 M events/s; consecutive images then share most of their events, which pulls the flow
    towards zero: gain 0.15-0.9 instead of 1, docs/benchmarks.md.) The events are taken as
