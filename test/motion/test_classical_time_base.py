@@ -95,4 +95,5 @@ def test_sparse_streams_use_a_longer_baseline():
     for m in (6, 1):
         flows, _, _ = _run(ev, 14, max_baseline=m)
         err[m] = float(np.abs(flows[:, 16:-16, 16:-16] - V / RATE_HZ).mean())
-    assert err[6] < 0.5 < 0.7 < err[1]
+    assert err[6] < 0.5
+    assert err[1] > 0.7
