@@ -1,7 +1,9 @@
 # teto train-vfi: LoRA fine-tuning of TETO-VFI (Wan2.1-Fun-V1.1-1.3B-InP) on BS-ERGB.
 # Values are the paper appendix's unless said otherwise. Relative paths: from this file.
 model_dir: /path/to/Wan2.1-Fun-V1.1-1.3B-InP-teto   # local folder, layout in docs/vfi_diffusion.md
-data: /path/to/bs_ergb/3_TRAINING                   # a BS-ERGB split (sequence folders) or one sequence
+data: /path/to/bs_ergb/3_TRAINING                   # BS-ERGB split / sequence folder(s) or bag(s); a list is fine
+images_topic: null      # bags with several image / event topics: which ones
+events_topic: null
 out: runs/train_vfi                                  # logs + checkpoints; resumes from out/last.pt
 layout: bs_ergb
 steps: 20000            # not given in the paper

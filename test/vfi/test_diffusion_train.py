@@ -152,3 +152,22 @@ def test_diffusion_interpolator_shapes_boundaries_and_refusal(tiny_dir, tmp_path
     again = interp.interpolate(iv, targets)  # seeded: the same frames
     assert all(np.array_equal(a, b) for a, b in zip(out, again))
     interp.close()
+
+
+def test_train_vfi_on_a_bag(tmp_path, tiny_dir):
+    from teto_ros.sim import make_scene, simulate
+    from teto_ros.sim.record import write_sim_bag
+    from teto_ros.vfi.diffusion.train import BagSequence
+
+    res = simulate(make_scene("ego_objects", W, H, 0), 0.05, frame_rate=100.0)
+    bag = tmp_path / "bag"
+    write_sim_bag(res, bag)
+    seq = BagSequence(bag)
+    assert len(seq) == len(res.frame_times_ns) and (seq.width, seq.height) == (W, H)
+    ev = np.concatenate([seq.events_between(i) for i in range(len(seq) - 1)])
+    assert np.all(np.diff(ev["t"]) >= 0) and ev.size > 0  # half-open intervals: no repeats
+    assert ev["t"][0] >= seq.image_time_ns(0) and ev["t"][-1] < seq.image_time_ns(len(seq) - 1)
+    cfg = _config(tmp_path, tiny_dir, data=str(bag), out="bag_run", ratios=[1])
+    assert main(["train-vfi", str(cfg)]) == 0
+    (rec,) = [json.loads(x) for x in (tmp_path / "bag_run" / "log.jsonl").read_text().splitlines()]
+    assert rec["sequence"] == "bag" and rec["ratio"] == 1 and rec["loss_attn"] > 0

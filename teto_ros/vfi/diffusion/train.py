@@ -1,9 +1,9 @@
 """``teto train-vfi``: LoRA fine-tuning of TETO-VFI (appendix "Architecture and implementation").
 
-Each step draws one clip from a BS-ERGB-layout data set: a sequence, a ratio r from
-``ratios`` (appendix {1, 3, 6, 14}) and a start frame i, giving boundaries I_i, I_{i+r+1} and
-the r frames between them as targets. The event flows from each boundary to each target time
-and the event motion masks come from the project's motion core
+Each step draws one clip from BS-ERGB-layout sequences or bags (an image and an event
+topic): a sequence, a ratio r from ``ratios`` (appendix {1, 3, 6, 14}) and a start frame i,
+giving boundaries I_i, I_{i+r+1} and the r frames between them as targets. The event flows
+from each boundary to each target time and the event motion masks come from the motion core
 (:func:`teto_ros.vfi.flow.event_flows`, :func:`teto_ros.vfi.flow.motion_masks`); the same
 flows give the point trajectories of the attention loss (a query p in I_0 is at
 ``p + flow_0t(p)`` at each target and ``p + flow_01(p)`` in I_1; backward likewise from I_1).
@@ -47,9 +47,12 @@ class TrainVfiConfig:
 
     Attributes:
         model_dir: local TETO-VFI model folder (:mod:`.pipeline`).
-        data: a BS-ERGB split folder (sequence sub-folders) or one sequence folder.
+        data: one path or a list: a BS-ERGB split folder (sequence sub-folders), one
+            sequence folder, or a bag with an image and an event topic.
         out: output folder (logs, checkpoints).
-        layout: ``bs_ergb`` or ``hs_ergb``.
+        layout: ``bs_ergb`` or ``hs_ergb`` (for data folders).
+        images_topic: image topic of the bags (None: the only image topic).
+        events_topic: event topic of the bags (None: the only event topic).
         steps: optimisation steps.
         lr: learning rate (appendix 1e-4).
         size: (H, W) training resolution (appendix 480 x 832; multiples of 16).
@@ -72,9 +75,11 @@ class TrainVfiConfig:
     """
 
     model_dir: str
-    data: str
+    data: str | list
     out: str
     layout: str = "bs_ergb"
+    images_topic: str | None = None
+    events_topic: str | None = None
     steps: int = 1000
     lr: float = C.LEARNING_RATE
     size: tuple[int, int] = C.TRAIN_SIZE
@@ -122,6 +127,8 @@ class TrainVfiConfig:
         for k, v in overrides.items():  # paths given on the command line: from the cwd
             if v is not None:
                 raw[k] = str(Path(v).expanduser().resolve()) if k in _PATH_KEYS else v
+        if isinstance(raw.get("data"), list) and not raw["data"]:
+            raise ValueError(f"{p}: data is an empty list")
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(raw) - names)
         if unknown:
@@ -129,9 +136,13 @@ class TrainVfiConfig:
         missing = [k for k in _PATH_KEYS if k not in raw]
         if missing:
             raise ValueError(f"{p}: missing key(s) {', '.join(missing)}")
+        def _resolve(v):
+            q = Path(str(v)).expanduser()
+            return str(q if q.is_absolute() else (p.parent / q))
+
         for k in _PATH_KEYS:
-            q = Path(str(raw[k])).expanduser()
-            raw[k] = str(q if q.is_absolute() else (p.parent / q))
+            raw[k] = [_resolve(v) for v in raw[k]] if isinstance(raw[k], list) \
+                else _resolve(raw[k])
         try:
             cfg = cls(**raw)
         except TypeError as exc:
@@ -164,24 +175,102 @@ class TrainVfiConfig:
             raise ValueError(f"{where}: dtype must be auto, float32 or bfloat16")
 
 
+def is_bag(path: Path) -> bool:
+    """Whether ``path`` looks like a bag (a rosbag2 folder or a bag file)."""
+    return (path.is_dir() and (path / "metadata.yaml").is_file()) or (
+        path.is_file() and path.suffix in (".mcap", ".db3", ".bag"))
+
+
 def _sequences(cfg: TrainVfiConfig) -> list:
     from teto_ros.datasets.ergb import LAYOUTS, open_ergb
 
-    root = Path(cfg.data)
-    if not root.is_dir():
-        raise FileNotFoundError(f"train-vfi data folder not found: {root}")
-    image_dir = LAYOUTS[cfg.layout].image_dir if cfg.layout in LAYOUTS else "images"
-    dirs = [root] if (root / image_dir).is_dir() else sorted(
-        d for d in root.iterdir() if (d / image_dir).is_dir())
-    if not dirs:
-        raise ValueError(f"{root}: no {cfg.layout} sequence (no {image_dir}/ in it or in its "
-                         "sub-folders)")
-    seqs = [open_ergb(d, cfg.layout) for d in dirs]
+    if cfg.layout not in LAYOUTS:
+        raise ValueError(f"train-vfi: unknown layout {cfg.layout!r}; choose {sorted(LAYOUTS)}")
+    image_dir = LAYOUTS[cfg.layout].image_dir
+    seqs = []
+    for item in cfg.data if isinstance(cfg.data, list) else [cfg.data]:
+        root = Path(item)
+        if not root.exists():
+            raise FileNotFoundError(f"train-vfi data not found: {root}")
+        if is_bag(root):
+            seqs.append(BagSequence(root, cfg.images_topic, cfg.events_topic))
+            continue
+        dirs = [root] if (root / image_dir).is_dir() else sorted(
+            d for d in root.iterdir() if (d / image_dir).is_dir()) if root.is_dir() else []
+        if not dirs:
+            raise ValueError(f"{root}: neither a bag nor a {cfg.layout} sequence (no "
+                             f"{image_dir}/ in it or in its sub-folders)")
+        seqs += [open_ergb(d, cfg.layout) for d in dirs]
     need = min(cfg.ratios) + 2
     seqs = [s for s in seqs if len(s) >= need]
     if not seqs:
-        raise ValueError(f"{root}: no sequence has the {need} frames the smallest ratio needs")
+        raise ValueError(f"train-vfi data: no sequence has the {need} frames the smallest "
+                         "ratio needs")
     return seqs
+
+
+class BagSequence:
+    """A bag's image and event topics as a sequence with the ERGB reader's interface.
+
+    The whole recording is decoded into memory (frames and events), so this is meant for
+    the short recordings of a fine-tuning set. Frame times are the image stamps mapped to the
+    events' clock by the event topic's time sync (as ``teto interpolate`` does).
+
+    Args:
+        path: a bag (any form ``teto`` reads) or dataset source.
+        images_topic: image topic (None: the only ``sensor_msgs/Image`` topic).
+        events_topic: event topic (None: the only event topic).
+    """
+
+    def __init__(self, path: str | Path, images_topic: str | None = None,
+                 events_topic: str | None = None):
+        from teto_ros.commands.interpolate import pick_topics
+        from teto_ros.contract.messages import image_to_array
+        from teto_ros.contract.stamps import stamp_to_ns
+        from teto_ros.datasets import open_source
+        from teto_ros.events.codecs import StreamDecoder
+        from teto_ros.vfi.video import to_rgb
+
+        self.root = Path(path)
+        decoder = StreamDecoder()
+        events, frames, stamps = [], [], []
+        with open_source(path) as reader:
+            img_info, ev_info = pick_topics(reader, images_topic, events_topic)
+            for name, _, _, msg in reader.messages([img_info.name, ev_info.name]):
+                if name == ev_info.name:
+                    events.append(decoder.decode_message(msg).events)
+                else:
+                    frames.append(to_rgb(image_to_array(msg), msg.encoding))
+                    stamps.append(stamp_to_ns(msg.header.stamp))
+        if len(frames) < 2 or not events:
+            raise ValueError(f"{path}: needs at least two images and some events to train on")
+        order = np.argsort(np.asarray(stamps), kind="stable")
+        self._frames = [frames[i] for i in order]
+        self.times_ns = np.asarray([decoder.timesync.to_sensor(stamps[i]) for i in order],
+                                   np.int64)
+        ev = np.concatenate(events)
+        self._events = ev[np.argsort(ev["t"], kind="stable")]
+        self.height, self.width = self._frames[0].shape[:2]
+        if (decoder.width, decoder.height) != (self.width, self.height):
+            raise ValueError(
+                f"{path}: images are {self.width}x{self.height} but the events are "
+                f"{decoder.width}x{decoder.height} (training needs them in one geometry)")
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` as (H, W, 3) uint8 RGB."""
+        return self._frames[i]
+
+    def image_time_ns(self, i: int) -> int:
+        """Time of frame ``i`` in the events' clock (ns)."""
+        return int(self.times_ns[i])
+
+    def events_between(self, i: int) -> np.ndarray:
+        """Events with ``t`` in ``[t_i, t_{i+1})``."""
+        lo, hi = np.searchsorted(self._events["t"], self.times_ns[i:i + 2], side="left")
+        return self._events[lo:hi]
 
 
 @dataclass
