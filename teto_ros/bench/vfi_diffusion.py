@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.add_argument("--model-dir", default="", help="model folder (default: tiny random model)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
-    p.add_argument("--size", default="64x96", help="HEIGHTxWIDTH, multiples of 16")
+    p.add_argument("--size", default="96x64", help="WIDTHxHEIGHT, multiples of 16")
     p.add_argument("--targets", type=int, default=3, help="target frames per interval")
     p.add_argument("--steps", type=int, default=4, help="denoising steps timed")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's)")
@@ -45,7 +45,7 @@ def run(args) -> int:
     """
     import torch
 
-    from teto_ros.bench import host_info
+    from teto_ros.bench import host_info, parse_sizes
     from teto_ros.bench.model import _peak_mib, _reset_peak, _sync
     from teto_ros.vfi.diffusion import require
     from teto_ros.vfi.diffusion.attention import TrajectoryQueries, install_trajectory_processor
@@ -64,7 +64,9 @@ def run(args) -> int:
         raise ValueError(str(exc)) from None
     if args.threads:
         torch.set_num_threads(args.threads)
-    h, w = (int(v) for v in args.size.lower().split("x"))
+    ((w, h),) = parse_sizes(args.size, min_side=16, what="--size")
+    if w % 16 or h % 16:
+        raise ValueError(f"--size {args.size}: width and height must be multiples of 16")
     dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                        else ("cpu" if args.device == "auto" else args.device))
     dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
@@ -124,7 +126,7 @@ def run(args) -> int:
         "target": "vfi_diffusion", "host": host_info(), "device": str(dev),
         "gpu": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "no GPU was lent",
         "model": "tiny random (19 layers, 12 heads x 12)" if tiny else str(args.model_dir),
-        "size": [h, w], "targets": k, "latent_frames": k + 2,
+        "width": w, "height": h, "targets": k, "latent_frames": k + 2,
         "tokens": int(n_t * gh * gw), "torch_threads": torch.get_num_threads(),
         "denoise_steps": args.steps, "denoise_steps_per_s": round(args.steps / infer_s, 3),
         "denoise_peak_mib": None if infer_peak is None else round(infer_peak, 1),
