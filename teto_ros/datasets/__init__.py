@@ -20,6 +20,10 @@ __all__ = ["DATASET_LAYOUTS", "DatasetError", "DatasetSource", "detect_layout",
 DATASET_LAYOUTS: dict[str, tuple[str, ...]] = {
     "bs_ergb": ("images", "events"),
     "hs_ergb": ("images_corrected", "events_aligned"),
+    "dsec": ("events/left/events.h5",),
+    "evimo2": ("dataset_events_t.npy", "dataset_events_xy.npy"),
+    "eds": (),  # events.h5 / events.txt: named only (dataset:eds:FOLDER, 640x480)
+    "ec": (),  # events.txt: named only (dataset:ec:FOLDER, 240x180)
 }
 
 
@@ -34,7 +38,7 @@ def detect_layout(folder: str | os.PathLike) -> str | None:
     """
     p = Path(folder)
     for name, markers in DATASET_LAYOUTS.items():
-        if all((p / m).exists() for m in markers):
+        if markers and all((p / m).exists() for m in markers):
             return name
     return None
 
@@ -53,5 +57,20 @@ def open_dataset_source(folder: str | os.PathLike, layout: str) -> DatasetSource
         from teto_ros.datasets.ergb import open_ergb
 
         return open_ergb(folder, layout).as_source()
+    if layout == "dsec":
+        from teto_ros.datasets.dsec import DsecEvents
+
+        left = Path(folder) / "events" / "left"
+        rmap = left / "rectify_map.h5"
+        return DsecEvents(left / "events.h5", rmap if rmap.is_file() else None).as_source()
+    if layout == "evimo2":
+        from teto_ros.datasets.evimo2 import open_evimo2
+
+        return open_evimo2(folder).as_source()
+    if layout in ("eds", "ec"):
+        from teto_ros.datasets.eds import FeatureTrackSequence
+
+        w, h = (640, 480) if layout == "eds" else (240, 180)
+        return FeatureTrackSequence(folder, w, h).as_source()
     raise DatasetError(f"unknown dataset layout {layout!r}; choose one of "
                        f"{', '.join(sorted(DATASET_LAYOUTS))}")

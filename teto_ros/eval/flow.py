@@ -5,8 +5,8 @@ All functions take flow fields (H, W, 2) in pixels, (dx, dy) order.
 - end-point error (EPE): ``|pred - gt|_2`` per pixel;
 - angular error (AE): the standard 3-D angle between (u, v, 1) and (u_gt, v_gt, 1), in
   degrees (Barron et al. / Middlebury);
-- outlier rates: percentage of evaluated pixels whose EPE exceeds 1 px / 3 px
-  (the "1PE"/"3PE" of event-flow benchmarks).
+- outlier rates: percentage of evaluated pixels whose EPE exceeds 1 / 2 / 3 px
+  (the "1PE"/"2PE"/"3PE" of event-flow benchmarks such as DSEC).
 
 ``valid`` (H, W) bool restricts evaluation (e.g. pixels with ground truth); ``mask``
 (H, W) bool gives the second region (e.g. moving objects) in :func:`flow_report`.
@@ -59,23 +59,25 @@ def angular_error(pred, gt) -> np.ndarray:
 
 
 def flow_metrics(pred, gt, valid=None) -> dict:
-    """EPE, AE (degrees) and 1 px / 3 px outlier percentages over the ``valid`` pixels.
+    """EPE, AE (degrees) and 1 / 2 / 3 px outlier percentages over the ``valid`` pixels.
 
-    Returns ``{"epe", "ae_deg", "out_1px_pct", "out_3px_pct", "n"}``; the means are NaN
-    when no pixel is evaluated (``n == 0``).
+    Returns ``{"epe", "ae_deg", "out_1px_pct", "out_2px_pct", "out_3px_pct", "n"}``; the
+    means are NaN when no pixel is evaluated (``n == 0``).
     """
     pred, gt = _check(pred, gt, "flow_metrics")
     valid = _check_mask(valid, pred.shape[:2], "flow_metrics", "valid mask")
     n = int(valid.sum())
     if n == 0:
         nan = float("nan")
-        return {"epe": nan, "ae_deg": nan, "out_1px_pct": nan, "out_3px_pct": nan, "n": 0}
+        return {"epe": nan, "ae_deg": nan, "out_1px_pct": nan, "out_2px_pct": nan,
+                "out_3px_pct": nan, "n": 0}
     epe = endpoint_error(pred, gt)[valid]
     ae = angular_error(pred, gt)[valid]
     return {
         "epe": float(epe.mean()),
         "ae_deg": float(ae.mean()),
         "out_1px_pct": float(100.0 * (epe > 1.0).mean()),
+        "out_2px_pct": float(100.0 * (epe > 2.0).mean()),
         "out_3px_pct": float(100.0 * (epe > 3.0).mean()),
         "n": n,
     }
@@ -94,7 +96,7 @@ def flow_report(pred, gt, mask=None, valid=None) -> dict:
 
 def mean_reports(reports: list[dict]) -> dict:
     """Pixel-weighted mean of several :func:`flow_metrics` dicts (NaN-free ones)."""
-    keys = ("epe", "ae_deg", "out_1px_pct", "out_3px_pct")
+    keys = ("epe", "ae_deg", "out_1px_pct", "out_2px_pct", "out_3px_pct")
     total = sum(r["n"] for r in reports)
     if total == 0:
         return {**{k: float("nan") for k in keys}, "n": 0}

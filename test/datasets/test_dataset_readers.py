@@ -1,0 +1,208 @@
+"""DSEC, EVIMO2 (+ ETAP tracks) and EDS/EC readers on files in the exact layouts, written here."""
+
+from __future__ import annotations
+
+import cv2
+import h5py
+import hdf5plugin
+import numpy as np
+import pytest
+
+from teto_ros.datasets.dsec import (
+    DsecError,
+    DsecEvents,
+    DsecFlowSequence,
+    read_flow_png,
+    read_flow_timestamps,
+    write_flow_png,
+    write_submission,
+)
+from teto_ros.datasets.eds import EdsError, FeatureTrackSequence, read_tracks_txt, write_tracks_txt
+from teto_ros.datasets.evimo2 import Evimo2Error, open_evimo2
+from teto_ros.events.codecs import StreamDecoder
+
+
+def test_flow_png_codec_hand_coded_and_round_trip(tmp_path):
+    code = np.zeros((2, 3, 3), np.uint16)  # RGB
+    code[..., 0] = 2**15 + 192  # x = 1.5 px
+    code[..., 1] = 2**15 - 128  # y = -1 px
+    code[..., 2] = [[1, 0, 1], [1, 1, 1]]
+    cv2.imwrite(str(tmp_path / "hand.png"), code[..., ::-1])  # OpenCV writes BGR
+    flow, valid = read_flow_png(tmp_path / "hand.png")
+    assert flow.dtype == np.float32 and flow.shape == (2, 3, 2)
+    assert np.all(flow[..., 0] == 1.5) and np.all(flow[..., 1] == -1.0)
+    assert valid.tolist() == [[True, False, True], [True, True, True]]
+    rng = np.random.default_rng(0)
+    f = np.rint(rng.uniform(-200, 200, (5, 7, 2)) * 128) / 128  # representable values
+    v = rng.random((5, 7)) > 0.3
+    write_flow_png(tmp_path / "rt.png", f, v)
+    f2, v2 = read_flow_png(tmp_path / "rt.png")
+    assert np.array_equal(f2, f.astype(np.float32)) and np.array_equal(v2, v)
+    sub = write_submission(tmp_path / "sub", "interlaken_00_b", 12, f)
+    assert sub == tmp_path / "sub" / "interlaken_00_b" / "000012.png"
+    f3, v3 = read_flow_png(sub)
+    assert np.array_equal(f3, f.astype(np.float32)) and not v3.any()
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n garbage")
+    with pytest.raises(DsecError, match="bad.png: not a readable PNG"):
+        read_flow_png(tmp_path / "bad.png")
+    cv2.imwrite(str(tmp_path / "u8.png"), np.zeros((2, 2, 3), np.uint8))
+    with pytest.raises(DsecError, match="16-bit with 3 channels"):
+        read_flow_png(tmp_path / "u8.png")
+
+
+def test_flow_timestamps(tmp_path):
+    (tmp_path / "forward_timestamps.txt").write_text(
+        "# from_timestamp_us, to_timestamp_us\n1000, 101000\n101000, 201000\n")
+    assert read_flow_timestamps(tmp_path / "forward_timestamps.txt").tolist() == [
+        [1000, 101000], [101000, 201000]]
+    (tmp_path / "t.csv").write_text("from_timestamp_us, to_timestamp_us, file_index\n5, 9, 820\n")
+    assert read_flow_timestamps(tmp_path / "t.csv").tolist() == [[5, 9, 820]]
+    (tmp_path / "x.txt").write_text("1, 2\n3, x\n")
+    with pytest.raises(DsecError, match="x.txt:2"):
+        read_flow_timestamps(tmp_path / "x.txt")
+
+
+def write_dsec_events(path, x, y, t_rel_us, p, t_offset_us):
+    t_rel_us = np.asarray(t_rel_us, np.int64)
+    n_ms = int(t_rel_us.max() // 1000) + 2 if t_rel_us.size else 1
+    ms_to_idx = np.searchsorted(t_rel_us, np.arange(n_ms) * 1000, side="left")
+    with h5py.File(path, "w") as f:
+        blosc = hdf5plugin.Blosc(cname="zstd", clevel=1)
+        for k, v, dt in (("x", x, np.uint16), ("y", y, np.uint16), ("t", t_rel_us, np.uint32),
+                         ("p", p, np.uint8)):
+            f.create_dataset(f"events/{k}", data=np.asarray(v, dt), **blosc)
+        f.create_dataset("ms_to_idx", data=ms_to_idx.astype(np.uint64))
+        f.create_dataset("t_offset", data=np.int64(t_offset_us))
+
+
+def test_dsec_events_windows_rectify_and_flow_sequence(tmp_path):
+    seq = tmp_path / "zurich_city_00_a"
+    (seq / "events" / "left").mkdir(parents=True)
+    (seq / "flow" / "forward").mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    n = 5000
+    t = np.sort(rng.integers(0, 250_000, n))
+    x, y, p = rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n)
+    write_dsec_events(seq / "events" / "left" / "events.h5", x, y, t, p, 7_000_000)
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    with h5py.File(seq / "events" / "left" / "rectify_map.h5", "w") as f:
+        f.create_dataset("rectify_map", data=np.stack([xx + 1.2, yy - 0.4], -1))
+    (seq / "flow" / "forward_timestamps.txt").write_text(
+        "# from_timestamp_us, to_timestamp_us\n7000000, 7100000\n7100000, 7200000\n")
+    for i in range(2):
+        write_flow_png(seq / "flow" / "forward" / f"{i:06d}.png", np.full((480, 640, 2), i, float))
+
+    with DsecEvents(seq / "events" / "left" / "events.h5") as ev:
+        assert ev.n_events == n and ev.t_first_us == 7_000_000 + t[0]
+        for a, b in ((7_000_000, 7_100_000), (7_012_345, 7_012_346), (7_249_000, 7_900_000)):
+            got = ev.events_between(a, b)
+            sel = (t + 7_000_000 >= a) & (t + 7_000_000 < b)
+            assert np.array_equal(got["x"], x[sel]) and np.array_equal(got["t"],
+                                                                       (t[sel] + 7_000_000) * 1000)
+        chunks = list(ev.iter_chunks(chunk=1500))
+        assert [c.shape[0] for c in chunks] == [1500, 1500, 1500, 500]
+        dec = StreamDecoder(strict=True)
+        msgs = [m for _, _, _, m in ev.as_source().messages()]
+        assert np.array_equal(np.concatenate([dec.decode_message(m).events for m in msgs]),
+                              np.concatenate(chunks))
+    with DsecFlowSequence(seq) as s:
+        assert len(s) == 2 and s.window_us(1) == (7_100_000, 7_200_000)
+        f1, v1 = s.flow(1)
+        assert f1.shape == (480, 640, 2) and np.all(f1 == 1) and v1.all()
+        e = s.events_for(0)
+        sel = t < 100_000
+        xr, yr = np.rint(x[sel] + 1.2), np.rint(y[sel] - 0.4)
+        keep = (xr < 640) & (yr >= 0)
+        assert np.array_equal(e["x"], xr[keep]) and np.array_equal(e["y"], yr[keep])
+
+
+def test_dsec_corrupted_files(tmp_path):
+    (tmp_path / "events.h5").write_bytes(b"not hdf5 at all")
+    with pytest.raises(DsecError, match="events.h5: not a readable HDF5"):
+        DsecEvents(tmp_path / "events.h5")
+    with h5py.File(tmp_path / "e2.h5", "w") as f:
+        f.create_dataset("events/x", data=np.zeros(3, np.uint16))
+    with pytest.raises(DsecError, match=r"e2.h5: no /events/y"):
+        DsecEvents(tmp_path / "e2.h5")
+
+
+def write_evimo2(root, n=1000, with_tracks=True):
+    root.mkdir()
+    rng = np.random.default_rng(2)
+    t = np.sort(rng.uniform(10.0, 11.0, n))
+    xy = np.stack([rng.integers(0, 640, n), rng.integers(0, 480, n)], 1).astype(np.uint16)
+    np.save(root / "dataset_events_xy.npy", xy)
+    np.save(root / "dataset_events_t.npy", t)
+    np.save(root / "dataset_events_p.npy", rng.integers(0, 2, n).astype(np.uint8))
+    meta = np.array({"meta": {"res_x": 640, "res_y": 480}}, dtype=object)
+    np.savez(root / "dataset_info.npz", meta=meta)
+    if with_tracks:
+        with h5py.File(root / "dataset_tracks.h5", "w") as f:
+            f["times"] = np.array([10.0, 10.5, 11.0])
+            f["tracks"] = np.array([[[1, 2], [5, 5]], [[2, 3], [6, 5]], [[3, 4], [7, 5]]], float)
+            f["occlusions"] = np.array([[False, True], [False, False], [True, False]])
+    return t, xy
+
+
+def test_evimo2_events_and_etap_tracks(tmp_path):
+    t, xy = write_evimo2(tmp_path / "scene13_dyn_test_00_000000")
+    seq = open_evimo2(tmp_path / "scene13_dyn_test_00_000000")
+    assert (seq.width, seq.height, len(seq)) == (640, 480, 1000)
+    e = seq.events_between(10_200_000_000, 10_400_000_000)
+    sel = (t >= 10.2) & (t < 10.4)
+    assert np.array_equal(e["x"], xy[sel, 0]) and np.array_equal(e["y"], xy[sel, 1])
+    tr = seq.tracks
+    assert tr.times_ns.tolist() == [10_000_000_000, 10_500_000_000, 11_000_000_000]
+    assert tr.tracks.shape == (2, 3, 2) and tr.tracks[1, 2].tolist() == [7, 5]
+    assert tr.visible.tolist() == [[True, True, False], [False, True, True]]
+    assert tr.query_frames.tolist() == [0, 1]  # first visible frame
+    assert tr.queries_xy.tolist() == [[1, 2], [6, 5]]
+    (tmp_path / "scene13_dyn_test_00_000000" / "dataset_events_t.npy").write_bytes(b"junk")
+    with pytest.raises(Evimo2Error, match="dataset_events_t.npy: not a readable .npy"):
+        open_evimo2(tmp_path / "scene13_dyn_test_00_000000")
+
+
+def test_eds_txt_and_h5_events_and_tracks(tmp_path):
+    ec = tmp_path / "shapes_6dof"
+    ec.mkdir()
+    (ec / "events.txt").write_text("0.000100 5 6 1\n0.000200 7 8 0\n0.001500 1 2 1\n")
+    write_tracks_txt(ec / "shapes_6dof.gt.txt", [[0, 0.0, 1.0, 2.0], [0, 0.1, 1.5, 2.0],
+                                                 [1, 0.0, 9.0, 9.0]])
+    s = FeatureTrackSequence(ec, 240, 180)
+    ev = np.concatenate(list(s.iter_chunks(chunk=2)))
+    assert ev["t"].tolist() == [100_000, 200_000, 1_500_000] and ev["x"].tolist() == [5, 7, 1]
+    assert s.events_between(150_000, 2_000_000)["y"].tolist() == [8, 2]
+    assert s.gt_tracks()[:, 0].tolist() == [0, 0, 1]
+    eds = tmp_path / "00_peanuts_dark"
+    eds.mkdir()
+    with h5py.File(eds / "events.h5", "w") as f:
+        for k, v in (("x", [1, 2]), ("y", [3, 4]), ("t", [10, 20]), ("p", [1, 0])):
+            f.create_dataset(f"events/{k}", data=np.array(v), **hdf5plugin.Blosc())
+    e2 = FeatureTrackSequence(eds, 640, 480).events_between(0, 10**9)
+    assert e2["t"].tolist() == [10_000, 20_000] and e2["polarity"].tolist() == [1, 0]
+    (ec / "events.txt").write_text("0.1 1 2 1\n0.2 x 3 0\n")
+    with pytest.raises(EdsError, match="events.txt: lines 1-2"):
+        list(FeatureTrackSequence(ec, 240, 180).iter_chunks())
+    (ec / "bad.gt.txt").write_text("1 2 3\n")
+    with pytest.raises(EdsError, match="3 columns"):
+        read_tracks_txt(ec / "bad.gt.txt")
+
+
+def test_open_source_detects_and_names_layouts(tmp_path):
+    from teto_ros.datasets import detect_layout, open_source
+
+    write_evimo2(tmp_path / "ev", with_tracks=False)
+    assert detect_layout(tmp_path / "ev") == "evimo2"
+    with open_source(tmp_path / "ev") as src:
+        n = sum(m.events.shape[0] // 8 for _, _, _, m in src.messages())
+    assert n == 1000  # mono: 8 bytes per event
+    ec = tmp_path / "ec"
+    ec.mkdir()
+    (ec / "events.txt").write_text("0.0001 5 6 1\n")
+    assert detect_layout(ec) is None
+    with open_source(f"dataset:ec:{ec}") as src:
+        assert src.width == 240 and len(list(src.messages())) == 1
+    from teto_ros.datasets import DatasetError
+
+    with pytest.raises(DatasetError, match="unknown dataset layout 'nope'"):
+        open_source(f"dataset:nope:{ec}")

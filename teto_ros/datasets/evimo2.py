@@ -1,0 +1,166 @@
+"""EVIMO2 (Burner et al., 2022; npz release "EVIMO2v2") events with ETAP's point-track annotations.
+
+One sequence folder (e.g. ``samsung_mono/imo/eval/scene13_dyn_test_00_000000``) holds::
+
+    dataset_events_xy.npy   (N, 2) x, y              (memory-mapped, never loaded whole)
+    dataset_events_t.npy    (N,) float64 seconds, sorted
+    dataset_events_p.npy    (N,) polarity (0/1 or -1/1)
+    dataset_info.npz        'meta' (pickled dict; resolution under meta['meta']['res_x'/'res_y'])
+    dataset_tracks.h5       ETAP's annotations: /times (T,) seconds on the event clock,
+                            /tracks (T, N, 2) x, y, /occlusions (T, N) bool (True = occluded)
+
+The tracks are evaluated as ETAP does: each track's query is its first visible frame
+(TAP-Vid "query first"), at native resolution. ``dataset_info.npz`` stores a pickled dict: it
+is read only when ``width``/``height`` are not given (``allow_pickle`` on a file of the
+data set itself; pass the geometry to avoid it).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
+from teto_ros.events.types import EVENT_DTYPE
+
+__all__ = ["Evimo2Error", "Evimo2Sequence", "Evimo2Tracks", "open_evimo2"]
+
+CHUNK_EVENTS = 1_000_000
+
+
+class Evimo2Error(DatasetError):
+    """An EVIMO2 / ETAP file that cannot be read."""
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise Evimo2Error(f"{path}: missing")
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise Evimo2Error(f"{path}: not a readable .npy ({type(exc).__name__}: {exc})") from None
+
+
+class Evimo2Tracks:
+    """ETAP's ``dataset_tracks.h5``: ``times_ns`` (T,), ``tracks`` (N, T, 2),
+    ``visible`` (N, T), ``query_frames`` (N,) (first visible frame of each track)."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        import h5py
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"ETAP track file not found: {path}")
+        try:
+            with h5py.File(path, "r") as f:
+                missing = [k for k in ("times", "tracks", "occlusions") if k not in f]
+                if missing:
+                    raise Evimo2Error(f"{path}: no /{', /'.join(missing)} (keys: "
+                                      f"{sorted(f.keys())})")
+                times = np.asarray(f["times"], np.float64)
+                tracks = np.asarray(f["tracks"], np.float32)
+                occ = np.asarray(f["occlusions"]).astype(bool)
+        except OSError as exc:
+            raise Evimo2Error(f"{path}: not a readable HDF5 file ({exc})") from None
+        t = times.shape[0]
+        if tracks.ndim != 3 or tracks.shape[0] != t or tracks.shape[2] != 2:
+            raise Evimo2Error(f"{path}: /tracks is {tracks.shape}, expected ({t}, N, 2)")
+        if occ.shape != tracks.shape[:2]:
+            raise Evimo2Error(f"{path}: /occlusions is {occ.shape}, expected {tracks.shape[:2]}")
+        self.path = path
+        self.times_ns = np.rint(times * 1e9).astype(np.int64)
+        self.tracks = np.ascontiguousarray(tracks.transpose(1, 0, 2))
+        self.visible = np.ascontiguousarray(~occ.T)
+        has = self.visible.any(axis=1)
+        if not has.all():  # a track never visible cannot be queried
+            self.tracks, self.visible = self.tracks[has], self.visible[has]
+        self.query_frames = np.argmax(self.visible, axis=1).astype(np.int64)
+
+    @property
+    def queries_xy(self) -> np.ndarray:
+        """(N, 2) positions at the query frames."""
+        return self.tracks[np.arange(self.tracks.shape[0]), self.query_frames]
+
+
+class Evimo2Sequence:
+    """An EVIMO2 npz-release sequence (use :func:`open_evimo2`).
+
+    Args:
+        root: the sequence folder.
+        width: sensor width (default from dataset_info.npz).
+        height: sensor height (default from dataset_info.npz).
+    """
+
+    def __init__(self, root: str | os.PathLike, width: int | None = None,
+                 height: int | None = None) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"EVIMO2 sequence folder not found: {self.root}")
+        self._xy = _load_npy(self.root / "dataset_events_xy.npy")
+        self._t = _load_npy(self.root / "dataset_events_t.npy")
+        self._p = _load_npy(self.root / "dataset_events_p.npy")
+        n = self._t.shape[0]
+        if self._xy.ndim != 2 or self._xy.shape != (n, 2) or self._p.shape != (n,):
+            raise Evimo2Error(f"{self.root}: events_xy {self._xy.shape}, events_t {self._t.shape},"
+                              f" events_p {self._p.shape} do not agree (want (N, 2), (N,), (N,))")
+        self.n_events = int(n)
+        if width is None or height is None:
+            width, height = self._geometry()
+        self.width, self.height = int(width), int(height)
+        tp = self.root / "dataset_tracks.h5"
+        self.tracks = Evimo2Tracks(tp) if tp.is_file() else None
+
+    def _geometry(self) -> tuple[int, int]:
+        p = self.root / "dataset_info.npz"
+        try:
+            with np.load(p, allow_pickle=True) as z:
+                meta = z["meta"].item()
+            m = meta.get("meta", meta)
+            return int(m["res_x"]), int(m["res_y"])
+        except (OSError, KeyError, ValueError, AttributeError, TypeError) as exc:
+            raise Evimo2Error(f"{p}: no resolution (meta/meta/res_x, res_y) ({exc}); pass "
+                              "width= and height=") from None
+
+    def __len__(self) -> int:
+        return self.n_events
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        ev = np.empty(max(i1 - i0, 0), EVENT_DTYPE)
+        xy = np.asarray(self._xy[i0:i1])
+        ev["x"], ev["y"] = xy[:, 0], xy[:, 1]
+        ev["polarity"] = np.asarray(self._p[i0:i1]) > 0
+        ev["t"] = np.rint(np.asarray(self._t[i0:i1], np.float64) * 1e9).astype(np.int64)
+        return ev
+
+    def events_between(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """EVENT_DTYPE events with t in [t0_ns, t1_ns) (the file's seconds × 1e9)."""
+        i0, i1 = np.searchsorted(self._t, [t0_ns * 1e-9, t1_ns * 1e-9], side="left")
+        return self._read(int(i0), int(i1))
+
+    def iter_chunks(self, chunk: int = CHUNK_EVENTS):
+        """The whole stream in chunks of ``chunk`` events."""
+        for i in range(0, self.n_events, chunk):
+            yield self._read(i, min(i + chunk, self.n_events))
+
+    def as_source(self, packet_ns: int = DEFAULT_PACKET_NS) -> DatasetSource:
+        """The events as a bag-like source."""
+        span = (0, 0) if not self.n_events else (int(self._t[0] * 1e9), int(self._t[-1] * 1e9))
+        return DatasetSource(self.root, self.width, self.height, self.iter_chunks,
+                             span_ns=span, packet_ns=packet_ns)
+
+
+def open_evimo2(root: str | os.PathLike, width: int | None = None,
+                height: int | None = None) -> Evimo2Sequence:
+    """Open an EVIMO2 npz-release sequence folder (with ETAP tracks if present).
+
+    Args:
+        root: the sequence folder.
+        width: sensor width (default: dataset_info.npz).
+        height: sensor height (default: dataset_info.npz).
+
+    Returns:
+        An :class:`Evimo2Sequence`.
+    """
+    return Evimo2Sequence(root, width, height)
