@@ -113,8 +113,12 @@ def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int
 
 
 def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_grid: int, n_moving: int,
-             chunk_ms: float = 1.0) -> dict:
-    """Run ``backend`` with options ``cfg`` over a simulated ``case`` and measure it."""
+             chunk_ms: float = 1.0, record: dict | None = None) -> dict:
+    """Run ``backend`` with options ``cfg`` over a simulated ``case`` and measure it.
+
+    ``record`` (a dict) also receives ``flow_steps`` (the per-step flow metrics) and
+    ``last_flow`` (predicted flow, ground truth and moving mask of the last step), for plots.
+    """
     from teto_ros.eval.flow import flow_metrics, mean_reports
     from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
     from teto_ros.events.buffer import EventBuffer
@@ -170,6 +174,9 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             m = gt.moving_mask(int(prev_t))
             flows_all.append(flow_metrics(out.flow, g))
             flows_mov.append(flow_metrics(out.flow, g, m))
+            if record is not None:
+                record.setdefault("flow_steps", []).append(flows_all[-1])
+                record["last_flow"] = (np.array(out.flow), g, m)
             if out.flow_ref is not None and out.t_ref_ns < int(t):
                 gr = gt.flow(int(out.t_ref_ns), int(t))
                 mr = gt.moving_mask(int(out.t_ref_ns))

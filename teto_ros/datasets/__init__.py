@@ -16,7 +16,7 @@ from teto_ros.datasets.source import DatasetError, DatasetSource, open_source
 __all__ = ["DATASET_LAYOUTS", "DatasetError", "DatasetSource", "detect_layout",
            "open_dataset_source", "open_source"]
 
-#: layout name -> (marker paths inside a sequence folder, opener returning a DatasetSource)
+#: layout name -> paths inside a sequence folder that mark it (empty: only named explicitly)
 DATASET_LAYOUTS: dict[str, tuple[str, ...]] = {
     "bs_ergb": ("images", "events"),
     "hs_ergb": ("images_corrected", "events_aligned"),

@@ -158,7 +158,7 @@ class AllTracker(nn.Module):
 
     # ------------------------------------------------------------------ sliding windows
     def track_fmaps(self, fmaps: torch.Tensor, padder: Padder, iters: int = 4, stride: int | None = None,
-                    keep_all: bool = False):
+                    keep_all: bool = False, mode: str = "sliding"):
         """Sliding-window tracking from the first frame, on encoded features.
 
         ``fmaps`` (B, T, C, h, w), T >= 2. Semantics of the reference ``forward_sliding``:
@@ -168,7 +168,15 @@ class AllTracker(nn.Module):
         the last frame. T == 2 is two-frame optical flow. Returns (flows (B, T, 2, H, W),
         visconfs (B, T, 2, H, W) after the sigmoid; channel 0 visibility, 1 confidence)
         and, when ``keep_all``, the list of per-window, per-iteration predictions.
+
+        ``mode="clip"`` is the reference ``Net.forward`` over the whole clip (what AllTracker's
+        ``test_dense_on_sparse.py`` evaluates with): the same windows and initialisation (its
+        nearest-visited fill of the 1/8 estimates is the shift above), but a later window
+        overwrites the frames it shares with the previous one, so overlap frames come from
+        the *last* window covering them. The two differ on overlap frames only.
         """
+        if mode not in ("sliding", "clip"):
+            raise ValueError(f"AllTracker.track_fmaps: mode must be 'sliding' or 'clip', got {mode!r}")
         B, T, C, h, w = fmaps.shape
         S = self.seqlen
         stride = S // 2 if stride is None else int(stride)
@@ -213,9 +221,9 @@ class AllTracker(nn.Module):
                 all_preds.append((fp, vp))
             fl = padder.unpad(fp[-1]).reshape(B, S, 2, H, W)
             vc = padder.unpad(torch.sigmoid(vp[-1])).reshape(B, S, 2, H, W)
-            new = ind + S - filled
-            full_flows[:, filled : ind + S] = fl[:, S - new :]
-            full_vis[:, filled : ind + S] = vc[:, S - new :]
+            new = S if mode == "clip" else ind + S - filled  # clip: this window overwrites
+            full_flows[:, ind + S - new : ind + S] = fl[:, S - new :]
+            full_vis[:, ind + S - new : ind + S] = vc[:, S - new :]
             filled = ind + S
         out = (full_flows[:, :T], full_vis[:, :T])
         return (*out, all_preds) if keep_all else out
@@ -230,7 +238,8 @@ class AllTracker(nn.Module):
 
         return shift(flows8), shift(visconfs8)
 
-    def forward_sliding(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False):
+    def forward_sliding(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False,
+                        mode: str = "sliding"):
         """RGB video (B, T, 3, H, W) in [0, 255] -> (flows, visconfs) from frame 0 (see :meth:`track_fmaps`)."""
         B, T, C, H, W = images.shape
         if C != 3:
@@ -238,7 +247,11 @@ class AllTracker(nn.Module):
         padder = Padder(H, W)
         fmaps = self.encode_images(images.reshape(B * T, C, H, W), padder)
         fmaps = fmaps.reshape(B, T, *fmaps.shape[1:])
-        return self.track_fmaps(fmaps, padder, iters, keep_all=keep_all)
+        return self.track_fmaps(fmaps, padder, iters, keep_all=keep_all, mode=mode)
+
+    def forward_clip(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False):
+        """The reference ``Net.forward`` over a whole RGB clip (``mode="clip"`` of :meth:`track_fmaps`)."""
+        return self.forward_sliding(images, iters, keep_all, mode="clip")
 
     def forward(self, images: torch.Tensor, iters: int = 4):
         return self.forward_sliding(images, iters)

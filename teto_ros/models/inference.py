@@ -225,12 +225,13 @@ def sample_maps(maps: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def track_queries(model, frames: torch.Tensor, queries, iters: int = 4, device="cpu",
-                  threshold: float = VIS_THRESHOLD):
+                  threshold: float = VIS_THRESHOLD, mode: str = "sliding"):
     """Tracks of queries over a clip.
 
     frames (T, C, H, W) (event stacks for TETO, RGB [0, 255] for RGBFrontEnd); queries
     (N, 3) rows (t_query, x, y). Returns numpy (tracks (T, N, 2), visible (T, N) bool,
     visconf (T, N, 2)). At its query frame a track is its query point, visible.
+    ``mode``: ``"sliding"`` or ``"clip"`` (see :meth:`AllTracker.track_fmaps`).
     """
     dev = resolve_device(device)
     q = torch.as_tensor(np.asarray(queries, dtype=np.float32)).reshape(-1, 3)
@@ -250,7 +251,7 @@ def track_queries(model, frames: torch.Tensor, queries, iters: int = 4, device="
         if fmaps.shape[1] < 2:
             return None
         with autocast_context(dev):
-            fl, vc = core.track_fmaps(fmaps, padder, iters)
+            fl, vc = core.track_fmaps(fmaps, padder, iters, mode=mode)
         return fl[0].float().cpu(), vc[0].float().cpu()
 
     for tq in torch.unique(tq_all).tolist():

@@ -106,15 +106,21 @@ class TETO(nn.Module):
             x = self.concentration(x)
         return self.tracker.encode(x)
 
-    def forward(self, stacks: torch.Tensor, iters: int | None = None, keep_all: bool = False):
-        """Stacks (Bt, T, B, H, W) -> (flows (Bt, T, 2, H, W) from frame 0, visconfs (Bt, T, 2, H, W))."""
+    def forward(self, stacks: torch.Tensor, iters: int | None = None, keep_all: bool = False,
+                mode: str = "sliding"):
+        """Stacks (Bt, T, B, H, W) -> (flows (Bt, T, 2, H, W) from frame 0, visconfs (Bt, T, 2, H, W)).
+
+        ``mode``: ``"sliding"`` (the reference ``forward_sliding``, what the node streams) or
+        ``"clip"`` (the reference ``Net.forward`` over the whole clip, as its evaluation runs).
+        """
         if stacks.ndim != 5:
             raise ModelConfigError(f"TETO.forward: expected (batch, T, B, H, W) stacks, got {tuple(stacks.shape)}")
         bt, T, b, H, W = stacks.shape
         padder = Padder(H, W)
         fmaps = self.embed(stacks.reshape(bt * T, b, H, W), padder)
         fmaps = fmaps.reshape(bt, T, *fmaps.shape[1:])
-        return self.tracker.track_fmaps(fmaps, padder, iters or self.config.iters, keep_all=keep_all)
+        return self.tracker.track_fmaps(fmaps, padder, iters or self.config.iters, keep_all=keep_all,
+                                        mode=mode)
 
     def init_from_alltracker(self, state_dict: dict) -> list[str]:
         """Load official AllTracker weights into ``tracker`` (strict on every other key).

@@ -1,0 +1,157 @@
+"""``teto eval ...`` writes JSON + Markdown + PNGs, and ``teto eval report`` gathers them."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import h5py
+import numpy as np
+
+from teto_ros.cli import main as cli_main
+from teto_ros.datasets.dsec import write_flow_png
+
+SIM = ["--size", "64x48", "--duration", "0.2", "--queries", "8"]
+
+
+def _doc(path):
+    d = json.loads(path.read_text())
+    assert d["teto_eval"] == 1
+    return d
+
+
+def _png_ok(path):
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 50 and img.shape[1] > 50, path
+
+
+def test_sim_track_flow_oats_and_report(tmp_path, capsys):
+    out = tmp_path / "res"
+    assert cli_main(["eval", "track", "--out", str(out), *SIM, "--moving-queries", "2"]) == 0
+    assert cli_main(["eval", "flow", "--out", str(out), *SIM]) == 0
+    assert cli_main(["eval", "oats", "--out", str(out), *SIM]) == 0
+    t, f, o = _doc(out / "track.json"), _doc(out / "flow.json"), _doc(out / "oats.json")
+    assert 0.0 <= t["result"]["tap"]["delta_avg"] <= 1.0 and t["result"]["mode"].startswith("str")
+    assert f["result"]["all"]["n"] == 64 * 48 * (len(f["result"]["per_step_epe"]))
+    assert set(f["result"]["all"]) >= {"epe", "out_1px_pct", "out_2px_pct", "out_3px_pct"}
+    r = o["result"]["per_scene"]["ego_objects"]
+    assert 0.0 <= r["oats_0"] <= r["oats_16"] <= 1.0 and r["n_scored_queries"] > 0
+    for d in (t, f, o):
+        for img in d["images"]:
+            _png_ok(out / img)
+    md = (out / "track.md").read_text()
+    assert "| set | δ1 |" in md and "query-first" in md
+    capsys.readouterr()
+    assert cli_main(["eval", "report", str(out)]) == 0
+    rep = (out / "report.md").read_text()
+    for title in ("Point tracking", "Optical flow", "OATS"):
+        assert title in rep
+    assert "![flow_epe.png](flow_epe.png)" in rep
+    assert cli_main(["eval", "report", str(out), "--format", "html"]) == 0
+    html = (out / "report.html").read_text()
+    assert html.count("<img src=") == len(t["images"]) + len(f["images"]) + len(o["images"])
+    assert "<table>" in html
+    (tmp_path / "empty").mkdir()
+    assert cli_main(["eval", "report", str(tmp_path / "empty")]) == 1
+    assert "no teto eval results" in capsys.readouterr().err
+
+
+def test_file_inputs_flow_pngs_evimo2_and_oats_labels(tmp_path):
+    out = tmp_path / "res"
+    gt, pr = tmp_path / "gt", tmp_path / "pr"
+    flow = np.zeros((8, 10, 2))
+    for i in range(2):
+        write_flow_png(gt / f"{i:06d}.png", flow)
+        write_flow_png(pr / f"{i:06d}.png", flow + [1.5, 2.0])  # EPE 2.5 everywhere
+    assert cli_main(["eval", "flow", "--out", str(out), "--pred", str(pr), "--gt", str(gt)]) == 0
+    m = _doc(out / "flow.json")["result"]["mean"]
+    assert m["epe"] == 2.5 and m["out_2px_pct"] == 100.0 and m["out_3px_pct"] == 0.0
+
+    seq = tmp_path / "scene13_dyn_test_00_000000"
+    seq.mkdir()
+    tracks = np.array([[[1, 2], [5, 5]], [[2, 3], [6, 5]], [[3, 4], [7, 5]]], float)  # T, N, 2
+    with h5py.File(seq / "dataset_tracks.h5", "w") as f:
+        f["times"] = np.array([0.0, 0.1, 0.2])
+        f["tracks"] = tracks
+        f["occlusions"] = np.zeros((3, 2), bool)
+    pred = tmp_path / "pred.npz"
+    np.savez(pred, tracks=tracks.transpose(1, 0, 2), visible=np.ones((2, 3), bool))
+    assert cli_main(["eval", "track", "--out", str(out), "--evimo2", str(seq), "--pred",
+                     str(pred), "--mode-note", "TETO clip mode"]) == 0
+    d = _doc(out / "track.json")
+    assert d["result"]["mean"]["delta_1"] == 1.0 and d["result"]["mode"] == "TETO clip mode"
+
+    lab = tmp_path / "labels"
+    lab.mkdir()
+    for i in range(2):
+        m = np.zeros((10, 10), np.uint8)
+        m[2:5, 2 + 3 * i:5 + 3 * i] = 1
+        cv2.imwrite(str(lab / f"{i:04d}.png"), m)
+    oz = tmp_path / "oats.npz"
+    np.savez(oz, tracks=np.array([[[3, 3], [3, 3]]], float), visible=np.ones((1, 2), bool),
+             object_ids=np.array([1]))
+    assert cli_main(["eval", "oats", "--out", str(out), "--labels", str(lab), "--pred",
+                     str(oz)]) == 0
+    r = _doc(out / "oats.json")["result"]["per_scene"]["labels"]
+    assert r["oats_0"] == 0.5 and r["oats_2"] == 1.0  # frame 1: 2 px left of the object
+
+
+def test_iei_real_vs_sim(tmp_path, shared_data):
+    bag = shared_data / "real_bags" / "test_data_evt3_trigger"
+    out = tmp_path / "res"
+    assert cli_main(["eval", "iei", "--out", str(out), "--real", str(bag), "--size", "64x48",
+                     "--duration", "0.05", "--bins", "50"]) == 0
+    d = _doc(out / "iei.json")
+    r = d["result"]
+    assert set(r["sets"]) == {"real", "simulated"} and len(r["edges_us"]) == 51
+    assert r["real_events"] > 41439  # the bag has 41439 ON events (upstream test suite)
+    for s in r["sets"].values():
+        width = r["iei_max_us"] / 50
+        assert abs(sum(s["density"]) * width - 1.0) < 1e-9
+    _png_ok(out / d["images"][0])
+
+
+def test_evimo2_with_a_backend(tmp_path):
+    seq = tmp_path / "scene_a"
+    seq.mkdir()
+    rng = np.random.default_rng(0)
+    n = 40_000
+    np.save(seq / "dataset_events_t.npy", np.sort(rng.uniform(0.0, 0.2, n)))
+    np.save(seq / "dataset_events_xy.npy",
+            np.stack([rng.integers(0, 64, n), rng.integers(0, 48, n)], 1).astype(np.uint16))
+    np.save(seq / "dataset_events_p.npy", rng.integers(0, 2, n).astype(np.uint8))
+    np.savez(seq / "dataset_info.npz", meta=np.array({"meta": {"res_x": 64, "res_y": 48}},
+                                                     dtype=object))
+    tracks = np.array([[[10, 10], [30, 20]], [[10, 10], [30, 20]], [[10, 10], [30, 20]]], float)
+    with h5py.File(seq / "dataset_tracks.h5", "w") as f:
+        f["times"] = np.array([0.1, 0.133, 0.166])
+        f["tracks"] = tracks
+        f["occlusions"] = np.array([[False, True], [False, False], [False, False]])
+    out = tmp_path / "res"
+    assert cli_main(["eval", "track", "--out", str(out), "--evimo2", str(seq),
+                     "--n-events", "5000"]) == 0
+    d = _doc(out / "track.json")
+    m = d["result"]["per_scene"]["scene_a"]
+    assert m["n_eval"] == 3  # query-first: track 0 from frame 0 (2 frames), track 1 from 1 (1)
+    assert 0.0 <= m["delta_avg"] <= 1.0 and "classical" in d["result"]["mode"]
+
+
+def test_track_with_a_checkpoint_in_both_modes(tmp_path):
+    import torch
+
+    from teto_ros.models.checkpoint import save_teto_checkpoint
+    from teto_ros.models.teto import TETO, TETOConfig
+
+    torch.manual_seed(0)
+    ckpt = save_teto_checkpoint(tmp_path / "tiny.pt",
+                                TETO(TETOConfig(B=4, N=2000, seqlen=4, iters=1)))  # test weights
+    out = tmp_path / "res"
+    res = {}
+    for mode in ("sliding", "clip"):
+        assert cli_main(["eval", "track", "--out", str(out), "--name", mode, "--size", "64x48",
+                         "--duration", "0.2", "--queries", "4", "--moving-queries", "0",
+                         "--checkpoint", str(ckpt), "--mode", mode]) == 0
+        res[mode] = _doc(out / f"{mode}.json")
+        assert res[mode]["result"]["mode"] == mode and f"**{mode}** mode" in \
+            (out / f"{mode}.md").read_text()
+    assert res["sliding"]["result"]["tap"]["n_eval"] == res["clip"]["result"]["tap"]["n_eval"]

@@ -1,0 +1,503 @@
+"""``teto eval track|flow|oats|iei|report``: metrics as JSON, a Markdown table and PNG plots.
+
+Every subcommand writes ``OUT/NAME.json`` + ``OUT/NAME.md`` (+ PNGs) and ``teto eval report
+OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources:
+
+- ``track``: TAP-Vid metrics (query-first: frames after each query frame; native pixels,
+  and rescaled to 256x256 as TAP-Vid does) of a backend on the simulator (``--sim``), or on
+  EVIMO2 + ETAP tracks (``--evimo2 SEQ``, repeatable: one bar per scene) by the backend or
+  of predictions from files (``--pred NPZ`` per sequence);
+- ``flow``: EPE / 1PE / 2PE / 3PE / AE over valid pixels, on the simulator or of predicted
+  DSEC PNGs against ground-truth PNGs (``--pred DIR --gt DIR``);
+- ``oats``: OATS on the simulator (object masks = its layers, queries = event motion mask ∩
+  objects at the first output), or from files (``--labels DIR --pred NPZ``);
+- ``iei``: IEI densities of real recordings (``--real BAG``, repeatable) against the
+  simulator, with the comparison figure.
+
+(``vfi`` is not here yet: it waits for the interpolation issue's ``teto_ros.eval.vfi``.)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from teto_ros.eval.results import build_report, write_result
+
+TAP_THRESHOLDS = (1, 2, 4, 8, 16)
+
+
+class EvalError(ValueError):
+    """A user error of ``teto eval`` (one line, no traceback)."""
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise EvalError(f"--size: {text!r} is not WIDTHxHEIGHT (e.g. 320x240)") from None
+    if w < 32 or h < 32:
+        raise EvalError(f"--size: {text!r} is too small (at least 32x32)")
+    return w, h
+
+
+def _opts(items) -> dict:
+    from teto_ros.bench.track import TrackBenchError, _parse_opts
+
+    try:
+        return _parse_opts(items)
+    except TrackBenchError as exc:
+        raise EvalError(str(exc)) from None
+
+
+def _sim_case(args):
+    from teto_ros.bench.track import TrackBenchError, simulate_case
+
+    w, h = _size(args.size)
+    try:
+        return simulate_case(args.scene, w, h, args.seed, args.duration, args.rate, args.warmup)
+    except TrackBenchError as exc:
+        raise EvalError(str(exc)) from None
+
+
+def _sim_note(args, case) -> str:
+    return (f"Simulator: scene `{args.scene}` {case['w']}x{case['h']}, seed {args.seed}, "
+            f"{len(case['times'])} outputs at {args.rate:g} Hz; backend `{args.backend}` through "
+            "the streaming estimator (the sliding path the node runs).")
+
+
+def _tap_rows(name: str, m: dict | None) -> list:
+    if not m:
+        return [name] + ["n/a"] * 9
+    return [name] + [m[f"delta_{d}"] for d in TAP_THRESHOLDS] + [m["delta_avg"], m["aj"], m["oa"],
+                                                                   m["n_visible"]]
+
+
+def _tap_series(res: dict) -> dict:
+    names = {"tap": "all queries", "tap_moving": "on moving objects", "tap_256": "all, 256x256"}
+    return {names[k]: [res[k][f"delta_{d}"] for d in TAP_THRESHOLDS] for k in names if res[k]}
+
+
+TAP_HEADER = ["set"] + [f"δ{d}" for d in TAP_THRESHOLDS] + ["δ_avg", "AJ", "OA", "visible pts"]
+FLOW_HEADER = ["region", "EPE", "1PE %", "2PE %", "3PE %", "AE °", "pixels"]
+
+
+def _flow_row(name: str, m: dict) -> list:
+    return [name, m["epe"], m["out_1px_pct"], m.get("out_2px_pct", float("nan")),
+            m["out_3px_pct"], m["ae_deg"], m["n"]]
+
+
+# --------------------------------------------------------------------------- track
+
+
+def cmd_track(args) -> dict:
+    """``teto eval track``."""
+    from teto_ros.eval import plots
+
+    out = Path(args.out)
+    if args.evimo2:
+        return _track_evimo2(args, out)
+    from teto_ros.bench.track import evaluate
+
+    case = _sim_case(args)
+    if args.checkpoint:
+        return _track_checkpoint(args, case, out)
+    r = evaluate(args.backend, _opts(args.opt), case, args.n_events, args.bins, args.queries,
+                 args.moving_queries)
+    res = {"source": "simulator", "mode": "streaming (sliding)", "backend": args.backend,
+           "tap": r["tap"], "tap_moving": r["tap_moving"], "tap_256": r["tap_256"],
+           "n_queries": r["n_queries"], "size": r["size"], "scene": r["scene"]}
+    img = out / f"{args.name}_delta.png"
+    plots.plot_curves(img, TAP_THRESHOLDS, _tap_series(res), "threshold (px)",
+                      "δ (fraction within)", f"TAP δ per threshold ({args.backend}, {r['size']})")
+    rows = [_tap_rows("all queries", res["tap"]),
+            _tap_rows("on moving objects", res["tap_moving"]),
+            _tap_rows("all, 256x256 (TAP-Vid scale)", res["tap_256"])]
+    notes = [_sim_note(args, case),
+             "TAP-Vid metrics, query-first protocol (frames after each query frame), native "
+             "resolution unless marked 256x256."]
+    write_result(out, args.name, "track", "Point tracking (TAP-Vid metrics)", res,
+                 [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
+    return res
+
+
+def _track_checkpoint(args, case, out: Path) -> dict:
+    """A TETO checkpoint offline over the whole simulated clip, in the chosen mode."""
+    from teto_ros.bench.track import _query_points
+    from teto_ros.eval import plots
+    from teto_ros.eval.runner import run_checkpoint_queries
+    from teto_ros.eval.tap import tap_metrics
+
+    ev, gt, times = case["events"], case["gt"], case["times"]
+    w, h = case["w"], case["h"]
+    xy, on_mov = _query_points(gt, int(times[0]), w, h, args.queries, args.moving_queries,
+                               np.random.default_rng(args.seed))
+    q = np.concatenate([np.zeros((xy.shape[0], 1)), xy], 1)
+    tracks, vis = run_checkpoint_queries(args.checkpoint, ev, w, h, times, q, args.mode)
+    gxy, gvis = gt.tracks(xy, int(times[0]), times)
+    qf = np.zeros(xy.shape[0], np.int64)
+    res = {"source": "simulator", "checkpoint": str(args.checkpoint), "mode": args.mode,
+           "tap": tap_metrics(qf, gxy, gvis, tracks, vis),
+           "tap_moving": tap_metrics(qf[on_mov], gxy[on_mov], gvis[on_mov], tracks[on_mov],
+                                     vis[on_mov]) if on_mov.any() else None,
+           "tap_256": tap_metrics(qf, gxy, gvis, tracks, vis, image_size=(w, h),
+                                  eval_size=(256, 256)),
+           "n_queries": int(xy.shape[0]), "size": f"{w}x{h}", "scene": case["scene"]}
+    img = out / f"{args.name}_delta.png"
+    plots.plot_curves(img, TAP_THRESHOLDS, _tap_series(res), "threshold (px)",
+                      "δ (fraction within)", f"TAP δ ({args.mode} mode)")
+    rows = [_tap_rows("all queries", res["tap"]),
+            _tap_rows("on moving objects", res["tap_moving"]),
+            _tap_rows("all, 256x256 (TAP-Vid scale)", res["tap_256"])]
+    notes = [f"Simulator: scene `{args.scene}` {w}x{h}, {len(times)} frames at {args.rate:g} Hz;"
+             f" checkpoint {Path(args.checkpoint).name} run offline over the whole clip in "
+             f"**{args.mode}** mode ("
+             + ("reference forward_sliding: a frame's output from the first window covering it"
+                if args.mode == "sliding" else
+                "reference Net.forward: a later window overwrites the overlap frames") + ").",
+             "TAP-Vid metrics, query-first protocol, native resolution unless marked 256x256."]
+    write_result(out, args.name, "track", f"Point tracking, TETO {args.mode} mode", res,
+                 [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
+    return res
+
+
+def _track_evimo2(args, out: Path) -> dict:
+    from teto_ros.datasets.evimo2 import Evimo2Tracks
+    from teto_ros.eval import plots
+    from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
+
+    if args.pred and len(args.pred) != len(args.evimo2):
+        raise EvalError("--pred: one NPZ per --evimo2 sequence (tracks (N, T, 2), visible)")
+    per, names = [], []
+    for k, seq in enumerate(args.evimo2):
+        gt = Evimo2Tracks(Path(seq) / "dataset_tracks.h5")
+        if args.pred:
+            p = _load_pred(args.pred[k], gt.tracks.shape)
+        else:
+            p = _run_evimo2(args, seq, gt)
+        per.append(tap_metrics(gt.query_frames, gt.tracks, gt.visible, p["tracks"], p["visible"]))
+        names.append(Path(seq).name)
+    if not args.pred:
+        args.mode_note = f"backend {args.backend}, streaming estimator (sliding path)"
+    mean = tap_metrics_mean(per)
+    res = {"source": "evimo2", "mode": args.mode_note, "per_scene": dict(zip(names, per)),
+           "mean": mean}
+    img = out / f"{args.name}_scenes.png"
+    plots.plot_bars(img, names, {"δ_avg": [m["delta_avg"] for m in per],
+                                 "AJ": [m["aj"] for m in per], "OA": [m["oa"] for m in per]},
+                    "score", "EVIMO2 per scene")
+    rows = [_tap_rows(n, m) for n, m in zip(names, per)] + [_tap_rows("mean", mean)]
+    notes = ["EVIMO2 with ETAP's tracks: query = each track's first visible frame (TAP-Vid "
+             "query-first), native resolution.", f"Predictions: {args.mode_note}."]
+    write_result(out, args.name, "track", "Point tracking on EVIMO2 (TAP-Vid metrics)", res,
+                 [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
+    return res
+
+
+def _run_evimo2(args, seq, gt) -> dict:
+    """The backend over an EVIMO2 sequence, one run per query frame (queries join there)."""
+    from teto_ros.datasets.evimo2 import open_evimo2
+    from teto_ros.eval.runner import run_queries
+
+    s = open_evimo2(seq)
+    t = gt.times_ns
+    ev = s.events_between(int(t[0]) - 1_000_000_000, int(t[-1]) + 1)
+    tracks = np.full(gt.tracks.shape, np.nan)
+    vis = np.zeros(gt.visible.shape, bool)
+    for q in np.unique(gt.query_frames):
+        sel = gt.query_frames == q
+        tr, vi = run_queries(args.backend, _opts(args.opt), ev, s.width, s.height, t[q:],
+                             gt.tracks[sel, q], args.n_events, args.bins)
+        tracks[sel, q:], vis[sel, q:] = tr, vi
+    return {"tracks": tracks, "visible": vis}
+
+
+def _load_pred(path, shape) -> dict:
+    try:
+        with np.load(path) as z:
+            tracks, vis = np.asarray(z["tracks"], np.float64), np.asarray(z["visible"], bool)
+    except (OSError, KeyError, ValueError) as exc:
+        raise EvalError(f"{path}: need an npz with tracks (N, T, 2) and visible (N, T) ({exc})") \
+            from None
+    if tracks.shape != tuple(shape):
+        raise EvalError(f"{path}: tracks {tracks.shape}, the ground truth has {tuple(shape)}")
+    return {"tracks": tracks, "visible": vis}
+
+
+# --------------------------------------------------------------------------- flow
+
+
+def cmd_flow(args) -> dict:
+    """``teto eval flow``."""
+    from teto_ros.eval import plots
+    from teto_ros.eval.flow import endpoint_error, flow_metrics, mean_reports
+
+    out = Path(args.out)
+    if args.pred or args.gt:
+        if not (args.pred and args.gt):
+            raise EvalError("--pred DIR and --gt DIR go together (DSEC 16-bit flow PNGs)")
+        from teto_ros.datasets.dsec import read_flow_png
+
+        gts = sorted(Path(args.gt).glob("*.png"))
+        if not gts:
+            raise EvalError(f"{args.gt}: no ground-truth flow PNGs")
+        per, last = [], None
+        for g in gts:
+            pp = Path(args.pred) / g.name
+            if not pp.is_file():
+                raise EvalError(f"{pp}: no prediction for ground truth {g.name}")
+            fg, vg = read_flow_png(g)
+            fp, _ = read_flow_png(pp)
+            per.append(flow_metrics(fp, fg, vg))
+            last = (fp, fg, vg, g.name)
+        res = {"source": "dsec png", "mean": mean_reports(per), "n_frames": len(per)}
+        err = np.where(last[2], endpoint_error(last[0], last[1]), np.nan)
+        notes = [f"{len(per)} DSEC flow PNG pairs ({args.pred} vs {args.gt}); metrics over the "
+                 "ground truth's valid pixels, pixel-weighted over frames."]
+        title_frame = last[3]
+        rows = [_flow_row("valid pixels", res["mean"])]
+    else:
+        from teto_ros.bench.track import evaluate
+
+        case = _sim_case(args)
+        rec: dict = {}
+        r = evaluate(args.backend, _opts(args.opt), case, args.n_events, args.bins, 4, 0,
+                     record=rec)
+        res = {"source": "simulator", "backend": args.backend, "mode": "streaming (sliding)",
+               "all": r["flow"]["all"], "moving": r["flow"]["moving"], "size": r["size"],
+               "per_step_epe": [s["epe"] for s in rec.get("flow_steps", [])]}
+        fp, fg, m = rec["last_flow"]
+        err = endpoint_error(fp, fg)
+        notes = [_sim_note(args, case), "Step flow between consecutive outputs; all pixels and "
+                 "the moving-object mask; pixel-weighted over steps."]
+        title_frame = "last step"
+        rows = [_flow_row("all pixels", res["all"]), _flow_row("moving objects", res["moving"])]
+    img = out / f"{args.name}_epe.png"
+    plots.plot_heatmap(img, err, f"End-point error, {title_frame}", "EPE (px)")
+    write_result(out, args.name, "flow", "Optical flow (EPE / 1PE / 2PE / 3PE / AE)", res,
+                 [{"caption": "", "header": FLOW_HEADER, "rows": rows}], [img], notes)
+    return res
+
+
+# --------------------------------------------------------------------------- oats
+
+
+OATS_HEADER = ["set"] + [f"OATS{d}" for d in (0, 1, 2, 4, 8, 16)] + ["OATS_avg", "queries"]
+
+
+def _oats_row(name: str, r: dict) -> list:
+    return [name] + [r[f"oats_{d}"] for d in (0, 1, 2, 4, 8, 16)] + [r["oats_avg"],
+                                                                      r["n_scored_queries"]]
+
+
+def cmd_oats(args) -> dict:
+    """``teto eval oats``."""
+    from teto_ros.eval import plots
+    from teto_ros.eval.oats import OATS_THRESHOLDS, load_label_pngs, oats
+
+    out = Path(args.out)
+    if args.labels or args.pred:
+        if not (args.labels and args.pred):
+            raise EvalError("--labels DIR and --pred NPZ go together")
+        labels = load_label_pngs(args.labels)
+        try:
+            with np.load(args.pred) as z:
+                tracks, vis, obj = z["tracks"], z["visible"].astype(bool), z["object_ids"]
+                qf = z["query_frames"] if "query_frames" in z.files else None
+        except (OSError, KeyError, ValueError) as exc:
+            raise EvalError(f"{args.pred}: need tracks, visible, object_ids ({exc})") from None
+        r = oats(tracks, vis, labels, obj, qf)
+        scenes = {Path(args.labels).name: r}
+        notes = [f"Object masks: label PNGs in {args.labels}; predictions {args.pred} "
+                 f"({args.mode_note})."]
+    else:
+        scenes = {}
+        for scene in args.scenes.split(","):
+            args.scene = scene.strip()
+            case = _sim_case(args)
+            scenes[args.scene] = _oats_sim(args, case)
+        notes = [_sim_note(args, case).replace(f"scene `{args.scene}`", "scenes "
+                                               + ", ".join(f"`{s}`" for s in scenes)),
+                 "Object masks: the simulator's layers; queries: event motion mask ∩ object "
+                 "masks at the first output."]
+    notes.append("OATS as the appendix: only frames the prediction marks visible; distance "
+                 "to the object mask <= δ (exact Euclidean distance transform).")
+    names = list(scenes)
+    res = {"per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "per_query"}
+                         for k, v in scenes.items()}}
+    curve = out / f"{args.name}_thresholds.png"
+    plots.plot_curves(curve, OATS_THRESHOLDS,
+                      {n: [scenes[n][f"oats_{d}"] for d in OATS_THRESHOLDS] for n in names},
+                      "δ (px)", "OATS_δ", "OATS per threshold")
+    bars = out / f"{args.name}_scenes.png"
+    plots.plot_bars(bars, names, {"OATS_avg": [scenes[n]["oats_avg"] for n in names]},
+                    "OATS_avg", "OATS per scene")
+    write_result(out, args.name, "oats", "Object-Adherent Trajectory Score (OATS)", res,
+                 [{"caption": "", "header": OATS_HEADER,
+                   "rows": [_oats_row(n, scenes[n]) for n in names]}], [curve, bars], notes)
+    return res
+
+
+def _oats_sim(args, case) -> dict:
+    from teto_ros.eval.oats import oats, oats_queries, sim_label_maps
+    from teto_ros.eval.runner import run_queries
+    from teto_ros.events.mask import motion_mask_at
+
+    ev, gt, times = case["events"], case["gt"], case["times"]
+    w, h = case["w"], case["h"]
+    labels = sim_label_maps(gt, times)
+    emask = motion_mask_at(ev, int(times[0]), w, h)
+    xy, obj = oats_queries(emask, labels[0], n=args.queries, seed=args.seed)
+    if xy.shape[0] == 0:
+        raise EvalError(f"scene {args.scene}: no pixel of the event mask lies on an object at "
+                        "the first output")
+    tracks, vis = run_queries(args.backend, _opts(args.opt), ev, w, h, times, xy,
+                              args.n_events, args.bins)
+    return oats(tracks, vis, labels, obj)
+
+
+# --------------------------------------------------------------------------- iei
+
+
+def _bag_intervals(path) -> tuple[np.ndarray, int]:
+    from teto_ros.datasets import open_source
+    from teto_ros.eval.iei import IeiAccumulator
+    from teto_ros.events.codecs import StreamDecoder
+
+    acc = None
+    with open_source(path) as reader:
+        evs = reader.event_topics
+        if not evs:
+            raise EvalError(f"{path}: no event topic")
+        dec = StreamDecoder()
+        for _, _, _, msg in reader.messages([evs[0].name]):
+            d = dec.decode_message(msg)
+            if acc is None:
+                acc = IeiAccumulator(int(msg.width), int(msg.height))
+            acc.add(d.events)
+    if acc is None:
+        return np.zeros(0, np.int64), 0
+    return acc.intervals(), acc.n_events
+
+
+def cmd_iei(args) -> dict:
+    """``teto eval iei``."""
+    from teto_ros.eval import plots
+    from teto_ros.eval.iei import iei_compare, inter_event_intervals
+    from teto_ros.sim import make_scene, simulate
+
+    out = Path(args.out)
+    if not args.real:
+        raise EvalError("--real BAG is needed (repeatable): the recordings to compare with")
+    real, n_real = [], 0
+    for b in args.real:
+        iv, n = _bag_intervals(b)
+        real.append(iv)
+        n_real += n
+    w, h = _size(args.size)
+    res_sim = simulate(make_scene(args.scene, w, h, seed=args.seed), args.duration,
+                       render_frames=False)
+    sim = inter_event_intervals(res_sim.events, w, h)
+    cmp = iei_compare({"real": np.concatenate(real), "simulated": sim}, args.bins, args.iei_max_us)
+    res = {"real_bags": [str(b) for b in args.real], "real_events": n_real,
+           "sim": {"scene": args.scene, "size": f"{w}x{h}", "duration_s": args.duration,
+                   "events": int(res_sim.events.shape[0])}, **cmp}
+    img = out / f"{args.name}_densities.png"
+    plots.plot_iei(img, cmp, "IEI: real recordings vs the simulator")
+    header = ["set", "IEI values", "mean µs", "median µs", "p90 µs", "p99 µs",
+              "mean / real mean", "outside range"]
+    rows = [[k, s["n"], s["mean"], s["median"], s["p90"], s["p99"], cmp["mean_ratio"][k],
+             s["outside_fraction"]] for k, s in cmp["sets"].items()]
+    notes = [f"Real: {', '.join(Path(b).name for b in args.real)} ({n_real} events). Simulated:"
+             f" scene `{args.scene}` {w}x{h}, {args.duration:g} s. An interval cannot exceed "
+             "its recording's length: compare recordings of similar length, or pass "
+             "--iei-max-us to look at the short intervals.",
+             f"Appendix protocol: per-pixel intervals, B = {args.bins} bins over the shared "
+             f"range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb)."]
+    write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res,
+                 [{"caption": "", "header": header, "rows": rows}], [img], notes)
+    return res
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _run(args) -> int:
+    if args.what == "report":
+        path = build_report(args.dir, args.format)
+        print(f"teto eval report: {path}")
+        return 0
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    args.name = args.name or args.what
+    res = {"track": cmd_track, "flow": cmd_flow, "oats": cmd_oats, "iei": cmd_iei}[args.what](args)
+    if args.json:
+        print(json.dumps(res, indent=1, default=str))
+    else:
+        print(f"teto eval {args.what}: {Path(args.out) / (args.name + '.json')}, "
+              f"{args.name}.md and plots in {args.out}")
+    return 0
+
+
+def _sim_args(p, queries: int = 96) -> None:
+    g = p.add_argument_group("simulator")
+    g.add_argument("--sim", action="store_true", help="evaluate on the simulator (the default)")
+    g.add_argument("--scene", default="ego_objects", help="scene preset (default ego_objects)")
+    g.add_argument("--size", default="320x240", help="WIDTHxHEIGHT (default 320x240)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--duration", type=float, default=0.5, help="seconds of outputs")
+    g.add_argument("--warmup", type=float, default=0.1, help="seconds before the first output")
+    g.add_argument("--rate", type=float, default=30.0, help="output rate, Hz")
+    g.add_argument("--backend", default="classical", help="motion backend (default classical)")
+    g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option")
+    g.add_argument("--n-events", type=int, default=300_000, help="events per stack")
+    g.add_argument("--bins", type=int, default=10, help="stack bins")
+    g.add_argument("--queries", type=int, default=queries, help="queries per query frame")
+
+
+def _common(p) -> None:
+    p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--name", help="file stem (default: the subcommand)")
+    p.add_argument("--json", action="store_true", help="print the result JSON")
+    p.add_argument("--mode-note", default="predictions from file",
+                   help="how file predictions were made (e.g. 'TETO, Net.forward clip mode')")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluation: metrics as JSON + Markdown + PNG plots, reports",
+                       description=__doc__.split("\n\n")[0])
+    s = p.add_subparsers(dest="what", required=True)
+    t = s.add_parser("track", help="TAP-Vid metrics (simulator, or EVIMO2 + ETAP tracks)")
+    _common(t)
+    _sim_args(t)
+    t.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects")
+    t.add_argument("--evimo2", action="append", help="EVIMO2 sequence folder (repeatable)")
+    t.add_argument("--pred", action="append", help="predictions npz per --evimo2")
+    t.add_argument("--checkpoint", help="a TETO checkpoint, run offline over the whole clip")
+    t.add_argument("--mode", choices=("sliding", "clip"), default="sliding",
+                   help="with --checkpoint: reference forward_sliding or Net.forward (clip)")
+    f = s.add_parser("flow", help="EPE/1PE/2PE/3PE/AE (simulator, or DSEC PNG folders)")
+    _common(f)
+    _sim_args(f)
+    f.add_argument("--pred", help="folder of predicted DSEC flow PNGs")
+    f.add_argument("--gt", help="folder of ground-truth DSEC flow PNGs")
+    o = s.add_parser("oats", help="OATS (simulator layers, or label PNGs + predictions)")
+    _common(o)
+    _sim_args(o, queries=64)
+    o.add_argument("--scenes", default="ego_objects", help="comma-separated scene presets")
+    o.add_argument("--labels", help="folder of object label PNGs (one per frame)")
+    o.add_argument("--pred", help="npz with tracks, visible, object_ids[, query_frames]")
+    i = s.add_parser("iei", help="inter-event intervals: real recordings vs the simulator")
+    _common(i)
+    i.add_argument("--real", action="append", help="bag or dataset sequence (repeatable)")
+    i.add_argument("--scene", default="ego_objects")
+    i.add_argument("--size", default="640x480")
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--duration", type=float, default=0.2, help="simulated seconds")
+    i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
+    i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
+    r = s.add_parser("report", help="gather a results folder into report.md / report.html")
+    r.add_argument("dir", help="results folder")
+    r.add_argument("--format", choices=("md", "html"), default="md")
+    p.set_defaults(func=_run)
