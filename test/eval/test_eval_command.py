@@ -155,3 +155,25 @@ def test_track_with_a_checkpoint_in_both_modes(tmp_path):
         assert res[mode]["result"]["mode"] == mode and f"**{mode}** mode" in \
             (out / f"{mode}.md").read_text()
     assert res["sliding"]["result"]["tap"]["n_eval"] == res["clip"]["result"]["tap"]["n_eval"]
+
+
+def test_vfi_psnr_ssim_of_png_folders(tmp_path):
+    gt, pr = tmp_path / "gt", tmp_path / "pr"
+    gt.mkdir()
+    pr.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(gt / f"{i:06d}.png"), np.zeros((16, 16, 3), np.uint8))
+        cv2.imwrite(str(pr / f"{i:06d}.png"), np.full((16, 16, 3), 51, np.uint8))  # 0.2
+    out = tmp_path / "res"
+    assert cli_main(["eval", "vfi", "--out", str(out), "--pred", str(pr), "--gt", str(gt)]) == 0
+    r = _doc(out / "vfi.json")["result"]
+    assert abs(r["psnr_db"] - 10 * np.log10(1 / 0.04)) < 1e-9 and r["n_frames"] == 2
+
+
+def test_report_anchors_are_githubs():
+    from teto_ros.eval.results import _anchor
+
+    assert _anchor("Optical flow (EPE / 1PE / 2PE / 3PE / AE)") == \
+        "optical-flow-epe--1pe--2pe--3pe--ae"
+    assert _anchor("Inter-event intervals: real vs simulated") == \
+        "inter-event-intervals-real-vs-simulated"

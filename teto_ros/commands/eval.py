@@ -1,4 +1,4 @@
-"""``teto eval track|flow|oats|iei|report``: metrics as JSON, a Markdown table and PNG plots.
+"""``teto eval track|flow|oats|iei|vfi|report``: metrics as JSON, a Markdown table and PNG plots.
 
 Every subcommand writes ``OUT/NAME.json`` + ``OUT/NAME.md`` (+ PNGs) and ``teto eval report
 OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources:
@@ -12,9 +12,10 @@ OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources
 - ``oats``: OATS on the simulator (object masks = its layers, queries = event motion mask ∩
   objects at the first output), or from files (``--labels DIR --pred NPZ``);
 - ``iei``: IEI densities of real recordings (``--real BAG``, repeatable) against the
-  simulator, with the comparison figure.
-
-(``vfi`` is not here yet: it waits for the interpolation issue's ``teto_ros.eval.vfi``.)
+  simulator, with the comparison figure;
+- ``vfi``: PSNR / SSIM of interpolated PNG frames against ground truth, with the
+  interpolation issue's metrics (``teto_ros.eval.vfi``; LPIPS / FID need local weights and
+  are not run here).
 """
 
 from __future__ import annotations
@@ -421,6 +422,41 @@ def cmd_iei(args) -> dict:
     return res
 
 
+# --------------------------------------------------------------------------- vfi
+
+
+def cmd_vfi(args) -> dict:
+    """``teto eval vfi``: PSNR / SSIM (``teto_ros.eval.vfi``) of PNG frames vs ground truth."""
+    import cv2
+
+    from teto_ros.eval import plots
+    from teto_ros.eval.vfi import psnr, ssim
+
+    gts = sorted(Path(args.gt).glob("*.png"))
+    if not gts:
+        raise EvalError(f"{args.gt}: no ground-truth PNG frames")
+    names, ps, ss = [], [], []
+    for g in gts:
+        pp = Path(args.pred) / g.name
+        a, b = cv2.imread(str(pp), cv2.IMREAD_COLOR), cv2.imread(str(g), cv2.IMREAD_COLOR)
+        if a is None or b is None:
+            raise EvalError(f"{pp if a is None else g}: missing or not a readable image")
+        names.append(g.stem)
+        ps.append(psnr(a[..., ::-1], b[..., ::-1]))
+        ss.append(ssim(a[..., ::-1], b[..., ::-1]))
+    out = Path(args.out)
+    res = {"psnr_db": float(np.mean(ps)), "ssim": float(np.mean(ss)), "n_frames": len(ps),
+           "per_frame": {n: {"psnr_db": p, "ssim": s} for n, p, s in zip(names, ps, ss)}}
+    img = out / f"{args.name}_psnr.png"
+    plots.plot_bars(img, names, {"PSNR (dB)": ps}, "PSNR (dB)", "PSNR per frame")
+    rows = [["mean (per frame)", res["psnr_db"], res["ssim"], len(ps)]]
+    write_result(out, args.name, "vfi", "Frame interpolation (PSNR / SSIM)", res,
+                 [{"caption": "", "header": ["set", "PSNR dB", "SSIM", "frames"], "rows": rows}],
+                 [img], [f"{args.pred} against {args.gt}: PSNR on [0, 1], SSIM 11x11 Gaussian "
+                         "on RGB (teto_ros.eval.vfi), averaged per frame."])
+    return res
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -431,7 +467,8 @@ def _run(args) -> int:
         return 0
     Path(args.out).mkdir(parents=True, exist_ok=True)
     args.name = args.name or args.what
-    res = {"track": cmd_track, "flow": cmd_flow, "oats": cmd_oats, "iei": cmd_iei}[args.what](args)
+    res = {"track": cmd_track, "flow": cmd_flow, "oats": cmd_oats, "iei": cmd_iei,
+           "vfi": cmd_vfi}[args.what](args)
     if args.json:
         print(json.dumps(res, indent=1, default=str))
     else:
@@ -497,6 +534,10 @@ def register(sub) -> None:
     i.add_argument("--duration", type=float, default=0.2, help="simulated seconds")
     i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
     i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
+    v = s.add_parser("vfi", help="PSNR / SSIM of interpolated PNG frames against ground truth")
+    _common(v)
+    v.add_argument("--pred", required=True, help="folder of interpolated frames (PNG)")
+    v.add_argument("--gt", required=True, help="folder of ground-truth frames (same names)")
     r = s.add_parser("report", help="gather a results folder into report.md / report.html")
     r.add_argument("dir", help="results folder")
     r.add_argument("--format", choices=("md", "html"), default="md")

@@ -156,7 +156,8 @@ def build_report(folder: str | os.PathLike, fmt: str = "md",
 
 
 def _anchor(t: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in t.lower()).strip("-")
+    """The heading anchor GitHub makes: lower case, punctuation dropped, spaces as '-'."""
+    return "".join(c for c in t.lower() if c.isalnum() or c in " -_").replace(" ", "-")
 
 
 def _html(docs: list[dict], title: str) -> str:
