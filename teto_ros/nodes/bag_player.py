@@ -9,7 +9,10 @@ Parameters: ``bag`` (path, required), ``rate`` (time factor, 1.0 = recorded spee
 ``loop``, ``start_offset_s`` (skip the first seconds), ``topics`` (comma-separated; empty = every
 event and image topic), ``wait_for_subscribers_s`` (wait up to this long for a subscriber
 of the first event topic before starting, so the first messages are not lost to
-discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0).
+discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0), ``publish_clock``
+(publish the bag time on ``/clock`` at ``clock_hz``, like ``ros2 bag play --clock``: nodes
+started with ``use_sim_time:=true`` then stamp everything, diagnostics included, in bag time).
+Double parameters accept integers (``-p rate:=2``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from teto_ros.io.typestore import is_event_msgtype
-from teto_ros.nodes.runner import run_node
+from teto_ros.nodes.runner import accept_integers_for_doubles, run_node
+
+_DOUBLES = ("rate", "start_offset_s", "wait_for_subscribers_s", "clock_hz")
 
 
 class BagPlayerError(ValueError):
@@ -56,6 +61,7 @@ def image_qos() -> QoSProfile:
 class BagPlayer(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("bag_player", **kwargs)
+        accept_integers_for_doubles(self, _DOUBLES)
         pos = FloatingPointRange(from_value=0.01, to_value=1000.0, step=0.0)
         self.declare_parameter("bag", "", ParameterDescriptor(description="bag to play (dir, .db3, .mcap, .bag)",
                                                               read_only=True))
@@ -72,6 +78,11 @@ class BagPlayer(Node):
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]))
         self.declare_parameter("exit_on_end", True, ParameterDescriptor(
             description="shut down when the bag is done (ignored with loop)", read_only=True))
+        self.declare_parameter("publish_clock", False, ParameterDescriptor(
+            description="publish the bag time on /clock (for use_sim_time)", read_only=True))
+        self.declare_parameter("clock_hz", 100.0, ParameterDescriptor(
+            description="/clock publication rate in Hz of wall time", read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=1.0, to_value=1000.0, step=0.0)]))
         from teto_ros.io.bags import open_bag
 
         path = self.get_parameter("bag").value
@@ -98,6 +109,17 @@ class BagPlayer(Node):
         self.loop = bool(self.get_parameter("loop").value)
         self.offset_ns = int(float(self.get_parameter("start_offset_s").value) * 1e9)
         self.published = {name: 0 for name in self.pubs}
+        self.loops = 0
+        self._clock_pub = None
+        self._clock_period = 1.0 / float(self.get_parameter("clock_hz").value)
+        self._clock_next = 0.0
+        if bool(self.get_parameter("publish_clock").value):
+            from rosgraph_msgs.msg import Clock
+
+            self._clock_msg = Clock()
+            self._clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE))
         self.done = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="bag_player", daemon=True)
@@ -125,6 +147,7 @@ class BagPlayer(Node):
                 self._play_once()
                 if not self.loop:
                     break
+                self.loops += 1
         except Exception as exc:
             if rclpy.ok():
                 self.get_logger().error(f"playback failed: {type(exc).__name__}: {exc}")
@@ -143,16 +166,34 @@ class BagPlayer(Node):
                 t_bag0 = t_log
                 t_wall0 = time.monotonic()
             target = t_wall0 + (t_log - t_bag0) / 1e9 / self.rate
-            delay = target - time.monotonic()
-            if delay > 0:
-                if self._stop.wait(delay):
-                    return
+            if self._wait_until(target, t_wall0, t_bag0):
+                return
             if convert:
                 data = self.reader.typestore.ros1_to_cdr(data, msgtype)
             self.pubs[topic][0].publish(bytes(data))
             self.published[topic] += 1
         total = sum(self.published.values())
         self.get_logger().info(f"bag done: {total} messages published " + str(self.published))
+
+    def _wait_until(self, target: float, t_wall0: float, t_bag0: int) -> bool:
+        """Sleep until wall time ``target``, publishing /clock meanwhile; True when stopped."""
+        while True:
+            now = time.monotonic()
+            if self._clock_pub is not None and now >= self._clock_next:
+                self._publish_clock(t_bag0 + int((min(now, target) - t_wall0) * self.rate * 1e9))
+                self._clock_next = now + self._clock_period
+            delay = target - now
+            if delay <= 0:
+                return False
+            if self._clock_pub is not None:
+                delay = min(delay, max(self._clock_next - now, 0.0))
+            if self._stop.wait(delay):
+                return True
+
+    def _publish_clock(self, t_ns: int) -> None:
+        m = self._clock_msg
+        m.clock.sec, m.clock.nanosec = divmod(max(int(t_ns), 0), 1_000_000_000)
+        self._clock_pub.publish(m)
 
     def shutdown(self) -> None:
         self._stop.set()
@@ -162,6 +203,8 @@ class BagPlayer(Node):
 
 def main(argv: list[str] | None = None) -> int:
     def spin(node) -> None:
+        if not rclpy.ok():  # a stop signal came while the node was being built
+            return
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok():
