@@ -9,7 +9,9 @@ close step fails (e.g. a bag that could not be written).
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from typing import Callable
 
 import rclpy
@@ -20,8 +22,64 @@ _PARAMETER_ERRORS = ("InvalidParameterValueException", "InvalidParameterTypeExce
                      "ParameterException", "ParameterUninitializedException")
 
 
+def _ignore_stop_signals() -> None:
+    """Ignore SIGINT and SIGTERM from here on (teardown runs once, to its end)."""
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def _quiet_stop_signals() -> None:
+    """Python-level SIGINT/SIGTERM handlers that do nothing, installed before ``rclpy.init``.
+
+    rclpy's own handler (installed by ``init``) shuts the context down, which ends the spin;
+    it then calls the handler that was there before. Python's default would raise
+    KeyboardInterrupt wherever the main thread is, a second Ctrl-C (``ros2 launch`` sends two)
+    in the middle of teardown or in a ``__del__``: a traceback and exit -2.
+    """
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: None)
+
+
+def accept_integers_for_doubles(node, names) -> None:
+    """Let an integer override (``-p rate:=2``, a launch argument ``rate:=2``) set a double.
+
+    rclpy types parameters strictly and refuses an INTEGER override of a parameter declared
+    with a float default; ``ros2 param set`` users and launch files write ``2`` as often as
+    ``2.0``. Call before declaring the parameters.
+
+    Args:
+        node: the node, after ``Node.__init__`` and before ``declare_parameter``.
+        names: the names of its double parameters.
+    """
+    from rclpy.parameter import Parameter
+
+    overrides = getattr(node, "_parameter_overrides", None)
+    if not isinstance(overrides, dict):
+        return
+    for name in names:
+        p = overrides.get(name)
+        if p is not None and p.type_ == Parameter.Type.INTEGER:
+            overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
+
+
 def run_node(prog: str, argv, make_node: Callable, spin: Callable, close: Callable | None = None,
              user_errors: tuple = (ValueError,)) -> int:
+    """Run one node from ``main()``: init, build, spin, close, destroy, shut down.
+
+    Args:
+        prog: the executable's name for error lines.
+        argv: command-line arguments (ROS arguments included).
+        make_node: builds the node (called after ``rclpy.init``).
+        spin: spins it until it is done.
+        close: the node's own close step (called once, with stop signals ignored).
+        user_errors: exception types printed as one ``PROG: error:`` line (exit 2).
+
+    Returns:
+        The exit status (see the module docstring).
+    """
+    _quiet_stop_signals()
     rclpy.init(args=argv)
     node = None
     rc = 0
@@ -42,6 +100,7 @@ def run_node(prog: str, argv, make_node: Callable, spin: Callable, close: Callab
         else:
             raise
     finally:
+        _ignore_stop_signals()  # a second Ctrl-C (ros2 launch sends two) must not cut teardown
         if node is not None:
             if close is not None:
                 try:

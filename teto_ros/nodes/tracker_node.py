@@ -336,13 +336,21 @@ class TrackerNode(Node):
             if not self._due.wait(0.05):
                 continue
             self._due.clear()
-            if not any(pub.get_subscription_count() > 0 for pub in self.pubs.values()):
+            try:
+                listened = any(pub.get_subscription_count() > 0 for pub in self.pubs.values())
+            except Exception:  # RCLError: a stop signal shut the context down; teardown follows
+                if not rclpy.ok() or self._stop.is_set():
+                    return
+                raise
+            if not listened:
                 self.pipeline.skip_due()  # lazy: nobody listens, compute nothing
                 continue
             while not self._stop.is_set():
                 try:
                     out = self.pipeline.process_latest(render=self._wanted())
                 except Exception as exc:  # never let the worker die
+                    if not rclpy.ok() or self._stop.is_set():
+                        return  # the context went away under it (a stop signal): not a fault
                     self.pipeline.pipeline_faults[f"worker:{type(exc).__name__}"] += 1
                     self.get_logger().error(f"output failed: {type(exc).__name__}: {exc}",
                                             throttle_duration_sec=5.0)
@@ -450,6 +458,8 @@ def make_tracker_node(**kwargs: Any) -> TrackerNode:
 
 def main(argv: list[str] | None = None) -> int:
     def spin(node) -> None:
+        if not rclpy.ok():  # a stop signal came while the node was being built
+            return
         threads = int(node.get_parameter("executor_threads").value)
         executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)

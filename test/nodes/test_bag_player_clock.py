@@ -1,0 +1,91 @@
+"""bag_player: integer values for double parameters, /clock for use_sim_time, looped
+clean stops (issue 10, items 4, 11 and 13)."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
+pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
+
+from test_nodes_bag import EPOCH, make_bag  # noqa: E402
+from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
+
+
+def test_clock_integer_rate_and_looping(tmp_path):
+    from event_camera_msgs.msg import EventPacket
+    from rosgraph_msgs.msg import Clock
+
+    bag = tmp_path / "b"
+    n_ev, _ = make_bag(bag, seconds=0.5, packet_ms=10.0, rate=50_000)
+    h = Harness(domain=78)
+    h.subscribe("/event_camera/events", EventPacket, reliable=False, depth=1000)
+    h.subscribe("/clock", Clock, reliable=False, depth=100)
+    # rate:=2 is an integer on the command line: accepted for the double parameter
+    player = start_node("bag_player", 78, dict(bag=str(bag), rate=2, loop=True,
+                                               publish_clock=True, clock_hz=50,
+                                               wait_for_subscribers_s=10.0))
+    try:
+        assert h.wait_for(lambda: len(h.received["/event_camera/events"]) >= 2 * n_ev + 5, 30.0)
+        rc, out = stop_node(player, signal.SIGINT)
+        assert rc == 0, out
+        assert "Traceback" not in out
+        seqs = [m.seq for _, m in h.received["/event_camera/events"]]
+        assert seqs.count(seqs[0]) >= 2  # played at least twice
+        clocks = [m.clock.sec * 10**9 + m.clock.nanosec for _, m in h.received["/clock"]]
+        assert len(clocks) > 10
+        assert all(EPOCH + 1_900_000_000 < c < EPOCH + 2_600_000_000 for c in clocks), clocks[:3]
+    finally:
+        if player.poll() is None:
+            player.kill()
+        h.close()
+
+
+def test_double_sigint_and_sigterm_stop_cleanly(tmp_path):
+    import time
+
+    bag = tmp_path / "b"
+    make_bag(bag, seconds=0.3, packet_ms=10.0, rate=50_000)
+    for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
+        player = start_node("bag_player", 79, dict(bag=str(bag), loop=True,
+                                                   wait_for_subscribers_s=0.0))
+        time.sleep(2.5)
+        for s in sigs:
+            player.send_signal(s)
+            time.sleep(0.05)
+        rc, out = stop_node(player, sigs[-1])
+        assert rc == 0, out
+        assert "Traceback" not in out, out
+
+
+def test_tracker_stops_cleanly_while_working():
+    """Double SIGINT and SIGTERM while outputs are being computed: exit 0, no traceback (the
+    worker thread met an invalid context: RCLError from get_subscription_count)."""
+    import time
+
+    from test_nodes import SMALL, H, W, _drive, _publisher
+
+    from teto_ros.nodes.synthetic import SyntheticStream
+
+    for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
+        h = Harness(domain=80)
+        proc = start_node("tracker_node", 80, SMALL)
+        try:
+            h.subscribe_outputs()
+            pub, cls = _publisher(h)
+            assert h.wait_for(lambda: pub.get_subscription_count() > 0, 30.0)
+            stream = SyntheticStream(W, H, rate_eps=300_000, seed=1)
+            _drive(h, pub, cls, stream, 20.0, until=lambda: h.count("/tracker_node/flow") >= 3)
+            for s in sigs:
+                proc.send_signal(s)
+                time.sleep(0.05)
+            _drive(h, pub, cls, stream, 0.5)  # traffic goes on while it stops
+            rc, out = stop_node(proc, sigs[-1], timeout=30.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            h.close()
+        assert rc == 0, out
+        assert "Traceback" not in out and "RCLError" not in out, out
