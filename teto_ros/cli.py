@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import signal
 import sys
+import threading
 
 from teto_ros import __version__
 
@@ -30,20 +32,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived: unwind (writers abort, temporaries go) and exit."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _on_stop_signal(signum, frame) -> None:
+    # the first signal unwinds; more (a second Ctrl-C, launch's SIGTERM) must not cut the
+    # clean-up short
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    raise Interrupted(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``teto`` command.
+
+    Args:
+        argv: the arguments (default ``sys.argv[1:]``).
+
+    Returns:
+        The exit status: the command's, 1 for a user error (one line on stderr), 128 + the
+        signal number when SIGINT (130) or SIGTERM (143) stopped it (one line, no traceback;
+        outputs being written are discarded).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help()
         return 2
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, _on_stop_signal)
     try:
         rc = func(args)
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"teto {args.command}: interrupted by {signal.Signals(signum).name}; "
+              "unfinished outputs were discarded", file=sys.stderr)
+        return 128 + int(signum)
     except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
         print(f"teto {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
     return int(rc or 0)
 
 

@@ -109,3 +109,15 @@ def test_events_stats_span_of_a_restarting_stream(tmp_path, capsys):
     assert d["event_span_ns"] == 6 * (50 * 1_000_000 - 1_000_000 + 199 * 5_000)
     assert d["event_rate_hz"] == pytest.approx(d["events"] / (d["event_span_ns"] * 1e-9))
     assert d["t_min_ns"] == 0 and d["t_max_ns"] == 49_000_000 + 199 * 5_000
+
+
+def test_a_huge_seq_step_is_one_seq_jump_not_2_64_lost_messages():
+    from teto_ros.events.codecs import MAX_SEQ_GAP
+
+    sd = StreamDecoder()
+    pk = _stream(4, 50)
+    for seq, p in zip((0, (1 << 64) - 1, 5, 6 + MAX_SEQ_GAP), pk):
+        sd.decode_message(msgs.event_packet(p, 64, 48, "evt3", seq=seq))
+    # 0 -> 2^64-1: a jump; -> 5: a reset; -> 5 + 1 + MAX_SEQ_GAP: MAX_SEQ_GAP lost (the limit)
+    assert sd.faults["seq_jump"] == 1 and sd.faults["seq_reset"] == 1
+    assert sd.lost_messages == MAX_SEQ_GAP

@@ -22,7 +22,9 @@ docs/benchmarks.md, design measurements.
 StreamDecoder behaviour, per message:
 
 - ``seq`` gap (seq > last + 1): ``lost_messages += gap`` (also ``faults["lost_messages"]``), the
-  evt3 decoder keeps its clock but waits for a fresh TIME_HIGH + TIME_LOW (``resync``).
+  evt3 decoder keeps its clock but waits for a fresh TIME_HIGH + TIME_LOW (``resync``). A gap
+  beyond ``MAX_SEQ_GAP`` (2^20) is one ``seq_jump`` fault instead (a seq of 2^64 - 1 is not
+  18 x 10^18 lost messages).
   ``seq`` not increasing (<= last): counted as ``seq_reset``, the decoder is re-created (driver
   restart / bag loop).
 - encoding or geometry change: decoder re-created (``reinit``).
@@ -79,6 +81,11 @@ ENCODINGS = {
     "trigger": TriggerDecoder,
 }
 NEEDS_GEOMETRY = ("evt3", "libcaer_cmp")
+
+#: a seq step forward larger than this is a renumbering (corrupt seq, a publisher that counts
+#: differently), counted once as ``seq_jump``, not as that many lost messages (17 min of 1 kHz
+#: packets)
+MAX_SEQ_GAP = 1 << 20
 
 # fault kinds that make a strict StreamDecoder raise
 STRICT_FAULTS = ("odd_byte_count", "unknown_encoding", "bad_geometry", "bad_message",
@@ -296,8 +303,11 @@ class StreamDecoder:
         if self.last_seq is not None:
             if seq > self.last_seq + 1:
                 gap = seq - self.last_seq - 1
-                self.lost_messages += gap
-                faults["lost_messages"] += gap
+                if gap > MAX_SEQ_GAP:
+                    faults["seq_jump"] += 1
+                else:
+                    self.lost_messages += gap
+                    faults["lost_messages"] += gap
                 if isinstance(self.decoder, Evt3Decoder):
                     self.decoder.resync()
             elif seq <= self.last_seq:
