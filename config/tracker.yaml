@@ -1,6 +1,7 @@
 # tracker_node parameters (teto_ros). Ranges are enforced by the node (ParameterDescriptor
 # ranges + a parameter callback); see docs/nodes.md. Load with:
-#   ros2 run teto_ros tracker_node --ros-args --params-file config/tracker.yaml
+#   ros2 run teto_ros tracker_node --ros-args --params-file \
+#     $(ros2 pkg prefix teto_ros)/share/teto_ros/config/tracker.yaml   (installed copy)
 tracker_node:
   ros__parameters:
     event_topic: "/event_camera/events"  # event topic (event_camera_msgs/EventPacket by default)
