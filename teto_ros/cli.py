@@ -72,16 +72,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = func(args)
     except KeyboardInterrupt as exc:
+        # the stop signals stay ignored: a second Ctrl-C must not kill the exit
         signum = getattr(exc, "signum", signal.SIGINT)
         print(f"teto {args.command}: interrupted by {signal.Signals(signum).name}; "
               "unfinished outputs were discarded", file=sys.stderr)
         return 128 + int(signum)
     except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
         print(f"teto {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, h in handlers.items():
-            signal.signal(sig, h)
+        rc = 1
+    for sig, h in handlers.items():
+        signal.signal(sig, h)
     return int(rc or 0)
 
 
