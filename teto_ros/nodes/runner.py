@@ -29,17 +29,29 @@ def _ignore_stop_signals() -> None:
             signal.signal(sig, signal.SIG_IGN)
 
 
-def _quiet_stop_signals() -> None:
-    """Python-level SIGINT/SIGTERM handlers that do nothing, installed before ``rclpy.init``.
+_STATE = {"signals": 0, "spinning": False}
 
-    rclpy's own handler (installed by ``init``) shuts the context down, which ends the spin;
-    it then calls the handler that was there before. Python's default would raise
-    KeyboardInterrupt wherever the main thread is, a second Ctrl-C (``ros2 launch`` sends two)
-    in the middle of teardown or in a ``__del__``: a traceback and exit -2.
+
+def _on_stop_signal(signum, frame) -> None:
+    """The Python-level SIGINT/SIGTERM handler (rclpy's own handler runs first, then this).
+
+    rclpy's handler shuts the context down, which ends the spin. While the node is still
+    being built the first signal also raises KeyboardInterrupt, so a long construction (the
+    estimator process starting) is cut short; any further signal does nothing: Python's
+    default raised KeyboardInterrupt wherever the main thread was, a second Ctrl-C
+    (``ros2 launch`` sends two) landed in teardown or in a ``__del__`` (traceback, exit -2).
     """
+    _STATE["signals"] += 1
+    if _STATE["signals"] == 1 and not _STATE["spinning"]:
+        raise KeyboardInterrupt
+
+
+def _quiet_stop_signals() -> None:
+    """Install :func:`_on_stop_signal` for SIGINT and SIGTERM (before ``rclpy.init``)."""
+    _STATE.update(signals=0, spinning=False)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, frame: None)
+            signal.signal(sig, _on_stop_signal)
 
 
 def accept_integers_for_doubles(node, names) -> None:
@@ -85,6 +97,7 @@ def run_node(prog: str, argv, make_node: Callable, spin: Callable, close: Callab
     rc = 0
     try:
         node = make_node()
+        _STATE["spinning"] = True
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
