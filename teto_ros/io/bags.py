@@ -213,6 +213,25 @@ class _Conn:
     handle: Any = None  # backend-specific
 
 
+class _CappedFile:
+    """A binary file whose ``read(n)`` never asks for more than what is left.
+
+    A corrupted MCAP record length (up to 2^64) made the reader allocate that much before
+    reading the few bytes there are (142 MB for a 229 KB file in the fuzz corpus).
+    """
+
+    def __init__(self, path: Path):
+        self._fh = open(path, "rb")
+        self._size = os.fstat(self._fh.fileno()).st_size
+
+    def read(self, n: int = -1) -> bytes:
+        left = max(0, self._size - self._fh.tell())
+        return self._fh.read(left if n is None or n < 0 else min(n, left))
+
+    def __getattr__(self, name: str):
+        return getattr(self._fh, name)
+
+
 class _McapSource:
     """One .mcap file, read with the mcap library (handles ros2msg and ros2idl schemas).
 
@@ -230,7 +249,7 @@ class _McapSource:
         #: what could not be read: dicts with file, reason, byte offset, bytes_unread
         self.damage: list[dict] = []
         try:
-            self._fh = open(path, "rb")
+            self._fh = _CappedFile(path)
             magic = self._fh.read(8)
             if magic != MCAP_MAGIC:
                 raise BagFormatError(f"{path}: not an MCAP file (bad magic {magic!r})")
@@ -355,7 +374,7 @@ class _McapSource:
         # each stream gets its own file handle, so several may be consumed interleaved
         from mcap.reader import make_reader
 
-        fh = open(self.path, "rb")
+        fh = _CappedFile(self.path)
         if self._linear:
             it = self._linear_iter(topics, start, stop, fh=fh)
         else:
