@@ -14,8 +14,13 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from teto_ros.events.codecs import (Evt3Encoder, StreamDecoder, encode_libcaer,
-                                    encode_libcaer_cmp, encode_mono)
+from teto_ros.events.codecs import (
+    Evt3Encoder,
+    StreamDecoder,
+    encode_libcaer,
+    encode_libcaer_cmp,
+    encode_mono,
+)
 from teto_ros.events.types import make_events
 from teto_ros.io import msgs
 from teto_ros.motion.pipeline import PipelineConfig, TrackingPipeline
@@ -169,8 +174,8 @@ def test_events_stats_on_mutated_bags(tmp_path, repo_root):
     with BagWriter(tmp_path / "srcbag") as wr:
         wr.add_topic("/ev", "event_camera_msgs/msg/EventPacket")
         for i, (enc, pay, w, h, seq, tb) in enumerate(_corpus(4, 200)):
-            wr.write("/ev", 10**18 + i * 10**6, msgs.event_packet(pay, w, h, enc, seq=seq,
-                                                                  time_base=tb, store=wr.typestore))
+            m = msgs.event_packet(pay, w, h, enc, seq=seq, time_base=tb, store=wr.typestore)
+            wr.write("/ev", 10**18 + i * 10**6, m)
     (tmp_path / "srcbag" / "srcbag_0.mcap").rename(src)
     data = src.read_bytes()
     assert event_stats(src)["messages"] == 200  # readers and kernels loaded: not measured
