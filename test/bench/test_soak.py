@@ -18,7 +18,9 @@ def test_short_soak_counts_every_event_it_fed():
     d = run_soak(0.08, 200_000, width=96, height=72, sample_s=1.0, warmup_s=0.0,
                  pool_s=0.5, progress=seen.append)
     assert d["messages"] > 1000 and d["lost_messages"] == 0 and d["faults"] == {}
-    assert d["events_in"] >= 0.8 * d["rate_ev_s"] * d["minutes"] * 60
+    # every event fed is buffered (libcaer_cmp decodes exactly; no jump); how many could be
+    # fed depends on the machine's load
+    assert d["events_in"] == d["events_sent"] > 0
     # the pool was replayed (0.5 s of events in a ~5 s run) without a time reset
     assert d["messages"] > 2 * 500 and d["time_resets"] == 0
     assert len(d["samples"]) == len(seen) >= 3
