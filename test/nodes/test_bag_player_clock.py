@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
 
+from support.ros import Harness, start_node, stop_node  # noqa: E402
 from test_nodes_bag import EPOCH, make_bag  # noqa: E402
-from test_nodes_support import Harness, start_node, stop_node  # noqa: E402
 
 
 def test_clock_integer_rate_and_looping(tmp_path):
@@ -67,7 +67,7 @@ def test_tracker_stops_cleanly_while_working():
 
     from test_nodes import SMALL, H, W, _drive, _publisher
 
-    from teto_ros.nodes.synthetic import SyntheticStream
+    from teto_ros.sim.synthetic import SyntheticStream
 
     for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
         h = Harness(domain=80)

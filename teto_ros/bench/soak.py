@@ -68,7 +68,7 @@ def make_pool(width: int, height: int, rate: float, packet_ms: float, seconds: f
         pool start, and the event time the pool covers.
     """
     from teto_ros.events.codecs import encode_libcaer_cmp
-    from teto_ros.nodes.synthetic import SyntheticStream
+    from teto_ros.sim.synthetic import SyntheticStream
 
     stream = SyntheticStream(width, height, rate_eps=rate, packet_ms=packet_ms, seed=seed,
                              t0_sensor_ns=0)
