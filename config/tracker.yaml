@@ -42,3 +42,5 @@ tracker_node:
     history_length: 10  # outputs kept per track for trails in overlays/markers [0 .. 1000]
     max_gap_s: 1.0  # event-time gap after which the output clock re-synchronises (s) [0.01 .. 3600]
     backward_reset_ms: 10.0  # sensor time going back more than this restarts the stream (ms) [0 .. 1e+06]
+    max_width: 4096  # messages claiming a wider sensor are refused (fault geometry_too_large) [1 .. 65535]
+    max_height: 4096  # messages claiming a taller sensor are refused (fault geometry_too_large) [1 .. 65535]

@@ -1,8 +1,9 @@
 """Fuzz: seeded corpora of mutated packets and bags (issue 10).
 
-Thousands of damaged event messages go through the StreamDecoder, damaged bags through
-``events stats``: nothing raises beyond the documented error types, every case stays within
-a time and a memory bound. Deterministic (fixed seeds): a failure names its case.
+Thousands of damaged event messages go through the StreamDecoder and the tracking pipeline,
+damaged bags through ``events stats``: nothing raises beyond the documented error types,
+every case stays within a time and a memory bound, and the pipeline never makes more
+outputs due than its per-message cap. Deterministic (fixed seeds): a failure names its case.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ import time
 import tracemalloc
 
 import numpy as np
+import pytest
 
+from teto_ros.contract.params import PipelineConfig
 from teto_ros.events.codecs import (
     Evt3Encoder,
     StreamDecoder,
@@ -21,6 +24,7 @@ from teto_ros.events.codecs import (
 )
 from teto_ros.events.types import make_events
 from teto_ros.io import msgs
+from teto_ros.motion.pipeline import TrackingPipeline
 
 W, H = 64, 48
 ENCODINGS = ("evt3", "libcaer_cmp", "libcaer", "mono", "trigger", "bogus")
@@ -130,6 +134,36 @@ def test_stream_decoder_survives_3000_mutated_packets():
     assert sd.messages == 3000 and total > 10_000
     assert sd.lost_messages < 3000 * 1000  # seq jumps are not counted as losses
     assert sd.faults["seq_jump"] > 0 and sd.faults["bad_message"] > 0
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_pipeline_work_per_message_is_bounded(seed):
+    cfg = PipelineConfig.from_mapping(dict(n_events=2_000, mask_n_wide=200, mask_n_narrow=20,
+                                           render_events=500, max_tracks=8, rate_hz=30.0))
+    pipe = TrackingPipeline(cfg)
+    cap = pipe.max_outputs_per_message()
+    warm = Evt3Encoder()  # kernels load and compile at the first outputs: not timed
+    rng = np.random.default_rng(0)
+    for i in range(30):
+        pipe.push_message(msgs.event_packet(warm.encode(_events(rng, 200, i * 1_000_000)), W, H))
+        list(pipe.iter_due(render=()))
+    outputs = 0
+    for k, (enc, pay, w, h, seq, tb) in enumerate(_corpus(seed, 600)):
+        msg = msgs.event_packet(pay, w, h, enc, seq=seq, time_base=tb)
+
+        def step():
+            nonlocal outputs
+            pipe.push_message(msg)
+            assert pipe.due_count() <= cap, k
+            n = sum(1 for _ in pipe.iter_due(render=()))
+            assert n <= cap, k
+            outputs += n
+
+        _bounded(step, f"seed {seed} case {k} ({enc}, {w}x{h})")
+    st = pipe.stats()
+    assert outputs > 0 and st["messages"] == 630
+    assert st["dropped_outputs"] == 0  # offline: nothing dropped
+    assert pipe.width is None or (pipe.width <= cfg.max_width and pipe.height <= cfg.max_height)
 
 
 def test_events_stats_on_mutated_bags(tmp_path, repo_root):

@@ -182,7 +182,7 @@ class _Replay:
         if not obag.frame_id:
             obag.frame_id = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
         self.pipeline.push_message(msg)
-        for o in self.pipeline.process_due():
+        for o in self.pipeline.iter_due():
             encode_output(o, obag)
             if self.composer is not None:
                 self.composer.add([o.event_frame, o.tracks_viz, o.flow_viz])

@@ -49,12 +49,22 @@ def tracker_diagnostics(
     (None at first). Returns (level, message, key/values, new prev)."""
     prev = prev or {"events_in": 0, "lost_messages": 0, "dropped_outputs": 0, "faults_total": 0}
     level, msgs = DIAG_OK, []
+    # a seq reset together with a time reset is a restart of the stream (a looped bag, a
+    # driver restart): reported (time_resets, fault_seq_reset), not a reason to warn
+    seq_resets = int(dict(stats.get("faults", {})).get("seq_reset", 0))
+    time_resets = int(stats.get("time_resets", 0))
+    restarts = min(seq_resets, time_resets) - min(int(prev.get("seq_resets", 0)),
+                                                  int(prev.get("time_resets", 0)))
     for key, what in (("lost_messages", "event messages lost"), ("dropped_outputs", "outputs dropped (overload)"),
                       ("faults_total", "faults")):
         d = int(stats[key]) - int(prev[key])
+        if key == "faults_total":
+            d -= max(restarts, 0)
         if d > 0:
             level = DIAG_WARN
             msgs.append(f"{d} {what}")
+    if restarts > 0:
+        msgs.append(f"stream restarted ({restarts}x: seq and time went back)")
     if stats["messages"] == 0:
         msgs.append("no events yet")
     offset = None
@@ -91,6 +101,8 @@ def tracker_diagnostics(
     if last_error:
         vals.append(("last_error", last_error))
     new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs", "faults_total")}
+    new_prev["seq_resets"] = seq_resets
+    new_prev["time_resets"] = time_resets
     return level, "; ".join(msgs) or "ok", vals, new_prev
 
 

@@ -84,6 +84,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               min=0.01, max=3600.0),
     ParamSpec("backward_reset_ms", float, 10.0, "sensor time going back more than this restarts the stream (ms)",
               min=0.0, max=1e6),
+    ParamSpec("max_width", int, 4096, "messages claiming a wider sensor are refused (fault geometry_too_large)",
+              min=1, max=65535, step=1),
+    ParamSpec("max_height", int, 4096, "messages claiming a taller sensor are refused (fault geometry_too_large)",
+              min=1, max=65535, step=1),
 )
 PARAMS: dict[str, ParamSpec] = {p.name: p for p in PARAM_SPECS}
 

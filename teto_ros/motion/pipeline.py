@@ -30,10 +30,11 @@ be confirmed by the next message, otherwise the jumping message is dropped as ga
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -83,6 +84,10 @@ RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz", "history")
 
 
 # --------------------------------------------------------------------------- adapters to the event core
+
+
+#: the most outputs one input message can make due (TrackingPipeline.max_outputs_per_message)
+MAX_OUTPUTS_PER_MESSAGE = 1000
 
 
 def _geometry(msg: Any) -> tuple[int, int] | None:
@@ -163,6 +168,7 @@ class TrackingPipeline:
         self._lock = threading.RLock()
         self.estimator_process = bool(estimator_process)
         self._retired: list = []  # replaced estimators, closed by the compute thread when it is done with them
+        self._in_use: Any = None  # the estimator a compute thread is stepping now
         self._estimator = estimator if estimator is not None else self._make_estimator()
         self._own_estimator = estimator is None
         self.decoder = StreamDecoder()
@@ -190,6 +196,7 @@ class TrackingPipeline:
         self.bytes_in = 0
         self.dropped_outputs = 0
         self.idle_skipped = 0  # outputs not computed because nobody subscribed
+        self.skipped_outputs = 0  # ticks beyond the per-message cap (max_outputs_per_message)
         self.time_resets = 0
         self.clock_resyncs = 0
         self.geometry_changes = 0
@@ -233,6 +240,7 @@ class TrackingPipeline:
             BackendError: the new estimator cannot be built.
         """
         config = config.validate()
+        idle = []
         with self._lock:
             old = self.config
             changed = {k for k, v in config.as_dict().items() if old.as_dict()[k] != v}
@@ -247,9 +255,15 @@ class TrackingPipeline:
                 if any(PARAMS[k].rebuilds_estimator for k in changed) and self._own_estimator:
                     self._retired.append(self._estimator)  # may be mid-step in the compute thread
                     self._estimator = self._make_estimator()
+                    # one not being stepped now is closed at once (its process and memory go
+                    # now, not at the next output: no events, no output, a process per change)
+                    idle = [e for e in self._retired if e is not self._in_use]
+                    self._retired = [e for e in self._retired if e is self._in_use]
                 self.buffer = self._EventBuffer(config.capacity)
                 if self.width is not None:
                     self._start_stream(self.width, self.height)
+        for e in idle:
+            e.close()
 
     # ------------------------------------------------------------------ input
     def _start_stream(self, width: int, height: int) -> None:
@@ -260,6 +274,17 @@ class TrackingPipeline:
         self._renderer.clear()
         self._suspect = None
         self._generation += 1
+
+    def _geometry_ok(self, width: int, height: int) -> bool:
+        """(Under the lock.) False, counted and explained, for a geometry beyond the limits: a
+        bogus 65535x65535 would make every stack and image gigabytes."""
+        c = self.config
+        if width <= c.max_width and height <= c.max_height:
+            return True
+        self.pipeline_faults["geometry_too_large"] += 1
+        self.last_error = (f"a message claims a {width}x{height} sensor, beyond max_width x "
+                           f"max_height ({c.max_width}x{c.max_height}): refused")
+        return False
 
     def push_message(self, msg: Any, arrival: float | None = None) -> int:
         """Decode one event message (EventPacket / EventArray / legacy array) and buffer it.
@@ -283,6 +308,8 @@ class TrackingPipeline:
             except TypeError:
                 pass
             geom = _geometry(msg)
+            if geom is not None and not self._geometry_ok(*geom):
+                return 0
             try:
                 decoded = self.decoder.decode_message(msg)
             except Exception as exc:  # the decoder should never raise; be safe anyway
@@ -325,6 +352,8 @@ class TrackingPipeline:
             raise PipelineConfigError(f"push_events: events must have EVENT_DTYPE, got {events.dtype}")
         arrival = time.perf_counter() if arrival is None else arrival
         with self._lock:
+            if not self._geometry_ok(int(width), int(height)):
+                return 0
             if (width, height) != (self.width, self.height):
                 if self.width is not None:
                     self.geometry_changes += 1
@@ -336,7 +365,32 @@ class TrackingPipeline:
             return self._append(events, arrival)
 
     def _append(self, events: np.ndarray, arrival: float) -> int:
-        """Buffer one message's events, with a one-message confirmation of time jumps.
+        """Buffer one message's events, checking every step between consecutive events.
+
+        A discontinuity inside the message (a step forward beyond ``max_gap_s`` or back beyond
+        ``backward_reset_ms``, e.g. a corrupted evt3 time word) splits it: the events before it
+        are buffered, the ones after it go through the same confirmation as a message that
+        jumps (:meth:`_append_part`). A part with a second discontinuity is garbage (a real
+        restart or pause is one step) and is dropped (``time_jump_rejected``).
+        """
+        t = events["t"]
+        if len(t) > 1:
+            c = self.config
+            d = np.diff(t)
+            cut = np.flatnonzero((d > int(c.max_gap_s * 1e9))
+                                 | (d < -int(c.backward_reset_ms * 1e6)))
+            if cut.size:
+                k = int(cut[0]) + 1
+                n = self._append_part(events[:k], arrival)
+                if cut.size > 1:
+                    self.pipeline_faults["time_jump_rejected"] += 1
+                    self.pipeline_faults["events_rejected"] += len(events) - k
+                    return n
+                return n + self._append_part(events[k:], arrival)
+        return self._append_part(events, arrival)
+
+    def _append_part(self, events: np.ndarray, arrival: float) -> int:
+        """Buffer a continuous run of events, with a one-message confirmation of time jumps.
 
         A message whose first event is more than ``max_gap_s`` ahead of the newest buffered
         event, or more than ``backward_reset_ms`` behind it, is held back: if the next message
@@ -373,10 +427,36 @@ class TrackingPipeline:
         self.buffer.append(events)
         self.events_in += len(events)
         gap = t_last is not None and t_first - t_last > int(c.max_gap_s * 1e9)  # the stream paused
+        t_before = t_last
         t_last = max(t_end, t_last) if t_last is not None else t_end
         if self.clock.advance(t_first, t_last, arrival, gap):
             self.clock_resyncs += 1
+        self._cap_due(t_before, t_last)
         return len(events)
+
+    def max_outputs_per_message(self) -> int:
+        """How many outputs one message may make due: a pause up to ``max_gap_s`` at
+        ``rate_hz`` (longer ones re-synchronise the clock), at least 8, at most
+        :data:`MAX_OUTPUTS_PER_MESSAGE`."""
+        c = self.config
+        return int(min(MAX_OUTPUTS_PER_MESSAGE, max(8, math.ceil(c.max_gap_s * c.rate_hz) + 1)))
+
+    def _cap_due(self, t_before: int | None, t_last: int) -> None:
+        """(Under the lock.) Bound the outputs one message makes due.
+
+        Only the ticks this message reached count (``t_before`` < tick <= ``t_last``): ticks a
+        lagging live worker has not taken yet are coalesced by ``process_latest`` as usual.
+        When it made more than the cap due, the oldest due ones are skipped until ``cap``
+        remain (``skipped_outputs``; ``outputs_capped`` counts the messages).
+        """
+        clock = self.clock
+        n_due = clock.due_count(t_last)
+        cap = self.max_outputs_per_message()
+        if n_due - clock.due_count(t_before) > cap:
+            skip = n_due - cap
+            clock.next_tick += skip * clock.period_ns
+            self.skipped_outputs += skip
+            self.pipeline_faults["outputs_capped"] += 1
 
     def set_image(self, rgb: np.ndarray | None, stamp_ns: int | None = None) -> None:
         """A camera frame for overlays.
@@ -443,6 +523,21 @@ class TrackingPipeline:
                 self._renderer.clear()
             return n
 
+    def iter_due(self, render: Iterable[str] = RENDERABLE) -> Iterator[PipelineOutput]:
+        """Offline driving: yield every due output in order, one at a time.
+
+        Args:
+            render: what to render besides flow and tracks: names from :data:`RENDERABLE`.
+
+        Yields:
+            Each due output, computed when the caller asks for it.
+        """
+        while True:
+            out = self._process(latest=False, render=render)
+            if out is None:
+                return
+            yield out
+
     def process_due(self, render: Iterable[str] = RENDERABLE) -> list[PipelineOutput]:
         """Offline driving: produce every due output in order (nothing dropped).
 
@@ -450,14 +545,9 @@ class TrackingPipeline:
             render: what to render besides flow and tracks: names from :data:`RENDERABLE`.
 
         Returns:
-            The outputs, oldest first (empty when none is due).
+            The outputs, oldest first (empty when none is due; see :meth:`iter_due`).
         """
-        outs = []
-        while True:
-            out = self._process(latest=False, render=render)
-            if out is None:
-                return outs
-            outs.append(out)
+        return list(self.iter_due(render))
 
     def process_latest(self, render: Iterable[str] = RENDERABLE) -> PipelineOutput | None:
         """Live driving: produce the newest due output; older due ones are dropped (counted).
@@ -478,10 +568,17 @@ class TrackingPipeline:
         if work is None:
             return None
         render = set(render)
-        self._close_retired()
         t_start = time.perf_counter()
         timing: dict[str, float] = {}
-        motion = self._estimate(work, timing)
+        with self._lock:
+            est = self._estimator  # reconfigure() may swap it from another thread meanwhile
+            self._in_use = est
+        try:
+            motion = self._estimate(work, timing, est)
+        finally:
+            with self._lock:
+                self._in_use = None
+            self._close_retired()
         if motion is None:
             return None
         mask, mask_t = self._motion_mask(work, render, timing)
@@ -493,18 +590,18 @@ class TrackingPipeline:
         return self._output(work, motion, mask, mask_t, history, overlays, timing)
 
     def _close_retired(self) -> None:
-        """Close the estimators replaced by reconfigure() (this thread is done with them)."""
+        """Close the estimators replaced by reconfigure() that no step is using."""
         if self._retired:
             with self._lock:
-                old, self._retired = self._retired, []
+                old = [e for e in self._retired if e is not self._in_use]
+                self._retired = [e for e in self._retired if e is self._in_use]
             for e in old:
                 e.close()
 
-    def _estimate(self, work: _Work, timing: dict[str, float]) -> Any:
+    def _estimate(self, work: _Work, timing: dict[str, float], est: Estimator) -> Any:
         """Stack the events (unless the estimator builds its own input from them) and step the
         estimator; None after an estimator error (counted, kept in ``last_error``)."""
         c, w, h = work.config, work.width, work.height
-        est = self._estimator  # reconfigure() may swap it from another thread meanwhile
         if (id(est), work.generation) != self._est_generation:
             est.reset(w, h)
             self._est_generation = (id(est), work.generation)
@@ -640,6 +737,7 @@ class TrackingPipeline:
                 "outputs": self._outputs,
                 "dropped_outputs": self.dropped_outputs,
                 "idle_skipped_outputs": self.idle_skipped,
+                "skipped_outputs": self.skipped_outputs,
                 "lost_messages": self.lost_messages,
                 "faults_total": int(sum(self.faults().values())),
                 "faults": self.faults(),
