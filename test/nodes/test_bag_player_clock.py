@@ -71,7 +71,7 @@ def test_tracker_stops_cleanly_while_working():
 
     for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
         h = Harness(domain=80)
-        proc = start_node("tracker_node", 80, SMALL)
+        proc = start_node("tracker_node", 80, {**SMALL, "rate_hz": 30})  # an integer for a double
         try:
             h.subscribe_outputs()
             pub, cls = _publisher(h)

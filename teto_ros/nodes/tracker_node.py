@@ -64,7 +64,7 @@ from teto_ros.contract.params import (
     validate_value,
 )
 from teto_ros.motion.pipeline import TrackingPipeline, make_estimator
-from teto_ros.nodes.runner import run_node
+from teto_ros.nodes.runner import accept_integers_for_doubles, run_node
 
 def qos_profile(preset: QosPreset, depth: int | None = None) -> QoSProfile:
     """The rclpy QoSProfile of a contract preset (KEEP_LAST(depth), ``depth`` overriding its own)."""
@@ -115,6 +115,9 @@ class TrackerNode(Node):
         super().__init__("tracker_node", **kwargs)
         # ---- parameters (descriptors with ranges; refused values raise at declaration)
         values = {}
+        # -p rate_hz:=30 (an integer) sets the double (rclpy alone refuses it)
+        accept_integers_for_doubles(self, [s.name for s in PARAM_SPECS + NODE_PARAM_SPECS
+                                           if s.type is float])
         for spec in PARAM_SPECS:
             values[spec.name] = self.declare_parameter(spec.name, spec.default, _descriptor(spec)).value
         for spec in NODE_PARAM_SPECS:  # descriptions and read-only flags only: the node checks the values
