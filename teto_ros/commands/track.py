@@ -87,18 +87,23 @@ class _OutputBag(OutputSink):
         if not self.out.parent.is_dir():
             raise FileNotFoundError(f"output directory {self.out.parent} does not exist")
         self.single = self.out.suffix == ".mcap"
-        if self.single:
-            self._tmp = make_temp_dir(self.out)  # temporaries of killed runs are removed
-            self.writer = BagWriter(self._tmp / "bag", storage="mcap")
-        else:
-            self._tmp = None
-            self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
-        # message objects (the bytes the node publishes for ~/tracks_markers, as it does)
-        super().__init__(RosbagsFactory(self.writer.typestore), marker_scale=marker_scale)
-        self.topics = {t.name: f"/{node}/{t.name}" for t in OUTPUT_TOPICS}
-        for t in OUTPUT_TOPICS:
-            self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
-        self.writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos="reliable")
+        self._tmp = self.writer = None
+        try:  # a stop signal or an error while setting up leaves nothing behind
+            if self.single:
+                self._tmp = make_temp_dir(self.out)  # temporaries of killed runs are removed
+                self.writer = BagWriter(self._tmp / "bag", storage="mcap")
+            else:
+                self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
+            # message objects (the bytes the node publishes for ~/tracks_markers, as it does)
+            super().__init__(RosbagsFactory(self.writer.typestore), marker_scale=marker_scale)
+            self.topics = {t.name: f"/{node}/{t.name}" for t in OUTPUT_TOPICS}
+            for t in OUTPUT_TOPICS:
+                self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
+            self.writer.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
+                                  qos="reliable")
+        except BaseException:
+            self.abort()
+            raise
 
     def put(self, name: str, t_ns: int, msg: Any) -> None:
         self.write(name, t_ns, msg)
@@ -115,7 +120,8 @@ class _OutputBag(OutputSink):
         return self.out
 
     def abort(self) -> None:
-        self.writer.abort()
+        if self.writer is not None:
+            self.writer.abort()
         if self._tmp is not None:
             shutil.rmtree(self._tmp, ignore_errors=True)
 
@@ -264,17 +270,17 @@ def run_track(
         pipeline = TrackingPipeline(config)
         pipeline.want_flow_ref = False  # like the node: the output topics hold no accumulated flow
         obag = _OutputBag(out, node, marker_scale=float(params.get("marker_scale", 0.001)))
-        composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
-        replay = _Replay(pipeline, obag, composer, node, max_outputs)
-        topics = [ev.name] + ([img_topic] if img_topic else [])
-        bar = None
-        if progress:
-            from tqdm import tqdm
+        composer = bar = None
+        try:  # from here on a stop signal or an error discards the output (nothing left behind)
+            composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
+            replay = _Replay(pipeline, obag, composer, node, max_outputs)
+            topics = [ev.name] + ([img_topic] if img_topic else [])
+            if progress:
+                from tqdm import tqdm
 
-            bar = tqdm(total=sum(reader.topic(t).count for t in topics), unit="msg", desc="teto track",
-                       file=sys.stderr, dynamic_ncols=True)
-        read_counts = dict.fromkeys(topics, 0)
-        try:
+                bar = tqdm(total=sum(reader.topic(t).count for t in topics), unit="msg",
+                           desc="teto track", file=sys.stderr, dynamic_ncols=True)
+            read_counts = dict.fromkeys(topics, 0)
             for tname, _, _, msg in reader.messages(topics, on_error="skip"):
                 read_counts[tname] += 1
                 if bar is not None:
