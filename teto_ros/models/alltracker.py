@@ -13,6 +13,13 @@ features are correlated against every frame (5-level pyramid, radius 4 -> 405-d)
 ``flow_head`` / ``visconf_head`` give the updates and ``upsample_weight`` the convex
 8x upsampling masks. ``time_emb`` (1, 16, 128) is a buffer stored in the checkpoint.
 
+The AllTracker-tiny layout (``Net(16, use_basicencoder=True, no_split=True)``,
+``alltracker_tiny.pth``) is ``AllTracker(encoder="basic", no_split=True)``: ``fnet`` (a
+residual CNN, :class:`~teto_ros.models.alltracker_blocks.BasicEncoder`) gives ``dim``
+features used both as flow and context features (no ``cnn`` / ``dot_conv``). ``dim`` /
+``hdim`` / ``num_blocks`` / ``corr_levels`` / ``corr_radius`` narrow the model further
+(CPU-trainable students); the published layouts are the defaults.
+
 Inputs of :meth:`forward_sliding` are RGB frames in [0, 255] (normalised with the
 ImageNet mean/std and replicate-padded to multiples of 64, as the reference does).
 :meth:`track_fmaps` runs the same sliding-window computation on already encoded
@@ -26,6 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from teto_ros.models.alltracker_blocks import (
+    BasicEncoder,
     ConvNeXtEncoder,
     CorrPyramid,
     Padder,
@@ -33,12 +41,15 @@ from teto_ros.models.alltracker_blocks import (
     sincos_time_embedding,
 )
 
-__all__ = ["AllTracker", "IMAGENET_MEAN", "IMAGENET_STD", "VIS_THRESHOLD", "window_starts"]
+__all__ = [
+    "AllTracker", "ENCODERS", "IMAGENET_MEAN", "IMAGENET_STD", "VIS_THRESHOLD", "window_starts",
+]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # the reference evaluation (test_dense_on_sparse.py): visible = visibility * confidence > 0.6
 VIS_THRESHOLD = 0.6
+ENCODERS = ("convnext", "basic")
 
 
 def window_starts(T: int, S: int = 16, stride: int = 8) -> list[int]:
@@ -50,6 +61,22 @@ def window_starts(T: int, S: int = 16, stride: int = 8) -> list[int]:
 
 
 class AllTracker(nn.Module):
+    """The AllTracker network (see the module docstring for the layouts).
+
+    Args:
+        seqlen: window length S (stride S/2).
+        in_channels: encoder input channels (3 for RGB / ConcentrationNet output).
+        corr_levels: correlation pyramid levels.
+        corr_radius: correlation lookup radius.
+        num_blocks: (temporal, spatial) block pairs of the update block.
+        dim: feature / context width.
+        hdim: hidden width of the update block.
+        encoder: ``"convnext"`` (``cnn`` + ``dot_conv``, the default layout) or ``"basic"``
+            (``fnet``, the tiny layout).
+        no_split: the encoder gives ``dim`` channels used as both flow and context
+            features (the tiny layout) instead of ``2 * dim`` split in two.
+    """
+
     def __init__(
         self,
         seqlen: int = 16,
@@ -59,8 +86,14 @@ class AllTracker(nn.Module):
         num_blocks: int = 3,
         dim: int = 128,
         hdim: int = 128,
+        encoder: str = "convnext",
+        no_split: bool = False,
     ) -> None:
         super().__init__()
+        if encoder not in ENCODERS:
+            raise ValueError(f"AllTracker: encoder must be one of {ENCODERS}, got {encoder!r}")
+        self.encoder = encoder
+        self.no_split = bool(no_split)
         self.seqlen = int(seqlen)
         self.in_channels = int(in_channels)
         self.dim = int(dim)
@@ -68,8 +101,12 @@ class AllTracker(nn.Module):
         self.corr_levels = int(corr_levels)
         self.corr_radius = int(corr_radius)
         self.corr_channels = self.corr_levels * (2 * self.corr_radius + 1) ** 2
-        self.cnn = ConvNeXtEncoder(in_channels=self.in_channels)
-        self.dot_conv = nn.Conv2d(384, 2 * dim, kernel_size=1)
+        fdim = dim if self.no_split else 2 * dim
+        if encoder == "basic":
+            self.fnet = BasicEncoder(input_dim=self.in_channels, output_dim=fdim, stride=8)
+        else:
+            self.cnn = ConvNeXtEncoder(in_channels=self.in_channels)
+            self.dot_conv = nn.Conv2d(384, fdim, kernel_size=1)
         self.upsample_weight = nn.Sequential(
             nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 64 * 9, 1, padding=0)
         )
@@ -91,8 +128,15 @@ class AllTracker(nn.Module):
         return (images / 255.0 - mean) / std
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """Padded encoder input (N, C, Hp, Wp) -> features (N, 2*dim, Hp/8, Wp/8)."""
+        """Padded encoder input (N, C, Hp, Wp) -> features (N, 2*dim or dim, Hp/8, Wp/8)."""
+        if self.encoder == "basic":
+            return self.fnet(x)
         return self.dot_conv(self.cnn(x))
+
+    @property
+    def stem(self) -> nn.Conv2d:
+        """The encoder's first convolution (the one that sees the input channels)."""
+        return self.fnet.conv1 if self.encoder == "basic" else self.cnn.features[0][0]
 
     def encode_images(self, images: torch.Tensor, padder: Padder) -> torch.Tensor:
         """RGB [0, 255] (N, 3, H, W) -> features."""
@@ -137,7 +181,10 @@ class AllTracker(nn.Module):
         fmap2 = fmaps2.reshape(B * S, C, h, w)
         corr_fn = CorrPyramid(fmap1, fmap2, self.corr_levels, self.corr_radius)
         coords1 = self.coords_grid(B * S, h, w, fmap1.device, dtype)
-        flowfeat, ctxfeat = torch.split(fmap1, [self.dim, self.dim], dim=1)
+        if self.no_split:
+            flowfeat, ctxfeat = fmap1, fmap1
+        else:
+            flowfeat, ctxfeat = torch.split(fmap1, [self.dim, self.dim], dim=1)
         temb = self.fetch_time_embed(S, ctxfeat.dtype).reshape(1, S, self.dim, 1, 1).expand(B, S, self.dim, 1, 1)
         ctxfeat = ctxfeat + temb.reshape(B * S, self.dim, 1, 1)
         visconfs8 = visconfs8.reshape(B * S, 2, h, w)

@@ -8,6 +8,10 @@ checkpoint loads strictly into :class:`teto_ros.models.alltracker.AllTracker`:
   LayerNorm2d; stages ``1``, ``3``, ``5`` of ConvNeXt blocks; ``2`` = LN + 2x2/2 conv;
   ``4`` = LN + 3x3 dilation-2 conv, which keeps the 1/8 stride).
 - ``ConvNeXtBlock2d`` -> ``block.{0,2,3,5}`` + ``layer_scale`` (dim, 1, 1).
+- ``BasicEncoder`` -> ``fnet.{conv1, layer1..4.{0,1}.{conv1,conv2,downsample.0}, conv2,
+  conv3}``: the residual CNN of the AllTracker-tiny layout (``Net(16,
+  use_basicencoder=True, no_split=True)``, ``alltracker_tiny.pth``); its instance norms
+  carry no parameters.
 - ``TemporalAttnBlock`` -> ``block.{norm1,attn.{to_q,to_kv,to_out},norm2,mlp.{fc1,fc2}}``
   + ``layer_scale`` (dim, 1): pixel-aligned attention over the frames of a window.
 - ``MotionEncoder`` -> ``convc1, convc2, convf1, convf2, conv``.
@@ -29,6 +33,8 @@ __all__ = [
     "Permute",
     "ConvNeXtBlock2d",
     "ConvNeXtEncoder",
+    "ResidualBlock",
+    "BasicEncoder",
     "TemporalAttention",
     "TemporalAttnBlock",
     "TemporalBlock1d",
@@ -106,6 +112,82 @@ class ConvNeXtEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.features(x)
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 convs with (parameter-free) instance norms and ReLU, residual; a strided
+    block downsamples the shortcut with a 1x1 conv + norm (``downsample.0/1``)."""
+
+    def __init__(self, in_planes: int, planes: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_planes, planes, kernel_size=3, padding=1, stride=stride)
+        self.conv2 = nn.Conv2d(planes, planes, kernel_size=3, padding=1)
+        self.relu = nn.ReLU(inplace=True)
+        self.norm1 = nn.InstanceNorm2d(planes)
+        self.norm2 = nn.InstanceNorm2d(planes)
+        self.downsample = None
+        if stride != 1:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_planes, planes, kernel_size=1, stride=stride),
+                nn.InstanceNorm2d(planes),
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.relu(self.norm1(self.conv1(x)))
+        y = self.relu(self.norm2(self.conv2(y)))
+        if self.downsample is not None:
+            x = self.downsample(x)
+        return self.relu(x + y)
+
+
+class BasicEncoder(nn.Module):
+    """The residual CNN encoder of AllTracker-tiny (RAFT-style, multi-scale fusion).
+
+    7x7/2 stem to ``output_dim/2`` channels, four stages of two :class:`ResidualBlock`
+    (widths d/2, 3d/4, d, d at strides 2, 4, 8, 16), every stage resized bilinearly
+    (``align_corners=True``) to 1/``stride`` and concatenated (3d + d/4 channels), a 3x3
+    conv to 2d, instance norm, ReLU, a 1x1 conv to d. ``output_dim=128`` is the
+    published tiny layout; smaller widths give the narrower CPU students.
+    """
+
+    def __init__(self, input_dim: int = 3, output_dim: int = 128, stride: int = 8) -> None:
+        super().__init__()
+        if output_dim % 8:
+            raise ValueError(f"BasicEncoder: output_dim must be a multiple of 8, got {output_dim}")
+        self.stride = int(stride)
+        d = int(output_dim)
+        self.in_planes = d // 2
+        self.norm1 = nn.InstanceNorm2d(self.in_planes)
+        self.norm2 = nn.InstanceNorm2d(2 * d)
+        self.conv1 = nn.Conv2d(input_dim, self.in_planes, kernel_size=7, stride=2, padding=3)
+        self.relu1 = nn.ReLU(inplace=True)
+        self.layer1 = self._make_layer(d // 2, stride=1)
+        self.layer2 = self._make_layer(d // 4 * 3, stride=2)
+        self.layer3 = self._make_layer(d, stride=2)
+        self.layer4 = self._make_layer(d, stride=2)
+        self.conv2 = nn.Conv2d(3 * d + d // 4, 2 * d, kernel_size=3, padding=1)
+        self.relu2 = nn.ReLU(inplace=True)
+        self.conv3 = nn.Conv2d(2 * d, d, kernel_size=1)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def _make_layer(self, dim: int, stride: int) -> nn.Sequential:
+        layers = (ResidualBlock(self.in_planes, dim, stride=stride), ResidualBlock(dim, dim))
+        self.in_planes = dim
+        return nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _, _, H, W = x.shape
+        x = self.relu1(self.norm1(self.conv1(x)))
+        a = self.layer1(x)  # N, d/2, H/2, W/2
+        b = self.layer2(a)  # N, 3d/4, H/4, W/4
+        c = self.layer3(b)  # N, d, H/8, W/8
+        d = self.layer4(c)  # N, d, H/16, W/16
+        size = (H // self.stride, W // self.stride)
+        feats = [F.interpolate(f, size, mode="bilinear", align_corners=True) for f in (a, b, c, d)]
+        x = self.relu2(self.norm2(self.conv2(torch.cat(feats, dim=1))))
+        return self.conv3(x)  # N, d, H/8, W/8
 
 
 class _Mlp(nn.Module):

@@ -40,6 +40,7 @@ __all__ = [
     "save_alltracker_checkpoint",
     "load_alltracker_checkpoint",
     "load_alltracker_state_dict",
+    "alltracker_layout",
 ]
 
 FORMAT = "teto_ros"
@@ -250,25 +251,53 @@ def load_alltracker_state_dict(path, map_location="cpu") -> dict:
     return _strip_prefix(sd)
 
 
+def alltracker_layout(sd: dict) -> dict:
+    """The :class:`AllTracker` layout of an official state dict: the default ``Net(16)``
+    (``cnn.*`` + ``dot_conv``) or the tiny ``Net(16, use_basicencoder=True, no_split=True)``
+    (``fnet.*``), with the window length and widths read from the tensors."""
+    lay: dict = {}
+    if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
+        lay["seqlen"] = int(sd["time_emb"].shape[1])
+        lay["dim"] = int(sd["time_emb"].shape[2])
+    if "fnet.conv1.weight" in sd:
+        lay["encoder"] = "basic"
+        conv3 = sd.get("fnet.conv3.weight")
+        lay["no_split"] = bool(torch.is_tensor(conv3) and conv3.shape[0] == lay.get("dim"))
+        lay["in_channels"] = int(sd["fnet.conv1.weight"].shape[1])
+    elif "cnn.features.0.0.weight" in sd:
+        lay["in_channels"] = int(sd["cnn.features.0.0.weight"].shape[1])
+        dot = sd.get("dot_conv.weight")
+        lay["no_split"] = bool(torch.is_tensor(dot) and dot.shape[0] == lay.get("dim"))
+    comp = sd.get("update_block.compressor.weight")
+    if torch.is_tensor(comp):
+        lay["hdim"] = int(comp.shape[0])
+    blocks = {k.split(".")[2] for k in sd if k.startswith("update_block.refine.")}
+    if blocks:
+        lay["num_blocks"] = len(blocks) // 2
+    return lay
+
+
 def load_alltracker_checkpoint(path, map_location="cpu", seqlen: int = 16) -> AllTracker:
     """An :class:`AllTracker` with the official weights from ``path`` (strict).
 
+    Both published layouts load: ``alltracker.pth`` (default) and ``alltracker_tiny.pth``
+    (``encoder="basic", no_split=True``); the layout is read from the key names.
+
     Args:
-        path: an official AllTracker checkpoint.
-        map_location: torch device for the tensors.
-        seqlen: window length, unless the file's ``time_emb`` says otherwise.
+        path: the checkpoint file (``{"model": state_dict}`` or a bare state dict).
+        map_location: torch map location.
+        seqlen: window length when the file has no ``time_emb``.
 
     Returns:
-        The model with the file's weights.
+        The model, weights loaded strictly (every key and shape checked).
 
     Raises:
         CheckpointError: no state dict, or one that does not match the model.
     """
     sd = load_alltracker_state_dict(path, map_location)
-    if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
-        seqlen = int(sd["time_emb"].shape[1])
+    lay = {"seqlen": seqlen, **alltracker_layout(sd)}
     with torch.device("meta"):
-        model = AllTracker(seqlen=seqlen)
+        model = AllTracker(**lay)
     check_state_dict(model, sd, where=f"{path}")
     model.load_state_dict(sd, strict=True, assign=True)
     return model

@@ -12,6 +12,13 @@ the B bins go straight into the encoder whose stem conv is B -> 96 and zero-init
 :meth:`TETO.init_from_alltracker`).
 
 State-dict keys: ``concentration.*`` and ``tracker.*`` (the AllTracker layout).
+
+Tracker layout fields of the config (defaults = the published ``Net(16)``): ``encoder``
+(``"convnext"`` or ``"basic"``), ``no_split``, ``dim``, ``hdim``, ``num_blocks``,
+``corr_levels``, ``corr_radius``; ``encoder="basic", no_split=True`` is the AllTracker-tiny
+layout (``alltracker_tiny.pth``), and narrower widths / fewer blocks / fewer iterations
+give the CPU-trainable students (``config/train/tiny_cpu.yaml``). A checkpoint header
+carries all of them, so the backend builds whatever variant was trained.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 import torch.nn as nn
 
-from teto_ros.models.alltracker import AllTracker
+from teto_ros.models.alltracker import ENCODERS, AllTracker
 from teto_ros.models.alltracker_blocks import Padder
 from teto_ros.models.concentration import ConcentrationNet
 
@@ -43,6 +50,13 @@ class TETOConfig:
     seqlen: int = 16  # window length S (stride S/2)
     iters: int = 4  # refinement iterations K
     base_channels: int = 16
+    encoder: str = "convnext"  # AllTracker encoder: "convnext" (default) or "basic" (tiny)
+    no_split: bool = False  # tiny layout: encoder features are both flow and context features
+    dim: int = 128  # feature / context width
+    hdim: int = 128  # update-block hidden width
+    num_blocks: int = 3  # (temporal, spatial) refinement block pairs
+    corr_levels: int = 5
+    corr_radius: int = 4
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -52,6 +66,27 @@ class TETOConfig:
         self.seqlen = int(self.seqlen)
         self.iters = int(self.iters)
         self.base_channels = int(self.base_channels)
+        for name in ("dim", "hdim", "num_blocks", "corr_levels", "corr_radius"):
+            setattr(self, name, int(getattr(self, name)))
+        self.no_split = bool(self.no_split)
+        if self.encoder not in ENCODERS:
+            raise ModelConfigError(
+                f"TETOConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}"
+            )
+        if self.dim < 8 or self.dim % 8 or self.hdim < 8 or self.hdim % 8:
+            raise ModelConfigError(
+                "TETOConfig.dim / hdim must be multiples of 8 (>= 8), "
+                f"got {self.dim} / {self.hdim}"
+            )
+        if self.num_blocks < 1 or self.corr_levels < 1 or self.corr_radius < 1:
+            raise ModelConfigError(
+                "TETOConfig.num_blocks, corr_levels and corr_radius must be >= 1, got "
+                f"{self.num_blocks}, {self.corr_levels}, {self.corr_radius}"
+            )
+        if self.base_channels < 1:
+            raise ModelConfigError(
+                f"TETOConfig.base_channels must be >= 1, got {self.base_channels}"
+            )
         if self.variant not in VARIANTS:
             raise ModelConfigError(f"TETOConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.B < 1:
@@ -60,6 +95,14 @@ class TETOConfig:
             raise ModelConfigError(f"TETOConfig.seqlen must be an even number >= 2, got {self.seqlen}")
         if self.iters < 1:
             raise ModelConfigError(f"TETOConfig.iters must be >= 1, got {self.iters}")
+
+    def tracker_kwargs(self) -> dict:
+        """The :class:`AllTracker` layout arguments (without ``in_channels``)."""
+        return {
+            "seqlen": self.seqlen, "corr_levels": self.corr_levels,
+            "corr_radius": self.corr_radius, "num_blocks": self.num_blocks, "dim": self.dim,
+            "hdim": self.hdim, "encoder": self.encoder, "no_split": self.no_split,
+        }
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -82,12 +125,11 @@ class TETO(nn.Module):
         c = self.config
         if c.variant == "concentnet":
             self.concentration = ConcentrationNet(c.B, base=c.base_channels, out_channels=3)
-            self.tracker = AllTracker(seqlen=c.seqlen, in_channels=3)
+            self.tracker = AllTracker(in_channels=3, **c.tracker_kwargs())
         else:
             self.concentration = None
-            self.tracker = AllTracker(seqlen=c.seqlen, in_channels=c.B)
-            stem = self.tracker.cnn.features[0][0]
-            nn.init.zeros_(stem.weight)
+            self.tracker = AllTracker(in_channels=c.B, **c.tracker_kwargs())
+            nn.init.zeros_(self.tracker.stem.weight)
 
     @property
     def core(self) -> AllTracker:
@@ -130,7 +172,7 @@ class TETO(nn.Module):
         """
         sd = dict(state_dict)
         skipped = []
-        key = "cnn.features.0.0.weight"
+        key = "fnet.conv1.weight" if self.config.encoder == "basic" else "cnn.features.0.0.weight"
         if self.concentration is None and key in sd:
             sd.pop(key)
             skipped.append(key)

@@ -1,0 +1,88 @@
+"""``teto train CONFIG.yaml``: distillation training.
+
+Also the entry point of ``torchrun --nproc_per_node N -m teto_ros train CONFIG.yaml`` (DDP).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def parse_sets(items) -> dict:
+    """``["data.root=x", "optim.lr=1e-4"]`` -> ``{"data": {"root": "x"}, "optim": {"lr": 1e-4}}``.
+
+    Values are parsed as YAML.
+    """
+    import yaml
+
+    out: dict = {}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        sec, dot, name = key.partition(".")
+        if not sep or not dot or not sec or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        out.setdefault(sec, {})[name] = yaml.safe_load(val)
+    return out
+
+
+def _run(args) -> int:
+    from teto_ros.train.config import load_train_config
+
+    cfg = load_train_config(args.config, overrides=parse_sets(args.set))
+    out = Path(cfg["train"]["out_dir"])
+    if args.max_steps != 0:
+        from teto_ros.train.trainer import Trainer
+
+        trainer = Trainer(cfg, resume=args.resume, device=args.device, max_steps=args.max_steps)
+        last = trainer.run()
+        if trainer.dist.main and last:
+            print(
+                f"teto train: step {trainer.step}/{trainer.steps}, loss {last['loss']:.4f}, "
+                f"{last['sec_per_step']:.2f} s/step; checkpoints in {out}",
+                file=sys.stderr,
+            )
+        if trainer.dist.world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+        if not trainer.dist.main:
+            return 0
+    if args.plot:
+        from teto_ros.train.plot import plot_log
+
+        png = plot_log(out / "log.jsonl", out / "loss_curves.png")
+        print(f"teto train: wrote {png}", file=sys.stderr)
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``teto train``."""
+    p = sub.add_parser(
+        "train", help="train the TETO student by distillation (config/train/*.yaml)"
+    )
+    p.add_argument(
+        "config", help="training YAML (config/train/tiny_cpu.yaml, config/train/teto.yaml)"
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue from OUT/resume.pt + OUT/last.pt"
+    )
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="steps to run in this invocation (default: until train.steps; 0 = only --plot)",
+    )
+    p.add_argument(
+        "--device", choices=("cpu", "cuda"), default=None, help="default: CUDA when available"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override one config value (YAML syntax), e.g. --set data.root=corpora/x",
+    )
+    p.add_argument(
+        "--plot", action="store_true", help="write OUT/loss_curves.png from OUT/log.jsonl"
+    )
+    p.set_defaults(func=_run)
