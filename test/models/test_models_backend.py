@@ -31,7 +31,7 @@ def stacks(n, seed=0):
 
 def test_refuses_random_weights():
     with pytest.raises(BackendError, match="needs trained weights"):
-        get_backend("teto")
+        get_backend("teto", use_bundled=False)
     with pytest.raises(BackendError, match="cannot load checkpoint"):
         get_backend("teto", checkpoint="/nonexistent/teto.pt")
 

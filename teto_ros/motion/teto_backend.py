@@ -25,9 +25,12 @@ Per step (one event stack (H, W, B) at ``t_ns``):
    p + F_t(p), visibility vis*conf > 0.6 (the reference evaluation threshold),
    confidence = conf. The QueryManager re-seeds.
 
-Weights: ``checkpoint`` (a teto_ros checkpoint, see teto_ros.models.checkpoint). Without
-trained weights the backend is useless: it refuses to start unless
-``allow_random_weights=True`` (tests only) and then logs a loud warning.
+Weights: ``checkpoint`` (a teto_ros checkpoint, see teto_ros.models.checkpoint); without
+one the checkpoint bundled with the package (``teto_ros.models.bundled``, a small CPU
+student distilled on simulated scenes, see docs/training.md) is used and named in the log
+(``use_bundled=False`` turns that off). Without trained weights the backend is useless: it
+refuses to start unless ``allow_random_weights=True`` (tests only) and then logs a loud
+warning.
 """
 
 from __future__ import annotations
@@ -96,6 +99,7 @@ class TetoEstimator(Estimator):
         cpu_max_side: int = 320,
         cpu_max_rate_hz: float = 5.0,
         adaptive_rate: bool | None = None,
+        use_bundled: bool = True,
         model=None,
         queries=None,
         **query_cfg,
@@ -111,6 +115,16 @@ class TetoEstimator(Estimator):
         except ValueError as exc:
             raise BackendOptionError(f"teto backend: {exc}") from exc
         self.random_weights = False
+        self.checkpoint = checkpoint or None
+        if model is None and not checkpoint and not allow_random_weights and use_bundled:
+            from teto_ros.models.bundled import bundled_checkpoint
+
+            self.checkpoint = bundled_checkpoint()
+            if self.checkpoint is not None:
+                log.warning("teto backend: no checkpoint given: using the bundled %s (a small CPU "
+                            "student trained on simulated scenes; see docs/training.md)",
+                            self.checkpoint)
+        checkpoint = self.checkpoint
         if model is not None:
             self.model = model
         elif checkpoint:
@@ -131,6 +145,7 @@ class TetoEstimator(Estimator):
         else:
             raise BackendError(
                 "teto backend needs trained weights: set checkpoint=<teto_ros checkpoint file> "
+                "(this installation bundles none) "
                 "(allow_random_weights=True exists for tests only)"
             )
         self.model = self.model.to(self.device).eval()

@@ -291,7 +291,7 @@ def validate(
         dataset: validation dataset.
         collate: its collate function.
         truth_teacher: ground-truth labeller.
-        samples: number of clips (the first ``samples`` indices, fixed seeds).
+        samples: number of clips (indices spread evenly over the dataset, fixed seeds).
         grid_step: query grid spacing in pixels.
         device: torch device.
         iters: refinement iterations (model default if None).
@@ -308,7 +308,7 @@ def validate(
     flows_s, flows_z, taps_s, taps_z = [], [], [], []
     n = min(int(samples), len(dataset))
     try:
-        for i in range(n):
+        for i in np.linspace(0, len(dataset) - 1, n).round().astype(int).tolist():
             _seed_all(sample_seed(12345, 0, i))
             batch = collate([dataset[i]])
             gt_flow, gt_vis = _val_truth(truth_teacher, batch)  # T,2,H,W / T,H,W
