@@ -25,7 +25,7 @@ data:
   root: corpora/sim160
   split: train
   T: 8
-  stride_max: 2
+  stride_max: 4
   crop_hw: [64, 128]
   n_events: 4096
   bins: 10
@@ -35,7 +35,7 @@ val:
   root: corpora/sim160
   split: val
   T: 8
-  stride_max: 1
+  stride_max: 4
   crop_hw: [128, 160]
   n_events: 4096
   bins: 10
