@@ -9,16 +9,29 @@ from teto_ros.cli import main as cli_main
 
 def test_bench_train_json(tmp_path, capsys):
     cfg = {
-        "model": {"B": 4, "seqlen": 4, "iters": 1, "encoder": "basic", "no_split": True, "dim": 16,
-                  "hdim": 16, "num_blocks": 1, "base_channels": 4},
+        "model": {
+            "B": 4,
+            "seqlen": 4,
+            "iters": 1,
+            "encoder": "basic",
+            "no_split": True,
+            "dim": 16,
+            "hdim": 16,
+            "num_blocks": 1,
+            "base_channels": 4,
+        },
         "data": {"kind": "corpus", "root": "nowhere", "T": 4, "crop_hw": [64, 64]},
         "init": {"alltracker": "weights/not_needed.pth"},
         "train": {"out_dir": str(tmp_path / "unused")},
     }
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    assert cli_main(["bench", "train", "--json", "--configs", str(path), "--steps", "1",
-                     "--threads", "1"]) == 0
+    assert (
+        cli_main(
+            ["bench", "train", "--json", "--configs", str(path), "--steps", "1", "--threads", "1"]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["target"] == "train" and "cpu_model" in out["host"]
     (entry,) = out["configs"]

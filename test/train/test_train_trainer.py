@@ -18,8 +18,18 @@ from teto_ros.train.config import ConfigError, load_train_config
 from teto_ros.train.trainer import Trainer, TrainStateError, make_lr_lambda
 
 ROOT = Path(__file__).resolve().parents[2]
-MODEL = {"B": 4, "seqlen": 4, "iters": 2, "encoder": "basic", "no_split": True, "dim": 16,
-         "hdim": 16, "num_blocks": 1, "base_channels": 4, "input_size": [64, 64]}
+MODEL = {
+    "B": 4,
+    "seqlen": 4,
+    "iters": 2,
+    "encoder": "basic",
+    "no_split": True,
+    "dim": 16,
+    "hdim": 16,
+    "num_blocks": 1,
+    "base_channels": 4,
+    "input_size": [64, 64],
+}
 DATA = {"kind": "synthetic", "length": 8, "T": 4, "crop_hw": [64, 64], "bins": 4}
 
 
@@ -30,9 +40,16 @@ def _config(tmp_path, name="cfg", **sections):
         "teacher": {"name": "synthetic"},
         "loss": {"queries": 64, "object_from_step": 1},
         "optim": {"lr": 1e-3, "warmup_steps": 1, "schedule": "cosine"},
-        "train": {"steps": 4, "batch_size": 1, "out_dir": str(tmp_path / f"{name}_out"),
-                  "checkpoint_every": 2, "log_every": 1, "threads": 1, "progress": False,
-                  "tensorboard": False},
+        "train": {
+            "steps": 4,
+            "batch_size": 1,
+            "out_dir": str(tmp_path / f"{name}_out"),
+            "checkpoint_every": 2,
+            "log_every": 1,
+            "threads": 1,
+            "progress": False,
+            "tensorboard": False,
+        },
     }
     for sec, vals in sections.items():
         cfg.setdefault(sec, {}).update(vals)
@@ -75,6 +92,7 @@ def test_exact_resume(tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
     # the logged losses of steps 3-4 are identical too
     def losses(p):
         recs = [json.loads(x) for x in (p / "log.jsonl").read_text().splitlines()]
@@ -107,9 +125,25 @@ def test_ddp_two_gloo_processes_equal_one_process(tmp_path):
     one = _config(tmp_path, "one", **common)
     two = _config(tmp_path, "two", **common)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
-           "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
-           "-m", "teto_ros", "train", str(two), "--device", "cpu"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(_free_port()),
+        "-m",
+        "teto_ros",
+        "train",
+        str(two),
+        "--device",
+        "cpu",
+    ]
     proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     Trainer(load_train_config(one), device="cpu").run()
@@ -122,8 +156,9 @@ def test_ddp_two_gloo_processes_equal_one_process(tmp_path):
 
 
 def test_cli_two_step_smoke_run_with_validation_and_plot(tmp_path, capsys):
-    cfg = _config(tmp_path, "smoke", val={**DATA, "kind": "synthetic", "seed": 5, "every": 2,
-                                          "samples": 1})
+    cfg = _config(
+        tmp_path, "smoke", val={**DATA, "kind": "synthetic", "seed": 5, "every": 2, "samples": 1}
+    )
     rc = cli_main(["train", str(cfg), "--max-steps", "2", "--plot", "--set", "train.steps=10"])
     assert rc == 0
     out = tmp_path / "smoke_out"

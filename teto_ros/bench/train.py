@@ -42,8 +42,13 @@ def _measure(path: str, args) -> dict:
             "data": {"kind": "synthetic", "length": 16, "T": T, "crop_hw": crop, "bins": bins},
             "val": {"kind": None},
             "teacher": {"name": args.teacher},
-            "train": {"out_dir": tmp, "progress": False, "tensorboard": False,
-                      "threads": int(args.threads or 0), "batch_size": 1},
+            "train": {
+                "out_dir": tmp,
+                "progress": False,
+                "tensorboard": False,
+                "threads": int(args.threads or 0),
+                "batch_size": 1,
+            },
         }
         cfg = load_train_config(path, overrides=over)
         cfg["data"] = over["data"]  # replace the corpus keys instead of merging
@@ -87,8 +92,13 @@ def run(args) -> int:
 
     from teto_ros.bench import host_info
 
-    result = {"target": "train", "host": host_info(), "torch": torch.__version__,
-              "cuda": torch.cuda.is_available(), "configs": []}
+    result = {
+        "target": "train",
+        "host": host_info(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.is_available(),
+        "configs": [],
+    }
     for path in args.configs:
         entry = _measure(path, args)
         result["configs"].append(entry)
@@ -103,13 +113,22 @@ def register(subparsers) -> None:
     """Add ``teto bench train``."""
     p = subparsers.add_parser("train", help="seconds per optimisation step of training configs")
     p.add_argument("--json", action="store_true", help="print one JSON line")
-    p.add_argument("--configs", nargs="+",
-                   default=["config/train/tiny_cpu.yaml", "config/train/teto.yaml"],
-                   help="training YAML files")
-    p.add_argument("--steps", type=int, default=3, help="measured steps per config (after 1 warm-up)")
+    p.add_argument(
+        "--configs",
+        nargs="+",
+        default=["config/train/tiny_cpu.yaml", "config/train/teto.yaml"],
+        help="training YAML files",
+    )
+    p.add_argument(
+        "--steps", type=int, default=3, help="measured steps per config (after 1 warm-up)"
+    )
     p.add_argument("--crop", default="", help="override every config's crop, HEIGHTxWIDTH")
-    p.add_argument("--teacher", default="synthetic", choices=("synthetic", "frames"),
-                   help="synthetic: exact motion (student cost alone); frames: + the RGB teacher")
+    p.add_argument(
+        "--teacher",
+        default="synthetic",
+        choices=("synthetic", "frames"),
+        help="synthetic: exact motion (student cost alone); frames: + the RGB teacher",
+    )
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's)")
     p.set_defaults(func=run)

@@ -340,6 +340,7 @@ _REGISTRY: dict[str, Callable[..., Estimator]] = {}
 _LAZY_BACKENDS: dict[str, str] = {
     "classical": "teto_ros.motion.classical",
     "teto": "teto_ros.motion.teto_backend",
+    "zero": "teto_ros.motion.zero",
 }
 _IMPORT_ERRORS: dict[str, str] = {}
 
