@@ -12,7 +12,6 @@ from teto_ros.train.losses import (
     flow_loss,
     gather_points,
     iteration_weights,
-    sample_query_points,
     track_loss,
     visibility_loss,
 )
@@ -111,24 +110,3 @@ def test_distillation_loss_perfect_student_and_lambda():
     assert terms["track"] == pytest.approx(1.0)
     assert terms["flow"] == pytest.approx(1.0)
     assert float(loss) == pytest.approx(1.01, abs=1e-4)
-
-
-def test_query_allocation_ratios():
-    H, W = 32, 40
-    mask = torch.zeros(H, W, dtype=torch.bool)
-    mask[4:14, 10:20] = True  # 100 px of 1280
-    g = torch.Generator().manual_seed(0)
-    q = sample_query_points(H, W, 1000, mask, 0.9, True, g)
-    assert q.shape == (1000, 2) and q.dtype == torch.int64
-    inside = mask[q[:, 1], q[:, 0]]
-    assert bool(inside[:900].all())  # 90 % from the mask
-    # the other 10 % are uniform: about 100/1280 of them fall in the mask by chance
-    assert 900 <= int(inside.sum()) <= 900 + 30
-    assert int(q[:, 0].max()) < W and int(q[:, 1].max()) < H and int(q.min()) >= 0
-    # before the configured step (use_mask False) and without a mask: uniform
-    for m, use in ((mask, False), (None, True), (torch.zeros(H, W, dtype=torch.bool), True)):
-        q = sample_query_points(H, W, 4000, m, 0.9, use, torch.Generator().manual_seed(1))
-        frac = float(mask[q[:, 1], q[:, 0]].float().mean())
-        assert abs(frac - 100 / 1280) < 0.02
-    with pytest.raises(ValueError, match="mask shape"):
-        sample_query_points(H, W, 10, mask[:-1], 0.9, True)

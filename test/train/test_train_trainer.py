@@ -219,3 +219,59 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
     changed = _config(tmp_path, "r", model={"num_blocks": 2})
     with pytest.raises(TrainStateError, match="num_blocks"):
         Trainer(load_train_config(changed), resume=True, device="cpu")
+
+
+def test_tiny_cpu_config_two_step_smoke_run_on_a_simulated_corpus(tmp_path):
+    """`teto train config/train/tiny_cpu.yaml` on a 2-scene corpus: frames teacher, oracle val."""
+    corpus = tmp_path / "corpus"
+    assert (
+        cli_main(
+            [
+                "simulate",
+                "--corpus",
+                "2",
+                "--val",
+                "1",
+                "--out",
+                str(corpus),
+                "--width",
+                "128",
+                "--height",
+                "64",
+                "--corpus-frames",
+                "14",
+                "--frame-rate-range",
+                "40",
+                "60",
+                "--seed",
+                "3",
+                "--no-bag",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "run"
+    sets = [
+        f"data.root={corpus}",
+        f"val.root={corpus}",
+        f"train.out_dir={out}",
+        "data.n_events=1024",
+        "val.n_events=1024",
+        "val.crop_hw=[64,128]",
+        "val.samples=1",
+        "train.progress=false",
+        "train.tensorboard=false",
+        "loss.queries=64",
+    ]
+    args = ["train", str(ROOT / "config/train/tiny_cpu.yaml"), "--max-steps", "2"]
+    assert cli_main(args + [x for s in sets for x in ("--set", s)]) == 0
+    recs = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    start = recs[0]
+    assert start["config"]["teacher"]["name"] == "frames" and start["params"] == 1_775_229
+    train = [r for r in recs if r["kind"] == "train"]
+    assert [r["step"] for r in train] == [2] and all(r["loss"] > 0 for r in train)
+    vals = [r for r in recs if r["kind"] == "val"]
+    assert [v["step"] for v in vals] == [0, 2] and vals[0]["zero"]["flow_epe"] >= 0
+    model = load_teto_checkpoint(out / "last.pt")
+    assert model.config.encoder == "basic" and model.config.dim == 64

@@ -15,8 +15,9 @@ a visibility ``v_T`` and a confidence ``c_T`` in [0, 1].
   weighted by ``v_T * c_T`` for the confidence term.
 - :func:`distillation_loss`: ``L = L_track + lambda L_flow + w_vis L_vis + w_conf L_conf``
   with ``lambda = 0.01`` (appendix).
-- :func:`sample_query_points`: the appendix's query allocation (90 % from the object
-  motion mask, 10 % uniform, once the configured step is reached; uniform before it).
+
+Query points come from :func:`teto_ros.train.curation.allocate_queries` (the appendix's
+allocation: 90 % from the object motion mask, 10 % uniform, from the configured step on).
 
 Every loss is a mean over its entries (batch, frames, points or pixels), so a global
 batch split over DDP ranks or gradient-accumulation micro-batches of equal size gives
@@ -39,7 +40,6 @@ __all__ = [
     "visibility_loss",
     "confidence_loss",
     "distillation_loss",
-    "sample_query_points",
     "gather_points",
 ]
 
@@ -47,8 +47,6 @@ GAMMA = 0.8  # iteration decay gamma (AllTracker / RAFT training value; the pape
 OCC_WEIGHT = 0.2  # Eq. 2: occluded / uncertain points weigh 1/5
 LAMBDA_FLOW = 0.01  # appendix "Training": flow loss weight
 CONF_DIST_PX = 12.0  # AllTracker's confidence target: the track is within 12 px
-OBJECT_FRACTION = 0.9  # appendix: 90 % of the queries from the object mask
-OBJECT_FROM_STEP = 6000  # appendix: motion-aware sampling from step 6 000 onward
 
 
 @dataclass
@@ -270,51 +268,3 @@ def distillation_loss(
         "total": float(total.detach()),
     }
     return total, terms
-
-
-def sample_query_points(
-    height: int,
-    width: int,
-    n: int,
-    object_mask: torch.Tensor | None = None,
-    object_fraction: float = OBJECT_FRACTION,
-    use_mask: bool = True,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """Query pixels of frame 0 (appendix "query allocation").
-
-    With a non-empty ``object_mask`` and ``use_mask`` (the trainer sets it once the
-    configured step is reached), ``round(object_fraction * n)`` points are drawn from the
-    mask pixels (with replacement when the mask is smaller) and the rest uniformly over
-    the crop; otherwise all ``n`` uniformly.
-
-    Args:
-        height: crop height.
-        width: crop width.
-        n: number of queries.
-        object_mask: (H, W) bool or None.
-        object_fraction: share of the queries taken from the mask.
-        use_mask: whether motion-aware sampling is active.
-        generator: torch RNG (for reproducible draws).
-
-    Returns:
-        (n, 2) int64 (x, y).
-    """
-    if n < 1:
-        raise ValueError(f"sample_query_points: n must be >= 1, got {n}")
-    n_obj = 0
-    cand = None
-    if use_mask and object_mask is not None:
-        if tuple(object_mask.shape) != (height, width):
-            raise ValueError(
-                f"sample_query_points: mask shape {tuple(object_mask.shape)} "
-                f"!= crop {(height, width)}"
-            )
-        cand = torch.nonzero(object_mask.reshape(-1).bool(), as_tuple=False)[:, 0]
-        if cand.numel():
-            n_obj = int(round(object_fraction * n))
-    flat = torch.randint(0, height * width, (n - n_obj,), generator=generator)
-    if n_obj:
-        pick = torch.randint(0, cand.numel(), (n_obj,), generator=generator)
-        flat = torch.cat([cand[pick], flat])
-    return torch.stack([flat % width, flat // width], dim=1).long()

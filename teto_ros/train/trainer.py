@@ -7,7 +7,7 @@ One optimisation step (global batch ``train.batch_size``):
    weights, the optimizer state and the step number: a resumed run continues exactly,
    and 2 DDP ranks with one sample each see exactly the samples of 1 process with two;
 2. the teacher labels the sample (no gradient); query points of frame 0 are drawn
-   (:func:`teto_ros.train.losses.sample_query_points`: uniform before
+   (:func:`teto_ros.train.curation.allocate_queries`: uniform before
    ``loss.object_from_step``, 90 % from the object mask after);
 3. the student runs on the event stacks (``TETO.forward(..., keep_all=True)``: every
    window, every iteration) under bf16 autocast on CUDA / float32 on CPU, the loss
@@ -44,7 +44,7 @@ import torch
 
 from teto_ros.io.atomic import atomic_file
 from teto_ros.train.config import ConfigError
-from teto_ros.train.losses import LossConfig, distillation_loss, sample_query_points
+from teto_ros.train.losses import LossConfig, distillation_loss
 
 __all__ = [
     "Trainer",
@@ -454,17 +454,29 @@ class Trainer:
             )
         self._tb = None
         self._log_f = None
+        self._motion = None
 
     # ------------------------------------------------------------------ one step
     def _sample(self, step: int, index: int) -> tuple[dict, torch.Generator]:
+        """The collated sample ``index`` of the global batch of ``step`` and its RNG.
+
+        With a curation pool, a scene is drawn by softmax(motion ratio / 2) and then one of
+        its pool entries (the probabilities of :class:`teto_ros.train.curation.MotionSampler`),
+        else an item uniformly; a corpus dataset draws its crop and stride for epoch = step.
+        """
         gen = _seed_all(sample_seed(self.cfg["train"]["seed"], step, index))
-        weights = getattr(self.dataset, "sample_weights", None)
-        if weights is not None:
-            i = int(
-                torch.multinomial(torch.as_tensor(weights, dtype=torch.float64), 1, generator=gen)
-            )
+        if getattr(self.dataset, "pool", None) is not None:
+            if self._motion is None:
+                from teto_ros.train.curation import MotionSampler
+
+                self._motion = MotionSampler(self.dataset, 1)
+            probs = torch.as_tensor(self._motion.probs, dtype=torch.float64)
+            items = self._motion.items[int(torch.multinomial(probs, 1, generator=gen))]
+            i = int(items[int(torch.randint(0, len(items), (1,), generator=gen))])
         else:
             i = int(torch.randint(0, len(self.dataset), (1,), generator=gen))
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(step)
         return self.collate([self.dataset[i]]), gen
 
     def _autocast(self):
@@ -500,23 +512,21 @@ class Trainer:
                 "does not match "
                 f"the stacks {(bt, T, 2, H, W)}"
             )
+        from teto_ros.train.curation import allocate_queries
+
         masks = batch.get("object_mask")
-        use_mask = step >= int(self.cfg["loss"]["object_from_step"])
+        has = batch.get("has_mask")
+        lc = self.cfg["loss"]
         qs = []
         for b in range(bt):
-            m = None if masks is None else masks[b]
-            qs.append(
-                sample_query_points(
-                    H,
-                    W,
-                    int(self.cfg["loss"]["queries"]),
-                    m,
-                    float(self.cfg["loss"]["object_fraction"]),
-                    use_mask,
-                    gen,
-                )
+            m = None if masks is None or (has is not None and not bool(has[b])) else masks[b]
+            n_q, switch, frac = (
+                int(lc["queries"]),
+                int(lc["object_from_step"]),
+                lc["object_fraction"],
             )
-        queries = torch.stack(qs).to(self.device)
+            qs.append(allocate_queries(n_q, (H, W), m, step, switch, float(frac), gen))
+        queries = torch.stack(qs).long().to(self.device)
         with self._autocast():
             _, _, all_preds = self.ddp(stacks, keep_all=True)
         wins = student_windows(all_preds, Padder(H, W), T, self.model.seqlen, bt)
