@@ -18,13 +18,15 @@
   <exec_depend>event_camera_msgs</exec_depend>
 
   <!-- Python dependencies with rosdep keys. Pip-only dependencies (torch==2.13.0,
-       opencv-python-headless where python3-opencv is not wanted, rosbags, mcap) are
+       opencv-python-headless where python3-opencv is not wanted, rosbags, mcap,
+       tensorboardX) are
        pinned in requirements.txt: `pip install -r requirements.txt`. -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 
