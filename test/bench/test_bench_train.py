@@ -36,5 +36,5 @@ def test_bench_train_json(tmp_path, capsys):
     assert out["target"] == "train" and "cpu_model" in out["host"]
     (entry,) = out["configs"]
     assert entry["frames"] == 4 and entry["crop"] == "64x64" and entry["model"]["dim"] == 16
-    assert entry["sec_per_step"] > 0 and entry["steps_per_s"] > 0 and entry["peak_mem_mb"] > 0
+    assert entry["sec_per_step"] > 0 and entry["steps_per_s"] > 0 and entry["peak_mem_mib"] > 0
     assert not (tmp_path / "unused").exists()  # nothing written outside a temporary folder

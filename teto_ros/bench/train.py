@@ -26,7 +26,7 @@ __all__ = ["register", "run"]
 def _measure(path: str, args) -> dict:
     import torch
 
-    from teto_ros.bench.model import _peak_mb, _reset_peak, _sync
+    from teto_ros.bench.model import _peak_mib, _reset_peak, _sync
     from teto_ros.train.config import load_train_config
     from teto_ros.train.trainer import Trainer
 
@@ -81,7 +81,7 @@ def _measure(path: str, args) -> dict:
             "sec_per_step": round(wall, 3),
             "cpu_sec_per_step": round(statistics.median(cpus), 3),
             "steps_per_s": round(1.0 / wall, 4),
-            "peak_mem_mb": round(_peak_mb(tr.device) or -1, 1),
+            "peak_mem_mib": round(_peak_mib(tr.device) or -1, 1),
             "load_avg_1min": round(os.getloadavg()[0], 2),
         }
 
