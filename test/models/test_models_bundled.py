@@ -1,4 +1,4 @@
-"""The checkpoint bundled with the package: labelled, small, loaded by ``backend: teto`` by default."""
+"""The bundled checkpoint: labelled, small, loaded by ``backend: teto`` by default."""
 
 import numpy as np
 
