@@ -280,8 +280,9 @@ def test_teto_backend_plugs_into_the_pipeline():
     pytest.importorskip("torch", reason="torch not installed")
     from teto_ros.motion.base import BackendError
 
-    with pytest.raises(BackendError, match="checkpoint"):
-        TrackingPipeline(PipelineConfig.from_mapping(dict(backend="teto")))
+    with pytest.raises(BackendError, match="checkpoint"):  # the bundled weights turned off
+        TrackingPipeline(PipelineConfig.from_mapping(dict(backend="teto"),
+                                                     backend_options={"use_bundled": False}))
     cfg = PipelineConfig.from_mapping(dict(backend="teto", n_events=5_000, rate_hz=30.0, mask_n_wide=500,
                                            mask_n_narrow=50, render_events=500, max_tracks=8),
                                       backend_options={"allow_random_weights": True})
