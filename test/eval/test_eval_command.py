@@ -170,6 +170,46 @@ def test_vfi_psnr_ssim_of_png_folders(tmp_path):
     assert abs(r["psnr_db"] - 10 * np.log10(1 / 0.04)) < 1e-9 and r["n_frames"] == 2
 
 
+def test_vfi_lpips_and_fid_with_local_weights(tmp_path):
+    import torch
+
+    from teto_ros.eval.vfi import _ALEX_CONVS, _inception_modules
+
+    g = torch.Generator().manual_seed(0)
+    bb = {}
+    for idx, cin, cout, k, _, _ in _ALEX_CONVS:
+        bb[f"features.{idx}.weight"] = torch.randn(cout, cin, k, k, generator=g) * 0.05
+        bb[f"features.{idx}.bias"] = torch.zeros(cout)
+    heads = {f"lin{j}.model.1.weight": torch.rand(1, c[2], 1, 1, generator=g)
+             for j, c in enumerate(_ALEX_CONVS)}
+    torch.save(bb, tmp_path / "alexnet.pth")
+    torch.save(heads, tmp_path / "alex.pth")
+    torch.save(_inception_modules()().state_dict(), tmp_path / "inception.pth")
+    gt, same, other = tmp_path / "gt", tmp_path / "same", tmp_path / "other"
+    rng = np.random.default_rng(0)
+    for d in (gt, same, other):
+        d.mkdir()
+    for i in range(3):
+        img = rng.integers(0, 256, (64, 64, 3)).astype(np.uint8)
+        cv2.imwrite(str(gt / f"{i:06d}.png"), img)
+        cv2.imwrite(str(same / f"{i:06d}.png"), img)
+        cv2.imwrite(str(other / f"{i:06d}.png"), 255 - img)
+    w = ["--lpips-backbone", str(tmp_path / "alexnet.pth"), "--lpips-heads",
+         str(tmp_path / "alex.pth"), "--fid-weights", str(tmp_path / "inception.pth")]
+    out = tmp_path / "res"
+    for name, pred in (("same", same), ("other", other)):
+        assert cli_main(["eval", "vfi", "--out", str(out), "--name", name, "--pred", str(pred),
+                         "--gt", str(gt), *w]) == 0
+    r_same, r_other = (_doc(out / f"{n}.json")["result"] for n in ("same", "other"))
+    assert r_same["lpips"] == 0.0 and abs(r_same["fid"]) < 1e-3
+    # random Inception weights: FID is only checked to be computed (values: metric tests)
+    assert r_other["lpips"] > 0 and np.isfinite(r_other["fid"]) and r_other["fid"] >= 0
+    assert "LPIPS" in (out / "same.md").read_text()
+    # one of the two LPIPS files alone is refused in one line
+    assert cli_main(["eval", "vfi", "--out", str(out), "--pred", str(same), "--gt", str(gt),
+                     "--lpips-backbone", str(tmp_path / "alexnet.pth")]) == 1
+
+
 def test_report_anchors_are_githubs():
     from teto_ros.eval.results import _anchor
 

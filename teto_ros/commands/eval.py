@@ -13,9 +13,8 @@ OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources
   objects at the first output), or from files (``--labels DIR --pred NPZ``);
 - ``iei``: IEI densities of real recordings (``--real BAG``, repeatable) against the
   simulator, with the comparison figure;
-- ``vfi``: PSNR / SSIM of interpolated PNG frames against ground truth, with the
-  interpolation issue's metrics (``teto_ros.eval.vfi``; LPIPS / FID need local weights and
-  are not run here).
+- ``vfi``: PSNR / SSIM of interpolated PNG frames against ground truth, plus LPIPS and FID
+  where their local weight files are given (``teto_ros.eval.vfi``; nothing is downloaded).
 """
 
 from __future__ import annotations
@@ -426,34 +425,55 @@ def cmd_iei(args) -> dict:
 
 
 def cmd_vfi(args) -> dict:
-    """``teto eval vfi``: PSNR / SSIM (``teto_ros.eval.vfi``) of PNG frames vs ground truth."""
+    """``teto eval vfi``: PSNR / SSIM, and LPIPS / FID where their local weights are given
+    (``teto_ros.eval.vfi``), of PNG frames against ground truth."""
     import cv2
 
     from teto_ros.eval import plots
-    from teto_ros.eval.vfi import psnr, ssim
+    from teto_ros.eval.vfi import FID, LPIPS, psnr, ssim
 
+    if bool(args.lpips_backbone) != bool(args.lpips_heads):
+        raise EvalError("LPIPS needs both --lpips-backbone and --lpips-heads (local files)")
     gts = sorted(Path(args.gt).glob("*.png"))
     if not gts:
         raise EvalError(f"{args.gt}: no ground-truth PNG frames")
-    names, ps, ss = [], [], []
+    lpips = LPIPS(args.lpips_backbone, args.lpips_heads) if args.lpips_backbone else None
+    fid = FID(args.fid_weights) if args.fid_weights else None
+    names, ps, ss, ls, preds, targets = [], [], [], [], [], []
     for g in gts:
         pp = Path(args.pred) / g.name
         a, b = cv2.imread(str(pp), cv2.IMREAD_COLOR), cv2.imread(str(g), cv2.IMREAD_COLOR)
         if a is None or b is None:
             raise EvalError(f"{pp if a is None else g}: missing or not a readable image")
+        a, b = a[..., ::-1], b[..., ::-1]
         names.append(g.stem)
-        ps.append(psnr(a[..., ::-1], b[..., ::-1]))
-        ss.append(ssim(a[..., ::-1], b[..., ::-1]))
+        ps.append(psnr(a, b))
+        ss.append(ssim(a, b))
+        if lpips is not None:
+            ls.append(lpips(a, b))
+        if fid is not None:
+            preds.append(a)
+            targets.append(b)
     out = Path(args.out)
     res = {"psnr_db": float(np.mean(ps)), "ssim": float(np.mean(ss)), "n_frames": len(ps),
-           "per_frame": {n: {"psnr_db": p, "ssim": s} for n, p, s in zip(names, ps, ss)}}
+           "lpips": float(np.mean(ls)) if ls else None,
+           "fid": float(fid(preds, targets)) if fid is not None else None,
+           "per_frame": {n: {"psnr_db": p, "ssim": s, **({"lpips": lp} if ls else {})}
+                         for n, p, s, lp in zip(names, ps, ss, ls or [None] * len(ps))}}
     img = out / f"{args.name}_psnr.png"
     plots.plot_bars(img, names, {"PSNR (dB)": ps}, "PSNR (dB)", "PSNR per frame")
-    rows = [["mean (per frame)", res["psnr_db"], res["ssim"], len(ps)]]
-    write_result(out, args.name, "vfi", "Frame interpolation (PSNR / SSIM)", res,
-                 [{"caption": "", "header": ["set", "PSNR dB", "SSIM", "frames"], "rows": rows}],
-                 [img], [f"{args.pred} against {args.gt}: PSNR on [0, 1], SSIM 11x11 Gaussian "
-                         "on RGB (teto_ros.eval.vfi), averaged per frame."])
+    rows = [["mean (per frame)", res["psnr_db"], res["ssim"],
+             "—" if res["lpips"] is None else res["lpips"],
+             "—" if res["fid"] is None else res["fid"], len(ps)]]
+    notes = [f"{args.pred} against {args.gt}: PSNR on [0, 1], SSIM 11x11 Gaussian on RGB, "
+             "LPIPS v0.1 AlexNet (per frame, averaged), FID over the two frame sets "
+             "(pytorch-fid's Inception) — teto_ros.eval.vfi."]
+    if lpips is None or fid is None:
+        notes.append("— : not computed (LPIPS needs --lpips-backbone and --lpips-heads, FID "
+                     "--fid-weights: local weight files; nothing is downloaded).")
+    write_result(out, args.name, "vfi", "Frame interpolation (PSNR / SSIM / LPIPS / FID)", res,
+                 [{"caption": "", "header": ["set", "PSNR dB", "SSIM", "LPIPS", "FID",
+                                             "frames"], "rows": rows}], [img], notes)
     return res
 
 
@@ -534,10 +554,13 @@ def register(sub) -> None:
     i.add_argument("--duration", type=float, default=0.2, help="simulated seconds")
     i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
     i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
-    v = s.add_parser("vfi", help="PSNR / SSIM of interpolated PNG frames against ground truth")
+    v = s.add_parser("vfi", help="PSNR / SSIM / LPIPS / FID of interpolated PNG frames")
     _common(v)
     v.add_argument("--pred", required=True, help="folder of interpolated frames (PNG)")
     v.add_argument("--gt", required=True, help="folder of ground-truth frames (same names)")
+    v.add_argument("--lpips-backbone", help="local torchvision AlexNet state dict (LPIPS)")
+    v.add_argument("--lpips-heads", help="local lpips package alex.pth linear heads (LPIPS)")
+    v.add_argument("--fid-weights", help="local pytorch-fid Inception weights (FID)")
     r = s.add_parser("report", help="gather a results folder into report.md / report.html")
     r.add_argument("dir", help="results folder")
     r.add_argument("--format", choices=("md", "html"), default="md")
