@@ -61,4 +61,6 @@ def test_alltracker_teacher_refusals(tmp_path):
     with pytest.raises(TeacherError, match="flow_head"):
         make_teacher({"name": "alltracker", "checkpoint": str(tmp_path / "broken.pth")})
     with pytest.raises(TeacherError, match="iters must be >= 1"):
-        make_teacher({"name": "alltracker", "checkpoint": str(tmp_path / "broken.pth"), "iters": 0})
+        make_teacher(
+            {"name": "alltracker", "checkpoint": str(tmp_path / "broken.pth"), "iters": 0}
+        )
