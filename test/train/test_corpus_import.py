@@ -68,3 +68,21 @@ def test_import_refusals(sim, tmp_path):
         write_scene_cache(
             tmp_path / "c", res.events, np.zeros((2, 64, 48, 3), np.uint8), [1, 2], (48, 32)
         )
+
+
+def test_import_of_a_dataset_sequence(tmp_path, capsys):
+    """A BS-ERGB sequence (the layout written here) imports like a bag: the same events and
+    frames as the simulator result it was written from."""
+    from support.ergb import write_sim_as_ergb
+
+    res = simulate(make_scene("ego_objects", width=48, height=32, seed=2), 0.2, frame_rate=50)
+    root = write_sim_as_ergb(tmp_path / "seq", "bs_ergb", res)
+    out = tmp_path / "corpus"
+    assert teto_main(["corpus", "import", f"dataset:bs_ergb:{root}", "--out", str(out)]) == 0
+    c = SceneCache(out / "seq")
+    lo, hi = np.searchsorted(res.events["t"], res.frame_times_ns[[0, -1]])
+    want = res.events[lo:hi]  # BS-ERGB holds the events between the first and last frame
+    got = np.asarray(c.events)
+    assert got.size == want.size and np.array_equal(got["x"], want["x"])
+    assert np.array_equal(got["t"] // 1000, want["t"] // 1000)  # the layout stores µs
+    assert np.array_equal(np.asarray(c.frames), res.frames)

@@ -19,7 +19,8 @@ def register(sub) -> None:
             "extended). Simulated corpora come from `teto simulate --corpus`."
         ),
     )
-    imp.add_argument("bags", nargs="+", metavar="BAG")
+    imp.add_argument("bags", nargs="+", metavar="BAG",
+                     help="a bag, or a dataset sequence with images (dataset:LAYOUT:FOLDER)")
     imp.add_argument("--out", required=True, help="corpus folder")
     imp.add_argument("--split", default="train", help="split of the imported scenes (train)")
     imp.add_argument("--event-topic", default=None)

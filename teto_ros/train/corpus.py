@@ -345,12 +345,13 @@ def import_bag(
     """
     from teto_ros.commands.events import pick_event_topic
     from teto_ros.events.codecs import StreamDecoder
-    from teto_ros.io.bags import BagError, open_bag
     from teto_ros.contract.errors import ConversionError
     from teto_ros.contract.messages import image_to_array
+    from teto_ros.datasets import open_source
+    from teto_ros.io.bags import BagError
 
     where = str(bag)
-    with open_bag(bag) as reader:
+    with open_source(bag) as reader:
         try:
             ev_info = pick_event_topic(reader, event_topic)
         except BagError as exc:
