@@ -22,8 +22,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from teto_ros.commands import partial
 from teto_ros.contract.diagnostics import DiagnosticsReporter
 from teto_ros.contract.errors import ConversionError
@@ -37,6 +35,7 @@ from teto_ros.contract.topics import OUTPUT_TOPICS
 from teto_ros.io.atomic import make_temp_dir
 from teto_ros.contract.params import PARAMS, PipelineConfig
 from teto_ros.motion.pipeline import TrackingPipeline
+from teto_ros.io.yamlfile import read_yaml
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image",)
 
@@ -60,12 +59,7 @@ def load_params(path: str | os.PathLike | None) -> dict[str, Any]:
     if path is None:
         return {}
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"tracker parameter file not found: {p}")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{p}: not valid YAML ({exc})") from None
+    data = read_yaml(p, "tracker parameter file")
     for key in ("tracker_node", "/tracker_node", "/**"):
         if isinstance(data.get(key), dict) and "ros__parameters" in data[key]:
             return dict(data[key]["ros__parameters"] or {})

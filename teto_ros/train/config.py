@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
-import yaml
+from teto_ros.io.yamlfile import read_yaml
 
 __all__ = ["ConfigError", "DEFAULTS", "load_train_config", "merge_config"]
 
@@ -186,12 +186,7 @@ def load_train_config(path, overrides: dict | None = None) -> dict:
         The full configuration; ``cfg["_path"]`` is the file.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"training config not found: {path}")
-    try:
-        user = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    user = read_yaml(path, "training config", ConfigError)
     cfg = merge_config(DEFAULTS, user, where=str(path))
     if overrides:
         cfg = merge_config(cfg, overrides, where=f"{path} (overrides)")

@@ -33,6 +33,7 @@ import yaml
 
 from teto_ros.io.atomic import atomic_file
 from teto_ros.vfi.diffusion import config as C
+from teto_ros.io.yamlfile import read_yaml
 
 CKPT_FORMAT = "teto_vfi_lora"
 CKPT_VERSION = 1
@@ -116,12 +117,7 @@ class TrainVfiConfig:
             ValueError: bad YAML, unknown or missing keys, bad values (named).
         """
         p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"train-vfi config not found: {p}")
-        try:
-            raw = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{p}: not valid YAML ({exc})") from None
+        raw = read_yaml(p, "train-vfi config")
         if not isinstance(raw, dict):
             raise ValueError(f"{p}: expected a mapping of keys, got {type(raw).__name__}")
         for k, v in overrides.items():  # paths given on the command line: from the cwd
