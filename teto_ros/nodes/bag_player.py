@@ -8,8 +8,8 @@ deserialisation), so playback costs almost nothing per message.
 Parameters: ``bag`` (path, required), ``rate`` (time factor, 1.0 = recorded speed),
 ``loop``, ``start_offset_s`` (skip the first seconds), ``topics`` (comma-separated; empty = every
 event and image topic), ``wait_for_subscribers_s`` (wait up to this long for a subscriber
-of the first event topic before starting, so the first messages are not lost to
-discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0), ``publish_clock``
+of the first event topic, and for every known subscriber of the played topics to be matched,
+before starting, so the first messages are not lost to discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0), ``publish_clock``
 (publish the bag time on ``/clock`` at ``clock_hz``, like ``ros2 bag play --clock``: nodes
 started with ``use_sim_time:=true`` then stamp everything, diagnostics included, in bag time).
 Double parameters accept integers (``-p rate:=2``).
@@ -74,7 +74,8 @@ class BagPlayer(Node):
         self.declare_parameter("topics", "", ParameterDescriptor(
             description="comma-separated topics to play; empty = every event and image topic", read_only=True))
         self.declare_parameter("wait_for_subscribers_s", 5.0, ParameterDescriptor(
-            description="wait up to this long for an event-topic subscriber before playing", read_only=True,
+            description="wait up to this long for an event-topic subscriber (and for the known "
+            "subscribers of every played topic to match) before playing", read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]))
         self.declare_parameter("exit_on_end", True, ParameterDescriptor(
             description="shut down when the bag is done (ignored with loop)", read_only=True))
@@ -136,9 +137,17 @@ class BagPlayer(Node):
         pub = self.pubs[self.event_topics[0]][0]
         while time.monotonic() < t_end and not self._stop.is_set():
             if pub.get_subscription_count() > 0:
-                time.sleep(0.3)  # let the other side finish matching
-                return
+                break
             time.sleep(0.05)
+        # then, within the same limit, until every subscription the graph knows of on any of
+        # the played topics (e.g. an image viewer) is matched to our publisher: otherwise the
+        # first seconds of such a topic are lost to discovery on a busy machine
+        while time.monotonic() < t_end and not self._stop.is_set():
+            if all(pub.get_subscription_count() >= self.count_subscribers(name)
+                   for name, (pub, _) in self.pubs.items()):
+                break
+            time.sleep(0.05)
+        time.sleep(0.1)  # let the other side finish matching
 
     def _play(self) -> None:
         try:
