@@ -8,7 +8,6 @@ import pytest
 from teto_ros.contract.diagnostics import DIAG_ERROR, DIAG_WARN, make_diagnostics
 from teto_ros.contract.errors import ConversionError
 from teto_ros.contract.messages import (
-    RclpyFactory,
     RosbagsFactory,
     cloud_to_records,
     flow_fields,
@@ -25,6 +24,7 @@ from teto_ros.contract.messages import (
     track_markers_cdr_matches,
 )
 from teto_ros.contract.stamps import split_ns, stamp_to_ns
+from teto_ros.nodes.rclpy_factory import RclpyFactory
 
 
 class _TS:

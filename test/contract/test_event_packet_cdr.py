@@ -16,7 +16,6 @@ from teto_ros.contract.cdr import image_cdr, patch_stamp_cdr, stamp_from_cdr
 from teto_ros.contract.errors import CdrError
 from teto_ros.contract.event_packet import parse_event_packet_cdr
 from teto_ros.contract.messages import (
-    RclpyFactory,
     flow_fields,
     image_fields,
     make_flow_image,
@@ -25,6 +24,7 @@ from teto_ros.contract.messages import (
     mask_fields,
 )
 from teto_ros.contract.topics import EVENT_PACKET_TYPE
+from teto_ros.nodes.rclpy_factory import RclpyFactory
 
 DATA = SHARED_DATA / "real_bags"
 

@@ -62,6 +62,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
     from teto_ros.contract import messages as cv
     from teto_ros.contract.stamps import stamp_to_ns
     from teto_ros.nodes.interpolation_node import InterpolationNode, _image_qos
+    from teto_ros.nodes.rclpy_factory import RclpyFactory
     from teto_ros.nodes.tracker_node import event_qos
     from teto_ros.sim.record import make_evt3_encoder
 
@@ -81,7 +82,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
     try:
         node = InterpolationNode()
         src = Node("vfi_live_source", namespace="/vfi_live_test")
-        f = cv.RclpyFactory()
+        f = RclpyFactory()
         ev_pub = src.create_publisher(
             f.cls("event_camera_msgs/msg/EventPacket"), "/event_camera/events", event_qos()
         )

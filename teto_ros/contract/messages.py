@@ -7,9 +7,11 @@ dataclasses (``teto track``, the demo recorder):
     factory(typename, **fields) -> message      # missing fields take their defaults
     factory.u8(buffer) -> value for a uint8[] field (array.array('B') / numpy uint8)
 
-:class:`RosbagsFactory` needs only rosbags; :class:`RclpyFactory` imports the rclpy
-message packages lazily (this module itself never imports rclpy at import time, so the
-ROS-free tests and ``teto track`` can use it).
+    factory.cdr_equals(raw, msg, typename) -> whether CDR bytes ``raw`` are ``msg``
+
+:class:`RosbagsFactory` needs only rosbags; the live nodes' factory,
+:class:`teto_ros.nodes.rclpy_factory.RclpyFactory`, lives with the nodes (this package never
+imports rclpy, so the ROS-free tests and ``teto track`` use it).
 
 Layouts (documented in docs/nodes.md):
 
@@ -26,9 +28,7 @@ Layouts (documented in docs/nodes.md):
 
 from __future__ import annotations
 
-import array
 import functools
-import importlib
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -363,41 +363,9 @@ class RosbagsFactory:
     def serialize(self, msg: Any, typename: str) -> bytes:
         return bytes(self.typestore.serialize_cdr(msg, _full_type(typename)))
 
-
-class RclpyFactory:
-    """Builds rclpy messages from the installed Python message packages (imported lazily)."""
-
-    byte_as_bytes = True  # rclpy represents the ROS ``byte`` type as a 1-byte bytes object
-
-    def __init__(self) -> None:
-        self._classes: dict[str, type] = {}
-
-    def cls(self, typename: str) -> type:
-        c = self._classes.get(typename)
-        if c is None:
-            pkg, name = _split_type(typename)
-            try:
-                c = getattr(importlib.import_module(f"{pkg}.msg"), name)
-            except (ImportError, AttributeError) as exc:
-                raise ConversionError(f"message type {typename} is not importable: {exc}") from exc
-            self._classes[typename] = c
-        return c
-
-    def u8(self, buf: Any) -> array.array:
-        out = array.array("B")
-        out.frombytes(memoryview(np.ascontiguousarray(np.frombuffer(buf, dtype=np.uint8))))
-        return out
-
-    def __call__(self, typename: str, **fields: Any) -> Any:
-        return self.cls(typename)(**fields)
-
-    def points(self, xyz: np.ndarray) -> list:
-        cls = self.cls("geometry_msgs/msg/Point")
-        return [cls(x=x, y=y, z=z) for x, y, z in np.asarray(xyz, np.float64).tolist()]
-
-    def colors(self, rgba: np.ndarray) -> list:
-        cls = self.cls("std_msgs/msg/ColorRGBA")
-        return [cls(r=r, g=g, b=b, a=a) for r, g, b, a in np.asarray(rgba, np.float32).tolist()]
+    def cdr_equals(self, raw: bytes, msg: Any, typename: str) -> bool:
+        """Whether ``raw`` is the typestore's serialisation of ``msg`` (padding zeroed alike)."""
+        return self.serialize(msg, typename) == bytes(raw)
 
 
 # --------------------------------------------------------------------------- builders
@@ -561,7 +529,8 @@ def track_markers_cdr(
 def track_markers_cdr_matches(factory: Any) -> bool:
     """Whether :func:`track_markers_cdr` gives the MarkerArray of ``factory``'s message types:
     for a :class:`RosbagsFactory` the bytes its typestore serialises (padding zeroed alike),
-    for rclpy the message read back equal to :func:`make_track_markers` (trails included).
+    for rclpy the message read back equal to :func:`make_track_markers` (trails included);
+    each factory's ``cdr_equals`` says which.
     False on any difference or error: the caller then uses message objects."""
     try:
         class _T:
@@ -574,11 +543,7 @@ def track_markers_cdr_matches(factory: Any) -> bool:
         hist = {3: np.array([[0.0, 0.0], [1.0, 2.0]])}
         ref = make_track_markers(factory, _T, 1_000_000_007, "f", history=hist)
         raw = track_markers_cdr(_T, 1_000_000_007, "f", history=hist)
-        if isinstance(factory, RosbagsFactory):
-            return bytes(factory.typestore.serialize_cdr(ref, "visualization_msgs/msg/MarkerArray")) == raw
-        from rclpy.serialization import deserialize_message
-
-        return bool(deserialize_message(raw, type(ref)) == ref)
+        return bool(factory.cdr_equals(raw, ref, "visualization_msgs/msg/MarkerArray"))
     except Exception:
         return False
 

@@ -36,7 +36,7 @@ class OutputSink:
     parameters before each output).
 
     Args:
-        factory: a message factory (:class:`teto_ros.contract.messages.RclpyFactory` or
+        factory: a message factory (:class:`teto_ros.nodes.rclpy_factory.RclpyFactory` or
             :class:`teto_ros.contract.messages.RosbagsFactory`); builds the PointCloud2 and,
             where the CDR builder does not match its types, the MarkerArray.
         frame_id: ``header.frame_id`` of every output message.

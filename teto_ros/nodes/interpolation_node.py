@@ -34,6 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from teto_ros.contract import diagnostics as diag
 from teto_ros.contract import messages as msgs
 from teto_ros.contract.stamps import stamp_to_ns
+from teto_ros.nodes.rclpy_factory import RclpyFactory
 from teto_ros.nodes.runner import run_node
 from teto_ros.vfi.pipeline import NODE_PARAMS as PARAMS
 
@@ -68,7 +69,7 @@ class InterpolationNode(Node):
             raise VfiError(f"interpolation_node: backend_options is not JSON: {exc}") from None
         if not isinstance(self.options, dict):
             raise VfiError("interpolation_node: backend_options must be a JSON object")
-        self.factory = msgs.RclpyFactory()
+        self.factory = RclpyFactory()
         self.pub = self.create_publisher(
             self.factory.cls("sensor_msgs/msg/Image"), "~/image", _image_qos()
         )

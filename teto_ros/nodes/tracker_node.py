@@ -37,10 +37,7 @@ from teto_ros import runtime
 from teto_ros.contract.diagnostics import DiagnosticsReporter
 from teto_ros.contract.errors import ConversionError
 from teto_ros.contract.event_packet import parse_event_packet_cdr
-from teto_ros.contract.messages import (
-    RclpyFactory,
-    image_to_rgb,
-)
+from teto_ros.contract.messages import image_to_rgb
 from teto_ros.contract.output import OutputSink, encode_output
 from teto_ros.contract.stamps import stamp_to_ns
 from teto_ros.contract.topics import (
@@ -64,6 +61,7 @@ from teto_ros.contract.params import (
     validate_value,
 )
 from teto_ros.motion.pipeline import TrackingPipeline, make_estimator
+from teto_ros.nodes.rclpy_factory import RclpyFactory
 from teto_ros.nodes.runner import accept_integers_for_doubles, run_node
 
 def qos_profile(preset: QosPreset, depth: int | None = None) -> QoSProfile:
