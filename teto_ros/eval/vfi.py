@@ -169,24 +169,26 @@ _LPIPS_SHIFT = (-0.030, -0.088, -0.188)
 _LPIPS_SCALE = (0.458, 0.448, 0.450)
 
 
-def _load_state(path, what: str) -> dict:
+def _load_state(path, what: str, metric: str = "LPIPS", source: str = "a local file") -> dict:
+    """A metric network's state dict from a local file (``weights_only=True``), or a
+    :class:`MetricError` naming the metric, the file and what is wrong with it."""
     import torch
 
     if path is None or str(path) == "":
         raise MetricError(
-            f"LPIPS: {what} weights are needed (a local file); none given. Nothing is downloaded."
+            f"{metric}: {what} weights are needed ({source}); none given. Nothing is downloaded."
         )
     p = Path(path)
     if not p.is_file():
-        raise MetricError(f"LPIPS: {what} weights {p} not found")
+        raise MetricError(f"{metric}: {what} weights {p} not found")
     try:
         state = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise MetricError(
-            f"LPIPS: cannot read {what} weights {p}: {type(exc).__name__}: {exc}"
+            f"{metric}: cannot read {what} weights {p}: {type(exc).__name__}: {exc}"
         ) from None
     if not isinstance(state, dict):
-        raise MetricError(f"LPIPS: {p} holds a {type(state).__name__}, not a state dict")
+        raise MetricError(f"{metric}: {p} holds a {type(state).__name__}, not a state dict")
     return state
 
 
@@ -463,19 +465,11 @@ class FID:
     def __init__(self, weights, device: str = "cpu") -> None:
         import torch
 
-        if weights is None or str(weights) == "":
-            raise MetricError(
-                "FID: Inception weights are needed (a local file, pytorch-fid's "
-                "pt_inception-2015-12-05-6726825d.pth); none given. Nothing is "
-                "downloaded."
-            )
+        state = _load_state(
+            weights, "Inception", "FID",
+            "a local file, pytorch-fid's pt_inception-2015-12-05-6726825d.pth",
+        )
         p = Path(weights)
-        if not p.is_file():
-            raise MetricError(f"FID: Inception weights {p} not found")
-        try:
-            state = torch.load(p, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise MetricError(f"FID: cannot read {p}: {type(exc).__name__}: {exc}") from None
         state = {
             k: v
             for k, v in state.items()
