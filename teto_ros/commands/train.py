@@ -45,6 +45,7 @@ def _run(args) -> int:
         if trainer.dist.world > 1:
             import torch.distributed as dist
 
+            dist.barrier()  # every rank done (rank 0 writes the last checkpoint) before teardown
             dist.destroy_process_group()
         if not trainer.dist.main:
             return 0
