@@ -6,7 +6,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from teto_ros.events import codec_common, codec_kernels
+from teto_ros.events import codec_common, codec_kernels, lazy_kernels
 from teto_ros.events.codecs import (DecodeError, StreamDecoder, decode_backend, encode_evt3,
                                     make_decoder)
 from teto_ros.events.evt3 import Evt3Decoder
@@ -169,13 +169,13 @@ def test_time_base_out_of_range(backend):
 def test_cache_dir_fallback_when_package_read_only(monkeypatch, tmp_path):
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))
-    monkeypatch.setattr(codec_kernels.os, "access", lambda p, mode: False)
-    codec_kernels._ensure_cache_dir()
+    monkeypatch.setattr(lazy_kernels.os, "access", lambda p, mode: False)
+    lazy_kernels.ensure_cache_dir()
     want = tmp_path / ".cache" / "teto_ros" / "numba"
-    assert codec_kernels.os.environ["NUMBA_CACHE_DIR"] == str(want) and want.is_dir()
+    assert lazy_kernels.os.environ["NUMBA_CACHE_DIR"] == str(want) and want.is_dir()
     monkeypatch.setenv("NUMBA_CACHE_DIR", "/somewhere/else")     # a user setting is kept
-    codec_kernels._ensure_cache_dir()
-    assert codec_kernels.os.environ["NUMBA_CACHE_DIR"] == "/somewhere/else"
+    lazy_kernels.ensure_cache_dir()
+    assert lazy_kernels.os.environ["NUMBA_CACHE_DIR"] == "/somewhere/else"
 
 
 @pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])

@@ -20,50 +20,22 @@ Kernel interface (all integers int64):
   -> (events, any_fault)``; ``st = [has_last, last_t_ns]``; zero geometry: no bounds check.
 - ``faults`` (int64[6], zeroed by the kernel): counts in the order of :data:`FAULT_NAMES`.
 
-Compiled with ``cache=True``: the cache lives in ``__pycache__`` beside this file, or, when
-that is not writable, in ``$NUMBA_CACHE_DIR`` (set here to ``~/.cache/teto_ros/numba`` if the
-package directory is read-only and the variable is unset).
+Compiled with ``cache=True`` and loaded by :class:`~.lazy_kernels.LazyKernels` (its cache-dir
+rule: ``__pycache__`` here, else ``$NUMBA_CACHE_DIR``).
 """
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 
+from .lazy_kernels import LazyKernels, jit
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 FAULT_NAMES = ("odd_byte_count", "out_of_bounds", "reserved_words", "unsynced_words",
                "time_backwards", "invalid_events")   # == codec_common.KERNEL_FAULTS
 
-_STATE = {"kernels": None, "error": None, "compile_s": None}
-
-
-def _ensure_cache_dir() -> None:
-    """Give numba a writable cache dir when the package directory is read-only."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return
-    here = os.path.dirname(os.path.abspath(__file__))
-    pyc = os.path.join(here, "__pycache__")
-    if os.access(pyc if os.path.isdir(pyc) else here, os.W_OK):
-        return
-    fallback = os.path.join(os.path.expanduser("~"), ".cache", "teto_ros", "numba")
-    try:
-        os.makedirs(fallback, exist_ok=True)
-        os.environ["NUMBA_CACHE_DIR"] = fallback
-    except OSError:
-        pass   # numba falls back to its own user-wide locator (or no cache)
-
 
 def _build():
-    _ensure_cache_dir()
-    import numba
-    from numba import njit
-
-    if os.environ.get("NUMBA_CACHE_DIR") and numba.config.CACHE_DIR != os.environ["NUMBA_CACHE_DIR"]:
-        numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]   # numba imported earlier
-
     EV = EVENT_DTYPE
     TR = TRIGGER_DTYPE
     POPC = np.bitwise_count(np.arange(4096, dtype=np.uint16)).astype(np.int64)
@@ -74,12 +46,6 @@ def _build():
         wt == 5, POPC[wv & 0xFF], 0))).astype(np.uint8)          # evt3: ADDR_X, VECT_12, VECT_8
     CNTC = np.where(wt == 3, 1, np.where(wt == 5, POPC[wv & 0xFF], 0)).astype(np.uint8)  # cmp
     del wv, wt
-
-    def jit(fn):
-        try:
-            return njit(cache=True, nogil=True)(fn)
-        except Exception:   # no usable cache locator: compile without cache
-            return njit(cache=False, nogil=True)(fn)
 
     @jit
     def evt3_decode(buf, st, width, height, time_base, faults):
@@ -395,19 +361,13 @@ def _warm(k) -> None:
         k["libcaer_decode"](buf, st2, 64, 64, 0, fa)
 
 
+_KERNELS = LazyKernels(_build, _warm)
+_STATE = _KERNELS.state
+
+
 def load():
     """The compiled kernels (dict), or None when numba is unavailable (see :func:`error`)."""
-    if _STATE["kernels"] is None and _STATE["error"] is None:
-        t0 = time.perf_counter()
-        try:
-            k = _build()
-            _warm(k)
-        except Exception as exc:   # ImportError, or numba failing on this platform
-            _STATE["error"] = f"{type(exc).__name__}: {exc}"
-            return None
-        _STATE["compile_s"] = time.perf_counter() - t0
-        _STATE["kernels"] = k
-    return _STATE["kernels"]
+    return _KERNELS.load()
 
 
 def available() -> bool:
@@ -417,9 +377,9 @@ def available() -> bool:
 def error() -> str | None:
     """Why numba kernels are unavailable (None when they loaded)."""
     load()
-    return _STATE["error"]
+    return _KERNELS.error()
 
 
 def compile_seconds() -> float | None:
     """Seconds the first :func:`load` took (import + compile or cache load + warm-up)."""
-    return _STATE["compile_s"]
+    return _KERNELS.compile_seconds()

@@ -8,20 +8,17 @@ they touched, and then run the per-pixel prefix sum over channels only on those 
 the cost is O(n), independent of H x W x B. The numpy path stays as the fallback and the
 two are tested against each other.
 
-Loaded lazily by :func:`load` with the same cache-dir rule as the decoder kernels.
+Loaded lazily by :func:`load` (:class:`~.lazy_kernels.LazyKernels`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .codec_kernels import _ensure_cache_dir
-
-_STATE: dict = {"kernels": None, "error": None}
+from .lazy_kernels import LazyKernels
 
 
 def _build():
-    _ensure_cache_dir()
     from numba import njit
 
     # ``mark`` (uint8, one per pixel, all zero between calls) flags the pixels touched in this
@@ -175,18 +172,16 @@ def _build():
             "channel_counts": channel_counts, "lut_image": lut_image}
 
 
+_KERNELS = LazyKernels(_build)
+
+
 def load():
     """The kernels dict, or None when numba is unavailable (reason in :func:`error`)."""
-    if _STATE["kernels"] is None and _STATE["error"] is None:
-        try:
-            _STATE["kernels"] = _build()
-        except Exception as exc:  # pragma: no cover - depends on the environment
-            _STATE["error"] = f"{type(exc).__name__}: {exc}"
-    return _STATE["kernels"]
+    return _KERNELS.load()
 
 
 def error():
-    return _STATE["error"]
+    return _KERNELS.error()
 
 
 class KernelStacker:

@@ -18,6 +18,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from teto_ros.events.lazy_kernels import LazyKernels
+
 __all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "warm", "track_colors", "TrackHistory", "draw_tracks"]
 
 
@@ -39,64 +41,60 @@ def color_wheel() -> np.ndarray:
 _WHEEL = color_wheel()
 
 
-_KERNEL: dict = {"fn": None, "error": None}
+def _build_flow_rgb():
+    from numba import njit
+
+    @njit(cache=True, nogil=True)
+    def flow_rgb(u, v, max_mag, wheel, out):
+        h, w = u.shape
+        ncols = wheel.shape[0]
+        if max_mag < 0:  # the largest finite magnitude
+            m = np.float32(0.0)
+            for i in range(h):
+                for j in range(w):
+                    a, b = u[i, j], v[i, j]
+                    if np.isfinite(a) and np.isfinite(b):
+                        mg = np.sqrt(a * a + b * b)
+                        if mg > m:
+                            m = mg
+            max_mag = np.float64(m)
+        denom = np.float32(max(max_mag, 1e-9))
+        half = np.float32(0.5)
+        span = np.float32(ncols - 1)
+        pi = np.float32(np.pi)
+        for i in range(h):
+            for j in range(w):
+                a, b = u[i, j], v[i, j]
+                if not (np.isfinite(a) and np.isfinite(b)):
+                    out[i, j, 0] = 0
+                    out[i, j, 1] = 0
+                    out[i, j, 2] = 0
+                    continue
+                r = np.sqrt(a * a + b * b) / denom
+                fk = (np.arctan2(-b, -a) / pi + np.float32(1.0)) * half * span
+                fl = np.floor(fk)
+                k0 = np.int64(fl) % ncols
+                k1 = (k0 + 1) % ncols
+                wf = fk - fl
+                wt = np.float64(wf)
+                omw = np.float64(np.float32(1.0) - wf)  # in float32, as numpy's (1 - w)
+                rr = np.float64(r)
+                for c in range(3):
+                    col = omw * wheel[k0, c] + wt * wheel[k1, c]
+                    col = 1.0 - rr * (1.0 - col) if r <= 1 else col * 0.75
+                    x = np.rint(col * 255.0)
+                    out[i, j, c] = 0 if x < 0 else (255 if x > 255 else np.uint8(x))
+
+    return flow_rgb
+
+
+_KERNEL = LazyKernels(_build_flow_rgb)
 
 
 def _kernel():
     """The numba colour-wheel kernel (one pass per pixel, faster than the numpy path it mirrors
     operation for operation: docs/benchmarks.md, design measurements), or None without numba."""
-    if _KERNEL["fn"] is None and _KERNEL["error"] is None:
-        try:
-            from teto_ros.events.codec_kernels import _ensure_cache_dir
-
-            _ensure_cache_dir()
-            from numba import njit
-
-            @njit(cache=True, nogil=True)
-            def flow_rgb(u, v, max_mag, wheel, out):
-                h, w = u.shape
-                ncols = wheel.shape[0]
-                if max_mag < 0:  # the largest finite magnitude
-                    m = np.float32(0.0)
-                    for i in range(h):
-                        for j in range(w):
-                            a, b = u[i, j], v[i, j]
-                            if np.isfinite(a) and np.isfinite(b):
-                                mg = np.sqrt(a * a + b * b)
-                                if mg > m:
-                                    m = mg
-                    max_mag = np.float64(m)
-                denom = np.float32(max(max_mag, 1e-9))
-                half = np.float32(0.5)
-                span = np.float32(ncols - 1)
-                pi = np.float32(np.pi)
-                for i in range(h):
-                    for j in range(w):
-                        a, b = u[i, j], v[i, j]
-                        if not (np.isfinite(a) and np.isfinite(b)):
-                            out[i, j, 0] = 0
-                            out[i, j, 1] = 0
-                            out[i, j, 2] = 0
-                            continue
-                        r = np.sqrt(a * a + b * b) / denom
-                        fk = (np.arctan2(-b, -a) / pi + np.float32(1.0)) * half * span
-                        fl = np.floor(fk)
-                        k0 = np.int64(fl) % ncols
-                        k1 = (k0 + 1) % ncols
-                        wf = fk - fl
-                        wt = np.float64(wf)
-                        omw = np.float64(np.float32(1.0) - wf)  # in float32, as numpy's (1 - w)
-                        rr = np.float64(r)
-                        for c in range(3):
-                            col = omw * wheel[k0, c] + wt * wheel[k1, c]
-                            col = 1.0 - rr * (1.0 - col) if r <= 1 else col * 0.75
-                            x = np.rint(col * 255.0)
-                            out[i, j, c] = 0 if x < 0 else (255 if x > 255 else np.uint8(x))
-
-            _KERNEL["fn"] = flow_rgb
-        except Exception as exc:  # pragma: no cover - depends on the environment
-            _KERNEL["error"] = f"{type(exc).__name__}: {exc}"
-    return _KERNEL["fn"]
+    return _KERNEL.load()
 
 
 def warm() -> None:

@@ -8,7 +8,7 @@ several source pixels land on one target pixel, the one of highest importance Z 
 
 The numpy path scatters with ``np.bincount`` (four corners x (C + 1) channels of full-image
 passes); the kernel does one pass over the pixels. ``TETO_SPLAT_BACKEND=numpy`` forces the
-numpy path. Loaded lazily with the decoder kernels' cache-dir rule.
+numpy path. Loaded lazily (:class:`~teto_ros.events.lazy_kernels.LazyKernels`).
 """
 
 from __future__ import annotations
@@ -17,15 +17,11 @@ import os
 
 import numpy as np
 
+from teto_ros.events.lazy_kernels import LazyKernels
+
 __all__ = ["forward_splat", "forward_splat_numpy", "compose", "compose_numpy", "load", "error"]
 
-_STATE: dict = {"kernels": None, "error": None}
-
-
 def _build():
-    from teto_ros.events.codec_kernels import _ensure_cache_dir
-
-    _ensure_cache_dir()
     from numba import njit
 
     @njit(cache=True, nogil=True)
@@ -96,19 +92,17 @@ def _build():
     return {"splat": splat, "compose": compose}
 
 
+_KERNELS = LazyKernels(_build)
+
+
 def load():
     """The kernels (dict), or None when numba is unavailable (see :func:`error`)."""
-    if _STATE["kernels"] is None and _STATE["error"] is None:
-        try:
-            _STATE["kernels"] = _build()
-        except Exception as exc:  # pragma: no cover - depends on the environment
-            _STATE["error"] = f"{type(exc).__name__}: {exc}"
-    return _STATE["kernels"]
+    return _KERNELS.load()
 
 
 def error() -> str | None:
     """Why the kernels did not load (None when they did or were not tried)."""
-    return _STATE["error"]
+    return _KERNELS.error()
 
 
 def _prepare(image, flow, weight):
