@@ -52,7 +52,7 @@ def run_queries(backend: str, cfg: dict, events: np.ndarray, width: int, height:
         if k == 0:
             ids = est.add_queries(xy0, t_ns=int(t))
         window = buf.window_before(int(t), n_events)
-        out = est.step(stacker(window), int(t), events=window)
+        out = est.step(stacker(window, end=buf.position(int(t))), int(t), events=window)
         tr = out.tracks
         if len(tr):
             idx = tr.index_of(ids)
@@ -93,7 +93,8 @@ def run_checkpoint_queries(checkpoint: str, events: np.ndarray, width: int, heig
     stacks = []
     for t in np.asarray(times_ns, np.int64):
         end = int(np.searchsorted(t_ev, t, side="right"))
-        stacks.append(np.array(stacker(events[max(0, end - cfg.N):end])).transpose(2, 0, 1))
+        stack = stacker(events[max(0, end - cfg.N):end], end=end)  # incremental along the clip
+        stacks.append(np.array(stack).transpose(2, 0, 1))
     frames = torch.from_numpy(np.stack(stacks)).float()
     tr, vis, _ = track_queries(model, frames, queries, iters=cfg.iters, device=device, mode=mode)
     return tr.transpose(1, 0, 2), vis.T

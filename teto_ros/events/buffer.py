@@ -221,6 +221,16 @@ class EventBuffer:
             return n1 + bisect.bisect_right(times, t_ns, 0, end - cap)
         return bisect.bisect_right(times, t_ns, s0, cap) - s0
 
+    def position(self, t_ns: int | None = None) -> int:
+        """Stream position just after the newest held event with ``t <= t_ns`` (after every
+        held event when ``t_ns`` is None): how many events of the stream, dropped ones
+        included, came up to and including it. It is the ``end`` of the window
+        ``window_before(t_ns, n)`` for an incremental
+        :class:`~teto_ros.events.stack.ExpStacker`."""
+        if t_ns is None:
+            return self._total
+        return self._total - self._count + self.index_of_time(t_ns)
+
     def window_before(self, t_ns: int, n: int, copy: bool = False) -> np.ndarray:
         """The ``n`` most recent events with ``t <= t_ns`` (fewer if fewer are held)."""
         n = int(n)

@@ -330,13 +330,26 @@ def _kernel_state(width: int, height: int, bins: int):
 
 
 class ExpStacker:
-    """Repeated :func:`exp_stack` for one geometry, clearing only what it wrote last time.
+    """Repeated :func:`exp_stack` for one geometry, touching only what changed since last time.
 
     ``stacker(events)`` returns a **read-only** ``(H, W, B)`` float32 view of the stacker's own
-    output, valid until the next call (copy it to keep it). Instead of zeroing the whole
-    37 MB output (a full memory pass), the entries written by the previous call are reset
-    (about ``2 n`` scattered writes to lines that are usually still cached), which is what
-    makes it faster when memory bandwidth is the limit. The values equal ``exp_stack``'s.
+    output, valid until the next call (copy it to keep it). The values equal ``exp_stack``'s.
+
+    ``stacker(events, end=pos)`` (``pos``: the stream position just after ``events[-1]``, i.e.
+    how many events of the stream came up to and including it; :meth:`EventBuffer.position`
+    gives it) makes consecutive calls on one stream **incremental** (sum mode with the numba
+    kernels): the stacker keeps the codes of its window in a ring of ``n`` slots and applies
+    only the events that entered or left each stack since the previous call (see
+    ``ring_update`` in :mod:`.stack_kernels`). It relies on ``events`` being the newest events
+    of one stream; a window that does not continue the previous one (positions going back, a
+    count that does not match, or the newest previous event not where the positions put it)
+    is rebuilt from scratch (counted in :attr:`rebuilds`). All values are integer sums of
+    +-1 with ``|value| <= n < 2**24``, exact in float32, so the incremental stack is
+    bit-for-bit the rebuilt one.
+
+    Without ``end``, or in ``latest`` mode, or without numba, every call rebuilds: the
+    entries written by the previous call are reset (about ``2 n`` scattered writes to lines
+    that are usually still cached) instead of zeroing the whole 37 MB output.
     """
 
     def __init__(self, width: int, height: int, n: int = 300_000, bins: int = 10, mode: str = "sum") -> None:
@@ -345,17 +358,30 @@ class ExpStacker:
         self._out = np.zeros((self.height, self.width, self.bins), dtype=np.float32)
         self._flat = self._out.reshape(-1)
         self._written: np.ndarray | None = None
-        self._kstate = None  # numba path state (touched pixels of the previous call)
+        self._kstate = None  # numba rebuild path state (touched pixels of the previous call)
+        self._ring: np.ndarray | None = None  # incremental path: codes pix * 2 + ON
+        self._count = 0  # events in the ring's window
+        self._iend = 0  # internal stream position after the ring's newest event
+        self._end: int | None = None  # the caller's position of that event (None: not a stream)
+        self.rebuilds = 0  # incremental calls that had to rebuild (the window did not continue)
 
     @property
     def shape(self) -> tuple[int, int, int]:
         return self._out.shape
 
-    def __call__(self, events: np.ndarray) -> np.ndarray:
+    def restart(self) -> None:
+        """Forget the stream position: the next call rebuilds (a new stream whose positions
+        start again, e.g. after a reset of the event buffer)."""
+        self._end = None
+
+    def __call__(self, events: np.ndarray, end: int | None = None) -> np.ndarray:
         what = "ExpStacker"
         _check_events(events, what)
         kernels = _kernels()
-        if kernels is not None:
+        if kernels is not None and self.mode == "sum" and self.n < 2**24:
+            self._ring_call(kernels, events, end, what)
+        elif kernels is not None:
+            self._drop_ring()
             from .stack_kernels import KernelStacker
 
             if self._written is not None:  # switched from the numpy path: clear its entries
@@ -368,6 +394,7 @@ class ExpStacker:
                              self._flat, clear_previous=True)
         else:
             idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins, self.mode, what)
+            self._drop_ring()
             if self._kstate is not None and self._kstate.m:
                 self._out.fill(0.0)
                 self._kstate = None
@@ -378,6 +405,82 @@ class ExpStacker:
         view = self._out.view()
         view.flags.writeable = False
         return view
+
+    def _drop_ring(self) -> None:
+        """Leave the incremental path: clear what the ring's window wrote."""
+        if self._ring is not None and self._count:
+            self._out.fill(0.0)
+        self._ring, self._count, self._end = None, 0, None
+
+    def _continues(self, ev: np.ndarray, end: int, k: int) -> bool:
+        """Whether ``ev`` (the new window, ending at ``end``) continues the ring's window."""
+        if self._end is None or k < 0 or ev.shape[0] != min(self.n, self._count + k):
+            return False
+        if k >= ev.shape[0] or self._count == 0:
+            return True  # nothing of the old window is left in the new one
+        e = ev[ev.shape[0] - 1 - k]  # must be the newest event of the old window
+        code = (int(e["y"]) * self.width + int(e["x"])) * 2 + (1 if e["polarity"] else 0)
+        return int(self._ring[(self._iend - 1) % self.n]) == code
+
+    def _ring_call(self, kernels, events: np.ndarray, end: int | None, what: str) -> None:
+        if self._kstate is not None or self._written is not None:  # switched from a rebuild path
+            self._out.fill(0.0)
+            self._kstate, self._written = None, None
+        if self._ring is None:
+            dt = np.uint32 if self.width * self.height < 2**31 else np.int64
+            self._ring = np.zeros(self.n, dtype=dt)
+            self._count, self._iend, self._end = 0, 0, None
+        ev = events[-self.n:] if events.shape[0] > self.n else events
+        pixel_index(ev[:0], self.width, self.height, what)  # field dtype checks
+        count_new = ev.shape[0]
+        k = None
+        if end is not None:
+            end = int(end)
+            if end < count_new:
+                raise RepresentationError(
+                    f"{what}: end={end} is before the start of the {count_new} events given")
+            if self._end is not None and self._continues(ev, end, end - self._end):
+                k = end - self._end
+            elif self._end is not None:
+                self.rebuilds += 1
+        if k is None:  # rebuild: every old event leaves (k >= count_new), all given ones enter
+            k = max(count_new, 1)
+        m = min(k, count_new)
+        so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
+        sn = np.asarray(stack_sizes(self.n, self.bins, count_new), np.int64)
+        leave, enter = _ring_runs(so, sn, k, self._count, m)
+        new = ev[count_new - m:]
+        bad = kernels["ring_update"](new["x"], new["y"], new["polarity"], self.width,
+                                     self.height, self._ring, self._iend, k, leave, enter,
+                                     self.bins, self._flat)
+        if bad >= 0:
+            pixel_index(ev, self.width, self.height, what)  # raises, naming the event
+        self._iend += k
+        self._count = count_new
+        self._end = end
+
+
+def _ring_runs(so: np.ndarray, sn: np.ndarray, k: int, count_old: int, m: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of ``ring_update``: ``k`` events arrive, the old window of ``count_old`` events
+    had sizes ``so``, the new one has ``sn`` and takes the newest ``m`` new events.
+
+    An old event of newest-first rank ``r`` is in channels ``c`` with ``so[c] > r`` before and
+    ``sn[c] > r + k`` after: it leaves ``co..cn-1`` with ``co = #(so <= r)``,
+    ``cn = #(sn <= r + k)``, which are constant between the breakpoints ``so[c]`` and
+    ``sn[c] - k``; only runs with ``co < cn`` are kept. A new event of rank ``r`` enters
+    ``c..B-1`` with ``c = #(sn <= r)``.
+    """
+    cuts = np.unique(np.clip(np.concatenate([[0, count_old], so, sn - k]), 0, count_old))
+    r0, r1 = cuts[:-1], cuts[1:]
+    co = np.searchsorted(so, r0, side="right")
+    cn = np.searchsorted(sn, r0 + k, side="right")
+    keep = co < cn
+    leave = np.stack([r0[keep], r1[keep], co[keep], cn[keep]], axis=1).astype(np.int64)
+    cuts = np.unique(np.clip(np.concatenate([[0, m], sn]), 0, m))
+    r0, r1 = cuts[:-1], cuts[1:]
+    enter = np.stack([r0, r1, np.searchsorted(sn, r0, side="right")], axis=1).astype(np.int64)
+    return np.ascontiguousarray(leave), np.ascontiguousarray(enter)
 
 
 def exp_stack_torch(events: np.ndarray, width: int, height: int, n: int = 300_000,

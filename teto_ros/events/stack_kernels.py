@@ -168,8 +168,104 @@ def _build():
                 scratch[p, j] = 0
             out[p] = acc * k
 
+    prefetchw = _prefetch_intrinsic()
+    ahead = 24  # events between a line's prefetch and its update (16-64 measured alike)
+
+    @njit(cache=True, nogil=True)
+    def ring_update(x, y, pol, width, height, ring, old_end, k, leave, enter, bins, out):
+        """Move a sum-mode stack (flat ``out``) from one window of a stream to a later one.
+
+        The old window's events end at stream position ``old_end`` (their codes
+        ``pix * 2 + ON`` in ``ring``, stream index ``i`` at slot ``i % len(ring)``); the new
+        window ends ``k`` events later and ``x, y, pol`` are its newest ``m`` events (oldest
+        first), those that enter it. ``leave`` rows ``(r0, r1, co, cn)``: the old events of
+        newest-first rank ``r0 <= r < r1`` leave channels ``co..cn-1``; ``enter`` rows
+        ``(r0, r1, c)`` (covering ranks ``0..m-1`` in order): the new events of those ranks
+        enter channels ``c..bins-1`` (see ``stack._ring_runs``). Returns -1, or the index of the
+        first new event outside the sensor (then nothing was changed).
+
+        The updates are scattered over the 37 MB output (1280x720x10): each pixel's lines are
+        prefetched ``ahead`` events early, which overlaps the memory waits (about 1.5-2x
+        faster, docs/benchmarks.md); runs of equal channels keep the per-event work small.
+        """
+        cap = ring.shape[0]
+        m = x.shape[0]
+        for i in range(m):
+            if x[i] >= width or y[i] >= height:
+                return i
+        one = np.float32(1.0)
+        for q in range(leave.shape[0]):
+            r0, r1, co, cn = leave[q, 0], leave[q, 1], leave[q, 2], leave[q, 3]
+            s = (old_end - 1 - r0) % cap  # slots run down from s (wrapping below 0)
+            left = r1 - r0
+            while left > 0:
+                piece = min(left, s + 1)
+                for j in range(s, s - piece, -1):
+                    if j >= ahead:
+                        pb = (np.int64(ring[j - ahead]) >> 1) * bins
+                        prefetchw(out, pb + co)
+                        prefetchw(out, pb + cn - 1)
+                    code = np.int64(ring[j])
+                    base = (code >> 1) * bins
+                    v = np.float32((code & 1) * 2 - 1)
+                    if cn - co == 1:
+                        out[base + co] -= v
+                    else:
+                        for c in range(co, cn):
+                            out[base + c] -= v
+                left -= piece
+                s = cap - 1
+        s = (old_end + k - 1) % cap  # slot of the newest new event
+        for q in range(enter.shape[0]):
+            r0, r1, c = enter[q, 0], enter[q, 1], enter[q, 2]
+            for r in range(r0, r1):
+                i = m - 1 - r
+                if i >= ahead:
+                    pb = (np.int64(y[i - ahead]) * width + np.int64(x[i - ahead])) * bins
+                    prefetchw(out, pb + c)
+                    prefetchw(out, pb + bins - 1)
+                pix = np.int64(y[i]) * width + np.int64(x[i])
+                on = 1 if pol[i] else 0
+                ring[s] = pix * 2 + on
+                base = pix * bins
+                v = one if on else -one
+                if c == bins - 1:
+                    out[base + c] += v
+                else:
+                    for j in range(c, bins):
+                        out[base + j] += v
+                s = s - 1 if s > 0 else cap - 1
+        return -1
+
     return {"sum": stack_sum, "latest": stack_latest, "clear": clear, "channel_planes": channel_planes,
-            "channel_counts": channel_counts, "lut_image": lut_image}
+            "channel_counts": channel_counts, "lut_image": lut_image,
+            "ring_update": ring_update}
+
+
+def _prefetch_intrinsic():
+    """``prefetchw(array, index)``: a numba intrinsic emitting LLVM's ``llvm.prefetch`` (write,
+    high locality) for ``array[index]``; no bounds check (a prefetch never faults)."""
+    from llvmlite import ir
+    from numba.core import cgutils, types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def prefetchw(typingctx, arr, idx):
+        def codegen(context, builder, signature, args):
+            aryty = signature.args[0]
+            ary = context.make_array(aryty)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
+                                           wraparound=False)
+            i8p = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+            builder.call(fn, [builder.bitcast(ptr, i8p), i32(1), i32(3), i32(1)])
+            return context.get_dummy_value()
+
+        return types.void(arr, idx), codegen
+
+    return prefetchw
 
 
 _KERNELS = LazyKernels(_build)

@@ -139,6 +139,7 @@ class _Work:
     width: int
     height: int
     config: PipelineConfig
+    end: int = 0  # stream position after the window's newest event (incremental stacking)
 
 
 class TrackingPipeline:
@@ -509,7 +510,7 @@ class TrackingPipeline:
             t = tick.t_sensor_ns
             return _Work(tick=tick, window=self.buffer.window_before(t, need, copy=True),
                          generation=self._generation, n_held=min(c.n_events, self.buffer.index_of_time(t)),
-                         width=self.width, height=self.height, config=c)
+                         width=self.width, height=self.height, config=c, end=self.buffer.position(t))
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
@@ -615,14 +616,18 @@ class TrackingPipeline:
         if events_only:
             stack = None
         else:
-            # one reusable stacker per geometry: it clears only what it wrote last time; its output
-            # is valid until the next output is computed (estimators do not keep the stack)
-            key = (w, h, c.n_events, c.bins, c.stack_mode)
-            if self._stacker is None or self._stacker[0] != key:
+            # one reusable stacker per geometry: with the stream position it applies only the
+            # events that entered or left each stack since the last output; its output is valid
+            # until the next output is computed (estimators do not keep the stack)
+            key = (w, h, c.n_events, c.bins, c.stack_mode, work.generation)  # a new stream: rebuild
+            if self._stacker is None or self._stacker[0][:-1] != key[:-1]:
                 from teto_ros.events.stack import ExpStacker
 
                 self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode))
-            stack = self._stacker[1](stack_events)
+            elif self._stacker[0] != key:
+                self._stacker[1].restart()
+                self._stacker = (key, self._stacker[1])
+            stack = self._stacker[1](stack_events, end=work.end)
         timing["stack"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         tick = work.tick.t_sensor_ns

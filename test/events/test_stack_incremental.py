@@ -1,0 +1,168 @@
+"""Incremental ExpStacker (``end=`` positions): every output equals the full rebuild, bit for bit.
+
+Values are integer sums of +-1 with ``|value| <= n < 2**24`` (exact in float32), so the
+tests ask for exact equality, not a tolerance.
+"""
+
+import numpy as np
+import pytest
+
+from teto_ros.events import stack_kernels
+from teto_ros.events.buffer import EventBuffer
+from teto_ros.events.stack import ExpStacker, RepresentationError, exp_stack
+from teto_ros.events.types import make_events
+
+pytestmark = pytest.mark.skipif(
+    stack_kernels.load() is None, reason=f"numba kernels unavailable: {stack_kernels.error()}"
+)
+
+
+def _stream(rng, count, w, h, p_on=0.5):
+    t = np.sort(rng.integers(0, 10**9, count))
+    pol = (rng.random(count) < p_on).astype(np.uint8)
+    return make_events(rng.integers(0, w, count), rng.integers(0, h, count), pol, t)
+
+
+def _numpy_rebuild(monkeypatch, ev, w, h, n, bins):
+    monkeypatch.setenv("TETO_STACK_BACKEND", "numpy")
+    try:
+        return exp_stack(ev, w, h, n=n, bins=bins)
+    finally:
+        monkeypatch.delenv("TETO_STACK_BACKEND")
+
+
+@pytest.mark.parametrize(
+    "n,bins,w,h",
+    [
+        (1000, 5, 13, 7),  # small sensor: many events per pixel, sums far from +-1
+        (300, 10, 40, 30),  # n < 2**(B-1): the newest stacks hold no event at all
+        (4096, 10, 64, 48),
+        (1, 1, 3, 2),
+    ],
+)
+def test_random_steps_equal_rebuild(monkeypatch, n, bins, w, h):
+    """Steps of every size (0, 1, < the smallest stack, > n), through the growth phase (fewer
+    than n events) and many ring rollovers, against the numpy rebuild of the same window."""
+    rng = np.random.default_rng(n + bins)
+    ev = _stream(rng, 40 * n + 500, w, h, p_on=0.7)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    end = 0
+    steps = [0, 1, 2, 3] + list(rng.integers(0, max(2, n // 8), 30)) + [n - 1, n, n + 1, 3 * n]
+    steps += list(rng.integers(0, 2 * n + 2, 30))
+    for k in steps:
+        end = min(ev.shape[0], end + int(k))
+        win = ev[max(0, end - n) : end]
+        got = st(win, end=end)
+        np.testing.assert_array_equal(got, _numpy_rebuild(monkeypatch, win, w, h, n, bins))
+    assert st.rebuilds == 0
+    assert end > 10 * n  # the ring rolled over many times
+
+
+def test_polarity_and_cancellation():
+    """ON/OFF pairs at one pixel cancel to +0.0 (never -0.0) in every channel, as in the
+    rebuild; hand-computed values for n = 8, B = 3 (sizes 2, 4, 8)."""
+    n, bins = 8, 3
+    pol = [1, 0] * 6  # ON at even times, OFF at odd times
+    ev = make_events([0] * 12, [0] * 12, pol, np.arange(12))
+    st = ExpStacker(1, 1, n=n, bins=bins)
+    for end in range(1, 13):
+        win = ev[max(0, end - n) : end]
+        got = st(win, end=end)
+        np.testing.assert_array_equal(got, exp_stack(win, 1, 1, n=n, bins=bins))
+        assert not np.signbit(got[got == 0]).any()
+        # alternating ON/OFF, the newest ON when end is odd: a stack of s events sums to 1 when
+        # s is odd (one unpaired ON), else 0
+        want = [float(min(end, s) % 2) for s in (2, 4, 8)]
+        assert got[0, 0].tolist() == want, end
+
+
+def test_event_buffer_positions_with_wrapped_reads(monkeypatch):
+    """Windows read from a small EventBuffer (its ring wraps, some reads are copies) with
+    ``end=buf.position(t)``, at 30 Hz-like output times, equal the rebuild."""
+    rng = np.random.default_rng(5)
+    w, h, n, bins = 50, 40, 2000, 10
+    ev = _stream(rng, 60_000, w, h)
+    buf = EventBuffer(capacity=2600)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    pos = 0
+    t_out = np.linspace(ev["t"][0], ev["t"][-1], 120)[1:]
+    for t in t_out:
+        hi = int(np.searchsorted(ev["t"], t, side="right")) + int(rng.integers(0, 50))
+        buf.append(ev[pos:hi])  # events after t arrive before the output is computed
+        pos = max(pos, hi)
+        win = buf.window_before(int(t), n)
+        got = st(win, end=buf.position(int(t)))
+        np.testing.assert_array_equal(got, _numpy_rebuild(monkeypatch, win, w, h, n, bins))
+    assert buf.wrap_copies > 0
+    assert st.rebuilds == 0
+
+
+def test_window_that_does_not_continue_is_rebuilt(monkeypatch):
+    rng = np.random.default_rng(9)
+    w, h, n, bins = 20, 10, 500, 6
+    ev = _stream(rng, 5000, w, h)
+    other = _stream(rng, 5000, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    cases = [
+        (ev[1000:1500], 1500),
+        (other[1100:1600], 1600),  # positions continue but the events are another stream's
+        (ev[:300], 300),  # positions go back (a restart)
+        (ev[:400], 400),  # continues
+        (ev[100:400], 500),  # a count that does not match the positions
+        (ev[2000:2500], 2500),
+        (ev[2000:2500], None),  # no position: rebuilt
+        (ev[2100:2600], 2600),  # no previous position: rebuilt
+        (ev[2200:2700], 2700),
+    ]
+    for win, end in cases:
+        np.testing.assert_array_equal(
+            st(win, end=end), _numpy_rebuild(monkeypatch, win, w, h, n, bins)
+        )
+    assert st.rebuilds == 3
+
+
+def test_bad_event_leaves_the_stacker_unchanged(monkeypatch):
+    rng = np.random.default_rng(2)
+    w, h, n, bins = 16, 8, 256, 4
+    ev = _stream(rng, 2000, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    st(ev[:600], end=600)
+    bad = ev[:700].copy()
+    bad["x"][650] = w  # outside the sensor
+    with pytest.raises(RepresentationError, match=r"x=16.*outside the 16x8 sensor"):
+        st(bad[700 - n :], end=700)
+    np.testing.assert_array_equal(
+        st(ev[:700][-n:], end=700), _numpy_rebuild(monkeypatch, ev[700 - n : 700], w, h, n, bins)
+    )
+    with pytest.raises(RepresentationError, match="end=10 is before"):
+        st(ev[700 - n : 700], end=10)
+
+
+def test_switching_backends_keeps_values(monkeypatch):
+    """Incremental, then the numpy path, then incremental again: every output is right."""
+    rng = np.random.default_rng(4)
+    w, h, n, bins = 30, 20, 1024, 8
+    ev = _stream(rng, 8000, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    for i, end in enumerate(range(1500, 8000, 700)):
+        win = ev[end - n : end]
+        ref = _numpy_rebuild(monkeypatch, win, w, h, n, bins)
+        if i % 3 == 1:
+            monkeypatch.setenv("TETO_STACK_BACKEND", "numpy")
+        got = st(win, end=end)
+        monkeypatch.delenv("TETO_STACK_BACKEND", raising=False)
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_restart_rebuilds_a_new_stream(monkeypatch):
+    """After restart() a window whose positions happen to continue the old ones is rebuilt."""
+    rng = np.random.default_rng(6)
+    w, h, n, bins = 12, 9, 400, 5
+    ev = _stream(rng, 3000, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    st(ev[:1000][-n:], end=1000)
+    st.restart()
+    other = _stream(rng, 3000, w, h)
+    win = other[1100 - n : 1100]
+    np.testing.assert_array_equal(st(win, end=1100), _numpy_rebuild(monkeypatch, win, w, h, n, bins))
+    assert st.rebuilds == 0  # a restart is not a failed continuation
