@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from teto_ros.bench import host_info
+from teto_ros.bench import host_info, parse_sizes
 from teto_ros.bench.io import _log, _pin_one_core, _stats, synthetic_stream
 
 LIMIT_MS = 5.0  # foundation issue: the 10-bin stack within 5 ms per output
@@ -109,7 +109,7 @@ def run(args) -> dict:
 
     t_start = time.perf_counter()
     pin = _pin_one_core()
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    w, h = parse_sizes(args.size, what="--size")[0]
     rates = [float(r) for r in args.rates.split(",") if r.strip()]
     report: dict = {
         "target": "stack",
