@@ -164,5 +164,7 @@ def test_restart_rebuilds_a_new_stream(monkeypatch):
     st.restart()
     other = _stream(rng, 3000, w, h)
     win = other[1100 - n : 1100]
-    np.testing.assert_array_equal(st(win, end=1100), _numpy_rebuild(monkeypatch, win, w, h, n, bins))
+    np.testing.assert_array_equal(
+        st(win, end=1100), _numpy_rebuild(monkeypatch, win, w, h, n, bins)
+    )
     assert st.rebuilds == 0  # a restart is not a failed continuation
