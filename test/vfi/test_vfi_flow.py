@@ -64,3 +64,20 @@ def test_motion_masks_are_the_two_scale_mask(occlusion_sim):
     np.testing.assert_array_equal(m[0], ref)
     moving = occlusion_sim.gt.moving_mask(tg[0])
     assert m[0][moving].mean() > 0.3 and m[0][~moving].mean() < 0.1  # where the disc is
+
+
+@pytest.mark.parametrize("opts", [{}, {"max_proc_width": 80}])  # native / downscaled images
+def test_shared_images_equal_stepping_each_direction(translating_sim, monkeypatch, opts):
+    """The classical path builds each event image once for both directions; stepping the
+    estimator on the forward and on the reversed stream gives the same flows (only events
+    tied at a window's edge and the rounding of the resampling differ)."""
+    import teto_ros.vfi.flow as F
+
+    iv = interval_of(translating_sim, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    fast = F.event_flows(iv, tg, return_full=True, **opts)
+    monkeypatch.setattr(F, "_shares_images", lambda est: False)
+    slow = F.event_flows(iv, tg, return_full=True, **opts)
+    for a, b in zip(fast, slow):
+        assert a.shape == b.shape and a.dtype == np.float32
+        assert np.abs(a - b).mean() < 0.02 and np.abs(a - b).max() < 0.5

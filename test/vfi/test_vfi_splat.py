@@ -136,21 +136,98 @@ def test_event_activity_sides():
     assert after[0, 7, 7] and not after[0, 2, 2]
 
 
+def _kernel_case(seed: int, h: int, w: int):
+    """Random frames and (before, after, keep) masks for the kernel-vs-reference tests."""
+    if load() is None:
+        pytest.skip("numba kernels unavailable")
+    rng = np.random.default_rng(seed)
+    i0 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    i1 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    masks = tuple(rng.uniform(size=(h, w)) < p for p in (0.6, 0.6, 0.2))
+    return rng, i0, i1, masks
+
+
 def test_compose_kernel_equals_numpy_reference():
     from teto_ros.vfi.splat_kernels import compose, compose_numpy
 
-    if load() is None:
-        pytest.skip("numba kernels unavailable")
-    rng = np.random.default_rng(3)
-    h, w = 23, 31
-    i0 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
-    i1 = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    rng, i0, i1, (before, after, keep) = _kernel_case(3, 23, 31)
+    h, w = i0.shape[:2]
     acc = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
     wsum = rng.uniform(0, 1, (h, w)).astype(np.float32)
     wsum[rng.uniform(size=(h, w)) < 0.2] = 0.0  # holes
     acc *= wsum[..., None]
-    before, after, keep = (rng.uniform(size=(h, w)) < p for p in (0.5, 0.5, 0.2))
     args = (acc, wsum, i0, i1, 0.3, before, after, keep, 0.2, 4.0, 1e-8)
     a, b = compose(*args), compose_numpy(*args)
     assert np.abs(a.astype(int) - b.astype(int)).max() <= 1  # float32 rounding at .5
     assert (a != b).mean() < 0.01
+
+
+def test_importance_kernel_equals_numpy_reference():
+    from teto_ros.vfi.splat_kernels import importance, importance_numpy
+
+    if load() is None:
+        pytest.skip("numba kernels unavailable")
+    rng = np.random.default_rng(4)
+    h, w = 29, 41
+    a = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    b = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    fab = rng.normal(0, 4, (h, w, 2)).astype(np.float32)  # some leave the image: border
+    fba = rng.normal(0, 4, (h, w, 2)).astype(np.float32)
+    fab[2, 3] = np.nan
+    k = importance(a, b, fab, fba, 20.0, 1.0, -12.0)
+    r = importance_numpy(a, b, fab, fba, 20.0, 1.0, -12.0)
+    np.testing.assert_allclose(k, r, rtol=1e-4, atol=1e-9)
+    assert k[2, 3] == pytest.approx(np.exp(-12.0))
+    # by hand: zero flows, equal frames -> photometric and flow errors 0 -> weight 1
+    z = np.zeros((h, w, 2), np.float32)
+    np.testing.assert_array_equal(importance(a, a, z, z, 20.0, 1.0, -12.0), 1.0)
+    # a uniform 10-level difference: Z = -20 * 10 / 255
+    one = importance(a, a + 10.0, z, z, 20.0, 1.0, -12.0)
+    np.testing.assert_allclose(one, np.exp(-20.0 * 10.0 / 255.0), rtol=1e-5)
+
+
+def test_fused_frame_kernel_equals_numpy_reference():
+    from teto_ros.vfi.splat_kernels import splat_frame, splat_frame_numpy
+
+    rng, i0, i1, (before, after, keep) = _kernel_case(5, 31, 37)
+    h, w = i0.shape[:2]
+    f0 = rng.normal(0, 3, (h, w, 2)).astype(np.float32)
+    f1 = rng.normal(0, 3, (h, w, 2)).astype(np.float32)
+    w0, w1 = (rng.uniform(0, 1, (h, w)).astype(np.float32) for _ in range(2))
+    for masks in ((before, after, keep), (None, None, None)):
+        args = (i0, i1, 0.3, f0, f1, w0, w1, *masks, 0.2, 4.0, 1e-8)
+        a, b = splat_frame(*args), splat_frame_numpy(*args)
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1  # float32 rounding at .5
+        assert (a != b).mean() < 0.01
+    # a pixel with no event before t does not move: with all gates closed, tau 0 and the
+    # check off everywhere (keep), the frame is frame 0 itself
+    shut = np.zeros((h, w), bool)
+    out = splat_frame(i0, i1, 0.0, f0, f1, w0, w1, shut, shut, ~shut, 0.0, 0.0, 1e-8)
+    np.testing.assert_array_equal(out, np.clip(np.floor(i0 + 0.5), 0, 255).astype(np.uint8))
+
+
+def test_event_activity_equals_per_target_counting():
+    """First / last event times spread over the disc equal counting the events on each side
+    of every target and dilating (the definition)."""
+    import cv2
+
+    from teto_ros.events.types import EVENT_DTYPE
+
+    rng = np.random.default_rng(6)
+    h, w, n = 30, 40, 400
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["x"], ev["y"] = rng.integers(0, w, n), rng.integers(0, h, n)
+    ev["t"] = np.sort(rng.integers(1000, 2000, n))
+    f = np.zeros((h, w), np.uint8)
+    iv = Interval(f, f, 1000, 2000, ev, w, h)
+    tk = np.array([1000, 1250, 1500, 1999])
+    for radius in (0, 2):
+        before, after = event_activity(iv, tk, radius=radius)
+        ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        for k, t in enumerate(tk):
+            b = np.zeros((h, w), np.uint8)
+            a = np.zeros((h, w), np.uint8)
+            b[ev["y"][ev["t"] <= t], ev["x"][ev["t"] <= t]] = 1
+            a[ev["y"][ev["t"] > t], ev["x"][ev["t"] > t]] = 1
+            np.testing.assert_array_equal(before[k], cv2.dilate(b, ker) > 0)
+            np.testing.assert_array_equal(after[k], cv2.dilate(a, ker) > 0)

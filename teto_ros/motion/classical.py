@@ -383,6 +383,36 @@ class ClassicalEstimator(Estimator):
         # scale at the processing resolution (4x fewer values than after the resize)
         return cv2.resize(flow_p * self._scale, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
+    # ------------------------------------------------------------------ building blocks
+    # the parts of a fixed-count step (window="bins", fixed bins: no time correction), for a
+    # caller that steps one sequence of images in both directions (vfi.flow)
+    def bins_image(self, events: np.ndarray, stack_spec) -> np.ndarray:
+        """The processing-resolution uint8 image :meth:`step` makes of ``events`` with
+        ``stack=None`` and ``stack_spec=(n, bins, mode)`` (window "bins", fixed bins only)."""
+        self._require_reset()
+        if self.window != "bins" or self.auto_bins:
+            raise BackendOptionError("classical.bins_image: needs window='bins' and fixed bins")
+        n, nbins, mode = int(stack_spec[0]), int(stack_spec[1]), str(stack_spec[2])
+        return self._planes.image(events, n, nbins, mode, self.bins, self.proc_size,
+                                  self.blur_sigma)
+
+    def image_flow(self, prev_img: np.ndarray, img: np.ndarray) -> np.ndarray:
+        """The DIS flow (processing pixels) from ``prev_img`` to ``img``, as :meth:`step`."""
+        self._require_reset()
+        return self._dis.calc(prev_img, img, None)
+
+    def upsample(self, flow_p: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """A processing-resolution flow at the sensor resolution, in sensor pixels (written
+        into ``out``, an (H, W, 2) float32 array, when given)."""
+        self._require_reset()
+        if out is None:
+            return self._upsample(flow_p)
+        if self.proc_size == (self.width, self.height):
+            out[...] = flow_p
+            return out
+        return cv2.resize(flow_p * self._scale, (self.width, self.height), dst=out,
+                          interpolation=cv2.INTER_LINEAR)
+
     # ------------------------------------------------------------------ step
     # step(None, t, events=..., stack_spec=(n, bins, mode)) builds the same image from the events
     # without the full stack (TrackingPipeline uses it: a 10-channel stack of N events is most of

@@ -88,6 +88,30 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
     return est
 
 
+def _windows(events: np.ndarray, step_ns: np.ndarray, window: int) -> list[tuple[int, int]]:
+    """``(lo, hi)``: the ``window`` events centred on each step time (half before, half
+    after), clipped by the ends of ``events``."""
+    n_ev = events.shape[0]
+    centres = np.searchsorted(events["t"], step_ns, side="right")
+    half = window // 2
+    out = []
+    for c in centres.tolist():
+        hi = min(n_ev, max(c + half, min(window, n_ev)))
+        out.append((max(0, hi - window), hi))
+    return out
+
+
+def _effective_times(events: np.ndarray, spans: list[tuple[int, int]], step_ns) -> np.ndarray:
+    """The time of each window's middle event, never before the previous one's."""
+    eff: list[float] = []
+    for (lo, hi), t_ns in zip(spans, np.asarray(step_ns).tolist()):
+        if hi <= lo:
+            raise VfiError(f"event flow: no events around {t_ns} ns to measure motion from")
+        te = float(events["t"][lo + (hi - lo) // 2])
+        eff.append(max(te, eff[-1] + 1.0) if eff else te)
+    return np.asarray(eff)
+
+
 def _step_flows(
     est, events: np.ndarray, step_ns: np.ndarray, window: int, width: int, height: int
 ) -> list[np.ndarray]:
@@ -102,18 +126,12 @@ def _step_flows(
     """
     from teto_ros.events.stack import exp_stack
 
-    t = events["t"]
-    n_ev = events.shape[0]
-    centres = np.searchsorted(t, step_ns, side="right")
-    half = window // 2
-    flows, eff = [], []
-    for t_ns, c in zip(step_ns.tolist(), centres.tolist()):
-        hi = min(n_ev, max(c + half, min(window, n_ev)))
-        lo = max(0, hi - window)
+    spans = _windows(events, step_ns, window)
+    eff = _effective_times(events, spans, step_ns)
+    spec = (4 * window, _STACK_BINS, "sum")
+    flows = []
+    for t_ns, (lo, hi) in zip(step_ns.tolist(), spans):
         ev = events[lo:hi]
-        if ev.shape[0] == 0:
-            raise VfiError(f"event flow: no events around {t_ns} ns to measure motion from")
-        spec = (4 * window, _STACK_BINS, "sum")
         if getattr(est, "events_only", False):
             res = est.step(None, int(t_ns), events=ev, stack_spec=spec)
         else:
@@ -124,10 +142,43 @@ def _step_flows(
                 f"event flow: backend {est.name!r} gives no accumulated flow (flow_ref)"
             )
         flows.append(np.asarray(res.flow_ref, np.float32))
-        # effective time: the middle event of the window; never before the previous one
-        te = float(ev["t"][ev.shape[0] // 2])
-        eff.append(max(te, eff[-1] + 1.0) if eff else te)
-    return _resample(flows, np.asarray(eff), step_ns.astype(np.float64))
+    return _resample(flows, eff, step_ns.astype(np.float64))
+
+
+def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1):
+    """Both trajectories of the classical backend from one sequence of event images.
+
+    The image at a step time is made of the ``window`` events centred on it, the same events
+    whichever way the stream is played (its absolute polarity sums do not change with the
+    flipped polarity of the reversed stream), so each image is made once and used by both
+    directions: forward, the DIS flow from each image to the next; backward, from each image
+    to the previous one; each composed from its reference at processing resolution, as
+    :meth:`~teto_ros.motion.classical.ClassicalEstimator.step` does, resampled at the step
+    times there (:func:`_resample`, linear, so it commutes with the upsampling), and only the
+    flows that are used are upsampled.
+
+    Returns:
+        ``(fwd, bwd)``: lists of processing-resolution (h, w, 2) flows at the step times
+        (processing pixels), ``fwd[i]`` from the first step time, ``bwd[i]`` from the last.
+    """
+    from teto_ros.motion.base import accumulate_flow
+
+    spans = _windows(events, step_ns, window)
+    eff = _effective_times(events, spans, step_ns)
+    spec = (4 * window, _STACK_BINS, "sum")
+    imgs = [est_f.bins_image(events[lo:hi], spec) for lo, hi in spans]
+    zero = np.zeros(imgs[0].shape + (2,), np.float32)
+    fwd = [zero]
+    for a, b in zip(imgs[:-1], imgs[1:]):
+        fwd.append(accumulate_flow(fwd[-1], est_f.image_flow(a, b)))
+    bwd = [zero]
+    for a, b in zip(imgs[:0:-1], imgs[-2::-1]):
+        bwd.append(accumulate_flow(bwd[-1], est_b.image_flow(a, b)))
+    at = step_ns.astype(np.float64)
+    fwd = _resample(fwd, eff, at)
+    mirror = float(t0 + t1)
+    bwd = _resample(bwd, mirror - eff[::-1], mirror - at[::-1])[::-1]
+    return fwd, bwd
 
 
 def _resample(flows: list[np.ndarray], eff: np.ndarray, at: np.ndarray) -> list[np.ndarray]:
@@ -193,16 +244,44 @@ def event_flows(
         return (z, z.copy(), zf, zf.copy()) if return_full else (z, z.copy())
     allev = interval.all_events()
     steps = np.concatenate([[t0], t, [t1]]).astype(np.int64)
-    fwd = _step_flows(_make_estimator(backend, w, h, opts), allev, steps, window, w, h)
-    rev = reverse_events(allev, t0, t1)
-    bsteps = (t0 + t1) - steps[::-1]
-    bwd = _step_flows(_make_estimator(backend, w, h, opts), rev, bsteps, window, w, h)[::-1]
+    est_f = _make_estimator(backend, w, h, opts)
     k = t.size
-    flow_0t = np.stack(fwd[1 : k + 1]) if k else np.zeros((0, h, w, 2), np.float32)
-    flow_1t = np.stack(bwd[1 : k + 1]) if k else np.zeros((0, h, w, 2), np.float32)
+    if _shares_images(est_f):
+        est_b = _make_estimator(backend, w, h, opts)
+        fwd, bwd = _shared_image_flows(est_f, est_b, allev, steps, window, t0, t1)
+        up = est_f.upsample
+    else:
+        fwd = _step_flows(est_f, allev, steps, window, w, h)
+        rev = reverse_events(allev, t0, t1)
+        bsteps = (t0 + t1) - steps[::-1]
+        bwd = _step_flows(_make_estimator(backend, w, h, opts), rev, bsteps, window, w, h)[::-1]
+        up = _copy_into
+    flow_0t = np.empty((k, h, w, 2), np.float32)
+    flow_1t = np.empty((k, h, w, 2), np.float32)
+    for i in range(k):
+        up(fwd[i + 1], out=flow_0t[i])
+        up(bwd[i + 1], out=flow_1t[i])
     if return_full:
-        return flow_0t, flow_1t, fwd[-1], bwd[0]
+        return flow_0t, flow_1t, up(fwd[-1]), up(bwd[0])
     return flow_0t, flow_1t
+
+
+def _copy_into(flow: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    if out is None:
+        return np.asarray(flow, np.float32)
+    out[...] = flow
+    return out
+
+
+def _shares_images(est) -> bool:
+    """Whether ``est`` is the classical backend with fixed-count images and fixed bins (the
+    case :func:`_shared_image_flows` computes from one image sequence)."""
+    return (
+        getattr(est, "name", None) == "classical"
+        and getattr(est, "window", None) == "bins"
+        and not getattr(est, "auto_bins", True)
+        and hasattr(est, "bins_image")
+    )
 
 
 def motion_masks(

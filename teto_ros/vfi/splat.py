@@ -45,7 +45,7 @@ from teto_ros.vfi.base import (
     register_interpolator,
 )
 from teto_ros.vfi.flow import event_flows, motion_masks
-from teto_ros.vfi.splat_kernels import compose, forward_splat
+from teto_ros.vfi.splat_kernels import forward_splat, importance, splat_frame
 
 __all__ = [
     "SplatInterpolator",
@@ -54,7 +54,6 @@ __all__ = [
     "NearestInterpolator",
     "splat_compose",
     "importance_weights",
-    "backward_warp",
     "event_activity",
 ]
 
@@ -80,23 +79,6 @@ def _to_frame(img: np.ndarray, like: np.ndarray) -> np.ndarray:
     return out[:, :, 0] if like.ndim == 2 else out
 
 
-def backward_warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """``image`` sampled at ``p + flow(p)`` (bilinear, border replicated).
-
-    Args:
-        image: (H, W, C) or (H, W) float32.
-        flow: (H, W, 2) float32.
-
-    Returns:
-        The warped image, same shape as ``image``.
-    """
-    h, w = flow.shape[:2]
-    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-    mx, my = gx + flow[..., 0], gy + flow[..., 1]
-    out = cv2.remap(image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(image.shape)
-
-
 def importance_weights(
     i0: np.ndarray,
     i1: np.ndarray,
@@ -105,7 +87,8 @@ def importance_weights(
     alpha: float = ALPHA,
     beta: float = BETA,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Softmax-splatting weights ``exp(Z)`` of the pixels of both frames.
+    """Softmax-splatting weights ``exp(Z)`` of the pixels of both frames
+    (:func:`~teto_ros.vfi.splat_kernels.importance`).
 
     Args:
         i0: frame 0, (H, W, C) float32 on [0, 255].
@@ -118,13 +101,10 @@ def importance_weights(
     Returns:
         ``(w0, w1)``, (H, W) float32 in ``[exp(Z_MIN), 1]``.
     """
-    out = []
-    for a, b, fab, fba in ((i0, i1, f01, f10), (i1, i0, f10, f01)):
-        photo = np.abs(a - backward_warp(b, fab)).mean(axis=2) / 255.0
-        fb = np.linalg.norm(fab + backward_warp(fba, fab), axis=2)
-        z = -(alpha * photo + beta * fb)
-        out.append(np.exp(np.maximum(z, Z_MIN)).astype(np.float32))
-    return out[0], out[1]
+    return (
+        importance(i0, i1, f01, f10, alpha, beta, Z_MIN),
+        importance(i1, i0, f10, f01, alpha, beta, Z_MIN),
+    )
 
 
 def splat_compose(
@@ -170,53 +150,53 @@ def splat_compose(
 
 
 def _splat_frame(
-    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, tolerance=(0.0, 0.0)
+    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, tolerance=(0.0, 0.0),
+    scratch=None,
 ) -> np.ndarray:
     """Softmax splatting of both frames + hole filling + the event check, one uint8 frame."""
-    h, w = i0.shape[:2]
-    acc = np.zeros(i0.shape, np.float32)
-    wsum = np.zeros((h, w), np.float32)
-    forward_splat(i0, f0t, (1.0 - tau) * w0, out=(acc, wsum))
-    forward_splat(i1, f1t, tau * w1, out=(acc, wsum))
-    yes = np.ones((h, w), bool)
-    before = yes if before is None else np.ascontiguousarray(before)
-    after = yes if after is None else np.ascontiguousarray(after)
-    keep = np.zeros((h, w), bool) if keep is None else np.ascontiguousarray(keep)
-    return compose(
-        acc, wsum, i0, i1, tau, before, after, keep, tolerance[0], tolerance[1], HOLE_EPS
+    return splat_frame(
+        i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, tolerance[0], tolerance[1], HOLE_EPS,
+        scratch,
     )
 
 
 def event_activity(
     interval: Interval, targets_ns: np.ndarray, radius: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Which pixels had events before and after each target time (3x3 neighbourhood).
+    """Which pixels had events before and after each target time (within ``radius`` px).
+
+    From each pixel's first and last event time in the interval, spread over the disc of
+    ``radius`` (the earliest first time by erosion, the latest last time by dilation): an
+    event within the disc in ``[t0, t]`` iff the spread first time is ``<= t``, in ``(t, t1]``
+    iff the spread last time is ``> t``.
 
     Args:
         interval: the interval (only its own events, ``[t0, t1]``, count).
         targets_ns: (K,) target times.
+        radius: neighbourhood radius (px).
 
     Returns:
         ``(before, after)``, (K, H, W) bool: events in ``[t0, t]`` / in ``(t, t1]``.
     """
     w, h = interval.width, interval.height
     ev = interval.events
-    k = len(targets_ns)
-    before = np.zeros((k, h, w), bool)
-    after = np.zeros((k, h, w), bool)
+    rel = np.asarray(targets_ns, np.int64) - interval.t0_ns
+    k = len(rel)
     if ev.size == 0:
-        return before, after
+        return np.zeros((k, h, w), bool), np.zeros((k, h, w), bool)
     pix = ev["y"].astype(np.int64) * w + ev["x"]
-    cut = np.searchsorted(ev["t"], np.asarray(targets_ns, np.int64), side="right")
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    total = np.bincount(pix, minlength=w * h)
-    for i, c in enumerate(cut.tolist()):
-        nb = np.bincount(pix[:c], minlength=w * h)
-        b = (nb > 0).reshape(h, w).astype(np.uint8)
-        a = ((total - nb) > 0).reshape(h, w).astype(np.uint8)
-        before[i] = cv2.dilate(b, kernel) > 0
-        after[i] = cv2.dilate(a, kernel) > 0
-    return before, after
+    t = (ev["t"] - np.int64(interval.t0_ns)).astype(np.float64)  # exact below 2**53 ns
+    first = np.full(w * h, np.inf)
+    last = np.full(w * h, -np.inf)
+    np.minimum.at(first, pix, t)
+    np.maximum.at(last, pix, t)
+    if radius > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        first = cv2.erode(first.reshape(h, w), kernel)
+        last = cv2.dilate(last.reshape(h, w), kernel)
+    first, last = first.reshape(h, w), last.reshape(h, w)
+    rel = rel.astype(np.float64)[:, None, None]
+    return first[None] <= rel, last[None] > rel
 
 
 def _boundary_frame(interval: Interval, t: int) -> np.ndarray | None:
@@ -225,6 +205,24 @@ def _boundary_frame(interval: Interval, t: int) -> np.ndarray | None:
     if t == interval.t1_ns:
         return interval.frame1.copy()
     return None
+
+
+def _per_target(interval: Interval, targets_ns, inner_frames) -> list[np.ndarray]:
+    """The frames at ``targets_ns``: the boundary frames themselves at t0 and t1, and
+    ``inner_frames(taus)`` (a list, one frame per inner target, in the input's layout) at
+    the inner targets. Checks the targets."""
+    t = check_targets(interval, targets_ns)
+    taus = interval.tau(t).tolist()
+    frames = [_boundary_frame(interval, int(x)) for x in t.tolist()]
+    inner = [i for i, f in enumerate(frames) if f is None]
+    if inner:
+        for i, f in zip(inner, inner_frames([taus[i] for i in inner], t[inner])):
+            frames[i] = f
+    return frames
+
+
+def _layout(img: np.ndarray, interval: Interval) -> np.ndarray:
+    return img[:, :, 0] if interval.mono else img
 
 
 @register_interpolator("splat")
@@ -271,28 +269,19 @@ class SplatInterpolator(Interpolator):
         self.gate, self.use_mask = gate, bool(use_mask)
         self.activity_px = int(activity_px)
         self.tolerance = (float(tolerance[0]), float(tolerance[1]))
-        self.last_timing: dict[str, float] = {}
+        self.last_timing: dict[str, float] = {"flow": 0.0, "weights": 0.0, "splat": 0.0}
 
     def interpolate(self, interval: Interval, targets_ns: Sequence[int]) -> list[np.ndarray]:
         """Frames at ``targets_ns`` (see :meth:`Interpolator.interpolate`)."""
-        t = check_targets(interval, targets_ns)
-        inner = [int(x) for x in t.tolist() if _boundary_frame(interval, int(x)) is None]
-        out: dict[int, np.ndarray] = {}
-        timing = {"flow": 0.0, "weights": 0.0, "splat": 0.0}
-        if inner:
-            timing, out = self._interpolate(interval, inner)
-        self.last_timing = timing
-        frames = []
-        for x in t.tolist():
-            frames.append(out[int(x)] if int(x) in out else _boundary_frame(interval, int(x)))
-        return frames
+        self.last_timing = {"flow": 0.0, "weights": 0.0, "splat": 0.0}
+        return _per_target(interval, targets_ns, lambda taus, tk: self._frames(interval, tk))
 
-    def _interpolate(self, interval: Interval, inner: list[int]):
+    def _frames(self, interval: Interval, tk: np.ndarray) -> list[np.ndarray]:
         # 1. event flow to each target, and between the frames
         c0 = time.perf_counter()
         f0t, f1t, f01, f10 = event_flows(
             interval,
-            inner,
+            tk,
             backend=self.flow_backend,
             window_events=self.window_events,
             return_full=True,
@@ -300,37 +289,39 @@ class SplatInterpolator(Interpolator):
         )
         c1 = time.perf_counter()
         i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
-        tk = np.asarray(inner, np.int64)
-        gated = self.gate == "check"
-        if gated:
-            # 2. event activity on each side of t; a pixel that did not change before t did
+        k = len(tk)
+        before = after = keep = [None] * k
+        if self.gate == "check":
+            # 2. event activity on each side of t: a pixel that did not change before t did
             # not move before t (and likewise after t)
             before, after = event_activity(interval, tk, self.activity_px)
-            for k in range(len(inner)):
-                f0t[k][~before[k]] = 0.0
-                f1t[k][~after[k]] = 0.0
             if self.use_mask:
-                masks = motion_masks(interval, inner)
                 r = max(1, round(MASK_DILATE_PX * interval.width / 640))
                 ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                keep = [
+                    cv2.dilate(m.astype(np.uint8), ker) > 0 for m in motion_masks(interval, tk)
+                ]
         # 3. importance of every source pixel
         w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
         c2 = time.perf_counter()
-        out = {}
-        for k, (tt, tau) in enumerate(zip(inner, interval.tau(tk).tolist())):
-            # 4. softmax splatting of both frames, blended by proximity and coverage; 5. where
-            # the events say a boundary frame is still / already valid, a splatted value more
-            # than a contrast step away from it is replaced by it (not inside the mask)
-            if gated:
-                keep = cv2.dilate(masks[k].astype(np.uint8), ker) > 0 if self.use_mask else None
-                img = _splat_frame(
-                    i0, i1, tau, f0t[k], f1t[k], w0, w1, before[k], after[k], keep, self.tolerance
-                )
-            else:
-                img = _splat_frame(i0, i1, tau, f0t[k], f1t[k], w0, w1)
-            out[tt] = img[:, :, 0] if interval.mono else img
+        # 4. softmax splatting of both frames, blended by proximity and coverage; 5. where
+        # the events say a boundary frame is still / already valid, a splatted value more
+        # than a contrast step away from it is replaced by it (not inside the mask)
+        tol = self.tolerance if self.gate == "check" else (0.0, 0.0)
+        scratch = (np.empty(i0.shape, np.float32), np.empty(i0.shape[:2], np.float32))
+        out = [
+            _layout(
+                _splat_frame(
+                    i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], keep[j], tol,
+                    scratch,
+                ),
+                interval,
+            )
+            for j, tau in enumerate(interval.tau(tk).tolist())
+        ]
         c3 = time.perf_counter()
-        return {"flow": c1 - c0, "weights": c2 - c1, "splat": c3 - c2}, out
+        self.last_timing = {"flow": c1 - c0, "weights": c2 - c1, "splat": c3 - c2}
+        return out
 
 
 def frame_flow(frame_a: np.ndarray, frame_b: np.ndarray) -> np.ndarray:
@@ -368,19 +359,18 @@ class FrameFlowInterpolator(Interpolator):
 
     def interpolate(self, interval: Interval, targets_ns: Sequence[int]) -> list[np.ndarray]:
         """Frames at ``targets_ns`` (see :meth:`Interpolator.interpolate`)."""
-        t = check_targets(interval, targets_ns)
-        f01 = frame_flow(interval.frame0, interval.frame1)
-        f10 = frame_flow(interval.frame1, interval.frame0)
-        i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
-        w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
-        frames = []
-        for tt, tau in zip(t.tolist(), interval.tau(t).tolist()):
-            b = _boundary_frame(interval, int(tt))
-            if b is None:
-                img = _splat_frame(i0, i1, tau, tau * f01, (1.0 - tau) * f10, w0, w1)
-                b = img[:, :, 0] if interval.mono else img
-            frames.append(b)
-        return frames
+
+        def frames(taus, tk):
+            f01 = frame_flow(interval.frame0, interval.frame1)
+            f10 = frame_flow(interval.frame1, interval.frame0)
+            i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
+            w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
+            return [
+                _layout(_splat_frame(i0, i1, a, a * f01, (1.0 - a) * f10, w0, w1), interval)
+                for a in taus
+            ]
+
+        return _per_target(interval, targets_ns, frames)
 
 
 @register_interpolator("blend")
@@ -391,15 +381,12 @@ class BlendInterpolator(Interpolator):
 
     def interpolate(self, interval: Interval, targets_ns: Sequence[int]) -> list[np.ndarray]:
         """Frames at ``targets_ns`` (see :meth:`Interpolator.interpolate`)."""
-        t = check_targets(interval, targets_ns)
         i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
-        frames = []
-        for tt, tau in zip(t.tolist(), interval.tau(t).tolist()):
-            b = _boundary_frame(interval, int(tt))
-            frames.append(
-                b if b is not None else _to_frame((1.0 - tau) * i0 + tau * i1, interval.frame0)
-            )
-        return frames
+        return _per_target(
+            interval,
+            targets_ns,
+            lambda taus, tk: [_to_frame((1.0 - a) * i0 + a * i1, interval.frame0) for a in taus],
+        )
 
 
 @register_interpolator("nearest")
@@ -410,8 +397,7 @@ class NearestInterpolator(Interpolator):
 
     def interpolate(self, interval: Interval, targets_ns: Sequence[int]) -> list[np.ndarray]:
         """Frames at ``targets_ns`` (see :meth:`Interpolator.interpolate`)."""
-        t = check_targets(interval, targets_ns)
-        return [
-            (interval.frame0 if tau <= 0.5 else interval.frame1).copy()
-            for tau in interval.tau(t).tolist()
-        ]
+        f0, f1 = interval.frame0, interval.frame1
+        return _per_target(
+            interval, targets_ns, lambda taus, tk: [(f0 if a <= 0.5 else f1).copy() for a in taus]
+        )

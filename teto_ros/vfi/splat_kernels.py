@@ -19,19 +19,48 @@ import numpy as np
 
 from teto_ros.events.lazy_kernels import LazyKernels
 
-__all__ = ["forward_splat", "forward_splat_numpy", "compose", "compose_numpy", "load", "error"]
+__all__ = [
+    "forward_splat",
+    "forward_splat_numpy",
+    "compose",
+    "compose_numpy",
+    "splat_frame",
+    "splat_frame_numpy",
+    "importance",
+    "importance_numpy",
+    "load",
+    "error",
+]
+
+_NONE = np.zeros((0, 0), bool)  # "no mask" for the kernels' optional (H, W) bool inputs
+
+
+def _kernels():
+    """The kernels, or None for the numpy path (unavailable, or TETO_SPLAT_BACKEND=numpy)."""
+    return None if os.environ.get("TETO_SPLAT_BACKEND", "auto") == "numpy" else load()
+
 
 def _build():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def splat(img, flow, weight, acc, wsum):
-        """acc (H, W, C) += bilinear splat of weight * img; wsum (H, W) += weights."""
+    def splat_into(img, flow, weight, scale, gate, acc, wsum):
+        """acc (H, W, C) += bilinear splat of scale * weight * img; wsum (H, W) += weights.
+
+        ``gate`` (H, W) bool, or an empty array for none: a pixel whose gate is False does
+        not move (its flow counts as zero)."""
         h, w, nc = img.shape
+        gated = gate.shape[0] == h
         for y in range(h):
             for x in range(w):
-                wt = weight[y, x]
+                wt = weight[y, x] * scale
                 if not wt > 0.0:  # also skips NaN
+                    continue
+                if gated and not gate[y, x]:  # stays: all of the weight on its own pixel
+                    b = np.float32(wt)
+                    wsum[y, x] += b
+                    for c in range(nc):
+                        acc[y, x, c] += b * img[y, x, c]
                     continue
                 tx = x + flow[y, x, 0]
                 ty = y + flow[y, x, 1]
@@ -41,6 +70,22 @@ def _build():
                 y0 = int(np.floor(ty))
                 ax = tx - x0
                 ay = ty - y0
+                if x0 >= 0 and y0 >= 0 and x0 + 1 < w and y0 + 1 < h:  # all four inside
+                    b00 = np.float32((1.0 - ax) * (1.0 - ay) * wt)
+                    b01 = np.float32(ax * (1.0 - ay) * wt)
+                    b10 = np.float32((1.0 - ax) * ay * wt)
+                    b11 = np.float32(ax * ay * wt)
+                    wsum[y0, x0] += b00
+                    wsum[y0, x0 + 1] += b01
+                    wsum[y0 + 1, x0] += b10
+                    wsum[y0 + 1, x0 + 1] += b11
+                    for c in range(nc):
+                        v = img[y, x, c]
+                        acc[y0, x0, c] += b00 * v
+                        acc[y0, x0 + 1, c] += b01 * v
+                        acc[y0 + 1, x0, c] += b10 * v
+                        acc[y0 + 1, x0 + 1, c] += b11 * v
+                    continue
                 for k in range(4):
                     xx = x0 + (k & 1)
                     yy = y0 + (k >> 1)
@@ -54,10 +99,20 @@ def _build():
                         acc[yy, xx, c] += b * img[y, x, c]
 
     @njit(cache=True, nogil=True)
+    def splat(img, flow, weight, acc, wsum):
+        """acc (H, W, C) += bilinear splat of weight * img; wsum (H, W) += weights."""
+        splat_into(img, flow, weight, np.float32(1.0), np.zeros((0, 0), np.bool_), acc, wsum)
+
+    @njit(cache=True, nogil=True)
     def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps, out):
         """out (uint8) = normalised splat (holes: the blend), then the event check against
-        i0 where ~before and against i1 where ~after (not where keep); see compose_numpy."""
+        i0 where ~before and against i1 where ~after (not where keep); see compose_numpy.
+        ``before``, ``after``, ``keep``: (H, W) bool, or empty arrays for all True / all
+        True / all False."""
         h, w, nc = acc.shape
+        has_b = before.shape[0] == h
+        has_a = after.shape[0] == h
+        has_k = keep.shape[0] == h
         v = np.empty(nc, np.float32)
         for y in range(h):
             for x in range(w):
@@ -68,11 +123,11 @@ def _build():
                 else:
                     for c in range(nc):
                         v[c] = (1.0 - tau) * i0[y, x, c] + tau * i1[y, x, c]
-                if not keep[y, x]:
+                if not (has_k and keep[y, x]):
                     for side in range(2):
-                        if side == 0 and before[y, x]:
+                        if side == 0 and (not has_b or before[y, x]):
                             continue
-                        if side == 1 and after[y, x]:
+                        if side == 1 and (not has_a or after[y, x]):
                             continue
                         bad = False
                         for c in range(nc):
@@ -89,7 +144,65 @@ def _build():
                     r = np.floor(v[c] + 0.5)
                     out[y, x, c] = 0 if r < 0 else (255 if r > 255 else np.uint8(r))
 
-    return {"splat": splat, "compose": compose}
+    @njit(cache=True, nogil=True)
+    def frame(i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps,
+              acc, wsum, out):
+        """One output frame: both frames splatted to tau (frame 0 with weight
+        (1 - tau) w0, not moving where ~before; frame 1 with tau w1, not moving where
+        ~after) into the zeroed scratch ``acc``, ``wsum``, then ``compose`` into ``out``."""
+        acc[:] = 0.0
+        wsum[:] = 0.0
+        splat_into(i0, f0t, w0, np.float32(1.0 - tau), before, acc, wsum)
+        splat_into(i1, f1t, w1, np.float32(tau), after, acc, wsum)
+        compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps, out)
+
+    @njit(cache=True, nogil=True)
+    def importance(a, b, fab, fba, alpha, beta, zmin, out):
+        """out (H, W) = exp(max(Z, zmin)), Z = -(alpha photo + beta fb) of frame a's pixels:
+        photo = mean_c |a(p) - b(q)| / 255, fb = |fab(p) + fba(q)|, q = p + fab(p), b and
+        fba sampled bilinearly with the border replicated (see importance_numpy). float32."""
+        h, w, nc = a.shape
+        one = np.float32(1.0)
+        zero = np.float32(0.0)
+        xmax = np.float32(w - 1)
+        ymax = np.float32(h - 1)
+        alpha = np.float32(alpha)
+        beta = np.float32(beta)
+        zmin = np.float32(zmin)
+        norm = np.float32(1.0 / (nc * 255.0))
+        floor_w = np.exp(zmin)
+        for y in range(h):
+            for x in range(w):
+                fx = fab[y, x, 0]
+                fy = fab[y, x, 1]
+                qx = np.float32(x) + fx
+                qy = np.float32(y) + fy
+                if not (qx == qx and qy == qy):  # NaN flow: as bad as it gets
+                    out[y, x] = floor_w
+                    continue
+                qx = min(max(qx, zero), xmax)
+                qy = min(max(qy, zero), ymax)
+                x0 = min(int(qx), w - 2)
+                y0 = min(int(qy), h - 2)
+                ax = qx - np.float32(x0)
+                ay = qy - np.float32(y0)
+                c00 = (one - ax) * (one - ay)
+                c01 = ax * (one - ay)
+                c10 = (one - ax) * ay
+                c11 = ax * ay
+                photo = zero
+                for c in range(nc):
+                    s = (c00 * b[y0, x0, c] + c01 * b[y0, x0 + 1, c]
+                         + c10 * b[y0 + 1, x0, c] + c11 * b[y0 + 1, x0 + 1, c])
+                    photo += abs(a[y, x, c] - s)
+                gx = fx + (c00 * fba[y0, x0, 0] + c01 * fba[y0, x0 + 1, 0]
+                           + c10 * fba[y0 + 1, x0, 0] + c11 * fba[y0 + 1, x0 + 1, 0])
+                gy = fy + (c00 * fba[y0, x0, 1] + c01 * fba[y0, x0 + 1, 1]
+                           + c10 * fba[y0 + 1, x0, 1] + c11 * fba[y0 + 1, x0 + 1, 1])
+                z = -(alpha * photo * norm + beta * np.sqrt(gx * gx + gy * gy))
+                out[y, x] = np.exp(max(z, zmin))
+
+    return {"splat": splat, "compose": compose, "frame": frame, "importance": importance}
 
 
 _KERNELS = LazyKernels(_build)
@@ -168,7 +281,7 @@ def forward_splat(image, flow, weight=None, out=None):
         ``(acc, wsum)``: (H, W, C) float32 weighted sums and (H, W) float32 summed weights;
         ``acc / wsum`` is the splatted image where ``wsum > 0``.
     """
-    k = None if os.environ.get("TETO_SPLAT_BACKEND", "auto") == "numpy" else load()
+    k = _kernels()
     if k is None:
         return forward_splat_numpy(image, flow, weight, out)
     img, flow, weight = _prepare(image, flow, weight)
@@ -217,7 +330,7 @@ def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
     Returns:
         (H, W, C) uint8.
     """
-    k = None if os.environ.get("TETO_SPLAT_BACKEND", "auto") == "numpy" else load()
+    k = _kernels()
     if k is None:
         return compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps)
     out = np.empty(acc.shape, np.uint8)
@@ -233,6 +346,166 @@ def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
         np.float32(ratio),
         np.float32(absolute),
         np.float32(eps),
+        out,
+    )
+    return out
+
+
+def _mask(m, h: int, w: int, what: str) -> np.ndarray:
+    if m is None:
+        return _NONE
+    m = np.ascontiguousarray(m, bool)
+    if m.shape != (h, w):
+        raise ValueError(f"splat_frame: {what} shape {m.shape} does not match ({h}, {w})")
+    return m
+
+
+def splat_frame_numpy(i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps):
+    """Reference of :func:`splat_frame`: :func:`forward_splat_numpy` of both frames (a pixel
+    of frame 0 where ``before`` is False does not move, likewise frame 1 and ``after``),
+    then :func:`compose_numpy`."""
+    h, w = i0.shape[:2]
+    yes, no = np.ones((h, w), bool), np.zeros((h, w), bool)
+    acc = np.zeros(i0.shape, np.float32)
+    wsum = np.zeros((h, w), np.float32)
+    for img, flow, wt, scale, gate in (
+        (i0, f0t, w0, np.float32(1.0 - tau), before),
+        (i1, f1t, w1, np.float32(tau), after),
+    ):
+        flow = np.array(flow, np.float32)
+        if gate is not None:
+            flow[~np.asarray(gate, bool)] = 0.0
+        forward_splat_numpy(img, flow, scale * wt, out=(acc, wsum))
+    before = yes if before is None else before
+    after = yes if after is None else after
+    keep = no if keep is None else keep
+    return compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps)
+
+
+def splat_frame(
+    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, ratio=0.0, absolute=0.0,
+    eps=1e-8, scratch=None,
+):
+    """One output frame: softmax splatting of both frames to ``tau`` and the event check.
+
+    Frame 0 is splatted along ``f0t`` with weights ``(1 - tau) w0``, frame 1 along ``f1t``
+    with ``tau w1``; a pixel of frame 0 where ``before`` is False does not move (no event
+    before the target: it did not change), likewise frame 1 where ``after`` is False. Then
+    :func:`compose` (normalisation, holes, the event check). One pass of the fused kernel.
+
+    Args:
+        i0: frame 0, (H, W, C) float32.
+        i1: frame 1.
+        tau: normalised target time.
+        f0t: (H, W, 2) float32 flow frame 0 -> t.
+        f1t: flow frame 1 -> t.
+        w0: (H, W) float32 importance weights of frame 0's pixels.
+        w1: those of frame 1.
+        before: (H, W) bool, events before the target (None: everywhere, no check).
+        after: (H, W) bool, events after it (None: everywhere).
+        keep: (H, W) bool, pixels the check never replaces (None: none).
+        ratio: relative tolerance of the check.
+        absolute: absolute tolerance (levels).
+        eps: summed weight below which a pixel is a hole.
+        scratch: optional ``(acc, wsum)`` float32 (H, W, C) and (H, W) arrays to reuse from
+            one call to the next (contents overwritten).
+
+    Returns:
+        (H, W, C) uint8.
+    """
+    k = _kernels()
+    if k is None:
+        return splat_frame_numpy(
+            i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps
+        )
+    i0 = np.ascontiguousarray(i0, np.float32)
+    i1 = np.ascontiguousarray(i1, np.float32)
+    h, w, nc = i0.shape
+    if scratch is None or scratch[0].shape != (h, w, nc):
+        scratch = (np.empty((h, w, nc), np.float32), np.empty((h, w), np.float32))
+    acc, wsum = scratch
+    out = np.empty((h, w, nc), np.uint8)
+    k["frame"](
+        i0,
+        i1,
+        np.float32(tau),
+        np.ascontiguousarray(f0t, np.float32),
+        np.ascontiguousarray(f1t, np.float32),
+        np.ascontiguousarray(w0, np.float32),
+        np.ascontiguousarray(w1, np.float32),
+        _mask(before, h, w, "before"),
+        _mask(after, h, w, "after"),
+        _mask(keep, h, w, "keep"),
+        np.float32(ratio),
+        np.float32(absolute),
+        np.float32(eps),
+        acc,
+        wsum,
+        out,
+    )
+    return out
+
+
+def _bilinear(field: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """``field`` (H, W, C) sampled bilinearly at (H, W) positions, border replicated."""
+    h, w = field.shape[:2]
+    qx = np.clip(qx, 0.0, w - 1.0)
+    qy = np.clip(qy, 0.0, h - 1.0)
+    x0 = np.minimum(qx.astype(np.int64), w - 2)
+    y0 = np.minimum(qy.astype(np.int64), h - 2)
+    ax, ay = (qx - x0)[..., None], (qy - y0)[..., None]
+    top = (1.0 - ax) * field[y0, x0] + ax * field[y0, x0 + 1]
+    bot = (1.0 - ax) * field[y0 + 1, x0] + ax * field[y0 + 1, x0 + 1]
+    return (1.0 - ay) * top + ay * bot
+
+
+def importance_numpy(a, b, fab, fba, alpha, beta, zmin):
+    """Reference of :func:`importance` (vectorised numpy)."""
+    a = np.asarray(a, np.float32)
+    h, w = a.shape[:2]
+    gy, gx = np.mgrid[0:h, 0:w]
+    qx, qy = gx + fab[..., 0].astype(np.float64), gy + fab[..., 1].astype(np.float64)
+    bad = ~(np.isfinite(qx) & np.isfinite(qy))
+    qx, qy = np.where(bad, 0.0, qx), np.where(bad, 0.0, qy)
+    photo = np.abs(a - _bilinear(np.asarray(b, np.float64), qx, qy)).mean(axis=2) / 255.0
+    fb = np.linalg.norm(fab + _bilinear(np.asarray(fba, np.float64), qx, qy), axis=2)
+    z = np.where(bad, zmin, -(alpha * photo + beta * fb))
+    return np.exp(np.maximum(z, zmin)).astype(np.float32)
+
+
+def importance(a, b, fab, fba, alpha, beta, zmin):
+    """Softmax-splatting weights ``exp(max(Z, zmin))`` of the pixels of frame ``a``.
+
+    ``Z = -(alpha * photo + beta * fb)`` with the photometric error ``photo = mean_c
+    |a(p) - b(q)| / 255`` and the forward-backward flow error ``fb = |fab(p) + fba(q)|``
+    (px) at ``q = p + fab(p)``, ``b`` and ``fba`` sampled bilinearly with the border
+    replicated; a NaN flow gets ``zmin``.
+
+    Args:
+        a: (H, W, C) float32 frame on [0, 255].
+        b: the other frame.
+        fab: (H, W, 2) flow a -> b.
+        fba: flow b -> a.
+        alpha: weight of the photometric error (on [0, 1]).
+        beta: weight of the flow error (px).
+        zmin: lowest Z.
+
+    Returns:
+        (H, W) float32.
+    """
+    k = _kernels()
+    if k is None:
+        return importance_numpy(a, b, fab, fba, alpha, beta, zmin)
+    a = np.ascontiguousarray(a, np.float32)
+    out = np.empty(a.shape[:2], np.float32)
+    k["importance"](
+        a,
+        np.ascontiguousarray(b, np.float32),
+        np.ascontiguousarray(fab, np.float32),
+        np.ascontiguousarray(fba, np.float32),
+        float(alpha),
+        float(beta),
+        float(zmin),
         out,
     )
     return out
