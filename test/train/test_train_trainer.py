@@ -146,6 +146,7 @@ def test_ddp_two_gloo_processes_equal_one_process(tmp_path):
     ]
     proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "terminate called" not in proc.stderr, proc.stderr[-3000:]  # no abort at rank exit
     Trainer(load_train_config(one), device="cpu").run()
     a = _params(tmp_path / "one_out" / "last.pt")
     b = _params(tmp_path / "two_out" / "last.pt")

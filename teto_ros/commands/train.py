@@ -5,6 +5,7 @@ Also the entry point of ``torchrun --nproc_per_node N -m teto_ros train CONFIG.y
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -47,14 +48,36 @@ def _run(args) -> int:
 
             dist.barrier()  # every rank done (rank 0 writes the last checkpoint) before teardown
             dist.destroy_process_group()
-        if not trainer.dist.main:
-            return 0
+            main_rank = trainer.dist.main
+            del trainer
+            if main_rank and args.plot:
+                _plot(out)
+            _end_ddp_worker(0)
     if args.plot:
-        from teto_ros.train.plot import plot_log
-
-        png = plot_log(out / "log.jsonl", out / "loss_curves.png")
-        print(f"teto train: wrote {png}", file=sys.stderr)
+        _plot(out)
     return 0
+
+
+def _plot(out: Path) -> None:
+    from teto_ros.train.plot import plot_log
+
+    png = plot_log(out / "log.jsonl", out / "loss_curves.png")
+    print(f"teto train: wrote {png}", file=sys.stderr)
+
+
+def _end_ddp_worker(rc: int) -> None:
+    """End a torchrun worker with ``rc`` at once (stdio flushed; every log and checkpoint is
+    closed by then), skipping the interpreter's teardown.
+
+    A gloo process group that DistributedDataParallel has used outlives
+    ``destroy_process_group()`` (torch 2.13 on CPU: its ``gloo_tcp_loop`` and two
+    ``pt_gloo_runloop`` threads still run afterwards; without DDP they stop), so a normal exit
+    destroys C++ statics under running threads. A fresh-clone CI run saw rank 1 abort there
+    (SIGABRT, "terminate called without an active exception") after a successful run.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def register(sub) -> None:
