@@ -362,6 +362,7 @@ class ClassicalEstimator(Estimator):
         self._dis_b = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self.fb_size = (max(8, int(round(pw * self.fb_scale))), max(8, int(round(ph * self.fb_scale))))
         self._prev = None
+        self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
         self._c_prev = None  # event-time centroid of the previous image (ns)
         self._kf = None  # the keyframe tracks are re-anchored against (see _anchor)
@@ -502,8 +503,13 @@ class ClassicalEstimator(Estimator):
                     new_xy = self._anchor(q.ids, new_xy, move, step_flow, img, t_ns, centroid)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
-                    a = cv2.resize(prev_img, self.fb_size, interpolation=cv2.INTER_AREA)
+                    small = self._fb_small  # (image, its fb_size version) of the last step
+                    if small is not None and small[0] is prev_img:
+                        a = small[1]  # the previous image was downscaled last step: reuse it
+                    else:
+                        a = cv2.resize(prev_img, self.fb_size, interpolation=cv2.INTER_AREA)
                     b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
+                    self._fb_small = (img, b)
                     back = self._dis_b.calc(b, a, None)
                     k = np.array([fbw / pw, fbh / ph], np.float32)
                     bwd = _sample(back, (xy_p + d_p) * k) / k  # in processing pixels
@@ -587,8 +593,14 @@ class ClassicalEstimator(Estimator):
         position and is not anchored again until the next keyframe (occlusion, a failed
         match). Positions in ``new_xy`` are sensor pixels, flows in processing pixels."""
         kf = self._kf
+        # the first step after the keyframe composes with its zero flow: that is the step flow
+        # itself (bilinear samples at whole pixels are exact), so the remap is skipped
+        if kf["steps"] == 0:
+            init = kf["flow"] + step_flow
+        else:
+            init = accumulate_flow(kf["flow"], step_flow)
         kf["steps"] += 1
-        kf["flow"] = self._dis_kf.calc(kf["img"], img, accumulate_flow(kf["flow"], step_flow))
+        kf["flow"] = self._dis_kf.calc(kf["img"], img, init)
         scale = 1.0
         if (self.time_correction and centroid is not None and kf["c"] is not None
                 and centroid > kf["c"]):
