@@ -123,6 +123,35 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     return 0
 
 
+def _tree_cpu_s(pid: int) -> dict:
+    """CPU seconds (user + system, /proc) of process ``pid`` and of its descendants (the
+    estimator process): ``{"node": s, "children": s}``; empty without /proc."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    stats = {}
+    try:
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat") as fh:
+                        f = fh.read().rsplit(")", 1)[1].split()
+                    # (ppid, utime + stime)
+                    stats[int(d)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick)
+                except (OSError, IndexError, ValueError):
+                    continue
+    except OSError:
+        return {}
+    if pid not in stats:
+        return {}
+    kids, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for q, (ppid, _) in stats.items():
+            if ppid == p:
+                kids.append(q)
+                todo.append(q)
+    return {"node": stats[pid][1], "children": sum(stats[q][1] for q in kids)}
+
+
 def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
     args = [sys.executable, "-m", "teto_ros.bench.live", "--receive", topic, "--domain", str(domain),
             "--out", out_path] + (["--typed"] if typed else [])
@@ -214,9 +243,11 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             if t_meas0 is None and time.monotonic() >= t_warm:
                 t_meas0 = time.monotonic()
                 t_meas0_ns = time.time_ns()
+                cpu0 = _tree_cpu_s(proc.pid)
             if t_meas0 is not None:
                 sent_ev += pk.n_events
         t_pub_end = time.monotonic()
+        cpu1 = _tree_cpu_s(proc.pid)
         time.sleep(1.0)  # let the last outputs arrive
         receiver.send_signal(signal.SIGINT)
         receiver.wait(timeout=15)
@@ -241,6 +272,17 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             "end_to_end_latency_ms": _percentiles(lat),
             "warmup_outputs": sum(1 for _, s in got if s < t_meas0_ns),
         })
+        if cpu0 and cpu1 and meas:
+            # what the targets mean on an idle 2-core machine: CPU time the node (intake, decode,
+            # publish) and its estimator process spent per output while the traffic was measured
+            node_s = cpu1["node"] - cpu0["node"]
+            est_s = cpu1["children"] - cpu0["children"]
+            result["cpu_ms_per_output"] = {
+                "node": round(node_s * 1e3 / len(meas), 2),
+                "estimator_process": round(est_s * 1e3 / len(meas), 2),
+                "total": round((node_s + est_s) * 1e3 / len(meas), 2),
+                "total_cores_busy": round((node_s + est_s) / span, 3) if span > 0 else None,
+                "note": "process CPU time (/proc utime+stime, 10 ms ticks) over the measured span"}
         if diags:
             d = diags[-1]
 
@@ -323,10 +365,13 @@ def main(argv: list[str] | None = None) -> int:
         k, _, v = p.partition(":=")
         params[k] = v
     results = []
+    host = host_info()
     for i, (w, h) in enumerate(parse_sizes(args.sizes, min_side=32)):
         results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
                                typed=args.typed, topic=args.topic))
-    report = {"target": "track_live", "host": host_info(), "backend": args.backend, "params": params,
+    if hasattr(os, "getloadavg"):  # absolute rates mean little under load: say what it was
+        host["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
+    report = {"target": "track_live", "host": host, "backend": args.backend, "params": params,
               "dds_profile": args.dds_profile, "results": results}
     # --json: one line (callers parse the last line); otherwise indented
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))

@@ -326,7 +326,7 @@ def run(args) -> int:
 
 
 def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
-             outputs: int = 14) -> dict:
+             outputs: int = 32) -> dict:
     """Estimator thread CPU time per output on the live bench's synthetic stream (what the
     node's estimator process spends; far less sensitive to machine load than wall time).
 
@@ -338,7 +338,9 @@ def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
         outputs: outputs per measurement at 30 Hz (the first two are not counted).
 
     Returns:
-        ``{"WxH": [{"backend_options", "cpu_ms_median", "cpu_ms_max", "wall_ms_median"}]}``.
+        ``{"WxH": [{"backend_options", "cpu_ms_median", "cpu_ms_max", "cpu_ms_min",
+        "process_cpu_ms_median", "process_cpu_ms_min", "wall_ms_median"}]}`` (``cpu``: the
+        stepping thread; ``process_cpu``: with OpenCV's worker threads).
     """
     from teto_ros.bench.io import synthetic_stream
     from teto_ros.motion.base import get_backend
@@ -358,18 +360,22 @@ def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
                 raise TrackBenchError(f"--step-cpu: backend {backend!r} needs stacks (events only)")
             need = est.events_needed(300_000, 10)
             t0 = int(ev["t"][0]) + 100_000_000
-            cpu, wall = [], []
+            cpu, wall, proc = [], [], []
             for k in range(outputs):
                 t = t0 + k * period
                 end = int(np.searchsorted(ev["t"], t, side="right"))
                 win = ev[max(0, end - need):end]
-                a, b = time.thread_time(), time.perf_counter()
+                a, b, c = time.thread_time(), time.perf_counter(), time.process_time()
                 est.step(None, t, events=win, stack_spec=(300_000, 10, "sum"))
                 cpu.append(time.thread_time() - a)
                 wall.append(time.perf_counter() - b)
+                proc.append(time.process_time() - c)  # OpenCV's worker threads included
             rows.append({"backend_options": dict(cfg),
                          "cpu_ms_median": round(1000 * float(np.median(cpu[2:])), 2),
                          "cpu_ms_max": round(1000 * float(np.max(cpu[2:])), 2),
+                         "cpu_ms_min": round(1000 * float(np.min(cpu[2:])), 2),
+                         "process_cpu_ms_median": round(1000 * float(np.median(proc[2:])), 2),
+                         "process_cpu_ms_min": round(1000 * float(np.min(proc[2:])), 2),
                          "wall_ms_median": round(1000 * float(np.median(wall[2:])), 2)})
         res[f"{w}x{h}"] = rows
     return res
