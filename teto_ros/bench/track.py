@@ -349,8 +349,7 @@ def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
     res = {}
     for w, h in sizes:
         n_ev = int(rate_mev_s * 1e6 * (0.1 + outputs / 30.0)) + 1
-        ev = synthetic_stream(n_ev, w, h, rate_mev_s=rate_mev_s)
-        ev["t"] = ev["t"] * 1000  # us -> ns
+        ev = synthetic_stream(n_ev, w, h, rate_mev_s=rate_mev_s)  # t in ns
         rows = []
         for cfg in variants:
             est = get_backend(backend, **cfg)
