@@ -282,5 +282,10 @@ def test_live_bench_runs_and_reports_json():
     assert rep["dds_profile"].endswith("fastdds_shm.xml") and 20 < r["output_rate_hz"] <= 30.5
     assert rep["host"]["cpu_count"] >= 1 and rep["host"]["cpu_model"]
     assert r["node"]["lost_messages"] == 0
+    # process CPU of the node and its estimator per output (what the targets mean when idle)
+    cpu = r["cpu_ms_per_output"]
+    assert cpu["total"] > 0
+    assert cpu["total"] == pytest.approx(cpu["node"] + cpu["estimator_process"], abs=0.02)
+    assert "loadavg_1min_at_end" in rep["host"]
     # the node's events/s is taken from the reports during the traffic, not the last one (after it)
     assert 0.7 * 200000 < r["node"]["events_per_s"] < 1.3 * 200000
