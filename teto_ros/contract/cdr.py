@@ -85,15 +85,18 @@ def patch_stamp_cdr(buf: bytearray, t_ns: int) -> None:
     """Overwrite ``header.stamp`` (the first field of any message starting with a std_msgs/Header)
     of serialised little/big-endian CDR bytes in place."""
     if len(buf) < 12 or buf[0] != 0 or buf[1] not in _CDR_KINDS:
-        raise CdrError(f"patch_stamp_cdr: not CDR with a header ({bytes(buf[:2]).hex()}, {len(buf)} bytes)")
+        raise CdrError(f"patch_stamp_cdr: not CDR with a header ({bytes(buf[:2]).hex()}, "
+                       f"{len(buf)} bytes)")
     sec, nsec = split_ns(t_ns)
     _STRUCTS[_CDR_KINDS[buf[1]][0]][0].pack_into(buf, 4, sec, nsec)
 
 
 def stamp_from_cdr(raw) -> int:
-    """``header.stamp`` in ns of serialised CDR bytes of a message starting with a std_msgs/Header."""
+    """``header.stamp`` in ns of serialised CDR bytes of a
+    message starting with a std_msgs/Header."""
     if len(raw) < 12 or raw[0] != 0 or raw[1] not in _CDR_KINDS:
-        raise CdrError(f"stamp_from_cdr: not CDR with a header ({bytes(raw[:2]).hex()}, {len(raw)} bytes)")
+        raise CdrError(f"stamp_from_cdr: not CDR with a header ({bytes(raw[:2]).hex()}, "
+                       f"{len(raw)} bytes)")
     sec, nsec = _STRUCTS[_CDR_KINDS[raw[1]][0]][0].unpack_from(raw, 4)
     return sec * NS_PER_S + nsec
 
@@ -111,7 +114,8 @@ def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
     w.header(sec, nsec, str(frame_id))
     w.u32(int(fields["height"]))
     w.u32(int(fields["width"]))
-    w.string(str(fields["encoding"]).encode("ascii").decode())  # encodings are ASCII: refuse others
+    # encodings are ASCII: refuse others
+    w.string(str(fields["encoding"]).encode("ascii").decode())
     w.u8(1 if fields.get("is_bigendian") else 0)
     w.u32(int(fields["step"]))
     w.u32(data.shape[0])

@@ -8,7 +8,8 @@ from teto_ros.contract.messages import make_header
 
 # pipeline stages whose latency percentiles are reported ("publish": messages built and handed
 # to the middleware, recorded by the node; "end_to_end": packet arrival -> flow published)
-LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end", "publish")
+LATENCY_STAGES = ("decode", "stack", "estimate", "mask", "render", "total", "end_to_end",
+                  "publish")
 
 DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
 
@@ -34,7 +35,8 @@ def make_diagnostics(
         level=diagnostic_level(level) if getattr(factory, "byte_as_bytes", False) else int(level),
         name=name, message=message, hardware_id=hardware_id, values=kvs,
     )
-    return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""), status=[status])
+    return factory("diagnostic_msgs/msg/DiagnosticArray", header=make_header(factory, t_ns, ""),
+                   status=[status])
 
 
 def tracker_diagnostics(
@@ -55,7 +57,8 @@ def tracker_diagnostics(
     time_resets = int(stats.get("time_resets", 0))
     restarts = min(seq_resets, time_resets) - min(int(prev.get("seq_resets", 0)),
                                                   int(prev.get("time_resets", 0)))
-    for key, what in (("lost_messages", "event messages lost"), ("dropped_outputs", "outputs dropped (overload)"),
+    for key, what in (("lost_messages", "event messages lost"),
+                      ("dropped_outputs", "outputs dropped (overload)"),
                       ("faults_total", "faults")):
         d = int(stats[key]) - int(prev[key])
         if key == "faults_total":
@@ -100,7 +103,8 @@ def tracker_diagnostics(
         vals.append((f"published_{k}", v))
     if last_error:
         vals.append(("last_error", last_error))
-    new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs", "faults_total")}
+    new_prev = {k: stats[k] for k in ("events_in", "lost_messages", "dropped_outputs",
+                                      "faults_total")}
     new_prev["seq_resets"] = seq_resets
     new_prev["time_resets"] = time_resets
     return level, "; ".join(msgs) or "ok", vals, new_prev
@@ -124,7 +128,8 @@ class DiagnosticsReporter:
         self.name = name
         self._prev: dict[str, Any] | None = None
 
-    def values(self, stats: Mapping[str, Any], dt_s: float, published: Mapping[str, int] | None = None,
+    def values(self, stats: Mapping[str, Any], dt_s: float,
+               published: Mapping[str, int] | None = None,
                last_error: str | None = None) -> tuple[int, str, list[tuple[str, Any]]]:
         """Level, message and key/values of a report now (see :func:`tracker_diagnostics`).
 
@@ -137,7 +142,8 @@ class DiagnosticsReporter:
         Returns:
             ``(level, message, values)``.
         """
-        level, message, vals, self._prev = tracker_diagnostics(stats, self._prev, dt_s, published, last_error)
+        level, message, vals, self._prev = tracker_diagnostics(
+            stats, self._prev, dt_s, published, last_error)
         return level, message, vals
 
     def message(self, factory: Any, t_ns: int, hardware_id: str, level: int, message: str,

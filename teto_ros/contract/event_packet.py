@@ -4,7 +4,8 @@ The live node takes event_camera_msgs/EventPacket as serialised CDR bytes (rclpy
 ``raw=True``) and parses the few fixed fields itself: no Python message object and no
 copy of the payload per packet (``events`` is a zero-copy numpy view of the bytes).
 
-  std_msgs/Header header   (builtin_interfaces/Time stamp: int32 sec, uint32 nanosec; string frame_id)
+  std_msgs/Header header   (builtin_interfaces/Time stamp:
+  int32 sec, uint32 nanosec; string frame_id)
   uint32 height, uint32 width, uint64 seq, uint64 time_base, string encoding,
   bool is_bigendian, uint8[] events
 
@@ -39,25 +40,30 @@ class EventPacketView:
     ``events`` is a read-only uint8 numpy view into the serialised bytes (no copy).
     """
 
-    __slots__ = ("header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events")
+    __slots__ = ("header", "height", "width", "seq", "time_base", "encoding", "is_bigendian",
+                 "events")
 
     def __repr__(self) -> str:
-        return (f"EventPacketView(seq={self.seq}, {self.width}x{self.height}, encoding={self.encoding!r}, "
-                f"time_base={self.time_base}, {self.events.shape[0]} bytes)")
+        return (f"EventPacketView(seq={self.seq}, {self.width}x{self.height}, "
+                f"encoding={self.encoding!r}, time_base={self.time_base}, {self.events.shape[0]} "
+                "bytes)")
 
 
 _STRINGS: dict[bytes, str] = {}  # frame_id / encoding bytes -> str (a stream repeats the same few)
 
 
 def _cdr_string(raw, off: int, u32, what: str) -> tuple[str, int]:
-    """(string, offset after it) of a CDR string whose uint32 length is at ``off`` (buffer offsets)."""
+    """(string, offset after it) of a CDR string whose uint32
+    length is at ``off`` (buffer offsets)."""
     n_total = len(raw)
     if off + 4 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before the length of {what} at byte {off} ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: truncated before the length of {what} at byte {off} "
+                       f"({n_total} bytes)")
     (n,) = u32.unpack_from(raw, off)
     end = off + 4 + n
     if end > n_total:
-        raise CdrError(f"EventPacket CDR: {what} length {n} at byte {off} runs past the end ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: {what} length {n} at byte {off} runs past the end "
+                       f"({n_total} bytes)")
     b = bytes(raw[off + 4:end])
     s = _STRINGS.get(b)
     if s is None:
@@ -83,8 +89,8 @@ def parse_event_packet_cdr(raw) -> EventPacketView:
         raise CdrError(f"EventPacket CDR: message too short ({n_total} bytes)")
     kind = _CDR_KINDS.get(raw[1]) if raw[0] == 0 else None
     if kind is None:
-        raise CdrError(f"EventPacket CDR: unsupported encapsulation {bytes(raw[0:2]).hex()} at byte 0 "
-                       f"(expected 0001/0007 little endian or 0000/0006 big endian)")
+        raise CdrError(f"EventPacket CDR: unsupported encapsulation {bytes(raw[0:2]).hex()} at "
+                       "byte 0 (expected 0001/0007 little endian or 0000/0006 big endian)")
     order, align8 = kind
     s_time, s_u32, s_2u32, s_2u64 = _STRUCTS[order]
     base = 4  # CDR alignment is relative to the byte after the encapsulation header
@@ -92,25 +98,30 @@ def parse_event_packet_cdr(raw) -> EventPacketView:
     frame_id, off = _cdr_string(raw, base + 8, s_u32, "header.frame_id")
     off = base + ((off - base + 3) & ~3)
     if off + 8 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated in height/width at byte {off} ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: truncated in height/width at byte {off} ({n_total} "
+                       "bytes)")
     height, width = s_2u32.unpack_from(raw, off)
     off += 8
     off = base + ((off - base + align8 - 1) & ~(align8 - 1))
     if off + 16 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated in seq/time_base at byte {off} ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: truncated in seq/time_base at byte {off} ({n_total} "
+                       "bytes)")
     seq, time_base = s_2u64.unpack_from(raw, off)
     off += 16  # 4-aligned already
     encoding, off = _cdr_string(raw, off, s_u32, "encoding")
     if off + 1 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before is_bigendian at byte {off} ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: truncated before is_bigendian at byte {off} ({n_total} "
+                       "bytes)")
     is_bigendian = raw[off] != 0
     off = base + ((off + 1 - base + 3) & ~3)
     if off + 4 > n_total:
-        raise CdrError(f"EventPacket CDR: truncated before the events length at byte {off} ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: truncated before the events length at byte {off} "
+                       f"({n_total} bytes)")
     (n,) = s_u32.unpack_from(raw, off)
     off += 4
     if off + n > n_total:
-        raise CdrError(f"EventPacket CDR: events length {n} at byte {off - 4} runs past the end ({n_total} bytes)")
+        raise CdrError(f"EventPacket CDR: events length {n} at byte {off - 4} runs past the end "
+                       f"({n_total} bytes)")
     m = EventPacketView()
     m.header = _Header(_Stamp(sec, nanosec), frame_id)
     m.height, m.width, m.seq, m.time_base = height, width, seq, time_base

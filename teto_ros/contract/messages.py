@@ -65,7 +65,8 @@ def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
     contiguous little-endian ``bytes``-compatible numpy uint8 view.
     """
     if encoding not in IMAGE_ENCODINGS:
-        raise ConversionError(f"image encoding {encoding!r} is not supported (known: {sorted(IMAGE_ENCODINGS)})")
+        raise ConversionError(f"image encoding {encoding!r} is not supported (known: "
+                              f"{sorted(IMAGE_ENCODINGS)})")
     dt, ch = IMAGE_ENCODINGS[encoding]
     a = np.asarray(array_hw)
     if a.ndim == 2 and ch == 1:
@@ -73,7 +74,8 @@ def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
     elif a.ndim == 3 and a.shape[2] == ch:
         pass
     else:
-        raise ConversionError(f"array of shape {a.shape} does not match encoding {encoding!r} ({ch} channel(s))")
+        raise ConversionError(f"array of shape {a.shape} does not match encoding {encoding!r} "
+                              f"({ch} channel(s))")
     a = np.ascontiguousarray(a, dtype=np.dtype(dt))
     h, w = a.shape[:2]
     return {
@@ -94,7 +96,8 @@ def image_to_array(msg: Any) -> np.ndarray:
     """
     enc = str(msg.encoding)
     if enc not in IMAGE_ENCODINGS:
-        raise ConversionError(f"image encoding {enc!r} is not supported (known: {sorted(IMAGE_ENCODINGS)})")
+        raise ConversionError(f"image encoding {enc!r} is not supported (known: "
+                              f"{sorted(IMAGE_ENCODINGS)})")
     dt, ch = IMAGE_ENCODINGS[enc]
     dtype = np.dtype(dt)
     if msg.is_bigendian and dtype.itemsize > 1:
@@ -104,10 +107,12 @@ def image_to_array(msg: Any) -> np.ndarray:
     if h == 0 or w == 0:
         raise ConversionError(f"image has zero size ({w}x{h})")
     if step < row:
-        raise ConversionError(f"image step {step} is smaller than width*channels*size = {row} ({enc}, {w}x{h})")
+        raise ConversionError(f"image step {step} is smaller than width*channels*size = {row} "
+                              f"({enc}, {w}x{h})")
     buf = np.frombuffer(msg.data, dtype=np.uint8)
     if buf.size < step * (h - 1) + row:
-        raise ConversionError(f"image data has {buf.size} bytes, {enc} {w}x{h} step {step} needs {step * h}")
+        raise ConversionError(f"image data has {buf.size} bytes, {enc} {w}x{h} step {step} needs "
+                              f"{step * h}")
     rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row), strides=(step, 1))
     out = np.ascontiguousarray(rows).view(dtype).reshape((h, w, ch) if ch > 1 else (h, w))
     return out.astype(dtype.newbyteorder("="), copy=False)
@@ -157,7 +162,8 @@ POINTFIELD_INT8, POINTFIELD_UINT8, POINTFIELD_INT16, POINTFIELD_UINT16 = 1, 2, 3
 POINTFIELD_INT32, POINTFIELD_UINT32, POINTFIELD_FLOAT32, POINTFIELD_FLOAT64 = 5, 6, 7, 8
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 # (numpy kind, itemsize) -> PointField datatype
-POINTFIELD_OF_DTYPE = {(np.dtype(d).kind, np.dtype(d).itemsize): k for k, d in _POINTFIELD_DTYPES.items()}
+POINTFIELD_OF_DTYPE = {(np.dtype(d).kind, np.dtype(d).itemsize): k for k,
+                       d in _POINTFIELD_DTYPES.items()}
 
 # (name, offset, datatype) in the order published
 TRACK_FIELDS: tuple[tuple[str, int, int], ...] = (
@@ -183,7 +189,8 @@ def tracks_to_records(tracks: Any) -> np.ndarray:
     """A TrackSet-like object (ids, xy, visible, confidence, age) -> TRACK_DTYPE records."""
     ids = np.asarray(tracks.ids).reshape(-1)
     n = ids.shape[0]
-    xy = np.asarray(tracks.xy, dtype=np.float32).reshape(n, 2) if n else np.zeros((0, 2), np.float32)
+    xy = (np.asarray(tracks.xy, dtype=np.float32).reshape(n, 2) if n
+          else np.zeros((0, 2), np.float32))
     rec = np.zeros(n, dtype=TRACK_DTYPE)
     rec["id"] = ids
     rec["x"] = xy[:, 0]
@@ -195,7 +202,8 @@ def tracks_to_records(tracks: Any) -> np.ndarray:
 
 
 def cloud_fields(records: np.ndarray) -> dict[str, Any]:
-    """TRACK_DTYPE records -> PointCloud2 field values (``fields`` as (name, offset, datatype, count))."""
+    """TRACK_DTYPE records -> PointCloud2 field values
+    (``fields`` as (name, offset, datatype, count))."""
     records = np.ascontiguousarray(records, dtype=TRACK_DTYPE)
     n = int(records.shape[0])
     return {
@@ -220,7 +228,8 @@ def cloud_to_records(msg: Any, required: Sequence[str] = ("id", "x", "y")) -> np
     names, formats, offsets = [], [], []
     for f in fields:
         if int(f.datatype) not in _POINTFIELD_DTYPES:
-            raise ConversionError(f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
+            raise ConversionError(
+                f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
         dt = np.dtype(_POINTFIELD_DTYPES[int(f.datatype)])
         if msg.is_bigendian:
             dt = dt.newbyteorder(">")
@@ -236,7 +245,8 @@ def cloud_to_records(msg: Any, required: Sequence[str] = ("id", "x", "y")) -> np
     n = int(msg.width) * int(msg.height)
     buf = np.frombuffer(msg.data, dtype=np.uint8)
     if buf.size < n * step:
-        raise ConversionError(f"PointCloud2 data has {buf.size} bytes, {n} points x {step} need {n * step}")
+        raise ConversionError(f"PointCloud2 data has {buf.size} bytes, {n} points x {step} need "
+                              f"{n * step}")
     return np.frombuffer(buf[: n * step].tobytes(), dtype=dtype, count=n)
 
 
@@ -306,7 +316,8 @@ class RosbagsFactory:
         self.typestore = typestore
 
     def u8(self, buf: Any) -> np.ndarray:
-        return np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray) else buf.view(np.uint8).reshape(-1)
+        return (np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray)
+                else buf.view(np.uint8).reshape(-1))
 
     def _default(self, node: tuple) -> Any:
         from rosbags.interfaces import Nodetype
@@ -405,7 +416,8 @@ def make_track_cloud(factory: Any, tracks: Any, t_ns: int, frame_id: str) -> Any
         for n, o, d, c in f.pop("fields")
     ]
     f["data"] = factory.u8(f["data"])
-    return factory("sensor_msgs/msg/PointCloud2", header=make_header(factory, t_ns, frame_id), fields=pfs, **f)
+    return factory("sensor_msgs/msg/PointCloud2", header=make_header(factory, t_ns, frame_id),
+                   fields=pfs, **f)
 
 
 def _marker_geometry(tracks: Any, history: Mapping[int, np.ndarray] | None, scale: float):
@@ -420,7 +432,8 @@ def _marker_geometry(tracks: Any, history: Mapping[int, np.ndarray] | None, scal
 
     vis = rec[rec["visible"] > 0]
     cols = track_colors(vis["id"])
-    rgba = np.concatenate([cols, np.ones((len(cols), 1))], axis=1) if len(cols) else np.zeros((0, 4))
+    rgba = (np.concatenate([cols, np.ones((len(cols), 1))], axis=1) if len(cols)
+            else np.zeros((0, 4)))
     dots = (xyz(np.stack([vis["x"], vis["y"]], axis=1)), rgba.astype(np.float32))
     if not history:
         return dots, None
@@ -463,11 +476,13 @@ def make_track_markers(factory: Any, tracks: Any, t_ns: int, frame_id: str,
             "visualization_msgs/msg/Marker",
             header=header, ns="tracks", id=mid, type=mtype, action=0, pose=identity,
             scale=factory("geometry_msgs/msg/Vector3", x=width, y=height, z=0.0),
-            color=white, lifetime=lifetime, points=factory.points(pts), colors=factory.colors(cols),
+            color=white, lifetime=lifetime, points=factory.points(pts),
+            colors=factory.colors(cols),
         )
 
     # identity pose on the DELETEALL too: rclpy's default quaternion is w = 1, rosbags' w = 0
-    markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0, action=3, pose=identity)]
+    markers = [factory("visualization_msgs/msg/Marker", header=header, ns="tracks", id=0,
+                       action=3, pose=identity)]
     markers.append(marker(1, 8, point_size * scale, point_size * scale, dots, dot_cols))
     if trail is not None:
         markers.append(marker(2, 5, point_size * scale * 0.4, 0.0, *trail))
@@ -486,8 +501,8 @@ def track_markers_cdr(
     """:func:`make_track_markers` serialised as XCDR1 little endian, with the
     visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates and
     mesh_file included), without message objects (an order of magnitude cheaper than building
-    and serialising them: docs/benchmarks.md, design measurements). ``tracker_node`` checks it against the installed message type
-    at start and uses message objects if they differ."""
+    and serialising them: docs/benchmarks.md, design measurements). ``tracker_node`` checks it
+    against the installed message type at start and uses message objects if they differ."""
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     sec, nsec = split_ns(t_ns)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
@@ -518,11 +533,13 @@ def track_markers_cdr(
 
     none3, none4 = np.zeros((0, 3)), np.zeros((0, 4), np.float32)
     identity = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
-    marker(0, 0, 3, identity, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (0, 0), none3, none4)  # DELETEALL
+    # DELETEALL
+    marker(0, 0, 3, identity, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (0, 0), none3, none4)
     ps = point_size * scale
     marker(1, 8, 0, identity, (ps, ps, 0.0), (1.0, 1.0, 1.0, 1.0), (lsec, lnsec), dots, dot_cols)
     if trail is not None:
-        marker(2, 5, 0, identity, (ps * 0.4, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0), (lsec, lnsec), *trail)
+        marker(2, 5, 0, identity, (ps * 0.4, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0), (lsec, lnsec),
+               *trail)
     return w.bytes()
 
 

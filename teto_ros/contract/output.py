@@ -96,7 +96,8 @@ def encode_output(output: Any, sink: OutputSink) -> None:
         sink.put("tracks", t, make_track_cloud(sink.factory, output.tracks, t, sink.frame_id))
     if sink.wants("tracks_markers"):
         sink.put("tracks_markers", t, sink.build_markers(
-            output.tracks, t, sink.frame_id, history=output.history, scale=float(sink.marker_scale)))
+            output.tracks, t, sink.frame_id, history=output.history,
+            scale=float(sink.marker_scale)))
     for name in RGB_OUTPUTS:
         img = getattr(output, name)
         if img is not None and sink.wants(name):

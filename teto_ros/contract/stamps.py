@@ -27,7 +27,8 @@ def split_ns(t_ns: int) -> tuple[int, int]:
     t_ns = int(t_ns)
     sec, nsec = divmod(t_ns, NS_PER_S)
     if not (-(2**31) <= sec < 2**31):
-        raise ConversionError(f"time stamp {t_ns} ns does not fit builtin_interfaces/Time (int32 seconds)")
+        raise ConversionError(f"time stamp {t_ns} ns does not fit builtin_interfaces/Time (int32 "
+                              "seconds)")
     return int(sec), int(nsec)
 
 
