@@ -93,20 +93,25 @@ _INF = {"sec": 0, "nsec": 0}  # rmw "unspecified" = default (infinite) for deadl
 
 QOS_PRESETS: dict[str, dict[str, Any]] = {
     # what the event-camera drivers offer
-    "sensor": {"history": "keep_last", "depth": 1000, "reliability": "best_effort", "durability": "volatile"},
-    "reliable": {"history": "keep_last", "depth": 10, "reliability": "reliable", "durability": "volatile"},
+    "sensor": {"history": "keep_last", "depth": 1000, "reliability": "best_effort",
+               "durability": "volatile"},
+    "reliable": {"history": "keep_last", "depth": 10, "reliability": "reliable",
+                 "durability": "volatile"},
     # latched (tf_static-like)
-    "static": {"history": "keep_last", "depth": 1, "reliability": "reliable", "durability": "transient_local"},
+    "static": {"history": "keep_last", "depth": 1, "reliability": "reliable",
+               "durability": "transient_local"},
 }
 
 
 def qos_profile(qos: str | dict | None = "sensor") -> dict[str, Any]:
-    """A complete QoS dict (rosbag2 fields, lower-case enum names) from a preset or a partial dict."""
+    """A complete QoS dict (rosbag2 fields, lower-case enum
+    names) from a preset or a partial dict."""
     if qos is None:
         qos = "reliable"
     if isinstance(qos, str):
         if qos not in QOS_PRESETS:
-            raise BagWriteError(f"unknown QoS preset {qos!r}; expected one of {sorted(QOS_PRESETS)} or a dict")
+            raise BagWriteError(f"unknown QoS preset {qos!r}; expected one of "
+                                f"{sorted(QOS_PRESETS)} or a dict")
         base = dict(QOS_PRESETS[qos])
     elif isinstance(qos, dict):
         unknown = set(qos) - {
@@ -128,13 +133,15 @@ def qos_profile(qos: str | dict | None = "sensor") -> dict[str, Any]:
         "lifespan": dict(base.get("lifespan", _INF)),
         "liveliness": str(base.get("liveliness", "automatic")).lower(),
         "liveliness_lease_duration": dict(base.get("liveliness_lease_duration", _INF)),
-        "avoid_ros_namespace_conventions": bool(base.get("avoid_ros_namespace_conventions", False)),
+        "avoid_ros_namespace_conventions": bool(
+            base.get("avoid_ros_namespace_conventions", False)),
     }
     return out
 
 
 def _qos_to_rosbags(d: dict[str, Any]):
-    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                    QosTime)
 
     def enum(cls, value, what):
         if isinstance(value, int):
@@ -142,7 +149,8 @@ def _qos_to_rosbags(d: dict[str, Any]):
         try:
             return cls.__members__[str(value).upper()]
         except KeyError:
-            raise BagWriteError(f"invalid QoS {what} {value!r}; expected one of {[m.lower() for m in cls.__members__]}")
+            raise BagWriteError(f"invalid QoS {what} {value!r}; expected one of "
+                                f"{[m.lower() for m in cls.__members__]}")
 
     return Qos(
         enum(QosHistory, d["history"], "history"),
@@ -166,7 +174,8 @@ def _qos_from_rosbags(q) -> dict[str, Any]:
         "deadline": {"sec": q.deadline.sec, "nsec": q.deadline.nsec},
         "lifespan": {"sec": q.lifespan.sec, "nsec": q.lifespan.nsec},
         "liveliness": q.liveliness.name.lower(),
-        "liveliness_lease_duration": {"sec": q.liveliness_lease_duration.sec, "nsec": q.liveliness_lease_duration.nsec},
+        "liveliness_lease_duration": {"sec": q.liveliness_lease_duration.sec,
+                                      "nsec": q.liveliness_lease_duration.nsec},
         "avoid_ros_namespace_conventions": bool(q.avoid_ros_namespace_conventions),
     }
 
@@ -264,7 +273,8 @@ class _McapSource:
             raise
         except Exception as exc:
             self.close()
-            raise BagFormatError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from exc
+            raise BagFormatError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: "
+                                 f"{exc})") from exc
         self.conns: list[_Conn] = []
         counts: dict[int, int] = {}
         self.start = self.end = None
@@ -345,7 +355,8 @@ class _McapSource:
                 if n == 0:  # nothing readable at all: not just a cut-off tail
                     self.close()
                     raise BagFormatError(
-                        f"{self.path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})"
+                        f"{self.path}: corrupt or truncated MCAP file ({type(exc).__name__}: "
+                        f"{exc})"
                     ) from exc
                 self.truncated = True
                 size = self.path.stat().st_size
@@ -429,7 +440,8 @@ class _Rosbag2Source:
         except FileNotFoundError:
             raise
         except Exception as exc:
-            raise BagFormatError(f"{path}: cannot open rosbag2 ({type(exc).__name__}: {exc})") from exc
+            raise BagFormatError(
+                f"{path}: cannot open rosbag2 ({type(exc).__name__}: {exc})") from exc
         r = self._reader
         self.start = r.start_time if r.message_count else None
         self.end = (r.end_time - 1) if r.message_count else None
@@ -452,7 +464,8 @@ class _Rosbag2Source:
         by_id = {c.handle.id: c for c in conns}
         n = 0
         try:
-            for conn, t, data in self._reader.messages(connections=[c.handle for c in conns], start=start, stop=stop):
+            for conn, t, data in self._reader.messages(connections=[c.handle for c in conns],
+                                                       start=start, stop=stop):
                 n += 1
                 yield by_id[conn.id], t, data
         except BagError:
@@ -483,7 +496,8 @@ class _Ros1Source:
             self._reader = Reader(path)
             self._reader.open()
         except Exception as exc:
-            raise BagFormatError(f"{path}: cannot open ROS 1 bag ({type(exc).__name__}: {exc})") from exc
+            raise BagFormatError(
+                f"{path}: cannot open ROS 1 bag ({type(exc).__name__}: {exc})") from exc
         r = self._reader
         self.start = r.start_time if r.message_count else None
         self.end = (r.end_time - 1) if r.message_count else None
@@ -504,7 +518,8 @@ class _Ros1Source:
         by_id = {c.handle.id: c for c in conns}
         n = 0
         try:
-            for conn, t, data in self._reader.messages(connections=[c.handle for c in conns], start=start, stop=stop):
+            for conn, t, data in self._reader.messages(connections=[c.handle for c in conns],
+                                                       start=start, stop=stop):
                 n += 1
                 yield by_id[conn.id], t, data
         except Exception as exc:
@@ -542,7 +557,8 @@ def _sniff(path: Path) -> str:
         return "rosbag1"
     if not head:
         raise BagFormatError(f"{path}: file is empty")
-    raise BagFormatError(f"{path}: not a bag (unknown file signature {head[:8]!r}; expected MCAP, sqlite3 or ROS 1)")
+    raise BagFormatError(f"{path}: not a bag (unknown file signature {head[:8]!r}; expected MCAP, "
+                         "sqlite3 or ROS 1)")
 
 
 def _open_file(path: Path):
@@ -595,7 +611,8 @@ def _open_dir(path: Path) -> tuple[list, dict, dict]:
             if not isinstance(info, dict):
                 raise TypeError("rosbag2_bagfile_information is not a mapping")
         except Exception as exc:
-            raise BagFormatError(f"{meta_path}: invalid rosbag2 metadata ({type(exc).__name__}: {exc})") from exc
+            raise BagFormatError(f"{meta_path}: invalid rosbag2 metadata ({type(exc).__name__}: "
+                                 f"{exc})") from exc
     storage_id = str(info.get("storage_identifier") or "")
     compression = str(info.get("compression_mode") or "").lower()
     meta_qos = {}
@@ -614,13 +631,16 @@ def _open_dir(path: Path) -> tuple[list, dict, dict]:
         if p.exists():
             files.append(p)
         else:
-            raise BagFormatError(f"{path}: storage file {p.name} listed in metadata.yaml is missing")
+            raise BagFormatError(f"{path}: storage file {p.name} listed in metadata.yaml is "
+                                 "missing")
     if not files:
         files = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3") and p.is_file())
     if not files:
         if info:
-            raise BagFormatError(f"{path}: metadata.yaml lists no storage files and none (*.mcap, *.db3) were found")
-        raise BagFormatError(f"{path}: not a rosbag2 directory (no metadata.yaml, no *.mcap or *.db3 files)")
+            raise BagFormatError(f"{path}: metadata.yaml lists no storage files and none (*.mcap, "
+                                 "*.db3) were found")
+        raise BagFormatError(f"{path}: not a rosbag2 directory (no metadata.yaml, no *.mcap or "
+                             "*.db3 files)")
     sources = []
     try:
         for f in files:
@@ -658,7 +678,8 @@ class BagReader:
         else:
             self._sources = [_open_file(path)]
         self.storage = self._sources[0].storage
-        #: True when a storage file had a damaged tail (interrupted recording); what precedes it is read
+        #: True when a storage file had a damaged tail
+        #: (interrupted recording); what precedes it is read
         self.truncated = any(getattr(src, "truncated", False) for src in self._sources)
         self.is_ros1 = self.storage == "rosbag1"
         self.typestore: Typestore = get_typestore(ros1=self.is_ros1)
@@ -679,7 +700,8 @@ class BagReader:
             if c.msgdef and key[1] not in self._defs:
                 self._defs[key[1]] = (c.msgdef, c.msgdef_fmt)
         self.topics: list[TopicInfo] = [
-            TopicInfo(name=k[0], msgtype=k[1], count=topics[k][0], qos_profiles=topics[k][1]) for k in order
+            TopicInfo(name=k[0], msgtype=k[1], count=topics[k][0], qos_profiles=topics[k][1])
+            for k in order
         ]
         starts = [s.start for s in self._sources if s.start is not None]
         ends = [s.end for s in self._sources if s.end is not None]
@@ -701,11 +723,13 @@ class BagReader:
 
     # -- topics
     def topic(self, name: str) -> TopicInfo:
-        """The :class:`TopicInfo` of ``name``; :class:`UnknownTopicError` listing the topics otherwise."""
+        """The :class:`TopicInfo` of ``name``; :class:`UnknownTopicError`
+        listing the topics otherwise."""
         for t in self.topics:
             if t.name == name:
                 return t
-        raise UnknownTopicError(f"{self.path}: no topic {name!r}; topics are: {self._topic_list()}")
+        raise UnknownTopicError(
+            f"{self.path}: no topic {name!r}; topics are: {self._topic_list()}")
 
     def _topic_list(self) -> str:
         return ", ".join(f"{t.name} [{t.msgtype}]" for t in self.topics) or "(none)"
@@ -716,7 +740,8 @@ class BagReader:
 
     # -- types
     def ensure_type(self, msgtype: str) -> None:
-        """Make ``msgtype`` deserialisable (bag definition or typestore); :class:`UnknownTypeError` otherwise."""
+        """Make ``msgtype`` deserialisable (bag definition or
+        typestore); :class:`UnknownTypeError` otherwise."""
         ok = self._type_ok.get(msgtype)
         if ok is None:
             ok = msgtype in self.typestore.fielddefs
@@ -734,9 +759,9 @@ class BagReader:
             self._type_ok[msgtype] = ok
         if not ok:
             raise UnknownTypeError(
-                f"{self.path}: message type {msgtype!r} is not stored in the bag, not known to the typestore "
-                "and not in the ament index; "
-                "read it with raw_messages() or register it with teto_ros.io.typestore.register_definition"
+                f"{self.path}: message type {msgtype!r} is not stored in the bag, not known to "
+                "the typestore and not in the ament index; read it with raw_messages() or "
+                "register it with teto_ros.io.typestore.register_definition"
             )
 
     def deserialize(self, data: bytes | memoryview, msgtype: str):
@@ -748,7 +773,8 @@ class BagReader:
             return self.typestore.deserialize_cdr(data, msgtype)
         except Exception as exc:
             raise BagFormatError(
-                f"{self.path}: cannot deserialise a {msgtype} message ({type(exc).__name__}: {exc})"
+                f"{self.path}: cannot deserialise a {msgtype} message ({type(exc).__name__}: "
+                f"{exc})"
             ) from exc
 
     # -- damage
@@ -800,7 +826,8 @@ class BagReader:
             missing = sorted(wanted - known)
             if missing:
                 raise UnknownTopicError(
-                    f"{self.path}: no topic(s) {', '.join(map(repr, missing))}; topics are: {self._topic_list()}"
+                    f"{self.path}: no topic(s) {', '.join(map(repr, missing))}; topics are: "
+                    f"{self._topic_list()}"
                 )
         streams = []
         for src in self._sources:
@@ -820,9 +847,10 @@ class BagReader:
     ) -> Iterator[tuple[str, str, int, Any]]:
         """Stream ``(topic, msgtype, t_log_ns, msg)`` in log-time order.
 
-        Only messages with ``start_ns`` <= t < ``stop_ns`` come. ``on_error="skip"``: a message that does not deserialise is skipped and counted in
-        ``skipped`` (by topic, first reason in ``skip_reasons``), and corrupt storage data
-        ends the stream quietly, recorded in :attr:`damage`; "raise" (default) raises
+        Only messages with ``start_ns`` <= t < ``stop_ns`` come. ``on_error="skip"``: a message
+        that does not deserialise is skipped and counted in ``skipped`` (by topic, first reason in
+        ``skip_reasons``), and corrupt storage data ends the stream quietly,
+        recorded in :attr:`damage`; "raise" (default) raises
         :class:`BagFormatError` for both.
         """
         if on_error not in ("raise", "skip"):
@@ -865,8 +893,8 @@ class BagReader:
                     data = self.typestore.ros1_to_cdr(data, conn.msgtype)
                 except Exception as exc:
                     raise BagFormatError(
-                        f"{self.path}: cannot convert a {conn.msgtype} message on {conn.topic} to CDR "
-                        f"({type(exc).__name__}: {exc})"
+                        f"{self.path}: cannot convert a {conn.msgtype} message on {conn.topic} to "
+                        f"CDR ({type(exc).__name__}: {exc})"
                     ) from exc
             yield conn.topic, conn.msgtype, t, data
 
@@ -910,12 +938,14 @@ class BagWriter:
     ):
         self.path = Path(path)
         if storage not in ("mcap", "sqlite3", "rosbag1"):
-            raise BagWriteError(f"unknown storage {storage!r}; expected 'mcap', 'sqlite3' or 'rosbag1'")
+            raise BagWriteError(f"unknown storage {storage!r}; expected 'mcap', 'sqlite3' or "
+                                "'rosbag1'")
         if compression not in (None, "", "none", "zstd"):
             raise BagWriteError(f"unknown compression {compression!r}; expected None or 'zstd'")
         compression = None if compression in (None, "", "none") else compression
         if compression and storage != "mcap":
-            raise BagWriteError(f"compression={compression!r} is only supported for storage='mcap' (chunk compression)")
+            raise BagWriteError(f"compression={compression!r} is only supported for "
+                                "storage='mcap' (chunk compression)")
         self.compression = compression
         self.storage = storage
         if self.path.exists() and not overwrite:
@@ -923,7 +953,8 @@ class BagWriter:
         if not self.path.parent.is_dir():
             raise BagWriteError(f"{self.path}: parent directory {self.path.parent} does not exist")
         self.overwrite = overwrite
-        self.typestore = typestore if typestore is not None else get_typestore(ros1=storage == "rosbag1")
+        self.typestore = (typestore if typestore is not None
+                          else get_typestore(ros1=storage == "rosbag1"))
         self._tmp = make_temp_dir(self.path)  # stale temporaries of killed writers go first
         self._conns: dict[str, Any] = {}
         self._types: dict[str, str] = {}
@@ -941,7 +972,8 @@ class BagWriter:
                 self._stem_dir = self._tmp / f"{self.path.name}_0"
                 plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
                 self._writer = Writer(self._stem_dir, version=8, storage_plugin=plugin)
-                if compression == "zstd":  # zstd-compressed MCAP chunks, as ros2 bag's zstd presets
+                if compression == "zstd":
+                    # zstd-compressed MCAP chunks, as ros2 bag's zstd presets
                     from rosbags.rosbag2 import CompressionFormat, CompressionMode
 
                     self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -959,8 +991,8 @@ class BagWriter:
         msgdef: str | None = None,
     ) -> None:
         """Declare a topic. ``qos``: "sensor" (BEST_EFFORT, KEEP_LAST(1000), VOLATILE), "reliable",
-        "static", a dict of QoS fields, or a list of such dicts. ``msgdef``: a .msg definition for a
-        type the typestore does not know (otherwise it is looked up in the ament index)."""
+        "static", a dict of QoS fields, or a list of such dicts. ``msgdef``: a .msg definition for
+        a type the typestore does not know (otherwise it is looked up in the ament index)."""
         self._check_open()
         if not isinstance(name, str) or not name.startswith("/"):
             raise BagWriteError(f"topic name {name!r} must be an absolute name starting with '/'")
@@ -975,20 +1007,23 @@ class BagWriter:
         if msgtype not in self.typestore.fielddefs:
             if msgdef is None:
                 raise BagWriteError(
-                    f"unknown message type {msgtype!r} for topic {name}: not in the typestore nor in the "
-                    "ament index (AMENT_PREFIX_PATH); pass msgdef= to define it"
+                    f"unknown message type {msgtype!r} for topic {name}: not in the typestore nor "
+                    "in the ament index (AMENT_PREFIX_PATH); pass msgdef= to define it"
                 )
-            register_definition(self.typestore, msgtype, msgdef, "ros1msg" if self.storage == "rosbag1" else "ros2msg")
+            register_definition(self.typestore, msgtype, msgdef,
+                                "ros1msg" if self.storage == "rosbag1" else "ros2msg")
         if self.storage == "rosbag1":
             latching = 1 if qos == "static" else None
-            conn = self._writer.add_connection(name, msgtype, typestore=self.typestore, latching=latching)
+            conn = self._writer.add_connection(name, msgtype, typestore=self.typestore,
+                                               latching=latching)
         else:
             if isinstance(qos, (list, tuple)):
                 profiles = [qos_profile(q) for q in qos]
             else:
                 profiles = [qos_profile(qos)]
             conn = self._writer.add_connection(
-                name, msgtype, typestore=self.typestore, offered_qos_profiles=[_qos_to_rosbags(p) for p in profiles]
+                name, msgtype, typestore=self.typestore,
+                offered_qos_profiles=[_qos_to_rosbags(p) for p in profiles]
             )
         self._conns[name] = conn
         self._types[name] = msgtype
@@ -996,13 +1031,16 @@ class BagWriter:
 
     # -- messages
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
-        """Write one message (dataclass or CDR bytes) with log time ``t_ns`` (int ns since epoch)."""
+        """Write one message (dataclass or CDR bytes) with
+        log time ``t_ns`` (int ns since epoch)."""
         self._check_open()
         conn = self._conns.get(topic)
         if conn is None:
             raise BagWriteError(f"topic {topic!r} was not added (known: {sorted(self._conns)})")
-        if isinstance(t_ns, bool) or not isinstance(t_ns, (int,)) and not hasattr(t_ns, "__index__"):
-            raise BagWriteError(f"{topic}: log time must be an integer (ns), got {type(t_ns).__name__}")
+        if (isinstance(t_ns, bool) or not isinstance(t_ns, (int,))
+            and not hasattr(t_ns, "__index__")):
+            raise BagWriteError(f"{topic}: log time must be an integer (ns), got "
+                                f"{type(t_ns).__name__}")
         t_ns = int(t_ns)
         if t_ns < 0 or t_ns >= 2**63:
             raise BagWriteError(f"{topic}: log time {t_ns} ns is out of range")
@@ -1018,7 +1056,8 @@ class BagWriter:
                 data = self.typestore.serialize_cdr(msg, msgtype)
         except Exception as exc:
             raise BagWriteError(
-                f"{topic}: cannot serialise a {type(msg).__name__} as {msgtype} ({type(exc).__name__}: {exc})"
+                f"{topic}: cannot serialise a {type(msg).__name__} as {msgtype} "
+                f"({type(exc).__name__}: {exc})"
             ) from exc
         self._writer.write(conn, t_ns, data)
         self._counts[topic] += 1
@@ -1083,7 +1122,8 @@ class BagWriter:
                 import warnings
 
                 warnings.warn(
-                    f"BagWriter({self.path}) was never closed: the bag is discarded", ResourceWarning, stacklevel=2
+                    f"BagWriter({self.path}) was never closed: the bag is discarded",
+                    ResourceWarning, stacklevel=2
                 )
                 self.abort()
         except Exception:
@@ -1091,7 +1131,8 @@ class BagWriter:
 
 
 def pick_event_topic(reader: BagReader, topic: str | None = None) -> TopicInfo:
-    """The event topic to read (``teto events``, ``teto track``): the one asked for, else the only one.
+    """The event topic to read (``teto events``, ``teto
+    track``): the one asked for, else the only one.
 
     Args:
         reader: an open bag.
@@ -1117,5 +1158,6 @@ def pick_event_topic(reader: BagReader, topic: str | None = None) -> TopicInfo:
         raise UnknownTopicError(f"{reader.path}: no event topic in the bag; topics are: {listed}")
     if len(evs) > 1:
         names = ", ".join(f"{t.name} [{t.msgtype}]" for t in evs)
-        raise UnknownTopicError(f"{reader.path}: several event topics ({names}); choose one with --topic")
+        raise UnknownTopicError(f"{reader.path}: several event topics ({names}); choose one with "
+                                "--topic")
     return evs[0]

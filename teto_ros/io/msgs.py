@@ -72,13 +72,15 @@ def event_packet(
 ):
     """event_camera_msgs/msg/EventPacket (or event_array_msgs/msg/EventArray via ``msgtype``).
 
-    ``payload``: the encoded bytes (bytes, bytearray, memoryview or a numpy array; viewed as uint8).
+    ``payload``: the encoded bytes (bytes, bytearray,
+    memoryview or a numpy array; viewed as uint8).
     """
     if isinstance(payload, np.ndarray):
         events = np.ascontiguousarray(payload).view(np.uint8).reshape(-1)
     else:
         events = np.frombuffer(bytes(payload), dtype=np.uint8)
-    for name, value, bits in (("width", width, 32), ("height", height, 32), ("seq", seq, 64), ("time_base", time_base, 64)):
+    for name, value, bits in (("width", width, 32), ("height", height, 32), ("seq", seq, 64),
+                              ("time_base", time_base, 64)):
         if not 0 <= int(value) < 2**bits:
             raise MessageBuildError(f"event_packet: {name}={value} is out of range for uint{bits}")
     return msg_class(msgtype, store)(
@@ -117,7 +119,8 @@ def legacy_event_array(
         ev_cls(x=x, y=y, ts=time_cls(sec=s, nanosec=n), polarity=bool(p))
         for x, y, s, n, p in zip(xs, ys, sec.tolist(), nsec.tolist(), ps)
     ]
-    return msg_class(name, store)(header=header(stamp_ns, frame_id, store), height=int(height), width=int(width), events=objs)
+    return msg_class(name, store)(header=header(stamp_ns, frame_id, store), height=int(height),
+                                  width=int(width), events=objs)
 
 
 def legacy_event_array_to_numpy(msg) -> np.ndarray:
@@ -148,21 +151,26 @@ def image(
     """
     a = np.asarray(array)
     if a.ndim not in (2, 3):
-        raise MessageBuildError(f"image: expected an (H, W) or (H, W, C) array, got shape {a.shape}")
+        raise MessageBuildError("image: expected an (H, W) or (H, W, C) array, got shape "
+                                f"{a.shape}")
     channels = 1 if a.ndim == 2 else a.shape[2]
     if encoding is None:
+        native = a.dtype.newbyteorder("=") if a.dtype.byteorder not in "=|" else a.dtype
         kind = {np.dtype("u1"): {1: "mono8", 3: "rgb8", 4: "rgba8"},
                 np.dtype("u2"): {1: "mono16"},
                 np.dtype("f4"): {1: "32FC1", 2: "32FC2", 3: "32FC3"},
-                np.dtype("f8"): {1: "64FC1"}}.get(a.dtype.newbyteorder("=") if a.dtype.byteorder not in "=|" else a.dtype, {})  # fmt: skip
+                np.dtype("f8"): {1: "64FC1"}}.get(native, {})
         encoding = kind.get(channels)
         if encoding is None:
-            raise MessageBuildError(f"image: no encoding for dtype {a.dtype} with {channels} channel(s); pass encoding=")
+            raise MessageBuildError(f"image: no encoding for dtype {a.dtype} with {channels} "
+                                    "channel(s); pass encoding=")
     if encoding not in IMAGE_ENCODINGS:
-        raise MessageBuildError(f"image: unsupported encoding {encoding!r}; supported: {sorted(IMAGE_ENCODINGS)}")
+        raise MessageBuildError(f"image: unsupported encoding {encoding!r}; supported: "
+                                f"{sorted(IMAGE_ENCODINGS)}")
     dtype, want_ch = IMAGE_ENCODINGS[encoding]
     if channels != want_ch:
-        raise MessageBuildError(f"image: encoding {encoding} needs {want_ch} channel(s), array has {channels}")
+        raise MessageBuildError(f"image: encoding {encoding} needs {want_ch} channel(s), array "
+                                f"has {channels}")
     a = np.ascontiguousarray(a, dtype=np.dtype(dtype))
     h, w = a.shape[:2]
     return msg_class("sensor_msgs/msg/Image", store)(
@@ -191,7 +199,8 @@ def pointcloud2(
     """
     p = np.asarray(points)
     if p.dtype.names is None or p.ndim != 1:
-        raise MessageBuildError(f"pointcloud2: expected a 1-D structured array, got dtype {p.dtype}, shape {p.shape}")
+        raise MessageBuildError("pointcloud2: expected a 1-D structured array, got dtype "
+                                f"{p.dtype}, shape {p.shape}")
     pf_cls = msg_class("sensor_msgs/msg/PointField", store)
     fields = []
     for name in p.dtype.names:
@@ -199,7 +208,8 @@ def pointcloud2(
         key = (ft.kind, ft.itemsize)
         if ft.shape or key not in POINTFIELD_OF_DTYPE or (ft.itemsize > 1 and ft.byteorder == ">"):
             raise MessageBuildError(f"pointcloud2: field {name!r} has unsupported dtype {ft}")
-        fields.append(pf_cls(name=name, offset=int(off), datatype=POINTFIELD_OF_DTYPE[key], count=1))
+        fields.append(pf_cls(name=name, offset=int(off), datatype=POINTFIELD_OF_DTYPE[key],
+                             count=1))
     p = np.ascontiguousarray(p)
     return msg_class("sensor_msgs/msg/PointCloud2", store)(
         header=header(stamp_ns, frame_id, store),

@@ -71,8 +71,10 @@ time ts
 bool polarity
 """
 
-EVENT_PACKET_TYPES = frozenset({"event_camera_msgs/msg/EventPacket", "event_array_msgs/msg/EventArray"})
-LEGACY_EVENT_ARRAY_TYPES = frozenset({"dvs_msgs/msg/EventArray", "prophesee_event_msgs/msg/EventArray"})
+EVENT_PACKET_TYPES = frozenset({"event_camera_msgs/msg/EventPacket",
+                                "event_array_msgs/msg/EventArray"})
+LEGACY_EVENT_ARRAY_TYPES = frozenset({"dvs_msgs/msg/EventArray",
+                                      "prophesee_event_msgs/msg/EventArray"})
 EVENT_MSGTYPES = EVENT_PACKET_TYPES | LEGACY_EVENT_ARRAY_TYPES
 
 
@@ -83,7 +85,8 @@ class TypeRegistrationError(ValueError):
 def normalize_msgtype(name: str) -> str:
     """``pkg/Type`` (ROS 1 spelling) -> ``pkg/msg/Type``; ``pkg/msg/Type`` unchanged."""
     if not isinstance(name, str) or not name or name.count("/") not in (1, 2):
-        raise TypeRegistrationError(f"invalid message type name {name!r} (expected 'pkg/msg/Type' or 'pkg/Type')")
+        raise TypeRegistrationError(f"invalid message type name {name!r} (expected 'pkg/msg/Type' "
+                                    "or 'pkg/Type')")
     parts = name.split("/")
     if len(parts) == 2:
         return f"{parts[0]}/msg/{parts[1]}"
@@ -181,7 +184,8 @@ def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = 
         else:
             types = get_types_from_msg(msgdef, msgtype)
     except Exception as exc:  # rosbags raises several parser error types
-        raise TypeRegistrationError(f"cannot parse the {fmt or 'msg'} definition of {msgtype}: {exc}") from exc
+        raise TypeRegistrationError(f"cannot parse the {fmt or 'msg'} definition of {msgtype}: "
+                                    f"{exc}") from exc
     new = {k: v for k, v in types.items() if k not in store.fielddefs}
     missing = sorted(set(_referenced(new)) - set(new) - set(store.fielddefs))
     if missing:
@@ -192,12 +196,14 @@ def register_definition(store: Typestore, msgtype: str, msgdef: str, fmt: str = 
         try:
             store.register(new)
         except Exception as exc:
-            raise TypeRegistrationError(f"cannot register the definition of {msgtype}: {exc}") from exc
+            raise TypeRegistrationError(
+                f"cannot register the definition of {msgtype}: {exc}") from exc
     return msgtype in store.fielddefs
 
 
 def find_ament_msg_file(msgtype: str, prefixes: str | None = None):
-    """``<prefix>/share/<pkg>/msg/<Type>.msg`` of ``msgtype`` on AMENT_PREFIX_PATH (None if absent)."""
+    """``<prefix>/share/<pkg>/msg/<Type>.msg`` of ``msgtype``
+    on AMENT_PREFIX_PATH (None if absent)."""
     import os
     from pathlib import Path
 
@@ -231,7 +237,8 @@ def register_from_ament(store: Typestore, msgtype: str, prefixes: str | None = N
         except Exception as exc:
             raise TypeRegistrationError(f"cannot parse {f} ({exc})") from exc
         collected.update(types)
-        pending.extend(r for r in _referenced(types) if r not in store.fielddefs and r not in collected)
+        pending.extend(r for r in _referenced(types) if r not in store.fielddefs
+                       and r not in collected)
     if collected:
         store.register(collected)
     return msgtype in store.fielddefs
