@@ -136,9 +136,11 @@ class EventBuffer:
         """Append one decoded packet (EVENT_DTYPE array, oldest first)."""
         if not isinstance(events, np.ndarray) or events.dtype != EVENT_DTYPE:
             got = events.dtype if isinstance(events, np.ndarray) else type(events).__name__
-            raise EventBufferError(f"EventBuffer.append: expected an EVENT_DTYPE numpy array, got {got}")
+            raise EventBufferError("EventBuffer.append: expected an EVENT_DTYPE numpy array, got "
+                                   f"{got}")
         if events.ndim != 1:
-            raise EventBufferError(f"EventBuffer.append: expected a 1-D event array, got shape {events.shape}")
+            raise EventBufferError("EventBuffer.append: expected a 1-D event array, got shape "
+                                   f"{events.shape}")
         m = events.shape[0]
         if m == 0:
             return

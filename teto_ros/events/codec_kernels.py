@@ -354,7 +354,8 @@ def _warm(k) -> None:
     st10 = np.zeros(10, np.int64)
     st2 = np.zeros(2, np.int64)
     fa = np.zeros(len(FAULT_NAMES), np.int64)
-    raw = np.array([0x8001, 0x6002, 0x0003, 0x2004, 0x3010, 0x4FFF, 0x5001, 0xA101], "<u2").tobytes()
+    raw = np.array([0x8001, 0x6002, 0x0003, 0x2004, 0x3010, 0x4FFF, 0x5001, 0xA101],
+                   "<u2").tobytes()
     for buf in (np.frombuffer(raw, np.uint8), np.frombuffer(raw, np.uint8).copy()):
         k["evt3_decode"](buf, st10, 64, 64, 0, fa)
         k["cmp_decode"](buf, st2, 64, 64, 0, fa)

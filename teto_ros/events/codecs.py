@@ -41,9 +41,12 @@ StreamDecoder behaviour, per message:
 
 | encoding | counted when |
 | --- | --- |
-| evt3 | a CD event is earlier than the previous CD event of the topic (TIME_HIGH stepping back by less than 2048, i.e. not a rollover; TIME_LOW stepping back) |
-| libcaer_cmp | a CD event is earlier than the previous one (inside the message or against the previous message's last event) |
-| libcaer | a message's first event is earlier than the previous message's last event (decreases inside a message are rollovers: +2^31 us) |
+| evt3 | a CD event is earlier than the previous CD event of the topic (TIME_HIGH stepping
+back by less than 2048, i.e. not a rollover; TIME_LOW stepping back) |
+| libcaer_cmp | a CD event is earlier than the previous one (inside
+the message or against the previous message's last event) |
+| libcaer | a message's first event is earlier than the previous message's
+last event (decreases inside a message are rollovers: +2^31 us) |
 | mono, trigger | an event is earlier than the previous one (also across messages) |
 | legacy arrays | an event is earlier than the previous one (also across messages) |
 """
@@ -134,9 +137,11 @@ def _locate(encoding: str, buf: np.ndarray, kind: str, width: int, height: int) 
             if kind == "invalid_events":
                 bad = np.flatnonzero((d & 1) == 0)
             else:
-                bad = np.flatnonzero((((d >> 17) & 0x7FFF) >= width) | (((d >> 2) & 0x7FFF) >= height))
+                bad = np.flatnonzero((((d >> 17) & 0x7FFF) >= width)
+                                     | (((d >> 2) & 0x7FFF) >= height))
         else:
-            bad = np.flatnonzero((((q >> 32) & 0xFFFF) >= width) | (((q >> 48) & 0x7FFF) >= height))
+            bad = np.flatnonzero((((q >> 32) & 0xFFFF) >= width)
+                                 | (((q >> 48) & 0x7FFF) >= height))
         return int(bad[0]) * 8 if bad.size else None
     return None
 

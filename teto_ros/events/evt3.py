@@ -32,8 +32,10 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events, build_triggers,
-                           check_time_base, encoder_fields, count_backwards, kernel_faults, resolve_backend,
+from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events,
+                           build_triggers,
+                           check_time_base, encoder_fields, count_backwards, kernel_faults,
+                           resolve_backend,
                            view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
@@ -323,7 +325,8 @@ class Evt3Decoder:
             prev = np.empty(hv.shape[0], np.int64)
             prev[0] = self.high_raw
             prev[1:] = hv[:-1]
-            rolls = self.rollovers + np.cumsum(prev - hv >= ROLLOVER_MIN_DROP, dtype=np.int32).astype(np.int64)
+            rolls = (self.rollovers + np.cumsum(prev - hv >= ROLLOVER_MIN_DROP,
+                                                dtype=np.int32).astype(np.int64))
             hfull[1:] = (rolls << 24) + (hv << 12)
             self.high_raw = int(hv[-1])
             self.rollovers = int(rolls[-1])
@@ -417,7 +420,6 @@ class Evt3Encoder:
             nblk_total = int(nblk_run.sum())
             blk_bits = np.bincount(gblk, weights=(1 << bit[isvec_ev]).astype(np.float64),
                                    minlength=nblk_total).astype(np.int64)
-            blk_run = np.repeat(np.arange(rs.shape[0]), nblk_run)
             is_last_blk = np.zeros(nblk_total, bool)
             if nblk_total:
                 is_last_blk[(blk_off_run + nblk_run - 1)[isvec_run]] = True
@@ -532,7 +534,8 @@ class Evt3Encoder:
                 tr_end = tr.shape[0]
             else:
                 t_next = int(ev["t"][cuts[i + 1]]) // 1000
-                tr_end = int(np.searchsorted(tr["t"] // 1000, t_next, "left")) if tr.shape[0] else 0
+                tr_end = (int(np.searchsorted(tr["t"] // 1000, t_next, "left")) if tr.shape[0]
+                          else 0)
             packets.append(self.encode(part, tr[tr_pos:tr_end]))
             tr_pos = tr_end
         return packets

@@ -33,8 +33,10 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (BACKENDS, KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events,
-                           build_triggers, check_time_base, count_backwards, encoder_fields, kernel_faults,
+from .codec_common import (BACKENDS, KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8,
+                           build_events,
+                           build_triggers, check_time_base, count_backwards, encoder_fields,
+                           kernel_faults,
                            resolve_backend, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 

@@ -80,9 +80,10 @@ def motion_mask(
         _check_events(events_after, what)
     n_wide, n_narrow = int(n_wide), int(n_narrow)
     if n_wide < 0 or n_narrow < 0:
-        raise RepresentationError(f"{what}: window sizes must be >= 0, got n_wide={n_wide}, n_narrow={n_narrow}")
+        raise RepresentationError(f"{what}: window sizes must be >= 0, got n_wide={n_wide}, "
+                                  f"n_narrow={n_narrow}")
     flags = np.zeros(width * height, dtype=np.uint8)
-    nb, na = events_before.shape[0], events_after.shape[0]
+    nb = events_before.shape[0]
     for ev, bit, label in (
         (events_before[max(0, nb - n_wide):], _WB, "events_before"),
         (events_after[:n_wide], _WA, "events_after"),
@@ -99,7 +100,8 @@ def motion_mask(
         return mask
     parts = {
         name: ((flags & bit) != 0).reshape(height, width)
-        for name, bit in (("wide_before", _WB), ("wide_after", _WA), ("narrow_before", _NB), ("narrow_after", _NA))
+        for name, bit in (("wide_before", _WB), ("wide_after", _WA), ("narrow_before", _NB),
+                          ("narrow_after", _NA))
     }
     return mask, parts
 
@@ -133,7 +135,8 @@ def causal_center(source, n_wide: int = 10_000) -> int | None:
     ``t_c`` = time of the event ``n_wide + 1`` from the newest: every event up to ``n_wide``
     after it is already held. Needs at least ``n_wide + 1`` events.
     """
-    ev = source.latest(int(n_wide) + 1) if hasattr(source, "latest") else source[-(int(n_wide) + 1):]
+    ev = (source.latest(int(n_wide) + 1) if hasattr(source, "latest")
+          else source[-(int(n_wide) + 1):])
     if ev.shape[0] < int(n_wide) + 1:
         return None
     return int(ev["t"][0])

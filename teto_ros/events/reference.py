@@ -147,10 +147,11 @@ def decode_libcaer_cmp_reference(payload, time_base: int = 0, width: int = 1 << 
 
 
 class LibcaerReferenceDecoder:
-    """libcaer records one at a time (semantics of :class:`~teto_ros.events.libcaer.LibcaerDecoder`):
-    each decrease of ts adds 2^31 µs (counted over all records, valid or not), invalid records
-    and (with a non-zero geometry) out-of-bounds events are dropped, and ``time_backwards`` counts
-    a message whose first event is earlier than the previous message's last event."""
+    """libcaer records one at a time (semantics of
+    :class:`~teto_ros.events.libcaer.LibcaerDecoder`): each decrease of ts adds 2^31 µs (counted
+    over all records, valid or not), invalid records and (with a non-zero geometry) out-of-bounds
+    events are dropped, and ``time_backwards`` counts a message whose first
+    event is earlier than the previous message's last event."""
 
     def __init__(self, width: int = 0, height: int = 0):
         self.width, self.height = int(width), int(height)

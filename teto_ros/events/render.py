@@ -97,7 +97,8 @@ def time_surface(
 def _color(c, name: str) -> np.ndarray:
     arr = np.asarray(c)
     if arr.shape != (3,) or arr.min() < 0 or arr.max() > 255:
-        raise RepresentationError(f"event_frame_rgb: {name} must be three values in 0..255, got {c!r}")
+        raise RepresentationError(f"event_frame_rgb: {name} must be three values in 0..255, got "
+                                  f"{c!r}")
     return arr.astype(np.uint8)
 
 
@@ -121,7 +122,8 @@ def event_frame_rgb(
     if out is None:
         out = np.zeros((height, width, 3), dtype=np.uint8)
     elif out.shape != (height, width, 3) or out.dtype != np.uint8 or not out.flags.c_contiguous:
-        raise RepresentationError(f"{what}: out must be C-contiguous uint8 of shape {(height, width, 3)}, got {out.dtype} {out.shape}")
+        raise RepresentationError(f"{what}: out must be C-contiguous uint8 of shape "
+                                  f"{(height, width, 3)}, got {out.dtype} {out.shape}")
     if events.shape[0] == 0:
         return out
     pix = pixel_index(events, width, height, what)

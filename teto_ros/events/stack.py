@@ -55,7 +55,8 @@ MODES = ("sum", "latest")
 def _check_events(events, what: str) -> np.ndarray:
     if not isinstance(events, np.ndarray) or events.dtype.names is None:
         got = events.dtype if isinstance(events, np.ndarray) else type(events).__name__
-        raise RepresentationError(f"{what}: expected a structured event array (EVENT_DTYPE), got {got}")
+        raise RepresentationError(f"{what}: expected a structured event array (EVENT_DTYPE), got "
+                                  f"{got}")
     missing = [f for f in ("x", "y", "polarity") if f not in events.dtype.names]
     if missing:
         raise RepresentationError(f"{what}: event array lacks field(s) {missing}")
@@ -71,7 +72,8 @@ def _check_geometry(width, height, what: str) -> tuple[int, int]:
     return width, height
 
 
-def pixel_index(events: np.ndarray, width: int, height: int, what: str = "events", scale: int = 1) -> np.ndarray:
+def pixel_index(events: np.ndarray, width: int, height: int, what: str = "events",
+                scale: int = 1) -> np.ndarray:
     """Flat pixel index ``(y * width + x) * scale`` of every event (int32, or int64 if large).
 
     Raises :class:`RepresentationError` naming the first event outside the sensor.
@@ -87,7 +89,8 @@ def pixel_index(events: np.ndarray, width: int, height: int, what: str = "events
     if int(x.max()) >= width or int(y.max()) >= height:
         bad = np.flatnonzero((x >= width) | (y >= height))[0]
         raise RepresentationError(
-            f"{what}: event {bad} at (x={int(x[bad])}, y={int(y[bad])}) is outside the {width}x{height} sensor"
+            f"{what}: event {bad} at (x={int(x[bad])}, y={int(y[bad])}) is outside the "
+            f"{width}x{height} sensor"
         )
     pix = y.astype(dt)
     pix *= width * scale
@@ -108,7 +111,8 @@ def latest_per_pixel(pix: np.ndarray, npix: int, key: np.ndarray | None = None) 
     recorded winner (one check in the usual sequential case).
     """
     n = pix.shape[0]
-    win = _scratch(npix, np.int64 if n >= 2**31 else np.int32)  # no reset needed: read only where written
+    # no reset needed: read only where written
+    win = _scratch(npix, np.int64 if n >= 2**31 else np.int32)
     ar = np.arange(n, dtype=win.dtype)
     win[pix] = ar
     cur = win[pix]
@@ -154,7 +158,8 @@ def stack_times(events: np.ndarray, n: int = 300_000, bins: int = 10) -> np.ndar
 
 def _zero(out: np.ndarray) -> None:
     if out.flags.c_contiguous and out.nbytes > (1 << 20):
-        ctypes.memset(out.ctypes.data, 0, out.nbytes)  # non-temporal stores: faster than numpy's fill
+        # non-temporal stores: faster than numpy's fill
+        ctypes.memset(out.ctypes.data, 0, out.nbytes)
     else:
         out.fill(0)
 
@@ -189,9 +194,11 @@ def scatter_add(flat_out: np.ndarray, idx: np.ndarray, weights: np.ndarray) -> N
     """``flat_out[idx] += weights`` with duplicates accumulated (C loop, no Python per entry)."""
     if idx.shape[0] == 0:
         return
-    if _coo_todense is not None and flat_out.flags.c_contiguous and weights.dtype == flat_out.dtype:
+    if (_coo_todense is not None and flat_out.flags.c_contiguous
+        and weights.dtype == flat_out.dtype):
         idx = np.ascontiguousarray(idx)
-        _coo_todense(1, flat_out.shape[0], idx.shape[0], _zeros_cached(idx.shape[0], idx.dtype), idx,
+        _coo_todense(1, flat_out.shape[0], idx.shape[0], _zeros_cached(idx.shape[0], idx.dtype),
+                     idx,
                      np.ascontiguousarray(weights), flat_out, 0)
     else:  # pragma: no cover - fallback without scipy
         np.add.at(flat_out, idx, weights.astype(flat_out.dtype, copy=False))
@@ -275,10 +282,12 @@ def exp_stack(
     width, height, n, bins = _check_params(what, width, height, n, bins, mode)
     shape = (height, width, bins)
     if out is None:
-        out = np.zeros(shape, dtype=np.float32)  # calloc: the kernel zero-fills pages on first touch
+        # calloc: the kernel zero-fills pages on first touch
+        out = np.zeros(shape, dtype=np.float32)
     elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise RepresentationError(
-            f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}"
+            f"{what}: out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} "
+            f"{out.shape}"
         )
     else:
         _zero(out)
@@ -286,7 +295,8 @@ def exp_stack(
     if kernels is not None:
         ev = _kernel_events(events, width, height, n, what)
         st = _kernel_state(width, height, bins)
-        st.run(kernels, mode, ev, np.asarray(stack_sizes(n, bins, ev.shape[0]), np.int64), out.reshape(-1),
+        st.run(kernels, mode, ev, np.asarray(stack_sizes(n, bins, ev.shape[0]), np.int64),
+               out.reshape(-1),
                clear_previous=False)
         return out
     idx, wts = _stack_entries(events, width, height, n, bins, mode, what)
@@ -352,8 +362,10 @@ class ExpStacker:
     that are usually still cached) instead of zeroing the whole 37 MB output.
     """
 
-    def __init__(self, width: int, height: int, n: int = 300_000, bins: int = 10, mode: str = "sum") -> None:
-        self.width, self.height, self.n, self.bins = _check_params("ExpStacker", width, height, n, bins, mode)
+    def __init__(self, width: int, height: int, n: int = 300_000, bins: int = 10,
+                 mode: str = "sum") -> None:
+        self.width, self.height, self.n, self.bins = _check_params(
+            "ExpStacker", width, height, n, bins, mode)
         self.mode = mode
         self._out = np.zeros((self.height, self.width, self.bins), dtype=np.float32)
         self._flat = self._out.reshape(-1)
@@ -390,10 +402,12 @@ class ExpStacker:
             if self._kstate is None:
                 self._kstate = KernelStacker(self.width, self.height, self.bins)
             ev = _kernel_events(events, self.width, self.height, self.n, what)
-            self._kstate.run(kernels, self.mode, ev, np.asarray(stack_sizes(self.n, self.bins, ev.shape[0]), np.int64),
+            self._kstate.run(kernels, self.mode, ev,
+                             np.asarray(stack_sizes(self.n, self.bins, ev.shape[0]), np.int64),
                              self._flat, clear_previous=True)
         else:
-            idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins, self.mode, what)
+            idx, wts = _stack_entries(events, self.width, self.height, self.n, self.bins,
+                                      self.mode, what)
             self._drop_ring()
             if self._kstate is not None and self._kstate.m:
                 self._out.fill(0.0)

@@ -2,10 +2,10 @@
 
 Why: the numpy path expands every event into its ~2 channels and scatter-adds ~2 n entries,
 then (without :class:`~.stack.ExpStacker`) zeroes the whole 37 MB output; on one core that is
-above the 5 ms limit for N = 300 000, B = 10 at 1280x720 (docs/benchmarks.md, design measurements). These kernels do one
-pass over the events writing only the *smallest* stack of each event, remember which pixels
-they touched, and then run the per-pixel prefix sum over channels only on those pixels, so
-the cost is O(n), independent of H x W x B. The numpy path stays as the fallback and the
+above the 5 ms limit for N = 300 000, B = 10 at 1280x720 (docs/benchmarks.md, design measurements).
+These kernels do one pass over the events writing only the *smallest* stack of each event, remember
+which pixels they touched, and then run the per-pixel prefix sum over channels only on those
+pixels, so the cost is O(n), independent of H x W x B. The numpy path stays as the fallback and the
 two are tested against each other.
 
 Loaded lazily by :func:`load` (:class:`~.lazy_kernels.LazyKernels`).
@@ -89,10 +89,11 @@ def _build():
         value at a pixel is the polarity sum (``latest``: 1 wherever it has an event).
         ``scratch`` (H*W, C) int16 or int32 is zero between calls (one cache line holds a
         pixel's C channels; int16 halves the randomly written memory, and a value saturates at
-        +-32767, where ``tanh`` of the normalised value is 1.0 anyway) and is left zero; ``out`` (C, H*W) float32 receives ``|value|``. Both passes
-        are O(n) + O(H*W) with sequential access in the second (measured faster than clearing
-        only the touched pixels, whose random reads are memory-latency bound).
-        (Downscaling in this pass instead of cv2.resize afterwards was measured no faster.)
+        +-32767, where ``tanh`` of the normalised value is 1.0 anyway) and is left zero; ``out``
+        (C, H*W) float32 receives ``|value|``. Both passes are O(n) + O(H*W) with sequential access
+        in the second (measured faster than clearing only the touched pixels, whose random reads
+        are memory-latency bound). (Downscaling in this pass instead
+        of cv2.resize afterwards was measured no faster.)
         """
         n = x.shape[0]
         nc = starts.shape[0]
@@ -142,7 +143,8 @@ def _build():
                         s = np.int64(1)
                     else:
                         s = old + v
-                        if s < -lim or s > lim:  # saturate (int16: a pixel with > 32767 net events)
+                        if s < -lim or s > lim:
+                            # saturate (int16: a pixel with > 32767 net events)
                             continue
                     scratch[pix, j] = s
                     a_old = old if old >= 0 else -old
@@ -237,7 +239,8 @@ def _build():
                 s = s - 1 if s > 0 else cap - 1
         return -1
 
-    return {"sum": stack_sum, "latest": stack_latest, "clear": clear, "channel_planes": channel_planes,
+    return {"sum": stack_sum, "latest": stack_latest, "clear": clear,
+            "channel_planes": channel_planes,
             "channel_counts": channel_counts, "lut_image": lut_image,
             "ring_update": ring_update}
 
