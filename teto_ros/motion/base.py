@@ -110,7 +110,8 @@ class TrackSet:
         ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
         idx = self.index_of(ids)
         idx = idx[idx >= 0]
-        return TrackSet(self.ids[idx], self.xy[idx], self.visible[idx], self.confidence[idx], self.age[idx])
+        return TrackSet(self.ids[idx], self.xy[idx], self.visible[idx], self.confidence[idx],
+                        self.age[idx])
 
     def index_of(self, ids) -> np.ndarray:
         """Positions (int64) of ``ids`` in this set, -1 for ids not present."""
@@ -123,7 +124,8 @@ class TrackSet:
         return np.where(self.ids[idx] == ids, idx, -1).astype(np.int64)
 
     def copy(self) -> "TrackSet":
-        return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(), self.confidence.copy(), self.age.copy())
+        return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(),
+                        self.confidence.copy(), self.age.copy())
 
 
 @dataclass
@@ -151,7 +153,8 @@ class StackSpec(NamedTuple):
 # --------------------------------------------------------------------------- helpers
 
 
-def check_stack(stack, width: int | None = None, height: int | None = None, where: str = "stack") -> np.ndarray:
+def check_stack(stack, width: int | None = None, height: int | None = None,
+                where: str = "stack") -> np.ndarray:
     """Validate an event stack and return it as a (H, W, B) float32 array.
 
     A (H, W) array is accepted as a one-bin stack. Raises :class:`MotionInputError`.
@@ -160,12 +163,14 @@ def check_stack(stack, width: int | None = None, height: int | None = None, wher
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3:
-        raise MotionInputError(f"{where}: expected an (H, W, B) event stack, got shape {arr.shape}")
+        raise MotionInputError(
+            f"{where}: expected an (H, W, B) event stack, got shape {arr.shape}")
     if arr.shape[2] < 1:
         raise MotionInputError(f"{where}: event stack has no bins (shape {arr.shape})")
     if height is not None and width is not None and arr.shape[:2] != (height, width):
         raise MotionInputError(
-            f"{where}: stack is {arr.shape[1]}x{arr.shape[0]} (WxH) but the estimator was reset to {width}x{height}"
+            f"{where}: stack is {arr.shape[1]}x{arr.shape[0]} (WxH) but the estimator was reset "
+            f"to {width}x{height}"
         )
     if not np.issubdtype(arr.dtype, np.number):
         raise MotionInputError(f"{where}: stack dtype {arr.dtype} is not numeric")
@@ -185,7 +190,8 @@ def accumulate_flow(flow_ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
     flow = np.ascontiguousarray(flow, dtype=np.float32)
     flow_ref = np.ascontiguousarray(flow_ref, dtype=np.float32)
     if flow.shape != flow_ref.shape or flow.ndim != 3 or flow.shape[2] != 2:
-        raise MotionInputError(f"accumulate_flow: shapes {flow_ref.shape} and {flow.shape} must be equal (H, W, 2)")
+        raise MotionInputError(f"accumulate_flow: shapes {flow_ref.shape} and {flow.shape} must "
+                               "be equal (H, W, 2)")
     if hasattr(cv2, "WARP_RELATIVE_MAP"):  # OpenCV >= 4.10: map = offsets, no grid needed
         sampled = cv2.remap(
             flow, flow_ref, None, interpolation=cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP,
@@ -220,7 +226,8 @@ class Timer:
 
     def __exit__(self, *exc) -> None:
         assert self._stage is not None
-        self.timing[self._stage] = self.timing.get(self._stage, 0.0) + time.perf_counter() - self._ts
+        self.timing[self._stage] = (self.timing.get(self._stage, 0.0)
+                                    + time.perf_counter() - self._ts)
         self._stage = None
 
     def finish(self) -> dict[str, float]:

@@ -6,7 +6,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
    events since the previous output (at least ``window_min_events``, at most
    ``window_max_events``, default N/4): consecutive images share no event, whatever the event
    rate. A sparse stream (an output period holding fewer than ``sparse_fill`` x the processing
-   pixels events) compares two disjoint windows of m <= ``max_baseline`` periods each instead. (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
+   pixels events) compares two disjoint windows of m <= ``max_baseline`` periods each instead.
+   (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
    exponential event stack, e.g. ``(-3,)`` the most recent N/4 events, span 250 ms at
    0.3 M events/s; consecutive images then share most of their events, which pulls the flow
    towards zero: gain 0.15-0.9 instead of 1, docs/benchmarks.md.) The events are taken as
@@ -64,7 +65,8 @@ _PRESETS = {
 }
 
 
-def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | None = None, blur_sigma: float = 1.0):
+def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | None = None,
+                   blur_sigma: float = 1.0):
     """The concentrated uint8 image the classical backend computes flow on.
 
     ``stack`` (H, W, B); ``bins`` indices into B (negative from the end); ``size`` (w, h)
@@ -74,12 +76,14 @@ def stack_to_image(stack: np.ndarray, bins=(-3, -2), size: tuple[int, int] | Non
     planes = []
     for b in bins:
         if not -nb <= b < nb:
-            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nb} bins")
+            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nb} "
+                                   "bins")
         planes.append(np.abs(stack[:, :, b]))
     return _planes_to_image(planes, size, blur_sigma)
 
 
-def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int, nbins: int, mode: str,
+def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int, nbins: int,
+                             mode: str,
                              bins=(-3, -2)) -> list[np.ndarray]:
     """``|stack[:, :, b]|`` for each b in ``bins`` of the (n, nbins, mode) exponential stack of
     ``events`` (:func:`teto_ros.events.stack.exp_stack`), computed from the events alone.
@@ -102,8 +106,8 @@ def stack_planes_from_events(events: np.ndarray, width: int, height: int, n: int
     x, y = recent["x"], recent["y"]
     if s_max and (int(x.max()) >= width or int(y.max()) >= height):
         bad = int(np.flatnonzero((x >= width) | (y >= height))[0])
-        raise MotionInputError(f"classical: event {count - s_max + bad} at (x={int(x[bad])}, y={int(y[bad])}) "
-                               f"is outside the {width}x{height} sensor")
+        raise MotionInputError(f"classical: event {count - s_max + bad} at (x={int(x[bad])}, "
+                               f"y={int(y[bad])}) is outside the {width}x{height} sensor")
     pix = y.astype(np.int64) * width + x
     w = None if mode == "latest" else recent["polarity"].astype(np.float64) * 2.0 - 1.0
     npx = width * height
@@ -123,7 +127,8 @@ def _channel_sizes(count: int, n: int, nbins: int, bins) -> list[tuple[int, int]
     out = []
     for b in bins:
         if not -nbins <= b < nbins:
-            raise MotionInputError(f"classical: bin index {b} out of range for a stack with {nbins} bins")
+            raise MotionInputError(f"classical: bin index {b} out of range for a stack with "
+                                   f"{nbins} bins")
         c = b % nbins
         out.append((c, min(count, int(n) >> (nbins - 1 - c))))
     return out
@@ -146,7 +151,8 @@ class PlaneMaker:
         from teto_ros.events import stack_kernels
 
         self.width, self.height = int(width), int(height)
-        self._k = None if os.environ.get("TETO_STACK_BACKEND", "auto") == "numpy" else stack_kernels.load()
+        self._k = (None if os.environ.get("TETO_STACK_BACKEND", "auto") == "numpy"
+                   else stack_kernels.load())
         self._scratch = None
         self._out = None
 
@@ -154,39 +160,45 @@ class PlaneMaker:
     def uses_kernel(self) -> bool:
         return self._k is not None
 
-    def _channels(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> tuple[np.ndarray, np.ndarray]:
+    def _channels(self, events: np.ndarray, n: int, nbins: int, mode: str,
+                  bins) -> tuple[np.ndarray, np.ndarray]:
         """The kernels' inputs: the most recent events any channel reads and, per channel, the
         index in them where its events start; (re)allocates the scratch for that many channels."""
         if mode not in ("sum", "latest"):
-            raise MotionInputError(f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
+            raise MotionInputError(
+                f"classical: stack mode must be 'sum' or 'latest', got {mode!r}")
         ev = events[-int(n):] if events.shape[0] > int(n) else events
         sizes = _channel_sizes(int(ev.shape[0]), n, nbins, bins)
         s_max = max(sz for _, sz in sizes)
         nc = len(sizes)
         if self._scratch is None or self._scratch.shape[1] != nc:
             npx = self.width * self.height
-            self._scratch = np.zeros((npx, nc), np.int16)  # zero between calls (the kernels clear it)
+            # zero between calls (the kernels clear it)
+            self._scratch = np.zeros((npx, nc), np.int16)
             self._out = np.empty((nc, npx), np.float32)
         return ev[ev.shape[0] - s_max:], np.array([s_max - sz for _, sz in sizes], np.int64)
 
     def planes(self, events: np.ndarray, n: int, nbins: int, mode: str, bins) -> list[np.ndarray]:
-        """One float32 (H, W) plane per entry of ``bins`` (see :func:`stack_planes_from_events`)."""
+        """One float32 (H, W) plane per entry of ``bins``
+        (see :func:`stack_planes_from_events`)."""
         if self._k is None:
             return stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
         recent, starts = self._channels(events, n, nbins, mode, bins)
         x, y = recent["x"], recent["y"]
         if len(recent) and (int(x.max()) >= self.width or int(y.max()) >= self.height):
-            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
+            # raises, with details
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
         nc = len(starts)
         self._k["channel_planes"](x, y, recent["polarity"], self.width, starts, mode == "latest",
                                   self._scratch, self._out)
         return [self._out[j].reshape(self.height, self.width) for j in range(nc)]
 
-    def image(self, events: np.ndarray, n: int, nbins: int, mode: str, bins, size: tuple[int, int] | None,
+    def image(self, events: np.ndarray, n: int, nbins: int, mode: str, bins,
+              size: tuple[int, int] | None,
               blur_sigma: float) -> np.ndarray:
-        """The classical uint8 image, equal to ``_planes_to_image(self.planes(...), size, blur_sigma)``
-        (tested bit for bit; the per-channel sum of ``|value|`` is exact here, in float32 there
-        only below 2**24).
+        """The classical uint8 image, equal to ``_planes_to_image(self.planes(...), size,
+        blur_sigma)`` (tested bit for bit; the per-channel sum of ``|value|`` is exact here, in
+        float32 there only below 2**24).
 
         At the sensor resolution the planes are never made: the kernel counts while it
         scatters, ``tanh`` of the normalised values comes from a lookup table of the few
@@ -200,10 +212,13 @@ class PlaneMaker:
         recent, starts = self._channels(events, n, nbins, mode, bins)
         nc = len(starts)
         stats = np.zeros((nc, 3), np.int64)
-        bad = self._k["channel_counts"](recent["x"], recent["y"], recent["polarity"], self.width, self.height,
-                                        starts, mode == "latest", self._scratch, stats)  # checks the bounds too
+        # checks the bounds too
+        bad = self._k["channel_counts"](recent["x"], recent["y"], recent["polarity"], self.width,
+                                        self.height,
+                                        starts, mode == "latest", self._scratch, stats)
         if bad >= 0:
-            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)  # raises, with details
+            # raises, with details
+            stack_planes_from_events(events, self.width, self.height, n, nbins, mode, bins)
         luts = np.empty((nc, int(stats[:, 2].max()) + 1), np.float32)
         for j in range(nc):
             cnt = int(stats[j, 0])
@@ -289,7 +304,8 @@ class ClassicalEstimator(Estimator):
         if unknown:
             raise BackendOptionError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
         if dis_preset not in _PRESETS:
-            raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, got {dis_preset!r}")
+            raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, "
+                                     f"got {dis_preset!r}")
         if window is None:  # naming stack bins asks for the fixed-count images
             window = "period" if bins is None else "bins"
         if bins is None:
@@ -297,13 +313,15 @@ class ClassicalEstimator(Estimator):
         self.auto_bins = isinstance(bins, str)
         if self.auto_bins:
             if bins != "auto":
-                raise BackendOptionError(f"classical: bins must be 'auto' or a list of stack bin indices, got {bins!r}")
+                raise BackendOptionError("classical: bins must be 'auto' or a list of stack bin "
+                                         f"indices, got {bins!r}")
             bins = (-3, -2)  # used until event times are known
         bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
         if not bins:
             raise BackendOptionError("classical: bins must name at least one stack bin")
         if int(max_proc_width) < 16:
-            raise BackendOptionError(f"classical: max_proc_width must be >= 16, got {max_proc_width}")
+            raise BackendOptionError("classical: max_proc_width must be >= 16, got "
+                                     f"{max_proc_width}")
         super().__init__(
             queries=queries,
             max_queries=max_queries,
@@ -322,7 +340,8 @@ class ClassicalEstimator(Estimator):
         self.fb_sigma = float(fb_sigma)
         self.ref_interval_ns = None if ref_interval_s is None else int(float(ref_interval_s) * 1e9)
         if window not in ("period", "bins"):
-            raise BackendOptionError(f"classical: window must be 'period' or 'bins', got {window!r}")
+            raise BackendOptionError("classical: window must be 'period' or 'bins', got "
+                                     f"{window!r}")
         if window_max_events is not None and int(window_max_events) < 1:
             raise BackendOptionError(
                 f"classical: window_max_events must be >= 1, got {window_max_events}")
@@ -360,7 +379,8 @@ class ClassicalEstimator(Estimator):
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
         self._dis.setVariationalRefinementIterations(self.refine_iters)
         self._dis_b = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
-        self.fb_size = (max(8, int(round(pw * self.fb_scale))), max(8, int(round(ph * self.fb_scale))))
+        self.fb_size = (max(8, int(round(pw * self.fb_scale))),
+                        max(8, int(round(ph * self.fb_scale))))
         self._prev = None
         self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
@@ -382,7 +402,8 @@ class ClassicalEstimator(Estimator):
         if self.proc_size == (self.width, self.height):
             return flow_p  # fresh arrays every step (DIS output / accumulate_flow result): no copy
         # scale at the processing resolution (4x fewer values than after the resize)
-        return cv2.resize(flow_p * self._scale, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        return cv2.resize(flow_p * self._scale, (self.width, self.height),
+                          interpolation=cv2.INTER_LINEAR)
 
     # ------------------------------------------------------------------ building blocks
     # the parts of a fixed-count step (window="bins", fixed bins: no time correction), for a
@@ -420,17 +441,19 @@ class ClassicalEstimator(Estimator):
     # the cost of a step, and only two of its channels are used)
     events_only = True
 
-    def step(self, stack: np.ndarray | None, t_ns: int, events=None, stack_spec=None) -> MotionOutput:
+    def step(self, stack: np.ndarray | None, t_ns: int, events=None,
+             stack_spec=None) -> MotionOutput:
         """``stack`` (H, W, B); or ``stack=None`` with ``events`` (the stack's events) and
         ``stack_spec=(n, bins, mode)``: the image is made from the events, equal to the stack's."""
         self._require_reset()
         t_ns = int(t_ns)
         if self._t_prev is not None and t_ns < self._t_prev:
-            raise MotionInputError(f"classical: step time {t_ns} ns is before the previous output {self._t_prev} ns")
+            raise MotionInputError(f"classical: step time {t_ns} ns is before the previous output "
+                                   f"{self._t_prev} ns")
         if stack is None:
             if events is None or stack_spec is None:
-                raise MotionInputError("classical.step: without a stack, events and stack_spec=(n, bins, mode) "
-                                       "are needed")
+                raise MotionInputError("classical.step: without a stack, events and "
+                                       "stack_spec=(n, bins, mode) are needed")
             n_stack, nbins, mode = int(stack_spec[0]), int(stack_spec[1]), str(stack_spec[2])
             if events.shape[0] == 0:
                 raise MotionInputError("classical.step: no events to build the image from")
@@ -530,7 +553,8 @@ class ClassicalEstimator(Estimator):
         if self.want_flow_ref:
             with timer("accumulate"):
                 if self._flow_ref_p is None or (
-                    self.ref_interval_ns is not None and t_ns - self.t_ref_ns >= self.ref_interval_ns
+                    self.ref_interval_ns is not None
+                    and t_ns - self.t_ref_ns >= self.ref_interval_ns
                 ):
                     self._flow_ref_p = np.zeros((ph, pw, 2), np.float32)
                     self.t_ref_ns = t_ns
@@ -539,7 +563,8 @@ class ClassicalEstimator(Estimator):
                 flow_ref = self._upsample(self._flow_ref_p)
                 if flow_ref is self._flow_ref_p:  # kept for the next step: the caller gets a copy
                     flow_ref = flow_ref.copy()
-        else:  # not wanted (the node): no composition; the reference restarts when it is wanted again
+        else:
+            # not wanted (the node): no composition; the reference restarts when it is wanted again
             self._flow_ref_p = None
             self.t_ref_ns = t_ns
         with timer("upsample"):
@@ -548,7 +573,8 @@ class ClassicalEstimator(Estimator):
         self._t_prev = t_ns
         self._c_prev = centroid
         return MotionOutput(
-            t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns), tracks=q.trackset(),
+            t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns),
+            tracks=q.trackset(),
             timing=timer.finish(),
         )
 

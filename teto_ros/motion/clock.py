@@ -23,7 +23,8 @@ class Tick:
 
     Attributes:
         t_sensor_ns: the output's event (sensor) time.
-        arrival: ``time.perf_counter()`` when the packet that made it due arrived (None if unknown).
+        arrival: ``time.perf_counter()`` when the packet that
+        made it due arrived (None if unknown).
         dropped: older due outputs skipped to take this one (``latest=True``), else 0.
     """
 

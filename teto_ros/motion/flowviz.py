@@ -20,7 +20,8 @@ import numpy as np
 
 from teto_ros.events.lazy_kernels import LazyKernels
 
-__all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "warm", "track_colors", "TrackHistory", "draw_tracks"]
+__all__ = ["FlowVizError", "color_wheel", "flow_to_rgb", "warm", "track_colors", "TrackHistory",
+           "draw_tracks"]
 
 
 class FlowVizError(ValueError):
@@ -189,7 +190,8 @@ class TrackHistory:
             ends.append(b.xy[ok])
             seg_ids.append(b.ids[ok])
         if not starts:
-            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.uint32)
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2),
+                                                          np.float32), np.zeros(0, np.uint32)
         return np.concatenate(starts), np.concatenate(ends), np.concatenate(seg_ids)
 
 
@@ -236,7 +238,8 @@ def _stamp(img: np.ndarray, xy: np.ndarray, colors: np.ndarray, radius: int) -> 
     img[py[ok], px[ok]] = cols[ok]
 
 
-def draw_tracks(image_rgb, trackset, history=None, radius: int = 3, show_occluded: bool = True) -> np.ndarray:
+def draw_tracks(image_rgb, trackset, history=None, radius: int = 3,
+                show_occluded: bool = True) -> np.ndarray:
     """A copy of ``image_rgb`` (H, W, 3) uint8 (or (H, W) grey) with the tracks drawn.
 
     ``history``: a :class:`TrackHistory`, or a mapping ``{id: (K, 2) recent positions,

@@ -59,12 +59,14 @@ class PipelineOutput:
     motion: Any  # teto_ros.motion.base.MotionOutput
     n_events: int  # events in the stack
     mask: np.ndarray | None = None  # (H, W) bool
-    mask_t_sensor_ns: int = 0  # the causal mask describes a slightly earlier time (see docs/nodes.md)
+    # the causal mask describes a slightly earlier time (see docs/nodes.md)
+    mask_t_sensor_ns: int = 0
     mask_t_ros_ns: int = 0
     event_frame: np.ndarray | None = None  # (H, W, 3) uint8
     flow_viz: np.ndarray | None = None  # (H, W, 3) uint8
     tracks_viz: np.ndarray | None = None  # (H, W, 3) uint8
-    history: dict[int, np.ndarray] = field(default_factory=dict)  # id -> (K, 2) recent positions (render "history")
+    # id -> (K, 2) recent positions (render "history")
+    history: dict[int, np.ndarray] = field(default_factory=dict)
     timing: dict[str, float] = field(default_factory=dict)  # seconds
     arrival: float | None = None  # time.perf_counter() when the message that made it due arrived
 
@@ -79,11 +81,13 @@ class PipelineOutput:
         return self.motion.tracks
 
 
-# what ``render`` may ask for; "history" = the per-track trails snapshot (``PipelineOutput.history``)
+# what ``render`` may ask for; "history" = the per-track
+# trails snapshot (``PipelineOutput.history``)
 RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz", "history")
 
 
-# --------------------------------------------------------------------------- adapters to the event core
+# ---------------------------------------------------------------------------
+# adapters to the event core
 
 
 #: the most outputs one input message can make due (TrackingPipeline.max_outputs_per_message)
@@ -116,7 +120,8 @@ def make_estimator(config: PipelineConfig, process: bool = False) -> Estimator:
 
     c = config
     qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
-                reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
+                reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0
+                else None)
     cfg: dict[str, Any] = {}
     if c.backend == "teto":
         cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
@@ -157,7 +162,8 @@ class TrackingPipeline:
     """
 
     def __init__(self, config: PipelineConfig | None = None, estimator: Any = None,
-                 width: int | None = None, height: int | None = None, estimator_process: bool = False) -> None:
+                 width: int | None = None, height: int | None = None,
+                 estimator_process: bool = False) -> None:
         from teto_ros.events.buffer import EventBuffer
         from teto_ros.events.codecs import StreamDecoder
         from teto_ros.events.timesync import TimeSync
@@ -168,7 +174,8 @@ class TrackingPipeline:
         self.config = (config or PipelineConfig()).validate()
         self._lock = threading.RLock()
         self.estimator_process = bool(estimator_process)
-        self._retired: list = []  # replaced estimators, closed by the compute thread when it is done with them
+        # replaced estimators, closed by the compute thread when it is done with them
+        self._retired: list = []
         self._in_use: Any = None  # the estimator a compute thread is stepping now
         self._estimator = estimator if estimator is not None else self._make_estimator()
         self._own_estimator = estimator is None
@@ -179,15 +186,18 @@ class TrackingPipeline:
         self.width: int | None = None
         self.height: int | None = None
         self._generation = 0  # bumped on every stream (re)start
-        self._est_generation: tuple = (None, -1)  # (estimator object id, stream generation) last reset
-        self._stacker: tuple | None = None  # ((w, h, n, bins, mode), ExpStacker) of the last output
+        # (estimator object id, stream generation) last reset
+        self._est_generation: tuple = (None, -1)
+        # ((w, h, n, bins, mode), ExpStacker) of the last output
+        self._stacker: tuple | None = None
         self.clock = EventClock(self.config.period_ns)
         self._outputs = 0
         self._trails = TrackTrails(self.config.history_length)  # ~/tracks_markers trails
         self._renderer = OverlayRenderer(self.config.history_length)
         self._suspect: tuple | None = None  # a message whose time jump awaits confirmation
         self.latest_image: np.ndarray | None = None  # newest camera frame for overlays (RGB)
-        self._images: collections.deque = collections.deque(maxlen=8)  # (ROS stamp ns or None, rgb)
+        # (ROS stamp ns or None, rgb)
+        self._images: collections.deque = collections.deque(maxlen=8)
         self.last_error: str | None = None
         self.last_sensor_ns: int | None = None
         self.last_ros_ns: int | None = None
@@ -305,7 +315,8 @@ class TrackingPipeline:
         with self._lock:
             self.messages += 1
             try:
-                self.bytes_in += len(getattr(msg, "events", b"")) if hasattr(msg, "encoding") else 0
+                self.bytes_in += (len(getattr(msg, "events", b"")) if hasattr(msg, "encoding")
+                                  else 0)
             except TypeError:
                 pass
             geom = _geometry(msg)
@@ -317,7 +328,8 @@ class TrackingPipeline:
                 self.pipeline_faults[f"decoder_exception:{type(exc).__name__}"] += 1
                 return 0
             events = getattr(decoded, "events", None)
-            if geom is not None and geom[0] > 0 and geom[1] > 0 and geom != (self.width, self.height):
+            if (geom is not None and geom[0] > 0 and geom[1] > 0
+                and geom != (self.width, self.height)):
                 if self.width is not None:
                     self.geometry_changes += 1
                 self._start_stream(*geom)
@@ -350,7 +362,8 @@ class TrackingPipeline:
             PipelineConfigError: ``events`` does not have EVENT_DTYPE.
         """
         if events.dtype != EVENT_DTYPE:
-            raise PipelineConfigError(f"push_events: events must have EVENT_DTYPE, got {events.dtype}")
+            raise PipelineConfigError("push_events: events must have EVENT_DTYPE, got "
+                                      f"{events.dtype}")
         arrival = time.perf_counter() if arrival is None else arrival
         with self._lock:
             if not self._geometry_ok(int(width), int(height)):
@@ -509,8 +522,10 @@ class TrackingPipeline:
             need = max(n_stack, 2 * c.mask_n_wide + 1, c.render_events)
             t = tick.t_sensor_ns
             return _Work(tick=tick, window=self.buffer.window_before(t, need, copy=True),
-                         generation=self._generation, n_held=min(c.n_events, self.buffer.index_of_time(t)),
-                         width=self.width, height=self.height, config=c, end=self.buffer.position(t))
+                         generation=self._generation,
+                         n_held=min(c.n_events, self.buffer.index_of_time(t)),
+                         width=self.width, height=self.height, config=c,
+                         end=self.buffer.position(t))
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
@@ -619,11 +634,13 @@ class TrackingPipeline:
             # one reusable stacker per geometry: with the stream position it applies only the
             # events that entered or left each stack since the last output; its output is valid
             # until the next output is computed (estimators do not keep the stack)
-            key = (w, h, c.n_events, c.bins, c.stack_mode, work.generation)  # a new stream: rebuild
+            # a new stream: rebuild
+            key = (w, h, c.n_events, c.bins, c.stack_mode, work.generation)
             if self._stacker is None or self._stacker[0][:-1] != key[:-1]:
                 from teto_ros.events.stack import ExpStacker
 
-                self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins, mode=c.stack_mode))
+                self._stacker = (key, ExpStacker(w, h, n=c.n_events, bins=c.bins,
+                                                 mode=c.stack_mode))
             elif self._stacker[0] != key:
                 self._stacker[1].restart()
                 self._stacker = (key, self._stacker[1])
@@ -659,7 +676,8 @@ class TrackingPipeline:
         self._renderer.observe(tracks, render)
         return self._trails.snapshot() if "history" in render else {}
 
-    def _render(self, work: _Work, motion: Any, render: set[str], timing: dict[str, float]) -> Overlays:
+    def _render(self, work: _Work, motion: Any, render: set[str],
+                timing: dict[str, float]) -> Overlays:
         t0 = time.perf_counter()
         tick = work.tick.t_sensor_ns
         overlays = self._renderer.render(
@@ -670,7 +688,8 @@ class TrackingPipeline:
         return overlays
 
     def _output(self, work: _Work, motion: Any, mask: np.ndarray | None, mask_t: int | None,
-                history: dict[int, np.ndarray], overlays: Overlays, timing: dict[str, float]) -> PipelineOutput:
+                history: dict[int, np.ndarray], overlays: Overlays,
+                timing: dict[str, float]) -> PipelineOutput:
         """Stamp the output (sensor -> ROS time under the lock) and number it."""
         tick = work.tick.t_sensor_ns
         with self._lock:
@@ -680,20 +699,24 @@ class TrackingPipeline:
             index = self._outputs
             self._outputs += 1
         return PipelineOutput(
-            index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=work.width, height=work.height,
+            index=index, t_sensor_ns=int(tick), t_ros_ns=t_ros, width=work.width,
+            height=work.height,
             motion=motion, n_events=int(work.n_held), mask=mask,
             mask_t_sensor_ns=mask_t if mask_t is not None else int(tick), mask_t_ros_ns=mask_ros,
-            event_frame=overlays.event_frame, flow_viz=overlays.flow_viz, tracks_viz=overlays.tracks_viz,
+            event_frame=overlays.event_frame, flow_viz=overlays.flow_viz,
+            tracks_viz=overlays.tracks_viz,
             history=history, timing=timing, arrival=work.tick.arrival,
         )
 
     def _to_ros(self, t_sensor_ns: int) -> int:
-        """Sensor -> ROS time; identity while no header stamp has been seen (push_events without stamps)."""
+        """Sensor -> ROS time; identity while no header stamp
+        has been seen (push_events without stamps)."""
         if not getattr(self.timesync, "initialized", True):
             return int(t_sensor_ns)
         return int(self.timesync.to_ros(int(t_sensor_ns)))
 
-    def _mask(self, window: np.ndarray, tick: int, w: int, h: int) -> tuple[np.ndarray, int | None]:
+    def _mask(self, window: np.ndarray, tick: int, w: int,
+              h: int) -> tuple[np.ndarray, int | None]:
         """Causal event motion mask from the events before ``tick``: the paper's two-scale mask
         at the delayed centre ``t_c`` whose after-windows are already held (see
         teto_ros.events.mask.motion_mask_causal). Returns (mask, t_c)."""
@@ -701,7 +724,8 @@ class TrackingPipeline:
 
         c = self.config
         recent = window[-(c.mask_n_wide * 2 + 1):]
-        mask, t_c = motion_mask_causal(recent, w, h, n_wide=c.mask_n_wide, n_narrow=c.mask_n_narrow)
+        mask, t_c = motion_mask_causal(recent, w, h, n_wide=c.mask_n_wide,
+                                       n_narrow=c.mask_n_narrow)
         return np.asarray(mask, bool), (None if t_c is None else int(t_c))
 
     # ------------------------------------------------------------------ reporting
@@ -733,7 +757,8 @@ class TrackingPipeline:
 
     def stats(self) -> dict[str, Any]:
         """Counters, geometry, backend, last output times and latency percentiles per stage
-        (what ``/diagnostics`` reports; :func:`teto_ros.contract.diagnostics.tracker_diagnostics`)."""
+        (what ``/diagnostics`` reports;
+        :func:`teto_ros.contract.diagnostics.tracker_diagnostics`)."""
         with self._lock:
             s: dict[str, Any] = {
                 "messages": self.messages,

@@ -100,14 +100,16 @@ class QueryManager:
         self.confidence = np.concatenate([self.confidence, inside.astype(np.float32)])
         self.age = np.concatenate([self.age, np.zeros(n, np.uint32)])
         self.user = np.concatenate([self.user, np.full(n, user)])
-        self.t_query_ns = np.concatenate([self.t_query_ns, np.full(n, -1 if t_ns is None else int(t_ns), np.int64)])
+        self.t_query_ns = np.concatenate([self.t_query_ns,
+                                          np.full(n, -1 if t_ns is None else int(t_ns), np.int64)])
         self._low = np.concatenate([self._low, np.zeros(n, np.int32)])
         return ids
 
     def _inside(self, xy: np.ndarray) -> np.ndarray:
         if self.width is None:
             return np.ones(xy.shape[0], bool)
-        return (xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] <= self.width - 1) & (xy[:, 1] <= self.height - 1)
+        return ((xy[:, 0] >= 0) & (xy[:, 1] >= 0)
+                & (xy[:, 0] <= self.width - 1) & (xy[:, 1] <= self.height - 1))
 
     def _keep(self, keep: np.ndarray) -> None:
         for name in ("ids", "xy", "visible", "confidence", "age", "user", "t_query_ns", "_low"):
@@ -122,10 +124,12 @@ class QueryManager:
         if arr.ndim == 1 and arr.shape[0] == 2:
             arr = arr[None, :]
         if arr.ndim != 2 or arr.shape[1] != 2:
-            raise QueryError(f"add_queries: expected (N, 2) x,y coordinates, got shape {arr.shape}")
+            raise QueryError(
+                f"add_queries: expected (N, 2) x,y coordinates, got shape {arr.shape}")
         bad = ~np.isfinite(arr).all(axis=1)
         if bad.any():
-            raise QueryError(f"add_queries: query {int(np.flatnonzero(bad)[0])} has non-finite coordinates")
+            raise QueryError(f"add_queries: query {int(np.flatnonzero(bad)[0])} has non-finite "
+                             "coordinates")
         if self.width is not None:
             out = ~self._inside(arr)
             if out.any():
@@ -159,7 +163,8 @@ class QueryManager:
         xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
         if xy.shape[0] != n:
             raise QueryError(f"QueryManager.update: got {xy.shape[0]} positions for {n} queries")
-        conf = np.ones(n, np.float32) if confidence is None else np.asarray(confidence, np.float32).reshape(n)
+        conf = (np.ones(n, np.float32) if confidence is None
+                else np.asarray(confidence, np.float32).reshape(n))
         vis = np.ones(n, bool) if visible is None else np.asarray(visible, bool).reshape(n)
         finite = np.isfinite(xy).all(axis=1)
         xy = np.where(finite[:, None], xy, self.xy)
@@ -201,13 +206,15 @@ class QueryManager:
         b = self.border
         mask[b : img8.shape[0] - b, b : img8.shape[1] - b] = 255
         pts = cv2.goodFeaturesToTrack(
-            img8, maxCorners=int(max(budget * 4, 16)), qualityLevel=0.01, minDistance=self.spacing, mask=mask
+            img8, maxCorners=int(max(budget * 4, 16)), qualityLevel=0.01,
+            minDistance=self.spacing, mask=mask
         )
         if pts is None:
             return np.zeros((0, 2), np.float32)
         return pts.reshape(-1, 2).astype(np.float32)
 
-    def reseed(self, image: np.ndarray | None = None, t_ns: int | None = None, force: bool = False) -> np.ndarray:
+    def reseed(self, image: np.ndarray | None = None, t_ns: int | None = None,
+               force: bool = False) -> np.ndarray:
         """Add seeded queries where no live track is near, up to ``max_queries``. Returns new ids.
 
         Runs every ``reseed_every`` updates (or when ``force``). ``image`` is used by the
@@ -245,4 +252,5 @@ class QueryManager:
         """The current queries as a :class:`teto_ros.motion.base.TrackSet`."""
         from teto_ros.motion.base import TrackSet
 
-        return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(), self.confidence.copy(), self.age.copy())
+        return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(),
+                        self.confidence.copy(), self.age.copy())

@@ -3,8 +3,8 @@
 Why: in the live node the event intake (rclpy take, CDR parse, decode: about a thousand
 messages/s) and the estimator share one interpreter. Measured on the 2-core machine
 (docs/nodes.md): every estimator stage, the pure-C OpenCV DIS included, ran markedly slower
-inside the node than alone, while an identical estimator in a *separate* process kept its isolated speed
-next to the running node. So the node runs the estimator in a child process and its worker
+inside the node than alone, while an identical estimator in a *separate* process kept its isolated
+speed next to the running node. So the node runs the estimator in a child process and its worker
 thread only waits for it (without holding the GIL).
 
 :class:`ProcessEstimator` is an :class:`~teto_ros.motion.base.Estimator` like any other:
@@ -66,7 +66,8 @@ class Init:
 
 @dataclass(frozen=True)
 class Reset:
-    """Reset to a stream of ``width`` x ``height``; with an fd, map the output buffer of ``out_size`` bytes."""
+    """Reset to a stream of ``width`` x ``height``; with an fd,
+    map the output buffer of ``out_size`` bytes."""
 
     width: int
     height: int
@@ -243,8 +244,8 @@ class ProcessEstimator(Estimator):
         code = self._proc.poll() if self._proc is not None else None
         self._kill()
         self.restarts += 1
-        return BackendError(f"estimator process for backend {self.backend!r} died (exit code {code}); "
-                            f"it restarts at the next step")
+        return BackendError(f"estimator process for backend {self.backend!r} died (exit code "
+                            f"{code}); it restarts at the next step")
 
     def _call(self, cmd: Any, fds: list[int] | None = None) -> Any:
         with self._lock:
@@ -259,7 +260,8 @@ class ProcessEstimator(Estimator):
             if status == "ok":
                 return payload
             kind, message = payload
-            raise _ERRORS.get(kind, BackendError)(message if kind in _ERRORS else f"{kind}: {message}")
+            raise _ERRORS.get(kind, BackendError)(message if kind in _ERRORS
+                                                  else f"{kind}: {message}")
 
     def _kill(self) -> None:
         if self._sock is not None:
@@ -346,11 +348,13 @@ class ProcessEstimator(Estimator):
             n_ev = 0
             if events is not None:
                 if events.dtype != EVENT_DTYPE:
-                    raise MotionInputError(f"{self.name}.step: events must have EVENT_DTYPE, got {events.dtype}")
+                    raise MotionInputError(f"{self.name}.step: events must have EVENT_DTYPE, got "
+                                           f"{events.dtype}")
                 n_ev = int(events.shape[0])
                 self._ensure("_ev", n_ev * EVENT_DTYPE.itemsize)
                 # as bytes: numpy copies the packed 13-byte dtype field by field (far slower)
-                self._ev.array(np.uint8, n_ev * EVENT_DTYPE.itemsize)[:] = np.ascontiguousarray(events).view(np.uint8)
+                ev_bytes = self._ev.array(np.uint8, n_ev * EVENT_DTYPE.itemsize)
+                ev_bytes[:] = np.ascontiguousarray(events).view(np.uint8)
             stack_shape = None
             if stack is not None:
                 stack = np.ascontiguousarray(stack, dtype=np.float32)
@@ -358,7 +362,8 @@ class ProcessEstimator(Estimator):
                 self._ensure("_stack", stack.nbytes)
                 self._stack.array(np.float32, stack.size).reshape(stack.shape)[:] = stack
             r = self._call(Step(int(t_ns), n_ev, events is not None, stack_shape,
-                                None if stack_spec is None else StackSpec(*stack_spec), bool(self.want_flow_ref)))
+                                None if stack_spec is None else StackSpec(*stack_spec),
+                                bool(self.want_flow_ref)))
             w, h = self.width, self.height
             npx2 = w * h * 2
             flow = self._out.array(np.float32, npx2).reshape(h, w, 2).copy()
@@ -384,8 +389,10 @@ class _Server:
     def __init__(self) -> None:
         self.est: Estimator | None = None
         self.maps: dict[str, _Shm] = {}
-        self.handlers = {Init: self.init, Reset: self.reset, MapBuffer: self.map, EventsNeeded: self.events_needed,
-                         Step: self.step, AddQueries: self.add_queries, RemoveQueries: self.remove_queries}
+        self.handlers = {Init: self.init, Reset: self.reset, MapBuffer: self.map,
+                         EventsNeeded: self.events_needed,
+                         Step: self.step, AddQueries: self.add_queries,
+                         RemoveQueries: self.remove_queries}
 
     def _map(self, which: str, size: int, fd: int) -> None:
         if which in self.maps:
@@ -416,17 +423,21 @@ class _Server:
         events = maps["_ev"].array(EVENT_DTYPE, cmd.n_events) if cmd.has_events else None
         stack = None
         if cmd.stack_shape is not None:
-            stack = maps["_stack"].array(np.float32, int(np.prod(cmd.stack_shape))).reshape(cmd.stack_shape)
+            stack = maps["_stack"].array(np.float32,
+                                         int(np.prod(cmd.stack_shape))).reshape(cmd.stack_shape)
         est.want_flow_ref = cmd.want_flow_ref
         out = est.step(stack, cmd.t_ns, events=events, stack_spec=cmd.stack_spec)
         h, w = est.height, est.width
         npx2 = w * h * 2
         maps["_out"].array(np.float32, npx2).reshape(h, w, 2)[:] = out.flow
         if out.flow_ref is not None:
-            maps["_out"].array(np.float32, npx2, offset=npx2 * 4).reshape(h, w, 2)[:] = out.flow_ref
+            maps["_out"].array(np.float32, npx2,
+                               offset=npx2 * 4).reshape(h, w, 2)[:] = out.flow_ref
         tr = out.tracks
-        return {"t_ns": int(out.t_ns), "t_ref_ns": int(out.t_ref_ns), "has_flow_ref": out.flow_ref is not None,
-                "timing": dict(out.timing), "tracks": (tr.ids, tr.xy, tr.visible, tr.confidence, tr.age)}
+        return {"t_ns": int(out.t_ns), "t_ref_ns": int(out.t_ref_ns),
+                "has_flow_ref": out.flow_ref is not None,
+                "timing": dict(out.timing), "tracks": (tr.ids, tr.xy, tr.visible, tr.confidence,
+                                                       tr.age)}
 
     def add_queries(self, cmd: AddQueries, fds: list[int]) -> Any:
         return self.est.add_queries(cmd.xy, t_ns=cmd.t_ns)

@@ -57,7 +57,8 @@ class TrackTrails:
         live = set(ids)
         for dead in [i for i in self._history if i not in live]:
             del self._history[dead]
-        for i, (x, y), v in zip(ids, np.asarray(tracks.xy).tolist(), np.asarray(tracks.visible).tolist()):
+        for i, (x, y), v in zip(ids, np.asarray(tracks.xy).tolist(),
+                                np.asarray(tracks.visible).tolist()):
             d = self._history.get(i)
             if d is None:
                 d = self._history[i] = collections.deque(maxlen=k)

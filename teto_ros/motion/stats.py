@@ -28,4 +28,5 @@ class LatencyWindow:
         return float(np.percentile(np.fromiter(self._d, float), q))
 
     def summary_ms(self) -> dict[str, float]:
-        return {"p50_ms": self.percentile(50) * 1e3, "p95_ms": self.percentile(95) * 1e3, "n": self.count}
+        return {"p50_ms": self.percentile(50) * 1e3, "p95_ms": self.percentile(95) * 1e3,
+                "n": self.count}

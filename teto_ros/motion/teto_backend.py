@@ -58,7 +58,8 @@ __all__ = ["TetoEstimator"]
 
 log = logging.getLogger("teto_ros.motion.teto")
 
-_QUERY_KEYS = ("max_queries", "seeding", "min_distance", "min_confidence", "patience", "border", "reseed_every")
+_QUERY_KEYS = ("max_queries", "seeding", "min_distance", "min_confidence", "patience", "border",
+               "reseed_every")
 
 
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
@@ -79,7 +80,8 @@ def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     fy = (y - y0)[:, None]
     x1 = np.minimum(x0 + 1, w - 1)
     y1 = np.minimum(y0 + 1, h - 1)
-    return ((img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy) + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy).astype(np.float32)
+    return ((img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy)
+            + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy).astype(np.float32)
 
 
 @register_backend("teto")
@@ -106,7 +108,8 @@ class TetoEstimator(Estimator):
     ) -> None:
         unknown = [k for k in query_cfg if k not in _QUERY_KEYS]
         if unknown:
-            raise BackendOptionError(f"teto backend: unknown option(s) {', '.join(sorted(unknown))}")
+            raise BackendOptionError("teto backend: unknown option(s) "
+                                     f"{', '.join(sorted(unknown))}")
         super().__init__(queries=queries, **query_cfg)
         from teto_ros.models.inference import resolve_device
 
@@ -134,14 +137,15 @@ class TetoEstimator(Estimator):
                 self.model = load_teto_checkpoint(checkpoint, map_location="cpu")
             except (CheckpointError, FileNotFoundError) as exc:
                 raise BackendError(f"teto backend: cannot load checkpoint: {exc}") from exc
-            log.info("teto backend: loaded %s (variant %s, B=%d)", checkpoint, self.model.config.variant, self.model.config.B)
+            log.info("teto backend: loaded %s (variant %s, B=%d)", checkpoint,
+                     self.model.config.variant, self.model.config.B)
         elif allow_random_weights:
             from teto_ros.models.teto import TETO, TETOConfig
 
             self.model = TETO(TETOConfig(B=int(bins or 10)))
             self.random_weights = True
-            log.warning("teto backend: RANDOM WEIGHTS (allow_random_weights=True): outputs are meaningless; "
-                        "for tests only - give a trained checkpoint for real use")
+            log.warning("teto backend: RANDOM WEIGHTS (allow_random_weights=True): outputs are "
+                        "meaningless; for tests only - give a trained checkpoint for real use")
         else:
             raise BackendError(
                 "teto backend needs trained weights: set checkpoint=<teto_ros checkpoint file> "
@@ -151,11 +155,13 @@ class TetoEstimator(Estimator):
         self.model = self.model.to(self.device).eval()
         self.bins = int(self.model.config.B)
         if bins is not None and int(bins) != self.bins:
-            raise BackendOptionError(f"teto backend: the model expects B={self.bins} bins but bins={bins} was configured")
+            raise BackendOptionError(f"teto backend: the model expects B={self.bins} bins but "
+                                     f"bins={bins} was configured")
         self.iters = int(iters or self.model.config.iters)
         self.reanchor_every = max(2, int(reanchor_every))
         on_cpu = self.device.type == "cpu"
-        self.max_side = int(max_side) if max_side else (int(cpu_max_side) if on_cpu and cpu_max_side else None)
+        self.max_side = (int(max_side) if max_side
+                         else (int(cpu_max_side) if on_cpu and cpu_max_side else None))
         rate = max_rate_hz if max_rate_hz else (cpu_max_rate_hz if on_cpu else None)
         self.min_interval_ns = int(1e9 / float(rate)) if rate else 0
         # adaptive: never start a model run before event time has advanced by the wall time
@@ -164,7 +170,8 @@ class TetoEstimator(Estimator):
         self._last_cost_ns = 0
         self._warned = False
         log.info("teto backend: device %s, K=%d, window %d/stride %d%s", self.device, self.iters,
-                 self.model.seqlen, self.model.seqlen // 2, " (random weights)" if self.random_weights else "")
+                 self.model.seqlen, self.model.seqlen // 2,
+                 " (random weights)" if self.random_weights else "")
         from teto_ros.models.inference import StreamingTracker
 
         self.stream = StreamingTracker(self.model, iters=self.iters, device=self.device)
@@ -188,13 +195,15 @@ class TetoEstimator(Estimator):
         if self.adaptive_rate:
             degraded.append("steps skipped while the model is slower than the event stream")
         if degraded and not self._warned:
-            log.warning("teto backend on %s: degraded to keep up (%s); configure max_side / max_rate_hz",
+            log.warning("teto backend on %s: degraded to keep up (%s); configure max_side / "
+                        "max_rate_hz",
                         self.device, ", ".join(degraded))
             self._warned = True
         self.degraded = degraded
         gy, gx = np.mgrid[0:self.proc_h, 0:self.proc_w].astype(np.float32)
         self._gx, self._gy = gx, gy
-        self._F = np.zeros((self.proc_h, self.proc_w, 2), np.float32)  # anchor flow at the last output
+        # anchor flow at the last output
+        self._F = np.zeros((self.proc_h, self.proc_w, 2), np.float32)
         self._vc = np.ones((self.proc_h, self.proc_w, 2), np.float32)
         self._flow_ref_full = np.zeros((height, width, 2), np.float32)
         self._anchor_ids = np.zeros(0, np.uint32)
@@ -205,10 +214,12 @@ class TetoEstimator(Estimator):
 
     # ------------------------------------------------------------------ helpers
     def _to_proc(self, xy: np.ndarray) -> np.ndarray:
-        return np.stack([(xy[:, 0] + 0.5) / self.sx - 0.5, (xy[:, 1] + 0.5) / self.sy - 0.5], 1).astype(np.float32)
+        return np.stack([(xy[:, 0] + 0.5) / self.sx - 0.5, (xy[:, 1] + 0.5) / self.sy - 0.5],
+                        1).astype(np.float32)
 
     def _to_full(self, xy: np.ndarray) -> np.ndarray:
-        return np.stack([(xy[:, 0] + 0.5) * self.sx - 0.5, (xy[:, 1] + 0.5) * self.sy - 0.5], 1).astype(np.float32)
+        return np.stack([(xy[:, 0] + 0.5) * self.sx - 0.5, (xy[:, 1] + 0.5) * self.sy - 0.5],
+                        1).astype(np.float32)
 
     def _upflow(self, f: np.ndarray) -> np.ndarray:
         if (self.proc_w, self.proc_h) == (self.width, self.height):
@@ -255,14 +266,16 @@ class TetoEstimator(Estimator):
         timer = Timer()
         stack = check_stack(stack, self.width, self.height, where="teto.step")
         if stack.shape[2] != self.bins:
-            raise MotionInputError(f"teto.step: stack has {stack.shape[2]} bins but the model expects B={self.bins}")
+            raise MotionInputError(f"teto.step: stack has {stack.shape[2]} bins but the model "
+                                   f"expects B={self.bins}")
         t_ns = int(t_ns)
         zeros = np.zeros((self.height, self.width, 2), np.float32)
         gap = max(self.min_interval_ns, self._last_cost_ns if self.adaptive_rate else 0)
         if self._last_run_ns is not None and gap and t_ns - self._last_run_ns < gap:
             timing = timer.finish()
             timing["skipped"] = 1.0
-            return MotionOutput(t_ns, zeros, self._flow_ref_full.copy(), int(self.t_ref_ns), self.queries.trackset(), timing)
+            return MotionOutput(t_ns, zeros, self._flow_ref_full.copy(), int(self.t_ref_ns),
+                                self.queries.trackset(), timing)
         self._last_run_ns = t_ns
         with timer("prepare"):
             x = self._prepare(stack)
@@ -296,12 +309,14 @@ class TetoEstimator(Estimator):
             self.queries.reseed(image=stack, t_ns=t_ns)
             flow_full = self._upflow(step_flow)
             self._flow_ref_full = self._upflow(F_new)
-            out = MotionOutput(t_ns, flow_full, self._flow_ref_full.copy(), int(self.t_ref_ns), self.queries.trackset(), {})
+            out = MotionOutput(t_ns, flow_full, self._flow_ref_full.copy(), int(self.t_ref_ns),
+                               self.queries.trackset(), {})
             self.steps += 1
             # move the anchor to this frame every reanchor_every frames
             if self.stream.frames_since_anchor >= self.reanchor_every:
                 self._sync_anchor_points()
-                self._anchor_p = self._to_proc(self.queries.xy) if len(self.queries) else self._anchor_p
+                self._anchor_p = (self._to_proc(self.queries.xy) if len(self.queries)
+                                  else self._anchor_p)
                 self.stream.restart_from_last()
                 self._F = np.zeros_like(self._F)
                 self._flow_ref_full = np.zeros_like(self._flow_ref_full)
