@@ -108,15 +108,19 @@ class AllTracker(nn.Module):
             self.cnn = ConvNeXtEncoder(in_channels=self.in_channels)
             self.dot_conv = nn.Conv2d(384, fdim, kernel_size=1)
         self.upsample_weight = nn.Sequential(
-            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 64 * 9, 1, padding=0)
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * dim, 64 * 9, 1, padding=0)
         )
         self.flow_head = nn.Sequential(
-            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 2, 3, padding=1)
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * dim, 2, 3, padding=1)
         )
         self.visconf_head = nn.Sequential(
-            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * dim, 2, 3, padding=1)
+            nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * dim, 2, 3, padding=1)
         )
-        self.update_block = UpdateBlock(self.corr_channels, num_blocks, cdim=dim, hdim=hdim, pdim=2)
+        self.update_block = UpdateBlock(self.corr_channels, num_blocks, cdim=dim, hdim=hdim,
+                                        pdim=2)
         self.register_buffer("time_emb", sincos_time_embedding(dim, self.seqlen))
 
     # ------------------------------------------------------------------ front end
@@ -149,13 +153,15 @@ class AllTracker(nn.Module):
             return self.time_emb.to(dtype)
         if t == 1:
             return self.time_emb[:, 1:2].to(dtype)
-        emb = F.interpolate(self.time_emb.float().permute(0, 2, 1), size=t, mode="linear").permute(0, 2, 1)
+        emb = F.interpolate(self.time_emb.float().permute(0, 2, 1), size=t,
+                            mode="linear").permute(0, 2, 1)
         return emb.to(dtype)
 
     @staticmethod
     def coords_grid(n: int, h: int, w: int, device, dtype) -> torch.Tensor:
         ys, xs = torch.meshgrid(
-            torch.arange(h, device=device, dtype=dtype), torch.arange(w, device=device, dtype=dtype), indexing="ij"
+            torch.arange(h, device=device, dtype=dtype),
+            torch.arange(w, device=device, dtype=dtype), indexing="ij"
         )
         return torch.stack([xs, ys], dim=0)[None].expand(n, 2, h, w)
 
@@ -168,7 +174,8 @@ class AllTracker(nn.Module):
         up = torch.sum(m * up, dim=2)  # n, c, 8, 8, h, w
         return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, 8 * h, 8 * w).to(data.dtype)
 
-    def forward_window(self, fmap_anchor, fmaps2, visconfs8, flows8, iters: int = 4, keep_all: bool = False):
+    def forward_window(self, fmap_anchor, fmaps2, visconfs8, flows8, iters: int = 4,
+                       keep_all: bool = False):
         """One window: anchor features (B, C, h, w) vs window features (B, S, C, h, w).
 
         ``flows8`` / ``visconfs8`` (B*S, 2, h, w) initialise the 1/8 estimates. Returns
@@ -185,7 +192,8 @@ class AllTracker(nn.Module):
             flowfeat, ctxfeat = fmap1, fmap1
         else:
             flowfeat, ctxfeat = torch.split(fmap1, [self.dim, self.dim], dim=1)
-        temb = self.fetch_time_embed(S, ctxfeat.dtype).reshape(1, S, self.dim, 1, 1).expand(B, S, self.dim, 1, 1)
+        temb = self.fetch_time_embed(S, ctxfeat.dtype).reshape(1, S, self.dim, 1, 1).expand(
+            B, S, self.dim, 1, 1)
         ctxfeat = ctxfeat + temb.reshape(B * S, self.dim, 1, 1)
         visconfs8 = visconfs8.reshape(B * S, 2, h, w)
         flows8 = flows8.reshape(B * S, 2, h, w)
@@ -204,7 +212,8 @@ class AllTracker(nn.Module):
         return flow_preds, visconf_preds, flows8, visconfs8
 
     # ------------------------------------------------------------------ sliding windows
-    def track_fmaps(self, fmaps: torch.Tensor, padder: Padder, iters: int = 4, stride: int | None = None,
+    def track_fmaps(self, fmaps: torch.Tensor, padder: Padder, iters: int = 4,
+                    stride: int | None = None,
                     keep_all: bool = False, mode: str = "sliding"):
         """Sliding-window tracking from the first frame, on encoded features.
 
@@ -223,12 +232,14 @@ class AllTracker(nn.Module):
         the *last* window covering them. The two differ on overlap frames only.
         """
         if mode not in ("sliding", "clip"):
-            raise ValueError(f"AllTracker.track_fmaps: mode must be 'sliding' or 'clip', got {mode!r}")
+            raise ValueError("AllTracker.track_fmaps: mode must be 'sliding' or 'clip', got "
+                             f"{mode!r}")
         B, T, C, h, w = fmaps.shape
         S = self.seqlen
         stride = S // 2 if stride is None else int(stride)
         if stride != S // 2:
-            raise ValueError(f"AllTracker.track_fmaps: stride must be S/2 = {S // 2}, got {stride}")
+            raise ValueError(
+                f"AllTracker.track_fmaps: stride must be S/2 = {S // 2}, got {stride}")
         if T < 2:
             raise ValueError(f"AllTracker.track_fmaps: need at least 2 frames, got {T}")
         H, W = padder.ht, padder.wd
@@ -238,7 +249,8 @@ class AllTracker(nn.Module):
         all_preds = []
         if T == 2:
             zeros = torch.zeros((B, 2, h, w), dtype=dtype, device=dev)
-            fp, vp, _, _ = self.forward_window(anchor, fmaps[:, 1:2], zeros, zeros, iters, keep_all)
+            fp, vp, _, _ = self.forward_window(anchor, fmaps[:, 1:2], zeros, zeros, iters,
+                                               keep_all)
             flows = padder.unpad(fp[-1]).reshape(B, 1, 2, H, W)
             vis = padder.unpad(torch.sigmoid(vp[-1])).reshape(B, 1, 2, H, W)
             zero_flow = torch.zeros_like(flows)
@@ -261,7 +273,8 @@ class AllTracker(nn.Module):
                 visconfs8 = torch.zeros((B, S, 2, h, w), dtype=dtype, device=dev)
             else:
                 flows8, visconfs8 = self.shift_init(flows8, visconfs8, stride)
-            fp, vp, f8, v8 = self.forward_window(anchor, fmaps[:, ind : ind + S], visconfs8, flows8, iters, keep_all)
+            fp, vp, f8, v8 = self.forward_window(anchor, fmaps[:, ind : ind + S], visconfs8,
+                                                 flows8, iters, keep_all)
             flows8 = f8.reshape(B, S, 2, h, w)
             visconfs8 = v8.reshape(B, S, 2, h, w)
             if keep_all:
@@ -281,13 +294,16 @@ class AllTracker(nn.Module):
         half = S // 2
 
         def shift(x):
-            return torch.cat([x[:, stride : stride + half], x[:, stride + half - 1 : stride + half].expand(-1, half, -1, -1, -1)], 1)
+            return torch.cat([x[:, stride : stride + half],
+                              x[:, stride + half - 1 : stride
+                                + half].expand(-1, half, -1, -1, -1)], 1)
 
         return shift(flows8), shift(visconfs8)
 
     def forward_sliding(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False,
                         mode: str = "sliding"):
-        """RGB video (B, T, 3, H, W) in [0, 255] -> (flows, visconfs) from frame 0 (see :meth:`track_fmaps`)."""
+        """RGB video (B, T, 3, H, W) in [0, 255] -> (flows, visconfs)
+        from frame 0 (see :meth:`track_fmaps`)."""
         B, T, C, H, W = images.shape
         if C != 3:
             raise ValueError(f"AllTracker.forward_sliding: expected 3 colour channels, got {C}")
@@ -297,7 +313,8 @@ class AllTracker(nn.Module):
         return self.track_fmaps(fmaps, padder, iters, keep_all=keep_all, mode=mode)
 
     def forward_clip(self, images: torch.Tensor, iters: int = 4, keep_all: bool = False):
-        """The reference ``Net.forward`` over a whole RGB clip (``mode="clip"`` of :meth:`track_fmaps`)."""
+        """The reference ``Net.forward`` over a whole RGB clip
+        (``mode="clip"`` of :meth:`track_fmaps`)."""
         return self.forward_sliding(images, iters, keep_all, mode="clip")
 
     def forward(self, images: torch.Tensor, iters: int = 4):

@@ -91,16 +91,19 @@ class ConvNeXtEncoder(nn.Module):
     paper's "w/o ConcentNet" variant (whose stem conv is then zero-initialised by TETO).
     """
 
-    def __init__(self, in_channels: int = 3, widths=(96, 192, 384), depths=(3, 3, 9), layer_scale: float = 1e-6):
+    def __init__(self, in_channels: int = 3, widths=(96, 192, 384), depths=(3, 3, 9),
+                 layer_scale: float = 1e-6):
         super().__init__()
         c0, c1, c2 = widths
         layers: list[nn.Module] = [
-            nn.Sequential(nn.Conv2d(in_channels, c0, kernel_size=4, stride=4, padding=0, bias=True), LayerNorm2d(c0, eps=1e-6)),
+            nn.Sequential(nn.Conv2d(in_channels, c0, kernel_size=4, stride=4, padding=0,
+                                    bias=True), LayerNorm2d(c0, eps=1e-6)),
             nn.Sequential(*[ConvNeXtBlock2d(c0, layer_scale) for _ in range(depths[0])]),
             nn.Sequential(LayerNorm2d(c0, eps=1e-6), nn.Conv2d(c0, c1, kernel_size=2, stride=2)),
             nn.Sequential(*[ConvNeXtBlock2d(c1, layer_scale) for _ in range(depths[1])]),
             # stride-1 dilated 3x3 instead of the usual 2x2/2 downsampling: stays at 1/8
-            nn.Sequential(LayerNorm2d(c1, eps=1e-6), nn.Conv2d(c1, c2, kernel_size=3, stride=1, padding=2, dilation=2)),
+            nn.Sequential(LayerNorm2d(c1, eps=1e-6),
+                          nn.Conv2d(c1, c2, kernel_size=3, stride=1, padding=2, dilation=2)),
             nn.Sequential(*[ConvNeXtBlock2d(c2, layer_scale) for _ in range(depths[2])]),
         ]
         self.features = nn.Sequential(*layers)
@@ -283,7 +286,8 @@ class UpdateBlock(nn.Module):
     (temporal attention block, 2D ConvNeXt block), then a 1x1 output conv. The hidden
     state ``flowfeat`` (hdim=128 channels) is carried across the K iterations."""
 
-    def __init__(self, corr_channels: int, num_blocks: int = 3, cdim: int = 128, hdim: int = 128, pdim: int = 2):
+    def __init__(self, corr_channels: int, num_blocks: int = 3, cdim: int = 128, hdim: int = 128,
+                 pdim: int = 2):
         super().__init__()
         self.motion_encoder = MotionEncoder(corr_channels, dim=hdim, pdim=pdim)
         self.compressor = nn.Conv2d(2 * cdim + hdim + 2, hdim, kernel_size=1)
@@ -307,7 +311,8 @@ class CorrPyramid:
     (the targets are area-downsampled by 2 per level), looked up in a (2r+1)^2 window
     around given coordinates: ``levels * (2r+1)^2`` channels (5 * 81 = 405)."""
 
-    def __init__(self, fmap1: torch.Tensor, fmap2: torch.Tensor, levels: int = 5, radius: int = 4) -> None:
+    def __init__(self, fmap1: torch.Tensor, fmap2: torch.Tensor, levels: int = 5,
+                 radius: int = 4) -> None:
         self.levels = levels
         self.radius = radius
         n, c, h, w = fmap1.shape
@@ -331,20 +336,24 @@ class CorrPyramid:
         xy = coords.permute(0, 2, 3, 1).reshape(n * h * w, 1, 1, 2)
         d = torch.arange(-r, r + 1, device=coords.device, dtype=coords.dtype)
         # offset[i, j] = (d_i, d_j) added to (x, y): the first window axis moves along x
-        offs = torch.stack(torch.meshgrid(d, d, indexing="ij"), dim=-1).view(1, 2 * r + 1, 2 * r + 1, 2)
+        offs = torch.stack(torch.meshgrid(d, d, indexing="ij"),
+                           dim=-1).view(1, 2 * r + 1, 2 * r + 1, 2)
         out = []
         for i, corr in enumerate(self.pyramid):
             h2, w2 = corr.shape[-2:]
             pts = xy / (2**i) + offs
-            norm = torch.tensor([2.0 / max(w2 - 1, 1), 2.0 / max(h2 - 1, 1)], device=coords.device, dtype=pts.dtype)
+            norm = torch.tensor([2.0 / max(w2 - 1, 1), 2.0 / max(h2 - 1, 1)],
+                                device=coords.device, dtype=pts.dtype)
             grid = (pts * norm - 1).to(corr.dtype)
-            s = F.grid_sample(corr, grid, mode="bilinear", padding_mode="border", align_corners=True)
+            s = F.grid_sample(corr, grid, mode="bilinear", padding_mode="border",
+                              align_corners=True)
             out.append(s.view(n, h, w, -1))
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous().float()
 
 
 class Padder:
-    """Replicate-pads (..., H, W) to multiples of 64, split evenly (the reference's "sintel" mode)."""
+    """Replicate-pads (..., H, W) to multiples of 64, split
+    evenly (the reference's "sintel" mode)."""
 
     def __init__(self, height: int, width: int, multiple: int = 64) -> None:
         self.ht, self.wd = int(height), int(width)

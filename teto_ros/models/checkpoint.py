@@ -146,11 +146,13 @@ def save_teto_checkpoint(path, model: TETO, extra: dict | None = None) -> Path:
 def _header(obj, path) -> dict:
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         got = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
-        hint = " (an official AllTracker file? use load_alltracker_checkpoint)" if isinstance(obj, dict) and "model" in obj else ""
+        hint = (" (an official AllTracker file? use load_alltracker_checkpoint)"
+                if isinstance(obj, dict) and "model" in obj else "")
         raise CheckpointError(f"{path}: not a teto_ros checkpoint (format {got!r}){hint}")
     ver = obj.get("version")
     if not isinstance(ver, int) or ver > VERSION or ver < 1:
-        raise CheckpointError(f"{path}: unsupported checkpoint version {ver!r} (this code reads 1..{VERSION})")
+        raise CheckpointError(f"{path}: unsupported checkpoint version {ver!r} (this code reads "
+                              f"1..{VERSION})")
     cfg = obj.get("config")
     if not isinstance(cfg, dict):
         raise CheckpointError(f"{path}: checkpoint has no config header")
@@ -247,7 +249,8 @@ def load_alltracker_state_dict(path, map_location="cpu") -> dict:
     elif isinstance(obj, dict) and obj and all(torch.is_tensor(v) for v in obj.values()):
         sd = obj
     else:
-        raise CheckpointError(f"{path}: no AllTracker state dict (expected {{'model': state_dict}})")
+        raise CheckpointError(f"{path}: no AllTracker state dict (expected {{'model': "
+                              "state_dict})")
     return _strip_prefix(sd)
 
 

@@ -56,9 +56,11 @@ class ConcentrationNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != self.in_channels:
-            raise ValueError(f"ConcentrationNet: expected (N, {self.in_channels}, H, W), got {tuple(x.shape)}")
+            raise ValueError(f"ConcentrationNet: expected (N, {self.in_channels}, H, W), got "
+                             f"{tuple(x.shape)}")
         if x.shape[-1] % 8 or x.shape[-2] % 8:
-            raise ValueError(f"ConcentrationNet: H and W must be multiples of 8, got {tuple(x.shape[-2:])}")
+            raise ValueError("ConcentrationNet: H and W must be multiples of 8, got "
+                             f"{tuple(x.shape[-2:])}")
         x1 = self.inc(x)
         x2 = self.down1(F.avg_pool2d(x1, 2))
         x3 = self.down2(F.avg_pool2d(x2, 2))

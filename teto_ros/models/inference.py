@@ -87,7 +87,8 @@ class StreamingTracker:
         autocast: use mixed precision where the device supports it.
     """
 
-    def __init__(self, model, iters: int = 4, device: str | torch.device = "cpu", autocast: bool = True) -> None:
+    def __init__(self, model, iters: int = 4, device: str | torch.device = "cpu",
+                 autocast: bool = True) -> None:
         self.model = model
         self.core: AllTracker = model.core
         self.iters = int(iters)
@@ -112,7 +113,8 @@ class StreamingTracker:
         had been pushed, without window updates (benchmarks use it to reach the steady state;
         the next push runs a normal step)."""
         if not features or self.padder is None:
-            raise ValueError("StreamingTracker.prime: needs a padder (set by push or assign) and >= 1 frame")
+            raise ValueError("StreamingTracker.prime: needs a padder (set by push or assign) and "
+                             ">= 1 frame")
         self.anchor = features[0]
         ind = window_starts(len(features) + 1, self.S, self.stride)[-1]
         if ind != 0:
@@ -173,7 +175,7 @@ class StreamingTracker:
             return self._run()
 
     def _run(self):
-        core, S, P = self.core, self.S, self.padder
+        core, S = self.core, self.S
         T = self.n
         f0 = self.frames[-1]
         C, h, w = f0.shape[1:]

@@ -88,11 +88,13 @@ class TETOConfig:
                 f"TETOConfig.base_channels must be >= 1, got {self.base_channels}"
             )
         if self.variant not in VARIANTS:
-            raise ModelConfigError(f"TETOConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
+            raise ModelConfigError(f"TETOConfig.variant must be one of {VARIANTS}, got "
+                                   f"{self.variant!r}")
         if self.B < 1:
             raise ModelConfigError(f"TETOConfig.B must be >= 1, got {self.B}")
         if self.seqlen < 2 or self.seqlen % 2:
-            raise ModelConfigError(f"TETOConfig.seqlen must be an even number >= 2, got {self.seqlen}")
+            raise ModelConfigError("TETOConfig.seqlen must be an even number >= 2, got "
+                                   f"{self.seqlen}")
         if self.iters < 1:
             raise ModelConfigError(f"TETOConfig.iters must be >= 1, got {self.iters}")
 
@@ -142,7 +144,8 @@ class TETO(nn.Module):
     def embed(self, stacks: torch.Tensor, padder: Padder) -> torch.Tensor:
         """Event stacks (N, B, H, W) -> encoder features (N, 256, Hp/8, Wp/8)."""
         if stacks.ndim != 4 or stacks.shape[1] != self.config.B:
-            raise ModelConfigError(f"TETO.embed: expected (N, {self.config.B}, H, W) stacks, got {tuple(stacks.shape)}")
+            raise ModelConfigError(f"TETO.embed: expected (N, {self.config.B}, H, W) stacks, got "
+                                   f"{tuple(stacks.shape)}")
         x = padder.pad(stacks)
         if self.concentration is not None:
             x = self.concentration(x)
@@ -150,18 +153,21 @@ class TETO(nn.Module):
 
     def forward(self, stacks: torch.Tensor, iters: int | None = None, keep_all: bool = False,
                 mode: str = "sliding"):
-        """Stacks (Bt, T, B, H, W) -> (flows (Bt, T, 2, H, W) from frame 0, visconfs (Bt, T, 2, H, W)).
+        """Stacks (Bt, T, B, H, W) -> (flows (Bt, T, 2, H, W)
+        from frame 0, visconfs (Bt, T, 2, H, W)).
 
         ``mode``: ``"sliding"`` (the reference ``forward_sliding``, what the node streams) or
         ``"clip"`` (the reference ``Net.forward`` over the whole clip, as its evaluation runs).
         """
         if stacks.ndim != 5:
-            raise ModelConfigError(f"TETO.forward: expected (batch, T, B, H, W) stacks, got {tuple(stacks.shape)}")
+            raise ModelConfigError("TETO.forward: expected (batch, T, B, H, W) stacks, got "
+                                   f"{tuple(stacks.shape)}")
         bt, T, b, H, W = stacks.shape
         padder = Padder(H, W)
         fmaps = self.embed(stacks.reshape(bt * T, b, H, W), padder)
         fmaps = fmaps.reshape(bt, T, *fmaps.shape[1:])
-        return self.tracker.track_fmaps(fmaps, padder, iters or self.config.iters, keep_all=keep_all,
+        return self.tracker.track_fmaps(fmaps, padder, iters or self.config.iters,
+                                        keep_all=keep_all,
                                         mode=mode)
 
     def init_from_alltracker(self, state_dict: dict) -> list[str]:
