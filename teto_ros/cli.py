@@ -18,7 +18,8 @@ from teto_ros import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="teto", description="TETO event-camera motion estimation tools (offline side of teto_ros)."
+        prog="teto", description="TETO event-camera motion estimation tools (offline side of "
+                                 "teto_ros)."
     )
     parser.add_argument("--version", action="version", version=f"teto_ros {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

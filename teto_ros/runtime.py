@@ -5,8 +5,8 @@
 multi-MB buffer of an output (a 640x480 flow is 2.4 MB; images, CDR messages and the
 estimator's intermediates are similar) is faulted in page by page again, at every output.
 On these VMs a page fault is expensive (the CPU cost per message with and without the
-setting is in docs/benchmarks.md, design measurements). Keeping it costs resident memory up to the peak the
-process reached, which a real-time process wants anyway (no allocation stalls later).
+setting is in docs/benchmarks.md, design measurements). Keeping it costs resident memory up to the
+peak the process reached, which a real-time process wants anyway (no allocation stalls later).
 
 The settings are glibc's ``mallopt`` parameters, applied to this process and exported as
 ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` so that child processes (the
@@ -28,7 +28,8 @@ __all__ = ["CV_THREADS_ENV", "KEEP_MMAP_THRESHOLD", "KEEP_TRIM_THRESHOLD", "appl
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-KEEP_MMAP_THRESHOLD = 32 << 20  # glibc's largest allowed value on 64-bit: blocks below it come from the heap
+# glibc's largest allowed value on 64-bit: blocks below it come from the heap
+KEEP_MMAP_THRESHOLD = 32 << 20
 KEEP_TRIM_THRESHOLD = 512 << 20  # the heap is trimmed only when this much is free at its top
 CV_THREADS_ENV = "TETO_CV_THREADS"
 
@@ -56,9 +57,11 @@ def keep_freed_memory() -> tuple[bool, str]:
         try:
             value = int(raw) if raw is not None else default
         except ValueError:
-            return False, f"keep_freed_memory: {var}={raw!r} is not an integer, malloc left as it is"
+            return False, (f"keep_freed_memory: {var}={raw!r} is not an integer, "
+                           "malloc left as it is")
         if libc.mallopt(ctypes.c_int(opt), ctypes.c_int(value)) != 1:
-            return False, f"keep_freed_memory: glibc refused {var[:-1]}={value}, malloc left as it is"
+            return False, (f"keep_freed_memory: glibc refused {var[:-1]}={value}, "
+                           "malloc left as it is")
         os.environ[var] = str(value)
         wanted[var[7:-1].lower()] = value
     return True, ("keep_freed_memory: malloc keeps freed memory (" +

@@ -119,7 +119,8 @@ class EventStats:
             steps = np.concatenate(([int(t[0]) - self.t_last_ns], steps))
         ok = (steps >= 0) & (steps <= JUMP_FORWARD_NS)
         self.active_span_ns += int(steps[ok].sum(dtype=np.int64))
-        self.time_jumps += int(np.count_nonzero((steps > JUMP_FORWARD_NS) | (steps < -JUMP_BACK_NS)))
+        self.time_jumps += int(np.count_nonzero((steps > JUMP_FORWARD_NS)
+                                                | (steps < -JUMP_BACK_NS)))
 
     def as_dict(self, lost_messages: int = 0) -> dict[str, Any]:
         """The totals as the JSON dictionary of ``teto events stats``.
@@ -139,7 +140,8 @@ class EventStats:
             span = self.active_span_ns
         return {
             "messages": self.messages,
-            "encoding": self.encodings[0] if len(self.encodings) == 1 else (self.encodings or [None])[0],
+            "encoding": self.encodings[0] if len(self.encodings) == 1
+            else (self.encodings or [None])[0],
             "encodings": list(self.encodings),
             "width": self.width,
             "height": self.height,
@@ -178,7 +180,8 @@ def _make_stream_decoder():
     try:
         from teto_ros.events.codecs import StreamDecoder
     except ImportError as exc:  # the codecs module is written in parallel
-        raise DecoderUnavailableError(f"teto_ros.events.codecs.StreamDecoder is not available ({exc})") from exc
+        raise DecoderUnavailableError("teto_ros.events.codecs.StreamDecoder is not available "
+                                      f"({exc})") from exc
     return StreamDecoder()
 
 
@@ -217,7 +220,8 @@ def event_stats(
                 seq_prev = int(seq)
             decoded = decoder.decode_message(msg)
             if decoded is not None:
-                stats.add_decoded(decoded.events, decoded.triggers, getattr(decoded, "faults", None))
+                stats.add_decoded(decoded.events, decoded.triggers,
+                                  getattr(decoded, "faults", None))
             if max_messages is not None and stats.messages >= max_messages:
                 break
         lost = getattr(decoder, "lost_messages", None)
@@ -237,7 +241,8 @@ def _print_human(d: dict[str, Any], out) -> None:
     print(f"bag:       {d['bag']}", file=out)
     print(f"topic:     {d['topic']} [{d['msgtype']}]", file=out)
     print(f"messages:  {d['messages']}  (lost {d['lost_messages']})", file=out)
-    print(f"encoding:  {', '.join(d['encodings']) or '-'}   geometry: {d['width']}x{d['height']}", file=out)
+    print(f"encoding:  {', '.join(d['encodings']) or '-'}   geometry: {d['width']}x{d['height']}",
+          file=out)
     print(f"events:    {d['events']}  (ON {d['events_on']}, OFF {d['events_off']})", file=out)
     print(f"triggers:  rising {d['triggers_rising']}, falling {d['triggers_falling']}", file=out)
     print(f"sum x/y:   {d['sum_x']} / {d['sum_y']}", file=out)

@@ -91,9 +91,12 @@ def inspect_bag(path, decode: bool = True) -> dict[str, Any]:
                     ev = {
                         k: st[k]
                         for k in (
-                            "encoding", "encodings", "width", "height", "events", "events_on", "events_off",
-                            "triggers_rising", "triggers_falling", "t_first_ns", "t_last_ns", "event_span_ns",
-                            "event_rate_hz", "lost_messages", "faults", "fault_count", "payload_bytes",
+                            "encoding", "encodings", "width", "height", "events", "events_on",
+                            "events_off",
+                            "triggers_rising", "triggers_falling", "t_first_ns", "t_last_ns",
+                            "event_span_ns",
+                            "event_rate_hz", "lost_messages", "faults", "fault_count",
+                            "payload_bytes",
                         )
                     }  # fmt: skip
                     read_counts[t.name] = st["messages"]
@@ -146,7 +149,8 @@ def fmt_rate(rate: float | None) -> str:
 
 def _fmt_time(ns: int) -> str:
     try:
-        return _dt.datetime.fromtimestamp(ns * 1e-9, tz=_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
+        t = _dt.datetime.fromtimestamp(ns * 1e-9, tz=_dt.timezone.utc)
+        return t.strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
     except (OverflowError, OSError, ValueError):
         return "?"
 
@@ -159,21 +163,24 @@ def _print_human(d: dict[str, Any], out) -> None:
     print(f"End:       {_fmt_time(d['end_ns'])} ({d['end_ns']} ns)", file=out)
     print(f"Messages:  {d['messages']}", file=out)
     if d.get("truncated"):
-        print("WARNING:   a storage file has a damaged tail (interrupted recording?); read up to it", file=out)
+        print("WARNING:   a storage file has a damaged tail (interrupted recording?); read up to "
+              "it", file=out)
     print("Topics:", file=out)
     for t in d["topics"]:
         rate = f", {t['rate_hz']:.1f} Hz" if t["rate_hz"] else ""
-        print(f"  {t['name']}  [{t['msgtype']}]  {t['count']} msgs{rate}  QoS: {_qos_summary(t['qos_profiles'])}", file=out)
+        print(f"  {t['name']}  [{t['msgtype']}]  {t['count']} msgs{rate}  QoS: "
+              f"{_qos_summary(t['qos_profiles'])}", file=out)
         ev = t.get("events")
         if ev:
             encs = ", ".join(ev.get("encodings") or []) or "-"
-            print(f"      encoding {encs}, geometry {ev['width']}x{ev['height']}, lost messages {ev['lost_messages']}", file=out)
+            print(f"      encoding {encs}, geometry {ev['width']}x{ev['height']}, lost messages "
+                  f"{ev['lost_messages']}", file=out)
             if "events" in ev:
                 rate_s = fmt_rate(ev.get("event_rate_hz"))
                 print(
-                    f"      events {ev['events']} (ON {ev['events_on']}, OFF {ev['events_off']}), rate {rate_s}, "
-                    f"triggers {ev['triggers_rising']} rising / {ev['triggers_falling']} falling, "
-                    f"faults {ev['faults'] or 'none'}",
+                    f"      events {ev['events']} (ON {ev['events_on']}, OFF {ev['events_off']}), "
+                    f"rate {rate_s}, triggers {ev['triggers_rising']} rising / "
+                    f"{ev['triggers_falling']} falling, faults {ev['faults'] or 'none'}",
                     file=out,
                 )
 
@@ -190,8 +197,10 @@ def _cmd(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("inspect", help="list the topics of a bag; event topics: encoding, geometry, rate, losses")
+    p = sub.add_parser("inspect", help="list the topics of a bag; event topics: encoding, "
+                                       "geometry, rate, losses")
     p.add_argument("bag", help="bag directory, .db3, .mcap or ROS 1 .bag")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--no-decode", action="store_true", help="do not decode event payloads (faster)")
+    p.add_argument("--no-decode", action="store_true",
+                   help="do not decode event payloads (faster)")
     p.set_defaults(func=_cmd)

@@ -1,4 +1,5 @@
-"""``teto simulate``: simulate an event camera on a procedural scene and write a bag + ground truth."""
+"""``teto simulate``: simulate an event camera on a procedural
+scene and write a bag + ground truth."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from pathlib import Path
 def register(sub) -> None:
     p = sub.add_parser(
         "simulate",
-        help="simulate events (ESIM-style) on a scene with known motion; write a rosbag2 bag + ground truth",
+        help="simulate events (ESIM-style) on a scene with known motion; write a rosbag2 bag + "
+             "ground truth",
         description=(
             "Writes BAG/ (rosbag2 MCAP: /event_camera/events EventPacket evt3 ~1 ms packets, "
             "/camera/image_raw rgb8) and BAG/ground_truth.json (scene description for exact flow, "
@@ -20,23 +22,30 @@ def register(sub) -> None:
     )
     p.add_argument("--out", required=True,
                    help="bag directory to write (e.g. bags/sample); --corpus: the corpus folder")
-    p.add_argument("--scene", default="ego_objects", help="scene preset: ego_objects, ego_only, objects_only, static")
+    p.add_argument("--scene", default="ego_objects", help="scene preset: ego_objects, ego_only, "
+                                                          "objects_only, static")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--duration", type=float, default=2.0, help="seconds of simulated time")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frame-rate", type=float, default=30.0, help="RGB frames per second (0: no image topic)")
-    p.add_argument("--contrast", type=float, default=None, help="contrast threshold C for ON and OFF (default 0.2)")
+    p.add_argument("--frame-rate", type=float, default=30.0,
+                   help="RGB frames per second (0: no image topic)")
+    p.add_argument("--contrast", type=float, default=None,
+                   help="contrast threshold C for ON and OFF (default 0.2)")
     p.add_argument("--contrast-on", type=float, default=None)
     p.add_argument("--contrast-off", type=float, default=None)
     p.add_argument("--contrast-sigma", type=float, default=0.03, help="per-pixel std of C")
     p.add_argument("--refractory-us", type=float, default=100.0)
-    p.add_argument("--noise-rate", type=float, default=0.1, help="background noise events per pixel per second")
-    p.add_argument("--objects", type=int, default=None, help="number of moving objects (presets with objects)")
+    p.add_argument("--noise-rate", type=float, default=0.1,
+                   help="background noise events per pixel per second")
+    p.add_argument("--objects", type=int, default=None,
+                   help="number of moving objects (presets with objects)")
     p.add_argument("--speed", type=float, default=1.0, help="scale on all scene motions")
-    p.add_argument("--packet-us", type=int, default=1000, help="event packet length in microseconds")
+    p.add_argument("--packet-us", type=int, default=1000,
+                   help="event packet length in microseconds")
     p.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"])
-    p.add_argument("--compress", action="store_true", help="zstd-compressed MCAP chunks (smaller bag)")
+    p.add_argument("--compress", action="store_true", help="zstd-compressed MCAP chunks (smaller "
+                                                           "bag)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at --out")
     p.add_argument("--no-progress", action="store_true")
     c = p.add_argument_group(
@@ -107,7 +116,8 @@ def run(args) -> int:
     overrides = {"speed": args.speed}
     if args.objects is not None:
         overrides["n_objects"] = args.objects
-    scene = make_scene(args.scene, width=args.width, height=args.height, seed=args.seed, **overrides)
+    scene = make_scene(args.scene, width=args.width, height=args.height, seed=args.seed,
+                       **overrides)
     progress = not args.no_progress and sys.stderr.isatty()
     t0 = time.perf_counter()
     res = simulate(

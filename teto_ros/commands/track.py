@@ -197,7 +197,8 @@ class _Replay:
         p = self.pipeline
         level, message, vals = self.diag.values(p.stats(), 1.0, None, p.last_error)
         self.obag.write("/diagnostics", t_ros_ns, self.diag.message(
-            self.obag.factory, t_ros_ns, self.obag.frame_id or "event_camera", level, message, vals))
+            self.obag.factory, t_ros_ns, self.obag.frame_id or "event_camera", level, message,
+            vals))
 
     def no_output_error(self, reader: Any, topic: str, config: PipelineConfig) -> ValueError:
         """Why nothing came out (last error, or events ending before the first output was due)."""
@@ -206,8 +207,8 @@ class _Replay:
         why = f" (last error: {p.last_error})" if p.last_error else ""
         due, t_last = p.next_due_sensor_ns, p.buffer.t_last
         if not why and due is not None and t_last is not None and t_last < due:
-            why = (f"; the events end {(due - t_last) / 1e6:.1f} ms of event time before the first "
-                   f"output is due (one period, {1e3 / config.rate_hz:.1f} ms at --rate "
+            why = (f"; the events end {(due - t_last) / 1e6:.1f} ms of event time before the "
+                   f"first output is due (one period, {1e3 / config.rate_hz:.1f} ms at --rate "
                    f"{config.rate_hz:g}, after the first event)")
         return ValueError(f"{reader.path}: no output was produced from {topic}: "
                           f"{stats['events_in']} events in {stats['messages']} messages{why}")
@@ -319,7 +320,8 @@ def run_track(
         "faults": stats["faults"],
         "wall_s": wall,
         "outputs_per_s_wall": n_out / wall if wall > 0 else None,
-        "latency_ms": {k: stats[f"latency_{k}"] for k in ("stack", "estimate", "mask", "render", "total")},
+        "latency_ms": {k: stats[f"latency_{k}"]
+                       for k in ("stack", "estimate", "mask", "render", "total")},
         "read": read,
     }
 
@@ -328,31 +330,39 @@ def _run(args) -> int:
     overrides = {}
     if args.checkpoint:
         overrides["checkpoint"] = args.checkpoint
-    s = run_track(args.bag, args.out, backend=args.backend, rate=args.rate, video=args.video, topic=args.topic,
-                  image_topic=args.image_topic, params_file=args.params or "default", overrides=overrides,
+    s = run_track(args.bag, args.out, backend=args.backend, rate=args.rate, video=args.video,
+                  topic=args.topic,
+                  image_topic=args.image_topic, params_file=args.params or "default",
+                  overrides=overrides,
                   progress=not args.no_progress, max_outputs=args.max_outputs)
     if args.json:
         print(json.dumps(s, indent=1, default=str))
     else:
-        print(f"teto track: {s['outputs']} outputs ({s['backend']}, {s['rate_hz']:g} Hz event time) from "
-              f"{s['event_topic']} -> {s['out']}" + (f", video {s['video']}" if s["video"] else ""))
-        print(f"  {s['events_in']} events, {s['outputs_per_s_wall']:.1f} outputs/s wall, estimate p50 "
-              f"{s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages {s['lost_messages']}")
+        print(f"teto track: {s['outputs']} outputs ({s['backend']}, {s['rate_hz']:g} Hz event "
+              f"time) from {s['event_topic']} -> "
+              f"{s['out']}" + (f", video {s['video']}" if s["video"] else ""))
+        print(f"  {s['events_in']} events, {s['outputs_per_s_wall']:.1f} outputs/s wall, estimate "
+              f"p50 {s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages "
+              f"{s['lost_messages']}")
     sys.stdout.flush()
     return partial.finish(s["read"], args.allow_partial, "track", faults=s["faults"])
 
 
 def register(sub) -> None:
-    p = sub.add_parser("track", help="run the tracker offline on a bag, writing the node's topics to a bag",
+    p = sub.add_parser("track", help="run the tracker offline on a bag, writing the node's topics "
+                                     "to a bag",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("bag", help="input bag (rosbag2 dir, .db3, .mcap, ROS 1 .bag) or a dataset "
                    "sequence (dataset:LAYOUT:FOLDER, or a folder in a recognised layout)")
-    p.add_argument("--out", required=True, help="output bag: NAME.mcap (single file) or a rosbag2 directory")
-    p.add_argument("--backend", help="motion backend (default: from the parameter file, 'classical')")
+    p.add_argument("--out", required=True, help="output bag: NAME.mcap (single file) or a rosbag2 "
+                                                "directory")
+    p.add_argument("--backend", help="motion backend (default: from the parameter file, "
+                                     "'classical')")
     p.add_argument("--rate", type=float, help="output rate in Hz of event time (default 30)")
     p.add_argument("--video", help="also write an overlay video (events | tracks | flow), mp4")
     p.add_argument("--topic", help="event topic (default: the bag's only event topic)")
-    p.add_argument("--image-topic", help="image topic for overlays (default: the first Image topic; 'none': off)")
+    p.add_argument("--image-topic", help="image topic for overlays (default: the first Image "
+                                         "topic; 'none': off)")
     p.add_argument("--params", help="tracker parameter YAML (default: config/tracker.yaml)")
     p.add_argument("--checkpoint", help="TETO checkpoint (backend teto)")
     p.add_argument("--max-outputs", type=int, help="stop after this many outputs")

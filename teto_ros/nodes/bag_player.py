@@ -9,10 +9,10 @@ Parameters: ``bag`` (path, required), ``rate`` (time factor, 1.0 = recorded spee
 ``loop``, ``start_offset_s`` (skip the first seconds), ``topics`` (comma-separated; empty = every
 event and image topic), ``wait_for_subscribers_s`` (wait up to this long for a subscriber
 of the first event topic, and for every known subscriber of the played topics to be matched,
-before starting, so the first messages are not lost to discovery), ``exit_on_end`` (shut down when the bag is done, exit code 0), ``publish_clock``
-(publish the bag time on ``/clock`` at ``clock_hz``, like ``ros2 bag play --clock``: nodes
-started with ``use_sim_time:=true`` then stamp everything, diagnostics included, in bag time).
-Double parameters accept integers (``-p rate:=2``).
+before starting, so the first messages are not lost to discovery), ``exit_on_end`` (shut down when
+the bag is done, exit code 0), ``publish_clock`` (publish the bag time on ``/clock`` at
+``clock_hz``, like ``ros2 bag play --clock``: nodes started with ``use_sim_time:=true`` then stamp
+everything, diagnostics included, in bag time). Double parameters accept integers (``-p rate:=2``).
 """
 
 from __future__ import annotations
@@ -45,16 +45,19 @@ def message_class(msgtype: str) -> type:
     try:
         return getattr(importlib.import_module(f"{pkg}.msg"), name)
     except (ImportError, AttributeError) as exc:
-        raise BagPlayerError(f"message type {msgtype} is not importable in this ROS environment: {exc}") from exc
+        raise BagPlayerError(f"message type {msgtype} is not importable in this ROS environment: "
+                             f"{exc}") from exc
 
 
 def driver_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE)
 
 
 def image_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
 
@@ -63,16 +66,21 @@ class BagPlayer(Node):
         super().__init__("bag_player", **kwargs)
         accept_integers_for_doubles(self, _DOUBLES)
         pos = FloatingPointRange(from_value=0.01, to_value=1000.0, step=0.0)
-        self.declare_parameter("bag", "", ParameterDescriptor(description="bag to play (dir, .db3, .mcap, .bag)",
+        self.declare_parameter("bag", "", ParameterDescriptor(
+            description="bag to play (dir, .db3, .mcap, .bag)",
                                                               read_only=True))
         self.declare_parameter("rate", 1.0, ParameterDescriptor(description="playback time factor",
-                                                                floating_point_range=[pos], read_only=True))
-        self.declare_parameter("loop", False, ParameterDescriptor(description="play again when done", read_only=True))
+                                                                floating_point_range=[pos],
+                                                                read_only=True))
+        self.declare_parameter("loop", False,
+                               ParameterDescriptor(description="play again when done",
+                                                   read_only=True))
         self.declare_parameter("start_offset_s", 0.0, ParameterDescriptor(
             description="skip this many seconds from the start of the bag", read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e7, step=0.0)]))
         self.declare_parameter("topics", "", ParameterDescriptor(
-            description="comma-separated topics to play; empty = every event and image topic", read_only=True))
+            description="comma-separated topics to play; empty = every event and image topic",
+            read_only=True))
         self.declare_parameter("wait_for_subscribers_s", 5.0, ParameterDescriptor(
             description="wait up to this long for an event-topic subscriber (and for the known "
             "subscribers of every played topic to match) before playing", read_only=True,
@@ -90,7 +98,8 @@ class BagPlayer(Node):
         if not path:
             raise BagPlayerError("parameter 'bag' is empty: give the bag to play (-p bag:=PATH)")
         self.reader = open_bag(path)
-        wanted = [t.strip() for t in str(self.get_parameter("topics").value).split(",") if t.strip()]
+        wanted = [t.strip() for t in str(self.get_parameter("topics").value).split(",")
+                  if t.strip()]
         if wanted:
             for t in wanted:
                 self.reader.topic(t)  # raises naming the known topics
@@ -100,11 +109,13 @@ class BagPlayer(Node):
                      if is_event_msgtype(t.msgtype) or t.msgtype in ("sensor_msgs/msg/Image",
                                                                      "sensor_msgs/msg/CompressedImage")]
         if not infos:
-            raise BagPlayerError(f"{path}: nothing to play (topics: {[t.name for t in self.reader.topics]})")
+            raise BagPlayerError(f"{path}: nothing to play (topics: "
+                                 f"{[t.name for t in self.reader.topics]})")
         self.pubs = {}
         for info in infos:
             qos = driver_qos() if is_event_msgtype(info.msgtype) else image_qos()
-            self.pubs[info.name] = (self.create_publisher(message_class(info.msgtype), info.name, qos), info.msgtype)
+            self.pubs[info.name] = (self.create_publisher(message_class(info.msgtype), info.name,
+                                                          qos), info.msgtype)
         self.event_topics = [i.name for i in infos if is_event_msgtype(i.msgtype)]
         self.rate = float(self.get_parameter("rate").value)
         self.loop = bool(self.get_parameter("loop").value)
@@ -125,7 +136,8 @@ class BagPlayer(Node):
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="bag_player", daemon=True)
         self.get_logger().info(
-            f"playing {path} at rate {self.rate}: " + ", ".join(f"{i.name} [{i.msgtype}] {i.count}" for i in infos)
+            f"playing {path} at rate {self.rate}: "
+            + ", ".join(f"{i.name} [{i.msgtype}] {i.count}" for i in infos)
         )
         self._thread.start()
 
@@ -168,7 +180,8 @@ class BagPlayer(Node):
         convert = self.reader.is_ros1
         t_bag0 = None
         t_wall0 = time.monotonic()
-        for topic, msgtype, t_log, data in self.reader.raw_messages(list(self.pubs), start_ns=start):
+        for topic, msgtype, t_log, data in self.reader.raw_messages(
+                list(self.pubs), start_ns=start):
             if self._stop.is_set():
                 return
             if t_bag0 is None:
@@ -218,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-            if node.done.is_set() and bool(node.get_parameter("exit_on_end").value) and not node.loop:
+            if (node.done.is_set() and bool(node.get_parameter("exit_on_end").value)
+                and not node.loop):
                 time.sleep(0.2)  # let the last best-effort samples leave
                 break
 

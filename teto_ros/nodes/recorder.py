@@ -64,7 +64,8 @@ class Recorder(Node):
         missing = [t for t in self.wanted if t not in self.subs]
         if not missing:
             if self.ready_file and not os.path.exists(self.ready_file):
-                with open(self.ready_file, "w") as fh:  # tells scripts that every topic is subscribed
+                with open(self.ready_file, "w") as fh:
+                    # tells scripts that every topic is subscribed
                     fh.write(",".join(self.subs) + "\n")
             return
         graph = dict(self.get_topic_names_and_types())
@@ -76,7 +77,8 @@ class Recorder(Node):
             try:
                 cls = _cls(msgtype)
             except (ImportError, AttributeError):
-                self.get_logger().warning(f"cannot record {topic}: type {msgtype} is not importable")
+                self.get_logger().warning(f"cannot record {topic}: type {msgtype} is not "
+                                          "importable")
                 self.subs[topic] = None
                 continue
             self.writer.add_topic(topic, msgtype, qos="reliable")
@@ -91,7 +93,8 @@ class Recorder(Node):
 
     def close(self) -> None:
         path = self.writer.close()
-        print(f"recorder: wrote {path}: " + ", ".join(f"{k} {v}" for k, v in self.counts.items()), flush=True)
+        print(f"recorder: wrote {path}: " + ", ".join(f"{k} {v}" for k, v in self.counts.items()),
+              flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

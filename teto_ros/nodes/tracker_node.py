@@ -6,10 +6,10 @@ optionally, a camera image for overlays. The subscription callback only decodes 
 buffers (cheap, in order); a worker thread runs the estimator (by default in a child
 process, :mod:`teto_ros.motion.remote`) on the newest due output (older due outputs are
 coalesced and counted as dropped), so the subscription never blocks; a publisher thread
-sends each output while the next one is computed. Outputs run on an event-time clock and are stamped with the ROS time of their
-event time (sensor time mapped through TimeSync). Everything is published under ``~/``
-(remappable); images are only rendered when someone subscribes. Diagnostics go to
-``/diagnostics`` at 1 Hz. See docs/nodes.md.
+sends each output while the next one is computed. Outputs run on an event-time clock and are
+stamped with the ROS time of their event time (sensor time mapped through TimeSync). Everything is
+published under ``~/`` (remappable); images are only rendered when someone subscribes. Diagnostics
+go to ``/diagnostics`` at 1 Hz. See docs/nodes.md.
 """
 
 from __future__ import annotations
@@ -65,8 +65,10 @@ from teto_ros.nodes.rclpy_factory import RclpyFactory
 from teto_ros.nodes.runner import accept_integers_for_doubles, run_node
 
 def qos_profile(preset: QosPreset, depth: int | None = None) -> QoSProfile:
-    """The rclpy QoSProfile of a contract preset (KEEP_LAST(depth), ``depth`` overriding its own)."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(preset.depth if depth is None else depth),
+    """The rclpy QoSProfile of a contract preset (KEEP_LAST(depth),
+    ``depth`` overriding its own)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                      depth=int(preset.depth if depth is None else depth),
                       reliability=getattr(ReliabilityPolicy, preset.reliability.upper()),
                       durability=getattr(DurabilityPolicy, preset.durability.upper()))
 
@@ -84,7 +86,8 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
     if spec.type is int and (spec.min is not None or spec.max is not None):
         d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
     elif spec.type is float and (spec.min is not None or spec.max is not None):
-        d.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.min),
+                                                     to_value=float(spec.max), step=0.0)]
     return d
 
 
@@ -117,15 +120,19 @@ class TrackerNode(Node):
         accept_integers_for_doubles(self, [s.name for s in PARAM_SPECS + NODE_PARAM_SPECS
                                            if s.type is float])
         for spec in PARAM_SPECS:
-            values[spec.name] = self.declare_parameter(spec.name, spec.default, _descriptor(spec)).value
-        for spec in NODE_PARAM_SPECS:  # descriptions and read-only flags only: the node checks the values
+            values[spec.name] = self.declare_parameter(spec.name, spec.default,
+                                                       _descriptor(spec)).value
+        for spec in NODE_PARAM_SPECS:
+            # descriptions and read-only flags only: the node checks the values
             self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
                 name=spec.name, description=spec.description, read_only=spec.read_only))
-        self.config = PipelineConfig.from_mapping(values)  # cross-field checks; raises PipelineConfigError
+        # cross-field checks; raises PipelineConfigError
+        self.config = PipelineConfig.from_mapping(values)
         _check_process_tuning(self)
         event_type = self.get_parameter("event_type").value
         if event_type not in EVENT_TYPES:
-            raise PipelineConfigError(f"parameter 'event_type' must be one of {list(EVENT_TYPES)}, got {event_type!r}")
+            raise PipelineConfigError("parameter 'event_type' must be one of "
+                                      f"{list(EVENT_TYPES)}, got {event_type!r}")
         self._event_type = event_type
 
     def start(self) -> None:
@@ -133,8 +140,10 @@ class TrackerNode(Node):
         after :func:`tune_process`, whose settings the estimator process inherits."""
         event_type = self._event_type
         self.pipeline = TrackingPipeline(self.config,
-                                         estimator_process=bool(self.get_parameter("estimator_process").value))
-        self.pipeline.want_flow_ref = False  # no topic carries the accumulated flow: do not compose it
+                                         estimator_process=bool(
+                                             self.get_parameter("estimator_process").value))
+        # no topic carries the accumulated flow: do not compose it
+        self.pipeline.want_flow_ref = False
         self.factory = RclpyFactory()
         self._frame_id = ""
         self._stop = threading.Event()
@@ -150,18 +159,24 @@ class TrackerNode(Node):
         depth = int(self.get_parameter("event_qos_depth").value)
         self._event_cls = msg_cls
         self._drain_max = int(self.get_parameter("drain_max").value)
-        self._raw = bool(self.get_parameter("raw_intake").value) and event_type == EVENT_PACKET_TYPE
+        self._raw = (bool(self.get_parameter("raw_intake").value)
+                     and event_type == EVENT_PACKET_TYPE)
         self._intake_callbacks = 0  # event callbacks run by the executor
         self._intake_taken = 0  # messages taken inside them (drained / polled)
         self._hold_s = float(self.get_parameter("intake_hold_ms").value) / 1000.0
         if not 0.0 <= self._hold_s <= 1.0:
-            raise PipelineConfigError(f"parameter 'intake_hold_ms' must be in [0, 1000], got {self._hold_s * 1e3}")
+            raise PipelineConfigError("parameter 'intake_hold_ms' must be in [0, 1000], got "
+                                      f"{self._hold_s * 1e3}")
         self._poll_s = float(self.get_parameter("intake_poll_ms").value) / 1000.0
         if not 0.00001 <= self._poll_s <= 0.1:
-            raise PipelineConfigError(f"parameter 'intake_poll_ms' must be in [0.01, 100], got {self._poll_s * 1e3}")
-        self._events_sub = self.create_subscription(msg_cls, self.get_parameter("event_topic").value,
-                                                    self._on_events_raw if self._raw else self._on_events,
-                                                    event_qos(depth), callback_group=self._events_group,
+            raise PipelineConfigError("parameter 'intake_poll_ms' must be in [0.01, 100], got "
+                                      f"{self._poll_s * 1e3}")
+        self._events_sub = self.create_subscription(msg_cls,
+                                                    self.get_parameter("event_topic").value,
+                                                    self._on_events_raw if self._raw
+                                                    else self._on_events,
+                                                    event_qos(depth),
+                                                    callback_group=self._events_group,
                                                     raw=self._raw)
         image_topic = self.get_parameter("image_topic").value
         if image_topic:
@@ -180,7 +195,8 @@ class TrackerNode(Node):
             t.name: self.create_publisher(self.factory.cls(t.msgtype), f"~/{t.name}", out_qos)
             for t in OUTPUT_TOPICS
         }
-        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, qos_profile(DIAGNOSTICS_QOS))
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                              qos_profile(DIAGNOSTICS_QOS))
         self._diag_t = time.monotonic()
         self._diag = DiagnosticsReporter(f"{self.get_name()}: tracking")
         self._published = {t.name: 0 for t in OUTPUT_TOPICS}
@@ -188,19 +204,24 @@ class TrackerNode(Node):
         # too where the builder matches the installed Marker definition, message objects otherwise
         self._sink = _NodeSink(self)
         if not self._sink.markers_as_cdr:
-            self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker differs from "
-                                      "the CDR builder's layout; publishing message objects (slower)")
-        self.create_timer(float(self.get_parameter("diagnostics_period_s").value), self._publish_diagnostics,
+            self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker "
+                                      "differs from the CDR builder's layout; publishing message "
+                                      "objects (slower)")
+        self.create_timer(float(self.get_parameter("diagnostics_period_s").value),
+                          self._publish_diagnostics,
                           callback_group=self._misc_group)
 
-        self._pubq: queue.Queue = queue.Queue(maxsize=1)  # computed outputs waiting to be published
-        self._publisher = threading.Thread(target=self._publish_loop, name="tracker_publisher", daemon=True)
+        # computed outputs waiting to be published
+        self._pubq: queue.Queue = queue.Queue(maxsize=1)
+        self._publisher = threading.Thread(target=self._publish_loop, name="tracker_publisher",
+                                           daemon=True)
         self._publisher.start()
         self._worker = threading.Thread(target=self._work, name="tracker_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"tracker_node: backend {self.config.backend}, N={self.config.n_events} B={self.config.bins} "
-            f"rate {self.config.rate_hz} Hz, events from {self.get_parameter('event_topic').value} [{event_type}]"
+            f"tracker_node: backend {self.config.backend}, N={self.config.n_events} "
+            f"B={self.config.bins} rate {self.config.rate_hz} Hz, events from "
+            f"{self.get_parameter('event_topic').value} [{event_type}]"
         )
 
     # ------------------------------------------------------------------ callbacks
@@ -217,17 +238,19 @@ class TrackerNode(Node):
     def _drain(self, raw: bool, push) -> None:
         """Take what else is queued without going back through the executor, and keep polling for
         up to ``intake_hold_ms``: rclpy's per-callback overhead limits a callback-per-message
-        subscriber far below what taking the queued messages directly reaches (docs/benchmarks.md, design measurements).
-        Bounded per callback by ``drain_max`` messages."""
+        subscriber far below what taking the queued messages directly reaches (docs/benchmarks.md,
+        design measurements). Bounded per callback by ``drain_max`` messages."""
         n = 0
         self._intake_callbacks += 1
         t_end = time.perf_counter() + self._hold_s
         while n < self._drain_max:
             try:
                 handle = self._events_sub.handle
-                with handle:  # (its __enter__ returns None in this rclpy: call take on the handle itself)
+                with handle:
+                    # (its __enter__ returns None in this rclpy: call take on the handle itself)
                     got = handle.take_message(self._event_cls, raw)
-            except Exception as exc:  # API not available / subscription destroyed: fall back to callbacks
+            except Exception as exc:
+                # API not available / subscription destroyed: fall back to callbacks
                 self._drain_max = 0
                 self.get_logger().warning(f"event drain disabled (one message per callback): "
                                           f"{type(exc).__name__}: {exc}")
@@ -283,20 +306,23 @@ class TrackerNode(Node):
         changes = {p.name: validate_value(p.name, p.value) for p in params if p.name in PARAMS}
         if not changes:
             return None
-        keep = {} if "backend_options" in changes else {"backend_options": self.config.backend_options}
+        keep = ({} if "backend_options" in changes
+                else {"backend_options": self.config.backend_options})
         return PipelineConfig.from_mapping({**self.config.as_dict(), **changes}, **keep)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate a parameter change (nothing is applied here: see _after_set_parameters)."""
         for p in params:
             if p.name == "marker_scale" and not (isinstance(p.value, float) and p.value > 0):
-                return SetParametersResult(successful=False, reason="parameter 'marker_scale' must be a float > 0")
+                return SetParametersResult(successful=False,
+                                           reason="parameter 'marker_scale' must be a float > 0")
         try:
             new = self._config_with(params)
             c = self.config
             if new is not None and (new.backend, new.checkpoint, new.backend_options) != (
                     c.backend, c.checkpoint, c.backend_options):
-                # a new estimator must build (bad options, missing weights): refused, not half-applied
+                # a new estimator must build (bad options,
+                # missing weights): refused, not half-applied
                 from teto_ros.motion.base import BackendError
 
                 try:
@@ -331,8 +357,10 @@ class TrackerNode(Node):
             from teto_ros.motion import flowviz
 
             flowviz.warm()
-        except Exception as exc:  # rendering then compiles on first use; nothing else depends on it
-            self.get_logger().warning(f"flow_viz kernel warm-up failed: {type(exc).__name__}: {exc}")
+        except Exception as exc:
+            # rendering then compiles on first use; nothing else depends on it
+            self.get_logger().warning(f"flow_viz kernel warm-up failed: {type(exc).__name__}: "
+                                      f"{exc}")
         while not self._stop.is_set():
             if not self._due.wait(0.05):
                 continue
@@ -396,13 +424,15 @@ class TrackerNode(Node):
         self._diag_t = now
         level, message, vals = self._diag.values(self.pipeline.stats(), dt, self._published,
                                                  self.pipeline.last_error)
-        vals = list(vals) + [("intake_callbacks", self._intake_callbacks), ("intake_taken", self._intake_taken)]
+        vals = (list(vals) + [("intake_callbacks", self._intake_callbacks),
+                              ("intake_taken", self._intake_taken)])
         return level, message, vals
 
     def _publish_diagnostics(self) -> None:
         level, message, vals = self.diagnostics_values()
         now = self.get_clock().now().nanoseconds
-        self.diag_pub.publish(self._diag.message(self.factory, now, self._frame_id or "event_camera",
+        self.diag_pub.publish(self._diag.message(self.factory, now,
+                                                 self._frame_id or "event_camera",
                                                  level, message, vals))
 
     def shutdown(self) -> None:
@@ -421,10 +451,12 @@ def _check_process_tuning(node: Node) -> None:
     """Refuse bad process-tuning parameters at start (PipelineConfigError)."""
     gil_ms = float(node.get_parameter("gil_switch_interval_ms").value)
     if not (gil_ms == 0.0 or 0.01 <= gil_ms <= 100.0):
-        raise PipelineConfigError(f"parameter 'gil_switch_interval_ms' must be 0 or in [0.01, 100], got {gil_ms}")
+        raise PipelineConfigError("parameter 'gil_switch_interval_ms' must be 0 or in [0.01, "
+                                  f"100], got {gil_ms}")
     cv_threads = int(node.get_parameter("cv_threads").value)
     if cv_threads < -1 or cv_threads > 256:
-        raise PipelineConfigError(f"parameter 'cv_threads' must be -1 or in [0, 256], got {cv_threads}")
+        raise PipelineConfigError("parameter 'cv_threads' must be -1 or in [0, 256], got "
+                                  f"{cv_threads}")
 
 
 def tune_process(node: Node) -> None:
@@ -462,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
         if not rclpy.ok():  # a stop signal came while the node was being built
             return
         threads = int(node.get_parameter("executor_threads").value)
-        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        executor = (MultiThreadedExecutor(num_threads=threads) if threads > 1
+                    else SingleThreadedExecutor())
         executor.add_node(node)
         executor.spin()
 
