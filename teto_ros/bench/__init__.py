@@ -33,7 +33,8 @@ def host_info() -> dict:
         "machine": platform.machine(),
         "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
-        "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
+        else None,
     }
 
 

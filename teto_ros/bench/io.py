@@ -21,12 +21,13 @@ import numpy as np
 from teto_ros.bench import host_info, mib
 from teto_ros.events.types import EVENT_DTYPE
 
+# per 10 M events: 1.1x / 2x of 13 B/event
 GOALS = {
     "decode_mev_s": (100.0, 30.0),  # (goal, limit): higher is better
     "exp_stack_ms": (2.0, 5.0),  # lower is better
     "motion_mask_ms": (5.0, 5.0),
     "append_mev_s": (200.0, 50.0),  # keep up with a 50 Mev/s sensor using a fraction of a core
-    "buffer_mib": (mib(1.1 * 13 * 10_000_000), mib(2.0 * 13 * 10_000_000)),  # per 10 M events: 1.1x / 2x of 13 B/event
+    "buffer_mib": (mib(1.1 * 13 * 10_000_000), mib(2.0 * 13 * 10_000_000)),
 }
 
 
@@ -127,7 +128,8 @@ def _ms_stats(samples: list[tuple[float, float]]) -> dict:
     """Stats on the judged clock, with the other clock's stats alongside."""
     wall = [s[0] for s in samples]
     cpu = [s[1] for s in samples]
-    judged, other, other_name = (cpu, wall, "wall") if _CLOCK["name"] == "cpu" else (wall, cpu, "cpu")
+    judged, other, other_name = ((cpu, wall, "wall") if _CLOCK["name"] == "cpu"
+                                 else (wall, cpu, "cpu"))
     out = _stats(judged)
     out[other_name] = _stats(other)
     return out
@@ -145,12 +147,14 @@ def _timed(fn, repeats: int) -> list[tuple[float, float]]:
 
 def _judge_high(value: float, key: str) -> dict:
     goal, limit = GOALS[key]
-    return {"goal": goal, "limit": limit, "goal_met": bool(value >= goal), "pass": bool(value >= limit)}
+    return {"goal": goal, "limit": limit, "goal_met": bool(value >= goal),
+            "pass": bool(value >= limit)}
 
 
 def _judge_low(value: float, key: str) -> dict:
     goal, limit = GOALS[key]
-    return {"goal": goal, "limit": limit, "goal_met": bool(value <= goal), "pass": bool(value <= limit)}
+    return {"goal": goal, "limit": limit, "goal_met": bool(value <= goal),
+            "pass": bool(value <= limit)}
 
 
 def _rss_mib() -> float:
@@ -165,7 +169,8 @@ def _rss_mib() -> float:
 
 
 def _pin_one_core() -> dict:
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                "NUMEXPR_NUM_THREADS"):
         os.environ[var] = "1"
     info = {"threads_env": 1}
     try:
@@ -196,7 +201,8 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
     try:
         from teto_ros.events import codecs, reference
     except Exception as exc:
-        res.update({"available": False, "error": f"teto_ros.events.codecs/reference not importable: {exc}", "pass": False})
+        res.update({"available": False, "error": "teto_ros.events.codecs/reference not "
+                                                 f"importable: {exc}", "pass": False})
         return res
     npk = bounds.shape[0] - 1
     # ---- encode (not timed against a goal: the encoders are test/bench tools)
@@ -221,14 +227,17 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
     nbytes = sum(len(p) for p in payloads)
     res["packets"] = len(payloads)
     res["bytes_per_event"] = round(nbytes / ev.shape[0], 3)
-    _log(args, f"{name}: encoded {ev.shape[0]} events into {len(payloads)} packets in {res['encode_s']} s")
+    _log(args,
+         f"{name}: encoded {ev.shape[0]} events into {len(payloads)} packets in {res['encode_s']} "
+         "s")
 
     # ---- fast decoder over the whole stream, packet by packet, fresh decoder per run
     # Timed runs consume each packet's output before decoding the next one (as the node and
     # the bag path do: decode, append to the rolling buffer, drop); the "kept" figure also
     # keeps every output alive, which mostly measures first-touch page faults of fresh memory.
     def run_all(keep: bool = True, backend=None):
-        dec = codecs.make_decoder(name, w, h, backend=backend) if backend else codecs.make_decoder(name, w, h)
+        dec = (codecs.make_decoder(name, w, h, backend=backend) if backend
+               else codecs.make_decoder(name, w, h))
         n = 0
         outs = []
         for p, tb in zip(payloads, time_bases):
@@ -266,7 +275,8 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
         t0 = _now()
         run_all(keep=False, backend="numpy")
         wall, cpu = _both_since(t0)
-        res["numpy_backend_mev_s"] = round(n_dec / (cpu if _CLOCK["name"] == "cpu" else wall) / 1e6, 2)
+        res["numpy_backend_mev_s"] = round(n_dec / (cpu if _CLOCK["name"] == "cpu"
+                                                    else wall) / 1e6, 2)
 
     # ---- reference decoder on a subset (first packets up to ref_events), extrapolated
     k = int(np.searchsorted(bounds, min(args.ref_events, ev.shape[0]), side="left"))
@@ -282,11 +292,13 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
         fast_sub = dec.decode(sub_payload, 0).events
     else:
         t0 = _now()
-        refs = [reference.decode_libcaer_cmp_reference(payloads[i], time_bases[i]) for i in range(k)]
+        refs = [reference.decode_libcaer_cmp_reference(payloads[i], time_bases[i])
+                for i in range(k)]
         t_ref = _since(t0)
         ref_events = np.concatenate([r.events for r in refs])
         dec = codecs.make_decoder(name, w, h)
-        fast_sub = np.concatenate([dec.decode(payloads[i], time_bases[i]).events for i in range(k)])
+        fast_sub = np.concatenate([dec.decode(payloads[i], time_bases[i]).events
+                                   for i in range(k)])
     ref_us = t_ref / max(sub_n, 1) * 1e6
     ref_mev_s = sub_n / t_ref / 1e6
     res["reference"] = {
@@ -295,12 +307,14 @@ def _bench_decoder(args, name: str, ev: np.ndarray, bounds: np.ndarray, w: int, 
         "us_per_event": round(ref_us, 4),
         "mev_s": round(ref_mev_s, 4),
         "extrapolated_full_stream_s": round(ref_us * n_dec / 1e6, 1),
-        "note": "per-word pure-Python reference run on the first packets only; per-event time extrapolated to the full stream",
+        "note": "per-word pure-Python reference run on the first packets only; per-event time "
+                "extrapolated to the full stream",
     }
     res["matches_reference"] = bool(np.array_equal(ref_events, fast_sub))
     res["speedup_vs_reference"] = round(res["mev_s"] / ref_mev_s, 1)
     res.update(_judge_high(res["mev_s"], "decode_mev_s"))
-    res["unit"] = f"M events/s (median of runs, {_CLOCK['name']} clock; wall_mev_s on the wall clock)"
+    res["unit"] = (f"M events/s (median of runs, {_CLOCK['name']} clock; "
+                   "wall_mev_s on the wall clock)")
     res["pass"] = bool(res["pass"] and res["round_trip_ok"] and res["matches_reference"])
     _log(args, f"{name}: {res['mev_s']} M ev/s, x{res['speedup_vs_reference']} vs reference")
     return res
@@ -315,24 +329,28 @@ def _bench_exp_stack(args, buf, w: int, h: int) -> dict:
     out = np.empty((h, w, bins), np.float32)
     reused = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins, out=out), args.repeats)
     fresh = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins), max(5, args.repeats // 3))
-    latest = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins, mode="latest", out=out), max(5, args.repeats // 3))
+    latest = _timed(lambda: exp_stack(ev, w, h, n=n, bins=bins, mode="latest", out=out),
+                    max(5, args.repeats // 3))
     stacker = ExpStacker(w, h, n=n, bins=bins)
     held = buf.view()
     step = max(1, (held.shape[0] - n) // 16)
-    wins = [held[i:i + n] for i in range(0, max(1, held.shape[0] - n), step)][:16]  # sliding windows
+    # sliding windows
+    wins = [held[i:i + n] for i in range(0, max(1, held.shape[0] - n), step)][:16]
     it = iter(range(10**9))
     stk = _timed(lambda: stacker(wins[next(it) % len(wins)]), max(5, args.repeats // 3))
     # floor: zeroing the (H, W, B) float32 output alone
     from teto_ros.events.stack import _zero
 
     zero = _timed(lambda: _zero(out), max(5, args.repeats // 3))
-    res = {"n": int(ev.shape[0]), "bins": bins, "width": w, "height": h, "mode": "sum", "out": "preallocated (reused)"}
+    res = {"n": int(ev.shape[0]), "bins": bins, "width": w, "height": h, "mode": "sum",
+           "out": "preallocated (reused)"}
     res.update(_ms_stats(reused))
     res["fresh_output"] = _ms_stats(fresh)
     res["latest_mode"] = _ms_stats(latest)
     res["zero_output_floor"] = _ms_stats(zero)
     res["exp_stacker_sliding"] = _ms_stats(stk)
-    res["exp_stacker_sliding"]["note"] = "ExpStacker (clears only its previous entries) over sliding windows"
+    res["exp_stacker_sliding"]["note"] = ("ExpStacker (clears only its previous entries) "
+                                          "over sliding windows")
 
     res.update(_judge_low(res["median_ms"], "exp_stack_ms"))
     res["p95_within_limit"] = bool(res["p95_ms"] <= GOALS["exp_stack_ms"][1])
@@ -346,9 +364,12 @@ def _bench_mask(args, buf, w: int, h: int) -> dict:
     held = buf.view()
     ts = [int(held["t"][int(f * (held.shape[0] - 1))]) for f in np.linspace(0.2, 0.8, 7)]
     it = iter(range(10**9))
-    at = _timed(lambda: motion_mask_at(buf, ts[next(it) % len(ts)], w, h, 10_000, 1_000), args.repeats)
-    causal = _timed(lambda: motion_mask_causal(buf, w, h, 10_000, 1_000), max(5, args.repeats // 3))
-    res = {"width": w, "height": h, "n_wide": 10_000, "n_narrow": 1_000, "source": "EventBuffer windows"}
+    at = _timed(lambda: motion_mask_at(buf, ts[next(it) % len(ts)], w, h, 10_000, 1_000),
+                args.repeats)
+    causal = _timed(lambda: motion_mask_causal(buf, w, h, 10_000, 1_000),
+                    max(5, args.repeats // 3))
+    res = {"width": w, "height": h, "n_wide": 10_000, "n_narrow": 1_000,
+           "source": "EventBuffer windows"}
     res.update(_ms_stats(at))
     res["causal"] = _ms_stats(causal)
     res.update(_judge_low(res["median_ms"], "motion_mask_ms"))
@@ -384,7 +405,8 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
         "events_appended_steady": int(passes * ev.shape[0]),
         "mev_s": round(passes * ev.shape[0] / steady / 1e6, 1),
         "cold_first_fill_mev_s": round(ev.shape[0] / cold / 1e6, 1),
-        "unit": f"M events/s ({_CLOCK['name']} clock), steady state (buffer full, wrapping), after one cold fill",
+        "unit": f"M events/s ({_CLOCK['name']} clock), steady state (buffer full, wrapping), "
+                "after one cold fill",
     }
     del b
     res.update(_judge_high(res["mev_s"], "append_mev_s"))
@@ -432,14 +454,17 @@ def run(args) -> dict:
             "packets_1ms": int(bounds.shape[0] - 1),
             "duration_s": round(dur_s, 3),
             "rate_mev_s": round(ev.shape[0] / max(dur_s, 1e-9) / 1e6, 2),
-            "generator": "teto_ros.bench.io.synthetic_stream: row bursts along moving edges, µs timestamps, 5% noise",
+            "generator": "teto_ros.bench.io.synthetic_stream: row bursts along moving edges, µs "
+                         "timestamps, 5% noise",
             "seed": args.seed,
         },
         "clock": (
             "thread CPU time (time.thread_time): excludes time descheduled on a shared machine; "
-            "wall-clock stats are given alongside" if args.clock == "cpu" else "wall clock (time.perf_counter)"
+            "wall-clock stats are given alongside" if args.clock == "cpu"
+            else "wall clock (time.perf_counter)"
         ),
-        "pass_rule": "pass = within limit (decoders also need round_trip_ok and matches_reference); goal_met = within goal",
+        "pass_rule": "pass = within limit (decoders also need round_trip_ok and "
+                     "matches_reference); goal_met = within goal",
     }
     report["evt3_decode"] = _bench_decoder(args, "evt3", ev, bounds, w, h)
     report["libcaer_cmp_decode"] = _bench_decoder(args, "libcaer_cmp", ev, bounds, w, h)
@@ -448,7 +473,8 @@ def run(args) -> dict:
     report["buffer_memory"] = mem
     report["exp_stack"] = _bench_exp_stack(args, buf, w, h)
     report["motion_mask"] = _bench_mask(args, buf, w, h)
-    items = ("evt3_decode", "libcaer_cmp_decode", "buffer_append", "buffer_memory", "exp_stack", "motion_mask")
+    items = ("evt3_decode", "libcaer_cmp_decode", "buffer_append", "buffer_memory", "exp_stack",
+             "motion_mask")
     report["all_pass"] = bool(all(report[k].get("pass", False) for k in items))
     report["all_goals_met"] = bool(all(report[k].get("goal_met", False) for k in items))
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
@@ -459,7 +485,8 @@ def run(args) -> dict:
 
 def _main(args) -> int:
     if args.events < 400_000:
-        raise ValueError(f"bench io: --events must be >= 400000 (the stack needs 300000), got {args.events}")
+        raise ValueError("bench io: --events must be >= 400000 (the stack needs 300000), got "
+                         f"{args.events}")
     report = run(args)
     print(json.dumps(report, indent=None if args.json else 2))
     return 0
@@ -468,11 +495,15 @@ def _main(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("io", help="decode / buffer / stack / mask speed on one core (JSON)")
     p.add_argument("--json", action="store_true", help="one-line JSON (default: indented JSON)")
-    p.add_argument("--events", type=int, default=10_000_000, help="synthetic stream length (default 10 M)")
-    p.add_argument("--ref-events", type=int, default=100_000, help="events for the reference decoders (subset)")
+    p.add_argument("--events", type=int, default=10_000_000,
+                   help="synthetic stream length (default 10 M)")
+    p.add_argument("--ref-events", type=int, default=100_000,
+                   help="events for the reference decoders (subset)")
     p.add_argument("--repeats", type=int, default=30, help="repeats for the stack/mask timings")
-    p.add_argument("--decode-runs", type=int, default=3, help="full-stream decode runs (median reported)")
-    p.add_argument("--buffer-capacity", type=int, default=10_000_000, help="rolling buffer capacity")
+    p.add_argument("--decode-runs", type=int, default=3,
+                   help="full-stream decode runs (median reported)")
+    p.add_argument("--buffer-capacity", type=int, default=10_000_000,
+                   help="rolling buffer capacity")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
                    help="clock the judged numbers use: thread CPU time (default) or wall")

@@ -11,14 +11,15 @@ generated, encoded and serialised to CDR before the clock starts, so that publis
 about what a C++ driver's does (per packet only the header stamp is patched into the bytes;
 ``--typed`` publishes rclpy message objects instead, the costlier harness of the first
 measurements); flow messages are taken as bytes and only their stamp is read. Each packet
-is stamped with the wall clock at publication, so a flow message's stamp (the ROS time of its event time, through the
-node's TimeSync) is when its last events were published; end-to-end latency is
+is stamped with the wall clock at publication, so a flow message's stamp (the ROS time of its event
+time, through the node's TimeSync) is when its last events were published; end-to-end latency is
 ``receive time - stamp`` (packet published -> flow received; the packet aggregation time
 itself is not included). Rates: ``outputs_per_s`` = outputs received / wall time of the
 measured publishing (at most ``floor(30 * span) / span``, 29.67 for 3 s, for an exact 30 Hz
-node) and ``output_rate_hz`` = (n - 1) / (last - first output stamp). Both the publisher and tracker_node use ``--dds-profile``
-(default config/fastdds_shm.xml, as the launch files do). Also reported: outputs/s received, the input rate actually
-achieved, and the node's own diagnostics (dropped outputs, lost messages, stage latencies).
+node) and ``output_rate_hz`` = (n - 1) / (last - first output stamp). Both the publisher and
+tracker_node use ``--dds-profile`` (default config/fastdds_shm.xml, as the launch files do). Also
+reported: outputs/s received, the input rate actually achieved, and the node's
+own diagnostics (dropped outputs, lost messages, stage latencies).
 
 Prints one JSON object (used by ``teto bench track --live``).
 """
@@ -44,7 +45,8 @@ def _percentiles(values) -> dict:
     if not len(values):
         return {"p50": None, "p95": None, "n": 0}
     a = np.asarray(values, float)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+            "n": int(a.size)}
 
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -88,7 +90,8 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     ctx = rclpy.Context()
-    rclpy.init(args=[], context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    rclpy.init(args=[], context=ctx, domain_id=domain,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
     node = rclpy.create_node("teto_live_bench_client", context=ctx)
     flows: list[tuple[int, int]] = []
     diags: list[dict] = []
@@ -110,7 +113,8 @@ def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
 
     out_cls = {"flow": Image, "tracks": PointCloud2}[topic]
     node.create_subscription(out_cls, f"/tracker_node/{topic}", on_out,
-                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=not typed)
+                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+                             raw=not typed)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -153,7 +157,8 @@ def _tree_cpu_s(pid: int) -> dict:
 
 
 def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
-    args = [sys.executable, "-m", "teto_ros.bench.live", "--receive", topic, "--domain", str(domain),
+    args = [sys.executable, "-m", "teto_ros.bench.live", "--receive", topic, "--domain",
+            str(domain),
             "--out", out_path] + (["--typed"] if typed else [])
     return subprocess.Popen(args, env=_child_env(domain), cwd=ROOT, stdin=subprocess.DEVNULL)
 
@@ -184,7 +189,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     gen_s = time.perf_counter() - t_gen
 
     ctx = rclpy.Context()
-    rclpy.init(args=[], context=ctx, domain_id=domain, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    rclpy.init(args=[], context=ctx, domain_id=domain,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
     node = rclpy.create_node("teto_live_bench", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -204,18 +210,21 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     rec_dir = tempfile.TemporaryDirectory(prefix="teto_live_bench_")
     rec_path = os.path.join(rec_dir.name, "client.json")
     receiver = _start_receiver(topic, domain, rec_path, typed)
-    result: dict = {"width": width, "height": height, "target_events_per_s": rate, "packet_ms": packet_ms,
+    result: dict = {"width": width, "height": height, "target_events_per_s": rate,
+                    "packet_ms": packet_ms,
                     "duration_s": duration, "traffic_generation_s": gen_s,
                     "publisher": "typed" if typed else "cdr", "topic": topic}
     try:
         t_end = time.monotonic() + 30.0
         while time.monotonic() < t_end and (pub.get_subscription_count() == 0
-                                            or node.count_subscribers("/event_camera/events") == 0):
+                                            or node.count_subscribers(
+                                                "/event_camera/events") == 0):
             if proc.poll() is not None:
                 raise RuntimeError(f"tracker_node exited early: {proc.stdout.read()}")
             time.sleep(0.05)
         while time.monotonic() < t_end and (node.count_publishers(f"/tracker_node/{topic}") == 0
-                                            or node.count_subscribers(f"/tracker_node/{topic}") == 0):
+                                            or node.count_subscribers(
+                                                f"/tracker_node/{topic}") == 0):
             if receiver.poll() is not None:
                 raise RuntimeError("the client process exited early")
             time.sleep(0.05)
@@ -298,13 +307,15 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 "estimate_latency_p95_ms", "total_latency_p50_ms", "total_latency_p95_ms",
                 "end_to_end_latency_p50_ms", "end_to_end_latency_p95_ms", "publish_latency_p50_ms",
                 "publish_latency_p95_ms", "intake_callbacks", "intake_taken")}
-            result["node"]["faults_by_kind"] = {k[len("fault_"):]: num(k) for k in d if k.startswith("fault_")}
+            result["node"]["faults_by_kind"] = {k[len("fault_"):]: num(k) for k in d
+                                                if k.startswith("fault_")}
             # events/s is a 1 Hz rate: the last report may come after publishing ended, so take
             # the median of the reports received while the measured traffic was flowing (the
             # warm-up before it runs at the same rate)
             t_end_ns = t_meas0_ns + int(span * 1e9)
             rates = sorted(float(r["events_per_s"]) for r in diags
-                           if "events_per_s" in r and t_meas0_ns <= r.get("_received_ns", 0) <= t_end_ns)
+                           if "events_per_s" in r
+                           and t_meas0_ns <= r.get("_received_ns", 0) <= t_end_ns)
             result["node"]["events_per_s"] = rates[len(rates) // 2] if rates else None
     finally:
         if proc.poll() is None:
@@ -327,26 +338,35 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m teto_ros.bench.live", description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print the JSON on one line (default: indented)")
+    ap = argparse.ArgumentParser(prog="python -m teto_ros.bench.live",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print the JSON on one line (default: "
+                                                        "indented)")
     ap.add_argument("--rate", type=float, default=5e6, help="events per second (default 5e6)")
-    ap.add_argument("--duration", type=float, default=3.0, help="measured seconds per geometry (default 3)")
-    ap.add_argument("--packet-ms", type=float, default=1.0, help="event time per packet (default 1 ms, driver-like)")
+    ap.add_argument("--duration", type=float, default=3.0,
+                    help="measured seconds per geometry (default 3)")
+    ap.add_argument("--packet-ms", type=float, default=1.0,
+                    help="event time per packet (default 1 ms, driver-like)")
     ap.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WxH list")
     ap.add_argument("--backend", default="classical")
     ap.add_argument("--domain", type=int, default=int(os.environ.get("TETO_BENCH_DOMAIN", "91")))
     ap.add_argument("--typed", action="store_true",
-                    help="publish rclpy message objects and deserialise every flow image (the costlier harness of "
-                         "earlier measurements) instead of pre-serialised CDR bytes and stamp-only flow parsing")
+                    help="publish rclpy message objects and deserialise every flow image (the "
+                         "costlier harness of earlier measurements) instead of pre-serialised CDR "
+                         "bytes and stamp-only flow parsing")
     ap.add_argument("--topic", choices=("flow", "tracks"), default="flow",
-                    help="the one output topic subscribed and timed (default flow: a W x H x 8-byte image per output; "
-                         "tracks: a small PointCloud2, so the cost of moving the flow image through DDS is left out)")
+                    help="the one output topic subscribed and timed (default flow: a W x H x "
+                         "8-byte image per output; tracks: a small PointCloud2, so the cost of "
+                         "moving the flow image through DDS is left out)")
     ap.add_argument("--dds-profile", default=str(DDS_PROFILE),
-                    help="Fast DDS XML profile for the publisher and tracker_node (default: config/fastdds_shm.xml, "
-                         "as the launch files use; 'none' = Fast DDS defaults, a 512 KB shared-memory segment)")
-    ap.add_argument("--receive", metavar="TOPIC", help=argparse.SUPPRESS)  # internal: the client process
+                    help="Fast DDS XML profile for the publisher and tracker_node (default: "
+                         "config/fastdds_shm.xml, as the launch files use; 'none' = Fast DDS "
+                         "defaults, a 512 KB shared-memory segment)")
+    # internal: the client process
+    ap.add_argument("--receive", metavar="TOPIC", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
-    ap.add_argument("--param", action="append", default=[], help="extra tracker parameter NAME:=VALUE")
+    ap.add_argument("--param", action="append", default=[],
+                    help="extra tracker parameter NAME:=VALUE")
     args = ap.parse_args(argv)
     if args.dds_profile != "none":  # read when the first participant is made: before rclpy.init
         os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = args.dds_profile
@@ -356,7 +376,8 @@ def main(argv: list[str] | None = None) -> int:
         import event_camera_msgs.msg  # noqa: F401
         import rclpy  # noqa: F401
     except ImportError as exc:
-        print(json.dumps({"skipped": f"ROS environment not available ({exc}); source install/teto_env.sh"}))
+        print(json.dumps({"skipped": f"ROS environment not available ({exc}); source "
+                                     "install/teto_env.sh"}))
         return 0
     if args.receive:
         return receive(args.receive, args.domain, args.out, typed=args.typed)
@@ -367,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     host = host_info()
     for i, (w, h) in enumerate(parse_sizes(args.sizes, min_side=32)):
-        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i, params,
+        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i,
+                               params,
                                typed=args.typed, topic=args.topic))
     if hasattr(os, "getloadavg"):  # absolute rates mean little under load: say what it was
         host["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)

@@ -88,7 +88,8 @@ def run(args) -> int:
     result = {
         "target": "model",
         "device": str(device),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else os.uname().machine,
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda"
+        else os.uname().machine,
         "dtype": "bf16-autocast" if device.type == "cuda" else "float32",
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
@@ -101,7 +102,8 @@ def run(args) -> int:
         "weights": "checkpoint" if args.checkpoint else "random",
         "params": {
             "total": sum(p.numel() for p in model.parameters()),
-            "concentration": sum(p.numel() for p in model.concentration.parameters()) if model.concentration is not None else 0,
+            "concentration": sum(p.numel() for p in model.concentration.parameters())
+            if model.concentration is not None else 0,
             "alltracker": sum(p.numel() for p in model.tracker.parameters()),
         },
         "sizes": [],
@@ -149,7 +151,8 @@ def run(args) -> int:
             entry["stream_frame_cpu_s"] = round(time.process_time() - c3, 3)
             entry["stream_peak_mem_mib"] = round(_peak_mib(device) or -1, 1)
             entry["stream_max_rate_hz"] = round(1.0 / (t4 - t3), 3)
-            entry["stream_latency_s"] = entry["stream_frame_s"]  # output of frame t right after frame t
+            # output of frame t right after frame t
+            entry["stream_latency_s"] = entry["stream_frame_s"]
             entry["load_avg_1min"] = round(os.getloadavg()[0], 2)  # other jobs inflate wall times
             del fm, feats, stream
         result["sizes"].append(entry)
@@ -161,11 +164,14 @@ def run(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("model", help="TETO model forward / streaming cost and peak memory")
     p.add_argument("--json", action="store_true", help="print one JSON line")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA uses bf16 autocast)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA uses bf16 "
+                                                   "autocast)")
     p.add_argument("--sizes", default="512x384,640x480", help="comma-separated WIDTHxHEIGHT list")
-    p.add_argument("--iters", type=int, default=0, help="refinement iterations K (default: the model's, 4)")
+    p.add_argument("--iters", type=int, default=0, help="refinement iterations K (default: the "
+                                                        "model's, 4)")
     p.add_argument("--bins", type=int, default=10, help="event-stack bins B (random-weight model)")
     p.add_argument("--variant", default="concentnet", choices=["concentnet", "no_concentnet"])
-    p.add_argument("--checkpoint", default="", help="teto_ros checkpoint (default: random weights)")
+    p.add_argument("--checkpoint", default="",
+                   help="teto_ros checkpoint (default: random weights)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's)")
     p.set_defaults(func=run)

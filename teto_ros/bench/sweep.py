@@ -80,9 +80,11 @@ def simulate_cell(
 
     Args:
         name: a key of :data:`CELLS`.
-        width, height: sensor size.
+        width: sensor width (px).
+        height: sensor height (px).
         seed: scene and simulator seed.
-        duration, warmup: seconds of outputs, seconds simulated before the first output.
+        duration: seconds of outputs.
+        warmup: seconds simulated before the first output.
         rate: output rate (Hz).
         cache_dir: where simulated events are kept (None: not cached).
 
@@ -462,14 +464,21 @@ def run_sweep(
     Args:
         profile: ``"quick"`` (320x240, 1.2 s, 3 cells: minutes) or ``"full"`` (640x480, 2 s,
             every cell).
-        backend, variants: our backend and the option dicts to compare side by side.
+        backend: our backend.
+        variants: the backend option dicts to compare side by side.
         seed: scene / simulator seed.
         cells: cell names (None: the profile's).
-        rate, warmup, n_events, bins: output rate, warm-up seconds, stack N and B.
-        n_grid, n_moving: grid queries and queries on moving objects per query frame.
+        rate: output rate (Hz).
+        warmup: warm-up seconds.
+        n_events: stack N (events per stack).
+        bins: stack B (temporal bins).
+        n_grid: grid queries per query frame.
+        n_moving: queries on moving objects per query frame.
         peer: also run dv-processing's tracker.
         cache_dir: simulated events cache (None: :func:`default_cache_dir`).
-        width, height, duration: override the profile's.
+        width: overrides the profile's width (None: the profile's).
+        height: overrides the profile's height (None: the profile's).
+        duration: overrides the profile's duration (None: the profile's).
         progress: callable(str) told about each cell (None: quiet).
 
     Returns:

@@ -3,7 +3,8 @@
 For each requested size, a scene (``teto_ros.sim.make_scene``: ego-motion plus independent
 objects by default) is simulated; events are fed through the rolling
 :class:`~teto_ros.events.buffer.EventBuffer` and turned into exponential stacks
-(:class:`~teto_ros.events.stack.ExpStacker`, as the pipeline) at the output rate (default 30 Hz); the backend
+(:class:`~teto_ros.events.stack.ExpStacker`, as the pipeline)
+at the output rate (default 30 Hz); the backend
 steps on each stack. Reported (one JSON object):
 
 - ``flow``: EPE, angular error, 1 px / 3 px outlier percentages of the step flow (between
@@ -52,7 +53,8 @@ def _parse_opts(items) -> dict:
     return cfg
 
 
-def _query_points(gt, t_ns: int, w: int, h: int, n_grid: int, n_moving: int, rng) -> tuple[np.ndarray, np.ndarray]:
+def _query_points(gt, t_ns: int, w: int, h: int, n_grid: int, n_moving: int,
+                  rng) -> tuple[np.ndarray, np.ndarray]:
     """Grid queries plus queries sampled on the moving-object mask at ``t_ns``; (xy, on_moving)."""
     nx = max(1, int(round(np.sqrt(n_grid * w / h))))
     ny = max(1, int(round(n_grid / nx)))
@@ -86,7 +88,8 @@ def feed_packets(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
     return end
 
 
-def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float, warmup: float) -> dict:
+def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
+                  warmup: float) -> dict:
     """Simulate one scene once; returns events, ground truth and the output times."""
     from teto_ros.sim import make_scene, simulate
 
@@ -97,22 +100,27 @@ def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, r
     gt = res.gt
     base = int(gt.sensor_t0_ns)
     period = int(round(1e9 / rate))
-    times = base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9)) + 1, dtype=np.int64)
+    times = (base + int(warmup * 1e9) + period * np.arange(int(np.floor(duration * rate + 1e-9))
+                                                           + 1, dtype=np.int64))
     times = times[times <= base + int((warmup + duration) * 1e9)]
     if times.size < 3:
         raise TrackBenchError(f"--duration {duration} s at {rate} Hz gives fewer than 3 outputs")
-    return {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt, "times": times,
+    return {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt,
+            "times": times,
             "sim_s": sim_s, "span_s": warmup + duration}
 
 
-def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
-             warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int, chunk_ms: float = 1.0) -> dict:
+def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float,
+             rate: float,
+             warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int,
+             chunk_ms: float = 1.0) -> dict:
     """Simulate and evaluate one backend configuration (see :func:`evaluate`)."""
     case = simulate_case(scene_name, w, h, seed, duration, rate, warmup)
     return evaluate(backend, cfg, case, n_events, bins, n_grid, n_moving, chunk_ms)
 
 
-def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_grid: int, n_moving: int,
+def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_grid: int,
+             n_moving: int,
              chunk_ms: float = 1.0, record: dict | None = None) -> dict:
     """Run ``backend`` with options ``cfg`` over a simulated ``case`` and measure it.
 
@@ -193,9 +201,11 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
         pvis = np.stack(track_vis[int(ids[0])], axis=1)
         qf = np.zeros(len(ids), np.int64)
         per_all.append(tap_metrics(qf, gxy, gvis, pxy, pvis))
-        per_256.append(tap_metrics(qf, gxy, gvis, pxy, pvis, image_size=(w, h), eval_size=(256, 256)))
+        per_256.append(tap_metrics(qf, gxy, gvis, pxy, pvis, image_size=(w, h),
+                                   eval_size=(256, 256)))
         if on_mov.any():
-            per_mov.append(tap_metrics(qf[on_mov], gxy[on_mov], gvis[on_mov], pxy[on_mov], pvis[on_mov]))
+            per_mov.append(tap_metrics(qf[on_mov], gxy[on_mov], gvis[on_mov], pxy[on_mov],
+                                       pvis[on_mov]))
 
     steps = np.array(step_s[1:])  # the first step has no flow to compute
     stacks = np.array(stack_s[1:])
@@ -212,7 +222,8 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
         "sim_s": round(case["sim_s"], 2),
         "n_outputs": int(times.size),
         "flow": {"all": mean_reports(flows_all), "moving": mean_reports(flows_mov)},
-        "flow_ref": {"all": mean_reports(ref_all), "moving": mean_reports(ref_mov)} if ref_all else None,
+        "flow_ref": {"all": mean_reports(ref_all), "moving": mean_reports(ref_mov)} if ref_all
+        else None,
         "tap": tap_metrics_mean(per_all),
         "tap_moving": tap_metrics_mean(per_mov) if per_mov else None,
         "tap_256": tap_metrics_mean(per_256),
@@ -226,7 +237,8 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
             "load_average_1min": round(_loadavg(), 2),
             "stack_ms_median": round(1000 * float(np.median(stacks)), 2),
             "stack_plus_step_outputs_per_s": round(float(1.0 / both.mean()), 2),
-            "stages_ms_median": {k: round(1000 * float(np.median(v[1:])), 2) for k, v in stages.items()},
+            "stages_ms_median": {k: round(1000 * float(np.median(v[1:])), 2) for k,
+                                 v in stages.items()},
             "target_hz": target,
             "target_met": None if target is None else bool(ops >= target),
         },
@@ -266,7 +278,8 @@ def _live(timeout_s: float) -> dict:
     except subprocess.TimeoutExpired:
         return {"error": f"live_bench timed out after {timeout_s:.0f} s"}
     if proc.returncode != 0:
-        return {"error": f"live_bench exited {proc.returncode}", "stderr_tail": proc.stderr[-2000:]}
+        return {"error": f"live_bench exited {proc.returncode}",
+                "stderr_tail": proc.stderr[-2000:]}
     lines = [ln for ln in proc.stdout.strip().splitlines() if ln.strip()]
     try:
         return json.loads(lines[-1]) if lines else {"error": "live_bench printed nothing"}
@@ -356,7 +369,8 @@ def step_cpu(backend: str, variants: list[dict], sizes, rate_mev_s: float = 5.0,
             est.want_flow_ref = False  # as the node
             est.reset(w, h)
             if not getattr(est, "events_only", False):
-                raise TrackBenchError(f"--step-cpu: backend {backend!r} needs stacks (events only)")
+                raise TrackBenchError(
+                    f"--step-cpu: backend {backend!r} needs stacks (events only)")
             need = est.events_needed(300_000, 10)
             t0 = int(ev["t"][0]) + 100_000_000
             cpu, wall, proc = [], [], []
@@ -400,22 +414,30 @@ def _run_sweep(args, variants) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("track", help="motion-backend accuracy (flow EPE/AE, TAP) and speed on simulated GT")
-    p.add_argument("--json", action="store_true", help="print one JSON line (default: indented JSON)")
+    p = subparsers.add_parser("track", help="motion-backend accuracy (flow EPE/AE, TAP) and speed "
+                                            "on simulated GT")
+    p.add_argument("--json", action="store_true", help="print one JSON line (default: indented "
+                                                       "JSON)")
     p.add_argument("--backend", default="classical", help="motion backend (default classical)")
-    p.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option (JSON value), repeatable")
+    p.add_argument("--opt", action="append", metavar="KEY=VALUE",
+                   help="backend option (JSON value), repeatable")
     p.add_argument("--variant", action="append", metavar="JSON",
-                   help="extra backend options to compare on the same simulation, e.g. '{\"max_proc_width\": 320}'")
+                   help="extra backend options to compare on the same simulation, e.g. "
+                        "'{\"max_proc_width\": 320}'")
     p.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WIDTHxHEIGHT list")
     p.add_argument("--scene", default="ego_objects", help="simulator scene preset")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=0.6, help="seconds of outputs per size (default 0.6)")
-    p.add_argument("--warmup", type=float, default=0.1, help="seconds simulated before the first output")
+    p.add_argument("--duration", type=float, default=0.6,
+                   help="seconds of outputs per size (default 0.6)")
+    p.add_argument("--warmup", type=float, default=0.1,
+                   help="seconds simulated before the first output")
     p.add_argument("--rate", type=float, default=30.0, help="output rate in Hz (default 30)")
-    p.add_argument("--n-events", type=int, default=300_000, help="events per stack (default 300000)")
+    p.add_argument("--n-events", type=int, default=300_000,
+                   help="events per stack (default 300000)")
     p.add_argument("--bins", type=int, default=10, help="stack bins (default 10)")
     p.add_argument("--queries", type=int, default=96, help="grid queries per query frame")
-    p.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects per query frame")
+    p.add_argument("--moving-queries", type=int, default=32,
+                   help="queries on moving objects per query frame")
     p.add_argument("--sweep", choices=("quick", "full"),
                    help="accuracy sweep over event rate, speed, rotation/zoom and occluders, "
                         "beside dv-processing's tracker (docs/benchmarks.md); --sizes, --scene "
@@ -428,6 +450,7 @@ def register(subparsers) -> None:
                    help="--sweep: do not run dv-processing's tracker")
     p.add_argument("--cache-dir",
                    help="--sweep: simulated-events cache (default ~/.cache/teto_ros/sweep)")
-    p.add_argument("--live", action="store_true", help="also run python -m teto_ros.bench.live --json")
+    p.add_argument("--live", action="store_true", help="also run python -m teto_ros.bench.live "
+                                                       "--json")
     p.add_argument("--live-timeout", type=float, default=300.0)
     p.set_defaults(func=run)

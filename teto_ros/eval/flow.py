@@ -29,7 +29,8 @@ def _check(pred, gt, where: str):
     if pred.ndim != 3 or pred.shape[-1] != 2:
         raise FlowMetricError(f"{where}: predicted flow must be (H, W, 2), got {pred.shape}")
     if gt.shape != pred.shape:
-        raise FlowMetricError(f"{where}: ground-truth flow shape {gt.shape} != predicted {pred.shape}")
+        raise FlowMetricError(f"{where}: ground-truth flow shape {gt.shape} != predicted "
+                              f"{pred.shape}")
     return pred, gt
 
 
@@ -100,4 +101,5 @@ def mean_reports(reports: list[dict]) -> dict:
     total = sum(r["n"] for r in reports)
     if total == 0:
         return {**{k: float("nan") for k in keys}, "n": 0}
-    return {**{k: float(sum(r[k] * r["n"] for r in reports if r["n"]) / total) for k in keys}, "n": int(total)}
+    return {**{k: float(sum(r[k] * r["n"] for r in reports if r["n"]) / total) for k in keys},
+            "n": int(total)}

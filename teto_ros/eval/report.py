@@ -53,7 +53,8 @@ class VideoComposer:
         self.frames = 0
         if not self.path.parent.is_dir():
             raise ReportError(f"video {self.path}: directory {self.path.parent} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=self.path.stem + ".tmp-", suffix=".mp4", dir=self.path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=self.path.stem + ".tmp-", suffix=".mp4",
+                                   dir=self.path.parent)
         os.close(fd)
         self._tmp = Path(tmp)
 
@@ -74,7 +75,8 @@ class VideoComposer:
                 p = cv2.resize(p, (int(round(p.shape[1] * h / p.shape[0])), h))
             p = np.ascontiguousarray(p[..., ::-1])  # RGB -> BGR
             if i < len(self.labels):
-                cv2.putText(p, self.labels[i], (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2,
+                cv2.putText(p, self.labels[i], (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                            (255, 255, 255), 2,
                             cv2.LINE_AA)
             tiles.append(p)
         frame = np.hstack(tiles)
@@ -84,7 +86,8 @@ class VideoComposer:
             frame = np.pad(frame, ((0, 1), (0, 0), (0, 0)))
         if self._writer is None:
             self._size = (frame.shape[1], frame.shape[0])
-            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, self._size)
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"),
+                                           self.fps, self._size)
             if not self._writer.isOpened():
                 raise ReportError(f"cannot open a video writer for {self.path} (mp4v)")
         elif (frame.shape[1], frame.shape[0]) != self._size:
@@ -115,7 +118,8 @@ VIDEO_LABELS = ("events", "tracks", "flow")
 
 
 def _find_node_ns(topics: list[str]) -> str:
-    cands = sorted({t.rsplit("/", 1)[0] for t in topics if t.endswith("/flow") or t.endswith("/tracks")})
+    cands = sorted({t.rsplit("/", 1)[0] for t in topics if t.endswith("/flow")
+                    or t.endswith("/tracks")})
     if not cands:
         raise ReportError(f"no tracker outputs (…/flow, …/tracks) among topics {topics}")
     return cands[0]
@@ -179,7 +183,8 @@ def read_outputs(bag: str | os.PathLike, video: str | os.PathLike | None = None,
                 composer.abort()
             raise
     return {"node": ns, "counts": counts, "stamps": dict(stamps), "flows": flows, "tracks": tracks,
-            "diagnostics": diags, "video": str(video_path) if video_path else None, "video_frames": video_frames}
+            "diagnostics": diags, "video": str(video_path) if video_path else None,
+            "video_frames": video_frames}
 
 
 def _diag_float(diags: list[dict[str, str]], key: str) -> float | None:
@@ -203,7 +208,8 @@ def evaluate(outputs: dict[str, Any], gt: Any, offset_ns: int | None = None) -> 
     if offset_ns is None:
         off = _diag_float(outputs["diagnostics"], "sensor_to_ros_offset_ns")
         if off is None:
-            raise ReportError("no sensor_to_ros_offset_ns in /diagnostics: cannot map stamps to sensor time")
+            raise ReportError("no sensor_to_ros_offset_ns in /diagnostics: cannot map stamps to "
+                              "sensor time")
         offset_ns = int(off)
     res: dict[str, Any] = {"sensor_to_ros_offset_ns": int(offset_ns)}
 
@@ -219,11 +225,13 @@ def evaluate(outputs: dict[str, Any], gt: Any, offset_ns: int | None = None) -> 
             continue
         pred = outputs["flows"][t1]
         if pred.shape[:2] != (gt.height, gt.width):
-            raise ReportError(f"flow is {pred.shape[1]}x{pred.shape[0]}, ground truth {gt.width}x{gt.height}")
+            raise ReportError(f"flow is {pred.shape[1]}x{pred.shape[0]}, ground truth "
+                              f"{gt.width}x{gt.height}")
         r = flow_report(pred, gt.flow(s0, s1), mask=gt.moving_mask(s0))
         rep_all.append(r["all"])
         rep_mask.append(r["mask"])
-    res["flow"] = {"pairs": len(rep_all), "all": mean_reports(rep_all), "moving": mean_reports(rep_mask)}
+    res["flow"] = {"pairs": len(rep_all), "all": mean_reports(rep_all),
+                   "moving": mean_reports(rep_mask)}
 
     # ---- tracks
     tt = sorted(t for t in outputs["tracks"] if inside(t - offset_ns))
@@ -284,7 +292,8 @@ def summarize(bag: str | os.PathLike, gt_dir: str | os.PathLike | None = None,
         "outputs": len(flow_st),
         "output_rate_hz_event_time": rate,
         "latency_ms": {
-            k: {"p50": _diag_float(diags, f"{k}_latency_p50_ms"), "p95": _diag_float(diags, f"{k}_latency_p95_ms")}
+            k: {"p50": _diag_float(diags, f"{k}_latency_p50_ms"),
+                "p95": _diag_float(diags, f"{k}_latency_p95_ms")}
             for k in ("end_to_end", "total", "decode", "stack", "estimate", "mask", "render")
         },
         "dropped_outputs": _diag_float(diags, "dropped_outputs"),
@@ -302,25 +311,27 @@ def summarize(bag: str | os.PathLike, gt_dir: str | os.PathLike | None = None,
 
 def format_summary(s: dict[str, Any]) -> str:
     def f(v, spec=".2f"):
-        return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+        return ("n/a" if v is None or (isinstance(v, float) and not np.isfinite(v))
+                else format(v, spec))
 
     lines = [f"bag: {s['bag']} (node {s['node']})", "messages per topic:"]
     for k, v in sorted(s["messages"].items()):
         lines.append(f"  {k:40s} {v}")
-    lines.append(f"outputs: {s['outputs']} at {f(s['output_rate_hz_event_time'])} Hz (event time); "
-                 f"dropped {f(s['dropped_outputs'], '.0f')}, lost messages {f(s['lost_messages'], '.0f')}, "
-                 f"faults {f(s['faults'], '.0f')}")
+    lines.append(f"outputs: {s['outputs']} at {f(s['output_rate_hz_event_time'])} Hz (event "
+                 f"time); dropped {f(s['dropped_outputs'], '.0f')}, lost messages "
+                 f"{f(s['lost_messages'], '.0f')}, faults {f(s['faults'], '.0f')}")
     lat = s["latency_ms"]
-    lines.append(f"latency end-to-end p50 {f(lat['end_to_end']['p50'])} ms, p95 {f(lat['end_to_end']['p95'])} ms; "
-                 f"estimate p50 {f(lat['estimate']['p50'])} ms, p95 {f(lat['estimate']['p95'])} ms")
+    lines.append(f"latency end-to-end p50 {f(lat['end_to_end']['p50'])} ms, p95 "
+                 f"{f(lat['end_to_end']['p95'])} ms; estimate p50 {f(lat['estimate']['p50'])} ms, "
+                 f"p95 {f(lat['estimate']['p95'])} ms")
     acc = s.get("accuracy")
     if acc:
         fl, tap = acc["flow"], acc["tap"]
         lines.append(f"flow EPE (all) {f(fl['all']['epe'], '.3f')} px, (moving objects) "
                      f"{f(fl['moving']['epe'], '.3f')} px over {fl['pairs']} output pairs")
-        lines.append(f"tracks TAP delta_avg {f(tap.get('delta_avg'), '.3f')}, OA {f(tap.get('oa'), '.3f')}, "
-                     f"AJ {f(tap.get('aj'), '.3f')} over {tap.get('queries', 0)} queries x {tap.get('frames', 0)} "
-                     "outputs")
+        lines.append(f"tracks TAP delta_avg {f(tap.get('delta_avg'), '.3f')}, OA "
+                     f"{f(tap.get('oa'), '.3f')}, AJ {f(tap.get('aj'), '.3f')} over "
+                     f"{tap.get('queries', 0)} queries x {tap.get('frames', 0)} outputs")
     if s.get("video"):
         lines.append(f"video: {s['video']} ({s['video_frames']} frames)")
     return "\n".join(lines)
@@ -335,7 +346,8 @@ def _json_default(o):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m teto_ros.eval.report", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m teto_ros.eval.report",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("bag")
     ap.add_argument("--gt", help="simulated bag directory with ground_truth.json")
     ap.add_argument("--video", help="write the side-by-side overlay video here (mp4)")

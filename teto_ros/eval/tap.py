@@ -66,7 +66,8 @@ def tap_metrics(
     if gt_tracks.ndim != 3 or gt_tracks.shape[-1] != 2:
         raise TapMetricError(f"tap_metrics: gt_tracks must be (N, T, 2), got {gt_tracks.shape}")
     if pred_tracks.shape != gt_tracks.shape:
-        raise TapMetricError(f"tap_metrics: pred_tracks shape {pred_tracks.shape} != gt_tracks {gt_tracks.shape}")
+        raise TapMetricError(f"tap_metrics: pred_tracks shape {pred_tracks.shape} != gt_tracks "
+                             f"{gt_tracks.shape}")
     n, t = gt_tracks.shape[:2]
     gt_visible = np.asarray(gt_visible, dtype=bool)
     pred_visible = np.asarray(pred_visible, dtype=bool)
@@ -91,7 +92,8 @@ def tap_metrics(
     out: dict = {}
     n_eval = int(evalp.sum())
     n_vis = int((gt_visible & evalp).sum())
-    out["oa"] = float(((pred_visible == gt_visible) & evalp).sum() / n_eval) if n_eval else float("nan")
+    out["oa"] = (float(((pred_visible == gt_visible) & evalp).sum() / n_eval) if n_eval
+                 else float("nan"))
     deltas, jacs = [], []
     for thr in THRESHOLDS:
         within = d2 < thr * thr

@@ -63,18 +63,22 @@ class SimConfig:
             v = getattr(self, name)
             ok = v >= 0 if allow_zero else v > 0
             if not (isinstance(v, (int, float)) and math.isfinite(v) and ok):
-                raise SimConfigError(f"simulator: {name} must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+                raise SimConfigError(f"simulator: {name} must be "
+                                     f"{'>= 0' if allow_zero else '> 0'}, got {v!r}")
 
-        for n in ("contrast_on", "contrast_off", "min_contrast", "log_eps", "max_step_s", "min_step_s"):
+        for n in ("contrast_on", "contrast_off", "min_contrast", "log_eps", "max_step_s",
+                  "min_step_s"):
             pos(n)
         for n in ("contrast_sigma", "refractory_s", "noise_rate_hz", "frame_rate"):
             pos(n, allow_zero=True)
         if self.fixed_step_s is not None:
             pos("fixed_step_s")
         if self.min_step_s > self.max_step_s:
-            raise SimConfigError(f"simulator: min_step_s {self.min_step_s} > max_step_s {self.max_step_s}")
+            raise SimConfigError(f"simulator: min_step_s {self.min_step_s} > max_step_s "
+                                 f"{self.max_step_s}")
         if int(self.time_quantum_ns) < 1:
-            raise SimConfigError(f"simulator: time_quantum_ns must be >= 1, got {self.time_quantum_ns}")
+            raise SimConfigError("simulator: time_quantum_ns must be >= 1, got "
+                                 f"{self.time_quantum_ns}")
         if int(self.sensor_t0_ns) < 0:
             raise SimConfigError(f"simulator: sensor_t0_ns must be >= 0, got {self.sensor_t0_ns}")
         return self
@@ -98,8 +102,10 @@ class EventGenerator:
         npx = self.h * self.w
         self.cfg = cfg
         self.rng = rng
-        c_on = rng.normal(cfg.contrast_on, cfg.contrast_sigma, npx) if cfg.contrast_sigma > 0 else np.full(npx, cfg.contrast_on)
-        c_off = rng.normal(cfg.contrast_off, cfg.contrast_sigma, npx) if cfg.contrast_sigma > 0 else np.full(npx, cfg.contrast_off)
+        c_on = (rng.normal(cfg.contrast_on, cfg.contrast_sigma, npx) if cfg.contrast_sigma > 0
+                else np.full(npx, cfg.contrast_on))
+        c_off = (rng.normal(cfg.contrast_off, cfg.contrast_sigma, npx) if cfg.contrast_sigma > 0
+                 else np.full(npx, cfg.contrast_off))
         self.c_on = np.maximum(c_on, cfg.min_contrast).astype(np.float64)
         self.c_off = np.maximum(c_off, cfg.min_contrast).astype(np.float64)
         self.ref = None
@@ -143,7 +149,8 @@ class EventGenerator:
                 gate = self.last[idx] + r + 1e-9  # 1 ns margin survives the ns/us flooring
                 has = dte > 0
                 sdte = np.where(has, dte, 1.0)
-                k0 = np.where(has, np.ceil((gate - ta) / sdte), np.where(ta >= gate, 0.0, n.astype(np.float64)))
+                k0 = np.where(has, np.ceil((gate - ta) / sdte),
+                              np.where(ta >= gate, 0.0, n.astype(np.float64)))
                 k0 = np.maximum(k0, 0.0)
                 k0 = np.where(has & (ta + k0 * dte < gate), k0 + 1, k0)
                 m = np.where(has, np.maximum(np.ceil((r + 1e-9) / sdte), 1.0), n + 1.0)
@@ -212,7 +219,8 @@ def simulate(
     ``[t_start_s, t_end_s]``. Keyword ``params`` are :class:`SimConfig` fields."""
     bad = set(params) - _CFG_FIELDS
     if bad:
-        raise SimConfigError(f"simulate: unknown parameter(s) {sorted(bad)} (known: {sorted(_CFG_FIELDS)})")
+        raise SimConfigError(f"simulate: unknown parameter(s) {sorted(bad)} (known: "
+                             f"{sorted(_CFG_FIELDS)})")
     cfg = SimConfig(**{**(config.to_dict() if config else {}), **params}).validate()
     t0, t1 = float(t_start_s), float(t_end_s)
     if not (math.isfinite(t0) and math.isfinite(t1)) or t1 <= t0 or t0 < 0:
@@ -272,7 +280,8 @@ def _simulate(scene, cfg, t0, t1, progress, render_frames) -> SimResult:
             max_dl = max(max_dl, dl)
             if not fixed:
                 grow = 0.9 * target / dl if dl > 0 else 2.0
-                dt = min(cfg.max_step_s, max(cfg.min_step_s, (tn - tau) * min(max(grow, 0.5), 1.5)))
+                dt = min(cfg.max_step_s, max(cfg.min_step_s,
+                                             (tn - tau) * min(max(grow, 0.5), 1.5)))
             if bar is not None:
                 bar.n = round((tn - t0) * 1000)
                 bar.refresh()
@@ -292,7 +301,8 @@ def _simulate(scene, cfg, t0, t1, progress, render_frames) -> SimResult:
     ev["y"] = idx // scene.width
     ev["polarity"] = pol
     ev["t"] = _to_ns(tt, cfg)
-    if ev.size > 1:  # within equal timestamps: row-major, ON/OFF grouped (what a sensor readout does)
+    if ev.size > 1:
+        # within equal timestamps: row-major, ON/OFF grouped (what a sensor readout does)
         ev = ev[np.lexsort((ev["x"], ev["polarity"], ev["y"], ev["t"]))]
 
     if render_frames and cfg.frame_rate > 0:
@@ -305,7 +315,8 @@ def _simulate(scene, cfg, t0, t1, progress, render_frames) -> SimResult:
         ftimes = np.zeros(0, np.int64)
     t_start_ns = int(cfg.sensor_t0_ns) + int(round(t0 * 1e9))
     t_end_ns = int(cfg.sensor_t0_ns) + int(round(t1 * 1e9))
-    gt = GroundTruth(scene, cfg.sensor_t0_ns, t_start_ns, t_end_ns, frame_times_ns=ftimes, sim_config=cfg.to_dict())
+    gt = GroundTruth(scene, cfg.sensor_t0_ns, t_start_ns, t_end_ns, frame_times_ns=ftimes,
+                     sim_config=cfg.to_dict())
     wall = time.perf_counter() - wall0
     stats = {
         "n_events": int(ev.size),
@@ -315,4 +326,5 @@ def _simulate(scene, cfg, t0, t1, progress, render_frames) -> SimResult:
         "max_dlog_per_step": max_dl,
         "wall_s": wall,
     }
-    return SimResult(events=ev, frames=frames, frame_times_ns=ftimes, gt=gt, config=cfg, stats=stats)
+    return SimResult(events=ev, frames=frames, frame_times_ns=ftimes, gt=gt, config=cfg,
+                     stats=stats)

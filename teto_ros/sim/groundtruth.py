@@ -51,7 +51,8 @@ class GroundTruth:
         self.t_end_ns = int(t_end_ns)
         if self.t_end_ns < self.t_start_ns:
             raise GroundTruthError(f"ground truth: t_end_ns {t_end_ns} < t_start_ns {t_start_ns}")
-        self.frame_times_ns = np.asarray([] if frame_times_ns is None else frame_times_ns, dtype=np.int64)
+        self.frame_times_ns = np.asarray([] if frame_times_ns is None else frame_times_ns,
+                                         dtype=np.int64)
         self.sim_config = dict(sim_config or {})
         self.extra = dict(extra or {})
 
@@ -75,7 +76,8 @@ class GroundTruth:
         """2x3 map reference -> image of layer ``i`` at ``t_ns``."""
         return self.scene.layers[i].motion.matrix(self.tau(t_ns))
 
-    def _top_layer(self, x: np.ndarray, y: np.ndarray, tau: float, above: np.ndarray | None = None) -> np.ndarray:
+    def _top_layer(self, x: np.ndarray, y: np.ndarray, tau: float,
+                   above: np.ndarray | None = None) -> np.ndarray:
         """Index of the topmost layer covering (x, y) at tau; if ``above`` is given, only layers
         with index > above count (others give -1 where nothing above covers)."""
         idx = np.zeros(x.shape, np.int64) if above is None else np.full(x.shape, -1, np.int64)
@@ -89,7 +91,8 @@ class GroundTruth:
         return idx
 
     def layer_map(self, t_ns) -> np.ndarray:
-        """(H, W) int64: index into ``scene.layers`` of the layer visible at each pixel at ``t_ns``."""
+        """(H, W) int64: index into ``scene.layers`` of the
+        layer visible at each pixel at ``t_ns``."""
         yy, xx = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         return self._top_layer(xx, yy, self.tau(t_ns))
 
@@ -100,7 +103,8 @@ class GroundTruth:
         return indep[lm]
 
     def flow(self, t0_ns, t1_ns) -> np.ndarray:
-        """(H, W, 2) float32 forward flow: where the point seen at each pixel at t0 is at t1 (dx, dy)."""
+        """(H, W, 2) float32 forward flow: where the point seen
+        at each pixel at t0 is at t1 (dx, dy)."""
         tau0, tau1 = self.tau(t0_ns), self.tau(t1_ns)
         yy, xx = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         lm = self._top_layer(xx, yy, tau0)
@@ -139,7 +143,8 @@ class GroundTruth:
         for i, lay in enumerate(self.scene.layers):
             sel = lay_idx == i
             if sel.any():
-                refx[sel], refy[sel] = _apply(invert_affine(lay.motion.matrix(tau0)), x0[sel], y0[sel])
+                refx[sel], refy[sel] = _apply(invert_affine(lay.motion.matrix(tau0)), x0[sel],
+                                              y0[sel])
         for j, t in enumerate(times):
             tau = self.tau(t)
             px = np.empty(q)
@@ -149,7 +154,8 @@ class GroundTruth:
                 if sel.any():
                     px[sel], py[sel] = _apply(lay.motion.matrix(tau), refx[sel], refy[sel])
             covered = self._top_layer(px, py, tau, above=lay_idx) >= 0
-            inframe = (px >= -0.5) & (px < self.width - 0.5) & (py >= -0.5) & (py < self.height - 0.5)
+            inframe = ((px >= -0.5) & (px < self.width - 0.5)
+                       & (py >= -0.5) & (py < self.height - 0.5))
             xy[:, j, 0] = px
             xy[:, j, 1] = py
             vis[:, j] = inframe & ~covered
@@ -157,11 +163,12 @@ class GroundTruth:
 
     def tracks_queries(self, queries, times_ns):
         """Tracks of queries with their own query times: ``queries`` (Q, 3) rows
-        ``(t_query_ns, x, y)``; returns ``(xy (Q, T, 2) float32, visible (Q, T) bool)`` at ``times_ns``.
-        Each query follows the layer visible at it at its own query time."""
+        ``(t_query_ns, x, y)``; returns ``(xy (Q, T, 2) float32, visible (Q, T) bool)`` at
+        ``times_ns``. Each query follows the layer visible at it at its own query time."""
         qa = np.asarray(queries, dtype=np.float64)
         if qa.ndim != 2 or qa.shape[1] != 3:
-            raise GroundTruthError(f"tracks_queries: queries must have shape (Q, 3) [t_ns, x, y], got {qa.shape}")
+            raise GroundTruthError("tracks_queries: queries must have shape (Q, 3) [t_ns, x, y], "
+                                   f"got {qa.shape}")
         tq = np.asarray(queries)[:, 0].astype(np.int64) if qa.shape[0] else np.zeros(0, np.int64)
         times = np.asarray(times_ns, dtype=np.int64).reshape(-1)
         xy = np.zeros((qa.shape[0], times.shape[0], 2), np.float32)
@@ -175,7 +182,8 @@ class GroundTruth:
     def to_dict(self) -> dict:
         return {
             "format": GT_FORMAT,
-            "time_domain": "decoded sensor time, ns; scene time tau = (t_ns - sensor_t0_ns) * 1e-9 s",
+            "time_domain": "decoded sensor time, ns; scene time tau = (t_ns - sensor_t0_ns) * "
+                           "1e-9 s",
             "sensor_t0_ns": self.sensor_t0_ns,
             "t_start_ns": self.t_start_ns,
             "t_end_ns": self.t_end_ns,
@@ -209,7 +217,8 @@ class GroundTruth:
         )
 
     def save(self, path) -> Path:
-        """Write JSON atomically to ``path`` (a file, or a directory -> ``DIR/ground_truth.json``)."""
+        """Write JSON atomically to ``path`` (a file, or a
+        directory -> ``DIR/ground_truth.json``)."""
         path = Path(path)
         if path.is_dir():
             path = path / GT_FILENAME
@@ -224,7 +233,8 @@ def load_ground_truth(bag_dir) -> GroundTruth:
     p = Path(bag_dir)
     f = p / GT_FILENAME if p.is_dir() else p
     if not f.exists():
-        raise FileNotFoundError(f"no ground truth at {f} (bags made by `teto simulate` have {GT_FILENAME})")
+        raise FileNotFoundError(f"no ground truth at {f} (bags made by `teto simulate` have "
+                                f"{GT_FILENAME})")
     try:
         d = json.loads(f.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

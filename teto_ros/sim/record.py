@@ -27,7 +27,8 @@ IMAGE_TOPIC = "/camera/image_raw"
 EVENT_MSGTYPE = "event_camera_msgs/msg/EventPacket"
 IMAGE_MSGTYPE = "sensor_msgs/msg/Image"
 DEFAULT_EPOCH_NS = 1_700_000_000 * 1_000_000_000
-DRIVER_QOS = {"history": "keep_last", "depth": 1000, "reliability": "best_effort", "durability": "volatile"}
+DRIVER_QOS = {"history": "keep_last", "depth": 1000, "reliability": "best_effort",
+              "durability": "volatile"}
 
 
 class _FallbackEvt3Encoder:
@@ -43,7 +44,8 @@ class _FallbackEvt3Encoder:
         w[:, 0] = (0x8 << 12) | ((t_us >> 12) & 0xFFF)
         w[:, 1] = (0x6 << 12) | (t_us & 0xFFF)
         w[:, 2] = (0x0 << 12) | (ev["y"].astype(np.uint16) & 0x7FF)
-        w[:, 3] = (0x2 << 12) | ((ev["polarity"].astype(np.uint16) & 1) << 11) | (ev["x"].astype(np.uint16) & 0x7FF)
+        w[:, 3] = ((0x2 << 12) | ((ev["polarity"].astype(np.uint16) & 1) << 11)
+                   | (ev["x"].astype(np.uint16) & 0x7FF))
         return w.astype("<u2").tobytes()
 
 
@@ -121,7 +123,8 @@ def write_sim_bag(
             nonlocal fi
             while fi < n_img and int(result.frame_times_ns[fi]) <= upto_ns:
                 st = int(epoch_ns) + int(result.frame_times_ns[fi])
-                bw.write(IMAGE_TOPIC, st, image(result.frames[fi], "rgb8", stamp_ns=st, frame_id=frame_id))
+                bw.write(IMAGE_TOPIC, st, image(result.frames[fi], "rgb8", stamp_ns=st,
+                                                frame_id=frame_id))
                 fi += 1
 
         for seq, (a, b) in enumerate(bounds):
@@ -129,7 +132,8 @@ def write_sim_bag(
             flush_images(t_first)
             payload = enc.encode(ev[a:b])
             st = int(epoch_ns) + t_first
-            msg = event_packet(payload, w, h, encoding="evt3", seq=seq, time_base=0, stamp_ns=st, frame_id=frame_id)
+            msg = event_packet(payload, w, h, encoding="evt3", seq=seq, time_base=0, stamp_ns=st,
+                               frame_id=frame_id)
             bw.write(EVENT_TOPIC, st, msg)
             if bar is not None:
                 bar.update(1)
@@ -156,7 +160,8 @@ def write_sim_bag(
 
 def recompress_mcap(path) -> Path:
     """Rewrite an MCAP file in place (atomically) with zstd-compressed chunks, keeping the header,
-    schemas, channels (with their QoS metadata), messages (times, sequence) and metadata records."""
+    schemas, channels (with their QoS metadata), messages
+    (times, sequence) and metadata records."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 

@@ -24,7 +24,8 @@ from teto_ros.sim.textures import make_texture
 
 
 class _LayerTex:
-    __slots__ = ("layer", "rgb", "lum", "alpha", "tex_to_ref", "lum_alpha", "rgba", "lum_t", "rgb_t")
+    __slots__ = ("layer", "rgb", "lum", "alpha", "tex_to_ref", "lum_alpha", "rgba", "lum_t",
+                 "rgb_t")
 
     def __init__(self, layer: Layer, scene: Scene):
         self.layer = layer
@@ -56,10 +57,12 @@ class _LayerTex:
 
 def _chw(a: np.ndarray) -> torch.Tensor:
     """(h, w, c) numpy -> (1, c, h, w) float32 tensor."""
-    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float32), -1, 0)))[None]
+    chw = np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float32), -1, 0))
+    return torch.from_numpy(chw)[None]
 
 
-def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: int, h: int, padding: str) -> np.ndarray:
+def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: int, h: int,
+            padding: str) -> np.ndarray:
     """Bilinear samples of ``tex`` (1, C, th, tw) at the image pixels [x0, x0+w) x [y0, y0+h)
     under the forward map ``m_tex_to_img``; returns (h, w, C) float32."""
     th, tw = tex.shape[2], tex.shape[3]
@@ -73,7 +76,8 @@ def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: in
     with torch.no_grad():
         th_t = torch.from_numpy(theta.astype(np.float32))[None]
         grid = F.affine_grid(th_t, [1, tex.shape[1], h, w], align_corners=True)
-        if w == 1 or h == 1:  # affine_grid puts a single row/column at 0: place it at the pixel itself
+        if w == 1 or h == 1:
+            # affine_grid puts a single row/column at 0: place it at the pixel itself
             ys, xs = np.mgrid[y0 : y0 + h, x0 : x0 + w].astype(np.float64)
             u = inv[0, 0] * xs + inv[0, 1] * ys + inv[0, 2]
             v = inv[1, 0] * xs + inv[1, 1] * ys + inv[1, 2]
@@ -94,7 +98,8 @@ class Renderer:
     def _object_roi(self, lt: _LayerTex, m_tex: np.ndarray):
         """Image ROI (x0, y0, x1, y1) covered by an object's texture under map m_tex, or None."""
         s = lt.lum.shape[0]
-        corners = np.array([[0, 0, 1], [s - 1, 0, 1], [0, s - 1, 1], [s - 1, s - 1, 1]], np.float64).T
+        corners = np.array([[0, 0, 1], [s - 1, 0, 1], [0, s - 1, 1], [s - 1, s - 1, 1]],
+                           np.float64).T
         pts = m_tex @ corners
         x0 = max(int(math.floor(pts[0].min())) - 1, 0)
         y0 = max(int(math.floor(pts[1].min())) - 1, 0)
@@ -113,7 +118,8 @@ class Renderer:
         out = None
         for lt, m in self._maps(tau):
             if lt.alpha is None:
-                out = _sample(lt.lum_t, m, 0, 0, self.width, self.height, "reflection")[..., 0].copy()
+                out = _sample(lt.lum_t, m, 0, 0, self.width, self.height,
+                              "reflection")[..., 0].copy()
                 continue
             roi = self._object_roi(lt, m)
             if roi is None:

@@ -55,8 +55,10 @@ class AffineMotion:
         px, py = self.phase
         dx = self.velocity[0] * tau + self.amplitude[0] * (np.sin(w * tau + px) - np.sin(px))
         dy = self.velocity[1] * tau + self.amplitude[1] * (np.sin(w * tau + py) - np.sin(py))
-        th = self.omega * tau + self.rot_amplitude * np.sin(2 * np.pi * self.rot_frequency_hz * tau)
-        ls = self.zoom_rate * tau + self.zoom_amplitude * np.sin(2 * np.pi * self.zoom_frequency_hz * tau)
+        th = (self.omega * tau
+              + self.rot_amplitude * np.sin(2 * np.pi * self.rot_frequency_hz * tau))
+        ls = (self.zoom_rate * tau
+              + self.zoom_amplitude * np.sin(2 * np.pi * self.zoom_frequency_hz * tau))
         return dx, dy, th, ls
 
     def matrix(self, tau: float) -> np.ndarray:
@@ -95,7 +97,8 @@ class AffineMotion:
         kw = {}
         for k, v in d.items():
             try:
-                if isinstance(getattr(cls, k, None), tuple) or k in ("pivot", "velocity", "amplitude", "phase"):
+                if (isinstance(getattr(cls, k, None), tuple)
+                    or k in ("pivot", "velocity", "amplitude", "phase")):
                     if len(v) != 2:
                         raise TypeError
                     kw[k] = (float(v[0]), float(v[1]))
@@ -325,7 +328,8 @@ def _object(rng, i, n, w, h, k, speed, tex_seed, base_phi):
     return Layer(
         name=f"object{i}",
         kind="object",
-        texture={"kind": kinds[i % len(kinds)], "seed": int(tex_seed), "cell": float(k * rng.uniform(10, 18))},
+        texture={"kind": kinds[i % len(kinds)], "seed": int(tex_seed),
+                 "cell": float(k * rng.uniform(10, 18))},
         motion=motion,
         center=(float(cx), float(cy)),
         size=(float(a), float(b)),
@@ -335,7 +339,8 @@ def _object(rng, i, n, w, h, k, speed, tex_seed, base_phi):
     )
 
 
-def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, seed: int = 0, **overrides) -> Scene:
+def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, seed: int = 0,
+               **overrides) -> Scene:
     """A preset scene with known motion.
 
     Presets: ``"ego_objects"`` (background under ego-motion + 2-3 moving objects),
@@ -349,10 +354,12 @@ def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, s
     """
     if name not in PRESETS:
         raise SceneError(f"make_scene: unknown scene {name!r} (presets: {', '.join(PRESETS)})")
-    allowed = {"n_objects", "speed", "ego_speed", "object_speed", "background_texture", "texture_cell"}
+    allowed = {"n_objects", "speed", "ego_speed", "object_speed", "background_texture",
+               "texture_cell"}
     bad = set(overrides) - allowed
     if bad:
-        raise SceneError(f"make_scene: unknown override(s) {sorted(bad)} (allowed: {sorted(allowed)})")
+        raise SceneError(f"make_scene: unknown override(s) {sorted(bad)} (allowed: "
+                         f"{sorted(allowed)})")
     width, height, seed = int(width), int(height), int(seed)
     if width < 8 or height < 8:
         raise SceneError(f"make_scene: size must be at least 8x8, got {width}x{height}")
@@ -367,7 +374,8 @@ def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, s
     if name in ("ego_objects", "ego_only"):
         bg_motion = _ego_motion(rng, width, height, k, ego_speed)
     else:
-        _ego_motion(rng, width, height, k, ego_speed)  # keep the random stream aligned across presets
+        # keep the random stream aligned across presets
+        _ego_motion(rng, width, height, k, ego_speed)
         bg_motion = AffineMotion(pivot=(0.5 * (width - 1), 0.5 * (height - 1)))
     cell = float(overrides.get("texture_cell", 28.0)) * k
     layers = [
@@ -385,8 +393,10 @@ def make_scene(name: str = "ego_objects", width: int = 640, height: int = 480, s
             raise SceneError(f"make_scene: n_objects must be in 0..15, got {n_obj}")
         base_phi = float(rng.uniform(0, 2 * np.pi))
         for i in range(n_obj):
-            layers.append(_object(rng, i, n_obj, width, height, k, obj_speed, tex_seeds[1 + i], base_phi))
-    return Scene(width=width, height=height, layers=layers, name=name, seed=seed, meta={"overrides": dict(overrides)})
+            layers.append(_object(rng, i, n_obj, width, height, k, obj_speed, tex_seeds[1 + i],
+                                  base_phi))
+    return Scene(width=width, height=height, layers=layers, name=name, seed=seed,
+                 meta={"overrides": dict(overrides)})
 
 
 def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: float = 300.0,
@@ -405,9 +415,12 @@ def make_sweep_scene(width: int = 640, height: int = 480, seed: int = 0, speed: 
     not scaled with the width.
 
     Args:
-        width, height: sensor size in pixels.
+        width: sensor width in pixels.
+        height: sensor height in pixels.
         seed: seeds directions, phases, object shapes and textures.
-        speed, rotation, zoom: background motion (px/s, rad/s, 1/s peak).
+        speed: background translation speed (px/s).
+        rotation: background rotation rate (rad/s).
+        zoom: peak background zoom log-rate (1/s).
         n_objects: independently moving occluders (0..15).
         object_speed: their peak speed (px/s).
         texture_cell: background feature size (px).

@@ -31,7 +31,8 @@ class Packet:
 
 
 class SyntheticStream:
-    def __init__(self, width: int = 640, height: int = 480, rate_eps: float = 5e6, packet_ms: float = 1.0,
+    def __init__(self, width: int = 640, height: int = 480, rate_eps: float = 5e6,
+                 packet_ms: float = 1.0,
                  velocity=(60.0, -30.0), seed: int = 0, t0_sensor_ns: int = 1_000_000_000,
                  stripe_px: int = 16) -> None:
         from teto_ros.events.codecs import Evt3Encoder
@@ -55,7 +56,8 @@ class SyntheticStream:
         # a point on a stripe edge: (x - sx) + (y - sy) = k * stripe
         y = rng.integers(0, self.height, n)
         k = rng.integers(-(self.height // self.stripe) - 2, self.width // self.stripe + 2, n)
-        x = np.round(k * self.stripe + shift_x + shift_y - y + rng.normal(0, 0.7, n)).astype(np.int64)
+        x = np.round(k * self.stripe + shift_x + shift_y - y
+                     + rng.normal(0, 0.7, n)).astype(np.int64)
         ok = (x >= 0) & (x < self.width)
         # keep the count: out-of-frame ones go to random pixels (noise)
         x = np.where(ok, x, rng.integers(0, self.width, n))
@@ -71,8 +73,10 @@ class SyntheticStream:
         n = int(self.rng.poisson(self.rate * self.packet_ns / 1e9))
         ev = self.events(max(n, 1), t0, t1)
         payload = self.encoder.encode(ev)
-        pk = Packet(seq=self.seq, stamp_ns=int(stamp_ns if stamp_ns is not None else t0), t_first_ns=int(ev["t"][0]),
-                    width=self.width, height=self.height, encoding="evt3", time_base=0, payload=payload,
+        pk = Packet(seq=self.seq, stamp_ns=int(stamp_ns if stamp_ns is not None else t0),
+                    t_first_ns=int(ev["t"][0]),
+                    width=self.width, height=self.height, encoding="evt3", time_base=0,
+                    payload=payload,
                     n_events=len(ev))
         self.seq += 1
         self.t = t1

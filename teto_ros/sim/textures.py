@@ -36,12 +36,14 @@ def _value_noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.nd
     gh = int(np.ceil(h / cell)) + 3
     gw = int(np.ceil(w / cell)) + 3
     grid = rng.random((gh, gw), dtype=np.float32)
-    big = cv2.resize(grid, (int(round(gw * cell)), int(round(gh * cell))), interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(grid, (int(round(gw * cell)), int(round(gh * cell))),
+                     interpolation=cv2.INTER_CUBIC)
     oy = int(rng.integers(0, max(1, big.shape[0] - h)))
     ox = int(rng.integers(0, max(1, big.shape[1] - w)))
     out = big[oy : oy + h, ox : ox + w]
     if out.shape != (h, w):  # tiny sizes: pad by reflection
-        out = cv2.copyMakeBorder(out, 0, h - out.shape[0], 0, w - out.shape[1], cv2.BORDER_REFLECT_101)
+        out = cv2.copyMakeBorder(out, 0, h - out.shape[0], 0, w - out.shape[1],
+                                 cv2.BORDER_REFLECT_101)
     return np.clip(out, 0.0, 1.0)
 
 
@@ -91,8 +93,10 @@ def _shapes(rng, h, w, n):
         ang = rng.uniform(-90, 90)
         box = cv2.boxPoints(((float(cx), float(cy)), (float(sx), float(sy)), float(ang)))
         val = float(rng.choice([0.0, 1.0]))
-        cv2.fillConvexPoly(img, np.round(box * 16).astype(np.int32), val, lineType=cv2.LINE_AA, shift=4)
-        cv2.fillConvexPoly(m, np.round(box * 16).astype(np.int32), 1.0, lineType=cv2.LINE_AA, shift=4)
+        cv2.fillConvexPoly(img, np.round(box * 16).astype(np.int32), val, lineType=cv2.LINE_AA,
+                           shift=4)
+        cv2.fillConvexPoly(m, np.round(box * 16).astype(np.int32), 1.0, lineType=cv2.LINE_AA,
+                           shift=4)
     return img, m
 
 
