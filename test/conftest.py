@@ -20,14 +20,16 @@ def repo_root() -> Path:
 def shared_data() -> Path:
     """``../shared/data`` beside the repository; skips the test when it is absent."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data not found at {SHARED_DATA} (CI lays shared/ beside the repo clone)")
+        pytest.skip(f"shared data not found at {SHARED_DATA} (CI lays shared/ beside the repo "
+                    "clone)")
     return SHARED_DATA
 
 
 @pytest.fixture(params=["numpy", "numba"])
 def decode_backend(request, monkeypatch):
     """Run a test on both decoder backends (switches the default backend); the codec test
-    modules use it for every test with ``pytestmark = pytest.mark.usefixtures("decode_backend")``."""
+    modules use it for every test with ``pytestmark =
+    pytest.mark.usefixtures("decode_backend")``."""
     from teto_ros.events import codec_common, codec_kernels
 
     if request.param == "numba" and not codec_kernels.available():

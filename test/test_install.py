@@ -35,18 +35,23 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 if importlib.util.find_spec("rclpy") is None:
-    pytest.skip("rclpy is not importable: run `make test` (it sources install/teto_env.sh)", allow_module_level=True)
+    pytest.skip("rclpy is not importable: run `make test` (it sources install/teto_env.sh)",
+                allow_module_level=True)
 if importlib.util.find_spec("colcon_core") is None:
-    pytest.skip("colcon is not importable: run scripts/setup.sh (installs requirements-ros.txt)", allow_module_level=True)
+    pytest.skip("colcon is not importable: run scripts/setup.sh (installs requirements-ros.txt)",
+                allow_module_level=True)
 
-COLCON = shutil.which("colcon", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+COLCON = shutil.which(
+    "colcon", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
 if COLCON is None:
-    pytest.skip("the colcon executable is not on PATH nor beside the interpreter", allow_module_level=True)
+    pytest.skip("the colcon executable is not on PATH nor beside the interpreter",
+                allow_module_level=True)
 
 PYVER = f"python{sys.version_info[0]}.{sys.version_info[1]}"
 MSG_PACKAGES = ("event_camera_msgs", "event_array_msgs", "dvs_msgs", "prophesee_event_msgs")
 NODE_START_TIMEOUT_S = 60.0  # torch imports on 2 shared cores can be slow
-NODE_STOP_TIMEOUT_S = 30.0  # the node joins its worker, publisher and estimator process (5 s each at most)
+# the node joins its worker, publisher and estimator process (5 s each at most)
+NODE_STOP_TIMEOUT_S = 30.0
 
 
 def console_scripts() -> dict[str, str]:
@@ -75,12 +80,14 @@ def _colcon(args: list[str], cwd: Path, env: dict) -> None:
         [COLCON, "--log-base", str(cwd / "log"), *args],
         cwd=cwd, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=900,
     )
-    assert proc.returncode == 0, f"colcon {' '.join(args)} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    assert proc.returncode == 0, (f"colcon {' '.join(args)} failed:\n{proc.stdout[-4000:]}\n"
+                                  f"{proc.stderr[-4000:]}")
 
 
 @pytest.fixture(scope="session")
 def built(tmp_path_factory):
-    """Build teto_ros (and, only if no install provides them, the message packages) into a temp prefix.
+    """Build teto_ros (and, only if no install provides them,
+    the message packages) into a temp prefix.
 
     Returns (prefix, env) where env runs things from that prefix first.
     """
@@ -102,10 +109,12 @@ def built(tmp_path_factory):
         _prepend(env, "PYTHONPATH", setup_install / "lib" / PYVER / "site-packages")
         _prepend(env, "LD_LIBRARY_PATH", setup_install / "lib")
         have_msgs = True
-    common = ["build", "--merge-install", "--build-base", str(work / "build"), "--install-base", str(prefix)]
+    common = ["build", "--merge-install", "--build-base", str(work / "build"), "--install-base",
+              str(prefix)]
     if not have_msgs:
         _colcon(common + ["--paths", *(str(REPO / "ros_deps" / p) for p in MSG_PACKAGES),
-                          "--cmake-args", "-DBUILD_TESTING=OFF", f"-DPython3_EXECUTABLE={sys.executable}"],
+                          "--cmake-args", "-DBUILD_TESTING=OFF",
+                          f"-DPython3_EXECUTABLE={sys.executable}"],
                 work, env)
     _colcon(common + ["--paths", str(REPO)], work, env)
     for var in ("AMENT_PREFIX_PATH", "CMAKE_PREFIX_PATH"):
@@ -136,7 +145,8 @@ def test_package_xml_is_format_3_with_the_runtime_dependencies():
     assert [e.content for e in pkg.exports if e.tagname == "build_type"] == ["ament_python"]
     exec_deps = {d.name for d in pkg.exec_depends}
     for name in ("rclpy", "std_msgs", "sensor_msgs", "visualization_msgs", "diagnostic_msgs",
-                 "builtin_interfaces", "event_camera_msgs", "python3-numpy", "python3-scipy", "python3-yaml"):
+                 "builtin_interfaces", "event_camera_msgs", "python3-numpy", "python3-scipy",
+                 "python3-yaml"):
         assert name in exec_deps, f"package.xml lacks <exec_depend>{name}</exec_depend>"
     from teto_ros import __version__
 
@@ -144,7 +154,8 @@ def test_package_xml_is_format_3_with_the_runtime_dependencies():
     for name in MSG_PACKAGES:
         dep = parse_package(str(REPO / "ros_deps" / name / "package.xml"))
         dep.validate()
-        assert dep.name == name and "rosidl_interface_packages" in [g.name for g in dep.member_of_groups]
+        assert (dep.name == name and "rosidl_interface_packages" in [
+            g.name for g in dep.member_of_groups])
 
 
 @pytest.mark.ros
@@ -175,7 +186,8 @@ def test_executables_in_lib_pkg(built, exe):
     assert shebang.startswith("#!"), f"{path} has no shebang"
     interpreter = shebang[2:].strip().split()[0]
     assert Path(interpreter).exists(), f"{path}: shebang interpreter {interpreter} does not exist"
-    assert not (prefix / "bin" / exe).exists(), f"{exe} was installed into bin/ instead of lib/teto_ros (setup.cfg)"
+    assert not (prefix / "bin" / exe).exists(), (
+        f"{exe} was installed into bin/ instead of lib/teto_ros (setup.cfg)")
 
 
 @pytest.mark.ros
@@ -192,7 +204,8 @@ def test_share_has_package_xml_config_and_launch(built):
             assert (share / sub / name).read_bytes() == (REPO / sub / name).read_bytes()
     # bundled sample bags: the whole tree under share/teto_ros/bags
     expected_bags = sorted(str(p.relative_to(REPO / "bags")) for p in (REPO / "bags").rglob("*")
-                           if p.is_file() and not p.name.startswith(".")) if (REPO / "bags").is_dir() else []
+                           if p.is_file() and not p.name.startswith(".")) \
+        if (REPO / "bags").is_dir() else []
     got_bags = sorted(str(p.relative_to(share / "bags")) for p in (share / "bags").rglob("*")
                       if p.is_file()) if (share / "bags").is_dir() else []
     assert got_bags == expected_bags
@@ -211,7 +224,8 @@ def test_tests_are_not_installed(built):
 def test_installed_teto_runs_from_the_installed_package(built, tmp_path):
     prefix, env = built
     exe = prefix / "lib" / "teto_ros" / "teto"
-    out = subprocess.run([str(exe), "--version"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([str(exe), "--version"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     from teto_ros import __version__
 
@@ -225,7 +239,8 @@ def test_installed_teto_runs_from_the_installed_package(built, tmp_path):
 
 
 def _graph_nodes(domain_id: int, timeout_s: float, proc: subprocess.Popen) -> set[str]:
-    """Node names other than the probe seen on domain_id within timeout_s (stops early if proc dies)."""
+    """Node names other than the probe seen on domain_id
+    within timeout_s (stops early if proc dies)."""
     import rclpy
 
     ctx = rclpy.Context()
@@ -256,14 +271,16 @@ def _tiny_event_bag(path: Path) -> Path:
     name = "event_camera_msgs/msg/EventPacket"
     ts = get_typestore(Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(EVENT_PACKET_MSG, name))
-    Packet, Header, Time = ts.types[name], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Packet, Header = ts.types[name], ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
     import numpy as np
 
     with Writer(path, version=9) as writer:
         conn = writer.add_connection("/event_camera/events", name, typestore=ts)
         for i in range(3):
             t_ns = 1_000_000_000 + i * 1_000_000
-            msg = Packet(header=Header(stamp=Time(sec=1, nanosec=i * 1_000_000), frame_id="cam"), height=480,
+            msg = Packet(header=Header(stamp=Time(sec=1, nanosec=i * 1_000_000), frame_id="cam"),
+                         height=480,
                          width=640, seq=i, time_base=0, encoding="evt3", is_bigendian=False,
                          events=np.zeros(8, dtype=np.uint8))
             writer.write(conn, t_ns, ts.serialize_cdr(msg, name))
@@ -278,7 +295,8 @@ def _node_args(exe: str, tmp_path: Path) -> list[str]:
     return []
 
 
-NODE_EXES = sorted(n for n, target in console_scripts().items() if target.startswith("teto_ros.nodes."))
+NODE_EXES = sorted(n for n, target in console_scripts().items()
+                   if target.startswith("teto_ros.nodes."))
 
 
 @pytest.mark.ros
@@ -287,20 +305,23 @@ def test_node_starts_and_stops_cleanly_on_sigint(built, exe, tmp_path):
     prefix, env = built
     module = console_scripts()[exe].split(":")[0]
     if importlib.util.find_spec(module) is None:
-        pytest.skip(f"{module} does not exist yet (the node is written in another part of the project)")
+        pytest.skip(f"{module} does not exist yet (the node is written in another part of the "
+                    "project)")
     env = dict(env)
     domain_id = random.Random(f"{os.getpid()}-{exe}").randint(30, 99)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     log_path = tmp_path / f"{exe}.log"
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [str(prefix / "lib" / "teto_ros" / exe), *_node_args(exe, tmp_path)], cwd=tmp_path, env=env,
+            [str(prefix / "lib" / "teto_ros" / exe), *_node_args(exe, tmp_path)], cwd=tmp_path,
+            env=env,
             stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
         )
         try:
             names = _graph_nodes(domain_id, NODE_START_TIMEOUT_S, proc)
             assert proc.poll() is None, (
-                f"{exe} exited by itself with {proc.returncode} before SIGINT:\n{log_path.read_text()[-4000:]}"
+                f"{exe} exited by itself with {proc.returncode} before "
+                f"SIGINT:\n{log_path.read_text()[-4000:]}"
             )
             assert names, f"{exe} did not appear in the ROS graph within {NODE_START_TIMEOUT_S} s"
             proc.send_signal(signal.SIGINT)
@@ -336,9 +357,11 @@ def _run_checks(built, tmp_path, code: str) -> None:
     _, env = built
     script = tmp_path / "checks.py"
     script.write_text(textwrap.dedent(code) + "\nprint('checks-ok')\n")
-    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True,
                          timeout=120)
-    assert out.returncode == 0 and out.stdout.splitlines()[-1:] == ["checks-ok"], out.stdout + out.stderr
+    assert (out.returncode == 0 and out.stdout.splitlines()[-1:] == [
+        "checks-ok"]), out.stdout + out.stderr
 
 
 def test_message_fields_match_event_formats(built, tmp_path):
@@ -346,13 +369,17 @@ def test_message_fields_match_event_formats(built, tmp_path):
         import dvs_msgs.msg as dvs, event_array_msgs.msg as eam, event_camera_msgs.msg as ecm
         import prophesee_event_msgs.msg as pem
         fields = {EVENT_PACKET_FIELDS!r}
-        assert ecm.EventPacket.get_fields_and_field_types() == fields, ecm.EventPacket.get_fields_and_field_types()
-        assert eam.EventArray.get_fields_and_field_types() == fields, eam.EventArray.get_fields_and_field_types()
-        event = {{"x": "uint16", "y": "uint16", "ts": "builtin_interfaces/Time", "polarity": "boolean"}}
+        got = ecm.EventPacket.get_fields_and_field_types()
+        assert got == fields, got
+        got = eam.EventArray.get_fields_and_field_types()
+        assert got == fields, got
+        event = {{"x": "uint16", "y": "uint16", "ts": "builtin_interfaces/Time",
+                  "polarity": "boolean"}}
         array = {{"header": "std_msgs/Header", "height": "uint32", "width": "uint32"}}
         for mod, pkg in ((dvs, "dvs_msgs"), (pem, "prophesee_event_msgs")):
             assert mod.Event.get_fields_and_field_types() == event, pkg
-            assert mod.EventArray.get_fields_and_field_types() == {{**array, "events": f"sequence<{{pkg}}/Event>"}}, pkg
+            want = {{**array, "events": f"sequence<{{pkg}}/Event>"}}
+            assert mod.EventArray.get_fields_and_field_types() == want, pkg
     """)
 
 
@@ -363,7 +390,8 @@ def test_event_packet_cdr_round_trip(built, tmp_path):
         from rclpy.serialization import deserialize_message, serialize_message
 
         msg = EventPacket()
-        msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = 1700000000, 123456789, "cam"
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 1700000000, 123456789
+        msg.header.frame_id = "cam"
         msg.height, msg.width, msg.seq, msg.time_base = 720, 1280, 2**40 + 3, 2**63 + 5
         msg.encoding, msg.is_bigendian = "evt3", False
         payload = bytes(range(256)) * 3
@@ -422,15 +450,18 @@ def test_ros2_shim_run_and_pkg_resolve_like_ros2(built, tmp_path):
     out = run("run", "teto_ros", "teto", "--version")
     assert out.returncode == 0 and out.stdout.strip() == f"teto_ros {__version__}", out.stderr
     out = run("run", "teto_ros", "no_such_exe")
-    assert out.returncode == 2 and "no executable 'no_such_exe' in package 'teto_ros'" in out.stderr
+    assert (out.returncode == 2
+            and "no executable 'no_such_exe' in package 'teto_ros'" in out.stderr)
     out = run("run", "no_such_pkg", "x")
-    assert out.returncode == 2 and "package 'no_such_pkg' not found in the ament index" in out.stderr
+    assert (out.returncode == 2
+            and "package 'no_such_pkg' not found in the ament index" in out.stderr)
     out = run("launch", "teto_ros", "tracker.launch.py")
     assert out.returncode == 2 and "needs a real ROS 2 install" in out.stderr
 
 
 def test_teto_env_sh_from_a_bare_environment(tmp_path):
-    """install/teto_env.sh alone (in an `env -i` shell) gives rclpy, the messages and the executables."""
+    """install/teto_env.sh alone (in an `env -i` shell) gives
+    rclpy, the messages and the executables."""
     env_sh = REPO / "install" / "teto_env.sh"
     if not env_sh.is_file():
         pytest.skip(f"{env_sh} not generated: run scripts/setup.sh")
@@ -438,13 +469,15 @@ def test_teto_env_sh_from_a_bare_environment(tmp_path):
 set -eu
 . "{env_sh}"
 . "{env_sh}"   # sourcing twice adds nothing twice
-python -c 'import rclpy; from event_camera_msgs.msg import EventPacket; from dvs_msgs.msg import EventArray; print("import-ok")'
+python -c 'import rclpy; from event_camera_msgs.msg import EventPacket
+from dvs_msgs.msg import EventArray; print("import-ok")'
 command -v tracker_node bag_player teto
 teto --version
 echo "PATH=$PATH"
 echo "RMW=$RMW_IMPLEMENTATION RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
 """
-    out = subprocess.run(["env", "-i", f"HOME={tmp_path}", "PATH=/usr/bin:/bin", "bash", "-c", script],
+    out = subprocess.run(["env", "-i", f"HOME={tmp_path}", "PATH=/usr/bin:/bin", "bash", "-c",
+                          script],
                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     lines = out.stdout.splitlines()
@@ -452,6 +485,7 @@ echo "RMW=$RMW_IMPLEMENTATION RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
     install = REPO / "install"
     for exe in ("tracker_node", "bag_player", "teto"):
         assert str(install / "lib" / "teto_ros" / exe) in lines
-    path = next(line for line in lines if line.startswith("PATH=")).removeprefix("PATH=").split(":")
+    path_line = next(line for line in lines if line.startswith("PATH="))
+    path = path_line.removeprefix("PATH=").split(":")
     assert len(path) == len(set(path)), f"duplicate PATH entries after sourcing twice: {path}"
     assert "RMW=rmw_fastrtps_cpp RANGE=LOCALHOST" in lines

@@ -39,11 +39,12 @@ def test_tracker_yaml_matches_declared_parameters():
     for name, spec in PARAMS.items():
         assert name in params, f"tracker.yaml lacks {name}"
         value = params[name]
-        assert type(value) is spec.type, f"{name}: YAML type {type(value).__name__} != {spec.type.__name__}"
+        assert type(value) is spec.type, (
+            f"{name}: YAML type {type(value).__name__} != {spec.type.__name__}")
         assert validate_value(name, value) == value
     cfg = PipelineConfig.from_mapping({k: v for k, v in params.items() if k in PARAMS})
-    assert (cfg.n_events, cfg.bins, cfg.rate_hz, cfg.mask_n_wide, cfg.mask_n_narrow) == (300_000, 10, 30.0,
-                                                                                      10_000, 1_000)
+    assert (cfg.n_events, cfg.bins, cfg.rate_hz, cfg.mask_n_wide,
+            cfg.mask_n_narrow) == (300_000, 10, 30.0, 10_000, 1_000)
     # every other key is a node parameter of the table, with its type and default
     assert set(params) == set(PARAMS) | set(NODE_PARAMS)
     for name, spec in NODE_PARAMS.items():

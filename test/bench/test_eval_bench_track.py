@@ -43,13 +43,16 @@ def test_finite_makes_strict_json():
 def test_zero_backend_epe_equals_gt_magnitude():
     from teto_ros.sim import make_scene, simulate
 
-    r = bt.run_size("_zero_flow_for_bench_test", {"seeding": "none"}, "ego_objects", 64, 48, 3, 0.1, 30.0, 0.05,
+    r = bt.run_size("_zero_flow_for_bench_test", {"seeding": "none"}, "ego_objects", 64, 48, 3,
+                    0.1, 30.0, 0.05,
                     5000, 10, 9, 4)
     assert r["n_outputs"] == 4 and r["size"] == "64x48"
     # recompute the ground truth independently: EPE of a zero flow is the mean GT magnitude
-    res = simulate(make_scene("ego_objects", width=64, height=48, seed=3), 0.15, render_frames=False)
+    res = simulate(make_scene("ego_objects", width=64, height=48, seed=3), 0.15,
+                   render_frames=False)
     t = res.gt.sensor_t0_ns + int(0.05e9) + int(round(1e9 / 30)) * np.arange(4)
-    mags = [np.linalg.norm(res.gt.flow(int(a), int(b)), axis=-1).mean() for a, b in zip(t[:-1], t[1:])]
+    mags = [np.linalg.norm(res.gt.flow(int(a), int(b)), axis=-1).mean() for a,
+            b in zip(t[:-1], t[1:])]
     assert r["flow"]["all"]["epe"] == pytest.approx(float(np.mean(mags)), rel=1e-5)
     assert r["flow"]["all"]["n"] == 3 * 64 * 48
     assert r["flow_ref"] is None
@@ -61,13 +64,15 @@ def test_zero_backend_epe_equals_gt_magnitude():
 def test_cli_classical_tiny(capsys):
     from teto_ros.cli import main
 
-    rc = main(["bench", "track", "--json", "--sizes", "64x48", "--duration", "0.1", "--warmup", "0.05",
+    rc = main(["bench", "track", "--json", "--sizes", "64x48", "--duration", "0.1", "--warmup",
+               "0.05",
                "--n-events", "5000", "--queries", "9", "--moving-queries", "4"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     res = out["results"][0]
     assert out["target"] == "track" and out["backend"] == "classical"
-    assert res["flow"]["all"]["epe"] < 3.0  # slow simulated motion: well under the GT magnitude scale
+    # slow simulated motion: well under the GT magnitude scale
+    assert res["flow"]["all"]["epe"] < 3.0
     assert set(res["speed"]["stages_ms_median"]) >= {"image", "flow", "tracks", "total"}
     assert "live" not in out
     # the machine is recorded with the figures (a VM host can change between runs)
@@ -82,5 +87,6 @@ def test_cpu_model_reads_proc_cpuinfo(tmp_path, monkeypatch):
     fake = tmp_path / "cpuinfo"
     fake.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Example CPU 9000 @ 3.0GHz\n")
     real_open = builtins.open
-    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: real_open(fake if f == "/proc/cpuinfo" else f, *a, **k))
+    monkeypatch.setattr(builtins, "open", lambda f, *a,
+                        **k: real_open(fake if f == "/proc/cpuinfo" else f, *a, **k))
     assert bench.cpu_model() == "Example CPU 9000 @ 3.0GHz"

@@ -36,10 +36,13 @@ def _evt3_bag(path, events, seqs=(0, 1, 3), extra_event_topic=False, storage="mc
             w.add_topic("/other/events", EV, qos="sensor")
         for i, (seq, p) in enumerate(zip(seqs, packets)):
             t = T0 + i * 10_000_000
-            w.write("/event_camera/events", t, msgs.event_packet(p, W, H, "evt3", seq=seq, stamp_ns=t, store=st))
+            w.write("/event_camera/events", t,
+                    msgs.event_packet(p, W, H, "evt3", seq=seq, stamp_ns=t, store=st))
             if extra_event_topic:
-                w.write("/other/events", t, msgs.event_packet(p, W, H, "evt3", seq=seq, stamp_ns=t, store=st))
-        w.write("/camera/image", T0 + 5, msgs.image(np.zeros((H, W), np.uint8), stamp_ns=T0 + 5, store=st))
+                w.write("/other/events", t, msgs.event_packet(
+                    p, W, H, "evt3", seq=seq, stamp_ns=t, store=st))
+        w.write("/camera/image", T0 + 5, msgs.image(np.zeros((H, W), np.uint8), stamp_ns=T0 + 5,
+                                                    store=st))
     return path
 
 
@@ -60,7 +63,8 @@ def test_inspect_json_without_decoding(tmp_path, capsys):
     ev = topics["/event_camera/events"]
     assert (ev["msgtype"], ev["count"], ev["is_event_topic"]) == (EV, 3, True)
     assert ev["rate_hz"] == pytest.approx(2 / 0.02)
-    assert ev["qos_profiles"][0]["reliability"] == "best_effort" and ev["qos_profiles"][0]["depth"] == 1000
+    assert (ev["qos_profiles"][0]["reliability"] == "best_effort"
+            and ev["qos_profiles"][0]["depth"] == 1000)
     e = ev["events"]
     assert (e["encoding"], e["width"], e["height"]) == ("evt3", W, H)
     assert e["lost_messages"] == 1  # seq 0, 1, 3
@@ -86,8 +90,10 @@ def test_events_stats_known_answer(tmp_path, capsys):
     assert rc == 0, err
     d = json.loads(out)
     assert d["messages"] == 3 and d["encoding"] == "evt3" and (d["width"], d["height"]) == (W, H)
-    assert d["events_on"] == int(ev["polarity"].sum()) and d["events_off"] == int((ev["polarity"] == 0).sum())
-    assert d["sum_x"] == int(ev["x"].astype(np.int64).sum()) and d["sum_y"] == int(ev["y"].astype(np.int64).sum())
+    assert (d["events_on"] == int(ev["polarity"].sum())
+            and d["events_off"] == int((ev["polarity"] == 0).sum()))
+    assert (d["sum_x"] == int(ev["x"].astype(np.int64).sum())
+            and d["sum_y"] == int(ev["y"].astype(np.int64).sum()))
     # evt3 carries sensor time in µs: our times are whole µs, so the sums are exact
     assert d["sum_t_ns"] == sum(int(t) for t in ev["t"])
     assert d["sum_t_ns_mod_2_64"] == d["sum_t_ns"] % 2**64
@@ -120,7 +126,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert rc == 1 and "junk.mcap" in err and err.count("\n") == 1
     bag = _evt3_bag(tmp_path / "two", _events(), extra_event_topic=True)
     rc, out, err = _run(["events", "stats", str(bag)], capsys)
-    assert rc == 1 and "several event topics" in err and "/other/events" in err and "/event_camera/events" in err
+    assert (rc == 1 and "several event topics" in err and "/other/events" in err
+            and "/event_camera/events" in err)
     rc, out, err = _run(["events", "stats", str(bag), "--topic", "/nope"], capsys)
     assert rc == 1 and "no topic '/nope'" in err
     rc, out, err = _run(["events", "stats", str(bag), "--topic", "/camera/image"], capsys)
@@ -137,11 +144,13 @@ def test_events_stats_legacy_dvs_in_ros1_bag(tmp_path, capsys):
     with BagWriter(tmp_path / "r1.bag", storage="rosbag1") as w:
         w.add_topic("/dvs/events", "dvs_msgs/EventArray")
         for i in range(3):
-            w.write("/dvs/events", 100 + i, msgs.legacy_event_array(ev, 346, 260, stamp_ns=100 + i, store=w.typestore))
+            w.write("/dvs/events", 100 + i, msgs.legacy_event_array(
+                ev, 346, 260, stamp_ns=100 + i, store=w.typestore))
     rc, out, err = _run(["events", "stats", str(tmp_path / "r1.bag"), "--json"], capsys)
     assert rc == 0, err
     d = json.loads(out)
-    assert (d["messages"], d["width"], d["height"], d["msgtype"]) == (3, 346, 260, "dvs_msgs/msg/EventArray")
+    assert (d["messages"], d["width"], d["height"],
+            d["msgtype"]) == (3, 346, 260, "dvs_msgs/msg/EventArray")
     assert (d["events_on"], d["events_off"], d["sum_x"], d["sum_y"]) == (6, 3, 18, 45)
     assert d["sum_t_ns"] == 3 * (10 + 20 + 1_000_000_030)
     assert (d["t_first_ns"], d["t_last_ns"]) == (10, 1_000_000_030)

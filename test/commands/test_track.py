@@ -1,4 +1,5 @@
-"""`teto track` (offline pipeline -> bag of the node's topics + video) and the report (ROS-free)."""
+"""`teto track` (offline pipeline -> bag of the node's
+topics + video) and the report (ROS-free)."""
 
 from __future__ import annotations
 
@@ -25,11 +26,13 @@ from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 ROOT = REPO_ROOT
 W, H = 160, 120
 EPOCH = 1_750_000_000_000_000_000
-SMALL = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_events=3_000, max_tracks=16)
+SMALL = dict(n_events=20_000, mask_n_wide=1_000, mask_n_narrow=100, render_events=3_000,
+             max_tracks=16)
 
 
 def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
-    stream = SyntheticStream(W, H, rate_eps=200_000, packet_ms=2.0, seed=9, t0_sensor_ns=3_000_000_000)
+    stream = SyntheticStream(W, H, rate_eps=200_000, packet_ms=2.0, seed=9,
+                             t0_sensor_ns=3_000_000_000)
     with BagWriter(path, storage=storage) as w:
         f = RosbagsFactory(w.typestore)
         w.add_topic("/dvs/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
@@ -40,8 +43,10 @@ def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
             pk = stream.next_packet()
             t = EPOCH + pk.t_first_ns
             if with_images and k % 17 == 0:
-                w.write("/cam/image", t, make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t, "cam"))
-            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket", header=make_header(f, t, "dvs"),
+                w.write("/cam/image", t, make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t,
+                                                        "cam"))
+            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket",
+                                        header=make_header(f, t, "dvs"),
                                          height=H, width=W, seq=pk.seq, encoding="evt3",
                                          events=np.frombuffer(pk.payload, np.uint8)))
             k += 1
@@ -56,7 +61,8 @@ def test_track_writes_node_topics_to_single_mcap_and_video(tmp_path):
     assert out.is_file() and video.is_file()
     assert s["event_topic"] == "/dvs/events" and s["image_topic"] == "/cam/image"
     n = s["outputs"]
-    assert 7 <= n <= 9  # 0.3 s at 30 Hz of event time (first output one period after the first event)
+    # 0.3 s at 30 Hz of event time (first output one period after the first event)
+    assert 7 <= n <= 9
     with open_bag(out) as r:
         types = {t.name: t.msgtype for t in r.topics}
         counts = {t.name: t.count for t in r.topics}
@@ -77,8 +83,8 @@ def test_track_writes_node_topics_to_single_mcap_and_video(tmp_path):
                 assert 0 < len(rec) <= 16
     st = np.array(stamps)
     assert np.array_equal(st, log_times)
-    # stamps = bag epoch + output sensor times on the 30 Hz event clock (TimeSync EMA: within 1 us, as
-    # evt3 times are whole microseconds while the synthetic stamps are not)
+    # stamps = bag epoch + output sensor times on the 30 Hz event clock (TimeSync EMA: within 1 us,
+    # as evt3 times are whole microseconds while the synthetic stamps are not)
     d = np.diff(st)
     assert np.all(np.abs(d - round(1e9 / 30)) < 1_000), d
     assert st[0] > EPOCH + 3_000_000_000 and st[-1] < EPOCH + 3_400_000_000
@@ -96,9 +102,11 @@ def test_track_cli_directory_output_sqlite_input_and_errors(tmp_path, capsys):
     bag = tmp_path / "in_sqlite"
     make_bag(bag, seconds=0.15, with_images=False, storage="sqlite3")
     params = tmp_path / "p.yaml"
-    params.write_text("tracker_node:\n  ros__parameters:\n" + "".join(f"    {k}: {v}\n" for k, v in SMALL.items()))
+    params.write_text("tracker_node:\n  ros__parameters:\n"
+                      + "".join(f"    {k}: {v}\n" for k, v in SMALL.items()))
     out_dir = tmp_path / "out_dir"
-    rc = cli_main(["track", str(bag), "--out", str(out_dir), "--params", str(params), "--rate", "60",
+    rc = cli_main(["track", str(bag), "--out", str(out_dir), "--params", str(params), "--rate",
+                   "60",
                    "--no-progress"])
     assert rc == 0
     assert "outputs" in capsys.readouterr().out
@@ -110,7 +118,8 @@ def test_track_cli_directory_output_sqlite_input_and_errors(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("tracker_node:\n  ros__parameters:\n    bins: 0\n")
-    assert cli_main(["track", str(bag), "--out", str(tmp_path / "y.mcap"), "--params", str(bad)]) == 1
+    assert cli_main(["track", str(bag), "--out", str(tmp_path / "y.mcap"), "--params",
+                     str(bad)]) == 1
     assert "bins" in capsys.readouterr().err
     assert cli_main(["track", str(bag), "--out", str(tmp_path / "z.mcap"), "--topic", "/nope",
                      "--no-progress"]) == 1
@@ -118,10 +127,12 @@ def test_track_cli_directory_output_sqlite_input_and_errors(tmp_path, capsys):
     # a recording shorter than one output period: the error says so, and nothing is written
     short = tmp_path / "short"
     make_bag(short, seconds=0.02, with_images=False)  # 20 ms of events, period 33.3 ms at 30 Hz
-    assert cli_main(["track", str(short), "--out", str(tmp_path / "s.mcap"), "--params", str(params),
+    assert cli_main(["track", str(short), "--out", str(tmp_path / "s.mcap"), "--params",
+                     str(params),
                      "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert "no output was produced" in err and "before the first output is due" in err and "33.3 ms" in err
+    assert ("no output was produced" in err and "before the first output is due" in err
+            and "33.3 ms" in err)
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == ["bad.yaml", "in_sqlite", "out_dir", "p.yaml", "short"]
 

@@ -31,7 +31,8 @@ class _TS:
     """Minimal TrackSet stand-in (the real one lives in teto_ros.motion.base)."""
 
     def __init__(self, ids, xy, visible, confidence, age):
-        self.ids, self.xy, self.visible, self.confidence, self.age = ids, xy, visible, confidence, age
+        self.ids, self.xy, self.visible = ids, xy, visible
+        self.confidence, self.age = confidence, age
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,8 @@ def test_flow_32fc2_layout():
     flow[0, 1] = (1.0, -2.0)
     flow[1, 2] = (0.5, 4.0)
     f = flow_fields(flow)
-    assert (f["height"], f["width"], f["encoding"], f["step"], f["is_bigendian"]) == (2, 3, "32FC2", 24, False)
+    assert (f["height"], f["width"], f["encoding"], f["step"],
+            f["is_bigendian"]) == (2, 3, "32FC2", 24, False)
     raw = bytes(f["data"])
     assert len(raw) == 2 * 3 * 2 * 4
     vals = np.frombuffer(raw, "<f4")
@@ -86,9 +88,11 @@ def test_image_round_trip_with_step_padding(rb):
     # a padded image (step > width*3) as drivers may publish
     padded = np.zeros((2, 12), np.uint8)
     padded[:, :9] = rgb.reshape(2, 9)
-    msg2 = rb("sensor_msgs/msg/Image", height=2, width=3, encoding="bgr8", step=12, data=padded.reshape(-1))
+    msg2 = rb("sensor_msgs/msg/Image", height=2, width=3, encoding="bgr8", step=12,
+              data=padded.reshape(-1))
     np.testing.assert_array_equal(image_to_rgb(msg2), rgb[..., ::-1])
-    bad = rb("sensor_msgs/msg/Image", height=2, width=3, encoding="rgb8", step=9, data=np.zeros(10, np.uint8))
+    bad = rb("sensor_msgs/msg/Image", height=2, width=3, encoding="rgb8", step=9,
+             data=np.zeros(10, np.uint8))
     with pytest.raises(ConversionError, match="needs"):
         image_to_array(bad)
     with pytest.raises(ConversionError, match="not supported"):
@@ -137,21 +141,24 @@ def test_cloud_parser_handles_foreign_layout(rb):
     rec["id"] = [9, 10]
     pf = [rb("sensor_msgs/msg/PointField", name=n, offset=o, datatype=d, count=1)
           for n, o, d in (("x", 0, 8), ("y", 8, 7), ("id", 16, 6))]
-    msg = rb("sensor_msgs/msg/PointCloud2", height=1, width=2, fields=pf, point_step=32, row_step=64,
+    msg = rb("sensor_msgs/msg/PointCloud2", height=1, width=2, fields=pf, point_step=32,
+             row_step=64,
              data=rec.view(np.uint8).reshape(-1), is_dense=True)
     out = cloud_to_records(msg)
     np.testing.assert_array_equal(out["x"], [1.25, 2.5])
     np.testing.assert_array_equal(out["id"], [9, 10])
     with pytest.raises(ConversionError, match="no field 'visible'"):
         cloud_to_records(msg, required=("visible",))
-    short = rb("sensor_msgs/msg/PointCloud2", height=1, width=3, fields=pf, point_step=32, row_step=96,
+    short = rb("sensor_msgs/msg/PointCloud2", height=1, width=3, fields=pf, point_step=32,
+               row_step=96,
                data=rec.view(np.uint8).reshape(-1), is_dense=True)
     with pytest.raises(ConversionError, match="need"):
         cloud_to_records(short)
 
 
 def test_empty_tracks(rb):
-    t = _TS(np.zeros(0, np.uint32), np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.float32),
+    t = _TS(np.zeros(0, np.uint32), np.zeros((0, 2), np.float32), np.zeros(0, bool),
+            np.zeros(0, np.float32),
             np.zeros(0, np.uint32))
     msg = make_track_cloud(rb, t, 0, "cam")
     assert msg.width == 0 and len(msg.data) == 0
@@ -162,16 +169,20 @@ def test_empty_tracks(rb):
 
 def test_markers(rb):
     t = _tracks()
-    hist = {7: np.array([[0.0, 0.0], [1.0, 1.0], [1.5, 2.25]]), 4_000_000_000: np.array([[-3.0, 479.75]])}
+    hist = {7: np.array([[0.0, 0.0], [1.0, 1.0], [1.5, 2.25]]),
+            4_000_000_000: np.array([[-3.0, 479.75]])}
     ma = make_track_markers(rb, t, 10, "cam", history=hist, scale=0.01)
     deleteall, points, lines = ma.markers
     assert deleteall.action == 3
     assert points.type == 8 and len(points.points) == 2  # invisible track 0 not drawn
-    assert points.points[0].x == pytest.approx(0.015) and points.points[0].y == pytest.approx(0.0225)
-    assert lines.type == 5 and len(lines.points) == 4  # 2 segments of track 7; track 4e9 has one point
+    assert (points.points[0].x == pytest.approx(0.015)
+            and points.points[0].y == pytest.approx(0.0225))
+    # 2 segments of track 7; track 4e9 has one point
+    assert lines.type == 5 and len(lines.points) == 4
     assert len(points.colors) == len(points.points)
     raw = rb.serialize(ma, "visualization_msgs/msg/MarkerArray")
-    assert rb.typestore.deserialize_cdr(raw, "visualization_msgs/msg/MarkerArray").markers[1].ns == "tracks"
+    back = rb.typestore.deserialize_cdr(raw, "visualization_msgs/msg/MarkerArray")
+    assert back.markers[1].ns == "tracks"
 
 
 def test_track_colors_stable():
@@ -183,7 +194,8 @@ def test_track_colors_stable():
 
 
 def test_diagnostics(rb):
-    d = make_diagnostics(rb, 2_500_000_000, "tracker", "cam", DIAG_WARN, "lost", {"a": 1.23456789, "b": 3})
+    d = make_diagnostics(rb, 2_500_000_000, "tracker", "cam", DIAG_WARN, "lost",
+                         {"a": 1.23456789, "b": 3})
     st = d.status[0]
     assert st.level == 1 and st.name == "tracker"
     assert [(kv.key, kv.value) for kv in st.values] == [("a", "1.23457"), ("b", "3")]
@@ -224,7 +236,8 @@ def test_rclpy_messages():
     ref = make_flow_image(rb, flow, 3_000_000_001, "cam")
     for name in ("height", "width", "encoding", "is_bigendian", "step"):
         assert getattr(back, name) == getattr(ref, name)
-    assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (3, 1, "cam")
+    assert (back.header.stamp.sec, back.header.stamp.nanosec,
+            back.header.frame_id) == (3, 1, "cam")
     np.testing.assert_array_equal(back.data, ref.data)
     assert len(serialize_message(img)) == len(rb.serialize(ref, "sensor_msgs/msg/Image"))
 
@@ -235,12 +248,15 @@ def test_track_markers_cdr_equals_the_message():
     the bytes back equal (all fields, nested) to the message object, with and without trails,
     with no visible track, and the rosbags typestore reads them too."""
     pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
-    vm = pytest.importorskip("visualization_msgs.msg", reason="visualization_msgs is not importable")
+    vm = pytest.importorskip("visualization_msgs.msg",
+                             reason="visualization_msgs is not importable")
     from rclpy.serialization import deserialize_message, serialize_message
 
     f = RclpyFactory()
-    hist = {7: np.array([[0.0, 1.0], [2.5, 3.0], [4.0, 4.5]]), 4_000_000_000: np.array([[1.0, 1.0], [2.0, 2.0]])}
-    none_visible = _TS(ids=np.array([1], np.uint32), xy=np.zeros((1, 2), np.float32), visible=np.array([False]),
+    hist = {7: np.array([[0.0, 1.0], [2.5, 3.0], [4.0, 4.5]]),
+            4_000_000_000: np.array([[1.0, 1.0], [2.0, 2.0]])}
+    none_visible = _TS(ids=np.array([1], np.uint32), xy=np.zeros((1, 2), np.float32),
+                       visible=np.array([False]),
                        confidence=np.zeros(1, np.float32), age=np.zeros(1, np.uint32))
     cases = [(_tracks(), None), (_tracks(), hist), (none_visible, hist), (_tracks(), {})]
     for tracks, history in cases:
@@ -250,10 +266,12 @@ def test_track_markers_cdr_equals_the_message():
         back = deserialize_message(raw, vm.MarkerArray)
         assert back == ref
         assert len(raw) == len(serialize_message(ref))  # same layout, padding included
-    assert len(back.markers) == 2 and len(back.markers[1].points) == 2  # {} history: no trail marker
+    # {} history: no trail marker
+    assert len(back.markers) == 2 and len(back.markers[1].points) == 2
     rb = RosbagsFactory()
     ros = rb.typestore.deserialize_cdr(raw, "visualization_msgs/msg/MarkerArray")
-    assert [m.id for m in ros.markers] == [0, 1] and ros.markers[1].points[0].x == pytest.approx(0.015)
+    assert ([m.id for m in ros.markers] == [0, 1]
+            and ros.markers[1].points[0].x == pytest.approx(0.015))
     assert track_markers_cdr_matches(f)  # the node's start-up check passes on the installed type
 
     class _OtherFactory(RclpyFactory):  # a Marker built differently from the CDR layout

@@ -30,12 +30,14 @@ DATA = SHARED_DATA / "real_bags"
 
 
 def _fields(m) -> tuple:
-    return (int(m.header.stamp.sec), int(m.header.stamp.nanosec), str(m.header.frame_id), int(m.height),
+    return (int(m.header.stamp.sec), int(m.header.stamp.nanosec), str(m.header.frame_id),
+            int(m.height),
             int(m.width), int(m.seq), int(m.time_base), str(m.encoding), bool(m.is_bigendian),
             bytes(np.asarray(m.events, np.uint8).tobytes()))
 
 
-def _hand_cdr(order: str, align8: int, sec, nsec, frame_id: bytes, h, w, seq, tb, enc: bytes, big: bool,
+def _hand_cdr(order: str, align8: int, sec, nsec, frame_id: bytes, h, w, seq, tb, enc: bytes,
+              big: bool,
               payload: bytes) -> bytes:
     """EventPacket serialised by hand (independent of the parser's code)."""
     kind = {("<", 8): 1, ("<", 4): 7, (">", 8): 0, (">", 4): 6}[(order, align8)]
@@ -63,10 +65,12 @@ def _hand_cdr(order: str, align8: int, sec, nsec, frame_id: bytes, h, w, seq, tb
 def test_hand_made_layouts(order, align8, frame_len):
     frame = b"abcdefg"[:frame_len]
     payload = bytes(range(11))
-    raw = _hand_cdr(order, align8, -5, 999_999_999, frame, 480, 640, 2**63 + 7, 12345678901234, b"evt3", True,
+    raw = _hand_cdr(order, align8, -5, 999_999_999, frame, 480, 640, 2**63 + 7, 12345678901234,
+                    b"evt3", True,
                     payload)
     m = parse_event_packet_cdr(raw)
-    assert _fields(m) == (-5, 999_999_999, frame.decode(), 480, 640, 2**63 + 7, 12345678901234, "evt3", True,
+    assert _fields(m) == (-5, 999_999_999, frame.decode(), 480, 640, 2**63 + 7, 12345678901234,
+                          "evt3", True,
                           payload)
     # zero copy: the payload is a read-only view into the bytes
     assert not m.events.flags.writeable and m.events.base is not None
@@ -76,14 +80,16 @@ def test_hand_made_layouts(order, align8, frame_len):
 
 
 def test_known_offsets_xcdr1():
-    """frame_id 'ab' (len 3): height at 4+16, seq 8-aligned at 4+24, encoding at 4+40, events count at 4+52."""
+    """frame_id 'ab' (len 3): height at 4+16, seq 8-aligned at
+    4+24, encoding at 4+40, events count at 4+52."""
     raw = _hand_cdr("<", 8, 1, 2, b"ab", 3, 4, 5, 6, b"mono", False, b"\x07\x08")
     assert struct.unpack_from("<II", raw, 4 + 16) == (3, 4)
     assert struct.unpack_from("<QQ", raw, 4 + 24) == (5, 6)
     assert struct.unpack_from("<I", raw, 4 + 40) == (5,)
     assert struct.unpack_from("<I", raw, 4 + 52) == (2,) and raw[4 + 56:] == b"\x07\x08"
     m = parse_event_packet_cdr(raw)
-    assert (m.height, m.width, m.seq, m.time_base, m.encoding, bytes(m.events)) == (3, 4, 5, 6, "mono", b"\x07\x08")
+    assert (m.height, m.width, m.seq, m.time_base, m.encoding,
+            bytes(m.events)) == (3, 4, 5, 6, "mono", b"\x07\x08")
 
 
 def test_bad_bytes_raise_cdr_error_naming_the_place():
@@ -120,10 +126,17 @@ def test_stamp_patch_round_trip():
 # ---------------------------------------------------------------------------- against rclpy
 
 
+def _image_key(m) -> tuple:
+    return (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.height, m.width,
+            m.encoding, m.is_bigendian, m.step, bytes(m.data))
+
+
 def _rclpy():
-    pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
+    pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source "
+                                        "install/teto_env.sh)")
     msgs = pytest.importorskip("event_camera_msgs.msg",
-                               reason="event_camera_msgs is not importable (source install/teto_env.sh)")
+                               reason="event_camera_msgs is not importable (source "
+                                      "install/teto_env.sh)")
     from rclpy.serialization import deserialize_message, serialize_message
 
     return msgs.EventPacket, serialize_message, deserialize_message
@@ -135,8 +148,10 @@ def test_against_rclpy_serializer_hand_made():
 
     EventPacket, ser, deser = _rclpy()
     rng = np.random.default_rng(0)
-    for k, (frame, enc, n) in enumerate([("", "evt3", 0), ("e", "libcaer_cmp", 1), ("ev", "mono", 2),
-                                         ("evc", "", 3), ("event_camera", "trigger", 5), ("x" * 33, "evt3", 4097)]):
+    for k, (frame, enc, n) in enumerate([("", "evt3", 0), ("e", "libcaer_cmp", 1),
+                                         ("ev", "mono", 2),
+                                         ("evc", "", 3), ("event_camera", "trigger", 5),
+                                         ("x" * 33, "evt3", 4097)]):
         m = EventPacket()
         m.header.stamp.sec, m.header.stamp.nanosec = 1_700_000_000 + k, 123_456 * k
         m.header.frame_id = frame
@@ -154,7 +169,8 @@ def test_against_rclpy_on_real_bag_messages():
     EventPacket, ser, deser = _rclpy()
     from teto_ros.io.bags import open_bag
 
-    names = [p for p in ("test_data_evt3_trigger", "test_data_libcaer_rollover", "test_data_mono_cd")
+    names = [p for p in ("test_data_evt3_trigger", "test_data_libcaer_rollover",
+                         "test_data_mono_cd")
              if (DATA / p).is_dir()]
     if not names:
         pytest.skip(f"real bags not found under {DATA} (shared data absent)")
@@ -176,7 +192,8 @@ def test_against_rclpy_on_real_bag_messages():
 
 @pytest.mark.ros
 def test_node_typed_intake_still_works():
-    """raw_intake:=false (the typed rclpy path) still tracks; the default raw path is covered by test_nodes.py."""
+    """raw_intake:=false (the typed rclpy path) still tracks; the
+    default raw path is covered by test_nodes.py."""
     _rclpy()
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
@@ -186,14 +203,18 @@ def test_node_typed_intake_still_works():
 
     EventPacket, _, _ = _rclpy()
     h = Harness(domain=70)
-    proc = start_node("tracker_node", 70, dict(n_events=10_000, mask_n_wide=1_000, mask_n_narrow=100,
-                                               render_events=2_000, max_tracks=8, raw_intake=False))
+    proc = start_node("tracker_node", 70, dict(n_events=10_000, mask_n_wide=1_000,
+                                               mask_n_narrow=100,
+                                               render_events=2_000, max_tracks=8,
+                                               raw_intake=False))
     try:
         h.subscribe("/tracker_node/flow", Image)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                         reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
         pub = h.node.create_publisher(EventPacket, "/event_camera/events", qos)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S), "tracker never subscribed"
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0,
+                          NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(160, 120, rate_eps=200_000, packet_ms=2.0, seed=5)
         t0, k = time.monotonic(), 0
         while time.monotonic() - t0 < 8.0 and h.count("/tracker_node/flow") < 3:
@@ -201,7 +222,8 @@ def test_node_typed_intake_still_works():
             k += 1
             time.sleep(max(0.0, t0 + k * 0.002 - time.monotonic()))
         assert h.count("/tracker_node/flow") >= 3
-        assert (h.msgs("/tracker_node/flow")[-1].width, h.msgs("/tracker_node/flow")[-1].height) == (160, 120)
+        assert (h.msgs("/tracker_node/flow")[-1].width,
+                h.msgs("/tracker_node/flow")[-1].height) == (160, 120)
     finally:
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()
@@ -210,7 +232,8 @@ def test_node_typed_intake_still_works():
 
 @pytest.mark.ros
 def test_image_cdr_against_rclpy():
-    """Images the node publishes as bytes deserialise (rclpy) to what make_*_image builds, with the same size."""
+    """Images the node publishes as bytes deserialise (rclpy) to
+    what make_*_image builds, with the same size."""
     _rclpy()
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import Image
@@ -228,7 +251,5 @@ def test_image_cdr_against_rclpy():
             ref = make(f, arr, t, frame)
             raw = image_cdr(fields, t, frame)
             got = deserialize_message(raw, Image)
-            key = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, m.height, m.width,
-                             m.encoding, m.is_bigendian, m.step, bytes(m.data))
-            assert key(got) == key(ref)
+            assert _image_key(got) == _image_key(ref)
             assert len(raw) == len(serialize_message(ref)) and stamp_from_cdr(raw) == t

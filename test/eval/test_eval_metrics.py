@@ -22,7 +22,8 @@ def test_epe_and_angle_known_values():
     np.testing.assert_allclose(endpoint_error(pred, gt), [[5.0, 0.0, 1.0]])
     # angle between (1, 0, 1) and (0, 0, 1) is 45 degrees; (3, 4, 1) vs (0, 0, 1): acos(1/sqrt(26))
     ae = angular_error(pred, gt)
-    np.testing.assert_allclose(ae, [[math.degrees(math.acos(1 / math.sqrt(26))), 0.0, 45.0]], atol=1e-9)
+    np.testing.assert_allclose(ae, [[math.degrees(math.acos(1 / math.sqrt(26))), 0.0, 45.0]],
+                               atol=1e-9)
 
 
 def test_angular_error_is_symmetric_and_zero_for_equal():
@@ -44,7 +45,8 @@ def test_flow_metrics_outliers_and_mask():
     assert m["epe"] == pytest.approx((0.5 + 2 + 4 + 0) / 4)
     assert m["out_1px_pct"] == pytest.approx(50.0)
     assert m["out_3px_pct"] == pytest.approx(25.0)
-    ae = [math.degrees(math.atan(0.5)), math.degrees(math.atan(2.0)), math.degrees(math.atan(4.0)), 0.0]
+    ae = [math.degrees(math.atan(0.5)), math.degrees(math.atan(2.0)),
+          math.degrees(math.atan(4.0)), 0.0]
     assert m["ae_deg"] == pytest.approx(np.mean(ae))
     mask = np.array([[False, True], [True, False]])
     rep = flow_report(pred, gt, mask=mask)
@@ -97,7 +99,8 @@ def test_tap_metrics_hand_computed():
     assert m["oa"] == pytest.approx(0.5)
     # Jaccard: pred visible at 1, 2, 3. frame 3 is FP (GT occluded); frame 4 is FN (pred occluded).
     # thr 1: TP {1}, FP {2 (d>=1), 3} -> 1 / (3 + 2)
-    # thr 2: same -> 1/5 ; thr 4: TP {1,2}, FP {3} -> 2/4 ; thr 8: 2/4 ; thr 16: TP {1,2}, FP {3} -> 2/4
+    # thr 2: same -> 1/5 ; thr 4: TP {1,2}, FP {3} ->
+    # 2/4 ; thr 8: 2/4 ; thr 16: TP {1,2}, FP {3} -> 2/4
     assert m["jaccard_1"] == pytest.approx(1 / 5)
     assert m["jaccard_2"] == pytest.approx(1 / 5)
     assert m["jaccard_4"] == pytest.approx(0.5)
@@ -124,7 +127,8 @@ def test_tap_perfect_and_scaling_and_mean():
     vis = rng.uniform(size=(6, 8)) > 0.2
     q = rng.integers(0, 4, size=6)
     m = tap_metrics(q, gt, vis, gt.copy(), vis.copy())
-    assert m["aj"] == pytest.approx(1.0) and m["delta_avg"] == pytest.approx(1.0) and m["oa"] == pytest.approx(1.0)
+    assert (m["aj"] == pytest.approx(1.0) and m["delta_avg"] == pytest.approx(1.0)
+            and m["oa"] == pytest.approx(1.0))
     # a 3 px error at 512 px width is 1.5 px at 256: inside 2 px, outside 1 px
     pred = gt.copy()
     pred[..., 0] += 3.0
@@ -136,6 +140,8 @@ def test_tap_perfect_and_scaling_and_mean():
 
 def test_tap_bad_shapes():
     with pytest.raises(TapMetricError, match="pred_tracks"):
-        tap_metrics([0], np.zeros((1, 3, 2)), np.ones((1, 3)), np.zeros((1, 4, 2)), np.ones((1, 3)))
+        tap_metrics([0], np.zeros((1, 3, 2)), np.ones((1, 3)), np.zeros((1, 4, 2)),
+                    np.ones((1, 3)))
     with pytest.raises(TapMetricError, match="query frames"):
-        tap_metrics([5], np.zeros((1, 3, 2)), np.ones((1, 3)), np.zeros((1, 3, 2)), np.ones((1, 3)))
+        tap_metrics([5], np.zeros((1, 3, 2)), np.ones((1, 3)), np.zeros((1, 3, 2)),
+                    np.ones((1, 3)))

@@ -101,10 +101,12 @@ def test_random_packets_against_list_model():
                 for q in (allt[0] - 1, allt[len(allt) // 2], allt[-1], allt[-1] + 1):
                     i = int(np.searchsorted(allt, q, side="right"))
                     assert b.index_of_time(q) == i
-                    np.testing.assert_array_equal(b.window_before(q, 3)["t"], allt[max(0, i - 3):i])
+                    np.testing.assert_array_equal(b.window_before(q, 3)["t"],
+                                                  allt[max(0, i - 3):i])
                     np.testing.assert_array_equal(b.window_after(q, 3)["t"], allt[i:i + 3])
                 k = int(rng.integers(0, cap + 2))
-                np.testing.assert_array_equal(b.latest(k)["t"], allt[len(allt) - min(k, len(allt)):])
+                np.testing.assert_array_equal(b.latest(k)["t"],
+                                              allt[len(allt) - min(k, len(allt)):])
         assert b.out_of_order == 0
 
 
@@ -120,7 +122,8 @@ def test_time_windows():
     np.testing.assert_array_equal(b.window_before(20, 10)["t"], [10, 20, 20])
     np.testing.assert_array_equal(b.window_before(45, 3)["t"], [20, 30, 40])
     np.testing.assert_array_equal(b.window_after(20, 2)["t"], [30, 40])
-    np.testing.assert_array_equal(b.window_after(45, 10)["t"], [50, 60])  # shorter: not arrived yet
+    # shorter: not arrived yet
+    np.testing.assert_array_equal(b.window_after(45, 10)["t"], [50, 60])
     assert len(b.window_after(60, 5)) == 0
     assert len(b.window_before(5, 5)) == 0
 

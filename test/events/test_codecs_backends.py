@@ -75,7 +75,8 @@ def test_evt3_backends_equal_reference_and_each_other_with_state(seed):
     W, H = (int(rng.integers(1, 2048)), int(rng.integers(1, 2048))) if seed < 3 else (1280, 720)
     raw = ws.tobytes()
     cuts = [0, *sorted(rng.integers(0, len(raw), 6).tolist()), len(raw)]   # odd cuts too
-    nb, npy, ref = Evt3Decoder(W, H, "numba"), Evt3Decoder(W, H, "numpy"), Evt3ReferenceDecoder(W, H)
+    nb, npy, ref = Evt3Decoder(W, H, "numba"), Evt3Decoder(W, H,
+                                                           "numpy"), Evt3ReferenceDecoder(W, H)
     for j, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
         if j == 3:                            # as after a seq gap
             nb.resync()

@@ -26,7 +26,8 @@ def test_encode_error_types_are_value_errors():
 
 
 def test_libcaer_cmp_hand_computed():
-    # TIME_HIGH 1, TIME_LOW 2, ADDR_X 5, ADDR_Y(7, ON), VECT_BASE_Y(10, OFF), VECT_8(0b101), VECT_8(1)
+    # TIME_HIGH 1, TIME_LOW 2, ADDR_X 5, ADDR_Y(7, ON),
+    # VECT_BASE_Y(10, OFF), VECT_8(0b101), VECT_8(1)
     raw = words(0x0001, 0x1002, 0x2005, 0x3000 | 0x800 | 7, 0x4000 | 10, 0x5005, 0x5001, 0x9000)
     out = make_decoder("libcaer_cmp", 64, 64).decode(raw, TB)
     t = TB + 1000 * ((1 << 12) | 2)
@@ -68,7 +69,8 @@ def test_libcaer_cmp_round_trip_with_vectors():
     y = (rng.integers(0, 400, k)[:, None] + np.cumsum(rng.integers(1, 5, (k, 8)), 1)).ravel()
     t = TB + np.sort(rng.integers(0, 5_000_000, k)).repeat(8) * 1000
     ev = make_events(x, y, rng.integers(0, 2, k).repeat(8), t)
-    single = make_events(rng.integers(0, 640, 500), rng.integers(0, 480, 500), rng.integers(0, 2, 500),
+    single = make_events(rng.integers(0, 640, 500), rng.integers(0, 480, 500),
+                         rng.integers(0, 2, 500),
                          TB + np.sort(rng.integers(0, 5_000_000, 500)) * 1000)
     for e in (ev, single):
         raw = encode_libcaer_cmp(e, TB)
@@ -90,7 +92,8 @@ def test_libcaer_cmp_encoder_rejects():
 def test_libcaer_known_answer_and_rollover():
     rec = np.zeros(4, np.dtype([("d", "<u4"), ("ts", "<i4")]))
     # x=3 y=4 ON valid; x=5 y=6 OFF valid; invalid record; after rollover x=7 y=8 ON
-    rec["d"] = [(3 << 17) | (4 << 2) | 2 | 1, (5 << 17) | (6 << 2) | 1, (1 << 17) | 2, (7 << 17) | (8 << 2) | 3]
+    rec["d"] = [(3 << 17) | (4 << 2) | 2 | 1, (5 << 17) | (6 << 2) | 1, (1 << 17) | 2,
+                (7 << 17) | (8 << 2) | 3]
     rec["ts"] = [2_000_000_000, 2_100_000_000, 2_100_000_001, 5]
     out = make_decoder("libcaer", 640, 480).decode(rec.tobytes(), 1000)
     assert out.events.tolist() == [(3, 4, 1, 1000 + 2_000_000_000_000),

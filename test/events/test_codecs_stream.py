@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from teto_ros.events.codecs import (DecodeError, StreamDecoder, encode_evt3, legacy_events_from_msg,
+from teto_ros.events.codecs import (DecodeError, StreamDecoder, encode_evt3,
+                                    legacy_events_from_msg,
                                     parse_legacy_cdr, parse_legacy_ros1)
 from teto_ros.events.timesync import TimeSync, TimeSyncError
 from teto_ros.events.types import make_events
@@ -46,7 +47,8 @@ def w(*ws) -> bytes:
 
 
 def pkt(events, seq, stamp_ns=10**18, **kw):
-    return Packet(events=events, seq=seq, header=Header(Stamp(stamp_ns // 10**9, stamp_ns % 10**9)), **kw)
+    return Packet(events=events, seq=seq, header=Header(
+        Stamp(stamp_ns // 10**9, stamp_ns % 10**9)), **kw)
 
 
 def test_seq_gap_counts_and_resyncs_evt3():
@@ -109,7 +111,8 @@ def test_faults_counted_never_raised():
 
 def test_strict_raises_with_encoding_seq_offset():
     sd = StreamDecoder(strict=True)
-    with pytest.raises(DecodeError, match=r"reserved words.*encoding='evt3', seq=7, byte offset 6"):
+    with pytest.raises(DecodeError,
+                       match=r"reserved words.*encoding='evt3', seq=7, byte offset 6"):
         sd.decode_message(pkt(w(0x8000, 0x6000, 0x0001, 0x9999), 7))
     with pytest.raises(DecodeError, match=r"odd byte count.*byte offset 4"):
         StreamDecoder(strict=True).decode_message(pkt(w(0x8000, 0x6000) + b"\x00", 1))
@@ -174,7 +177,8 @@ def test_legacy_raw_fast_path_matches_objects(ros1, pkg):
     T, H = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
     for fid in ("", "a", "cam", "frame"):
         for n in (0, 1, 2, 7):
-            evs = [E(x=i + 1, y=2 * i + 3, ts=T(sec=100 + i, nanosec=1000 * i + 7), polarity=bool(i % 2))
+            evs = [E(x=i + 1, y=2 * i + 3, ts=T(sec=100 + i, nanosec=1000 * i + 7),
+                     polarity=bool(i % 2))
                    for i in range(n)]
             hk = dict(stamp=T(sec=5, nanosec=6), frame_id=fid)
             if ros1:
@@ -184,7 +188,8 @@ def test_legacy_raw_fast_path_matches_objects(ros1, pkg):
             la = (parse_legacy_ros1 if ros1 else parse_legacy_cdr)(raw)
             obj = legacy_events_from_msg(m)
             assert np.array_equal(la.events, obj)
-            assert (la.width, la.height, la.frame_id, la.stamp_ns) == (640, 480, fid, 5_000_000_006)
+            assert (la.width, la.height, la.frame_id,
+                    la.stamp_ns) == (640, 480, fid, 5_000_000_006)
             if n:
                 assert obj["t"][0] == 100 * 10**9 + 7 and obj["x"][-1] == n
     sd = StreamDecoder()

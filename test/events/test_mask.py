@@ -39,7 +39,8 @@ def test_union_intersection_hand_computed():
 
 
 def test_time_split_form_and_at():
-    ev = np.concatenate([_ev([0, 1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6]), _ev([6, 2, 3, 7, 0, 1], [7, 8, 9, 10, 11, 12])])
+    ev = np.concatenate([_ev([0, 1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6]),
+                         _ev([6, 2, 3, 7, 0, 1], [7, 8, 9, 10, 11, 12])])
     exp = motion_mask(ev[:6], ev[6:], 8, 1, n_wide=4, n_narrow=1)
     np.testing.assert_array_equal(motion_mask(ev, 6, 8, 1, n_wide=4, n_narrow=1), exp)
     np.testing.assert_array_equal(motion_mask_at(ev, 6, 8, 1, n_wide=4, n_narrow=1), exp)
@@ -62,7 +63,8 @@ def test_2d_grid_and_short_windows():
 def test_causal_variant_equals_offline_at_delayed_center():
     rng = np.random.default_rng(1)
     n = 300
-    ev = make_events(rng.integers(0, 16, n), rng.integers(0, 8, n), rng.integers(0, 2, n), np.arange(n) * 5)
+    ev = make_events(rng.integers(0, 16, n), rng.integers(0, 8, n), rng.integers(0, 2, n),
+                     np.arange(n) * 5)
     buf = EventBuffer(1000)
     buf.append(ev)
     mask, t_c = motion_mask_causal(buf, 16, 8, n_wide=50, n_narrow=5)

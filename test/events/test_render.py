@@ -25,11 +25,13 @@ def test_time_surface_known_values():
     tau = 1000.0
     ev = make_events([0, 0, 1, 2], [0, 0, 0, 0], [1, 0, 1, 1], [0, 1000, 500, 3000])
     ts = time_surface(ev, 3, 1, t_ref_ns=2000, tau_ns=tau)
-    # pixel 0: newest at/before 2000 is t=1000 -> e^-1 ; pixel 1: t=500 -> e^-1.5 ; pixel 2: after t_ref -> 0
+    # pixel 0: newest at/before 2000 is t=1000 -> e^-1 ;
+    # pixel 1: t=500 -> e^-1.5 ; pixel 2: after t_ref -> 0
     np.testing.assert_allclose(ts[0], [np.exp(-1), np.exp(-1.5), 0.0], rtol=1e-6)
     assert ts.dtype == np.float32
     sg = time_surface(ev, 3, 1, t_ref_ns=2000, tau_ns=tau, signed=True)
-    np.testing.assert_allclose(sg[0], [-np.exp(-1), np.exp(-1.5), 0.0], rtol=1e-6)  # newest at pixel 0 is OFF
+    # newest at pixel 0 is OFF
+    np.testing.assert_allclose(sg[0], [-np.exp(-1), np.exp(-1.5), 0.0], rtol=1e-6)
     d = time_surface(ev, 3, 1, tau_ns=tau)  # t_ref = newest event = 3000
     np.testing.assert_allclose(d[0], [np.exp(-2), np.exp(-2.5), 1.0], rtol=1e-6)
     assert 0.0 <= d.min() and d.max() <= 1.0
@@ -49,7 +51,8 @@ def test_event_frame_rgb():
     bg = np.full((1, 4, 3), 40, np.uint8)
     img2 = event_frame_rgb(ev, 4, 1, on_color=(0, 200, 0), off_color=(10, 10, 10), out=bg)
     assert img2 is bg
-    np.testing.assert_array_equal(img2[0], [[40, 200, 40], [40, 200, 40], [40, 40, 40], [40, 40, 40]])
+    np.testing.assert_array_equal(img2[0], [[40, 200, 40], [40, 200, 40], [40, 40, 40],
+                                            [40, 40, 40]])
 
 
 def test_errors():

@@ -31,7 +31,8 @@ def _naive(ev, w, h, n, bins, mode="sum"):
 
 
 def test_stack_sizes():
-    assert stack_sizes(300_000, 10) == [585, 1171, 2343, 4687, 9375, 18750, 37500, 75000, 150000, 300000]
+    assert stack_sizes(300_000, 10) == [585, 1171, 2343, 4687, 9375, 18750, 37500, 75000, 150000,
+                                        300000]
     assert stack_sizes(8, 3) == [2, 4, 8]
     assert stack_sizes(8, 3, count=5) == [2, 4, 5]
     assert stack_sizes(3, 3) == [0, 1, 3]
@@ -89,13 +90,16 @@ def test_fewer_than_n_stays_nested():
 def test_random_against_naive_and_nesting():
     rng = np.random.default_rng(3)
     w, h, m = 9, 7, 700
-    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m), np.arange(m) * 10)
+    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m),
+                     np.arange(m) * 10)
     for mode in ("sum", "latest"):
         for n, bins in ((512, 10), (600, 4), (1000, 3), (100, 1)):
             got = exp_stack(ev, w, h, n=n, bins=bins, mode=mode)
-            np.testing.assert_array_equal(got, _naive(ev, w, h, n, bins, mode), err_msg=f"{mode} n={n} B={bins}")
+            np.testing.assert_array_equal(got, _naive(ev, w, h, n, bins, mode),
+                                          err_msg=f"{mode} n={n} B={bins}")
     s = exp_stack(ev, w, h, n=512, bins=10)
-    # nesting: |channel c| counts are non-decreasing; total |sum| of the last channel == 512 events' net polarity
+    # nesting: |channel c| counts are non-decreasing; total
+    # |sum| of the last channel == 512 events' net polarity
     assert s[..., -1].sum() == (2.0 * ev["polarity"][-512:] - 1).sum()
     assert s[..., 0].sum() == (2.0 * ev["polarity"][-1:] - 1).sum()  # 512 // 2**9 == 1 event
 
@@ -131,7 +135,8 @@ def test_latest_per_pixel_and_scatter_add():
 
 def test_errors():
     ev = make_events([4], [0], [1], [0])
-    with pytest.raises(RepresentationError, match=r"event 0 at \(x=4, y=0\) is outside the 4x3 sensor"):
+    with pytest.raises(RepresentationError, match=r"event 0 at \(x=4, y=0\) is outside the 4x3 "
+                                                  r"sensor"):
         exp_stack(ev, 4, 3)
     with pytest.raises(RepresentationError, match="mode"):
         exp_stack(ev, 8, 3, mode="max")
@@ -152,13 +157,15 @@ def test_torch_variant_matches():
 
     rng = np.random.default_rng(5)
     w, h, m = 11, 6, 900
-    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m), np.arange(m))
+    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m),
+                     np.arange(m))
     for mode in ("sum", "latest"):
         ref = exp_stack(ev, w, h, n=640, bins=7, mode=mode)
         got = exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode)
         assert got.dtype == torch.float32 and tuple(got.shape) == (7, h, w)
         np.testing.assert_array_equal(got.numpy(), np.transpose(ref, (2, 0, 1)))
-        np.testing.assert_array_equal(exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode, layout="HWB").numpy(), ref)
+        np.testing.assert_array_equal(exp_stack_torch(ev, w, h, n=640, bins=7, mode=mode,
+                                                      layout="HWB").numpy(), ref)
     assert not exp_stack_torch(ev[:0], w, h, n=8, bins=3).any()
 
 
@@ -167,14 +174,16 @@ def test_exp_stacker_equals_exp_stack_over_sliding_windows():
 
     rng = np.random.default_rng(9)
     w, h, m = 13, 9, 3000
-    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m), np.arange(m))
+    ev = make_events(rng.integers(0, w, m), rng.integers(0, h, m), rng.integers(0, 2, m),
+                     np.arange(m))
     for mode in ("sum", "latest"):
         st = ExpStacker(w, h, n=512, bins=6, mode=mode)
         assert st.shape == (h, w, 6)
         for a in (0, 400, 450, 2000, 2990):  # overlapping, disjoint and short windows
             got = st(ev[a:a + 700])
             assert not got.flags.writeable
-            np.testing.assert_array_equal(got, exp_stack(ev[a:a + 700], w, h, n=512, bins=6, mode=mode))
+            np.testing.assert_array_equal(got,
+                                          exp_stack(ev[a:a + 700], w, h, n=512, bins=6, mode=mode))
         assert not st(ev[:0]).any()
     with pytest.raises(RepresentationError, match="outside"):
         st(make_events([w], [0], [1], [0]))

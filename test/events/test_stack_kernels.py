@@ -8,12 +8,14 @@ from teto_ros.events import stack_kernels
 from teto_ros.events.stack import ExpStacker, RepresentationError, exp_stack
 from teto_ros.events.types import make_events
 
-pytestmark = pytest.mark.skipif(stack_kernels.load() is None, reason=f"numba kernels unavailable: {stack_kernels.error()}")
+pytestmark = pytest.mark.skipif(stack_kernels.load() is None,
+                                reason=f"numba kernels unavailable: {stack_kernels.error()}")
 
 
 def _random_events(rng, count, w, h):
     t = np.sort(rng.integers(0, 10**9, count))
-    return make_events(rng.integers(0, w, count), rng.integers(0, h, count), rng.integers(0, 2, count), t)
+    return make_events(rng.integers(0, w, count), rng.integers(0, h, count),
+                       rng.integers(0, 2, count), t)
 
 
 def _numpy_stack(monkeypatch, *args, **kw):
@@ -25,7 +27,8 @@ def _numpy_stack(monkeypatch, *args, **kw):
 
 
 @pytest.mark.parametrize("mode", ["sum", "latest"])
-@pytest.mark.parametrize("count,n,bins", [(5000, 4096, 10), (1000, 4096, 10), (3000, 3000, 4), (0, 100, 3), (7, 64, 1)])
+@pytest.mark.parametrize("count,n,bins", [(5000, 4096, 10), (1000, 4096, 10), (3000, 3000, 4),
+                                          (0, 100, 3), (7, 64, 1)])
 def test_kernel_equals_numpy(monkeypatch, mode, count, n, bins):
     rng = np.random.default_rng(count + bins)
     w, h = 23, 17  # small sensor: many events per pixel, so sums and "latest" are exercised
@@ -54,7 +57,9 @@ def test_stacker_sliding_windows_clear_previous(monkeypatch, mode):
     st = ExpStacker(w, h, n=2048, bins=6, mode=mode)
     for lo in (0, 700, 5000, 19000, 19990):
         win = ev[lo:lo + 2048]
-        np.testing.assert_array_equal(st(win), _numpy_stack(monkeypatch, win, w, h, n=2048, bins=6, mode=mode))
+        np.testing.assert_array_equal(st(win),
+                                      _numpy_stack(monkeypatch, win, w, h, n=2048, bins=6,
+                                                   mode=mode))
 
 
 def test_out_of_bounds_named():

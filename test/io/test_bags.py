@@ -52,9 +52,12 @@ def _write_sample(path, storage="mcap", n=4):
         st = w.typestore
         for i in range(n):
             t = T0 + i * 1_000_000
-            w.write("/event_camera/events", t, msgs.event_packet(_payload(i), 640, 480, "evt3", seq=i, stamp_ns=t, frame_id="cam", store=st))
+            w.write("/event_camera/events", t,
+                    msgs.event_packet(_payload(i), 640, 480, "evt3", seq=i, stamp_ns=t,
+                                      frame_id="cam", store=st))
             if i % 2 == 0:
-                w.write("/camera/image", t + 500, msgs.image(_image(i), stamp_ns=t + 500, frame_id="cam", store=st))
+                w.write("/camera/image", t + 500,
+                        msgs.image(_image(i), stamp_ns=t + 500, frame_id="cam", store=st))
     return path
 
 
@@ -70,13 +73,16 @@ def test_typestore_names_and_registration():
     assert is_event_msgtype("prophesee_event_msgs/msg/EventArray")
     assert not is_event_msgtype(IMG)
     st = get_typestore()
-    for name in (EV, "event_array_msgs/msg/EventArray", "dvs_msgs/msg/Event", "dvs_msgs/msg/EventArray",
+    for name in (EV, "event_array_msgs/msg/EventArray", "dvs_msgs/msg/Event",
+                 "dvs_msgs/msg/EventArray",
                  "prophesee_event_msgs/msg/Event", "prophesee_event_msgs/msg/EventArray"):
         assert name in st.fielddefs, name
     # the type hash rosidl computes for the message package (ros2 bag checks it)
-    assert st.hash_rihs01(EV) == "RIHS01_d6fa176260b1f37e5a40845305315e150a0f18191241eb64f407442aa29844aa"
+    assert st.hash_rihs01(
+        EV) == "RIHS01_d6fa176260b1f37e5a40845305315e150a0f18191241eb64f407442aa29844aa"
     fields = [f[0] for f in st.fielddefs[EV][1]]
-    assert fields == ["header", "height", "width", "seq", "time_base", "encoding", "is_bigendian", "events"]
+    assert fields == ["header", "height", "width", "seq", "time_base", "encoding", "is_bigendian",
+                      "events"]
     # ROS 1 flavour: Header with seq, Event.ts is a time
     st1 = get_typestore(ros1=True)
     assert [f[0] for f in st1.fielddefs["std_msgs/msg/Header"][1]][0] == "seq"
@@ -126,7 +132,8 @@ def test_rosbag2_round_trip(tmp_path, storage):
                 assert m.events.dtype == np.uint8 and bytes(m.events) == _payload(i)
                 assert stamp_to_ns(m.header.stamp) == T0 + i * 1_000_000
                 assert m.header.frame_id == "cam"
-                assert np.frombuffer(m.events[: len(m.events) // 2 * 2], "<u2").size == len(m.events) // 2
+                assert np.frombuffer(m.events[: len(m.events) // 2 * 2],
+                                     "<u2").size == len(m.events) // 2
             imgs = [g[3] for g in got if g[0] == "/camera/image"]
             assert [img.encoding for img in imgs] == ["mono8", "mono8"]
             np.testing.assert_array_equal(image_to_array(imgs[1]), _image(2))
@@ -137,7 +144,8 @@ def test_rosbag2_round_trip(tmp_path, storage):
             assert [s[2] for s in sel] == [T0 + 1_000_000, T0 + 2_000_000, T0 + 2_000_500]
             # raw bytes deserialise to the same message
             topic, msgtype, t, raw = next(r.raw_messages("/event_camera/events"))
-            assert isinstance(raw, (bytes, memoryview)) and bytes(r.deserialize(raw, msgtype).events) == _payload(0)
+            assert (isinstance(raw, (bytes, memoryview))
+                    and bytes(r.deserialize(raw, msgtype).events) == _payload(0))
 
 
 def test_written_mcap_metadata_is_what_rosbag2_expects(tmp_path):
@@ -156,7 +164,8 @@ def test_written_mcap_metadata_is_what_rosbag2_expects(tmp_path):
     qos = ev["topic_metadata"]["offered_qos_profiles"]
     assert isinstance(qos, str)  # v8: a YAML string with integer enums
     (q,) = yaml.safe_load(qos)
-    assert (q["history"], q["depth"], q["reliability"], q["durability"], q["liveliness"]) == (1, 1000, 2, 2, 1)
+    assert (q["history"], q["depth"], q["reliability"], q["durability"],
+            q["liveliness"]) == (1, 1000, 2, 2, 1)
     with open(bag / "b_0.mcap", "rb") as fh:
         reader = make_reader(fh)
         assert reader.get_header().profile == "ros2"
@@ -166,7 +175,8 @@ def test_written_mcap_metadata_is_what_rosbag2_expects(tmp_path):
         assert s.encoding == "ros2msg"
         text = s.data.decode()
         assert text.startswith("std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\n")
-        assert "uint8[] events" in text and "MSG: std_msgs/Header" in text and "MSG: builtin_interfaces/Time" in text
+        assert ("uint8[] events" in text and "MSG: std_msgs/Header" in text
+                and "MSG: builtin_interfaces/Time" in text)
         chans = {c.topic: c for c in summary.channels.values()}
         assert chans["/event_camera/events"].message_encoding == "cdr"
         (cq,) = yaml.safe_load(chans["/event_camera/events"].metadata["offered_qos_profiles"])
@@ -194,8 +204,10 @@ def test_ros1_round_trip(tmp_path):
         w.add_topic("/events", EV)
         w.add_topic("/dvs/events", "dvs_msgs/EventArray")  # ROS 1 spelling accepted
         w.add_topic("/image", IMG)
-        w.write("/events", T0, msgs.event_packet(_payload(2), 346, 260, "evt3", seq=7, stamp_ns=T0, store=st))
-        w.write("/dvs/events", T0 + 5, msgs.legacy_event_array(ev, 346, 260, stamp_ns=T0 + 5, store=st))
+        w.write("/events", T0, msgs.event_packet(_payload(2), 346, 260, "evt3", seq=7,
+                                                 stamp_ns=T0, store=st))
+        w.write("/dvs/events", T0 + 5, msgs.legacy_event_array(
+            ev, 346, 260, stamp_ns=T0 + 5, store=st))
         w.write("/image", T0 + 9, msgs.image(_image(1), stamp_ns=T0 + 9, store=st))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r1.bag"]
     with open_bag(path) as r:
@@ -219,7 +231,8 @@ def test_ros1_round_trip(tmp_path):
         assert bytes(r.typestore.ros1_to_cdr(native["/events"], EV)) == cdr["/events"][1]
     pk = ros2.deserialize_cdr(cdr["/events"][1], EV)
     assert pk.seq == 7 and bytes(pk.events) == _payload(2) and stamp_to_ns(pk.header.stamp) == T0
-    np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(ros2.deserialize_cdr(cdr["/dvs/events"][1], cdr["/dvs/events"][0])), ev)
+    np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(
+        ros2.deserialize_cdr(cdr["/dvs/events"][1], cdr["/dvs/events"][0])), ev)
     # CDR bytes (e.g. from an rclpy raw subscription) written into a ROS 1 bag
     with BagWriter(tmp_path / "from_cdr.bag", storage="rosbag1") as w:
         w.add_topic("/events", EV)
@@ -233,7 +246,9 @@ def test_legacy_event_array_in_mcap(tmp_path):
     ev = make_events([0, 639], [0, 479], [0, 1], [5, T0])
     with BagWriter(tmp_path / "b") as w:
         w.add_topic("/p", "prophesee_event_msgs/msg/EventArray")
-        w.write("/p", 1, msgs.legacy_event_array(ev, 640, 480, msgtype="prophesee_event_msgs/msg/EventArray", store=w.typestore))
+        w.write("/p", 1, msgs.legacy_event_array(ev, 640, 480,
+                                                 msgtype="prophesee_event_msgs/msg/EventArray",
+                                                 store=w.typestore))
     with open_bag(tmp_path / "b") as r:
         (_, _, _, m), = list(r.messages())
     np.testing.assert_array_equal(msgs.legacy_event_array_to_numpy(m), ev)
@@ -309,7 +324,8 @@ def _write_idl_mcap(path):
         data = bytes(store.serialize_cdr(m, "teto_test_msgs/msg/Sample"))
         w.add_message(cid, log_time=100 + i, data=data, publish_time=100 + i)
         pk = msgs.event_packet(_payload(i), 64, 48, "evt3", seq=i, store=store)
-        w.add_message(cid2, log_time=100 + i, data=bytes(store.serialize_cdr(pk, EV)), publish_time=100 + i)
+        w.add_message(cid2, log_time=100 + i, data=bytes(store.serialize_cdr(pk, EV)),
+                      publish_time=100 + i)
     w.finish()
     path.write_bytes(bio.getvalue())
     return path
@@ -320,8 +336,10 @@ def test_mcap_with_ros2idl_schema(tmp_path):
     with open_bag(path) as r:
         assert {t.name: t.count for t in r.topics} == {"/sample": 3, "/event_camera/events": 3}
         got = list(r.messages(topics="/sample"))
-        assert [(m.count, m.value, m.label, m.blob.tolist(), m.where.x, m.header.stamp.nanosec) for *_x, m in got] == [
-            (0, 0.0, "s0", [], 0.0, 100), (1, 0.5, "s1", [0], 1.0, 101), (2, 1.0, "s2", [0, 1], 2.0, 102)]
+        assert [(m.count, m.value, m.label, m.blob.tolist(), m.where.x, m.header.stamp.nanosec)
+                for *_x, m in got] == [
+            (0, 0.0, "s0", [], 0.0, 100), (1, 0.5, "s1", [0], 1.0, 101),
+            (2, 1.0, "s2", [0, 1], 2.0, 102)]
         evs = [m for *_x, m in r.messages(topics=["/event_camera/events"])]
         assert [bytes(m.events) for m in evs] == [_payload(i) for i in range(3)]
 
@@ -334,7 +352,8 @@ def test_empty_storage_identifier_and_missing_metadata(tmp_path):
     meta_path.write_text(yaml.safe_dump(meta))
     with open_bag(bag) as r:
         assert r.storage == "mcap" and r.message_count == 6
-        assert [m.seq for t, _, _, m in r.messages() if t == "/event_camera/events"] == [0, 1, 2, 3]
+        assert [m.seq for t, _, _, m in r.messages()
+                if t == "/event_camera/events"] == [0, 1, 2, 3]
     with open_bag(meta_path) as r:  # metadata.yaml given instead of its directory
         assert r.path == bag and r.message_count == 6
     meta_path.unlink()  # no metadata.yaml at all: the storage file is found by suffix
@@ -420,7 +439,8 @@ def test_writer_argument_errors(tmp_path):
 
 def test_qos_profile_presets():
     q = qos_profile("sensor")
-    assert (q["reliability"], q["history"], q["depth"], q["durability"]) == ("best_effort", "keep_last", 1000, "volatile")
+    assert (q["reliability"], q["history"], q["depth"],
+            q["durability"]) == ("best_effort", "keep_last", 1000, "volatile")
     q = qos_profile({"reliability": "best_effort", "depth": 5})
     assert (q["reliability"], q["depth"], q["history"]) == ("best_effort", 5, "keep_last")
     with pytest.raises(BagWriteError):
@@ -503,7 +523,8 @@ def test_image_helpers_round_trip_and_step_padding():
         (np.linspace(-1, 1, 12, dtype=np.float32).reshape(2, 3, 2), "32FC2"),
     ):
         m = msgs.image(arr, stamp_ns=1_500_000_000)
-        assert m.encoding == enc and m.step == arr.shape[1] * arr.itemsize * (arr.shape[2] if arr.ndim == 3 else 1)
+        assert (m.encoding == enc and m.step == arr.shape[1] * arr.itemsize * (
+            arr.shape[2] if arr.ndim == 3 else 1))
         assert (m.header.stamp.sec, m.header.stamp.nanosec) == (1, 500_000_000)
         np.testing.assert_array_equal(image_to_array(m), arr)
     with pytest.raises(ValueError, match="channel"):
@@ -519,7 +540,8 @@ def test_pointcloud2_and_time_helpers():
     pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("id", "<u4")])
     pts["x"], pts["id"] = [1.5, -2, 3], [7, 8, 9]
     m = msgs.pointcloud2(pts, frame_id="map")
-    assert [(f.name, f.offset, f.datatype) for f in m.fields] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("id", 12, 6)]
+    assert [(f.name, f.offset, f.datatype) for f in m.fields] == [
+        ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("id", 12, 6)]
     assert (m.point_step, m.row_step, m.width, m.height) == (16, 48, 3, 1)
     back = cloud_to_records(m)
     np.testing.assert_array_equal(back["x"], pts["x"])
@@ -527,7 +549,8 @@ def test_pointcloud2_and_time_helpers():
     t = msgs.time_msg(-1)
     assert (t.sec, t.nanosec) == (-1, 999_999_999) and stamp_to_ns(t) == -1
     pk = msgs.event_packet(np.array([1, 2], dtype="<u2"), 10, 20, seq=3, time_base=9)
-    assert bytes(pk.events) == b"\x01\x00\x02\x00" and (pk.seq, pk.time_base, pk.is_bigendian) == (3, 9, False)
+    assert (bytes(pk.events) == b"\x01\x00\x02\x00"
+            and (pk.seq, pk.time_base, pk.is_bigendian) == (3, 9, False))
     with pytest.raises(ValueError, match="width"):
         msgs.event_packet(b"", -1, 2)
 
@@ -544,14 +567,16 @@ def test_zstd_mcap_round_trip(tmp_path):
         sizes[comp] = (path / f"{path.name}_0.mcap").stat().st_size
         with open_bag(path) as r:
             got = [m for *_x, m in r.messages()]
-        assert [m.seq for m in got] == list(range(5)) and all(bytes(m.events) == payload for m in got)
+        assert ([m.seq for m in got] == list(range(5))
+                and all(bytes(m.events) == payload for m in got))
     assert sizes["zstd"] < sizes[None] // 10
     with pytest.raises(BagWriteError, match="only supported"):
         BagWriter(tmp_path / "x", storage="sqlite3", compression="zstd")
 
 
 def test_mcap_without_summary_or_chunks(tmp_path):
-    """An interrupted recording (summary/footer missing, tail cut) and an unchunked MCAP read in order."""
+    """An interrupted recording (summary/footer missing, tail
+    cut) and an unchunked MCAP read in order."""
     from mcap.writer import Writer
 
     store = get_typestore()
@@ -566,7 +591,9 @@ def test_mcap_without_summary_or_chunks(tmp_path):
         cid = w.register_channel("/n", "cdr", sid)
         offsets = []
         for i in range(5):
-            w.add_message(cid, log_time=50 + i, data=bytes(store.serialize_cdr(cls(data=i), "std_msgs/msg/UInt32")), publish_time=0)
+            w.add_message(cid, log_time=50 + i,
+                          data=bytes(store.serialize_cdr(cls(data=i), "std_msgs/msg/UInt32")),
+                          publish_time=0)
             offsets.append(bio.tell())
         w.finish()
         return bio.getvalue(), offsets
@@ -590,13 +617,17 @@ def test_unknown_type_from_ament_index(tmp_path, monkeypatch):
     """On a ROS install the writer finds a custom type's .msg files (and the types they use)."""
     share = tmp_path / "prefix" / "share"
     (share / "my_msgs" / "msg").mkdir(parents=True)
-    (share / "my_msgs" / "msg" / "Track.msg").write_text("std_msgs/Header header\nmy_msgs/Point2[] points\nuint32 id\n")
+    (share / "my_msgs" / "msg" / "Track.msg").write_text("std_msgs/Header "
+                                                         "header\nmy_msgs/Point2[] points\nuint32 "
+                                                         "id\n")
     (share / "my_msgs" / "msg" / "Point2.msg").write_text("float32 x\nfloat32 y\n")
-    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "nowhere") + ":" + str(tmp_path / "prefix"))
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path / "nowhere") + ":"
+                       + str(tmp_path / "prefix"))
     with BagWriter(tmp_path / "b") as w:
         w.add_topic("/tracks", "my_msgs/msg/Track", qos="reliable")
         T, P = w.typestore.types["my_msgs/msg/Track"], w.typestore.types["my_msgs/msg/Point2"]
-        w.write("/tracks", 3, T(header=msgs.header(3, store=w.typestore), points=[P(x=1.5, y=-2.0)], id=9))
+        w.write("/tracks", 3, T(header=msgs.header(3, store=w.typestore),
+                                points=[P(x=1.5, y=-2.0)], id=9))
         with pytest.raises(BagWriteError, match="ament index"):
             w.add_topic("/x", "other_msgs/msg/Nothing")
     with open_bag(tmp_path / "b") as r:  # the definition travelled with the bag
@@ -623,7 +654,8 @@ def test_bytes_interoperate_with_rclpy(tmp_path):
     m.events = bytes(range(7))
     raw = serialize_message(m)
     st = get_typestore()
-    ours = msgs.event_packet(bytes(range(7)), 640, 480, "evt3", seq=3, time_base=11, stamp_ns=5_000_000_007, frame_id="cam", store=st)
+    ours = msgs.event_packet(bytes(range(7)), 640, 480, "evt3", seq=3, time_base=11,
+                             stamp_ns=5_000_000_007, frame_id="cam", store=st)
     ours_raw = bytes(st.serialize_cdr(ours, EV))
     # byte-identical except the alignment padding, which Fast CDR (rclpy) leaves uninitialised
     # and rosbags zeroes: CDR header 4 + stamp 8 + frame_id (4 + 4) + h, w 8 + seq, time_base 16
@@ -632,7 +664,8 @@ def test_bytes_interoperate_with_rclpy(tmp_path):
     padding = {54, 55}
     assert [i for i in range(len(raw)) if ours_raw[i] != raw[i] and i not in padding] == []
     assert ours_raw[54:56] == b"\0\0"
-    with BagWriter(tmp_path / "rec") as w:  # what the recorder node does with raw=True subscriptions
+    with BagWriter(tmp_path / "rec") as w:
+        # what the recorder node does with raw=True subscriptions
         w.add_topic("/e", EV)
         w.add_topic("/i", IMG, qos="reliable")
         w.write("/e", 1, raw)
@@ -640,9 +673,11 @@ def test_bytes_interoperate_with_rclpy(tmp_path):
     with open_bag(tmp_path / "rec") as r:
         got = {t: d for t, _mt, _tl, d in r.raw_messages()}
     back = deserialize_message(bytes(got["/e"]), EventPacket)
-    assert (back.seq, back.time_base, back.width, bytes(back.events)) == (3, 11, 640, bytes(range(7)))
+    assert (back.seq, back.time_base, back.width,
+            bytes(back.events)) == (3, 11, 640, bytes(range(7)))
     img = deserialize_message(bytes(got["/i"]), Image)
-    assert (img.encoding, img.width, img.height, bytes(img.data)) == ("mono8", 4, 3, _image(3).tobytes())
+    assert (img.encoding, img.width, img.height,
+            bytes(img.data)) == ("mono8", 4, 3, _image(3).tobytes())
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3", "rosbag1"])
@@ -654,7 +689,8 @@ def test_interleaved_streams_of_one_reader(tmp_path, storage):
         w.add_topic("/b", EV)
         for i in range(700):
             w.write("/a", 2 * i, msgs.event_packet(bytes(1024), 1, 1, seq=i, store=w.typestore))
-            w.write("/b", 2 * i + 1, msgs.event_packet(bytes(1024), 1, 1, seq=10_000 + i, store=w.typestore))
+            w.write("/b", 2 * i + 1, msgs.event_packet(bytes(1024), 1, 1, seq=10_000 + i,
+                                                       store=w.typestore))
     with open_bag(path) as r:
         pairs = list(zip(r.messages("/a"), r.messages("/b")))
     assert [(a[3].seq, b[3].seq) for a, b in pairs] == [(i, 10_000 + i) for i in range(700)]

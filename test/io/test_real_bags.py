@@ -22,7 +22,8 @@ EXPECTED = {
     },
     "test_data_libcaer_rollover": {
         "messages": 201, "encoding": "libcaer", "width": 640, "height": 480,
-        "sum_t_ns_mod_2_64": 15762826572202229126, "sum_x": 111651612, "sum_y": 82801007, "events_on": 181908,
+        "sum_t_ns_mod_2_64": 15762826572202229126, "sum_x": 111651612, "sum_y": 82801007,
+        "events_on": 181908,
     },
     "test_data_mono_cd": {
         "messages": 2, "encoding": "mono", "width": 640, "height": 480,
@@ -40,9 +41,12 @@ def _bag(name: str) -> Path:
 @pytest.mark.parametrize(
     "name, msgtype, count, start, duration, reliability",
     [
-        ("test_data_evt3_trigger", "event_camera_msgs/msg/EventPacket", 105, 1691878988653097653, 840424716, "reliable"),
-        ("test_data_libcaer_rollover", "event_camera_msgs/msg/EventPacket", 201, 1702309120772180428, 1990585667, "best_effort"),
-        ("test_data_mono_cd", "event_array_msgs/msg/EventArray", 2, 1639872000000000000, 50000, None),
+        ("test_data_evt3_trigger", "event_camera_msgs/msg/EventPacket", 105, 1691878988653097653,
+         840424716, "reliable"),
+        ("test_data_libcaer_rollover", "event_camera_msgs/msg/EventPacket", 201,
+         1702309120772180428, 1990585667, "best_effort"),
+        ("test_data_mono_cd", "event_array_msgs/msg/EventArray", 2, 1639872000000000000, 50000,
+         None),
     ],
 )  # fmt: skip
 def test_real_bag_reading(name, msgtype, count, start, duration, reliability):
@@ -65,7 +69,9 @@ def test_real_bag_reading(name, msgtype, count, start, duration, reliability):
             assert topic == "/event_camera/events" and mt == msgtype
             assert last is None or t_log >= last
             last = t_log
-            assert m.encoding == enc and (m.width, m.height) == (EXPECTED[name]["width"], EXPECTED[name]["height"])
+            assert (m.encoding == enc and (m.width,
+                                           m.height) == (EXPECTED[name]["width"],
+                                                         EXPECTED[name]["height"]))
             assert m.events.dtype.name == "uint8" and m.events.size > 0
             n += 1
         assert n == count and last == start + duration

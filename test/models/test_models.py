@@ -41,7 +41,8 @@ def test_concentration_shape_and_param_count():
     # hand count: 7 blocks of 3 conv3x3 (no bias) + BN, final 1x1 conv 16 -> 3
     def block(ci, co):
         return 9 * ci * co + 2 * 9 * co * co + 6 * co
-    expect = block(10, 16) + block(16, 32) + block(32, 64) + block(64, 128) + block(192, 64) + block(96, 32) + block(48, 16) + 16 * 3 + 3
+    expect = (block(10, 16) + block(16, 32) + block(32, 64) + block(64, 128) + block(192, 64)
+              + block(96, 32) + block(48, 16) + 16 * 3 + 3)
     assert expect == 733_971
     assert nparams(net) == expect == concentration_param_count()
     assert 0.5e6 < nparams(net) < 0.8e6  # "about 0.6 M" in the paper
@@ -57,7 +58,8 @@ def test_concentration_kaiming_init():
     w = net.down3[0].weight  # (128, 64, 3, 3): fan_in 576
     gain = math.sqrt(2.0 / (1 + 0.1**2))
     assert float(w.detach().std()) == pytest.approx(gain / math.sqrt(64 * 9), rel=0.05)
-    assert float(net.inc[1].weight.detach().min()) == 1.0 and float(net.inc[1].bias.detach().abs().max()) == 0.0
+    assert (float(net.inc[1].weight.detach().min()) == 1.0
+            and float(net.inc[1].bias.detach().abs().max()) == 0.0)
 
 
 def test_concentration_rejects_bad_input():
@@ -117,7 +119,8 @@ def test_alltracker_key_layout_and_counts():
     assert len(sd) == 236
     assert not any(k.startswith("update_block.refine.6") for k in sd)
     assert "cnn.features.6.0.weight" not in sd  # no 4th ConvNeXt stage
-    # hand count of the encoder: ConvNeXt block(d) = dw7x7 (49d+d) + LN 2d + MLP (8d^2+5d) + scale d
+    # hand count of the encoder: ConvNeXt block(d) =
+    # dw7x7 (49d+d) + LN 2d + MLP (8d^2+5d) + scale d
     block = lambda d: 8 * d * d + 58 * d  # noqa: E731
     stem = 3 * 96 * 16 + 96 + 2 * 96
     down1 = 2 * 96 + 96 * 192 * 4 + 192
@@ -131,7 +134,8 @@ def test_alltracker_key_layout_and_counts():
 def test_time_embedding_known_values():
     e = sincos_time_embedding(128, 16)
     assert e.shape == (1, 16, 128)
-    assert torch.allclose(e[0, 0, :64], torch.zeros(64)) and torch.allclose(e[0, 0, 64:], torch.ones(64))
+    assert (torch.allclose(e[0, 0, :64], torch.zeros(64))
+            and torch.allclose(e[0, 0, 64:], torch.ones(64)))
     assert float(e[0, 3, 0]) == pytest.approx(math.sin(3.0), abs=1e-6)
     assert float(e[0, 3, 64 + 1]) == pytest.approx(math.cos(3.0 * 10000 ** (-1 / 64)), abs=1e-6)
 
@@ -160,7 +164,8 @@ def test_upsample_constant_flow():
     up = AllTracker.upsample_data(flow, mask)
     assert up.shape == (1, 2, 32, 48)
     # interior pixels: a convex combination of equal neighbours, times 8
-    assert torch.allclose(up[:, :, 8:-8, 8:-8], torch.full_like(up[:, :, 8:-8, 8:-8], 12.0), atol=1e-5)
+    assert torch.allclose(up[:, :, 8:-8, 8:-8], torch.full_like(up[:, :, 8:-8, 8:-8], 12.0),
+                          atol=1e-5)
 
 
 def test_padder_round_trip():
@@ -214,7 +219,8 @@ def test_teto_forward_and_every_parameter_gets_gradient():
     assert fl.shape == (1, 4, 2, H, W) and vc.shape == (1, 4, 2, H, W)
     loss = sum(p.abs().mean() for fp, vp in preds for p in fp + vp)
     loss.backward()
-    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    missing = [n for n, p in model.named_parameters() if p.grad is None
+               or not torch.isfinite(p.grad).all()]
     assert not missing, missing
     zero = [n for n, p in model.named_parameters() if float(p.grad.abs().max()) == 0.0]
     assert not zero, zero
@@ -295,7 +301,8 @@ def test_teto_checkpoint_refusals(tmp_path, teto_small):
     with pytest.raises(CheckpointError, match="tracker.dot_conv.weight"):
         load_teto_checkpoint(tmp_path / "shape.pt")
     # a missing key
-    miss = dict(raw, model={k: v for k, v in raw["model"].items() if k != "tracker.flow_head.2.bias"})
+    miss = dict(raw, model={k: v for k, v in raw["model"].items()
+                            if k != "tracker.flow_head.2.bias"})
     torch.save(miss, tmp_path / "miss.pt")
     with pytest.raises(CheckpointError, match="missing keys: tracker.flow_head.2.bias"):
         load_teto_checkpoint(tmp_path / "miss.pt")
@@ -330,7 +337,8 @@ def test_official_layout_strict_load(tmp_path):
     for k, v in src.state_dict().items():
         assert torch.equal(v, dst.state_dict()[k])
     m2 = load_alltracker_checkpoint(path)
-    assert torch.equal(m2.dot_conv.weight, src.dot_conv.weight) and m2.time_emb.device.type == "cpu"
+    assert (torch.equal(m2.dot_conv.weight, src.dot_conv.weight)
+            and m2.time_emb.device.type == "cpu")
     assert all(p.device.type == "cpu" for p in m2.parameters())
     # a DataParallel-style prefix is accepted
     torch.save({"model": {"module." + k: v for k, v in raw["model"].items()}}, tmp_path / "dp.pth")

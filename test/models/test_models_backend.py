@@ -69,7 +69,8 @@ def test_outputs_flow_and_tracks(ckpt):
 
 
 def test_reanchor_moves_reference(ckpt):
-    est = get_backend("teto", checkpoint=str(ckpt), device="cpu", reanchor_every=2, max_queries=0, **NO_DEGRADE)
+    est = get_backend("teto", checkpoint=str(ckpt), device="cpu", reanchor_every=2, max_queries=0,
+                      **NO_DEGRADE)
     est.reset(W, H)
     s = stacks(3, seed=1)
     outs = [est.step(x, 1000 + k * 10_000_000) for k, x in enumerate(s)]
@@ -80,7 +81,8 @@ def test_reanchor_moves_reference(ckpt):
 
 def test_cpu_degradation(ckpt, caplog):
     with caplog.at_level(logging.WARNING, logger="teto_ros.motion.teto"):
-        est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=24, cpu_max_rate_hz=5.0,
+        est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=24,
+                          cpu_max_rate_hz=5.0,
                           adaptive_rate=False, max_queries=0)
         est.reset(W, H)
     assert (est.proc_w, est.proc_h) == (24, 16)
@@ -96,7 +98,8 @@ def test_cpu_degradation(ckpt, caplog):
 
 
 def test_adaptive_rate_skips_while_model_is_slower(ckpt):
-    est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=0, cpu_max_rate_hz=0, max_queries=0)
+    est = get_backend("teto", checkpoint=str(ckpt), device="cpu", cpu_max_side=0,
+                      cpu_max_rate_hz=0, max_queries=0)
     assert est.adaptive_rate  # default on a CPU
     est.reset(W, H)
     s = stacks(3, seed=3)

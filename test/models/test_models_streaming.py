@@ -8,7 +8,8 @@ import torch
 
 from teto_ros.models.alltracker import AllTracker
 from teto_ros.models.alltracker_blocks import Padder
-from teto_ros.models.inference import RGBFrontEnd, StreamingTracker, sample_maps, track_queries, visible_from_visconf
+from teto_ros.models.inference import (RGBFrontEnd, StreamingTracker, sample_maps, track_queries,
+                                       visible_from_visconf)
 from teto_ros.models.teto import TETO, TETOConfig
 
 torch.set_num_threads(2)

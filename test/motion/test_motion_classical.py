@@ -20,9 +20,11 @@ def _pattern(seed=0):
 
 def _stack_at(base, dx, dy, bins=10):
     m = np.float32([[1, 0, dx], [0, 1, dy]])
-    img = cv2.warpAffine(base, m, (base.shape[1], base.shape[0]), flags=cv2.INTER_LINEAR)[20 : 20 + H, 20 : 20 + W]
+    img = cv2.warpAffine(base, m, (base.shape[1], base.shape[0]),
+                         flags=cv2.INTER_LINEAR)[20 : 20 + H, 20 : 20 + W]
     # nested stacks: larger bins hold more events -> scale up
-    return np.stack([img * (2.0 ** (b - bins + 1)) for b in range(bins)], axis=2).astype(np.float32)
+    return np.stack([img * (2.0 ** (b - bins + 1)) for b in range(bins)],
+                    axis=2).astype(np.float32)
 
 
 def test_constant_translation_flow_tracks_and_reference():
@@ -39,7 +41,8 @@ def test_constant_translation_flow_tracks_and_reference():
     np.testing.assert_allclose(np.median(inner, axis=0), v, atol=0.25)
     # flow from the reference (first output) accumulates 3 steps
     assert o.t_ref_ns == 0
-    np.testing.assert_allclose(np.median(o.flow_ref[20:-20, 20:-20].reshape(-1, 2), axis=0), 3 * v, atol=0.5)
+    np.testing.assert_allclose(np.median(o.flow_ref[20:-20, 20:-20].reshape(-1, 2), axis=0),
+                               3 * v, atol=0.5)
     # the user query moved with the pattern and stays confident
     tr = o.tracks.select(user)
     np.testing.assert_allclose(tr.xy[0], [80 + 3 * v[0], 60 + 3 * v[1]], atol=0.6)
@@ -56,7 +59,8 @@ def test_downscaled_processing_upsamples_flow():
     est.step(_stack_at(base, 0, 0), 0)
     o = est.step(_stack_at(base, 4.0, 2.0), 33_000_000)
     assert o.flow.shape == (H, W, 2)
-    np.testing.assert_allclose(np.median(o.flow[20:-20, 20:-20].reshape(-1, 2), axis=0), [4.0, 2.0], atol=0.5)
+    np.testing.assert_allclose(np.median(o.flow[20:-20, 20:-20].reshape(-1, 2), axis=0),
+                               [4.0, 2.0], atol=0.5)
 
 
 def test_reference_moves_every_interval():
@@ -142,7 +146,8 @@ def test_planes_from_events_equal_the_stack_channels(mode):
 
     w, h = 96, 64
     ev = _stripe_events(w, h, 30_000)
-    for n, nb in ((20_000, 10), (20_000, 4), (50_000, 6)):  # 50 000 > count: channels clipped to the count
+    for n, nb in ((20_000, 10), (20_000, 4), (50_000, 6)):
+        # 50 000 > count: channels clipped to the count
         st = exp_stack(ev, w, h, n=n, bins=nb, mode=mode)
         for bins in ((-3, -2), (-1,), (0, 2, -1)):
             planes = stack_planes_from_events(ev, w, h, n, nb, mode, bins)
@@ -174,7 +179,8 @@ def test_events_only_step_equals_stack_step(size):
         oa = a.step(exp_stack(win, w, h, n=n, bins=nb), t, events=win)
         ob = b.step(None, t, events=win, stack_spec=(n, nb, "sum"))
         assert np.array_equal(oa.flow, ob.flow) and np.array_equal(oa.flow_ref, ob.flow_ref)
-        assert np.array_equal(oa.tracks.xy, ob.tracks.xy) and np.array_equal(oa.tracks.visible, ob.tracks.visible)
+        assert (np.array_equal(oa.tracks.xy, ob.tracks.xy)
+                and np.array_equal(oa.tracks.visible, ob.tracks.visible))
     with pytest.raises(MotionInputError, match="stack_spec"):
         b.step(None, t + 1, events=win)
 
@@ -189,7 +195,8 @@ def test_plane_maker_kernel_equals_numpy_planes(mode, monkeypatch):
     pm = PlaneMaker(w, h)
     if not pm.uses_kernel:
         pytest.skip("numba kernels unavailable")
-    for seed, (n, nb, bins) in enumerate(((20_000, 10, (-3, -2)), (20_000, 4, (-1,)), (50_000, 6, (0, 2, -1)),
+    for seed, (n, nb, bins) in enumerate(((20_000, 10, (-3, -2)), (20_000, 4, (-1,)),
+                                          (50_000, 6, (0, 2, -1)),
                                           (20_000, 10, (-3, -2)))):
         ev = _stripe_events(w, h, 30_000, seed=seed)
         want = stack_planes_from_events(ev, w, h, n, nb, mode, bins)
@@ -236,17 +243,21 @@ def test_plane_maker_image_equals_the_planes_path_bit_for_bit(mode):
     pm = PlaneMaker(w, h)
     if not pm.uses_kernel:
         pytest.skip("numba kernels unavailable")
-    for seed, (n, nb, bins, sigma) in enumerate(((20_000, 10, (-3,), 1.0), (20_000, 10, (-3, -2), 1.0),
-                                                 (50_000, 6, (0, 2, -1), 0.0), (20_000, 4, (-1,), 2.5))):
+    for seed, (n, nb, bins, sigma) in enumerate(
+            ((20_000, 10, (-3,), 1.0), (20_000, 10, (-3, -2), 1.0),
+                                                 (50_000, 6, (0, 2, -1), 0.0),
+             (20_000, 4, (-1,), 2.5))):
         ev = _stripe_events(w, h, 30_000, seed=seed)
-        want = _planes_to_image([p.copy() for p in pm.planes(ev, n, nb, mode, bins)], (w, h), sigma)
+        want = _planes_to_image([p.copy() for p in pm.planes(ev, n, nb, mode, bins)], (w, h),
+                                sigma)
         got = pm.image(ev, n, nb, mode, bins, (w, h), sigma)
         assert got.dtype == np.uint8 and got.shape == (h, w) and got.any()
         assert np.array_equal(got, want), (n, nb, bins, sigma)
         assert not pm._scratch.any()
     hot = np.zeros(40_000, EVENT_DTYPE)
     hot["x"], hot["y"], hot["polarity"], hot["t"] = 3, 5, 1, np.arange(40_000)
-    hot["x"][::7] = np.arange(hot["x"][::7].size) % w  # a few other pixels, so the scale is not the hot one's
+    # a few other pixels, so the scale is not the hot one's
+    hot["x"][::7] = np.arange(hot["x"][::7].size) % w
     want = _planes_to_image([p.copy() for p in pm.planes(hot, 40_000, 1, mode, (-1,))], None, 1.0)
     assert np.array_equal(pm.image(hot, 40_000, 1, mode, (-1,), None, 1.0), want)
     bad = _stripe_events(w, h, 1000)
@@ -256,7 +267,8 @@ def test_plane_maker_image_equals_the_planes_path_bit_for_bit(mode):
     assert not pm._scratch.any()  # left clean for the next call
     ev = _stripe_events(w, h, 30_000, seed=9)
     small = pm.image(ev, 20_000, 10, mode, (-3, -2), (48, 32), 1.0)
-    assert np.array_equal(small, _planes_to_image([p.copy() for p in pm.planes(ev, 20_000, 10, mode, (-3, -2))],
+    assert np.array_equal(small, _planes_to_image(
+        [p.copy() for p in pm.planes(ev, 20_000, 10, mode, (-3, -2))],
                                                   (48, 32), 1.0))
 
 

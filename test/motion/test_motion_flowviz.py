@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from teto_ros.motion.base import TrackSet
-from teto_ros.motion.flowviz import (FlowVizError, TrackHistory, _flow_to_rgb_numpy, _kernel, color_wheel, draw_tracks,
+from teto_ros.motion.flowviz import (FlowVizError, TrackHistory, _flow_to_rgb_numpy, _kernel,
+                                     color_wheel, draw_tracks,
                                      flow_to_rgb, track_colors)
 
 
@@ -54,15 +55,19 @@ def test_flow_to_rgb_kernel_equals_numpy_definition(max_mag):
     for flow in (f, f[::2, ::3]):  # contiguous and strided
         a, b = flow_to_rgb(flow, max_mag), _flow_to_rgb_numpy(flow, max_mag)
         d = np.abs(a.astype(int) - b.astype(int))
-        assert a.dtype == np.uint8 and a.shape == b.shape and d.max() <= 1 and (d > 0).mean() < 1e-3
+        assert (a.dtype == np.uint8 and a.shape == b.shape and d.max() <= 1
+                and (d > 0).mean() < 1e-3)
     assert flow_to_rgb(np.zeros((0, 4, 2), np.float32)).shape == (0, 4, 3)
-    np.testing.assert_array_equal(flow_to_rgb(np.zeros((2, 2, 2), np.float32)), np.full((2, 2, 3), 255, np.uint8))
+    np.testing.assert_array_equal(flow_to_rgb(np.zeros((2, 2, 2), np.float32)),
+                                  np.full((2, 2, 3), 255, np.uint8))
 
 
 def test_draw_tracks_dots_and_trails():
     img = np.zeros((20, 30, 3), np.uint8)
-    t0 = TrackSet(ids=[5, 6], xy=[[5, 5], [20, 10]], visible=[True, True], confidence=[1, 1], age=[0, 0])
-    t1 = TrackSet(ids=[5, 6], xy=[[15, 5], [22, 12]], visible=[True, False], confidence=[1, 0], age=[1, 1])
+    t0 = TrackSet(ids=[5, 6], xy=[[5, 5], [20, 10]], visible=[True, True], confidence=[1, 1],
+                  age=[0, 0])
+    t1 = TrackSet(ids=[5, 6], xy=[[15, 5], [22, 12]], visible=[True, False], confidence=[1, 0],
+                  age=[1, 1])
     hist = TrackHistory(maxlen=5)
     hist.push(t0)
     hist.push(t1)

@@ -95,7 +95,8 @@ def test_corner_seeding_finds_corners():
 
 
 def test_trackset_types_and_select():
-    t = TrackSet(ids=[3, 1, 2], xy=[[0, 0], [1, 1], [2, 2]], visible=[1, 0, 1], confidence=[1, 0.5, 0.2], age=[0, 1, 2])
+    t = TrackSet(ids=[3, 1, 2], xy=[[0, 0], [1, 1], [2, 2]], visible=[1, 0, 1],
+                 confidence=[1, 0.5, 0.2], age=[0, 1, 2])
     assert t.ids.dtype == np.uint32 and t.xy.dtype == np.float32 and t.visible.dtype == bool
     s = t.select([2, 3, 9])
     np.testing.assert_array_equal(s.ids, [2, 3])
@@ -137,7 +138,8 @@ def test_registry_lazy_and_errors():
 
         def step(self, stack, t_ns, events=None):
             self._require_reset()
-            return MotionOutput(t_ns, np.zeros((self.height, self.width, 2), np.float32), None, t_ns,
+            return MotionOutput(t_ns, np.zeros((self.height, self.width, 2), np.float32), None,
+                                t_ns,
                                 self.queries.trackset(), {"total": 0.0})
 
     e = get_backend("_test_const", seeding="none")

@@ -34,7 +34,8 @@ def test_same_outputs_as_in_process(remote):
 
     local = get_backend("classical", queries=QueryManager(**QCFG), **OPTS)
     assert remote.name == "classical" and remote.events_only
-    assert remote.events_needed(20_000, 10) == local.events_needed(20_000, 10) == 5_000  # N/4: bins (-3,)
+    # N/4: bins (-3,)
+    assert remote.events_needed(20_000, 10) == local.events_needed(20_000, 10) == 5_000
     for est in (remote, local):
         est.reset(W, H)
     wins = _windows(5)

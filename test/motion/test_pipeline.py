@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from teto_ros.events.types import EVENT_DTYPE
-from teto_ros.contract.params import PARAM_SPECS, PipelineConfig, PipelineConfigError, validate_value
+from teto_ros.contract.params import (PARAM_SPECS, PipelineConfig, PipelineConfigError,
+                                      validate_value)
 from teto_ros.motion.pipeline import TrackingPipeline
 
 
@@ -57,7 +58,8 @@ def events_between(t0_ns, t1_ns, n, seed=0, w=W, h=H):
 
 
 def small_config(**kw):
-    base = dict(n_events=2_000, bins=4, rate_hz=100.0, mask_n_wide=200, mask_n_narrow=20, render_events=500)
+    base = dict(n_events=2_000, bins=4, rate_hz=100.0, mask_n_wide=200, mask_n_narrow=20,
+                render_events=500)
     base.update(kw)
     return PipelineConfig.from_mapping(base)
 
@@ -79,8 +81,10 @@ def test_offline_clock_outputs_at_exact_ticks_and_known_flow():
         p.push_events(pk, W, H, stamp_ns=int(pk["t"][0]) + 7_000_000_000)
         outs += p.process_due(render=("mask", "event_frame", "flow_viz", "tracks_viz", "history"))
     first_t = int(packets(t0, t0 + MS)[0]["t"][0])
-    # 100 Hz over ~100 ms of events: ticks at first_t + 10 ms * k while an event at/after it has arrived
-    expect = [first_t + 10 * MS * k for k in range(1, 11) if first_t + 10 * MS * k <= p.buffer.t_last]
+    # 100 Hz over ~100 ms of events: ticks at first_t +
+    # 10 ms * k while an event at/after it has arrived
+    expect = [first_t + 10 * MS * k for k in range(1, 11) if first_t
+              + 10 * MS * k <= p.buffer.t_last]
     assert [o.t_sensor_ns for o in outs] == expect
     assert [o.index for o in outs] == list(range(len(expect)))
     assert p.dropped_outputs == 0
@@ -109,7 +113,8 @@ def test_lazy_rendering_skips_unrequested_images():
     p.push_events(events_between(0, 30 * MS, 3000), W, H)
     outs = p.process_due(render=())
     assert len(outs) >= 2
-    assert all(o.mask is None and o.event_frame is None and o.flow_viz is None and o.tracks_viz is None
+    assert all(o.mask is None and o.event_frame is None and o.flow_viz is None
+               and o.tracks_viz is None
                for o in outs)
     assert "render" not in outs[0].timing and "stack" in outs[0].timing
 
@@ -142,7 +147,8 @@ def test_geometry_change_and_time_reset_restart_the_stream():
     outs = p.process_due(render=())
     assert outs and outs[0].motion.flow.shape == (16, 32, 2)
     assert est.resets[-1] == (32, 16) and p.geometry_changes == 1
-    # sensor time jumps back by 100 ms (publisher restart / bag loop): confirmed by the next message
+    # sensor time jumps back by 100 ms (publisher
+    # restart / bag loop): confirmed by the next message
     n_before = p.outputs
     p.push_events(events_between(20 * MS, 35 * MS, 1500, w=32, h=16), 32, 16)
     assert p.time_resets == 0  # one message is not enough (could be garbage)
@@ -181,7 +187,8 @@ def test_single_wild_time_message_is_rejected_not_reset():
         p.push_events(events_between(t0, t0 + MS, 100, seed=k), W, H)
         outs += p.process_due(render=())
     assert p.time_resets == 0 and p.clock_resyncs == 0
-    assert p.pipeline_faults["time_jump_rejected"] == 2 and p.pipeline_faults["events_rejected"] == 200
+    assert (p.pipeline_faults["time_jump_rejected"] == 2
+            and p.pipeline_faults["events_rejected"] == 200)
     assert len(est.resets) == 1 and len(outs) == 3
     assert np.all(np.diff([o.t_sensor_ns for o in outs]) == 10 * MS)
 
@@ -209,13 +216,15 @@ def test_stats_and_faults_from_messages():
     payload = encode_evt3(ev)
     p.push_message(Packet(payload, 0, 50_000_000_000))
     p.push_message(Packet(b"\x01\x02\x03", 1, 50_010_000_000))  # odd byte count
-    p.push_message(Packet(payload[:100], 5, 50_020_000_000, encoding="nonsense"))  # seq gap + unknown encoding
+    # seq gap + unknown encoding
+    p.push_message(Packet(payload[:100], 5, 50_020_000_000, encoding="nonsense"))
     s = p.stats()
     assert s["messages"] == 3 and s["events_in"] == 4000
     assert s["faults_total"] >= 2 and s["lost_messages"] >= 3
     outs = p.process_due(render=())
     assert len(outs) >= 3
-    # ROS time of the output = stamp of the first message + (t - first sensor time); evt3 has us resolution
+    # ROS time of the output = stamp of the first message
+    # + (t - first sensor time); evt3 has us resolution
     o = outs[0]
     assert o.t_ros_ns == 50_000_000_000 + (o.t_sensor_ns - int(ev["t"][0]) // 1000 * 1000)
 
@@ -235,8 +244,10 @@ def test_config_validation_messages():
     with pytest.raises(PipelineConfigError, match="finite"):
         validate_value("rate_hz", float("nan"))
     assert validate_value("rate_hz", 30) == 30.0
-    assert {s.name for s in PARAM_SPECS} >= {"backend", "checkpoint", "n_events", "bins", "rate_hz", "max_tracks",
-                                             "grid_spacing", "reseed_every", "mask_n_wide", "mask_n_narrow"}
+    assert {s.name for s in PARAM_SPECS} >= {"backend", "checkpoint", "n_events", "bins",
+                                             "rate_hz", "max_tracks",
+                                             "grid_spacing", "reseed_every", "mask_n_wide",
+                                             "mask_n_narrow"}
 
 
 def test_reconfigure_restarts_with_new_rate():
@@ -256,7 +267,8 @@ def test_classical_backend_through_pipeline_on_simulated_translation():
     from teto_ros import sim
     scene = sim.make_scene("ego_only", width=160, height=120, seed=1, speed=3.0)
     res = sim.simulate(scene, 0.25)
-    p = TrackingPipeline(PipelineConfig.from_mapping(dict(n_events=30_000, rate_hz=20.0, max_tracks=32,
+    p = TrackingPipeline(PipelineConfig.from_mapping(
+        dict(n_events=30_000, rate_hz=20.0, max_tracks=32,
                                                           mask_n_wide=2_000, mask_n_narrow=200)))
     ev = res.events
     outs = []
@@ -283,13 +295,15 @@ def test_teto_backend_plugs_into_the_pipeline():
     with pytest.raises(BackendError, match="checkpoint"):  # the bundled weights turned off
         TrackingPipeline(PipelineConfig.from_mapping(dict(backend="teto"),
                                                      backend_options={"use_bundled": False}))
-    cfg = PipelineConfig.from_mapping(dict(backend="teto", n_events=5_000, rate_hz=30.0, mask_n_wide=500,
+    cfg = PipelineConfig.from_mapping(dict(backend="teto", n_events=5_000, rate_hz=30.0,
+                                           mask_n_wide=500,
                                            mask_n_narrow=50, render_events=500, max_tracks=8),
                                       backend_options={"allow_random_weights": True})
     p = TrackingPipeline(cfg)
     outs = []
     for k in range(8):
-        p.push_events(events_between(k * 5 * MS, (k + 1) * 5 * MS, 1000, seed=k, w=96, h=64), 96, 64)
+        p.push_events(events_between(k * 5 * MS, (k + 1) * 5 * MS, 1000, seed=k, w=96, h=64), 96,
+                      64)
         outs += p.process_due(render=("mask",))
     assert len(outs) == 1 and p.last_error is None
     assert outs[0].flow.shape == (64, 96, 2) and np.isfinite(outs[0].flow).all()
@@ -304,12 +318,14 @@ def test_overlay_uses_camera_frame_stamped_at_or_before_the_output():
     outs = p.process_due(render=("tracks_viz",))
     first = int(events_between(0, 25 * MS, 2000)["t"][0])
     assert [o.t_sensor_ns for o in outs] == [first + 10 * MS, first + 20 * MS]
-    # output at ~10 ms -> frame stamped 5 ms (value 10); at ~20 ms -> frame stamped 12 ms (value 20)
+    # output at ~10 ms -> frame stamped 5 ms (value
+    # 10); at ~20 ms -> frame stamped 12 ms (value 20)
     assert [int(np.median(o.tracks_viz)) for o in outs] == [10, 20]
     p.set_image(None)
     p.push_events(events_between(25 * MS, 35 * MS, 500, seed=2), W, H)
     out = p.process_due(render=("tracks_viz", "event_frame"))[0]
-    assert np.array_equal(np.median(out.tracks_viz), np.median(out.event_frame))  # falls back to events
+    # falls back to events
+    assert np.array_equal(np.median(out.tracks_viz), np.median(out.event_frame))
 
 
 def test_skip_due_when_nobody_listens_then_restart_estimator():
@@ -328,7 +344,8 @@ def test_classical_events_only_path_equals_the_stacked_path():
     """The pipeline skips the full stack for an events_only estimator: outputs are identical."""
     from teto_ros.sim.synthetic import SyntheticStream
 
-    cfg = dict(n_events=20_000, mask_n_wide=2_000, mask_n_narrow=200, render_events=2_000, max_tracks=16)
+    cfg = dict(n_events=20_000, mask_n_wide=2_000, mask_n_narrow=200, render_events=2_000,
+               max_tracks=16)
     pa, pb = TrackingPipeline(PipelineConfig(**cfg)), TrackingPipeline(PipelineConfig(**cfg))
     pb.estimator.events_only = False  # instance override: the ExpStacker path
     assert pa.estimator.events_only is True
@@ -369,7 +386,8 @@ def test_each_output_counts_latency_from_the_packet_that_completed_it():
     for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100)):
         p.push_events(pk, W, H, arrival=100.0 + k)
     out = p.process_latest(render=())
-    k_reach = next(k for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100)) if pk["t"][-1] >= out.t_sensor_ns)
+    k_reach = next(k for k, pk in enumerate(packets(60 * MS, 95 * MS, seed=100))
+                   if pk["t"][-1] >= out.t_sensor_ns)
     assert out.arrival == 100.0 + k_reach and p.dropped_outputs >= 2
     assert len(p.clock._arrivals) == 0  # nothing kept for ticks already taken
 
@@ -390,7 +408,8 @@ def test_a_slow_estimator_does_not_move_the_output_grid():
     p.push_events(events_between(t0 + 500 * MS, t0 + 501 * MS, 100), W, H)
     p.push_events(events_between(t0 + 501 * MS, t0 + 502 * MS, 100, seed=1), W, H)
     outs = p.process_due(render=())
-    assert p.clock_resyncs == 1 and len(outs) == 0 or all((o.t_sensor_ns - first) % (10 * MS) == 0 for o in outs)
+    assert (p.clock_resyncs == 1 and len(outs) == 0
+            or all((o.t_sensor_ns - first) % (10 * MS) == 0 for o in outs))
     p.push_events(events_between(t0 + 502 * MS, t0 + 530 * MS, 500, seed=2), W, H)
     outs += p.process_due(render=())
     assert outs and all((o.t_sensor_ns - first) % (10 * MS) == 0 for o in outs)
@@ -410,5 +429,6 @@ def test_backend_options_parameter_is_a_json_object_and_rebuilds_the_estimator()
     p = TrackingPipeline(PipelineConfig())
     est = p.estimator
     assert (est.bins, est.refine_iters) == ((-3,), 0)  # the classical defaults (docs/motion.md)
-    p.reconfigure(PipelineConfig.from_mapping({"backend_options": '{"refine_iters": 1, "bins": [-3, -2]}'}))
+    p.reconfigure(PipelineConfig.from_mapping(
+        {"backend_options": '{"refine_iters": 1, "bins": [-3, -2]}'}))
     assert p.estimator is not est and (p.estimator.bins, p.estimator.refine_iters) == ((-3, -2), 1)

@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.ros  # every test here runs the node over DDS
-pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
-pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
+pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source "
+                                    "install/teto_env.sh)")
+pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source "
+                                                    "install/teto_env.sh)")
 
 from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 
@@ -20,22 +22,26 @@ from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
 
 W, H = 240, 180
-SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200, render_events=5_000,
+SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200,
+             render_events=5_000,
              max_tracks=24)
-OFFSET_NS = 1_700_000_000_000_000_000  # ROS time = sensor time + OFFSET_NS for the synthetic driver
+# ROS time = sensor time + OFFSET_NS for the synthetic driver
+OFFSET_NS = 1_700_000_000_000_000_000
 
 
 def _publisher(h: Harness):
     from event_camera_msgs.msg import EventPacket
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                     reliability=ReliabilityPolicy.BEST_EFFORT,
                      durability=DurabilityPolicy.VOLATILE)  # what the drivers offer
     return h.node.create_publisher(EventPacket, "/event_camera/events", qos), EventPacket
 
 
 def _drive(h, pub, cls, stream, seconds, until=None, mutate=None):
-    """Publish 1 ms packets in real time (driver-like) for up to ``seconds`` or until ``until()``."""
+    """Publish 1 ms packets in real time (driver-like) for
+    up to ``seconds`` or until ``until()``."""
     t_end = time.monotonic() + seconds
     t0 = time.monotonic()
     k = 0
@@ -63,7 +69,8 @@ def _restart_driver(h, pub, stream, seconds, n_more):
     pub, cls = _publisher(h)
     assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
     n_flow = h.count("/tracker_node/flow")
-    _drive(h, pub, cls, stream, seconds, until=lambda: h.count("/tracker_node/flow") > n_flow + n_more)
+    _drive(h, pub, cls, stream, seconds, until=lambda: h.count("/tracker_node/flow") > n_flow
+           + n_more)
     return pub, cls, n_flow
 
 
@@ -73,12 +80,14 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
     try:
         topics = h.subscribe_outputs()
         pub, cls = _publisher(h)
-        assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S), "tracker never subscribed"
+        assert h.wait_for(lambda: pub.get_subscription_count() > 0,
+                          NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(W, H, rate_eps=400_000, seed=1)
         _drive(h, pub, cls, stream, 12.0,
                until=lambda: all(h.count(t) >= 3 for t in topics) and h.count("/diagnostics") >= 1)
         missing = [t for t in topics + ["/diagnostics"] if h.count(t) == 0]
-        assert not missing, f"no messages on {missing}; node output:\n{proc.stdout.read1() if proc.poll() else ''}"
+        assert not missing, (f"no messages on {missing}; node output:\n"
+                             f"{proc.stdout.read1() if proc.poll() else ''}")
         flow = h.msgs("/tracker_node/flow")[-1]
         assert (flow.encoding, flow.width, flow.height, flow.step) == ("32FC2", W, H, 8 * W)
         assert np.isfinite(image_to_array(flow)).all()
@@ -92,8 +101,8 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         rec = cloud_to_records(cloud)
         assert 0 < len(rec) <= 24 and (rec["x"] >= 0).all() and (rec["x"] < W).all()
         assert h.msgs("/tracker_node/tracks_markers")[-1].markers[0].action == 3
-        # stamps are ROS times of event times on the 30 Hz event clock (TimeSync offset ~ OFFSET_NS;
-        # it moves by microseconds when evt3 resynchronises after lost packets)
+        # stamps are ROS times of event times on the 30 Hz event clock (TimeSync offset ~
+        # OFFSET_NS; it moves by microseconds when evt3 resynchronises after lost packets)
         st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(abs(s - OFFSET_NS - 1e9) < 100e9 for s in st)
         # the causal mask describes an earlier time than its output and is stamped with it
@@ -104,7 +113,8 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         period = round(1e9 / 30.0)
         assert (d > 0).all() and np.all(np.abs(d - np.round(d / period) * period) < 0.5e6), d
         assert cloud.header.frame_id == "event_camera"
-        # (a /diagnostics message from before the first output may be the newest one: wait for one after)
+        # (a /diagnostics message from before the first
+        # output may be the newest one: wait for one after)
         assert h.wait_for(lambda: int(h.diag_values().get("outputs", 0)) > 0, 3.0)
         dv = h.diag_values()
         assert int(dv["events_in"]) > 0 and int(dv["outputs"]) > 0 and dv["backend"] == "classical"
@@ -117,7 +127,8 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         assert len(est_kids) == 1, kids
         # keep_freed_memory (default true) reaches the estimator process through its environment
         env = open(f"/proc/{est_kids[0]}/environ", "rb").read().split(b"\0")
-        assert b"MALLOC_TRIM_THRESHOLD_=%d" % (512 << 20) in env and b"MALLOC_MMAP_THRESHOLD_=%d" % (32 << 20) in env
+        assert (b"MALLOC_TRIM_THRESHOLD_=%d" % (512 << 20) in env
+                and b"MALLOC_MMAP_THRESHOLD_=%d" % (32 << 20) in env)
     finally:
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()
@@ -153,7 +164,8 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
 
         _drive(h, pub, cls, stream, 4.0, mutate=mutate)
         # the driver restarts: a new publisher, seq from 0, sensor time 0.5 s earlier
-        restart = SyntheticStream(W, H, rate_eps=300_000, seed=3, t0_sensor_ns=stream.t - 500_000_000)
+        restart = SyntheticStream(W, H, rate_eps=300_000, seed=3,
+                                  t0_sensor_ns=stream.t - 500_000_000)
         pub, cls, n_flow = _restart_driver(h, pub, restart, 3.0, 5)
         assert proc.poll() is None, "node died on bad input"
         assert h.count("/tracker_node/flow") > n_flow, "no outputs after the restart"
@@ -180,7 +192,8 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         assert not r.successful and "mask_n_narrow" in r.reason
         r = set_param("backend_options", ParameterType.PARAMETER_STRING, string_value="{not json")
         assert not r.successful and "backend_options" in r.reason and "JSON" in r.reason
-        r = set_param("backend_options", ParameterType.PARAMETER_STRING, string_value='{"warp_speed": 9}')
+        r = set_param("backend_options", ParameterType.PARAMETER_STRING,
+                      string_value='{"warp_speed": 9}')
         assert not r.successful and "warp_speed" in r.reason  # the backend refuses unknown options
         # a valid change rebuilds the estimator (a new estimator process) while the node runs on
         r = set_param("backend_options", ParameterType.PARAMETER_STRING,
@@ -188,25 +201,28 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
         assert r.successful, r.reason
         r = set_param("rate_hz", ParameterType.PARAMETER_DOUBLE, double_value=15.0)
         assert r.successful, r.reason
-        # a clean restart of the driver (garbage evt3 words above may have decoded to wild times that
-        # the TimeSync EMA is still averaging out; a restart resets it): check the new rate
-        clean = SyntheticStream(W, H, rate_eps=300_000, seed=4, t0_sensor_ns=restart.t - 500_000_000)
+        # a clean restart of the driver (garbage evt3 words above may have decoded to wild times
+        # that the TimeSync EMA is still averaging out; a restart resets it): check the new rate
+        clean = SyntheticStream(W, H, rate_eps=300_000, seed=4,
+                                t0_sensor_ns=restart.t - 500_000_000)
         pub, cls, n_flow = _restart_driver(h, pub, clean, 8.0, 9)
-        # the newest outputs come from the clean stream (older ones of the previous stream may still
-        # have been in flight when it started)
+        # the newest outputs come from the clean stream (older ones of the previous stream may
+        # still have been in flight when it started)
         st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")[-5:]]
         d = np.diff(st)[1:]
         p15 = round(1e9 / 15.0)
-        allst = [(stamp_to_ns(m.header.stamp) - OFFSET_NS) / 1e9 for m in h.msgs("/tracker_node/flow")]
-        assert len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6) and d.min() > 0.5 * p15, (
-            d, n_flow, allst, h.diag_values())
+        allst = [(stamp_to_ns(m.header.stamp) - OFFSET_NS) / 1e9
+                 for m in h.msgs("/tracker_node/flow")]
+        assert (len(st) >= 3 and np.all(np.abs(d - np.round(d / p15) * p15) < 0.5e6)
+                and d.min() > 0.5 * p15), (d, n_flow, allst, h.diag_values())
     finally:
         rc, out = stop_node(proc, signal.SIGTERM)
         h.close()
     assert rc == 0, out
 
 
-@pytest.mark.parametrize("params, needle", [({"bins": 0}, "bins"), ({"backend": "magic"}, "backend"),
+@pytest.mark.parametrize("params, needle", [({"bins": 0}, "bins"),
+                                            ({"backend": "magic"}, "backend"),
                                             ({"mask_n_narrow": 50_000}, "mask_n_narrow")])
 def test_invalid_startup_parameters_refused(params, needle):
     proc = start_node("tracker_node", 73, params)
@@ -220,18 +236,22 @@ def test_invalid_startup_parameters_refused(params, needle):
 
 
 def test_legacy_dvs_event_arrays_by_parameter():
-    """event_type:=dvs_msgs/msg/EventArray: per-event legacy arrays (times are ROS times already)."""
+    """event_type:=dvs_msgs/msg/EventArray: per-event legacy
+    arrays (times are ROS times already)."""
     dvs = pytest.importorskip("dvs_msgs.msg", reason="dvs_msgs is not importable")
     from builtin_interfaces.msg import Time
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     h = Harness(domain=76)
-    proc = start_node("tracker_node", 76, dict(SMALL, event_type="dvs_msgs/msg/EventArray", n_events=5_000,
-                                               mask_n_wide=500, mask_n_narrow=50, event_topic="/dvs/events"))
+    proc = start_node("tracker_node", 76, dict(SMALL, event_type="dvs_msgs/msg/EventArray",
+                                               n_events=5_000,
+                                               mask_n_wide=500, mask_n_narrow=50,
+                                               event_topic="/dvs/events"))
     try:
         h.subscribe("/tracker_node/flow", __import__("sensor_msgs.msg", fromlist=["Image"]).Image)
         pub = h.node.create_publisher(dvs.EventArray, "/dvs/events",
-                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+                                      QoSProfile(depth=100,
+                                                 reliability=ReliabilityPolicy.BEST_EFFORT))
         assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=40_000, packet_ms=5.0, seed=4)
         t0 = time.monotonic()
@@ -243,7 +263,8 @@ def test_legacy_dvs_event_arrays_by_parameter():
             msg.header.stamp = Time(sec=int(ev["t"][0] // 10**9), nanosec=int(ev["t"][0] % 10**9))
             msg.events = [dvs.Event(x=int(x), y=int(y), polarity=bool(p),
                                     ts=Time(sec=int(t // 10**9), nanosec=int(t % 10**9)))
-                          for x, y, p, t in zip(ev["x"].tolist(), ev["y"].tolist(), ev["polarity"].tolist(),
+                          for x, y, p, t in zip(ev["x"].tolist(), ev["y"].tolist(),
+                                                ev["polarity"].tolist(),
                                                 ev["t"].tolist())]
             pub.publish(msg)
             k += 1
@@ -261,15 +282,18 @@ def test_legacy_dvs_event_arrays_by_parameter():
 
 
 def test_live_bench_runs_and_reports_json():
-    """The live benchmark end to end on a tiny load (numbers are not asserted, only their presence)."""
+    """The live benchmark end to end on a tiny load (numbers
+    are not asserted, only their presence)."""
     import json
     import subprocess
     import sys
 
     from support.ros import ROOT, domain_id, node_env
 
-    proc = subprocess.run([sys.executable, "-m", "teto_ros.bench.live", "--json", "--sizes", "160x120",
-                           "--duration", "1.5", "--rate", "200000", "--packet-ms", "2", "--domain", str(domain_id(78)),
+    proc = subprocess.run([sys.executable, "-m", "teto_ros.bench.live", "--json", "--sizes",
+                           "160x120",
+                           "--duration", "1.5", "--rate", "200000", "--packet-ms", "2",
+                           "--domain", str(domain_id(78)),
                            "--param", "n_events:=20000"],
                           cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=90)
     assert proc.returncode == 0, proc.stderr[-3000:]

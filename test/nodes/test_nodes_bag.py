@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.ros  # every test here runs the node over DDS
-pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source install/teto_env.sh)")
-pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source install/teto_env.sh)")
+pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source "
+                                    "install/teto_env.sh)")
+pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source "
+                                                    "install/teto_env.sh)")
 
 from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 
@@ -31,7 +33,8 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
     """A driver-like recording: evt3 EventPackets + rgb8 camera frames at 30 Hz."""
     from teto_ros.io.bags import BagWriter
 
-    stream = SyntheticStream(W, H, rate_eps=rate, packet_ms=packet_ms, seed=5, t0_sensor_ns=2_000_000_000)
+    stream = SyntheticStream(W, H, rate_eps=rate, packet_ms=packet_ms, seed=5,
+                             t0_sensor_ns=2_000_000_000)
     with BagWriter(path, storage=storage) as w:
         f = RosbagsFactory(w.typestore)
         w.add_topic("/event_camera/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
@@ -49,7 +52,8 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
             pk = stream.next_packet()
             t = EPOCH + pk.t_first_ns
             msg = f("event_camera_msgs/msg/EventPacket", header=make_header(f, t, "event_camera"),
-                    height=H, width=W, seq=pk.seq, time_base=0, encoding="evt3", is_bigendian=False,
+                    height=H, width=W, seq=pk.seq, time_base=0, encoding="evt3",
+                    is_bigendian=False,
                     events=np.frombuffer(pk.payload, np.uint8))
             w.write("/event_camera/events", t, msg)
             n_ev += 1
@@ -61,7 +65,8 @@ def test_bag_player_and_tracker_over_dds(tmp_path):
     make_bag(bag)
     h = Harness(domain=74)
     tracker = start_node("tracker_node", 74, dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000,
-                                                  mask_n_narrow=200, render_events=5_000, max_tracks=16,
+                                                  mask_n_narrow=200, render_events=5_000,
+                                                  max_tracks=16,
                                                   image_topic="/camera/image_raw"))
     player = None
     try:
@@ -72,7 +77,8 @@ def test_bag_player_and_tracker_over_dds(tmp_path):
         # wait until the tracker's publishers are up before starting the bag
         assert h.wait_for(lambda: h.node.count_publishers("/tracker_node/flow") > 0, NODE_START_S)
         time.sleep(0.5)
-        player = start_node("bag_player", 74, dict(bag=str(bag), rate=1.0, wait_for_subscribers_s=10.0))
+        player = start_node("bag_player", 74,
+                            dict(bag=str(bag), rate=1.0, wait_for_subscribers_s=10.0))
         player.communicate(timeout=30)
         assert player.returncode == 0
         assert h.wait_for(lambda: all(h.count(t) > 0 for t in topics), 5.0)
@@ -110,7 +116,8 @@ def test_bag_player_timing_rate_offset_and_driver_qos(tmp_path):
         from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
         infos = []
-        assert h.wait_for(lambda: bool(infos.extend(h.node.get_publishers_info_by_topic("/event_camera/events"))
+        assert h.wait_for(lambda: bool(infos.extend(
+            h.node.get_publishers_info_by_topic("/event_camera/events"))
                                        or infos), 15.0)
         assert infos[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
         assert infos[0].qos_profile.durability == DurabilityPolicy.VOLATILE
@@ -130,7 +137,8 @@ def test_bag_player_timing_rate_offset_and_driver_qos(tmp_path):
 
 
 def test_bag_player_refuses_bad_parameters(tmp_path):
-    for params, needle in (({"bag": str(tmp_path / "missing")}, "not found"), ({}, "'bag' is empty")):
+    for params, needle in (({"bag": str(tmp_path / "missing")}, "not found"),
+                           ({}, "'bag' is empty")):
         proc = start_node("bag_player", 77, params)
         out, _ = proc.communicate(timeout=20)
         assert proc.returncode == 2, out

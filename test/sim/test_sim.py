@@ -23,11 +23,13 @@ from teto_ros.sim import (
 )
 from teto_ros.sim.render import Renderer
 
-EXACT = dict(contrast_sigma=0.0, refractory_s=0.0, noise_rate_hz=0.0, frame_rate=0.0, sensor_t0_ns=0)
+EXACT = dict(contrast_sigma=0.0, refractory_s=0.0, noise_rate_hz=0.0, frame_rate=0.0,
+             sensor_t0_ns=0)
 
 
 def edge_scene(v: float, w: int = 64, h: int = 4, lo: float = 0.2, hi: float = 0.8) -> Scene:
-    """Grey vertical step edge (lo for x_ref <= 31, hi for x_ref >= 32 when w = 64), moving at v px/s."""
+    """Grey vertical step edge (lo for x_ref <= 31, hi for
+    x_ref >= 32 when w = 64), moving at v px/s."""
     bg = Layer(
         "background",
         "background",
@@ -49,13 +51,15 @@ def per_pixel(ev, w):
 def test_step_edge_moving_right_fires_predicted_off_events():
     v, c, eps = 100.0, 0.2, 1e-3
     lo, hi = 0.2, 0.8
-    res = simulate(edge_scene(v), 0.1, contrast_on=c, contrast_off=c, fixed_step_s=1e-4, time_quantum_ns=1, log_eps=eps, **EXACT)
+    res = simulate(edge_scene(v), 0.1, contrast_on=c, contrast_off=c, fixed_step_s=1e-4,
+                   time_quantum_ns=1, log_eps=eps, **EXACT)
     ev = res.events
     n_per = math.floor((math.log(hi + eps) - math.log(lo + eps)) / c)
     assert n_per == 6
     assert np.all(ev["polarity"] == 0)  # bright -> dark: OFF
     assert np.all(np.diff(ev["t"]) >= 0)
-    # the ramp (x_ref in [31, 32]) passes pixel x during tau in [(x-32)/v, (x-31)/v]: x = 32..41 fully
+    # the ramp (x_ref in [31, 32]) passes pixel x during
+    # tau in [(x-32)/v, (x-31)/v]: x = 32..41 fully
     assert set(np.unique(ev["x"]).tolist()) == set(range(32, 42))
     for x in range(32, 42):
         sel = ev[(ev["x"] == x) & (ev["y"] == 1)]
@@ -69,7 +73,8 @@ def test_step_edge_moving_right_fires_predicted_off_events():
 
 
 def test_step_edge_moving_left_fires_on_events():
-    res = simulate(edge_scene(-100.0), 0.1, contrast_on=0.2, contrast_off=0.2, fixed_step_s=2e-4, **EXACT)
+    res = simulate(edge_scene(-100.0), 0.1, contrast_on=0.2, contrast_off=0.2, fixed_step_s=2e-4,
+                   **EXACT)
     ev = res.events
     assert ev.size == 10 * 4 * 6
     assert np.all(ev["polarity"] == 1)
@@ -78,7 +83,8 @@ def test_step_edge_moving_left_fires_on_events():
 
 def test_contrast_on_off_differ():
     # ON threshold 0.1 -> floor(1.3826/0.1) = 13 per pixel
-    res = simulate(edge_scene(-100.0), 0.1, contrast_on=0.1, contrast_off=0.3, fixed_step_s=2e-4, **EXACT)
+    res = simulate(edge_scene(-100.0), 0.1, contrast_on=0.1, contrast_off=0.3, fixed_step_s=2e-4,
+                   **EXACT)
     assert res.events.size == 10 * 4 * 13
 
 
@@ -116,7 +122,8 @@ def test_noise_rate_on_static_scene():
     expected = 5.0 * 64 * 64 * 1.0
     assert abs(n - expected) < 5 * math.sqrt(expected)
     assert abs(res.events["polarity"].mean() - 0.5) < 0.03
-    counts = np.bincount(res.events["y"].astype(np.int64) * 64 + res.events["x"], minlength=64 * 64)
+    counts = np.bincount(res.events["y"].astype(np.int64) * 64 + res.events["x"],
+                         minlength=64 * 64)
     assert abs(counts.mean() - 5.0) < 0.25 and counts.var() < 2 * 5.0  # Poisson-like per pixel
     assert np.all(np.diff(res.events["t"]) >= 0)
 
@@ -127,7 +134,8 @@ def test_event_count_matches_log_change_on_textured_scene():
     sc = make_scene("ego_objects", 96, 72, seed=1, speed=4.0)
     res = simulate(sc, 0.15, contrast_on=c_on, contrast_off=c_off, log_eps=1e-3, **EXACT)
     ren = Renderer(sc)
-    dl = (np.log(ren.render_lum(0.15) + np.float32(1e-3)) - np.log(ren.render_lum(0.0) + np.float32(1e-3))).astype(np.float64)
+    dl = (np.log(ren.render_lum(0.15) + np.float32(1e-3))
+          - np.log(ren.render_lum(0.0) + np.float32(1e-3))).astype(np.float64)
     ev = res.events
     pix = ev["y"].astype(np.int64) * 96 + ev["x"]
     n_on = np.bincount(pix[ev["polarity"] == 1], minlength=96 * 72)
@@ -149,13 +157,15 @@ def test_determinism_by_seed():
     c = simulate(make_scene("ego_objects", 80, 60, seed=8), 0.05, frame_rate=40)
     assert c.events.size != a.events.size or not np.array_equal(c.events, a.events)
     assert a.frames.shape == (3, 60, 80, 3) and a.frames.dtype == np.uint8
-    np.testing.assert_array_equal(a.frame_times_ns, 100_000_000 + np.array([0, 25_000_000, 50_000_000]))
+    np.testing.assert_array_equal(a.frame_times_ns,
+                                  100_000_000 + np.array([0, 25_000_000, 50_000_000]))
     assert a.gt.t_start_ns == 100_000_000 and a.gt.t_end_ns == 150_000_000
     assert a.events["t"].min() >= a.gt.t_start_ns and a.events["t"].max() <= a.gt.t_end_ns
 
 
 def test_default_event_rate_is_realistic():
-    """At 320x240 the default ego_objects scene gives ~1/4 of the 640x480 rate (goal 1-5 M/s there)."""
+    """At 320x240 the default ego_objects scene gives ~1/4
+    of the 640x480 rate (goal 1-5 M/s there)."""
     res = simulate(make_scene("ego_objects", 320, 240, seed=0), 0.05, frame_rate=0)
     assert 0.25e6 < res.stats["event_rate_hz"] < 1.5e6
 
@@ -212,7 +222,8 @@ def _gt(scene, t_end_s=1.0, t0_ns=0):
 
 def test_flow_equals_known_translation_and_rotation():
     w, h = 40, 30
-    bg = Layer("background", "background", {"kind": "noise"}, AffineMotion(pivot=(19.5, 14.5), velocity=(30.0, -10.0)))
+    bg = Layer("background", "background", {"kind": "noise"},
+               AffineMotion(pivot=(19.5, 14.5), velocity=(30.0, -10.0)))
     gt = _gt(Scene(w, h, [bg]))
     f = gt.flow(200_000_000, 700_000_000)
     assert f.shape == (h, w, 2) and f.dtype == np.float32
@@ -220,7 +231,8 @@ def test_flow_equals_known_translation_and_rotation():
     np.testing.assert_allclose(f[..., 1], -5.0, atol=1e-4)
 
     om = 0.4
-    bg = Layer("background", "background", {"kind": "noise"}, AffineMotion(pivot=(10.0, 5.0), omega=om))
+    bg = Layer("background", "background", {"kind": "noise"},
+               AffineMotion(pivot=(10.0, 5.0), omega=om))
     gt = _gt(Scene(w, h, [bg]), t0_ns=1000)
     f = gt.flow(1000 + 100_000_000, 1000 + 600_000_000)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -232,7 +244,8 @@ def test_flow_equals_known_translation_and_rotation():
 
 
 def _two_layer_scene():
-    bg = Layer("background", "background", {"kind": "noise"}, AffineMotion(pivot=(49.5, 39.5), velocity=(-5.0, 0.0)))
+    bg = Layer("background", "background", {"kind": "noise"},
+               AffineMotion(pivot=(49.5, 39.5), velocity=(-5.0, 0.0)))
     obj = Layer(
         "box",
         "object",
@@ -289,7 +302,8 @@ def test_tracks_match_flow_and_compose():
     assert vis[:, 0].all()
     fl = gt.flow(t0, t1)
     np.testing.assert_allclose(xy[:, 1], xy0 + fl[yi, xi], atol=1e-3)
-    # composition: tracking the t1 positions (where visible) from t1 to t2 lands where t0 -> t2 does
+    # composition: tracking the t1 positions (where
+    # visible) from t1 to t2 lands where t0 -> t2 does
     ok = vis[:, 1]
     assert ok.sum() > 100
     xy12, _ = gt.tracks(xy[ok, 1].astype(np.float64), t1, [t2])
@@ -297,10 +311,13 @@ def test_tracks_match_flow_and_compose():
 
 
 def test_track_visibility_occlusion_and_frame_exit():
-    bg = Layer("background", "background", {"kind": "noise"}, AffineMotion(pivot=(49.5, 39.5), velocity=(-50.0, 0.0)))
-    lower = Layer("lower", "object", {"kind": "blobs"}, AffineMotion(pivot=(50.0, 40.0)), center=(50.0, 40.0), size=(6.0, 6.0), independent=True)
+    bg = Layer("background", "background", {"kind": "noise"},
+               AffineMotion(pivot=(49.5, 39.5), velocity=(-50.0, 0.0)))
+    lower = Layer("lower", "object", {"kind": "blobs"}, AffineMotion(pivot=(50.0, 40.0)),
+                  center=(50.0, 40.0), size=(6.0, 6.0), independent=True)
     upper = Layer(
-        "upper", "object", {"kind": "checker"}, AffineMotion(pivot=(20.0, 40.0), velocity=(60.0, 0.0)),
+        "upper", "object", {"kind": "checker"},
+        AffineMotion(pivot=(20.0, 40.0), velocity=(60.0, 0.0)),
         center=(20.0, 40.0), size=(5.0, 5.0), shape_n=8.0, independent=True,
     )  # fmt: skip
     gt = _gt(Scene(100, 80, [bg, lower, upper]), t_end_s=1.5)
@@ -324,7 +341,8 @@ def test_ground_truth_save_load(tmp_path):
     p = res.gt.save(tmp_path)
     assert p.name == "ground_truth.json"
     gt = load_ground_truth(tmp_path)
-    assert (gt.width, gt.height, gt.t_start_ns, gt.t_end_ns) == (64, 48, res.gt.t_start_ns, res.gt.t_end_ns)
+    assert (gt.width, gt.height, gt.t_start_ns,
+            gt.t_end_ns) == (64, 48, res.gt.t_start_ns, res.gt.t_end_ns)
     np.testing.assert_array_equal(gt.frame_times_ns, res.frame_times_ns)
     a, b = res.gt.t_start_ns, res.gt.t_end_ns
     np.testing.assert_array_equal(gt.flow(a, b), res.gt.flow(a, b))
@@ -343,7 +361,8 @@ def test_ground_truth_save_load(tmp_path):
 def _gen(h=1, w=1, **kw):
     from teto_ros.sim.esim import EventGenerator, SimConfig
 
-    cfg = SimConfig(**{**dict(contrast_sigma=0.0, refractory_s=0.0, noise_rate_hz=0.0), **kw}).validate()
+    cfg = SimConfig(**{**dict(contrast_sigma=0.0, refractory_s=0.0, noise_rate_hz=0.0),
+                       **kw}).validate()
     return EventGenerator(h, w, cfg, np.random.default_rng(0))
 
 
@@ -371,7 +390,8 @@ def test_generator_refractory_hand_computed():
     g.reset(np.zeros(1), 0.0)
     _, _, t = g.step(np.array([1.0]), 1e-3)
     np.testing.assert_allclose(t, [0.1e-3, 0.4e-3, 0.7e-3, 1.0e-3], atol=1e-9)
-    # the dead time carries over to the next step: next crossings 1.1, 1.2, ...; first allowed >= 1.25 ms
+    # the dead time carries over to the next step: next
+    # crossings 1.1, 1.2, ...; first allowed >= 1.25 ms
     _, _, t = g.step(np.array([2.0]), 2e-3)
     np.testing.assert_allclose(t, [1.3e-3, 1.6e-3, 1.9e-3], atol=1e-9)
 

@@ -1,4 +1,5 @@
-"""Simulated bags: written by the project's BagWriter, read back, decoded, and the bundled sample."""
+"""Simulated bags: written by the project's BagWriter,
+read back, decoded, and the bundled sample."""
 
 from __future__ import annotations
 
@@ -17,15 +18,16 @@ from teto_ros.sim.record import (
     write_sim_bag,
 )
 
-REPO = REPO_ROOT
-SAMPLE = REPO / "bags" / "sample"
-
 from teto_ros.io import bags
 from teto_ros.events import codecs
 
+REPO = REPO_ROOT
+SAMPLE = REPO / "bags" / "sample"
+
 
 def read_stream(path):
-    """All events (decoded in order with one StreamDecoder), packets' (seq, stamp, first t), images."""
+    """All events (decoded in order with one StreamDecoder),
+    packets' (seq, stamp, first t), images."""
     dec = codecs.StreamDecoder(strict=True)
     evs, meta, imgs = [], [], []
     from teto_ros.contract.messages import image_to_array
@@ -38,7 +40,9 @@ def read_stream(path):
                 d = dec.decode_message(msg)
                 evs.append(d.events)
                 st = stamp_to_ns(msg.header.stamp)
-                meta.append((int(msg.seq), st, t_log, int(d.events["t"][0]) if d.events.size else None, msg.encoding, int(msg.time_base)))
+                meta.append((int(msg.seq), st, t_log,
+                             int(d.events["t"][0]) if d.events.size else None, msg.encoding,
+                             int(msg.time_base)))
             elif topic == IMAGE_TOPIC:
                 imgs.append((stamp_to_ns(msg.header.stamp), image_to_array(msg), msg.encoding))
     return topics, np.concatenate(evs) if evs else None, meta, imgs, dec
@@ -52,7 +56,8 @@ def test_packet_bounds():
 
 @pytest.mark.parametrize("compress", [False, True])
 def test_simulated_bag_round_trip(tmp_path, compress):
-    res = simulate(make_scene("ego_objects", 96, 72, seed=2, speed=6.0), 0.03, frame_rate=100.0, contrast_on=0.1, contrast_off=0.1)
+    res = simulate(make_scene("ego_objects", 96, 72, seed=2, speed=6.0), 0.03, frame_rate=100.0,
+                   contrast_on=0.1, contrast_off=0.1)
     out = write_sim_bag(res, tmp_path / "b", compress=compress)
     if compress:
         from mcap.reader import make_reader
@@ -65,7 +70,8 @@ def test_simulated_bag_round_trip(tmp_path, compress):
     assert topics[EVENT_TOPIC].msgtype == "event_camera_msgs/msg/EventPacket"
     assert topics[IMAGE_TOPIC].msgtype == "sensor_msgs/msg/Image"
     q = topics[EVENT_TOPIC].qos_profiles[0]
-    assert (q["reliability"], q["history"], q["depth"], q["durability"]) == ("best_effort", "keep_last", 1000, "volatile")
+    assert (q["reliability"], q["history"], q["depth"],
+            q["durability"]) == ("best_effort", "keep_last", 1000, "volatile")
     # events decode exactly (1 us time quantum = evt3 resolution)
     assert ev.size == res.events.size > 1000
     np.testing.assert_array_equal(ev, res.events)
@@ -85,7 +91,8 @@ def test_simulated_bag_round_trip(tmp_path, compress):
         np.testing.assert_array_equal(img, fr)
     gt = load_ground_truth(out)
     assert gt.extra["epoch_ns"] == DEFAULT_EPOCH_NS and gt.extra["n_events"] == ev.size
-    np.testing.assert_array_equal(gt.flow(gt.t_start_ns, gt.t_end_ns), res.gt.flow(res.gt.t_start_ns, res.gt.t_end_ns))
+    np.testing.assert_array_equal(gt.flow(gt.t_start_ns, gt.t_end_ns),
+                                  res.gt.flow(res.gt.t_start_ns, res.gt.t_end_ns))
     with pytest.raises(ValueError, match="exists"):
         write_sim_bag(res, out)
 
@@ -94,7 +101,8 @@ def test_teto_simulate_command(tmp_path, capsys):
     from teto_ros.cli import main
 
     out = tmp_path / "s"
-    argv = ["simulate", "--out", str(out), "--width", "64", "--height", "48", "--duration", "0.02", "--frame-rate", "50", "--seed", "3", "--no-progress"]
+    argv = ["simulate", "--out", str(out), "--width", "64", "--height", "48", "--duration",
+            "0.02", "--frame-rate", "50", "--seed", "3", "--no-progress"]
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["frames"] == 2 and summary["events"] > 0

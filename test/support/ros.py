@@ -1,4 +1,5 @@
-"""Helpers for the ROS tests (no tests here; imported by test_nodes*.py after their skip checks)."""
+"""Helpers for the ROS tests (no tests here; imported by
+test_nodes*.py after their skip checks)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "tracks_viz", "event_frame")
+OUTPUTS = ("flow", "flow_viz", "motion_mask", "tracks", "tracks_markers", "tracks_viz",
+           "event_frame")
 
 
 # Concurrent test runs on one machine (several checkouts) must not see each other's nodes: the
