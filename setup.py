@@ -15,7 +15,8 @@ def tree_data_files(src: str, dest: str) -> list[tuple[str, list[str]]]:
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         files = sorted(os.path.join(dirpath, f) for f in filenames if not f.startswith("."))
         if files:
-            out.append((os.path.normpath(os.path.join(dest, os.path.relpath(dirpath, src))), files))
+            out.append((os.path.normpath(os.path.join(dest, os.path.relpath(dirpath, src))),
+                        files))
     return out
 
 

@@ -36,7 +36,8 @@ def package_prefix(pkg: str) -> Path:
     for prefix in _prefixes():
         if (_index(prefix) / pkg).is_file():
             return prefix
-    raise ShimError(f"package '{pkg}' not found in the ament index (AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')!r})")
+    raise ShimError(f"package '{pkg}' not found in the ament index "
+                    f"(AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')!r})")
 
 
 def packages() -> list[str]:
@@ -67,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             pkg, exe = rest[0], rest[1]
             path = package_prefix(pkg) / "lib" / pkg / exe
             if not (path.is_file() and os.access(path, os.X_OK)):
-                raise ShimError(f"no executable '{exe}' in package '{pkg}' ({path} missing or not executable); "
-                                f"found: {', '.join(executables(pkg)) or 'none'}")
+                raise ShimError(f"no executable '{exe}' in package '{pkg}' ({path} missing or not "
+                                f"executable); found: {', '.join(executables(pkg)) or 'none'}")
             sys.stdout.flush()
             os.execv(str(path), [str(path), *rest[2:]])
         if verb == "pkg" and rest[:1] == ["prefix"] and len(rest) == 2:
