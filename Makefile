@@ -4,7 +4,7 @@ ROOT  := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 PY    := $(ROOT)/.venv/bin/python
 ENV   := source $(ROOT)/install/teto_env.sh
 
-.PHONY: all setup demo demo-vfi test test-core clean help
+.PHONY: all setup demo demo-vfi lint test test-core clean help
 
 all: test
 
@@ -12,7 +12,8 @@ help:
 	@echo "make setup  - venv + pinned deps + ROS 2 wheels + message packages + colcon build (idempotent)"
 	@echo "make demo   - set up, then run the demo (scripts/demo.sh)"
 	@echo "make demo-vfi - set up, then interpolate bags/sample x8 with its events: out/vfi_sample.{mcap,mp4}"
-	@echo "make test   - set up, then run the whole pytest suite with the ROS environment sourced"
+	@echo "make lint   - ruff check (ruff.toml: line length 99, E/W/F + a docstring subset)"
+	@echo "make test   - set up, lint, then run the whole pytest suite with the ROS environment sourced"
 	@echo "make clean  - remove build/ install/ log/ (keeps .venv)"
 
 setup:
@@ -26,8 +27,12 @@ demo-vfi: setup
 	@mkdir -p $(ROOT)/out && $(ENV) && cd $(ROOT) && teto interpolate bags/sample \
 		--out out/vfi_sample.mcap --factor 8 --video out/vfi_sample.mp4 --side-by-side
 
+# the lint gate (also test/test_lint.py); ruff comes from requirements-dev.txt
+lint: setup
+	@cd $(ROOT) && $(ROOT)/.venv/bin/ruff check .
+
 # pytest exit 5 ("no tests collected") is not a failure of the suite here.
-test: setup
+test: setup lint
 	@$(ENV) && cd $(ROOT) && { $(PY) -m pytest -q test $(PYTEST_ARGS); rc=$$?; [ $$rc -eq 5 ] && { echo "pytest: no tests collected"; rc=0; }; exit $$rc; }
 
 clean:
