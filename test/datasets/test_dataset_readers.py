@@ -206,3 +206,61 @@ def test_open_source_detects_and_names_layouts(tmp_path):
 
     with pytest.raises(DatasetError, match="unknown dataset layout 'nope'"):
         open_source(f"dataset:nope:{ec}")
+
+
+def test_eds_h5_top_level_keys_and_corrected_events(tmp_path):
+    """EDS's events.h5 holds x, y, t, p at the top level (as the EDS release and the benchmark
+    loaders read it); events_corrected.* (the undistorted events the ground truth is in) wins."""
+    seq = tmp_path / "01_peanuts_light"
+    seq.mkdir()
+    with h5py.File(seq / "events.h5", "w") as f:
+        for k, v in (("x", [1, 2, 3]), ("y", [3, 4, 5]), ("t", [10, 20, 30]), ("p", [1, 0, 1])):
+            f.create_dataset(k, data=np.array(v), **hdf5plugin.Blosc())
+    s = FeatureTrackSequence(seq, 640, 480)
+    e = s.events_between(0, 10**9)
+    assert s.events_path.name == "events.h5"
+    assert e["x"].tolist() == [1, 2, 3] and e["t"].tolist() == [10_000, 20_000, 30_000]
+    with h5py.File(seq / "events_corrected.h5", "w") as f:
+        for k, v in (("x", [7]), ("y", [8]), ("t", [15]), ("p", [0])):
+            f.create_dataset(k, data=np.array(v))
+    s2 = FeatureTrackSequence(seq, 640, 480)
+    assert s2.events_path.name == "events_corrected.h5"
+    assert s2.events_between(0, 10**9)["x"].tolist() == [7]
+    with h5py.File(seq / "events_corrected.h5", "w") as f:
+        f.create_dataset("x", data=np.zeros(2))
+        f.create_dataset("t", data=np.zeros(2))
+    with pytest.raises(EdsError, match=r"events_corrected.h5: no datasets y, p"):
+        list(FeatureTrackSequence(seq, 640, 480).iter_chunks())
+
+
+def test_evimo2_etap_windows_and_never_projected_points(tmp_path):
+    from teto_ros.datasets.evimo2 import Evimo2Tracks, read_etap_samples
+
+    root = tmp_path / "scene15_dyn_test_05_000000"
+    write_evimo2(root, with_tracks=False)
+    nan = np.nan
+    with h5py.File(root / "dataset_tracks.h5", "w") as f:  # ETAP's writer: float32, NaN unseen
+        f["times"] = np.array([0.6, 0.7, 0.8, 0.9], np.float32)
+        f["tracks"] = np.array([[[1, 1], [nan, nan]], [[2, 1], [5, 5]], [[3, 1], [6, 5]],
+                                [[4, 1], [7, 5]]], np.float32)
+        f["occlusions"] = np.array([[0, 1], [1, 0], [0, 0], [0, 0]], bool)
+    tr = Evimo2Tracks(root / "dataset_tracks.h5", window_s=(0.7, 0.9))
+    assert tr.times_ns.shape == (3,) and tr.visible.tolist() == [[False, True, True],
+                                                                 [True, True, True]]
+    assert tr.query_frames.tolist() == [1, 0]  # first visible frame inside the window
+    full = open_evimo2(root).tracks
+    assert full.query_frames.tolist() == [0, 1] and np.isnan(full.tracks[1, 0]).all()
+    from teto_ros.eval.tap import tap_metrics
+
+    m = tap_metrics(full.query_frames, full.tracks, full.visible, np.nan_to_num(full.tracks),
+                    full.visible)
+    assert m["delta_avg"] == 1.0 and m["oa"] == 1.0  # the NaN entry is occluded, not scored
+    with pytest.raises(Evimo2Error, match=r"no frame time in the window \[2.0, 3.0\]"):
+        Evimo2Tracks(root / "dataset_tracks.h5", window_s=(2.0, 3.0))
+    csv = tmp_path / "val_samples.csv"
+    csv.write_text("name,t_start,t_end\nsamsung_mono/imo/eval/scene15_dyn_test_05_000000,0.7,1.4\n")
+    assert read_etap_samples(csv) == [("samsung_mono/imo/eval/scene15_dyn_test_05_000000",
+                                       0.7, 1.4)]
+    csv.write_text("name,t_start,t_end\nscene,0.7\n")
+    with pytest.raises(Evimo2Error, match=r"val_samples.csv:2: expected 'name,t_start,t_end'"):
+        read_etap_samples(csv)

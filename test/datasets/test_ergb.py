@@ -151,3 +151,40 @@ def test_teto_track_runs_on_an_ergb_sequence(tmp_path):
     assert 7 <= s["outputs"] <= 9
     with open_bag(tmp_path / "out.mcap") as r:
         assert r.topic("/tracker_node/flow").count == s["outputs"]
+
+
+def test_bs_ergb_known_broken_files_listed_and_skipped(tmp_path):
+    # the BS-ERGB files TimeLens-XL's loader skips
+    assert KNOWN_BROKEN["bs_ergb"]["basket_09"] == (31, 32, 33, 34)
+    assert KNOWN_BROKEN["bs_ergb"]["may29_rooftop_handheld_02"] == (17, 70)
+    seq = open_ergb(write_ergb(tmp_path / "basket_09", "bs_ergb", 34), "bs_ergb")
+    assert seq.is_skipped(31) and not seq.is_skipped(30)  # BS: interval n is file n
+    assert seq.events_between(32).shape == (0,) and seq.skipped == [32]
+    assert seq.events_between(30)["x"].tolist() == [30 % W]
+
+
+def test_hs_ergb_coordinate_scale_from_the_data(tmp_path):
+    """HS-ERGB: float coordinates are pixels (as public loaders read them), integers that run
+    past twice the frame are x32 (the README's form), integers inside the frame pixels."""
+    t = [1_000_100, 1_000_200]
+    floats = {0: (np.array([2.4, 6.6], np.float32), np.array([1.0, 4.5], np.float32), t, [1, 0])}
+    root = write_ergb(tmp_path / "f", "hs_ergb", 3)
+    np.savez(root / "events_aligned" / "000001.npz", x=floats[0][0], y=floats[0][1],
+             t=np.array(t, np.int64), p=np.array([1, 0], np.int8))
+    seq = open_ergb(root, "hs_ergb")
+    e = seq.events_between(0)
+    assert e["x"].tolist() == [2, 7] and e["y"].tolist() == [1, 4] and seq.coord_scale == 1
+    px = {i: ([i + 1, 7], [i, 5], [1_000_000 + 1000 * i + 10] * 2, [1, 1]) for i in range(3)}
+    seq2 = open_ergb(write_ergb(tmp_path / "p", "hs_ergb", 4, events=px), "hs_ergb")
+    assert seq2.events_between(1)["x"].tolist() == [2, 7] and seq2.coord_scale == 1
+    x32 = {i: ([(i + 1) * 32, 7 * 32], [i * 32, 5 * 32], [1_000_000 + 1000 * i + 10] * 2, [1, 1])
+           for i in range(3)}
+    seq3 = open_ergb(write_ergb(tmp_path / "s", "hs_ergb", 4, events=x32), "hs_ergb")
+    assert seq3.events_between(0)["x"].tolist() == [1, 7] and seq3.coord_scale == 32
+    # the first file read alone says nothing (an event at 0, 0): the other files decide
+    x32[0] = ([0], [0], [1_000_010], [1])
+    seq4 = open_ergb(write_ergb(tmp_path / "z", "hs_ergb", 4, events=x32), "hs_ergb")
+    assert seq4.events_between(0)["x"].tolist() == [0] and seq4.coord_scale == 32
+    assert seq4.events_between(1)["x"].tolist() == [2, 7]
+    fixed = open_ergb(seq3.root, "hs_ergb", coord_scale=1)  # an explicit scale wins
+    assert fixed.events_between(0).shape == (0,)  # 32, 224 px: outside the 8x6 frame

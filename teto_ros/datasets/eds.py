@@ -4,9 +4,16 @@ The benchmark of event-based feature tracking (EC: Mueggler et al. 2017, EDS: Hi
 et al. 2022, as evaluated by the data-driven tracker of Messikommer et al. 2023) gives, per
 sequence::
 
-    events.h5      /events/{x,y,t,p} with t in µs (EDS), or
+    events.h5      datasets x, y, t, p at the file's top level, t in µs (EDS, as the EDS
+                   release and the benchmark loaders read it; /events/{x,y,t,p} is accepted
+                   too), or
     events.txt     one event a line "t x y p", t in seconds (EC)
     <name>.gt.txt  ground-truth tracks, one sample a line "id t x y" (t in seconds)
+
+The benchmark's ground-truth tracks live in the *undistorted* image (EDS: undistorted and
+warped onto the frame camera; EC: undistorted with ``calib.txt``); the benchmark code first
+writes ``events_corrected.h5`` / ``events_corrected.txt`` in that frame. When such a file is
+in the folder it is read instead of the raw one (``seq.events_path`` says which).
 
 :func:`read_tracks_txt` reads ``id t x y`` files (ground truth or a prediction in the same
 form); :mod:`teto_ros.eval.feature_tracks` scores them (feature age, tracking error, both
@@ -83,10 +90,17 @@ class FeatureTrackSequence:
         if not self.root.is_dir():
             raise FileNotFoundError(f"sequence folder not found: {self.root}")
         self.width, self.height = int(width), int(height)
-        self._h5 = self.root / "events.h5"
-        self._txt = self.root / "events.txt"
-        if not self._h5.is_file() and not self._txt.is_file():
-            raise EdsError(f"{self.root}: no events.h5 or events.txt")
+        self._h5 = self._txt = None
+        for stem in ("events_corrected", "events"):
+            if (self.root / f"{stem}.h5").is_file():
+                self._h5 = self.root / f"{stem}.h5"
+                break
+            if (self.root / f"{stem}.txt").is_file():
+                self._txt = self.root / f"{stem}.txt"
+                break
+        if self._h5 is None and self._txt is None:
+            raise EdsError(f"{self.root}: no events.h5, events.txt or events_corrected.*")
+        self.events_path = self._h5 or self._txt
         if gt_tracks is None:
             cands = sorted(self.root.glob("*.gt.txt"))
             gt_tracks = cands[0] if len(cands) == 1 else None
@@ -107,10 +121,12 @@ class FeatureTrackSequence:
         except OSError as exc:
             raise EdsError(f"{self._h5}: not a readable HDF5 file ({exc})") from None
         with f:
-            for k in "xytp":
-                if f"events/{k}" not in f:
-                    raise EdsError(f"{self._h5}: no /events/{k}")
-            ds = {k: f[f"events/{k}"] for k in "xytp"}
+            group = "events/" if "events" in f and "t" not in f else ""
+            missing = [k for k in "xytp" if f"{group}{k}" not in f]
+            if missing:
+                raise EdsError(f"{self._h5}: no datasets {', '.join(missing)} (neither /x, /y, "
+                               f"/t, /p nor /events/*; keys: {sorted(f.keys())})")
+            ds = {k: f[f"{group}{k}"] for k in "xytp"}
             n = ds["t"].shape[0]
             for i in range(0, n, chunk):
                 j = min(i + chunk, n)
@@ -143,7 +159,7 @@ class FeatureTrackSequence:
 
     def iter_chunks(self, chunk: int = TXT_BLOCK_LINES):
         """The event stream in chunks (EVENT_DTYPE, t in ns)."""
-        if self._h5.is_file():
+        if self._h5 is not None:
             yield from self._h5_chunks(chunk)
         else:
             yield from self._txt_chunks(chunk)

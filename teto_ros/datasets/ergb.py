@@ -1,10 +1,16 @@
 """BS-ERGB and HS-ERGB (event + RGB frame-interpolation data sets) sequence reader.
 
 Both store one sequence as a folder of PNG frames, a text file of frame times (µs, one per
-line) and one ``%06d.npz`` event file per inter-frame interval, with x and y in ×32 fixed
-point (the events were remapped into the frame's geometry with sub-pixel precision; stored as
-16-bit, so slightly negative coordinates wrap around). They differ in names and, importantly,
-in which interval a file holds:
+line) and one ``%06d.npz`` event file per inter-frame interval, the events remapped into the
+frame's geometry with sub-pixel precision. BS-ERGB stores x and y in ×32 fixed point as
+16-bit integers (slightly negative coordinates wrap around; public loaders divide by 32, e.g.
+``x / (19968 · W / H) · (W - 1)`` with 19968 = 32 · 624 for its 970x625 frames). For HS-ERGB
+the data set's README says to divide by 32, while the public loaders (TimeLens' own sample
+loader, TimeLens-XL and others) use the stored values as pixels; the scale is therefore taken
+from the data: floating-point coordinates are pixels, integer ones are ×32 when the values
+run past twice the frame size, pixels otherwise (decided once per sequence, on the first
+event file read; ``coord_scale=`` fixes it). They differ in names and, importantly, in which
+interval a file holds:
 
 ============  ===================  ====================  ======================  ===============
 layout        frames               events                npz keys                file ``n`` holds
@@ -24,8 +30,8 @@ some folders have more frames than time stamps: the extra frames are ignored.)
 EVENT_DTYPE events between frame i and i+1 whatever the layout, decoded: x, y rounded from
 the fixed point (``rint(v / 32)``, the published converters' rounding), events outside the
 frame dropped, polarity 1 for ON, t in ns. Files listed in :data:`KNOWN_BROKEN` (files that
-public HS-ERGB loaders exclude) are skipped: their interval reads as empty and is listed in
-``seq.skipped``. Any other file that cannot be read raises :class:`ErgbError` naming it.
+public BS-ERGB and HS-ERGB loaders exclude) are skipped: their interval reads as empty and is
+listed in ``seq.skipped``. Any other file that cannot be read raises :class:`ErgbError` naming it.
 Nothing is cached: each call reads one file.
 """
 
@@ -42,7 +48,8 @@ import numpy as np
 from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
 from teto_ros.events.types import EVENT_DTYPE
 
-__all__ = ["ErgbError", "ErgbSequence", "KNOWN_BROKEN", "LAYOUTS", "open_ergb", "FIXED_POINT"]
+__all__ = ["ErgbError", "ErgbSequence", "KNOWN_BROKEN", "LAYOUTS", "open_ergb", "FIXED_POINT",
+           "guess_coord_scale"]
 
 #: x and y are stored ×32 (5 fractional bits)
 FIXED_POINT = 32
@@ -58,18 +65,25 @@ class _Layout:
     event_dir: str
     keys: tuple[str, str, str, str]  # x, y, t, polarity
     file_offset: int  # the file holding frames i -> i+1 is number i + file_offset
+    coord_scale: int | None  # stored units per pixel (None: from the data, see above)
 
 
 LAYOUTS = {
-    "bs_ergb": _Layout("images", "events", ("x", "y", "timestamp", "polarity"), 0),
-    "hs_ergb": _Layout("images_corrected", "events_aligned", ("x", "y", "t", "p"), 1),
+    "bs_ergb": _Layout("images", "events", ("x", "y", "timestamp", "polarity"), 0, FIXED_POINT),
+    "hs_ergb": _Layout("images_corrected", "events_aligned", ("x", "y", "t", "p"), 1, None),
 }
 
 #: files skipped as known broken, by layout and sequence folder name (the lists public
-#: HS-ERGB evaluation loaders exclude; file 000000 of HS-ERGB holds the time before the first
-#: frame, which no interval uses anyway)
+#: evaluation loaders exclude: TimeLens-XL's BS-ERGB loader skips every sample that touches the
+#: BS-ERGB files below; the HS-ERGB lists are those of public HS-ERGB loaders; file 000000 of
+#: HS-ERGB holds the time before the first frame, which no interval uses anyway)
 KNOWN_BROKEN: dict[str, dict[str, tuple[int, ...]]] = {
-    "bs_ergb": {},
+    "bs_ergb": {
+        "basket_09": (31, 32, 33, 34),
+        "may29_rooftop_handheld_02": (17, 70),
+        "may29_rooftop_handheld_03": (306,),
+        "may29_rooftop_handheld_05": (121,),
+    },
     "hs_ergb": {
         "bridge_lake_01": (0,),
         "bridge_lake_03": (0,),
@@ -91,20 +105,40 @@ KNOWN_BROKEN: dict[str, dict[str, tuple[int, ...]]] = {
 }
 
 
-def decode_fixed_point(raw: np.ndarray) -> np.ndarray:
-    """Pixel coordinates (int64) from ×32 fixed-point values.
+def decode_fixed_point(raw: np.ndarray, scale: int = FIXED_POINT) -> np.ndarray:
+    """Pixel coordinates (int64) from fixed-point values.
 
     Args:
         raw: stored coordinates; unsigned 16-bit values of 2^15 and above are negative
             numbers that wrapped (two's complement), signed ones are taken as they are.
+        scale: stored units per pixel (32; 1 for values already in pixels).
 
     Returns:
-        ``rint(v / 32)`` as int64 (may be negative or beyond the frame).
+        ``rint(v / scale)`` as int64 (may be negative or beyond the frame).
     """
     v = np.asarray(raw)
     if v.dtype == np.uint16:
         v = v.view(np.int16)
-    return np.rint(v.astype(np.float64) / FIXED_POINT).astype(np.int64)
+    return np.rint(v.astype(np.float64) / scale).astype(np.int64)
+
+
+def guess_coord_scale(x: np.ndarray, y: np.ndarray, width: int, height: int) -> int:
+    """Stored units per pixel of one event file: 1 for floats, 32 for integers that run past
+    twice the frame (×32 fixed point), else 1.
+
+    Args:
+        x: stored x.
+        y: stored y.
+        width: frame width.
+        height: frame height.
+
+    Returns:
+        1 or :data:`FIXED_POINT`.
+    """
+    if np.asarray(x).dtype.kind == "f" or np.asarray(x).size == 0:
+        return 1
+    xi, yi = decode_fixed_point(x, 1), decode_fixed_point(y, 1)
+    return FIXED_POINT if xi.max() >= 2 * width or yi.max() >= 2 * height else 1
 
 
 def _read_times(path: Path) -> np.ndarray:
@@ -136,7 +170,8 @@ class ErgbSequence:
     """
 
     def __init__(self, root: str | os.PathLike, layout: str = "bs_ergb",
-                 known_broken: dict[str, tuple[int, ...]] | None = None) -> None:
+                 known_broken: dict[str, tuple[int, ...]] | None = None,
+                 coord_scale: int | None = None) -> None:
         if layout not in LAYOUTS:
             raise ErgbError(f"unknown ERGB layout {layout!r}; choose one of {sorted(LAYOUTS)}")
         self.root = Path(root)
@@ -165,6 +200,8 @@ class ErgbSequence:
         broken = KNOWN_BROKEN[layout] if known_broken is None else known_broken
         self._broken = frozenset(broken.get(self.root.name, ()))
         self.skipped: list[int] = []
+        #: stored coordinate units per pixel (None until the first event file is read)
+        self.coord_scale = coord_scale or self._lay.coord_scale
 
     def __len__(self) -> int:
         return int(self.times_ns.shape[0])
@@ -247,7 +284,14 @@ class ErgbSequence:
         lens = {k: a.shape[0] for k, a in arrs.items()}
         if len(set(lens.values())) != 1:
             raise ErgbError(f"{path}: keys have different lengths {lens}")
-        xi, yi = decode_fixed_point(x), decode_fixed_point(y)
+        if self.coord_scale is None:
+            self.coord_scale = self._probe_scale(x, y)
+        scale = self.coord_scale
+        if x.dtype.kind == "f":
+            xi = np.rint(np.asarray(x, np.float64) / scale).astype(np.int64)
+            yi = np.rint(np.asarray(y, np.float64) / scale).astype(np.int64)
+        else:
+            xi, yi = decode_fixed_point(x, scale), decode_fixed_point(y, scale)
         keep = (xi >= 0) & (xi < self.width) & (yi >= 0) & (yi < self.height)
         ev = np.empty(int(keep.sum()), EVENT_DTYPE)
         ev["x"] = xi[keep]
@@ -258,6 +302,28 @@ class ErgbSequence:
         if ev.shape[0] > 1 and np.any(ev["t"][1:] < ev["t"][:-1]):
             ev = ev[np.argsort(ev["t"], kind="stable")]
         return ev
+
+    def _probe_scale(self, x: np.ndarray, y: np.ndarray, n_files: int = 5) -> int:
+        """Coordinate units per pixel from this file and up to ``n_files`` spread over the
+        sequence (32 if any of them runs past twice the frame, see :func:`guess_coord_scale`).
+        """
+        if guess_coord_scale(x, y, self.width, self.height) == FIXED_POINT:
+            return FIXED_POINT
+        if x.dtype.kind == "f":
+            return 1
+        files = sorted(self._ev_dir.glob("*.npz"))
+        kx, ky = self._lay.keys[:2]
+        for f in files[::max(1, len(files) // n_files)][:n_files]:
+            if f.stem.isdigit() and int(f.stem) in self._broken:
+                continue
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    fx, fy = z[kx], z[ky]
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError):
+                continue  # the read of that interval reports it
+            if guess_coord_scale(fx, fy, self.width, self.height) == FIXED_POINT:
+                return FIXED_POINT
+        return 1
 
     def iter_events(self):
         """Every interval's events in order (one file in memory at a time)."""
@@ -287,7 +353,8 @@ class ErgbSequence:
 
 
 def open_ergb(root: str | os.PathLike, layout: str = "bs_ergb",
-              known_broken: dict[str, tuple[int, ...]] | None = None) -> ErgbSequence:
+              known_broken: dict[str, tuple[int, ...]] | None = None,
+              coord_scale: int | None = None) -> ErgbSequence:
     """Open one BS-ERGB (``layout="bs_ergb"``) or HS-ERGB (``"hs_ergb"``) sequence folder.
 
     Args:
@@ -296,8 +363,10 @@ def open_ergb(root: str | os.PathLike, layout: str = "bs_ergb",
         layout: ``"bs_ergb"`` or ``"hs_ergb"``.
         known_broken: ``{sequence folder name: (file numbers, ...)}`` to skip instead of
             :data:`KNOWN_BROKEN`.
+        coord_scale: stored coordinate units per pixel (default: 32 for BS-ERGB, from the
+            data for HS-ERGB).
 
     Returns:
         An :class:`ErgbSequence`.
     """
-    return ErgbSequence(root, layout, known_broken)
+    return ErgbSequence(root, layout, known_broken, coord_scale)

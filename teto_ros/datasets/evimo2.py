@@ -10,7 +10,10 @@ One sequence folder (e.g. ``samsung_mono/imo/eval/scene13_dyn_test_00_000000``) 
                             /tracks (T, N, 2) x, y, /occlusions (T, N) bool (True = occluded)
 
 The tracks are evaluated as ETAP does: each track's query is its first visible frame
-(TAP-Vid "query first"), at native resolution. ``dataset_info.npz`` stores a pickled dict: it
+(TAP-Vid "query first"), at native resolution, over a time window per sequence (ETAP's
+``config/misc/evimo2/val_samples.csv``: ``name, t_start, t_end`` in seconds, frames with
+``t_start <= time <= t_end``; :func:`read_etap_samples`). ETAP's file stores NaN positions
+where a point was never projected (always occluded there); they are never scored as visible. ``dataset_info.npz`` stores a pickled dict: it
 is read only when ``width``/``height`` are not given (``allow_pickle`` on a file of the
 data set itself; pass the geometry to avoid it).
 """
@@ -25,7 +28,8 @@ import numpy as np
 from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
 from teto_ros.events.types import EVENT_DTYPE
 
-__all__ = ["Evimo2Error", "Evimo2Sequence", "Evimo2Tracks", "open_evimo2"]
+__all__ = ["Evimo2Error", "Evimo2Sequence", "Evimo2Tracks", "open_evimo2",
+           "read_etap_samples"]
 
 CHUNK_EVENTS = 1_000_000
 
@@ -43,11 +47,48 @@ def _load_npy(path: Path) -> np.ndarray:
         raise Evimo2Error(f"{path}: not a readable .npy ({type(exc).__name__}: {exc})") from None
 
 
+def read_etap_samples(path: str | os.PathLike) -> list[tuple[str, float, float]]:
+    """ETAP's EVIMO2 evaluation list (``name,t_start,t_end`` with a header line).
+
+    Args:
+        path: the csv (e.g. ETAP's ``config/misc/evimo2/val_samples.csv``).
+
+    Returns:
+        ``[(sequence path relative to the data root, t_start_s, t_end_s), ...]``.
+    """
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except OSError as exc:
+        raise Evimo2Error(f"{p}: cannot read ({exc})") from None
+    out = []
+    for n, line in enumerate(lines, 1):
+        parts = [v.strip() for v in line.split(",")]
+        if not line.strip() or (n == 1 and parts[0] == "name"):
+            continue
+        try:
+            out.append((parts[0], float(parts[1]), float(parts[2])))
+        except (IndexError, ValueError):
+            raise Evimo2Error(f"{p}:{n}: expected 'name,t_start,t_end', got {line[:60]!r}") \
+                from None
+    if not out:
+        raise Evimo2Error(f"{p}: no samples")
+    return out
+
+
 class Evimo2Tracks:
     """ETAP's ``dataset_tracks.h5``: ``times_ns`` (T,), ``tracks`` (N, T, 2),
-    ``visible`` (N, T), ``query_frames`` (N,) (first visible frame of each track)."""
+    ``visible`` (N, T), ``query_frames`` (N,) (first visible frame of each track).
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    Args:
+        path: the ``dataset_tracks.h5`` file.
+        window_s: optional ``(t_start, t_end)`` in seconds: keep the frames with
+            ``t_start <= time <= t_end`` (ETAP's evaluation windows); tracks never visible
+            in the window are dropped and queries taken at the first visible frame in it.
+    """
+
+    def __init__(self, path: str | os.PathLike,
+                 window_s: tuple[float, float] | None = None) -> None:
         import h5py
 
         path = Path(path)
@@ -59,17 +100,27 @@ class Evimo2Tracks:
                 if missing:
                     raise Evimo2Error(f"{path}: no /{', /'.join(missing)} (keys: "
                                       f"{sorted(f.keys())})")
-                times = np.asarray(f["times"], np.float64)
+                times_raw = np.asarray(f["times"])
                 tracks = np.asarray(f["tracks"], np.float32)
                 occ = np.asarray(f["occlusions"]).astype(bool)
         except OSError as exc:
             raise Evimo2Error(f"{path}: not a readable HDF5 file ({exc})") from None
-        t = times.shape[0]
+        t = times_raw.shape[0]
         if tracks.ndim != 3 or tracks.shape[0] != t or tracks.shape[2] != 2:
             raise Evimo2Error(f"{path}: /tracks is {tracks.shape}, expected ({t}, N, 2)")
         if occ.shape != tracks.shape[:2]:
             raise Evimo2Error(f"{path}: /occlusions is {occ.shape}, expected {tracks.shape[:2]}")
         self.path = path
+        self.window_s = None if window_s is None else (float(window_s[0]), float(window_s[1]))
+        times = times_raw.astype(np.float64)
+        if window_s is not None:
+            # compared in the file's dtype (float32 in ETAP's files), as ETAP's loader does
+            lo, hi = (np.asarray(v, times_raw.dtype) for v in window_s)
+            sel = (times_raw >= lo) & (times_raw <= hi)
+            if not sel.any():
+                raise Evimo2Error(f"{path}: no frame time in the window [{window_s[0]}, "
+                                  f"{window_s[1]}] s (times {times[0]:.3f} .. {times[-1]:.3f})")
+            times, tracks, occ = times[sel], tracks[sel], occ[sel]
         self.times_ns = np.rint(times * 1e9).astype(np.int64)
         self.tracks = np.ascontiguousarray(tracks.transpose(1, 0, 2))
         self.visible = np.ascontiguousarray(~occ.T)
@@ -94,7 +145,8 @@ class Evimo2Sequence:
     """
 
     def __init__(self, root: str | os.PathLike, width: int | None = None,
-                 height: int | None = None) -> None:
+                 height: int | None = None,
+                 window_s: tuple[float, float] | None = None) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"EVIMO2 sequence folder not found: {self.root}")
@@ -110,7 +162,7 @@ class Evimo2Sequence:
             width, height = self._geometry()
         self.width, self.height = int(width), int(height)
         tp = self.root / "dataset_tracks.h5"
-        self.tracks = Evimo2Tracks(tp) if tp.is_file() else None
+        self.tracks = Evimo2Tracks(tp, window_s) if tp.is_file() else None
 
     def _geometry(self) -> tuple[int, int]:
         p = self.root / "dataset_info.npz"
@@ -152,15 +204,17 @@ class Evimo2Sequence:
 
 
 def open_evimo2(root: str | os.PathLike, width: int | None = None,
-                height: int | None = None) -> Evimo2Sequence:
+                height: int | None = None,
+                window_s: tuple[float, float] | None = None) -> Evimo2Sequence:
     """Open an EVIMO2 npz-release sequence folder (with ETAP tracks if present).
 
     Args:
         root: the sequence folder.
         width: sensor width (default: dataset_info.npz).
         height: sensor height (default: dataset_info.npz).
+        window_s: the tracks' evaluation window ``(t_start, t_end)`` in seconds.
 
     Returns:
         An :class:`Evimo2Sequence`.
     """
-    return Evimo2Sequence(root, width, height)
+    return Evimo2Sequence(root, width, height, window_s)
