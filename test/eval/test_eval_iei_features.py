@@ -35,25 +35,42 @@ def test_iei_density_normalisation_and_compare():
     assert cut["sets"]["a"]["outside_fraction"] == pytest.approx(1 / 3)
 
 
+def _track(k, xs, t=None):
+    t = np.arange(len(xs), dtype=float) if t is None else np.asarray(t, float)
+    return np.stack([np.full(len(xs), k), t, np.asarray(xs, float), np.zeros(len(xs))], 1)
+
+
 def test_feature_age_and_error_hand_computed():
-    t = np.array([0.0, 1.0, 2.0, 3.0])
-    gt = np.concatenate([np.stack([np.full(4, k), t, t * 2, np.zeros(4)], 1) for k in (1, 2, 3)])
-    # errors 0, 1, 6, 0: lost at sample 2
-    p1 = np.stack([np.ones(4), t, t * 2 + [0, 1, 6, 0], np.zeros(4)], 1)
-    p3 = gt[gt[:, 0] == 3]
-    r = feature_track_metrics(gt, np.concatenate([p1, p3]))  # track 2 has no prediction
+    """The benchmark's protocol (compute_tracking_errors, synchronous), by hand."""
+    x = np.arange(5.0)
+    gt = np.concatenate([_track(k, x) for k in (1, 2, 3, 4, 5)])
+    pred = np.concatenate([
+        _track(1, x + [0, 1, 2, 7, 0]),  # errors e1..e4 = 1, 2, 7, 0: first > 5 px at j = 2
+        _track(2, x),  # perfect: age 1, error mean(e2..e4) = 0
+        _track(3, x[:3]),  # ends at t = 2: ground truth cropped to t <= 2, age 1 of that
+        _track(4, x + [0, 9, 9, 9, 9]),  # lost at once: age 0, no error
+        _track(6, x),  # no ground truth: ignored; gt track 5 has no prediction: not scored
+    ])
+    r = feature_track_metrics(gt, pred)
     per = {p["id"]: p for p in r["per_track"]}
-    assert per[1]["age_s"] == 1.0 and per[1]["age_norm"] == pytest.approx(1 / 3)
-    assert per[1]["error_px"] == pytest.approx(0.5)
-    assert per[2]["age_s"] == 0.0 and not per[2]["predicted"]
-    assert per[3]["age_norm"] == 1.0 and per[3]["error_px"] == 0.0
-    assert r["feature_age_norm"] == pytest.approx(4 / 9)
-    assert r["expected_feature_age"] == pytest.approx(4 / 9 * 2 / 3)
-    assert r["tracking_error_px"] == pytest.approx(0.25)
-    assert (r["n_gt_tracks"], r["n_predicted"], r["n_stable"]) == (3, 2, 2)
-    # a prediction that ends early: lost where it stops covering the ground-truth times
-    short = feature_track_metrics(gt[gt[:, 0] == 3], p3[:2])
-    assert short["per_track"][0]["age_s"] == 1.0
+    assert sorted(per) == [1, 2, 3, 4] and r["n_scored"] == 4 and r["n_gt_tracks"] == 5
+    # track 1: idx_end = j - 1 = 1 -> t_end = 1 of a 4 s track; error = mean(e[1:2]) = 2
+    assert per[1]["feature_age"] == pytest.approx(0.25) and per[1]["error_px"] == 2.0
+    assert per[2]["feature_age"] == 1.0 and per[2]["error_px"] == 0.0
+    assert per[3]["feature_age"] == 1.0
+    assert per[4]["feature_age"] == 0.0 and per[4]["error_px"] is None
+    assert r["inlier_ratio"] == 0.75 and r["n_inliers"] == 3
+    assert r["feature_age"] == pytest.approx(0.75)  # mean over the inliers
+    assert r["tracking_error_px"] == pytest.approx(2 / 3)
+    # expected age: mean over 1..31 px of inliers x age; track 1 is lost at j = 1 for 1 px
+    # (age 0), at j = 2 for 2..6 px (0.25), never from 7 px; track 4 is lost below 9 px
+    want = (0.5 * 1.0 + 5 * 0.75 * 0.75 + 2 * 0.75 * 1.0 + 23 * 1.0) / 31
+    assert r["expected_feature_age"] == pytest.approx(want)
+    assert len(r["expected_age_per_threshold"]) == 31
+    # the prediction is interpolated, and extrapolated linearly, at the ground-truth times
+    sparse = _track(1, [1.0, 3.0, 4.0], t=[1.0, 3.0, 4.0])  # t = 0 extrapolated, 2 interpolated
+    r2 = feature_track_metrics(_track(1, x), sparse)  # x = t everywhere
+    assert r2["per_track"][0]["feature_age"] == 1.0 and r2["per_track"][0]["error_px"] == 0.0
 
 
 def test_flow_outlier_rates_1_2_3_px():
