@@ -86,3 +86,26 @@ def test_import_of_a_dataset_sequence(tmp_path, capsys):
     assert got.size == want.size and np.array_equal(got["x"], want["x"])
     assert np.array_equal(got["t"] // 1000, want["t"] // 1000)  # the layout stores µs
     assert np.array_equal(np.asarray(c.frames), res.frames)
+
+
+def test_train_config_names_dataset_sources(tmp_path):
+    """``data: {kind: corpus, root, sources: [dataset:LAYOUT:FOLDER, ...]}``: teto train
+    imports the sources into the corpus first (once: a rerun reuses the scene)."""
+    from support.ergb import write_sim_as_ergb
+
+    from teto_ros.train.config import ConfigError
+    from teto_ros.train.trainer import build_dataset
+
+    res = simulate(make_scene("ego_objects", width=48, height=32, seed=2), 0.2, frame_rate=50)
+    root = write_sim_as_ergb(tmp_path / "seq", "hs_ergb", res)
+    corpus = tmp_path / "corpus"
+    sec = {"kind": "corpus", "root": str(corpus), "sources": [f"dataset:hs_ergb:{root}"],
+           "T": 4, "crop_hw": [32, 48], "min_events": 1}
+    ds, _ = build_dataset(dict(sec))
+    man = json.loads((corpus / "manifest.json").read_text())
+    assert [s["name"] for s in man["scenes"]] == ["seq"] and len(ds) > 0
+    assert man["scenes"][0]["source_bag"] == f"dataset:hs_ergb:{root}"
+    build_dataset(dict(sec))  # again: nothing new is imported
+    assert len(json.loads((corpus / "manifest.json").read_text())["scenes"]) == 1
+    with pytest.raises(ConfigError, match="data.sources needs data.root"):
+        build_dataset({"kind": "corpus", "sources": [f"dataset:hs_ergb:{root}"]})

@@ -8,7 +8,9 @@ the working directory (run from the repository root).
 model:    # TETOConfig fields (teto_ros.models.teto): B, N, input_size, variant, seqlen, iters,
           # base_channels, encoder, no_split, dim, hdim, num_blocks, corr_levels, corr_radius
 init:     {alltracker: null, checkpoint: null}   # official AllTracker file / TETO checkpoint
-data:     {kind: corpus, ...}   # corpus: teto_ros.train.data.CorpusDataset keyword arguments;
+data:     {kind: corpus, ...}   # corpus: teto_ros.train.data.CorpusDataset keyword arguments,
+                                # plus sources: [BAG | dataset:LAYOUT:FOLDER, ...] imported
+                                # into root first (teto_ros.train.corpus.import_sources);
                                 # synthetic: SyntheticDataset(length, T, crop_hw, bins, max_speed)
 val:      {kind: corpus, every: 100, samples: 4, ...}   # held-aside scenes with ground truth
 teacher:  {name: frames, ...}   # teto_ros.train.teachers.make_teacher(cfg); "synthetic" built in

@@ -476,6 +476,34 @@ def import_bags(
     return manifest
 
 
+def import_sources(sources, out, *, split: str = "train", log=None) -> dict:
+    """Import the bags or dataset sequences (``dataset:LAYOUT:FOLDER``) not yet in the corpus.
+
+    What ``data: {kind: corpus, root: CORPUS, sources: [...]}`` of a training config does
+    before training: a source whose name is already a scene's ``source_bag`` is not imported
+    again, so a rerun (or a resume) reuses the cache.
+
+    Args:
+        sources: bag paths or ``dataset:LAYOUT:FOLDER`` strings.
+        out: the corpus folder (created when missing).
+        split: the split of newly imported scenes.
+        log: optional callable receiving one line per imported source.
+
+    Returns:
+        The manifest.
+    """
+    if isinstance(sources, (str, Path)):
+        sources = [sources]
+    out = Path(out)
+    done: set[str] = set()
+    if (out / "manifest.json").exists():
+        done = {str(s.get("source_bag")) for s in load_manifest(out)["scenes"]}
+    todo = [str(s) for s in sources if str(s) not in done]
+    if not todo:
+        return load_manifest(out)
+    return import_bags(todo, out, split=split, log=log)
+
+
 def corpus_summary(manifest: dict) -> dict:
     """Counts of a manifest: scenes per split, frames, events, frame-rate range."""
     sc = manifest["scenes"]

@@ -193,6 +193,14 @@ def build_dataset(sec: dict, where: str = "data"):
     if kind == "corpus":
         from teto_ros.train.data import CorpusDataset, collate_samples
 
+        sources = kw.pop("sources", None)
+        if sources:
+            from teto_ros.train.corpus import import_sources
+
+            if not kw.get("root"):
+                raise ConfigError(f"{where}.sources needs {where}.root (the corpus folder the "
+                                  "sources are imported into)")
+            import_sources(sources, kw["root"], split=kw.get("split") or "train")
         try:
             return CorpusDataset(**kw), collate_samples
         except TypeError as exc:
