@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import h5py
 import numpy as np
+import pytest
 
 from teto_ros.cli import main as cli_main
 from teto_ros.datasets.dsec import write_flow_png
@@ -103,12 +105,46 @@ def test_iei_real_vs_sim(tmp_path, shared_data):
                      "--duration", "0.05", "--bins", "50"]) == 0
     d = _doc(out / "iei.json")
     r = d["result"]
-    assert set(r["sets"]) == {"real", "simulated"} and len(r["edges_us"]) == 51
+    assert set(r["sets"]) == {"real (pooled)", "simulated"} and len(r["edges_us"]) == 51
     assert r["real_events"] > 41439  # the bag has 41439 ON events (upstream test suite)
     for s in r["sets"].values():
         width = r["iei_max_us"] / 50
         assert abs(sum(s["density"]) * width - 1.0) < 1e-9
     _png_ok(out / d["images"][0])
+    # a folder of recordings stands for every recording in it, each also shown alone
+    out2 = tmp_path / "all"
+    assert cli_main(["eval", "iei", "--out", str(out2), "--real", str(shared_data / "real_bags"),
+                     "--size", "64x48", "--duration", "0.05", "--bins", "50"]) == 0
+    r2 = _doc(out2 / "iei.json")["result"]
+    names = sorted(p.name for p in (shared_data / "real_bags").iterdir() if p.is_dir())
+    assert sorted(Path(b).name for b in r2["real_recordings"]) == names
+    assert set(r2["sets"]) == {"real (pooled)", "simulated"} | {f"real: {n}" for n in names}
+    pooled = r2["sets"]["real (pooled)"]["n"]
+    assert pooled == sum(r2["sets"][f"real: {n}"]["n"] for n in names)
+    assert r2["real_events"] == sum(r2["real_events_per_recording"].values())
+
+
+def test_features_command_from_files(tmp_path, capsys):
+    from teto_ros.datasets.eds import write_tracks_txt
+
+    t = np.arange(5, dtype=float)
+    gt = np.concatenate([np.stack([np.full(5, k), t, t, np.zeros(5)], 1) for k in (1, 2)])
+    pred = gt.copy()
+    pred[3, 2] += 7.0  # track 1: 7 px off at sample 3 -> lost, age to sample 1 (reference)
+    write_tracks_txt(tmp_path / "seq.gt.txt", gt)
+    write_tracks_txt(tmp_path / "seq.txt", pred)
+    out = tmp_path / "res"
+    assert cli_main(["eval", "features", "--out", str(out), "--gt", str(tmp_path / "seq.gt.txt"),
+                     "--pred", str(tmp_path / "seq.txt")]) == 0
+    d = _doc(out / "features.json")
+    m = d["result"]["per_sequence"]["seq"]
+    assert m["feature_age"] == pytest.approx((0.25 + 1.0) / 2) and m["inlier_ratio"] == 1.0
+    assert m["tracking_error_px"] == pytest.approx(0.0)
+    assert "| seq |" in (out / "features.md").read_text()
+    _png_ok(out / d["images"][0])
+    assert cli_main(["eval", "features", "--out", str(out), "--gt",
+                     str(tmp_path / "seq.gt.txt")]) == 1
+    assert "give --pred FILE per --gt, or --sequence" in capsys.readouterr().err
 
 
 def test_evimo2_with_a_backend(tmp_path):

@@ -1,4 +1,4 @@
-"""``teto eval track|flow|oats|iei|vfi|report``: metrics as JSON, a Markdown table and PNG plots.
+"""``teto eval track|flow|oats|iei|vfi|features|report``: metrics as JSON, Markdown, PNG plots.
 
 Every subcommand writes ``OUT/NAME.json`` + ``OUT/NAME.md`` (+ PNGs) and ``teto eval report
 OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources:
@@ -14,7 +14,9 @@ OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources
 - ``iei``: IEI densities of real recordings (``--real BAG``, repeatable) against the
   simulator, with the comparison figure;
 - ``vfi``: PSNR / SSIM of interpolated PNG frames against ground truth, plus LPIPS and FID
-  where their local weight files are given (``teto_ros.eval.vfi``; nothing is downloaded).
+  where their local weight files are given (``teto_ros.eval.vfi``; nothing is downloaded);
+- ``features``: feature age and tracking error at 5 px (EDS / EC benchmark protocol) of
+  ``id t x y`` predictions, or of a backend run on ``dataset:eds|ec:DIR``.
 """
 
 from __future__ import annotations
@@ -97,7 +99,7 @@ def cmd_track(args) -> dict:
     from teto_ros.eval import plots
 
     out = Path(args.out)
-    if args.evimo2:
+    if args.evimo2 or args.etap_samples:
         return _track_evimo2(args, out)
     from teto_ros.bench.track import evaluate
 
@@ -168,11 +170,12 @@ def _track_evimo2(args, out: Path) -> dict:
     from teto_ros.eval import plots
     from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
 
-    if args.pred and len(args.pred) != len(args.evimo2):
+    seqs, windows = _evimo2_sequences(args)
+    if args.pred and len(args.pred) != len(seqs):
         raise EvalError("--pred: one NPZ per --evimo2 sequence (tracks (N, T, 2), visible)")
     per, names = [], []
-    for k, seq in enumerate(args.evimo2):
-        gt = Evimo2Tracks(Path(seq) / "dataset_tracks.h5")
+    for k, seq in enumerate(seqs):
+        gt = Evimo2Tracks(Path(seq) / "dataset_tracks.h5", windows[k])
         if args.pred:
             p = _load_pred(args.pred[k], gt.tracks.shape)
         else:
@@ -189,11 +192,37 @@ def _track_evimo2(args, out: Path) -> dict:
                                  "AJ": [m["aj"] for m in per], "OA": [m["oa"] for m in per]},
                     "score", "EVIMO2 per scene")
     rows = [_tap_rows(n, m) for n, m in zip(names, per)] + [_tap_rows("mean", mean)]
-    notes = ["EVIMO2 with ETAP's tracks: query = each track's first visible frame (TAP-Vid "
-             "query-first), native resolution.", f"Predictions: {args.mode_note}."]
+    shown = [f"{n} [{w[0]:g}, {w[1]:g}] s" if w else f"{n} (all frames)"
+             for n, w in zip(names, windows)]
+    res["windows_s"] = dict(zip(names, windows))
+    notes = ["EVIMO2 with ETAP's tracks: query = each track's first visible frame in the "
+             "window (TAP-Vid query-first), native resolution; scenes: " + ", ".join(shown)
+             + ".", f"Predictions: {args.mode_note}."]
     write_result(out, args.name, "track", "Point tracking on EVIMO2 (TAP-Vid metrics)", res,
                  [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
     return res
+
+
+def _evimo2_sequences(args) -> tuple[list[str], list]:
+    """The EVIMO2 sequences and windows of ``--evimo2``/``--window`` or ``--etap-samples``."""
+    seqs, windows = list(args.evimo2 or []), []
+    for text in args.window or []:
+        try:
+            a, b = (float(v) for v in text.split(":"))
+        except ValueError:
+            raise EvalError(f"--window: {text!r} is not T_START:T_END in seconds") from None
+        windows.append((a, b))
+    if windows and len(windows) != len(seqs):
+        raise EvalError("--window: one T_START:T_END per --evimo2 sequence")
+    windows = windows or [None] * len(seqs)
+    if args.etap_samples:
+        from teto_ros.datasets.evimo2 import read_etap_samples
+
+        root = Path(args.evimo2_root or Path(args.etap_samples).parent)
+        for name, a, b in read_etap_samples(args.etap_samples):
+            seqs.append(str(root / name))
+            windows.append((a, b))
+    return seqs, windows
 
 
 def _run_evimo2(args, seq, gt) -> dict:
@@ -361,12 +390,13 @@ def _oats_sim(args, case) -> dict:
 # --------------------------------------------------------------------------- iei
 
 
-def _bag_intervals(path) -> tuple[np.ndarray, int]:
+def _bag_intervals(path) -> tuple[np.ndarray, int, float]:
+    """Per-pixel intervals (ns), event count and length (s) of one recording's event topic."""
     from teto_ros.datasets import open_source
     from teto_ros.eval.iei import IeiAccumulator
     from teto_ros.events.codecs import StreamDecoder
 
-    acc = None
+    acc, t0, t1 = None, None, None
     with open_source(path) as reader:
         evs = reader.event_topics
         if not evs:
@@ -377,9 +407,33 @@ def _bag_intervals(path) -> tuple[np.ndarray, int]:
             if acc is None:
                 acc = IeiAccumulator(int(msg.width), int(msg.height))
             acc.add(d.events)
+            if d.events.shape[0]:
+                t0 = int(d.events["t"][0]) if t0 is None else t0
+                t1 = int(d.events["t"][-1])
     if acc is None:
-        return np.zeros(0, np.int64), 0
-    return acc.intervals(), acc.n_events
+        return np.zeros(0, np.int64), 0, 0.0
+    return acc.intervals(), acc.n_events, (t1 - t0) * 1e-9 if t0 is not None else 0.0
+
+
+def _expand_recordings(paths) -> list[Path]:
+    """``--real`` paths: a bag or dataset sequence as given; a folder that is neither (no
+    metadata.yaml, no dataset layout) stands for every recording under it."""
+    from teto_ros.datasets import detect_layout
+
+    out: list[Path] = []
+    for text in paths:
+        p = Path(text)
+        if str(text).startswith("dataset:") or not p.is_dir() or (p / "metadata.yaml").exists() \
+                or detect_layout(p):
+            out.append(p if not str(text).startswith("dataset:") else text)
+            continue
+        found = sorted({m.parent for m in p.rglob("metadata.yaml")}
+                       | {f for ext in ("*.mcap", "*.bag") for f in p.rglob(ext)
+                          if not (f.parent / "metadata.yaml").exists()})
+        if not found:
+            raise EvalError(f"--real {p}: no recording (bag folder, .mcap or .bag) in it")
+        out.extend(found)
+    return out
 
 
 def cmd_iei(args) -> dict:
@@ -390,34 +444,133 @@ def cmd_iei(args) -> dict:
 
     out = Path(args.out)
     if not args.real:
-        raise EvalError("--real BAG is needed (repeatable): the recordings to compare with")
-    real, n_real = [], 0
-    for b in args.real:
-        iv, n = _bag_intervals(b)
-        real.append(iv)
-        n_real += n
+        raise EvalError("--real BAG|FOLDER is needed (repeatable): the recordings to compare "
+                        "with (a folder: every recording under it)")
+    recs = _expand_recordings(args.real)
+    per, n_real, span = {}, {}, {}
+    for b in recs:
+        iv, n, length = _bag_intervals(b)
+        name = Path(str(b)).name
+        per[name], n_real[name], span[name] = iv, n, length
     w, h = _size(args.size)
     res_sim = simulate(make_scene(args.scene, w, h, seed=args.seed), args.duration,
                        render_frames=False)
     sim = inter_event_intervals(res_sim.events, w, h)
-    cmp = iei_compare({"real": np.concatenate(real), "simulated": sim}, args.bins, args.iei_max_us)
-    res = {"real_bags": [str(b) for b in args.real], "real_events": n_real,
+    sets = {"real (pooled)": np.concatenate(list(per.values())), "simulated": sim}
+    if len(per) > 1:
+        sets.update({f"real: {k}": v for k, v in per.items()})
+    cmp = iei_compare(sets, args.bins, args.iei_max_us)
+    res = {"real_recordings": [str(b) for b in recs], "real_events": int(sum(n_real.values())),
+           "real_events_per_recording": n_real, "real_length_s": span,
            "sim": {"scene": args.scene, "size": f"{w}x{h}", "duration_s": args.duration,
                    "events": int(res_sim.events.shape[0])}, **cmp}
     img = out / f"{args.name}_densities.png"
     plots.plot_iei(img, cmp, "IEI: real recordings vs the simulator")
-    header = ["set", "IEI values", "mean µs", "median µs", "p90 µs", "p99 µs",
+    header = ["set", "events", "IEI values", "mean µs", "median µs", "p90 µs", "p99 µs",
               "mean / real mean", "outside range"]
-    rows = [[k, s["n"], s["mean"], s["median"], s["p90"], s["p99"], cmp["mean_ratio"][k],
-             s["outside_fraction"]] for k, s in cmp["sets"].items()]
-    notes = [f"Real: {', '.join(Path(b).name for b in args.real)} ({n_real} events). Simulated:"
-             f" scene `{args.scene}` {w}x{h}, {args.duration:g} s. An interval cannot exceed "
-             "its recording's length: compare recordings of similar length, or pass "
-             "--iei-max-us to look at the short intervals.",
+    n_of = {"real (pooled)": res["real_events"], "simulated": res["sim"]["events"],
+            **{f"real: {k}": v for k, v in n_real.items()}}
+    rows = [[k, n_of.get(k, ""), s["n"], s["mean"], s["median"], s["p90"], s["p99"],
+             cmp["mean_ratio"][k], s["outside_fraction"]] for k, s in cmp["sets"].items()]
+    sim_rate = res_sim.events.shape[0] / max(args.duration, 1e-9)
+    lens = ", ".join(f"{k} {span[k]:.2f} s / {n_real[k]} events" for k in per)
+    notes = [f"Real: {len(recs)} recording(s): {lens}."
+             f" Simulated: scene `{args.scene}` {w}x{h}, {args.duration:g} s, "
+             f"{res['sim']['events']} events ({sim_rate / 1e6:.2f} Mev/s).",
              f"Appendix protocol: per-pixel intervals, B = {args.bins} bins over the shared "
-             f"range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb)."]
+             f"range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb). An interval cannot "
+             "exceed its recording's length, and a pixel's interval shrinks as its event rate "
+             "grows: read the means with each set's length and event rate."]
     write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res,
                  [{"caption": "", "header": header, "rows": rows}], [img], notes)
+    return res
+
+
+# --------------------------------------------------------------------------- features
+
+
+FEATURE_HEADER = ["sequence", "FA (5 px)", "TE px (5 px)", "inliers", "expected FA", "tracks"]
+
+
+def _feature_pred_by_backend(args, seq_text, gt) -> np.ndarray:
+    """Rows ``(id, t, x, y)`` of the backend tracking the ground truth's first features
+    (those that start at its first time stamp) through the sequence, at its time stamps."""
+    from teto_ros.datasets.eds import FeatureTrackSequence
+    from teto_ros.eval.runner import run_queries
+    from teto_ros.events.types import EVENT_DTYPE
+
+    parts = str(seq_text).split(":", 2)
+    if len(parts) != 3 or parts[0] != "dataset" or parts[1] not in ("eds", "ec"):
+        raise EvalError(f"--sequence {seq_text!r}: expected dataset:eds:DIR or dataset:ec:DIR")
+    w, h = (640, 480) if parts[1] == "eds" else (240, 180)
+    seq = FeatureTrackSequence(parts[2], w, h)
+    times = np.unique(gt[:, 1])
+    first = gt[gt[:, 1] == times[0]]
+    t_ns = np.rint(times * 1e9).astype(np.int64)
+    lo, hi = int(t_ns[0]) - 1_000_000_000, int(t_ns[-1])
+    chunks = []
+    for ev in seq.iter_chunks():
+        if ev.shape[0] and ev["t"][0] > hi:
+            break
+        chunks.append(ev[(ev["t"] >= lo) & (ev["t"] <= hi)])
+    events = np.concatenate(chunks) if chunks else np.zeros(0, EVENT_DTYPE)
+    tracks, _ = run_queries(args.backend, _opts(args.opt), events, w, h, t_ns,
+                            first[:, 2:4], args.n_events, args.bins)
+    rows = []
+    for k, tid in enumerate(first[:, 0]):
+        ok = np.isfinite(tracks[k, :, 0])
+        rows.append(np.column_stack([np.full(ok.sum(), tid), times[ok], tracks[k, ok]]))
+    return np.concatenate(rows) if rows else np.zeros((0, 4))
+
+
+def cmd_features(args) -> dict:
+    """``teto eval features``: feature age / tracking error (EDS / EC benchmark protocol)."""
+    from teto_ros.datasets.eds import read_tracks_txt, write_tracks_txt
+    from teto_ros.eval import plots
+    from teto_ros.eval.feature_tracks import EXPECTED_AGE_THRESHOLDS, feature_track_metrics
+
+    out = Path(args.out)
+    gts = list(args.gt or [])
+    if not gts:
+        raise EvalError("--gt FILE is needed (repeatable): ground-truth 'id t x y' tracks")
+    if args.pred and len(args.pred) != len(gts):
+        raise EvalError("--pred: one 'id t x y' file per --gt")
+    if not args.pred and (not args.sequence or len(args.sequence) != len(gts)):
+        raise EvalError("give --pred FILE per --gt, or --sequence dataset:eds|ec:DIR per --gt "
+                        "to run --backend")
+    per, how = {}, []
+    for k, g in enumerate(gts):
+        gt = read_tracks_txt(g)
+        name = Path(g).name.split(".")[0]
+        if args.pred:
+            pred = read_tracks_txt(args.pred[k])
+            how.append(f"{name}: {args.pred[k]}")
+        else:
+            pred = _feature_pred_by_backend(args, args.sequence[k], gt)
+            write_tracks_txt(out / f"{args.name}_{name}.txt", pred)
+            how.append(f"{name}: backend `{args.backend}` on {args.sequence[k]} (tracks written "
+                       f"to {args.name}_{name}.txt)")
+        per[name] = feature_track_metrics(gt, pred, args.threshold)
+    names = list(per)
+    keys = ("feature_age", "tracking_error_px", "inlier_ratio", "expected_feature_age")
+    mean = {k: float(np.nanmean([per[n][k] for n in names])) for k in keys}
+    res = {"threshold_px": args.threshold, "per_sequence": per, "mean": mean}
+    img = out / f"{args.name}_thresholds.png"
+    plots.plot_curves(img, EXPECTED_AGE_THRESHOLDS,
+                      {n: per[n]["expected_age_per_threshold"] for n in names},
+                      "error threshold (px)", "inlier ratio × feature age",
+                      "Feature age per threshold")
+    rows = [[n, per[n]["feature_age"], per[n]["tracking_error_px"], per[n]["inlier_ratio"],
+             per[n]["expected_feature_age"], per[n]["n_scored"]] for n in names]
+    rows.append(["mean", mean["feature_age"], mean["tracking_error_px"], mean["inlier_ratio"],
+                 mean["expected_feature_age"], sum(per[n]["n_scored"] for n in names)])
+    notes = ["Predictions: " + "; ".join(how) + ".",
+             f"EDS / EC benchmark protocol (teto_ros.eval.feature_tracks): FA = relative feature "
+             f"age of the tracks still within {args.threshold:g} px, TE = their tracking error, "
+             "inliers = fraction of tracks with FA > 0, expected FA = mean over 1..31 px of "
+             "inliers × FA."]
+    write_result(out, args.name, "features", "Feature tracking (feature age, tracking error)",
+                 res, [{"caption": "", "header": FEATURE_HEADER, "rows": rows}], [img], notes)
     return res
 
 
@@ -488,7 +641,7 @@ def _run(args) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     args.name = args.name or args.what
     res = {"track": cmd_track, "flow": cmd_flow, "oats": cmd_oats, "iei": cmd_iei,
-           "vfi": cmd_vfi}[args.what](args)
+           "vfi": cmd_vfi, "features": cmd_features}[args.what](args)
     if args.json:
         print(json.dumps(res, indent=1, default=str))
     else:
@@ -530,6 +683,12 @@ def register(sub) -> None:
     _sim_args(t)
     t.add_argument("--moving-queries", type=int, default=32, help="queries on moving objects")
     t.add_argument("--evimo2", action="append", help="EVIMO2 sequence folder (repeatable)")
+    t.add_argument("--window", action="append", metavar="T0:T1",
+                   help="evaluation window in seconds per --evimo2 (ETAP evaluates windows)")
+    t.add_argument("--etap-samples", metavar="CSV",
+                   help="ETAP's val_samples.csv (name,t_start,t_end): its sequences + windows")
+    t.add_argument("--evimo2-root", help="data root the --etap-samples names are under "
+                   "(default: the csv's folder)")
     t.add_argument("--pred", action="append", help="predictions npz per --evimo2")
     t.add_argument("--checkpoint", help="a TETO checkpoint, run offline over the whole clip")
     t.add_argument("--mode", choices=("sliding", "clip"), default="sliding",
@@ -547,13 +706,25 @@ def register(sub) -> None:
     o.add_argument("--pred", help="npz with tracks, visible, object_ids[, query_frames]")
     i = s.add_parser("iei", help="inter-event intervals: real recordings vs the simulator")
     _common(i)
-    i.add_argument("--real", action="append", help="bag or dataset sequence (repeatable)")
+    i.add_argument("--real", action="append",
+                   help="bag, dataset sequence or folder of recordings (repeatable)")
     i.add_argument("--scene", default="ego_objects")
     i.add_argument("--size", default="640x480")
     i.add_argument("--seed", type=int, default=0)
-    i.add_argument("--duration", type=float, default=0.2, help="simulated seconds")
+    i.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
     i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
     i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
+    e = s.add_parser("features", help="feature age / tracking error (EDS, EC benchmark)")
+    _common(e)
+    e.add_argument("--backend", default="classical", help="motion backend (with --sequence)")
+    e.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option")
+    e.add_argument("--n-events", type=int, default=300_000, help="events per stack")
+    e.add_argument("--bins", type=int, default=10, help="stack bins")
+    e.add_argument("--gt", action="append", help="ground-truth 'id t x y' file (repeatable)")
+    e.add_argument("--pred", action="append", help="predicted 'id t x y' file per --gt")
+    e.add_argument("--sequence", action="append",
+                   help="dataset:eds|ec:DIR per --gt: run --backend on it instead of --pred")
+    e.add_argument("--threshold", type=float, default=5.0, help="error threshold px (5)")
     v = s.add_parser("vfi", help="PSNR / SSIM / LPIPS / FID of interpolated PNG frames")
     _common(v)
     v.add_argument("--pred", required=True, help="folder of interpolated frames (PNG)")
