@@ -38,7 +38,9 @@ def test_flow_png_codec_hand_coded_and_round_trip(tmp_path):
     write_flow_png(tmp_path / "rt.png", f, v)
     f2, v2 = read_flow_png(tmp_path / "rt.png")
     assert np.array_equal(f2, f.astype(np.float32)) and np.array_equal(v2, v)
-    sub = write_submission(tmp_path / "sub", "interlaken_00_b", 12, f)
+    with pytest.raises(DsecError, match=r"submission flow is \(5, 7\), DSEC's checker wants"):
+        write_submission(tmp_path / "sub", "interlaken_00_b", 12, f)
+    sub = write_submission(tmp_path / "sub", "interlaken_00_b", 12, f, expected_hw=None)
     assert sub == tmp_path / "sub" / "interlaken_00_b" / "000012.png"
     f3, v3 = read_flow_png(sub)
     assert np.array_equal(f3, f.astype(np.float32)) and not v3.any()

@@ -147,19 +147,28 @@ def read_flow_timestamps(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(rows, np.int64)
 
 
-def write_submission(out_dir: str | os.PathLike, sequence: str, file_index: int, flow) -> Path:
+#: the flow size DSEC's submission checker demands (H, W)
+SUBMISSION_HW = (480, 640)
+
+
+def write_submission(out_dir: str | os.PathLike, sequence: str, file_index: int, flow,
+                     expected_hw: tuple[int, int] | None = SUBMISSION_HW) -> Path:
     """One benchmark submission PNG: ``OUT/<sequence>/<file_index:06d>.png``.
 
     Args:
         out_dir: the submission folder.
         sequence: the test sequence name (e.g. ``interlaken_00_b``).
         file_index: the ``file_index`` column of the sequence's csv.
-        flow: (H, W, 2) predicted flow in pixels (640x480 for DSEC).
+        flow: (H, W, 2) predicted flow in pixels.
+        expected_hw: the size the benchmark's checker demands (480, 640); None: any.
 
     Returns:
         The path written.
     """
     flow = np.asarray(flow)
+    if expected_hw is not None and flow.shape[:2] != tuple(expected_hw):
+        raise DsecError(f"{sequence} {int(file_index):06d}: submission flow is {flow.shape[:2]}, "
+                        f"DSEC's checker wants {tuple(expected_hw)} (H, W)")
     return write_flow_png(Path(out_dir) / sequence / f"{int(file_index):06d}.png", flow,
                           valid=np.zeros(flow.shape[:2], bool))
 

@@ -13,9 +13,9 @@ The tracks are evaluated as ETAP does: each track's query is its first visible f
 (TAP-Vid "query first"), at native resolution, over a time window per sequence (ETAP's
 ``config/misc/evimo2/val_samples.csv``: ``name, t_start, t_end`` in seconds, frames with
 ``t_start <= time <= t_end``; :func:`read_etap_samples`). ETAP's file stores NaN positions
-where a point was never projected (always occluded there); they are never scored as visible. ``dataset_info.npz`` stores a pickled dict: it
-is read only when ``width``/``height`` are not given (``allow_pickle`` on a file of the
-data set itself; pass the geometry to avoid it).
+where a point was never projected (always occluded there); they are never scored as visible.
+``dataset_info.npz`` stores a pickled dict: it is read only when ``width``/``height`` are not
+given (``allow_pickle`` on a file of the data set itself; pass the geometry to avoid it).
 """
 
 from __future__ import annotations
