@@ -102,3 +102,41 @@ def test_label_sources(tmp_path):
     maps = sim_label_maps(res.gt, [res.gt.t_start_ns])
     assert maps[0].shape == (48, 64) and maps[0].min() >= 0
     assert np.array_equal(maps[0] > 0, res.gt.layer_map(res.gt.t_start_ns) > 0)
+
+
+def test_palette_pngs_read_as_object_ids(tmp_path):
+    """DAVIS-style / SAM video masks: a palette PNG whose indices are the object ids."""
+    from PIL import Image
+
+    for i, lab in enumerate(_labels()):
+        im = Image.fromarray(lab.astype(np.uint8), mode="P")
+        im.putpalette([0, 0, 0, 255, 0, 0, 0, 255, 0] + [0] * (256 * 3 - 9))
+        im.save(tmp_path / f"{i:05d}.png")
+    got = load_label_pngs(tmp_path)
+    assert len(got) == 3 and all(np.array_equal(g, w) for g, w in zip(got, _labels()))
+
+
+def test_oats_command_on_an_ergb_sequence_with_label_pngs(tmp_path):
+    """teto eval oats --labels DIR --source dataset:bs_ergb:SEQ: queries from the event
+    motion mask ∩ the PNG masks at frame 1, the backend run over the sequence, OATS scored."""
+    import json
+
+    import cv2
+    from support.ergb import write_sim_as_ergb
+
+    from teto_ros.cli import main as cli_main
+    from teto_ros.sim import make_scene, simulate
+
+    res = simulate(make_scene("objects_only", width=64, height=48, seed=1), 0.2, frame_rate=50)
+    root = write_sim_as_ergb(tmp_path / "seq", "bs_ergb", res)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for i, lab in enumerate(sim_label_maps(res.gt, res.frame_times_ns[:6])):
+        cv2.imwrite(str(masks / f"{i:05d}.png"), lab.astype(np.uint16))
+    out = tmp_path / "res"
+    assert cli_main(["eval", "oats", "--out", str(out), "--labels", str(masks), "--source",
+                     f"dataset:bs_ergb:{root}", "--queries", "8", "--n-events", "3000"]) == 0
+    r = json.loads((out / "oats.json").read_text())["result"]["per_scene"]["masks"]
+    assert r["n_queries"] == 8 and r["n_scored_queries"] >= 1
+    vals = [r[f"oats_{d}"] for d in OATS_THRESHOLDS]
+    assert all(0.0 <= v <= 1.0 for v in vals) and vals == sorted(vals)  # monotone in δ

@@ -327,9 +327,17 @@ def cmd_oats(args) -> dict:
     from teto_ros.eval.oats import OATS_THRESHOLDS, load_label_pngs, oats
 
     out = Path(args.out)
-    if args.labels or args.pred:
+    if args.labels and args.source:
+        labels = load_label_pngs(args.labels)
+        r = _oats_source(args, labels)
+        scenes = {Path(args.labels).name: r}
+        notes = [f"Object masks: label PNGs in {args.labels} (PNG i = frame i of "
+                 f"{args.source}); queries: event motion mask ∩ object masks at frame 1 "
+                 "(the first with events on both sides), scored from there; "
+                 f"backend `{args.backend}` through the streaming estimator (sliding path)."]
+    elif args.labels or args.pred:
         if not (args.labels and args.pred):
-            raise EvalError("--labels DIR and --pred NPZ go together")
+            raise EvalError("--labels DIR goes with --pred NPZ or --source SEQ")
         labels = load_label_pngs(args.labels)
         try:
             with np.load(args.pred) as z:
@@ -367,6 +375,42 @@ def cmd_oats(args) -> dict:
                  [{"caption": "", "header": OATS_HEADER,
                    "rows": [_oats_row(n, scenes[n]) for n in names]}], [curve, bars], notes)
     return res
+
+
+def _oats_source(args, labels) -> dict:
+    """OATS of the backend on a BS-/HS-ERGB sequence whose frames the label PNGs annotate."""
+    from teto_ros.datasets.ergb import open_ergb
+    from teto_ros.eval.oats import oats, oats_queries
+    from teto_ros.eval.runner import run_queries
+    from teto_ros.events.mask import motion_mask_at
+
+    parts = str(args.source).split(":", 2)
+    if len(parts) != 3 or parts[0] != "dataset" or parts[1] not in ("bs_ergb", "hs_ergb"):
+        raise EvalError(f"--source {args.source!r}: expected dataset:bs_ergb:DIR or "
+                        "dataset:hs_ergb:DIR (frames with event intervals)")
+    seq = open_ergb(parts[2], parts[1])
+    n = len(labels)
+    if n > len(seq):
+        raise EvalError(f"{args.labels}: {n} label PNGs but {seq.root} has {len(seq)} frames")
+    if labels[0].shape != (seq.height, seq.width):
+        raise EvalError(f"{args.labels}: masks are {labels[0].shape[1]}x{labels[0].shape[0]}, "
+                        f"the frames {seq.width}x{seq.height}")
+    # the events of the labelled frames (and the interval after the last one); the query
+    # frame is frame 1, the first with events on both sides for the motion mask (the
+    # sequence's events start at frame 0)
+    q = 1 if n > 2 else 0
+    chunks = [seq.events_between(i) for i in range(min(n, len(seq) - 1))]
+    events = np.concatenate(chunks)
+    times = seq.times_ns[q:n]
+    emask = motion_mask_at(events, int(times[0]), seq.width, seq.height)
+    xy, obj = oats_queries(emask, labels[q], n=args.queries, seed=args.seed)
+    if xy.shape[0] == 0:
+        raise EvalError(f"{args.labels}: no pixel of the event motion mask lies on an object "
+                        f"at frame {q}")
+    tracks, vis = run_queries(args.backend, _opts(args.opt), events, seq.width, seq.height,
+                              times, xy, args.n_events, args.bins)
+    labels = labels[q:]
+    return oats(tracks, vis, labels, obj)
 
 
 def _oats_sim(args, case) -> dict:
@@ -467,11 +511,12 @@ def cmd_iei(args) -> dict:
     img = out / f"{args.name}_densities.png"
     plots.plot_iei(img, cmp, "IEI: real recordings vs the simulator")
     header = ["set", "events", "IEI values", "mean µs", "median µs", "p90 µs", "p99 µs",
-              "mean / real mean", "outside range"]
+              "< 1 % of mean", "mean / real mean", "outside range"]
     n_of = {"real (pooled)": res["real_events"], "simulated": res["sim"]["events"],
             **{f"real: {k}": v for k, v in n_real.items()}}
     rows = [[k, n_of.get(k, ""), s["n"], s["mean"], s["median"], s["p90"], s["p99"],
-             cmp["mean_ratio"][k], s["outside_fraction"]] for k, s in cmp["sets"].items()]
+             s["below_1pct_mean"], cmp["mean_ratio"][k], s["outside_fraction"]]
+            for k, s in cmp["sets"].items()]
     sim_rate = res_sim.events.shape[0] / max(args.duration, 1e-9)
     lens = ", ".join(f"{k} {span[k]:.2f} s / {n_real[k]} events" for k in per)
     notes = [f"Real: {len(recs)} recording(s): {lens}."
@@ -480,7 +525,9 @@ def cmd_iei(args) -> dict:
              f"Appendix protocol: per-pixel intervals, B = {args.bins} bins over the shared "
              f"range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb). An interval cannot "
              "exceed its recording's length, and a pixel's interval shrinks as its event rate "
-             "grows: read the means with each set's length and event rate."]
+             "grows: read the means with each set's length and event rate. The right panel "
+             "(not in the appendix) scales each set by its mean IEI, which compares the "
+             "shapes whatever the rates."]
     write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res,
                  [{"caption": "", "header": header, "rows": rows}], [img], notes)
     return res
@@ -704,6 +751,8 @@ def register(sub) -> None:
     o.add_argument("--scenes", default="ego_objects", help="comma-separated scene presets")
     o.add_argument("--labels", help="folder of object label PNGs (one per frame)")
     o.add_argument("--pred", help="npz with tracks, visible, object_ids[, query_frames]")
+    o.add_argument("--source", help="with --labels: dataset:bs_ergb|hs_ergb:DIR whose frames "
+                   "the PNGs annotate; the backend tracks queries from the event mask there")
     i = s.add_parser("iei", help="inter-event intervals: real recordings vs the simulator")
     _common(i)
     i.add_argument("--real", action="append",

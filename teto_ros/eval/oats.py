@@ -163,7 +163,8 @@ def oats(tracks, pred_visible, labels, object_ids, query_frames=None,
 
 
 def load_label_pngs(folder: str | os.PathLike, pattern: str = "*.png") -> list[np.ndarray]:
-    """Object label maps from one PNG per frame (sorted by name; 8- or 16-bit grey).
+    """Object label maps from one PNG per frame (sorted by name; 8- or 16-bit grey, or a
+    palette PNG whose indices are the ids, as DAVIS-style / SAM video masks are saved).
 
     Args:
         folder: the folder of PNGs (pixel value = object id, 0 = no object).
@@ -179,7 +180,9 @@ def load_label_pngs(folder: str | os.PathLike, pattern: str = "*.png") -> list[n
         raise OatsError(f"{folder}: no object mask files matching {pattern}")
     out = []
     for f in files:
-        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        img = _palette_indices(f)
+        if img is None:
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise OatsError(f"{f}: not a readable image")
         if img.ndim != 2:
@@ -189,6 +192,22 @@ def load_label_pngs(folder: str | os.PathLike, pattern: str = "*.png") -> list[n
             raise OatsError(f"{f}: size {img.shape} differs from {files[0].name} {out[0].shape}")
         out.append(img.astype(np.int64))
     return out
+
+
+def _palette_indices(path: Path) -> np.ndarray | None:
+    """The index image of a palette PNG (the DAVIS / SAM video-mask format: pixel = object
+    id, shown through a colour palette), else None (read as a grey label image)."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - matplotlib needs Pillow
+        return None
+    try:
+        with Image.open(path) as im:
+            if im.mode != "P":
+                return None
+            return np.asarray(im, np.int64)
+    except (OSError, ValueError):
+        return None
 
 
 def sim_label_maps(gt, times_ns) -> list[np.ndarray]:
