@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["IEI_BINS", "IeiAccumulator", "inter_event_intervals", "iei_density", "iei_compare",
-           "iei_stats"]
+           "iei_shape", "iei_stats"]
 
 #: the appendix's number of bins
 IEI_BINS = 200
@@ -111,14 +111,44 @@ def iei_density(intervals, bins: int = IEI_BINS, iei_max: float | None = None):
 
 
 def iei_stats(intervals) -> dict:
-    """``{"n", "mean", "median", "p90", "p99"}`` of IEI values (their unit)."""
+    """``{"n", "mean", "median", "p90", "p99", "below_1pct_mean"}`` of IEI values (their unit;
+    the last is the fraction of intervals shorter than 1 % of the mean: bursts)."""
     v = np.asarray(intervals, np.float64)
     if v.size == 0:
         nan = float("nan")
-        return {"n": 0, "mean": nan, "median": nan, "p90": nan, "p99": nan}
+        return {"n": 0, "mean": nan, "median": nan, "p90": nan, "p99": nan,
+                "below_1pct_mean": nan}
     p50, p90, p99 = np.percentile(v, [50, 90, 99])
-    return {"n": int(v.size), "mean": float(v.mean()), "median": float(p50), "p90": float(p90),
-            "p99": float(p99)}
+    m = float(v.mean())
+    return {"n": int(v.size), "mean": m, "median": float(p50), "p90": float(p90),
+            "p99": float(p99), "below_1pct_mean": float((v < 0.01 * m).mean())}
+
+
+#: log-spaced range of IEI / (the set's mean IEI) of :func:`iei_shape`
+SHAPE_RANGE = (1e-4, 1e2)
+
+
+def iei_shape(intervals, bins: int = 60, rel_range=SHAPE_RANGE) -> tuple[np.ndarray, np.ndarray]:
+    """The density of ``IEI / mean(IEI)`` over log-spaced bins (per decade).
+
+    Not part of the appendix: a view that takes out each set's overall rate (the mean), so
+    that sets of very different event rates or lengths can be compared by their shape
+    (bursts, periodic gaps, tails).
+
+    Args:
+        intervals: IEI values (any unit).
+        bins: number of log-spaced bins.
+        rel_range: ``(lo, hi)`` of IEI / mean.
+
+    Returns:
+        ``(edges (B + 1,) of IEI / mean, density (B,) = n(b) / (N · Δlog10 b))``.
+    """
+    v = np.asarray(intervals, np.float64)
+    edges = np.logspace(np.log10(rel_range[0]), np.log10(rel_range[1]), bins + 1)
+    if v.size == 0 or v.mean() <= 0:
+        return edges, np.zeros(bins)
+    counts, _ = np.histogram(v / v.mean(), bins=edges)
+    return edges, counts / (v.size * np.diff(np.log10(edges)))
 
 
 def iei_compare(sets: dict[str, np.ndarray], bins: int = IEI_BINS,
@@ -131,8 +161,9 @@ def iei_compare(sets: dict[str, np.ndarray], bins: int = IEI_BINS,
         iei_max_us: shared range end in µs (default: the largest value of all sets).
 
     Returns:
-        ``{"iei_max_us", "bins", "edges_us", "sets": {name: {stats (µs), "density",
-        "outside_fraction"}}, "mean_ratio": {name: mean / mean of the first set}}``.
+        ``{"iei_max_us", "bins", "edges_us", "shape_edges_rel", "sets": {name: {stats (µs),
+        "density", "shape_density" (:func:`iei_shape`), "outside_fraction"}}, "mean_ratio":
+        {name: mean / mean of the first set}}``.
     """
     us = {k: np.asarray(v, np.float64) / 1000.0 for k, v in sets.items()}
     if iei_max_us is None:
@@ -141,7 +172,10 @@ def iei_compare(sets: dict[str, np.ndarray], bins: int = IEI_BINS,
     for name, v in us.items():
         edges, dens = iei_density(v, bins, iei_max_us)
         out["edges_us"] = edges.tolist()
+        rel_edges, shape = iei_shape(v)
+        out["shape_edges_rel"] = rel_edges.tolist()
         out["sets"][name] = {**iei_stats(v), "density": dens.tolist(),
+                             "shape_density": shape.tolist(),
                              "outside_fraction": float((v > iei_max_us).mean()) if v.size
                              else 0.0}
     names = list(us)

@@ -126,7 +126,8 @@ def plot_heatmap(path, image, title: str, label: str, vmax: float | None = None)
 
 def plot_iei(path, result: dict, title: str = "Inter-event interval densities",
              log: bool = True) -> Path:
-    """IEI densities of :func:`teto_ros.eval.iei.iei_compare` on the shared range.
+    """IEI densities of :func:`teto_ros.eval.iei.iei_compare` on the shared range (left, the
+    appendix's figure) and, when present, the densities of IEI / set mean on log bins (right).
 
     Args:
         path: PNG to write.
@@ -140,7 +141,9 @@ def plot_iei(path, result: dict, title: str = "Inter-event interval densities",
     plt = _pyplot()
     edges = np.asarray(result["edges_us"])
     centres = 0.5 * (edges[1:] + edges[:-1])
-    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    shape = "shape_edges_rel" in result
+    fig, axes = plt.subplots(1, 2 if shape else 1, figsize=(11.2 if shape else 5.6, 3.9))
+    ax = axes[0] if shape else axes
     for name, s in result["sets"].items():
         d = np.asarray(s["density"], np.float64)
         ax.step(centres, np.where(d > 0, d, np.nan) if log else d, where="mid",
@@ -149,7 +152,22 @@ def plot_iei(path, result: dict, title: str = "Inter-event interval densities",
     ax.set_ylabel("density (1/µs)")
     if log:
         ax.set_yscale("log")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
+    if shape:
+        ax2 = axes[1]
+        rel = np.asarray(result["shape_edges_rel"])
+        mid = np.sqrt(rel[1:] * rel[:-1])
+        for name, s in result["sets"].items():
+            d = np.asarray(s["shape_density"], np.float64)
+            ax2.step(mid, np.where(d > 0, d, np.nan), where="mid", label=name)
+        ax2.set_xscale("log")
+        ax2.set_yscale("log")
+        ax2.set_xlabel("IEI / the set's mean IEI")
+        ax2.set_ylabel("density per decade")
+        ax2.set_title("shape: each set scaled by its mean (not in the appendix)", fontsize=10)
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7)
+    fig.tight_layout()
     return _save(fig, path)
