@@ -7,7 +7,14 @@ import pytest
 
 from teto_ros.eval.feature_tracks import feature_track_metrics
 from teto_ros.eval.flow import flow_metrics
-from teto_ros.eval.iei import IeiAccumulator, iei_compare, iei_density, inter_event_intervals
+from teto_ros.eval.iei import (
+    IeiAccumulator,
+    iei_compare,
+    iei_density,
+    iei_shape,
+    iei_stats,
+    inter_event_intervals,
+)
 from teto_ros.events.types import make_events
 
 
@@ -33,6 +40,14 @@ def test_iei_density_normalisation_and_compare():
         assert sum(s["density"]) * 12.5 == pytest.approx(1.0)
     cut = iei_compare({"a": np.array([1000, 3000, 9000])}, iei_max_us=5.0)
     assert cut["sets"]["a"]["outside_fraction"] == pytest.approx(1 / 3)
+
+
+def test_iei_shape_and_burst_fraction():
+    v = np.array([1.0, 1.0, 98.0, 100.0])  # mean 50: two intervals below 1 % of it
+    edges, dens = iei_shape(v, bins=10, rel_range=(1e-2, 1e1))
+    assert (dens * np.diff(np.log10(edges))).sum() == pytest.approx(1.0)
+    assert iei_stats(v)["below_1pct_mean"] == 0.0  # 1 is exactly 2 % of 50
+    assert iei_stats([0.1, 0.1, 99.8])["below_1pct_mean"] == pytest.approx(2 / 3)
 
 
 def _track(k, xs, t=None):
