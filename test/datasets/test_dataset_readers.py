@@ -266,3 +266,22 @@ def test_evimo2_etap_windows_and_never_projected_points(tmp_path):
     csv.write_text("name,t_start,t_end\nscene,0.7\n")
     with pytest.raises(Evimo2Error, match=r"val_samples.csv:2: expected 'name,t_start,t_end'"):
         read_etap_samples(csv)
+
+
+def test_evimo2_samsung_polarity_inverted_and_column_arrays(tmp_path):
+    """EVIMO2's docs: Samsung polarity is inverted compared to Prophesee; t and p may be
+    (N, 1) columns."""
+    root = tmp_path / "samsung_mono" / "imo" / "eval" / "scene13_dyn_test_00_000000"
+    root.parent.mkdir(parents=True)
+    write_evimo2(root, with_tracks=False)
+    p = np.load(root / "dataset_events_p.npy")
+    np.save(root / "dataset_events_p.npy", p[:, None])
+    np.save(root / "dataset_events_t.npy", np.load(root / "dataset_events_t.npy")[:, None])
+    sam = open_evimo2(root)
+    assert sam.invert_polarity and len(sam) == 1000
+    e = sam.events_between(0, 20 * 10**9)
+    assert np.array_equal(e["polarity"], p == 0)
+    assert np.array_equal(open_evimo2(root, invert_polarity=False).events_between(
+        0, 20 * 10**9)["polarity"], p > 0)
+    write_evimo2(tmp_path / "flea3_7_seq", with_tracks=False)
+    assert not open_evimo2(tmp_path / "flea3_7_seq").invert_polarity

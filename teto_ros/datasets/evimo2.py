@@ -4,7 +4,7 @@ One sequence folder (e.g. ``samsung_mono/imo/eval/scene13_dyn_test_00_000000``) 
 
     dataset_events_xy.npy   (N, 2) x, y              (memory-mapped, never loaded whole)
     dataset_events_t.npy    (N,) float64 seconds, sorted
-    dataset_events_p.npy    (N,) polarity (0/1 or -1/1)
+    dataset_events_p.npy    (N,) polarity (0/1 or -1/1; inverted for the Samsung camera)
     dataset_info.npz        'meta' (pickled dict; resolution under meta['meta']['res_x'/'res_y'])
     dataset_tracks.h5       ETAP's annotations: /times (T,) seconds on the event clock,
                             /tracks (T, N, 2) x, y, /occlusions (T, N) bool (True = occluded)
@@ -36,6 +36,11 @@ CHUNK_EVENTS = 1_000_000
 
 class Evimo2Error(DatasetError):
     """An EVIMO2 / ETAP file that cannot be read."""
+
+
+def _column(a: np.ndarray) -> np.ndarray:
+    """(N, 1) -> (N,) (the EVIMO2 docs describe t and p as (NUM_EVENTS, 1)); a view."""
+    return a.reshape(-1) if a.ndim == 2 and a.shape[1] == 1 else a
 
 
 def _load_npy(path: Path) -> np.ndarray:
@@ -142,17 +147,25 @@ class Evimo2Sequence:
         root: the sequence folder.
         width: sensor width (default from dataset_info.npz).
         height: sensor height (default from dataset_info.npz).
+        window_s: the tracks' evaluation window (seconds).
+        invert_polarity: flip polarity (EVIMO2's docs: "Samsung event polarity is inverted
+            compared to Prophesee"); default: True under a ``samsung*`` camera folder.
     """
 
     def __init__(self, root: str | os.PathLike, width: int | None = None,
                  height: int | None = None,
-                 window_s: tuple[float, float] | None = None) -> None:
+                 window_s: tuple[float, float] | None = None,
+                 invert_polarity: bool | None = None) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"EVIMO2 sequence folder not found: {self.root}")
         self._xy = _load_npy(self.root / "dataset_events_xy.npy")
-        self._t = _load_npy(self.root / "dataset_events_t.npy")
-        self._p = _load_npy(self.root / "dataset_events_p.npy")
+        self._t = _column(_load_npy(self.root / "dataset_events_t.npy"))
+        self._p = _column(_load_npy(self.root / "dataset_events_p.npy"))
+        if invert_polarity is None:  # the EVIMO2 docs: Samsung's polarity is inverted
+            invert_polarity = any(part.lower().startswith("samsung")
+                                  for part in self.root.resolve().parts)
+        self.invert_polarity = bool(invert_polarity)
         n = self._t.shape[0]
         if self._xy.ndim != 2 or self._xy.shape != (n, 2) or self._p.shape != (n,):
             raise Evimo2Error(f"{self.root}: events_xy {self._xy.shape}, events_t {self._t.shape},"
@@ -182,7 +195,7 @@ class Evimo2Sequence:
         ev = np.empty(max(i1 - i0, 0), EVENT_DTYPE)
         xy = np.asarray(self._xy[i0:i1])
         ev["x"], ev["y"] = xy[:, 0], xy[:, 1]
-        ev["polarity"] = np.asarray(self._p[i0:i1]) > 0
+        ev["polarity"] = (np.asarray(self._p[i0:i1]) > 0) != self.invert_polarity
         ev["t"] = np.rint(np.asarray(self._t[i0:i1], np.float64) * 1e9).astype(np.int64)
         return ev
 
@@ -205,7 +218,8 @@ class Evimo2Sequence:
 
 def open_evimo2(root: str | os.PathLike, width: int | None = None,
                 height: int | None = None,
-                window_s: tuple[float, float] | None = None) -> Evimo2Sequence:
+                window_s: tuple[float, float] | None = None,
+                invert_polarity: bool | None = None) -> Evimo2Sequence:
     """Open an EVIMO2 npz-release sequence folder (with ETAP tracks if present).
 
     Args:
@@ -213,8 +227,9 @@ def open_evimo2(root: str | os.PathLike, width: int | None = None,
         width: sensor width (default: dataset_info.npz).
         height: sensor height (default: dataset_info.npz).
         window_s: the tracks' evaluation window ``(t_start, t_end)`` in seconds.
+        invert_polarity: see :class:`Evimo2Sequence` (default: by camera folder).
 
     Returns:
         An :class:`Evimo2Sequence`.
     """
-    return Evimo2Sequence(root, width, height, window_s)
+    return Evimo2Sequence(root, width, height, window_s, invert_polarity)
