@@ -65,9 +65,12 @@ def test_file_inputs_flow_pngs_evimo2_and_oats_labels(tmp_path):
     for i in range(2):
         write_flow_png(gt / f"{i:06d}.png", flow)
         write_flow_png(pr / f"{i:06d}.png", flow + [1.5, 2.0])  # EPE 2.5 everywhere
-    assert cli_main(["eval", "flow", "--out", str(out), "--pred", str(pr), "--gt", str(gt)]) == 0
-    m = _doc(out / "flow.json")["result"]["mean"]
+    assert cli_main(["eval", "flow", "--out", str(out), "--pred", str(pr), "--gt", str(gt),
+                     "--mode-note", "TETO sliding mode"]) == 0
+    res = _doc(out / "flow.json")["result"]
+    m = res["mean"]
     assert m["epe"] == 2.5 and m["out_2px_pct"] == 100.0 and m["out_3px_pct"] == 0.0
+    assert res["mode"] == "TETO sliding mode"  # every number says how it was made
 
     seq = tmp_path / "scene13_dyn_test_00_000000"
     seq.mkdir()
@@ -94,8 +97,10 @@ def test_file_inputs_flow_pngs_evimo2_and_oats_labels(tmp_path):
              object_ids=np.array([1]))
     assert cli_main(["eval", "oats", "--out", str(out), "--labels", str(lab), "--pred",
                      str(oz)]) == 0
-    r = _doc(out / "oats.json")["result"]["per_scene"]["labels"]
+    res = _doc(out / "oats.json")["result"]
+    r = res["per_scene"]["labels"]
     assert r["oats_0"] == 0.5 and r["oats_2"] == 1.0  # frame 1: 2 px left of the object
+    assert res["mode"] == "predictions from file"
 
 
 def test_iei_real_vs_sim(tmp_path, shared_data):

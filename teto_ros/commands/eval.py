@@ -281,10 +281,12 @@ def cmd_flow(args) -> dict:
             fp, _ = read_flow_png(pp)
             per.append(flow_metrics(fp, fg, vg))
             last = (fp, fg, vg, g.name)
-        res = {"source": "dsec png", "mean": mean_reports(per), "n_frames": len(per)}
+        res = {"source": "dsec png", "mode": args.mode_note, "mean": mean_reports(per),
+               "n_frames": len(per)}
         err = np.where(last[2], endpoint_error(last[0], last[1]), np.nan)
         notes = [f"{len(per)} DSEC flow PNG pairs ({args.pred} vs {args.gt}); metrics over the "
-                 "ground truth's valid pixels, pixel-weighted over frames."]
+                 "ground truth's valid pixels, pixel-weighted over frames.",
+                 f"Predictions: {args.mode_note}."]
         title_frame = last[3]
         rows = [_flow_row("valid pixels", res["mean"])]
     else:
@@ -362,8 +364,9 @@ def cmd_oats(args) -> dict:
     notes.append("OATS as the appendix: only frames the prediction marks visible; distance "
                  "to the object mask <= δ (exact Euclidean distance transform).")
     names = list(scenes)
-    res = {"per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "per_query"}
-                         for k, v in scenes.items()}}
+    mode = args.mode_note if args.pred else f"backend {args.backend}, streaming (sliding)"
+    res = {"mode": mode, "per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "per_query"}
+                                       for k, v in scenes.items()}}
     curve = out / f"{args.name}_thresholds.png"
     plots.plot_curves(curve, OATS_THRESHOLDS,
                       {n: [scenes[n][f"oats_{d}"] for d in OATS_THRESHOLDS] for n in names},
@@ -601,7 +604,8 @@ def cmd_features(args) -> dict:
     names = list(per)
     keys = ("feature_age", "tracking_error_px", "inlier_ratio", "expected_feature_age")
     mean = {k: float(np.nanmean([per[n][k] for n in names])) for k in keys}
-    res = {"threshold_px": args.threshold, "per_sequence": per, "mean": mean}
+    mode = args.mode_note if args.pred else f"backend {args.backend}, streaming (sliding)"
+    res = {"mode": mode, "threshold_px": args.threshold, "per_sequence": per, "mean": mean}
     img = out / f"{args.name}_thresholds.png"
     plots.plot_curves(img, EXPECTED_AGE_THRESHOLDS,
                       {n: per[n]["expected_age_per_threshold"] for n in names},
