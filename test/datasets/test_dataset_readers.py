@@ -107,6 +107,14 @@ def test_dsec_events_windows_rectify_and_flow_sequence(tmp_path):
         msgs = [m for _, _, _, m in ev.as_source().messages()]
         assert np.array_equal(np.concatenate([dec.decode_message(m).events for m in msgs]),
                               np.concatenate(chunks))
+    from teto_ros.datasets import open_source
+
+    with open_source(f"dataset:dsec_rect:{seq}") as src:  # the flow ground truth's frame
+        got = np.concatenate([dec.decode_message(m).events for _, _, _, m in src.messages()])
+    with DsecEvents(seq / "events" / "left" / "events.h5",
+                    seq / "events" / "left" / "rectify_map.h5") as ev:
+        want = np.concatenate([ev.rectify(c) for c in ev.iter_chunks()])
+    assert got.shape[0] < n and np.array_equal(got, want)
     with DsecFlowSequence(seq) as s:
         assert len(s) == 2 and s.window_us(1) == (7_100_000, 7_200_000)
         f1, v1 = s.flow(1)

@@ -21,6 +21,7 @@ DATASET_LAYOUTS: dict[str, tuple[str, ...]] = {
     "bs_ergb": ("images", "events"),
     "hs_ergb": ("images_corrected", "events_aligned"),
     "dsec": ("events/left/events.h5",),
+    "dsec_rect": (),  # named only: DSEC events moved through rectify_map.h5 (flow GT's frame)
     "evimo2": ("dataset_events_t.npy", "dataset_events_xy.npy"),
     "eds": (),  # events.h5 / events.txt: named only (dataset:eds:FOLDER, 640x480)
     "ec": (),  # events.txt: named only (dataset:ec:FOLDER, 240x180)
@@ -57,12 +58,14 @@ def open_dataset_source(folder: str | os.PathLike, layout: str) -> DatasetSource
         from teto_ros.datasets.ergb import open_ergb
 
         return open_ergb(folder, layout).as_source()
-    if layout == "dsec":
+    if layout in ("dsec", "dsec_rect"):
         from teto_ros.datasets.dsec import DsecEvents
 
         left = Path(folder) / "events" / "left"
         rmap = left / "rectify_map.h5"
-        return DsecEvents(left / "events.h5", rmap if rmap.is_file() else None).as_source()
+        rect = layout == "dsec_rect"
+        return DsecEvents(left / "events.h5", rmap if rmap.is_file() or rect else None,
+                          rectified=rect).as_source()
     if layout == "evimo2":
         from teto_ros.datasets.evimo2 import open_evimo2
 
