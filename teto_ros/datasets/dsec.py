@@ -24,7 +24,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
+from teto_ros.datasets.source import (
+    DEFAULT_PACKET_NS,
+    DatasetError,
+    DatasetSource,
+    read_lines,
+)
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.io.atomic import atomic_file
 
@@ -127,10 +132,7 @@ def read_flow_timestamps(path: str | os.PathLike) -> np.ndarray:
         Rows ``(from_us, to_us[, file_index])``.
     """
     p = Path(path)
-    try:
-        lines = p.read_text().splitlines()
-    except OSError as exc:
-        raise DsecError(f"{p}: cannot read flow time stamps ({exc})") from None
+    lines = read_lines(p, DsecError, "flow time stamps")
     rows = []
     for n, line in enumerate(lines, 1):
         s = line.strip()

@@ -25,7 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
+from teto_ros.datasets.source import (
+    DEFAULT_PACKET_NS,
+    DatasetError,
+    DatasetSource,
+    read_lines,
+)
 from teto_ros.events.types import EVENT_DTYPE
 
 __all__ = ["Evimo2Error", "Evimo2Sequence", "Evimo2Tracks", "open_evimo2",
@@ -62,10 +67,7 @@ def read_etap_samples(path: str | os.PathLike) -> list[tuple[str, float, float]]
         ``[(sequence path relative to the data root, t_start_s, t_end_s), ...]``.
     """
     p = Path(path)
-    try:
-        lines = p.read_text().splitlines()
-    except OSError as exc:
-        raise Evimo2Error(f"{p}: cannot read ({exc})") from None
+    lines = read_lines(p, Evimo2Error, "the ETAP sample list")
     out = []
     for n, line in enumerate(lines, 1):
         parts = [v.strip() for v in line.split(",")]

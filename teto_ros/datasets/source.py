@@ -27,7 +27,7 @@ from teto_ros.io import msgs
 from teto_ros.io.bags import TopicInfo, UnknownTopicError
 
 __all__ = ["DatasetError", "DatasetSource", "EVENT_TOPIC", "IMAGE_TOPIC", "open_source",
-           "packetize"]
+           "packetize", "read_lines"]
 
 EVENT_TOPIC = "/event_camera/events"
 IMAGE_TOPIC = "/camera/image"
@@ -39,6 +39,23 @@ DEFAULT_PACKET_NS = 1_000_000
 
 class DatasetError(ValueError):
     """A dataset file or folder that cannot be read; the message names the file and the key."""
+
+
+def read_lines(path: str | os.PathLike, error: type[Exception], what: str) -> list[str]:
+    """The lines of a small text file of a data set, or ``error`` naming the file.
+
+    Args:
+        path: the file.
+        error: the reader's error class.
+        what: what the file holds (for the message).
+
+    Returns:
+        The lines.
+    """
+    try:
+        return Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read {what} ({exc})") from None
 
 
 def packetize(events: np.ndarray, packet_ns: int) -> list[np.ndarray]:
