@@ -175,6 +175,13 @@ def test_evimo2_with_a_backend(tmp_path):
     m = d["result"]["per_scene"]["scene_a"]
     assert m["n_eval"] == 3  # query-first: track 0 from frame 0 (2 frames), track 1 from 1 (1)
     assert 0.0 <= m["delta_avg"] <= 1.0 and "classical" in d["result"]["mode"]
+    # ETAP's windows: frames 0.133 and 0.166 only; both tracks are queried at the first
+    csv = tmp_path / "val_samples.csv"
+    csv.write_text(f"name,t_start,t_end\n{seq.name},0.12,0.2\n")
+    assert cli_main(["eval", "track", "--out", str(out), "--etap-samples", str(csv),
+                     "--n-events", "5000"]) == 0
+    r = _doc(out / "track.json")["result"]
+    assert r["per_scene"]["scene_a"]["n_eval"] == 2 and r["windows_s"]["scene_a"] == [0.12, 0.2]
 
 
 def test_track_with_a_checkpoint_in_both_modes(tmp_path):
