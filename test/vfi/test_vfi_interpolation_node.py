@@ -135,6 +135,14 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         deadline = time.time() + 10
         while len(got) < 5 and time.time() < deadline:
             time.sleep(0.1)
+        # bad input in live mode: a frame of another size is counted as a fault, named in the
+        # diagnostics, and the node goes on
+        small = np.zeros((60, 80, 3), np.uint8)
+        t_bad = epoch + int(res.frame_times_ns[-1]) + 50_000_000
+        img_pub.publish(cv.make_image(f, cv.image_fields(small, "rgb8"), t_bad, "cam"))
+        deadline = time.time() + 10
+        while node.stats["faults"] < 1 and time.time() < deadline:
+            time.sleep(0.1)
         stop.set()
         th.join()
         t = [epoch + int(x) for x in res.frame_times_ns]
@@ -142,6 +150,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         level, _, vals = node.diagnostics_values()
         d = dict(vals)
         assert d["intervals"] == 2 and d["frames_out"] == 5 and d["mode"] == "live"
+        assert node.stats["faults"] == 1 and "differs from the first image" in node.last_error
         node.shutdown()
     finally:
         rclpy.try_shutdown()

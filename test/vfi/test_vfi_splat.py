@@ -199,10 +199,10 @@ def test_fused_frame_kernel_equals_numpy_reference():
         a, b = splat_frame(*args), splat_frame_numpy(*args)
         assert np.abs(a.astype(int) - b.astype(int)).max() <= 1  # float32 rounding at .5
         assert (a != b).mean() < 0.01
-    # a pixel with no event before t does not move: with all gates closed, tau 0 and the
-    # check off everywhere (keep), the frame is frame 0 itself
+    # a pixel with no event before t does not move: with frame 0's gates closed, tau 0 and
+    # no check against frame 1, the frame is frame 0 itself
     shut = np.zeros((h, w), bool)
-    out = splat_frame(i0, i1, 0.0, f0, f1, w0, w1, shut, shut, ~shut, 0.0, 0.0, 1e-8)
+    out = splat_frame(i0, i1, 0.0, f0, f1, w0, w1, shut, None, None, 0.0, 0.0, 1e-8)
     np.testing.assert_array_equal(out, np.clip(np.floor(i0 + 0.5), 0, 255).astype(np.uint8))
 
 
@@ -231,3 +231,29 @@ def test_event_activity_equals_per_target_counting():
             a[ev["y"][ev["t"] > t], ev["x"][ev["t"] > t]] = 1
             np.testing.assert_array_equal(before[k], cv2.dilate(b, ker) > 0)
             np.testing.assert_array_equal(after[k], cv2.dilate(a, ker) > 0)
+
+
+def test_motion_mask_takes_disoccluded_background_from_the_frame_that_shows_it(
+    occlusion_sim, translating_sim
+):
+    """The disc passes in front of a static texture. On the background that the disc covers
+    in either input frame but not at the target (disoccluded or about to be covered), the
+    strict event check inside the motion masks gives the pixel of the frame that shows it."""
+    from teto_ros.vfi.splat import dynamic_region
+
+    res = occlusion_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    gts = truth(res, tg)
+    ends = res.gt.moving_mask(iv.t0_ns) | res.gt.moving_mask(iv.t1_ns)
+    occl = [ends & ~res.gt.moving_mask(t) for t in tg]
+    score = {
+        name: np.mean([psnr(f, g, m) for f, g, m in zip(_run("splat", iv, tg, **kw), gts, occl)])
+        for name, kw in (("mask", {}), ("no_mask", {"use_mask": False}))
+    }
+    # measured: 22.02 dB with the mask, 21.61 without (blend 18.62)
+    assert score["mask"] > score["no_mask"] + 0.25
+    region = dynamic_region(iv)
+    assert region is not None and region[ends].mean() > 0.9 and region.mean() < 0.3
+    # a moving camera: events everywhere, the mask cannot tell independent motion: unused
+    assert dynamic_region(interval_of(translating_sim, 1)) is None

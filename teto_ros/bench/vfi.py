@@ -8,7 +8,10 @@ passing each other: occlusions) and ``ego_objects_fast`` (ego-motion + objects),
 2.5x the simulator's default speed. Methods: ``splat`` (events), ``frame_flow`` (frame-only
 flow, linear motion), ``blend``, ``nearest``. PSNR on [0, 1] and SSIM (11x11 Gaussian,
 RGB; :mod:`teto_ros.eval.vfi`), per-frame averages over all targets, overall and on the
-moving objects (the ground truth's independently-moving mask at each target time).
+moving objects (the ground truth's independently-moving mask at each target time), and on
+the occlusion regions (``psnr_occlusion``: background at the target time that a moving object
+covers in either input frame, disoccluded or about to be covered). ``splat_nomask`` is splat
+without the event motion mask (``use_mask=False``).
 
 Speed: new frames per second of ``splat`` (and the baselines) at ``--speed-size``
 (default 970x625) and x8 on this CPU, wall time of ``interpolate`` per interval (flow,
@@ -23,7 +26,16 @@ import time
 
 import numpy as np
 
-METHODS = ("splat", "frame_flow", "blend", "nearest")
+METHODS = ("splat", "splat_nomask", "frame_flow", "blend", "nearest")
+# name -> (backend, options)
+_BACKENDS = {"splat_nomask": ("splat", {"use_mask": False})}
+
+
+def _make(method: str):
+    from teto_ros.vfi.base import make_interpolator
+
+    backend, opts = _BACKENDS.get(method, (method, {}))
+    return make_interpolator(backend, **opts)
 SCENES = {
     "objects_fast": dict(name="objects_only", seed=4, speed=2.5, n_objects=3),
     "ego_objects_fast": dict(name="ego_objects", seed=1, speed=2.5),
@@ -69,7 +81,7 @@ def quality(width: int, height: int, duration: float, frame_rate: float, factors
     """PSNR / SSIM of every method on every scene and factor (module docstring)."""
     from teto_ros.eval.vfi import psnr, ssim
     from teto_ros.sim.render import Renderer
-    from teto_ros.vfi.base import make_interpolator, target_times
+    from teto_ros.vfi.base import target_times
 
     out = {}
     for sname, spec in SCENES.items():
@@ -82,16 +94,19 @@ def quality(width: int, height: int, duration: float, frame_rate: float, factors
             "intervals": len(ivs),
         }
         for k in factors:
-            per = {
-                m: {"psnr": [], "ssim": [], "psnr_moving": [], "ssim_moving": []} for m in METHODS
-            }
+            keys = ("psnr", "ssim", "psnr_moving", "ssim_moving", "psnr_occlusion")
+            per = {m: {key: [] for key in keys} for m in METHODS}
             for iv in ivs:
                 tg = target_times(iv.t0_ns, iv.t1_ns, k)
                 truth = [ren.render_rgb8(res.gt.tau(t)) for t in tg]
                 moving = [res.gt.moving_mask(t) for t in tg]
+                ends = res.gt.moving_mask(iv.t0_ns) | res.gt.moving_mask(iv.t1_ns)
                 for m in METHODS:
-                    frames = make_interpolator(m).interpolate(iv, tg)
+                    frames = _make(m).interpolate(iv, tg)
                     for f, g, mv in zip(frames, truth, moving):
+                        occ = ends & ~mv  # background at t that an object covers at t0 or t1
+                        if occ.any():
+                            per[m]["psnr_occlusion"].append(psnr(f, g, mask=occ))
                         per[m]["psnr"].append(psnr(f, g))
                         per[m]["ssim"].append(ssim(f, g))
                         if mv.any():
@@ -163,6 +178,7 @@ def run(args) -> int:
             "frame_rate_hz": args.frame_rate,
             "moving": "ground-truth independently-moving objects at each target (SSIM: their "
             "bounding box)",
+            "occlusion": "background at each target covered by a moving object at t0 or t1",
             "ssim": "11x11 Gaussian sigma 1.5, RGB channels averaged (skimage gaussian_weights)",
             "scenes": quality(w, h, args.duration, args.frame_rate, factors),
         }

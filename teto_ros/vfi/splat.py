@@ -18,10 +18,19 @@
    not move before t: its flow 0 -> t is set to zero before splatting (likewise 1 -> t).
    After splatting, where no event fired before t the pixel must still look like I0(p)
    (after t: like I1(p)); a splatted value further than the ``TOLERANCE`` (about one
-   contrast step) from it is replaced by it. Inside the event motion mask at t (the
-   two-scale construction, dilated), where edges are moving at t, the splatted value is
-   kept. This resolves occlusions around moving objects, where the event flow (smooth
-   across motion boundaries) is least reliable, and fills the holes the splatting leaves.
+   contrast step) from it is replaced by it. This resolves occlusions around moving
+   objects, where the event flow (smooth across motion boundaries) is least reliable, and
+   fills the holes the splatting leaves.
+5. **Event motion mask** (the two-scale construction, :func:`~teto_ros.vfi.flow.motion_masks`)
+   at t0 and at t1, dilated: the places that independently moving objects cover in either
+   frame, where the splat mixes an object with the background it passes over (photometric
+   consistency cannot tell which is in front at t). With a still camera (fewer than
+   ``STILL_ACTIVE`` of the pixels outside the masks saw an event in the interval: the
+   mask's motion is then independent of the ego-motion) the check there is strict (no
+   relative tolerance, only ``TOLERANCE[1]`` levels): where the events say a frame is still
+   valid (a disoccluded or not yet covered background pixel), its value comes from the frame
+   where it is visible. With a moving camera the mask covers the ego-motion's edges too, and
+   is not used.
 
 ``frame_flow`` is the frame-only baseline: the same splatting with a flow between the two
 frames alone (OpenCV DIS, MEDIUM preset with variational refinement, on the grey frames)
@@ -49,6 +58,7 @@ from teto_ros.vfi.splat_kernels import forward_splat, importance, splat_frame
 
 __all__ = [
     "SplatInterpolator",
+    "dynamic_region",
     "FrameFlowInterpolator",
     "BlendInterpolator",
     "NearestInterpolator",
@@ -62,7 +72,8 @@ ALPHA = 20.0
 BETA = 1.0
 Z_MIN = -12.0  # exp(-12) ~ 6e-6: a bad pixel still fills a hole nobody else covers
 HOLE_EPS = 1e-8  # summed splat weight below this is a hole
-MASK_DILATE_PX = 2  # the motion mask's moving edges, grown by this much (at 640 px wide)
+MASK_DILATE_PX = 2  # the motion masks, grown by this much (at 640 px wide)
+STILL_ACTIVE = 0.2  # below this fraction of event-active pixels outside the masks: still camera
 ACTIVITY_PX = 2  # an event within this radius counts as a change of the pixel
 # a splatted value within anchor (1 +- 0.2) +- 4 levels of the frame that the events call valid
 # is kept: the simulator's and common sensors' contrast threshold is ~0.2 in log intensity
@@ -150,12 +161,12 @@ def splat_compose(
 
 
 def _splat_frame(
-    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, tolerance=(0.0, 0.0),
+    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, tolerance=(0.0, 0.0),
     scratch=None,
 ) -> np.ndarray:
     """Softmax splatting of both frames + hole filling + the event check, one uint8 frame."""
     return splat_frame(
-        i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, tolerance[0], tolerance[1], HOLE_EPS,
+        i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, tolerance[0], tolerance[1], HOLE_EPS,
         scratch,
     )
 
@@ -197,6 +208,32 @@ def event_activity(
     first, last = first.reshape(h, w), last.reshape(h, w)
     rel = rel.astype(np.float64)[:, None, None]
     return first[None] <= rel, last[None] > rel
+
+
+def dynamic_region(interval: Interval) -> np.ndarray | None:
+    """Where splat's event check is strict (module docstring, step 5).
+
+    Args:
+        interval: the interval (its context events complete the masks' windows).
+
+    Returns:
+        (H, W) bool: the event motion masks at t0 and t1, dilated by ``MASK_DILATE_PX``
+        (scaled to the width), when the camera is still (fewer than ``STILL_ACTIVE`` of the
+        pixels outside them had an event in ``[t0, t1]``); None otherwise.
+    """
+    m0, m1 = motion_masks(interval, [interval.t0_ns, interval.t1_ns])
+    r = max(1, round(MASK_DILATE_PX * interval.width / 640))
+    ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    region = cv2.dilate((m0 | m1).astype(np.uint8), ker) > 0
+    rest = ~region
+    if not rest.any():
+        return None
+    w = interval.width
+    active = np.zeros(w * interval.height, bool)
+    ev = interval.events
+    active[ev["y"].astype(np.int64) * w + ev["x"]] = True
+    still = float(active.reshape(region.shape)[rest].mean()) < STILL_ACTIVE
+    return region if still else None
 
 
 def _boundary_frame(interval: Interval, t: int) -> np.ndarray | None:
@@ -241,7 +278,8 @@ class SplatInterpolator(Interpolator):
         tolerance: ``(ratio, abs)``: a splatted value within ``anchor (1 +- ratio) +- abs``
             of the frame that the events say is still valid is kept (a change smaller than
             about one contrast step fires no event).
-        use_mask: keep the splatted value inside the dilated event motion mask at t.
+        use_mask: a strict event check inside the dilated event motion masks at t0 and t1
+            when the camera is still (step 5).
     """
 
     name = "splat"
@@ -290,17 +328,14 @@ class SplatInterpolator(Interpolator):
         c1 = time.perf_counter()
         i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
         k = len(tk)
-        before = after = keep = [None] * k
+        before = after = [None] * k
+        strict = None
         if self.gate == "check":
             # 2. event activity on each side of t: a pixel that did not change before t did
             # not move before t (and likewise after t)
             before, after = event_activity(interval, tk, self.activity_px)
             if self.use_mask:
-                r = max(1, round(MASK_DILATE_PX * interval.width / 640))
-                ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-                keep = [
-                    cv2.dilate(m.astype(np.uint8), ker) > 0 for m in motion_masks(interval, tk)
-                ]
+                strict = dynamic_region(interval)
         # 3. importance of every source pixel
         w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
         c2 = time.perf_counter()
@@ -312,7 +347,7 @@ class SplatInterpolator(Interpolator):
         out = [
             _layout(
                 _splat_frame(
-                    i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], keep[j], tol,
+                    i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], strict, tol,
                     scratch,
                 ),
                 interval,

@@ -104,15 +104,15 @@ def _build():
         splat_into(img, flow, weight, np.float32(1.0), np.zeros((0, 0), np.bool_), acc, wsum)
 
     @njit(cache=True, nogil=True)
-    def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps, out):
+    def compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps, out):
         """out (uint8) = normalised splat (holes: the blend), then the event check against
-        i0 where ~before and against i1 where ~after (not where keep); see compose_numpy.
-        ``before``, ``after``, ``keep``: (H, W) bool, or empty arrays for all True / all
-        True / all False."""
+        i0 where ~before and against i1 where ~after, without the relative tolerance where
+        strict; see compose_numpy. ``before``, ``after``, ``strict``: (H, W) bool, or empty
+        arrays for all True / all True / all False."""
         h, w, nc = acc.shape
         has_b = before.shape[0] == h
         has_a = after.shape[0] == h
-        has_k = keep.shape[0] == h
+        has_s = strict.shape[0] == h
         v = np.empty(nc, np.float32)
         for y in range(h):
             for x in range(w):
@@ -123,29 +123,26 @@ def _build():
                 else:
                     for c in range(nc):
                         v[c] = (1.0 - tau) * i0[y, x, c] + tau * i1[y, x, c]
-                if not (has_k and keep[y, x]):
-                    for side in range(2):
-                        if side == 0 and (not has_b or before[y, x]):
-                            continue
-                        if side == 1 and (not has_a or after[y, x]):
-                            continue
-                        bad = False
+                r_ = np.float32(0.0) if (has_s and strict[y, x]) else ratio
+                for side in range(2):
+                    if side == 0 and (not has_b or before[y, x]):
+                        continue
+                    if side == 1 and (not has_a or after[y, x]):
+                        continue
+                    bad = False
+                    for c in range(nc):
+                        a = i0[y, x, c] if side == 0 else i1[y, x, c]
+                        if v[c] < a * (1.0 - r_) - absolute or v[c] > a * (1.0 + r_) + absolute:
+                            bad = True
+                    if bad:
                         for c in range(nc):
-                            a = i0[y, x, c] if side == 0 else i1[y, x, c]
-                            if (
-                                v[c] < a * (1.0 - ratio) - absolute
-                                or v[c] > a * (1.0 + ratio) + absolute
-                            ):
-                                bad = True
-                        if bad:
-                            for c in range(nc):
-                                v[c] = i0[y, x, c] if side == 0 else i1[y, x, c]
+                            v[c] = i0[y, x, c] if side == 0 else i1[y, x, c]
                 for c in range(nc):
                     r = np.floor(v[c] + 0.5)
                     out[y, x, c] = 0 if r < 0 else (255 if r > 255 else np.uint8(r))
 
     @njit(cache=True, nogil=True)
-    def frame(i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps,
+    def frame(i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps,
               acc, wsum, out):
         """One output frame: both frames splatted to tau (frame 0 with weight
         (1 - tau) w0, not moving where ~before; frame 1 with tau w1, not moving where
@@ -154,7 +151,7 @@ def _build():
         wsum[:] = 0.0
         splat_into(i0, f0t, w0, np.float32(1.0 - tau), before, acc, wsum)
         splat_into(i1, f1t, w1, np.float32(tau), after, acc, wsum)
-        compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps, out)
+        compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps, out)
 
     @njit(cache=True, nogil=True)
     def importance(a, b, fab, fba, alpha, beta, zmin, out):
@@ -292,26 +289,28 @@ def forward_splat(image, flow, weight=None, out=None):
     return out
 
 
-def compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
+def compose_numpy(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps):
     """Reference of the ``compose`` kernel: the (H, W, C) uint8 output frame.
 
     ``acc / wsum`` where ``wsum >= eps``, the blend ``(1 - tau) i0 + tau i1`` in the holes;
-    then, outside ``keep``, where ``before`` is False a value further than
-    ``a (1 +- ratio) +- absolute`` from ``a = i0`` (any channel) becomes ``i0``, and likewise
-    with ``i1`` where ``after`` is False; rounded half up and clipped to [0, 255].
+    then where ``before`` is False a value further than ``a (1 +- ratio) +- absolute`` from
+    ``a = i0`` (any channel) becomes ``i0``, and likewise with ``i1`` where ``after`` is
+    False; where ``strict`` the ratio is 0 (only ``+- absolute``). Rounded half up and
+    clipped to [0, 255].
     """
     hole = wsum < eps
     v = acc / np.where(hole, np.float32(1.0), wsum)[..., None]
     v = np.where(hole[..., None], (1.0 - tau) * i0 + tau * i1, v).astype(np.float32)
+    r = np.where(strict, np.float32(0.0), np.float32(ratio))[..., None]
     for anchor, side in ((i0, before), (i1, after)):
-        lo = anchor * (1.0 - ratio) - absolute
-        hi = anchor * (1.0 + ratio) + absolute
-        bad = ((v < lo) | (v > hi)).any(axis=2) & ~side & ~keep
+        lo = anchor * (1.0 - r) - absolute
+        hi = anchor * (1.0 + r) + absolute
+        bad = ((v < lo) | (v > hi)).any(axis=2) & ~side
         v = np.where(bad[..., None], anchor, v)
     return np.clip(np.floor(v + 0.5), 0, 255).astype(np.uint8)
 
 
-def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
+def compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps):
     """The output frame from the splat sums and the event gating (see :func:`compose_numpy`).
 
     Args:
@@ -322,7 +321,7 @@ def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
         tau: normalised target time.
         before: (H, W) bool, events before the target.
         after: (H, W) bool, events after it.
-        keep: (H, W) bool, pixels never replaced.
+        strict: (H, W) bool, pixels checked without the relative tolerance.
         ratio: relative tolerance.
         absolute: absolute tolerance (levels).
         eps: summed weight below which a pixel is a hole.
@@ -332,7 +331,7 @@ def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
     """
     k = _kernels()
     if k is None:
-        return compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps)
+        return compose_numpy(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps)
     out = np.empty(acc.shape, np.uint8)
     k["compose"](
         acc,
@@ -342,7 +341,7 @@ def compose(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps):
         np.float32(tau),
         before,
         after,
-        keep,
+        strict,
         np.float32(ratio),
         np.float32(absolute),
         np.float32(eps),
@@ -360,7 +359,9 @@ def _mask(m, h: int, w: int, what: str) -> np.ndarray:
     return m
 
 
-def splat_frame_numpy(i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps):
+def splat_frame_numpy(
+    i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps
+):
     """Reference of :func:`splat_frame`: :func:`forward_splat_numpy` of both frames (a pixel
     of frame 0 where ``before`` is False does not move, likewise frame 1 and ``after``),
     then :func:`compose_numpy`."""
@@ -378,12 +379,12 @@ def splat_frame_numpy(i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio,
         forward_splat_numpy(img, flow, scale * wt, out=(acc, wsum))
     before = yes if before is None else before
     after = yes if after is None else after
-    keep = no if keep is None else keep
-    return compose_numpy(acc, wsum, i0, i1, tau, before, after, keep, ratio, absolute, eps)
+    strict = no if strict is None else strict
+    return compose_numpy(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps)
 
 
 def splat_frame(
-    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, keep=None, ratio=0.0, absolute=0.0,
+    i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, ratio=0.0, absolute=0.0,
     eps=1e-8, scratch=None,
 ):
     """One output frame: softmax splatting of both frames to ``tau`` and the event check.
@@ -403,7 +404,7 @@ def splat_frame(
         w1: those of frame 1.
         before: (H, W) bool, events before the target (None: everywhere, no check).
         after: (H, W) bool, events after it (None: everywhere).
-        keep: (H, W) bool, pixels the check never replaces (None: none).
+        strict: (H, W) bool, pixels checked without the relative tolerance (None: none).
         ratio: relative tolerance of the check.
         absolute: absolute tolerance (levels).
         eps: summed weight below which a pixel is a hole.
@@ -416,7 +417,7 @@ def splat_frame(
     k = _kernels()
     if k is None:
         return splat_frame_numpy(
-            i0, i1, tau, f0t, f1t, w0, w1, before, after, keep, ratio, absolute, eps
+            i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps
         )
     i0 = np.ascontiguousarray(i0, np.float32)
     i1 = np.ascontiguousarray(i1, np.float32)
@@ -435,7 +436,7 @@ def splat_frame(
         np.ascontiguousarray(w1, np.float32),
         _mask(before, h, w, "before"),
         _mask(after, h, w, "after"),
-        _mask(keep, h, w, "keep"),
+        _mask(strict, h, w, "strict"),
         np.float32(ratio),
         np.float32(absolute),
         np.float32(eps),
