@@ -44,46 +44,104 @@ class CdrWriter:
         self._n += pad + len(b)
 
     def u8(self, v: int) -> None:
+        """One uint8 (or bool).
+
+        Args:
+            v: the value, 0..255.
+        """
         self._put(bytes((v,)), 1)
 
     def u32(self, v: int) -> None:
+        """One uint32, 4-aligned.
+
+        Args:
+            v: the value.
+        """
         self._put(struct.pack("<I", v), 4)
 
     def i32s(self, vs) -> None:
+        """Consecutive int32 values (a struct of them), 4-aligned.
+
+        Args:
+            vs: the values.
+        """
         self._put(struct.pack(f"<{len(vs)}i", *vs), 4)
 
     def f32s(self, vs) -> None:
+        """Consecutive float32 values, 4-aligned.
+
+        Args:
+            vs: the values.
+        """
         self._put(struct.pack(f"<{len(vs)}f", *vs), 4)
 
     def f64s(self, vs) -> None:
+        """Consecutive float64 values, 8-aligned.
+
+        Args:
+            vs: the values.
+        """
         self._put(struct.pack(f"<{len(vs)}d", *vs), 8)
 
     def raw(self, buf) -> None:
-        """Bytes as they are (a bytes-like object, kept by reference until :meth:`bytes`)."""
+        """Bytes as they are, unaligned.
+
+        Args:
+            buf: a bytes-like object (kept by reference until :meth:`bytes`).
+        """
         self._put(buf, 1)
 
     def string(self, s: str) -> None:
+        """A string: uint32 length (NUL included), the UTF-8 bytes and a NUL.
+
+        Args:
+            s: the string.
+        """
         b = s.encode("utf-8") + b"\0"
         self.u32(len(b))
         self._put(b, 1)
 
     def header(self, sec: int, nsec: int, frame_id: str) -> None:
+        """A std_msgs/Header.
+
+        Args:
+            sec: stamp seconds (int32).
+            nsec: stamp nanoseconds (uint32).
+            frame_id: the frame id.
+        """
         self._put(struct.pack("<iI", sec, nsec), 4)
         self.string(frame_id)
 
     def seq(self, items: np.ndarray, align: int) -> None:
-        """A sequence of fixed-size structs given as a 2-D array (one row per item)."""
+        """A sequence of fixed-size structs of floats.
+
+        Args:
+            items: (N, K) array, one row per item.
+            align: 8 (float64 members) or 4 (float32 members).
+        """
         self.u32(items.shape[0])
         if items.shape[0]:
             self._put(np.ascontiguousarray(items, "<f8" if align == 8 else "<f4").tobytes(), align)
 
     def bytes(self) -> bytes:
+        """The message written so far.
+
+        Returns:
+            The CDR bytes, encapsulation header included.
+        """
         return b"".join(self._parts)
 
 
 def patch_stamp_cdr(buf: bytearray, t_ns: int) -> None:
-    """Overwrite ``header.stamp`` (the first field of any message starting with a std_msgs/Header)
-    of serialised little/big-endian CDR bytes in place."""
+    """Overwrite ``header.stamp`` of serialised CDR bytes in place.
+
+    Args:
+        buf: CDR bytes (little or big endian) of a message that starts with a std_msgs/Header.
+        t_ns: the new stamp in ns.
+
+    Raises:
+        CdrError: not CDR, or too short for a header.
+    """
     if len(buf) < 12 or buf[0] != 0 or buf[1] not in _CDR_KINDS:
         raise CdrError(f"patch_stamp_cdr: not CDR with a header ({bytes(buf[:2]).hex()}, "
                        f"{len(buf)} bytes)")
@@ -92,8 +150,17 @@ def patch_stamp_cdr(buf: bytearray, t_ns: int) -> None:
 
 
 def stamp_from_cdr(raw) -> int:
-    """``header.stamp`` in ns of serialised CDR bytes of a
-    message starting with a std_msgs/Header."""
+    """``header.stamp`` of serialised CDR bytes.
+
+    Args:
+        raw: CDR bytes (little or big endian) of a message that starts with a std_msgs/Header.
+
+    Returns:
+        The stamp in ns.
+
+    Raises:
+        CdrError: not CDR, or too short for a header.
+    """
     if len(raw) < 12 or raw[0] != 0 or raw[1] not in _CDR_KINDS:
         raise CdrError(f"stamp_from_cdr: not CDR with a header ({bytes(raw[:2]).hex()}, "
                        f"{len(raw)} bytes)")
@@ -107,6 +174,14 @@ def image_cdr(fields: Mapping[str, Any], t_ns: int, frame_id: str) -> bytes:
 
     Layout: encapsulation 00 01 00 00; stamp (int32, uint32); frame_id; uint32 height, width;
     encoding; uint8 is_bigendian; (4-aligned) uint32 step; uint32 data length + bytes.
+
+    Args:
+        fields: height, width, encoding, is_bigendian, step and data (:func:`image_fields`).
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The serialised Image.
     """
     sec, nsec = split_ns(t_ns)
     data = np.ascontiguousarray(np.asarray(fields["data"]).reshape(-1)).view(np.uint8)

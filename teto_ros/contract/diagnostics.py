@@ -15,7 +15,14 @@ DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
 
 
 def diagnostic_level(level: int) -> Any:
-    """DiagnosticStatus.level is a ``byte``: rclpy wants bytes, rosbags an int."""
+    """DiagnosticStatus.level as rclpy wants it (the field is a ``byte``; rosbags takes an int).
+
+    Args:
+        level: DIAG_OK, DIAG_WARN, DIAG_ERROR or DIAG_STALE.
+
+    Returns:
+        The level as one byte.
+    """
     return bytes([int(level)])
 
 
@@ -28,6 +35,21 @@ def make_diagnostics(
     message: str,
     values: Mapping[str, Any] | Iterable[tuple[str, Any]],
 ) -> Any:
+    """A diagnostic_msgs/DiagnosticArray with one status.
+
+    Args:
+        factory: a message factory (a ``byte_as_bytes`` attribute that is true makes the level
+            a byte, as rclpy wants).
+        t_ns: the header stamp in ns.
+        name: ``DiagnosticStatus.name``.
+        hardware_id: ``DiagnosticStatus.hardware_id``.
+        level: DIAG_OK, DIAG_WARN, DIAG_ERROR or DIAG_STALE.
+        message: the status message.
+        values: key/values (a mapping or pairs); floats are written with 6 significant digits.
+
+    Returns:
+        The message.
+    """
     items = values.items() if isinstance(values, Mapping) else values
     kvs = [factory("diagnostic_msgs/msg/KeyValue", key=str(k), value=_fmt(v)) for k, v in items]
     status = factory(
@@ -46,9 +68,21 @@ def tracker_diagnostics(
     published: Mapping[str, int] | None = None,
     last_error: str | None = None,
 ) -> tuple[int, str, list[tuple[str, Any]], dict[str, Any]]:
-    """The tracker's diagnostic status from :meth:`TrackingPipeline.stats` (ROS-free, shared
-    by the node and ``teto track``). ``prev`` is the dict this function returned last time
-    (None at first). Returns (level, message, key/values, new prev)."""
+    """The tracker's diagnostic status (ROS-free, shared by the node and ``teto track``).
+
+    Warns when messages were lost, outputs dropped or faults counted since ``prev``; a stream
+    restart (sequence and time going back together) is reported but does not warn.
+
+    Args:
+        stats: :meth:`TrackingPipeline.stats`.
+        prev: the ``new prev`` this function returned last time (None at first).
+        dt_s: seconds since that report (for ``events_per_s``).
+        published: messages sent per output topic, if counted.
+        last_error: the pipeline's last error, if any.
+
+    Returns:
+        ``(level, message, key/values, new prev)``.
+    """
     prev = prev or {"events_in": 0, "lost_messages": 0, "dropped_outputs": 0, "faults_total": 0}
     level, msgs = DIAG_OK, []
     # a seq reset together with a time reset is a restart of the stream (a looped bag, a

@@ -78,9 +78,18 @@ def _cdr_string(raw, off: int, u32, what: str) -> tuple[str, int]:
 def parse_event_packet_cdr(raw) -> EventPacketView:
     """Parse serialised (CDR) ``event_camera_msgs/msg/EventPacket`` bytes.
 
-    ``raw``: bytes / bytearray / memoryview / uint8 array of the whole serialised message
-    (as rclpy gives with ``raw=True``). Raises :class:`CdrError` naming what is wrong and
-    the byte offset. The payload is not copied.
+    The payload is not copied.
+
+    Args:
+        raw: bytes / bytearray / memoryview / uint8 array of the whole serialised message (as
+            rclpy gives with ``raw=True``), XCDR1 or XCDR2, either byte order.
+
+    Returns:
+        An :class:`EventPacketView` (``events`` a read-only view into ``raw``).
+
+    Raises:
+        CdrError: a bad encapsulation or a truncated or malformed field (names which, and the
+            byte offset).
     """
     if isinstance(raw, np.ndarray):
         raw = memoryview(np.ascontiguousarray(raw, np.uint8)).cast("B")

@@ -59,10 +59,18 @@ IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {
 
 
 def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
-    """Field values of a sensor_msgs/Image holding ``array_hw`` (H, W[, C]) in ``encoding``.
+    """Field values of a sensor_msgs/Image holding ``array_hw`` in ``encoding``.
 
-    Returns dict(height, width, encoding, is_bigendian, step, data) with ``data`` a
-    contiguous little-endian ``bytes``-compatible numpy uint8 view.
+    Args:
+        array_hw: (H, W) or (H, W, C) array; converted to the encoding's dtype.
+        encoding: a key of :data:`IMAGE_ENCODINGS` ("rgb8", "mono8", "32FC2", ...).
+
+    Returns:
+        dict(height, width, encoding, is_bigendian, step, data) with ``data`` a contiguous
+        little-endian ``bytes``-compatible numpy uint8 view.
+
+    Raises:
+        ConversionError: an unknown encoding, or a shape with the wrong channel count.
     """
     if encoding not in IMAGE_ENCODINGS:
         raise ConversionError(f"image encoding {encoding!r} is not supported (known: "
@@ -89,10 +97,19 @@ def image_fields(array_hw: np.ndarray, encoding: str) -> dict[str, Any]:
 
 
 def image_to_array(msg: Any) -> np.ndarray:
-    """A sensor_msgs/Image-like object -> numpy (H, W[, C]) in its own encoding (no colour change).
+    """The pixels of a sensor_msgs/Image-like object, in its own encoding (no colour change).
 
-    Honours ``step`` padding and ``is_bigendian``; raises :class:`ConversionError` naming the
-    problem for unknown encodings or short data.
+    Honours ``step`` padding and ``is_bigendian``.
+
+    Args:
+        msg: anything with height, width, step, encoding, is_bigendian and data.
+
+    Returns:
+        (H, W) or (H, W, C) array in native byte order.
+
+    Raises:
+        ConversionError: an unknown encoding, zero size, a step below the row size or short
+            data (the message names which).
     """
     enc = str(msg.encoding)
     if enc not in IMAGE_ENCODINGS:
@@ -119,7 +136,20 @@ def image_to_array(msg: Any) -> np.ndarray:
 
 
 def image_to_rgb(msg: Any) -> np.ndarray:
-    """A camera image -> (H, W, 3) uint8 RGB (for overlays)."""
+    """A camera image as RGB, for overlays.
+
+    Mono images become grey (16-bit: the high byte; float: scaled from min..max).
+
+    Args:
+        msg: a sensor_msgs/Image-like object.
+
+    Returns:
+        (H, W, 3) uint8 RGB.
+
+    Raises:
+        ConversionError: an encoding :func:`image_to_array` cannot read or that has no RGB
+            view.
+    """
     a = image_to_array(msg)
     enc = str(msg.encoding)
     if enc in ("rgb8", "8UC3"):
@@ -141,7 +171,17 @@ def image_to_rgb(msg: Any) -> np.ndarray:
 
 
 def flow_fields(flow: np.ndarray) -> dict[str, Any]:
-    """(H, W, 2) float flow -> Image fields in ``32FC2``."""
+    """Image fields of a flow field in ``32FC2``.
+
+    Args:
+        flow: (H, W, 2) flow (dx, dy) in pixels.
+
+    Returns:
+        The :func:`image_fields` dict.
+
+    Raises:
+        ConversionError: not (H, W, 2).
+    """
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
         raise ConversionError(f"flow must be (H, W, 2), got shape {flow.shape}")
@@ -149,7 +189,17 @@ def flow_fields(flow: np.ndarray) -> dict[str, Any]:
 
 
 def mask_fields(mask: np.ndarray) -> dict[str, Any]:
-    """(H, W) bool mask -> Image fields in ``mono8`` with 0 / 255."""
+    """Image fields of a mask in ``mono8`` (0 / 255).
+
+    Args:
+        mask: (H, W) array, true where set.
+
+    Returns:
+        The :func:`image_fields` dict.
+
+    Raises:
+        ConversionError: not (H, W).
+    """
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ConversionError(f"mask must be (H, W), got shape {mask.shape}")
@@ -162,8 +212,8 @@ POINTFIELD_INT8, POINTFIELD_UINT8, POINTFIELD_INT16, POINTFIELD_UINT16 = 1, 2, 3
 POINTFIELD_INT32, POINTFIELD_UINT32, POINTFIELD_FLOAT32, POINTFIELD_FLOAT64 = 5, 6, 7, 8
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 # (numpy kind, itemsize) -> PointField datatype
-POINTFIELD_OF_DTYPE = {(np.dtype(d).kind, np.dtype(d).itemsize): k for k,
-                       d in _POINTFIELD_DTYPES.items()}
+POINTFIELD_OF_DTYPE = {(np.dtype(d).kind, np.dtype(d).itemsize): k
+                       for k, d in _POINTFIELD_DTYPES.items()}
 
 # (name, offset, datatype) in the order published
 TRACK_FIELDS: tuple[tuple[str, int, int], ...] = (
@@ -186,7 +236,15 @@ TRACK_DTYPE = np.dtype(
 
 
 def tracks_to_records(tracks: Any) -> np.ndarray:
-    """A TrackSet-like object (ids, xy, visible, confidence, age) -> TRACK_DTYPE records."""
+    """The PointCloud2 records of a set of tracks.
+
+    Args:
+        tracks: a TrackSet-like object (ids, xy and optionally visible, confidence, age;
+            missing ones default to 1, 1.0, 0).
+
+    Returns:
+        (N,) :data:`TRACK_DTYPE` records.
+    """
     ids = np.asarray(tracks.ids).reshape(-1)
     n = ids.shape[0]
     xy = (np.asarray(tracks.xy, dtype=np.float32).reshape(n, 2) if n
@@ -202,8 +260,15 @@ def tracks_to_records(tracks: Any) -> np.ndarray:
 
 
 def cloud_fields(records: np.ndarray) -> dict[str, Any]:
-    """TRACK_DTYPE records -> PointCloud2 field values
-    (``fields`` as (name, offset, datatype, count))."""
+    """PointCloud2 field values of track records.
+
+    Args:
+        records: (N,) :data:`TRACK_DTYPE` records.
+
+    Returns:
+        dict(height, width, fields, is_bigendian, point_step, row_step, data, is_dense),
+        ``fields`` as (name, offset, datatype, count) tuples and ``data`` a uint8 view.
+    """
     records = np.ascontiguousarray(records, dtype=TRACK_DTYPE)
     n = int(records.shape[0])
     return {
@@ -219,10 +284,19 @@ def cloud_fields(records: np.ndarray) -> dict[str, Any]:
 
 
 def cloud_to_records(msg: Any, required: Sequence[str] = ("id", "x", "y")) -> np.ndarray:
-    """Any PointCloud2-like object -> structured numpy array with its fields (by name).
+    """The points of any PointCloud2-like object as a structured array (fields by name).
 
-    Works for arbitrary field order / offsets / point_step (not only ours). Raises
-    :class:`ConversionError` if a required field is missing or the data is short.
+    Works for arbitrary field order / offsets / point_step (not only ours).
+
+    Args:
+        msg: anything with fields, point_step, width, height, is_bigendian and data.
+        required: field names that must be present.
+
+    Returns:
+        (width * height,) structured array with one field per PointField.
+
+    Raises:
+        ConversionError: an unknown datatype, a missing required field or short data.
     """
     fields = list(msg.fields)
     names, formats, offsets = [], [], []
@@ -254,7 +328,14 @@ def cloud_to_records(msg: Any, required: Sequence[str] = ("id", "x", "y")) -> np
 
 
 def track_colors(ids: np.ndarray) -> np.ndarray:
-    """Stable pseudo-random (N, 3) float colours in [0.2, 1] from track ids (golden-ratio hues)."""
+    """Stable pseudo-random colours of track ids (golden-ratio hues).
+
+    Args:
+        ids: (N,) track ids.
+
+    Returns:
+        (N, 3) float RGB in [0.2, 1].
+    """
     ids = np.asarray(ids, dtype=np.uint64)
     hue = (ids.astype(np.float64) * 0.6180339887498949) % 1.0
     h6 = hue * 6.0
@@ -294,7 +375,15 @@ def _full_type(typename: str) -> str:
 
 
 class RosbagsFactory:
-    """Builds rosbags dataclass messages; unspecified fields get type defaults."""
+    """Builds rosbags dataclass messages; unspecified fields get type defaults.
+
+    ``factory("pkg/msg/Name", **fields)`` gives a message; the builders of this module take
+    such a factory (or the rclpy one, :class:`teto_ros.nodes.rclpy_factory.RclpyFactory`).
+
+    Args:
+        typestore: the rosbags typestore (None: :func:`teto_ros.io.typestore.get_typestore`,
+            falling back to rosbags' ROS 2 Humble store).
+    """
 
     _BASE_NUMPY = {
         "bool": np.bool_, "byte": np.uint8, "char": np.uint8, "int8": np.int8, "uint8": np.uint8,
@@ -316,6 +405,14 @@ class RosbagsFactory:
         self.typestore = typestore
 
     def u8(self, buf: Any) -> np.ndarray:
+        """A ``uint8[]`` field value.
+
+        Args:
+            buf: bytes-like or numpy array.
+
+        Returns:
+            A flat uint8 numpy view (no copy).
+        """
         return (np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray)
                 else buf.view(np.uint8).reshape(-1))
 
@@ -363,19 +460,52 @@ class RosbagsFactory:
         return cls(**kwargs)
 
     def points(self, xyz: np.ndarray) -> list:
-        """geometry_msgs/Point list from an (N, 3) array (fast path, no per-field defaults)."""
+        """geometry_msgs/Point messages (fast path, no per-field defaults).
+
+        Args:
+            xyz: (N, 3) coordinates.
+
+        Returns:
+            A list of N Point messages.
+        """
         cls = self.typestore.types["geometry_msgs/msg/Point"]
         return [cls(x, y, z) for x, y, z in np.asarray(xyz, np.float64).tolist()]
 
     def colors(self, rgba: np.ndarray) -> list:
+        """std_msgs/ColorRGBA messages.
+
+        Args:
+            rgba: (N, 4) colours in [0, 1].
+
+        Returns:
+            A list of N ColorRGBA messages.
+        """
         cls = self.typestore.types["std_msgs/msg/ColorRGBA"]
         return [cls(r, g, b, a) for r, g, b, a in np.asarray(rgba, np.float64).tolist()]
 
     def serialize(self, msg: Any, typename: str) -> bytes:
+        """CDR bytes of a message.
+
+        Args:
+            msg: a message of this factory.
+            typename: its type ("pkg/msg/Name" or "pkg/Name").
+
+        Returns:
+            The serialised message (XCDR1 little endian).
+        """
         return bytes(self.typestore.serialize_cdr(msg, _full_type(typename)))
 
     def cdr_equals(self, raw: bytes, msg: Any, typename: str) -> bool:
-        """Whether ``raw`` is the typestore's serialisation of ``msg`` (padding zeroed alike)."""
+        """Whether ``raw`` is the typestore's serialisation of ``msg`` (padding zeroed alike).
+
+        Args:
+            raw: CDR bytes.
+            msg: a message of this factory.
+            typename: its type.
+
+        Returns:
+            True when the bytes are equal.
+        """
         return self.serialize(msg, typename) == bytes(raw)
 
 
@@ -383,33 +513,107 @@ class RosbagsFactory:
 
 
 def make_time(factory: Any, t_ns: int) -> Any:
+    """A builtin_interfaces/Time.
+
+    Args:
+        factory: a message factory (:class:`RosbagsFactory` or the rclpy one).
+        t_ns: the time in ns.
+
+    Returns:
+        The message.
+    """
     sec, nsec = split_ns(t_ns)
     return factory("builtin_interfaces/msg/Time", sec=sec, nanosec=nsec)
 
 
 def make_header(factory: Any, t_ns: int, frame_id: str) -> Any:
+    """A std_msgs/Header.
+
+    Args:
+        factory: a message factory.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     return factory("std_msgs/msg/Header", stamp=make_time(factory, t_ns), frame_id=str(frame_id))
 
 
 def make_image(factory: Any, fields: Mapping[str, Any], t_ns: int, frame_id: str) -> Any:
+    """A sensor_msgs/Image from :func:`image_fields` values.
+
+    Args:
+        factory: a message factory.
+        fields: height, width, encoding, is_bigendian, step and data.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     f = dict(fields)
     f["data"] = factory.u8(f["data"])
     return factory("sensor_msgs/msg/Image", header=make_header(factory, t_ns, frame_id), **f)
 
 
 def make_flow_image(factory: Any, flow: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    """A ``32FC2`` sensor_msgs/Image of a flow field (``~/flow``).
+
+    Args:
+        factory: a message factory.
+        flow: (H, W, 2) flow in pixels.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     return make_image(factory, flow_fields(flow), t_ns, frame_id)
 
 
 def make_mask_image(factory: Any, mask: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    """A ``mono8`` (0 / 255) sensor_msgs/Image of a mask (``~/mask``).
+
+    Args:
+        factory: a message factory.
+        mask: (H, W) mask, true where set.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     return make_image(factory, mask_fields(mask), t_ns, frame_id)
 
 
 def make_rgb_image(factory: Any, rgb: np.ndarray, t_ns: int, frame_id: str) -> Any:
+    """An ``rgb8`` sensor_msgs/Image (the overlays).
+
+    Args:
+        factory: a message factory.
+        rgb: (H, W, 3) uint8 RGB.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     return make_image(factory, image_fields(rgb, "rgb8"), t_ns, frame_id)
 
 
 def make_track_cloud(factory: Any, tracks: Any, t_ns: int, frame_id: str) -> Any:
+    """The sensor_msgs/PointCloud2 of a set of tracks (``~/tracks``, :data:`TRACK_FIELDS`).
+
+    Args:
+        factory: a message factory.
+        tracks: a TrackSet-like object (:func:`tracks_to_records`).
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+
+    Returns:
+        The message.
+    """
     f = cloud_fields(tracks_to_records(tracks))
     pfs = [
         factory("sensor_msgs/msg/PointField", name=n, offset=int(o), datatype=int(d), count=int(c))
@@ -455,11 +659,26 @@ def _marker_geometry(tracks: Any, history: Mapping[int, np.ndarray] | None, scal
 def make_track_markers(factory: Any, tracks: Any, t_ns: int, frame_id: str,
                        history: Mapping[int, np.ndarray] | None = None, scale: float = 0.001,
                        point_size: float = 4.0, lifetime_s: float = 0.5) -> Any:
-    """MarkerArray: a DELETEALL, one POINTS marker (visible tracks, coloured by id) and one
-    LINE_LIST marker with the recent trail of each track when ``history`` is given
-    (``{id: (K, 2) xy}``). Pixel coordinates are scaled by ``scale`` (metres per pixel),
-    x right, y down, z = 0, in ``frame_id``. :func:`track_markers_cdr` builds the same
-    message as CDR bytes."""
+    """The visualization_msgs/MarkerArray of a set of tracks (``~/tracks_markers``).
+
+    A DELETEALL, one POINTS marker (visible tracks, coloured by id) and one LINE_LIST marker
+    with the recent trail of each track when ``history`` is given. Pixel coordinates are
+    scaled by ``scale`` (metres per pixel), x right, y down, z = 0, in ``frame_id``.
+    :func:`track_markers_cdr` builds the same message as CDR bytes.
+
+    Args:
+        factory: a message factory.
+        tracks: a TrackSet-like object.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+        history: ``{id: (K, 2) xy}`` recent positions per track (None: no trails).
+        scale: metres per pixel.
+        point_size: dot size in pixels.
+        lifetime_s: marker lifetime (s).
+
+    Returns:
+        The message.
+    """
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     header = make_header(factory, t_ns, frame_id)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
@@ -498,11 +717,25 @@ def track_markers_cdr(
     point_size: float = 4.0,
     lifetime_s: float = 0.5,
 ) -> bytes:
-    """:func:`make_track_markers` serialised as XCDR1 little endian, with the
-    visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates and
-    mesh_file included), without message objects (an order of magnitude cheaper than building
-    and serialising them: docs/benchmarks.md, design measurements). ``tracker_node`` checks it
-    against the installed message type at start and uses message objects if they differ."""
+    """:func:`make_track_markers` serialised as XCDR1 little endian, without message objects.
+
+    The visualization_msgs/Marker layout of ROS 2 Humble and later (texture, uv_coordinates
+    and mesh_file included); an order of magnitude cheaper than building and serialising
+    message objects (docs/benchmarks.md, design measurements). ``tracker_node`` checks it
+    against the installed message type at start and uses message objects if they differ.
+
+    Args:
+        tracks: a TrackSet-like object.
+        t_ns: the stamp in ns.
+        frame_id: the frame id.
+        history: ``{id: (K, 2) xy}`` recent positions per track (None: no trails).
+        scale: metres per pixel.
+        point_size: dot size in pixels.
+        lifetime_s: marker lifetime (s).
+
+    Returns:
+        The serialised MarkerArray.
+    """
     (dots, dot_cols), trail = _marker_geometry(tracks, history, scale)
     sec, nsec = split_ns(t_ns)
     lsec, lnsec = split_ns(int(lifetime_s * NS_PER_S))
@@ -544,11 +777,19 @@ def track_markers_cdr(
 
 
 def track_markers_cdr_matches(factory: Any) -> bool:
-    """Whether :func:`track_markers_cdr` gives the MarkerArray of ``factory``'s message types:
-    for a :class:`RosbagsFactory` the bytes its typestore serialises (padding zeroed alike),
-    for rclpy the message read back equal to :func:`make_track_markers` (trails included);
+    """Whether :func:`track_markers_cdr` gives the MarkerArray of ``factory``'s message types.
+
+    For a :class:`RosbagsFactory`: the bytes its typestore serialises (padding zeroed alike);
+    for rclpy: the message read back equal to :func:`make_track_markers` (trails included);
     each factory's ``cdr_equals`` says which.
-    False on any difference or error: the caller then uses message objects."""
+
+    Args:
+        factory: a message factory with ``cdr_equals``.
+
+    Returns:
+        True when they agree; False on any difference or error (the caller then uses message
+        objects).
+    """
     try:
         class _T:
             ids = np.array([3, 9], np.uint32)
@@ -566,9 +807,16 @@ def track_markers_cdr_matches(factory: Any) -> bool:
 
 
 def track_markers_builder(factory: Any) -> tuple[Any, bool]:
-    """``(build, as_cdr)``: ``build(tracks, t_ns, frame_id, history=..., scale=...)`` gives the
-    MarkerArray as CDR bytes where :func:`track_markers_cdr_matches` ``factory``'s types, else as
-    message objects of ``factory``."""
+    """The marker builder to use with ``factory``'s message types.
+
+    Args:
+        factory: a message factory.
+
+    Returns:
+        ``(build, as_cdr)``: ``build(tracks, t_ns, frame_id, history=..., scale=...)`` gives
+        the MarkerArray as CDR bytes (``as_cdr`` True) where :func:`track_markers_cdr_matches`
+        ``factory``'s types, else as message objects of ``factory``.
+    """
     if track_markers_cdr_matches(factory):
         return track_markers_cdr, True
     return functools.partial(make_track_markers, factory), False

@@ -54,19 +54,43 @@ class OutputSink:
         self.build_markers, self.markers_as_cdr = track_markers_builder(factory)
 
     def wants(self, name: str) -> bool:
-        """Whether output topic ``name`` (relative, e.g. ``"flow"``) is to be built at all."""
+        """Whether an output topic is to be built at all (default: every one).
+
+        Args:
+            name: the topic, relative (e.g. ``"flow"``).
+
+        Returns:
+            True to build and send it.
+        """
         return True
 
     def put(self, name: str, t_ns: int, msg: Any) -> None:
-        """Send one message (an object or CDR bytes) on output topic ``name``."""
+        """Send one message on an output topic.
+
+        Args:
+            name: the topic, relative (e.g. ``"flow"``).
+            t_ns: the output time in ns (the log time of a bag).
+            msg: a message object or CDR bytes.
+        """
         raise NotImplementedError
 
     def flow_sent(self, output: Any) -> None:
-        """Called right after the flow step (the node records its end-to-end latency here)."""
+        """Called right after the flow step (the node records its end-to-end latency here).
+
+        Args:
+            output: the pipeline output being encoded.
+        """
 
     def image(self, fields: Any, t_ns: int) -> Any:
-        """A sensor_msgs/Image from :func:`~teto_ros.contract.messages.image_fields`-style
-        fields, as CDR bytes or a message object (``images_as_cdr``)."""
+        """A sensor_msgs/Image stamped ``t_ns`` in this sink's frame.
+
+        Args:
+            fields: :func:`~teto_ros.contract.messages.image_fields`-style fields.
+            t_ns: the stamp in ns.
+
+        Returns:
+            CDR bytes (``images_as_cdr``) or a message object of the factory.
+        """
         if self.images_as_cdr:
             return image_cdr(fields, t_ns, self.frame_id)
         return make_image(self.factory, fields, t_ns, self.frame_id)

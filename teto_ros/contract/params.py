@@ -167,8 +167,19 @@ NODE_PARAMS: dict[str, ParamSpec] = {p.name: p for p in NODE_PARAM_SPECS}
 
 
 def validate_value(name: str, value: Any) -> Any:
-    """Check one parameter; returns the value converted to
-    its type or raises PipelineConfigError."""
+    """Check one pipeline parameter against its :data:`PARAM_SPECS` entry.
+
+    Args:
+        name: the parameter name.
+        value: the value (bools are not accepted as numbers).
+
+    Returns:
+        The value converted to the parameter's type.
+
+    Raises:
+        PipelineConfigError: an unknown name, a wrong type, a non-finite float, a value
+            outside the range or the choices, or ``backend_options`` that is not a JSON object.
+    """
     spec = PARAMS.get(name)
     if spec is None:
         raise PipelineConfigError(
@@ -203,7 +214,17 @@ def validate_value(name: str, value: Any) -> Any:
 
 
 def parse_backend_options(text: str) -> dict:
-    """The ``backend_options`` parameter: a JSON object -> dict (PipelineConfigError otherwise)."""
+    """Parse the ``backend_options`` parameter.
+
+    Args:
+        text: a JSON object ("" counts as ``{}``).
+
+    Returns:
+        The options dict.
+
+    Raises:
+        PipelineConfigError: not valid JSON, or not an object.
+    """
     import json
 
     try:

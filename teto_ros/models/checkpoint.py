@@ -58,7 +58,17 @@ def _fmt_list(items, n=5) -> str:
 
 
 def check_state_dict(model: torch.nn.Module, sd: dict, where: str = "state dict") -> None:
-    """Raise CheckpointError unless ``sd`` has exactly the model's keys with the same shapes."""
+    """Check that ``sd`` has exactly the model's keys, with the same shapes.
+
+    Args:
+        model: the model the state dict is for.
+        sd: the state dict.
+        where: what to name in the error (usually the file).
+
+    Raises:
+        CheckpointError: not a mapping, or missing / unexpected keys or shape mismatches
+            (the first few of each are named).
+    """
     if not isinstance(sd, dict):
         raise CheckpointError(f"{where}: expected a state dict (mapping), got {type(sd).__name__}")
     own = model.state_dict()
@@ -255,9 +265,19 @@ def load_alltracker_state_dict(path, map_location="cpu") -> dict:
 
 
 def alltracker_layout(sd: dict) -> dict:
-    """The :class:`AllTracker` layout of an official state dict: the default ``Net(16)``
-    (``cnn.*`` + ``dot_conv``) or the tiny ``Net(16, use_basicencoder=True, no_split=True)``
-    (``fnet.*``), with the window length and widths read from the tensors."""
+    """The :class:`AllTracker` layout of an official state dict.
+
+    The default ``Net(16)`` (``cnn.*`` + ``dot_conv``) or the tiny
+    ``Net(16, use_basicencoder=True, no_split=True)`` (``fnet.*``), with the window length and
+    widths read from the tensors.
+
+    Args:
+        sd: an AllTracker state dict (``module.`` prefixes stripped).
+
+    Returns:
+        :class:`AllTracker` keyword arguments found in it (``seqlen``, ``dim``, ``encoder``,
+        ``no_split``, ``in_channels``, ``hdim``, ``num_blocks``; absent ones are left out).
+    """
     lay: dict = {}
     if "time_emb" in sd and torch.is_tensor(sd["time_emb"]) and sd["time_emb"].ndim == 3:
         lay["seqlen"] = int(sd["time_emb"].shape[1])

@@ -40,6 +40,18 @@ __all__ = [
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """The torch device a ``device`` setting names.
+
+    Args:
+        device: a :class:`torch.device`, or "auto" / "" / None (CUDA when available, else the
+            CPU), or a device string ("cpu", "cuda", "cuda:1", ...).
+
+    Returns:
+        The :class:`torch.device`.
+
+    Raises:
+        ValueError: a CUDA device is asked for but CUDA is not available.
+    """
     if isinstance(device, torch.device):
         return device
     if device in (None, "", "auto"):
@@ -51,14 +63,30 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
 
 def autocast_context(device: torch.device, enabled: bool = True):
-    """bf16 autocast on CUDA; nothing (float32) on CPU."""
+    """bf16 autocast on CUDA; nothing (float32) on CPU.
+
+    Args:
+        device: the device the model runs on.
+        enabled: False: no autocast on any device.
+
+    Returns:
+        A context manager.
+    """
     if enabled and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
 def visible_from_visconf(visconf: torch.Tensor | np.ndarray, threshold: float = VIS_THRESHOLD):
-    """(…, 2, …) channel 0 visibility, 1 confidence -> visible = vis * conf > threshold."""
+    """Visibility from a visibility / confidence pair: ``vis * conf > threshold``.
+
+    Args:
+        visconf: (..., 2) tensor or array, channel 0 visibility, 1 confidence (in [0, 1]).
+        threshold: the decision threshold.
+
+    Returns:
+        (...) bool tensor or array (the type of ``visconf``).
+    """
     return visconf[..., 0] * visconf[..., 1] > threshold
 
 
@@ -71,9 +99,19 @@ class RGBFrontEnd(torch.nn.Module):
 
     @property
     def core(self) -> AllTracker:
+        """The wrapped tracker (what :class:`StreamingTracker` runs the windows of)."""
         return self.tracker
 
     def embed(self, x: torch.Tensor, padder: Padder) -> torch.Tensor:
+        """Encode RGB frames.
+
+        Args:
+            x: (N, 3, H, W) RGB in [0, 255].
+            padder: pads the frames to the encoder's stride.
+
+        Returns:
+            The tracker's feature maps of the frames.
+        """
         return self.tracker.encode_images(x, padder)
 
 
@@ -109,9 +147,19 @@ class StreamingTracker:
         self.committed_start = -1
 
     def prime(self, features: list[torch.Tensor]) -> None:
-        """Start the stream from already encoded frames (features[0] is the anchor) as if they
-        had been pushed, without window updates (benchmarks use it to reach the steady state;
-        the next push runs a normal step)."""
+        """Start the stream from already encoded frames as if they had been pushed.
+
+        No window update runs (benchmarks use it to reach the steady state; the next
+        :meth:`push` runs a normal step).
+
+        Args:
+            features: encoder outputs of at most ``seqlen - 1`` frames; ``features[0]`` is the
+                anchor.
+
+        Raises:
+            ValueError: no padder yet (push or assign ``padder`` first), no frames, or more
+                than one window of them.
+        """
         if not features or self.padder is None:
             raise ValueError("StreamingTracker.prime: needs a padder (set by push or assign) and "
                              ">= 1 frame")
@@ -215,7 +263,15 @@ class StreamingTracker:
 
 
 def sample_maps(maps: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of maps (T, C, H, W) at pixel points xy (N, 2) -> (T, N, C)."""
+    """Bilinear samples of maps at pixel points (border values outside).
+
+    Args:
+        maps: (T, C, H, W) tensor.
+        xy: (N, 2) pixel positions (x, y).
+
+    Returns:
+        (T, N, C) tensor of the sampled values.
+    """
     T, C, H, W = maps.shape
     g = xy.to(maps.dtype).clone()
     g[:, 0] = g[:, 0] * (2.0 / max(W - 1, 1)) - 1
@@ -228,12 +284,25 @@ def sample_maps(maps: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def track_queries(model, frames: torch.Tensor, queries, iters: int = 4, device="cpu",
                   threshold: float = VIS_THRESHOLD, mode: str = "sliding"):
-    """Tracks of queries over a clip.
+    """Tracks of queries over a clip, forward and backward from each query frame.
 
-    frames (T, C, H, W) (event stacks for TETO, RGB [0, 255] for RGBFrontEnd); queries
-    (N, 3) rows (t_query, x, y). Returns numpy (tracks (T, N, 2), visible (T, N) bool,
-    visconf (T, N, 2)). At its query frame a track is its query point, visible.
-    ``mode``: ``"sliding"`` or ``"clip"`` (see :meth:`AllTracker.track_fmaps`).
+    At its query frame a track is its query point, visible.
+
+    Args:
+        model: a TETO model or :class:`RGBFrontEnd` (``core`` and ``embed``).
+        frames: (T, C, H, W) inputs (event stacks for TETO, RGB [0, 255] for RGBFrontEnd).
+        queries: (N, 3) rows (t_query, x, y), t_query a frame index in [0, T - 1].
+        iters: refinement iterations per window.
+        device: torch device ("auto", "cpu", "cuda", ...).
+        threshold: visibility threshold (:func:`visible_from_visconf`).
+        mode: ``"sliding"`` or ``"clip"`` (see :meth:`AllTracker.track_fmaps`).
+
+    Returns:
+        numpy ``(tracks, visible, visconf)``: (T, N, 2) positions, (T, N) bool and (T, N, 2)
+        visibility / confidence.
+
+    Raises:
+        ValueError: a query frame outside [0, T - 1].
     """
     dev = resolve_device(device)
     q = torch.as_tensor(np.asarray(queries, dtype=np.float32)).reshape(-1, 3)

@@ -94,6 +94,11 @@ class TrackSet:
 
     @classmethod
     def empty(cls) -> "TrackSet":
+        """A set with no tracks.
+
+        Returns:
+            A :class:`TrackSet` of length 0 with correctly typed, empty arrays.
+        """
         return cls(
             ids=np.zeros(0, np.uint32),
             xy=np.zeros((0, 2), np.float32),
@@ -106,7 +111,14 @@ class TrackSet:
         return int(self.ids.shape[0])
 
     def select(self, ids) -> "TrackSet":
-        """The subset with the given ids (in the order given; unknown ids are dropped)."""
+        """The subset with the given ids (in the order given; unknown ids are dropped).
+
+        Args:
+            ids: track ids (any integer array-like).
+
+        Returns:
+            A new :class:`TrackSet` (copies of the selected rows).
+        """
         ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
         idx = self.index_of(ids)
         idx = idx[idx >= 0]
@@ -114,7 +126,14 @@ class TrackSet:
                         self.age[idx])
 
     def index_of(self, ids) -> np.ndarray:
-        """Positions (int64) of ``ids`` in this set, -1 for ids not present."""
+        """Positions of ``ids`` in this set.
+
+        Args:
+            ids: track ids (any integer array-like).
+
+        Returns:
+            (len(ids),) int64 row indices, -1 for ids not present.
+        """
         ids = np.asarray(ids, dtype=np.uint32).reshape(-1)
         if len(self) == 0:
             return np.full(ids.shape[0], -1, np.int64)
@@ -124,6 +143,11 @@ class TrackSet:
         return np.where(self.ids[idx] == ids, idx, -1).astype(np.int64)
 
     def copy(self) -> "TrackSet":
+        """A deep copy.
+
+        Returns:
+            A :class:`TrackSet` whose arrays are copies of this one's.
+        """
         return TrackSet(self.ids.copy(), self.xy.copy(), self.visible.copy(),
                         self.confidence.copy(), self.age.copy())
 
@@ -157,7 +181,20 @@ def check_stack(stack, width: int | None = None, height: int | None = None,
                 where: str = "stack") -> np.ndarray:
     """Validate an event stack and return it as a (H, W, B) float32 array.
 
-    A (H, W) array is accepted as a one-bin stack. Raises :class:`MotionInputError`.
+    A (H, W) array is accepted as a one-bin stack.
+
+    Args:
+        stack: the event stack (array-like, numeric).
+        width: expected width; checked together with ``height`` when both are given.
+        height: expected height.
+        where: what to name in error messages.
+
+    Returns:
+        The stack as a (H, W, B) float32 array (no copy when it already is one).
+
+    Raises:
+        MotionInputError: wrong rank, no bins, a geometry other than ``width`` x ``height``,
+            or a non-numeric dtype.
     """
     arr = np.asarray(stack)
     if arr.ndim == 2:
@@ -184,6 +221,16 @@ def accumulate_flow(flow_ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
     ``flow`` maps q at the previous output time to q + flow(q). The result maps p at t_ref
     to the current time: ``flow_ref(p) + flow(p + flow_ref(p))`` (bilinear sampling, with
     border clamping).
+
+    Args:
+        flow_ref: (H, W, 2) float32 flow from t_ref to the previous output time.
+        flow: (H, W, 2) float32 flow from the previous output time to now.
+
+    Returns:
+        (H, W, 2) float32 flow from t_ref to now.
+
+    Raises:
+        MotionInputError: the two shapes differ or are not (H, W, 2).
     """
     import cv2
 
@@ -231,6 +278,11 @@ class Timer:
         self._stage = None
 
     def finish(self) -> dict[str, float]:
+        """Close the timing: ``"total"`` = seconds since the timer was made.
+
+        Returns:
+            The ``timing`` dict (stage name -> seconds), ``"total"`` included.
+        """
         self.timing["total"] = time.perf_counter() - self._t0
         return self.timing
 
@@ -328,11 +380,29 @@ class Estimator(ABC):
 
     # -- queries
     def add_queries(self, xy, t_ns: int | None = None) -> np.ndarray:
-        """Add user queries (N, 2) (x, y) pixels; returns their ids (uint32)."""
+        """Add user queries: kept until removed (reported ``visible=False`` while lost).
+
+        Args:
+            xy: (N, 2) query positions, (x, y) pixels.
+            t_ns: the time they refer to (ns of sensor time), if known.
+
+        Returns:
+            (N,) uint32 ids of the new queries.
+
+        Raises:
+            QueryError: bad coordinates (shape, not finite, outside the image).
+        """
         return self.queries.add(xy, t_ns=t_ns, user=True)
 
     def remove_queries(self, ids) -> int:
-        """Remove queries by id; returns how many were removed."""
+        """Remove queries by id (unknown ids are ignored).
+
+        Args:
+            ids: query ids (any integer array-like).
+
+        Returns:
+            How many queries were removed.
+        """
         return self.queries.remove(ids)
 
     def _require_reset(self) -> None:
@@ -353,7 +423,15 @@ _IMPORT_ERRORS: dict[str, str] = {}
 
 
 def register_backend(name: str):
-    """Class/factory decorator: ``@register_backend("classical") class Classical(Estimator)``."""
+    """Class/factory decorator: ``@register_backend("classical") class Classical(Estimator)``.
+
+    Args:
+        name: the backend name :func:`get_backend` will know it by; a class that keeps the
+            base ``name`` gets this one.
+
+    Returns:
+        The decorator (it registers and returns the factory unchanged).
+    """
 
     def deco(factory):
         _REGISTRY[name] = factory
@@ -374,7 +452,11 @@ def _try_import(name: str) -> None:
 
 
 def available_backends() -> list[str]:
-    """Names of the backends that import cleanly (tries every known lazy backend)."""
+    """Names of the backends that import cleanly (tries every known lazy backend).
+
+    Returns:
+        The sorted names of the registered backends.
+    """
     for name in _LAZY_BACKENDS:
         _try_import(name)
     return sorted(_REGISTRY)

@@ -449,9 +449,12 @@ class TrackingPipeline:
         return len(events)
 
     def max_outputs_per_message(self) -> int:
-        """How many outputs one message may make due: a pause up to ``max_gap_s`` at
-        ``rate_hz`` (longer ones re-synchronise the clock), at least 8, at most
-        :data:`MAX_OUTPUTS_PER_MESSAGE`."""
+        """How many outputs one message may make due.
+
+        Returns:
+            The outputs of a pause up to ``max_gap_s`` at ``rate_hz`` (longer ones
+            re-synchronise the clock), at least 8, at most :data:`MAX_OUTPUTS_PER_MESSAGE`.
+        """
         c = self.config
         return int(min(MAX_OUTPUTS_PER_MESSAGE, max(8, math.ceil(c.max_gap_s * c.rate_hz) + 1)))
 
@@ -503,7 +506,11 @@ class TrackingPipeline:
         return int(self.buffer.t_last) if len(self.buffer) else None
 
     def due_count(self) -> int:
-        """How many outputs are due now (events at or after their tick have arrived)."""
+        """How many outputs are due now.
+
+        Returns:
+            The number of ticks for which events at or after the tick have arrived.
+        """
         with self._lock:
             return self.clock.due_count(self._t_last())
 
@@ -529,7 +536,12 @@ class TrackingPipeline:
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
-        The estimator restarts at the next computed output. Returns how many were skipped."""
+
+        The estimator restarts at the next computed output.
+
+        Returns:
+            How many outputs were skipped.
+        """
         with self._lock:
             n = self.clock.skip(self._t_last())
             if n:
@@ -735,7 +747,11 @@ class TrackingPipeline:
         return self._outputs
 
     def faults(self) -> dict[str, int]:
-        """Decoder faults by kind plus pipeline faults."""
+        """Decoder faults by kind plus pipeline faults.
+
+        Returns:
+            Fault name -> count.
+        """
         out: dict[str, int] = {}
         dec = getattr(self.decoder, "faults", None)
         if dec:
@@ -756,9 +772,14 @@ class TrackingPipeline:
         return int(self.decoder.lost_messages)
 
     def stats(self) -> dict[str, Any]:
-        """Counters, geometry, backend, last output times and latency percentiles per stage
-        (what ``/diagnostics`` reports;
-        :func:`teto_ros.contract.diagnostics.tracker_diagnostics`)."""
+        """The pipeline's state, as ``/diagnostics`` reports it.
+
+        See :func:`teto_ros.contract.diagnostics.tracker_diagnostics`.
+
+        Returns:
+            Counters, geometry, backend, last output times and ``latency_<stage>``
+            percentiles (ms) per stage.
+        """
         with self._lock:
             s: dict[str, Any] = {
                 "messages": self.messages,
