@@ -20,6 +20,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description():
+    """The launch description ``ros2 launch`` runs (module docstring)."""
     share = get_package_share_directory("teto_ros")
     config = os.path.join(share, "config")
     sim_time = ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)

@@ -18,6 +18,7 @@ from launch import LaunchDescription
 
 
 def generate_launch_description():
+    """The launch description ``ros2 launch`` runs (module docstring)."""
     share = get_package_share_directory("teto_ros")
     args = [
         DeclareLaunchArgument("params_file",

@@ -18,6 +18,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description():
+    """The launch description ``ros2 launch`` runs (module docstring)."""
     share = get_package_share_directory("teto_ros")
     default_params = os.path.join(share, "config", "tracker.yaml")
     return LaunchDescription([

@@ -33,6 +33,17 @@ def _index(prefix: Path) -> Path:
 
 
 def package_prefix(pkg: str) -> Path:
+    """The install prefix of a package in the ament index.
+
+    Args:
+        pkg: the package name.
+
+    Returns:
+        The first prefix of AMENT_PREFIX_PATH that indexes it.
+
+    Raises:
+        ShimError: not found.
+    """
     for prefix in _prefixes():
         if (_index(prefix) / pkg).is_file():
             return prefix
@@ -41,6 +52,7 @@ def package_prefix(pkg: str) -> Path:
 
 
 def packages() -> list[str]:
+    """The sorted names of every package in the ament index."""
     names: set[str] = set()
     for prefix in _prefixes():
         if _index(prefix).is_dir():
@@ -49,6 +61,14 @@ def packages() -> list[str]:
 
 
 def executables(pkg: str) -> list[str]:
+    """The executables a package installs in ``PREFIX/lib/PKG``.
+
+    Args:
+        pkg: the package name.
+
+    Returns:
+        Their sorted names.
+    """
     lib = package_prefix(pkg) / "lib" / pkg
     if not lib.is_dir():
         return []
@@ -56,6 +76,14 @@ def executables(pkg: str) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``ros2 run`` / ``ros2 pkg`` (module docstring).
+
+    Args:
+        argv: the arguments after ``ros2`` (None: ``sys.argv[1:]``).
+
+    Returns:
+        The exit code (2 for a user error or a verb that needs a real ROS 2); ``run`` execs.
+    """
     args = list(sys.argv[1:] if argv is None else argv)
     try:
         if not args or args[0] in ("-h", "--help"):

@@ -17,6 +17,11 @@ from teto_ros import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``teto`` argument parser, with every subcommand of :mod:`teto_ros.commands`.
+
+    Returns:
+        The parser.
+    """
     parser = argparse.ArgumentParser(
         prog="teto", description="TETO event-camera motion estimation tools (offline side of "
                                  "teto_ros)."

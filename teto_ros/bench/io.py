@@ -435,6 +435,14 @@ def _bench_buffer(args, ev: np.ndarray, bounds: np.ndarray) -> tuple[dict, dict,
 
 # --------------------------------------------------------------------- command
 def run(args) -> dict:
+    """Run ``teto bench io``.
+
+    Args:
+        args: the parsed command line (:func:`register`).
+
+    Returns:
+        The JSON-able report.
+    """
     t_start = time.perf_counter()
     _CLOCK["name"] = args.clock
     pin = _pin_one_core()
@@ -493,6 +501,11 @@ def _main(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``bench io`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser("io", help="decode / buffer / stack / mask speed on one core (JSON)")
     p.add_argument("--json", action="store_true", help="one-line JSON (default: indented JSON)")
     p.add_argument("--events", type=int, default=10_000_000,

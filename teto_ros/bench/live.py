@@ -165,6 +165,23 @@ def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subp
 
 def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
             params: dict, warmup: float = 1.0, typed: bool = False, topic: str = "flow") -> dict:
+    """One live measurement: start ``tracker_node``, publish, receive, collect.
+
+    Args:
+        width: sensor width.
+        height: sensor height.
+        rate: events per second published.
+        duration: measured seconds.
+        packet_ms: sensor time per packet (ms).
+        domain: ROS domain id of the three processes.
+        params: tracker_node parameter overrides.
+        warmup: seconds published before the measurement.
+        typed: publish rclpy message objects instead of serialised bytes.
+        topic: the output topic the client subscribes to.
+
+    Returns:
+        The JSON-able result of this geometry (rates, latencies, the node's diagnostics).
+    """
     import tempfile
 
     import rclpy
@@ -338,6 +355,14 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m teto_ros.bench.live``: measure each ``--sizes`` geometry, print the JSON.
+
+    Args:
+        argv: the command line (None: ``sys.argv[1:]``).
+
+    Returns:
+        The exit code.
+    """
     ap = argparse.ArgumentParser(prog="python -m teto_ros.bench.live",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print the JSON on one line (default: "

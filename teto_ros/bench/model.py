@@ -64,6 +64,14 @@ def _sync(device) -> None:
 
 
 def run(args) -> int:
+    """Run ``teto bench model``: print the JSON report.
+
+    Args:
+        args: the parsed command line (:func:`register`).
+
+    Returns:
+        The exit code.
+    """
     import torch
 
     from teto_ros.models.alltracker_blocks import Padder
@@ -162,6 +170,11 @@ def run(args) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the ``bench model`` subcommand.
+
+    Args:
+        subparsers: the argparse subparsers action to add it to.
+    """
     p = subparsers.add_parser("model", help="TETO model forward / streaming cost and peak memory")
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA uses bf16 "

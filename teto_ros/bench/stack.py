@@ -105,6 +105,14 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
 
 
 def run(args) -> dict:
+    """Run ``teto bench stack``.
+
+    Args:
+        args: the parsed command line (:func:`register`).
+
+    Returns:
+        The JSON-able report.
+    """
     from teto_ros.events import stack_kernels
 
     t_start = time.perf_counter()
@@ -139,6 +147,11 @@ def _main(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``bench stack`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser(
         "stack", help="10-bin event stack per output: full rebuild vs incremental (JSON)"
     )

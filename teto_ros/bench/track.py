@@ -291,6 +291,17 @@ def _live(timeout_s: float) -> dict:
 
 
 def run(args) -> int:
+    """Run ``teto bench track``: print the JSON report.
+
+    Args:
+        args: the parsed command line (:func:`register`).
+
+    Returns:
+        The exit code.
+
+    Raises:
+        TrackBenchError: bad options (sizes, variants, durations).
+    """
     try:
         sizes = parse_sizes(args.sizes, min_side=32)
     except ValueError as exc:
@@ -414,6 +425,11 @@ def _run_sweep(args, variants) -> int:
 
 
 def register(subparsers) -> None:
+    """Add the ``bench track`` subcommand.
+
+    Args:
+        subparsers: the argparse subparsers action to add it to.
+    """
     p = subparsers.add_parser("track", help="motion-backend accuracy (flow EPE/AE, TAP) and speed "
                                             "on simulated GT")
     p.add_argument("--json", action="store_true", help="print one JSON line (default: indented "

@@ -7,6 +7,13 @@ import pkgutil
 
 
 def register(sub) -> None:
+    """Add the ``bench`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+
+    Each module of :mod:`teto_ros.bench` with a ``register`` adds its target.
+    """
     p = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     targets = p.add_subparsers(dest="target", metavar="TARGET", required=True)
     import teto_ros.bench as bench

@@ -726,6 +726,11 @@ def _common(p) -> None:
 
 
 def register(sub) -> None:
+    """Add the ``eval`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser("eval", help="evaluation: metrics as JSON + Markdown + PNG plots, reports",
                        description=__doc__.split("\n\n")[0])
     s = p.add_subparsers(dest="what", required=True)

@@ -265,6 +265,11 @@ def _cmd_stats(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``events`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser("events", help="event-stream tools")
     ev = p.add_subparsers(dest="events_command", metavar="ACTION", required=True)
     s = ev.add_parser("stats", help="decode an event topic of a bag and print exact totals")

@@ -197,6 +197,11 @@ def _cmd(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``inspect`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser("inspect", help="list the topics of a bag; event topics: encoding, "
                                        "geometry, rate, losses")
     p.add_argument("bag", help="bag directory, .db3, .mcap or ROS 1 .bag")

@@ -10,6 +10,11 @@ from pathlib import Path
 
 
 def register(sub) -> None:
+    """Add the ``simulate`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser(
         "simulate",
         help="simulate events (ESIM-style) on a scene with known motion; write a rosbag2 bag + "
@@ -98,6 +103,19 @@ def run_corpus(args) -> int:
 
 
 def run(args) -> int:
+    """Run ``teto simulate``: write the bag and its ground truth (or a corpus), print the summary.
+
+    Args:
+        args: the parsed command line (:func:`register`).
+
+    Returns:
+        The exit code.
+
+    Raises:
+        ValueError: bad options (an existing ``--out`` without ``--overwrite``, a non-positive
+            duration, ...).
+        FileNotFoundError: the parent folder of ``--out`` does not exist.
+    """
     if args.corpus is not None:
         return run_corpus(args)
     from teto_ros.sim import make_scene, simulate

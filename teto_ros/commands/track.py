@@ -349,6 +349,11 @@ def _run(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``track`` subcommand.
+
+    Args:
+        sub: the argparse subparsers action to add it to.
+    """
     p = sub.add_parser("track", help="run the tracker offline on a bag, writing the node's topics "
                                      "to a bag",
                        description=__doc__.split("\n\n")[0])

@@ -310,6 +310,14 @@ def summarize(bag: str | os.PathLike, gt_dir: str | os.PathLike | None = None,
 
 
 def format_summary(s: dict[str, Any]) -> str:
+    """The human-readable text of a :func:`summarize` result.
+
+    Args:
+        s: the summary dict.
+
+    Returns:
+        The text (several lines).
+    """
     def f(v, spec=".2f"):
         return ("n/a" if v is None or (isinstance(v, float) and not np.isfinite(v))
                 else format(v, spec))
@@ -346,6 +354,14 @@ def _json_default(o):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m teto_ros.eval.report BAG``: print the summary of a recorded bag.
+
+    Args:
+        argv: the command line (None: ``sys.argv[1:]``).
+
+    Returns:
+        The exit code (1 for a bad bag or ground truth).
+    """
     ap = argparse.ArgumentParser(prog="python -m teto_ros.eval.report",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("bag")

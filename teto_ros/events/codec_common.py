@@ -134,12 +134,23 @@ def encoder_fields(ev: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray, np
 
 
 class Decoded(NamedTuple):
+    """What a decoder returns for one payload: ``events`` (EVENT_DTYPE), ``triggers``
+    (TRIGGER_DTYPE) and ``faults`` (fault name -> count, the table above).
+    """
     events: np.ndarray
     triggers: np.ndarray
     faults: Counter
 
 
 def empty_decoded(faults: Counter | None = None) -> Decoded:
+    """A :class:`Decoded` with no events and no triggers.
+
+    Args:
+        faults: the faults to carry (None: none).
+
+    Returns:
+        The empty result.
+    """
     return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE),
                    faults if faults is not None else Counter())
 
@@ -172,6 +183,17 @@ def view_words(buf: np.ndarray, itemsize: int, dtype, faults: Counter) -> tuple[
 
 
 def build_events(x, y, p, t) -> np.ndarray:
+    """An EVENT_DTYPE array from four equally long columns.
+
+    Args:
+        x: columns (pixels).
+        y: rows (pixels).
+        p: polarities (0 / 1).
+        t: times (ns).
+
+    Returns:
+        The events.
+    """
     ev = np.empty(len(t), EVENT_DTYPE)
     ev["x"] = x
     ev["y"] = y
@@ -181,6 +203,16 @@ def build_events(x, y, p, t) -> np.ndarray:
 
 
 def build_triggers(t, channel, edge) -> np.ndarray:
+    """A TRIGGER_DTYPE array from three equally long columns.
+
+    Args:
+        t: times (ns).
+        channel: trigger channels.
+        edge: edges (1 rising, 0 falling).
+
+    Returns:
+        The triggers.
+    """
     tr = np.empty(len(t), TRIGGER_DTYPE)
     tr["t"] = t
     tr["channel"] = channel

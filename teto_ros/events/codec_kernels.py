@@ -372,6 +372,11 @@ def load():
 
 
 def available() -> bool:
+    """Whether the numba kernels loaded (see :func:`error` for why not).
+
+    Returns:
+        True when the kernels can be used.
+    """
     return load() is not None
 
 

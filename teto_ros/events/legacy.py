@@ -58,6 +58,9 @@ _ROS1_EV = np.dtype({"names": ["x", "y", "sec", "nsec", "p"],
 
 
 class LegacyArray(NamedTuple):
+    """One decoded legacy event-array message (dvs_msgs / prophesee_event_msgs): header
+    stamp (ns), frame id, sensor geometry and the events (EVENT_DTYPE).
+    """
     stamp_ns: int
     frame_id: str
     width: int

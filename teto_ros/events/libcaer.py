@@ -310,6 +310,7 @@ class LibcaerDecoder(_FixedRecordDecoder):
 
 
 class MonoDecoder(_FixedRecordDecoder):
+    """Decoder of the deprecated ``mono`` encoding (module docstring: layout, faults)."""
     encoding = "mono"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
@@ -332,6 +333,7 @@ class MonoDecoder(_FixedRecordDecoder):
 
 
 class TriggerDecoder(_FixedRecordDecoder):
+    """Decoder of the ``trigger`` encoding (module docstring: layout)."""
     encoding = "trigger"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
@@ -439,6 +441,19 @@ def encode_libcaer(events, time_base: int) -> bytes:
 
 
 def encode_mono(events, time_base: int) -> bytes:
+    """Encode events in the ``mono`` encoding (the inverse of :class:`MonoDecoder`).
+
+    Args:
+        events: EVENT_DTYPE events.
+        time_base: the message's time base (ns); every event time must be in
+            [time_base, time_base + 2^32).
+
+    Returns:
+        The payload, 8 bytes per event.
+
+    Raises:
+        EncodeError: a time outside that range.
+    """
     ev = np.asarray(events)
     dt = ev["t"].astype(np.int64) - int(time_base)
     if dt.shape[0] and (dt.min() < 0 or dt.max() >= 1 << 32):

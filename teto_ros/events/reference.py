@@ -16,6 +16,13 @@ _RESERVED = {0x1, 0x9, 0xB, 0xC, 0xD}
 
 
 class Evt3ReferenceDecoder:
+    """The evt3 reference: one 16-bit word at a time, state kept across messages like
+    :class:`teto_ros.events.evt3.Evt3Decoder`.
+
+    Args:
+        width: sensor width (events at x >= width are counted and discarded).
+        height: sensor height.
+    """
     def __init__(self, width: int = 1 << 16, height: int = 1 << 16):
         self.width, self.height = int(width), int(height)
         self.synced = False

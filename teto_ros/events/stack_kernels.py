@@ -280,6 +280,7 @@ def load():
 
 
 def error():
+    """Why the numba stack kernels are unavailable (None when they loaded)."""
     return _KERNELS.error()
 
 

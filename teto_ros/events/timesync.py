@@ -20,6 +20,11 @@ class TimeSyncError(ValueError):
 
 
 class TimeSync:
+    """Maps sensor time to ROS time through a smoothed stamp offset (module docstring).
+
+    Args:
+        alpha: EMA weight of each new offset sample, in (0, 1].
+    """
     def __init__(self, alpha: float = 0.01):
         if not 0.0 < alpha <= 1.0:
             raise ValueError(f"TimeSync alpha must be in (0, 1], got {alpha}")

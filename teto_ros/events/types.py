@@ -23,6 +23,7 @@ def empty_events(n: int = 0) -> np.ndarray:
 
 
 def empty_triggers(n: int = 0) -> np.ndarray:
+    """A trigger array (TRIGGER_DTYPE) of length ``n`` (zero-filled)."""
     return np.zeros(n, dtype=TRIGGER_DTYPE)
 
 

@@ -56,6 +56,11 @@ class LayerNorm2d(nn.LayerNorm):
 
 
 class Permute(nn.Module):
+    """``x.permute(*dims)`` as a module (for ``nn.Sequential``).
+
+    Args:
+        dims: the permutation.
+    """
     def __init__(self, dims) -> None:
         super().__init__()
         self.dims = list(dims)

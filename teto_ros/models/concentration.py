@@ -33,6 +33,13 @@ class ConvBlock(nn.Sequential):
 
 
 class ConcentrationNet(nn.Module):
+    """The ConcentrationNet U-Net (module docstring).
+
+    Args:
+        in_channels: event-stack bins B.
+        base: channels of the first block (the paper: 16).
+        out_channels: output channels (3: an image for the AllTracker encoder).
+    """
     def __init__(self, in_channels: int = 10, base: int = 16, out_channels: int = 3) -> None:
         super().__init__()
         c1, c2, c3, c4 = base, 2 * base, 4 * base, 8 * base

@@ -43,6 +43,9 @@ class ModelConfigError(ValueError):
 
 @dataclass
 class TETOConfig:
+    """The TETO model configuration, stored in every checkpoint header (module docstring:
+    the tracker layout fields). Unknown header keys are kept in ``extra``.
+    """
     B: int = 10  # temporal bins of the event stack
     N: int = 300_000  # events per stack (informational: how the stacks were made)
     input_size: tuple[int, int] = (384, 512)  # (H, W) the model was trained / is run at
@@ -121,6 +124,12 @@ class TETOConfig:
 
 
 class TETO(nn.Module):
+    """ConcentrationNet -> AllTracker (module docstring).
+
+    Args:
+        config: the configuration (None: ``TETOConfig(**kw)``).
+        **kw: :class:`TETOConfig` fields, when no ``config`` is given.
+    """
     def __init__(self, config: TETOConfig | None = None, **kw) -> None:
         super().__init__()
         self.config = config if config is not None else TETOConfig(**kw)

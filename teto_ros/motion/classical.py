@@ -272,6 +272,12 @@ def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 @register_backend("classical")
 class ClassicalEstimator(Estimator):
+    """The ``classical`` backend: DIS optical flow on images made from the events (module
+    docstring: the method; docs/motion.md: every option and its measurements).
+
+    The keyword arguments are the backend options (``backend_options``); an unknown or
+    out-of-range one raises :class:`BackendOptionError`.
+    """
     name = "classical"
 
     def __init__(

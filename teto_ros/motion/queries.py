@@ -31,6 +31,21 @@ _SEEDINGS = ("grid", "corners", "none")
 
 
 class QueryManager:
+    """The query set of one estimator (module docstring: user and seeded queries).
+
+    Args:
+        max_queries: at most this many queries in all (seeding fills up to it).
+        seeding: ``"grid"``, ``"corners"`` or ``"none"``.
+        min_distance: minimum distance between seeds and live tracks in px (None: from
+            ``max_queries`` and the image size).
+        min_confidence: a seeded query whose confidence stays below this dies.
+        patience: consecutive low-confidence updates after which a seeded query dies.
+        border: seeds keep this many pixels from the image border.
+        reseed_every: re-seed every this many updates.
+
+    Raises:
+        QueryError: an unknown seeding, or ``max_queries`` < 0 or ``patience`` < 1.
+    """
     def __init__(
         self,
         max_queries: int = 256,

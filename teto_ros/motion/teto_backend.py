@@ -86,6 +86,13 @@ def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 @register_backend("teto")
 class TetoEstimator(Estimator):
+    """The ``teto`` backend: the learned model, streamed (module docstring: the method,
+    the CPU degradation and the weights it loads; docs/motion.md: the options).
+
+    The keyword arguments are the backend options (``backend_options``); an unknown or
+    out-of-range one raises :class:`BackendOptionError`, missing or refused weights
+    :class:`BackendError`.
+    """
     name = "teto"
 
     def __init__(

@@ -40,6 +40,17 @@ class BagPlayerError(ValueError):
 
 
 def message_class(msgtype: str) -> type:
+    """The rclpy message class of a type name.
+
+    Args:
+        msgtype: ``pkg/msg/Name`` (or ``pkg/Name``).
+
+    Returns:
+        The class.
+
+    Raises:
+        BagPlayerError: the type is not importable here (names the import error).
+    """
     parts = msgtype.split("/")
     pkg, name = parts[0], parts[-1]
     try:
@@ -50,18 +61,25 @@ def message_class(msgtype: str) -> type:
 
 
 def driver_qos() -> QoSProfile:
+    """The QoS event-camera drivers publish with: BEST_EFFORT, KEEP_LAST(1000), VOLATILE."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE)
 
 
 def image_qos() -> QoSProfile:
+    """The QoS of played image topics: RELIABLE, KEEP_LAST(10), VOLATILE."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
 
 class BagPlayer(Node):
+    """The ``bag_player`` node (module docstring: parameters and behaviour).
+
+    Args:
+        **kwargs: rclpy ``Node`` keyword arguments (``parameter_overrides``, ...).
+    """
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("bag_player", **kwargs)
         accept_integers_for_doubles(self, _DOUBLES)
@@ -224,6 +242,14 @@ class BagPlayer(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``bag_player`` until the bag ends (``exit_on_end``) or a stop signal.
+
+    Args:
+        argv: the command line, ROS arguments included (None: ``sys.argv``).
+
+    Returns:
+        The exit code: 0 on a clean stop, 2 for bad parameters (one line on stderr).
+    """
     def spin(node) -> None:
         if not rclpy.ok():  # a stop signal came while the node was being built
             return

@@ -36,6 +36,11 @@ def _cls(msgtype: str) -> type:
 
 
 class Recorder(Node):
+    """The ``teto_recorder`` node (module docstring: parameters).
+
+    Args:
+        **kwargs: rclpy ``Node`` keyword arguments.
+    """
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("teto_recorder", **kwargs)
         from teto_ros.io.bags import BagWriter
@@ -98,6 +103,14 @@ class Recorder(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Record until ``duration_s`` passes or a stop signal, then close the bag.
+
+    Args:
+        argv: the command line, ROS arguments included (None: ``sys.argv``).
+
+    Returns:
+        The exit code (0 on a clean stop).
+    """
     def spin(node) -> None:
         ex = SingleThreadedExecutor()
         ex.add_node(node)

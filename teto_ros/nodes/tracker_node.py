@@ -112,6 +112,12 @@ class _NodeSink(OutputSink):
 
 
 class TrackerNode(Node):
+    """The ``tracker_node`` node (module docstring; parameters: the contract table,
+    :data:`teto_ros.contract.params.PARAM_SPECS` and ``NODE_PARAM_SPECS``).
+
+    Args:
+        **kwargs: rclpy ``Node`` keyword arguments (``parameter_overrides``, ...).
+    """
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("tracker_node", **kwargs)
         # ---- parameters (descriptors with ranges; refused values raise at declaration)
@@ -490,6 +496,15 @@ def make_tracker_node(**kwargs: Any) -> TrackerNode:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``tracker_node`` until a stop signal (process tuning first, then the node).
+
+    Args:
+        argv: the command line, ROS arguments included (None: ``sys.argv``).
+
+    Returns:
+        The exit code: 0 on a clean stop, 2 for invalid parameters or backend (one line on
+        stderr).
+    """
     def spin(node) -> None:
         if not rclpy.ok():  # a stop signal came while the node was being built
             return

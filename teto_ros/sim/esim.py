@@ -43,6 +43,7 @@ class SimConfigError(ValueError):
 
 @dataclass
 class SimConfig:
+    """Simulator parameters (module docstring: the model); :meth:`validate` checks them."""
     contrast_on: float = 0.2
     contrast_off: float = 0.2
     contrast_sigma: float = 0.03
@@ -191,6 +192,9 @@ class EventGenerator:
 
 @dataclass
 class SimResult:
+    """What :func:`simulate` returns: the events, the rendered frames and their times, the
+    ground truth, the configuration used and summary statistics.
+    """
     events: np.ndarray  # EVENT_DTYPE, sorted by t (ns, sensor time)
     frames: np.ndarray  # (T, H, W, 3) uint8 RGB
     frame_times_ns: np.ndarray  # (T,) int64, sensor time

@@ -220,6 +220,9 @@ class Layer:
 
 @dataclass
 class Scene:
+    """A simulated scene: sensor size and the layers drawn back to front (each a texture
+    with its motion), with a name, the seed it was made from and free-form metadata.
+    """
     width: int
     height: int
     layers: list[Layer]

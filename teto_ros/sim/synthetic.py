@@ -31,6 +31,18 @@ class Packet:
 
 
 class SyntheticStream:
+    """A deterministic stream of evt3 packets (module docstring).
+
+    Args:
+        width: sensor width.
+        height: sensor height.
+        rate_eps: events per second of sensor time.
+        packet_ms: sensor time per packet (ms).
+        velocity: pattern velocity (vx, vy) in px/s.
+        seed: random seed.
+        t0_sensor_ns: sensor time of the first event.
+        stripe_px: stripe width of the pattern (px).
+    """
     def __init__(self, width: int = 640, height: int = 480, rate_eps: float = 5e6,
                  packet_ms: float = 1.0,
                  velocity=(60.0, -30.0), seed: int = 0, t0_sensor_ns: int = 1_000_000_000,
