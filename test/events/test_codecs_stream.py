@@ -102,8 +102,9 @@ def test_faults_counted_never_raised():
     assert outs[0].faults["empty_message"] == 1
     assert outs[1].faults["unknown_encoding"] == 1
     assert outs[2].faults["bad_geometry"] == 1
+    # (message 3 returns to message 0's evt3 640x480: its decoder continues, encoding_switch)
     assert outs[3].faults == {"reserved_words": 1, "out_of_bounds": 1,
-                              "odd_byte_count": 1}
+                              "odd_byte_count": 1, "encoding_switch": 1}
     assert outs[4].faults["bad_message"] == 1
     assert all(o.events.shape == (0,) for o in outs)
     assert sd.faults["unknown_encoding"] == 1 and sd.messages == 5

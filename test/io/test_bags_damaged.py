@@ -79,6 +79,16 @@ def test_bad_cdr_messages_are_skipped_and_counted(tmp_path, capsys):
     rc, out, err = _run(["events", "stats", str(bag), "--allow-partial"], capsys)
     assert rc == 0 and "warning: /event_camera/events: skipped 10" in err
     assert "Traceback" not in err
+    # teto track skips and counts them too (it used to abort on the first)
+    out_bag = tmp_path / "o.mcap"
+    argv = ["track", str(bag), "--out", str(out_bag), "--json", "--no-progress"]
+    rc, out, err = _run(argv, capsys)
+    d = json.loads(out)
+    assert rc == EXIT_INCOMPLETE and d["read"]["skipped_messages"] == {TOPIC: 10}
+    assert d["outputs"] >= 2 and d["lost_messages"] == 9 and out_bag.is_file()
+    assert "skipped 10 message(s) that do not deserialise" in err and "Traceback" not in err
+    rc, out, err = _run(argv + ["--allow-partial"], capsys)
+    assert rc == 0 and json.loads(out)["read"]["skipped_messages"] == {TOPIC: 10}
 
 
 def test_complete_bag_has_a_complete_report(tmp_path, capsys):
@@ -119,7 +129,9 @@ def test_truncated_mcap_warns_and_exits_incomplete(tmp_path, capsys, repo_root):
     assert rc == 0 and "warning:" in err
 
 
-def test_alternating_encoding_is_warned_about(tmp_path, capsys):
+def test_alternating_encoding_decodes_every_event(tmp_path, capsys):
+    """Issue 10 item 7: evt3 alternating with libcaer_cmp every packet decoded 12 % of the
+    events (evt3 state was thrown away at every switch); each encoding keeps its decoder."""
     pk = _packets(40)
     bag = tmp_path / "alt"
     from teto_ros.events.codecs import encode_libcaer_cmp
@@ -134,5 +146,7 @@ def test_alternating_encoding_is_warned_about(tmp_path, capsys):
                                                 store=w.typestore))
     rc, out, err = _run(["events", "stats", str(bag), "--json"], capsys)
     d = json.loads(out)
-    assert rc == 0 and d["faults"]["reinit"] == 39
-    assert "warning: faults in the event stream: reinit 39 (encoding or geometry changed" in err
+    assert rc == 0 and d["events"] == 20 * N_PER + 20 * 3  # every event of both encodings
+    assert d["faults"]["reinit"] == 1 and d["faults"]["encoding_switch"] == 38
+    assert "unsynced_words" not in d["faults"]
+    assert "encoding_switch 38 (the stream switched back to an encoding" in err

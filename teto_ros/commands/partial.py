@@ -59,6 +59,10 @@ def warnings_for(report: dict[str, Any]) -> list[str]:
 _FAULT_MEANING = {
     "reinit": "encoding or geometry changed: decoder state restarted, words until the next "
               "time words dropped",
+    "encoding_switch": "the stream switched back to an encoding or geometry seen before; "
+                       "its decoder state was kept, no events lost",
+    "geometry_too_large": "messages claiming a sensor beyond max_width x max_height were "
+                          "refused (their events dropped)",
     "unsynced_words": "words dropped while waiting for time words",
     "time_backwards": "event times went back",
     "seq_reset": "seq went back (publisher restart or bag loop)",

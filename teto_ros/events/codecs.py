@@ -27,7 +27,11 @@ StreamDecoder behaviour, per message:
   18 x 10^18 lost messages).
   ``seq`` not increasing (<= last): counted as ``seq_reset``, the decoder is re-created (driver
   restart / bag loop).
-- encoding or geometry change: decoder re-created (``reinit``).
+- encoding or geometry change: a new decoder (``reinit``). The decoders of the last
+  ``MAX_DECODERS`` (encoding, geometry) pairs are kept: a stream that switches back to one
+  of them (an encoding alternating every packet) continues its decoder's state
+  (``encoding_switch``), so a stateful evt3 stream interleaved with other packets still
+  decodes every event instead of waiting for fresh time words after every switch.
 - ``is_bigendian`` set: counted as ``is_bigendian``, decoded as little endian anyway.
 - empty payload: ``empty_message``; unknown encoding: ``unknown_encoding``; zero geometry for
   evt3 / libcaer_cmp: ``bad_geometry``; object without the fields (or a ``time_base`` beyond
@@ -146,6 +150,10 @@ def _locate(encoding: str, buf: np.ndarray, kind: str, width: int, height: int) 
     return None
 
 
+#: decoders kept per StreamDecoder for streams that switch between encodings / geometries
+MAX_DECODERS = 4
+
+
 class StreamDecoder:
     """Decode the messages of one topic, in order. Never raises unless ``strict``."""
 
@@ -158,6 +166,8 @@ class StreamDecoder:
         self.events_total = 0
         self.triggers_total = 0
         self.decoder = None
+        # (encoding, width, height) -> decoder, most recently used last (MAX_DECODERS)
+        self._decoders: dict[tuple[str, int, int], object] = {}
         self.encoding: str | None = None
         self.width = 0
         self.height = 0
@@ -178,6 +188,7 @@ class StreamDecoder:
     def reset(self) -> None:
         """Forget decoder state and sequence tracking (counters are kept)."""
         self.decoder = None
+        self._decoders.clear()
         self.last_seq = None
         self.timesync.reset()
 
@@ -200,11 +211,16 @@ class StreamDecoder:
         seq = int(seq) if seq is not None else None
         stamp = header_stamp_ns(msg)
 
-        # -- decoder (re)initialisation
+        # -- decoder (re)initialisation; a decoder seen before continues its state
         if encoding != self.encoding or width != self.width or height != self.height:
-            if self.decoder is not None:
+            key = (encoding, width, height)
+            kept = self._decoders.pop(key, None)
+            if kept is not None:
+                faults["encoding_switch"] += 1
+                self._decoders[key] = kept  # most recently used last
+            elif self.decoder is not None:
                 faults["reinit"] += 1
-            self.decoder = None
+            self.decoder = kept
             self.encoding, self.width, self.height = encoding, width, height
         if encoding not in ENCODINGS:
             self._track_seq(seq, faults)
@@ -218,6 +234,9 @@ class StreamDecoder:
             return empty_decoded(faults)
         if self.decoder is None:
             self.decoder = make_decoder(encoding, width, height, backend=self.backend)
+            self._decoders[(encoding, width, height)] = self.decoder
+            while len(self._decoders) > MAX_DECODERS:
+                del self._decoders[next(iter(self._decoders))]
 
         self._track_seq(seq, faults)
         if getattr(msg, "is_bigendian", False):
@@ -313,13 +332,16 @@ class StreamDecoder:
                 else:
                     self.lost_messages += gap
                     faults["lost_messages"] += gap
-                if isinstance(self.decoder, Evt3Decoder):
-                    self.decoder.resync()
+                for dec in self._decoders.values():  # the lost ones may have been any
+                    if isinstance(dec, Evt3Decoder):
+                        dec.resync()
             elif seq <= self.last_seq:
                 faults["seq_reset"] += 1
-                if self.decoder is not None:
+                if self.decoder is not None:  # a restarted publisher: every state is stale
+                    self._decoders.clear()
                     self.decoder = make_decoder(self.encoding, self.width, self.height,
                                                 backend=self.backend)
+                    self._decoders[(self.encoding, self.width, self.height)] = self.decoder
         self.last_seq = seq
 
     def _stamp_check(self, stamp: int) -> None:
