@@ -157,3 +157,47 @@ def test_a_lagging_live_worker_is_not_capped():
     assert pipe.skipped_outputs == 0
     out = pipe.process_latest(render=())
     assert out is not None and pipe.dropped_outputs >= 298 and pipe.due_count() == 0
+
+
+def test_coalesced_ticks_without_events_are_not_dropped_outputs():
+    """Issue 10 item 8: only due outputs whose period held events count as dropped; the ticks
+    of a quiet stretch (or of event time pushed ahead by garbage) are ``empty_ticks``."""
+    pipe = _pipe()  # 100 Hz: a tick every 10 ms
+    for i in range(100):  # events 0 .. 100 ms
+        pipe.push_events(_packet_events(i * 1_000_000, n=5, dt_ns=100_000), W, H)
+    assert pipe.process_latest(render=()) is not None
+    dropped0, empty0 = pipe.dropped_outputs, pipe.empty_ticks
+    assert empty0 == 0  # every 10 ms period up to here held events
+    # 500 ms without events (less than max_gap_s: no resync), then 30 ms of events
+    for i in range(600, 630):
+        pipe.push_events(_packet_events(i * 1_000_000, n=5, dt_ns=100_000), W, H)
+    out = pipe.process_latest(render=())
+    assert out is not None and out.t_sensor_ns == 620_000_000  # the newest of 53 due ticks
+    # of the 52 older ones (100 .. 610 ms), the periods (t - 10 ms, t] of 100, 600 and 610 ms
+    # held events, the 49 of 110 .. 590 ms none
+    assert pipe.dropped_outputs - dropped0 == 3 and pipe.empty_ticks - empty0 == 49
+
+
+def test_garbage_time_words_do_not_inflate_dropped_outputs():
+    """A valid 1 ms evt3 stream with corrupted time words in every 10th packet, a live worker
+    taking the newest output every 10 messages: dropped + computed outputs stay within the
+    ticks of the real event time (it counted ~2.5x as many before, 222 dropped for 3 s)."""
+    from teto_ros.sim.synthetic import SyntheticStream
+
+    pipe = TrackingPipeline(PipelineConfig.from_mapping({**CFG, "rate_hz": 30.0}))
+    stream = SyntheticStream(W, H, rate_eps=100_000, seed=1)
+    rng = np.random.default_rng(0)
+    outputs = 0
+    for i in range(3000):  # 3 s
+        pay = np.frombuffer(stream.next_packet().payload, np.uint8)
+        if i % 10 == 5:
+            w = pay.view("<u2").copy()
+            k = rng.integers(0, len(w), max(1, len(w) // 8))
+            w[k] = (rng.choice([0x6, 0x8], len(k)) << 12) | rng.integers(0, 4096, len(k))
+            pay = w.view(np.uint8)
+        pipe.push_message(msgs.event_packet(pay.tobytes(), W, H, "evt3", seq=i))
+        if i % 10 == 0:
+            outputs += pipe.process_latest(render=()) is not None
+    assert outputs > 10 and pipe.faults()["time_jump_rejected"] > 0
+    assert outputs + pipe.dropped_outputs <= 3 * 30 + 2, (outputs, pipe.dropped_outputs,
+                                                          pipe.empty_ticks)

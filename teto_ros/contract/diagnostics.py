@@ -114,6 +114,7 @@ def tracker_diagnostics(
         ("lost_messages", stats["lost_messages"]),
         ("outputs", stats["outputs"]),
         ("dropped_outputs", stats["dropped_outputs"]),
+        ("empty_ticks", stats.get("empty_ticks", 0)),
         ("idle_skipped_outputs", stats.get("idle_skipped_outputs", 0)),
         ("faults", stats["faults_total"]),
         ("time_resets", stats["time_resets"]),

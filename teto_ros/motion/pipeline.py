@@ -15,7 +15,9 @@ Two ways to drive it:
   output in order, nothing dropped;
 * live (the node): a subscription thread calls ``push_message`` (decode on arrival, cheap),
   a worker thread calls ``process_latest()``, which takes only the newest due output and
-  counts the older due ones as ``dropped_outputs`` (coalescing under overload).
+  counts the older due ones as ``dropped_outputs`` (coalescing under overload) when their
+  period held events, else as ``empty_ticks`` (a quiet stretch or garbage time words: no
+  output was lost).
 
 Robustness: bad packets are counted by the decoder (``faults``) and never raise; a
 geometry change re-initialises buffer, clock and estimator; sensor time jumping backwards
@@ -92,6 +94,8 @@ RENDERABLE = ("mask", "event_frame", "flow_viz", "tracks_viz", "history")
 
 #: the most outputs one input message can make due (TrackingPipeline.max_outputs_per_message)
 MAX_OUTPUTS_PER_MESSAGE = 1000
+#: coalesced ticks checked for events one by one (TrackingPipeline._ticks_with_events)
+MAX_DROPPED_CHECKED = 4096
 
 
 def _geometry(msg: Any) -> tuple[int, int] | None:
@@ -205,7 +209,8 @@ class TrackingPipeline:
         self.messages = 0
         self.events_in = 0
         self.bytes_in = 0
-        self.dropped_outputs = 0
+        self.dropped_outputs = 0  # due outputs with events, coalesced by a lagging worker
+        self.empty_ticks = 0  # coalesced ticks whose period held no event (nothing to compute)
         self.idle_skipped = 0  # outputs not computed because nobody subscribed
         self.skipped_outputs = 0  # ticks beyond the per-message cap (max_outputs_per_message)
         self.time_resets = 0
@@ -520,7 +525,10 @@ class TrackingPipeline:
             tick = self.clock.take(self._t_last(), latest)
             if tick is None:
                 return None
-            self.dropped_outputs += tick.dropped
+            if tick.dropped:
+                busy = self._ticks_with_events(tick.t_sensor_ns, tick.dropped)
+                self.dropped_outputs += busy
+                self.empty_ticks += tick.dropped - busy
             c = self.config
             est = self._estimator
             n_stack = c.n_events
@@ -533,6 +541,26 @@ class TrackingPipeline:
                          n_held=min(c.n_events, self.buffer.index_of_time(t)),
                          width=self.width, height=self.height, config=c,
                          end=self.buffer.position(t))
+
+    def _ticks_with_events(self, t_taken: int, n: int) -> int:
+        """(Under the lock.) How many of the ``n`` ticks before ``t_taken`` had events in
+        their period (``(t - period, t]``): only those are outputs dropped for lack of time.
+        Ticks over a stretch without events (a quiet scene, or event time pushed ahead by
+        garbage time words) had nothing to compute (``empty_ticks``). Checked for the newest
+        :data:`MAX_DROPPED_CHECKED` ticks whose period the buffer still holds (a binary
+        search each); older ones count as dropped."""
+        period = self.clock.period_ns
+        t_held = self.buffer.t_first  # periods starting before it are not held any more
+        idx = self.buffer.index_of_time
+        hi = idx(t_taken - period)  # events up to the newest dropped tick
+        for j in range(1, min(int(n), MAX_DROPPED_CHECKED) + 1):
+            t_start = t_taken - (j + 1) * period
+            if t_held is None or t_start < t_held:
+                break
+            lo = idx(t_start)
+            n -= hi == lo  # no event in (t_start, t_start + period]
+            hi = lo
+        return int(n)
 
     def skip_due(self) -> int:
         """Consume the due outputs without computing them (nobody listens: the node is lazy).
@@ -787,6 +815,7 @@ class TrackingPipeline:
                 "bytes_in": self.bytes_in,
                 "outputs": self._outputs,
                 "dropped_outputs": self.dropped_outputs,
+                "empty_ticks": self.empty_ticks,
                 "idle_skipped_outputs": self.idle_skipped,
                 "skipped_outputs": self.skipped_outputs,
                 "lost_messages": self.lost_messages,
