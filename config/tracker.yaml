@@ -10,6 +10,7 @@ tracker_node:
     event_qos_depth: 1000  # BEST_EFFORT KEEP_LAST depth of the event subscription
     frame_id: ""  # empty = the event messages' frame_id
     marker_scale: 0.001  # metres per pixel in ~/tracks_markers
+    image_downsample: 1  # image topics at 1/f of the sensor size (~/flow in its pixels) {1, 2, 4}
     diagnostics_period_s: 1.0  # /diagnostics period
     output_qos_depth: 5  # RELIABLE KEEP_LAST depth of the outputs
     drain_max: 500  # queued event messages taken per callback without the executor (0 = off; ~8x the message rate)

@@ -46,6 +46,32 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
+class StopRequest:
+    """A stop signal for a command that stops cleanly (``set_defaults(stop_request=...)``).
+
+    The command checks :attr:`requested` between units of work (``teto track``: after each
+    message), finishes the current one, writes what it completed and returns normally.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @property
+    def requested(self) -> bool:
+        """Whether SIGINT or SIGTERM arrived."""
+        return self.signum is not None
+
+    @property
+    def name(self) -> str | None:
+        """``"SIGINT"`` / ``"SIGTERM"``, or None."""
+        return None if self.signum is None else signal.Signals(self.signum).name
+
+    def set(self, signum: int) -> None:
+        """Record the first stop signal (later ones change nothing)."""
+        if self.signum is None:
+            self.signum = int(signum)
+
+
 def _on_stop_signal(signum, frame) -> None:
     # the first signal unwinds; more (a second Ctrl-C, launch's SIGTERM) must not cut the
     # clean-up short
@@ -61,9 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         argv: the arguments (default ``sys.argv[1:]``).
 
     Returns:
-        The exit status: the command's, 1 for a user error (one line on stderr), 128 + the
-        signal number when SIGINT (130) or SIGTERM (143) stopped it (one line, no traceback;
-        outputs being written are discarded).
+        The exit status: the command's, 1 for a user error (one line on stderr). A command
+        with a ``stop_request`` default (:class:`StopRequest`: ``teto track``, ``teto
+        interpolate``) handles SIGINT and SIGTERM itself: it finishes the current message,
+        writes what it completed (marked as interrupted) and exits with its own status. For
+        the others SIGINT / SIGTERM give 128 + the signal number (130 / 143; one line, no
+        traceback; outputs being written are discarded).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -72,9 +101,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     handlers = {}
+    stop = getattr(args, "stop_request", None)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            handlers[sig] = signal.signal(sig, _on_stop_signal)
+            on_signal = _on_stop_signal
+            if isinstance(stop, StopRequest):
+                on_signal = lambda signum, frame, stop=stop: stop.set(signum)  # noqa: E731
+            handlers[sig] = signal.signal(sig, on_signal)
     try:
         rc = func(args)
     except KeyboardInterrupt as exc:

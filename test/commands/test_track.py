@@ -3,6 +3,8 @@ topics + video) and the report (ROS-free)."""
 
 from __future__ import annotations
 
+import json
+
 
 import numpy as np
 import pytest
@@ -158,3 +160,138 @@ def test_track_and_report_against_sample_ground_truth(tmp_path):
     assert tap["queries"] > 0 and tap["frames"] == 5 and 0.0 <= tap["delta_avg"] <= 1.0
     text = format_summary(rep)
     assert "flow EPE" in text and "delta_avg" in text
+
+
+class _StopAfter:
+    """A stop request that arrives after ``n`` checks (one check per message read)."""
+
+    name = "SIGTERM"
+
+    def __init__(self, n):
+        self.n = n
+
+    @property
+    def requested(self):
+        self.n -= 1
+        return self.n < 0
+
+
+def test_a_stop_request_writes_the_outputs_completed_so_far(tmp_path):
+    bag = tmp_path / "in_bag"
+    make_bag(bag, with_images=False)
+    full = run_track(bag, tmp_path / "full.mcap", progress=False, overrides=SMALL)
+    with open_bag(bag) as r:
+        n_msgs = r.topic("/dvs/events").count
+    s = run_track(bag, tmp_path / "cut.mcap", progress=False, overrides=SMALL,
+                  stop=_StopAfter(n_msgs // 2))
+    i = s["interrupted"]
+    assert full["interrupted"] is None and i["signal"] == "SIGTERM"
+    assert i["messages_read"] == n_msgs // 2 + 1  # the message being handled is finished
+    assert 0 < s["outputs"] < full["outputs"]
+
+    def flows(path):
+        with open_bag(path) as r:
+            return [(t, image_to_array(m)) for _, _, t, m in r.messages(["/tracker_node/flow"])]
+
+    got, want = flows(tmp_path / "cut.mcap"), flows(tmp_path / "full.mcap")
+    assert len(got) == s["outputs"]
+    for (t_g, f_g), (t_w, f_w) in zip(got, want):  # the same outputs as the full run's
+        assert t_g == t_w and np.array_equal(f_g, f_w)
+    assert i["ros_time_reached_ns"] == got[-1][0] and i["event_time_reached_ns"] > 3_000_000_000
+    assert EPOCH < i["bag_time_reached_ns"] < EPOCH + 3_400_000_000
+    # an interrupted run read only part of the bag on purpose: not "incomplete"
+    assert s["read"]["complete"] and s["read"]["missing_messages"] == {}
+    # stopped before the first output: nothing written, nothing left behind
+    s = run_track(bag, tmp_path / "none.mcap", progress=False, overrides=SMALL, stop=_StopAfter(0))
+    assert s["outputs"] == 0 and s["out"] is None and s["interrupted"]["messages_read"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "full.mcap", "in_bag"]
+
+
+def test_track_downsampled_images_from_the_parameter_file(tmp_path):
+    bag = tmp_path / "in_bag"
+    make_bag(bag, seconds=0.15, with_images=False)
+    params = tmp_path / "p.yaml"
+    params.write_text("tracker_node:\n  ros__parameters:\n    image_downsample: 4\n")
+    s = run_track(bag, tmp_path / "o.mcap", progress=False, overrides=SMALL, params_file=params)
+    with open_bag(tmp_path / "o.mcap") as r:
+        sizes = {topic: (m.width, m.height) for topic, _, _, m in r.messages()
+                 if topic != "/diagnostics" and hasattr(m, "encoding")}
+    assert s["outputs"] > 0 and set(sizes.values()) == {(W // 4, H // 4)}, sizes
+    params.write_text("tracker_node:\n  ros__parameters:\n    image_downsample: 3\n")
+    with pytest.raises(ValueError, match="image_downsample"):
+        run_track(bag, tmp_path / "x.mcap", progress=False, params_file=params)
+
+
+def _geometry_bag(path, claims):
+    """0.3 s of 160x120 evt3 packets; packet k claims the geometry ``claims(k)``."""
+    stream = SyntheticStream(W, H, rate_eps=200_000, packet_ms=2.0, seed=9, t0_sensor_ns=0)
+    with BagWriter(path) as w:
+        f = RosbagsFactory(w.typestore)
+        w.add_topic("/dvs/events", "event_camera_msgs/msg/EventPacket", qos="sensor")
+        for k in range(150):
+            pk = stream.next_packet()
+            t = EPOCH + pk.t_first_ns
+            cw, ch = claims(k)
+            w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket",
+                                        header=make_header(f, t, "dvs"), height=ch, width=cw,
+                                        seq=pk.seq, encoding="evt3",
+                                        events=np.frombuffer(pk.payload, np.uint8)))
+    return path
+
+
+def test_a_bogus_geometry_is_a_clear_fault_not_one_output(tmp_path, capsys):
+    """Issue 10 item 2: a bag claiming 65535x480 gave exit 0 with "1 outputs" after swallowed
+    OpenCV errors; every message is refused by max_width, and the command says so."""
+    bag = _geometry_bag(tmp_path / "wide", lambda k: (65535, 480))
+    assert cli_main(["track", str(bag), "--out", str(tmp_path / "o.mcap"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("teto track: error: ") and "\n" not in err, err
+    assert "0 events in 150 messages" in err and "65535x480 sensor" in err and "max_width" in err
+    # bogus claims in every 10th packet: the rest is tracked, the refusals are counted and named
+    bag = _geometry_bag(tmp_path / "some", lambda k: (65535, 480) if k % 10 == 5 else (W, H))
+    rc = cli_main(["track", str(bag), "--out", str(tmp_path / "p.mcap"), "--no-progress",
+                   "--json"])
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
+    assert rc == 0 and d["outputs"] >= 7 and d["faults"]["geometry_too_large"] == 15
+    assert "geometry_too_large 15 (messages claiming a sensor beyond max_width" in cap.err
+    assert not list(tmp_path.glob("o.mcap*"))
+
+
+def test_estimator_failures_are_an_incomplete_result(tmp_path, capsys, monkeypatch):
+    """An estimator that fails (e.g. an OpenCV error) on some outputs: the missing outputs
+    are counted and named, and the command exits 3 unless --allow-partial."""
+    import cv2
+
+    from teto_ros.motion import pipeline as pl
+
+    real = pl.make_estimator
+
+    def flaky(config, process=False):
+        est = real(config, process=process)
+        step, calls = est.step, [0]
+
+        def bad_step(*a, **k):
+            calls[0] += 1
+            if calls[0] % 3 == 0:
+                raise cv2.error("OpenCV(4.13) resize.cpp:4065: error: (-215) !ssize.empty()")
+            return step(*a, **k)
+
+        est.step = bad_step
+        return est
+
+    monkeypatch.setattr(pl, "make_estimator", flaky)
+    bag = tmp_path / "in_bag"
+    make_bag(bag, with_images=False)
+    argv = ["track", str(bag), "--out", str(tmp_path / "o.mcap"), "--no-progress", "--json"]
+    rc = cli_main(argv)
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
+    n_bad = d["faults"]["estimator:error"]
+    assert rc == 3 and n_bad >= 2 and d["outputs"] >= 4
+    assert "resize.cpp" in d["last_error"]
+    assert (f"teto track: error: {n_bad} output(s) failed in the estimator and are missing "
+            f"(estimator:error {n_bad}; last: error: OpenCV(4.13) resize.cpp") in cap.err
+    assert "faults in the event stream" not in cap.err
+    assert cli_main(argv + ["--allow-partial"]) == 0
+    assert "teto track: warning: " in capsys.readouterr().err

@@ -41,13 +41,22 @@ def node_env(domain: int) -> dict:
     return env
 
 
-def start_node(module: str, domain: int, params: dict | None = None) -> subprocess.Popen:
+def start_node(module: str, domain: int, params: dict | None = None,
+               env: dict | None = None) -> subprocess.Popen:
+    """Start ``teto_ros.nodes.MODULE`` on the test's domain; ``env`` changes its environment
+    (a value None removes the variable)."""
     args = [sys.executable, "-m", f"teto_ros.nodes.{module}", "--ros-args"]
     for k, v in (params or {}).items():
         if isinstance(v, bool):
             v = "true" if v else "false"
         args += ["-p", f"{k}:={v}"]
-    return subprocess.Popen(args, env=node_env(domain), cwd=ROOT, stdout=subprocess.PIPE,
+    full = node_env(domain)
+    for k, v in (env or {}).items():
+        if v is None:
+            full.pop(k, None)
+        else:
+            full[k] = v
+    return subprocess.Popen(args, env=full, cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
 

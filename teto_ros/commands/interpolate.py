@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from teto_ros.commands import partial
-from teto_ros.commands.track import _OutputBag
+from teto_ros.commands.track import _OutputBag, interrupted_line
 from teto_ros.vfi.base import VfiError
 
 OUTPUT_TOPIC = "/interpolation_node/image"
@@ -134,6 +134,7 @@ def run_interpolate(
     progress: bool = True,
     on_frame=None,
     context_events: int = 20_000,
+    stop: Any = None,
 ) -> dict[str, Any]:
     """Interpolate the images of ``bag`` and write ``out`` (and ``video``); returns a summary.
 
@@ -153,9 +154,13 @@ def run_interpolate(
         on_frame: optional ``callback(OutputFrame, encoding, frame_id)`` for every output
             frame in order (``interpolation_node`` publishes them).
         context_events: events awaited / kept beyond each interval's frames.
+        stop: a :class:`teto_ros.cli.StopRequest`: once requested (SIGINT / SIGTERM) the
+            run stops after the current message and writes the frames completed so far
+            (the intervals already interpolated; no extrapolation past the last input
+            frame); the summary's ``interrupted`` says so.
 
     Returns:
-        The summary dictionary (counts, paths, timing, read report).
+        The summary dictionary (counts, paths, timing, read report, ``interrupted``).
     """
     from teto_ros.contract.messages import image_to_array
     from teto_ros.datasets import open_source
@@ -201,6 +206,7 @@ def run_interpolate(
             )
 
         stamps: list[int] = []  # of the input frames used
+        last_log = None  # bag time of the last message read
         pending: list = []  # video frames held until the frame rate is known
 
         def emit(frames) -> None:
@@ -226,8 +232,16 @@ def run_interpolate(
                     writer.add(rgb, g.stamp_ns, last_input)
                 pending.clear()
 
+        interrupted = None
         try:
-            for tname, _, _, msg in reader.messages(topics, on_error="skip"):
+            for tname, _, t_log, msg in reader.messages(topics, on_error="skip"):
+                if stop is not None and stop.requested:  # the last message is done: stop
+                    interrupted = {"signal": stop.name,
+                                   "messages_read": int(sum(read_counts.values())),
+                                   "bag_time_reached_ns": last_log,
+                                   "input_frames_used": n_in}
+                    break
+                last_log = int(t_log)
                 read_counts[tname] += 1
                 if bar is not None:
                     bar.update(1)
@@ -263,16 +277,24 @@ def run_interpolate(
                 emit(pipe.process_ready())
                 interp_s += time.perf_counter() - c
             c = time.perf_counter()
-            if n_in < 2:
+            if n_in < 2 and interrupted is None:
                 raise VfiError(
                     f"{reader.path}: {n_in} image(s) on {img_info.name} in the chosen "
                     "range: interpolation needs at least two"
                 )
-            emit(pipe.finish())
+            if interrupted is None:
+                emit(pipe.finish())
             interp_s += time.perf_counter() - c
-            read = reader.read_report(read_counts)
-            out_path = obag.close() if obag is not None else None
-            video_path = writer.close() if writer is not None else None
+            read = reader.read_report(read_counts if interrupted is None else None)
+            out_path = video_path = None
+            if n_out or interrupted is None:
+                out_path = obag.close() if obag is not None else None
+                video_path = writer.close() if writer is not None else None
+            else:  # stopped before the first frame was complete: nothing to write
+                if obag is not None:
+                    obag.abort()
+                if writer is not None:
+                    writer.abort()
         except BaseException:
             if obag is not None:
                 obag.abort()
@@ -304,6 +326,7 @@ def run_interpolate(
         "interpolate_s": interp_s,
         "new_frames_per_s": new / interp_s if interp_s > 0 else None,
         "read": read,
+        "interrupted": interrupted,
     }
 
 
@@ -324,7 +347,11 @@ def _run(args) -> int:
         start_s=args.start,
         duration_s=args.duration,
         progress=not args.no_progress,
+        stop=args.stop_request,
     )
+    if s["interrupted"]:
+        print(interrupted_line("interpolate", s, f"{s['output_frames']} frames"),
+              file=sys.stderr)
     if args.json:
         print(json.dumps(s, indent=1, default=str))
     else:
@@ -382,4 +409,6 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     partial.add_allow_partial(p)
-    p.set_defaults(func=_run)
+    from teto_ros.cli import StopRequest
+
+    p.set_defaults(func=_run, stop_request=StopRequest())

@@ -24,6 +24,7 @@ from typing import Any
 
 from teto_ros.commands import partial
 from teto_ros.contract.diagnostics import DiagnosticsReporter
+from teto_ros.contract.downsample import check_downsample
 from teto_ros.contract.errors import ConversionError
 from teto_ros.contract.messages import (
     RosbagsFactory,
@@ -74,7 +75,8 @@ class _OutputBag(OutputSink):
     """The node's topics into a bag (:func:`encode_output` writes each output here); a
     ``.mcap`` target becomes a single file (atomic)."""
 
-    def __init__(self, out: str | os.PathLike, node: str, marker_scale: float = 0.001) -> None:
+    def __init__(self, out: str | os.PathLike, node: str, marker_scale: float = 0.001,
+                 downsample: int = 1) -> None:
         from teto_ros.io.bags import BagWriter
 
         self.out = Path(out)
@@ -89,7 +91,8 @@ class _OutputBag(OutputSink):
             else:
                 self.writer = BagWriter(self.out, storage="mcap", overwrite=True)
             # message objects (the bytes the node publishes for ~/tracks_markers, as it does)
-            super().__init__(RosbagsFactory(self.writer.typestore), marker_scale=marker_scale)
+            super().__init__(RosbagsFactory(self.writer.typestore), marker_scale=marker_scale,
+                             downsample=downsample)
             self.topics = {t.name: f"/{node}/{t.name}" for t in OUTPUT_TOPICS}
             for t in OUTPUT_TOPICS:
                 self.writer.add_topic(self.topics[t.name], t.msgtype, qos="reliable")
@@ -227,6 +230,7 @@ def run_track(
     node: str = "tracker_node",
     progress: bool = True,
     max_outputs: int | None = None,
+    stop: Any = None,
 ) -> dict[str, Any]:
     """Run the pipeline over ``bag`` and write the node's topics to ``out``.
 
@@ -244,9 +248,13 @@ def run_track(
         node: node name of the output topics (``/NODE/flow``, ...).
         progress: show a progress bar on stderr.
         max_outputs: stop after this many outputs.
+        stop: a :class:`teto_ros.cli.StopRequest` (anything with ``requested`` and ``name``):
+            once requested (SIGINT / SIGTERM), the run stops after the current message and
+            writes the outputs completed so far; the summary's ``interrupted`` says so.
 
     Returns:
-        A summary dict (outputs, messages written, events, faults, wall time, latencies).
+        A summary dict (outputs, messages written, events, faults, wall time, latencies;
+        ``interrupted``: None, or the signal, messages read and times reached).
 
     Raises:
         ValueError: bad parameters or topics, or no output at all (with the reason).
@@ -264,7 +272,8 @@ def run_track(
         img_topic = pick_image_topic(reader, image_topic)
         pipeline = TrackingPipeline(config)
         pipeline.want_flow_ref = False  # like the node: the output topics hold no accumulated flow
-        obag = _OutputBag(out, node, marker_scale=float(params.get("marker_scale", 0.001)))
+        obag = _OutputBag(out, node, marker_scale=float(params.get("marker_scale", 0.001)),
+                          downsample=check_downsample(params.get("image_downsample", 1)))
         composer = bar = None
         try:  # from here on a stop signal or an error discards the output (nothing left behind)
             composer = VideoComposer(video, config.rate_hz, VIDEO_LABELS) if video else None
@@ -276,25 +285,36 @@ def run_track(
                 bar = tqdm(total=sum(reader.topic(t).count for t in topics), unit="msg",
                            desc="teto track", file=sys.stderr, dynamic_ncols=True)
             read_counts = dict.fromkeys(topics, 0)
-            for tname, _, _, msg in reader.messages(topics, on_error="skip"):
+            interrupted, t_log = None, None
+            for tname, _, t_log, msg in reader.messages(topics, on_error="skip"):
                 read_counts[tname] += 1
                 if bar is not None:
                     bar.update(1)
                 if tname == img_topic:
                     replay.image(msg)
-                    continue
-                replay.events(msg)
-                if replay.done():
+                else:
+                    replay.events(msg)
+                    if replay.done():
+                        break
+                if stop is not None and stop.requested:  # the message is done: stop here
+                    interrupted = _interruption(stop, read_counts, t_log, pipeline)
                     break
             stats = pipeline.stats()
             if pipeline.last_sensor_ns is not None:
                 replay.diagnostics(pipeline.last_ros_ns)
-            if replay.n_out == 0:
+            if replay.n_out == 0 and interrupted is None:
                 raise replay.no_output_error(reader, ev.name, config)
             counts = obag.writer.counts
-            read = reader.read_report(read_counts if max_outputs is None else None)
-            out_path = obag.close()
-            video_path = composer.close() if composer is not None else None
+            whole = max_outputs is None and interrupted is None
+            read = reader.read_report(read_counts if whole else None)
+            out_path = video_path = None
+            if replay.n_out:
+                out_path = obag.close()
+                video_path = composer.close() if composer is not None else None
+            else:  # stopped before the first output: nothing to write
+                obag.abort()
+                if composer is not None:
+                    composer.abort()
         except BaseException:
             obag.abort()
             if composer is not None:
@@ -307,7 +327,7 @@ def run_track(
     n_out = replay.n_out
     return {
         "bag": str(bag),
-        "out": str(out_path),
+        "out": str(out_path) if out_path else None,
         "video": str(video_path) if video_path else None,
         "event_topic": ev.name,
         "image_topic": img_topic,
@@ -323,7 +343,39 @@ def run_track(
         "latency_ms": {k: stats[f"latency_{k}"]
                        for k in ("stack", "estimate", "mask", "render", "total")},
         "read": read,
+        "interrupted": interrupted,
+        "last_error": pipeline.last_error,
     }
+
+
+def _interruption(stop: Any, read_counts: dict[str, int], t_log: int | None,
+                  pipeline: TrackingPipeline) -> dict[str, Any]:
+    """What a stopped run reached: the signal, messages read, the bag time of the last one
+    and the event / ROS time of the last output."""
+    return {"signal": stop.name, "messages_read": int(sum(read_counts.values())),
+            "bag_time_reached_ns": None if t_log is None else int(t_log),
+            "event_time_reached_ns": pipeline.last_sensor_ns,
+            "ros_time_reached_ns": pipeline.last_ros_ns}
+
+
+def interrupted_line(command: str, s: dict[str, Any], what: str) -> str:
+    """The stderr line of a run stopped by a signal (``teto track`` / ``teto interpolate``).
+
+    Args:
+        command: the command's name.
+        s: its summary (``interrupted``, ``out``).
+        what: what was written, e.g. ``"12 outputs"``.
+
+    Returns:
+        One line.
+    """
+    i = s["interrupted"]
+    t = i.get("bag_time_reached_ns")
+    at = f" at bag time {t / 1e9:.3f} s" if t is not None else ""
+    done = (f"wrote {what} completed before it to {s['out']}" if s.get("out")
+            else f"nothing was complete yet: no output written ({what})")
+    return (f"teto {command}: interrupted by {i['signal']} after {i['messages_read']} "
+            f"messages{at}; {done}")
 
 
 def _run(args) -> int:
@@ -334,10 +386,13 @@ def _run(args) -> int:
                   topic=args.topic,
                   image_topic=args.image_topic, params_file=args.params or "default",
                   overrides=overrides,
-                  progress=not args.no_progress, max_outputs=args.max_outputs)
+                  progress=not args.no_progress, max_outputs=args.max_outputs,
+                  stop=args.stop_request)
+    if s["interrupted"]:
+        print(interrupted_line("track", s, f"{s['outputs']} outputs"), file=sys.stderr)
     if args.json:
         print(json.dumps(s, indent=1, default=str))
-    else:
+    elif s["outputs"]:
         print(f"teto track: {s['outputs']} outputs ({s['backend']}, {s['rate_hz']:g} Hz event "
               f"time) from {s['event_topic']} -> "
               f"{s['out']}" + (f", video {s['video']}" if s["video"] else ""))
@@ -345,7 +400,19 @@ def _run(args) -> int:
               f"p50 {s['latency_ms']['estimate']['p50_ms']:.1f} ms, lost messages "
               f"{s['lost_messages']}")
     sys.stdout.flush()
-    return partial.finish(s["read"], args.allow_partial, "track", faults=s["faults"])
+    failed = {k: v for k, v in s["faults"].items() if k.startswith("estimator:")}
+    rc = partial.finish(s["read"], args.allow_partial, "track",
+                        faults={k: v for k, v in s["faults"].items() if k not in failed})
+    if failed:  # outputs that were due but not computed: the result has holes
+        kind = "warning" if args.allow_partial else "error"
+        print(f"teto track: {kind}: {sum(failed.values())} output(s) failed in the estimator "
+              f"and are missing ({', '.join(f'{k} {v}' for k, v in sorted(failed.items()))}; "
+              f"last: {s['last_error']})"
+              + ("" if args.allow_partial else "; pass --allow-partial to accept the rest"),
+              file=sys.stderr)
+        if not args.allow_partial:
+            rc = partial.EXIT_INCOMPLETE
+    return rc
 
 
 def register(sub) -> None:
@@ -374,4 +441,6 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     partial.add_allow_partial(p)
-    p.set_defaults(func=_run)
+    from teto_ros.cli import StopRequest
+
+    p.set_defaults(func=_run, stop_request=StopRequest())

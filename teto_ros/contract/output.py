@@ -6,7 +6,8 @@ carries, its stamp and its frame: ``tracker_node`` calls it with a sink that pub
 writes a bag (message objects). Both give the same messages (tested byte for byte).
 
 A sink is an :class:`OutputSink`: a message factory, the frame id and marker scale to use,
-whether images are built as CDR bytes, ``wants(topic)`` (the node: is anyone subscribed)
+whether images are built as CDR bytes, the image resolution factor (``image_downsample``,
+:mod:`teto_ros.contract.downsample`), ``wants(topic)`` (the node: is anyone subscribed)
 and ``put(topic, t_ns, msg)``.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 from typing import Any
 
 from teto_ros.contract.cdr import image_cdr
+from teto_ros.contract.downsample import downsample_flow, downsample_mask, downsample_rgb
 from teto_ros.contract.messages import (
     flow_fields,
     image_fields,
@@ -32,8 +34,8 @@ class OutputSink:
     """Where :func:`encode_output` sends the messages of one output.
 
     Subclasses implement :meth:`put` and may override :meth:`wants` and :meth:`flow_sent`;
-    ``frame_id`` and ``marker_scale`` are plain attributes (the node sets them from its
-    parameters before each output).
+    ``frame_id``, ``marker_scale`` and ``downsample`` are plain attributes (the node sets
+    them from its parameters before each output).
 
     Args:
         factory: a message factory (:class:`teto_ros.nodes.rclpy_factory.RclpyFactory` or
@@ -42,11 +44,14 @@ class OutputSink:
         frame_id: ``header.frame_id`` of every output message.
         marker_scale: metres per pixel in ``tracks_markers``.
         images_as_cdr: build the images as serialised CDR bytes instead of message objects.
+        downsample: publish every image topic at 1/downsample of the sensor resolution
+            (``image_downsample``: 1, 2 or 4; flow vectors scaled to match).
     """
 
     def __init__(self, factory: Any, frame_id: str = "", marker_scale: float = 0.001,
-                 images_as_cdr: bool = False) -> None:
+                 images_as_cdr: bool = False, downsample: int = 1) -> None:
         self.factory = factory
+        self.downsample = int(downsample)
         self.frame_id = str(frame_id)
         self.marker_scale = float(marker_scale)
         self.images_as_cdr = bool(images_as_cdr)
@@ -103,7 +108,8 @@ def encode_output(output: Any, sink: OutputSink) -> None:
     rgb8 overlays that were rendered (``flow_viz``, ``event_frame``, ``tracks_viz``) and
     ``motion_mask`` (mono8, stamped with the time the causal mask describes). Every message
     is stamped with ``output.t_ros_ns`` unless noted; a topic the sink does not want is not
-    built.
+    built. The images are at 1/``sink.downsample`` of the sensor resolution (the flow in
+    pixels of that image); tracks and markers stay in sensor pixels.
 
     Args:
         output: a :class:`teto_ros.motion.pipeline.PipelineOutput` (or anything with its
@@ -113,8 +119,9 @@ def encode_output(output: Any, sink: OutputSink) -> None:
             topic (the log time of a bag).
     """
     t = int(output.t_ros_ns)
+    f = sink.downsample
     if sink.wants("flow"):
-        sink.put("flow", t, sink.image(flow_fields(output.flow), t))
+        sink.put("flow", t, sink.image(flow_fields(downsample_flow(output.flow, f)), t))
     sink.flow_sent(output)
     if sink.wants("tracks"):
         sink.put("tracks", t, make_track_cloud(sink.factory, output.tracks, t, sink.frame_id))
@@ -125,8 +132,9 @@ def encode_output(output: Any, sink: OutputSink) -> None:
     for name in RGB_OUTPUTS:
         img = getattr(output, name)
         if img is not None and sink.wants(name):
-            sink.put(name, t, sink.image(image_fields(img, "rgb8"), t))
+            sink.put(name, t, sink.image(image_fields(downsample_rgb(img, f), "rgb8"), t))
     if output.mask is not None and sink.wants("motion_mask"):
         # stamped with the time the mask describes; sent (and logged in a bag) at the output time
         t_mask = int(output.mask_t_ros_ns or t)
-        sink.put("motion_mask", t, sink.image(mask_fields(output.mask), t_mask))
+        sink.put("motion_mask", t, sink.image(mask_fields(downsample_mask(output.mask, f)),
+                                               t_mask))

@@ -121,6 +121,11 @@ NODE_PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("frame_id", str, "",
               "frame_id of the outputs; empty = the event messages' frame_id"),
     ParamSpec("marker_scale", float, 0.001, "metres per pixel in ~/tracks_markers"),
+    ParamSpec("image_downsample", int, 1,
+              "publish the image topics (~/flow, ~/flow_viz, ~/motion_mask, ~/event_frame, "
+              "~/tracks_viz) at 1/f of the sensor resolution, f = 1, 2 or 4 (f^2 fewer bytes; "
+              "~/flow in pixels of the smaller image; tracks stay in sensor pixels): large images "
+              "over an untuned DDS transport are fragmented and lost (docs/nodes.md)"),
     ParamSpec("diagnostics_period_s", float, 1.0, "period of /diagnostics", read_only=True),
     ParamSpec("output_qos_depth", int, 5, "KEEP_LAST depth of the RELIABLE output publishers",
               read_only=True),

@@ -35,6 +35,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from teto_ros import runtime
 from teto_ros.contract.diagnostics import DiagnosticsReporter
+from teto_ros.contract.downsample import check_downsample, transport_warning
 from teto_ros.contract.errors import ConversionError
 from teto_ros.contract.event_packet import parse_event_packet_cdr
 from teto_ros.contract.messages import image_to_rgb
@@ -135,6 +136,10 @@ class TrackerNode(Node):
         # cross-field checks; raises PipelineConfigError
         self.config = PipelineConfig.from_mapping(values)
         _check_process_tuning(self)
+        try:
+            check_downsample(self.get_parameter("image_downsample").value)
+        except ValueError as exc:
+            raise PipelineConfigError(str(exc)) from None
         event_type = self.get_parameter("event_type").value
         if event_type not in EVENT_TYPES:
             raise PipelineConfigError("parameter 'event_type' must be one of "
@@ -209,6 +214,7 @@ class TrackerNode(Node):
         # images as CDR bytes (one copy of the pixels, no rclpy message object); ~/tracks_markers
         # too where the builder matches the installed Marker definition, message objects otherwise
         self._sink = _NodeSink(self)
+        self._warned_geometry: tuple[int, int, int] | None = None  # (w, h, f) of the last check
         if not self._sink.markers_as_cdr:
             self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker "
                                       "differs from the CDR builder's layout; publishing message "
@@ -322,6 +328,11 @@ class TrackerNode(Node):
             if p.name == "marker_scale" and not (isinstance(p.value, float) and p.value > 0):
                 return SetParametersResult(successful=False,
                                            reason="parameter 'marker_scale' must be a float > 0")
+            if p.name == "image_downsample":
+                try:
+                    check_downsample(p.value)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
         try:
             new = self._config_with(params)
             c = self.config
@@ -421,7 +432,20 @@ class TrackerNode(Node):
         sink = self._sink
         sink.frame_id = self.get_parameter("frame_id").value or self._frame_id
         sink.marker_scale = float(self.get_parameter("marker_scale").value)
+        sink.downsample = int(self.get_parameter("image_downsample").value)
+        self._check_transport(out.width, out.height, sink.downsample)
         encode_output(out, sink)
+
+    def _check_transport(self, width: int, height: int, factor: int) -> None:
+        """Once per geometry and factor (the first output of a stream): one warning line when
+        ``~/flow`` is too large for the DDS transport in use (:func:`transport_warning`)."""
+        key = (int(width), int(height), int(factor))
+        if key == self._warned_geometry:
+            return
+        self._warned_geometry = key
+        line = transport_warning(*key)
+        if line is not None:
+            self.get_logger().warning(line)
 
     # ------------------------------------------------------------------ diagnostics
     def diagnostics_values(self) -> tuple[int, str, list[tuple[str, Any]]]:
