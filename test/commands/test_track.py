@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 
-from support import REPO_ROOT
+from support import REPO_ROOT, StopAfter
 from teto_ros.cli import main as cli_main  # noqa: E402
 from teto_ros.commands.track import run_track  # noqa: E402
 from teto_ros.contract.messages import (  # noqa: E402
@@ -162,20 +162,6 @@ def test_track_and_report_against_sample_ground_truth(tmp_path):
     assert "flow EPE" in text and "delta_avg" in text
 
 
-class _StopAfter:
-    """A stop request that arrives after ``n`` checks (one check per message read)."""
-
-    name = "SIGTERM"
-
-    def __init__(self, n):
-        self.n = n
-
-    @property
-    def requested(self):
-        self.n -= 1
-        return self.n < 0
-
-
 def test_a_stop_request_writes_the_outputs_completed_so_far(tmp_path):
     bag = tmp_path / "in_bag"
     make_bag(bag, with_images=False)
@@ -183,7 +169,7 @@ def test_a_stop_request_writes_the_outputs_completed_so_far(tmp_path):
     with open_bag(bag) as r:
         n_msgs = r.topic("/dvs/events").count
     s = run_track(bag, tmp_path / "cut.mcap", progress=False, overrides=SMALL,
-                  stop=_StopAfter(n_msgs // 2))
+                  stop=StopAfter(n_msgs // 2, "SIGTERM"))
     i = s["interrupted"]
     assert full["interrupted"] is None and i["signal"] == "SIGTERM"
     assert i["messages_read"] == n_msgs // 2 + 1  # the message being handled is finished
@@ -202,7 +188,7 @@ def test_a_stop_request_writes_the_outputs_completed_so_far(tmp_path):
     # an interrupted run read only part of the bag on purpose: not "incomplete"
     assert s["read"]["complete"] and s["read"]["missing_messages"] == {}
     # stopped before the first output: nothing written, nothing left behind
-    s = run_track(bag, tmp_path / "none.mcap", progress=False, overrides=SMALL, stop=_StopAfter(0))
+    s = run_track(bag, tmp_path / "none.mcap", progress=False, overrides=SMALL, stop=StopAfter(0))
     assert s["outputs"] == 0 and s["out"] is None and s["interrupted"]["messages_read"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "full.mcap", "in_bag"]
 

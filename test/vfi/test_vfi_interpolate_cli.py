@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from support import StopAfter
 from teto_ros.cli import main
 from teto_ros.commands.interpolate import OUTPUT_TOPIC, run_interpolate
 from teto_ros.contract.messages import image_to_array
@@ -146,27 +147,13 @@ def test_bad_input_one_line_error(tmp_path, capsys, case, match):
     assert not (tmp_path / "o.mcap").exists()  # nothing half-written
 
 
-class _StopAfter:
-    """A stop request that arrives after ``n`` checks (one check per message read)."""
-
-    name = "SIGINT"
-
-    def __init__(self, n):
-        self.n = n
-
-    @property
-    def requested(self):
-        self.n -= 1
-        return self.n < 0
-
-
 def test_a_stop_request_writes_the_frames_completed_so_far(sim_bag, tmp_path):
     full = run_interpolate(sim_bag, tmp_path / "full.mcap", 4, progress=False)
     want = [_stamp(m) for _, m in _read(tmp_path / "full.mcap")[1]]
     with open_bag(sim_bag) as r:
         n_msgs = sum(t.count for t in r.topics)
     s = run_interpolate(sim_bag, tmp_path / "cut.mcap", 4, progress=False,
-                        stop=_StopAfter(n_msgs - 1))  # stops before the last message
+                        stop=StopAfter(n_msgs - 1))  # stops before the last message
     i = s["interrupted"]
     assert full["interrupted"] is None and i["signal"] == "SIGINT"
     assert i["messages_read"] == n_msgs - 1 and i["bag_time_reached_ns"] > DEFAULT_EPOCH_NS
@@ -176,6 +163,6 @@ def test_a_stop_request_writes_the_frames_completed_so_far(sim_bag, tmp_path):
     assert 0 < len(got) == s["output_frames"] < len(want) and got == want[:len(got)]
     assert s["read"]["complete"] and s["read"]["missing_messages"] == {}
     # stopped before any frame was complete: nothing is written, nothing left behind
-    s = run_interpolate(sim_bag, tmp_path / "none.mcap", 4, progress=False, stop=_StopAfter(0))
+    s = run_interpolate(sim_bag, tmp_path / "none.mcap", 4, progress=False, stop=StopAfter(0))
     assert s["output_frames"] == 0 and s["out"] is None and s["interrupted"]["messages_read"] == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "full.mcap"]

@@ -87,11 +87,30 @@ def flow_bytes(width: int, height: int, factor: int) -> int:
     return w * h * 8
 
 
-def _blocks(a: np.ndarray, f: int) -> np.ndarray:
-    """(H, W, ...) -> (H // f, f, W // f, f, ...) view of the whole blocks."""
+def _reduce(a: np.ndarray, factor: int, reducer) -> np.ndarray:
+    """``reducer(blocks, f)`` over the (H // f, f, W // f, f, ...) view of the whole f x f
+    blocks of ``a``; ``a`` itself when f is 1."""
+    a = np.asarray(a)
+    f = _factor(factor, a.shape[0], a.shape[1])
+    if f == 1:
+        return a
     h, w = a.shape[0] // f, a.shape[1] // f
-    a = a[:h * f, :w * f]
-    return a.reshape((h, f, w, f) + a.shape[2:])
+    return reducer(a[:h * f, :w * f].reshape((h, f, w, f) + a.shape[2:]), f)
+
+
+def _mean_flow(blocks: np.ndarray, f: int) -> np.ndarray:
+    out = blocks.astype(np.float32, copy=False).mean(axis=(1, 3), dtype=np.float32)
+    out /= np.float32(f)
+    return out
+
+
+def _mean_rgb(blocks: np.ndarray, f: int) -> np.ndarray:
+    s = blocks.sum(axis=(1, 3), dtype=np.uint32)
+    return ((s + (f * f) // 2) // (f * f)).astype(np.uint8)
+
+
+def _any(blocks: np.ndarray, f: int) -> np.ndarray:
+    return blocks.astype(bool, copy=False).any(axis=(1, 3))
 
 
 def downsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:
@@ -104,13 +123,7 @@ def downsample_flow(flow: np.ndarray, factor: int) -> np.ndarray:
     Returns:
         The block means divided by f (``flow`` itself when f is 1).
     """
-    flow = np.asarray(flow)
-    f = _factor(factor, flow.shape[0], flow.shape[1])
-    if f == 1:
-        return flow
-    out = _blocks(flow.astype(np.float32, copy=False), f).mean(axis=(1, 3), dtype=np.float32)
-    out /= np.float32(f)
-    return out
+    return _reduce(flow, factor, _mean_flow)
 
 
 def downsample_rgb(img: np.ndarray, factor: int) -> np.ndarray:
@@ -123,12 +136,7 @@ def downsample_rgb(img: np.ndarray, factor: int) -> np.ndarray:
     Returns:
         The smaller image (``img`` itself when f is 1).
     """
-    img = np.asarray(img)
-    f = _factor(factor, img.shape[0], img.shape[1])
-    if f == 1:
-        return img
-    s = _blocks(img, f).sum(axis=(1, 3), dtype=np.uint32)
-    return ((s + (f * f) // 2) // (f * f)).astype(np.uint8)
+    return _reduce(img, factor, _mean_rgb)
 
 
 def downsample_mask(mask: np.ndarray, factor: int) -> np.ndarray:
@@ -141,11 +149,7 @@ def downsample_mask(mask: np.ndarray, factor: int) -> np.ndarray:
     Returns:
         The smaller mask (``mask`` itself when f is 1).
     """
-    mask = np.asarray(mask)
-    f = _factor(factor, mask.shape[0], mask.shape[1])
-    if f == 1:
-        return mask
-    return _blocks(mask.astype(bool, copy=False), f).any(axis=(1, 3))
+    return _reduce(mask, factor, _any)
 
 
 def transport_warning(width: int, height: int, factor: int,
