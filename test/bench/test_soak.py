@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from teto_ros.bench.soak import make_pool, rss_mb, run_soak
 
 
@@ -13,6 +15,7 @@ def test_pool_packets_and_rss():
     assert rss_mb(1 << 30) is None and rss_mb(__import__("os").getpid()) > 10
 
 
+@pytest.mark.slow
 def test_short_soak_counts_every_event_it_fed():
     seen = []
     d = run_soak(0.08, 200_000, width=96, height=72, sample_s=1.0, warmup_s=0.0,

@@ -12,6 +12,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from teto_ros.io.bags import open_bag
 
 
@@ -30,6 +32,7 @@ def _written(tmp_path) -> int:
                if f.is_file())
 
 
+@pytest.mark.slow
 def test_sigterm_and_double_sigint_stop_teto_track_cleanly(tmp_path, repo_root):
     for sigs in ((signal.SIGTERM,), (signal.SIGINT, signal.SIGINT)):
         for f in tmp_path.glob("o.mcap"):

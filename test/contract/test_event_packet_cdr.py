@@ -190,6 +190,7 @@ def test_against_rclpy_on_real_bag_messages():
     assert checked > 0
 
 
+@pytest.mark.slow
 @pytest.mark.ros
 def test_node_typed_intake_still_works():
     """raw_intake:=false (the typed rclpy path) still tracks; the

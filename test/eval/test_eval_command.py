@@ -184,6 +184,7 @@ def test_evimo2_with_a_backend(tmp_path):
     assert r["per_scene"]["scene_a"]["n_eval"] == 2 and r["windows_s"]["scene_a"] == [0.12, 0.2]
 
 
+@pytest.mark.slow
 def test_track_with_a_checkpoint_in_both_modes(tmp_path):
     import torch
 
@@ -218,6 +219,7 @@ def test_vfi_psnr_ssim_of_png_folders(tmp_path):
     assert abs(r["psnr_db"] - 10 * np.log10(1 / 0.04)) < 1e-9 and r["n_frames"] == 2
 
 
+@pytest.mark.slow
 def test_vfi_lpips_and_fid_with_local_weights(tmp_path):
     import torch
 

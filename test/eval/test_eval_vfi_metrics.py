@@ -144,6 +144,7 @@ def test_fid_from_stats_known_answer():
     assert fid_from_stats([0, 0], np.eye(2), [0, 0], 4 * np.eye(2)) == pytest.approx(2.0)
 
 
+@pytest.mark.slow
 def test_fid_loads_the_inception_layout_and_refuses_without(tmp_path):
     from teto_ros.eval.vfi import FID, _inception_modules
 

@@ -136,6 +136,7 @@ def test_stream_decoder_survives_3000_mutated_packets():
     assert sd.faults["seq_jump"] > 0 and sd.faults["bad_message"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [2, 3])
 def test_pipeline_work_per_message_is_bounded(seed):
     cfg = PipelineConfig.from_mapping(dict(n_events=2_000, mask_n_wide=200, mask_n_narrow=20,
@@ -166,6 +167,7 @@ def test_pipeline_work_per_message_is_bounded(seed):
     assert pipe.width is None or (pipe.width <= cfg.max_width and pipe.height <= cfg.max_height)
 
 
+@pytest.mark.slow
 def test_events_stats_on_mutated_bags(tmp_path, repo_root):
     """Damaged copies of a small bag: ``events stats`` reports or refuses each, never crashes."""
     from teto_ros.commands.events import event_stats

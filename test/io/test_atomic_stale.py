@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from teto_ros.io.atomic import LEGACY_STALE_S, atomic_file, remove_stale_temps, temp_prefix
 from teto_ros.io.bags import BagWriter
 
@@ -52,6 +54,7 @@ def test_writers_clean_up_before_they_start(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "f.json"]
 
 
+@pytest.mark.slow
 def test_sigkilled_teto_track_leaves_a_temp_the_next_run_removes(tmp_path, repo_root):
     out = tmp_path / "o.mcap"
     env = {**os.environ, "PYTHONPATH": str(repo_root)}

@@ -41,6 +41,7 @@ def test_truncated_checkpoint_is_one_line(tmp_path):
     assert "\n" not in msg and msg.startswith(f"{p}: not a readable torch file (")
 
 
+@pytest.mark.slow
 def test_teto_track_with_a_malicious_checkpoint_prints_one_line(tmp_path, repo_root):
     p = tmp_path / "evil.pth"
     torch.save({"model": _Evil()}, p)

@@ -60,6 +60,7 @@ def test_double_sigint_and_sigterm_stop_cleanly(tmp_path):
         assert "Traceback" not in out, out
 
 
+@pytest.mark.slow
 def test_tracker_stops_cleanly_while_working():
     """Double SIGINT and SIGTERM while outputs are being computed: exit 0, no traceback (the
     worker thread met an invalid context: RCLError from get_subscription_count)."""

@@ -74,6 +74,7 @@ def _restart_driver(h, pub, stream, seconds, n_more):
     return pub, cls, n_flow
 
 
+@pytest.mark.slow
 def test_best_effort_driver_reaches_node_and_every_output_is_published():
     h = Harness(domain=71)
     proc = start_node("tracker_node", 71, SMALL)
@@ -136,6 +137,7 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
     assert not os.path.exists(f"/proc/{est_kids[0]}"), "the estimator process outlived the node"
 
 
+@pytest.mark.slow
 def test_bad_input_counted_node_stays_up_and_parameters_validated():
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
@@ -235,6 +237,7 @@ def test_invalid_startup_parameters_refused(params, needle):
     assert needle in out and "error" in out.lower()
 
 
+@pytest.mark.slow
 def test_legacy_dvs_event_arrays_by_parameter():
     """event_type:=dvs_msgs/msg/EventArray: per-event legacy
     arrays (times are ROS times already)."""
@@ -281,6 +284,7 @@ def test_legacy_dvs_event_arrays_by_parameter():
     assert rc == 0, out
 
 
+@pytest.mark.slow
 def test_live_bench_runs_and_reports_json():
     """The live benchmark end to end on a tiny load (numbers
     are not asserted, only their presence)."""

@@ -60,6 +60,7 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
     return n_ev, n_img
 
 
+@pytest.mark.slow
 def test_bag_player_and_tracker_over_dds(tmp_path):
     bag = tmp_path / "drive"
     make_bag(bag)

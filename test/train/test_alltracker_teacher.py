@@ -32,6 +32,7 @@ def test_published_layouts_load_strictly(tmp_path, layout):
     assert teacher.model.encoder == layout.get("encoder", "convnext")
 
 
+@pytest.mark.slow
 def test_alltracker_teacher_matches_the_model(tmp_path):
     torch.manual_seed(0)
     # the tiny layout at a narrow width: the same code path, a cheap forward

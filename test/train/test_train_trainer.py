@@ -119,6 +119,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_gloo_processes_equal_one_process(tmp_path):
     """2 CPU ranks x 1 sample == 1 process x 2 samples (same global batch), after 2 steps."""
     common = {"train": {"steps": 2, "batch_size": 2, "checkpoint_every": 2}}
@@ -222,6 +223,7 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
         Trainer(load_train_config(changed), resume=True, device="cpu")
 
 
+@pytest.mark.slow
 def test_tiny_cpu_config_two_step_smoke_run_on_a_simulated_corpus(tmp_path):
     """`teto train config/train/tiny_cpu.yaml` on a 2-scene corpus: frames teacher, oracle val."""
     corpus = tmp_path / "corpus"

@@ -82,6 +82,7 @@ def _config(tmp_path, tiny_dir, **kw):
     return path
 
 
+@pytest.mark.slow
 def test_train_vfi_one_step_checkpoint_log_and_resume(tmp_path, tiny_dir, capsys):
     cfg = _config(tmp_path, tiny_dir)
     assert main(["train-vfi", str(cfg)]) == 0

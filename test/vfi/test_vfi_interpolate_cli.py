@@ -30,6 +30,7 @@ def _stamp(m):
     return int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
 
 
+@pytest.mark.slow
 def test_output_bag_layout_stamps_and_video(sim_bag, translating_sim, tmp_path):
     out, video = tmp_path / "o.mcap", tmp_path / "o.mp4"
     s = run_interpolate(sim_bag, out, 4, video=video, progress=False)
