@@ -228,3 +228,22 @@ def count_backwards(t: np.ndarray, t_prev: int | None) -> int:
     if t_prev is not None and t[0] < t_prev:
         n += 1
     return n
+
+
+def bit_positions(nbits: int, rows: int | None = None) -> np.ndarray:
+    """Lookup table of set-bit positions: ``out[m * nbits + k]`` is the position of the k-th
+    set bit of the ``nbits``-bit mask ``m`` (zero past its last set bit).
+
+    Args:
+        nbits: mask width (8 or 12 for the vector words).
+        rows: table rows (default ``2**nbits``; rows past the masks stay zero).
+
+    Returns:
+        uint16 array of ``rows * nbits`` entries.
+    """
+    rows = (1 << nbits) if rows is None else rows
+    out = np.zeros((rows, nbits), np.uint16)
+    for m in range(1 << nbits):
+        pos = [b for b in range(nbits) if (m >> b) & 1]
+        out[m, :len(pos)] = pos
+    return out.ravel()

@@ -46,20 +46,75 @@ def _build():
         wt == 5, POPC[wv & 0xFF], 0))).astype(np.uint8)          # evt3: ADDR_X, VECT_12, VECT_8
     CNTC = np.where(wt == 3, 1, np.where(wt == 5, POPC[wv & 0xFF], 0)).astype(np.uint8)  # cmp
     del wv, wt
+    from numba import njit
+
+    @njit(inline="always")
+    def begin(buf, faults, word):
+        """Zero ``faults``, count a partial word; returns the number of whole words."""
+        nb = buf.shape[0]
+        n = nb // word
+        for i in range(faults.shape[0]):
+            faults[i] = 0
+        if n * word != nb:
+            faults[0] = 1
+        return n
+
+    @njit(inline="always")
+    def word16(buf, i):
+        return np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+
+    @njit(inline="always")
+    def put(ev, k, x, y, p, t):
+        r = ev[k]
+        r.x = x
+        r.y = y
+        r.polarity = p
+        r.t = t
+
+    @njit(inline="always")
+    def order(t, has_last, last_t, back):
+        """An event at ``t`` was kept: ``(back, last_t)`` updated (back + 1 if t went back)."""
+        if has_last != 0 and t < last_t:
+            back += 1
+        return back, t
+
+    @njit(inline="always")
+    def vector(ev, k, m, nbits, base, fixed, limit, along_x, p, t):
+        """The set bits b of the ``nbits``-bit mask ``m`` as events at ``base + b`` (mod 2^16)
+        along x (``along_x``) or y, the other coordinate ``fixed``; those at or beyond
+        ``limit`` are dropped. Every bit is stored and ``k`` advanced by the kept ones (``ev``
+        has slack). Returns ``(k, kept, dropped)``."""
+        if base + nbits <= limit and base + nbits <= 0x10000:   # all inside
+            for b in range(nbits):
+                if along_x:
+                    put(ev, k, base + b, fixed, p, t)
+                else:
+                    put(ev, k, fixed, base + b, p, t)
+                k += (m >> b) & 1
+            return k, POPC[m], 0
+        kept = 0
+        dropped = 0
+        for b in range(nbits):
+            bit = (m >> b) & 1
+            c = (base + b) & 0xFFFF
+            if along_x:
+                put(ev, k, c, fixed, p, t)
+            else:
+                put(ev, k, fixed, c, p, t)
+            keep = bit if c < limit else 0
+            k += keep
+            kept += keep
+            dropped += bit - keep
+        return k, kept, dropped
 
     @jit
     def evt3_decode(buf, st, width, height, time_base, faults):
-        nb = buf.shape[0]
-        n = nb // 2
-        for i in range(faults.shape[0]):
-            faults[i] = 0
-        if n * 2 != nb:
-            faults[0] = 1
+        n = begin(buf, faults, 2)
         # pass 1 (branch-free): upper bounds on events and triggers
         ne = 0
         ntr = 0
         for i in range(n):
-            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            w = word16(buf, i)
             ne += CNT3[w]
             ntr += (w >> 12) == 10
         ev = np.empty(ne + 12, EV)      # + slack: vector bits are stored before the check
@@ -83,7 +138,7 @@ def _build():
         i = 0
         # start-up: only time words count until TIME_HIGH then TIME_LOW
         while synced == 0 and i < n:
-            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            w = word16(buf, i)
             typ = w >> 12
             if typ == 8:
                 h = w & 0xFFF
@@ -101,7 +156,7 @@ def _build():
         t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
         # synced: one switch per word (most frequent types first)
         while i < n:
-            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            w = word16(buf, i)
             i += 1
             typ = w >> 12
             if typ == 0:                                   # ADDR_Y
@@ -119,47 +174,18 @@ def _build():
                     if y >= height:
                         oob += POPC[m]
                     else:
-                        kept = 0
-                        if base_x + nbits <= width and base_x + nbits <= 0x10000:   # all inside
-                            for b in range(nbits):
-                                r = ev[k]
-                                r.x = base_x + b
-                                r.y = y
-                                r.polarity = vpol
-                                r.t = t
-                                k += (m >> b) & 1
-                            kept = POPC[m]
-                        else:
-                            for b in range(nbits):
-                                bit = (m >> b) & 1
-                                x = (base_x + b) & 0xFFFF
-                                r = ev[k]
-                                r.x = x
-                                r.y = y
-                                r.polarity = vpol
-                                r.t = t
-                                keep = bit if x < width else 0
-                                k += keep
-                                kept += keep
-                                oob += bit - keep
+                        k, kept, dropped = vector(ev, k, m, nbits, base_x, y, width, True, vpol, t)
+                        oob += dropped
                         if kept != 0:
-                            if has_last != 0 and t < last_t:
-                                back += 1
-                            last_t = t
+                            back, last_t = order(t, has_last, last_t, back)
                             has_last = 1
                 base_x = (base_x + nbits) & 0xFFFF
             elif typ == 2:                                 # ADDR_X
                 x = w & 0x7FF
                 if x < width and y < height:
-                    r = ev[k]
-                    r.x = x
-                    r.y = y
-                    r.polarity = (w >> 11) & 1
-                    r.t = t
+                    put(ev, k, x, y, (w >> 11) & 1, t)
                     k += 1
-                    if has_last != 0 and t < last_t:
-                        back += 1
-                    last_t = t
+                    back, last_t = order(t, has_last, last_t, back)
                     has_last = 1
                 else:
                     oob += 1
@@ -198,15 +224,10 @@ def _build():
 
     @jit
     def cmp_decode(buf, st, width, height, time_base, faults):
-        nb = buf.shape[0]
-        n = nb // 2
-        for i in range(faults.shape[0]):
-            faults[i] = 0
-        if n * 2 != nb:
-            faults[0] = 1
+        n = begin(buf, faults, 2)
         ne = 0
         for i in range(n):
-            ne += CNTC[np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)]
+            ne += CNTC[word16(buf, i)]
         ev = np.empty(ne + 8, EV)
         has_last = st[0]
         last_t = st[1]
@@ -221,20 +242,14 @@ def _build():
         res = 0
         back = 0
         for i in range(n):
-            w = np.int64(buf[2 * i]) | (np.int64(buf[2 * i + 1]) << 8)
+            w = word16(buf, i)
             typ = w >> 12
             if typ == 3:                                   # ADDR_Y: emit
                 yy = w & 0x7FF
                 if x < width and yy < height:
-                    r = ev[k]
-                    r.x = x
-                    r.y = yy
-                    r.polarity = (w >> 11) & 1
-                    r.t = t
+                    put(ev, k, x, yy, (w >> 11) & 1, t)
                     k += 1
-                    if has_last != 0 and t < last_t:
-                        back += 1
-                    last_t = t
+                    back, last_t = order(t, has_last, last_t, back)
                     has_last = 1
                 else:
                     oob += 1
@@ -249,33 +264,10 @@ def _build():
                     if x >= width:
                         oob += POPC[m]
                     else:
-                        kept = 0
-                        if base_y + 8 <= height and base_y + 8 <= 0x10000:
-                            for b in range(8):
-                                r = ev[k]
-                                r.x = x
-                                r.y = base_y + b
-                                r.polarity = vpol
-                                r.t = t
-                                k += (m >> b) & 1
-                            kept = POPC[m]
-                        else:
-                            for b in range(8):
-                                bit = (m >> b) & 1
-                                yy = (base_y + b) & 0xFFFF
-                                r = ev[k]
-                                r.x = x
-                                r.y = yy
-                                r.polarity = vpol
-                                r.t = t
-                                keep = bit if yy < height else 0
-                                k += keep
-                                kept += keep
-                                oob += bit - keep
+                        k, kept, dropped = vector(ev, k, m, 8, base_y, x, height, False, vpol, t)
+                        oob += dropped
                         if kept != 0:
-                            if has_last != 0 and t < last_t:
-                                back += 1
-                            last_t = t
+                            back, last_t = order(t, has_last, last_t, back)
                             has_last = 1
                 base_y = (base_y + 8) & 0xFFFF
             elif typ == 0:                                 # TIME_HIGH
@@ -296,12 +288,7 @@ def _build():
 
     @jit
     def libcaer_decode(buf, st, width, height, time_base, faults):
-        nb = buf.shape[0]
-        n = nb // 8
-        for i in range(faults.shape[0]):
-            faults[i] = 0
-        if n * 8 != nb:
-            faults[0] = 1
+        n = begin(buf, faults, 8)
         ev = np.empty(n, EV)
         check = width > 0 and height > 0
         roll = 0

@@ -32,11 +32,9 @@ from collections import Counter
 
 import numpy as np
 
-from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, build_events,
-                           build_triggers,
-                           check_time_base, encoder_fields, count_backwards, kernel_faults,
-                           resolve_backend,
-                           view_words)
+from .codec_common import (KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8, bit_positions,
+                           build_events, build_triggers, check_time_base, encoder_fields,
+                           count_backwards, kernel_faults, resolve_backend, view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 ADDR_Y, ADDR_X, VECT_BASE_X, VECT_12, VECT_8 = 0x0, 0x2, 0x3, 0x4, 0x5
@@ -53,11 +51,7 @@ CHUNK_WORDS = 1 << 15   # decode in cache-sized chunks; per-chunk counters fit i
 _KOFF = 1 << 20   # keeps packed vector keys positive (chunk increments < 2^20)
 _VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 # _BITPOS[m * 12 + k] = position of the k-th set bit of the 12-bit mask m
-_BITPOS = np.zeros(4096 * 12, np.uint16)
-for _m in range(4096):
-    _pos = [_b for _b in range(12) if (_m >> _b) & 1]
-    _BITPOS[_m * 12:_m * 12 + len(_pos)] = _pos
-del _m, _pos
+_BITPOS = bit_positions(12)
 _LUT_VMASK = np.zeros(16, np.uint16)
 _LUT_VMASK[VECT_12] = 0xFFF
 _LUT_VMASK[VECT_8] = 0xFF

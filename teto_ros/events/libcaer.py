@@ -34,10 +34,9 @@ from collections import Counter
 import numpy as np
 
 from .codec_common import (BACKENDS, KERNEL_FAULTS, DecodeError, Decoded, EncodeError, as_u8,
-                           build_events,
-                           build_triggers, check_time_base, count_backwards, encoder_fields,
-                           kernel_faults,
-                           resolve_backend, view_words)
+                           bit_positions, build_events, build_triggers, check_time_base,
+                           count_backwards, encoder_fields, kernel_faults, resolve_backend,
+                           view_words)
 from .types import EVENT_DTYPE, TRIGGER_DTYPE
 
 C_TIME_HIGH, C_TIME_LOW, C_ADDR_X, C_ADDR_Y, C_VECT_BASE_Y, C_VECT_8 = 0, 1, 2, 3, 4, 5
@@ -45,11 +44,7 @@ CHUNK_WORDS = 1 << 15
 _VOID = np.dtype((np.void, EVENT_DTYPE.itemsize))   # raw records: gathers are memcpy-fast
 
 # _BITPOS8[m * 8 + k] = position of the k-th set bit of the 8-bit mask m (m = 0x100: ADDR_Y)
-_BITPOS8 = np.zeros(257 * 8, np.uint16)
-for _m in range(256):
-    _pos = [_b for _b in range(8) if (_m >> _b) & 1]
-    _BITPOS8[_m * 8:_m * 8 + len(_pos)] = _pos
-del _m, _pos
+_BITPOS8 = bit_positions(8, 257)
 
 
 _NO_TRIGGERS = np.zeros(0, TRIGGER_DTYPE)
@@ -252,6 +247,23 @@ class _FixedRecordDecoder:
                 x, y, p, t = x[keep], y[keep], p[keep], t[keep]
         return x, y, p, t
 
+    def _words(self, payload, time_base: int) -> tuple[np.ndarray, np.ndarray, Counter]:
+        """The payload as uint64 words (low 32 bits: ns after ``time_base``), their times in
+        ns and a fresh fault counter (an odd byte count counted in it)."""
+        time_base = check_time_base(time_base, self.encoding)
+        faults: Counter = Counter()
+        q, _ = view_words(as_u8(payload), 8, "<u8", faults)
+        return q, time_base + (q & 0xFFFFFFFF).astype(np.int64), faults
+
+    def _note_times(self, t: np.ndarray, faults: Counter) -> None:
+        """Count the decreases of ``t`` (also against the previous message's last time) and
+        keep its last time."""
+        nb = count_backwards(t, self.last_t_ns)
+        if nb:
+            faults["time_backwards"] += nb
+        if t.shape[0]:
+            self.last_t_ns = int(t[-1])
+
 
 class LibcaerDecoder(_FixedRecordDecoder):
     """libcaer: uint32 data + int32 µs timestamp per event; in-message rollover adds 2^31 µs.
@@ -314,21 +326,14 @@ class MonoDecoder(_FixedRecordDecoder):
     encoding = "mono"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
-        time_base = check_time_base(time_base, self.encoding)
-        faults: Counter = Counter()
-        q, _ = view_words(as_u8(payload), 8, "<u8", faults)
+        q, t, faults = self._words(payload, time_base)
         if q.shape[0] == 0:
             return _empty(faults)
-        t = time_base + (q & 0xFFFFFFFF).astype(np.int64)
         x = (q >> 32) & 0xFFFF
         y = (q >> 48) & 0x7FFF
         p = q >> 63
         x, y, p, t = self._bounds(x, y, p, t, faults)
-        nb = count_backwards(t, self.last_t_ns)
-        if nb:
-            faults["time_backwards"] += nb
-        if t.shape[0]:
-            self.last_t_ns = int(t[-1])
+        self._note_times(t, faults)
         return Decoded(build_events(x, y, p, t), np.zeros(0, TRIGGER_DTYPE), faults)
 
 
@@ -337,15 +342,8 @@ class TriggerDecoder(_FixedRecordDecoder):
     encoding = "trigger"
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
-        time_base = check_time_base(time_base, self.encoding)
-        faults: Counter = Counter()
-        q, _ = view_words(as_u8(payload), 8, "<u8", faults)
-        t = time_base + (q & 0xFFFFFFFF).astype(np.int64)
-        nb = count_backwards(t, self.last_t_ns)
-        if nb:
-            faults["time_backwards"] += nb
-        if t.shape[0]:
-            self.last_t_ns = int(t[-1])
+        q, t, faults = self._words(payload, time_base)
+        self._note_times(t, faults)
         tr = build_triggers(t, (q >> 48) & 0x7FFF, q >> 63)
         return Decoded(np.zeros(0, EVENT_DTYPE), tr, faults)
 

@@ -15,6 +15,16 @@ from .codec_common import Decoded, as_u8, build_events, build_triggers
 _RESERVED = {0x1, 0x9, 0xB, 0xC, 0xD}
 
 
+def _payload(payload, word: int) -> tuple[bytes, Counter]:
+    """The payload's bytes and a fresh fault counter (``odd_byte_count`` when its length is
+    not a whole number of ``word``-byte words)."""
+    b = bytes(as_u8(payload))
+    faults: Counter = Counter()
+    if len(b) % word:
+        faults["odd_byte_count"] += 1
+    return b, faults
+
+
 class Evt3ReferenceDecoder:
     """The evt3 reference: one 16-bit word at a time, state kept across messages like
     :class:`teto_ros.events.evt3.Evt3Decoder`.
@@ -36,10 +46,7 @@ class Evt3ReferenceDecoder:
         self.last_t = None
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
-        faults = Counter()
-        b = bytes(as_u8(payload))
-        if len(b) % 2:
-            faults["odd_byte_count"] += 1
+        b, faults = _payload(payload, 2)
         xs, ys, ps, ts = [], [], [], []
         trt, trc, tre = [], [], []
         W, H = self.width, self.height
@@ -107,10 +114,7 @@ def decode_evt3_reference(payload, width: int = 1 << 16, height: int = 1 << 16,
 def decode_libcaer_cmp_reference(payload, time_base: int = 0, width: int = 1 << 16,
                                  height: int = 1 << 16) -> Decoded:
     """Decode one libcaer_cmp payload word by word (self-contained per message)."""
-    faults = Counter()
-    b = bytes(as_u8(payload))
-    if len(b) % 2:
-        faults["odd_byte_count"] += 1
+    b, faults = _payload(payload, 2)
     high = low = x = base_y = vpol = 0
     xs, ys, ps, ts = [], [], [], []
     last_t = None
@@ -165,10 +169,7 @@ class LibcaerReferenceDecoder:
         self.last_t = None
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
-        faults = Counter()
-        b = bytes(as_u8(payload))
-        if len(b) % 8:
-            faults["odd_byte_count"] += 1
+        b, faults = _payload(payload, 8)
         xs, ys, ps, ts = [], [], [], []
         roll, prev = 0, None
         for i in range(len(b) // 8):
