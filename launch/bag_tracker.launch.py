@@ -19,6 +19,18 @@ from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
 
+def _node(executable, parameters):
+    """A teto_ros node named as its executable, on the shared DDS profile."""
+    return Node(
+        package="teto_ros",
+        executable=executable,
+        name=executable,
+        output="screen",
+        additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
+        parameters=parameters,
+    )
+
+
 def generate_launch_description():
     """The launch description ``ros2 launch`` runs (module docstring)."""
     share = get_package_share_directory("teto_ros")
@@ -45,24 +57,11 @@ def generate_launch_description():
         DeclareLaunchArgument(
             "dds_profile", default_value=os.path.join(config, "fastdds_shm.xml"),
             description="Fast DDS XML profile of both nodes (large messages over shared memory)"),
-        Node(
-            package="teto_ros",
-            executable="bag_player",
-            name="bag_player",
-            output="screen",
-            additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
-            parameters=[LaunchConfiguration("player_params"),
-                        {"bag": LaunchConfiguration("bag"),
-                         "rate": ParameterValue(LaunchConfiguration("rate"), value_type=float),
-                         "loop": ParameterValue(LaunchConfiguration("loop"), value_type=bool),
-                         "publish_clock": sim_time}],
-        ),
-        Node(
-            package="teto_ros",
-            executable="tracker_node",
-            name="tracker_node",
-            output="screen",
-            additional_env={"FASTDDS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile")},
-            parameters=[LaunchConfiguration("tracker_params"), {"use_sim_time": sim_time}],
-        ),
+        _node("bag_player", [
+            LaunchConfiguration("player_params"),
+            {"bag": LaunchConfiguration("bag"),
+             "rate": ParameterValue(LaunchConfiguration("rate"), value_type=float),
+             "loop": ParameterValue(LaunchConfiguration("loop"), value_type=bool),
+             "publish_clock": sim_time}]),
+        _node("tracker_node", [LaunchConfiguration("tracker_params"), {"use_sim_time": sim_time}]),
     ])

@@ -23,7 +23,7 @@ def test_launch_files_compile_and_use_launch_ros_node(name, tmp_path):
     assert "generate_launch_description" in funcs
     src = path.read_text()
     assert "from launch_ros.actions import Node" in src
-    assert 'executable="tracker_node"' in src
+    assert '"tracker_node"' in src  # the Node actions themselves: test_launch_typing.py
     assert "get_package_share_directory(\"teto_ros\")" in src
 
 

@@ -90,6 +90,11 @@ def test_launch_arguments_have_descriptions_and_parameters_are_typed(name, monke
                     assert isinstance(value, ParameterValue), f"{name}: {key} is untyped"
                     assert value.kwargs["value_type"] is want, (name, key)
     if name == "bag_tracker.launch.py":
+        assert sorted(n.kwargs["executable"] for n in nodes) == ["bag_player", "tracker_node"]
+        for n in nodes:  # both on the DDS profile argument, named as their executables
+            assert n.kwargs["name"] == n.kwargs["executable"] and n.kwargs["package"] == "teto_ros"
+            env = n.kwargs["additional_env"]["FASTDDS_DEFAULT_PROFILES_FILE"]
+            assert isinstance(env, LaunchConfiguration) and env.args[0] == "dds_profile"
         player = next(n for n in nodes if n.kwargs["executable"] == "bag_player")
         p = player.kwargs["parameters"][1]
         assert p["rate"].kwargs["value_type"] is float

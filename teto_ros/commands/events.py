@@ -238,20 +238,21 @@ def event_stats(
 
 
 def _print_human(d: dict[str, Any], out) -> None:
-    print(f"bag:       {d['bag']}", file=out)
-    print(f"topic:     {d['topic']} [{d['msgtype']}]", file=out)
-    print(f"messages:  {d['messages']}  (lost {d['lost_messages']})", file=out)
-    print(f"encoding:  {', '.join(d['encodings']) or '-'}   geometry: {d['width']}x{d['height']}",
-          file=out)
-    print(f"events:    {d['events']}  (ON {d['events_on']}, OFF {d['events_off']})", file=out)
-    print(f"triggers:  rising {d['triggers_rising']}, falling {d['triggers_falling']}", file=out)
-    print(f"sum x/y:   {d['sum_x']} / {d['sum_y']}", file=out)
-    print(f"sum t ns:  {d['sum_t_ns']}  (mod 2^64: {d['sum_t_ns_mod_2_64']})", file=out)
-    print(f"t first/last ns: {d['t_first_ns']} / {d['t_last_ns']}", file=out)
-    from teto_ros.commands.inspect import fmt_rate
+    from teto_ros.commands.inspect import fmt_rate, print_fields
 
-    print(f"event rate: {fmt_rate(d['event_rate_hz'])}", file=out)
-    print(f"faults:    {d['faults'] or 'none'}", file=out)
+    print_fields([
+        ("bag", d["bag"]),
+        ("topic", f"{d['topic']} [{d['msgtype']}]"),
+        ("messages", f"{d['messages']}  (lost {d['lost_messages']})"),
+        ("encoding", f"{', '.join(d['encodings']) or '-'}   geometry: {d['width']}x{d['height']}"),
+        ("events", f"{d['events']}  (ON {d['events_on']}, OFF {d['events_off']})"),
+        ("triggers", f"rising {d['triggers_rising']}, falling {d['triggers_falling']}"),
+        ("sum x/y", f"{d['sum_x']} / {d['sum_y']}"),
+        ("sum t ns", f"{d['sum_t_ns']}  (mod 2^64: {d['sum_t_ns_mod_2_64']})"),
+        ("t first/last ns", f"{d['t_first_ns']} / {d['t_last_ns']}"),
+        ("event rate", fmt_rate(d["event_rate_hz"])),
+        ("faults", d["faults"] or "none"),
+    ], out)
 
 
 def _cmd_stats(args) -> int:

@@ -147,6 +147,13 @@ def fmt_rate(rate: float | None) -> str:
     return f"{rate:.1f} ev/s"
 
 
+def print_fields(rows, out) -> None:
+    """Print ``label: value`` lines, the values aligned at column 11 (a longer label pushes
+    its value right)."""
+    for label, value in rows:
+        print(f"{label + ':':<10} {value}", file=out)
+
+
 def _fmt_time(ns: int) -> str:
     try:
         t = _dt.datetime.fromtimestamp(ns * 1e-9, tz=_dt.timezone.utc)
@@ -156,15 +163,16 @@ def _fmt_time(ns: int) -> str:
 
 
 def _print_human(d: dict[str, Any], out) -> None:
-    print(f"Bag:       {d['bag']}", file=out)
-    print(f"Storage:   {d['storage']}  ({_fmt_size(d['size_bytes'])})", file=out)
-    print(f"Duration:  {d['duration_ns'] * 1e-9:.6f} s", file=out)
-    print(f"Start:     {_fmt_time(d['start_ns'])} ({d['start_ns']} ns)", file=out)
-    print(f"End:       {_fmt_time(d['end_ns'])} ({d['end_ns']} ns)", file=out)
-    print(f"Messages:  {d['messages']}", file=out)
+    rows = [("Bag", d["bag"]),
+            ("Storage", f"{d['storage']}  ({_fmt_size(d['size_bytes'])})"),
+            ("Duration", f"{d['duration_ns'] * 1e-9:.6f} s"),
+            ("Start", f"{_fmt_time(d['start_ns'])} ({d['start_ns']} ns)"),
+            ("End", f"{_fmt_time(d['end_ns'])} ({d['end_ns']} ns)"),
+            ("Messages", d["messages"])]
     if d.get("truncated"):
-        print("WARNING:   a storage file has a damaged tail (interrupted recording?); read up to "
-              "it", file=out)
+        rows.append(("WARNING", "a storage file has a damaged tail (interrupted recording?); "
+                                "read up to it"))
+    print_fields(rows, out)
     print("Topics:", file=out)
     for t in d["topics"]:
         rate = f", {t['rate_hz']:.1f} Hz" if t["rate_hz"] else ""

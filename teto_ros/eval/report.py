@@ -32,6 +32,7 @@ import numpy as np
 
 from teto_ros.contract.messages import cloud_to_records, image_to_array
 from teto_ros.contract.stamps import stamp_to_ns
+from teto_ros.io.atomic import put_in_place
 
 
 class ReportError(ValueError):
@@ -100,9 +101,7 @@ class VideoComposer:
             self._tmp.unlink(missing_ok=True)
             return None
         self._writer.release()
-        os.chmod(self._tmp, 0o644)
-        os.replace(self._tmp, self.path)
-        return self.path
+        return put_in_place(self._tmp, self.path)
 
     def abort(self) -> None:
         if self._writer is not None:

@@ -101,6 +101,23 @@ def make_temp_dir(path) -> Path:
     return Path(tempfile.mkdtemp(prefix=temp_prefix(path), dir=path.parent))
 
 
+def put_in_place(tmp, path, perms: int = 0o644) -> Path:
+    """Give a finished temporary file (in the target's directory) its permission bits and
+    rename it onto ``path`` (atomic: readers see the old file or the whole new one).
+
+    Args:
+        tmp: the temporary file.
+        path: the target.
+        perms: the file's permission bits.
+
+    Returns:
+        ``path``.
+    """
+    os.chmod(tmp, perms)
+    os.replace(tmp, path)
+    return Path(path)
+
+
 @contextlib.contextmanager
 def atomic_file(path, mode: str = "wb", perms: int = 0o644):
     """``with atomic_file(p) as f: ...`` writes ``p`` completely or not at all.
@@ -124,8 +141,7 @@ def atomic_file(path, mode: str = "wb", perms: int = 0o644):
     try:
         with os.fdopen(fd, mode) as f:
             yield f
-        os.chmod(tmp, perms)
-        os.replace(tmp, path)
+        put_in_place(tmp, path, perms)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

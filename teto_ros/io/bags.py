@@ -424,41 +424,48 @@ class _McapSource:
             self._fh = None
 
 
-class _Rosbag2Source:
-    """A sqlite3 rosbag2 (directory or .db3) read through rosbags."""
+class _RosbagsSource:
+    """A bag read through one of rosbags' readers (``_open_reader``); subclasses list the
+    connections and name the format in messages (``kind``)."""
 
-    storage = "sqlite3"
+    storage = ""
+    kind = ""  # "rosbag2", "ROS 1 bag": named in the errors
 
     def __init__(self, path: Path):
-        from rosbags.rosbag2 import Reader
-
         self.path = path
         self.damage: list[dict] = []
         try:
-            self._reader = Reader(path)
+            self._reader = self._open_reader(path)
             self._reader.open()
         except FileNotFoundError:
             raise
         except Exception as exc:
             raise BagFormatError(
-                f"{path}: cannot open rosbag2 ({type(exc).__name__}: {exc})") from exc
+                f"{path}: cannot open {self.kind} ({type(exc).__name__}: {exc})") from exc
         r = self._reader
         self.start = r.start_time if r.message_count else None
         self.end = (r.end_time - 1) if r.message_count else None
-        self.conns = []
-        for c in r.connections:
-            fmt = {"MSG": "ros2msg", "IDL": "ros2idl"}.get(c.msgdef.format.name, "")
-            self.conns.append(
-                _Conn(
-                    topic=c.topic,
-                    msgtype=normalize_msgtype(c.msgtype),
-                    count=int(c.msgcount),
-                    qos=[_qos_from_rosbags(q) for q in getattr(c.ext, "offered_qos_profiles", [])],
-                    msgdef=c.msgdef.data or "",
-                    msgdef_fmt=fmt,
-                    handle=c,
-                )
-            )
+        self.conns = [self._conn(c) for c in r.connections]
+
+    def _open_reader(self, path: Path):
+        raise NotImplementedError
+
+    def _conn(self, c) -> _Conn:
+        return _Conn(
+            topic=c.topic,
+            msgtype=normalize_msgtype(c.msgtype),
+            count=int(c.msgcount),
+            qos=self._qos(c),
+            msgdef=c.msgdef.data or "",
+            msgdef_fmt=self._msgdef_fmt(c),
+            handle=c,
+        )
+
+    def _qos(self, c) -> list[dict]:
+        return []
+
+    def _msgdef_fmt(self, c) -> str:
+        raise NotImplementedError
 
     def messages(self, conns, start, stop, skip: bool = False):
         by_id = {c.handle.id: c for c in conns}
@@ -471,70 +478,52 @@ class _Rosbag2Source:
         except BagError:
             raise
         except Exception as exc:
-            reason = f"corrupt bag data ({type(exc).__name__}: {exc})"
+            reason = f"corrupt {self.kind} data ({type(exc).__name__}: {exc})"
             if not skip:
                 raise BagFormatError(f"{self.path}: {reason}") from exc
             self.damage.append(_stop_record(self.path, reason, n))
 
     def close(self):
         r = getattr(self, "_reader", None)
-        if r is not None and r.is_open:
-            r.close()
-
-
-class _Ros1Source:
-    """A ROS 1 .bag read through rosbags (raw data are ROS 1 serialised)."""
-
-    storage = "rosbag1"
-
-    def __init__(self, path: Path):
-        from rosbags.rosbag1 import Reader
-
-        self.path = path
-        self.damage: list[dict] = []
-        try:
-            self._reader = Reader(path)
-            self._reader.open()
-        except Exception as exc:
-            raise BagFormatError(
-                f"{path}: cannot open ROS 1 bag ({type(exc).__name__}: {exc})") from exc
-        r = self._reader
-        self.start = r.start_time if r.message_count else None
-        self.end = (r.end_time - 1) if r.message_count else None
-        self.conns = [
-            _Conn(
-                topic=c.topic,
-                msgtype=normalize_msgtype(c.msgtype),
-                count=int(c.msgcount),
-                qos=[],
-                msgdef=c.msgdef.data or "",
-                msgdef_fmt="ros1msg",
-                handle=c,
-            )
-            for c in r.connections
-        ]
-
-    def messages(self, conns, start, stop, skip: bool = False):
-        by_id = {c.handle.id: c for c in conns}
-        n = 0
-        try:
-            for conn, t, data in self._reader.messages(connections=[c.handle for c in conns],
-                                                       start=start, stop=stop):
-                n += 1
-                yield by_id[conn.id], t, data
-        except Exception as exc:
-            reason = f"corrupt ROS 1 bag data ({type(exc).__name__}: {exc})"
-            if not skip:
-                raise BagFormatError(f"{self.path}: {reason}") from exc
-            self.damage.append(_stop_record(self.path, reason, n))
-
-    def close(self):
-        r = getattr(self, "_reader", None)
-        if r is not None:
+        if r is not None and getattr(r, "is_open", True):
             try:
                 r.close()
             except Exception:
                 pass
+            self._reader = None
+
+
+class _Rosbag2Source(_RosbagsSource):
+    """A sqlite3 rosbag2 (directory or .db3) read through rosbags."""
+
+    storage = "sqlite3"
+    kind = "rosbag2"
+
+    def _open_reader(self, path: Path):
+        from rosbags.rosbag2 import Reader
+
+        return Reader(path)
+
+    def _qos(self, c) -> list[dict]:
+        return [_qos_from_rosbags(q) for q in getattr(c.ext, "offered_qos_profiles", [])]
+
+    def _msgdef_fmt(self, c) -> str:
+        return {"MSG": "ros2msg", "IDL": "ros2idl"}.get(c.msgdef.format.name, "")
+
+
+class _Ros1Source(_RosbagsSource):
+    """A ROS 1 .bag read through rosbags (raw data are ROS 1 serialised)."""
+
+    storage = "rosbag1"
+    kind = "ROS 1 bag"
+
+    def _open_reader(self, path: Path):
+        from rosbags.rosbag1 import Reader
+
+        return Reader(path)
+
+    def _msgdef_fmt(self, c) -> str:
+        return "ros1msg"
 
 
 def _stop_record(path: Path, reason: str, n: int) -> dict:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teto_ros.io.atomic import put_in_place
 from teto_ros.vfi.base import VfiError
 
 __all__ = ["H264Writer", "to_rgb"]
@@ -136,9 +137,7 @@ class H264Writer:
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
-        os.chmod(self._tmp, 0o644)
-        os.replace(self._tmp, self.path)
-        return self.path
+        return put_in_place(self._tmp, self.path)
 
     def abort(self) -> None:
         """Drop the partial file."""
