@@ -4,22 +4,13 @@ import json
 
 import yaml
 
+from support.train import TINY_MODEL
 from teto_ros.cli import main as cli_main
 
 
 def test_bench_train_json(tmp_path, capsys):
     cfg = {
-        "model": {
-            "B": 4,
-            "seqlen": 4,
-            "iters": 1,
-            "encoder": "basic",
-            "no_split": True,
-            "dim": 16,
-            "hdim": 16,
-            "num_blocks": 1,
-            "base_channels": 4,
-        },
+        "model": dict(TINY_MODEL),
         "data": {"kind": "corpus", "root": "nowhere", "T": 4, "crop_hw": [64, 64]},
         "init": {"alltracker": "weights/not_needed.pth"},
         "train": {"out_dir": str(tmp_path / "unused")},

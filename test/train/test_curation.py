@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from support.train import simulate_corpus
 from teto_ros.events.types import make_events
 from teto_ros.train.curation import (
     MotionSampler,
@@ -196,31 +197,7 @@ def test_teto_curate_on_a_simulated_corpus(tmp_path, capsys):
     from teto_ros.train.data import CorpusDataset
 
     c = tmp_path / "c"
-    assert (
-        teto_main(
-            [
-                "simulate",
-                "--corpus",
-                "1",
-                "--seed",
-                "4",
-                "--out",
-                str(c),
-                "--width",
-                "128",
-                "--height",
-                "96",
-                "--corpus-frames",
-                "10",
-                "--frame-rate-range",
-                "30",
-                "30",
-                "--no-bag",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    simulate_corpus(c, 1, 128, 96, 10, fps=(30, 30), seed=4, bag=False)
     capsys.readouterr()
     pool_path = tmp_path / "pool.npz"
     args = [

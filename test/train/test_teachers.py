@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from support.train import simulate_corpus
 from teto_ros.sim.groundtruth import GroundTruth
 from teto_ros.sim.scene import AffineMotion, Layer, Scene
 from teto_ros.sim.textures import make_texture
@@ -128,34 +129,9 @@ def test_cached_teacher_and_factory(tmp_path):
 
 
 def test_teachers_on_a_corpus_batch(tmp_path):
-    from teto_ros.cli import main as teto_main
     from teto_ros.train.data import CorpusDataset, collate_samples
 
-    assert (
-        teto_main(
-            [
-                "simulate",
-                "--corpus",
-                "1",
-                "--out",
-                str(tmp_path / "c"),
-                "--width",
-                "96",
-                "--height",
-                "72",
-                "--corpus-frames",
-                "6",
-                "--frame-rate-range",
-                "120",
-                "120",
-                "--no-bag",
-                "--seed",
-                "2",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    simulate_corpus(tmp_path / "c", 1, 96, 72, 6, fps=(120, 120), seed=2, bag=False)
     ds = CorpusDataset(tmp_path / "c", T=4, crop_hw=(48, 64), n_events=1000, bins=4)
     batch = collate_samples([ds[0]])
     oracle = OracleTeacher()(batch)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from support.train import simulate_corpus
 from teto_ros.cli import main as teto_main
 from teto_ros.events.stack import exp_stack
 from teto_ros.events.types import make_events
@@ -28,28 +29,7 @@ from teto_ros.train.data import (
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("corpus") / "c"
-    args = [
-        "simulate",
-        "--corpus",
-        "3",
-        "--val",
-        "1",
-        "--out",
-        str(out),
-        "--width",
-        "64",
-        "--height",
-        "48",
-        "--corpus-frames",
-        "10",
-        "--frame-rate-range",
-        "40",
-        "80",
-        "--seed",
-        "5",
-        "--no-progress",
-    ]
-    assert teto_main(args) == 0
+    args = simulate_corpus(out, 3, 64, 48, 10, val=1, fps=(40, 80), seed=5)
     return out, args
 
 
@@ -87,25 +67,7 @@ def test_corpus_bag_matches_cache(tmp_path):
     from teto_ros.io.bags import open_bag
 
     out = tmp_path / "c"
-    assert (
-        teto_main(
-            [
-                "simulate",
-                "--corpus",
-                "1",
-                "--out",
-                str(out),
-                "--width",
-                "40",
-                "--height",
-                "32",
-                "--corpus-frames",
-                "4",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    simulate_corpus(out, 1, 40, 32, 4)
     c = SceneCache(out / "scene_0000")
     with open_bag(out / "scene_0000") as bag:
         names = {t.name for t in bag.topics}

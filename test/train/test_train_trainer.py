@@ -11,6 +11,7 @@ import pytest
 import torch
 import yaml
 
+from support.train import TINY_MODEL, simulate_corpus
 from teto_ros.cli import main as cli_main
 from teto_ros.models.checkpoint import load_teto_checkpoint, save_teto_checkpoint
 from teto_ros.models.teto import TETO, TETOConfig
@@ -18,18 +19,7 @@ from teto_ros.train.config import ConfigError, load_train_config
 from teto_ros.train.trainer import Trainer, TrainStateError, make_lr_lambda
 
 ROOT = Path(__file__).resolve().parents[2]
-MODEL = {
-    "B": 4,
-    "seqlen": 4,
-    "iters": 2,
-    "encoder": "basic",
-    "no_split": True,
-    "dim": 16,
-    "hdim": 16,
-    "num_blocks": 1,
-    "base_channels": 4,
-    "input_size": [64, 64],
-}
+MODEL = {**TINY_MODEL, "iters": 2, "input_size": [64, 64]}
 DATA = {"kind": "synthetic", "length": 8, "T": 4, "crop_hw": [64, 64], "bins": 4}
 
 
@@ -227,33 +217,7 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
 def test_tiny_cpu_config_two_step_smoke_run_on_a_simulated_corpus(tmp_path):
     """`teto train config/train/tiny_cpu.yaml` on a 2-scene corpus: frames teacher, oracle val."""
     corpus = tmp_path / "corpus"
-    assert (
-        cli_main(
-            [
-                "simulate",
-                "--corpus",
-                "2",
-                "--val",
-                "1",
-                "--out",
-                str(corpus),
-                "--width",
-                "128",
-                "--height",
-                "64",
-                "--corpus-frames",
-                "14",
-                "--frame-rate-range",
-                "40",
-                "60",
-                "--seed",
-                "3",
-                "--no-bag",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    simulate_corpus(corpus, 2, 128, 64, 14, val=1, fps=(40, 60), seed=3, bag=False)
     out = tmp_path / "run"
     sets = [
         f"data.root={corpus}",
