@@ -113,40 +113,31 @@ class Renderer:
         for lt in self._tex:
             yield lt, compose_affine(lt.layer.motion.matrix(tau), lt.tex_to_ref)
 
-    def render_lum(self, tau: float) -> np.ndarray:
-        """(H, W) float32 luminance in (0, 1] at scene time ``tau``."""
+    def _composite(self, tau: float, background: str, layer: str) -> np.ndarray:
+        """(H, W, C) float32: the background's texture ``background`` with every object's
+        texture ``layer`` (C channels, then alpha) blended over it, in layer order."""
         out = None
         for lt, m in self._maps(tau):
             if lt.alpha is None:
-                out = _sample(lt.lum_t, m, 0, 0, self.width, self.height,
-                              "reflection")[..., 0].copy()
+                tex = getattr(lt, background)
+                out = _sample(tex, m, 0, 0, self.width, self.height, "reflection").copy()
                 continue
             roi = self._object_roi(lt, m)
             if roi is None:
                 continue
             x0, y0, x1, y1 = roi
-            la = _sample(lt.lum_alpha, m, x0, y0, x1 - x0, y1 - y0, "zeros")
-            a = la[..., 1]
+            ca = _sample(getattr(lt, layer), m, x0, y0, x1 - x0, y1 - y0, "zeros")
             view = out[y0:y1, x0:x1]
-            view += a * (la[..., 0] - view)
+            view += ca[..., -1:] * (ca[..., :-1] - view)
         return out
+
+    def render_lum(self, tau: float) -> np.ndarray:
+        """(H, W) float32 luminance in (0, 1] at scene time ``tau``."""
+        return self._composite(tau, "lum_t", "lum_alpha")[..., 0]
 
     def render_rgb(self, tau: float) -> np.ndarray:
         """(H, W, 3) float32 RGB in [0, 1] at scene time ``tau``."""
-        out = None
-        for lt, m in self._maps(tau):
-            if lt.alpha is None:
-                out = _sample(lt.rgb_t, m, 0, 0, self.width, self.height, "reflection").copy()
-                continue
-            roi = self._object_roi(lt, m)
-            if roi is None:
-                continue
-            x0, y0, x1, y1 = roi
-            rgba = _sample(lt.rgba, m, x0, y0, x1 - x0, y1 - y0, "zeros")
-            a = rgba[..., 3:4]
-            view = out[y0:y1, x0:x1]
-            view += a * (rgba[..., :3] - view)
-        return out
+        return self._composite(tau, "rgb_t", "rgba")
 
     def render_rgb8(self, tau: float) -> np.ndarray:
         return np.clip(self.render_rgb(tau) * 255.0 + 0.5, 0, 255).astype(np.uint8)
