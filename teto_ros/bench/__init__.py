@@ -76,3 +76,29 @@ def parse_sizes(text: str, min_side: int = 8, what: str = "--sizes") -> list[tup
     if not sizes:
         raise ValueError(f"{what}: no size given")
     return sizes
+
+
+def add_sim_case_args(p, duration: float, queries: int = 96) -> None:
+    """The arguments of a simulated accuracy case (``teto bench track``, ``teto eval``):
+    scene, seed, timing, backend and its options, stack, queries.
+
+    Args:
+        p: an argparse parser or argument group.
+        duration: the default of ``--duration`` (seconds of outputs).
+        queries: the default of ``--queries`` (grid queries per query frame).
+    """
+    p.add_argument("--scene", default="ego_objects", help="scene preset (default ego_objects)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=duration,
+                   help=f"seconds of outputs (default {duration:g})")
+    p.add_argument("--warmup", type=float, default=0.1,
+                   help="seconds simulated before the first output")
+    p.add_argument("--rate", type=float, default=30.0, help="output rate in Hz (default 30)")
+    p.add_argument("--backend", default="classical", help="motion backend (default classical)")
+    p.add_argument("--opt", action="append", metavar="KEY=VALUE",
+                   help="backend option (JSON value), repeatable")
+    p.add_argument("--n-events", type=int, default=300_000,
+                   help="events per stack (default 300000)")
+    p.add_argument("--bins", type=int, default=10, help="stack bins (default 10)")
+    p.add_argument("--queries", type=int, default=queries,
+                   help=f"grid queries per query frame (default {queries})")

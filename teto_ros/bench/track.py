@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from teto_ros.bench import host_info, parse_sizes
+from teto_ros.bench import add_sim_case_args, host_info, parse_sizes
 
 TARGET_HZ = {(640, 480): 30.0, (1280, 720): 15.0}
 
@@ -434,24 +434,11 @@ def register(subparsers) -> None:
                                             "on simulated GT")
     p.add_argument("--json", action="store_true", help="print one JSON line (default: indented "
                                                        "JSON)")
-    p.add_argument("--backend", default="classical", help="motion backend (default classical)")
-    p.add_argument("--opt", action="append", metavar="KEY=VALUE",
-                   help="backend option (JSON value), repeatable")
+    add_sim_case_args(p, duration=0.6)  # --duration: per size
     p.add_argument("--variant", action="append", metavar="JSON",
                    help="extra backend options to compare on the same simulation, e.g. "
                         "'{\"max_proc_width\": 320}'")
     p.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WIDTHxHEIGHT list")
-    p.add_argument("--scene", default="ego_objects", help="simulator scene preset")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=0.6,
-                   help="seconds of outputs per size (default 0.6)")
-    p.add_argument("--warmup", type=float, default=0.1,
-                   help="seconds simulated before the first output")
-    p.add_argument("--rate", type=float, default=30.0, help="output rate in Hz (default 30)")
-    p.add_argument("--n-events", type=int, default=300_000,
-                   help="events per stack (default 300000)")
-    p.add_argument("--bins", type=int, default=10, help="stack bins (default 10)")
-    p.add_argument("--queries", type=int, default=96, help="grid queries per query frame")
     p.add_argument("--moving-queries", type=int, default=32,
                    help="queries on moving objects per query frame")
     p.add_argument("--sweep", choices=("quick", "full"),

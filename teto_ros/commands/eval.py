@@ -96,8 +96,6 @@ def _flow_row(name: str, m: dict) -> list:
 
 def cmd_track(args) -> dict:
     """``teto eval track``."""
-    from teto_ros.eval import plots
-
     out = Path(args.out)
     if args.evimo2 or args.etap_samples:
         return _track_evimo2(args, out)
@@ -111,16 +109,26 @@ def cmd_track(args) -> dict:
     res = {"source": "simulator", "mode": "streaming (sliding)", "backend": args.backend,
            "tap": r["tap"], "tap_moving": r["tap_moving"], "tap_256": r["tap_256"],
            "n_queries": r["n_queries"], "size": r["size"], "scene": r["scene"]}
-    img = out / f"{args.name}_delta.png"
-    plots.plot_curves(img, TAP_THRESHOLDS, _tap_series(res), "threshold (px)",
-                      "δ (fraction within)", f"TAP δ per threshold ({args.backend}, {r['size']})")
-    rows = [_tap_rows("all queries", res["tap"]),
-            _tap_rows("on moving objects", res["tap_moving"]),
-            _tap_rows("all, 256x256 (TAP-Vid scale)", res["tap_256"])]
     notes = [_sim_note(args, case),
              "TAP-Vid metrics, query-first protocol (frames after each query frame), native "
              "resolution unless marked 256x256."]
-    write_result(out, args.name, "track", "Point tracking (TAP-Vid metrics)", res,
+    return _write_sim_track(args, out, res, f"TAP δ per threshold ({args.backend}, {r['size']})",
+                            "Point tracking (TAP-Vid metrics)", notes)
+
+
+def _write_sim_track(args, out: Path, res: dict, plot_title: str, title: str,
+                     notes: list[str]) -> dict:
+    """The δ curve, the table (all, moving, 256x256) and the result files of a simulator
+    ``teto eval track`` run; returns ``res``."""
+    from teto_ros.eval import plots
+
+    img = out / f"{args.name}_delta.png"
+    plots.plot_curves(img, TAP_THRESHOLDS, _tap_series(res), "threshold (px)",
+                      "δ (fraction within)", plot_title)
+    rows = [_tap_rows("all queries", res["tap"]),
+            _tap_rows("on moving objects", res["tap_moving"]),
+            _tap_rows("all, 256x256 (TAP-Vid scale)", res["tap_256"])]
+    write_result(out, args.name, "track", title, res,
                  [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
     return res
 
@@ -128,7 +136,6 @@ def cmd_track(args) -> dict:
 def _track_checkpoint(args, case, out: Path) -> dict:
     """A TETO checkpoint offline over the whole simulated clip, in the chosen mode."""
     from teto_ros.bench.track import _query_points
-    from teto_ros.eval import plots
     from teto_ros.eval.runner import run_checkpoint_queries
     from teto_ros.eval.tap import tap_metrics
 
@@ -147,12 +154,6 @@ def _track_checkpoint(args, case, out: Path) -> dict:
            "tap_256": tap_metrics(qf, gxy, gvis, tracks, vis, image_size=(w, h),
                                   eval_size=(256, 256)),
            "n_queries": int(xy.shape[0]), "size": f"{w}x{h}", "scene": case["scene"]}
-    img = out / f"{args.name}_delta.png"
-    plots.plot_curves(img, TAP_THRESHOLDS, _tap_series(res), "threshold (px)",
-                      "δ (fraction within)", f"TAP δ ({args.mode} mode)")
-    rows = [_tap_rows("all queries", res["tap"]),
-            _tap_rows("on moving objects", res["tap_moving"]),
-            _tap_rows("all, 256x256 (TAP-Vid scale)", res["tap_256"])]
     notes = [f"Simulator: scene `{args.scene}` {w}x{h}, {len(times)} frames at {args.rate:g} Hz;"
              f" checkpoint {Path(args.checkpoint).name} run offline over the whole clip in "
              f"**{args.mode}** mode ("
@@ -160,9 +161,8 @@ def _track_checkpoint(args, case, out: Path) -> dict:
                 if args.mode == "sliding" else
                 "reference Net.forward: a later window overwrites the overlap frames") + ").",
              "TAP-Vid metrics, query-first protocol, native resolution unless marked 256x256."]
-    write_result(out, args.name, "track", f"Point tracking, TETO {args.mode} mode", res,
-                 [{"caption": "", "header": TAP_HEADER, "rows": rows}], [img], notes)
-    return res
+    return _write_sim_track(args, out, res, f"TAP δ ({args.mode} mode)",
+                            f"Point tracking, TETO {args.mode} mode", notes)
 
 
 def _track_evimo2(args, out: Path) -> dict:
@@ -702,19 +702,12 @@ def _run(args) -> int:
 
 
 def _sim_args(p, queries: int = 96) -> None:
+    from teto_ros.bench import add_sim_case_args
+
     g = p.add_argument_group("simulator")
     g.add_argument("--sim", action="store_true", help="evaluate on the simulator (the default)")
-    g.add_argument("--scene", default="ego_objects", help="scene preset (default ego_objects)")
     g.add_argument("--size", default="320x240", help="WIDTHxHEIGHT (default 320x240)")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--duration", type=float, default=0.5, help="seconds of outputs")
-    g.add_argument("--warmup", type=float, default=0.1, help="seconds before the first output")
-    g.add_argument("--rate", type=float, default=30.0, help="output rate, Hz")
-    g.add_argument("--backend", default="classical", help="motion backend (default classical)")
-    g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="backend option")
-    g.add_argument("--n-events", type=int, default=300_000, help="events per stack")
-    g.add_argument("--bins", type=int, default=10, help="stack bins")
-    g.add_argument("--queries", type=int, default=queries, help="queries per query frame")
+    add_sim_case_args(g, duration=0.5, queries=queries)
 
 
 def _common(p) -> None:

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .shapes import xy_pair
+
 __all__ = ["FlowMetricError", "endpoint_error", "angular_error", "flow_metrics", "flow_report"]
 
 
@@ -24,14 +26,8 @@ class FlowMetricError(ValueError):
 
 
 def _check(pred, gt, where: str):
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    if pred.ndim != 3 or pred.shape[-1] != 2:
-        raise FlowMetricError(f"{where}: predicted flow must be (H, W, 2), got {pred.shape}")
-    if gt.shape != pred.shape:
-        raise FlowMetricError(f"{where}: ground-truth flow shape {gt.shape} != predicted "
-                              f"{pred.shape}")
-    return pred, gt
+    return xy_pair(pred, gt, "predicted flow", "ground-truth flow", ("H", "W"), where,
+                   FlowMetricError)
 
 
 def _check_mask(m, shape, where: str, name: str):

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .shapes import xy_pair
+
 __all__ = ["TapMetricError", "THRESHOLDS", "tap_metrics", "tap_metrics_mean"]
 
 THRESHOLDS = (1, 2, 4, 8, 16)
@@ -61,13 +63,8 @@ def tap_metrics(
         {"delta_1", "delta_2", "delta_4", "delta_8", "delta_16", "delta_avg",
          "jaccard_1", ..., "jaccard_16", "aj", "oa", "n_eval", "n_visible"}
     """
-    gt_tracks = np.asarray(gt_tracks, dtype=np.float64)
-    pred_tracks = np.asarray(pred_tracks, dtype=np.float64)
-    if gt_tracks.ndim != 3 or gt_tracks.shape[-1] != 2:
-        raise TapMetricError(f"tap_metrics: gt_tracks must be (N, T, 2), got {gt_tracks.shape}")
-    if pred_tracks.shape != gt_tracks.shape:
-        raise TapMetricError(f"tap_metrics: pred_tracks shape {pred_tracks.shape} != gt_tracks "
-                             f"{gt_tracks.shape}")
+    gt_tracks, pred_tracks = xy_pair(gt_tracks, pred_tracks, "gt_tracks", "pred_tracks",
+                                     ("N", "T"), "tap_metrics", TapMetricError)
     n, t = gt_tracks.shape[:2]
     gt_visible = np.asarray(gt_visible, dtype=bool)
     pred_visible = np.asarray(pred_visible, dtype=bool)

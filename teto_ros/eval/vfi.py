@@ -172,21 +172,19 @@ _LPIPS_SCALE = (0.458, 0.448, 0.450)
 def _load_state(path, what: str, metric: str = "LPIPS", source: str = "a local file") -> dict:
     """A metric network's state dict from a local file (``weights_only=True``), or a
     :class:`MetricError` naming the metric, the file and what is wrong with it."""
-    import torch
+    from teto_ros.io.weights import WeightsFileError, load_weights_only
 
     if path is None or str(path) == "":
         raise MetricError(
             f"{metric}: {what} weights are needed ({source}); none given. Nothing is downloaded."
         )
     p = Path(path)
-    if not p.is_file():
-        raise MetricError(f"{metric}: {what} weights {p} not found")
     try:
-        state = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise MetricError(
-            f"{metric}: cannot read {what} weights {p}: {type(exc).__name__}: {exc}"
-        ) from None
+        state = load_weights_only(p)
+    except FileNotFoundError:
+        raise MetricError(f"{metric}: {what} weights {p} not found") from None
+    except WeightsFileError as exc:
+        raise MetricError(f"{metric}: cannot read {what} weights {exc}") from None
     if not isinstance(state, dict):
         raise MetricError(f"{metric}: {p} holds a {type(state).__name__}, not a state dict")
     return state

@@ -19,13 +19,12 @@ strictly into :class:`teto_ros.models.alltracker.AllTracker` without conversion.
 from __future__ import annotations
 
 import os
-import pickle
-import re
 from pathlib import Path
 
 import torch
 
 from teto_ros.io.atomic import atomic_file
+from teto_ros.io.weights import WeightsFileError, load_weights_only
 from teto_ros.models.alltracker import AllTracker
 from teto_ros.models.teto import TETO, ModelConfigError, TETOConfig
 
@@ -97,36 +96,13 @@ def _atomic_save(obj, path: str | os.PathLike) -> Path:
     return path
 
 
-def _load(path: str | os.PathLike, map_location="cpu"):
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+def _load(path: str | os.PathLike, map_location="cpu", mmap: bool = False):
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # unpickling errors, truncated files, non-tensor objects
-        raise CheckpointError(f"{path}: {_refusal(exc)}") from None
-
-
-# what torch's weights-only unpickler names when it refuses an object
-_GLOBAL_RE = re.compile(r"unsupported (?:GLOBAL|global:?)\s*(?:GLOBAL\s*)?([\w.]+)", re.I)
-
-
-def _refusal(exc: Exception) -> str:
-    """One line saying why a weights-only load failed.
-
-    torch's message runs to several lines and suggests ``weights_only=False`` ("will likely
-    succeed"), which would run whatever code the file carries: never repeated here.
-    """
-    text = str(exc)
-    if isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" in text:
-        m = _GLOBAL_RE.search(text)
-        what = f"the Python object {m.group(1)}" if m else "a Python object"
-        return (f"refused: the file holds {what}, not only tensors and plain containers; "
-                "a weights-only load never runs such code (use a checkpoint written by "
-                "teto_ros or torch.save of a state dict)")
-    first = text.strip().splitlines()[0] if text.strip() else ""
-    first = first.split(". ")[0]
-    return f"not a readable torch file ({type(exc).__name__}: {first})"
+        return load_weights_only(path, map_location, mmap=mmap)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"checkpoint not found: {path}") from None
+    except WeightsFileError as exc:
+        raise CheckpointError(str(exc)) from None
 
 
 def _strip_prefix(sd: dict, prefix: str = "module.") -> dict:
@@ -172,7 +148,7 @@ def _header(obj, path) -> dict:
 
 
 def read_checkpoint_config(path) -> TETOConfig:
-    """The config header of a TETO checkpoint (weights not built).
+    """The config header of a TETO checkpoint (weights-only load, tensors mapped, not read).
 
     Args:
         path: a TETO checkpoint file.
@@ -183,7 +159,7 @@ def read_checkpoint_config(path) -> TETOConfig:
     Raises:
         CheckpointError: not a TETO checkpoint, or a bad header.
     """
-    obj = _load(path)
+    obj = _load(path, mmap=True)
     try:
         return TETOConfig.from_dict(_header(obj, path))
     except ModelConfigError as exc:

@@ -647,6 +647,7 @@ class Trainer:
         return ck
 
     def _load_resume(self) -> None:
+        from teto_ros.io.weights import WeightsFileError, load_weights_only
         from teto_ros.models.checkpoint import CheckpointError, load_teto_checkpoint
 
         rp = self._resume_path()
@@ -655,11 +656,9 @@ class Trainer:
                 f"cannot resume: no resume state {rp} (run without --resume first)"
             )
         try:
-            st = torch.load(rp, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise TrainStateError(
-                f"{rp}: cannot be read as a weights-only torch file ({exc})"
-            ) from exc
+            st = load_weights_only(rp)
+        except WeightsFileError as exc:
+            raise TrainStateError(f"cannot resume: {exc}") from None
         if not isinstance(st, dict) or st.get("format") != RESUME_FORMAT:
             raise TrainStateError(f"{rp}: not a teto_ros training state")
         if st.get("version") != RESUME_VERSION:
