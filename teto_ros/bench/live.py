@@ -21,7 +21,9 @@ tracker_node use ``--dds-profile`` (default config/fastdds_shm.xml, as the launc
 reported: outputs/s received, the input rate actually achieved, and the node's
 own diagnostics (dropped outputs, lost messages, stage latencies).
 
-Prints one JSON object (used by ``teto bench track --live``).
+Prints one JSON object (used by ``teto bench track --live``). This module is ROS-free: the
+publisher and the client process (everything rclpy) are :mod:`teto_ros.nodes.live_harness`,
+imported when the bench runs.
 """
 
 from __future__ import annotations
@@ -32,7 +34,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -71,62 +72,6 @@ def _start_tracker(domain: int, params: dict) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
-def receive(topic: str, domain: int, out_path: str, typed: bool = False) -> int:
-    """The client side, in its own process (``--receive``): subscribes to ``/tracker_node/TOPIC``
-    and ``/diagnostics``, records (receive time, stamp) per output until SIGINT/SIGTERM, then
-    writes them as JSON to ``out_path``. A process of its own, like a real consumer: sharing the
-    traffic generator's interpreter (GIL) would delay its callbacks and inflate the latencies."""
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Image, PointCloud2
-
-    from teto_ros.contract.cdr import stamp_from_cdr
-    from teto_ros.contract.stamps import stamp_to_ns
-    from teto_ros.io.atomic import atomic_file
-
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    ctx = rclpy.Context()
-    rclpy.init(args=[], context=ctx, domain_id=domain,
-               signal_handler_options=rclpy.SignalHandlerOptions.NO)
-    node = rclpy.create_node("teto_live_bench_client", context=ctx)
-    flows: list[tuple[int, int]] = []
-    diags: list[dict] = []
-
-    def on_out(msg):
-        now = time.time_ns()
-        if typed:
-            stamp = stamp_to_ns(msg.header.stamp)
-        else:
-            stamp = stamp_from_cdr(msg)  # raw subscription: the stamp only, no image conversion
-        flows.append((now, stamp))
-
-    def on_diag(msg):
-        for st in msg.status:
-            if "tracking" in st.name:
-                rec = {kv.key: kv.value for kv in st.values}
-                rec["_received_ns"] = time.time_ns()
-                diags.append(rec)
-
-    out_cls = {"flow": Image, "tracks": PointCloud2}[topic]
-    node.create_subscription(out_cls, f"/tracker_node/{topic}", on_out,
-                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
-                             raw=not typed)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    while not stop.is_set() and ctx.ok():
-        ex.spin_once(timeout_sec=0.05)
-    with atomic_file(out_path, "w") as fh:
-        json.dump({"outputs": flows, "diagnostics": diags}, fh)
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-    return 0
-
-
 def _tree_cpu_s(pid: int) -> dict:
     """CPU seconds (user + system, /proc) of process ``pid`` and of its descendants (the
     estimator process): ``{"node": s, "children": s}``; empty without /proc."""
@@ -156,13 +101,6 @@ def _tree_cpu_s(pid: int) -> dict:
     return {"node": stats[pid][1], "children": sum(stats[q][1] for q in kids)}
 
 
-def _start_receiver(topic: str, domain: int, out_path: str, typed: bool) -> subprocess.Popen:
-    args = [sys.executable, "-m", "teto_ros.bench.live", "--receive", topic, "--domain",
-            str(domain),
-            "--out", out_path] + (["--typed"] if typed else [])
-    return subprocess.Popen(args, env=_child_env(domain), cwd=ROOT, stdin=subprocess.DEVNULL)
-
-
 def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
             params: dict, warmup: float = 1.0, typed: bool = False, topic: str = "flow") -> dict:
     """One live measurement: start ``tracker_node``, publish, receive, collect.
@@ -184,64 +122,34 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
     """
     import tempfile
 
-    import rclpy
-    from event_camera_msgs.msg import EventPacket
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from rclpy.serialization import serialize_message
-
-    from teto_ros.contract.cdr import patch_stamp_cdr
-    from teto_ros.contract.stamps import split_ns
-    from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
+    from teto_ros.nodes.live_harness import TrafficPublisher, make_traffic, receiver_argv
+    from teto_ros.sim.synthetic import SyntheticStream
 
     # ---- traffic, made before the clock starts
     t_gen = time.perf_counter()
     stream = SyntheticStream(width, height, rate_eps=rate, packet_ms=packet_ms, seed=0)
     n_packets = int(round((duration + warmup) * 1000.0 / packet_ms))
     packets = [stream.next_packet() for _ in range(n_packets)]
-    msgs = [fill_event_packet(EventPacket(), pk) for pk in packets]
-    if not typed:
-        # serialised once, like a C++ driver's buffers: per packet only the stamp is patched
-        msgs = [bytearray(serialize_message(m)) for m in msgs]
+    msgs = make_traffic(packets, typed)
     gen_s = time.perf_counter() - t_gen
 
-    ctx = rclpy.Context()
-    rclpy.init(args=[], context=ctx, domain_id=domain,
-               signal_handler_options=rclpy.SignalHandlerOptions.NO)
-    node = rclpy.create_node("teto_live_bench", context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    pub = node.create_publisher(EventPacket, "/event_camera/events",
-                                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                                           reliability=ReliabilityPolicy.BEST_EFFORT,
-                                           durability=DurabilityPolicy.VOLATILE))
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set() and ctx.ok():
-            ex.spin_once(timeout_sec=0.05)
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
+    pub = TrafficPublisher(domain)
     proc = _start_tracker(domain, params)
     rec_dir = tempfile.TemporaryDirectory(prefix="teto_live_bench_")
     rec_path = os.path.join(rec_dir.name, "client.json")
-    receiver = _start_receiver(topic, domain, rec_path, typed)
+    receiver = subprocess.Popen(receiver_argv(topic, domain, rec_path, typed),
+                                env=_child_env(domain), cwd=ROOT, stdin=subprocess.DEVNULL)
     result: dict = {"width": width, "height": height, "target_events_per_s": rate,
                     "packet_ms": packet_ms,
                     "duration_s": duration, "traffic_generation_s": gen_s,
                     "publisher": "typed" if typed else "cdr", "topic": topic}
     try:
         t_end = time.monotonic() + 30.0
-        while time.monotonic() < t_end and (pub.get_subscription_count() == 0
-                                            or node.count_subscribers(
-                                                "/event_camera/events") == 0):
+        while time.monotonic() < t_end and not pub.events_matched():
             if proc.poll() is not None:
                 raise RuntimeError(f"tracker_node exited early: {proc.stdout.read()}")
             time.sleep(0.05)
-        while time.monotonic() < t_end and (node.count_publishers(f"/tracker_node/{topic}") == 0
-                                            or node.count_subscribers(
-                                                f"/tracker_node/{topic}") == 0):
+        while time.monotonic() < t_end and not pub.output_matched(topic):
             if receiver.poll() is not None:
                 raise RuntimeError("the client process exited early")
             time.sleep(0.05)
@@ -259,13 +167,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                 time.sleep(d)
             elif d < -0.05:
                 late += 1
-            now_ns = time.time_ns()
-            if typed:
-                msg.header.stamp.sec, msg.header.stamp.nanosec = split_ns(now_ns)
-                pub.publish(msg)
-            else:
-                patch_stamp_cdr(msg, now_ns)
-                pub.publish(bytes(msg))
+            pub.publish(msg, time.time_ns())
             if t_meas0 is None and time.monotonic() >= t_warm:
                 t_meas0 = time.monotonic()
                 t_meas0_ns = time.time_ns()
@@ -347,10 +249,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             receiver.kill()
             receiver.wait()
         rec_dir.cleanup()
-        stop.set()
-        spinner.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        pub.close()
     return result
 
 
@@ -388,8 +287,6 @@ def main(argv: list[str] | None = None) -> int:
                          "config/fastdds_shm.xml, as the launch files use; 'none' = Fast DDS "
                          "defaults, a 512 KB shared-memory segment)")
     # internal: the client process
-    ap.add_argument("--receive", metavar="TOPIC", help=argparse.SUPPRESS)
-    ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--param", action="append", default=[],
                     help="extra tracker parameter NAME:=VALUE")
     args = ap.parse_args(argv)
@@ -397,15 +294,12 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = args.dds_profile
     else:
         os.environ.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
-    try:
-        import event_camera_msgs.msg  # noqa: F401
-        import rclpy  # noqa: F401
+    try:  # the DDS side (rclpy, event_camera_msgs) is in nodes/live_harness.py
+        import teto_ros.nodes.live_harness  # noqa: F401
     except ImportError as exc:
         print(json.dumps({"skipped": f"ROS environment not available ({exc}); source "
                                      "install/teto_env.sh"}))
         return 0
-    if args.receive:
-        return receive(args.receive, args.domain, args.out, typed=args.typed)
     params = {"backend": args.backend}
     for p in args.param:
         k, _, v = p.partition(":=")
