@@ -27,10 +27,14 @@ backend (e.g. the learned one without its torch model files) never breaks the ot
 from __future__ import annotations
 
 import importlib
+import inspect
 import time
+import types
+import typing
 from abc import ABC, abstractmethod
+from collections import Counter
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -46,7 +50,9 @@ __all__ = [
     "Estimator",
     "register_backend",
     "get_backend",
+    "check_backend",
     "available_backends",
+    "ESTIMATORS_BUILT",
     "check_stack",
     "accumulate_flow",
     "Timer",
@@ -314,10 +320,56 @@ class Estimator(ABC):
     # ``step(None, t_ns, events=..., stack_spec=StackSpec(...))`` and builds no stack
     events_only: bool = False
 
+    #: the keyword options accepted through ``**kwargs`` of ``__init__`` (None: the
+    #: QueryManager's, which the base ``__init__`` passes on); see :meth:`option_schema`
+    extra_options: tuple[str, ...] | None = None
+
     def __init__(self, queries: QueryManager | None = None, **query_cfg) -> None:
+        ESTIMATORS_BUILT[type(self).__name__] += 1
         self.queries: QueryManager = queries if queries is not None else QueryManager(**query_cfg)
         self.width: int | None = None
         self.height: int | None = None
+
+    # -- options, checked without building anything
+    @classmethod
+    def option_schema(cls) -> dict[str, Any]:
+        """The options ``__init__`` takes: name -> type hint (``Any`` where none is declared).
+
+        Read from the signature: its named parameters (not ``queries`` / ``model``: objects,
+        never options) and :attr:`extra_options` where it takes ``**kwargs``.
+        """
+        schema, var_kw = _signature_options(cls.__init__)
+        schema.pop("queries", None)
+        schema.pop("model", None)
+        if var_kw:
+            qm, _ = _signature_options(QueryManager.__init__)
+            extra = tuple(qm) if cls.extra_options is None else cls.extra_options
+            for k in extra:
+                schema.setdefault(k, qm.get(k, Any))
+        return schema
+
+    @classmethod
+    def check_options(cls, options: dict[str, Any]) -> None:
+        """Refuse options this backend would refuse, cheaply and without building it.
+
+        The base check: every name is in :meth:`option_schema` and every value fits its type
+        hint (bool, int, float, str and their unions with None; other hints are not checked).
+        A backend with further rules (value ranges, files) extends it.
+
+        Args:
+            options: the keyword options of a build.
+
+        Raises:
+            BackendOptionError: an unknown option or a value of the wrong type.
+        """
+        schema = cls.option_schema()
+        unknown = sorted(k for k in options if k not in schema)
+        if unknown:
+            raise BackendOptionError(f"{cls.name}: unknown option(s) {', '.join(unknown)}")
+        for k, v in options.items():
+            if not _fits(v, schema[k]):
+                raise BackendOptionError(
+                    f"{cls.name}: option {k} must be {_hint_name(schema[k])}, got {v!r}")
 
     # -- lifecycle
     @abstractmethod
@@ -410,7 +462,53 @@ class Estimator(ABC):
             raise MotionInputError(f"{self.name}: step() called before reset(width, height)")
 
 
+def _signature_options(fn: Callable) -> tuple[dict[str, Any], bool]:
+    """``fn``'s named parameters after the first (``self``): name -> type hint (``Any`` where
+    none is declared), and whether it takes ``**kwargs``."""
+    try:
+        hints = typing.get_type_hints(fn)
+    except Exception:  # an annotation that does not resolve: names only
+        hints = {}
+    named: dict[str, Any] = {}
+    var_kw = False
+    for p in list(inspect.signature(fn).parameters.values())[1:]:
+        if p.kind is p.VAR_KEYWORD:
+            var_kw = True
+        elif p.kind is not p.VAR_POSITIONAL:
+            named[p.name] = hints.get(p.name, Any)
+    return named, var_kw
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether ``value`` (from JSON or YAML) fits the simple type ``hint``."""
+    if hint is Any:
+        return True
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_fits(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return (isinstance(value, int) and not isinstance(value, bool)) or (
+            isinstance(value, float) and value.is_integer())
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    return True  # tuples, lists, objects: the backend checks them when it builds
+
+
+def _hint_name(hint: Any) -> str:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return " or ".join(_hint_name(h) for h in typing.get_args(hint))
+    return "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
+
+
 # --------------------------------------------------------------------------- registry
+
+#: estimators constructed in this process, by class name (validation must build none)
+ESTIMATORS_BUILT: Counter = Counter()
 
 _REGISTRY: dict[str, Callable[..., Estimator]] = {}
 # Backends imported on demand, by name -> module. A module registers itself on import.
@@ -476,10 +574,30 @@ def get_backend(name: str, **cfg) -> Estimator:
         BackendError: unknown name or a backend that failed to import or to build.
         MotionInputError: bad options.
     """
+    return _factory(name)(**cfg)
+
+
+def _factory(name: str) -> Callable[..., Estimator]:
     _try_import(name)
     if name not in _REGISTRY:
         if name in _IMPORT_ERRORS:
             raise BackendError(f"motion backend {name!r} failed to import: {_IMPORT_ERRORS[name]}")
         known = sorted(set(_REGISTRY) | set(_LAZY_BACKENDS))
         raise BackendError(f"unknown motion backend {name!r}; known: {', '.join(known)}")
-    return _REGISTRY[name](**cfg)
+    return _REGISTRY[name]
+
+
+def check_backend(name: str, options: dict[str, Any]) -> None:
+    """Check a backend name and its options without building the backend.
+
+    Args:
+        name: a registered backend name.
+        options: the keyword options :func:`get_backend` would get (not ``queries``).
+
+    Raises:
+        BackendError: unknown name, a backend that failed to import, or refused options
+            (:class:`BackendOptionError`; see :meth:`Estimator.check_options`).
+    """
+    factory = _factory(name)
+    if isinstance(factory, type) and issubclass(factory, Estimator):
+        factory.check_options(dict(options))

@@ -279,6 +279,7 @@ class ClassicalEstimator(Estimator):
     out-of-range one raises :class:`BackendOptionError`.
     """
     name = "classical"
+    extra_options = ()  # **unknown: refused
 
     def __init__(
         self,

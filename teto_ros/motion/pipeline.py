@@ -122,19 +122,41 @@ def make_estimator(config: PipelineConfig, process: bool = False) -> Estimator:
     from teto_ros.motion.base import get_backend
     from teto_ros.motion.queries import QueryManager
 
+    cfg, qcfg = _estimator_options(config)
     c = config
-    qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
-                reseed_every=c.reseed_every, min_distance=c.grid_spacing if c.grid_spacing > 0
-                else None)
-    cfg: dict[str, Any] = {}
-    if c.backend == "teto":
-        cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
-    cfg.update(c.backend_options)
     if process:
         from teto_ros.motion.remote import ProcessEstimator
 
         return ProcessEstimator(c.backend, options=cfg, query_cfg=qcfg)
     return get_backend(c.backend, queries=QueryManager(**qcfg), **cfg)
+
+
+def _estimator_options(c: PipelineConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The backend options and the QueryManager options of a configuration."""
+    qcfg = dict(max_queries=c.max_tracks, seeding=c.seeding, min_confidence=c.min_confidence,
+                reseed_every=c.reseed_every,
+                min_distance=c.grid_spacing if c.grid_spacing > 0 else None)
+    cfg: dict[str, Any] = {}
+    if c.backend == "teto":
+        cfg.update(checkpoint=c.checkpoint or None, device=c.device, bins=c.bins)
+    cfg.update(c.backend_options)
+    return cfg, qcfg
+
+
+def check_estimator(config: PipelineConfig) -> None:
+    """Check, without building anything, that :func:`make_estimator` would accept ``config``'s
+    backend, checkpoint and options (:func:`~teto_ros.motion.base.check_backend`: the name in
+    the registry, the options against the backend's schema, a checkpoint's header).
+
+    Args:
+        config: the pipeline configuration.
+
+    Raises:
+        BackendError: the reason, one line.
+    """
+    from teto_ros.motion.base import check_backend
+
+    check_backend(config.backend, _estimator_options(config)[0])
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,31 @@ def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
             + (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy).astype(np.float32)
 
 
+def _device(device):
+    from teto_ros.models.inference import resolve_device
+
+    try:
+        return resolve_device(device)
+    except ValueError as exc:
+        raise BackendOptionError(f"teto backend: {exc}") from exc
+
+
+def _from_checkpoint(read, path):
+    """``read(path)`` (the model or the header of a checkpoint), its refusal a BackendError."""
+    from teto_ros.models.checkpoint import CheckpointError
+
+    try:
+        return read(path)
+    except (CheckpointError, FileNotFoundError) as exc:
+        raise BackendError(f"teto backend: cannot load checkpoint: {exc}") from exc
+
+
+def _check_bins(model_bins: int, bins) -> None:
+    if bins is not None and int(bins) != model_bins:
+        raise BackendOptionError(
+            f"teto backend: the model expects B={model_bins} bins but bins={bins} was configured")
+
+
 @register_backend("teto")
 class TetoEstimator(Estimator):
     """The ``teto`` backend: the learned model, streamed (module docstring: the method,
@@ -94,6 +119,28 @@ class TetoEstimator(Estimator):
     :class:`BackendError`.
     """
     name = "teto"
+    extra_options = _QUERY_KEYS
+
+    @classmethod
+    def check_options(cls, options: dict) -> None:
+        """The base check (names, types), the device, and a given checkpoint: it exists and
+        its header (a weights-only load, tensors mapped, not read) is a TETO checkpoint whose
+        bins match ``bins``; the model is not built.
+
+        Args:
+            options: the keyword options of a build.
+
+        Raises:
+            BackendOptionError: refused options.
+            BackendError: a checkpoint that is missing or not a TETO checkpoint.
+        """
+        super().check_options(options)
+        _device(options.get("device", "auto"))
+        if options.get("checkpoint"):
+            from teto_ros.models.checkpoint import read_checkpoint_config
+
+            _check_bins(_from_checkpoint(read_checkpoint_config, options["checkpoint"]).B,
+                        options.get("bins"))
 
     def __init__(
         self,
@@ -118,12 +165,7 @@ class TetoEstimator(Estimator):
             raise BackendOptionError("teto backend: unknown option(s) "
                                      f"{', '.join(sorted(unknown))}")
         super().__init__(queries=queries, **query_cfg)
-        from teto_ros.models.inference import resolve_device
-
-        try:
-            self.device = resolve_device(device)
-        except ValueError as exc:
-            raise BackendOptionError(f"teto backend: {exc}") from exc
+        self.device = _device(device)
         self.random_weights = False
         self.checkpoint = checkpoint or None
         if model is None and not checkpoint and not allow_random_weights and use_bundled:
@@ -138,12 +180,9 @@ class TetoEstimator(Estimator):
         if model is not None:
             self.model = model
         elif checkpoint:
-            from teto_ros.models.checkpoint import CheckpointError, load_teto_checkpoint
+            from teto_ros.models.checkpoint import load_teto_checkpoint
 
-            try:
-                self.model = load_teto_checkpoint(checkpoint, map_location="cpu")
-            except (CheckpointError, FileNotFoundError) as exc:
-                raise BackendError(f"teto backend: cannot load checkpoint: {exc}") from exc
+            self.model = _from_checkpoint(load_teto_checkpoint, checkpoint)
             log.info("teto backend: loaded %s (variant %s, B=%d)", checkpoint,
                      self.model.config.variant, self.model.config.B)
         elif allow_random_weights:
@@ -161,9 +200,7 @@ class TetoEstimator(Estimator):
             )
         self.model = self.model.to(self.device).eval()
         self.bins = int(self.model.config.B)
-        if bins is not None and int(bins) != self.bins:
-            raise BackendOptionError(f"teto backend: the model expects B={self.bins} bins but "
-                                     f"bins={bins} was configured")
+        _check_bins(self.bins, bins)
         self.iters = int(iters or self.model.config.iters)
         self.reanchor_every = max(2, int(reanchor_every))
         on_cpu = self.device.type == "cpu"

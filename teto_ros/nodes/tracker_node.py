@@ -61,7 +61,7 @@ from teto_ros.contract.params import (
     PipelineConfigError,
     validate_value,
 )
-from teto_ros.motion.pipeline import TrackingPipeline, make_estimator
+from teto_ros.motion.pipeline import TrackingPipeline, check_estimator
 from teto_ros.nodes.rclpy_factory import RclpyFactory
 from teto_ros.nodes.runner import accept_integers_for_doubles, run_node
 
@@ -338,15 +338,10 @@ class TrackerNode(Node):
             c = self.config
             if new is not None and (new.backend, new.checkpoint, new.backend_options) != (
                     c.backend, c.checkpoint, c.backend_options):
-                # a new estimator must build (bad options,
-                # missing weights): refused, not half-applied
-                from teto_ros.motion.base import BackendError
-
-                try:
-                    make_estimator(new).close()  # in this process: only checks that it builds
-                except BackendError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
-        except (PipelineConfigError, ValueError) as exc:
+                # a new estimator must build (bad options, missing weights): refused, not
+                # half-applied; checked against the backend's option schema, nothing is built
+                check_estimator(new)
+        except (PipelineConfigError, ValueError) as exc:  # BackendError is a ValueError
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
