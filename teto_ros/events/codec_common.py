@@ -194,12 +194,7 @@ def build_events(x, y, p, t) -> np.ndarray:
     Returns:
         The events.
     """
-    ev = np.empty(len(t), EVENT_DTYPE)
-    ev["x"] = x
-    ev["y"] = y
-    ev["polarity"] = p
-    ev["t"] = t
-    return ev
+    return _from_columns(EVENT_DTYPE, x=x, y=y, polarity=p, t=t)
 
 
 def build_triggers(t, channel, edge) -> np.ndarray:
@@ -213,11 +208,15 @@ def build_triggers(t, channel, edge) -> np.ndarray:
     Returns:
         The triggers.
     """
-    tr = np.empty(len(t), TRIGGER_DTYPE)
-    tr["t"] = t
-    tr["channel"] = channel
-    tr["edge"] = edge
-    return tr
+    return _from_columns(TRIGGER_DTYPE, t=t, channel=channel, edge=edge)
+
+
+def _from_columns(dtype: np.dtype, **columns) -> np.ndarray:
+    """A structured array of ``dtype`` with its fields set from equally long columns."""
+    out = np.empty(len(columns["t"]), dtype)
+    for name, col in columns.items():
+        out[name] = col
+    return out
 
 
 def count_backwards(t: np.ndarray, t_prev: int | None) -> int:

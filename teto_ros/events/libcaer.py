@@ -55,7 +55,29 @@ def _empty(faults) -> Decoded:
     return Decoded(np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE), faults)
 
 
-class LibcaerCmpDecoder:
+class _KernelState:
+    """The numba kernel of a libcaer decoder (``backend == "numba"``) and the
+    ``[has_last, last_t_ns]`` state it shares with it (``last_t_ns`` reads and sets it)."""
+
+    def _use_kernel(self, name: str) -> None:
+        self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
+        self._kern = None
+        if self.backend == "numba":
+            from . import codec_kernels
+            self._kern = codec_kernels.load()[name]
+            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
+
+    @property
+    def last_t_ns(self) -> int | None:
+        return int(self._last[1]) if self._last[0] else None
+
+    @last_t_ns.setter
+    def last_t_ns(self, value) -> None:
+        self._last[0] = 0 if value is None else 1
+        self._last[1] = 0 if value is None else int(value)
+
+
+class LibcaerCmpDecoder(_KernelState):
     """libcaer_cmp: each ``decode`` call is self-contained (one message); only the last event
     time carries over (for ``time_backwards``). ``backend``: "auto" | "numba" | "numpy" (see
     :class:`~teto_ros.events.evt3.Evt3Decoder`)."""
@@ -69,21 +91,7 @@ class LibcaerCmpDecoder:
                               encoding="libcaer_cmp", kind="bad_geometry")
         self.width, self.height = width, height
         self.backend = resolve_backend(backend, "libcaer_cmp")
-        self._kern = None
-        if self.backend == "numba":
-            from . import codec_kernels
-            self._kern = codec_kernels.load()["cmp_decode"]
-            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
-        self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
-
-    @property
-    def last_t_ns(self) -> int | None:
-        return int(self._last[1]) if self._last[0] else None
-
-    @last_t_ns.setter
-    def last_t_ns(self, value) -> None:
-        self._last[0] = 0 if value is None else 1
-        self._last[1] = 0 if value is None else int(value)
+        self._use_kernel("cmp_decode")
 
     def reset(self) -> None:
         self.last_t_ns = None
@@ -265,30 +273,16 @@ class _FixedRecordDecoder:
             self.last_t_ns = int(t[-1])
 
 
-class LibcaerDecoder(_FixedRecordDecoder):
+class LibcaerDecoder(_KernelState, _FixedRecordDecoder):
     """libcaer: uint32 data + int32 µs timestamp per event; in-message rollover adds 2^31 µs.
     ``backend``: "auto" | "numba" | "numpy" (see :class:`~teto_ros.events.evt3.Evt3Decoder`)."""
 
     encoding = "libcaer"
 
     def __init__(self, width: int = 0, height: int = 0, backend: str | None = None):
-        self._last = np.zeros(2, np.int64)      # [has_last, last_t_ns]
         self.width, self.height = int(width), int(height)
         self.backend = resolve_backend(backend, "libcaer")
-        self._kern = None
-        if self.backend == "numba":
-            from . import codec_kernels
-            self._kern = codec_kernels.load()["libcaer_decode"]
-            self._fa = np.zeros(len(KERNEL_FAULTS), np.int64)
-
-    @property
-    def last_t_ns(self) -> int | None:
-        return int(self._last[1]) if self._last[0] else None
-
-    @last_t_ns.setter
-    def last_t_ns(self, value) -> None:
-        self._last[0] = 0 if value is None else 1
-        self._last[1] = 0 if value is None else int(value)
+        self._use_kernel("libcaer_decode")
 
     def decode(self, payload, time_base: int = 0) -> Decoded:
         time_base = check_time_base(time_base, self.encoding)
