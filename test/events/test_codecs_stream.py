@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from teto_ros.events.codecs import (DecodeError, StreamDecoder, encode_evt3,
-                                    legacy_events_from_msg,
-                                    parse_legacy_cdr, parse_legacy_ros1)
+                                    legacy_events_from_msg, parse_legacy_cdr, parse_legacy_ros1)
 from teto_ros.events.timesync import TimeSync, TimeSyncError
 from teto_ros.events.types import make_events
 

@@ -5,8 +5,7 @@ import pytest
 
 from teto_ros.motion.base import TrackSet
 from teto_ros.motion.flowviz import (FlowVizError, TrackHistory, _flow_to_rgb_numpy, _kernel,
-                                     color_wheel, draw_tracks,
-                                     flow_to_rgb, track_colors)
+                                     color_wheel, draw_tracks, flow_to_rgb, track_colors)
 
 
 def test_color_wheel_layout():
