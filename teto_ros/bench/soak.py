@@ -244,7 +244,8 @@ def run(args) -> int:
                   file=sys.stderr)
 
     w, h = (int(v) for v in args.size.lower().split("x"))
-    d = run_soak(args.minutes, args.rate, width=w, height=h, sample_s=args.sample_s,
+    d = run_soak(args.minutes, args.rate, width=w, height=h, packet_ms=args.packet_ms,
+                 sample_s=args.sample_s,
                  warmup_s=args.warmup_s, backend=args.backend, rate_hz=args.rate_hz,
                  progress=show)
     if args.out:
@@ -267,6 +268,9 @@ def register(subparsers) -> None:
     p.add_argument("--minutes", type=float, default=1.0, help="wall time to run (default 1)")
     p.add_argument("--rate", type=float, default=1e6, help="events per second (default 1e6)")
     p.add_argument("--size", default="640x480", help="sensor WIDTHxHEIGHT (default 640x480)")
+    p.add_argument("--packet-ms", type=float, default=1.0,
+                   help="event time per packet (default 1, like the drivers); the intake costs "
+                        "per message, so longer packets reach higher event rates")
     p.add_argument("--backend", default="classical", help="motion backend (default classical)")
     p.add_argument("--rate-hz", type=float, default=30.0, help="output rate (default 30)")
     p.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples")
