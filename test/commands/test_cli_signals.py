@@ -55,7 +55,9 @@ def test_sigterm_and_double_sigint_stop_teto_track_cleanly(tmp_path, repo_root):
         assert i["signal"] == sigs[0].name and i["messages_read"] > 0
         assert 0 < d["outputs"] < 900, d["outputs"]  # stopped early, with outputs written
         assert lines[0].startswith(f"teto track: interrupted by {sigs[0].name} after "
-                                   f"{i['messages_read']} messages at bag time ")
+                                   f"{i['messages_read']} messages, {i['bag_offset_s']:.3f} s "
+                                   "into the bag; ")
+        assert 0 <= i["bag_offset_s"] < 1.1  # the sample is ~1 s long
         assert f"wrote {d['outputs']} outputs completed before it to " in lines[0]
         with open_bag(tmp_path / "o.mcap") as r:  # complete and readable
             flows = [t for _, _, t, _ in r.messages(["/tracker_node/flow"])]

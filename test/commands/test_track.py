@@ -185,6 +185,9 @@ def test_a_stop_request_writes_the_outputs_completed_so_far(tmp_path):
         assert t_g == t_w and np.array_equal(f_g, f_w)
     assert i["ros_time_reached_ns"] == got[-1][0] and i["event_time_reached_ns"] > 3_000_000_000
     assert EPOCH < i["bag_time_reached_ns"] < EPOCH + 3_400_000_000
+    with open_bag(bag) as r:
+        assert i["bag_offset_s"] == round((i["bag_time_reached_ns"] - r.start_ns) / 1e9, 3)
+    assert 0 < i["bag_offset_s"] < 0.3
     # an interrupted run read only part of the bag on purpose: not "incomplete"
     assert s["read"]["complete"] and s["read"]["missing_messages"] == {}
     # stopped before the first output: nothing written, nothing left behind

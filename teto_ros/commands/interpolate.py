@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from teto_ros.commands import partial
-from teto_ros.commands.track import _OutputBag, interrupted_line
+from teto_ros.commands.track import _OutputBag, bag_time_reached, interrupted_line
 from teto_ros.vfi.base import VfiError
 
 OUTPUT_TOPIC = "/interpolation_node/image"
@@ -238,7 +238,8 @@ def run_interpolate(
                 if stop is not None and stop.requested:  # the last message is done: stop
                     interrupted = {"signal": stop.name,
                                    "messages_read": int(sum(read_counts.values())),
-                                   "bag_time_reached_ns": last_log,
+                                   **bag_time_reached(last_log,
+                                                      getattr(reader, "start_ns", None)),
                                    "input_frames_used": n_in}
                     break
                 last_log = int(t_log)

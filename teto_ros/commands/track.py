@@ -297,7 +297,8 @@ def run_track(
                     if replay.done():
                         break
                 if stop is not None and stop.requested:  # the message is done: stop here
-                    interrupted = _interruption(stop, read_counts, t_log, pipeline)
+                    interrupted = _interruption(stop, read_counts, t_log, pipeline,
+                                                getattr(reader, "start_ns", None))
                     break
             stats = pipeline.stats()
             if pipeline.last_sensor_ns is not None:
@@ -349,13 +350,28 @@ def run_track(
 
 
 def _interruption(stop: Any, read_counts: dict[str, int], t_log: int | None,
-                  pipeline: TrackingPipeline) -> dict[str, Any]:
+                  pipeline: TrackingPipeline, start_ns: int | None) -> dict[str, Any]:
     """What a stopped run reached: the signal, messages read, the bag time of the last one
-    and the event / ROS time of the last output."""
+    (and its offset from the bag's start) and the event / ROS time of the last output."""
     return {"signal": stop.name, "messages_read": int(sum(read_counts.values())),
-            "bag_time_reached_ns": None if t_log is None else int(t_log),
+            **bag_time_reached(t_log, start_ns),
             "event_time_reached_ns": pipeline.last_sensor_ns,
             "ros_time_reached_ns": pipeline.last_ros_ns}
+
+
+def bag_time_reached(t_log: int | None, start_ns: int | None) -> dict[str, Any]:
+    """``bag_time_reached_ns`` (the log time of the last message read) and
+    ``bag_offset_s`` (seconds after the bag's start) of an interrupted run.
+
+    Args:
+        t_log: the last message's log time, or None (none read).
+        start_ns: the bag's start time, or None (unknown).
+
+    Returns:
+        The two fields (None where unknown).
+    """
+    off = None if t_log is None or start_ns is None else round((t_log - start_ns) / 1e9, 3)
+    return {"bag_time_reached_ns": None if t_log is None else int(t_log), "bag_offset_s": off}
 
 
 def interrupted_line(command: str, s: dict[str, Any], what: str) -> str:
@@ -370,8 +386,8 @@ def interrupted_line(command: str, s: dict[str, Any], what: str) -> str:
         One line.
     """
     i = s["interrupted"]
-    t = i.get("bag_time_reached_ns")
-    at = f" at bag time {t / 1e9:.3f} s" if t is not None else ""
+    t = i.get("bag_offset_s")
+    at = f", {t:.3f} s into the bag" if t is not None else ""
     done = (f"wrote {what} completed before it to {s['out']}" if s.get("out")
             else f"nothing was complete yet: no output written ({what})")
     return (f"teto {command}: interrupted by {i['signal']} after {i['messages_read']} "
