@@ -235,10 +235,10 @@ def test_tiny_cpu_config_two_step_smoke_run_on_a_simulated_corpus(tmp_path):
     assert cli_main(args + [x for s in sets for x in ("--set", s)]) == 0
     recs = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     start = recs[0]
-    assert start["config"]["teacher"]["name"] == "frames" and start["params"] == 1_775_229
+    assert start["config"]["teacher"]["name"] == "frames" and start["params"] == 600_005
     train = [r for r in recs if r["kind"] == "train"]
     assert [r["step"] for r in train] == [2] and all(r["loss"] > 0 for r in train)
     vals = [r for r in recs if r["kind"] == "val"]
     assert [v["step"] for v in vals] == [0, 2] and vals[0]["zero"]["flow_epe"] >= 0
     model = load_teto_checkpoint(out / "last.pt")
-    assert model.config.encoder == "basic" and model.config.dim == 64
+    assert model.config.encoder == "basic" and model.config.dim == 32
