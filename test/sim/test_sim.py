@@ -437,3 +437,17 @@ def test_tracks_with_per_query_times():
     np.testing.assert_allclose(xy[0, 1], [40.0, 30.0], atol=1e-4)  # at its own query time
     with pytest.raises(GroundTruthError, match=r"\(Q, 3\)"):
         gt.tracks_queries(np.zeros((2, 2)), times)
+
+
+def test_renderer_affine_grid_equals_torch():
+    """The renderer's broadcast sampling grid is torch's ``affine_grid`` value for value."""
+    import torch
+    import torch.nn.functional as F
+
+    from teto_ros.sim.render import _affine_grid
+
+    rng = np.random.default_rng(3)
+    for w, h in ((640, 480), (37, 91), (5, 3)):
+        th = rng.normal(size=(2, 3)).astype(np.float32)
+        ref = F.affine_grid(torch.from_numpy(th)[None], [1, 1, h, w], align_corners=True)
+        assert torch.equal(_affine_grid(th, w, h), ref)

@@ -61,6 +61,22 @@ def _chw(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(chw)[None]
 
 
+def _affine_grid(theta: np.ndarray, w: int, h: int) -> torch.Tensor:
+    """``F.affine_grid(theta[None], [1, C, h, w], align_corners=True)``, by broadcasting.
+
+    A row and a column of normalised coordinates give the same values (tested) at a fraction
+    of the cost (torch's CPU version multiplies an (h w, 3) base grid by a 3x2 matrix; it was
+    the simulator's largest cost, ~40 % of a 640x480 render).
+    """
+    t = torch.from_numpy(theta)
+    xs = torch.linspace(-1.0, 1.0, w) if w > 1 else torch.zeros(1)
+    ys = (torch.linspace(-1.0, 1.0, h) if h > 1 else torch.zeros(1))[:, None]
+    grid = torch.empty(1, h, w, 2)
+    for k in (0, 1):
+        torch.add(xs * t[k, 0] + ys * t[k, 1], t[k, 2], out=grid[0, :, :, k])
+    return grid
+
+
 def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: int, h: int,
             padding: str) -> np.ndarray:
     """Bilinear samples of ``tex`` (1, C, th, tw) at the image pixels [x0, x0+w) x [y0, y0+h)
@@ -74,8 +90,7 @@ def _sample(tex: torch.Tensor, m_tex_to_img: np.ndarray, x0: int, y0: int, w: in
     tex_to_norm = np.array([[2.0 / max(tw - 1, 1), 0.0, -1.0], [0.0, 2.0 / max(th - 1, 1), -1.0]])
     theta = compose_affine(tex_to_norm, compose_affine(inv, out_to_img))
     with torch.no_grad():
-        th_t = torch.from_numpy(theta.astype(np.float32))[None]
-        grid = F.affine_grid(th_t, [1, tex.shape[1], h, w], align_corners=True)
+        grid = _affine_grid(theta.astype(np.float32), w, h)
         if w == 1 or h == 1:
             # affine_grid puts a single row/column at 0: place it at the pixel itself
             ys, xs = np.mgrid[y0 : y0 + h, x0 : x0 + w].astype(np.float64)
