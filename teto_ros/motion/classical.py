@@ -306,6 +306,10 @@ class ClassicalEstimator(Estimator):
         time_correction: bool = True,
         anchor_steps: int = 8,
         anchor_tol: float = 2.0,
+        flow_prior: bool = False,
+        fill_down: int = 8,
+        fill_sigma: float = 2.0,
+        fill_level: float = 0.3,
         **unknown,
     ) -> None:
         if unknown:
@@ -369,6 +373,13 @@ class ClassicalEstimator(Estimator):
                                      f"{anchor_steps}, {anchor_tol}")
         self.anchor_steps = int(anchor_steps)
         self.anchor_tol = float(anchor_tol)
+        self.flow_prior = bool(flow_prior)
+        if int(fill_down) < 0 or float(fill_sigma) <= 0 or not 0 < float(fill_level) <= 1:
+            raise BackendOptionError("classical: need fill_down >= 0 (0: off), fill_sigma > 0 and "
+                                     f"0 < fill_level <= 1, got {fill_down}, {fill_sigma}, {fill_level}")
+        self.fill_down = int(fill_down)
+        self.fill_sigma = float(fill_sigma)
+        self.fill_level = float(fill_level)
         self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
@@ -398,6 +409,9 @@ class ClassicalEstimator(Estimator):
         self._flow_ref_p = None
         self.t_ref_ns = None
         self._planes = PlaneMaker(self.width, self.height)
+        gx, gy = np.meshgrid(np.arange(pw, dtype=np.float32), np.arange(ph, dtype=np.float32))
+        self._grid = np.dstack([gx, gy])  # (ph, pw, 2) pixel coordinates, for _shift_field
+        self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
 
     def reset_reference(self) -> None:
         """Make the next output the new reference time of ``flow_ref``."""
@@ -405,6 +419,53 @@ class ClassicalEstimator(Estimator):
         self.t_ref_ns = None
 
     # ------------------------------------------------------------------ helpers
+    def _fill_flat(self, flow_p: np.ndarray, img: np.ndarray) -> np.ndarray:
+        """Where the earlier image has no events DIS has nothing to match and returns patches
+        of whatever its coarse levels left there (the patchy background): blend the flow
+        there with its event-weighted average over the neighbourhood (normalised
+        convolution at 1/``fill_down`` resolution, Gaussian ``fill_sigma`` coarse pixels),
+        keeping DIS's own flow where the image is at least ``fill_level`` of full scale."""
+        ph, pw = img.shape
+        size = (max(4, pw // self.fill_down), max(4, ph // self.fill_down))
+        wt = img.astype(np.float32)
+        ws = cv2.GaussianBlur(cv2.resize(wt, size, interpolation=cv2.INTER_AREA), (0, 0),
+                              self.fill_sigma)
+        fs = cv2.GaussianBlur(cv2.resize(flow_p * wt[..., None], size, interpolation=cv2.INTER_AREA),
+                              (0, 0), self.fill_sigma)
+        fs /= np.maximum(ws, np.float32(1e-3))[..., None]
+        smooth = cv2.resize(fs, (pw, ph), interpolation=cv2.INTER_LINEAR)
+        lam = np.minimum(wt, np.float32(255.0 * self.fill_level))
+        lam *= np.float32(1.0 / (255.0 * self.fill_level))
+        flow_p -= smooth  # flow_p is DIS's fresh output (not kept elsewhere): in place
+        flow_p *= lam[..., None]
+        flow_p += smooth
+        return flow_p
+
+    def _flow_prior(self, c0: float | None, c1: float | None) -> np.ndarray | None:
+        """The initial flow of DIS for images at mean event times ``c0 -> c1``: the previous
+        step's displacement field carried along itself to the positions at ``c0`` and scaled
+        to the span ``c1 - c0`` (motion keeps its velocity between outputs), or None."""
+        if self._last_raw is None or c0 is None or c1 is None or c1 <= c0:
+            return None
+        f, a0, a1 = self._last_raw
+        s0 = a1 - a0
+        alpha = (c0 - a0) / s0
+        if not 0.0 <= alpha <= 2.0:
+            return None
+        f = self._shift_field(f, alpha) if alpha else f
+        return f * np.float32((c1 - c0) / s0)
+
+    def _shift_field(self, flow_p: np.ndarray, alpha: float) -> np.ndarray:
+        """The displacement field ``flow_p`` (indexed by positions x at the earlier image's
+        time) indexed by the positions ``x + alpha flow_p(x)`` instead: ``F(y) = flow_p(x)``,
+        found by two fixed-point steps ``x = y - alpha F(y)`` (exact where the flow is
+        smooth; at a motion boundary the moving side's flow is carried with it)."""
+        f = flow_p
+        for _ in range(2):
+            f = cv2.remap(flow_p, self._grid - np.float32(alpha) * f, None, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        return f
+
     def _upsample(self, flow_p: np.ndarray) -> np.ndarray:
         if self.proc_size == (self.width, self.height):
             return flow_p  # fresh arrays every step (DIS output / accumulate_flow result): no copy
@@ -500,7 +561,9 @@ class ClassicalEstimator(Estimator):
             if first:
                 flow_p = np.zeros((ph, pw, 2), np.float32)
             else:
-                flow_p = self._dis.calc(prev_img, img, None)
+                flow_p = self._dis.calc(prev_img, img, self._flow_prior(c_prev, centroid))
+                if self.fill_down:
+                    flow_p = self._fill_flat(flow_p, prev_img)
         # the images describe the mean times of their events, not the output times: rescale
         # the displacement to the output interval (unbiased whatever the event rate; with a
         # long baseline, from several output intervals to one)
@@ -512,15 +575,30 @@ class ClassicalEstimator(Estimator):
                 gain = (t_ns - self._t_prev) / span
                 gain = gain if 0.1 <= gain <= 4.0 else 1.0
         self.last_time_gain = gain
+        # ... and DIS indexes the displacement by the positions at the earlier image's mean
+        # event time (half a period before the previous output with per-period windows): move
+        # the field to the positions at the previous output, where the flow is wanted (and
+        # tracks are); at 600 px/s and 30 Hz the object boundaries were 10 px off
+        alpha = 0.0
+        if not first and centroid is not None and c_prev is not None and centroid > c_prev and (
+                self.time_correction or ref is not None):
+            alpha = (self._t_prev - c_prev) / (centroid - c_prev)
+            alpha = alpha if 0.0 < alpha <= 2.0 else 0.0
+        self.last_time_shift = alpha
+        if self.flow_prior and not first and centroid is not None and c_prev is not None \
+                and centroid > c_prev:
+            self._last_raw = (flow_p, c_prev, centroid)
+        else:
+            self._last_raw = None
         fb_flow = flow_p
-        if gain != 1.0:
-            flow_p = flow_p * np.float32(gain)
+        flow_s = self._shift_field(flow_p, alpha) if alpha else flow_p
+        flow_p = flow_s * np.float32(gain) if gain != 1.0 else flow_s
         q = self.queries
         n = len(q)
         with timer("tracks"):
             if n and not first:
                 xy_p = q.xy * np.array([1.0 / self._sx, 1.0 / self._sy], np.float32)
-                d_p = _sample(fb_flow, xy_p)
+                d_p = _sample(flow_s, xy_p)  # the step's displacement of the track
                 move = d_p * np.float32(gain)
                 # a query given after the previous output moves by its share of the step
                 late = q.t_query_ns > self._t_prev
@@ -542,7 +620,8 @@ class ClassicalEstimator(Estimator):
                     self._fb_small = (img, b)
                     back = self._dis_b.calc(b, a, None)
                     k = np.array([fbw / pw, fbh / ph], np.float32)
-                    bwd = _sample(back, (xy_p + d_p) * k) / k  # in processing pixels
+                    # forward-backward at the track's position at the earlier image's time
+                    bwd = _sample(back, (xy_p + np.float32(1.0 - alpha) * d_p) * k) / k
                     err = np.linalg.norm(d_p + bwd, axis=1)  # processing pixels
                     mag = np.linalg.norm(d_p, axis=1)
                     conf = np.exp(-0.5 * (err / self.fb_sigma) ** 2).astype(np.float32)
@@ -639,6 +718,12 @@ class ClassicalEstimator(Estimator):
                 and centroid > kf["c"]):
             scale = (t_ns - kf["t"]) / (centroid - kf["c"])
             scale = scale if 0.25 <= scale <= 4.0 else 1.0
+        # the keyframe's flow is indexed by positions at its image's mean event time, the
+        # anchors are positions at its output time: sample it where the anchor was then
+        beta = 0.0
+        if scale != 1.0:
+            beta = (kf["t"] - kf["c"]) / (centroid - kf["c"])
+            beta = beta if 0.0 < beta <= 2.0 else 0.0
         kids = kf["ids"]
         if not kids.size:
             return new_xy
@@ -647,7 +732,10 @@ class ClassicalEstimator(Estimator):
         if not has.any():
             return new_xy
         a_xy = kf["xy"][pos[has]]
-        pred = (a_xy + np.float32(scale) * _sample(kf["flow"], a_xy)) * self._scale
+        f = _sample(kf["flow"], a_xy)
+        for _ in range(2 if beta else 0):
+            f = _sample(kf["flow"], a_xy - np.float32(beta) * f)
+        pred = (a_xy + np.float32(scale) * f) * self._scale
         step = np.linalg.norm(move[has], axis=1) * float(self._scale.max())
         dev = np.linalg.norm(pred - new_xy[has], axis=1)
         good = dev < self.anchor_tol + 0.1 * step
@@ -696,7 +784,10 @@ class ClassicalEstimator(Estimator):
         if self.window == "period":
             cap = self.window_max_events
             cap = max(1, int(n) >> 2) if cap is None else cap
-            return max(min(int(n), cap), self.window_min_events)
+            # a sparse stream's two disjoint windows need up to twice the cap (an older window
+            # cut short has a later mean time than its image shows: slow20 gain 1.22 -> 1.10)
+            cap = min(int(n), cap) * (2 if self.max_baseline > 1 else 1)
+            return max(cap, self.window_min_events)
         valid = [b % nbins for b in self.bins if -nbins <= b < nbins]
         if self.auto_bins or not valid:
             return int(n)
