@@ -97,3 +97,23 @@ def test_sparse_streams_use_a_longer_baseline():
         err[m] = float(np.abs(flows[:, 16:-16, 16:-16] - V / RATE_HZ).mean())
     assert err[6] < 0.5
     assert err[1] > 0.7
+
+
+def test_flat_regions_are_filled_from_their_neighbours():
+    # between the dots the images are flat: DIS leaves patches there, the event-weighted fill
+    # (the default) brings the flow there close to the true displacement
+    ev = _dots_events(0.3e6, 0.45)
+    err = {}
+    for fill in (8, 0):
+        flows, _, _ = _run(ev, 10, fill_down=fill)
+        err[fill] = float(np.abs(flows[:, 16:-16, 16:-16] - V / RATE_HZ).mean())
+        if fill:
+            assert 0.97 <= _gain(flows) <= 1.03
+    assert err[8] < 0.8 * err[0]
+
+
+def test_sparse_streams_read_both_windows_whole():
+    # the older of the two disjoint windows must not be cut short by the events read
+    est = get_backend("classical")
+    assert est.events_needed(300_000, 10) == 150_000
+    assert get_backend("classical", max_baseline=1).events_needed(300_000, 10) == 75_000

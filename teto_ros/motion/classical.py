@@ -375,8 +375,9 @@ class ClassicalEstimator(Estimator):
         self.anchor_tol = float(anchor_tol)
         self.flow_prior = bool(flow_prior)
         if int(fill_down) < 0 or float(fill_sigma) <= 0 or not 0 < float(fill_level) <= 1:
-            raise BackendOptionError("classical: need fill_down >= 0 (0: off), fill_sigma > 0 and "
-                                     f"0 < fill_level <= 1, got {fill_down}, {fill_sigma}, {fill_level}")
+            raise BackendOptionError(
+                "classical: need fill_down >= 0 (0: off), fill_sigma > 0 and 0 < fill_level <= 1,"
+                f" got {fill_down}, {fill_sigma}, {fill_level}")
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
@@ -430,8 +431,8 @@ class ClassicalEstimator(Estimator):
         wt = img.astype(np.float32)
         ws = cv2.GaussianBlur(cv2.resize(wt, size, interpolation=cv2.INTER_AREA), (0, 0),
                               self.fill_sigma)
-        fs = cv2.GaussianBlur(cv2.resize(flow_p * wt[..., None], size, interpolation=cv2.INTER_AREA),
-                              (0, 0), self.fill_sigma)
+        fs = cv2.resize(flow_p * wt[..., None], size, interpolation=cv2.INTER_AREA)
+        fs = cv2.GaussianBlur(fs, (0, 0), self.fill_sigma)
         fs /= np.maximum(ws, np.float32(1e-3))[..., None]
         smooth = cv2.resize(fs, (pw, ph), interpolation=cv2.INTER_LINEAR)
         lam = np.minimum(wt, np.float32(255.0 * self.fill_level))
