@@ -206,6 +206,28 @@ def test_track_with_a_checkpoint_in_both_modes(tmp_path):
     assert res["sliding"]["result"]["tap"]["n_eval"] == res["clip"]["result"]["tap"]["n_eval"]
 
 
+def test_flow_with_a_checkpoint_in_both_modes(tmp_path):
+    import torch
+
+    from teto_ros.models.checkpoint import save_teto_checkpoint
+    from teto_ros.models.teto import TETO, TETOConfig
+
+    torch.manual_seed(0)
+    ckpt = save_teto_checkpoint(tmp_path / "tiny.pt",
+                                TETO(TETOConfig(B=4, N=2000, seqlen=4, iters=1)))  # test weights
+    out = tmp_path / "res"
+    res = {}
+    for mode in ("sliding", "clip"):
+        assert cli_main(["eval", "flow", "--out", str(out), "--name", mode, "--size", "64x48",
+                         "--duration", "0.2", "--checkpoint", str(ckpt), "--mode", mode]) == 0
+        res[mode] = _doc(out / f"{mode}.json")["result"]
+        assert res[mode]["mode"] == mode and f"**{mode}** mode" in \
+            (out / f"{mode}.md").read_text()
+    a, b = res["sliding"]["per_frame_epe"], res["clip"]["per_frame_epe"]
+    assert len(a) == len(b) >= 4 and res["sliding"]["all"]["n"] == res["clip"]["all"]["n"]
+    assert a[0] == pytest.approx(b[0], abs=1e-5)  # frame 1: only the first window covers it
+
+
 def test_vfi_psnr_ssim_of_png_folders(tmp_path):
     gt, pr = tmp_path / "gt", tmp_path / "pr"
     gt.mkdir()

@@ -289,6 +289,8 @@ def cmd_flow(args) -> dict:
                  f"Predictions: {args.mode_note}."]
         title_frame = last[3]
         rows = [_flow_row("valid pixels", res["mean"])]
+    elif args.checkpoint:
+        res, err, notes, title_frame, rows = _flow_checkpoint(args)
     else:
         from teto_ros.bench.track import evaluate
 
@@ -310,6 +312,40 @@ def cmd_flow(args) -> dict:
     write_result(out, args.name, "flow", "Optical flow (EPE / 1PE / 2PE / 3PE / AE)", res,
                  [{"caption": "", "header": FLOW_HEADER, "rows": rows}], [img], notes)
     return res
+
+
+def _flow_checkpoint(args):
+    """A TETO checkpoint's dense flow from the first frame to every frame of a simulated
+    clip, offline in the chosen mode, against the simulator's flow."""
+    from teto_ros.eval.flow import endpoint_error, flow_metrics, mean_reports
+    from teto_ros.eval.runner import run_checkpoint_flows
+
+    case = _sim_case(args)
+    gt, times = case["gt"], case["times"]
+    flows = run_checkpoint_flows(args.checkpoint, case["events"], case["w"], case["h"], times,
+                                 args.mode)
+    moving = gt.moving_mask(int(times[0]))
+    alls, movs, per = [], [], []
+    for k in range(1, len(times)):
+        g = gt.flow(int(times[0]), int(times[k]))
+        alls.append(flow_metrics(flows[k], g))
+        movs.append(flow_metrics(flows[k], g, moving))
+        per.append(alls[-1]["epe"])
+    res = {"source": "simulator", "checkpoint": str(args.checkpoint), "mode": args.mode,
+           "all": mean_reports(alls), "moving": mean_reports(movs), "per_frame_epe": per,
+           "size": f"{case['w']}x{case['h']}"}
+    err = endpoint_error(flows[-1], gt.flow(int(times[0]), int(times[-1])))
+    how = ("reference forward_sliding: a frame's output from the first window covering it"
+           if args.mode == "sliding" else
+           "reference Net.forward: a later window overwrites the overlap frames")
+    notes = [f"Simulator: scene `{args.scene}` {case['w']}x{case['h']}, {len(times)} frames at "
+             f"{args.rate:g} Hz; checkpoint {Path(args.checkpoint).name} run offline over the "
+             f"whole clip in **{args.mode}** mode ({how}).",
+             "Flow from the first frame to each later frame (AllTracker's dense output), all "
+             "pixels and the pixels on moving objects at the first frame; pixel-weighted over "
+             "frames."]
+    rows = [_flow_row("all pixels", res["all"]), _flow_row("moving objects", res["moving"])]
+    return res, err, notes, f"frame 0 -> {len(times) - 1}", rows
 
 
 # --------------------------------------------------------------------------- oats
@@ -747,6 +783,9 @@ def register(sub) -> None:
     _sim_args(f)
     f.add_argument("--pred", help="folder of predicted DSEC flow PNGs")
     f.add_argument("--gt", help="folder of ground-truth DSEC flow PNGs")
+    f.add_argument("--checkpoint", help="a TETO checkpoint, run offline over the whole clip")
+    f.add_argument("--mode", choices=("sliding", "clip"), default="sliding",
+                   help="with --checkpoint: reference forward_sliding or Net.forward (clip)")
     o = s.add_parser("oats", help="OATS (simulator layers, or label PNGs + predictions)")
     _common(o)
     _sim_args(o, queries=64)

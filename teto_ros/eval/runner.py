@@ -62,6 +62,24 @@ def run_queries(backend: str, cfg: dict, events: np.ndarray, width: int, height:
     return tracks, vis
 
 
+def _checkpoint_clip(checkpoint: str, events: np.ndarray, width: int, height: int, times_ns):
+    """The checkpoint's model and its (T, B, H, W) stacks: one per time, its N newest events."""
+    import torch
+
+    from teto_ros.events.stack import ExpStacker
+    from teto_ros.models.checkpoint import load_teto_checkpoint
+
+    model = load_teto_checkpoint(checkpoint).eval()
+    cfg = model.config
+    stacker = ExpStacker(width, height, n=cfg.N, bins=cfg.B)
+    t_ev = events["t"]
+    stacks = []
+    for t in np.asarray(times_ns, np.int64):
+        end = int(np.searchsorted(t_ev, t, side="right"))
+        stacks.append(np.array(stacker(events[max(0, end - cfg.N):end])).transpose(2, 0, 1))
+    return model, torch.from_numpy(np.stack(stacks)).float()
+
+
 def run_checkpoint_queries(checkpoint: str, events: np.ndarray, width: int, height: int,
                            times_ns, queries, mode: str = "sliding", device: str = "cpu"):
     """Tracks of a TETO checkpoint over a whole clip, offline (all stacks at once).
@@ -80,21 +98,31 @@ def run_checkpoint_queries(checkpoint: str, events: np.ndarray, width: int, heig
     Returns:
         ``(tracks (Q, T, 2), visible (Q, T) bool)``.
     """
-    import torch
-
-    from teto_ros.events.stack import ExpStacker
-    from teto_ros.models.checkpoint import load_teto_checkpoint
     from teto_ros.models.inference import track_queries
 
-    model = load_teto_checkpoint(checkpoint).eval()
-    cfg = model.config
-    stacker = ExpStacker(width, height, n=cfg.N, bins=cfg.B)
-    t_ev = events["t"]
-    stacks = []
-    for t in np.asarray(times_ns, np.int64):
-        end = int(np.searchsorted(t_ev, t, side="right"))
-        stack = stacker(events[max(0, end - cfg.N):end], end=end)  # incremental along the clip
-        stacks.append(np.array(stack).transpose(2, 0, 1))
-    frames = torch.from_numpy(np.stack(stacks)).float()
-    tr, vis, _ = track_queries(model, frames, queries, iters=cfg.iters, device=device, mode=mode)
+    model, frames = _checkpoint_clip(checkpoint, events, width, height, times_ns)
+    tr, vis, _ = track_queries(model, frames, queries, iters=model.config.iters, device=device,
+                               mode=mode)
     return tr.transpose(1, 0, 2), vis.T
+
+
+def run_checkpoint_flows(checkpoint: str, events: np.ndarray, width: int, height: int,
+                         times_ns, mode: str = "sliding", device: str = "cpu") -> np.ndarray:
+    """Dense flows of a TETO checkpoint from the first time to every time, offline.
+
+    Args:
+        checkpoint: a TETO checkpoint file (loaded weights-only).
+        events: time-sorted EVENT_DTYPE array.
+        width: sensor width.
+        height: sensor height.
+        times_ns: (T,) frame times (T >= 2).
+        mode: ``"sliding"`` or ``"clip"`` (see :func:`run_checkpoint_queries`).
+        device: torch device.
+
+    Returns:
+        (T, H, W, 2) flows from frame 0.
+    """
+    from teto_ros.models.inference import dense_flows
+
+    model, frames = _checkpoint_clip(checkpoint, events, width, height, times_ns)
+    return dense_flows(model, frames, iters=model.config.iters, device=device, mode=mode)

@@ -36,6 +36,7 @@ __all__ = [
     "resolve_device",
     "autocast_context",
     "visible_from_visconf",
+    "dense_flows",
 ]
 
 
@@ -342,3 +343,29 @@ def track_queries(model, frames: torch.Tensor, queries, iters: int = 4, device="
         visconf[tq, sel] = 1.0
     vis = visible_from_visconf(visconf, threshold)
     return tracks.numpy(), vis.numpy(), visconf.numpy()
+
+
+@torch.no_grad()
+def dense_flows(model, frames: torch.Tensor, iters: int = 4, device="cpu",
+                mode: str = "sliding") -> np.ndarray:
+    """Dense flow from frame 0 to every frame of a clip, as AllTracker's dense evaluation.
+
+    Args:
+        model: a TETO (or RGB front-end) model with ``embed`` and ``core``.
+        frames: (T, C, H, W), T >= 2.
+        iters: refinement iterations.
+        device: torch device.
+        mode: ``"sliding"`` or ``"clip"`` (see :meth:`AllTracker.track_fmaps`).
+
+    Returns:
+        (T, H, W, 2) float32 (dx, dy) from frame 0 (frame 0 itself: zeros).
+    """
+    dev = resolve_device(device)
+    T, _, H, W = frames.shape
+    if T < 2:
+        raise ValueError(f"dense_flows: need at least 2 frames, got {T}")
+    padder = Padder(H, W)
+    with autocast_context(dev):
+        fm = model.embed(frames.to(dev, torch.float32), padder)[None]
+        fl, _ = model.core.track_fmaps(fm, padder, iters, mode=mode)
+    return fl[0].float().cpu().permute(0, 2, 3, 1).numpy()
