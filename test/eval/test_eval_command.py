@@ -184,8 +184,9 @@ def test_evimo2_with_a_backend(tmp_path):
     assert r["per_scene"]["scene_a"]["n_eval"] == 2 and r["windows_s"]["scene_a"] == [0.12, 0.2]
 
 
-@pytest.mark.slow
-def test_track_with_a_checkpoint_in_both_modes(tmp_path):
+def _in_both_modes(tmp_path, what: str, extra: list[str]) -> dict:
+    """``teto eval WHAT --checkpoint`` (test weights) in sliding and clip mode; each result and
+    its Markdown name the mode."""
     import torch
 
     from teto_ros.models.checkpoint import save_teto_checkpoint
@@ -197,32 +198,24 @@ def test_track_with_a_checkpoint_in_both_modes(tmp_path):
     out = tmp_path / "res"
     res = {}
     for mode in ("sliding", "clip"):
-        assert cli_main(["eval", "track", "--out", str(out), "--name", mode, "--size", "64x48",
-                         "--duration", "0.2", "--queries", "4", "--moving-queries", "0",
-                         "--checkpoint", str(ckpt), "--mode", mode]) == 0
-        res[mode] = _doc(out / f"{mode}.json")
-        assert res[mode]["result"]["mode"] == mode and f"**{mode}** mode" in \
-            (out / f"{mode}.md").read_text()
-    assert res["sliding"]["result"]["tap"]["n_eval"] == res["clip"]["result"]["tap"]["n_eval"]
-
-
-def test_flow_with_a_checkpoint_in_both_modes(tmp_path):
-    import torch
-
-    from teto_ros.models.checkpoint import save_teto_checkpoint
-    from teto_ros.models.teto import TETO, TETOConfig
-
-    torch.manual_seed(0)
-    ckpt = save_teto_checkpoint(tmp_path / "tiny.pt",
-                                TETO(TETOConfig(B=4, N=2000, seqlen=4, iters=1)))  # test weights
-    out = tmp_path / "res"
-    res = {}
-    for mode in ("sliding", "clip"):
-        assert cli_main(["eval", "flow", "--out", str(out), "--name", mode, "--size", "64x48",
-                         "--duration", "0.2", "--checkpoint", str(ckpt), "--mode", mode]) == 0
+        assert cli_main(["eval", what, "--out", str(out), "--name", mode, "--size", "64x48",
+                         "--duration", "0.2", *extra, "--checkpoint", str(ckpt),
+                         "--mode", mode]) == 0
         res[mode] = _doc(out / f"{mode}.json")["result"]
         assert res[mode]["mode"] == mode and f"**{mode}** mode" in \
             (out / f"{mode}.md").read_text()
+    return res
+
+
+@pytest.mark.slow
+def test_track_with_a_checkpoint_in_both_modes(tmp_path):
+    res = _in_both_modes(tmp_path, "track", ["--queries", "4", "--moving-queries", "0"])
+    assert res["sliding"]["tap"]["n_eval"] == res["clip"]["tap"]["n_eval"]
+
+
+@pytest.mark.slow
+def test_flow_with_a_checkpoint_in_both_modes(tmp_path):
+    res = _in_both_modes(tmp_path, "flow", [])
     a, b = res["sliding"]["per_frame_epe"], res["clip"]["per_frame_epe"]
     assert len(a) == len(b) >= 4 and res["sliding"]["all"]["n"] == res["clip"]["all"]["n"]
     assert a[0] == pytest.approx(b[0], abs=1e-5)  # frame 1: only the first window covers it
