@@ -488,9 +488,11 @@ class ClassicalEstimator(Estimator):
                                   self.blur_sigma)
 
     def image_flow(self, prev_img: np.ndarray, img: np.ndarray) -> np.ndarray:
-        """The DIS flow (processing pixels) from ``prev_img`` to ``img``, as :meth:`step`."""
+        """The DIS flow (processing pixels) from ``prev_img`` to ``img``, as :meth:`step`
+        computes it in window "bins" (the flat-region fill included when ``fill_down``)."""
         self._require_reset()
-        return self._dis.calc(prev_img, img, None)
+        flow_p = self._dis.calc(prev_img, img, None)
+        return self._fill_flat(flow_p, prev_img) if self.fill_down else flow_p
 
     def upsample(self, flow_p: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A processing-resolution flow at the sensor resolution, in sensor pixels (written
