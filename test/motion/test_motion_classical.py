@@ -4,7 +4,13 @@ import cv2
 import numpy as np
 import pytest
 
-from teto_ros.motion.base import MotionInputError, get_backend
+from teto_ros.motion.base import (
+    ESTIMATORS_BUILT,
+    BackendOptionError,
+    MotionInputError,
+    check_backend,
+    get_backend,
+)
 from teto_ros.motion.classical import stack_to_image
 
 W, H = 160, 120
@@ -87,6 +93,45 @@ def test_empty_stacks_give_zero_flow_and_bad_input_errors():
         get_backend("classical", dis_presett="fast")
     with pytest.raises(MotionInputError, match="bin index"):
         stack_to_image(np.zeros((4, 4, 3), np.float32), bins=(5,))
+
+
+@pytest.mark.parametrize("opts, words", [
+    ({"dis_preset": "warp"}, "dis_preset must be one of ['fast', 'medium', 'ultrafast']"),
+    ({"max_proc_width": 8}, "max_proc_width must be >= 16, got 8"),
+    ({"bins": "most"}, "bins must be 'auto' or a list"),
+    ({"bins": ["a"]}, "bins must be 'auto' or a list"),
+    ({"bins": []}, "bins must name at least one stack bin"),
+    ({"window": "frames"}, "window must be 'period' or 'bins', got 'frames'"),
+    ({"window_max_events": 0}, "window_max_events must be >= 1, got 0"),
+    ({"window_min_events": 0}, "window_min_events must be >= 1, got 0"),
+    ({"sparse_fill": -1.0}, "need sparse_fill >= 0 and max_baseline >= 1, got -1.0, 6"),
+    ({"max_baseline": 0}, "need sparse_fill >= 0 and max_baseline >= 1, got 0.1, 0"),
+    ({"anchor_tol": 0.0}, "need anchor_steps >= 0 and anchor_tol > 0, got 8, 0.0"),
+    ({"fill_level": 1.5}, "0 < fill_level <= 1, got 8, 2.0, 1.5"),
+    ({"max_proc_width": "wide"}, "option max_proc_width must be int, got 'wide'"),
+    ({"warp": 1}, "unknown option(s) warp"),
+])
+def test_bad_options_are_refused_by_the_check_and_the_build_alike(opts, words):
+    """check_backend (what tracker_node's on_set calls) refuses what __init__ refuses, with the
+    same one error type and message, and builds nothing."""
+    built = dict(ESTIMATORS_BUILT)
+    with pytest.raises(BackendOptionError) as checked:
+        check_backend("classical", opts)
+    assert words in str(checked.value)
+    assert dict(ESTIMATORS_BUILT) == built
+    if "must be int" not in words:  # a string width: the build's int() raises ValueError
+        with pytest.raises(BackendOptionError) as building:
+            get_backend("classical", **opts)
+        assert str(building.value) == str(checked.value)
+
+
+def test_good_options_pass_the_check_without_building():
+    built = dict(ESTIMATORS_BUILT)
+    for opts in ({}, {"dis_preset": "fast", "max_proc_width": 320.0, "bins": [-2, -1]},
+                 {"bins": "auto", "window": "bins"}, {"bins": -3, "window_max_events": None},
+                 {"fill_down": 0, "fill_level": 1.0, "anchor_steps": 0}):
+        check_backend("classical", opts)
+    assert dict(ESTIMATORS_BUILT) == built
 
 
 def test_stack_to_image_is_uint8_and_scale_invariant():

@@ -61,6 +61,8 @@ def _state(node):
     ("backend_options", '{"max_proc_width": "wide"}',
      ["option max_proc_width must be int", "'wide'"]),
     ("backend_options", '{"fb_check": "yes"}', ["option fb_check must be bool"]),
+    ("backend_options", '{"dis_preset": "warp"}', ["dis_preset must be one of", "'warp'"]),
+    ("backend_options", '{"max_proc_width": 8}', ["max_proc_width must be >= 16, got 8"]),
     ("backend_options", "{not json", ["backend_options", "JSON"]),
 ])
 def test_a_bad_value_is_refused_with_its_reason_and_nothing_changes(node, name, value, words):

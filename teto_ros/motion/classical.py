@@ -42,6 +42,8 @@ spans straddle one output period (from the event times passed as ``step(..., eve
 
 from __future__ import annotations
 
+import inspect
+
 import cv2
 import numpy as np
 
@@ -270,6 +272,66 @@ def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out.reshape(xy.shape[0], field.shape[2])
 
 
+def _check_values(o: dict) -> tuple[str, tuple, bool]:
+    """The value rules of the classical options (their names and types: the base check).
+
+    Args:
+        o: the options of :class:`ClassicalEstimator` with its defaults filled in (others
+            are ignored).
+
+    Returns:
+        ``(window, bins, auto_bins)``: the image window, the stack bins as a tuple (the
+        start-up pair for ``"auto"``) and whether they are chosen per step.
+
+    Raises:
+        BackendOptionError: the first value out of range, named.
+    """
+    bins, window, dis_preset = o["bins"], o["window"], o["dis_preset"]
+    if dis_preset not in _PRESETS:
+        raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, "
+                                 f"got {dis_preset!r}")
+    if window is None:  # naming stack bins asks for the fixed-count images
+        window = "period" if bins is None else "bins"
+    if window not in ("period", "bins"):
+        raise BackendOptionError(f"classical: window must be 'period' or 'bins', got {window!r}")
+    if bins is None:
+        bins = (-3,)
+    auto_bins = isinstance(bins, str)
+    if auto_bins:
+        if bins != "auto":
+            raise BackendOptionError("classical: bins must be 'auto' or a list of stack bin "
+                                     f"indices, got {bins!r}")
+        bins = (-3, -2)  # used until event times are known
+    try:
+        bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
+    except (TypeError, ValueError):
+        raise BackendOptionError("classical: bins must be 'auto' or a list of stack bin "
+                                 f"indices, got {bins!r}") from None
+    if not bins:
+        raise BackendOptionError("classical: bins must name at least one stack bin")
+    width, wmax, wmin = o["max_proc_width"], o["window_max_events"], o["window_min_events"]
+    if int(width) < 16:
+        raise BackendOptionError(f"classical: max_proc_width must be >= 16, got {width}")
+    if wmax is not None and int(wmax) < 1:
+        raise BackendOptionError(f"classical: window_max_events must be >= 1, got {wmax}")
+    if int(wmin) < 1:
+        raise BackendOptionError(f"classical: window_min_events must be >= 1, got {wmin}")
+    sparse_fill, max_baseline = o["sparse_fill"], o["max_baseline"]
+    if float(sparse_fill) < 0 or int(max_baseline) < 1:
+        raise BackendOptionError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
+                                 f"{sparse_fill}, {max_baseline}")
+    anchor_steps, anchor_tol = o["anchor_steps"], o["anchor_tol"]
+    if int(anchor_steps) < 0 or float(anchor_tol) <= 0:
+        raise BackendOptionError("classical: need anchor_steps >= 0 and anchor_tol > 0, got "
+                                 f"{anchor_steps}, {anchor_tol}")
+    fill_down, fill_sigma, fill_level = o["fill_down"], o["fill_sigma"], o["fill_level"]
+    if int(fill_down) < 0 or float(fill_sigma) <= 0 or not 0 < float(fill_level) <= 1:
+        raise BackendOptionError(
+            "classical: need fill_down >= 0 (0: off), fill_sigma > 0 and 0 < fill_level <= 1,"
+            f" got {fill_down}, {fill_sigma}, {fill_level}")
+    return window, bins, auto_bins
+
+
 @register_backend("classical")
 class ClassicalEstimator(Estimator):
     """The ``classical`` backend: DIS optical flow on images made from the events (module
@@ -280,6 +342,22 @@ class ClassicalEstimator(Estimator):
     """
     name = "classical"
     extra_options = ()  # **unknown: refused
+
+    @classmethod
+    def check_options(cls, options: dict) -> None:
+        """The base check (names, types), then the value rules :meth:`__init__` applies
+        (presets, bins, widths, windows, anchoring, fill), without building anything.
+
+        Args:
+            options: the keyword options of a build.
+
+        Raises:
+            BackendOptionError: the first refused option, named.
+        """
+        super().check_options(options)
+        defaults = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()
+                    if p.default is not p.empty}
+        _check_values({**defaults, **options})
 
     def __init__(
         self,
@@ -314,25 +392,12 @@ class ClassicalEstimator(Estimator):
     ) -> None:
         if unknown:
             raise BackendOptionError(f"classical: unknown option(s) {', '.join(sorted(unknown))}")
-        if dis_preset not in _PRESETS:
-            raise BackendOptionError(f"classical: dis_preset must be one of {sorted(_PRESETS)}, "
-                                     f"got {dis_preset!r}")
-        if window is None:  # naming stack bins asks for the fixed-count images
-            window = "period" if bins is None else "bins"
-        if bins is None:
-            bins = (-3,)
-        self.auto_bins = isinstance(bins, str)
-        if self.auto_bins:
-            if bins != "auto":
-                raise BackendOptionError("classical: bins must be 'auto' or a list of stack bin "
-                                         f"indices, got {bins!r}")
-            bins = (-3, -2)  # used until event times are known
-        bins = (bins,) if isinstance(bins, int) else tuple(int(b) for b in bins)
-        if not bins:
-            raise BackendOptionError("classical: bins must name at least one stack bin")
-        if int(max_proc_width) < 16:
-            raise BackendOptionError("classical: max_proc_width must be >= 16, got "
-                                     f"{max_proc_width}")
+        window, bins, self.auto_bins = _check_values(dict(
+            bins=bins, window=window, dis_preset=dis_preset, max_proc_width=max_proc_width,
+            window_max_events=window_max_events, window_min_events=window_min_events,
+            sparse_fill=sparse_fill, max_baseline=max_baseline, anchor_steps=anchor_steps,
+            anchor_tol=anchor_tol, fill_down=fill_down, fill_sigma=fill_sigma,
+            fill_level=fill_level))
         super().__init__(
             queries=queries,
             max_queries=max_queries,
@@ -350,34 +415,15 @@ class ClassicalEstimator(Estimator):
         self.fb_thresh = float(fb_thresh)
         self.fb_sigma = float(fb_sigma)
         self.ref_interval_ns = None if ref_interval_s is None else int(float(ref_interval_s) * 1e9)
-        if window not in ("period", "bins"):
-            raise BackendOptionError("classical: window must be 'period' or 'bins', got "
-                                     f"{window!r}")
-        if window_max_events is not None and int(window_max_events) < 1:
-            raise BackendOptionError(
-                f"classical: window_max_events must be >= 1, got {window_max_events}")
-        if int(window_min_events) < 1:
-            raise BackendOptionError(
-                f"classical: window_min_events must be >= 1, got {window_min_events}")
         self.window = window
         self.window_max_events = None if window_max_events is None else int(window_max_events)
         self.window_min_events = int(window_min_events)
         self.time_correction = bool(time_correction)
-        if float(sparse_fill) < 0 or int(max_baseline) < 1:
-            raise MotionInputError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
-                                   f"{sparse_fill}, {max_baseline}")
         self.sparse_fill = float(sparse_fill)
         self.max_baseline = int(max_baseline)
-        if int(anchor_steps) < 0 or float(anchor_tol) <= 0:
-            raise BackendOptionError("classical: need anchor_steps >= 0 and anchor_tol > 0, got "
-                                     f"{anchor_steps}, {anchor_tol}")
         self.anchor_steps = int(anchor_steps)
         self.anchor_tol = float(anchor_tol)
         self.flow_prior = bool(flow_prior)
-        if int(fill_down) < 0 or float(fill_sigma) <= 0 or not 0 < float(fill_level) <= 1:
-            raise BackendOptionError(
-                "classical: need fill_down >= 0 (0: off), fill_sigma > 0 and 0 < fill_level <= 1,"
-                f" got {fill_down}, {fill_sigma}, {fill_level}")
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
