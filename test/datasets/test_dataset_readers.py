@@ -19,6 +19,7 @@ from teto_ros.datasets.dsec import (
 )
 from teto_ros.datasets.eds import EdsError, FeatureTrackSequence, read_tracks_txt, write_tracks_txt
 from teto_ros.datasets.evimo2 import Evimo2Error, open_evimo2
+from support.dsec import write_dsec_events
 from teto_ros.events.codecs import StreamDecoder
 
 
@@ -62,19 +63,6 @@ def test_flow_timestamps(tmp_path):
     (tmp_path / "x.txt").write_text("1, 2\n3, x\n")
     with pytest.raises(DsecError, match="x.txt:2"):
         read_flow_timestamps(tmp_path / "x.txt")
-
-
-def write_dsec_events(path, x, y, t_rel_us, p, t_offset_us):
-    t_rel_us = np.asarray(t_rel_us, np.int64)
-    n_ms = int(t_rel_us.max() // 1000) + 2 if t_rel_us.size else 1
-    ms_to_idx = np.searchsorted(t_rel_us, np.arange(n_ms) * 1000, side="left")
-    with h5py.File(path, "w") as f:
-        blosc = hdf5plugin.Blosc(cname="zstd", clevel=1)
-        for k, v, dt in (("x", x, np.uint16), ("y", y, np.uint16), ("t", t_rel_us, np.uint32),
-                         ("p", p, np.uint8)):
-            f.create_dataset(f"events/{k}", data=np.asarray(v, dt), **blosc)
-        f.create_dataset("ms_to_idx", data=ms_to_idx.astype(np.uint64))
-        f.create_dataset("t_offset", data=np.int64(t_offset_us))
 
 
 def test_dsec_events_windows_rectify_and_flow_sequence(tmp_path):

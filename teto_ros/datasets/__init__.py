@@ -59,13 +59,15 @@ def open_dataset_source(folder: str | os.PathLike, layout: str) -> DatasetSource
 
         return open_ergb(folder, layout).as_source()
     if layout in ("dsec", "dsec_rect"):
-        from teto_ros.datasets.dsec import DsecEvents
+        from teto_ros.datasets.dsec import DsecEvents, dsec_frames
 
         left = Path(folder) / "events" / "left"
         rmap = left / "rectify_map.h5"
         rect = layout == "dsec_rect"
-        return DsecEvents(left / "events.h5", rmap if rmap.is_file() or rect else None,
-                          rectified=rect).as_source()
+        ev = DsecEvents(left / "events.h5", rmap if rmap.is_file() or rect else None,
+                        rectified=rect)
+        frames, why = dsec_frames(folder, rect)
+        return ev.as_source(frames=frames, no_frames=why)
     if layout == "evimo2":
         from teto_ros.datasets.evimo2 import open_evimo2
 
@@ -74,6 +76,6 @@ def open_dataset_source(folder: str | os.PathLike, layout: str) -> DatasetSource
         from teto_ros.datasets.eds import FeatureTrackSequence
 
         w, h = (640, 480) if layout == "eds" else (240, 180)
-        return FeatureTrackSequence(folder, w, h).as_source()
+        return FeatureTrackSequence(folder, w, h).as_source(frames=True)
     raise DatasetError(f"unknown dataset layout {layout!r}; choose one of "
                        f"{', '.join(sorted(DATASET_LAYOUTS))}")

@@ -7,6 +7,11 @@ Layout of one sequence as the download unpacks it::
     <seq>/events/left/rectify_map.h5   /rectify_map (H, W, 2) float32: raw pixel -> rectified
     <seq>/flow/forward/%06d.png        16-bit RGB: R = x, G = y as (v - 2^15) / 128 px, B = valid
     <seq>/flow/forward_timestamps.txt  "from_timestamp_us, to_timestamp_us" per PNG, '#' header
+    <seq>/images/left/rectified/%06d.png  8-bit colour frames of the left *frame* camera
+                                       (1440x1080, rectified: camRect1)
+    <seq>/images/timestamps.txt        one time a line, µs on the events' clock (t + t_offset)
+    <seq>/calibration/cam_to_cam.yaml  intrinsics camRect0 / camRect1 (camera_matrix
+                                       [fx, fy, cx, cy]), extrinsics R_rect0, R_rect1, T_10
 
 ``ms_to_idx[k]`` is the index of the first event with ``t >= k`` ms, so a time window is read
 with two small searches instead of loading the stream. The flow ground truth is given in the
@@ -14,6 +19,13 @@ rectified frame: evaluate events after :meth:`DsecEvents.rectify`. The benchmark
 lists the wanted flows in ``<seq>.csv`` (``from_timestamp_us, to_timestamp_us, file_index``);
 :func:`write_submission` writes ``OUT/<seq>/<file_index:06d>.png`` in the same 16-bit code
 (third channel 0, as the public submission writers leave it).
+
+The frames come from another camera than the events (no beam splitter): :class:`DsecFrames`
+maps them onto the rectified event camera (camRect0, 640x480) with the rotation-only
+homography ``K_r1 R_rect1 R_10 R_rect0^T K_r0^-1`` of ``cam_to_cam.yaml`` (depth taken as
+infinite, as DSEC-Det's ``ev_inf`` frames do). The translation between the two cameras is
+ignored, so a point at depth Z is off by about ``f b / Z`` px (b: the baseline in T_10).
+They line up with *rectified* events only: ``dataset:dsec_rect:SEQ`` streams both.
 """
 
 from __future__ import annotations
@@ -30,10 +42,12 @@ from teto_ros.datasets.source import (
     DatasetSource,
     read_lines,
 )
+from teto_ros.datasets.frames import FrameFolder, check_count, frame_list, read_time_column
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.io.atomic import atomic_file
 
-__all__ = ["DsecError", "DsecEvents", "DsecFlowSequence", "FLOW_SCALE", "FLOW_OFFSET",
+__all__ = ["DsecError", "DsecEvents", "DsecFlowSequence", "DsecFrames", "FLOW_SCALE",
+           "FLOW_OFFSET", "event_frame_homography",
            "decode_flow_png", "encode_flow_png", "read_flow_png", "write_flow_png",
            "read_flow_timestamps", "write_submission"]
 
@@ -316,11 +330,133 @@ class DsecEvents:
         for i in range(0, self.n_events, chunk):
             yield self._read(i, min(i + chunk, self.n_events))
 
-    def as_source(self, packet_ns: int = DEFAULT_PACKET_NS) -> DatasetSource:
-        """The recording as a bag-like event source (for ``teto track``)."""
+    def as_source(self, packet_ns: int = DEFAULT_PACKET_NS, frames: DsecFrames | None = None,
+                  no_frames: str | None = None) -> DatasetSource:
+        """The recording as a bag-like source (for ``teto track``, ``teto train``).
+
+        Args:
+            packet_ns: event time per EventPacket message.
+            frames: optional frames on the events' grid (:class:`DsecFrames`; with rectified
+                events only).
+            no_frames: why there are no frames (named when a frame is asked for).
+
+        Returns:
+            A :class:`DatasetSource`.
+        """
         return DatasetSource(self.path, self.width, self.height, self.iter_chunks,
+                             frames.stream if frames is not None else None,
                              span_ns=(self.t_first_us * 1000, self.t_last_us * 1000),
-                             packet_ns=packet_ns)
+                             n_images=len(frames) if frames is not None else 0,
+                             packet_ns=packet_ns, no_images_reason=no_frames)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def _calib_matrix(calib: dict, path: Path, *keys: str) -> np.ndarray:
+    node = calib
+    for k in keys:
+        if not isinstance(node, dict) or k not in node:
+            raise DsecError(f"{path}: no {'/'.join(keys)}")
+        node = node[k]
+    try:
+        return np.asarray(node, np.float64)
+    except (TypeError, ValueError):
+        raise DsecError(f"{path}: {'/'.join(keys)} is not a number array") from None
+
+
+def _k(calib: dict, path: Path, cam: str) -> np.ndarray:
+    v = _calib_matrix(calib, path, "intrinsics", cam, "camera_matrix")
+    if v.shape != (4,):
+        raise DsecError(f"{path}: intrinsics/{cam}/camera_matrix must be [fx, fy, cx, cy]")
+    return np.array([[v[0], 0.0, v[2]], [0.0, v[1], v[3]], [0.0, 0.0, 1.0]])
+
+
+def event_frame_homography(calib_path: str | os.PathLike) -> np.ndarray:
+    """The 3x3 map from rectified event pixels (camRect0) to rectified frame pixels (camRect1)
+    at infinite depth, from DSEC's ``cam_to_cam.yaml``.
+
+    ``T_10`` maps camera-0 points into camera 1 and ``R_rectX`` camera X into camRectX
+    (DSEC's naming), so a camRect0 ray ``r`` is ``R_rect1 R_10 R_rect0^T r`` in camRect1.
+
+    Args:
+        calib_path: the ``cam_to_cam.yaml`` file.
+
+    Returns:
+        ``H`` with ``[u1, v1, w] = H [u0, v0, 1]`` (pixel centres at integers, OpenCV's way).
+    """
+    from teto_ros.io.yamlfile import read_yaml
+
+    p = Path(calib_path)
+    calib = read_yaml(p, "DSEC calibration (calibration/cam_to_cam.yaml)", DsecError)
+    r0 = _calib_matrix(calib, p, "extrinsics", "R_rect0")
+    r1 = _calib_matrix(calib, p, "extrinsics", "R_rect1")
+    t10 = _calib_matrix(calib, p, "extrinsics", "T_10")
+    if r0.shape != (3, 3) or r1.shape != (3, 3) or t10.shape != (4, 4):
+        raise DsecError(f"{p}: R_rect0 / R_rect1 must be 3x3 and T_10 4x4")
+    k0, k1 = _k(calib, p, "camRect0"), _k(calib, p, "camRect1")
+    return k1 @ r1 @ t10[:3, :3] @ r0.T @ np.linalg.inv(k0)
+
+
+class DsecFrames:
+    """DSEC's left frames, moved onto the rectified event camera's 640x480 grid.
+
+    Args:
+        seq: the sequence folder (``images/left/rectified/``, ``images/timestamps.txt`` and
+            ``calibration/cam_to_cam.yaml`` inside).
+        width: the event grid's width (DSEC: 640).
+        height: the event grid's height (DSEC: 480).
+    """
+
+    def __init__(self, seq: str | os.PathLike, width: int = 640, height: int = 480) -> None:
+        seq = Path(seq)
+        self.images_dir = seq / "images" / "left" / "rectified"
+        self.times_path = seq / "images" / "timestamps.txt"
+        self.calib_path = seq / "calibration" / "cam_to_cam.yaml"
+        paths = frame_list(self.images_dir, DsecError)
+        times, _ = read_time_column(self.times_path, DsecError, 1000.0, "image time stamps")
+        check_count(paths, times, self.times_path, DsecError)
+        hom = event_frame_homography(self.calib_path)
+        # frame pixels per event pixel at the grid centre (DSEC: about 2): frames are shrunk
+        # by that first (area average), so that the bilinear remap does not alias
+        c = np.array([[width / 2, height / 2, 1.0], [width / 2 + 1, height / 2, 1.0],
+                      [width / 2, height / 2 + 1, 1.0]]) @ hom.T
+        c = c[:, :2] / c[:, 2:]
+        (ax, ay), (bx, by) = c[1] - c[0], c[2] - c[0]
+        f_ratio = float(np.sqrt(abs(ax * by - ay * bx)))
+        probe = cv2.imread(str(paths[0]), cv2.IMREAD_UNCHANGED)
+        if probe is None:
+            raise DsecError(f"{paths[0]}: not a readable PNG image (missing, truncated or "
+                            "corrupted)")
+        fh, fw = probe.shape[:2]
+        self.frame_size = (int(fw), int(fh))
+        prescale = f_ratio if f_ratio > 1.5 else 1.0
+        sw = max(1, int(round(fw / prescale))) / fw
+        sh = max(1, int(round(fh / prescale))) / fh
+        shrink = np.array([[sw, 0.0, 0.5 * sw - 0.5], [0.0, sh, 0.5 * sh - 0.5], [0, 0, 1.0]])
+        self.homography = hom
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
+        q = np.stack([xx, yy, np.ones_like(xx)], -1) @ (shrink @ hom).T  # (H, W, 3)
+        maps = (q[..., 0] / q[..., 2]).astype(np.float32), (q[..., 1] / q[..., 2]).astype(
+            np.float32)
+        self.width, self.height = int(width), int(height)
+        self._frames = FrameFolder(paths, times, DsecError, maps, prescale)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    @property
+    def times_ns(self) -> np.ndarray:
+        """Frame times in ns (the file's µs × 1000, the events' clock)."""
+        return self._frames.times_ns
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` on the event grid, (480, 640, 3) uint8 RGB (black where unseen)."""
+        return self._frames.image(i)
+
+    def stream(self):
+        """``(t_ns, rgb)`` of every frame in order."""
+        return self._frames.stream()
 
 
 class DsecFlowSequence:
@@ -368,3 +504,27 @@ class DsecFlowSequence:
         """Rectified events of flow ``i``'s window, starting ``before_us`` earlier."""
         a, b = self.window_us(i)
         return self.events.events_between(a - before_us, b)
+
+
+def dsec_frames(seq: str | os.PathLike, rectified: bool) -> tuple[DsecFrames | None, str | None]:
+    """The frames a DSEC source streams beside its events, or why there are none.
+
+    Args:
+        seq: the sequence folder.
+        rectified: whether the events are rectified (frames align with those only).
+
+    Returns:
+        ``(DsecFrames or None, reason or None)``; a frame folder that is present but cannot
+        be read raises :class:`DsecError`.
+    """
+    seq = Path(seq)
+    if not (seq / "images" / "left" / "rectified").is_dir():
+        return None, (f"{seq}: no images/left/rectified/ (DSEC's images_rectified_left "
+                      "download, with images/timestamps.txt)")
+    if not rectified:
+        return None, (f"{seq}: dataset:dsec streams the raw, distorted events; DSEC's frames "
+                      "line up with rectified events only: use dataset:dsec_rect:" + str(seq))
+    if not (seq / "calibration" / "cam_to_cam.yaml").is_file():
+        return None, (f"{seq}: no calibration/cam_to_cam.yaml (DSEC's calibration download): "
+                      "it is needed to map the frame camera onto the event camera")
+    return DsecFrames(seq), None

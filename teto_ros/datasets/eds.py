@@ -9,11 +9,18 @@ sequence::
                    too), or
     events.txt     one event a line "t x y p", t in seconds (EC)
     <name>.gt.txt  ground-truth tracks, one sample a line "id t x y" (t in seconds)
+    images/        the frames (EDS: frame_%010d.png of the beam-split frame camera; EC:
+                   frame_%08d.png of the DAVIS's own APS), with
+    images_timestamps.txt   (EDS) one time a line in µs, or
+    images.txt              (EC) "t [path]" a line, t in seconds
 
 The benchmark's ground-truth tracks live in the *undistorted* image (EDS: undistorted and
 warped onto the frame camera; EC: undistorted with ``calib.txt``); the benchmark code first
 writes ``events_corrected.h5`` / ``events_corrected.txt`` in that frame. When such a file is
-in the folder it is read instead of the raw one (``seq.events_path`` says which).
+in the folder it is read instead of the raw one (``seq.events_path`` says which), and the
+frames are then read from ``images_corrected/`` (the benchmark's frames in that frame),
+otherwise from ``images/``. EDS's raw frames and raw events come from two sensors behind a
+beam splitter, each with its own lens distortion: only the corrected pair is pixel-aligned.
 
 :func:`read_tracks_txt` reads ``id t x y`` files (ground truth or a prediction in the same
 form); :mod:`teto_ros.eval.feature_tracks` scores them (feature age, tracking error, both
@@ -27,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teto_ros.datasets.frames import FrameFolder, check_count, frame_list, read_time_column
 from teto_ros.datasets.source import DEFAULT_PACKET_NS, DatasetError, DatasetSource
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.io.atomic import atomic_file
@@ -173,7 +181,45 @@ class FeatureTrackSequence:
             out.append(ev[(ev["t"] >= t0_ns) & (ev["t"] < t1_ns)])
         return np.concatenate(out) if out else np.zeros(0, EVENT_DTYPE)
 
-    def as_source(self, packet_ns: int = DEFAULT_PACKET_NS) -> DatasetSource:
-        """The events as a bag-like source."""
+    def frames(self) -> tuple[FrameFolder | None, str | None]:
+        """The sequence's frames (paired with the events read), or why there are none.
+
+        Returns:
+            ``(FrameFolder or None, reason or None)``: ``images_corrected/`` beside corrected
+            events, else ``images/``; times from ``images_timestamps.txt`` (µs, EDS) or
+            ``images.txt`` (seconds, EC). A frame folder that is present but cannot be read
+            raises :class:`EdsError`.
+        """
+        corrected = self.events_path.stem == "events_corrected"
+        folder = self.root / ("images_corrected" if corrected else "images")
+        if not folder.is_dir():
+            return None, (f"{self.root}: no {folder.name}/ frame folder (read beside "
+                          f"{self.events_path.name})")
+        for name, scale in (("images_timestamps.txt", 1000.0), ("images.txt", 1e9)):
+            times_path = self.root / name
+            if times_path.is_file():
+                break
+        else:
+            raise EdsError(f"{self.root}: {folder.name}/ has no times: neither "
+                           "images_timestamps.txt (EDS, µs) nor images.txt (EC, s)")
+        paths = frame_list(folder, EdsError)
+        times, _ = read_time_column(times_path, EdsError, scale, "image time stamps")
+        check_count(paths, times, times_path, EdsError)
+        return FrameFolder(paths, times, EdsError), None
+
+    def as_source(self, packet_ns: int = DEFAULT_PACKET_NS, frames: bool = False
+                  ) -> DatasetSource:
+        """The events (and with ``frames``, the frames of :meth:`frames`) as a bag-like source.
+
+        Args:
+            packet_ns: event time per EventPacket message.
+            frames: also stream the frames on ``/camera/image`` when the folder has them.
+
+        Returns:
+            A :class:`DatasetSource`.
+        """
+        ff, why = self.frames() if frames else (None, None)
         return DatasetSource(self.root, self.width, self.height, self.iter_chunks,
-                             packet_ns=packet_ns)
+                             ff.stream if ff is not None else None,
+                             n_images=len(ff) if ff is not None else 0,
+                             packet_ns=packet_ns, no_images_reason=why)

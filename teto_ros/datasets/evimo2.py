@@ -211,11 +211,32 @@ class Evimo2Sequence:
         for i in range(0, self.n_events, chunk):
             yield self._read(i, min(i + chunk, self.n_events))
 
+    def no_frames_reason(self) -> str:
+        """Why this reader streams no frames (what the folder's ``dataset_classical.npz`` holds).
+
+        EVIMO2's npz release keeps classical frames only in the ``flea3_7`` camera's folders
+        (``classical_%010d`` keys); an event camera's folder holds the key ``empty`` there.
+        """
+        p = self.root / "dataset_classical.npz"
+        if not p.is_file():
+            return f"{p}: missing (EVIMO2's event-camera folders have no classical frames)"
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                keys = list(z.files)
+        except (OSError, ValueError, EOFError) as exc:
+            return f"{p}: not a readable npz ({exc})"
+        if not any(k.startswith("classical_") for k in keys):
+            return (f"{p}: holds no frames (keys {keys[:3]}): EVIMO2's event cameras record no "
+                    "frames; its RGB frames are in the flea3_7 folders, another sensor")
+        return (f"{p}: frames of another camera (flea3_7) with no event stream of its own; "
+                "no calibrated map onto an event camera is read here")
+
     def as_source(self, packet_ns: int = DEFAULT_PACKET_NS) -> DatasetSource:
-        """The events as a bag-like source."""
+        """The events as a bag-like source (no frames: :meth:`no_frames_reason`)."""
         span = (0, 0) if not self.n_events else (int(self._t[0] * 1e9), int(self._t[-1] * 1e9))
         return DatasetSource(self.root, self.width, self.height, self.iter_chunks,
-                             span_ns=span, packet_ns=packet_ns)
+                             span_ns=span, packet_ns=packet_ns,
+                             no_images_reason=self.no_frames_reason())
 
 
 def open_evimo2(root: str | os.PathLike, width: int | None = None,

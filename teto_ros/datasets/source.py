@@ -88,6 +88,8 @@ class DatasetSource:
         span_ns: ``(first, last)`` event time, for the message-count estimate.
         n_images: number of images the ``images`` callable yields.
         packet_ns: event time per EventPacket.
+        no_images_reason: without ``images``: why the sequence has no frames (named by the
+            tools that need frames, e.g. ``teto train``'s import).
     """
 
     storage = "dataset"
@@ -104,6 +106,7 @@ class DatasetSource:
         span_ns: tuple[int, int] = (0, 0),
         n_images: int = 0,
         packet_ns: int = DEFAULT_PACKET_NS,
+        no_images_reason: str | None = None,
     ) -> None:
         if packet_ns <= 0:
             raise DatasetError(f"{path}: packet_ns must be > 0, got {packet_ns}")
@@ -113,6 +116,7 @@ class DatasetSource:
         self.packet_ns = int(packet_ns)
         self._event_chunks = event_chunks
         self._images = images
+        self.no_images_reason = None if images is not None else no_images_reason
         self.start_ns, self.end_ns = int(span_ns[0]), int(span_ns[1])
         self.duration_ns = self.end_ns - self.start_ns
         # the number of packets is known only after reading every file: an estimate (the

@@ -306,9 +306,11 @@ def pick_image_topic(reader, topic: str | None = None):
             )
         return hit[0]
     if not images:
+        why = getattr(reader, "no_images_reason", None)  # a dataset source says why
         raise DataError(
             f"{reader.path}: no image topic (sensor_msgs/msg/Image) in the bag; training "
             f"needs events and RGB frames from aligned sensors; topics are: {listing}"
+            + (f"; {why}" if why else "")
         )
     if len(images) > 1:
         raise DataError(
