@@ -9,6 +9,7 @@ bag_player:
     start_offset_s: 0.0          # skip this many seconds from the bag start
     topics: ""                   # comma-separated topics; empty = every event and image topic
     wait_for_subscribers_s: 5.0  # wait up to this long for an event subscriber before playing
+    paused: false                # hold playback; ros2 param set /bag_player paused false resumes
     exit_on_end: true            # shut down (exit 0) when the bag is done (ignored with loop)
     publish_clock: false         # publish the bag time on /clock (nodes with use_sim_time follow it)
     clock_hz: 100.0              # /clock publication rate, Hz of wall time [1 .. 1000]

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
 
-from support.ros import Harness, start_node, stop_node  # noqa: E402
+from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 from test_nodes_bag import EPOCH, make_bag  # noqa: E402
 
 
@@ -49,9 +49,15 @@ def test_double_sigint_and_sigterm_stop_cleanly(tmp_path):
     bag = tmp_path / "b"
     make_bag(bag, seconds=0.3, packet_ms=10.0, rate=50_000)
     for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
+        h = Harness(domain=79)
         player = start_node("bag_player", 79, dict(bag=str(bag), loop=True,
                                                    wait_for_subscribers_s=0.0))
-        time.sleep(2.5)
+        try:  # signal it once it is playing (its start takes seconds on a loaded machine)
+            assert h.wait_for(lambda: h.node.count_publishers("/event_camera/events") > 0,
+                              NODE_START_S)
+        finally:
+            h.close()
+        time.sleep(0.5)
         for s in sigs:
             player.send_signal(s)
             time.sleep(0.05)
@@ -76,7 +82,7 @@ def test_tracker_stops_cleanly_while_working():
         try:
             h.subscribe_outputs()
             pub, cls = _publisher(h)
-            assert h.wait_for(lambda: pub.get_subscription_count() > 0, 30.0)
+            assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
             stream = SyntheticStream(W, H, rate_eps=300_000, seed=1)
             _drive(h, pub, cls, stream, 20.0, until=lambda: h.count("/tracker_node/flow") >= 3)
             for s in sigs:

@@ -74,18 +74,29 @@ def test_bag_player_and_tracker_over_dds(tmp_path):
         topics = h.subscribe_outputs()
         from sensor_msgs.msg import Image
 
-        h.subscribe("/camera/image_raw", Image, reliable=False)
+        # reliable, like the player's image publisher: this counts what was played (a best-effort
+        # reader of 90 kB frames over default Fast DDS loses most of them on a loaded machine)
+        h.subscribe("/camera/image_raw", Image, reliable=True)
         # wait until the tracker's publishers are up before starting the bag
         assert h.wait_for(lambda: h.node.count_publishers("/tracker_node/flow") > 0, NODE_START_S)
-        time.sleep(0.5)
-        player = start_node("bag_player", 74,
-                            dict(bag=str(bag), rate=1.0, wait_for_subscribers_s=10.0))
-        player.communicate(timeout=30)
-        assert player.returncode == 0
+        # the player starts paused: it publishes nothing until this process and the tracker
+        # are discovered on both of its topics (on a loaded machine discovery takes seconds,
+        # and a best-effort image subscriber matched late sees only the bag's last frames)
+        player = start_node("bag_player", 74, dict(bag=str(bag), rate=0.5, paused=True,
+                                                   wait_for_subscribers_s=10.0))
+        assert h.wait_for(lambda: all(h.node.count_publishers(t) > 0 for t in (
+            "/camera/image_raw", "/event_camera/events")), NODE_START_S)
+        time.sleep(1.0)
+        assert h.count("/camera/image_raw") == 0  # paused: nothing played yet
+        assert h.set_parameter("/bag_player", "paused", False).successful
+        # half speed: 3 s of wall time for the 1.5 s bag, so that a tracker slowed by a loaded
+        # machine still makes its >= 10 outputs (it skips outputs it cannot make in time)
+        player_out, _ = player.communicate(timeout=30)
+        assert player.returncode == 0, player_out
         assert h.wait_for(lambda: all(h.count(t) > 0 for t in topics), 5.0)
         missing = [t for t in topics if h.count(t) == 0]
         assert not missing, f"nothing on {missing}"
-        assert h.count("/camera/image_raw") > 20
+        assert h.count("/camera/image_raw") > 20, (h.count("/camera/image_raw"), player_out)
         flows = h.msgs("/tracker_node/flow")
         assert len(flows) >= 10
         # stamps = bag epoch + sensor time of the outputs (the recorded header stamps)

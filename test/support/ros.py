@@ -143,6 +143,30 @@ class Harness:
             time.sleep(step)
         return cond()
 
+    def set_parameter(self, node: str, name: str, value, timeout: float = 30.0):
+        """Set one parameter of the node named ``node`` (e.g. ``/bag_player``) over its
+        ``set_parameters`` service; the service's ``SetParametersResult``."""
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        if isinstance(value, bool):
+            pv = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+        elif isinstance(value, int):
+            pv = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+        elif isinstance(value, float):
+            pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        else:
+            pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(value))
+        cli = self.node.create_client(SetParameters, f"{node}/set_parameters")
+        try:
+            assert cli.wait_for_service(timeout_sec=timeout), f"no {node}/set_parameters"
+            fut = cli.call_async(SetParameters.Request(parameters=[Parameter(name=name,
+                                                                             value=pv)]))
+            assert self.wait_for(fut.done, timeout), f"{node}/set_parameters did not answer"
+            return fut.result().results[0]
+        finally:
+            self.node.destroy_client(cli)
+
     def diag_values(self) -> dict[str, str]:
         for d in reversed(self.msgs("/diagnostics")):
             for st in d.status:

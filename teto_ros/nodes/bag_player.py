@@ -10,9 +10,12 @@ Parameters: ``bag`` (path, required), ``rate`` (time factor, 1.0 = recorded spee
 event and image topic), ``wait_for_subscribers_s`` (wait up to this long for a subscriber
 of the first event topic, and for every known subscriber of the played topics to be matched,
 before starting, so the first messages are not lost to discovery), ``exit_on_end`` (shut down when
-the bag is done, exit code 0), ``publish_clock`` (publish the bag time on ``/clock`` at
-``clock_hz``, like ``ros2 bag play --clock``: nodes started with ``use_sim_time:=true`` then stamp
-everything, diagnostics included, in bag time). Double parameters accept integers (``-p rate:=2``).
+the bag is done, exit code 0), ``paused`` (hold playback; settable at run time, e.g. start with
+``-p paused:=true`` and ``ros2 param set /bag_player paused false`` once every subscriber is up:
+nothing is lost to discovery and bag time stands still meanwhile), ``publish_clock`` (publish
+the bag time on ``/clock`` at ``clock_hz``, like ``ros2 bag play --clock``: nodes started with
+``use_sim_time:=true`` then stamp everything, diagnostics included, in bag time). Double
+parameters accept integers (``-p rate:=2``).
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ import time
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from teto_ros.io.typestore import is_event_msgtype
@@ -105,6 +109,8 @@ class BagPlayer(Node):
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]))
         self.declare_parameter("exit_on_end", True, ParameterDescriptor(
             description="shut down when the bag is done (ignored with loop)", read_only=True))
+        self.declare_parameter("paused", False, ParameterDescriptor(
+            description="hold playback (settable at run time: ros2 param set ... paused false)"))
         self.declare_parameter("publish_clock", False, ParameterDescriptor(
             description="publish the bag time on /clock (for use_sim_time)", read_only=True))
         self.declare_parameter("clock_hz", 100.0, ParameterDescriptor(
@@ -152,12 +158,44 @@ class BagPlayer(Node):
                 durability=DurabilityPolicy.VOLATILE))
         self.done = threading.Event()
         self._stop = threading.Event()
+        self._running = threading.Event()  # set = not paused
+        if not bool(self.get_parameter("paused").value):
+            self._running.set()
+        self._t_bag_now = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self._thread = threading.Thread(target=self._play, name="bag_player", daemon=True)
         self.get_logger().info(
             f"playing {path} at rate {self.rate}: "
             + ", ".join(f"{i.name} [{i.msgtype}] {i.count}" for i in infos)
         )
         self._thread.start()
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name == "paused" and p.type_ != Parameter.Type.BOOL:
+                return SetParametersResult(successful=False,
+                                           reason=f"paused must be a bool, got {p.value!r}")
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params) -> None:
+        for p in params:
+            if p.name == "paused":
+                if p.value:
+                    self._running.clear()
+                else:
+                    self._running.set()
+                self.get_logger().info("paused" if p.value else "playing")
+
+    def _hold(self) -> float:
+        """Block while paused (bag time stands still on /clock); the seconds spent."""
+        if self._running.is_set():
+            return 0.0
+        t0 = time.monotonic()
+        while not self._running.wait(self._clock_period) and not self._stop.is_set():
+            if self._clock_pub is not None and self._t_bag_now is not None:
+                self._publish_clock(self._t_bag_now)
+        return time.monotonic() - t0
 
     def _wait_for_subscribers(self) -> None:
         limit = float(self.get_parameter("wait_for_subscribers_s").value)
@@ -181,6 +219,7 @@ class BagPlayer(Node):
 
     def _play(self) -> None:
         try:
+            self._hold()
             self._wait_for_subscribers()
             while not self._stop.is_set():
                 self._play_once()
@@ -205,11 +244,13 @@ class BagPlayer(Node):
             if t_bag0 is None:
                 t_bag0 = t_log
                 t_wall0 = time.monotonic()
+            t_wall0 += self._hold()
             target = t_wall0 + (t_log - t_bag0) / 1e9 / self.rate
             if self._wait_until(target, t_wall0, t_bag0):
                 return
             if convert:
                 data = self.reader.typestore.ros1_to_cdr(data, msgtype)
+            self._t_bag_now = t_log
             self.pubs[topic][0].publish(bytes(data))
             self.published[topic] += 1
         total = sum(self.published.values())
@@ -237,6 +278,7 @@ class BagPlayer(Node):
 
     def shutdown(self) -> None:
         self._stop.set()
+        self._running.set()
         self._thread.join(timeout=5.0)
         self.reader.close()
 
