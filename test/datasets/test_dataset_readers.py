@@ -281,3 +281,24 @@ def test_evimo2_samsung_polarity_inverted_and_column_arrays(tmp_path):
         0, 20 * 10**9)["polarity"], p > 0)
     write_evimo2(tmp_path / "flea3_7_seq", with_tracks=False)
     assert not open_evimo2(tmp_path / "flea3_7_seq").invert_polarity
+
+
+def test_corrupted_etap_tracks_and_eds_events(tmp_path):
+    """Junk where an h5 file should be: one clear line naming the file, for ETAP's tracks and
+    EDS's events (the DSEC, EVIMO2 npy and ERGB cases are above and in test_ergb.py)."""
+    from teto_ros.datasets.evimo2 import Evimo2Tracks
+
+    (tmp_path / "dataset_tracks.h5").write_bytes(b"\x89HDF\r\n truncated")
+    with pytest.raises(Evimo2Error, match="dataset_tracks.h5: not a readable HDF5 file"):
+        Evimo2Tracks(tmp_path / "dataset_tracks.h5")
+    with h5py.File(tmp_path / "short.h5", "w") as f:  # ETAP's keys, mismatched shapes
+        f["times"] = np.zeros(3)
+        f["tracks"] = np.zeros((2, 4, 2))
+        f["occlusions"] = np.zeros((2, 4), bool)
+    with pytest.raises(Evimo2Error, match=r"/tracks is \(2, 4, 2\), expected \(3, N, 2\)"):
+        Evimo2Tracks(tmp_path / "short.h5")
+    eds = tmp_path / "03_rocket_earth_dark"
+    eds.mkdir()
+    (eds / "events.h5").write_bytes(b"not an h5 file")
+    with pytest.raises(EdsError, match="events.h5: not a readable HDF5 file"):
+        list(FeatureTrackSequence(eds, 640, 480).iter_chunks())
