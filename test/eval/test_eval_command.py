@@ -106,8 +106,8 @@ def test_file_inputs_flow_pngs_evimo2_and_oats_labels(tmp_path):
 def test_iei_real_vs_sim(tmp_path, shared_data):
     bag = shared_data / "real_bags" / "test_data_evt3_trigger"
     out = tmp_path / "res"
-    assert cli_main(["eval", "iei", "--out", str(out), "--real", str(bag), "--size", "64x48",
-                     "--duration", "0.05", "--bins", "50"]) == 0
+    assert cli_main(["eval", "iei", "--out", str(out), "--real", str(bag), "--match", "none",
+                     "--size", "64x48", "--duration", "0.05", "--bins", "50"]) == 0
     d = _doc(out / "iei.json")
     r = d["result"]
     assert set(r["sets"]) == {"real (pooled)", "simulated"} and len(r["edges_us"]) == 51
@@ -115,18 +115,27 @@ def test_iei_real_vs_sim(tmp_path, shared_data):
     for s in r["sets"].values():
         width = r["iei_max_us"] / 50
         assert abs(sum(s["density"]) * width - 1.0) < 1e-9
+        # the shared log range [1 µs, IEI_max] holds every interval of >= 1 µs
+        log_w = np.diff(np.log10(r["log_edges_us"]))
+        inside = 1.0 - s["below_log_range"]
+        assert abs(float(np.dot(s["log_density"], log_w)) - inside) < 1e-9
     _png_ok(out / d["images"][0])
-    # a folder of recordings stands for every recording in it, each also shown alone
+    # a folder of recordings stands for every recording in it, each also shown alone; the
+    # 100-event codec sample (50 µs) is listed as skipped, not pooled
     out2 = tmp_path / "all"
     assert cli_main(["eval", "iei", "--out", str(out2), "--real", str(shared_data / "real_bags"),
-                     "--size", "64x48", "--duration", "0.05", "--bins", "50"]) == 0
+                     "--match", "none", "--size", "64x48", "--duration", "0.05",
+                     "--bins", "50"]) == 0
     r2 = _doc(out2 / "iei.json")["result"]
     names = sorted(p.name for p in (shared_data / "real_bags").iterdir() if p.is_dir())
     assert sorted(Path(b).name for b in r2["real_recordings"]) == names
-    assert set(r2["sets"]) == {"real (pooled)", "simulated"} | {f"real: {n}" for n in names}
+    assert list(r2["skipped"]) == ["test_data_mono_cd"]
+    used = [n for n in names if n != "test_data_mono_cd"]
+    assert set(r2["sets"]) == {"real (pooled)", "simulated"} | {f"real: {n}" for n in used}
     pooled = r2["sets"]["real (pooled)"]["n"]
-    assert pooled == sum(r2["sets"][f"real: {n}"]["n"] for n in names)
+    assert pooled == sum(r2["sets"][f"real: {n}"]["n"] for n in used)
     assert r2["real_events"] == sum(r2["real_events_per_recording"].values())
+    assert r2["recordings"]["real: test_data_libcaer_rollover"]["size"] == [640, 480]
 
 
 def test_features_command_from_files(tmp_path, capsys):
@@ -230,8 +239,13 @@ def test_vfi_psnr_ssim_of_png_folders(tmp_path):
         cv2.imwrite(str(pr / f"{i:06d}.png"), np.full((16, 16, 3), 51, np.uint8))  # 0.2
     out = tmp_path / "res"
     assert cli_main(["eval", "vfi", "--out", str(out), "--pred", str(pr), "--gt", str(gt)]) == 0
-    r = _doc(out / "vfi.json")["result"]
+    d = _doc(out / "vfi.json")
+    r = d["result"]
     assert abs(r["psnr_db"] - 10 * np.log10(1 / 0.04)) < 1e-9 and r["n_frames"] == 2
+    assert "PSNR" in (out / "vfi.md").read_text()  # one command: JSON, Markdown and a plot
+    assert d["images"]
+    for img in d["images"]:
+        _png_ok(out / img)
 
 
 @pytest.mark.slow

@@ -11,9 +11,11 @@ from teto_ros.eval.iei import (
     IeiAccumulator,
     iei_compare,
     iei_density,
+    iei_log_density,
     iei_shape,
     iei_stats,
     inter_event_intervals,
+    simulate_matched,
 )
 from teto_ros.events.types import make_events
 
@@ -25,6 +27,36 @@ def test_iei_per_pixel_across_chunks():
     assert acc.add(ev[:2]).tolist() == []
     assert sorted(acc.add(ev[2:]).tolist()) == [1, 10, 20]  # 5 -> 6 and 0 -> 10 cross chunks
     assert acc.n_events == 5 and sorted(acc.intervals().tolist()) == [1, 10, 20]
+
+
+def test_iei_log_density_and_pixel_activity():
+    edges, dens = iei_log_density([1, 10, 100, 5000], 1, 1000, bins=3)
+    assert np.allclose(edges, [1, 10, 100, 1000])
+    assert np.allclose(dens, [0.25, 0.25, 0.25])  # one of 4 values per decade; 5000 outside
+    # 100 active pixels: one with 11 events (10 intervals), 99 with 2 (1 interval each)
+    x = np.r_[np.zeros(11, int), np.repeat(np.arange(1, 100), 2)]
+    t = np.r_[np.arange(11) * 10, np.tile([0, 7], 99)]
+    order = np.argsort(t, kind="stable")
+    acc = IeiAccumulator(100, 1)
+    acc.add(make_events(x[order], np.zeros(x.size, int), np.ones(x.size, int), t[order]))
+    a = acc.activity(top=0.01)
+    assert a["active_pixels"] == 100 and a["active_fraction"] == 1.0
+    assert a["top_share"] == pytest.approx(10 / 109)
+    assert acc.counts[0] == 11 and acc.counts[1:].tolist() == [2] * 99
+
+
+def test_simulate_matched_finds_the_rate():
+    """The simulator's speed is searched until its event rate is a recording's (here: another
+    simulator run's at speed 0.3, 160x120, 0.2 s)."""
+    from teto_ros.sim import make_scene, simulate
+
+    ref = simulate(make_scene("ego_objects", 160, 120, seed=4, speed=0.3), 0.2,
+                   render_frames=False, noise_rate_hz=0.0)
+    n = ref.events.shape[0]
+    res, info = simulate_matched("ego_objects", 160, 120, 0.2, n, seed=4)
+    assert len(info["runs"]) <= 4 and info["rate"] == res.events.shape[0] / 0.2
+    assert n > 2000 and abs(info["rate"] / (n / 0.2) - 1.0) < 0.15
+    assert info["noise_hz"] <= 0.25 * (n / 0.2) / (160 * 120) + 1e-12
 
 
 def test_iei_density_normalisation_and_compare():

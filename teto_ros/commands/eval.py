@@ -12,7 +12,9 @@ OUT`` gathers a folder into one page (``report.md`` or ``report.html``). Sources
 - ``oats``: OATS on the simulator (object masks = its layers, queries = event motion mask ∩
   objects at the first output), or from files (``--labels DIR --pred NPZ``);
 - ``iei``: IEI densities of real recordings (``--real BAG``, repeatable) against the
-  simulator, with the comparison figure;
+  simulator run once per recording at its size, length and event rate (``--match rate``;
+  ``none``: one run at ``--size``/``--duration``), on the appendix's linear bins and a shared
+  log range, with the comparison figure;
 - ``vfi``: PSNR / SSIM of interpolated PNG frames against ground truth, plus LPIPS and FID
   where their local weight files are given (``teto_ros.eval.vfi``; nothing is downloaded);
 - ``features``: feature age and tracking error at 5 px (EDS / EC benchmark protocol) of
@@ -473,8 +475,9 @@ def _oats_sim(args, case) -> dict:
 # --------------------------------------------------------------------------- iei
 
 
-def _bag_intervals(path) -> tuple[np.ndarray, int, float]:
-    """Per-pixel intervals (ns), event count and length (s) of one recording's event topic."""
+def _bag_intervals(path) -> tuple[np.ndarray, int, float, tuple[int, int], dict]:
+    """Per-pixel intervals (ns), event count, length (s), sensor size and pixel activity
+    (:meth:`IeiAccumulator.activity`) of one recording's event topic."""
     from teto_ros.datasets import open_source
     from teto_ros.eval.iei import IeiAccumulator
     from teto_ros.events.codecs import StreamDecoder
@@ -494,8 +497,9 @@ def _bag_intervals(path) -> tuple[np.ndarray, int, float]:
                 t0 = int(d.events["t"][0]) if t0 is None else t0
                 t1 = int(d.events["t"][-1])
     if acc is None:
-        return np.zeros(0, np.int64), 0, 0.0
-    return acc.intervals(), acc.n_events, (t1 - t0) * 1e-9 if t0 is not None else 0.0
+        return np.zeros(0, np.int64), 0, 0.0, (0, 0), {}
+    length = (t1 - t0) * 1e-9 if t0 is not None else 0.0
+    return acc.intervals(), acc.n_events, length, (acc.width, acc.height), acc.activity()
 
 
 def _expand_recordings(paths) -> list[Path]:
@@ -519,57 +523,123 @@ def _expand_recordings(paths) -> list[Path]:
     return out
 
 
+def _sim_intervals(res, w: int, h: int) -> tuple[np.ndarray, dict]:
+    from teto_ros.eval.iei import IeiAccumulator
+
+    acc = IeiAccumulator(w, h)
+    acc.add(res.events)
+    return acc.intervals(), acc.activity()
+
+
 def cmd_iei(args) -> dict:
     """``teto eval iei``."""
     from teto_ros.eval import plots
-    from teto_ros.eval.iei import iei_compare, inter_event_intervals
+    from teto_ros.eval.iei import iei_compare, simulate_matched
     from teto_ros.sim import make_scene, simulate
 
     out = Path(args.out)
     if not args.real:
         raise EvalError("--real BAG|FOLDER is needed (repeatable): the recordings to compare "
                         "with (a folder: every recording under it)")
+    # 1. the real recordings (too short or too few events: listed, not pooled)
     recs = _expand_recordings(args.real)
-    per, n_real, span = {}, {}, {}
+    real, skipped = {}, {}
     for b in recs:
-        iv, n, length = _bag_intervals(b)
+        iv, n, length, size, act = _bag_intervals(b)
         name = Path(str(b)).name
-        per[name], n_real[name], span[name] = iv, n, length
-    w, h = _size(args.size)
-    res_sim = simulate(make_scene(args.scene, w, h, seed=args.seed), args.duration,
+        if n < args.min_events or length < args.min_length_s:
+            skipped[name] = (f"{n} events over {length * 1e3:.3f} ms (below --min-events "
+                             f"{args.min_events} or --min-length-s {args.min_length_s:g})")
+            continue
+        real[name] = {"intervals": iv, "events": n, "length_s": length, "size": size,
+                      "rate": n / max(length, 1e-9), **act}
+    if not real:
+        raise EvalError(f"no recording long enough to compare: {skipped}")
+    # 2. the simulator: matched to each recording (size, length, event rate) or one run
+    sims = {}
+    if args.match == "rate":
+        for name, r in real.items():
+            w, h = r["size"]
+            res, info = simulate_matched(args.scene, w, h, r["length_s"], r["events"],
+                                         seed=args.seed)
+            iv, act = _sim_intervals(res, w, h)
+            sims[f"sim for {name}"] = {"intervals": iv, "events": int(res.events.shape[0]),
+                                       "length_s": r["length_s"], "size": (w, h),
+                                       "rate": info["rate"], "match": info, **act}
+    else:
+        w, h = _size(args.size)
+        res = simulate(make_scene(args.scene, w, h, seed=args.seed), args.duration,
                        render_frames=False)
-    sim = inter_event_intervals(res_sim.events, w, h)
-    sets = {"real (pooled)": np.concatenate(list(per.values())), "simulated": sim}
-    if len(per) > 1:
-        sets.update({f"real: {k}": v for k, v in per.items()})
+        iv, act = _sim_intervals(res, w, h)
+        sims["simulated"] = {"intervals": iv, "events": int(res.events.shape[0]),
+                             "length_s": args.duration, "size": (w, h),
+                             "rate": res.events.shape[0] / args.duration, **act}
+    # 3. densities over one shared range (linear: the appendix; log: the shape of the short end)
+    sim_name = "simulated (pooled)" if args.match == "rate" else "simulated"
+    sets = {"real (pooled)": np.concatenate([r["intervals"] for r in real.values()]),
+            sim_name: np.concatenate([r["intervals"] for r in sims.values()])}
+    per = {f"real: {k}": v for k, v in real.items()}
+    if args.match == "rate":
+        per.update(sims)
+    if len(real) > 1:
+        sets.update({k: v["intervals"] for k, v in per.items()})
+
+    def pooled(group):
+        return {"size": None, "length_s": sum(v["length_s"] for v in group.values()),
+                "events": sum(v["events"] for v in group.values()),
+                "rate": sum(v["events"] for v in group.values())
+                / max(sum(v["length_s"] for v in group.values()), 1e-9)}
+
     cmp = iei_compare(sets, args.bins, args.iei_max_us)
-    res = {"real_recordings": [str(b) for b in recs], "real_events": int(sum(n_real.values())),
-           "real_events_per_recording": n_real, "real_length_s": span,
-           "sim": {"scene": args.scene, "size": f"{w}x{h}", "duration_s": args.duration,
-                   "events": int(res_sim.events.shape[0])}, **cmp}
+    info = {k: {kk: vv for kk, vv in v.items() if kk != "intervals"}
+            for k, v in {**per, **sims}.items()}
+    meta = {"real (pooled)": pooled(real), sim_name: pooled(sims), **info}
+    res_doc = {"real_recordings": [str(b) for b in recs], "skipped": skipped,
+               "real_events": int(sum(r["events"] for r in real.values())),
+               "real_events_per_recording": {k: r["events"] for k, r in real.items()},
+               "match": args.match, "scene": args.scene, "recordings": info, **cmp}
     img = out / f"{args.name}_densities.png"
     plots.plot_iei(img, cmp, "IEI: real recordings vs the simulator")
-    header = ["set", "events", "IEI values", "mean µs", "median µs", "p90 µs", "p99 µs",
-              "< 1 % of mean", "mean / real mean", "outside range"]
-    n_of = {"real (pooled)": res["real_events"], "simulated": res["sim"]["events"],
-            **{f"real: {k}": v for k, v in n_real.items()}}
-    rows = [[k, n_of.get(k, ""), s["n"], s["mean"], s["median"], s["p90"], s["p99"],
-             s["below_1pct_mean"], cmp["mean_ratio"][k], s["outside_fraction"]]
-            for k, s in cmp["sets"].items()]
-    sim_rate = res_sim.events.shape[0] / max(args.duration, 1e-9)
-    lens = ", ".join(f"{k} {span[k]:.2f} s / {n_real[k]} events" for k in per)
-    notes = [f"Real: {len(recs)} recording(s): {lens}."
-             f" Simulated: scene `{args.scene}` {w}x{h}, {args.duration:g} s, "
-             f"{res['sim']['events']} events ({sim_rate / 1e6:.2f} Mev/s).",
-             f"Appendix protocol: per-pixel intervals, B = {args.bins} bins over the shared "
-             f"range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb). An interval cannot "
-             "exceed its recording's length, and a pixel's interval shrinks as its event rate "
-             "grows: read the means with each set's length and event rate. The right panel "
-             "(not in the appendix) scales each set by its mean IEI, which compares the "
-             "shapes whatever the rates."]
-    write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res,
+    # 4. tables and notes
+    header = ["set", "size", "length s", "events", "kev/s", "active px", "IEI values",
+              "mean µs", "median µs", "p90 µs", "< 1 ms", "< 1 % of mean", "top 1 % px share",
+              "mean / real mean"]
+
+    def row(k, st, m):
+        size = f"{m['size'][0]}x{m['size'][1]}" if m["size"] else "pooled"
+        return [k, size, m["length_s"], m["events"], m["rate"] / 1e3,
+                m.get("active_fraction", ""), st["n"], st["mean"], st["median"], st["p90"],
+                st["below_1ms"], st["below_1pct_mean"], m.get("top_share", ""),
+                cmp["mean_ratio"][k]]
+
+    rows = [row(k, st, meta[k]) for k, st in cmp["sets"].items()]
+    real_mean = cmp["sets"]["real (pooled)"]["mean"]
+    sim_mean = cmp["sets"][sim_name]["mean"]
+    notes = [f"Real: {len(real)} recording(s) ("
+             + ", ".join(f"{k} {v['size'][0]}x{v['size'][1]}, {v['length_s']:.2f} s, "
+                         f"{v['events']} events" for k, v in real.items()) + ")"
+             + (f"; skipped: {', '.join(f'{k} ({v})' for k, v in skipped.items())}"
+                if skipped else "") + ".",
+             ("Simulated: one run per recording at its size and length, the scene "
+              f"`{args.scene}`'s speed chosen so that the event rate matches (full-length "
+              "runs, the closest kept; noise capped at a quarter of the rate): "
+              + ", ".join(f"{k}: speed {v['match']['speed']:.3g}, {v['rate'] / 1e3:.0f} kev/s "
+                          f"for {v['match']['target_rate'] / 1e3:.0f}"
+                          for k, v in sims.items()) + "."
+              if args.match == "rate" else
+              f"Simulated: scene `{args.scene}` {args.size}, {args.duration:g} s (not matched "
+              "to the recordings: --match none)."),
+             f"Appendix protocol (left panel): per-pixel intervals, B = {args.bins} bins over "
+             f"the shared range [0, {cmp['iei_max_us']:.0f}] µs, density n(b) / (N Δb). Right "
+             "panel (not in the appendix): the same values over the shared log range "
+             f"[1, {cmp['iei_max_us']:.0f}] µs, density per decade.",
+             f"Mean IEI simulated / real: {sim_mean / real_mean:.3g} (the paper reports about "
+             "25 for its frame-based simulators on BS-ERGB, EHPT-XC and EVRB). 'top 1 % px "
+             "share': the share of a set's intervals given by its 1 % most active pixels "
+             "(hot or flickering pixels make it large)."]
+    write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res_doc,
                  [{"caption": "", "header": header, "rows": rows}], [img], notes)
-    return res
+    return res_doc
 
 
 # --------------------------------------------------------------------------- features
@@ -799,9 +869,17 @@ def register(sub) -> None:
     i.add_argument("--real", action="append",
                    help="bag, dataset sequence or folder of recordings (repeatable)")
     i.add_argument("--scene", default="ego_objects")
-    i.add_argument("--size", default="640x480")
+    i.add_argument("--match", choices=("rate", "none"), default="rate",
+                   help="rate: one simulator run per recording at its size, length and event "
+                   "rate (default); none: one run at --size / --duration")
+    i.add_argument("--size", default="640x480", help="with --match none")
     i.add_argument("--seed", type=int, default=0)
-    i.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
+    i.add_argument("--duration", type=float, default=2.0,
+                   help="with --match none: simulated seconds (default 2)")
+    i.add_argument("--min-events", type=int, default=10_000,
+                   help="recordings with fewer events are listed, not compared (10000)")
+    i.add_argument("--min-length-s", type=float, default=0.1,
+                   help="recordings shorter than this are listed, not compared (0.1 s)")
     i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
     i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
     e = s.add_parser("features", help="feature age / tracking error (EDS, EC benchmark)")

@@ -127,7 +127,8 @@ def plot_heatmap(path, image, title: str, label: str, vmax: float | None = None)
 def plot_iei(path, result: dict, title: str = "Inter-event interval densities",
              log: bool = True) -> Path:
     """IEI densities of :func:`teto_ros.eval.iei.iei_compare` on the shared range (left, the
-    appendix's figure) and, when present, the densities of IEI / set mean on log bins (right).
+    appendix's figure) and, when present, on the shared log range (right, density per decade;
+    without it, the densities of IEI / set mean).
 
     Args:
         path: PNG to write.
@@ -141,33 +142,42 @@ def plot_iei(path, result: dict, title: str = "Inter-event interval densities",
     plt = _pyplot()
     edges = np.asarray(result["edges_us"])
     centres = 0.5 * (edges[1:] + edges[:-1])
-    shape = "shape_edges_rel" in result
-    fig, axes = plt.subplots(1, 2 if shape else 1, figsize=(11.2 if shape else 5.6, 3.9))
-    ax = axes[0] if shape else axes
+    right = "log_edges_us" if "log_edges_us" in result else (
+        "shape_edges_rel" if "shape_edges_rel" in result else None)
+    fig, axes = plt.subplots(1, 2 if right else 1, figsize=(12.0 if right else 5.6, 4.2))
+    ax = axes[0] if right else axes
+    styles = {}
+    for k, name in enumerate(result["sets"]):
+        pooled = "pooled" in name or name == "simulated"
+        styles[name] = {"color": f"C{k}", "lw": 2.0 if pooled else 1.0,
+                        "ls": "-" if (pooled or name.startswith("real")) else "--"}
     for name, s in result["sets"].items():
         d = np.asarray(s["density"], np.float64)
         ax.step(centres, np.where(d > 0, d, np.nan) if log else d, where="mid",
-                label=f"{name} (mean {s['mean']:.0f} µs, n={s['n']})")
+                label=f"{name} (mean {s['mean'] / 1e3:.1f} ms, n={s['n']})", **styles[name])
     ax.set_xlabel("inter-event interval (µs)")
     ax.set_ylabel("density (1/µs)")
     if log:
         ax.set_yscale("log")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(f"{title}\n(appendix: {len(centres)} linear bins)", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    if shape:
+    ax.legend(fontsize=6.5)
+    if right:
         ax2 = axes[1]
-        rel = np.asarray(result["shape_edges_rel"])
+        rel = np.asarray(result[right])
         mid = np.sqrt(rel[1:] * rel[:-1])
+        key = "log_density" if right == "log_edges_us" else "shape_density"
         for name, s in result["sets"].items():
-            d = np.asarray(s["shape_density"], np.float64)
-            ax2.step(mid, np.where(d > 0, d, np.nan), where="mid", label=name)
+            d = np.asarray(s[key], np.float64)
+            ax2.step(mid, np.where(d > 0, d, np.nan), where="mid", label=name, **styles[name])
         ax2.set_xscale("log")
-        ax2.set_yscale("log")
-        ax2.set_xlabel("IEI / the set's mean IEI")
-        ax2.set_ylabel("density per decade")
-        ax2.set_title("shape: each set scaled by its mean (not in the appendix)", fontsize=10)
+        ax2.set_xlabel("inter-event interval (µs)" if key == "log_density"
+                       else "IEI / the set's mean IEI")
+        ax2.set_ylabel("fraction per decade")
+        ax2.set_title("the same, shared log range (not in the appendix)" if key == "log_density"
+                      else "shape: each set scaled by its mean (not in the appendix)",
+                      fontsize=9)
         ax2.grid(alpha=0.3)
-        ax2.legend(fontsize=7)
+        ax2.legend(fontsize=6.5)
     fig.tight_layout()
     return _save(fig, path)
