@@ -325,3 +325,29 @@ def test_warmup_leaves_a_usable_estimator():
     out = est.step(None, int(ev["t"][-1]), events=ev, stack_spec=(20_000, 10, "sum"))
     assert out.flow.shape == (64, 96, 2) and not out.flow.any()  # first step of the real stream
     assert len(out.tracks) and int(out.tracks.ids.min()) == 0  # warming up took no track ids
+
+
+def test_field_resolution_follows_dis_finest_scale():
+    # ULTRAFAST computes its flow at 1/4 of the processing resolution: the default field is
+    # that resolution (a 640x480 sensor: 160x120), field_down=1 keeps the processing one
+    est = get_backend("classical", max_queries=0)
+    est.reset(640, 480)
+    assert est.proc_size == (640, 480) and est.field_size == (160, 120)
+    est1 = get_backend("classical", max_queries=0, field_down=1)
+    est1.reset(1280, 720)
+    assert est1.proc_size == est1.field_size == (640, 360)
+    # the same translation at either field resolution, flow in sensor pixels
+    base = _pattern(2)
+    meds = []
+    for d in (4, 1):
+        e = get_backend("classical", max_queries=0, field_down=d)
+        e.reset(W, H)
+        e.step(_stack_at(base, 0, 0), 0)
+        o = e.step(_stack_at(base, 3.0, -1.5), 33_000_000)
+        assert o.flow.shape == (H, W, 2)
+        meds.append(np.median(o.flow[20:-20, 20:-20].reshape(-1, 2), axis=0))
+    np.testing.assert_allclose(meds[0], [3.0, -1.5], atol=0.3)
+    np.testing.assert_allclose(meds[0], meds[1], atol=0.3)
+    for bad in ({"field_down": 3}, {"field_down": 8}, {"field_down": 4, "dis_preset": "medium"}):
+        with pytest.raises(BackendOptionError, match="field_down"):
+            get_backend("classical", **bad)

@@ -17,7 +17,11 @@ Per step (see docs/motion.md for the measurements behind every choice):
    (``blur_sigma``) and quantised to uint8.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
    (``dis_preset``, default ULTRAFAST, ``refine_iters`` = 0 variational refinement
-   iterations), upsampled bilinearly to the sensor resolution. An image shows its events at
+   iterations), kept at the field resolution (``field_down``: 1/4 of the processing
+   resolution by default, where ULTRAFAST computes its flow anyway; the images are
+   area-downscaled to it and DIS runs with its finest scale lowered to match, so every later
+   pass over the field costs 1/16) and upsampled bilinearly to the sensor resolution at the
+   end. An image shows its events at
    their mean time, not at the output time: with ``time_correction`` the displacement is
    rescaled by (output interval) / (difference of the images' mean event times), so the flow
    describes the motion over the output interval.
@@ -388,6 +392,7 @@ class ClassicalEstimator(Estimator):
         fill_down: int = 8,
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
+        field_down: int = 4,
         **unknown,
     ) -> None:
         if unknown:
@@ -427,6 +432,13 @@ class ClassicalEstimator(Estimator):
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
+        finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
+        if int(field_down) not in (1, 2, 4) or int(field_down) > 2 ** finest:
+            raise BackendOptionError(
+                f"classical: field_down must be 1, 2 or 4 and at most {2 ** finest} (the finest "
+                f"scale of DIS preset {dis_preset!r}), got {field_down}")
+        self.field_down = int(field_down)
+        self._finest = finest - {1: 0, 2: 1, 4: 2}[self.field_down]
         self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
@@ -438,27 +450,51 @@ class ClassicalEstimator(Estimator):
         pw = min(self.max_proc_width, self.width)
         ph = max(8, int(round(self.height * pw / self.width)))
         self.proc_size = (pw, ph)
-        self._sx = self.width / pw
-        self._sy = self.height / ph
+        d = self.field_down
+        # the flow field's resolution: DIS's finest scale at the processing resolution, where
+        # DIS itself works (it upsamples its result bilinearly from there)
+        fw, fh = (pw, ph) if d == 1 else (max(8, pw // d), max(8, ph // d))
+        self.field_size = (fw, fh)
+        self._sx = self.width / fw
+        self._sy = self.height / fh
         self._scale = np.array([self._sx, self._sy], np.float32)
-        self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
-        self._dis.setVariationalRefinementIterations(self.refine_iters)
+        self._dis = self._make_dis(self.dis_preset)
         self._dis_b = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
-        self.fb_size = (max(8, int(round(pw * self.fb_scale))),
-                        max(8, int(round(ph * self.fb_scale))))
+        if d == 1:
+            self.fb_size = (max(8, int(round(pw * self.fb_scale))),
+                            max(8, int(round(ph * self.fb_scale))))
+        else:  # on the field images, at the same effective resolution as with d = 1
+            # (ULTRAFAST's finest scale 2 at fb_scale of the processing resolution)
+            self.fb_size = (fw, fh)
+            lv = 2 + int(round(np.log2(1.0 / self.fb_scale))) - int(round(np.log2(d)))
+            self._dis_b.setFinestScale(max(0, lv))
         self._prev = None
         self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
         self._c_prev = None  # event-time centroid of the previous image (ns)
         self._kf = None  # the keyframe tracks are re-anchored against (see _anchor)
-        self._dis_kf = cv2.DISOpticalFlow_create(_PRESETS[self.dis_preset])
-        self._dis_kf.setVariationalRefinementIterations(self.refine_iters)
+        self._dis_kf = self._make_dis(self.dis_preset)
         self._flow_ref_p = None
         self.t_ref_ns = None
         self._planes = PlaneMaker(self.width, self.height)
-        gx, gy = np.meshgrid(np.arange(pw, dtype=np.float32), np.arange(ph, dtype=np.float32))
-        self._grid = np.dstack([gx, gy])  # (ph, pw, 2) pixel coordinates, for _shift_field
+        gx, gy = np.meshgrid(np.arange(fw, dtype=np.float32), np.arange(fh, dtype=np.float32))
+        self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
+
+    def _make_dis(self, preset: str):
+        """A DIS instance of ``preset`` with ``refine_iters`` and the finest scale that gives
+        its flow at the field resolution."""
+        dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
+        dis.setVariationalRefinementIterations(self.refine_iters)
+        if self.field_down != 1:
+            dis.setFinestScale(self._finest)
+        return dis
+
+    def _field(self, img: np.ndarray) -> np.ndarray:
+        """The processing-resolution image at the field resolution (area average)."""
+        if self.field_down == 1:
+            return img
+        return cv2.resize(img, self.field_size, interpolation=cv2.INTER_AREA)
 
     def reset_reference(self) -> None:
         """Make the next output the new reference time of ``flow_ref``."""
@@ -473,7 +509,9 @@ class ClassicalEstimator(Estimator):
         convolution at 1/``fill_down`` resolution, Gaussian ``fill_sigma`` coarse pixels),
         keeping DIS's own flow where the image is at least ``fill_level`` of full scale."""
         ph, pw = img.shape
-        size = (max(4, pw // self.fill_down), max(4, ph // self.fill_down))
+        # 1/fill_down of the processing resolution (img is at the field resolution)
+        size = (max(4, self.proc_size[0] // self.fill_down),
+                max(4, self.proc_size[1] // self.fill_down))
         wt = img.astype(np.float32)
         ws = cv2.GaussianBlur(cv2.resize(wt, size, interpolation=cv2.INTER_AREA), (0, 0),
                               self.fill_sigma)
@@ -514,7 +552,7 @@ class ClassicalEstimator(Estimator):
         return f
 
     def _upsample(self, flow_p: np.ndarray) -> np.ndarray:
-        if self.proc_size == (self.width, self.height):
+        if self.field_size == (self.width, self.height):
             return flow_p  # fresh arrays every step (DIS output / accumulate_flow result): no copy
         # scale at the processing resolution (4x fewer values than after the resize)
         return cv2.resize(flow_p * self._scale, (self.width, self.height),
@@ -524,29 +562,30 @@ class ClassicalEstimator(Estimator):
     # the parts of a fixed-count step (window="bins", fixed bins: no time correction), for a
     # caller that steps one sequence of images in both directions (vfi.flow)
     def bins_image(self, events: np.ndarray, stack_spec) -> np.ndarray:
-        """The processing-resolution uint8 image :meth:`step` makes of ``events`` with
-        ``stack=None`` and ``stack_spec=(n, bins, mode)`` (window "bins", fixed bins only)."""
+        """The uint8 image :meth:`step` makes of ``events`` with ``stack=None`` and
+        ``stack_spec=(n, bins, mode)`` (window "bins", fixed bins only), at the field
+        resolution (``field_down``) that :meth:`image_flow` takes."""
         self._require_reset()
         if self.window != "bins" or self.auto_bins:
             raise BackendOptionError("classical.bins_image: needs window='bins' and fixed bins")
         n, nbins, mode = int(stack_spec[0]), int(stack_spec[1]), str(stack_spec[2])
-        return self._planes.image(events, n, nbins, mode, self.bins, self.proc_size,
-                                  self.blur_sigma)
+        return self._field(self._planes.image(events, n, nbins, mode, self.bins, self.proc_size,
+                                              self.blur_sigma))
 
     def image_flow(self, prev_img: np.ndarray, img: np.ndarray) -> np.ndarray:
-        """The DIS flow (processing pixels) from ``prev_img`` to ``img``, as :meth:`step`
+        """The DIS flow (field pixels) from ``prev_img`` to ``img``, as :meth:`step`
         computes it in window "bins" (the flat-region fill included when ``fill_down``)."""
         self._require_reset()
         flow_p = self._dis.calc(prev_img, img, None)
         return self._fill_flat(flow_p, prev_img) if self.fill_down else flow_p
 
     def upsample(self, flow_p: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """A processing-resolution flow at the sensor resolution, in sensor pixels (written
+        """A field-resolution flow at the sensor resolution, in sensor pixels (written
         into ``out``, an (H, W, 2) float32 array, when given)."""
         self._require_reset()
         if out is None:
             return self._upsample(flow_p)
-        if self.proc_size == (self.width, self.height):
+        if self.field_size == (self.width, self.height):
             out[...] = flow_p
             return out
         return cv2.resize(flow_p * self._scale, (self.width, self.height), dst=out,
@@ -578,7 +617,6 @@ class ClassicalEstimator(Estimator):
             stack = check_stack(stack, self.width, self.height, where="classical.step")
             nbins = stack.shape[2]
         timer = Timer()
-        pw, ph = self.proc_size
         centroid = None
         ref = None  # (image, centroid) of the earlier window of a long baseline (sparse streams)
         with timer("image"):
@@ -604,6 +642,11 @@ class ClassicalEstimator(Estimator):
                                              self.blur_sigma)
                 else:
                     img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
+            seed_img = img  # corners are seeded on the processing-resolution image
+            img = self._field(img)
+            if ref is not None:
+                ref = (self._field(ref[0]), ref[1])
+        pw, ph = self.field_size
         first = self._prev is None
         prev_img, c_prev = (self._prev, self._c_prev) if ref is None else ref
         with timer("flow"):
@@ -661,18 +704,22 @@ class ClassicalEstimator(Estimator):
                 if self.fb_check:
                     fbw, fbh = self.fb_size
                     small = self._fb_small  # (image, its fb_size version) of the last step
-                    if small is not None and small[0] is prev_img:
+                    if self.field_down != 1:
+                        a, b = prev_img, img  # at the field resolution already
+                    elif small is not None and small[0] is prev_img:
                         a = small[1]  # the previous image was downscaled last step: reuse it
                     else:
                         a = cv2.resize(prev_img, self.fb_size, interpolation=cv2.INTER_AREA)
-                    b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
-                    self._fb_small = (img, b)
+                    if self.field_down == 1:
+                        b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
+                        self._fb_small = (img, b)
                     back = self._dis_b.calc(b, a, None)
                     k = np.array([fbw / pw, fbh / ph], np.float32)
                     # forward-backward at the track's position at the earlier image's time
                     bwd = _sample(back, (xy_p + np.float32(1.0 - alpha) * d_p) * k) / k
-                    err = np.linalg.norm(d_p + bwd, axis=1)  # processing pixels
-                    mag = np.linalg.norm(d_p, axis=1)
+                    # in processing pixels
+                    err = np.linalg.norm(d_p + bwd, axis=1) * np.float32(self.field_down)
+                    mag = np.linalg.norm(d_p, axis=1) * np.float32(self.field_down)
                     conf = np.exp(-0.5 * (err / self.fb_sigma) ** 2).astype(np.float32)
                     vis = err < self.fb_thresh + 0.1 * mag
                 else:
@@ -681,7 +728,8 @@ class ClassicalEstimator(Estimator):
                 q.update(new_xy, vis, conf)
             elif n:
                 q.update(q.xy, q.visible, q.confidence)
-            q.reseed(image=self._seed_image(img) if q.seeding == "corners" else None, t_ns=t_ns)
+            q.reseed(image=self._seed_image(seed_img) if q.seeding == "corners" else None,
+                     t_ns=t_ns)
             if self.anchor_steps and (self._kf is None or self._kf["steps"] >= self.anchor_steps):
                 self._set_keyframe(img, t_ns, centroid)
         flow_ref = None
@@ -737,7 +785,7 @@ class ClassicalEstimator(Estimator):
         q = self.queries
         order = np.argsort(q.ids, kind="stable")
         self._kf = {"img": img, "t": t_ns, "c": centroid, "steps": 0,
-                    "flow": np.zeros((self.proc_size[1], self.proc_size[0], 2), np.float32),
+                    "flow": np.zeros((self.field_size[1], self.field_size[0], 2), np.float32),
                     "ids": q.ids[order].copy(), "ok": np.ones(len(q), bool),
                     "xy": (q.xy[order] / self._scale).astype(np.float32)}
 

@@ -82,6 +82,7 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
         cfg.setdefault("fb_check", False)
         cfg.setdefault("max_queries", 0)
         cfg.setdefault("seeding", "none")
+        cfg.setdefault("field_down", 1)  # vfi's flows at the processing resolution, as before
     est = get_backend(backend, **cfg)
     est.want_flow_ref = True
     est.reset(width, height)
