@@ -119,3 +119,30 @@ def test_sparse_streams_read_both_windows_whole():
     est = get_backend("classical")
     assert est.events_needed(300_000, 10) == 150_000
     assert get_backend("classical", max_baseline=1).events_needed(300_000, 10) == 75_000
+
+
+class _CountingDis:
+    """Wraps a DIS instance and counts its calc calls."""
+
+    def __init__(self, dis):
+        self.dis, self.calls = dis, 0
+
+    def calc(self, *args):
+        self.calls += 1
+        return self.dis.calc(*args)
+
+
+@pytest.mark.parametrize("every,calls", [(8, 2), (4, 4), (3, 6), (1, 16)])
+def test_keyframe_flow_runs_every_anchor_every_outputs(every, calls):
+    # 17 outputs: the first sets the keyframe, then two keyframe intervals of 8 outputs; the
+    # keyframe DIS runs at every `every`-th output of an interval and at its last one
+    ev = _dots_events(1e6, 0.7, seed=2)
+    est = get_backend("classical", max_queries=0, anchor_every=every)
+    est.reset(W, H)
+    est.add_queries(np.array([[40.0, 30.0], [80.0, 60.0]]), t_ns=3 * PERIOD_NS)
+    spy = est._dis_kf = _CountingDis(est._dis_kf)
+    for k in range(17):
+        t = PERIOD_NS * (3 + k)
+        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
+        est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+    assert spy.calls == calls

@@ -32,7 +32,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
    output moves by its share of the step only), then **re-anchored**: every
    ``anchor_steps`` outputs the current image becomes a keyframe, and the flow from the
    keyframe to the current image (DIS started from the chained flow) places each anchored
-   track, so track errors do not add up over the steps (``anchor_tol``: a track whose
+   track (at every ``anchor_every``-th output and at the last before the next keyframe), so
+   track errors do not add up over the steps (``anchor_tol``: a track whose
    anchored and chained positions disagree keeps the chained one). A backward DIS flow
    (cheap: ULTRAFAST at ``fb_scale`` of the processing resolution) gives the
    forward-backward error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
@@ -324,15 +325,21 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
     if float(sparse_fill) < 0 or int(max_baseline) < 1:
         raise BackendOptionError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
                                  f"{sparse_fill}, {max_baseline}")
-    anchor_steps, anchor_tol = o["anchor_steps"], o["anchor_tol"]
-    if int(anchor_steps) < 0 or float(anchor_tol) <= 0:
-        raise BackendOptionError("classical: need anchor_steps >= 0 and anchor_tol > 0, got "
-                                 f"{anchor_steps}, {anchor_tol}")
+    anchor_steps, anchor_tol, every = o["anchor_steps"], o["anchor_tol"], o["anchor_every"]
+    if int(anchor_steps) < 0 or float(anchor_tol) <= 0 or int(every) < 1:
+        raise BackendOptionError("classical: need anchor_steps >= 0, anchor_tol > 0 and "
+                                 f"anchor_every >= 1, got {anchor_steps}, {anchor_tol}, {every}")
     fill_down, fill_sigma, fill_level = o["fill_down"], o["fill_sigma"], o["fill_level"]
     if int(fill_down) < 0 or float(fill_sigma) <= 0 or not 0 < float(fill_level) <= 1:
         raise BackendOptionError(
             "classical: need fill_down >= 0 (0: off), fill_sigma > 0 and 0 < fill_level <= 1,"
             f" got {fill_down}, {fill_sigma}, {fill_level}")
+    field_down = o["field_down"]
+    finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
+    if int(field_down) not in (1, 2, 4) or int(field_down) > 2 ** finest:
+        raise BackendOptionError(
+            f"classical: field_down must be 1, 2 or 4 and at most {2 ** finest} (the finest "
+            f"scale of DIS preset {dis_preset!r}), got {field_down}")
     return window, bins, auto_bins
 
 
@@ -393,6 +400,7 @@ class ClassicalEstimator(Estimator):
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
         field_down: int = 4,
+        anchor_every: int = 4,
         **unknown,
     ) -> None:
         if unknown:
@@ -401,8 +409,8 @@ class ClassicalEstimator(Estimator):
             bins=bins, window=window, dis_preset=dis_preset, max_proc_width=max_proc_width,
             window_max_events=window_max_events, window_min_events=window_min_events,
             sparse_fill=sparse_fill, max_baseline=max_baseline, anchor_steps=anchor_steps,
-            anchor_tol=anchor_tol, fill_down=fill_down, fill_sigma=fill_sigma,
-            fill_level=fill_level))
+            anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
+            fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down))
         super().__init__(
             queries=queries,
             max_queries=max_queries,
@@ -427,18 +435,15 @@ class ClassicalEstimator(Estimator):
         self.sparse_fill = float(sparse_fill)
         self.max_baseline = int(max_baseline)
         self.anchor_steps = int(anchor_steps)
+        self.anchor_every = int(anchor_every)
         self.anchor_tol = float(anchor_tol)
         self.flow_prior = bool(flow_prior)
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
-        finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
-        if int(field_down) not in (1, 2, 4) or int(field_down) > 2 ** finest:
-            raise BackendOptionError(
-                f"classical: field_down must be 1, 2 or 4 and at most {2 ** finest} (the finest "
-                f"scale of DIS preset {dis_preset!r}), got {field_down}")
         self.field_down = int(field_down)
-        self._finest = finest - {1: 0, 2: 1, 4: 2}[self.field_down]
+        self._finest = (cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
+                        - {1: 0, 2: 1, 4: 2}[self.field_down])
         self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
@@ -800,7 +805,11 @@ class ClassicalEstimator(Estimator):
         is that of one estimate, not of the sum of the steps. A track whose anchored position
         is more than ``anchor_tol`` (+10 % of its step) from the chained one keeps the chained
         position and is not anchored again until the next keyframe (occlusion, a failed
-        match). Positions in ``new_xy`` are sensor pixels, flows in processing pixels."""
+        match). The keyframe DIS runs at every ``anchor_every``-th step after the keyframe and
+        at the last one before the next (by default every 4th: twice per keyframe; the tracks
+        in between are chained from their last anchored positions); the other steps only
+        compose the chained flow, its initial value. Positions in ``new_xy`` are sensor pixels,
+        flows in field pixels."""
         kf = self._kf
         # the first step after the keyframe composes with its zero flow: that is the step flow
         # itself (bilinear samples at whole pixels are exact), so the remap is skipped
@@ -809,6 +818,9 @@ class ClassicalEstimator(Estimator):
         else:
             init = accumulate_flow(kf["flow"], step_flow)
         kf["steps"] += 1
+        if kf["steps"] % self.anchor_every and kf["steps"] < self.anchor_steps:
+            kf["flow"] = init  # chained only: the keyframe DIS runs every anchor_every-th step
+            return new_xy
         kf["flow"] = self._dis_kf.calc(kf["img"], img, init)
         scale = 1.0
         if (self.time_correction and centroid is not None and kf["c"] is not None
