@@ -23,7 +23,7 @@ tracker_node:
     keep_freed_memory: true  # glibc malloc keeps freed memory for reuse (no page faults on the per-output buffers)
     executor_threads: 1  # 1 = SingleThreadedExecutor (estimation runs in its own worker thread), >1 = MultiThreadedExecutor
     backend: "classical"  # motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint) {classical, teto}
-    backend_options: "{}"  # JSON object of backend options; '{"refine_iters": 1}' = classical's more accurate, slower setting
+    backend_options: "{}"  # JSON object of backend options; '{"preset": "accurate"}' = classical's more accurate, slower setting (offline)
     checkpoint: ""  # path of the TETO checkpoint (backend 'teto'); empty = none
     device: "auto"  # torch device for learned backends: auto, cpu, cuda, cuda:N
     n_events: 300000  # N: number of most recent events per stack (paper: 300000) [1000 .. 1e+07]

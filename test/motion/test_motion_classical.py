@@ -109,6 +109,7 @@ def test_empty_stacks_give_zero_flow_and_bad_input_errors():
     ({"anchor_tol": 0.0}, "anchor_tol > 0 and anchor_every >= 1, got 8, 0.0, 4"),
     ({"anchor_every": 0}, "anchor_tol > 0 and anchor_every >= 1, got 8, 2.0, 0"),
     ({"field_down": 3}, "field_down must be 1, 2 or 4 and at most 4"),
+    ({"preset": "fastest"}, "preset must be one of ['accurate', 'live'], got 'fastest'"),
     ({"field_down": 4, "dis_preset": "medium"}, "field_down must be 1, 2 or 4 and at most 2"),
     ({"fill_level": 1.5}, "0 < fill_level <= 1, got 8, 2.0, 1.5"),
     ({"max_proc_width": "wide"}, "option max_proc_width must be int, got 'wide'"),
@@ -354,3 +355,14 @@ def test_field_resolution_follows_dis_finest_scale():
     for bad in ({"field_down": 3}, {"field_down": 8}, {"field_down": 4, "dis_preset": "medium"}):
         with pytest.raises(BackendOptionError, match="field_down"):
             get_backend("classical", **bad)
+
+
+def test_presets_set_refinement_and_anchoring_unless_given():
+    live = get_backend("classical")
+    assert (live.preset, live.refine_iters, live.anchor_every) == ("live", 0, 4)
+    acc = get_backend("classical", preset="accurate")
+    assert (acc.refine_iters, acc.anchor_every) == (1, 1)
+    mixed = get_backend("classical", preset="accurate", anchor_every=2)
+    assert (mixed.refine_iters, mixed.anchor_every) == (1, 2)
+    with pytest.raises(BackendOptionError, match="preset"):
+        get_backend("classical", preset="fastest")

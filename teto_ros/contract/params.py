@@ -51,9 +51,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "motion backend: 'classical' (weight-free) or 'teto' (needs a checkpoint)",
               choices=("classical", "teto"), rebuilds_estimator=True),
     ParamSpec("backend_options", str, "{}",
-              "backend-specific options as a JSON object, e.g. '{\"refine_iters\": 1}' for the "
-              "classical backend's more accurate, slower setting (docs/motion.md); '{}' = the "
-              "backend's defaults", rebuilds_estimator=True),
+              "backend-specific options as a JSON object, e.g. '{\"preset\": \"accurate\"}' for "
+              "the classical backend's more accurate, slower setting (docs/motion.md); '{}' = "
+              "the backend's defaults", rebuilds_estimator=True),
     ParamSpec("checkpoint", str, "", "path of the TETO checkpoint (backend 'teto'); empty = none",
               rebuilds_estimator=True),
     ParamSpec("device", str, "auto", "torch device for learned backends: auto, cpu, cuda, cuda:N",

@@ -63,12 +63,21 @@ from teto_ros.motion.base import (
     register_backend,
 )
 
-__all__ = ["ClassicalEstimator", "stack_planes_from_events", "stack_to_image"]
+__all__ = ["SETTINGS", "ClassicalEstimator", "stack_planes_from_events", "stack_to_image"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+#: ``preset`` option: the values of the options it sets, unless they are given explicitly.
+#: "live" (the default: the live node's targets, docs/benchmarks.md); "accurate" (offline:
+#: one variational refinement iteration and the keyframe DIS at every output, about 1.5x the
+#: CPU time of "live" per output)
+SETTINGS = {
+    "live": {"refine_iters": 0, "anchor_every": 4},
+    "accurate": {"refine_iters": 1, "anchor_every": 1},
 }
 
 
@@ -325,7 +334,12 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
     if float(sparse_fill) < 0 or int(max_baseline) < 1:
         raise BackendOptionError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
                                  f"{sparse_fill}, {max_baseline}")
+    preset = o.get("preset", "live")
+    if preset not in SETTINGS:
+        raise BackendOptionError(f"classical: preset must be one of {sorted(SETTINGS)}, got "
+                                 f"{preset!r}")
     anchor_steps, anchor_tol, every = o["anchor_steps"], o["anchor_tol"], o["anchor_every"]
+    every = SETTINGS[preset]["anchor_every"] if every is None else every
     if int(anchor_steps) < 0 or float(anchor_tol) <= 0 or int(every) < 1:
         raise BackendOptionError("classical: need anchor_steps >= 0, anchor_tol > 0 and "
                                  f"anchor_every >= 1, got {anchor_steps}, {anchor_tol}, {every}")
@@ -349,7 +363,8 @@ class ClassicalEstimator(Estimator):
     docstring: the method; docs/motion.md: every option and its measurements).
 
     The keyword arguments are the backend options (``backend_options``); an unknown or
-    out-of-range one raises :class:`BackendOptionError`.
+    out-of-range one raises :class:`BackendOptionError`. ``preset`` ("live" or "accurate",
+    :data:`SETTINGS`) gives ``refine_iters`` and ``anchor_every`` when they are not given.
     """
     name = "classical"
     extra_options = ()  # **unknown: refused
@@ -376,7 +391,7 @@ class ClassicalEstimator(Estimator):
         blur_sigma: float = 1.0,
         max_proc_width: int = 640,
         dis_preset: str = "ultrafast",
-        refine_iters: int = 0,
+        refine_iters: int | None = None,
         fb_check: bool = True,
         fb_scale: float = 0.5,
         fb_thresh: float = 5.0,
@@ -400,7 +415,8 @@ class ClassicalEstimator(Estimator):
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
         field_down: int = 4,
-        anchor_every: int = 4,
+        anchor_every: int | None = None,
+        preset: str = "live",
         **unknown,
     ) -> None:
         if unknown:
@@ -410,7 +426,10 @@ class ClassicalEstimator(Estimator):
             window_max_events=window_max_events, window_min_events=window_min_events,
             sparse_fill=sparse_fill, max_baseline=max_baseline, anchor_steps=anchor_steps,
             anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
-            fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down))
+            fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset))
+        self.preset = preset
+        refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
+        anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
         super().__init__(
             queries=queries,
             max_queries=max_queries,
