@@ -98,3 +98,20 @@ def test_step_cpu_reports_each_variant():
     rows = res["96x72"]
     assert [r["backend_options"] for r in rows] == [{}, {"anchor_steps": 0}]
     assert all(r["cpu_ms_median"] > 0 and r["cpu_ms_max"] >= r["cpu_ms_median"] for r in rows)
+
+
+def test_gain_is_split_between_moving_objects_and_the_rest():
+    # 1 px/step background flow exactly right, a 4 px/step object seen at half its motion:
+    # the all-pixel slope is dominated by the object's |g|^2, the split shows both
+    g = np.zeros((4, 5, 2))
+    g[..., 0] = 1.0
+    mov = np.zeros((4, 5), bool)
+    mov[:2, :2] = True
+    g[mov] = [4.0, 0.0]
+    f = g.copy()
+    f[mov] *= 0.5
+    num, den, num_m, den_m = sweep.gain_sums(f, g, mov)
+    assert num_m / den_m == pytest.approx(0.5)
+    assert (num - num_m) / (den - den_m) == pytest.approx(1.0)
+    assert num / den == pytest.approx((16 * 1.0 + 4 * 8.0) / (16 * 1.0 + 4 * 16.0))
+    assert sweep.gain_sums(f, g, None)[2:] == (0.0, 0.0)

@@ -13,7 +13,8 @@ simulated from its seed (events cached under ``--cache-dir``, never committed) a
 Both are scored by the same metrics on the same queries: the peer's own corners at the query
 frames (``tap_peer_queries``); ours also on a grid plus points on moving objects
 (``tap``). Per cell: flow EPE / AE / 1 px and 3 px outliers and the flow *gain* (least-squares
-slope of predicted against true flow, ``sum(p.g) / sum(g.g)`` over all pixels and steps), the
+slope of predicted against true flow, ``sum(p.g) / sum(g.g)`` over all pixels and steps; also
+``gain_moving`` / ``gain_static`` over the moving objects and the rest), the
 zero-flow EPE, TAP delta_avg / OA / AJ, and the always-visible (OA) and zero-motion (delta, AJ)
 baselines of each query set.
 """
@@ -232,6 +233,19 @@ def run_peer(case: dict, qframes) -> dict:
     }
 
 
+def gain_sums(f: np.ndarray, g: np.ndarray, mov: np.ndarray | None) -> tuple[float, ...]:
+    """The gain's sums of one output: ``(sum p.g, sum g.g)`` over all pixels, then over the
+    ``mov`` pixels (zeros without moving objects), for predicted ``f`` and true ``g`` (H, W, 2).
+    """
+    f = np.asarray(f, np.float64)
+    g = np.asarray(g, np.float64)
+    num, den = float(np.sum(f * g)), float(np.sum(g * g))
+    if mov is None or not np.any(mov):
+        return num, den, 0.0, 0.0
+    fm, gm = f[mov], g[mov]
+    return num, den, float(np.sum(fm * gm)), float(np.sum(gm * gm))
+
+
 def run_ours(
     case: dict,
     backend: str,
@@ -258,6 +272,7 @@ def run_ours(
     pos, prev_t = 0, None
     flows, flows_mov = [], []
     num = den = zero_epe = 0.0
+    num_m = den_m = 0.0  # over the moving-object pixels only
     n_px = 0
     step_s = []
     stack = None
@@ -291,9 +306,10 @@ def run_ours(
             g = gt.flow(int(prev_t), int(t))
             f = np.asarray(out.flow, np.float64)
             flows.append(flow_metrics(f, g))
-            flows_mov.append(flow_metrics(f, g, gt.moving_mask(int(prev_t))))
-            num += float(np.sum(f * g))
-            den += float(np.sum(np.asarray(g, np.float64) ** 2))
+            mov = gt.moving_mask(int(prev_t))
+            flows_mov.append(flow_metrics(f, g, mov))
+            sums = gain_sums(f, g, mov)
+            num, den, num_m, den_m = num + sums[0], den + sums[1], num_m + sums[2], den_m + sums[3]
             zero_epe += float(np.sqrt((np.asarray(g, np.float64) ** 2).sum(-1)).sum())
             n_px += g.shape[0] * g.shape[1]
         prev_t = t
@@ -301,6 +317,11 @@ def run_ours(
     res = {
         "flow": {"all": mean_reports(flows), "moving": mean_reports(flows_mov)},
         "gain": num / den if den else float("nan"),
+        # the same slope over the moving objects and over the rest: sum(g.g) weights the
+        # all-pixel gain towards the fast objects (at 600 px/s their 22 % of the pixels hold
+        # most of it), so a cell with objects reports both
+        "gain_moving": num_m / den_m if den_m else None,
+        "gain_static": (num - num_m) / (den - den_m) if den_m and den > den_m else None,
         "zero_flow_epe": zero_epe / n_px if n_px else float("nan"),
         "step_ms_median": round(1000 * float(np.median(steps)), 2),
         "step_ms_p95": round(1000 * float(np.percentile(steps, 95)), 2),
@@ -429,6 +450,8 @@ def evaluate_cell(
                 "backend_options": dict(cfg),
                 "flow": r["flow"],
                 "gain": round(r["gain"], 4),
+                "gain_moving": None if r["gain_moving"] is None else round(r["gain_moving"], 4),
+                "gain_static": None if r["gain_static"] is None else round(r["gain_static"], 4),
                 "zero_flow_epe": round(r["zero_flow_epe"], 3),
                 "tap": _mean_scores(grid_scores),
                 "tap_moving": _mean_scores(mov_scores),
