@@ -17,8 +17,9 @@ from teto_ros.contract.messages import (  # noqa: E402
     RosbagsFactory,
     cloud_to_records,
     image_to_array,
+    image_fields,
     make_header,
-    make_rgb_image,
+    make_image,
 )
 from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
 from teto_ros.contract.topics import OUTPUT_TOPICS  # noqa: E402
@@ -45,8 +46,8 @@ def make_bag(path, seconds=0.3, with_images=True, storage="mcap"):
             pk = stream.next_packet()
             t = EPOCH + pk.t_first_ns
             if with_images and k % 17 == 0:
-                w.write("/cam/image", t, make_rgb_image(f, np.full((H, W, 3), 90, np.uint8), t,
-                                                        "cam"))
+                grey = image_fields(np.full((H, W, 3), 90, np.uint8), "rgb8")
+                w.write("/cam/image", t, make_image(f, grey, t, "cam"))
             w.write("/dvs/events", t, f("event_camera_msgs/msg/EventPacket",
                                         header=make_header(f, t, "dvs"),
                                          height=H, width=W, seq=pk.seq, encoding="evt3",

@@ -12,12 +12,12 @@ from teto_ros.contract.messages import (
     cloud_to_records,
     flow_fields,
     image_to_array,
+    image_fields,
     image_to_rgb,
-    make_flow_image,
-    make_mask_image,
-    make_rgb_image,
+    make_image,
     make_track_cloud,
     make_track_markers,
+    mask_fields,
     track_colors,
     track_markers_builder,
     track_markers_cdr,
@@ -82,7 +82,7 @@ def test_flow_32fc2_layout():
 
 def test_image_round_trip_with_step_padding(rb):
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
-    msg = make_rgb_image(rb, rgb, 5, "cam")
+    msg = make_image(rb, image_fields(rgb, "rgb8"), 5, "cam")
     back = image_to_array(msg)
     np.testing.assert_array_equal(back, rgb)
     # a padded image (step > width*3) as drivers may publish
@@ -102,7 +102,7 @@ def test_image_round_trip_with_step_padding(rb):
 
 def test_mask_mono8(rb):
     mask = np.array([[True, False], [False, True]])
-    msg = make_mask_image(rb, mask, 0, "cam")
+    msg = make_image(rb, mask_fields(mask), 0, "cam")
     assert msg.encoding == "mono8" and msg.step == 2
     np.testing.assert_array_equal(image_to_array(msg), [[255, 0], [0, 255]])
 
@@ -216,7 +216,7 @@ def test_rclpy_messages():
     pytest.importorskip("visualization_msgs.msg", reason="visualization_msgs is not importable")
     f = RclpyFactory()
     flow = np.random.default_rng(0).normal(size=(4, 5, 2)).astype(np.float32)
-    img = make_flow_image(f, flow, 3_000_000_001, "cam")
+    img = make_image(f, flow_fields(flow), 3_000_000_001, "cam")
     assert img.encoding == "32FC2" and img.step == 40
     np.testing.assert_array_equal(image_to_array(img), flow)
     cloud = make_track_cloud(f, _tracks(), 1, "cam")
@@ -233,7 +233,7 @@ def test_rclpy_messages():
 
     rb = RosbagsFactory()
     back = rb.typestore.deserialize_cdr(serialize_message(img), "sensor_msgs/msg/Image")
-    ref = make_flow_image(rb, flow, 3_000_000_001, "cam")
+    ref = make_image(rb, flow_fields(flow), 3_000_000_001, "cam")
     for name in ("height", "width", "encoding", "is_bigendian", "step"):
         assert getattr(back, name) == getattr(ref, name)
     assert (back.header.stamp.sec, back.header.stamp.nanosec,

@@ -18,9 +18,7 @@ from teto_ros.contract.event_packet import parse_event_packet_cdr
 from teto_ros.contract.messages import (
     flow_fields,
     image_fields,
-    make_flow_image,
-    make_mask_image,
-    make_rgb_image,
+    make_image,
     mask_fields,
 )
 from teto_ros.contract.topics import EVENT_PACKET_TYPE
@@ -234,7 +232,7 @@ def test_node_typed_intake_still_works():
 @pytest.mark.ros
 def test_image_cdr_against_rclpy():
     """Images the node publishes as bytes deserialise (rclpy) to
-    what make_*_image builds, with the same size."""
+    what make_image builds from the same fields, with the same size."""
     _rclpy()
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import Image
@@ -242,14 +240,11 @@ def test_image_cdr_against_rclpy():
     f = RclpyFactory()
     rng = np.random.default_rng(1)
     t = 1_700_000_000_987_654_321
-    cases = [(make_flow_image, rng.standard_normal((5, 7, 2)).astype(np.float32), flow_fields),
-             (make_rgb_image, rng.integers(0, 256, (3, 4, 3)).astype(np.uint8),
-              lambda a: image_fields(a, "rgb8")),
-             (make_mask_image, rng.random((6, 5)) < 0.5, mask_fields)]
-    for make, arr, to_fields in cases:
-        fields = to_fields(arr)
+    for fields in (flow_fields(rng.standard_normal((5, 7, 2)).astype(np.float32)),
+                   image_fields(rng.integers(0, 256, (3, 4, 3)).astype(np.uint8), "rgb8"),
+                   mask_fields(rng.random((6, 5)) < 0.5)):
         for frame in ("", "a", "abc", "abcd", "event_camera"):
-            ref = make(f, arr, t, frame)
+            ref = make_image(f, fields, t, frame)
             raw = image_cdr(fields, t, frame)
             got = deserialize_message(raw, Image)
             assert _image_key(got) == _image_key(ref)

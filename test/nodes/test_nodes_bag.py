@@ -19,8 +19,9 @@ from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E4
 from teto_ros.contract.messages import (  # noqa: E402
     RosbagsFactory,
     image_to_array,
+    image_fields,
     make_header,
-    make_rgb_image,
+    make_image,
 )
 from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
@@ -46,7 +47,8 @@ def make_bag(path, seconds=1.5, storage="mcap", packet_ms=2.0, rate=300_000):
                 img = np.full((H, W, 3), 60, np.uint8)
                 img[:, (n_img * 3) % W] = 255
                 t = EPOCH + stream.t
-                w.write("/camera/image_raw", t, make_rgb_image(f, img, t, "camera"))
+                w.write("/camera/image_raw", t,
+                        make_image(f, image_fields(img, "rgb8"), t, "camera"))
                 n_img += 1
                 next_img += 33_333_333
             pk = stream.next_packet()

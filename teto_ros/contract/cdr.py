@@ -59,29 +59,14 @@ class CdrWriter:
         """
         self._put(struct.pack("<I", v), 4)
 
-    def i32s(self, vs) -> None:
-        """Consecutive int32 values (a struct of them), 4-aligned.
+    def values(self, code: str, vs) -> None:
+        """Consecutive values of one struct type (a struct of them), aligned to their size.
 
         Args:
+            code: the :mod:`struct` code: ``"i"`` int32, ``"f"`` float32, ``"d"`` float64.
             vs: the values.
         """
-        self._put(struct.pack(f"<{len(vs)}i", *vs), 4)
-
-    def f32s(self, vs) -> None:
-        """Consecutive float32 values, 4-aligned.
-
-        Args:
-            vs: the values.
-        """
-        self._put(struct.pack(f"<{len(vs)}f", *vs), 4)
-
-    def f64s(self, vs) -> None:
-        """Consecutive float64 values, 8-aligned.
-
-        Args:
-            vs: the values.
-        """
-        self._put(struct.pack(f"<{len(vs)}d", *vs), 8)
+        self._put(struct.pack(f"<{len(vs)}{code}", *vs), struct.calcsize("<" + code))
 
     def raw(self, buf) -> None:
         """Bytes as they are, unaligned.

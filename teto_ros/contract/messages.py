@@ -557,51 +557,6 @@ def make_image(factory: Any, fields: Mapping[str, Any], t_ns: int, frame_id: str
     return factory("sensor_msgs/msg/Image", header=make_header(factory, t_ns, frame_id), **f)
 
 
-def make_flow_image(factory: Any, flow: np.ndarray, t_ns: int, frame_id: str) -> Any:
-    """A ``32FC2`` sensor_msgs/Image of a flow field (``~/flow``).
-
-    Args:
-        factory: a message factory.
-        flow: (H, W, 2) flow in pixels.
-        t_ns: the stamp in ns.
-        frame_id: the frame id.
-
-    Returns:
-        The message.
-    """
-    return make_image(factory, flow_fields(flow), t_ns, frame_id)
-
-
-def make_mask_image(factory: Any, mask: np.ndarray, t_ns: int, frame_id: str) -> Any:
-    """A ``mono8`` (0 / 255) sensor_msgs/Image of a mask (``~/mask``).
-
-    Args:
-        factory: a message factory.
-        mask: (H, W) mask, true where set.
-        t_ns: the stamp in ns.
-        frame_id: the frame id.
-
-    Returns:
-        The message.
-    """
-    return make_image(factory, mask_fields(mask), t_ns, frame_id)
-
-
-def make_rgb_image(factory: Any, rgb: np.ndarray, t_ns: int, frame_id: str) -> Any:
-    """An ``rgb8`` sensor_msgs/Image (the overlays).
-
-    Args:
-        factory: a message factory.
-        rgb: (H, W, 3) uint8 RGB.
-        t_ns: the stamp in ns.
-        frame_id: the frame id.
-
-    Returns:
-        The message.
-    """
-    return make_image(factory, image_fields(rgb, "rgb8"), t_ns, frame_id)
-
-
 def make_track_cloud(factory: Any, tracks: Any, t_ns: int, frame_id: str) -> Any:
     """The sensor_msgs/PointCloud2 of a set of tracks (``~/tracks``, :data:`TRACK_FIELDS`).
 
@@ -745,11 +700,11 @@ def track_markers_cdr(
     def marker(mid, mtype, action, pose, scl, color, life, pts, cols):
         w.header(sec, nsec, frame_id)
         w.string("tracks")
-        w.i32s((mid, mtype, action))
-        w.f64s(pose)
-        w.f64s(scl)
-        w.f32s(color)
-        w.i32s(life)
+        w.values("i", (mid, mtype, action))
+        w.values("d", pose)
+        w.values("d", scl)
+        w.values("f", color)
+        w.values("i", life)
         w.u8(0)  # frame_locked
         w.seq(pts, 8)
         w.seq(cols, 4)
