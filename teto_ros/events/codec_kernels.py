@@ -11,10 +11,10 @@ per-call overhead caps them; one compiled pass does about ten times better (``te
 
 Kernel interface (all integers int64):
 
-- ``evt3_decode(buf uint8[:], st int64[10], width, height, time_base, faults int64[5])
+- ``evt3_decode(buf uint8[:], st int64[10], width, height, time_base, faults int64[6])
   -> (events, triggers, any_fault)``; ``st`` is the decoder state, updated in place:
   ``[synced, seen_high, high_raw, rollovers, low, y, base_x, vpol, has_last, last_t_ns]``.
-- ``cmp_decode(buf uint8[:], st int64[2], width, height, time_base, faults int64[5])
+- ``cmp_decode(buf uint8[:], st int64[2], width, height, time_base, faults int64[6])
   -> (events, any_fault)``; ``st = [has_last, last_t_ns]``.
 - ``libcaer_decode(buf uint8[:], st int64[2], width, height, time_base, faults)
   -> (events, any_fault)``; ``st = [has_last, last_t_ns]``; zero geometry: no bounds check.
@@ -107,6 +107,46 @@ def _build():
             dropped += bit - keep
         return k, kept, dropped
 
+    @njit(inline="always")
+    def tally(faults, oob, res, uns, back, inval):
+        """Store the counts in the order of :data:`FAULT_NAMES` (``faults[0]``, a partial word,
+        is set by :func:`begin`); returns their sum (non-zero: some fault)."""
+        faults[1] = oob
+        faults[2] = res
+        faults[3] = uns
+        faults[4] = back
+        faults[5] = inval
+        return faults[0] + oob + res + uns + back + inval
+
+    @njit(inline="always")
+    def emit(ev, k, x, y, p, t, width, height, has_last, last_t, back, oob):
+        """One addressed event at ``(x, y)``: stored when inside ``width`` x ``height``, else
+        counted out of bounds. Returns ``(k, has_last, last_t, back, oob)`` updated."""
+        if x < width and y < height:
+            put(ev, k, x, y, p, t)
+            k += 1
+            back, last_t = order(t, has_last, last_t, back)
+            has_last = 1
+        else:
+            oob += 1
+        return k, has_last, last_t, back, oob
+
+    @njit(inline="always")
+    def emit_vector(ev, k, m, nbits, base, fixed, fixed_limit, limit, along_x, p, t, has_last,
+                    last_t, back, oob):
+        """A vector word's events (:func:`vector`), all out of bounds when ``fixed`` is at
+        or beyond ``fixed_limit``. Returns ``(k, has_last, last_t, back, oob)`` updated."""
+        if m != 0:
+            if fixed >= fixed_limit:
+                oob += POPC[m]
+            else:
+                k, kept, dropped = vector(ev, k, m, nbits, base, fixed, limit, along_x, p, t)
+                oob += dropped
+                if kept != 0:
+                    back, last_t = order(t, has_last, last_t, back)
+                    has_last = 1
+        return k, has_last, last_t, back, oob
+
     @jit
     def evt3_decode(buf, st, width, height, time_base, faults):
         n = begin(buf, faults, 2)
@@ -169,26 +209,13 @@ def _build():
                 t = time_base + 1000 * ((roll << 24) + (high << 12) + low)
             elif typ == 5 or typ == 4:                     # VECT_8 / VECT_12
                 nbits = 8 if typ == 5 else 12
-                m = w & ((1 << nbits) - 1)
-                if m != 0:
-                    if y >= height:
-                        oob += POPC[m]
-                    else:
-                        k, kept, dropped = vector(ev, k, m, nbits, base_x, y, width, True, vpol, t)
-                        oob += dropped
-                        if kept != 0:
-                            back, last_t = order(t, has_last, last_t, back)
-                            has_last = 1
+                k, has_last, last_t, back, oob = emit_vector(
+                    ev, k, w & ((1 << nbits) - 1), nbits, base_x, y, height, width, True, vpol, t,
+                    has_last, last_t, back, oob)
                 base_x = (base_x + nbits) & 0xFFFF
             elif typ == 2:                                 # ADDR_X
-                x = w & 0x7FF
-                if x < width and y < height:
-                    put(ev, k, x, y, (w >> 11) & 1, t)
-                    k += 1
-                    back, last_t = order(t, has_last, last_t, back)
-                    has_last = 1
-                else:
-                    oob += 1
+                k, has_last, last_t, back, oob = emit(ev, k, w & 0x7FF, y, (w >> 11) & 1, t, width,
+                                                      height, has_last, last_t, back, oob)
             elif typ == 8:                                 # TIME_HIGH
                 h = w & 0xFFF
                 if high - h >= 2048:                       # evt3.ROLLOVER_MIN_DROP
@@ -215,12 +242,7 @@ def _build():
         st[7] = vpol
         st[8] = has_last
         st[9] = last_t
-        faults[1] = oob
-        faults[2] = res
-        faults[3] = uns
-        faults[4] = back
-        anyf = faults[0] + oob + res + uns + back
-        return ev[:k], tr[:kt], anyf
+        return ev[:k], tr[:kt], tally(faults, oob, res, uns, back, 0)
 
     @jit
     def cmp_decode(buf, st, width, height, time_base, faults):
@@ -245,30 +267,17 @@ def _build():
             w = word16(buf, i)
             typ = w >> 12
             if typ == 3:                                   # ADDR_Y: emit
-                yy = w & 0x7FF
-                if x < width and yy < height:
-                    put(ev, k, x, yy, (w >> 11) & 1, t)
-                    k += 1
-                    back, last_t = order(t, has_last, last_t, back)
-                    has_last = 1
-                else:
-                    oob += 1
+                k, has_last, last_t, back, oob = emit(ev, k, x, w & 0x7FF, (w >> 11) & 1, t, width,
+                                                      height, has_last, last_t, back, oob)
             elif typ == 2:                                 # ADDR_X
                 x = w & 0x7FF
             elif typ == 1:                                 # TIME_LOW
                 low = w & 0xFFF
                 t = time_base + 1000 * ((high << 12) | low)
             elif typ == 5:                                 # VECT_8
-                m = w & 0xFF
-                if m != 0:
-                    if x >= width:
-                        oob += POPC[m]
-                    else:
-                        k, kept, dropped = vector(ev, k, m, 8, base_y, x, height, False, vpol, t)
-                        oob += dropped
-                        if kept != 0:
-                            back, last_t = order(t, has_last, last_t, back)
-                            has_last = 1
+                k, has_last, last_t, back, oob = emit_vector(
+                    ev, k, w & 0xFF, 8, base_y, x, width, height, False, vpol, t, has_last, last_t,
+                    back, oob)
                 base_y = (base_y + 8) & 0xFFFF
             elif typ == 0:                                 # TIME_HIGH
                 high = w & 0xFFF
@@ -280,11 +289,7 @@ def _build():
                 res += 1
         st[0] = has_last
         st[1] = last_t
-        faults[1] = oob
-        faults[2] = res
-        faults[4] = back
-        anyf = faults[0] + oob + res + back
-        return ev[:k], anyf
+        return ev[:k], tally(faults, oob, res, 0, back, 0)
 
     @jit
     def libcaer_decode(buf, st, width, height, time_base, faults):
@@ -327,10 +332,7 @@ def _build():
                 back = 1
             st[0] = 1
             st[1] = ev[k - 1].t
-        faults[1] = oob
-        faults[4] = back
-        faults[5] = inval
-        return ev[:k], faults[0] + oob + back + inval
+        return ev[:k], tally(faults, oob, 0, 0, back, inval)
 
     return {"evt3_decode": evt3_decode, "cmp_decode": cmp_decode, "libcaer_decode": libcaer_decode}
 
