@@ -43,6 +43,10 @@ def test_iei_log_density_and_pixel_activity():
     assert a["active_pixels"] == 100 and a["active_fraction"] == 1.0
     assert a["top_share"] == pytest.approx(10 / 109)
     assert acc.counts[0] == 11 and acc.counts[1:].tolist() == [2] * 99
+    # the hot pixel's intervals are 10 ns, the others' 7 ns: all short; a slow pixel added
+    acc.add(make_events([5], [0], [1], [5_000_000]))  # pixel 5: 7 -> 5 ms, not short
+    assert acc.short_counts[0] == 10 and acc.short_counts[5] == 1
+    assert acc.activity()["short_fraction_rest"] == pytest.approx(99 / 100)
 
 
 def test_simulate_matched_finds_the_rate():

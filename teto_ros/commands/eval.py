@@ -603,14 +603,14 @@ def cmd_iei(args) -> dict:
     # 4. tables and notes
     header = ["set", "size", "length s", "events", "kev/s", "active px", "IEI values",
               "mean µs", "median µs", "p90 µs", "< 1 ms", "< 1 % of mean", "top 1 % px share",
-              "mean / real mean"]
+              "< 1 ms, other px", "mean / real mean"]
 
     def row(k, st, m):
         size = f"{m['size'][0]}x{m['size'][1]}" if m["size"] else "pooled"
         return [k, size, m["length_s"], m["events"], m["rate"] / 1e3,
                 m.get("active_fraction", ""), st["n"], st["mean"], st["median"], st["p90"],
                 st["below_1ms"], st["below_1pct_mean"], m.get("top_share", ""),
-                cmp["mean_ratio"][k]]
+                m.get("short_fraction_rest", ""), cmp["mean_ratio"][k]]
 
     rows = [row(k, st, meta[k]) for k, st in cmp["sets"].items()]
     real_mean = cmp["sets"]["real (pooled)"]["mean"]
@@ -636,7 +636,8 @@ def cmd_iei(args) -> dict:
              f"Mean IEI simulated / real: {sim_mean / real_mean:.3g} (the paper reports about "
              "25 for its frame-based simulators on BS-ERGB, EHPT-XC and EVRB). 'top 1 % px "
              "share': the share of a set's intervals given by its 1 % most active pixels "
-             "(hot or flickering pixels make it large)."]
+             "(hot or flickering pixels make it large); '< 1 ms, other px': the fraction of "
+             "intervals under 1 ms among the remaining 99 % of the firing pixels."]
     write_result(out, args.name, "iei", "Inter-event intervals: real vs simulated", res_doc,
                  [{"caption": "", "header": header, "rows": rows}], [img], notes)
     return res_doc

@@ -30,6 +30,8 @@ __all__ = ["IEI_BINS", "IeiAccumulator", "inter_event_intervals", "iei_density",
 
 #: the appendix's number of bins
 IEI_BINS = 200
+#: "short" intervals of :meth:`IeiAccumulator.activity` (1 ms)
+SHORT_NS = 1_000_000
 
 
 class IeiAccumulator:
@@ -47,6 +49,8 @@ class IeiAccumulator:
         self.n_events = 0
         #: events per pixel so far (flat, row-major)
         self.counts = np.zeros(self.width * self.height, np.int64)
+        #: intervals shorter than :data:`SHORT_NS` per pixel so far
+        self.short_counts = np.zeros(self.width * self.height, np.int64)
 
     def add(self, events: np.ndarray) -> np.ndarray:
         """Add a chunk (EVENT_DTYPE, sorted by t, after the previous chunk).
@@ -75,6 +79,8 @@ class IeiAccumulator:
         across = (st[first] - prev)[prev >= 0]
         self._last[sp[last]] = st[last]
         out = np.concatenate((across, within))
+        owner = np.concatenate((sp[first][prev >= 0], sp[1:][same]))
+        self.short_counts += np.bincount(owner[out < SHORT_NS], minlength=self.counts.shape[0])
         self._parts.append(out)
         self.n_events += int(pix.shape[0])
         self.counts += np.bincount(pix, minlength=self.counts.shape[0])
@@ -82,15 +88,21 @@ class IeiAccumulator:
 
     def activity(self, top: float = 0.01) -> dict:
         """Where the intervals come from: ``{"active_pixels", "active_fraction",
-        "top_share"}``, the last the share of all intervals that the ``top`` fraction of the
-        most active pixels gives (hot or flickering pixels make it large)."""
+        "top_share", "short_fraction_rest"}``: the share of all intervals that the ``top``
+        fraction of the most active pixels gives (hot or flickering pixels make it large),
+        and the fraction of intervals under :data:`SHORT_NS` among the other pixels."""
         c = self.counts
         active = int((c > 0).sum())
         n_iv = int(np.maximum(c - 1, 0).sum())
         k = max(1, int(round(top * active))) if active else 0
-        top_iv = int(np.maximum(np.sort(c)[::-1][:k] - 1, 0).sum()) if k else 0
+        order = np.argsort(c, kind="stable")[::-1]
+        top_pix = order[:k]
+        top_iv = int(np.maximum(c[top_pix] - 1, 0).sum()) if k else 0
+        rest_iv = n_iv - top_iv
+        rest_short = int(self.short_counts.sum() - self.short_counts[top_pix].sum())
         return {"active_pixels": active, "active_fraction": active / max(c.shape[0], 1),
-                "top_share": top_iv / n_iv if n_iv else float("nan")}
+                "top_share": top_iv / n_iv if n_iv else float("nan"),
+                "short_fraction_rest": rest_short / rest_iv if rest_iv else float("nan")}
 
     def intervals(self) -> np.ndarray:
         """Every interval so far (ns, int64)."""
