@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
+import time
 
 
 def cpu_model() -> str:
@@ -33,8 +35,100 @@ def host_info() -> dict:
         "machine": platform.machine(),
         "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
-        "loadavg_1min_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
-        else None,
+        "loadavg_1min_at_start": loadavg_1min(),
+    }
+
+
+def loadavg_1min() -> float | None:
+    """The 1-minute load average, rounded to 0.01 (None where the OS has none): every timing
+    a bench reports is read beside it."""
+    return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
+
+
+def pin_one_core() -> dict:
+    """Run this process on one core: one thread for numpy's and torch's pools, the process
+    pinned to the last CPU it may use.
+
+    Returns:
+        What was set, for the report's ``host``: ``threads_env``, ``torch_threads`` and
+        ``pinned_cpu`` (or why not).
+    """
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                "NUMEXPR_NUM_THREADS"):
+        os.environ[var] = "1"
+    info: dict = {"threads_env": 1}
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        info["torch_threads"] = torch.get_num_threads()
+    except Exception as exc:  # pragma: no cover
+        info["torch_threads"] = f"unavailable: {exc}"
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            os.sched_setaffinity(0, {cpus[-1]})
+            info["pinned_cpu"] = cpus[-1]
+        except OSError as exc:  # pragma: no cover
+            info["pinned_cpu"] = f"failed: {exc}"
+    return info
+
+
+def start_one_core(target: str) -> tuple[dict, float]:
+    """Begin a one-core benchmark (:func:`pin_one_core`).
+
+    Args:
+        target: the ``teto bench`` target, the report's ``target``.
+
+    Returns:
+        ``(report, t_start)``: the report with ``target`` and ``host`` (the pinning
+        included), and the wall-clock start for :func:`finish_report`.
+    """
+    t_start = time.perf_counter()
+    pin = pin_one_core()
+    return {"target": target, "host": {**host_info(), **pin}}, t_start
+
+
+def finish_report(report: dict, t_start: float) -> dict:
+    """Close a report begun by :func:`start_one_core`: ``wall_s`` and, in ``host``, the
+    load average at the end.
+
+    Args:
+        report: the report.
+        t_start: its start (``time.perf_counter()``).
+
+    Returns:
+        The report.
+    """
+    report["wall_s"] = round(time.perf_counter() - t_start, 1)
+    if hasattr(os, "getloadavg"):
+        report["host"]["loadavg_1min_at_end"] = loadavg_1min()
+    return report
+
+
+def progress(args, target: str, msg: str) -> None:
+    """A progress line ``[bench TARGET] msg`` on stderr, unless ``args.quiet``."""
+    if not getattr(args, "quiet", False):
+        print(f"[bench {target}] {msg}", file=sys.stderr, flush=True)
+
+
+def ms_stats(seconds) -> dict:
+    """Median, p95 and min of timings in milliseconds (rounded to 1 us), and their count.
+
+    Args:
+        seconds: the timings in seconds.
+
+    Returns:
+        ``median_ms``, ``p95_ms``, ``min_ms`` and ``repeats``.
+    """
+    import numpy as np
+
+    a = np.asarray(seconds) * 1e3
+    return {
+        "median_ms": round(float(np.median(a)), 3),
+        "p95_ms": round(float(np.percentile(a, 95)), 3),
+        "min_ms": round(float(a.min()), 3),
+        "repeats": int(a.shape[0]),
     }
 
 

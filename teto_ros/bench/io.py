@@ -11,14 +11,12 @@ memory of a 10 M-event buffer. Every item carries its goal/limit and a pass flag
 from __future__ import annotations
 
 import json
-import os
-import sys
 import time
 import tracemalloc
 
 import numpy as np
 
-from teto_ros.bench import host_info, mib
+from teto_ros.bench import finish_report, mib, ms_stats, progress, start_one_core
 from teto_ros.events.types import EVENT_DTYPE
 
 # per 10 M events: 1.1x / 2x of 13 B/event
@@ -114,24 +112,14 @@ def _both_since(t0: tuple[float, float]) -> tuple[float, float]:
     return wall - t0[0], cpu - t0[1]
 
 
-def _stats(a) -> dict:
-    a = np.asarray(a) * 1e3
-    return {
-        "median_ms": round(float(np.median(a)), 3),
-        "p95_ms": round(float(np.percentile(a, 95)), 3),
-        "min_ms": round(float(a.min()), 3),
-        "repeats": int(a.shape[0]),
-    }
-
-
 def _ms_stats(samples: list[tuple[float, float]]) -> dict:
     """Stats on the judged clock, with the other clock's stats alongside."""
     wall = [s[0] for s in samples]
     cpu = [s[1] for s in samples]
     judged, other, other_name = ((cpu, wall, "wall") if _CLOCK["name"] == "cpu"
                                  else (wall, cpu, "cpu"))
-    out = _stats(judged)
-    out[other_name] = _stats(other)
+    out = ms_stats(judged)
+    out[other_name] = ms_stats(other)
     return out
 
 
@@ -168,31 +156,8 @@ def _rss_mib() -> float:
     return float("nan")
 
 
-def _pin_one_core() -> dict:
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                "NUMEXPR_NUM_THREADS"):
-        os.environ[var] = "1"
-    info = {"threads_env": 1}
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        info["torch_threads"] = torch.get_num_threads()
-    except Exception as exc:  # pragma: no cover
-        info["torch_threads"] = f"unavailable: {exc}"
-    if hasattr(os, "sched_setaffinity"):
-        try:
-            cpus = sorted(os.sched_getaffinity(0))
-            os.sched_setaffinity(0, {cpus[-1]})
-            info["pinned_cpu"] = cpus[-1]
-        except OSError as exc:  # pragma: no cover
-            info["pinned_cpu"] = f"failed: {exc}"
-    return info
-
-
 def _log(args, msg: str) -> None:
-    if not args.quiet:
-        print(f"[bench io] {msg}", file=sys.stderr, flush=True)
+    progress(args, "io", msg)
 
 
 # --------------------------------------------------------------------- decode benches
@@ -443,18 +408,15 @@ def run(args) -> dict:
     Returns:
         The JSON-able report.
     """
-    t_start = time.perf_counter()
     _CLOCK["name"] = args.clock
-    pin = _pin_one_core()
+    report, t_start = start_one_core("io")
     w, h = 1280, 720
     _log(args, f"generating {args.events} synthetic events")
     ev = synthetic_stream(args.events, w, h, seed=args.seed)
     bounds = packet_bounds(ev["t"], 1_000_000)
     t = ev["t"]
     dur_s = (int(t[-1]) - int(t[0])) / 1e9
-    report: dict = {
-        "target": "io",
-        "host": {**host_info(), **pin},
+    report.update({
         "stream": {
             "events": int(ev.shape[0]),
             "width": w,
@@ -473,7 +435,7 @@ def run(args) -> dict:
         ),
         "pass_rule": "pass = within limit (decoders also need round_trip_ok and "
                      "matches_reference); goal_met = within goal",
-    }
+    })
     report["evt3_decode"] = _bench_decoder(args, "evt3", ev, bounds, w, h)
     report["libcaer_cmp_decode"] = _bench_decoder(args, "libcaer_cmp", ev, bounds, w, h)
     app, mem, buf = _bench_buffer(args, ev, bounds)
@@ -485,10 +447,7 @@ def run(args) -> dict:
              "motion_mask")
     report["all_pass"] = bool(all(report[k].get("pass", False) for k in items))
     report["all_goals_met"] = bool(all(report[k].get("goal_met", False) for k in items))
-    report["wall_s"] = round(time.perf_counter() - t_start, 1)
-    if hasattr(os, "getloadavg"):
-        report["host"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
-    return report
+    return finish_report(report, t_start)
 
 
 def _main(args) -> int:

@@ -20,13 +20,13 @@ ratio of the medians. Prints one JSON object.
 from __future__ import annotations
 
 import json
-import os
 import time
 
 import numpy as np
 
-from teto_ros.bench import host_info, parse_sizes
-from teto_ros.bench.io import _log, _pin_one_core, _stats, synthetic_stream
+from teto_ros.bench import finish_report, loadavg_1min, ms_stats, parse_sizes, progress
+from teto_ros.bench import start_one_core
+from teto_ros.bench.io import synthetic_stream
 
 LIMIT_MS = 5.0  # foundation issue: the 10-bin stack within 5 ms per output
 
@@ -60,7 +60,7 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
     cpu = {k: [] for k in names}
     wall = {k: [] for k in names}
     equal = True
-    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    load0 = loadavg_1min()
     for i, end in enumerate(ends):
         end = int(end)
         win = ev[max(0, end - n) : end]
@@ -72,7 +72,7 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
                 cpu[name].append(time.thread_time() - c0)
                 wall[name].append(time.perf_counter() - w0)
         equal &= bool(np.array_equal(incr._out, out))
-    load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    load1 = loadavg_1min()
     k = np.diff(ends)
     res = {
         "rate_mev_s": rate,
@@ -87,8 +87,8 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
         "loadavg_1min": {"before": load0, "after": load1},
     }
     for name in names:
-        res[name] = _stats(cpu[name])
-        res[name]["wall"] = _stats(wall[name])
+        res[name] = ms_stats(cpu[name])
+        res[name]["wall"] = ms_stats(wall[name])
     med = {name: res[name]["median_ms"] for name in names}
     res["ratio_full_over_incremental"] = round(med["full"] / max(med["incremental"], 1e-9), 2)
     res["ratio_rebuild_over_incremental"] = round(
@@ -96,8 +96,8 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
     )
     res["limit_ms"] = LIMIT_MS
     res["pass"] = bool(equal and med["incremental"] <= LIMIT_MS)
-    _log(
-        args,
+    progress(
+        args, "stack",
         f"stack {rate} Mev/s: full {med['full']} / rebuild {med['rebuild']} / incremental "
         f"{med['incremental']} ms (median), min {res['incremental']['min_ms']} ms, equal {equal}",
     )
@@ -115,13 +115,10 @@ def run(args) -> dict:
     """
     from teto_ros.events import stack_kernels
 
-    t_start = time.perf_counter()
-    pin = _pin_one_core()
+    report, t_start = start_one_core("stack")
     w, h = parse_sizes(args.size, what="--size")[0]
     rates = [float(r) for r in args.rates.split(",") if r.strip()]
-    report: dict = {
-        "target": "stack",
-        "host": {**host_info(), **pin},
+    report.update({
         "numba_kernels": stack_kernels.load() is not None,
         "width": w,
         "height": h,
@@ -131,12 +128,9 @@ def run(args) -> dict:
         "clock": "thread CPU time (time.thread_time), one pinned core; wall stats alongside",
         "stream": "teto_ros.bench.io.synthetic_stream: row bursts along 12 moving edges, 5% noise",
         "rates": [_one_rate(args, r, w, h) for r in rates],
-    }
+    })
     report["all_pass"] = bool(all(r["pass"] for r in report["rates"]))
-    report["wall_s"] = round(time.perf_counter() - t_start, 1)
-    if hasattr(os, "getloadavg"):
-        report["host"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
-    return report
+    return finish_report(report, t_start)
 
 
 def _main(args) -> int:
