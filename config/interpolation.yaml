@@ -15,4 +15,5 @@ interpolation_node:
     event_type: "event_camera_msgs/msg/EventPacket"  # live event message type
     frame_id: ""  # empty = the input images' frame_id
     max_pending: 4  # live: images waiting for interpolation before the oldest is dropped
+    event_wait_s: 0.2  # live: how long an interval waits after its closing image for the events up to it
     diagnostics_period_s: 1.0  # /diagnostics period

@@ -18,6 +18,7 @@ from teto_ros.commands.interpolate import run_interpolate  # noqa: E402
 from teto_ros.contract.messages import image_to_array  # noqa: E402
 from teto_ros.io.bags import open_bag  # noqa: E402
 from teto_ros.sim.record import write_sim_bag  # noqa: E402
+from vfi_support import psnr, truth  # noqa: E402
 
 
 def _frames(path):
@@ -55,6 +56,9 @@ def test_offline_mode_writes_what_teto_interpolate_writes(translating_sim, tmp_p
 
 
 def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim):
+    """Live mode with its default backend (splat): each interval's new frame, then its
+    closing frame, at the right stamps, in order; the new frames follow the motion (closer
+    to the simulator's rendering than the cross-fade, which they differ from)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -73,8 +77,6 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
             "--ros-args",
             "-p",
             "factor:=2",
-            "-p",
-            "backend:=blend",
             "-r",
             "__ns:=/vfi_live_test",
         ]
@@ -93,7 +95,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         src.create_subscription(
             f.cls("sensor_msgs/msg/Image"),
             "/vfi_live_test/interpolation_node/image",
-            lambda m: got.append(stamp_to_ns(m.header.stamp)),
+            lambda m: got.append((stamp_to_ns(m.header.stamp), cv.image_to_array(m))),
             _image_qos(),
         )
         ex = SingleThreadedExecutor()
@@ -108,19 +110,21 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         enc = make_evt3_encoder()
         epoch = 1_700_000_000 * 10**9
         ev = res.events
+        seq = -1
         for i, t_img in enumerate(res.frame_times_ns):
             a = np.searchsorted(ev["t"], int(t_img) - 50_000_000 if i else 0)
             b = np.searchsorted(ev["t"], int(t_img), side="right")
             for lo in range(a, b, 5000):
                 chunk = ev[lo : min(b, lo + 5000)]
                 st = epoch + int(chunk["t"][0])
+                seq += 1
                 ev_pub.publish(
                     f(
                         "event_camera_msgs/msg/EventPacket",
                         header=cv.make_header(f, st, "cam"),
                         height=120,
                         width=160,
-                        seq=lo,
+                        seq=seq,  # a message counter: gaps read as lost messages
                         time_base=0,
                         encoding="evt3",
                         is_bigendian=False,
@@ -132,7 +136,7 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
                 cv.make_image(f, cv.image_fields(res.frames[i], "rgb8"), epoch + int(t_img), "cam")
             )
             time.sleep(0.5)
-        deadline = time.time() + 10
+        deadline = time.time() + 60  # the first interval may compile the splat kernels
         while len(got) < 5 and time.time() < deadline:
             time.sleep(0.1)
         # bad input in live mode: a frame of another size is counted as a fault, named in the
@@ -146,7 +150,16 @@ def test_live_mode_publishes_each_interval_on_its_closing_frame(translating_sim)
         stop.set()
         th.join()
         t = [epoch + int(x) for x in res.frame_times_ns]
-        assert got == [t[0], (t[0] + t[1]) // 2, t[1], (t[1] + t[2]) // 2, t[2]]
+        assert [s for s, _ in got] == [t[0], (t[0] + t[1]) // 2, t[1], (t[1] + t[2]) // 2, t[2]]
+        assert node.p["backend"] == "splat"
+        for k in (0, 2, 4):  # the input frames, unchanged
+            np.testing.assert_array_equal(got[k][1], res.frames[k // 2])
+        mids = [(res.frame_times_ns[i] + res.frame_times_ns[i + 1]) // 2 for i in (0, 1)]
+        for i, (img, gt) in enumerate(zip((got[1][1], got[3][1]), truth(res, mids))):
+            cross = ((res.frames[i].astype(np.float32) + res.frames[i + 1]) / 2).round()
+            assert np.abs(img.astype(np.float32) - cross).mean() > 5.0  # not the cross-fade
+            c = (slice(16, -16), slice(16, -16))
+            assert psnr(img[c], gt[c]) > psnr(cross.astype(np.uint8)[c], gt[c]) + 8.0
         level, _, vals = node.diagnostics_values()
         d = dict(vals)
         assert d["intervals"] == 2 and d["frames_out"] == 5 and d["mode"] == "live"

@@ -36,11 +36,20 @@ def test_live_mode_emits_each_interval_when_its_closing_frame_arrives():
     p.push_events(_events(0, 400, 100), 16, 12)
     assert p.process_ready() == []
     p.push_frame(f[1], 1401)
+    assert p.pending and p.process_ready() == []  # the events end at 400 < 401: wait
+    p.push_events(_events(401, 500, 10), 16, 12)
     out = p.process_ready()
     assert [o.stamp_ns for o in out] == [1100, 1200, 1300, 1401]  # 1000 + i * 401 // 4
     assert [o.interpolated for o in out] == [True, True, True, False]
     assert out[1].image.mean() == pytest.approx(200 / 401 * 100, abs=0.6)  # blend at tau 200/401
     np.testing.assert_array_equal(out[3].image, f[1])
+    # no events after the closing frame: processed when forced, or when a later image came
+    p.push_frame(f[2], 1801)
+    assert p.process_ready() == []
+    assert [o.stamp_ns for o in p.process_ready(force=True)][-1] == 1801
+    p.push_frame(f[0], 2201)
+    p.push_frame(f[1], 2601)
+    assert [o.stamp_ns for o in p.process_ready()][-1] == 2201 and p.pending
 
 
 def test_offline_mode_waits_for_context_after_the_closing_frame():

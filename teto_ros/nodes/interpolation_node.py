@@ -10,8 +10,10 @@ each pair at ``t0 + i (t1 - t0) // factor`` (the images' clock), and ``/diagnost
   writes ``out_bag`` (the ``teto interpolate`` layout) and ``video`` (H.264), then exits.
 - **live** (``bag`` empty): subscribes ``image_topic`` and ``event_topic`` (BEST_EFFORT,
   KEEP_LAST like the drivers) and publishes each interval's frames as soon as its closing
-  frame arrives (backend ``splat`` by default). Intervals that arrive while one is being
-  computed wait in a queue of ``max_pending`` images; older ones are dropped and counted.
+  frame and the events up to it have arrived (at most ``event_wait_s`` after the frame:
+  then with the events that are in); backend ``splat`` by default. Intervals that arrive
+  while one is being computed wait in a queue of ``max_pending`` images; older ones are
+  dropped and counted.
 
 Parameters: ``config/interpolation.yaml``, ``docs/vfi.md``.
 """
@@ -207,10 +209,17 @@ class InterpolationNode(Node):
     def _run_live(self) -> None:
         from teto_ros.vfi.video import to_rgb
 
+        wait_s = max(0.0, float(self.p["event_wait_s"]))
+        closed_at = None  # when the pending interval's closing image was taken
         while not self._stop.is_set():
             try:
-                msg = self._images.get(timeout=0.1)
+                msg = self._images.get(timeout=0.02 if closed_at is not None else 0.1)
             except queue.Empty:
+                msg = None
+            if msg is None:  # no new image: an interval waiting for its events may be due
+                if closed_at is not None:
+                    force = time.perf_counter() - closed_at > wait_s
+                    closed_at = self._process(force, closed_at)
                 continue
             try:
                 if msg.encoding not in ("rgb8", "bgr8", "mono8"):
@@ -219,22 +228,41 @@ class InterpolationNode(Node):
                 to_rgb(img, msg.encoding)
                 if self._encoding is None:
                     self._encoding, self._frame_id = msg.encoding, str(msg.header.frame_id)
-                c = time.perf_counter()
                 with self._lock:
                     out = self.pipe.push_frame(img, stamp_to_ns(msg.header.stamp))
-                    out += self.pipe.process_ready()
-                if len(out) > 1:
-                    self.latency.append(time.perf_counter() - c)
-                    self.latency = self.latency[-100:]
-                    self.stats["intervals"] += 1
-                for f in out:
-                    self._publish(f, self._encoding, self._frame_id)
+                self._emit(out)
+                closed_at = self._process(False, time.perf_counter())
             except Exception as exc:  # a bad frame is counted and skipped; the node goes on
-                self.stats["faults"] += 1
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                self.get_logger().warning(self.last_error, throttle_duration_sec=5.0)
-                if hasattr(self, "pipe"):
-                    self._reset_pipeline()
+                closed_at = None
+                self._fault(exc)
+
+    def _process(self, force: bool, closed_at: float) -> float | None:
+        """Process the intervals that are ready (all of them when ``force``) and publish
+        their frames; returns ``closed_at`` while an interval still waits, else None."""
+        try:
+            with self._lock:
+                out = self.pipe.process_ready(force=force)
+                waiting = self.pipe.pending
+            if out:  # latency: from taking the closing image to the frames' publication
+                self.latency.append(time.perf_counter() - closed_at)
+                self.latency = self.latency[-100:]
+                self.stats["intervals"] += sum(not f.interpolated for f in out)
+            self._emit(out)
+            return closed_at if waiting else None
+        except Exception as exc:  # a bad interval is counted and skipped; the node goes on
+            self._fault(exc)
+            return None
+
+    def _emit(self, out) -> None:
+        for f in out:
+            self._publish(f, self._encoding, self._frame_id)
+
+    def _fault(self, exc: Exception) -> None:
+        self.stats["faults"] += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        self.get_logger().warning(self.last_error, throttle_duration_sec=5.0)
+        if hasattr(self, "pipe"):
+            self._reset_pipeline()
 
     def _reset_pipeline(self) -> None:
         from teto_ros.vfi.pipeline import InterpolationPipeline

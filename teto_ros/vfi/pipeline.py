@@ -16,7 +16,10 @@ Two modes:
   after its closing frame have arrived (or at :meth:`finish`), so the event images and masks
   at the closing frame are complete;
 - live (``wait_context=False``): an interval is processed as soon as its closing frame
-  arrives and the events up to it are in.
+  arrives and the events up to it are in (an event at or after the closing frame's time has
+  arrived; events and images come on separate topics, in no guaranteed order), or when
+  :meth:`process_ready` is forced (the caller's wait for late events ran out) or a later
+  image has arrived.
 """
 
 from __future__ import annotations
@@ -47,6 +50,10 @@ NODE_PARAMS: dict[str, tuple[Any, str]] = {
     "event_type": ("event_camera_msgs/msg/EventPacket", "live event message type"),
     "frame_id": ("", "frame_id of the outputs (empty: the input images')"),
     "max_pending": (4, "live: images waiting for interpolation before the oldest is dropped"),
+    "event_wait_s": (
+        0.2,
+        "live: how long an interval waits after its closing image for the events up to it",
+    ),
     "diagnostics_period_s": (1.0, "period of /diagnostics (s)"),
 }
 
@@ -152,11 +159,17 @@ class InterpolationPipeline:
             self._chunks = []
         return self._events
 
-    def process_ready(self) -> list[OutputFrame]:
-        """Process every interval whose closing frame (and, offline, context) is in."""
+    @property
+    def pending(self) -> bool:
+        """Whether an interval's closing frame is in but the interval is not processed."""
+        return len(self._frames) >= 2
+
+    def process_ready(self, force: bool = False) -> list[OutputFrame]:
+        """Process every interval whose closing frame and events (offline: and context)
+        are in; live, ``force`` processes them with the events that are in."""
         out: list[OutputFrame] = []
         while len(self._frames) >= 2:
-            res = self._try_interval(final=False)
+            res = self._try_interval(final=False, force=force)
             if res is None:
                 break
             out.extend(res)
@@ -174,7 +187,7 @@ class InterpolationPipeline:
             out.extend(self._try_interval(final=True))
         return out
 
-    def _try_interval(self, final: bool):
+    def _try_interval(self, final: bool, force: bool = False):
         (i0, f0, s0), (_, f1, s1) = self._frames[0], self._frames[1]
         try:
             t0 = int(self.to_sensor(s0))
@@ -191,6 +204,9 @@ class InterpolationPipeline:
         b = int(np.searchsorted(t, t1, side="right"))
         if not final and self.wait_context and ev.shape[0] - b < self.context:
             return None  # offline: wait for the context after the closing frame
+        if not (final or force or self.wait_context or len(self._frames) > 2):
+            if ev.shape[0] == 0 or int(t[-1]) < t1:
+                return None  # live: the events up to the closing frame are not all in
         if self.geometry is None:
             h, w = f0.shape[:2]
         else:
