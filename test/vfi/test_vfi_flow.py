@@ -44,6 +44,29 @@ def test_event_flow_matches_known_translation(translating_sim, i):
     assert np.abs(f10[C, C] - res.gt.flow(iv.t1_ns, iv.t0_ns)[C, C]).mean() < 0.7
 
 
+def test_resample_is_piecewise_linear_in_time_at_any_times():
+    from teto_ros.vfi.flow import _resample
+
+    flows = [np.full((2, 3, 2), v, np.float32) for v in (0.0, 1.0, 3.0)]
+    at = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
+    out = _resample(flows, np.array([0.0, 10.0, 20.0]), at)
+    assert [float(f[0, 0, 0]) for f in out] == [0.0, 0.5, 1.0, 2.0, 3.0, 4.0]  # extrapolated
+    out = _resample(flows, np.array([0.0, 10.0, 20.0]), at[1:3])  # from at[0] = 5
+    assert [float(f[1, 2, 1]) for f in out] == [0.0, 0.5]
+
+
+def test_event_flow_with_fewer_event_images_than_targets(translating_sim):
+    """x8: 7 targets from 5 event images per direction (the default max_steps)."""
+    res = translating_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 8)
+    f0, f1 = event_flows(iv, tg)
+    assert f0.shape == (7, 120, 160, 2)
+    for k, tk in enumerate(tg):
+        assert np.abs(f0[k][C, C] - res.gt.flow(iv.t0_ns, tk)[C, C]).mean() < 0.7, k
+        assert np.abs(f1[k][C, C] - res.gt.flow(iv.t1_ns, tk)[C, C]).mean() < 0.7, k
+
+
 def test_event_flow_at_the_boundaries_and_without_events(translating_sim):
     iv = interval_of(translating_sim, 1)
     f0, f1 = event_flows(iv, [iv.t0_ns, iv.t1_ns])
@@ -66,7 +89,8 @@ def test_motion_masks_are_the_two_scale_mask(occlusion_sim):
     assert m[0][moving].mean() > 0.3 and m[0][~moving].mean() < 0.1  # where the disc is
 
 
-@pytest.mark.parametrize("opts", [{}, {"max_proc_width": 80}])  # native / downscaled images
+# native / downscaled images; fewer event images than targets (resampled at the targets)
+@pytest.mark.parametrize("opts", [{}, {"max_proc_width": 80}, {"max_steps": 3}])
 def test_shared_images_equal_stepping_each_direction(translating_sim, monkeypatch, opts):
     """The classical path builds each event image once for both directions; stepping the
     estimator on the forward and on the reversed stream gives the same flows (only events

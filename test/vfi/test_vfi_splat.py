@@ -84,7 +84,11 @@ def test_splat_with_event_flow_on_a_translating_texture(translating_sim):
         b: np.mean([psnr(f[c], g[c]) for f, g in zip(_run(b, iv, tg), gts)])
         for b in ("splat", "blend", "nearest")
     }
-    assert score["splat"] > 33.0  # measured 35.3 (blend 18.7)
+    held = np.mean([psnr(f[c], g[c]) for f, g in zip(_run("splat", iv, tg, hold="always"), gts)])
+    assert score["splat"] > 36.0  # measured 39.0 (blend 18.5)
+    # the camera moves: pixels without events (flat texture) move too; holding them in
+    # place (the still-camera rule) loses (measured 37.1)
+    assert score["splat"] > held + 1.0
     assert score["splat"] > score["blend"] + 10.0 and score["blend"] > score["nearest"]
 
 
@@ -100,7 +104,8 @@ def test_occlusion_handled_better_than_blend_and_frame_flow(occlusion_sim):
     mov = {
         b: np.mean([psnr(f, g, m) for f, g, m in zip(fr, gts, moving)]) for b, fr in out.items()
     }
-    # measured: splat 29.6 / 25.2 dB (all / on the disc), blend 23.6 / 14.0, frame_flow 23.2 / 13.5
+    # measured: splat 30.2 dB all, blend 23.6 / 14.0 (all / on the disc), frame_flow
+    # 23.2 / 13.5, ungated splat 14.9 all
     assert full["splat"] > full["blend"] + 4.0 and mov["splat"] > mov["blend"] + 8.0
     assert full["splat"] > full["frame_flow"] + 4.0 and mov["splat"] > mov["frame_flow"] + 8.0
     assert full["splat"] > full["splat_ungated"] + 6.0  # the event gating is what fixes it
@@ -204,6 +209,14 @@ def test_fused_frame_kernel_equals_numpy_reference():
     shut = np.zeros((h, w), bool)
     out = splat_frame(i0, i1, 0.0, f0, f1, w0, w1, shut, None, None, 0.0, 0.0, 1e-8)
     np.testing.assert_array_equal(out, np.clip(np.floor(i0 + 0.5), 0, 255).astype(np.uint8))
+    # without hold the gates only drive the check: with the check off (an infinite
+    # tolerance) the frame is the plain splat, kernel and reference alike
+    args = (i0, i1, 0.3, f0, f1, w0, w1, shut, shut, None, 0.0, 1e9, 1e-8)
+    plain = splat_frame(i0, i1, 0.3, f0, f1, w0, w1, None, None, None, 0.0, 0.0, 1e-8)
+    np.testing.assert_array_equal(splat_frame(*args, hold=False), plain)
+    ref = splat_frame_numpy(*args, hold=False)
+    assert np.abs(ref.astype(int) - plain.astype(int)).max() <= 1
+    assert not np.array_equal(splat_frame(*args), plain)  # with hold the pixels stay
 
 
 def test_event_activity_equals_per_target_counting():

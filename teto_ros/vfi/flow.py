@@ -37,6 +37,10 @@ WINDOW_EVENTS_PER_PIXEL = 0.15
 # the estimator's stack is (4 window, 10 bins, sum): classical's default bin (-3) is then
 # exactly the newest ``window`` events
 _STACK_BINS = 10
+# the classical backend's DIS preset for frame interpolation (see _make_estimator)
+VFI_DIS_PRESET = "medium"
+# event images per direction and interval at most (event_flows' max_steps; None: one per target)
+MAX_STEPS = 5
 
 
 def default_window_events(width: int, height: int) -> int:
@@ -83,6 +87,10 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
         cfg.setdefault("max_queries", 0)
         cfg.setdefault("seeding", "none")
         cfg.setdefault("field_down", 1)  # vfi's flows at the processing resolution, as before
+        # DIS down to half the processing resolution (MEDIUM's finest scale 1), not the live
+        # default's quarter (ULTRAFAST): the flow of small fast objects and of the ego-motion
+        # background is resolved (docs/vfi.md, step 1)
+        cfg.setdefault("dis_preset", VFI_DIS_PRESET)
     est = get_backend(backend, **cfg)
     est.want_flow_ref = True
     est.reset(width, height)
@@ -114,7 +122,7 @@ def _effective_times(events: np.ndarray, spans: list[tuple[int, int]], step_ns) 
 
 
 def _step_flows(
-    est, events: np.ndarray, step_ns: np.ndarray, window: int, width: int, height: int
+    est, events: np.ndarray, step_ns: np.ndarray, window: int, width: int, height: int, at=None
 ) -> list[np.ndarray]:
     """Step ``est`` at each time of ``step_ns`` (increasing) with the ``window`` events centred
     on it and return the flow from ``step_ns[0]`` to each step time (the first is zero).
@@ -123,7 +131,8 @@ def _step_flows(
     the edges at its middle event's time ("effective time"). The estimator's accumulated flow
     is a sampling of the trajectory at the effective times; it is resampled at the step times
     piecewise linearly in time (extrapolated from the nearest segment at the ends), which
-    removes the offset of the clipped windows.
+    removes the offset of the clipped windows. ``at`` (default ``step_ns``): the times to
+    resample at (from ``step_ns[0]`` to ``step_ns[-1]``).
     """
     from teto_ros.events.stack import exp_stack
 
@@ -143,10 +152,10 @@ def _step_flows(
                 f"event flow: backend {est.name!r} gives no accumulated flow (flow_ref)"
             )
         flows.append(np.asarray(res.flow_ref, np.float32))
-    return _resample(flows, eff, step_ns.astype(np.float64))
+    return _resample(flows, eff, (step_ns if at is None else at).astype(np.float64))
 
 
-def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1):
+def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1, at=None):
     """Both trajectories of the classical backend from one sequence of event images.
 
     The image at a step time is made of the ``window`` events centred on it, the same events
@@ -159,8 +168,9 @@ def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1):
     flows that are used are upsampled.
 
     Returns:
-        ``(fwd, bwd)``: lists of processing-resolution (h, w, 2) flows at the step times
-        (processing pixels), ``fwd[i]`` from the first step time, ``bwd[i]`` from the last.
+        ``(fwd, bwd)``: lists of processing-resolution (h, w, 2) flows at the times ``at``
+        (default: the step times; processing pixels), ``fwd[i]`` from the first step time,
+        ``bwd[i]`` from the last.
     """
     from teto_ros.motion.base import accumulate_flow
 
@@ -175,7 +185,7 @@ def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1):
     bwd = [zero]
     for a, b in zip(imgs[:0:-1], imgs[-2::-1]):
         bwd.append(accumulate_flow(bwd[-1], est_b.image_flow(a, b)))
-    at = step_ns.astype(np.float64)
+    at = (step_ns if at is None else at).astype(np.float64)
     fwd = _resample(fwd, eff, at)
     mirror = float(t0 + t1)
     bwd = _resample(bwd, mirror - eff[::-1], mirror - at[::-1])[::-1]
@@ -184,12 +194,12 @@ def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1):
 
 def _resample(flows: list[np.ndarray], eff: np.ndarray, at: np.ndarray) -> list[np.ndarray]:
     """Trajectory samples ``flows`` at times ``eff`` (increasing) resampled at times ``at``
-    (piecewise linear, linear extrapolation from the end segments) and re-referenced to
-    ``at[0]``."""
+    (increasing; piecewise linear, linear extrapolation from the end segments) and
+    re-referenced to ``at[0]``."""
     n = len(flows)
     if n == 1:
-        return [np.zeros_like(flows[0])]
-    if np.allclose(eff, at, rtol=0.0, atol=0.5):
+        return [np.zeros_like(flows[0]) for _ in range(len(at))]
+    if len(at) == n and np.allclose(eff, at, rtol=0.0, atol=0.5):
         return flows
     j = np.clip(np.searchsorted(eff, at, side="right") - 1, 0, n - 2)
 
@@ -204,7 +214,7 @@ def _resample(flows: list[np.ndarray], eff: np.ndarray, at: np.ndarray) -> list[
 
     ref = sample(0)
     out = [np.zeros_like(flows[0])]
-    for i in range(1, n):
+    for i in range(1, len(at)):
         out.append(sample(i) - ref)
     return out
 
@@ -215,6 +225,7 @@ def event_flows(
     backend: str = "classical",
     window_events: int | None = None,
     return_full: bool = False,
+    max_steps: int | None = MAX_STEPS,
     **opts,
 ):
     """Flow from each boundary frame to each target time, from the events.
@@ -225,6 +236,9 @@ def event_flows(
         backend: motion backend name (:func:`teto_ros.motion.base.get_backend`).
         window_events: events per event image (None: :func:`default_window_events`).
         return_full: also return the whole-interval flows ``(flow_01, flow_10)``.
+        max_steps: at most this many event images per direction (t0, t1 and evenly spaced
+            times between them); the trajectory is resampled at the targets piecewise
+            linearly in time (None: an image at t0, every target and t1).
         **opts: options of the motion backend (e.g. ``refine_iters=1``, ``dis_preset``).
 
     Returns:
@@ -244,18 +258,22 @@ def event_flows(
         zf = np.zeros((h, w, 2), np.float32)
         return (z, z.copy(), zf, zf.copy()) if return_full else (z, z.copy())
     allev = interval.all_events()
-    steps = np.concatenate([[t0], t, [t1]]).astype(np.int64)
+    at = np.concatenate([[t0], t, [t1]]).astype(np.int64)
+    steps = at
+    if max_steps is not None and at.size > max(2, int(max_steps)):
+        steps = np.linspace(t0, t1, max(2, int(max_steps))).round().astype(np.int64)
     est_f = _make_estimator(backend, w, h, opts)
     k = t.size
     if _shares_images(est_f):
         est_b = _make_estimator(backend, w, h, opts)
-        fwd, bwd = _shared_image_flows(est_f, est_b, allev, steps, window, t0, t1)
+        fwd, bwd = _shared_image_flows(est_f, est_b, allev, steps, window, t0, t1, at)
         up = est_f.upsample
     else:
-        fwd = _step_flows(est_f, allev, steps, window, w, h)
+        fwd = _step_flows(est_f, allev, steps, window, w, h, at)
         rev = reverse_events(allev, t0, t1)
         bsteps = (t0 + t1) - steps[::-1]
-        bwd = _step_flows(_make_estimator(backend, w, h, opts), rev, bsteps, window, w, h)[::-1]
+        best = _make_estimator(backend, w, h, opts)
+        bwd = _step_flows(best, rev, bsteps, window, w, h, (t0 + t1) - at[::-1])[::-1]
         up = _copy_into
     flow_0t = np.empty((k, h, w, 2), np.float32)
     flow_1t = np.empty((k, h, w, 2), np.float32)

@@ -14,8 +14,10 @@
    the summed weights: blending by temporal proximity and coverage in one sum.
 4. **Event gating** (the event-camera principle: no event at a pixel = its brightness did not
    change by a contrast step). Per pixel and target, were there events within
-   ``ACTIVITY_PX`` in ``[t0, t]`` and in ``(t, t1]``? A pixel that did not change before t did
-   not move before t: its flow 0 -> t is set to zero before splatting (likewise 1 -> t).
+   ``ACTIVITY_PX`` in ``[t0, t]`` and in ``(t, t1]``? With a still camera (step 5's test) a
+   pixel that did not change before t did not move before t: its flow 0 -> t is set to zero
+   before splatting (likewise 1 -> t; ``hold``); with a moving camera flat regions move
+   without events, and the flow is kept.
    After splatting, where no event fired before t the pixel must still look like I0(p)
    (after t: like I1(p)); a splatted value further than the ``TOLERANCE`` (about one
    contrast step) from it is replaced by it. This resolves occlusions around moving
@@ -53,7 +55,7 @@ from teto_ros.vfi.base import (
     check_targets,
     register_interpolator,
 )
-from teto_ros.vfi.flow import event_flows, motion_masks
+from teto_ros.vfi.flow import MAX_STEPS, event_flows, motion_masks
 from teto_ros.vfi.splat_kernels import forward_splat, importance, splat_frame
 
 __all__ = [
@@ -162,12 +164,12 @@ def splat_compose(
 
 def _splat_frame(
     i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, tolerance=(0.0, 0.0),
-    scratch=None,
+    scratch=None, hold=True,
 ) -> np.ndarray:
     """Softmax splatting of both frames + hole filling + the event check, one uint8 frame."""
     return splat_frame(
         i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, tolerance[0], tolerance[1], HOLE_EPS,
-        scratch,
+        scratch, hold,
     )
 
 
@@ -270,6 +272,8 @@ class SplatInterpolator(Interpolator):
         flow_backend: motion backend of the event flow (``classical``, ``teto``).
         flow_options: its options (dict), e.g. ``{"refine_iters": 1}``.
         window_events: events per event image (None: from the image size).
+        max_steps: event images per direction and interval at most (None: one per target;
+            :func:`~teto_ros.vfi.flow.event_flows`).
         alpha: photometric weight of the importance.
         beta: flow-consistency weight of the importance.
         gate: ``"check"`` (event gating of the output and of the flow, steps 4-5) or
@@ -280,6 +284,9 @@ class SplatInterpolator(Interpolator):
             about one contrast step fires no event).
         use_mask: a strict event check inside the dilated event motion masks at t0 and t1
             when the camera is still (step 5).
+        hold: when a pixel without events before (after) t keeps its place in the splat of
+            frame 0 (1): ``"still"`` (only with a still camera, step 4), ``"always"`` or
+            ``"never"``; the check of step 4 applies in every case.
     """
 
     name = "splat"
@@ -289,22 +296,29 @@ class SplatInterpolator(Interpolator):
         flow_backend: str = "classical",
         flow_options: dict | None = None,
         window_events: int | None = None,
+        max_steps: int | None = MAX_STEPS,
         alpha: float = ALPHA,
         beta: float = BETA,
         gate: str = "check",
         activity_px: int = ACTIVITY_PX,
         tolerance: tuple[float, float] = TOLERANCE,
         use_mask: bool = True,
+        hold: str = "still",
     ) -> None:
         if gate not in ("check", "none"):
             raise VfiError(f"splat: gate must be 'check' or 'none', got {gate!r}")
+        if hold not in ("still", "always", "never"):
+            raise VfiError(f"splat: hold must be 'still', 'always' or 'never', got {hold!r}")
         if int(activity_px) < 0:
             raise VfiError(f"splat: activity_px must be >= 0, got {activity_px}")
         self.flow_backend = str(flow_backend)
         self.flow_options = dict(flow_options or {})
         self.window_events = window_events
+        if max_steps is not None and int(max_steps) < 2:
+            raise VfiError(f"splat: max_steps must be >= 2 or None, got {max_steps}")
+        self.max_steps = None if max_steps is None else int(max_steps)
         self.alpha, self.beta = float(alpha), float(beta)
-        self.gate, self.use_mask = gate, bool(use_mask)
+        self.gate, self.use_mask, self.hold = gate, bool(use_mask), hold
         self.activity_px = int(activity_px)
         self.tolerance = (float(tolerance[0]), float(tolerance[1]))
         self.last_timing: dict[str, float] = {"flow": 0.0, "weights": 0.0, "splat": 0.0}
@@ -323,6 +337,7 @@ class SplatInterpolator(Interpolator):
             backend=self.flow_backend,
             window_events=self.window_events,
             return_full=True,
+            max_steps=self.max_steps,
             **self.flow_options,
         )
         c1 = time.perf_counter()
@@ -330,12 +345,17 @@ class SplatInterpolator(Interpolator):
         k = len(tk)
         before = after = [None] * k
         strict = None
+        hold = False
         if self.gate == "check":
-            # 2. event activity on each side of t: a pixel that did not change before t did
-            # not move before t (and likewise after t)
+            # 2. event activity on each side of t: a pixel that did not change before t
+            # still looks as it did at t0 (and likewise after t); with a still camera it also
+            # did not move
             before, after = event_activity(interval, tk, self.activity_px)
-            if self.use_mask:
-                strict = dynamic_region(interval)
+            region = None
+            if self.use_mask or self.hold == "still":
+                region = dynamic_region(interval)  # None unless the camera is still
+            strict = region if self.use_mask else None
+            hold = self.hold == "always" or (self.hold == "still" and region is not None)
         # 3. importance of every source pixel
         w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
         c2 = time.perf_counter()
@@ -348,7 +368,7 @@ class SplatInterpolator(Interpolator):
             _layout(
                 _splat_frame(
                     i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], strict, tol,
-                    scratch,
+                    scratch, hold,
                 ),
                 interval,
             )

@@ -143,14 +143,16 @@ def _build():
 
     @njit(cache=True, nogil=True)
     def frame(i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps,
-              acc, wsum, out):
+              hold, acc, wsum, out):
         """One output frame: both frames splatted to tau (frame 0 with weight
-        (1 - tau) w0, not moving where ~before; frame 1 with tau w1, not moving where
-        ~after) into the zeroed scratch ``acc``, ``wsum``, then ``compose`` into ``out``."""
+        (1 - tau) w0, not moving where ~before when ``hold``; frame 1 with tau w1, not
+        moving where ~after when ``hold``) into the zeroed scratch ``acc``, ``wsum``, then
+        ``compose`` into ``out``."""
         acc[:] = 0.0
         wsum[:] = 0.0
-        splat_into(i0, f0t, w0, np.float32(1.0 - tau), before, acc, wsum)
-        splat_into(i1, f1t, w1, np.float32(tau), after, acc, wsum)
+        none = np.zeros((0, 0), np.bool_)
+        splat_into(i0, f0t, w0, np.float32(1.0 - tau), before if hold else none, acc, wsum)
+        splat_into(i1, f1t, w1, np.float32(tau), after if hold else none, acc, wsum)
         compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps, out)
 
     @njit(cache=True, nogil=True)
@@ -360,11 +362,11 @@ def _mask(m, h: int, w: int, what: str) -> np.ndarray:
 
 
 def splat_frame_numpy(
-    i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps
+    i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold=True
 ):
-    """Reference of :func:`splat_frame`: :func:`forward_splat_numpy` of both frames (a pixel
-    of frame 0 where ``before`` is False does not move, likewise frame 1 and ``after``),
-    then :func:`compose_numpy`."""
+    """Reference of :func:`splat_frame`: :func:`forward_splat_numpy` of both frames (with
+    ``hold``, a pixel of frame 0 where ``before`` is False does not move, likewise frame 1
+    and ``after``), then :func:`compose_numpy`."""
     h, w = i0.shape[:2]
     yes, no = np.ones((h, w), bool), np.zeros((h, w), bool)
     acc = np.zeros(i0.shape, np.float32)
@@ -374,7 +376,7 @@ def splat_frame_numpy(
         (i1, f1t, w1, np.float32(tau), after),
     ):
         flow = np.array(flow, np.float32)
-        if gate is not None:
+        if hold and gate is not None:
             flow[~np.asarray(gate, bool)] = 0.0
         forward_splat_numpy(img, flow, scale * wt, out=(acc, wsum))
     before = yes if before is None else before
@@ -385,14 +387,15 @@ def splat_frame_numpy(
 
 def splat_frame(
     i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, ratio=0.0, absolute=0.0,
-    eps=1e-8, scratch=None,
+    eps=1e-8, scratch=None, hold=True,
 ):
     """One output frame: softmax splatting of both frames to ``tau`` and the event check.
 
     Frame 0 is splatted along ``f0t`` with weights ``(1 - tau) w0``, frame 1 along ``f1t``
-    with ``tau w1``; a pixel of frame 0 where ``before`` is False does not move (no event
-    before the target: it did not change), likewise frame 1 where ``after`` is False. Then
-    :func:`compose` (normalisation, holes, the event check). One pass of the fused kernel.
+    with ``tau w1``; with ``hold``, a pixel of frame 0 where ``before`` is False does not
+    move (no event before the target: it did not change), likewise frame 1 where ``after``
+    is False. Then :func:`compose` (normalisation, holes, the event check). One pass of the
+    fused kernel.
 
     Args:
         i0: frame 0, (H, W, C) float32.
@@ -410,6 +413,8 @@ def splat_frame(
         eps: summed weight below which a pixel is a hole.
         scratch: optional ``(acc, wsum)`` float32 (H, W, C) and (H, W) arrays to reuse from
             one call to the next (contents overwritten).
+        hold: whether ``before`` / ``after`` also keep the pixels without events in place
+            (False: they only drive the check).
 
     Returns:
         (H, W, C) uint8.
@@ -417,7 +422,7 @@ def splat_frame(
     k = _kernels()
     if k is None:
         return splat_frame_numpy(
-            i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps
+            i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold
         )
     i0 = np.ascontiguousarray(i0, np.float32)
     i1 = np.ascontiguousarray(i1, np.float32)
@@ -440,6 +445,7 @@ def splat_frame(
         np.float32(ratio),
         np.float32(absolute),
         np.float32(eps),
+        bool(hold),
         acc,
         wsum,
         out,
