@@ -444,6 +444,18 @@ class RosbagsFactory:
         raise ConversionError(f"unknown field node {node!r}")
 
     def __call__(self, typename: str, **fields: Any) -> Any:
+        """A message of the typestore; fields not given take their type's default.
+
+        Args:
+            typename: e.g. ``"sensor_msgs/msg/Image"`` (``/msg/`` may be left out).
+            **fields: field values by name.
+
+        Returns:
+            The rosbags message object.
+
+        Raises:
+            ConversionError: a type not in the typestore or a field it does not have.
+        """
         full = _full_type(typename)
         if full not in self.typestore.types:
             raise ConversionError(f"message type {full} is not in the typestore")

@@ -337,6 +337,9 @@ class Estimator(ABC):
 
         Read from the signature: its named parameters (not ``queries`` / ``model``: objects,
         never options) and :attr:`extra_options` where it takes ``**kwargs``.
+
+        Returns:
+            ``{option name: type hint}``.
         """
         schema, var_kw = _signature_options(cls.__init__)
         schema.pop("queries", None)
