@@ -22,6 +22,7 @@ from typing import Any
 
 from teto_ros.commands import partial
 from teto_ros.commands.track import _OutputBag, bag_time_reached, interrupted_line
+from teto_ros.io.atomic import abort_outputs
 from teto_ros.vfi.base import VfiError
 
 OUTPUT_TOPIC = "/interpolation_node/image"
@@ -292,15 +293,9 @@ def run_interpolate(
                 out_path = obag.close() if obag is not None else None
                 video_path = writer.close() if writer is not None else None
             else:  # stopped before the first frame was complete: nothing to write
-                if obag is not None:
-                    obag.abort()
-                if writer is not None:
-                    writer.abort()
+                abort_outputs(obag, writer)
         except BaseException:
-            if obag is not None:
-                obag.abort()
-            if writer is not None:
-                writer.abort()
+            abort_outputs(obag, writer)
             raise
         finally:
             if bar is not None:

@@ -33,7 +33,7 @@ from teto_ros.contract.messages import (
 from teto_ros.contract.output import OutputSink, encode_output
 from teto_ros.contract.stamps import stamp_to_ns
 from teto_ros.contract.topics import OUTPUT_TOPICS
-from teto_ros.io.atomic import make_temp_dir
+from teto_ros.io.atomic import abort_outputs, make_temp_dir
 from teto_ros.contract.params import PARAMS, PipelineConfig
 from teto_ros.motion.pipeline import TrackingPipeline
 from teto_ros.io.yamlfile import read_yaml
@@ -313,13 +313,9 @@ def run_track(
                 out_path = obag.close()
                 video_path = composer.close() if composer is not None else None
             else:  # stopped before the first output: nothing to write
-                obag.abort()
-                if composer is not None:
-                    composer.abort()
+                abort_outputs(obag, composer)
         except BaseException:
-            obag.abort()
-            if composer is not None:
-                composer.abort()
+            abort_outputs(obag, composer)
             raise
         finally:
             if bar is not None:

@@ -146,3 +146,15 @@ def atomic_file(path, mode: str = "wb", perms: int = 0o644):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def abort_outputs(*outputs) -> None:
+    """Abort every output that was opened, so that no half-written file is left in place.
+
+    Args:
+        *outputs: writers with an ``abort()`` (a bag, a video, ...; their temporaries are
+            removed); None where one was not opened.
+    """
+    for out in outputs:
+        if out is not None:
+            out.abort()
