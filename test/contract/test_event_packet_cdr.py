@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import signal
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -215,14 +214,9 @@ def test_node_typed_intake_still_works():
         assert h.wait_for(lambda: pub.get_subscription_count() > 0,
                           NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(160, 120, rate_eps=200_000, packet_ms=2.0, seed=5)
-        t0, k = time.monotonic(), 0
-        while time.monotonic() - t0 < 8.0 and h.count("/tracker_node/flow") < 3:
-            pub.publish(fill_event_packet(EventPacket(), stream.next_packet()))
-            k += 1
-            time.sleep(max(0.0, t0 + k * 0.002 - time.monotonic()))
-        assert h.count("/tracker_node/flow") >= 3
-        assert (h.msgs("/tracker_node/flow")[-1].width,
-                h.msgs("/tracker_node/flow")[-1].height) == (160, 120)
+        h.publish_paced(pub, lambda: fill_event_packet(EventPacket(), stream.next_packet()),
+                        0.002, lambda: h.count("/tracker_node/flow") >= 3)
+        h.assert_images("/tracker_node/flow", 3, (160, 120))
     finally:
         rc, out = stop_node(proc, signal.SIGINT)
         h.close()

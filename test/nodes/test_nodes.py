@@ -257,9 +257,8 @@ def test_legacy_dvs_event_arrays_by_parameter():
                                                  reliability=ReliabilityPolicy.BEST_EFFORT))
         assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=40_000, packet_ms=5.0, seed=4)
-        t0 = time.monotonic()
-        k = 0
-        while time.monotonic() - t0 < 8.0 and h.count("/tracker_node/flow") < 5:
+
+        def next_array():
             ev = stream.events(200, stream.t, stream.t + 5_000_000)
             stream.t += 5_000_000
             msg = dvs.EventArray(width=W, height=H)
@@ -269,12 +268,10 @@ def test_legacy_dvs_event_arrays_by_parameter():
                           for x, y, p, t in zip(ev["x"].tolist(), ev["y"].tolist(),
                                                 ev["polarity"].tolist(),
                                                 ev["t"].tolist())]
-            pub.publish(msg)
-            k += 1
-            time.sleep(max(0.0, t0 + k * 0.005 - time.monotonic()))
-        assert h.count("/tracker_node/flow") >= 3
-        flow = h.msgs("/tracker_node/flow")[-1]
-        assert (flow.width, flow.height) == (W, H)
+            return msg
+
+        h.publish_paced(pub, next_array, 0.005, lambda: h.count("/tracker_node/flow") >= 5)
+        h.assert_images("/tracker_node/flow", 3, (W, H))
         # legacy times are ROS times: stamps equal the event times of the outputs (offset 0)
         st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(1_000_000_000 < s < stream.t + 1 for s in st)

@@ -143,6 +143,22 @@ class Harness:
             time.sleep(step)
         return cond()
 
+    def assert_images(self, topic: str, n: int, size: tuple[int, int]) -> None:
+        """At least ``n`` images arrived on ``topic``, the last one ``size`` = (W, H)."""
+        assert self.count(topic) >= n, f"{self.count(topic)} images on {topic}, expected >= {n}"
+        last = self.msgs(topic)[-1]
+        assert (last.width, last.height) == tuple(size)
+
+    def publish_paced(self, pub, next_msg, period_s: float, until, timeout: float = 8.0) -> int:
+        """Publish ``next_msg()`` on ``pub`` every ``period_s`` of wall time (a sensor's pace)
+        until ``until()`` holds or ``timeout`` s have passed; returns how many were sent."""
+        t0, k = time.monotonic(), 0
+        while time.monotonic() - t0 < timeout and not until():
+            pub.publish(next_msg())
+            k += 1
+            time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        return k
+
     def set_parameter(self, node: str, name: str, value, timeout: float = 30.0):
         """Set one parameter of the node named ``node`` (e.g. ``/bag_player``) over its
         ``set_parameters`` service; the service's ``SetParametersResult``."""
