@@ -39,6 +39,9 @@ WINDOW_EVENTS_PER_PIXEL = 0.15
 _STACK_BINS = 10
 # the classical backend's DIS preset for frame interpolation (see _make_estimator)
 VFI_DIS_PRESET = "medium"
+# ... computing its flow field on the processing images downscaled by this much (the
+# classical ``field_down``; DIS then runs its finest scale there)
+VFI_FIELD_DOWN = 2
 # event images per direction and interval at most (event_flows' max_steps; None: one per target)
 MAX_STEPS = 5
 
@@ -86,11 +89,11 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
         cfg.setdefault("fb_check", False)
         cfg.setdefault("max_queries", 0)
         cfg.setdefault("seeding", "none")
-        cfg.setdefault("field_down", 1)  # vfi's flows at the processing resolution, as before
-        # DIS down to half the processing resolution (MEDIUM's finest scale 1), not the live
-        # default's quarter (ULTRAFAST): the flow of small fast objects and of the ego-motion
-        # background is resolved (docs/vfi.md, step 1)
+        # DIS at half the processing resolution (MEDIUM on images downscaled by
+        # VFI_FIELD_DOWN), not the live default's quarter (ULTRAFAST): the flow of small
+        # fast objects and of the ego-motion background is resolved (docs/vfi.md, step 1)
         cfg.setdefault("dis_preset", VFI_DIS_PRESET)
+        cfg.setdefault("field_down", VFI_FIELD_DOWN)
     est = get_backend(backend, **cfg)
     est.want_flow_ref = True
     est.reset(width, height)
