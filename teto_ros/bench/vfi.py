@@ -14,8 +14,10 @@ covers in either input frame, disoccluded or about to be covered). ``splat_nomas
 without the event motion mask (``use_mask=False``).
 
 Speed: new frames per second of ``splat`` (and the baselines) at ``--speed-size``
-(default 970x625) and x8 on this CPU, wall time of ``interpolate`` per interval (flow,
-weights, splatting), the best of ``--repeats``.
+(default 970x625) and x8 on this CPU, the best of ``--repeats``, both per wall second and
+per CPU second of this process (``new_frames_per_cpu_s``: on a shared machine the wall
+figure measures the neighbours too), with the load average before and after each method's
+runs and the goal (``GOAL_FRAMES_PER_S``) checked against both.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import time
 import numpy as np
 
 METHODS = ("splat", "splat_nomask", "frame_flow", "blend", "nearest")
+GOAL_FRAMES_PER_S = 10.0  # splat at GOAL_SIZE on the CPU (issue 13)
+GOAL_SIZE = (970, 625)
 # name -> (backend, options)
 _BACKENDS = {"splat_nomask": ("splat", {"use_mask": False})}
 
@@ -136,6 +140,7 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
         "events_per_interval": [int(iv.events.size) for iv in ivs],
     }
     for m in ("splat", "frame_flow", "blend"):
+        load_before = [round(v, 2) for v in os.getloadavg()]
         interp = make_interpolator(m)
         interp.interpolate(ivs[0], target_times(ivs[0].t0_ns, ivs[0].t1_ns, factor))  # warm up
         best = best_cpu = None
@@ -156,9 +161,18 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
             # CPU seconds of this process (all threads): on a shared, overloaded machine the
             # wall time measures the neighbours as much as the code
             "new_frames_per_cpu_s": round(n / best_cpu, 2),
+            "loadavg_before": load_before,
+            "loadavg_after": [round(v, 2) for v in os.getloadavg()],
         }
         if stages:
             out[m]["last_interval_stages_ms"] = {k: round(1e3 * v, 1) for k, v in stages.items()}
+    s, at_goal_size = out["splat"], (width, height) == GOAL_SIZE
+    out["goal"] = f"splat >= {GOAL_FRAMES_PER_S:g} new frames/s at {GOAL_SIZE[0]}x{GOAL_SIZE[1]}"
+    out["goal_met_wall"] = s["new_frames_per_s"] >= GOAL_FRAMES_PER_S if at_goal_size else None
+    out["goal_met_per_cpu_s"] = (
+        s["new_frames_per_cpu_s"] >= GOAL_FRAMES_PER_S if at_goal_size else None
+    )
+    out["cpus"] = os.cpu_count()
     return out
 
 
@@ -170,7 +184,11 @@ def run(args) -> int:
     sw, sh = (int(v) for v in args.speed_size.lower().split("x"))
     factors = [int(f) for f in args.factors.split(",")]
     wall = time.perf_counter()
-    result = {"bench": "vfi", "host": host_info()}
+    result = {
+        "bench": "vfi",
+        "host": host_info(),
+        "loadavg_at_start": [round(v, 2) for v in os.getloadavg()],
+    }
     if not args.no_quality:
         result["quality"] = {
             "size": f"{w}x{h}",
