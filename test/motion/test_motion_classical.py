@@ -351,6 +351,10 @@ def test_field_resolution_follows_dis_finest_scale():
         assert o.flow.shape == (H, W, 2)
         meds.append(np.median(o.flow[20:-20, 20:-20].reshape(-1, 2), axis=0))
     np.testing.assert_allclose(meds[0], [3.0, -1.5], atol=0.3)
+    # MEDIUM computes its flow at 1/2: that is its default field
+    med = get_backend("classical", max_queries=0, dis_preset="medium")
+    med.reset(640, 480)
+    assert med.field_down == 2 and med.field_size == (320, 240)
     np.testing.assert_allclose(meds[0], meds[1], atol=0.3)
     for bad in ({"field_down": 3}, {"field_down": 8}, {"field_down": 4, "dis_preset": "medium"}):
         with pytest.raises(BackendOptionError, match="field_down"):

@@ -17,8 +17,9 @@ Per step (see docs/motion.md for the measurements behind every choice):
    (``blur_sigma``) and quantised to uint8.
 2. **Dense flow** between the previous and the current image with OpenCV DIS
    (``dis_preset``, default ULTRAFAST, ``refine_iters`` = 0 variational refinement
-   iterations), kept at the field resolution (``field_down``: 1/4 of the processing
-   resolution by default, where ULTRAFAST computes its flow anyway; the images are
+   iterations), kept at the field resolution (``field_down``; by default the DIS preset's own
+   flow resolution: 1/4 of the processing resolution for ULTRAFAST and FAST, 1/2 for MEDIUM,
+   where DIS computes its flow anyway; the images are
    area-downscaled to it and DIS runs with its finest scale lowered to match, so every later
    pass over the field costs 1/16) and upsampled bilinearly to the sensor resolution at the
    end. An image shows its events at
@@ -350,7 +351,8 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
             f" got {fill_down}, {fill_sigma}, {fill_level}")
     field_down = o["field_down"]
     finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
-    if int(field_down) not in (1, 2, 4) or int(field_down) > 2 ** finest:
+    if field_down is not None and (int(field_down) not in (1, 2, 4)
+                                   or int(field_down) > 2 ** finest):
         raise BackendOptionError(
             f"classical: field_down must be 1, 2 or 4 and at most {2 ** finest} (the finest "
             f"scale of DIS preset {dis_preset!r}), got {field_down}")
@@ -414,7 +416,7 @@ class ClassicalEstimator(Estimator):
         fill_down: int = 8,
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
-        field_down: int = 4,
+        field_down: int | None = None,
         anchor_every: int | None = None,
         preset: str = "live",
         **unknown,
@@ -460,9 +462,10 @@ class ClassicalEstimator(Estimator):
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
-        self.field_down = int(field_down)
-        self._finest = (cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
-                        - {1: 0, 2: 1, 4: 2}[self.field_down])
+        finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
+        # None: the DIS preset's own flow resolution (4 for ultrafast / fast, 2 for medium)
+        self.field_down = min(4, 2 ** finest) if field_down is None else int(field_down)
+        self._finest = finest - {1: 0, 2: 1, 4: 2}[self.field_down]
         self.last_bins = self.bins
         self._dis = None
         self._dis_b = None
