@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from teto_ros.models.alltracker import AllTracker
+from teto_ros.models.alltracker_blocks import Padder
 from teto_ros.models.checkpoint import (
     CheckpointError,
     alltracker_layout,
@@ -125,3 +126,49 @@ def test_bad_layout_values_refused():
         TETOConfig(dim=20)
     with pytest.raises(ModelConfigError, match="num_blocks"):
         TETOConfig(num_blocks=0)
+
+
+def test_stride4_student_upsamples_by_4_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    model = TETO(TETOConfig(B=10, stride=4, **NARROW)).eval()
+    assert model.tracker.upsample_weight[2].out_channels == 4 * 4 * 9
+    x = torch.randn(1, 6, 10, 40, 56)
+    with torch.no_grad():
+        fmap = model.embed(x[0], Padder(40, 56))
+        fl, _ = model(x)
+    assert fmap.shape[-2:] == (64 // 4, 64 // 4)  # padded 64x64 at 1/4
+    assert fl.shape == (1, 6, 2, 40, 56)
+    # the convex upsampling of a constant 1/4 flow of (1, -2) cells is (4, -8) px everywhere
+    data = torch.tensor([1.0, -2.0]).view(1, 2, 1, 1).expand(1, 2, 5, 6)
+    up = model.tracker.upsample_data(data, torch.randn(1, 16 * 9, 5, 6))
+    assert up.shape == (1, 2, 20, 24)
+    assert torch.allclose(up[:, :, 4:-4, 4:-4], torch.tensor([4.0, -8.0]).view(1, 2, 1, 1))
+    path = save_teto_checkpoint(tmp_path / "s4.pt", model)
+    back = load_teto_checkpoint(path)
+    assert back.config.stride == 4
+    with torch.no_grad():
+        assert torch.equal(back.eval()(x)[0], fl)
+    with pytest.raises(ModelConfigError, match="stride"):
+        TETOConfig(stride=4)  # the ConvNeXt encoder is 1/8 only
+    with pytest.raises(ModelConfigError, match="stride"):
+        TETOConfig(stride=2, **TINY)
+
+
+def test_detach_context_keeps_outputs_and_cuts_only_the_context_gradient():
+    torch.manual_seed(0)
+    model = AllTracker(**{k: v for k, v in NARROW.items() if k not in ("base_channels", "iters")})
+    fm = torch.randn(1, 4, 16, 8, 8)
+    grads, outs = [], []
+    for detach in (False, True):
+        model.detach_context = detach
+        f = fm.clone().requires_grad_(True)
+        flows, _ = model.track_fmaps(f, Padder(64, 64), iters=2)
+        flows.square().mean().backward()
+        grads.append(f.grad)
+        outs.append(flows.detach())
+    assert torch.equal(outs[0], outs[1])  # a training switch: the forward pass is unchanged
+    # target frames enter through the correlation only: the same gradient either way
+    assert torch.allclose(grads[0][:, 1:], grads[1][:, 1:], atol=1e-7)
+    # the anchor loses its flow / context-feature path (and keeps its correlation path)
+    assert not torch.allclose(grads[0][:, 0], grads[1][:, 0])
+    assert grads[1][:, 0].abs().sum() > 0

@@ -179,11 +179,20 @@ def test_cli_two_step_smoke_run_with_validation_and_plot(tmp_path, capsys):
         ({"model": {"widht": 3}}, "unknown model key"),
         ({"model": {"encoder": "resnet"}}, "encoder must be one of"),
         ({"train": {"precision": "bf16"}}, "bf16 needs CUDA"),
+        ({"train": {"detach_context": "yes"}}, "train.detach_context must be true or false"),
+        ({"model": {"stride": 4, "encoder": "convnext"}}, "stride must be 8, or 4"),
     ],
 )
 def test_bad_configs_are_refused_with_the_key(tmp_path, sections, match):
     with pytest.raises(ConfigError, match=match):
         Trainer(load_train_config(_config(tmp_path, **sections)), device="cpu")
+
+
+def test_detach_context_reaches_the_model(tmp_path):
+    tr = Trainer(load_train_config(_config(tmp_path, train={"detach_context": True})), device="cpu")
+    assert tr.model.tracker.detach_context is True
+    assert Trainer(load_train_config(_config(tmp_path, name="b")),
+                   device="cpu").model.tracker.detach_context is False
 
 
 def test_cli_error_is_one_line(tmp_path, capsys):

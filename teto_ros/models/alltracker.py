@@ -50,6 +50,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # the reference evaluation (test_dense_on_sparse.py): visible = visibility * confidence > 0.6
 VIS_THRESHOLD = 0.6
 ENCODERS = ("convnext", "basic")
+STRIDES = (8, 4)  # feature stride: 8 (the published layouts) or 4 (basic encoder only)
 
 
 def window_starts(T: int, S: int = 16, stride: int = 8) -> list[int]:
@@ -88,10 +89,19 @@ class AllTracker(nn.Module):
         hdim: int = 128,
         encoder: str = "convnext",
         no_split: bool = False,
+        stride: int = 8,
     ) -> None:
         super().__init__()
         if encoder not in ENCODERS:
             raise ValueError(f"AllTracker: encoder must be one of {ENCODERS}, got {encoder!r}")
+        if stride not in STRIDES or (stride != 8 and encoder != "basic"):
+            raise ValueError(f"AllTracker: feature stride must be one of {STRIDES} (4 only with "
+                             f"the basic encoder), got {stride} with {encoder!r}")
+        self.stride = int(stride)
+        # training switch (not part of the layout): cut the encoder's gradient through the
+        # anchor features used as flow / context features, so that the encoder learns from the
+        # correlation alone (as RAFT's separate feature encoder does); see docs/training.md
+        self.detach_context = False
         self.encoder = encoder
         self.no_split = bool(no_split)
         self.seqlen = int(seqlen)
@@ -103,13 +113,14 @@ class AllTracker(nn.Module):
         self.corr_channels = self.corr_levels * (2 * self.corr_radius + 1) ** 2
         fdim = dim if self.no_split else 2 * dim
         if encoder == "basic":
-            self.fnet = BasicEncoder(input_dim=self.in_channels, output_dim=fdim, stride=8)
+            self.fnet = BasicEncoder(input_dim=self.in_channels, output_dim=fdim,
+                                     stride=self.stride)
         else:
             self.cnn = ConvNeXtEncoder(in_channels=self.in_channels)
             self.dot_conv = nn.Conv2d(384, fdim, kernel_size=1)
         self.upsample_weight = nn.Sequential(
             nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(2 * dim, 64 * 9, 1, padding=0)
+            nn.Conv2d(2 * dim, self.stride * self.stride * 9, 1, padding=0)
         )
         self.flow_head = nn.Sequential(
             nn.Conv2d(dim, 2 * dim, 3, padding=1), nn.ReLU(inplace=True),
@@ -165,14 +176,15 @@ class AllTracker(nn.Module):
         )
         return torch.stack([xs, ys], dim=0)[None].expand(n, 2, h, w)
 
-    @staticmethod
-    def upsample_data(data: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(N, 2, h, w) -> (N, 2, 8h, 8w): convex combination of 3x3 neighbours (of 8*data)."""
+    def upsample_data(self, data: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(N, 2, h, w) -> (N, 2, s h, s w), s = the feature stride: convex combination of
+        3x3 neighbours (of s * data)."""
         n, c, h, w = data.shape
-        m = torch.softmax(mask.view(n, 1, 9, 8, 8, h, w), dim=2)
-        up = F.unfold(8 * data, [3, 3], padding=1).view(n, c, 9, 1, 1, h, w)
-        up = torch.sum(m * up, dim=2)  # n, c, 8, 8, h, w
-        return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, 8 * h, 8 * w).to(data.dtype)
+        s = self.stride
+        m = torch.softmax(mask.view(n, 1, 9, s, s, h, w), dim=2)
+        up = F.unfold(s * data, [3, 3], padding=1).view(n, c, 9, 1, 1, h, w)
+        up = torch.sum(m * up, dim=2)  # n, c, s, s, h, w
+        return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, s * h, s * w).to(data.dtype)
 
     def forward_window(self, fmap_anchor, fmaps2, visconfs8, flows8, iters: int = 4,
                        keep_all: bool = False):
@@ -188,10 +200,11 @@ class AllTracker(nn.Module):
         fmap2 = fmaps2.reshape(B * S, C, h, w)
         corr_fn = CorrPyramid(fmap1, fmap2, self.corr_levels, self.corr_radius)
         coords1 = self.coords_grid(B * S, h, w, fmap1.device, dtype)
+        ctx_in = fmap1.detach() if self.detach_context else fmap1
         if self.no_split:
-            flowfeat, ctxfeat = fmap1, fmap1
+            flowfeat, ctxfeat = ctx_in, ctx_in
         else:
-            flowfeat, ctxfeat = torch.split(fmap1, [self.dim, self.dim], dim=1)
+            flowfeat, ctxfeat = torch.split(ctx_in, [self.dim, self.dim], dim=1)
         temb = self.fetch_time_embed(S, ctxfeat.dtype).reshape(1, S, self.dim, 1, 1).expand(
             B, S, self.dim, 1, 1)
         ctxfeat = ctxfeat + temb.reshape(B * S, self.dim, 1, 1)

@@ -60,6 +60,7 @@ class TETOConfig:
     num_blocks: int = 3  # (temporal, spatial) refinement block pairs
     corr_levels: int = 5
     corr_radius: int = 4
+    stride: int = 8  # feature stride (4: finer correlation, basic encoder only)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -69,7 +70,7 @@ class TETOConfig:
         self.seqlen = int(self.seqlen)
         self.iters = int(self.iters)
         self.base_channels = int(self.base_channels)
-        for name in ("dim", "hdim", "num_blocks", "corr_levels", "corr_radius"):
+        for name in ("dim", "hdim", "num_blocks", "corr_levels", "corr_radius", "stride"):
             setattr(self, name, int(getattr(self, name)))
         self.no_split = bool(self.no_split)
         if self.encoder not in ENCODERS:
@@ -85,6 +86,11 @@ class TETOConfig:
             raise ModelConfigError(
                 "TETOConfig.num_blocks, corr_levels and corr_radius must be >= 1, got "
                 f"{self.num_blocks}, {self.corr_levels}, {self.corr_radius}"
+            )
+        if self.stride not in (8, 4) or (self.stride == 4 and self.encoder != "basic"):
+            raise ModelConfigError(
+                "TETOConfig.stride must be 8, or 4 with encoder 'basic', got "
+                f"{self.stride} with {self.encoder!r}"
             )
         if self.base_channels < 1:
             raise ModelConfigError(
@@ -107,6 +113,7 @@ class TETOConfig:
             "seqlen": self.seqlen, "corr_levels": self.corr_levels,
             "corr_radius": self.corr_radius, "num_blocks": self.num_blocks, "dim": self.dim,
             "hdim": self.hdim, "encoder": self.encoder, "no_split": self.no_split,
+            "stride": self.stride,
         }
 
     def to_dict(self) -> dict:

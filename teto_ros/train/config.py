@@ -18,7 +18,7 @@ loss:     {gamma, occ_weight, alpha, lambda_flow, w_vis, w_conf, conf_dist_px,
            queries, object_fraction, object_from_step}
 optim:    {lr, weight_decay, betas, eps, warmup_steps, schedule, min_lr_ratio, grad_clip}
 train:    {steps, batch_size, seed, out_dir, checkpoint_every, log_every, keep_checkpoints,
-           precision, threads, tensorboard, progress}
+           precision, threads, tensorboard, progress, detach_context}
 ```
 """
 
@@ -76,6 +76,7 @@ DEFAULTS: dict = {
         "threads": 0,
         "tensorboard": True,
         "progress": True,
+        "detach_context": False,
     },
 }
 # sections whose keys are passed through to another constructor (checked there)
@@ -135,6 +136,11 @@ def validate_config(cfg: dict, where: str = "config") -> dict:
         _num(cfg, "train", key, where, lo=1, integer=True)
     _num(cfg, "train", "seed", where, lo=0, integer=True)
     _num(cfg, "train", "threads", where, lo=0, integer=True)
+    if not isinstance(cfg["train"]["detach_context"], bool):
+        raise ConfigError(
+            f"{where}: train.detach_context must be true or false, "
+            f"got {cfg['train']['detach_context']!r}"
+        )
     if cfg["train"]["precision"] not in PRECISIONS:
         raise ConfigError(
             f"{where}: train.precision must be one of {PRECISIONS}, "

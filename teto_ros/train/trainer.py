@@ -428,6 +428,8 @@ class Trainer:
         _seed_all(sample_seed(tcfg["seed"], -1, 0))
         self.model, self.init_info = build_model(cfg)
         self.model.to(self.device).train()
+        # from scratch: the encoder learns from the correlation only (docs/training.md)
+        self.model.tracker.detach_context = bool(tcfg["detach_context"])
         self.dataset, self.collate = build_dataset(cfg["data"], "data")
         if len(self.dataset) == 0:
             raise ConfigError(f"{self.where}: the training dataset is empty")
