@@ -140,7 +140,7 @@ def test_stride4_student_upsamples_by_4_and_round_trips(tmp_path):
     assert fl.shape == (1, 6, 2, 40, 56)
     # the convex upsampling of a constant 1/4 flow of (1, -2) cells is (4, -8) px everywhere
     data = torch.tensor([1.0, -2.0]).view(1, 2, 1, 1).expand(1, 2, 5, 6)
-    up = model.tracker.upsample_data(data, torch.randn(1, 16 * 9, 5, 6))
+    up = model.tracker.upsample_data(data, torch.randn(1, 16 * 9, 5, 6), 4)
     assert up.shape == (1, 2, 20, 24)
     assert torch.allclose(up[:, :, 4:-4, 4:-4], torch.tensor([4.0, -8.0]).view(1, 2, 1, 1))
     path = save_teto_checkpoint(tmp_path / "s4.pt", model)

@@ -189,7 +189,8 @@ def test_bad_configs_are_refused_with_the_key(tmp_path, sections, match):
 
 
 def test_detach_context_reaches_the_model(tmp_path):
-    tr = Trainer(load_train_config(_config(tmp_path, train={"detach_context": True})), device="cpu")
+    cfg = load_train_config(_config(tmp_path, train={"detach_context": True}))
+    tr = Trainer(cfg, device="cpu")
     assert tr.model.tracker.detach_context is True
     assert Trainer(load_train_config(_config(tmp_path, name="b")),
                    device="cpu").model.tracker.detach_context is False

@@ -176,11 +176,12 @@ class AllTracker(nn.Module):
         )
         return torch.stack([xs, ys], dim=0)[None].expand(n, 2, h, w)
 
-    def upsample_data(self, data: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(N, 2, h, w) -> (N, 2, s h, s w), s = the feature stride: convex combination of
-        3x3 neighbours (of s * data)."""
+    @staticmethod
+    def upsample_data(data: torch.Tensor, mask: torch.Tensor, factor: int = 8) -> torch.Tensor:
+        """(N, 2, h, w) -> (N, 2, f h, f w), f = ``factor`` (the feature stride): convex
+        combination of 3x3 neighbours (of f * data)."""
         n, c, h, w = data.shape
-        s = self.stride
+        s = int(factor)
         m = torch.softmax(mask.view(n, 1, 9, s, s, h, w), dim=2)
         up = F.unfold(s * data, [3, 3], padding=1).view(n, c, 9, 1, 1, h, w)
         up = torch.sum(m * up, dim=2)  # n, c, s, s, h, w
@@ -220,8 +221,8 @@ class AllTracker(nn.Module):
             visconfs8 = visconfs8 + self.visconf_head(flowfeat)
             if keep_all or it == iters - 1:
                 weight = 0.25 * self.upsample_weight(flowfeat)
-                flow_preds.append(self.upsample_data(flows8, weight))
-                visconf_preds.append(self.upsample_data(visconfs8, weight))
+                flow_preds.append(self.upsample_data(flows8, weight, self.stride))
+                visconf_preds.append(self.upsample_data(visconfs8, weight, self.stride))
         return flow_preds, visconf_preds, flows8, visconfs8
 
     # ------------------------------------------------------------------ sliding windows
