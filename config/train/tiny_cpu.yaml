@@ -10,7 +10,9 @@
 # simulator's ground truth.
 # Status (2026-12-23): 300 steps gave val flow EPE 1.551 against 1.428 for zero motion. Like
 # every CPU run so far, it collapses to near-zero flow (docs/training.md, "Second session").
-# Its resume state is train_state/tiny_cpu/.
+# Its resume state is train_state/tiny_cpu/. Third session: the same collapse happens with exact
+# targets, RGB input and even perfect matching features (a from-scratch plateau, not a data bug);
+# at N = 16384 a stack spans ~11 frame intervals of this corpus (use N ~ 2-4k next).
 #   teto simulate --corpus 56 --val 8 --out corpora/sim160 --width 160 --height 128 --no-bag
 #   teto train config/train/tiny_cpu.yaml [--resume] [--plot]
 model:
