@@ -45,9 +45,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "tracker_node = teto_ros.nodes.tracker_node:main",
-            "bag_player = teto_ros.nodes.bag_player:main",
-            "interpolation_node = teto_ros.nodes.interpolation_node:main",
+            "tracker_node = teto_ros.nodes.entry:tracker_node",
+            "bag_player = teto_ros.nodes.entry:bag_player",
+            "interpolation_node = teto_ros.nodes.entry:interpolation_node",
             "teto = teto_ros.cli:main",
         ],
     },

@@ -7,6 +7,7 @@ adds its subcommand(s); the parser stores the function to run as ``func``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
 import signal
@@ -14,6 +15,7 @@ import sys
 import threading
 
 from teto_ros import __version__
+from teto_ros.runtime import redeliver_swallowed_interrupts, take_redelivery
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,14 +49,27 @@ class Interrupted(KeyboardInterrupt):
 
 
 class StopRequest:
-    """A stop signal for a command that stops cleanly (``set_defaults(stop_request=...)``).
+    """How a command stops on SIGINT / SIGTERM (``set_defaults(stop_request=...)``).
 
-    The command checks :attr:`requested` between units of work (``teto track``: after each
-    message), finishes the current one, writes what it completed and returns normally.
+    One mechanism for every command: the first stop signal is recorded here and the stop
+    signals are ignored from then on (a second Ctrl-C, ``ros2 launch``'s SIGINT after the
+    terminal's, a SIGTERM that follows must not cut the clean-up short). What the first
+    signal does depends on where the command is:
+
+    - inside a *polled* section (a command with ``StopRequest()``: all of it; with
+      ``StopRequest(polled=False)``: only inside :meth:`polled`) nothing happens at once:
+      the command checks :attr:`requested` between units of work (``teto track``: after each
+      message; ``teto train``: after each step), finishes the current one, writes what it
+      completed and returns normally;
+    - elsewhere it raises :class:`Interrupted` where the main thread is: writers abort, their
+      temporaries go (:mod:`teto_ros.io.atomic`), nothing partial is left at an output path.
+
+    Either way the command exits 0 with one line on stderr and no traceback (:func:`main`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, polled: bool = True) -> None:
         self.signum: int | None = None
+        self._polled = 1 if polled else 0
 
     @property
     def requested(self) -> bool:
@@ -71,13 +86,29 @@ class StopRequest:
         if self.signum is None:
             self.signum = int(signum)
 
+    @contextlib.contextmanager
+    def polled(self):
+        """A section that checks :attr:`requested` itself: a signal inside only sets it.
 
-def _on_stop_signal(signum, frame) -> None:
-    # the first signal unwinds; more (a second Ctrl-C, launch's SIGTERM) must not cut the
-    # clean-up short
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, signal.SIG_IGN)
-    raise Interrupted(signum)
+        A signal that arrived before the section is seen at its first check.
+        """
+        self._polled += 1
+        try:
+            yield self
+        finally:
+            self._polled -= 1
+
+    def on_signal(self, signum, frame=None) -> None:
+        """The SIGINT / SIGTERM handler :func:`main` installs.
+
+        It stays installed: later signals do nothing, except the re-delivery of an
+        interrupt that Python had to swallow (:func:`teto_ros.runtime.take_redelivery`).
+        """
+        first = self.signum is None
+        self.set(signum)
+        again = take_redelivery()
+        if (first or again) and not self._polled:
+            raise Interrupted(self.signum)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,40 +118,49 @@ def main(argv: list[str] | None = None) -> int:
         argv: the arguments (default ``sys.argv[1:]``).
 
     Returns:
-        The exit status: the command's, 1 for a user error (one line on stderr). A command
-        with a ``stop_request`` default (:class:`StopRequest`: ``teto track``, ``teto
-        interpolate``) handles SIGINT and SIGTERM itself: it finishes the current message,
-        writes what it completed (marked as interrupted) and exits with its own status. For
-        the others SIGINT / SIGTERM give 128 + the signal number (130 / 143; one line, no
-        traceback; outputs being written are discarded).
+        The exit status: the command's, 1 for a user error (one line on stderr). SIGINT and
+        SIGTERM stop every command cleanly (:class:`StopRequest`): exit 0, one line on
+        stderr, no traceback. ``teto track``, ``interpolate`` and ``train`` finish the
+        message or step at hand and write what they completed (marked as interrupted); the
+        others discard the outputs they were writing (each output is written atomically:
+        none is left half-written, no temporary stays behind).
     """
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    func = getattr(args, "func", None)
-    if func is None:
-        parser.print_help()
-        return 2
     handlers = {}
-    stop = getattr(args, "stop_request", None)
+    stop = StopRequest(polled=False)  # until the command says otherwise: a signal unwinds
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            on_signal = _on_stop_signal
-            if isinstance(stop, StopRequest):
-                on_signal = lambda signum, frame, stop=stop: stop.set(signum)  # noqa: E731
-            handlers[sig] = signal.signal(sig, on_signal)
+        redeliver_swallowed_interrupts()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # before the (slow) imports of the commands
+            handlers[sig] = signal.signal(sig, stop.on_signal)
+    name, interrupted = "teto", False
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        name = f"teto {args.command}"
+        func = getattr(args, "func", None)
+        if func is None:
+            parser.print_help()
+            return 2
+        wanted = getattr(args, "stop_request", None)
+        if isinstance(wanted, StopRequest):  # the command stops at its own checks
+            wanted.signum = None  # (one parser's default object serves every in-process call)
+            stop = wanted
+            for sig in handlers:
+                signal.signal(sig, stop.on_signal)
         rc = func(args)
     except KeyboardInterrupt as exc:
-        # the stop signals stay ignored: a second Ctrl-C must not kill the exit
-        signum = getattr(exc, "signum", signal.SIGINT)
-        print(f"teto {args.command}: interrupted by {signal.Signals(signum).name}; "
-              "unfinished outputs were discarded", file=sys.stderr)
-        return 128 + int(signum)
+        # the handlers stay: a second Ctrl-C must not kill the exit
+        interrupted = True
+        signum = getattr(exc, "signum", None) or stop.signum or signal.SIGINT
+        print(f"{name}: interrupted by {signal.Signals(signum).name}; stopped cleanly, "
+              "outputs not yet complete were discarded", file=sys.stderr)
+        return 0
     except (FileNotFoundError, ValueError) as exc:  # user errors: one clear line, no traceback
-        print(f"teto {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         rc = 1
-    for sig, h in handlers.items():
-        signal.signal(sig, h)
+    finally:
+        if not interrupted:
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
     return int(rc or 0)
 
 

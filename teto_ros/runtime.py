@@ -15,15 +15,27 @@ exported already are kept. Elsewhere than glibc it does nothing and says so.
 
 ``CV_THREADS_ENV``: the estimator process applies ``cv2.setNumThreads`` from this variable
 (the node's ``cv_threads`` parameter sets it for its children).
+
+``redeliver_swallowed_interrupts()``: the stop-signal handlers of the ``teto`` commands
+(:class:`teto_ros.cli.StopRequest`) and of the nodes (:mod:`teto_ros.nodes.runner`) unwind by
+raising ``KeyboardInterrupt`` wherever the main thread is. Where Python cannot propagate an
+exception (a ctypes callback such as numba's compiler, a ``__del__``, a weakref callback) it
+prints a traceback and carries on, so the stop was lost. The hook silences that report and
+delivers the same signal to the main thread again; the handlers raise once more
+(:func:`take_redelivery`) at the next point where the exception can travel.
 """
 
 from __future__ import annotations
 
+import _thread
 import ctypes
 import os
+import signal
+import sys
+import threading
 
 __all__ = ["CV_THREADS_ENV", "KEEP_MMAP_THRESHOLD", "KEEP_TRIM_THRESHOLD", "apply_cv_threads_env",
-           "keep_freed_memory"]
+           "keep_freed_memory", "redeliver_swallowed_interrupts", "take_redelivery"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -80,3 +92,46 @@ def apply_cv_threads_env() -> int | None:
 
     cv2.setNumThreads(n)
     return n
+
+
+_REDELIVERY = {"pending": False}
+
+
+def redeliver_swallowed_interrupts() -> None:
+    """Install the ``sys.unraisablehook`` that re-delivers swallowed stop interrupts.
+
+    A ``KeyboardInterrupt`` that Python could not propagate (module docstring) is not
+    printed; its signal (the exception's ``signum``, else SIGINT) is delivered to the main
+    thread again, a moment later and from another thread, with ``_thread.interrupt_main``,
+    which calls the Python-level handler of that signal: the handler must stay installed
+    (not ``SIG_IGN``) while a stop unwinds. Other unraisable exceptions go to the hook that
+    was there before. Installing twice does nothing.
+    """
+    prev = sys.unraisablehook
+    if getattr(prev, "teto_redeliver", False):
+        return
+
+    def hook(unraisable):
+        exc = unraisable.exc_value
+        if isinstance(exc, KeyboardInterrupt):
+            _REDELIVERY["pending"] = True
+            signum = int(getattr(exc, "signum", None) or signal.SIGINT)
+            # from another thread, a moment later: delivered from here, the handler would run
+            # (and raise) inside this hook, where the exception would be swallowed again
+            threading.Timer(0.005, _thread.interrupt_main, (signum,)).start()
+            return
+        prev(unraisable)
+
+    hook.teto_redeliver = True
+    sys.unraisablehook = hook
+
+
+def take_redelivery() -> bool:
+    """Whether the signal being handled re-delivers a swallowed interrupt (and forget it).
+
+    Returns:
+        True once after :func:`redeliver_swallowed_interrupts` re-delivered a stop.
+    """
+    pending = _REDELIVERY["pending"]
+    _REDELIVERY["pending"] = False
+    return pending

@@ -45,7 +45,8 @@ def start_node(module: str, domain: int, params: dict | None = None,
                env: dict | None = None) -> subprocess.Popen:
     """Start ``teto_ros.nodes.MODULE`` on the test's domain; ``env`` changes its environment
     (a value None removes the variable)."""
-    args = [sys.executable, "-m", f"teto_ros.nodes.{module}", "--ros-args"]
+    # through the executables' entry point: the stop handlers are in place before the imports
+    args = [sys.executable, "-m", "teto_ros.nodes.entry", module, "--ros-args"]
     for k, v in (params or {}).items():
         if isinstance(v, bool):
             v = "true" if v else "false"

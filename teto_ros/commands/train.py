@@ -36,8 +36,15 @@ def _run(args) -> int:
         from teto_ros.train.trainer import Trainer
 
         trainer = Trainer(cfg, resume=args.resume, device=args.device, max_steps=args.max_steps)
-        last = trainer.run()
-        if trainer.dist.main and last:
+        last = trainer.run(stop=getattr(args, "stop_request", None))
+        i = trainer.interrupted
+        if trainer.dist.main and i is not None:
+            kept = (f"checkpoint, last.pt and resume.pt of step {i['step']} written to {out} "
+                    "(continue with --resume)" if i["saved"] else
+                    "no step since the last checkpoint, nothing written")
+            print(f"teto train: interrupted by {i['signal']} at step {i['step']}/"
+                  f"{trainer.steps}; {kept}", file=sys.stderr)
+        elif trainer.dist.main and last:
             print(
                 f"teto train: step {trainer.step}/{trainer.steps}, loss {last['loss']:.4f}, "
                 f"{last['sec_per_step']:.2f} s/step; checkpoints in {out}",
@@ -109,4 +116,7 @@ def register(sub) -> None:
     p.add_argument(
         "--plot", action="store_true", help="write OUT/loss_curves.png from OUT/log.jsonl"
     )
-    p.set_defaults(func=_run)
+    from teto_ros.cli import StopRequest
+
+    # SIGINT / SIGTERM: while setting up, unwind at once; once training, stop after the step
+    p.set_defaults(func=_run, stop_request=StopRequest(polled=False))

@@ -83,10 +83,10 @@ def write_result(out_dir: str | os.PathLike, name: str, kind: str, title: str, r
            "tables": tables, "images": imgs}
     jpath, mpath = out / f"{name}.json", out / f"{name}.md"
     text = json.dumps(doc, indent=1, default=_json_default, allow_nan=True)
-    with atomic_file(jpath, "w") as f:
-        f.write(text + "\n")
     with atomic_file(mpath, "w") as f:
         f.write(_section_md(doc, level=1))
+    with atomic_file(jpath, "w") as f:  # last: a result JSON means its files are all there
+        f.write(text + "\n")
     return {"json": jpath, "md": mpath}
 
 

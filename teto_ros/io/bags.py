@@ -30,7 +30,7 @@ import shutil
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import yaml
 
@@ -1060,8 +1060,17 @@ class BagWriter:
         if self._closed:
             raise BagWriteError(f"{self.path}: writer is closed")
 
-    def close(self) -> Path:
-        """Finish the bag and move it to ``path`` (atomic rename). Returns ``path``."""
+    def close(self, before_publish: Callable[[Path], Any] | None = None) -> Path:
+        """Finish the bag and move it to ``path`` (atomic rename).
+
+        Args:
+            before_publish: called with the finished bag (its directory, or the ROS 1 file)
+                while it is still a temporary: files added to the directory then appear
+                with the bag, at once (an error there discards the bag).
+
+        Returns:
+            ``path``.
+        """
         if self._closed:
             return self.path
         try:
@@ -1073,6 +1082,8 @@ class BagWriter:
                 # rosbags names the storage file after its directory, so the temp dir is
                 # called <name>_0 and the file <name>_0.<ext>, as ros2 bag record names it.
                 produced = self._stem_dir
+            if before_publish is not None:
+                before_publish(produced)
             trash = None
             if self.path.exists():
                 trash = self._tmp / ".old"

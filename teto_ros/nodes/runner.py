@@ -17,6 +17,8 @@ from typing import Callable
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
+from teto_ros.runtime import redeliver_swallowed_interrupts, take_redelivery
+
 # rclpy's own exception types for out-of-range / wrong-type parameters
 _PARAMETER_ERRORS = ("InvalidParameterValueException", "InvalidParameterTypeException",
                      "ParameterException", "ParameterUninitializedException")
@@ -40,9 +42,12 @@ def _on_stop_signal(signum, frame) -> None:
     estimator process starting) is cut short; any further signal does nothing: Python's
     default raised KeyboardInterrupt wherever the main thread was, a second Ctrl-C
     (``ros2 launch`` sends two) landed in teardown or in a ``__del__`` (traceback, exit -2).
+    The first one raised inside a ctypes callback (numba compiling while the node is built)
+    is not lost nor printed: :func:`teto_ros.runtime.redeliver_swallowed_interrupts`.
     """
     _STATE["signals"] += 1
-    if _STATE["signals"] == 1 and not _STATE["spinning"]:
+    again = take_redelivery()  # the first one was raised where Python had to swallow it
+    if (_STATE["signals"] == 1 or again) and not _STATE["spinning"]:
         raise KeyboardInterrupt
 
 
@@ -50,6 +55,7 @@ def _quiet_stop_signals() -> None:
     """Install :func:`_on_stop_signal` for SIGINT and SIGTERM (before ``rclpy.init``)."""
     _STATE.update(signals=0, spinning=False)
     if threading.current_thread() is threading.main_thread():
+        redeliver_swallowed_interrupts()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _on_stop_signal)
 

@@ -11,7 +11,8 @@ Topics:
   ``header.stamp`` = ``epoch_ns`` + frame sensor time.
 
 Log time of every message = its header stamp. The ground truth (scene + timing) goes to
-``BAG/ground_truth.json`` (written atomically after the bag is complete).
+``BAG/ground_truth.json``; it appears with the bag, at once (an interrupted or failed
+write leaves neither).
 """
 
 from __future__ import annotations
@@ -114,7 +115,26 @@ def write_sim_bag(
         bar = tqdm(total=len(bounds), unit="pkt", desc="write bag", leave=False)
     n_img = len(result.frame_times_ns) if images else 0
     fi = 0
-    with BagWriter(out, storage=storage, overwrite=overwrite) as bw:
+    gt.extra.update(
+        {
+            "epoch_ns": int(epoch_ns),
+            "event_topic": EVENT_TOPIC,
+            "image_topic": IMAGE_TOPIC if n_img else None,
+            "packet_ns": int(packet_ns),
+            "n_events": int(ev.size),
+            "n_packets": len(bounds),
+            "ros_time": "header.stamp = epoch_ns + sensor time (ns)",
+        }
+    )
+
+    def finish(bag_dir: Path) -> None:  # compressed and with its ground truth before it appears
+        if compress and storage == "mcap":
+            for f in sorted(bag_dir.glob("*.mcap")):
+                recompress_mcap(f)
+        gt.save(bag_dir / GT_FILENAME)
+
+    bw = BagWriter(out, storage=storage, overwrite=overwrite)
+    try:
         bw.add_topic(EVENT_TOPIC, EVENT_MSGTYPE, qos=DRIVER_QOS)
         if images and n_img:
             bw.add_topic(IMAGE_TOPIC, IMAGE_MSGTYPE, qos="reliable")
@@ -138,23 +158,13 @@ def write_sim_bag(
             if bar is not None:
                 bar.update(1)
         flush_images(2**62)
-    if bar is not None:
-        bar.close()
-    if compress and storage == "mcap":
-        for f in sorted(out.glob("*.mcap")):
-            recompress_mcap(f)
-    gt.extra.update(
-        {
-            "epoch_ns": int(epoch_ns),
-            "event_topic": EVENT_TOPIC,
-            "image_topic": IMAGE_TOPIC if n_img else None,
-            "packet_ns": int(packet_ns),
-            "n_events": int(ev.size),
-            "n_packets": len(bounds),
-            "ros_time": "header.stamp = epoch_ns + sensor time (ns)",
-        }
-    )
-    gt.save(out / GT_FILENAME)
+    except BaseException:
+        bw.abort()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    bw.close(before_publish=finish)
     return out
 
 

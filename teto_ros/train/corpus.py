@@ -146,37 +146,45 @@ def simulate_scene(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    scene = make_scene(
-        spec["preset"],
-        width=spec["width"],
-        height=spec["height"],
-        seed=spec["seed"],
-        **spec["overrides"],
-    )
-    fps = spec["frame_rate"]
-    k0 = int(
-        math.ceil(spec.get("warmup_s", 0.0) * fps - 1e-9)
-    )  # frames inside the warm-up: dropped
-    # the last frame at (k0 + frames - 1) / fps: simulate a hair longer so float rounding keeps it
-    res = simulate(scene, (k0 + spec["frames"] - 1) / fps + 1e-6, frame_rate=fps, **spec["sim"])
-    res.frames, res.frame_times_ns = res.frames[k0:], res.frame_times_ns[k0:]
-    res.gt.frame_times_ns = res.frame_times_ns
-    if write_bag:
-        write_sim_bag(res, tmp, storage=storage)
-    else:
-        tmp.mkdir(parents=True)
-        res.gt.save(tmp / GT_FILENAME)
-    write_scene_cache(
-        tmp,
-        res.events,
-        res.frames,
-        res.frame_times_ns,
-        (scene.width, scene.height),
-        sensor_map=SensorMap(),
-        source={"simulator": spec, "bag": bool(write_bag)},
-    )
-    tmp.rename(scene_dir)
+    try:  # an error or a stop signal leaves no half-written scene behind
+        t0 = time.perf_counter()
+        scene = make_scene(
+            spec["preset"],
+            width=spec["width"],
+            height=spec["height"],
+            seed=spec["seed"],
+            **spec["overrides"],
+        )
+        fps = spec["frame_rate"]
+        k0 = int(
+            math.ceil(spec.get("warmup_s", 0.0) * fps - 1e-9)
+        )  # frames inside the warm-up: dropped
+        # the last frame at (k0 + frames - 1) / fps: simulate a hair longer so float rounding
+        # keeps it
+        res = simulate(scene, (k0 + spec["frames"] - 1) / fps + 1e-6, frame_rate=fps,
+                       **spec["sim"])
+        res.frames, res.frame_times_ns = res.frames[k0:], res.frame_times_ns[k0:]
+        res.gt.frame_times_ns = res.frame_times_ns
+        if write_bag:
+            write_sim_bag(res, tmp, storage=storage)
+        else:
+            tmp.mkdir(parents=True)
+            res.gt.save(tmp / GT_FILENAME)
+        write_scene_cache(
+            tmp,
+            res.events,
+            res.frames,
+            res.frame_times_ns,
+            (scene.width, scene.height),
+            sensor_map=SensorMap(),
+            source={"simulator": spec, "bag": bool(write_bag)},
+        )
+        tmp.rename(scene_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            tmp.parent.rmdir()
+        raise
     with contextlib.suppress(OSError):
         tmp.parent.rmdir()
     return {

@@ -465,6 +465,7 @@ class Trainer:
         self._tb = None
         self._log_f = None
         self._motion = None
+        self.interrupted: dict | None = None
 
     # ------------------------------------------------------------------ one step
     def _sample(self, step: int, index: int) -> tuple[dict, torch.Generator]:
@@ -749,9 +750,37 @@ class Trainer:
         return rec
 
     # ------------------------------------------------------------------ loop
-    def run(self) -> dict:
-        """Train until ``train.steps`` (or ``max_steps`` more); returns the last records."""
+    def _stop_agreed(self, stop) -> bool:
+        """Whether to stop before the next step: a stop signal reached this process (or, with
+        several processes, any of them: they all stop at the same step)."""
+        if stop is None:
+            return False
+        flag = bool(stop.requested)
+        if self.dist.world > 1:
+            t = torch.tensor([int(flag)], device=self.device)
+            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+            flag = bool(t.item())
+        return flag
+
+    def run(self, stop=None) -> dict:
+        """Train until ``train.steps`` (or ``max_steps`` more); returns the last records.
+
+        Args:
+            stop: a :class:`teto_ros.cli.StopRequest` (anything with ``requested``, ``name``
+                and ``polled()``): once requested (SIGINT / SIGTERM) the run stops after the
+                step at hand, writes its checkpoint and resume state at that step (rank 0;
+                ``--resume`` continues from it) and returns; :attr:`interrupted` says so.
+
+        Returns:
+            The last step's record (empty when no step ran).
+        """
+        with stop.polled() if stop is not None else contextlib.nullcontext():
+            return self._run(stop)
+
+    def _run(self, stop) -> dict:
         tcfg = self.cfg["train"]
+        self.interrupted = None
+        saved_at = self.step  # the state on disk (a resumed run) or nothing to save (step 0)
         end = (
             self.steps
             if self.max_steps is None
@@ -789,6 +818,10 @@ class Trainer:
         last = {}
         try:
             while self.step < end:
+                if self._stop_agreed(stop):
+                    self.interrupted = {"signal": stop.name or "SIGINT", "step": self.step,
+                                        "saved": self.step > saved_at}
+                    break
                 last = self.train_step()
                 if bar is not None:
                     bar.update(1)
@@ -805,6 +838,12 @@ class Trainer:
                     if self.dist.main and not save_now:
                         self.save()  # best.pt copies the weights of this step
                     self.run_validation()
+                if save_now or val_now:
+                    saved_at = self.step
+            if self.interrupted is not None:
+                if self.interrupted["saved"] and self.dist.main:
+                    self.save()  # the steps since the last checkpoint are kept
+                self._log({"kind": "interrupted", **self.interrupted})
         finally:
             if bar is not None:
                 bar.close()
