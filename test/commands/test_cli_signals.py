@@ -39,8 +39,10 @@ def test_sigterm_and_double_sigint_stop_teto_track_cleanly(tmp_path, repo_root):
             f.unlink()
         p = _start(tmp_path, repo_root)
         t_end = time.monotonic() + 180
-        # wait until outputs are being written (a few MB: several outputs are complete)
-        while time.monotonic() < t_end and p.poll() is None and _written(tmp_path) < 3_000_000:
+        # wait until outputs are being written: 10 MB, more than the camera images (0.9 MB
+        # each) that go out before the first flow (2.4 MB) when the loaded machine delays
+        # the estimator's results (3 MB were seen with no flow yet at load 16)
+        while time.monotonic() < t_end and p.poll() is None and _written(tmp_path) < 10_000_000:
             time.sleep(0.05)
         assert p.poll() is None, p.communicate()
         for s in sigs:

@@ -8,6 +8,7 @@ outputs due than its per-message cap. Deterministic (fixed seeds): a failure nam
 
 from __future__ import annotations
 
+import sys
 import time
 import tracemalloc
 
@@ -28,8 +29,15 @@ from teto_ros.motion.pipeline import TrackingPipeline
 
 W, H = 64, 48
 ENCODINGS = ("evt3", "libcaer_cmp", "libcaer", "mono", "trigger", "bogus")
-CASE_S = 10.0  # wall-time bound per case: generous (shared machine); a runaway takes minutes
+# CPU-time bound per case (this process, all threads): a case takes milliseconds, a runaway
+# (all outputs of a +20 s jump due at once) CPU-minutes; CPU time, unlike wall time, does not
+# grow with the machine's load. One-time costs are not per-message work: a case that imports
+# a module (the pipeline's lazy imports, e.g. scipy.spatial at the first re-seed: seconds
+# under tracemalloc) is held to the memory bound only, and numba kernels are compiled by an
+# untimed warm-up pass over another corpus.
+CASE_CPU_S = 5.0
 CASE_MB = 64  # traced memory bound per case
+MAX_EVENTS_PER_BYTE = 6  # the densest encoding: an evt3 VECT_12 word, 12 events in 2 bytes
 
 
 def _events(rng, n, t0):
@@ -106,16 +114,19 @@ def _corpus(seed: int, n: int):
 
 
 def _bounded(fn, what):
+    """Run one case: at most :data:`CASE_MB` traced memory and :data:`CASE_CPU_S` CPU time."""
+    n_modules = len(sys.modules)
     tracemalloc.start()
-    t0 = time.perf_counter()
+    c0 = time.process_time()
     try:
         fn()
     finally:
-        dt = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-    assert dt < CASE_S, f"{what}: {dt:.2f} s"
     assert peak < CASE_MB * 2**20, f"{what}: {peak / 2**20:.0f} MB"
+    if len(sys.modules) == n_modules:  # (a one-time import is not the case's work)
+        assert cpu < CASE_CPU_S, f"{what}: {cpu:.2f} CPU s"
 
 
 def test_stream_decoder_survives_3000_mutated_packets():
@@ -148,13 +159,22 @@ def test_pipeline_work_per_message_is_bounded(seed):
     for i in range(30):
         pipe.push_message(msgs.event_packet(warm.encode(_events(rng, 200, i * 1_000_000)), W, H))
         list(pipe.iter_due(render=()))
+    # the damaged cases reach more code paths (and kernels) than clean data: one untimed pass
+    # over another corpus, in a pipeline of its own
+    other = TrackingPipeline(cfg)
+    for enc, pay, w, h, seq, tb in _corpus(100 + seed, 200):
+        other.push_message(msgs.event_packet(pay, w, h, enc, seq=seq, time_base=tb))
+        list(other.iter_due(render=()))
     outputs = 0
     for k, (enc, pay, w, h, seq, tb) in enumerate(_corpus(seed, 600)):
         msg = msgs.event_packet(pay, w, h, enc, seq=seq, time_base=tb)
 
         def step():
             nonlocal outputs
+            e0 = pipe.events_in
             pipe.push_message(msg)
+            # counted work: events in proportion to the payload, outputs within the cap
+            assert pipe.events_in - e0 <= MAX_EVENTS_PER_BYTE * len(pay), k
             assert pipe.due_count() <= cap, k
             n = sum(1 for _ in pipe.iter_due(render=()))
             assert n <= cap, k
