@@ -148,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(sig, stop.on_signal)
         rc = func(args)
     except KeyboardInterrupt as exc:
-        # the handlers stay: a second Ctrl-C must not kill the exit
         interrupted = True
         signum = getattr(exc, "signum", None) or stop.signum or signal.SIGINT
         print(f"{name}: interrupted by {signal.Signals(signum).name}; stopped cleanly, "
@@ -158,10 +157,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: error: {exc}", file=sys.stderr)
         rc = 1
     finally:
-        if not interrupted:
+        if interrupted or stop.requested:
+            _ignore_stop_signals()
+        else:
             for sig, h in handlers.items():
                 signal.signal(sig, h)
     return int(rc or 0)
+
+
+def _ignore_stop_signals() -> None:
+    """Ignore SIGINT and SIGTERM from here on: the stop is done, and a Python-level handler
+    would be reset to the default action while the interpreter shuts down (a second Ctrl-C
+    then killed the finished process: exit -2)."""
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,11 @@ def _run(module: str) -> int:
         main = importlib.import_module(f"teto_ros.nodes.{module}").main
         return main()
     except KeyboardInterrupt:
-        return 0  # stopped while starting: nothing was running yet
+        # stopped while starting: nothing was running yet. Ignore what follows (ros2 launch's
+        # second SIGINT): Python resets its handlers to the default action at exit.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        return 0
 
 
 def tracker_node() -> int:
