@@ -22,7 +22,7 @@ from typing import Any
 
 from teto_ros.commands import partial
 from teto_ros.commands.track import _OutputBag, bag_time_reached, interrupted_line
-from teto_ros.io.atomic import abort_outputs
+from teto_ros.io.atomic import abort_outputs, close_outputs
 from teto_ros.vfi.base import VfiError
 
 OUTPUT_TOPIC = "/interpolation_node/image"
@@ -288,12 +288,8 @@ def run_interpolate(
                 emit(pipe.finish())
             interp_s += time.perf_counter() - c
             read = reader.read_report(read_counts if interrupted is None else None)
-            out_path = video_path = None
-            if n_out or interrupted is None:
-                out_path = obag.close() if obag is not None else None
-                video_path = writer.close() if writer is not None else None
-            else:  # stopped before the first frame was complete: nothing to write
-                abort_outputs(obag, writer)
+            # nothing is written when stopped before the first frame was complete
+            out_path, video_path = close_outputs(bool(n_out or interrupted is None), obag, writer)
         except BaseException:
             abort_outputs(obag, writer)
             raise

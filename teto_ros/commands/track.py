@@ -33,7 +33,7 @@ from teto_ros.contract.messages import (
 from teto_ros.contract.output import OutputSink, encode_output
 from teto_ros.contract.stamps import stamp_to_ns
 from teto_ros.contract.topics import OUTPUT_TOPICS
-from teto_ros.io.atomic import abort_outputs, make_temp_dir
+from teto_ros.io.atomic import abort_outputs, close_outputs, make_temp_dir
 from teto_ros.contract.params import PARAMS, PipelineConfig
 from teto_ros.motion.pipeline import TrackingPipeline
 from teto_ros.io.yamlfile import read_yaml
@@ -308,12 +308,8 @@ def run_track(
             counts = obag.writer.counts
             whole = max_outputs is None and interrupted is None
             read = reader.read_report(read_counts if whole else None)
-            out_path = video_path = None
-            if replay.n_out:
-                out_path = obag.close()
-                video_path = composer.close() if composer is not None else None
-            else:  # stopped before the first output: nothing to write
-                abort_outputs(obag, composer)
+            # nothing is written when stopped before the first output
+            out_path, video_path = close_outputs(replay.n_out > 0, obag, composer)
         except BaseException:
             abort_outputs(obag, composer)
             raise

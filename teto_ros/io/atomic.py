@@ -16,7 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["atomic_file", "make_temp_dir", "remove_stale_temps", "temp_prefix"]
+__all__ = ["PendingFile", "abort_outputs", "atomic_file", "close_outputs", "make_temp_dir",
+           "remove_stale_temps", "temp_prefix"]
 
 #: temporaries in the old format (no pid) are removed once they are this old
 LEGACY_STALE_S = 3600.0
@@ -158,3 +159,70 @@ def abort_outputs(*outputs) -> None:
     for out in outputs:
         if out is not None:
             out.abort()
+
+
+def close_outputs(keep: bool, *outputs) -> list:
+    """Finish the outputs of a command: close every opened one (its file moved into place)
+    when ``keep``, else abort them all (:func:`abort_outputs`).
+
+    Args:
+        keep: whether there is something to write (e.g. at least one output was made).
+        *outputs: writers with ``close()`` and ``abort()``; None where one was not opened.
+
+    Returns:
+        What each ``close()`` returned (its path), None for those not opened or aborted.
+    """
+    if not keep:
+        abort_outputs(*outputs)
+        return [None] * len(outputs)
+    return [None if out is None else out.close() for out in outputs]
+
+
+class PendingFile:
+    """An output file (a video) encoded into a temporary beside ``path``
+    (``<stem>.tmp-XXXX<suffix>``: encoders pick the format by the suffix), moved into place
+    by :meth:`close`; :meth:`abort` or a close before the first frame leaves no file.
+
+    Subclasses open their encoder on the first frame and define :meth:`_opened`,
+    :meth:`_finish` (flush and close it) and, where closing differs, :meth:`_release`.
+
+    Args:
+        path: the file to write; its folder must exist.
+        suffix: the temporary's suffix (e.g. ``".mp4"``).
+    """
+
+    def __init__(self, path, suffix: str = "") -> None:
+        self.path = Path(path)
+        fd, tmp = tempfile.mkstemp(prefix=self.path.stem + ".tmp-", suffix=suffix,
+                                   dir=self.path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
+
+    def _opened(self) -> bool:
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        raise NotImplementedError
+
+    def _release(self) -> None:
+        self._finish()
+
+    def close(self) -> Path | None:
+        """Finish the file and move it into place.
+
+        Returns:
+            The path written, or None (and no file) when nothing was added.
+        """
+        if not self._opened():
+            self._tmp.unlink(missing_ok=True)
+            return None
+        self._finish()
+        return put_in_place(self._tmp, self.path)
+
+    def abort(self) -> None:
+        """Drop the partial file (the encoder closed first)."""
+        try:
+            if self._opened():
+                self._release()
+        finally:
+            self._tmp.unlink(missing_ok=True)
