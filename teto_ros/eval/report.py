@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -32,7 +31,7 @@ import numpy as np
 
 from teto_ros.contract.messages import cloud_to_records, image_to_array
 from teto_ros.contract.stamps import stamp_to_ns
-from teto_ros.io.atomic import put_in_place
+from teto_ros.io.atomic import PendingFile
 
 
 class ReportError(ValueError):
@@ -42,22 +41,18 @@ class ReportError(ValueError):
 # --------------------------------------------------------------------------- video
 
 
-class VideoComposer:
+class VideoComposer(PendingFile):
     """Side-by-side panels -> mp4 (cv2.VideoWriter, mp4v), written atomically on close."""
 
     def __init__(self, path: str | os.PathLike, fps: float, labels: tuple[str, ...] = ()) -> None:
-        self.path = Path(path)
         self.fps = float(fps)
         self.labels = labels
         self._writer = None
         self._size: tuple[int, int] | None = None
         self.frames = 0
-        if not self.path.parent.is_dir():
-            raise ReportError(f"video {self.path}: directory {self.path.parent} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=self.path.stem + ".tmp-", suffix=".mp4",
-                                   dir=self.path.parent)
-        os.close(fd)
-        self._tmp = Path(tmp)
+        if not Path(path).parent.is_dir():
+            raise ReportError(f"video {Path(path)}: directory {Path(path).parent} does not exist")
+        super().__init__(path, ".mp4")
 
     def add(self, panels: list[np.ndarray | None]) -> None:
         import cv2
@@ -96,17 +91,11 @@ class VideoComposer:
         self._writer.write(frame)
         self.frames += 1
 
-    def close(self) -> Path | None:
-        if self._writer is None:
-            self._tmp.unlink(missing_ok=True)
-            return None
-        self._writer.release()
-        return put_in_place(self._tmp, self.path)
+    def _opened(self) -> bool:
+        return self._writer is not None
 
-    def abort(self) -> None:
-        if self._writer is not None:
-            self._writer.release()
-        self._tmp.unlink(missing_ok=True)
+    def _finish(self) -> None:
+        self._writer.release()
 
 
 VIDEO_PANELS = ("event_frame", "tracks_viz", "flow_viz")

@@ -8,14 +8,12 @@ repeated) left of the output, with labels, for looking.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from teto_ros.io.atomic import put_in_place
+from teto_ros.io.atomic import PendingFile
 from teto_ros.vfi.base import VfiError
 
 __all__ = ["H264Writer", "to_rgb"]
@@ -40,7 +38,7 @@ def to_rgb(image: np.ndarray, encoding: str) -> np.ndarray:
     raise VfiError(f"video: unsupported image encoding {encoding!r} (rgb8, bgr8, mono8)")
 
 
-class H264Writer:
+class H264Writer(PendingFile):
     """Frames -> H.264 MP4 (yuv420p, libx264 ``crf``), atomically on :meth:`close`.
 
     Args:
@@ -65,11 +63,7 @@ class H264Writer:
         self.fps = float(fps)
         self.side_by_side = bool(side_by_side)
         self.crf = int(crf)
-        fd, tmp = tempfile.mkstemp(
-            prefix=self.path.stem + ".tmp-", suffix=".mp4", dir=self.path.parent
-        )
-        os.close(fd)
-        self._tmp = Path(tmp)
+        super().__init__(self.path, ".mp4")
         self._container = None
         self._stream = None
         self._t0: int | None = None
@@ -129,21 +123,16 @@ class H264Writer:
             self._container.mux(packet)
         self.frames += 1
 
-    def close(self) -> Path | None:
-        """Flush and move the file into place; None when no frame was added."""
-        if self._container is None:
-            self._tmp.unlink(missing_ok=True)
-            return None
-        for packet in self._stream.encode():
+    def _opened(self) -> bool:
+        return self._container is not None
+
+    def _finish(self) -> None:
+        for packet in self._stream.encode():  # flush the encoder
             self._container.mux(packet)
         self._container.close()
-        return put_in_place(self._tmp, self.path)
 
-    def abort(self) -> None:
-        """Drop the partial file."""
+    def _release(self) -> None:
         try:
-            if self._container is not None:
-                self._container.close()
-        except Exception:  # pragma: no cover - best effort
+            self._container.close()
+        except Exception:  # pragma: no cover - best effort: the file is dropped anyway
             pass
-        self._tmp.unlink(missing_ok=True)
