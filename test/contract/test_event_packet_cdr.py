@@ -4,7 +4,6 @@ both byte orders), bad bytes, stamp patching, and the node with raw intake off."
 
 from __future__ import annotations
 
-import signal
 import struct
 
 import numpy as np
@@ -195,7 +194,7 @@ def test_node_typed_intake_still_works():
     _rclpy()
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
-    from support.ros import NODE_START_S, Harness, start_node, stop_node
+    from support.ros import NODE_START_S, Harness, start_node
 
     from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet
 
@@ -218,8 +217,7 @@ def test_node_typed_intake_still_works():
                         0.002, lambda: h.count("/tracker_node/flow") >= 3)
         h.assert_images("/tracker_node/flow", 3, (160, 120))
     finally:
-        rc, out = stop_node(proc, signal.SIGINT)
-        h.close()
+        rc, out = h.stop(proc)
     assert rc == 0, out
 
 

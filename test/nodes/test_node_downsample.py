@@ -3,7 +3,6 @@ change, and the one-line warning about large images without a DDS profile (issue
 
 from __future__ import annotations
 
-import signal
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ pytest.importorskip("rclpy",
 pytest.importorskip("event_camera_msgs.msg",
                     reason="event_camera_msgs is not importable (source install/teto_env.sh)")
 
-from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
+from support.ros import NODE_START_S, Harness, start_node  # noqa: E402
 from test_nodes import SMALL, _drive, _publisher  # noqa: E402
 
 from teto_ros.contract.messages import image_to_array  # noqa: E402
@@ -66,8 +65,7 @@ def test_downsampled_images_a_run_time_change_and_the_transport_warning():
         m = h.msgs("/tracker_node/flow")[-1]
         assert (m.width, m.height) == (W, H)
     finally:
-        rc, out = stop_node(proc, signal.SIGINT)
-        h.close()
+        rc, out = h.stop(proc)
     assert rc == 0, out
     # one warning, at the first full-size output; none while 160x120 (153.6 kB) was published
     lines = [ln for ln in out.splitlines() if "~/flow at" in ln]

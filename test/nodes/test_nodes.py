@@ -131,8 +131,7 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
         assert (b"MALLOC_TRIM_THRESHOLD_=%d" % (512 << 20) in env
                 and b"MALLOC_MMAP_THRESHOLD_=%d" % (32 << 20) in env)
     finally:
-        rc, out = stop_node(proc, signal.SIGINT)
-        h.close()
+        rc, out = h.stop(proc)
     assert rc == 0, out
     assert not os.path.exists(f"/proc/{est_kids[0]}"), "the estimator process outlived the node"
 
@@ -276,8 +275,7 @@ def test_legacy_dvs_event_arrays_by_parameter():
         st = [stamp_to_ns(m.header.stamp) for m in h.msgs("/tracker_node/flow")]
         assert all(1_000_000_000 < s < stream.t + 1 for s in st)
     finally:
-        rc, out = stop_node(proc, signal.SIGINT)
-        h.close()
+        rc, out = h.stop(proc)
     assert rc == 0, out
 
 

@@ -144,6 +144,16 @@ class Harness:
             time.sleep(step)
         return cond()
 
+    def stop(self, proc, sig=None) -> tuple[int, str]:
+        """End a test with a node: stop it (:func:`stop_node`, SIGINT by default), then this
+        harness; returns the node's ``(returncode, output)``."""
+        import signal
+
+        try:
+            return stop_node(proc, signal.SIGINT if sig is None else sig)
+        finally:
+            self.close()
+
     def assert_images(self, topic: str, n: int, size: tuple[int, int]) -> None:
         """At least ``n`` images arrived on ``topic``, the last one ``size`` = (W, H)."""
         assert self.count(topic) >= n, f"{self.count(topic)} images on {topic}, expected >= {n}"
