@@ -26,3 +26,14 @@ def test_ruff_check_passes():
     assert proc.returncode == 0, (f"`ruff check` failed ({version}, config ruff.toml); fix "
                                   "the lines below, then run `make lint`:\n"
                                   f"{proc.stdout}{proc.stderr}")
+
+
+def test_no_test_module_imports_another():
+    """Shared test code lives in ``test/support`` (not collected); a test module imported by its
+    bare name from another would run its tests' set-up twice and hide an import error."""
+    import re
+
+    pattern = re.compile(r"^\s*(from|import)\s+test_\w+", re.M)
+    offenders = [str(p.relative_to(REPO)) for p in sorted((REPO / "test").rglob("*.py"))
+                 if pattern.search(p.read_text())]
+    assert not offenders, f"move the shared helpers into test/support: {offenders}"

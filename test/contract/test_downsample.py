@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from support.contract import H, ListSink, W, sample_output
+
 from teto_ros.contract.downsample import (
     check_downsample,
     downsample_flow,
@@ -16,7 +18,6 @@ from teto_ros.contract.downsample import (
 )
 from teto_ros.contract.messages import RosbagsFactory, cloud_to_records, image_to_array
 from teto_ros.contract.output import encode_output
-from test_encode_output import ListSink, _output, H, W  # noqa: F401  (same folder)
 
 
 def test_flow_blocks_are_averaged_and_scaled_by_the_factor():
@@ -71,7 +72,7 @@ def test_factor_is_checked():
 
 
 def test_encode_output_sends_every_image_at_the_reduced_size():
-    out = _output()
+    out = sample_output()
     full = ListSink(RosbagsFactory(), images_as_cdr=False)
     encode_output(out, full)
     half = ListSink(RosbagsFactory(), images_as_cdr=False)

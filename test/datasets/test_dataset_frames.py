@@ -171,7 +171,7 @@ def test_eds_corrected_frames_and_ec_frames(tmp_path):
 def test_no_frames_refused_by_the_training_import(tmp_path):
     """EVIMO2's event-camera folders (dataset_classical.npz holds 'empty') and raw DSEC events
     cannot feed teto train; the import says why."""
-    from test_dataset_readers import write_evimo2
+    from support.evimo2 import write_evimo2
 
     from teto_ros.train.corpus import import_bag
     from teto_ros.train.data import DataError

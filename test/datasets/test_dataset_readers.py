@@ -20,6 +20,7 @@ from teto_ros.datasets.dsec import (
 from teto_ros.datasets.eds import EdsError, FeatureTrackSequence, read_tracks_txt, write_tracks_txt
 from teto_ros.datasets.evimo2 import Evimo2Error, open_evimo2
 from support.dsec import write_dsec_events
+from support.evimo2 import write_evimo2
 from teto_ros.events.codecs import StreamDecoder
 
 
@@ -122,24 +123,6 @@ def test_dsec_corrupted_files(tmp_path):
         f.create_dataset("events/x", data=np.zeros(3, np.uint16))
     with pytest.raises(DsecError, match=r"e2.h5: no /events/y"):
         DsecEvents(tmp_path / "e2.h5")
-
-
-def write_evimo2(root, n=1000, with_tracks=True):
-    root.mkdir()
-    rng = np.random.default_rng(2)
-    t = np.sort(rng.uniform(10.0, 11.0, n))
-    xy = np.stack([rng.integers(0, 640, n), rng.integers(0, 480, n)], 1).astype(np.uint16)
-    np.save(root / "dataset_events_xy.npy", xy)
-    np.save(root / "dataset_events_t.npy", t)
-    np.save(root / "dataset_events_p.npy", rng.integers(0, 2, n).astype(np.uint8))
-    meta = np.array({"meta": {"res_x": 640, "res_y": 480}}, dtype=object)
-    np.savez(root / "dataset_info.npz", meta=meta)
-    if with_tracks:
-        with h5py.File(root / "dataset_tracks.h5", "w") as f:
-            f["times"] = np.array([10.0, 10.5, 11.0])
-            f["tracks"] = np.array([[[1, 2], [5, 5]], [[2, 3], [6, 5]], [[3, 4], [7, 5]]], float)
-            f["occlusions"] = np.array([[False, True], [False, False], [True, False]])
-    return t, xy
 
 
 def test_evimo2_events_and_etap_tracks(tmp_path):

@@ -10,8 +10,18 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
 
-from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
-from test_nodes_bag import EPOCH, make_bag  # noqa: E402
+from support.ros import (  # noqa: E402
+    NODE_H,
+    NODE_START_S,
+    NODE_W,
+    SMALL,
+    Harness,
+    drive,
+    event_publisher,
+    start_node,
+    stop_node,
+)
+from support.bags import EPOCH, make_bag  # noqa: E402
 
 
 def test_clock_integer_rate_and_looping(tmp_path):
@@ -72,8 +82,6 @@ def test_tracker_stops_cleanly_while_working():
     worker thread met an invalid context: RCLError from get_subscription_count)."""
     import time
 
-    from test_nodes import SMALL, H, W, _drive, _publisher
-
     from teto_ros.sim.synthetic import SyntheticStream
 
     for sigs in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)):
@@ -81,14 +89,14 @@ def test_tracker_stops_cleanly_while_working():
         proc = start_node("tracker_node", 80, {**SMALL, "rate_hz": 30})  # an integer for a double
         try:
             h.subscribe_outputs()
-            pub, cls = _publisher(h)
+            pub, cls = event_publisher(h)
             assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
-            stream = SyntheticStream(W, H, rate_eps=300_000, seed=1)
-            _drive(h, pub, cls, stream, 20.0, until=lambda: h.count("/tracker_node/flow") >= 3)
+            stream = SyntheticStream(NODE_W, NODE_H, rate_eps=300_000, seed=1)
+            drive(h, pub, cls, stream, 20.0, until=lambda: h.count("/tracker_node/flow") >= 3)
             for s in sigs:
                 proc.send_signal(s)
                 time.sleep(0.05)
-            _drive(h, pub, cls, stream, 0.5)  # traffic goes on while it stops
+            drive(h, pub, cls, stream, 0.5)  # traffic goes on while it stops
             rc, out = stop_node(proc, sigs[-1], timeout=30.0)
         finally:
             if proc.poll() is None:

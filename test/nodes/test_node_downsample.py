@@ -13,8 +13,14 @@ pytest.importorskip("rclpy",
 pytest.importorskip("event_camera_msgs.msg",
                     reason="event_camera_msgs is not importable (source install/teto_env.sh)")
 
-from support.ros import NODE_START_S, Harness, start_node  # noqa: E402
-from test_nodes import SMALL, _drive, _publisher  # noqa: E402
+from support.ros import (  # noqa: E402
+    NODE_START_S,
+    SMALL,
+    Harness,
+    drive,
+    event_publisher,
+    start_node,
+)
 
 from teto_ros.contract.messages import image_to_array  # noqa: E402
 from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
@@ -35,10 +41,10 @@ def test_downsampled_images_a_run_time_change_and_the_transport_warning():
     try:
         for name in ("flow", "motion_mask", "event_frame"):
             h.subscribe(f"/tracker_node/{name}", Image)
-        pub, cls = _publisher(h)
+        pub, cls = event_publisher(h)
         assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=300_000, seed=5)
-        _drive(h, pub, cls, stream, 20.0,
+        drive(h, pub, cls, stream, 20.0,
                until=lambda: min(h.count(f"/tracker_node/{n}") for n in
                                  ("flow", "motion_mask", "event_frame")) >= 2)
         for name in ("flow", "motion_mask", "event_frame"):
@@ -60,7 +66,7 @@ def test_downsampled_images_a_run_time_change_and_the_transport_warning():
         r = set_factor(3)
         assert not r.successful and "'image_downsample' must be one of 1, 2, 4" in r.reason
         assert set_factor(1).successful
-        _drive(h, pub, cls, stream, 20.0,
+        drive(h, pub, cls, stream, 20.0,
                until=lambda: h.msgs("/tracker_node/flow")[-1].width == W)
         m = h.msgs("/tracker_node/flow")[-1]
         assert (m.width, m.height) == (W, H)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -15,61 +14,34 @@ pytest.importorskip("rclpy", reason="rclpy is not importable (make setup; source
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable (source "
                                                     "install/teto_env.sh)")
 
-from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
+from support.ros import (  # noqa: E402
+    NODE_H,
+    NODE_START_S,
+    NODE_W,
+    OFFSET_NS,
+    SMALL,
+    Harness,
+    drive,
+    event_publisher,
+    start_node,
+    stop_node,
+)
 
 from teto_ros.contract.messages import cloud_to_records, image_to_array  # noqa: E402
 from teto_ros.contract.stamps import stamp_to_ns  # noqa: E402
-from teto_ros.sim.synthetic import SyntheticStream, fill_event_packet  # noqa: E402
+from teto_ros.sim.synthetic import SyntheticStream  # noqa: E402
 
-W, H = 240, 180
-SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200,
-             render_events=5_000,
-             max_tracks=24)
-# ROS time = sensor time + OFFSET_NS for the synthetic driver
-OFFSET_NS = 1_700_000_000_000_000_000
-
-
-def _publisher(h: Harness):
-    from event_camera_msgs.msg import EventPacket
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                     reliability=ReliabilityPolicy.BEST_EFFORT,
-                     durability=DurabilityPolicy.VOLATILE)  # what the drivers offer
-    return h.node.create_publisher(EventPacket, "/event_camera/events", qos), EventPacket
-
-
-def _drive(h, pub, cls, stream, seconds, until=None, mutate=None):
-    """Publish 1 ms packets in real time (driver-like) for
-    up to ``seconds`` or until ``until()``."""
-    t_end = time.monotonic() + seconds
-    t0 = time.monotonic()
-    k = 0
-    while time.monotonic() < t_end:
-        pk = stream.next_packet()
-        pk.stamp_ns = pk.t_first_ns + OFFSET_NS
-        msg = fill_event_packet(cls(), pk)
-        if mutate is not None:
-            msg = mutate(k, msg)
-        if msg is not None:
-            pub.publish(msg)
-        k += 1
-        if until is not None and k % 20 == 0 and until():
-            return k
-        lag = t0 + k * 1e-3 - time.monotonic()
-        if lag > 0:
-            time.sleep(lag)
-    return k
+W, H = NODE_W, NODE_H
 
 
 def _restart_driver(h, pub, stream, seconds, n_more):
     """A driver restart: a new publisher; drive ``stream`` until ``n_more`` more flows arrived.
     Returns (publisher, message class, flow count before)."""
     h.node.destroy_publisher(pub)
-    pub, cls = _publisher(h)
+    pub, cls = event_publisher(h)
     assert h.wait_for(lambda: pub.get_subscription_count() > 0, 10.0)
     n_flow = h.count("/tracker_node/flow")
-    _drive(h, pub, cls, stream, seconds, until=lambda: h.count("/tracker_node/flow") > n_flow
+    drive(h, pub, cls, stream, seconds, until=lambda: h.count("/tracker_node/flow") > n_flow
            + n_more)
     return pub, cls, n_flow
 
@@ -80,11 +52,11 @@ def test_best_effort_driver_reaches_node_and_every_output_is_published():
     proc = start_node("tracker_node", 71, SMALL)
     try:
         topics = h.subscribe_outputs()
-        pub, cls = _publisher(h)
+        pub, cls = event_publisher(h)
         assert h.wait_for(lambda: pub.get_subscription_count() > 0,
                           NODE_START_S), "tracker never subscribed"
         stream = SyntheticStream(W, H, rate_eps=400_000, seed=1)
-        _drive(h, pub, cls, stream, 12.0,
+        drive(h, pub, cls, stream, 12.0,
                until=lambda: all(h.count(t) >= 3 for t in topics) and h.count("/diagnostics") >= 1)
         missing = [t for t in topics + ["/diagnostics"] if h.count(t) == 0]
         assert not missing, (f"no messages on {missing}; node output:\n"
@@ -145,7 +117,7 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
     proc = start_node("tracker_node", 72, SMALL)
     try:
         h.subscribe_outputs()
-        pub, cls = _publisher(h)
+        pub, cls = event_publisher(h)
         assert h.wait_for(lambda: pub.get_subscription_count() > 0, NODE_START_S)
         stream = SyntheticStream(W, H, rate_eps=300_000, seed=2)
         rng = np.random.default_rng(0)
@@ -163,7 +135,7 @@ def test_bad_input_counted_node_stays_up_and_parameters_validated():
                 return None  # dropped -> seq gap
             return msg
 
-        _drive(h, pub, cls, stream, 4.0, mutate=mutate)
+        drive(h, pub, cls, stream, 4.0, mutate=mutate)
         # the driver restarts: a new publisher, seq from 0, sensor time 0.5 s earlier
         restart = SyntheticStream(W, H, rate_eps=300_000, seed=3,
                                   t0_sensor_ns=stream.t - 500_000_000)

@@ -26,6 +26,51 @@ _DOMAIN_BLOCK = 10 * (os.getpid() % 20)
 NODE_START_S = 60.0
 
 
+#: the synthetic driver stream of the node tests, and tracker parameters small enough for it
+NODE_W, NODE_H = 240, 180
+SMALL = dict(n_events=20_000, rate_hz=30.0, mask_n_wide=2_000, mask_n_narrow=200,
+             render_events=5_000, max_tracks=24)
+#: ROS time = sensor time + OFFSET_NS for the synthetic driver
+OFFSET_NS = 1_700_000_000_000_000_000
+
+
+def event_publisher(h: "Harness"):
+    """A driver-like EventPacket publisher on ``/event_camera/events`` (BEST_EFFORT,
+    KEEP_LAST(1000), VOLATILE); (publisher, message class)."""
+    from event_camera_msgs.msg import EventPacket
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                     reliability=ReliabilityPolicy.BEST_EFFORT,
+                     durability=DurabilityPolicy.VOLATILE)  # what the drivers offer
+    return h.node.create_publisher(EventPacket, "/event_camera/events", qos), EventPacket
+
+
+def drive(h, pub, cls, stream, seconds, until=None, mutate=None):
+    """Publish ``stream``'s 1 ms packets in real time (driver-like) for up to ``seconds`` or
+    until ``until()``; ``mutate(k, msg)`` may change or drop (None) packet k. The packets sent."""
+    from teto_ros.sim.synthetic import fill_event_packet
+
+    t_end = time.monotonic() + seconds
+    t0 = time.monotonic()
+    k = 0
+    while time.monotonic() < t_end:
+        pk = stream.next_packet()
+        pk.stamp_ns = pk.t_first_ns + OFFSET_NS
+        msg = fill_event_packet(cls(), pk)
+        if mutate is not None:
+            msg = mutate(k, msg)
+        if msg is not None:
+            pub.publish(msg)
+        k += 1
+        if until is not None and k % 20 == 0 and until():
+            return k
+        lag = t0 + k * 1e-3 - time.monotonic()
+        if lag > 0:
+            time.sleep(lag)
+    return k
+
+
 def domain_id(domain: int) -> int:
     """The ROS domain this process uses for a test's ``domain`` number (1..200)."""
     return 1 + (int(domain) - 70 + _DOMAIN_BLOCK) % 200
