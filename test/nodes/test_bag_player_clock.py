@@ -10,17 +10,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy is not importable (source install/teto_env.sh)")
 pytest.importorskip("event_camera_msgs.msg", reason="event_camera_msgs is not importable")
 
-from support.ros import (  # noqa: E402
-    NODE_H,
-    NODE_START_S,
-    NODE_W,
-    SMALL,
-    Harness,
-    drive,
-    event_publisher,
-    start_node,
-    stop_node,
-)
+from support.ros import NODE_START_S, Harness, start_node, stop_node  # noqa: E402
 from support.bags import EPOCH, make_bag  # noqa: E402
 
 
@@ -81,6 +71,8 @@ def test_tracker_stops_cleanly_while_working():
     """Double SIGINT and SIGTERM while outputs are being computed: exit 0, no traceback (the
     worker thread met an invalid context: RCLError from get_subscription_count)."""
     import time
+
+    from support.ros import NODE_H, NODE_W, SMALL, drive, event_publisher
 
     from teto_ros.sim.synthetic import SyntheticStream
 
