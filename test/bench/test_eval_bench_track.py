@@ -79,6 +79,32 @@ def test_cli_classical_tiny(capsys):
     assert out["host"]["cpu_count"] >= 1 and out["host"]["cpu_model"]
 
 
+def test_cli_compare_frames_reference_and_seeds(capsys):
+    """One run: the primary backend, --compare backends (incl. the frames teacher on RGB
+    frames rendered at the output times) on the same simulation, for each --seeds seed."""
+    from teto_ros.cli import main
+
+    rc = main(["bench", "track", "--json", "--backend", "zero", "--compare", "frames",
+               "--seeds", "3,4", "--sizes", "64x48", "--duration", "0.2", "--warmup", "0.05",
+               "--n-events", "3000", "--queries", "9", "--moving-queries", "4"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["compare"] == ["frames"] and out["seeds"] == [3, 4]
+    res = out["results"]
+    assert [(r["seed"], r["backend"], r["input"]) for r in res] == [
+        (3, "zero", "events"), (3, "frames", "rgb"), (4, "zero", "events"), (4, "frames", "rgb")]
+    for z, f in (res[:2], res[2:]):
+        assert z["n_outputs"] == f["n_outputs"] == 7
+        # the RGB teacher sees the (slow, ~0.2 px per step) motion: below zero motion's EPE
+        # (= the GT magnitude; measured 0.113 vs 0.197 and 0.088 vs 0.204 px)
+        assert f["flow"]["all"]["epe"] < 0.75 * z["flow"]["all"]["epe"]
+        assert f["flow_ref"]["all"]["epe"] < 0.8 * z["flow_ref"]["all"]["epe"]
+        assert f["tap"]["delta_avg"] > z["tap"]["delta_avg"]
+        assert z["flow_ref"] is not None and f["speed"]["outputs_per_s"] > 0
+    assert main(["bench", "track", "--seeds", "a,b", "--sizes", "64x48"]) != 0
+    assert "--seeds: 'a,b' is not a comma-separated list of integers" in capsys.readouterr().err
+
+
 def test_cpu_model_reads_proc_cpuinfo(tmp_path, monkeypatch):
     import builtins
 

@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from support.train import simulate_corpus
+from teto_ros.bench.frames_ref import FramesTracker
+from teto_ros.motion.base import MotionInputError
 from teto_ros.sim.groundtruth import GroundTruth
 from teto_ros.sim.scene import AffineMotion, Layer, Scene
 from teto_ros.sim.textures import make_texture
@@ -163,3 +165,38 @@ def test_frames_teacher_photometric_check_sees_occlusion():
     assert float(photo.vis[0, 4][free].mean()) == 1.0
     with pytest.raises(TeacherError, match="photo_sigma > 0"):
         FramesTeacher(photo_sigma=0)
+
+
+def test_frames_tracker_online_equals_the_teacher_on_a_translating_texture():
+    rgb = translating_rgb()
+    frames = rgb.permute(0, 2, 3, 1).round().to(torch.uint8).numpy()  # (T, H, W, 3) uint8
+    trk = FramesTracker(seeding="none")
+    trk.reset(W, H)
+    xy0 = np.array([[20.0, 20.0], [33.0, 25.0], [W - 3.0, 24.0]], np.float32)
+    ids = trk.add_queries(xy0, t_ns=0)
+    outs = [trk.step_rgb(frames[k], k * 10**7) for k in range(T)]
+    # step flow = the known translation (interior median within 0.1 px), anchor = frame 0
+    inner = (slice(8, H - 8), slice(8, W - 8))
+    for o in outs[1:]:
+        assert abs(float(np.median(o.flow[inner][..., 0])) - V[0]) < 0.1
+        assert abs(float(np.median(o.flow[inner][..., 1])) - V[1]) < 0.1
+    assert outs[0].t_ref_ns == 0 and np.abs(outs[0].flow).max() == 0.0
+    # flow_ref and the tracks are the offline teacher's chained tracks of the same pixels
+    ref = FramesTeacher().track(torch.from_numpy(frames).permute(0, 3, 1, 2).float())
+    last = outs[-1]
+    np.testing.assert_allclose(last.flow_ref.transpose(2, 0, 1), ref[0][-1], atol=1e-4)
+    tr = last.tracks
+    idx = tr.index_of(ids)
+    assert (idx >= 0).all()
+    k = T - 1
+    np.testing.assert_allclose(tr.xy[idx[:2]], xy0[:2] + k * np.float32(V), atol=0.1)
+    # the interior queries stay visible with the teacher's confidence; the one at the right
+    # border leaves the image after 3 steps of 1.25 px and is lost for good
+    yi, xi = xy0[:2, 1].astype(int), xy0[:2, 0].astype(int)
+    np.testing.assert_allclose(tr.confidence[idx[:2]], ref[2][-1][yi, xi], atol=1e-4)
+    assert tr.visible[idx[:2]].all() and not tr.visible[idx[2]]
+    assert ref[1][-1][24, W - 3] == 0.0
+    with pytest.raises(MotionInputError, match="step_rgb"):
+        trk.step(np.zeros((H, W, 10), np.float32), 10**9)
+    with pytest.raises(MotionInputError, match="uint8"):
+        trk.step_rgb(frames[0].astype(np.float32), 10**9)

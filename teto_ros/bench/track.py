@@ -89,8 +89,10 @@ def feed_packets(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
 
 
 def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
-                  warmup: float) -> dict:
-    """Simulate one scene once; returns events, ground truth and the output times."""
+                  warmup: float, rgb: bool = False) -> dict:
+    """Simulate one scene once; returns events, ground truth and the output times (and with
+    ``rgb`` the ``(n, h, w, 3)`` uint8 RGB frames rendered at the output times, for the
+    ``frames`` reference)."""
     from teto_ros.sim import make_scene, simulate
 
     t0 = time.perf_counter()
@@ -105,9 +107,34 @@ def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, r
     times = times[times <= base + int((warmup + duration) * 1e9)]
     if times.size < 3:
         raise TrackBenchError(f"--duration {duration} s at {rate} Hz gives fewer than 3 outputs")
-    return {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt,
+    case = {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt,
             "times": times,
             "sim_s": sim_s, "span_s": warmup + duration}
+    if rgb:
+        from teto_ros.sim.render import Renderer
+
+        ren = Renderer(scene)
+        case["rgb"] = np.stack([ren.render_rgb8(gt.tau(int(t))) for t in times])
+    return case
+
+
+RGB_REFERENCES = ("frames",)
+
+
+def build_estimator(backend: str, cfg: dict):
+    """The estimator ``backend`` names: a registered motion backend, or ``frames`` (the
+    weight-free RGB teacher run online on the rendered frames,
+    :class:`~teto_ros.bench.frames_ref.FramesTracker`)."""
+    if backend == "frames":
+        from teto_ros.bench.frames_ref import FramesTracker
+
+        try:
+            return FramesTracker(**cfg)
+        except TypeError as exc:
+            raise TrackBenchError(f"frames: bad options {sorted(cfg)} ({exc})") from None
+    from teto_ros.motion.base import get_backend
+
+    return get_backend(backend, **cfg)
 
 
 def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int, duration: float,
@@ -115,7 +142,8 @@ def run_size(backend: str, cfg: dict, scene_name: str, w: int, h: int, seed: int
              warmup: float, n_events: int, bins: int, n_grid: int, n_moving: int,
              chunk_ms: float = 1.0) -> dict:
     """Simulate and evaluate one backend configuration (see :func:`evaluate`)."""
-    case = simulate_case(scene_name, w, h, seed, duration, rate, warmup)
+    case = simulate_case(scene_name, w, h, seed, duration, rate, warmup,
+                         rgb=backend in RGB_REFERENCES)
     return evaluate(backend, cfg, case, n_events, bins, n_grid, n_moving, chunk_ms)
 
 
@@ -131,11 +159,13 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
     from teto_ros.eval.tap import tap_metrics, tap_metrics_mean
     from teto_ros.events.buffer import EventBuffer
     from teto_ros.events.stack import ExpStacker
-    from teto_ros.motion.base import get_backend
 
     ev, gt, times = case["events"], case["gt"], case["times"]
     w, h, seed = case["w"], case["h"], case["seed"]
-    est = get_backend(backend, **cfg)
+    est = build_estimator(backend, cfg)
+    on_rgb = bool(getattr(est, "needs_rgb", False))
+    if on_rgb and "rgb" not in case:
+        raise TrackBenchError(f"{backend}: needs the RGB frames (simulate_case(..., rgb=True))")
     est.reset(w, h)
     stacker = ExpStacker(w, h, n=n_events, bins=bins)  # as the pipeline stacks
     rng = np.random.default_rng(seed)
@@ -161,7 +191,8 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
         stack = stacker(window)
         stack_s.append(time.perf_counter() - ts)
         ts, tc = time.perf_counter(), time.process_time()
-        out = est.step(stack, int(t), events=window)
+        out = est.step_rgb(case["rgb"][k], int(t)) if on_rgb else est.step(stack, int(t),
+                                                                             events=window)
         step_s.append(time.perf_counter() - ts)
         step_cpu.append(time.process_time() - tc)
         for name, v in out.timing.items():
@@ -216,6 +247,8 @@ def evaluate(backend: str, cfg: dict, case: dict, n_events: int, bins: int, n_gr
         "size": f"{w}x{h}",
         "scene": case["scene"],
         "seed": seed,
+        "backend": backend,
+        "input": "rgb" if on_rgb else "events",
         "backend_options": dict(cfg),
         "events": int(ev.shape[0]),
         "event_rate_mev_s": round(float(ev.shape[0]) / case["span_s"] / 1e6, 3),
@@ -290,6 +323,17 @@ def _live(timeout_s: float) -> dict:
             return {"error": "live_bench output is not JSON", "stdout_tail": proc.stdout[-2000:]}
 
 
+def _parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise TrackBenchError(f"--seeds: {text!r} is not a comma-separated list of integers"
+                              ) from None
+    if not seeds:
+        raise TrackBenchError("--seeds: no seed given")
+    return seeds
+
+
 def run(args) -> int:
     """Run ``teto bench track``: print the JSON report.
 
@@ -325,17 +369,24 @@ def run(args) -> int:
                   "host": host_info(), "load_average_1min_at_end": round(_loadavg(), 2)}
         print(json.dumps(_finite(report), indent=None if args.json else 2, allow_nan=False))
         return 0
+    compare = [b for b in (args.compare or "").split(",") if b]
+    runs = [(args.backend, v) for v in variants] + [(b, {}) for b in compare]
+    seeds = _parse_seeds(args.seeds) if args.seeds else [args.seed]
     results = []
     for w, h in sizes:
-        case = simulate_case(args.scene, w, h, args.seed, args.duration, args.rate, args.warmup)
-        for v in variants:
-            results.append(evaluate(args.backend, v, case, args.n_events, args.bins, args.queries,
-                                    args.moving_queries))
-        del case
+        for seed in seeds:
+            case = simulate_case(args.scene, w, h, seed, args.duration, args.rate, args.warmup,
+                                 rgb=any(b in RGB_REFERENCES for b, _ in runs))
+            for b, v in runs:
+                results.append(evaluate(b, v, case, args.n_events, args.bins, args.queries,
+                                        args.moving_queries))
+            del case
     report = {
         "target": "track",
         "host": host_info(),
         "backend": args.backend,
+        "compare": compare,
+        "seeds": seeds,
         "backend_options": cfg,
         "rate_hz": args.rate,
         "duration_s": args.duration,
@@ -439,6 +490,12 @@ def register(subparsers) -> None:
                    help="extra backend options to compare on the same simulation, e.g. "
                         "'{\"max_proc_width\": 320}'")
     p.add_argument("--sizes", default="640x480,1280x720", help="comma-separated WIDTHxHEIGHT list")
+    p.add_argument("--compare", metavar="B1,B2",
+                   help="more backends run with their default options on the same simulation "
+                        "(each result names its backend); 'frames' is the weight-free RGB "
+                        "teacher on frames rendered at the output times, a reference")
+    p.add_argument("--seeds", metavar="S1,S2",
+                   help="comma-separated scene seeds (one simulation each; overrides --seed)")
     p.add_argument("--moving-queries", type=int, default=32,
                    help="queries on moving objects per query frame")
     p.add_argument("--sweep", choices=("quick", "full"),

@@ -83,12 +83,17 @@ def _grey_u8(rgb: torch.Tensor) -> np.ndarray:
 
 
 def _sample(field: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """Bilinear samples of an (H, W, 2) float32 field at float positions (H, W) each."""
+    """Bilinear samples (border replicated) of an (H, W[, C]) float32 image at float
+    positions ``px``, ``py`` of any one shape S (an (H, W) grid or (N,) points) -> S[ + (C,)]."""
     import cv2
 
-    return cv2.remap(
-        field, px, py, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    shape = np.shape(px)
+    mx = np.asarray(px, np.float32).reshape(shape if len(shape) == 2 else (-1, 1))
+    my = np.asarray(py, np.float32).reshape(mx.shape)
+    out = cv2.remap(
+        field, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
+    return out.reshape(shape + np.shape(field)[2:])
 
 
 class FramesTeacher:
@@ -142,6 +147,19 @@ class FramesTeacher:
         """(H, W, 2) float32 flow from grey image ``a`` to ``b``."""
         return self._dis.calc(a, b, None)
 
+    @staticmethod
+    def prepare(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(grey uint8, blurred grey float32)`` of one ``(H, W, 3)`` uint8 RGB frame, as
+        :meth:`track` makes them (the inputs of :meth:`flow_pair` / :meth:`chain_step`)."""
+        grey = _grey_u8(torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None])[0]
+        return grey, _blur(grey)
+
+    @staticmethod
+    def sample(img: np.ndarray, px, py) -> np.ndarray:
+        """Bilinear samples (border replicated) of an (H, W[, C]) float32 image at positions
+        ``px``, ``py`` of one shape S -> S[ + (C,)]."""
+        return _sample(img, px, py)
+
     def track(self, rgb: torch.Tensor):
         """Chained tracks of every frame-0 pixel of one window.
 
@@ -151,11 +169,8 @@ class FramesTeacher:
         Returns:
             ``(flow (T, 2, H, W), vis (T, H, W), conf (T, H, W))`` float32 numpy arrays.
         """
-        import cv2
-
         grey = _grey_u8(rgb)
-        photo_tol, photo_sigma = self.config["photo_tol"], self.config["photo_sigma"]
-        blur = np.stack([cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0) for g in grey])
+        blur = np.stack([_blur(g) for g in grey])
         t, h, w = grey.shape
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         px, py = xx.copy(), yy.copy()
@@ -165,33 +180,49 @@ class FramesTeacher:
         vis = np.zeros((t, h, w), np.float32)
         conf = np.zeros((t, h, w), np.float32)
         vis[0] = conf[0] = 1.0
-        a, b0, s2 = (
-            self.config["fb_alpha"],
-            self.config["fb_beta"],
-            2.0 * self.config["conf_sigma"] ** 2,
-        )
+        s2 = 2.0 * self.config["conf_sigma"] ** 2
         for k in range(1, t):
             fw = self.flow_pair(grey[k - 1], grey[k])
             bw = self.flow_pair(grey[k], grey[k - 1])
-            f = _sample(fw, px, py)  # (H, W, 2) at the chained positions in frame k-1
-            nx, ny = px + f[..., 0], py + f[..., 1]
-            bk = _sample(bw, nx, ny)
-            err = ((f + bk) ** 2).sum(-1)
-            ok = err <= a * ((f**2).sum(-1) + (bk**2).sum(-1)) + b0
-            inside = (nx >= -0.5) & (nx <= w - 0.5) & (ny >= -0.5) & (ny <= h - 0.5)
-            alive &= ok & inside
-            photo = np.ones((h, w), np.float32)
-            if photo_tol > 0:  # appearance at the chained position vs frame 0
-                ik = cv2.remap(blur[k], nx, ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                pe = np.abs(ik - blur[0])
-                alive &= pe <= photo_tol
-                photo = np.exp(-0.5 * (pe / photo_sigma) ** 2)
+            px, py, err, ok, photo = self.chain_step(fw, bw, px, py, blur[k], blur[0])
+            alive &= ok
             err_sum += err
-            px, py = nx, ny
             flow[k, 0], flow[k, 1] = px - xx, py - yy
             vis[k] = alive
             conf[k] = alive * np.exp(-err_sum / s2) * photo
         return flow, vis, conf
+
+    def chain_step(self, fw, bw, px, py, blur_k, ref):
+        """One chained step of points at ``(px, py)`` in frame k-1 (arrays of one shape S).
+
+        Args:
+            fw: ``(H, W, 2)`` flow from frame k-1 to k.
+            bw: ``(H, W, 2)`` flow from frame k to k-1.
+            px: x positions in frame k-1.
+            py: y positions in frame k-1.
+            blur_k: ``(H, W)`` float32 blurred grey frame k (photometric check).
+            ref: float32 blurred grey appearance of each point in its query frame (shape S).
+
+        Returns:
+            ``(nx, ny, err, ok, photo)``: positions in frame k, squared forward-backward
+            error, the step's consistency (forward-backward, inside the image, photometric)
+            and the photometric confidence factor (ones when the check is off).
+        """
+        h, w = fw.shape[:2]
+        f = _sample(fw, px, py)  # (S, 2) at the positions in frame k-1
+        nx, ny = px + f[..., 0], py + f[..., 1]
+        bk = _sample(bw, nx, ny)
+        err = ((f + bk) ** 2).sum(-1)
+        a, b0 = self.config["fb_alpha"], self.config["fb_beta"]
+        ok = err <= a * ((f**2).sum(-1) + (bk**2).sum(-1)) + b0
+        ok &= (nx >= -0.5) & (nx <= w - 0.5) & (ny >= -0.5) & (ny <= h - 0.5)
+        photo = np.ones(np.shape(px), np.float32)
+        photo_tol, photo_sigma = self.config["photo_tol"], self.config["photo_sigma"]
+        if photo_tol > 0:  # appearance at the chained position vs the query frame's
+            pe = np.abs(_sample(blur_k, nx, ny) - ref)
+            ok &= pe <= photo_tol
+            photo = np.exp(-0.5 * (pe / photo_sigma) ** 2).astype(np.float32)
+        return nx, ny, err, ok, photo
 
     def __call__(self, batch: dict) -> TeacherOutput:
         """Tracks of every sample of ``batch`` (uses ``batch["rgb"]``)."""
@@ -353,6 +384,13 @@ class CachedTeacher:
         return TeacherOutput(*(torch.from_numpy(np.stack([g[j] for g in got])) for j in range(3)))
 
 
+def _blur(grey: np.ndarray) -> np.ndarray:
+    """Float32 Gaussian blur (sigma 1 px) of a grey image: the photometric check's input."""
+    import cv2
+
+    return cv2.GaussianBlur(grey.astype(np.float32), (0, 0), 1.0)
+
+
 def _take(v, idx):
     if v is None:
         return None
@@ -396,3 +434,4 @@ def make_teacher(cfg: dict):
     if cfg.get("cache_dir"):
         teacher = CachedTeacher(teacher, cfg["cache_dir"])
     return teacher
+
