@@ -219,6 +219,121 @@ def test_fused_frame_kernel_equals_numpy_reference():
     assert not np.array_equal(splat_frame(*args), plain)  # with hold the pixels stay
 
 
+def test_fused_frame_kernel_follows_the_affine_models_like_the_reference():
+    """Where ``follow`` is set a pixel moves by its frame's affine map instead of its flow
+    (kernel and numpy reference alike); a pixel held in place by ``hold`` stays."""
+    from teto_ros.vfi.splat_kernels import affine_flow, splat_frame, splat_frame_numpy
+
+    rng, i0, i1, (before, after, _) = _kernel_case(8, 29, 41)
+    h, w = i0.shape[:2]
+    f0, f1 = (rng.normal(0, 3, (h, w, 2)).astype(np.float32) for _ in range(2))
+    w0, w1 = (rng.uniform(0.1, 1, (h, w)).astype(np.float32) for _ in range(2))
+    m0 = np.array([[1.01, 0.02, 1.5], [-0.01, 0.99, -2.25]])
+    m1 = np.array([[0.98, 0.0, -0.75], [0.03, 1.0, 0.5]])
+    fol = tuple(rng.uniform(size=(h, w)) < 0.5 for _ in range(2))
+    for hold in (False, True):
+        args = (i0, i1, 0.4, f0, f1, w0, w1, before, after, None, 0.2, 4.0, 1e-8)
+        a = splat_frame(*args, hold=hold, models=(m0, m1), follow=fol)
+        b = splat_frame_numpy(*args, hold=hold, models=(m0, m1), follow=fol)
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1 and (a != b).mean() < 0.01
+    # following everywhere is splatting along the maps' own flows
+    every = (np.ones((h, w), bool), np.ones((h, w), bool))
+    args = (i0, i1, 0.4, f0, f1, w0, w1, None, None, None, 0.0, 0.0, 1e-8)
+    a = splat_frame(*args, models=(m0, m1), follow=every)
+    b = splat_frame(i0, i1, 0.4, affine_flow(m0, h, w), affine_flow(m1, h, w), w0, w1,
+                    None, None, None, 0.0, 0.0, 1e-8)
+    assert np.abs(a.astype(int) - b.astype(int)).max() <= 1 and (a != b).mean() < 0.01
+    # without models the flows are used: same as no follow mask at all
+    np.testing.assert_array_equal(
+        splat_frame(*args, models=None, follow=every), splat_frame(*args)
+    )
+    with pytest.raises(ValueError, match="follow0"):
+        splat_frame(*args, models=(m0, m1), follow=(np.ones((3, 3), bool), every[1]))
+
+
+def test_fit_affine_recovers_the_dominant_motion_despite_outliers():
+    from teto_ros.vfi.ego import fit_affine
+    from teto_ros.vfi.splat_kernels import affine_flow
+
+    h, w = 120, 160
+    true = np.array([[1.02, -0.03, 4.0], [0.025, 0.99, -3.0]])
+    flow = affine_flow(true, h, w)
+    rng = np.random.default_rng(1)
+    bad = rng.uniform(size=(h, w)) < 0.35  # a third of the pixels move otherwise
+    flow[bad] += rng.normal(0, 8, (int(bad.sum()), 2)).astype(np.float32)
+    flow[40:70, 50:90] = (12.0, 0.0)  # and an object
+    got = fit_affine(flow)
+    assert got is not None
+    np.testing.assert_allclose(got[:, :2], true[:, :2], atol=1e-4)  # measured 1e-5
+    np.testing.assert_allclose(got[:, 2], true[:, 2], atol=0.01)  # measured 0.002 px
+    # no dominant motion: pure noise gives no map
+    assert fit_affine(rng.normal(0, 20, (h, w, 2)).astype(np.float32)) is None
+
+
+def test_ego_mask_flags_the_object_not_the_flat_or_smeared_background():
+    """Known answer: background shifted by (3, 1) px, a 20 px textured square moving by
+    (-6, 0); the event flow is right on the object and wrong (smeared with the object's
+    motion) on a band of background around it and in a flat region. The mask is the object
+    (its rows and columns that stay inside it), not the band and not the flat region."""
+    import cv2
+
+    from teto_ros.vfi.ego import ego_mask
+    from teto_ros.vfi.splat_kernels import affine_flow
+
+    h, w = 80, 100
+    rng = np.random.default_rng(2)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (h + 20, w + 20)).astype(np.float32), (0, 0), 1.2)
+    tex[60:, :40] = 128.0  # flat region
+    obj = cv2.GaussianBlur(rng.uniform(0, 255, (20, 20)).astype(np.float32), (0, 0), 1.0)
+    i0 = tex[10 : 10 + h, 10 : 10 + w].copy()
+    i1 = tex[9 : 9 + h, 7 : 7 + w].copy()  # i1(p + (3, 1)) = i0(p)
+    i0[30:50, 50:70] = obj
+    i1[30:50, 44:64] = obj
+    model = np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 1.0]])
+    f01 = affine_flow(model, h, w)
+    f01[22:58, 42:78] = (-6.0, 0.0)  # smear: the object's motion on a 8 px band around it
+    f01[60:, :40] = (10.0, 5.0)  # wrong flow where nothing can be matched
+    m = ego_mask(i0, i1, f01, model)
+    assert m[33:47, 53:67].all()  # the object
+    assert not m[60:, :40].any()  # flat: both warps agree
+    band = np.zeros((h, w), bool)
+    band[22:58, 42:78] = True
+    band[28:52, 48:72] = False
+    assert m[band].mean() < 0.1  # the smeared background is explained by the map
+    assert m.sum() < 1.3 * 400
+
+
+def test_ego_compensation_on_an_object_passing_in_front_of_a_moving_texture(ego_occlusion_sim):
+    """A fast disc over a translating texture: with the fitted background motion splat is
+    better overall than without it, as good on the disc, far better than blend there; the
+    mask finds the disc and the map is the texture's motion."""
+    res = ego_occlusion_sim
+    iv = interval_of(res, 1)
+    tg = target_times(iv.t0_ns, iv.t1_ns, 4)
+    gts = truth(res, tg)
+    moving = [res.gt.moving_mask(t) for t in tg]
+    ego = make_interpolator("splat")
+    out = {"splat": ego.interpolate(iv, tg), "blend": _run("blend", iv, tg)}
+    out["splat_noego"] = _run("splat", iv, tg, ego=False)
+    full = {b: np.mean([psnr(f, g) for f, g in zip(fr, gts)]) for b, fr in out.items()}
+    mov = {
+        b: np.mean([psnr(f, g, m) for f, g, m in zip(fr, gts, moving)]) for b, fr in out.items()
+    }
+    # measured: splat 24.33 / 24.64 dB (all / on the disc), without ego 23.15 / 24.64,
+    # blend 18.46 / 14.14
+    assert full["splat"] > full["splat_noego"] + 0.6
+    assert mov["splat"] > mov["splat_noego"] - 0.1
+    assert mov["splat"] > mov["blend"] + 8.0 and full["splat"] > full["blend"] + 4.0
+    e = ego.last_ego
+    assert e is not None
+    disc = res.gt.moving_mask(iv.t0_ns)
+    assert (e.mask0 & disc).sum() > 0.7 * disc.sum()  # measured 0.81
+    assert not e.follow0[disc].any()  # the disc keeps its event flow
+    # the map at the middle target vs the texture's true shift (200, 100) px/s x 25 ms
+    mid = e.models0[1] @ np.array([80.0, 60.0, 1.0]) - (80.0, 60.0)
+    np.testing.assert_allclose(mid, (5.0, 2.5), atol=1.5)
+
+
 def test_event_activity_equals_per_target_counting():
     """First / last event times spread over the disc equal counting the events on each side
     of every target and dilating (the definition)."""

@@ -21,13 +21,14 @@ def translating_scene(velocity=(300.0, -150.0), width=W, height=H, seed=3) -> Sc
     return Scene(width=width, height=height, layers=[bg])
 
 
-def occlusion_scene(width=W, height=H) -> Scene:
-    """A static textured background with a fast textured disc passing in front of it."""
+def occlusion_scene(width=W, height=H, background_velocity=(0.0, 0.0)) -> Scene:
+    """A textured background (static by default) with a fast textured disc passing in front
+    of it."""
     bg = Layer(
         name="background",
         kind="background",
         texture={"kind": "mixed", "seed": 5, "cell": 8.0},
-        motion=AffineMotion(pivot=(width / 2, height / 2)),
+        motion=AffineMotion(pivot=(width / 2, height / 2), velocity=tuple(background_velocity)),
     )
     obj = Layer(
         name="object0",
@@ -40,6 +41,11 @@ def occlusion_scene(width=W, height=H) -> Scene:
         independent=True,
     )
     return Scene(width=width, height=height, layers=[bg, obj])
+
+
+def ego_occlusion_scene(width=W, height=H) -> Scene:
+    """The occlusion scene with the background translating at (200, 100) px/s (ego-motion)."""
+    return occlusion_scene(width, height, background_velocity=(200.0, 100.0))
 
 
 def interval_of(res, i: int = 1) -> Interval:

@@ -11,7 +11,8 @@ RGB; :mod:`teto_ros.eval.vfi`), per-frame averages over all targets, overall and
 moving objects (the ground truth's independently-moving mask at each target time), and on
 the occlusion regions (``psnr_occlusion``: background at the target time that a moving object
 covers in either input frame, disoccluded or about to be covered). ``splat_nomask`` is splat
-without the event motion mask (``use_mask=False``).
+without the event motion mask (``use_mask=False``), ``splat_noego`` without the ego-motion
+compensation of a moving camera (``ego=False``, :mod:`teto_ros.vfi.ego`).
 
 Speed: new frames per second of ``splat`` (and the baselines) at ``--speed-size``
 (default 970x625) and x8 on this CPU, the best of ``--repeats``, both per wall second and
@@ -28,11 +29,14 @@ import time
 
 import numpy as np
 
-METHODS = ("splat", "splat_nomask", "frame_flow", "blend", "nearest")
+METHODS = ("splat", "splat_nomask", "splat_noego", "frame_flow", "blend", "nearest")
 GOAL_FRAMES_PER_S = 10.0  # splat at GOAL_SIZE on the CPU (issue 13)
 GOAL_SIZE = (970, 625)
 # name -> (backend, options)
-_BACKENDS = {"splat_nomask": ("splat", {"use_mask": False})}
+_BACKENDS = {
+    "splat_nomask": ("splat", {"use_mask": False}),
+    "splat_noego": ("splat", {"ego": False}),
+}
 
 
 def _make(method: str):

@@ -55,7 +55,8 @@ from teto_ros.vfi.base import (
     check_targets,
     register_interpolator,
 )
-from teto_ros.vfi.flow import MAX_STEPS, event_flows, motion_masks
+from teto_ros.vfi.ego import KEEP_FIELD_PX, EgoMotion, ego_motion
+from teto_ros.vfi.flow import MAX_STEPS, VFI_FIELD_DOWN, event_flows, motion_masks
 from teto_ros.vfi.splat_kernels import forward_splat, importance, splat_frame
 
 __all__ = [
@@ -164,13 +165,19 @@ def splat_compose(
 
 def _splat_frame(
     i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, tolerance=(0.0, 0.0),
-    scratch=None, hold=True,
+    scratch=None, hold=True, models=None, follow=None,
 ) -> np.ndarray:
     """Softmax splatting of both frames + hole filling + the event check, one uint8 frame."""
     return splat_frame(
         i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, tolerance[0], tolerance[1], HOLE_EPS,
-        scratch, hold,
+        scratch, hold, models, follow,
     )
+
+
+def _keep_px(width: int) -> float:
+    """:data:`teto_ros.vfi.ego.KEEP_FIELD_PX` DIS field pixels in sensor pixels (the classical
+    backend's processing width is at most 640, its field ``VFI_FIELD_DOWN`` times smaller)."""
+    return KEEP_FIELD_PX * VFI_FIELD_DOWN * width / min(width, 640)
 
 
 def event_activity(
@@ -284,6 +291,9 @@ class SplatInterpolator(Interpolator):
             about one contrast step fires no event).
         use_mask: a strict event check inside the dilated event motion masks at t0 and t1
             when the camera is still (step 5).
+        ego: with a moving camera, the ego-compensated motion mask and the fitted background
+            motion (step 5, :mod:`teto_ros.vfi.ego`): the pixels away from the mask move by
+            the fitted map.
         hold: when a pixel without events before (after) t keeps its place in the splat of
             frame 0 (1): ``"still"`` (only with a still camera, step 4), ``"always"`` or
             ``"never"``; the check of step 4 applies in every case.
@@ -304,6 +314,7 @@ class SplatInterpolator(Interpolator):
         tolerance: tuple[float, float] = TOLERANCE,
         use_mask: bool = True,
         hold: str = "still",
+        ego: bool = True,
     ) -> None:
         if gate not in ("check", "none"):
             raise VfiError(f"splat: gate must be 'check' or 'none', got {gate!r}")
@@ -319,6 +330,8 @@ class SplatInterpolator(Interpolator):
         self.max_steps = None if max_steps is None else int(max_steps)
         self.alpha, self.beta = float(alpha), float(beta)
         self.gate, self.use_mask, self.hold = gate, bool(use_mask), hold
+        self.ego = bool(ego)
+        self.last_ego: EgoMotion | None = None  # the last interval's compensation (or None)
         self.activity_px = int(activity_px)
         self.tolerance = (float(tolerance[0]), float(tolerance[1]))
         self.last_timing: dict[str, float] = {"flow": 0.0, "weights": 0.0, "splat": 0.0}
@@ -346,16 +359,22 @@ class SplatInterpolator(Interpolator):
         before = after = [None] * k
         strict = None
         hold = False
+        still = None
+        if self.ego or (self.gate == "check" and (self.use_mask or self.hold == "still")):
+            still = dynamic_region(interval)  # None unless the camera is still
         if self.gate == "check":
             # 2. event activity on each side of t: a pixel that did not change before t
             # still looks as it did at t0 (and likewise after t); with a still camera it also
             # did not move
             before, after = event_activity(interval, tk, self.activity_px)
-            region = None
-            if self.use_mask or self.hold == "still":
-                region = dynamic_region(interval)  # None unless the camera is still
-            strict = region if self.use_mask else None
-            hold = self.hold == "always" or (self.hold == "still" and region is not None)
+            strict = still if self.use_mask else None
+            hold = self.hold == "always" or (self.hold == "still" and still is not None)
+        # with a moving camera: the background away from the ego-compensated motion mask
+        # moves by the fitted dominant motion
+        ego = None
+        if self.ego and still is None:
+            ego = ego_motion(i0, i1, f0t, f1t, f01, f10, _keep_px(interval.width))
+        self.last_ego = ego
         # 3. importance of every source pixel
         w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
         c2 = time.perf_counter()
@@ -364,11 +383,13 @@ class SplatInterpolator(Interpolator):
         # than a contrast step away from it is replaced by it (not inside the mask)
         tol = self.tolerance if self.gate == "check" else (0.0, 0.0)
         scratch = (np.empty(i0.shape, np.float32), np.empty(i0.shape[:2], np.float32))
+        follow = None if ego is None else (ego.follow0, ego.follow1)
         out = [
             _layout(
                 _splat_frame(
                     i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], strict, tol,
-                    scratch, hold,
+                    scratch, hold, None if ego is None else (ego.models0[j], ego.models1[j]),
+                    follow,
                 ),
                 interval,
             )

@@ -26,6 +26,7 @@ __all__ = [
     "compose_numpy",
     "splat_frame",
     "splat_frame_numpy",
+    "affine_flow",
     "importance",
     "importance_numpy",
     "load",
@@ -44,13 +45,16 @@ def _build():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def splat_into(img, flow, weight, scale, gate, acc, wsum):
+    def splat_into(img, flow, weight, scale, gate, model, follow, acc, wsum):
         """acc (H, W, C) += bilinear splat of scale * weight * img; wsum (H, W) += weights.
 
         ``gate`` (H, W) bool, or an empty array for none: a pixel whose gate is False does
-        not move (its flow counts as zero)."""
+        not move (its flow counts as zero). ``follow`` (H, W) bool, or empty: a pixel where
+        it is True goes to ``model @ (x, y, 1)`` (``model``: a 2x3 affine map) instead of
+        along its flow."""
         h, w, nc = img.shape
         gated = gate.shape[0] == h
+        modelled = follow.shape[0] == h
         for y in range(h):
             for x in range(w):
                 wt = weight[y, x] * scale
@@ -62,8 +66,12 @@ def _build():
                     for c in range(nc):
                         acc[y, x, c] += b * img[y, x, c]
                     continue
-                tx = x + flow[y, x, 0]
-                ty = y + flow[y, x, 1]
+                if modelled and follow[y, x]:
+                    tx = model[0, 0] * x + model[0, 1] * y + model[0, 2]
+                    ty = model[1, 0] * x + model[1, 1] * y + model[1, 2]
+                else:
+                    tx = x + flow[y, x, 0]
+                    ty = y + flow[y, x, 1]
                 if not (tx > -1.0 and tx < w and ty > -1.0 and ty < h):
                     continue
                 x0 = int(np.floor(tx))
@@ -101,7 +109,8 @@ def _build():
     @njit(cache=True, nogil=True)
     def splat(img, flow, weight, acc, wsum):
         """acc (H, W, C) += bilinear splat of weight * img; wsum (H, W) += weights."""
-        splat_into(img, flow, weight, np.float32(1.0), np.zeros((0, 0), np.bool_), acc, wsum)
+        none = np.zeros((0, 0), np.bool_)
+        splat_into(img, flow, weight, np.float32(1.0), none, np.zeros((2, 3)), none, acc, wsum)
 
     @njit(cache=True, nogil=True)
     def compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps, out):
@@ -143,16 +152,19 @@ def _build():
 
     @njit(cache=True, nogil=True)
     def frame(i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps,
-              hold, acc, wsum, out):
+              hold, m0, m1, follow0, follow1, acc, wsum, out):
         """One output frame: both frames splatted to tau (frame 0 with weight
-        (1 - tau) w0, not moving where ~before when ``hold``; frame 1 with tau w1, not
-        moving where ~after when ``hold``) into the zeroed scratch ``acc``, ``wsum``, then
+        (1 - tau) w0, not moving where ~before when ``hold``, along the affine map ``m0``
+        where ``follow0``; frame 1 with tau w1, not moving where ~after when ``hold``, along
+        ``m1`` where ``follow1``) into the zeroed scratch ``acc``, ``wsum``, then
         ``compose`` into ``out``."""
         acc[:] = 0.0
         wsum[:] = 0.0
         none = np.zeros((0, 0), np.bool_)
-        splat_into(i0, f0t, w0, np.float32(1.0 - tau), before if hold else none, acc, wsum)
-        splat_into(i1, f1t, w1, np.float32(tau), after if hold else none, acc, wsum)
+        splat_into(i0, f0t, w0, np.float32(1.0 - tau), before if hold else none, m0, follow0,
+                   acc, wsum)
+        splat_into(i1, f1t, w1, np.float32(tau), after if hold else none, m1, follow1,
+                   acc, wsum)
         compose(acc, wsum, i0, i1, tau, before, after, strict, ratio, absolute, eps, out)
 
     @njit(cache=True, nogil=True)
@@ -361,23 +373,41 @@ def _mask(m, h: int, w: int, what: str) -> np.ndarray:
     return m
 
 
+def affine_flow(model, h: int, w: int) -> np.ndarray:
+    """The (H, W, 2) float32 flow ``model @ (x, y, 1) - (x, y)`` of a 2x3 affine map."""
+    m = np.asarray(model, np.float64)
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float64)
+    return np.stack(
+        [m[0, 0] * gx + m[0, 1] * gy + m[0, 2] - gx, m[1, 0] * gx + m[1, 1] * gy + m[1, 2] - gy],
+        axis=-1,
+    ).astype(np.float32)
+
+
 def splat_frame_numpy(
-    i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold=True
+    i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold=True,
+    models=None, follow=None,
 ):
     """Reference of :func:`splat_frame`: :func:`forward_splat_numpy` of both frames (with
     ``hold``, a pixel of frame 0 where ``before`` is False does not move, likewise frame 1
-    and ``after``), then :func:`compose_numpy`."""
+    and ``after``; where ``follow[i]`` the flow of frame i is that of the affine map
+    ``models[i]``), then :func:`compose_numpy`."""
     h, w = i0.shape[:2]
     yes, no = np.ones((h, w), bool), np.zeros((h, w), bool)
     acc = np.zeros(i0.shape, np.float32)
     wsum = np.zeros((h, w), np.float32)
-    for img, flow, wt, scale, gate in (
-        (i0, f0t, w0, np.float32(1.0 - tau), before),
-        (i1, f1t, w1, np.float32(tau), after),
+    models = (None, None) if models is None else models
+    follow = (None, None) if follow is None else follow
+    for img, flow, wt, scale, gate, model, fol in (
+        (i0, f0t, w0, np.float32(1.0 - tau), before, models[0], follow[0]),
+        (i1, f1t, w1, np.float32(tau), after, models[1], follow[1]),
     ):
         flow = np.array(flow, np.float32)
         if hold and gate is not None:
             flow[~np.asarray(gate, bool)] = 0.0
+        if model is not None and fol is not None:
+            move = np.asarray(fol, bool)  # a pixel held in place stays
+            move = move & np.asarray(gate, bool) if hold and gate is not None else move
+            flow[move] = affine_flow(model, h, w)[move]
         forward_splat_numpy(img, flow, scale * wt, out=(acc, wsum))
     before = yes if before is None else before
     after = yes if after is None else after
@@ -387,7 +417,7 @@ def splat_frame_numpy(
 
 def splat_frame(
     i0, i1, tau, f0t, f1t, w0, w1, before=None, after=None, strict=None, ratio=0.0, absolute=0.0,
-    eps=1e-8, scratch=None, hold=True,
+    eps=1e-8, scratch=None, hold=True, models=None, follow=None,
 ):
     """One output frame: softmax splatting of both frames to ``tau`` and the event check.
 
@@ -415,6 +445,10 @@ def splat_frame(
             one call to the next (contents overwritten).
         hold: whether ``before`` / ``after`` also keep the pixels without events in place
             (False: they only drive the check).
+        models: optional ``(m0, m1)``, 2x3 affine maps frame 0 -> t and frame 1 -> t.
+        follow: optional ``(follow0, follow1)``, (H, W) bool: the pixels of frame 0 (1)
+            that move by ``m0`` (``m1``) instead of along ``f0t`` (``f1t``); a pixel held
+            in place by ``hold`` stays.
 
     Returns:
         (H, W, C) uint8.
@@ -422,7 +456,8 @@ def splat_frame(
     k = _kernels()
     if k is None:
         return splat_frame_numpy(
-            i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold
+            i0, i1, tau, f0t, f1t, w0, w1, before, after, strict, ratio, absolute, eps, hold,
+            models, follow,
         )
     i0 = np.ascontiguousarray(i0, np.float32)
     i1 = np.ascontiguousarray(i1, np.float32)
@@ -446,11 +481,30 @@ def splat_frame(
         np.float32(absolute),
         np.float32(eps),
         bool(hold),
+        *_models(models, follow, h, w),
         acc,
         wsum,
         out,
     )
     return out
+
+
+def _models(models, follow, h: int, w: int) -> tuple:
+    """The kernel's ``m0, m1, follow0, follow1`` (float64 2x3 maps; empty masks for none)."""
+    ms, fs = [], []
+    for i in range(2):
+        m = None if models is None else models[i]
+        f = None if follow is None else follow[i]
+        if m is None or f is None:
+            ms.append(np.zeros((2, 3)))
+            fs.append(_NONE)
+            continue
+        m = np.ascontiguousarray(m, np.float64)
+        if m.shape != (2, 3):
+            raise ValueError(f"splat_frame: model {i} shape {m.shape} is not (2, 3)")
+        ms.append(m)
+        fs.append(_mask(f, h, w, f"follow{i}"))
+    return ms[0], ms[1], fs[0], fs[1]
 
 
 def _bilinear(field: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
