@@ -266,7 +266,7 @@ def test_live_bench_runs_and_reports_json():
                            "--duration", "1.5", "--rate", "200000", "--packet-ms", "2",
                            "--domain", str(domain_id(78)),
                            "--param", "n_events:=20000"],
-                          cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=90)
+                          cwd=ROOT, env=node_env(78), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rep = json.loads(proc.stdout.strip().splitlines()[-1])
     (r,) = rep["results"]

@@ -22,8 +22,10 @@ _DOMAIN_BLOCK = 10 * (os.getpid() % 20)
 
 
 # how long a test waits for a freshly started node to subscribe: its start (estimator process,
-# kernels from the numba cache) takes seconds, and tens of seconds on a loaded shared machine
-NODE_START_S = 60.0
+# kernels from the numba cache) takes seconds, and more than a minute on a loaded shared
+# machine (a fresh-clone run at load 10-14 saw four node tests give up at 60 s); the wait ends
+# as soon as the node is up, so a generous bound costs nothing when it is
+NODE_START_S = 180.0
 
 
 #: the synthetic driver stream of the node tests, and tracker parameters small enough for it

@@ -102,7 +102,8 @@ def _tree_cpu_s(pid: int) -> dict:
 
 
 def run_one(width: int, height: int, rate: float, duration: float, packet_ms: float, domain: int,
-            params: dict, warmup: float = 1.0, typed: bool = False, topic: str = "flow") -> dict:
+            params: dict, warmup: float = 1.0, typed: bool = False, topic: str = "flow",
+            start_timeout: float = 120.0) -> dict:
     """One live measurement: start ``tracker_node``, publish, receive, collect.
 
     Args:
@@ -116,6 +117,8 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
         warmup: seconds published before the measurement.
         typed: publish rclpy message objects instead of serialised bytes.
         topic: the output topic the client subscribes to.
+        start_timeout: seconds to wait for tracker_node and the client to be matched before
+            publishing (a loaded machine starts the node slowly).
 
     Returns:
         The JSON-able result of this geometry (rates, latencies, the node's diagnostics).
@@ -144,7 +147,7 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
                     "duration_s": duration, "traffic_generation_s": gen_s,
                     "publisher": "typed" if typed else "cdr", "topic": topic}
     try:
-        t_end = time.monotonic() + 30.0
+        t_end = time.monotonic() + start_timeout
         while time.monotonic() < t_end and not pub.events_matched():
             if proc.poll() is not None:
                 raise RuntimeError(f"tracker_node exited early: {proc.stdout.read()}")
@@ -153,6 +156,12 @@ def run_one(width: int, height: int, rate: float, duration: float, packet_ms: fl
             if receiver.poll() is not None:
                 raise RuntimeError("the client process exited early")
             time.sleep(0.05)
+        if not (pub.events_matched() and pub.output_matched(topic)):
+            # measuring now would report a node that never saw the traffic as 0 outputs/s
+            raise RuntimeError(
+                f"live bench {width}x{height}: tracker_node and the client were not matched on "
+                f"the event and ~/{topic} topics within {start_timeout:g} s (--start-timeout; "
+                "a loaded machine starts the node slowly)")
         time.sleep(1.0)  # finish matching
         period = packet_ms / 1000.0
         t0 = time.monotonic()
@@ -289,6 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     # internal: the client process
     ap.add_argument("--param", action="append", default=[],
                     help="extra tracker parameter NAME:=VALUE")
+    ap.add_argument("--start-timeout", type=float, default=120.0,
+                    help="seconds to wait for tracker_node to be up and matched before "
+                         "publishing (default 120); not matched by then is an error")
     args = ap.parse_args(argv)
     if args.dds_profile != "none":  # read when the first participant is made: before rclpy.init
         os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = args.dds_profile
@@ -307,9 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     host = host_info()
     for i, (w, h) in enumerate(parse_sizes(args.sizes, min_side=32)):
-        results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i,
-                               params,
-                               typed=args.typed, topic=args.topic))
+        try:
+            results.append(run_one(w, h, args.rate, args.duration, args.packet_ms, args.domain + i,
+                                   params, typed=args.typed, topic=args.topic,
+                                   start_timeout=args.start_timeout))
+        except RuntimeError as exc:  # the node did not start or exited: one line, exit 1
+            print(f"teto_ros.bench.live: error: {exc}", file=sys.stderr)
+            return 1
     if hasattr(os, "getloadavg"):  # absolute rates mean little under load: say what it was
         host["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
     report = {"target": "track_live", "host": host, "backend": args.backend, "params": params,
