@@ -111,6 +111,26 @@ def test_refusal_without_weights(tmp_path):
         load_transformer(tmp_path, CFG)
 
 
+def test_diffusers_pin_is_checked_against_the_installed_release(monkeypatch):
+    """requirements-vfi.txt pins the release the tests run against (>= 0.35); require()
+    refuses an older one with a clear error."""
+    import importlib.metadata
+    from pathlib import Path
+
+    import teto_ros.vfi.diffusion as D
+
+    have = importlib.metadata.version("diffusers")
+    assert D._release(have) >= D.MIN_DIFFUSERS == (0, 35)
+    pins = (Path(__file__).parents[2] / "requirements-vfi.txt").read_text().splitlines()
+    assert f"diffusers=={have}" in pins  # the installed release is the pinned one
+    assert D._release("0.42.1") == (0, 42, 1) and D._release("0.35.0.dev0") == (0, 35, 0)
+    assert D._release("1.0.0rc1") == (1, 0, 0)
+    D.require()
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.34.2")
+    with pytest.raises(ImportError, match=r"needs diffusers >= 0\.35, found 0\.34\.2"):
+        D.require()
+
+
 def _queries(grid=(3, 4, 6), n=5, seed=2):
     g = torch.Generator().manual_seed(seed)
     n_f, gh, gw = grid

@@ -97,6 +97,38 @@ def test_refusal_names_missing_components(tmp_path, tiny_dir):
         P.check_model_dir(tmp_path)
 
 
+def test_components_are_frozen(vm):
+    """The VAE, the image encoder and the base transformer train nothing (the LoRA adapters
+    are the only trainable parameters, test_diffusion_core); the text embedding is a
+    constant."""
+    for name, mod in (("transformer", vm.transformer), ("vae", vm.codec.vae),
+                      ("image_encoder", vm.image_encoder)):
+        assert not any(p.requires_grad for p in mod.parameters()), name
+    assert not vm.codec.vae.training and not vm.image_encoder.training
+    assert not vm.text_embeds.requires_grad
+
+
+def test_motion_masks_are_vae_encoded_into_the_condition(vm):
+    """The InP condition's 16 masked-video channels at the targets are the VAE latents of
+    the event motion masks (+1 moving, -1 elsewhere), at the boundaries those of the
+    frames; another mask changes exactly those target channels."""
+    g = torch.Generator().manual_seed(3)
+    x0, x1 = torch.rand(3, 32, 48, generator=g) * 2 - 1, torch.rand(3, 32, 48, generator=g) * 2 - 1
+    flows = torch.zeros(2, 32, 48, 2)
+    masks = torch.zeros(2, 32, 48, dtype=torch.bool)
+    masks[0, 8:20, 10:30] = True
+    masks[1, 12:28, 20:40] = True
+    tau = torch.tensor([1 / 3, 2 / 3])
+    clip = P.prepare_clip(vm, x0, x1, tau, flows, flows, masks)
+    want = vm.codec.encode(L.mask_images(masks)[None])[0]  # C, K, h, w
+    torch.testing.assert_close(clip.cond[0, 4:, 1:-1], want)
+    torch.testing.assert_close(clip.cond[0, 4:, [0, -1]], clip.known[0])
+    other = P.prepare_clip(vm, x0, x1, tau, flows, flows, torch.zeros_like(masks))
+    assert not torch.allclose(other.cond[0, 4:, 1:-1], clip.cond[0, 4:, 1:-1])
+    torch.testing.assert_close(other.cond[0, :4], clip.cond[0, :4])
+    torch.testing.assert_close(other.cond[0, 4:, [0, -1]], clip.cond[0, 4:, [0, -1]])
+
+
 def test_prepare_and_sample_shapes_and_pinned_boundaries(vm):
     g = torch.Generator().manual_seed(1)
     x0, x1 = torch.rand(3, 32, 48, generator=g) * 2 - 1, torch.rand(3, 32, 48, generator=g) * 2 - 1

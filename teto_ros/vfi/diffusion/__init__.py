@@ -15,21 +15,43 @@ never depend on them. :func:`require` says clearly what is missing.
 from __future__ import annotations
 
 import importlib.util
+import re
 
 #: The optional packages this backend needs (pinned in requirements-vfi.txt).
 REQUIRED = ("diffusers", "peft", "transformers", "safetensors")
+#: The oldest diffusers release with what the backend uses (``WanTransformer3DModel`` with
+#: the I2V image projections, ``AttentionModuleMixin`` processors); the tests run against
+#: the release pinned in requirements-vfi.txt.
+MIN_DIFFUSERS = (0, 35)
+
+
+def _release(version: str) -> tuple[int, ...]:
+    """The leading numeric release of a version string (``"0.42.1.dev0"`` -> (0, 42, 1))."""
+    m = re.match(r"\d+(?:\.\d+)*", version.strip())
+    return tuple(int(v) for v in m.group(0).split(".")) if m else ()
 
 
 def require() -> None:
-    """Raise a clear error when an optional package of the diffusion backend is missing.
+    """Raise a clear error when an optional package of the diffusion backend is missing, or
+    diffusers is older than ``MIN_DIFFUSERS``.
 
     Raises:
-        ImportError: naming the missing packages and the requirements file.
+        ImportError: naming the missing packages (or the old diffusers version) and the
+            requirements file.
     """
     missing = [m for m in REQUIRED if importlib.util.find_spec(m) is None]
     if missing:
         raise ImportError(
             f"the diffusion (TETO-VFI) backend needs {', '.join(missing)}: "
+            "pip install -r requirements-vfi.txt"
+        )
+    from importlib.metadata import version
+
+    have = version("diffusers")
+    if _release(have) < MIN_DIFFUSERS:
+        need = ".".join(str(v) for v in MIN_DIFFUSERS)
+        raise ImportError(
+            f"the diffusion (TETO-VFI) backend needs diffusers >= {need}, found {have}: "
             "pip install -r requirements-vfi.txt"
         )
 
