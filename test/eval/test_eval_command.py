@@ -248,6 +248,32 @@ def test_vfi_psnr_ssim_of_png_folders(tmp_path):
         _png_ok(out / img)
 
 
+def test_vfi_per_sample_and_per_sequence_averages(tmp_path):
+    """Two sequences (subfolders), 1 and 3 frames, errors 0.2 and 0.1: per frame the mean
+    PSNR weighs the second sequence 3 times, per sequence once."""
+    gt, pr = tmp_path / "gt", tmp_path / "pr"
+    for seq, n, level in (("a", 1, 51), ("b", 3, 25.5)):
+        (gt / seq).mkdir(parents=True)
+        (pr / seq).mkdir(parents=True)
+        for i in range(n):
+            cv2.imwrite(str(gt / seq / f"{i:06d}.png"), np.zeros((16, 16, 3), np.uint8))
+            cv2.imwrite(str(pr / seq / f"{i:06d}.png"),
+                        np.full((16, 16, 3), round(level), np.uint8))
+    pa = 10 * np.log10(1 / (51 / 255) ** 2)
+    pb = 10 * np.log10(1 / (26 / 255) ** 2)  # 25.5 rounds to 26
+    out = tmp_path / "res"
+    for mode, want in (("per_sample", (pa + 3 * pb) / 4), ("per_sequence", (pa + pb) / 2)):
+        assert cli_main(["eval", "vfi", "--out", str(out), "--name", mode, "--pred", str(pr),
+                         "--gt", str(gt), "--average", mode]) == 0
+        r = _doc(out / f"{mode}.json")["result"]
+        assert r["average"] == mode and r["n_sequences"] == 2 and r["n_frames"] == 4
+        assert abs(r["psnr_db"] - want) < 1e-9
+        assert set(r["per_frame"]) == {"a/000000", "b/000000", "b/000001", "b/000002"}
+    # a predicted frame of another size: one line naming both files
+    cv2.imwrite(str(pr / "b" / "000001.png"), np.zeros((8, 16, 3), np.uint8))
+    assert cli_main(["eval", "vfi", "--out", str(out), "--pred", str(pr), "--gt", str(gt)]) == 1
+
+
 @pytest.mark.slow
 def test_vfi_lpips_and_fid_with_local_weights(tmp_path):
     import torch

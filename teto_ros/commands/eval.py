@@ -741,23 +741,30 @@ def cmd_vfi(args) -> dict:
     import cv2
 
     from teto_ros.eval import plots
-    from teto_ros.eval.vfi import FID, LPIPS, psnr, ssim
+    from teto_ros.eval.vfi import FID, LPIPS, average, psnr, ssim
 
     if bool(args.lpips_backbone) != bool(args.lpips_heads):
         raise EvalError("LPIPS needs both --lpips-backbone and --lpips-heads (local files)")
-    gts = sorted(Path(args.gt).glob("*.png"))
+    root = Path(args.gt)
+    # frames directly in --gt (one sequence) or in its subfolders (one sequence each)
+    gts = sorted(root.glob("*.png")) + sorted(root.glob("*/*.png"))
     if not gts:
         raise EvalError(f"{args.gt}: no ground-truth PNG frames")
     lpips = LPIPS(args.lpips_backbone, args.lpips_heads) if args.lpips_backbone else None
     fid = FID(args.fid_weights) if args.fid_weights else None
-    names, ps, ss, ls, preds, targets = [], [], [], [], [], []
+    names, seqs, ps, ss, ls, preds, targets = [], [], [], [], [], [], []
     for g in gts:
-        pp = Path(args.pred) / g.name
+        rel = g.relative_to(root)
+        pp = Path(args.pred) / rel
         a, b = cv2.imread(str(pp), cv2.IMREAD_COLOR), cv2.imread(str(g), cv2.IMREAD_COLOR)
         if a is None or b is None:
             raise EvalError(f"{pp if a is None else g}: missing or not a readable image")
+        if a.shape != b.shape:
+            raise EvalError(f"{pp}: size {a.shape[1]}x{a.shape[0]} differs from {g}'s "
+                            f"{b.shape[1]}x{b.shape[0]}")
         a, b = a[..., ::-1], b[..., ::-1]
-        names.append(g.stem)
+        names.append(rel.with_suffix("").as_posix())
+        seqs.append(rel.parent.as_posix())
         ps.append(psnr(a, b))
         ss.append(ssim(a, b))
         if lpips is not None:
@@ -766,14 +773,20 @@ def cmd_vfi(args) -> dict:
             preds.append(a)
             targets.append(b)
     out = Path(args.out)
-    res = {"psnr_db": float(np.mean(ps)), "ssim": float(np.mean(ss)), "n_frames": len(ps),
-           "lpips": float(np.mean(ls)) if ls else None,
+
+    def avg(v):
+        return average(v, seqs, args.average)
+
+    res = {"psnr_db": avg(ps), "ssim": avg(ss), "n_frames": len(ps),
+           "average": args.average, "n_sequences": len(set(seqs)),
+           "lpips": avg(ls) if ls else None,
            "fid": float(fid(preds, targets)) if fid is not None else None,
            "per_frame": {n: {"psnr_db": p, "ssim": s, **({"lpips": lp} if ls else {})}
                          for n, p, s, lp in zip(names, ps, ss, ls or [None] * len(ps))}}
     img = out / f"{args.name}_psnr.png"
     plots.plot_bars(img, names, {"PSNR (dB)": ps}, "PSNR (dB)", "PSNR per frame")
-    rows = [["mean (per frame)", res["psnr_db"], res["ssim"],
+    label = "mean (per frame)" if args.average == "per_sample" else "mean of sequence means"
+    rows = [[label, res["psnr_db"], res["ssim"],
              "—" if res["lpips"] is None else res["lpips"],
              "—" if res["fid"] is None else res["fid"], len(ps)]]
     notes = [f"{args.pred} against {args.gt}: PSNR on [0, 1], SSIM 11x11 Gaussian on RGB, "
@@ -901,6 +914,9 @@ def register(sub) -> None:
     v.add_argument("--lpips-backbone", help="local torchvision AlexNet state dict (LPIPS)")
     v.add_argument("--lpips-heads", help="local lpips package alex.pth linear heads (LPIPS)")
     v.add_argument("--fid-weights", help="local pytorch-fid Inception weights (FID)")
+    v.add_argument("--average", choices=("per_sample", "per_sequence"), default="per_sample",
+                   help="PSNR / SSIM / LPIPS: mean over all frames, or mean of the sequences' "
+                   "means (a sequence: the frames of one subfolder of --gt; FID is over all)")
     r = s.add_parser("report", help="gather a results folder into report.md / report.html")
     r.add_argument("dir", help="results folder")
     r.add_argument("--format", choices=("md", "html"), default="md")
