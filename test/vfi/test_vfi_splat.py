@@ -385,3 +385,20 @@ def test_motion_mask_takes_disoccluded_background_from_the_frame_that_shows_it(
     assert region is not None and region[ends].mean() > 0.9 and region.mean() < 0.3
     # a moving camera: events everywhere, the mask cannot tell independent motion: unused
     assert dynamic_region(interval_of(translating_sim, 1)) is None
+
+
+def test_threads_do_not_change_the_frames(ego_occlusion_sim, occlusion_sim):
+    """The flow directions, importance maps and targets' splats side by side give the same
+    frames as one thread (moving and still camera); bad counts are refused."""
+    for res in (ego_occlusion_sim, occlusion_sim):
+        iv = interval_of(res, 1)
+        tg = target_times(iv.t0_ns, iv.t1_ns, 8)
+        one = _run("splat", iv, tg, threads=1)
+        many = make_interpolator("splat", threads=3)
+        try:
+            for a, b in zip(one, many.interpolate(iv, tg)):
+                np.testing.assert_array_equal(a, b)
+        finally:
+            many.close()
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        make_interpolator("splat", threads=0)

@@ -170,6 +170,9 @@ def speed(width: int, height: int, factor: int, repeats: int) -> dict:
         }
         if stages:
             out[m]["last_interval_stages_ms"] = {k: round(1e3 * v, 1) for k, v in stages.items()}
+        if hasattr(interp, "threads"):
+            out[m]["threads"] = interp.threads
+        interp.close()
     s, at_goal_size = out["splat"], (width, height) == GOAL_SIZE
     out["goal"] = f"splat >= {GOAL_FRAMES_PER_S:g} new frames/s at {GOAL_SIZE[0]}x{GOAL_SIZE[1]}"
     out["goal_met_wall"] = s["new_frames_per_s"] >= GOAL_FRAMES_PER_S if at_goal_size else None

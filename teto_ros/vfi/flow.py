@@ -158,7 +158,17 @@ def _step_flows(
     return _resample(flows, eff, (step_ns if at is None else at).astype(np.float64))
 
 
-def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1, at=None):
+def _chain(est, imgs: list, zero: np.ndarray) -> list[np.ndarray]:
+    """The flows from ``imgs[0]`` to each image, composed image to image (processing res)."""
+    from teto_ros.motion.base import accumulate_flow
+
+    out = [zero]
+    for a, b in zip(imgs[:-1], imgs[1:]):
+        out.append(accumulate_flow(out[-1], est.image_flow(a, b)))
+    return out
+
+
+def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1, at=None, pool=None):
     """Both trajectories of the classical backend from one sequence of event images.
 
     The image at a step time is made of the ``window`` events centred on it, the same events
@@ -170,24 +180,25 @@ def _shared_image_flows(est_f, est_b, events, step_ns, window, t0, t1, at=None):
     times there (:func:`_resample`, linear, so it commutes with the upsampling), and only the
     flows that are used are upsampled.
 
+    With a thread ``pool`` the two directions run side by side (each has its own DIS
+    instance; OpenCV releases the GIL).
+
     Returns:
         ``(fwd, bwd)``: lists of processing-resolution (h, w, 2) flows at the times ``at``
         (default: the step times; processing pixels), ``fwd[i]`` from the first step time,
         ``bwd[i]`` from the last.
     """
-    from teto_ros.motion.base import accumulate_flow
-
     spans = _windows(events, step_ns, window)
     eff = _effective_times(events, spans, step_ns)
     spec = (4 * window, _STACK_BINS, "sum")
     imgs = [est_f.bins_image(events[lo:hi], spec) for lo, hi in spans]
     zero = np.zeros(imgs[0].shape + (2,), np.float32)
-    fwd = [zero]
-    for a, b in zip(imgs[:-1], imgs[1:]):
-        fwd.append(accumulate_flow(fwd[-1], est_f.image_flow(a, b)))
-    bwd = [zero]
-    for a, b in zip(imgs[:0:-1], imgs[-2::-1]):
-        bwd.append(accumulate_flow(bwd[-1], est_b.image_flow(a, b)))
+    if pool is None:
+        fwd, bwd = _chain(est_f, imgs, zero), _chain(est_b, imgs[::-1], zero)
+    else:
+        job = pool.submit(_chain, est_b, imgs[::-1], zero)
+        fwd = _chain(est_f, imgs, zero)
+        bwd = job.result()
     at = (step_ns if at is None else at).astype(np.float64)
     fwd = _resample(fwd, eff, at)
     mirror = float(t0 + t1)
@@ -229,6 +240,7 @@ def event_flows(
     window_events: int | None = None,
     return_full: bool = False,
     max_steps: int | None = MAX_STEPS,
+    pool=None,
     **opts,
 ):
     """Flow from each boundary frame to each target time, from the events.
@@ -242,6 +254,8 @@ def event_flows(
         max_steps: at most this many event images per direction (t0, t1 and evenly spaced
             times between them); the trajectory is resampled at the targets piecewise
             linearly in time (None: an image at t0, every target and t1).
+        pool: optional ``concurrent.futures`` thread pool: the two directions (classical
+            backend) and the upsampling of the two directions' flows run side by side.
         **opts: options of the motion backend (e.g. ``refine_iters=1``, ``dis_preset``).
 
     Returns:
@@ -269,7 +283,7 @@ def event_flows(
     k = t.size
     if _shares_images(est_f):
         est_b = _make_estimator(backend, w, h, opts)
-        fwd, bwd = _shared_image_flows(est_f, est_b, allev, steps, window, t0, t1, at)
+        fwd, bwd = _shared_image_flows(est_f, est_b, allev, steps, window, t0, t1, at, pool)
         up = est_f.upsample
     else:
         fwd = _step_flows(est_f, allev, steps, window, w, h, at)
@@ -280,9 +294,18 @@ def event_flows(
         up = _copy_into
     flow_0t = np.empty((k, h, w, 2), np.float32)
     flow_1t = np.empty((k, h, w, 2), np.float32)
-    for i in range(k):
-        up(fwd[i + 1], out=flow_0t[i])
-        up(bwd[i + 1], out=flow_1t[i])
+
+    def upsample(flows, out):
+        for i in range(k):
+            up(flows[i + 1], out=out[i])
+
+    if pool is None:
+        upsample(fwd, flow_0t)
+        upsample(bwd, flow_1t)
+    else:
+        job = pool.submit(upsample, bwd, flow_1t)
+        upsample(fwd, flow_0t)
+        job.result()
     if return_full:
         return flow_0t, flow_1t, up(fwd[-1]), up(bwd[0])
     return flow_0t, flow_1t

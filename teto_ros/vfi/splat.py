@@ -42,7 +42,9 @@ the blend. ``blend`` is the linear cross-fade, ``nearest`` repeats the nearest i
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
 
 import cv2
@@ -58,6 +60,7 @@ from teto_ros.vfi.base import (
 from teto_ros.vfi.ego import KEEP_FIELD_PX, EgoMotion, ego_motion
 from teto_ros.vfi.flow import MAX_STEPS, VFI_FIELD_DOWN, event_flows, motion_masks
 from teto_ros.vfi.splat_kernels import forward_splat, importance, splat_frame
+from teto_ros.vfi.splat_kernels import load as load_kernels
 
 __all__ = [
     "SplatInterpolator",
@@ -68,6 +71,7 @@ __all__ = [
     "splat_compose",
     "importance_weights",
     "event_activity",
+    "default_threads",
 ]
 
 # importance Z = -(ALPHA * photometric error on [0, 1] + BETA * fb flow error in px)
@@ -81,6 +85,17 @@ ACTIVITY_PX = 2  # an event within this radius counts as a change of the pixel
 # a splatted value within anchor (1 +- 0.2) +- 4 levels of the frame that the events call valid
 # is kept: the simulator's and common sensors' contrast threshold is ~0.2 in log intensity
 TOLERANCE = (0.2, 4.0)
+MAX_THREADS = 4  # threads of one interval's work at most (default_threads)
+
+
+def default_threads() -> int:
+    """Threads of a splat interpolator: the CPUs this process may use, at most
+    ``MAX_THREADS``."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, n))
 
 
 def _as_float(frame: np.ndarray) -> np.ndarray:
@@ -294,6 +309,9 @@ class SplatInterpolator(Interpolator):
         ego: with a moving camera, the ego-compensated motion mask and the fitted background
             motion (step 5, :mod:`teto_ros.vfi.ego`): the pixels away from the mask move by
             the fitted map.
+        threads: threads of one interval's work (the two flow directions, the two
+            importance maps, the targets' splats side by side; numba and OpenCV release the
+            GIL); None: :func:`default_threads`. The frames do not depend on it.
         hold: when a pixel without events before (after) t keeps its place in the splat of
             frame 0 (1): ``"still"`` (only with a still camera, step 4), ``"always"`` or
             ``"never"``; the check of step 4 applies in every case.
@@ -315,6 +333,7 @@ class SplatInterpolator(Interpolator):
         use_mask: bool = True,
         hold: str = "still",
         ego: bool = True,
+        threads: int | None = None,
     ) -> None:
         if gate not in ("check", "none"):
             raise VfiError(f"splat: gate must be 'check' or 'none', got {gate!r}")
@@ -331,6 +350,10 @@ class SplatInterpolator(Interpolator):
         self.alpha, self.beta = float(alpha), float(beta)
         self.gate, self.use_mask, self.hold = gate, bool(use_mask), hold
         self.ego = bool(ego)
+        if threads is not None and int(threads) < 1:
+            raise VfiError(f"splat: threads must be >= 1 or None, got {threads}")
+        self.threads = default_threads() if threads is None else int(threads)
+        self._pool: ThreadPoolExecutor | None = None
         self.last_ego: EgoMotion | None = None  # the last interval's compensation (or None)
         self.activity_px = int(activity_px)
         self.tolerance = (float(tolerance[0]), float(tolerance[1]))
@@ -342,6 +365,12 @@ class SplatInterpolator(Interpolator):
         return _per_target(interval, targets_ns, lambda taus, tk: self._frames(interval, tk))
 
     def _frames(self, interval: Interval, tk: np.ndarray) -> list[np.ndarray]:
+        pool = self._executor()
+        k = len(tk)
+        # 2. (side by side with step 1) event activity on each side of t: a pixel that did
+        # not change before t still looks as it did at t0 (and likewise after t); with a
+        # still camera it also did not move
+        masks = _submit(pool, self._gating, interval, tk)
         # 1. event flow to each target, and between the frames
         c0 = time.perf_counter()
         f0t, f1t, f01, f10 = event_flows(
@@ -351,10 +380,54 @@ class SplatInterpolator(Interpolator):
             window_events=self.window_events,
             return_full=True,
             max_steps=self.max_steps,
+            pool=pool,
             **self.flow_options,
         )
         c1 = time.perf_counter()
         i0, i1 = _as_float(interval.frame0), _as_float(interval.frame1)
+        # 3. importance of every source pixel (side by side with the ego-motion fit)
+        w1 = _submit(pool, importance, i1, i0, f10, f01, self.alpha, self.beta, Z_MIN)
+        w0 = importance(i0, i1, f01, f10, self.alpha, self.beta, Z_MIN)
+        before, after, strict, hold, still = masks.result()
+        # with a moving camera: the background away from the ego-compensated motion mask
+        # moves by the fitted dominant motion
+        ego = None
+        if self.ego and still is None:
+            ego = ego_motion(i0, i1, f0t, f1t, f01, f10, _keep_px(interval.width))
+        self.last_ego = ego
+        w1 = w1.result()
+        c2 = time.perf_counter()
+        # 4. softmax splatting of both frames, blended by proximity and coverage; 5. where
+        # the events say a boundary frame is still / already valid, a splatted value more
+        # than a contrast step away from it is replaced by it (not inside the mask)
+        tol = self.tolerance if self.gate == "check" else (0.0, 0.0)
+        follow = None if ego is None else (ego.follow0, ego.follow1)
+        taus = interval.tau(tk).tolist()
+        out: list = [None] * k
+
+        def run(js):
+            scratch = (np.empty(i0.shape, np.float32), np.empty(i0.shape[:2], np.float32))
+            for j in js:
+                out[j] = _layout(
+                    _splat_frame(
+                        i0, i1, taus[j], f0t[j], f1t[j], w0, w1, before[j], after[j], strict,
+                        tol, scratch, hold,
+                        None if ego is None else (ego.models0[j], ego.models1[j]), follow,
+                    ),
+                    interval,
+                )
+
+        n = 1 if pool is None else min(self.threads, k)
+        jobs = [_submit(pool, run, range(i, k, n)) for i in range(1, n)]
+        run(range(0, k, n))
+        for job in jobs:
+            job.result()
+        c3 = time.perf_counter()
+        self.last_timing = {"flow": c1 - c0, "weights": c2 - c1, "splat": c3 - c2}
+        return out
+
+    def _gating(self, interval: Interval, tk: np.ndarray):
+        """``(before, after, strict, hold, still)`` of steps 2 and 5 (see :meth:`_frames`)."""
         k = len(tk)
         before = after = [None] * k
         strict = None
@@ -363,41 +436,40 @@ class SplatInterpolator(Interpolator):
         if self.ego or (self.gate == "check" and (self.use_mask or self.hold == "still")):
             still = dynamic_region(interval)  # None unless the camera is still
         if self.gate == "check":
-            # 2. event activity on each side of t: a pixel that did not change before t
-            # still looks as it did at t0 (and likewise after t); with a still camera it also
-            # did not move
             before, after = event_activity(interval, tk, self.activity_px)
             strict = still if self.use_mask else None
             hold = self.hold == "always" or (self.hold == "still" and still is not None)
-        # with a moving camera: the background away from the ego-compensated motion mask
-        # moves by the fitted dominant motion
-        ego = None
-        if self.ego and still is None:
-            ego = ego_motion(i0, i1, f0t, f1t, f01, f10, _keep_px(interval.width))
-        self.last_ego = ego
-        # 3. importance of every source pixel
-        w0, w1 = importance_weights(i0, i1, f01, f10, self.alpha, self.beta)
-        c2 = time.perf_counter()
-        # 4. softmax splatting of both frames, blended by proximity and coverage; 5. where
-        # the events say a boundary frame is still / already valid, a splatted value more
-        # than a contrast step away from it is replaced by it (not inside the mask)
-        tol = self.tolerance if self.gate == "check" else (0.0, 0.0)
-        scratch = (np.empty(i0.shape, np.float32), np.empty(i0.shape[:2], np.float32))
-        follow = None if ego is None else (ego.follow0, ego.follow1)
-        out = [
-            _layout(
-                _splat_frame(
-                    i0, i1, tau, f0t[j], f1t[j], w0, w1, before[j], after[j], strict, tol,
-                    scratch, hold, None if ego is None else (ego.models0[j], ego.models1[j]),
-                    follow,
-                ),
-                interval,
-            )
-            for j, tau in enumerate(interval.tau(tk).tolist())
-        ]
-        c3 = time.perf_counter()
-        self.last_timing = {"flow": c1 - c0, "weights": c2 - c1, "splat": c3 - c2}
-        return out
+        return before, after, strict, hold, still
+
+    def _executor(self):
+        """The thread pool of ``threads - 1`` workers (None with one thread)."""
+        if self.threads <= 1:
+            return None
+        if self._pool is None:
+            load_kernels()  # built once, before two threads ask for them
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="splat")
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the worker threads."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+class _Done:
+    """A finished job (what :func:`_submit` gives without a pool)."""
+
+    def __init__(self, value) -> None:
+        self._value = value
+
+    def result(self):
+        return self._value
+
+
+def _submit(pool, fn, *args):
+    """``pool.submit(fn, *args)``, or ``fn(*args)`` now when there is no pool."""
+    return _Done(fn(*args)) if pool is None else pool.submit(fn, *args)
 
 
 def frame_flow(frame_a: np.ndarray, frame_b: np.ndarray) -> np.ndarray:
