@@ -131,6 +131,42 @@ def test_diffusers_pin_is_checked_against_the_installed_release(monkeypatch):
         D.require()
 
 
+def test_trajectory_queries_start_in_the_boundary_frames_and_follow_the_flows():
+    """clip_queries: forward queries in frame 0 and backward ones in the last frame, their
+    targets the query pixel moved by the event flow to every frame, in token units
+    ((px + 0.5) / stride - 0.5); a track that leaves the image is invisible there, a query
+    off the grid is dropped."""
+    from teto_ros.vfi.diffusion.attention import queries_from_tracks
+    from teto_ros.vfi.diffusion.train import clip_queries
+
+    h, w, stride, k = 32, 48, 8, 2
+    flows = {"f0t": torch.zeros(k, h, w, 2), "f1t": torch.zeros(k, h, w, 2),
+             "f01": torch.zeros(h, w, 2), "f10": torch.zeros(h, w, 2)}
+    flows["f0t"][0, ..., 0], flows["f0t"][1, ..., 0], flows["f01"][..., 0] = 4.0, 8.0, 12.0
+    flows["f10"][..., 1], flows["f1t"][0, ..., 1], flows["f1t"][1, ..., 1] = -6.0, -4.0, -2.0
+    grid = (k + 2, h // stride, w // stride)
+    q = clip_queries(flows, 16, grid, stride, torch.Generator().manual_seed(0))
+    fwd, bwd = q.direction == 0, q.direction == 1
+    assert fwd.any() and bwd.any()
+    assert (q.frame[fwd] == 0).all() and (q.frame[bwd] == k + 1).all()
+    dx = q.target[fwd, :, 0] - q.target[fwd, :1, 0]  # token units: px / stride
+    torch.testing.assert_close(dx, torch.tensor([0.0, 0.5, 1.0, 1.5]).expand_as(dx))
+    dy = q.target[bwd, :, 1] - q.target[bwd, -1:, 1]
+    torch.testing.assert_close(dy, torch.tensor([-0.75, -0.5, -0.25, 0.0]).expand_as(dy))
+    # the query token is the query frame's position rounded to the grid
+    gh, gw = grid[1:]
+    qpos = q.target[torch.arange(len(q.token)), q.frame].round().long()
+    torch.testing.assert_close(q.token, q.frame * gh * gw + qpos[:, 1] * gw + qpos[:, 0])
+    # known answer: pixel (12, 5) -> token ((12.5 / 8) - 0.5, (5.5 / 8) - 0.5) = (1.0625,
+    # 0.1875), rounded (1, 0): token 1; a track leaving the image and an off-grid query
+    tr = torch.tensor([[[12.0, 5.0], [60.0, 5.0]], [[-20.0, 3.0], [1.0, 3.0]]])
+    vis = torch.tensor([[True, False], [False, True]])
+    qq = queries_from_tracks(tr, vis, torch.tensor([0, 0]), (2, 4, 6), 8, torch.tensor([0, 0]))
+    assert qq.token.tolist() == [1]
+    torch.testing.assert_close(qq.target[0, 0], torch.tensor([1.0625, 0.1875]))
+    assert qq.visible.tolist() == [[True, False]]
+
+
 def _queries(grid=(3, 4, 6), n=5, seed=2):
     g = torch.Generator().manual_seed(seed)
     n_f, gh, gw = grid
