@@ -82,6 +82,23 @@ def test_dead_seeds_are_replaced_and_user_queries_persist():
     assert len(q.reseed()) == 3
 
 
+
+def test_held_seeds_survive_their_occlusion_but_not_leaving_the_image():
+    # a held seed (occluded, still followed by the estimator) is reported invisible without
+    # counting towards its death; an invisible seed that is not held dies after `patience`
+    q = QueryManager(max_queries=3, seeding="grid", patience=2, min_distance=30)
+    q.reset(90, 40)
+    q.reseed()
+    assert len(q) == 3
+    occluded, lost = q.ids[0], q.ids[1]
+    for _ in range(4):
+        q.update(q.xy, visible=~np.isin(q.ids, [occluded, lost]), held=q.ids == occluded)
+    np.testing.assert_array_equal(q.ids, [occluded, occluded + 2])
+    assert not q.visible[0] and q.visible[1]
+    # held but outside the image: dies at once
+    dead = q.update(q.xy - 500.0, visible=np.zeros(2, bool), held=np.ones(2, bool))
+    assert len(dead) == 2 and len(q) == 0
+
 def test_corner_seeding_finds_corners():
     img = np.zeros((60, 80), np.float32)
     img[20:40, 30:50] = 1.0  # a square: 4 corners

@@ -173,14 +173,16 @@ def run_peer(case: dict, qframes) -> dict:
     tracker = dv.features.EventFeatureLKTracker.RegularTracker((w, h))
     tracker.setFramerate(int(round(rate)))
     tracker.setAccumulator(dv.EdgeMapAccumulator((w, h)))
-    evl = ev[["x", "y", "polarity", "t"]].tolist()  # per-event Python only to fill dv's EventStore
+    cols = ev[["x", "y", "polarity", "t"]]
     ev_t = ev["t"]
     pos = 0
     outs, labels, step_s = [], [], []
     for t in times:
         end = int(np.searchsorted(ev_t, t, side="right"))
         store = dv.EventStore()
-        for x, y, p, tt in evl[pos:end]:
+        # per-event Python only to fill dv's EventStore, one output's events at a time (the
+        # whole list of a 40 M event cell would take several GB)
+        for x, y, p, tt in cols[pos:end].tolist():
             store.push_back(tt // 1000, x, y, bool(p))
         pos = end
         ts = time.perf_counter()

@@ -168,11 +168,14 @@ class QueryManager:
         self._clear()
 
     # ------------------------------------------------------------------ estimator API
-    def update(self, xy, visible=None, confidence=None) -> np.ndarray:
+    def update(self, xy, visible=None, confidence=None, held=None) -> np.ndarray:
         """Store propagated positions (N, 2) for the current queries (same order as ``ids``).
 
         ``visible``/``confidence`` default to "inside the image" / 1. Queries leaving the
-        image become invisible. Returns the ids of the seeded queries that died (removed).
+        image become invisible. ``held`` (N,) bool marks queries the estimator reports
+        occluded but still follows (moved by their own motion under an occluder): they do
+        not count towards a seeded query's death while inside the image. Returns the ids of
+        the seeded queries that died (removed).
         """
         n = len(self)
         xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
@@ -190,6 +193,8 @@ class QueryManager:
         self.age = self.age + np.uint32(1)
         self._updates += 1
         low = (conf < self.min_confidence) | ~vis
+        if held is not None:
+            low &= ~np.asarray(held, bool).reshape(n)
         self._low = np.where(low, self._low + 1, 0).astype(np.int32)
         dead = ~self.user & (~inside | (self._low >= self.patience))
         dead_ids = self.ids[dead]
