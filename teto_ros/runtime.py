@@ -23,6 +23,14 @@ exception (a ctypes callback such as numba's compiler, a ``__del__``, a weakref 
 prints a traceback and carries on, so the stop was lost. The hook silences that report and
 delivers the same signal to the main thread again; the handlers raise once more
 (:func:`take_redelivery`) at the next point where the exception can travel.
+
+``stop_with_parent()``: on Linux, ask the kernel to send this process SIGTERM when its parent
+ends (``prctl(PR_SET_PDEATHSIG)``). ``ros2 launch`` answers its own SIGTERM by cancelling its
+event loop without stopping the processes it started ("using SIGTERM can result in orphaned
+processes", launch's ``LaunchService``): the nodes would keep running, publishing and holding
+their estimator processes. With the request, they get SIGTERM once launch is gone and stop
+cleanly like on any other stop signal. Environment ``TETO_STOP_WITH_PARENT=0`` turns it off
+(a node meant to outlive the shell that started it, e.g. under ``nohup``).
 """
 
 from __future__ import annotations
@@ -34,8 +42,9 @@ import signal
 import sys
 import threading
 
-__all__ = ["CV_THREADS_ENV", "KEEP_MMAP_THRESHOLD", "KEEP_TRIM_THRESHOLD", "apply_cv_threads_env",
-           "keep_freed_memory", "redeliver_swallowed_interrupts", "take_redelivery"]
+__all__ = ["CV_THREADS_ENV", "KEEP_MMAP_THRESHOLD", "KEEP_TRIM_THRESHOLD", "STOP_WITH_PARENT_ENV",
+           "apply_cv_threads_env", "keep_freed_memory", "redeliver_swallowed_interrupts",
+           "stop_with_parent", "take_redelivery"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -44,6 +53,8 @@ _M_MMAP_THRESHOLD = -3
 KEEP_MMAP_THRESHOLD = 32 << 20
 KEEP_TRIM_THRESHOLD = 512 << 20  # the heap is trimmed only when this much is free at its top
 CV_THREADS_ENV = "TETO_CV_THREADS"
+STOP_WITH_PARENT_ENV = "TETO_STOP_WITH_PARENT"
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def _libc():
@@ -135,3 +146,35 @@ def take_redelivery() -> bool:
     pending = _REDELIVERY["pending"]
     _REDELIVERY["pending"] = False
     return pending
+
+
+def stop_with_parent(signum: int = signal.SIGTERM) -> bool:
+    """Have the kernel send ``signum`` to this process when its parent ends (Linux only).
+
+    The request is made for the parent this process has now (``os.getppid()``); a process
+    whose parent is already init (1) has nothing to follow. If the parent ended between
+    reading its id and the request, the signal is sent at once. Off where
+    ``TETO_STOP_WITH_PARENT`` is 0 / false / no / off.
+
+    Args:
+        signum: the signal to get (default SIGTERM: the nodes' clean stop).
+
+    Returns:
+        Whether the request is in place.
+    """
+    if os.environ.get(STOP_WITH_PARENT_ENV, "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    if not sys.platform.startswith("linux"):
+        return False
+    parent = os.getppid()
+    if parent <= 1:
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent:  # the parent ended before the request took effect
+        os.kill(os.getpid(), int(signum))
+    return True

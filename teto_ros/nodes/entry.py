@@ -5,6 +5,9 @@ A node's module imports rclpy, numpy, OpenCV and the pipeline, seconds under loa
 that window killed the process by the signal's default action (``ros2 launch``: "process has
 died ... exit code -15"). These functions install a handler first, then import the node:
 a stop signal before the node's own handlers are in place ends the start-up with exit 0.
+They also ask the kernel for a SIGTERM when the parent process ends
+(:func:`teto_ros.runtime.stop_with_parent`): ``ros2 launch`` stopped by SIGTERM exits without
+stopping its nodes, which then stop cleanly on that signal instead of running on as orphans.
 This module imports only the standard library and :mod:`teto_ros.runtime`.
 """
 
@@ -15,7 +18,7 @@ import signal
 import sys
 import threading
 
-from teto_ros.runtime import redeliver_swallowed_interrupts, take_redelivery
+from teto_ros.runtime import redeliver_swallowed_interrupts, stop_with_parent, take_redelivery
 
 _EARLY = {"signals": 0}
 
@@ -32,6 +35,7 @@ def _run(module: str) -> int:
         redeliver_swallowed_interrupts()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _on_early_signal)
+        stop_with_parent(signal.SIGTERM)  # after the handler: the signal may come at once
     try:
         main = importlib.import_module(f"teto_ros.nodes.{module}").main
         return main()
