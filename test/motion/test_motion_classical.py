@@ -370,3 +370,23 @@ def test_presets_set_refinement_and_anchoring_unless_given():
     assert (mixed.refine_iters, mixed.anchor_every) == (1, 2)
     with pytest.raises(BackendOptionError, match="preset"):
         get_backend("classical", preset="fastest")
+
+
+def test_a_sparse_step_without_recent_events_has_a_finite_time():
+    """Issue 10 (corrupted time words, seen as numpy's "Mean of empty slice" in teto track):
+    a sparse stream whose last events lie between 2m and m output periods back made the two
+    window image from an empty recent window, so its mean time was NaN. The step now uses the
+    newest events instead: no warning, finite flow and time."""
+    import warnings
+
+    w, h = 96, 64
+    ev = _stripe_events(w, h, 2_000, seed=4)  # sparse: 2 000 events in 60 ms
+    est = get_backend("classical")
+    est.reset(w, h)
+    p = 33_333_333
+    t_e = int(ev["t"][-1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for t in (t_e, t_e + 7 * p, t_e + 8 * p):  # the last: nothing in the 6 periods before
+            out = est.step(None, t, events=ev, stack_spec=(8_000, 10, "sum"))
+            assert np.isfinite(out.flow).all(), t

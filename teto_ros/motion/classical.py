@@ -1111,7 +1111,9 @@ class ClassicalEstimator(Estimator):
             lo2 = int(np.searchsorted(t, t_ns - 2 * m * period, side="right"))
             recent = events[max(lo, total - cap):]
             older = events[max(lo2, lo - cap):lo]
-            if len(older) >= max(1, len(recent) // 2):
+            # an empty recent window (no event in the last m periods) has no mean time: the
+            # newest events below, as for a dense stream
+            if len(recent) and len(older) >= max(1, len(recent) // 2):
                 return recent, older
         count = min(max(count, self.window_min_events), cap, total)
         return events[total - max(count, 1):], None
