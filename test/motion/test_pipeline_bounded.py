@@ -201,3 +201,45 @@ def test_garbage_time_words_do_not_inflate_dropped_outputs():
     assert outputs > 10 and pipe.faults()["time_jump_rejected"] > 0
     assert outputs + pipe.dropped_outputs <= 3 * 30 + 2, (outputs, pipe.dropped_outputs,
                                                           pipe.empty_ticks)
+
+
+def test_two_publishers_on_the_event_topic_inflate_lost_messages_and_are_warned():
+    """Why ``ros2 topic hz``'s run counted more lost packets than were sent (docs/benchmarks.md):
+    two publishers of the same bag on one topic (two looping bag players, 1000 packets each,
+    seq 0..999, half a bag apart), half of the packets lost on the way. Every switch from one
+    publisher to the other reads as a seq gap up to their distance or as a seq_reset. The node
+    counts the publishers and /diagnostics says what the counts then mean."""
+    from teto_ros.contract.diagnostics import DIAG_OK, DIAG_WARN, tracker_diagnostics
+
+    pipe = _pipe()
+    enc = {0: Evt3Encoder(), 1: Evt3Encoder()}
+    rng = np.random.default_rng(3)
+    sent = received = 0
+    for k in range(1000):
+        for pub, seq in ((0, k), (1, (k + 500) % 1000)):
+            pay = enc[pub].encode(_packet_events(10**9 * (pub + 1) + k * 1_000_000, n=10))
+            sent += 1
+            if rng.random() < 0.5:  # best effort under load: about half arrive
+                continue
+            received += 1
+            pipe.push_message(msgs.event_packet(pay, W, H, "evt3", seq=seq))
+    stats = pipe.stats()
+    assert received < sent == 2000
+    assert stats["lost_messages"] > sent, stats["lost_messages"]  # no loss count any more
+    assert stats["faults"]["seq_reset"] > received // 4
+    stats["event_publishers"] = 2
+    level, message, vals, _ = tracker_diagnostics(stats, None, 1.0)
+    assert level == DIAG_WARN
+    assert ("2 publishers on the event topic: their seq numbers interleave, lost_messages and "
+            "seq_reset count the switches (not losses)") in message
+    assert ("event_publishers", 2) in vals
+    # one publisher: no warning of its own, the value is reported
+    one = _pipe()
+    for k in range(50):
+        one.push_message(msgs.event_packet(enc[0].encode(_packet_events(5 * 10**9 + k * 10**6,
+                                                                        n=10)),
+                                           W, H, "evt3", seq=k))
+    stats = one.stats()
+    stats["event_publishers"] = 1
+    level, message, vals, _ = tracker_diagnostics(stats, None, 1.0)
+    assert level == DIAG_OK and "publishers" not in message and ("event_publishers", 1) in vals

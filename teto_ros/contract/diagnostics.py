@@ -71,10 +71,14 @@ def tracker_diagnostics(
     """The tracker's diagnostic status (ROS-free, shared by the node and ``teto track``).
 
     Warns when messages were lost, outputs dropped or faults counted since ``prev``; a stream
-    restart (sequence and time going back together) is reported but does not warn.
+    restart (sequence and time going back together) is reported but does not warn. Warns
+    while more than one publisher sends on the event topic (``stats["event_publishers"]``,
+    counted by the node): their ``seq`` numbers interleave, and every switch from one to the
+    other reads as a gap (``lost_messages``, up to the distance between the two numberings)
+    or a ``seq_reset``, so those counts then exceed what was sent and are no loss count.
 
     Args:
-        stats: :meth:`TrackingPipeline.stats`.
+        stats: :meth:`TrackingPipeline.stats`, plus ``event_publishers`` where known.
         prev: the ``new prev`` this function returned last time (None at first).
         dt_s: seconds since that report (for ``events_per_s``).
         published: messages sent per output topic, if counted.
@@ -102,6 +106,11 @@ def tracker_diagnostics(
             msgs.append(f"{d} {what}")
     if restarts > 0:
         msgs.append(f"stream restarted ({restarts}x: seq and time went back)")
+    publishers = stats.get("event_publishers")
+    if publishers is not None and int(publishers) > 1:
+        level = DIAG_WARN
+        msgs.append(f"{int(publishers)} publishers on the event topic: their seq numbers "
+                    "interleave, lost_messages and seq_reset count the switches (not losses)")
     if stats["messages"] == 0:
         msgs.append("no events yet")
     offset = None
@@ -127,6 +136,8 @@ def tracker_diagnostics(
         ("last_output_ros_time_ns", stats.get("last_ros_time_ns")),
         ("sensor_to_ros_offset_ns", offset),
     ]
+    if publishers is not None:
+        vals.append(("event_publishers", int(publishers)))
     for k, v in sorted(dict(stats.get("faults", {})).items()):
         vals.append((f"fault_{k}", v))
     for stage in LATENCY_STAGES:

@@ -215,6 +215,7 @@ class TrackerNode(Node):
         # too where the builder matches the installed Marker definition, message objects otherwise
         self._sink = _NodeSink(self)
         self._warned_geometry: tuple[int, int, int] | None = None  # (w, h, f) of the last check
+        self._warned_publishers = False  # warned about several event publishers (till back to 1)
         if not self._sink.markers_as_cdr:
             self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker "
                                       "differs from the CDR builder's layout; publishing message "
@@ -447,7 +448,17 @@ class TrackerNode(Node):
         now = time.monotonic()
         dt = now - self._diag_t
         self._diag_t = now
-        level, message, vals = self._diag.values(self.pipeline.stats(), dt, self._published,
+        stats = self.pipeline.stats()
+        stats["event_publishers"] = n_pub = self.count_publishers(self._events_sub.topic_name)
+        if n_pub > 1 and not self._warned_publishers:
+            self._warned_publishers = True
+            self.get_logger().warning(
+                f"{n_pub} publishers on {self._events_sub.topic_name}: their packets interleave "
+                "(events mix; seq switches count as lost_messages / seq_reset): one event "
+                "stream per topic")
+        elif n_pub <= 1:
+            self._warned_publishers = False
+        level, message, vals = self._diag.values(stats, dt, self._published,
                                                  self.pipeline.last_error)
         vals = (list(vals) + [("intake_callbacks", self._intake_callbacks),
                               ("intake_taken", self._intake_taken)])
