@@ -118,6 +118,26 @@ def test_a_huge_seq_step_is_one_seq_jump_not_2_64_lost_messages():
     pk = _stream(4, 50)
     for seq, p in zip((0, (1 << 64) - 1, 5, 6 + MAX_SEQ_GAP), pk):
         sd.decode_message(msgs.event_packet(p, 64, 48, "evt3", seq=seq))
-    # 0 -> 2^64-1: a jump; -> 5: a reset; -> 5 + 1 + MAX_SEQ_GAP: MAX_SEQ_GAP lost (the limit)
-    assert sd.faults["seq_jump"] == 1 and sd.faults["seq_reset"] == 1
-    assert sd.lost_messages == MAX_SEQ_GAP
+    # 0 -> 2^64-1: a jump; -> 5: back to the old numbering, the jumped one was seq 1, so 2, 3
+    # and 4 are lost (no reset); -> 5 + 1 + MAX_SEQ_GAP: MAX_SEQ_GAP lost (the limit)
+    assert sd.faults["seq_jump"] == 1 and "seq_reset" not in sd.faults
+    assert sd.lost_messages == 3 + MAX_SEQ_GAP
+    # a renumbering (the new numbering goes on) is one jump, no loss, no reset either
+    sd = StreamDecoder()
+    for seq, p in zip((7, 1 << 40, (1 << 40) + 1, (1 << 40) + 2), _stream(4, 50)):
+        sd.decode_message(msgs.event_packet(p, 64, 48, "evt3", seq=seq))
+    assert dict(sd.faults) == {"seq_jump": 1} and sd.lost_messages == 0
+
+
+def test_one_corrupt_seq_loses_no_event():
+    """One message's seq overwritten with 2^64 - 1 in a stateful evt3 stream whose packets do
+    not start with time words: every event is decoded, as without the corruption (the jump
+    used to resync the decoder and the return a restart: ~5 000 events of 2 packets lost)."""
+    pk = _stream(6, 50)
+    clean, bad = StreamDecoder(), StreamDecoder()
+    for i, p in enumerate(pk):
+        clean.decode_message(msgs.event_packet(p, 64, 48, "evt3", seq=i))
+        bad.decode_message(msgs.event_packet(p, 64, 48, "evt3",
+                                             seq=(1 << 64) - 1 if i == 3 else i))
+    assert bad.events_total == clean.events_total == 6 * 200
+    assert dict(bad.faults) == {"seq_jump": 1} and bad.lost_messages == 0

@@ -24,7 +24,9 @@ StreamDecoder behaviour, per message:
 - ``seq`` gap (seq > last + 1): ``lost_messages += gap`` (also ``faults["lost_messages"]``), the
   evt3 decoder keeps its clock but waits for a fresh TIME_HIGH + TIME_LOW (``resync``). A gap
   beyond ``MAX_SEQ_GAP`` (2^20) is one ``seq_jump`` fault instead (a seq of 2^64 - 1 is not
-  18 x 10^18 lost messages).
+  18 x 10^18 lost messages), with no resync (nothing is known to be lost); when the next
+  message returns to the numbering before the jump, the jumped seq was corrupt: the gap
+  counts from the number it should have had, with no ``seq_reset`` and no decoder restart.
   ``seq`` not increasing (<= last): counted as ``seq_reset``, the decoder is re-created (driver
   restart / bag loop).
 - encoding or geometry change: a new decoder (``reinit``). The decoders of the last
@@ -172,6 +174,7 @@ class StreamDecoder:
         self.width = 0
         self.height = 0
         self.last_seq: int | None = None
+        self._seq_before_jump: int | None = None  # last_seq before a seq_jump, for one message
         self.last_stamp_ns: int | None = None
         self.timesync = TimeSync(alpha)
         self._legacy_last_t: int | None = None
@@ -190,6 +193,7 @@ class StreamDecoder:
         self.decoder = None
         self._decoders.clear()
         self.last_seq = None
+        self._seq_before_jump = None
         self.timesync.reset()
 
     def decode_message(self, msg) -> Decoded:
@@ -324,17 +328,26 @@ class StreamDecoder:
     def _track_seq(self, seq, faults) -> None:
         if seq is None:
             return
+        before_jump, self._seq_before_jump = self._seq_before_jump, None
         if self.last_seq is not None:
-            if seq > self.last_seq + 1:
+            if seq > self.last_seq + 1 and seq - self.last_seq - 1 > MAX_SEQ_GAP:
+                # a corrupt seq or a renumbering: nothing is known to be lost, the decoders
+                # keep their state; a return to the old numbering next is the corrupt case
+                faults["seq_jump"] += 1
+                self._seq_before_jump = self.last_seq
+            elif seq > self.last_seq + 1:
                 gap = seq - self.last_seq - 1
-                if gap > MAX_SEQ_GAP:
-                    faults["seq_jump"] += 1
-                else:
+                self.lost_messages += gap
+                faults["lost_messages"] += gap
+                self._resync()
+            elif before_jump is not None and before_jump < seq <= before_jump + 2 + MAX_SEQ_GAP:
+                # back to the numbering before a jump: that one message's seq was corrupt
+                # (it took the number after before_jump); no restart, no reset
+                gap = seq - before_jump - 2
+                if gap > 0:
                     self.lost_messages += gap
                     faults["lost_messages"] += gap
-                for dec in self._decoders.values():  # the lost ones may have been any
-                    if isinstance(dec, Evt3Decoder):
-                        dec.resync()
+                    self._resync()
             elif seq <= self.last_seq:
                 faults["seq_reset"] += 1
                 if self.decoder is not None:  # a restarted publisher: every state is stale
@@ -343,6 +356,11 @@ class StreamDecoder:
                                                 backend=self.backend)
                     self._decoders[(self.encoding, self.width, self.height)] = self.decoder
         self.last_seq = seq
+
+    def _resync(self) -> None:
+        for dec in self._decoders.values():  # the lost messages may have been of any of them
+            if isinstance(dec, Evt3Decoder):
+                dec.resync()
 
     def _stamp_check(self, stamp: int) -> None:
         self.last_stamp_ns = stamp
