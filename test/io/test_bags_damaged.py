@@ -127,6 +127,18 @@ def test_truncated_mcap_warns_and_exits_incomplete(tmp_path, capsys, repo_root):
     assert rc == 0 and "warning:" in err
     rc, out, err = _run(["inspect", str(bag)], capsys)  # inspect describes: warns, exits 0
     assert rc == 0 and "warning:" in err
+    # teto eval iei read the 345 readable messages and said nothing (exit 0)
+    argv = ["eval", "iei", "--out", str(tmp_path / "iei"), "--real", str(bag), "--match", "none",
+            "--size", "64x48", "--duration", "0.2", "--json"]
+    rc, out, err = _run(argv, capsys)
+    assert rc == EXIT_INCOMPLETE, err
+    rd = json.loads(out)["read"][str(bag)]
+    assert rd["truncated"] and rd["missing_messages"]["/event_camera/events"] == missing
+    assert "teto eval iei: warning:" in err and "damaged or cut-off MCAP tail" in err
+    assert json.loads((tmp_path / "iei" / "iei.json").read_text())["result"]["read"][str(bag)][
+        "truncated"]
+    rc, out, err = _run([*argv, "--allow-partial"], capsys)
+    assert rc == 0 and "warning:" in err and "Traceback" not in err
 
 
 def test_alternating_encoding_decodes_every_event(tmp_path, capsys):

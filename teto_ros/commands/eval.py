@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teto_ros.commands import partial
 from teto_ros.eval.results import build_report, write_result
 
 TAP_THRESHOLDS = (1, 2, 4, 8, 16)
@@ -475,9 +476,10 @@ def _oats_sim(args, case) -> dict:
 # --------------------------------------------------------------------------- iei
 
 
-def _bag_intervals(path) -> tuple[np.ndarray, int, float, tuple[int, int], dict]:
-    """Per-pixel intervals (ns), event count, length (s), sensor size and pixel activity
-    (:meth:`IeiAccumulator.activity`) of one recording's event topic."""
+def _bag_intervals(path) -> tuple[np.ndarray, int, float, tuple[int, int], dict, dict]:
+    """Per-pixel intervals (ns), event count, length (s), sensor size, pixel activity
+    (:meth:`IeiAccumulator.activity`) of one recording's event topic, and what could not be
+    read (:meth:`BagReader.read_report`: a cut-off file, messages that do not deserialise)."""
     from teto_ros.datasets import open_source
     from teto_ros.eval.iei import IeiAccumulator
     from teto_ros.events.codecs import StreamDecoder
@@ -488,7 +490,9 @@ def _bag_intervals(path) -> tuple[np.ndarray, int, float, tuple[int, int], dict]
         if not evs:
             raise EvalError(f"{path}: no event topic")
         dec = StreamDecoder()
-        for _, _, _, msg in reader.messages([evs[0].name]):
+        n_read = 0
+        for _, _, _, msg in reader.messages([evs[0].name], on_error="skip"):
+            n_read += 1
             d = dec.decode_message(msg)
             if acc is None:
                 acc = IeiAccumulator(int(msg.width), int(msg.height))
@@ -496,10 +500,11 @@ def _bag_intervals(path) -> tuple[np.ndarray, int, float, tuple[int, int], dict]
             if d.events.shape[0]:
                 t0 = int(d.events["t"][0]) if t0 is None else t0
                 t1 = int(d.events["t"][-1])
+        read = reader.read_report({evs[0].name: n_read})
     if acc is None:
-        return np.zeros(0, np.int64), 0, 0.0, (0, 0), {}
+        return np.zeros(0, np.int64), 0, 0.0, (0, 0), {}, read
     length = (t1 - t0) * 1e-9 if t0 is not None else 0.0
-    return acc.intervals(), acc.n_events, length, (acc.width, acc.height), acc.activity()
+    return acc.intervals(), acc.n_events, length, (acc.width, acc.height), acc.activity(), read
 
 
 def _expand_recordings(paths) -> list[Path]:
@@ -543,10 +548,11 @@ def cmd_iei(args) -> dict:
                         "with (a folder: every recording under it)")
     # 1. the real recordings (too short or too few events: listed, not pooled)
     recs = _expand_recordings(args.real)
-    real, skipped = {}, {}
+    real, skipped, reads = {}, {}, {}
     for b in recs:
-        iv, n, length, size, act = _bag_intervals(b)
+        iv, n, length, size, act, read = _bag_intervals(b)
         name = Path(str(b)).name
+        reads[str(b)] = read
         if n < args.min_events or length < args.min_length_s:
             skipped[name] = (f"{n} events over {length * 1e3:.3f} ms (below --min-events "
                              f"{args.min_events} or --min-length-s {args.min_length_s:g})")
@@ -594,7 +600,7 @@ def cmd_iei(args) -> dict:
     info = {k: {kk: vv for kk, vv in v.items() if kk != "intervals"}
             for k, v in {**per, **sims}.items()}
     meta = {"real (pooled)": pooled(real), sim_name: pooled(sims), **info}
-    res_doc = {"real_recordings": [str(b) for b in recs], "skipped": skipped,
+    res_doc = {"real_recordings": [str(b) for b in recs], "skipped": skipped, "read": reads,
                "real_events": int(sum(r["events"] for r in real.values())),
                "real_events_per_recording": {k: r["events"] for k, r in real.items()},
                "match": args.match, "scene": args.scene, "recordings": info, **cmp}
@@ -818,7 +824,11 @@ def _run(args) -> int:
     else:
         print(f"teto eval {args.what}: {Path(args.out) / (args.name + '.json')}, "
               f"{args.name}.md and plots in {args.out}")
-    return 0
+    rc = 0
+    for read in res.get("read", {}).values() if args.what == "iei" else ():
+        # each damaged recording: its warnings, and exit 3 unless --allow-partial
+        rc = max(rc, partial.finish(read, args.allow_partial, f"eval {args.what}"))
+    return rc
 
 
 def _sim_args(p, queries: int = 96) -> None:
@@ -896,6 +906,7 @@ def register(sub) -> None:
                    help="recordings shorter than this are listed, not compared (0.1 s)")
     i.add_argument("--bins", type=int, default=200, help="density bins (appendix: 200)")
     i.add_argument("--iei-max-us", type=float, help="shared range end (default: largest value)")
+    partial.add_allow_partial(i)
     e = s.add_parser("features", help="feature age / tracking error (EDS, EC benchmark)")
     _common(e)
     e.add_argument("--backend", default="classical", help="motion backend (with --sequence)")
