@@ -116,9 +116,12 @@ def test_flat_regions_are_filled_from_their_neighbours(field_down):
 
 def test_sparse_streams_read_both_windows_whole():
     # the older of the two disjoint windows must not be cut short by the events read
-    est = get_backend("classical")
+    est = get_backend("classical", substeps=1)
     assert est.events_needed(300_000, 10) == 150_000
-    assert get_backend("classical", max_baseline=1).events_needed(300_000, 10) == 75_000
+    one = get_backend("classical", max_baseline=1, substeps=1)
+    assert one.events_needed(300_000, 10) == 75_000
+    # sub-steps (the default) read back to the previous output: a whole stack
+    assert get_backend("classical").events_needed(300_000, 10) == 300_000
 
 
 class _CountingDis:
@@ -146,3 +149,89 @@ def test_keyframe_flow_runs_every_anchor_every_outputs(every, calls):
         window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
         est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
     assert spy.calls == calls
+
+
+def _object_events(rate: float, duration: float, speed: float, seed: int = 0):
+    """A 36 px square of dots crossing a still, event-free background along x at ``speed``
+    px/s (bouncing off the borders), plus 0.2 % uniform noise events; returns the events and
+    the square's left edge x(t)."""
+    rng = np.random.default_rng(seed)
+    size, n_dots = 36, 400
+    span = W + size
+
+    def left(t):
+        x = (speed * t - 5.0) % (2 * span)
+        return np.where(x > span, 2 * span - x, x) - size
+
+    p0 = rng.uniform(0, size, size=(n_dots, 2))
+    n = int(rate * duration)
+    t = rng.uniform(0.0, duration, n)
+    k = rng.integers(0, n_dots, n)
+    xy = p0[k] + rng.normal(0.0, 0.35, size=(n, 2))
+    xy[:, 0] += left(t)
+    xy[:, 1] += H / 2 - size / 2
+    n_noise = n // 500
+    t = np.concatenate([t, rng.uniform(0.0, duration, n_noise)])
+    xy = np.rint(np.concatenate([xy, rng.uniform([0, 0], [W, H], size=(n_noise, 2))]))
+    order = np.argsort(t, kind="stable")
+    t, xy = t[order], xy[order]
+    keep = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+    ev = np.zeros(int(keep.sum()), EVENT_DTYPE)
+    ev["x"], ev["y"] = xy[keep, 0], xy[keep, 1]
+    ev["polarity"] = rng.integers(0, 2, ev.size)
+    ev["t"] = (t[keep] * 1e9).astype(np.int64)
+    return ev, left
+
+
+def _object_scores(flows, times, left):
+    """(the square's flow gain over its inner pixels, mean |flow| far from it) over the steps."""
+    num = den = 0.0
+    far = []
+    y0 = int(H / 2 - 18)
+    for k, f in enumerate(flows):
+        x0, x1 = left(times[k] / 1e9), left(times[k + 1] / 1e9)
+        dx, xi = float(x1 - x0), int(np.floor(x0))
+        inner = f[y0 + 3:y0 + 33, max(0, xi + 3):max(0, min(W, xi + 33)), 0]
+        if inner.size > 50:
+            num += float(inner.sum()) * dx
+            den += inner.size * dx * dx
+        out = np.ones((H, W), bool)
+        out[y0 - 25:y0 + 61, max(0, xi - 40):max(0, xi + 76)] = False
+        far.append(float(np.linalg.norm(f[out], axis=1).mean()))
+    return num / den, float(np.mean(far))
+
+
+def _object_run(rate: float, speed: float, **opts) -> tuple[float, float]:
+    """:func:`_object_scores` of 20 outputs of the square at ``speed`` px/s, ``rate`` ev/s."""
+    ev, left = _object_events(rate, 0.75, speed)
+    flows, _, times = _run(ev, 20, **opts)
+    return _object_scores(flows, times, left)
+
+
+def test_a_still_background_gets_no_flow_from_a_fast_object():
+    # objects1500 of the sweep (still camera, two fast objects): DIS's coarse levels spread the
+    # objects' flow over the event-free background, EPE 19.7 px against 4.5 for zero flow; with
+    # most of the view event-free the flow there fades to zero (fill_floor)
+    bg = {f: _object_run(2e6, 600.0, fill_floor=f)[1] for f in (1.0, 0.0)}
+    assert bg[0.0] > 4.0  # px per output: the object moves 20
+    assert bg[1.0] < 0.25 * bg[0.0]
+
+
+def test_a_fast_object_in_a_dense_stream_is_followed_by_sub_steps():
+    # 40 px per output (1200 px/s at 30 Hz, a quarter of the frame) at 5 M events/s: over the
+    # whole period DIS loses the object (gain 0.45); two sub-periods of 20 px each, composed,
+    # follow it (the sweep's objects1500: gain 0.80 -> 0.94)
+    gain = {k: _object_run(5e6, 1200.0, substeps=k)[0] for k in (2, 1)}
+    assert gain[1] < 0.6
+    assert 0.8 <= gain[2] <= 1.05
+
+
+def test_sub_steps_wait_for_fast_motion_and_dense_events():
+    # the dots at 3 px per output (below substep_px): never sub-stepped,
+    # the same flow as without sub-steps
+    ev = _dots_events(1e6, 0.45)
+    a, _, _ = _run(ev, 6)
+    b, _, _ = _run(ev, 6, substeps=1)
+    assert np.array_equal(a, b)
+    c, _, _ = _run(ev, 6, substep_px=0.0)  # always (the stream is dense enough here)
+    assert not np.array_equal(a, c)

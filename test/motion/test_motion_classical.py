@@ -112,6 +112,11 @@ def test_empty_stacks_give_zero_flow_and_bad_input_errors():
     ({"preset": "fastest"}, "preset must be one of ['accurate', 'live'], got 'fastest'"),
     ({"field_down": 4, "dis_preset": "medium"}, "field_down must be 1, 2 or 4 and at most 2"),
     ({"fill_level": 1.5}, "0 < fill_level <= 1, got 8, 2.0, 1.5"),
+    ({"fill_floor": -1}, "fill_floor >= 0 (0: off), 0 <= still_share <= 1 and still_sigma > 0, "
+                         "got -1, 0.25, 0.5"),
+    ({"still_share": 2}, "0 <= still_share <= 1 and still_sigma > 0, got 1.0, 2, 0.5"),
+    ({"substeps": 9}, "need 1 <= substeps <= 8 and substep_px >= 0, got 9, 8.0"),
+    ({"substep_px": -1.0}, "need 1 <= substeps <= 8 and substep_px >= 0, got 2, -1.0"),
     ({"max_proc_width": "wide"}, "option max_proc_width must be int, got 'wide'"),
     ({"warp": 1}, "unknown option(s) warp"),
 ])

@@ -25,7 +25,11 @@ Per step (see docs/motion.md for the measurements behind every choice):
    end. An image shows its events at
    their mean time, not at the output time: with ``time_correction`` the displacement is
    rescaled by (output interval) / (difference of the images' mean event times), so the flow
-   describes the motion over the output interval.
+   describes the motion over the output interval. Where most of the view has no events (a
+   still camera, ``fill_floor`` / ``still_share``) the flow of event-free pixels fades to zero
+   (DIS spreads moving objects' flow over the flat image). When the last flow was fast
+   (``substep_px``) and the stream dense, the period is split into ``substeps`` sub-periods
+   whose flows are composed (each DIS displacement shorter).
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
    until :meth:`reset_reference`). Skipped while ``want_flow_ref`` is False (the node).
@@ -360,6 +364,15 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
         raise BackendOptionError(
             "classical: need hold_tol > 0, hold_rel >= 0, hold_max_steps >= 1 and "
             f"0 < hold_global <= 1, got {hold_tol}, {hold_rel}, {hold_max}, {hold_global}")
+    floor, share, still_sigma = o["fill_floor"], o["still_share"], o["still_sigma"]
+    if float(floor) < 0 or not 0 <= float(share) <= 1 or float(still_sigma) <= 0:
+        raise BackendOptionError(
+            "classical: need fill_floor >= 0 (0: off), 0 <= still_share <= 1 and still_sigma > 0,"
+            f" got {floor}, {share}, {still_sigma}")
+    substeps, substep_px = o["substeps"], o["substep_px"]
+    if not 1 <= int(substeps) <= 8 or float(substep_px) < 0:
+        raise BackendOptionError("classical: need 1 <= substeps <= 8 and substep_px >= 0, got "
+                                 f"{substeps}, {substep_px}")
     field_down = o["field_down"]
     finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
     if field_down is not None and (int(field_down) not in (1, 2, 4)
@@ -427,6 +440,11 @@ class ClassicalEstimator(Estimator):
         fill_down: int = 8,
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
+        fill_floor: float = 1.0,
+        still_share: float = 0.25,
+        still_sigma: float = 0.5,
+        substeps: int = 2,
+        substep_px: float = 8.0,
         field_down: int | None = None,
         anchor_every: int | None = None,
         preset: str = "live",
@@ -446,7 +464,9 @@ class ClassicalEstimator(Estimator):
             anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
             hold_tol=hold_tol, hold_rel=hold_rel, hold_max_steps=hold_max_steps,
-            hold_global=hold_global))
+            hold_global=hold_global,
+            fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
+            substeps=substeps, substep_px=substep_px))
         self.preset = preset
         refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
         anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
@@ -485,6 +505,11 @@ class ClassicalEstimator(Estimator):
         self.hold_rel = float(hold_rel)
         self.hold_max_steps = int(hold_max_steps)
         self.hold_global = float(hold_global)
+        self.fill_floor = float(fill_floor)
+        self.substeps = int(substeps)
+        self.still_share = float(still_share)
+        self.still_sigma = float(still_sigma)
+        self.substep_px = float(substep_px)
         finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
         # None: the DIS preset's own flow resolution (4 for ultrafast / fast, 2 for medium)
         self.field_down = min(4, 2 ** finest) if field_down is None else int(field_down)
@@ -520,6 +545,8 @@ class ClassicalEstimator(Estimator):
             lv = 2 + int(round(np.log2(1.0 / self.fb_scale))) - int(round(np.log2(d)))
             self._dis_b.setFinestScale(max(0, lv))
         self._prev = None
+        # the last step's 99th percentile of |flow - its median| (processing px): substeps
+        self._fast = 0.0
         self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
         self._c_prev = None  # event-time centroid of the previous image (ns)
@@ -576,7 +603,43 @@ class ClassicalEstimator(Estimator):
         flow_p -= smooth  # flow_p is DIS's fresh output (not kept elsewhere): in place
         flow_p *= lam[..., None]
         flow_p += smooth
+        ramp = self._still_ramp(img, ws)
+        if ramp is not None:
+            flow_p *= ramp[..., None]
         return flow_p
+
+    def _residual(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """How badly ``flow`` maps image ``a`` onto ``b``: |b(x + flow(x)) - a(x)| averaged
+        over 5x5 field pixels."""
+        warped = cv2.remap(b, self._grid + flow, None, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        err = cv2.absdiff(warped, a).astype(np.float32)
+        return cv2.blur(err, (5, 5))
+
+    def _still_ramp(self, img: np.ndarray, ws: np.ndarray | None = None) -> np.ndarray | None:
+        """A still camera: most of the view has no events (its neighbourhood's event weight,
+        ``ws``: ``img`` at 1/``fill_down`` blurred by ``fill_sigma``, below ``fill_floor``), so
+        an event-free pixel shows a still background, even next to a moving object; DIS's
+        coarse levels spread the objects' flow over the flat image and the few isolated (noise)
+        events there carry it too. Returns the factor (at ``img``'s size) that fades a flow to
+        zero where a narrower neighbourhood (``still_sigma`` coarse pixels) has no events, or
+        None (not a still view, or ``fill_floor`` 0). With a moving camera an event-free pixel
+        is untextured: its neighbours' flow (the fill) is the better guess, and nothing
+        changes."""
+        if self.fill_floor <= 0 or not self.fill_down:
+            return None
+        ph, pw = img.shape
+        size = (max(4, self.proc_size[0] // self.fill_down),
+                max(4, self.proc_size[1] // self.fill_down))
+        small = cv2.resize(img.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        if ws is None:
+            ws = cv2.GaussianBlur(small, (0, 0), self.fill_sigma)
+        floor = np.float32(self.fill_floor)
+        if float(np.mean(ws < floor)) <= self.still_share:
+            return None
+        ws = cv2.GaussianBlur(small, (0, 0), self.still_sigma)
+        ramp = np.clip((ws - floor * np.float32(0.5)) * (np.float32(2.0) / floor), 0.0, 1.0)
+        return cv2.resize(ramp, (pw, ph), interpolation=cv2.INTER_LINEAR)
 
     def _flow_prior(self, c0: float | None, c1: float | None) -> np.ndarray | None:
         """The initial flow of DIS for images at mean event times ``c0 -> c1``: the previous
@@ -670,11 +733,15 @@ class ClassicalEstimator(Estimator):
             nbins = stack.shape[2]
         timer = Timer()
         centroid = None
+        mids = []  # the images inside the output period (substeps)
         ref = None  # (image, centroid) of the earlier window of a long baseline (sparse streams)
         with timer("image"):
             if self.window == "period" and events is not None and len(events):
                 n_cap = n_stack if stack is None else int(len(events))
                 recent, older = self._period_window(events, n_cap, t_ns)
+                subs = self._substep_windows(events, n_cap, t_ns) if older is None else []
+                if subs:
+                    recent = subs[-1]
                 centroid = t_ns + float(np.mean(recent["t"] - np.int64(t_ns)))
                 self.last_bins = ()
                 m_ = mode if stack is None else "sum"
@@ -684,6 +751,8 @@ class ClassicalEstimator(Estimator):
                     ref = (self._planes.image(older, len(older), 1, m_, (0,), self.proc_size,
                                               self.blur_sigma),
                            t_ns + float(np.mean(older["t"] - np.int64(t_ns))))
+                mids = [self._field(self._planes.image(w, len(w), 1, m_, (0,), self.proc_size,
+                                                       self.blur_sigma)) for w in subs[:-1]]
             else:
                 bins = self.bins
                 if self.auto_bins and events is not None and self._t_prev is not None:
@@ -705,9 +774,32 @@ class ClassicalEstimator(Estimator):
             if first:
                 flow_p = np.zeros((ph, pw, 2), np.float32)
             else:
-                flow_p = self._dis.calc(prev_img, img, self._flow_prior(c_prev, centroid))
-                if self.fill_down:
-                    flow_p = self._fill_flat(flow_p, prev_img)
+                if mids:
+                    # fast motion in a dense stream: the flow over shorter sub-periods, each a
+                    # few pixels, composed (DIS loses fast, small objects over a whole period)
+                    chain = [prev_img] + mids + [img]
+                    flow_p = None
+                    for a, b in zip(chain[:-1], chain[1:]):
+                        f = self._dis.calc(a, b, None)
+                        if self.fill_down:
+                            f = self._fill_flat(f, a)
+                        flow_p = f if flow_p is None else accumulate_flow(flow_p, f)
+                    # composing carries an object's flow onto the background it occludes at
+                    # the sub-step times: per pixel, keep the direct flow unless the
+                    # composed one matches the two images better
+                    direct = self._dis.calc(prev_img, img, None)
+                    if self.fill_down:
+                        direct = self._fill_flat(direct, prev_img)
+                    better = self._residual(prev_img, img, flow_p) < self._residual(
+                        prev_img, img, direct)
+                    flow_p = np.where(better[..., None], flow_p, direct)
+                else:
+                    flow_p = self._dis.calc(prev_img, img, self._flow_prior(c_prev, centroid))
+                    if self.fill_down:
+                        flow_p = self._fill_flat(flow_p, prev_img)
+            if self.substeps > 1:  # how much faster than the bulk (camera) the fastest move
+                dev = np.abs(flow_p - np.median(flow_p.reshape(-1, 2), axis=0)).max(axis=2)
+                self._fast = float(np.percentile(dev, 99)) * self.field_down
         # the images describe the mean times of their events, not the output times: rescale
         # the displacement to the output interval (unbiased whatever the event rate; with a
         # long baseline, from several output intervals to one)
@@ -778,7 +870,16 @@ class ClassicalEstimator(Estimator):
                     if self.field_down == 1:
                         b = cv2.resize(img, self.fb_size, interpolation=cv2.INTER_AREA)
                         self._fb_small = (img, b)
-                    back = self._dis_b.calc(b, a, None)
+                    init_b = None
+                    if mids and self.field_down != 1:
+                        # the forward flow was composed over sub-steps: start the backward DIS
+                        # from it (negated, at the current image's positions), or it loses the
+                        # fast objects the forward flow followed and flags them occluded
+                        init_b = -self._shift_field(fb_flow, 1.0)
+                    back = self._dis_b.calc(b, a, init_b)
+                    ramp = self._still_ramp(b)  # as the forward flow: still background, 0
+                    if ramp is not None:
+                        back *= ramp[..., None]
                     k = np.array([fbw / pw, fbh / ph], np.float32)
                     # forward-backward at the track's position at the earlier image's time
                     bwd = _sample(back, (xy_p + np.float32(1.0 - alpha) * d_p) * k) / k
@@ -1118,6 +1219,29 @@ class ClassicalEstimator(Estimator):
         count = min(max(count, self.window_min_events), cap, total)
         return events[total - max(count, 1):], None
 
+    def _substep_windows(self, events: np.ndarray, n_cap: int, t_ns: int) -> list:
+        """The events of ``substeps`` evenly spaced sub-periods of the output period (each at
+        most the window cap, the newest of its sub-period), when part of the previous step's
+        flow was ``substep_px`` processing pixels faster than its bulk (99th percentile of the
+        difference to the median flow: fast objects; a fast camera alone is followed well by
+        DIS over the whole period, sub-steps cost it accuracy) and the stream is dense enough
+        (every sub-period holds ``sparse_fill`` x the processing pixels events); else ``[]``.
+        The last one is the step's image: all images of the chain span the same time."""
+        k = self.substeps
+        if k < 2 or self._t_prev is None or self._fast < self.substep_px:
+            return []
+        cap = self.window_max_events
+        cap = max(1, int(n_cap) >> 2) if cap is None else cap
+        period = t_ns - self._t_prev
+        ends = [self._t_prev + (period * j) // k for j in range(k)] + [t_ns]
+        cuts = np.searchsorted(events["t"], ends, side="right")
+        need = max(2 * self.window_min_events,
+                   self.sparse_fill * self.proc_size[0] * self.proc_size[1])
+        if int(np.min(np.diff(cuts))) < need:
+            return []
+        return [events[max(int(cuts[j - 1]), int(cuts[j]) - cap):int(cuts[j])]
+                for j in range(1, k + 1)]
+
     def events_needed(self, n: int, nbins: int) -> int:
         """How many of the newest events ``step(None, ..., stack_spec=(n, nbins, mode))`` reads:
         the window cap with ``window="period"`` (N/4 by default); else the largest channel
@@ -1128,6 +1252,8 @@ class ClassicalEstimator(Estimator):
             # a sparse stream's two disjoint windows need up to twice the cap (an older window
             # cut short has a later mean time than its image shows: slow20 gain 1.22 -> 1.10)
             cap = min(int(n), cap) * (2 if self.max_baseline > 1 else 1)
+            if self.substeps > 1:  # the sub-periods' windows reach back to the previous output
+                cap = max(cap, int(n))  # (at most a stack: 30 ms at 10 M events/s)
             return max(cap, self.window_min_events)
         valid = [b % nbins for b in self.bins if -nbins <= b < nbins]
         if self.auto_bins or not valid:
