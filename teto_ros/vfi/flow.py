@@ -94,6 +94,8 @@ def _make_estimator(backend: str, width: int, height: int, opts: dict):
         # fast objects and of the ego-motion background is resolved (docs/vfi.md, step 1)
         cfg.setdefault("dis_preset", VFI_DIS_PRESET)
         cfg.setdefault("field_down", VFI_FIELD_DOWN)
+        # measured without the still-camera fade of the tracker's flow (issue 12)
+        cfg.setdefault("fill_floor", 0.0)
     est = get_backend(backend, **cfg)
     est.want_flow_ref = True
     est.reset(width, height)
