@@ -109,3 +109,30 @@ def test_train_config_names_dataset_sources(tmp_path):
     assert len(json.loads((corpus / "manifest.json").read_text())["scenes"]) == 1
     with pytest.raises(ConfigError, match="data.sources needs data.root"):
         build_dataset({"kind": "corpus", "sources": [f"dataset:hs_ergb:{root}"]})
+
+
+def test_a_damaged_bag_is_refused_or_imported_partially(tmp_path, capsys, repo_root):
+    """Issue 10 ('truncated or damaged inputs'): the sample bag cut 1000 bytes into its second
+    chunk gave a scene of what was read, silently. Now it is refused naming the damage;
+    --allow-partial imports the readable part with a warning and marks the scene partial."""
+    import shutil
+
+    from teto_ros.io.bags import open_bag
+
+    src = repo_root / "bags" / "sample"
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    shutil.copy(src / "metadata.yaml", cut)
+    with open_bag(src) as r:
+        first = r._sources[0]._reader.get_summary().chunk_indexes[1].chunk_start_offset
+    (cut / "sample_0.mcap").write_bytes((src / "sample_0.mcap").read_bytes()[:first + 1000])
+    out = tmp_path / "corpus"
+    assert teto_main(["corpus", "import", str(cut), "--out", str(out)]) != 0
+    err = capsys.readouterr().err
+    assert "damaged:" in err and "--allow-partial" in err and "Traceback" not in err
+    assert not (out / "cut").exists()
+    assert teto_main(["corpus", "import", str(cut), "--out", str(out), "--allow-partial"]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err
+    (scene,) = load_manifest(out)["scenes"]
+    assert scene["partial"] is True and scene["n_events"] > 0

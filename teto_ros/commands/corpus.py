@@ -34,6 +34,9 @@ def register(sub) -> None:
         help="event -> RGB pixels x_rgb = SX x + OX, y_rgb = SY y + OY "
         "(default: both sensors see the same field of view)",
     )
+    imp.add_argument("--allow-partial", action="store_true",
+                     help="import what a damaged bag holds (default: refuse it, naming the "
+                     "damage); each problem is warned about on stderr")
     imp.set_defaults(func=run_import)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -55,6 +58,7 @@ def run_import(args) -> int:
         image_topic=args.image_topic,
         sensor_map=smap,
         log=lambda line: print(line, file=sys.stderr),
+        allow_partial=args.allow_partial,
     )
     print(json.dumps({"out": args.out, **corpus_summary(man)}))
     return 0

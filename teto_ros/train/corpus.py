@@ -335,8 +335,15 @@ def import_bag(
     event_topic: str | None = None,
     image_topic: str | None = None,
     sensor_map: SensorMap | None = None,
+    allow_partial: bool = False,
+    log=None,
 ) -> dict:
     """Decode a recorded bag's event and image topics into a scene cache.
+
+    A damaged bag (a cut-off file, messages that do not deserialise, messages that
+    ``metadata.yaml`` lists but the files lack) is refused with what was damaged, unless
+    ``allow_partial``: then what is readable is imported, each problem goes to ``log`` as a
+    warning and the entry gets ``"partial": true``.
 
     Frame times are the images' header stamps mapped into the events' sensor time by the
     decoder's time sync (the offset ``header.stamp - sensor time`` of the event packets), so
@@ -349,11 +356,14 @@ def import_bag(
         image_topic: the image topic (default: the only ``sensor_msgs/msg/Image`` topic).
         sensor_map: event -> RGB pixel map; default: same field of view
             (:meth:`SensorMap.from_sizes`, refused when the aspect ratios differ).
+        allow_partial: import what a damaged bag holds instead of refusing it.
+        log: optional callable receiving the warning lines of a partial import.
 
     Returns:
         The manifest entry (``name``, ``path``, ``split`` to be set by the caller, counts).
     """
     from teto_ros.commands.events import pick_event_topic
+    from teto_ros.commands.partial import warnings_for
     from teto_ros.events.codecs import StreamDecoder
     from teto_ros.contract.errors import ConversionError
     from teto_ros.contract.messages import image_to_array
@@ -369,7 +379,9 @@ def import_bag(
         im_info = pick_image_topic(reader, image_topic)
         dec = StreamDecoder()
         chunks, size = [], None
-        for _t, _ty, _tl, msg in reader.messages([ev_info.name]):
+        counts = {ev_info.name: 0, im_info.name: 0}
+        for _t, _ty, _tl, msg in reader.messages([ev_info.name], on_error="skip"):
+            counts[ev_info.name] += 1
             d = dec.decode_message(msg)
             if d.events.size:
                 chunks.append(d.events)
@@ -381,7 +393,8 @@ def import_bag(
         if np.any(np.diff(events["t"]) < 0):
             events = events[np.argsort(events["t"], kind="stable")]
         frames, stamps, shape = [], [], None
-        for _t, _ty, _tl, msg in reader.messages([im_info.name]):
+        for _t, _ty, _tl, msg in reader.messages([im_info.name], on_error="skip"):
+            counts[im_info.name] += 1
             try:
                 arr = image_to_array(msg)
             except ConversionError as exc:
@@ -404,6 +417,13 @@ def import_bag(
         if not dec.timesync.initialized:
             raise DataError(f"{where}: no event packet gave a time reference")
         times = np.asarray(dec.timesync.to_sensor(np.asarray(stamps, np.int64)), np.int64)
+        damage = warnings_for(reader.read_report(counts))
+    if damage and not allow_partial:
+        raise DataError(f"{where}: damaged: {'; '.join(damage)} (--allow-partial imports what "
+                        "is readable)")
+    for line in damage:
+        if log is not None:
+            log(f"warning: {line}")
     order = np.argsort(times, kind="stable")
     times, frames = times[order], np.stack(frames)[order]
     keep = np.r_[True, np.diff(times) > 0]  # duplicate stamps: the first image
@@ -429,6 +449,7 @@ def import_bag(
         "width": size[0],
         "height": size[1],
         "source_bag": str(bag),
+        **({"partial": True} if damage else {}),
     }
 
 
@@ -441,6 +462,7 @@ def import_bags(
     image_topic=None,
     sensor_map=None,
     log=None,
+    allow_partial: bool = False,
 ) -> dict:
     """Import recorded bags as scenes of the corpus ``out`` (created or extended).
 
@@ -451,7 +473,8 @@ def import_bags(
         event_topic: see :func:`import_bag`.
         image_topic: see :func:`import_bag`.
         sensor_map: see :func:`import_bag`.
-        log: optional callable receiving one line per bag.
+        log: optional callable receiving one line per bag (and the warnings of a partial one).
+        allow_partial: see :func:`import_bag`.
 
     Returns:
         The manifest.
@@ -476,6 +499,8 @@ def import_bags(
             event_topic=event_topic,
             image_topic=image_topic,
             sensor_map=sensor_map,
+            allow_partial=allow_partial,
+            log=log,
         )
         entry["split"] = split
         manifest["scenes"].append(entry)
