@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -92,7 +93,9 @@ class InterpolationNode(Node):
         self.rc = 0
         self.summary: dict | None = None
         self._stop = threading.Event()
-        self.create_timer(float(p["diagnostics_period_s"]), self._publish_diagnostics)
+        # on the steady clock, as tracker_node's (sim time goes back when a bag loops)
+        self.create_timer(float(p["diagnostics_period_s"]), self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         if p["bag"]:
             self._worker = threading.Thread(target=self._run_bag, daemon=True)
         else:

@@ -30,6 +30,7 @@ from rcl_interfaces.msg import (
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -220,9 +221,12 @@ class TrackerNode(Node):
             self.get_logger().warning("~/tracks_markers: the installed visualization_msgs/Marker "
                                       "differs from the CDR builder's layout; publishing message "
                                       "objects (slower)")
+        # on the steady clock: under use_sim_time a looped bag sends /clock back every loop, and
+        # a timer on that clock never came round again (one /diagnostics in 5 min)
         self.create_timer(float(self.get_parameter("diagnostics_period_s").value),
                           self._publish_diagnostics,
-                          callback_group=self._misc_group)
+                          callback_group=self._misc_group,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         # computed outputs waiting to be published
         self._pubq: queue.Queue = queue.Queue(maxsize=1)
