@@ -116,12 +116,13 @@ def test_flat_regions_are_filled_from_their_neighbours(field_down):
 
 def test_sparse_streams_read_both_windows_whole():
     # the older of the two disjoint windows must not be cut short by the events read
-    est = get_backend("classical", substeps=1)
-    assert est.events_needed(300_000, 10) == 150_000
+    est = get_backend("classical")
+    assert est.substeps == 1 and est.events_needed(300_000, 10) == 150_000
     one = get_backend("classical", max_baseline=1, substeps=1)
     assert one.events_needed(300_000, 10) == 75_000
-    # sub-steps (the default) read back to the previous output: a whole stack
-    assert get_backend("classical").events_needed(300_000, 10) == 300_000
+    # sub-steps (the accurate preset's) read back to the previous output: a whole stack
+    assert get_backend("classical", substeps=2).events_needed(300_000, 10) == 300_000
+    assert get_backend("classical", preset="accurate").events_needed(300_000, 10) == 300_000
 
 
 class _CountingDis:
@@ -230,8 +231,8 @@ def test_sub_steps_wait_for_fast_motion_and_dense_events():
     # the dots at 3 px per output (below substep_px): never sub-stepped,
     # the same flow as without sub-steps
     ev = _dots_events(1e6, 0.45)
-    a, _, _ = _run(ev, 6)
+    a, _, _ = _run(ev, 6, substeps=2)
     b, _, _ = _run(ev, 6, substeps=1)
     assert np.array_equal(a, b)
-    c, _, _ = _run(ev, 6, substep_px=0.0)  # always (the stream is dense enough here)
+    c, _, _ = _run(ev, 6, substeps=2, substep_px=0.0)  # always (the stream is dense enough)
     assert not np.array_equal(a, c)

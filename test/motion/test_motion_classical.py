@@ -116,7 +116,7 @@ def test_empty_stacks_give_zero_flow_and_bad_input_errors():
                          "got -1, 0.25, 0.5"),
     ({"still_share": 2}, "0 <= still_share <= 1 and still_sigma > 0, got 1.0, 2, 0.5"),
     ({"substeps": 9}, "need 1 <= substeps <= 8 and substep_px >= 0, got 9, 8.0"),
-    ({"substep_px": -1.0}, "need 1 <= substeps <= 8 and substep_px >= 0, got 2, -1.0"),
+    ({"substep_px": -1.0}, "need 1 <= substeps <= 8 and substep_px >= 0, got 1, -1.0"),
     ({"max_proc_width": "wide"}, "option max_proc_width must be int, got 'wide'"),
     ({"warp": 1}, "unknown option(s) warp"),
 ])
@@ -368,9 +368,9 @@ def test_field_resolution_follows_dis_finest_scale():
 
 def test_presets_set_refinement_and_anchoring_unless_given():
     live = get_backend("classical")
-    assert (live.preset, live.refine_iters, live.anchor_every) == ("live", 0, 4)
+    assert (live.preset, live.refine_iters, live.anchor_every, live.substeps) == ("live", 0, 4, 1)
     acc = get_backend("classical", preset="accurate")
-    assert (acc.refine_iters, acc.anchor_every) == (1, 1)
+    assert (acc.refine_iters, acc.anchor_every, acc.substeps) == (1, 1, 2)
     mixed = get_backend("classical", preset="accurate", anchor_every=2)
     assert (mixed.refine_iters, mixed.anchor_every) == (1, 2)
     with pytest.raises(BackendOptionError, match="preset"):

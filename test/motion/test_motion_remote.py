@@ -34,8 +34,8 @@ def test_same_outputs_as_in_process(remote):
 
     local = get_backend("classical", queries=QueryManager(**QCFG), **OPTS)
     assert remote.name == "classical" and remote.events_only
-    # the whole stack: the sub-steps' windows reach back to the previous output
-    assert remote.events_needed(20_000, 10) == local.events_needed(20_000, 10) == 20_000
+    # the window cap N/4, twice over: the sparse path's two disjoint windows are read whole
+    assert remote.events_needed(20_000, 10) == local.events_needed(20_000, 10) == 10_000
     for est in (remote, local):
         est.reset(W, H)
     wins = _windows(5)

@@ -29,7 +29,8 @@ Per step (see docs/motion.md for the measurements behind every choice):
    still camera, ``fill_floor`` / ``still_share``) the flow of event-free pixels fades to zero
    (DIS spreads moving objects' flow over the flat image). When the last flow was fast
    (``substep_px``) and the stream dense, the period is split into ``substeps`` sub-periods
-   whose flows are composed (each DIS displacement shorter).
+   whose flows are composed (each DIS displacement shorter; the "accurate" preset's, off in
+   "live").
 3. **Accumulated flow** from the reference time by composition (``accumulate_flow``);
    the reference moves to the current output every ``ref_interval_s`` (None: never,
    until :meth:`reset_reference`). Skipped while ``want_flow_ref`` is False (the node).
@@ -83,10 +84,11 @@ _BG_STEPS = 3  # steps with the dominant motion before a track counts as backgro
 #: ``preset`` option: the values of the options it sets, unless they are given explicitly.
 #: "live" (the default: the live node's targets, docs/benchmarks.md); "accurate" (offline:
 #: one variational refinement iteration and the keyframe DIS at every output, about 1.5x the
-#: CPU time of "live" per output)
+#: CPU time of "live" per output; and sub-steps for fast objects, ``substeps`` 2: the live
+#: bench's striped stream triggers them at every output, which doubles its CPU time)
 SETTINGS = {
-    "live": {"refine_iters": 0, "anchor_every": 4},
-    "accurate": {"refine_iters": 1, "anchor_every": 1},
+    "live": {"refine_iters": 0, "anchor_every": 4, "substeps": 1},
+    "accurate": {"refine_iters": 1, "anchor_every": 1, "substeps": 2},
 }
 
 
@@ -370,6 +372,7 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
             "classical: need fill_floor >= 0 (0: off), 0 <= still_share <= 1 and still_sigma > 0,"
             f" got {floor}, {share}, {still_sigma}")
     substeps, substep_px = o["substeps"], o["substep_px"]
+    substeps = SETTINGS[preset]["substeps"] if substeps is None else substeps
     if not 1 <= int(substeps) <= 8 or float(substep_px) < 0:
         raise BackendOptionError("classical: need 1 <= substeps <= 8 and substep_px >= 0, got "
                                  f"{substeps}, {substep_px}")
@@ -443,7 +446,7 @@ class ClassicalEstimator(Estimator):
         fill_floor: float = 1.0,
         still_share: float = 0.25,
         still_sigma: float = 0.5,
-        substeps: int = 2,
+        substeps: int | None = None,
         substep_px: float = 8.0,
         field_down: int | None = None,
         anchor_every: int | None = None,
@@ -470,6 +473,7 @@ class ClassicalEstimator(Estimator):
         self.preset = preset
         refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
         anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
+        substeps = SETTINGS[preset]["substeps"] if substeps is None else substeps
         super().__init__(
             queries=queries,
             max_queries=max_queries,
