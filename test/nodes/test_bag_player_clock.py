@@ -96,3 +96,57 @@ def test_tracker_stops_cleanly_while_working():
             h.close()
         assert rc == 0, out
         assert "Traceback" not in out and "RCLError" not in out, out
+
+
+@pytest.mark.slow
+def test_tracker_diagnostics_keep_coming_when_sim_time_goes_back():
+    """``use_sim_time`` with a looped bag: ``/clock`` jumps back at every loop. The
+    ``/diagnostics`` timer runs on the steady clock, so the reports keep coming, stamped in
+    sim time (issue 10, item 13: a timer on the sim clock waited for the clock to come back to
+    where it had been: one report in 5 minutes)."""
+    import time
+
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+
+    t0 = 1_700_000_000  # s, "bag time"
+    h = Harness(domain=81)
+    h.subscribe("/diagnostics", DiagnosticArray, depth=100)
+    clock_pub = h.node.create_publisher(Clock, "/clock", 10)
+
+    def tick(sec: float) -> None:
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = int(sec), int(round((sec % 1) * 1e9))
+        clock_pub.publish(m)
+
+    node = start_node("tracker_node", 81, dict(use_sim_time=True, diagnostics_period_s=0.2))
+    try:
+        # the first loop: sim time runs forward from t0 + 30 s until reports arrive
+        t_sim = t0 + 30.0
+        up = time.monotonic() + NODE_START_S
+        while h.count("/diagnostics") < 3 and time.monotonic() < up:
+            tick(t_sim)
+            t_sim += 0.05
+            time.sleep(0.05)
+        assert h.count("/diagnostics") >= 3, "tracker_node sent no /diagnostics"
+        # the bag loops: /clock goes back 30 s and runs on from there for 3 s of wall time
+        n_before = h.count("/diagnostics")
+        t_sim = t0 + 0.0
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            tick(t_sim)
+            t_sim += 0.05
+            time.sleep(0.05)
+        after = h.msgs("/diagnostics")[n_before:]
+        # 15 periods of 0.2 s: a sim-time timer would send none (its next deadline is 30 s ahead)
+        assert len(after) >= 5, f"{len(after)} /diagnostics in 3 s after /clock went back"
+        stamps = [d.header.stamp.sec + d.header.stamp.nanosec * 1e-9 for d in after]
+        assert all(t0 - 1 < s < t0 + 31 for s in stamps), stamps[:3]  # sim time, not wall time
+        assert min(stamps[-3:]) < t0 + 5  # the last ones carry the new loop's time
+        rc, out = stop_node(node, signal.SIGINT)
+        assert rc == 0, out
+        assert "Traceback" not in out, out
+    finally:
+        if node.poll() is None:
+            node.kill()
+        h.close()
