@@ -80,6 +80,7 @@ _PRESETS = {
 _PATCH = 15  # template side of a track for its re-acquisition (processing px, odd)
 _REACQUIRE = 8  # search radius of the re-acquisition (processing px)
 _BG_STEPS = 3  # steps with the dominant motion before a track counts as background (_hold)
+_NEAR = 16  # processing px around a still track where an arriving occluder moves (_still_tracks)
 
 #: ``preset`` option: the values of the options it sets, unless they are given explicitly.
 #: "live" (the default: the live node's targets, docs/benchmarks.md); "accurate" (offline:
@@ -297,6 +298,25 @@ def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out.reshape(xy.shape[0], field.shape[2])
 
 
+def _integral(img: np.ndarray) -> np.ndarray:
+    """The integral image of ``img > 0`` ((H + 1, W + 1) int32), for :func:`_support`."""
+    return cv2.integral((img > 0).view(np.uint8))
+
+
+def _support(ii: np.ndarray, pts: np.ndarray, r: int = 5) -> np.ndarray:
+    """The share of event pixels in the (2 r + 1)^2 box around each of ``pts`` ((N, 2), x, y;
+    clipped at the border) from the integral image ``ii`` of :func:`_integral`."""
+    h, w = ii.shape[0] - 1, ii.shape[1] - 1
+    c = np.rint(pts).astype(np.int64)
+    x0 = np.clip(c[:, 0] - r, 0, w)
+    x1 = np.clip(c[:, 0] + r + 1, 0, w)
+    y0 = np.clip(c[:, 1] - r, 0, h)
+    y1 = np.clip(c[:, 1] + r + 1, 0, h)
+    s = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+    area = np.maximum((x1 - x0) * (y1 - y0), 1)
+    return s / area
+
+
 def _check_values(o: dict) -> tuple[str, tuple, bool]:
     """The value rules of the classical options (their names and types: the base check).
 
@@ -366,6 +386,9 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
         raise BackendOptionError(
             "classical: need hold_tol > 0, hold_rel >= 0, hold_max_steps >= 1 and "
             f"0 < hold_global <= 1, got {hold_tol}, {hold_rel}, {hold_max}, {hold_global}")
+    if not 0 < float(o["still_support"]) < 1:
+        raise BackendOptionError(
+            f"classical: need 0 < still_support < 1, got {o['still_support']}")
     floor, share, still_sigma = o["fill_floor"], o["still_share"], o["still_sigma"]
     if float(floor) < 0 or not 0 <= float(share) <= 1 or float(still_sigma) <= 0:
         raise BackendOptionError(
@@ -456,6 +479,8 @@ class ClassicalEstimator(Estimator):
         hold_rel: float = 0.3,
         hold_max_steps: int = 45,
         hold_global: float = 0.5,
+        still_pin: bool = True,
+        still_support: float = 0.3,
         **unknown,
     ) -> None:
         if unknown:
@@ -467,7 +492,7 @@ class ClassicalEstimator(Estimator):
             anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
             hold_tol=hold_tol, hold_rel=hold_rel, hold_max_steps=hold_max_steps,
-            hold_global=hold_global,
+            hold_global=hold_global, still_support=still_support,
             fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
             substeps=substeps, substep_px=substep_px))
         self.preset = preset
@@ -509,6 +534,8 @@ class ClassicalEstimator(Estimator):
         self.hold_rel = float(hold_rel)
         self.hold_max_steps = int(hold_max_steps)
         self.hold_global = float(hold_global)
+        self.still_pin = bool(still_pin)
+        self.still_support = float(still_support)
         self.fill_floor = float(fill_floor)
         self.substeps = int(substeps)
         self.still_share = float(still_share)
@@ -563,6 +590,9 @@ class ClassicalEstimator(Estimator):
         self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
         self._trk = None  # (ids, then the arrays of _motion_state) of the tracks (_hold)
+        self._prev_p = None  # the previous processing-resolution image (_still_tracks)
+        self._pin = None  # (ids, still steps, pinned steps) of the tracks (_still_tracks)
+        self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
 
     def _make_dis(self, preset: str):
         """A DIS instance of ``preset`` with ``refine_iters`` and the finest scale that gives
@@ -769,7 +799,9 @@ class ClassicalEstimator(Estimator):
                     img = stack_to_image(stack, bins, self.proc_size, self.blur_sigma)
             seed_img = img  # corners are seeded on the processing-resolution image
             img = self._field(img)
+            prev_p = self._prev_p  # the earlier image at the processing resolution
             if ref is not None:
+                prev_p = ref[0]
                 ref = (self._field(ref[0]), ref[1])
         pw, ph = self.field_size
         first = self._prev is None
@@ -851,6 +883,11 @@ class ClassicalEstimator(Estimator):
                 if self.hold_occluded:
                     move, held, released = self._hold(q.ids, xy_p, move,
                                                       (t_ns - self._t_prev) * 1e-9 * share)
+                quiet = pinned = np.zeros(n, bool)
+                if (self.still_pin and prev_p is not None
+                        and self._still_ramp(prev_img) is not None):
+                    move, quiet, pinned = self._still_tracks(q.ids, q.xy, xy_p, move, flow_s,
+                                                             prev_p, seed_img)
                 new_xy = q.xy + move * np.array([self._sx, self._sy], np.float32)
                 if released.any():
                     # the images show the scene at their mean event times: a template's lag
@@ -861,7 +898,7 @@ class ClassicalEstimator(Estimator):
                 if self._kf is not None:  # (timed as part of "tracks")
                     step_flow = fb_flow if ref is None else flow_p  # one output interval
                     new_xy = self._anchor(q.ids, new_xy, move, step_flow, img, t_ns, centroid,
-                                          held)
+                                          held | quiet | pinned)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
                     small = self._fb_small  # (image, its fb_size version) of the last step
@@ -897,7 +934,10 @@ class ClassicalEstimator(Estimator):
                     vis = np.ones(n, bool)
                 # a held track is occluded (reported invisible) but not lost
                 vis &= ~held
-                q.update(new_xy, vis, conf, held=held)
+                if quiet.any() or pinned.any():  # still camera (_still_tracks)
+                    vis = (vis | quiet) & ~pinned
+                    conf[quiet] = 1.0
+                q.update(new_xy, vis, conf, held=held | pinned)
             elif n:
                 q.update(q.xy, q.visible, q.confidence)
             q.reseed(image=self._seed_image(seed_img) if q.seeding == "corners" else None,
@@ -925,6 +965,7 @@ class ClassicalEstimator(Estimator):
         with timer("upsample"):
             flow = self._upsample(flow_p)
         self._prev = img
+        self._prev_p = seed_img
         self._t_prev = t_ns
         self._c_prev = centroid
         return MotionOutput(
@@ -1038,6 +1079,87 @@ class ClassicalEstimator(Estimator):
         hsteps = np.where(held, hsteps + 1, 0).astype(np.int32)
         self._trk = (ids.copy(), avg.astype(np.float32), acc, hist, hsteps)
         return out, held, released
+
+    def _still_tracks(self, ids: np.ndarray, xy: np.ndarray, xy_p: np.ndarray,
+                      move: np.ndarray, field: np.ndarray, prev_p: np.ndarray,
+                      cur_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A still camera (:meth:`_still_ramp`): the background does not move, so a track
+        moves only where the events show motion; ``still_pin``.
+
+        - *quiet*: the previous image around the track or the current image around its new
+          position has no events (fewer than ``still_support`` of the pixels of an 11 x 11
+          processing-pixel box): a point that moves shows events where it was and where it
+          is, so this is the flow DIS's coarse levels or a few noise events left; the track
+          stays where it is, visible.
+        - *pinned*: a track that has stood still for 2 steps or more and whose flow now moves
+          it by more than 1 px into events, while the previous image had events around it or
+          where its new content comes from (at ``x - flow``), is being covered by something
+          moving (an occluder): it stays where it is and is reported occluded until its box
+          has no events in the current image (the occluder has passed; at most
+          ``hold_max_steps``), then it is visible again where it was.
+        - *starts*: events appear around a track that had none while its flow is still below
+          1 px and nothing moves by more than 3 px within ``_NEAR`` px of it (nothing came
+          from elsewhere: the point itself starts to move, an object at rest): it no longer
+          counts as standing still, and it moves with the flow from the next output on.
+
+        Args:
+            ids: the tracks (sorted).
+            xy: their positions at the previous output (sensor px, (N, 2)).
+            xy_p: the same in field px.
+            move: their flow displacements this step (field px, (N, 2)).
+            field: the step's flow (field px, (fh, fw, 2)) they were sampled from.
+            prev_p: the earlier image of the flow at the processing resolution (the previous
+                output's, or a sparse stream's older window).
+            cur_p: the current image at the processing resolution.
+
+        Returns:
+            ``(move, quiet, pinned)``: the displacements to apply (zero for a quiet or pinned
+            track and for one just released), the quiet (and just released) tracks and the
+            pinned ones.
+        """
+        n = int(ids.size)
+        still, psteps = np.zeros(n, np.int32), np.zeros(n, np.int32)
+        st = self._pin
+        if st is not None and st[0].size and n:
+            pos = np.minimum(np.searchsorted(st[0], ids), st[0].size - 1)
+            m_ = st[0][pos] == ids
+            still[m_], psteps[m_] = st[1][pos[m_]], st[2][pos[m_]]
+        ph, pw = cur_p.shape
+        k = np.array([pw / self.field_size[0], ph / self.field_size[1]], np.float32)
+        p = xy * self._proc_scale
+        m = move * k
+        last = self._prev_ii  # (image, its integral) made by the last step, if any
+        ii_prev = last[1] if last is not None and last[0] is prev_p else _integral(prev_p)
+        ii_cur = _integral(cur_p)
+        self._prev_ii = (cur_p, ii_cur)
+        th = self.still_support
+        was_at = _support(ii_prev, p) >= th  # events where the track was ...
+        goes_to = _support(ii_cur, p + m) >= th  # ... where the flow moves it
+        covered = _support(ii_cur, p) >= th  # ... and where it was, now
+        upstream = _support(ii_prev, p - m) >= th  # ... where its new content was before
+        was = psteps > 0
+        fresh = ~was & goes_to & (np.linalg.norm(m, axis=1) > 1.0)
+        # something moving came over a point that stood still: an occluder
+        arrive = fresh & (still >= 2) & (was_at | upstream)
+        quiet = ~arrive & (~was_at | ~goes_to)
+        pinned = (was & covered & (psteps < self.hold_max_steps)) | arrive
+        released = was & ~pinned
+        stop = quiet | pinned | released
+        out = np.where(stop[:, None], np.float32(0.0), move).astype(np.float32)
+        still = np.where(np.linalg.norm(out * k, axis=1) < 0.5, still + 1, 0).astype(np.int32)
+        # events appear around a track that had none, and the flow brings nothing from
+        # elsewhere (DIS has no motion yet from an image without events there): the point
+        # itself starts to move; it no longer counts as standing still
+        lit = ~was & ~was_at & covered & (np.linalg.norm(m, axis=1) <= 1.0)
+        if lit.any():  # ... unless something moves next to it (an occluder arriving)
+            mag = np.linalg.norm(field, axis=2)
+            r = max(1, int(round(_NEAR / float(k.max()))))
+            near = cv2.dilate(mag, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+            lit &= _sample(near[..., None], xy_p)[:, 0] * float(k.max()) <= 3.0
+        still[lit] = 0
+        psteps = np.where(pinned, psteps + 1, 0).astype(np.int32)
+        self._pin = (ids.copy(), still, psteps)
+        return out, quiet | released, pinned
 
     def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None,
                       img_p: np.ndarray | None = None) -> None:
