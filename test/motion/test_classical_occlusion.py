@@ -9,12 +9,12 @@ moves differently and hides the background dots behind it.
 
 import numpy as np
 import pytest
+from support.tracks import run_tracks
 
 from teto_ros.events.types import EVENT_DTYPE
 from teto_ros.motion.base import get_backend
 
 W, H = 160, 120
-PERIOD_NS = int(round(1e9 / 30.0))
 V_BG = np.array([60.0, 0.0])  # px/s: 2 px per output
 OCC0 = np.array([70.0, -50.0])  # occluder's top-left corner at t = 0
 OCC_SIZE = 40.0
@@ -55,20 +55,7 @@ def _grid(n_x=8, n_y=6, margin=12.0, right=None):
 
 
 def _run(ev, queries, n_outputs, **opts):
-    est = get_backend("classical", max_queries=0, **opts)
-    est.reset(W, H)
-    times = PERIOD_NS * np.arange(3, 3 + n_outputs, dtype=np.int64)
-    xy, vis = [], []
-    ids = None
-    for k, t in enumerate(times):
-        if k == 0:
-            ids = est.add_queries(queries, t_ns=int(t))
-        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
-        out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
-        idx = out.tracks.index_of(ids)
-        xy.append(out.tracks.xy[idx])
-        vis.append(out.tracks.visible[idx])
-    return np.stack(xy, 1), np.stack(vis, 1), times
+    return run_tracks(ev, queries, W, H, n_outputs, 3, **opts)
 
 
 def _covered(p, t_s):

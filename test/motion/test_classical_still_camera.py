@@ -9,12 +9,11 @@ output (600 px/s) across the middle of a 320x120 frame; a dot fires events only 
 """
 
 import numpy as np
+from support.tracks import run_tracks
 
 from teto_ros.events.types import EVENT_DTYPE
-from teto_ros.motion.base import get_backend
 
 W, H = 320, 120
-PERIOD_NS = int(round(1e9 / 30.0))
 SIZE = 36.0
 Y0 = 42.0  # the square's top row: it covers rows 42-78
 V = np.array([600.0, 0.0])
@@ -57,19 +56,8 @@ def _events(duration=0.6, start_s=0.0, rate=1.5e6, noise=3_000.0, seed=0, y0=(Y0
 
 
 def _run(ev, queries, n_outputs, **opts):
-    est = get_backend("classical", max_queries=0, **opts)
-    est.reset(W, H)
-    times = PERIOD_NS * np.arange(2, 2 + n_outputs, dtype=np.int64)
-    xy, vis, ids = [], [], None
-    for k, t in enumerate(times):
-        if k == 0:
-            ids = est.add_queries(queries, t_ns=int(t))
-        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
-        out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
-        idx = out.tracks.index_of(ids)
-        xy.append(out.tracks.xy[idx])
-        vis.append(out.tracks.visible[idx])
-    return np.stack(xy, 1), np.stack(vis, 1), times * 1e-9
+    xy, vis, times = run_tracks(ev, queries, W, H, n_outputs, 2, **opts)
+    return xy, vis, times * 1e-9
 
 
 def _background():
