@@ -168,3 +168,84 @@ def test_restart_rebuilds_a_new_stream(monkeypatch):
         st(win, end=1100), _numpy_rebuild(monkeypatch, win, w, h, n, bins)
     )
     assert st.rebuilds == 0  # a restart is not a failed continuation
+
+
+@pytest.mark.parametrize("share", [0.0, 0.75, float("inf")])
+def test_fresh_rebuild_and_ring_paths_equal_rebuild(monkeypatch, share):
+    """``rebuild_share`` 0 (every call rebuilt by ``rebuild_sum``), the default, and inf (always
+    ``ring_update``): random steps through the growth phase and ring rollovers all equal the
+    numpy rebuild; the default switches between both paths (the rebuild then clears through
+    the ring, since ``ring_update`` leaves no pixel list)."""
+    rng = np.random.default_rng(11)
+    w, h, n, bins = 24, 16, 512, 10
+    ev = _stream(rng, 90 * n, w, h, p_on=0.6)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    st.rebuild_share = share
+    end = 0
+    steps = [1, 5, 100, n // 2] + list(rng.integers(0, 2 * n, 60)) + [n - 1, n, n + 1, 5 * n]
+    for k in steps:
+        end = min(ev.shape[0], end + int(k))
+        win = ev[max(0, end - n) : end]
+        np.testing.assert_array_equal(st(win, end=end), _numpy_rebuild(monkeypatch, win, w, h, n,
+                                                                        bins))
+    assert st.rebuilds == 0
+    assert end < ev.shape[0]  # no step was cut short
+    # the first call has no previous position: always rebuilt
+    assert st.fresh_rebuilds == 1 + sum(1 for k in steps[1:] if k >= share * n)
+    assert end > 20 * n  # the ring rolled over many times
+
+
+def test_more_events_than_n_per_output_like_10m(monkeypatch):
+    """At 10 M events/s and 30 Hz more than n events arrive per output (every bin replaced):
+    steps of n + 1 .. 1.3 n on a 10-bin stack, many outputs (the ring wraps at every one, the
+    mark generations run out and restart), each equal to the numpy rebuild; the same windows
+    stacked without positions give the same arrays."""
+    rng = np.random.default_rng(12)
+    w, h, n, bins = 40, 30, 1200, 10
+    ev = _stream(rng, 400 * n, w, h, p_on=0.7)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    plain = ExpStacker(w, h, n=n, bins=bins)
+    end = n
+    outputs = 0
+    while end + 1.3 * n < ev.shape[0]:
+        end += int(rng.integers(n + 1, int(1.3 * n)))
+        win = ev[end - n : end]
+        got = st(win, end=end)
+        want = _numpy_rebuild(monkeypatch, win, w, h, n, bins)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(plain(win), want)
+        outputs += 1
+    assert outputs > 255 // 2  # more outputs than mark generations
+    assert st.fresh_rebuilds == outputs and st.rebuilds == 0
+
+
+def test_hand_computed_fresh_rebuild_replaces_every_pixel():
+    """n = 4, B = 2 (sizes 2, 4) on a 3x1 sensor: a window of 4 new events replaces the old
+    stack, pixels it no longer holds read 0."""
+    st = ExpStacker(3, 1, n=4, bins=2)
+    st.rebuild_share = 0.5
+    a = make_events([0, 0, 1, 2], [0] * 4, [1, 1, 0, 1], np.arange(4))
+    got = st(a, end=4)
+    assert got[0].tolist() == [[0.0, 2.0], [-1.0, -1.0], [1.0, 1.0]]
+    b = make_events([1, 1, 1, 0], [0] * 4, [1, 0, 0, 1], np.arange(4, 8))
+    got = st(b, end=8)  # newest two: x=1 OFF, x=0 ON; all four: x=1 -> 1 - 2 = -1, x=0 -> +1
+    assert got[0].tolist() == [[1.0, 1.0], [-1.0, -1.0], [0.0, 0.0]]
+    assert st.fresh_rebuilds == 2
+
+
+def test_bad_event_in_a_fresh_rebuild_resets(monkeypatch):
+    """An event outside the sensor found while rebuilding raises naming it; the stacker is
+    reset and the next window is right."""
+    rng = np.random.default_rng(13)
+    w, h, n, bins = 16, 8, 256, 4
+    ev = _stream(rng, 3000, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    st(ev[:600][-n:], end=600)
+    bad = ev[:1000].copy()
+    bad["y"][900] = h
+    with pytest.raises(RepresentationError, match=r"y=8\).*outside the 16x8 sensor"):
+        st(bad[1000 - n :], end=1000)
+    for end in (1300, 1400):
+        win = ev[end - n : end]
+        np.testing.assert_array_equal(st(win, end=end),
+                                      _numpy_rebuild(monkeypatch, win, w, h, n, bins))

@@ -357,10 +357,21 @@ class ExpStacker:
     +-1 with ``|value| <= n < 2**24``, exact in float32, so the incremental stack is
     bit-for-bit the rebuilt one.
 
-    Without ``end``, or in ``latest`` mode, or without numba, every call rebuilds: the
-    entries written by the previous call are reset (about ``2 n`` scattered writes to lines
-    that are usually still cached) instead of zeroing the whole 37 MB output.
+    When at least :attr:`rebuild_share` ``* n`` events arrived since the previous call (at
+    10 M events/s and 30 Hz more than ``n``: every stack is replaced), applying the leaving
+    and entering events costs more than building the window afresh, so the stacker rebuilds
+    instead (``rebuild_sum`` in :mod:`.stack_kernels`: it clears only the pixels the previous
+    stack wrote and adds each event once; counted in :attr:`fresh_rebuilds`), and keeps the
+    ring up to date for the next incremental call. Sum mode without ``end`` rebuilds the same
+    way at every call. An event outside the sensor raises :class:`RepresentationError`; after
+    it the stacker may be reset (the next call rebuilds; its values stay right).
+
+    In ``latest`` mode, or without numba, every call rebuilds: the entries written by the
+    previous call are reset (about ``2 n`` scattered writes) instead of zeroing the whole
+    37 MB output.
     """
+
+    rebuild_share = 0.75  # rebuild when >= this share of n events arrived (docs/benchmarks.md)
 
     def __init__(self, width: int, height: int, n: int = 300_000, bins: int = 10,
                  mode: str = "sum") -> None:
@@ -376,6 +387,14 @@ class ExpStacker:
         self._iend = 0  # internal stream position after the ring's newest event
         self._end: int | None = None  # the caller's position of that event (None: not a stream)
         self.rebuilds = 0  # incremental calls that had to rebuild (the window did not continue)
+        self.fresh_rebuilds = 0  # calls served by rebuild_sum (most of the window was new)
+        # rebuild_sum state: per-pixel marks (uint8 generations), the distinct pixels the
+        # output holds (_m of them in _touched; -1: unknown, clear through the ring instead)
+        self._mark: np.ndarray | None = None
+        self._gen = 0
+        self._touched: np.ndarray | None = None
+        self._m = -1
+        self._res = np.zeros(1, dtype=np.int64)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -425,6 +444,18 @@ class ExpStacker:
         if self._ring is not None and self._count:
             self._out.fill(0.0)
         self._ring, self._count, self._end = None, 0, None
+        self._m = -1
+
+    def _gens(self) -> tuple[int, int]:
+        """Two mark values that no pixel's mark holds (zeroing the marks when they run out)."""
+        if self._mark is None:
+            self._mark = np.zeros(self.width * self.height, dtype=np.uint8)
+            self._gen = 0
+        if self._gen + 2 > 255:
+            self._mark.fill(0)
+            self._gen = 0
+        self._gen += 2
+        return self._gen, self._gen - 1
 
     def _continues(self, ev: np.ndarray, end: int, k: int) -> bool:
         """Whether ``ev`` (the new window, ending at ``end``) continues the ring's window."""
@@ -457,21 +488,45 @@ class ExpStacker:
                 k = end - self._end
             elif self._end is not None:
                 self.rebuilds += 1
-        if k is None:  # rebuild: every old event leaves (k >= count_new), all given ones enter
+        rebuild = k is None
+        if rebuild:  # every old event leaves (k >= count_new), all given ones enter
             k = max(count_new, 1)
-        m = min(k, count_new)
-        so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
         sn = np.asarray(stack_sizes(self.n, self.bins, count_new), np.int64)
-        leave, enter = _ring_runs(so, sn, k, self._count, m)
-        new = ev[count_new - m:]
-        bad = kernels["ring_update"](new["x"], new["y"], new["polarity"], self.width,
-                                     self.height, self._ring, self._iend, k, leave, enter,
-                                     self.bins, self._flat)
-        if bad >= 0:
-            pixel_index(ev, self.width, self.height, what)  # raises, naming the event
+        if rebuild or k >= self.rebuild_share * self.n:
+            self._fresh_rebuild(kernels, ev, sn, k, what)
+        else:
+            m = min(k, count_new)
+            so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
+            leave, enter = _ring_runs(so, sn, k, self._count, m)
+            new = ev[count_new - m:]
+            bad = kernels["ring_update"](new["x"], new["y"], new["polarity"], self.width,
+                                         self.height, self._ring, self._iend, k, leave, enter,
+                                         self.bins, self._flat)
+            if bad >= 0:
+                pixel_index(ev, self.width, self.height, what)  # raises, naming the event
+            self._m = -1  # the output's pixels are no longer the listed ones
         self._iend += k
         self._count = count_new
         self._end = end
+
+    def _fresh_rebuild(self, kernels, ev: np.ndarray, sizes: np.ndarray, k: int,
+                       what: str) -> None:
+        """Rebuild the output and the ring from the window ``ev`` (``k`` events after the
+        ring's window), see ``rebuild_sum``."""
+        g_new, g_old = self._gens()
+        if self._touched is None or self._touched.shape[0] < ev.shape[0]:
+            self._touched = np.zeros(self.n, dtype=np.int64)
+        bad = kernels["rebuild_sum"](ev["x"], ev["y"], ev["polarity"], self.width, self.height,
+                                     sizes, self._flat, self._mark, g_new, g_old,
+                                     self._touched, self._m, self._ring, self._iend,
+                                     self._count, self._iend + k, self._res)
+        if bad >= 0:  # a partial stack: reset to empty, then raise naming the event
+            self._out.fill(0.0)
+            self._ring, self._count, self._end, self._m = None, 0, None, -1
+            pixel_index(ev, self.width, self.height, what)
+            raise RepresentationError(f"{what}: event {bad} is outside the sensor")  # not reached
+        self._m = int(self._res[0])
+        self.fresh_rebuilds += 1
 
 
 def _ring_runs(so: np.ndarray, sn: np.ndarray, k: int, count_old: int, m: int

@@ -239,10 +239,97 @@ def _build():
                 s = s - 1 if s > 0 else cap - 1
         return -1
 
+    far = 64  # rebuild_sum: events (or listed pixels) between a prefetch and its use
+
+    @njit(cache=True, nogil=True)
+    def rebuild_sum(x, y, pol, width, height, sizes, out, mark, g_new, g_old, touched, m_old,
+                    ring, old_end, n_old, new_end, res):
+        """Replace the sum-mode stack in ``out`` (flat) by the stack of ``x, y, pol`` (the whole
+        window, oldest first, ``sizes`` its stack sizes), in one pass over the events.
+
+        1. Clear what the previous stack wrote: the ``m_old`` distinct pixels listed in
+           ``touched``, or, when ``m_old < 0`` (no valid list, e.g. after ``ring_update``), the
+           pixels of the old window's ``n_old`` codes in ``ring`` (ending at stream position
+           ``old_end``; each pixel once, deduplicated with marks equal to ``g_old``).
+        2. Add every event to the channels of its stacks (``c..B-1``, the expanded form, so no
+           prefix pass), list each distinct pixel once in ``touched`` (a pixel is new while its
+           ``mark`` differs from ``g_new``: branch-free, and no reset pass afterwards), and, when
+           ``ring`` is not empty, store the codes ``pix * 2 + ON`` at the slots of stream
+           positions ``new_end - count .. new_end - 1``.
+
+        ``g_new``/``g_old``: distinct uint8 values that no mark holds yet (the caller cycles
+        them and zeroes ``mark`` when they run out). The lines of the 37 MB output
+        (1280x720x10) that the events and the lists will touch are prefetched ``far`` entries
+        early. Returns -1 with ``res[0]`` = the number of distinct pixels (the new list
+        length), or the index of the first event outside the sensor: then ``out`` holds a
+        partial stack and the caller must reset it.
+        """
+        count = x.shape[0]
+        bins = sizes.shape[0]
+        cap = ring.shape[0]
+        if m_old >= 0:
+            for q in range(m_old):
+                if q + far < m_old:
+                    pb = touched[q + far] * bins
+                    prefetchw(out, pb)
+                    prefetchw(out, pb + bins - 1)
+                base = touched[q] * bins
+                for c in range(bins):
+                    out[base + c] = 0.0
+        elif n_old > 0:
+            go = np.uint8(g_old)
+            s = (old_end - 1) % cap
+            ps = (old_end - 1 - far) % cap
+            for q in range(n_old):  # newest first, slots running down (wrapping below 0)
+                if q + far < n_old:
+                    pb = (np.int64(ring[ps]) >> 1) * bins
+                    prefetchw(out, pb)
+                    prefetchw(out, pb + bins - 1)
+                ps = ps - 1 if ps > 0 else cap - 1
+                pix = np.int64(ring[s]) >> 1
+                s = s - 1 if s > 0 else cap - 1
+                if mark[pix] != go:
+                    mark[pix] = go
+                    base = pix * bins
+                    for c in range(bins):
+                        out[base + c] = 0.0
+        gn = np.uint8(g_new)
+        m = 0
+        ws = (new_end - count) % cap if cap > 0 else 0
+        for c in range(bins - 1, -1, -1):  # segment c: newest-first ranks [sizes[c-1], sizes[c])
+            lo = count - sizes[c]
+            hi = count - (sizes[c - 1] if c > 0 else 0)
+            for i in range(lo, hi):
+                j = i + far
+                if j < count:
+                    pj = np.int64(y[j]) * width + np.int64(x[j])
+                    prefetchw(out, pj * bins + c)
+                    prefetchw(out, pj * bins + bins - 1)
+                    prefetchw(mark, pj)
+                xi = np.int64(x[i])
+                yi = np.int64(y[i])
+                if xi >= width or yi >= height:
+                    res[0] = m
+                    return i
+                pix = yi * width + xi
+                touched[m] = pix
+                m += 1 if mark[pix] != gn else 0
+                mark[pix] = gn
+                on = np.int64(pol[i] != 0)
+                if cap > 0:
+                    ring[ws] = pix * 2 + on
+                    ws = ws + 1 if ws + 1 < cap else 0
+                v = np.float32(on * 2 - 1)
+                base = pix * bins
+                for cc in range(c, bins):
+                    out[base + cc] += v
+        res[0] = m
+        return -1
+
     return {"sum": stack_sum, "latest": stack_latest, "clear": clear,
             "channel_planes": channel_planes,
             "channel_counts": channel_counts, "lut_image": lut_image,
-            "ring_update": ring_update}
+            "ring_update": ring_update, "rebuild_sum": rebuild_sum}
 
 
 def _prefetch_intrinsic():
