@@ -190,8 +190,11 @@ def test_fresh_rebuild_and_ring_paths_equal_rebuild(monkeypatch, share):
                                                                         bins))
     assert st.rebuilds == 0
     assert end < ev.shape[0]  # no step was cut short
-    # the first call has no previous position: always rebuilt
-    assert st.fresh_rebuilds == 1 + sum(1 for k in steps[1:] if k >= share * n)
+    # rebuilt: the first call (no previous position), every step of >= share * n events (the
+    # ring is then not filled), and the step after such a one when it is smaller (it fills it)
+    many = [k >= share * n for k in steps]
+    want = 1 + sum(m or (i > 1 and many[i - 1]) for i, m in enumerate(many) if i > 0)
+    assert st.fresh_rebuilds == want
     assert end > 20 * n  # the ring rolled over many times
 
 

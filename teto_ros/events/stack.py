@@ -361,10 +361,12 @@ class ExpStacker:
     10 M events/s and 30 Hz more than ``n``: every stack is replaced), applying the leaving
     and entering events costs more than building the window afresh, so the stacker rebuilds
     instead (``rebuild_sum`` in :mod:`.stack_kernels`: it clears only the pixels the previous
-    stack wrote and adds each event once; counted in :attr:`fresh_rebuilds`), and keeps the
-    ring up to date for the next incremental call. Sum mode without ``end`` rebuilds the same
-    way at every call. An event outside the sensor raises :class:`RepresentationError`; after
-    it the stacker may be reset (the next call rebuilds; its values stay right).
+    stack wrote and adds each event once; counted in :attr:`fresh_rebuilds`). Such a rebuild
+    does not fill the ring (the next call is expected to rebuild too); a later call with
+    fewer new events then rebuilds once more, filling the ring, and the calls after it are
+    incremental again. Sum mode without ``end`` rebuilds the same way at every call. An event
+    outside the sensor raises :class:`RepresentationError`; after it the stacker may be reset
+    (the next call rebuilds; its values stay right).
 
     In ``latest`` mode, or without numba, every call rebuilds: the entries written by the
     previous call are reset (about ``2 n`` scattered writes) instead of zeroing the whole
@@ -395,6 +397,9 @@ class ExpStacker:
         self._touched: np.ndarray | None = None
         self._m = -1
         self._res = np.zeros(1, dtype=np.int64)
+        self._ring_ok = True  # the ring holds the codes of the window (False after a rebuild
+        # that skipped them)
+        self._last_code = -1  # code pix * 2 + ON of the window's newest event
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -463,9 +468,10 @@ class ExpStacker:
             return False
         if k >= ev.shape[0] or self._count == 0:
             return True  # nothing of the old window is left in the new one
-        e = ev[ev.shape[0] - 1 - k]  # must be the newest event of the old window
-        code = (int(e["y"]) * self.width + int(e["x"])) * 2 + (1 if e["polarity"] else 0)
-        return int(self._ring[(self._iend - 1) % self.n]) == code
+        return self._code(ev[ev.shape[0] - 1 - k]) == self._last_code  # the old newest event
+
+    def _code(self, e) -> int:
+        return (int(e["y"]) * self.width + int(e["x"])) * 2 + (1 if e["polarity"] else 0)
 
     def _ring_call(self, kernels, events: np.ndarray, end: int | None, what: str) -> None:
         if self._kstate is not None or self._written is not None:  # switched from a rebuild path
@@ -474,7 +480,7 @@ class ExpStacker:
         if self._ring is None:
             dt = np.uint32 if self.width * self.height < 2**31 else np.int64
             self._ring = np.zeros(self.n, dtype=dt)
-            self._count, self._iend, self._end = 0, 0, None
+            self._count, self._iend, self._end, self._ring_ok = 0, 0, None, True
         ev = events[-self.n:] if events.shape[0] > self.n else events
         pixel_index(ev[:0], self.width, self.height, what)  # field dtype checks
         count_new = ev.shape[0]
@@ -492,8 +498,10 @@ class ExpStacker:
         if rebuild:  # every old event leaves (k >= count_new), all given ones enter
             k = max(count_new, 1)
         sn = np.asarray(stack_sizes(self.n, self.bins, count_new), np.int64)
-        if rebuild or k >= self.rebuild_share * self.n:
-            self._fresh_rebuild(kernels, ev, sn, k, what)
+        many = k >= self.rebuild_share * self.n
+        if rebuild or many or not self._ring_ok:
+            # fill the ring only where the next call may be incremental
+            self._fresh_rebuild(kernels, ev, sn, k, end is not None and not many, what)
         else:
             m = min(k, count_new)
             so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
@@ -508,24 +516,26 @@ class ExpStacker:
         self._iend += k
         self._count = count_new
         self._end = end
+        self._last_code = self._code(ev[-1]) if count_new else -1
 
     def _fresh_rebuild(self, kernels, ev: np.ndarray, sizes: np.ndarray, k: int,
-                       what: str) -> None:
-        """Rebuild the output and the ring from the window ``ev`` (``k`` events after the
-        ring's window), see ``rebuild_sum``."""
+                       write_ring: bool, what: str) -> None:
+        """Rebuild the output (and, with ``write_ring``, the ring) from the window ``ev``
+        (``k`` events after the ring's window), see ``rebuild_sum``."""
         g_new, g_old = self._gens()
         if self._touched is None or self._touched.shape[0] < ev.shape[0]:
             self._touched = np.zeros(self.n, dtype=np.int64)
         bad = kernels["rebuild_sum"](ev["x"], ev["y"], ev["polarity"], self.width, self.height,
                                      sizes, self._flat, self._mark, g_new, g_old,
                                      self._touched, self._m, self._ring, self._iend,
-                                     self._count, self._iend + k, self._res)
+                                     self._count, self._iend + k, write_ring, self._res)
         if bad >= 0:  # a partial stack: reset to empty, then raise naming the event
             self._out.fill(0.0)
             self._ring, self._count, self._end, self._m = None, 0, None, -1
             pixel_index(ev, self.width, self.height, what)
             raise RepresentationError(f"{what}: event {bad} is outside the sensor")  # not reached
         self._m = int(self._res[0])
+        self._ring_ok = write_ring
         self.fresh_rebuilds += 1
 
 

@@ -243,7 +243,7 @@ def _build():
 
     @njit(cache=True, nogil=True)
     def rebuild_sum(x, y, pol, width, height, sizes, out, mark, g_new, g_old, touched, m_old,
-                    ring, old_end, n_old, new_end, res):
+                    ring, old_end, n_old, new_end, write_ring, res):
         """Replace the sum-mode stack in ``out`` (flat) by the stack of ``x, y, pol`` (the whole
         window, oldest first, ``sizes`` its stack sizes), in one pass over the events.
 
@@ -254,8 +254,9 @@ def _build():
         2. Add every event to the channels of its stacks (``c..B-1``, the expanded form, so no
            prefix pass), list each distinct pixel once in ``touched`` (a pixel is new while its
            ``mark`` differs from ``g_new``: branch-free, and no reset pass afterwards), and, when
-           ``ring`` is not empty, store the codes ``pix * 2 + ON`` at the slots of stream
-           positions ``new_end - count .. new_end - 1``.
+           ``write_ring``, store the codes ``pix * 2 + ON`` at the slots of stream positions
+           ``new_end - count .. new_end - 1`` (only needed when the next call may be
+           incremental).
 
         ``g_new``/``g_old``: distinct uint8 values that no mark holds yet (the caller cycles
         them and zeroes ``mark`` when they run out). The lines of the 37 MB output
@@ -295,7 +296,8 @@ def _build():
                         out[base + c] = 0.0
         gn = np.uint8(g_new)
         m = 0
-        ws = (new_end - count) % cap if cap > 0 else 0
+        write_ring = write_ring and cap > 0
+        ws = (new_end - count) % cap if write_ring else 0
         for c in range(bins - 1, -1, -1):  # segment c: newest-first ranks [sizes[c-1], sizes[c])
             lo = count - sizes[c]
             hi = count - (sizes[c - 1] if c > 0 else 0)
@@ -316,7 +318,7 @@ def _build():
                 m += 1 if mark[pix] != gn else 0
                 mark[pix] = gn
                 on = np.int64(pol[i] != 0)
-                if cap > 0:
+                if write_ring:
                     ring[ws] = pix * 2 + on
                     ws = ws + 1 if ws + 1 < cap else 0
                 v = np.float32(on * 2 - 1)
