@@ -9,7 +9,8 @@ output three ways of stacking the newest N events run side by side, in rotating 
 - ``rebuild``: :class:`~teto_ros.events.stack.ExpStacker` without positions (clears only
   what it wrote, then rebuilds);
 - ``incremental``: :class:`~teto_ros.events.stack.ExpStacker` with ``end=`` stream positions
-  (applies only the events that entered or left each stack).
+  (applies only the events that entered or left each stack, or rebuilds when most of the
+  window is new: ``incremental_fresh_rebuilds`` counts those outputs).
 
 Every output of ``incremental`` is compared with ``full`` (outside the timing; exact
 equality, see ExpStacker). Times are thread CPU time (one pinned core) with wall time
@@ -84,6 +85,8 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
         "outputs": int(len(ends) - 1),
         "incremental_equals_full": bool(equal),
         "incremental_rebuilds": int(incr.rebuilds),
+        # outputs the incremental stacker served by rebuilding (most of the window was new)
+        "incremental_fresh_rebuilds": int(incr.fresh_rebuilds),
         "loadavg_1min": {"before": load0, "after": load1},
     }
     for name in names:

@@ -196,45 +196,53 @@ def _build():
             if x[i] >= width or y[i] >= height:
                 return i
         one = np.float32(1.0)
+        u1 = np.uint64(1)
+        ub = np.uint64(bins)
+        uw = np.uint64(width)
+        uahead = np.uint64(ahead)
+        # unsigned (u64) indices in the loops: numba then skips its negative-index wraparound
         for q in range(leave.shape[0]):
             r0, r1, co, cn = leave[q, 0], leave[q, 1], leave[q, 2], leave[q, 3]
+            uco, ucn = np.uint64(co), np.uint64(cn)
             s = (old_end - 1 - r0) % cap  # slots run down from s (wrapping below 0)
             left = r1 - r0
             while left > 0:
                 piece = min(left, s + 1)
-                for j in range(s, s - piece, -1):
-                    if j >= ahead:
-                        pb = (np.int64(ring[j - ahead]) >> 1) * bins
-                        prefetchw(out, pb + co)
-                        prefetchw(out, pb + cn - 1)
-                    code = np.int64(ring[j])
-                    base = (code >> 1) * bins
-                    v = np.float32((code & 1) * 2 - 1)
+                for t in range(piece):
+                    j = np.uint64(s - t)
+                    if j >= uahead:
+                        pb = (np.uint64(ring[j - uahead]) >> u1) * ub
+                        prefetchw(out, pb + uco)
+                        prefetchw(out, pb + ucn - u1)
+                    code = np.uint64(ring[j])
+                    base = (code >> u1) * ub
+                    v = np.float32(np.int64(code & u1) * 2 - 1)
                     if cn - co == 1:
-                        out[base + co] -= v
+                        out[base + uco] -= v
                     else:
-                        for c in range(co, cn):
+                        for c in range(uco, ucn):
                             out[base + c] -= v
                 left -= piece
                 s = cap - 1
         s = (old_end + k - 1) % cap  # slot of the newest new event
         for q in range(enter.shape[0]):
             r0, r1, c = enter[q, 0], enter[q, 1], enter[q, 2]
+            uc = np.uint64(c)
             for r in range(r0, r1):
-                i = m - 1 - r
-                if i >= ahead:
-                    pb = (np.int64(y[i - ahead]) * width + np.int64(x[i - ahead])) * bins
-                    prefetchw(out, pb + c)
-                    prefetchw(out, pb + bins - 1)
-                pix = np.int64(y[i]) * width + np.int64(x[i])
-                on = 1 if pol[i] else 0
-                ring[s] = pix * 2 + on
-                base = pix * bins
+                i = np.uint64(m - 1 - r)
+                if i >= uahead:
+                    pb = (np.uint64(y[i - uahead]) * uw + np.uint64(x[i - uahead])) * ub
+                    prefetchw(out, pb + uc)
+                    prefetchw(out, pb + ub - u1)
+                pix = np.uint64(y[i]) * uw + np.uint64(x[i])
+                on = np.uint64(1 if pol[i] else 0)
+                ring[np.uint64(s)] = pix * np.uint64(2) + on
+                base = pix * ub
                 v = one if on else -one
                 if c == bins - 1:
-                    out[base + c] += v
+                    out[base + uc] += v
                 else:
-                    for j in range(c, bins):
+                    for j in range(uc, ub):
                         out[base + j] += v
                 s = s - 1 if s > 0 else cap - 1
         return -1
@@ -268,14 +276,21 @@ def _build():
         count = x.shape[0]
         bins = sizes.shape[0]
         cap = ring.shape[0]
+        # indices are unsigned (u64) in the loops: numba then skips its negative-index
+        # wraparound, several instructions per access
+        ub = np.uint64(bins)
+        uw = np.uint64(width)
+        one = np.uint64(1)
+        ufar = np.uint64(far)
         if m_old >= 0:
-            for q in range(m_old):
-                if q + far < m_old:
-                    pb = touched[q + far] * bins
+            um = np.uint64(m_old)
+            for q in range(um):
+                if q + ufar < um:
+                    pb = np.uint64(touched[q + ufar]) * ub
                     prefetchw(out, pb)
-                    prefetchw(out, pb + bins - 1)
-                base = touched[q] * bins
-                for c in range(bins):
+                    prefetchw(out, pb + ub - one)
+                base = np.uint64(touched[q]) * ub
+                for c in range(ub):
                     out[base + c] = 0.0
         elif n_old > 0:
             go = np.uint8(g_old)
@@ -283,47 +298,49 @@ def _build():
             ps = (old_end - 1 - far) % cap
             for q in range(n_old):  # newest first, slots running down (wrapping below 0)
                 if q + far < n_old:
-                    pb = (np.int64(ring[ps]) >> 1) * bins
+                    pb = (np.uint64(ring[ps]) >> one) * ub
                     prefetchw(out, pb)
-                    prefetchw(out, pb + bins - 1)
+                    prefetchw(out, pb + ub - one)
                 ps = ps - 1 if ps > 0 else cap - 1
-                pix = np.int64(ring[s]) >> 1
+                pix = np.uint64(ring[s]) >> one
                 s = s - 1 if s > 0 else cap - 1
                 if mark[pix] != go:
                     mark[pix] = go
-                    base = pix * bins
-                    for c in range(bins):
+                    base = pix * ub
+                    for c in range(ub):
                         out[base + c] = 0.0
         gn = np.uint8(g_new)
         m = 0
         write_ring = write_ring and cap > 0
         ws = (new_end - count) % cap if write_ring else 0
+        ucount = np.uint64(count)
         for c in range(bins - 1, -1, -1):  # segment c: newest-first ranks [sizes[c-1], sizes[c])
-            lo = count - sizes[c]
-            hi = count - (sizes[c - 1] if c > 0 else 0)
+            lo = np.uint64(count - sizes[c])
+            hi = np.uint64(count - (sizes[c - 1] if c > 0 else 0))
+            uc = np.uint64(c)
             for i in range(lo, hi):
-                j = i + far
-                if j < count:
-                    pj = np.int64(y[j]) * width + np.int64(x[j])
-                    prefetchw(out, pj * bins + c)
-                    prefetchw(out, pj * bins + bins - 1)
+                j = i + ufar
+                if j < ucount:
+                    pj = np.uint64(y[j]) * uw + np.uint64(x[j])
+                    prefetchw(out, pj * ub + uc)
+                    prefetchw(out, pj * ub + ub - one)
                     prefetchw(mark, pj)
                 xi = np.int64(x[i])
                 yi = np.int64(y[i])
                 if xi >= width or yi >= height:
                     res[0] = m
-                    return i
-                pix = yi * width + xi
-                touched[m] = pix
+                    return np.int64(i)
+                pix = np.uint64(yi) * uw + np.uint64(xi)
+                touched[np.uint64(m)] = np.int64(pix)
                 m += 1 if mark[pix] != gn else 0
                 mark[pix] = gn
-                on = np.int64(pol[i] != 0)
+                on = np.uint64(pol[i] != 0)
                 if write_ring:
-                    ring[ws] = pix * 2 + on
+                    ring[np.uint64(ws)] = pix * np.uint64(2) + on
                     ws = ws + 1 if ws + 1 < cap else 0
-                v = np.float32(on * 2 - 1)
-                base = pix * bins
-                for cc in range(c, bins):
+                v = np.float32(np.int64(on) * 2 - 1)
+                base = pix * ub
+                for cc in range(uc, ub):
                     out[base + cc] += v
         res[0] = m
         return -1
