@@ -1,14 +1,14 @@
-"""Track visibility of the classical backend (issue 12, item 3): occlusion follows an occluder's
-motion, and a point under a passing occluder is re-acquired after it has passed; points of a
-scene without occluders stay visible.
+"""Track visibility of the classical backend with a moving camera (issue 12, item 3): points
+of a scene without occluders stay visible, and a seeded track dies about where it is reported
+occluded. (A still camera's points under a passing object: test_classical_still_camera.py.
+With a moving camera the occluder still carries a covered background point away: the occlusion
+hold meant to fix that cost more than it gained and was removed, docs/benchmarks.md.)
 
 Synthetic event scenes: random dots (each firing events, random polarity, uniform times, on
-the pixel it covers) on a translating background and, optionally, on a square occluder that
-moves differently and hides the background dots behind it.
+the pixel it covers) on a translating background.
 """
 
 import numpy as np
-import pytest
 from support.tracks import run_tracks
 
 from teto_ros.events.types import EVENT_DTYPE
@@ -16,30 +16,19 @@ from teto_ros.motion.base import get_backend
 
 W, H = 160, 120
 V_BG = np.array([60.0, 0.0])  # px/s: 2 px per output
-OCC0 = np.array([70.0, -50.0])  # occluder's top-left corner at t = 0
-OCC_SIZE = 40.0
-V_OCC = np.array([0.0, 300.0])  # 10 px per output, downwards across the frame
 
 
-def _events(rate: float, duration: float, occluder: bool, v_bg=V_BG, seed: int = 0):
-    """Events of 2500 background dots moving at ``v_bg`` and, with ``occluder``, of 400 dots
-    on the occluder square (background events behind it removed)."""
+def _events(rate: float, duration: float, v_bg=V_BG, seed: int = 0):
+    """Events of 2500 background dots moving at ``v_bg``."""
     rng = np.random.default_rng(seed)
-    n_bg, n_occ = 2500, 400 if occluder else 0
-    p0 = np.concatenate([rng.uniform([-40, -10], [W + 10, H + 10], size=(n_bg, 2)),
-                         rng.uniform(0, OCC_SIZE, size=(n_occ, 2))])
+    n_bg = 2500
+    p0 = rng.uniform([-40, -10], [W + 10, H + 10], size=(n_bg, 2))
     n = int(rate * duration)
     t = np.sort(rng.uniform(0.0, duration, n))
-    k = rng.integers(0, n_bg + n_occ, n)
-    on_occ = k >= n_bg
-    vel = np.where(on_occ[:, None], V_OCC[None], np.asarray(v_bg, float)[None])
-    base = np.where(on_occ[:, None], OCC0[None] + p0[k], p0[k])
-    xy = np.rint(base + vel * t[:, None] + rng.normal(0.0, 0.35, size=(n, 2)))
+    k = rng.integers(0, n_bg, n)
+    xy = np.rint(p0[k] + np.asarray(v_bg, float)[None] * t[:, None]
+                 + rng.normal(0.0, 0.35, size=(n, 2)))
     keep = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
-    if occluder:
-        lo = OCC0[None] + V_OCC[None] * t[:, None]
-        behind = ((xy >= lo) & (xy < lo + OCC_SIZE)).all(axis=1) & ~on_occ
-        keep &= ~behind
     ev = np.zeros(int(keep.sum()), EVENT_DTYPE)
     ev["x"], ev["y"] = xy[keep, 0], xy[keep, 1]
     ev["polarity"] = rng.integers(0, 2, ev.size)
@@ -58,49 +47,11 @@ def _run(ev, queries, n_outputs, **opts):
     return run_tracks(ev, queries, W, H, n_outputs, 3, **opts)
 
 
-def _covered(p, t_s):
-    lo = OCC0 + V_OCC * t_s
-    return bool(((p >= lo) & (p < lo + OCC_SIZE)).all())
-
-
-def test_point_under_a_passing_occluder_is_occluded_then_reacquired():
-    ev = _events(1e6, 0.75, occluder=True)
-    target = np.array([[80.0, 60.0]])  # in the occluder's path
-    q = np.concatenate([target, _grid()])
-    xy, vis, times = _run(ev, q, 20, hold_occluded=True)
-    t_s = times * 1e-9
-    truth = target[0][None] + V_BG[None] * (t_s - t_s[0])[:, None]
-    covered = np.array([_covered(p, t) for p, t in zip(truth, t_s)])
-    assert covered.sum() >= 3 and not covered[-4:].any()  # the case: covered, then passed
-    err = np.linalg.norm(xy[0] - truth, axis=1)
-    # flagged occluded while covered ...
-    assert not vis[0, covered].any()
-    # ... not carried away by the occluder (10 px per output, 40+ px over the occlusion) ...
-    assert err[covered].max() < 4.0
-    # ... and visible again, on the background point, once the occluder has passed (two
-    # outputs later at most: the flow behind its trailing edge needs a step to settle)
-    after = np.flatnonzero(covered)[-1] + 3
-    assert vis[0, after:].all()
-    assert err[after:].max() < 2.0
-
-
-def test_without_holding_the_occluder_carries_the_point_away():
-    # the failure the hold fixes (the default: hold_occluded off, docs/benchmarks.md): chained
-    # flow follows the occluder
-    ev = _events(1e6, 0.75, occluder=True)
-    target = np.array([[80.0, 60.0]])
-    xy, _, times = _run(ev, np.concatenate([target, _grid()]), 20)
-    t_s = times * 1e-9
-    truth = target[0] + V_BG * (t_s[-1] - t_s[0])
-    assert np.linalg.norm(xy[0, -1] - truth) > 8.0
-
-
-@pytest.mark.parametrize("hold", [False, True])
-def test_textured_scene_without_occluders_keeps_every_point_visible(hold):
+def test_textured_scene_without_occluders_keeps_every_point_visible():
     for v in ([60.0, 0.0], [20.0, 10.0], [0.0, 0.0]):  # 2, 0.75 and 0 px per output
-        ev = _events(1e6, 0.75, occluder=False, v_bg=v, seed=2)
+        ev = _events(1e6, 0.75, v_bg=v, seed=2)
         q = _grid(right=W - 60.0)  # stay inside over the sequence
-        xy, vis, times = _run(ev, q, 20, hold_occluded=hold)
+        xy, vis, times = _run(ev, q, 20)
         assert vis.all(), v
         t_s = times * 1e-9
         truth = q[:, None] + np.asarray(v)[None, None] * (t_s - t_s[0])[None, :, None]

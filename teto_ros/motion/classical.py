@@ -44,7 +44,9 @@ Per step (see docs/motion.md for the measurements behind every choice):
    (cheap: ULTRAFAST at ``fb_scale`` of the processing resolution) gives the
    forward-backward error e = |f(x) + b(x + f(x))| (in processing pixels); confidence =
    exp(-(e / fb_sigma)^2 / 2), and a track is visible while e < ``fb_thresh`` + 0.1 |f|
-   and it is inside the image. Dead seeded tracks are re-seeded by the
+   and it is inside the image. With a still camera (step 2's test) a track moves only where
+   the events show motion, and one that something moving covers stays where it is, reported
+   occluded, until it has passed (``still_pin``). Dead seeded tracks are re-seeded by the
    :class:`~teto_ros.motion.queries.QueryManager`.
 
 ``bins="auto"`` (with ``window="bins"``) chooses, per step, the two nested stacks whose time
@@ -77,9 +79,7 @@ _PRESETS = {
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
 
-_PATCH = 15  # template side of a track for its re-acquisition (processing px, odd)
-_REACQUIRE = 8  # search radius of the re-acquisition (processing px)
-_BG_STEPS = 3  # steps with the dominant motion before a track counts as background (_hold)
+_PIN_MAX = 45  # outputs a still camera's covered track is pinned at most (_still_tracks)
 _NEAR = 16  # processing px around a still track where an arriving occluder moves (_still_tracks)
 
 #: ``preset`` option: the values of the options it sets, unless they are given explicitly.
@@ -379,13 +379,6 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
         raise BackendOptionError(
             "classical: need fill_down >= 0 (0: off), fill_sigma > 0 and 0 < fill_level <= 1,"
             f" got {fill_down}, {fill_sigma}, {fill_level}")
-    hold_tol, hold_rel, hold_max = o["hold_tol"], o["hold_rel"], o["hold_max_steps"]
-    hold_global = o["hold_global"]
-    if (float(hold_tol) <= 0 or float(hold_rel) < 0 or int(hold_max) < 1
-            or not 0 < float(hold_global) <= 1):
-        raise BackendOptionError(
-            "classical: need hold_tol > 0, hold_rel >= 0, hold_max_steps >= 1 and "
-            f"0 < hold_global <= 1, got {hold_tol}, {hold_rel}, {hold_max}, {hold_global}")
     if not 0 < float(o["still_support"]) < 1:
         raise BackendOptionError(
             f"classical: need 0 < still_support < 1, got {o['still_support']}")
@@ -474,11 +467,6 @@ class ClassicalEstimator(Estimator):
         field_down: int | None = None,
         anchor_every: int | None = None,
         preset: str = "live",
-        hold_occluded: bool = False,
-        hold_tol: float = 3.0,
-        hold_rel: float = 0.3,
-        hold_max_steps: int = 45,
-        hold_global: float = 0.5,
         still_pin: bool = True,
         still_support: float = 0.3,
         **unknown,
@@ -491,8 +479,7 @@ class ClassicalEstimator(Estimator):
             sparse_fill=sparse_fill, max_baseline=max_baseline, anchor_steps=anchor_steps,
             anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
-            hold_tol=hold_tol, hold_rel=hold_rel, hold_max_steps=hold_max_steps,
-            hold_global=hold_global, still_support=still_support,
+            still_support=still_support,
             fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
             substeps=substeps, substep_px=substep_px))
         self.preset = preset
@@ -529,11 +516,6 @@ class ClassicalEstimator(Estimator):
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
-        self.hold_occluded = bool(hold_occluded)
-        self.hold_tol = float(hold_tol)
-        self.hold_rel = float(hold_rel)
-        self.hold_max_steps = int(hold_max_steps)
-        self.hold_global = float(hold_global)
         self.still_pin = bool(still_pin)
         self.still_support = float(still_support)
         self.fill_floor = float(fill_floor)
@@ -589,7 +571,6 @@ class ClassicalEstimator(Estimator):
         gx, gy = np.meshgrid(np.arange(fw, dtype=np.float32), np.arange(fh, dtype=np.float32))
         self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
-        self._trk = None  # (ids, then the arrays of _motion_state) of the tracks (_hold)
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
         self._pin = None  # (ids, still steps, pinned steps) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
@@ -879,26 +860,16 @@ class ClassicalEstimator(Estimator):
                     frac = (t_ns - q.t_query_ns[late]) / max(1, t_ns - self._t_prev)
                     share[late] = np.clip(frac, 0.0, 1.0)
                     move[late] *= share[late][:, None]
-                held = released = np.zeros(n, bool)
-                if self.hold_occluded:
-                    move, held, released = self._hold(q.ids, xy_p, move,
-                                                      (t_ns - self._t_prev) * 1e-9 * share)
                 quiet = pinned = np.zeros(n, bool)
                 if (self.still_pin and prev_p is not None
                         and self._still_ramp(prev_img) is not None):
                     move, quiet, pinned = self._still_tracks(q.ids, q.xy, xy_p, move, flow_s,
                                                              prev_p, seed_img)
                 new_xy = q.xy + move * np.array([self._sx, self._sy], np.float32)
-                if released.any():
-                    # the images show the scene at their mean event times: a template's lag
-                    # behind its output and the current image's differ (move: per step)
-                    lag = 0.0 if centroid is None else t_ns - centroid
-                    rate = move * self._scale / np.float32(max(1, t_ns - self._t_prev))
-                    new_xy = self._reacquire(q.ids, new_xy, released, seed_img, lag, rate)
                 if self._kf is not None:  # (timed as part of "tracks")
                     step_flow = fb_flow if ref is None else flow_p  # one output interval
                     new_xy = self._anchor(q.ids, new_xy, move, step_flow, img, t_ns, centroid,
-                                          held | quiet | pinned)
+                                          quiet | pinned)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
                     small = self._fb_small  # (image, its fb_size version) of the last step
@@ -932,18 +903,17 @@ class ClassicalEstimator(Estimator):
                 else:
                     conf = np.ones(n, np.float32)
                     vis = np.ones(n, bool)
-                # a held track is occluded (reported invisible) but not lost
-                vis &= ~held
                 if quiet.any() or pinned.any():  # still camera (_still_tracks)
+                    # a pinned track is occluded (reported invisible) but not lost
                     vis = (vis | quiet) & ~pinned
                     conf[quiet] = 1.0
-                q.update(new_xy, vis, conf, held=held | pinned)
+                q.update(new_xy, vis, conf, held=pinned)
             elif n:
                 q.update(q.xy, q.visible, q.confidence)
             q.reseed(image=self._seed_image(seed_img) if q.seeding == "corners" else None,
                      t_ns=t_ns)
             if self.anchor_steps and (self._kf is None or self._kf["steps"] >= self.anchor_steps):
-                self._set_keyframe(img, t_ns, centroid, seed_img)
+                self._set_keyframe(img, t_ns, centroid)
         flow_ref = None
         if self.want_flow_ref:
             with timer("accumulate"):
@@ -993,93 +963,6 @@ class ClassicalEstimator(Estimator):
             self.queries = real
         self.reset(64, 48)
 
-    def _motion_state(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(residual average (N,), recent residual (N, 2), steps of history, steps held)`` of
-        the tracks ``ids`` (sorted, as the query manager keeps them; :meth:`_hold`); zeros for
-        a track not seen before."""
-        n = int(ids.size)
-        out = [np.zeros(n, np.float32), np.zeros((n, 2), np.float32), np.zeros(n, np.int32),
-               np.zeros(n, np.int32)]
-        st = self._trk
-        if st is not None and st[0].size and n:
-            old = st[0]
-            pos = np.minimum(np.searchsorted(old, ids), old.size - 1)
-            m = old[pos] == ids
-            for o, v in zip(out, st[1:]):
-                o[m] = v[pos[m]]
-        return tuple(out)
-
-    def _hold(self, ids: np.ndarray, xy_p: np.ndarray, move: np.ndarray,
-              dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Occlusion by motion: a background track whose flow turns away from the dominant
-        motion is being covered by something that moves differently (an occluder), and
-        chaining that flow would carry it away with the occluder. Such a track is *held*:
-        moved by the dominant motion, reported occluded, and released when the flow at its
-        predicted position agrees with that motion again (the occluder has passed) or after
-        ``hold_max_steps``.
-
-        The dominant motion is an affine map fitted (RANSAC) to this step's displacements of
-        the tracks that are not held. A track counts as background once its residual from
-        that map, averaged over its earlier steps (at least 3), is below ``hold_tol``. It
-        turns away when
-        its recent residual (the residual vectors of the last steps, each earlier one
-        weighted 0.6 x less: the flow next to an approaching occluder drags a point a few
-        pixels per step before it covers it) exceeds ``hold_tol`` + ``hold_rel`` |predicted
-        displacement| (processing pixels); the held track is then also moved back by that
-        recent residual. Tracks on independently moving objects (large residuals all along)
-        are never held: they follow the flow as before.
-
-        Args:
-            ids: the tracks (sorted).
-            xy_p: their positions at the previous output (field px, (N, 2)).
-            move: their flow displacements this step (field px, (N, 2)).
-            dt_s: the time each moved over (s, (N,)); 0 for a query given at this output.
-
-        Returns:
-            ``(move, held, released)``: the displacements to apply, which tracks are held and
-            which were held until this step.
-        """
-        avg, acc, hist, hsteps = self._motion_state(ids)
-        n = int(ids.size)
-        held = np.zeros(n, bool)
-        moving = dt_s > 0
-        fit = moving & (hsteps == 0)
-        fd = np.float32(self.field_down)
-        model = None
-        if fit.sum() >= 8:
-            src = xy_p[fit].astype(np.float32)
-            model, _ = cv2.estimateAffine2D(src, src + move[fit], method=cv2.RANSAC,
-                                            ransacReprojThreshold=self.hold_tol / float(fd),
-                                            maxIters=200, confidence=0.99, refineIters=5)
-        if model is None:  # too few tracks: nothing is held, the averages restart
-            self._trk = None
-            return move, held, held
-        model = model.astype(np.float32)
-        pred = xy_p @ model[:, :2].T + model[:, 2] - xy_p
-        r = move - pred
-        res = np.linalg.norm(r, axis=1) * fd
-        recent = np.float32(0.6) * acc + r
-        thr = self.hold_tol + self.hold_rel * np.linalg.norm(pred, axis=1) * fd
-        background = (hist >= _BG_STEPS) & (avg < self.hold_tol)
-        was = hsteps > 0
-        # a held track stays held while the flow at its predicted position disagrees
-        # (and at least two steps: the uncovered side of an occluder has no flow yet)
-        turn = np.where(was, (res > 0.5 * thr) | (hsteps < 2),
-                        np.linalg.norm(recent, axis=1) * fd > thr)
-        held = moving & background & turn & (hsteps < self.hold_max_steps)
-        # the residual average of the tracks that follow the flow (a held track keeps its own)
-        upd = moving & ~held
-        avg = np.where(upd, np.where(hist > 0, 0.5 * avg + 0.5 * res, res), avg)
-        hist = np.where(upd, hist + 1, hist).astype(np.int32)
-        out = np.where(held[:, None], pred, move).astype(np.float32)
-        start = held & ~was
-        out[start] -= acc[start]  # undo the drag of the steps before
-        acc = np.where(held[:, None] | ~moving[:, None], 0.0, recent).astype(np.float32)
-        released = (hsteps > 0) & ~held
-        hsteps = np.where(held, hsteps + 1, 0).astype(np.int32)
-        self._trk = (ids.copy(), avg.astype(np.float32), acc, hist, hsteps)
-        return out, held, released
-
     def _still_tracks(self, ids: np.ndarray, xy: np.ndarray, xy_p: np.ndarray,
                       move: np.ndarray, field: np.ndarray, prev_p: np.ndarray,
                       cur_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1096,7 +979,7 @@ class ClassicalEstimator(Estimator):
           where its new content comes from (at ``x - flow``), is being covered by something
           moving (an occluder): it stays where it is and is reported occluded until its box
           has no events in the current image (the occluder has passed; at most
-          ``hold_max_steps``), then it is visible again where it was.
+          ``_PIN_MAX`` outputs), then it is visible again where it was.
         - *starts*: events appear around a track that had none while its flow is still below
           1 px and nothing moves by more than 3 px within ``_NEAR`` px of it (nothing came
           from elsewhere: the point itself starts to move, an object at rest): it no longer
@@ -1142,7 +1025,7 @@ class ClassicalEstimator(Estimator):
         # something moving came over a point that stood still: an occluder
         arrive = fresh & (still >= 2) & (was_at | upstream)
         quiet = ~arrive & (~was_at | ~goes_to)
-        pinned = (was & covered & (psteps < self.hold_max_steps)) | arrive
+        pinned = (was & covered & (psteps < _PIN_MAX)) | arrive
         released = was & ~pinned
         stop = quiet | pinned | released
         out = np.where(stop[:, None], np.float32(0.0), move).astype(np.float32)
@@ -1161,90 +1044,21 @@ class ClassicalEstimator(Estimator):
         self._pin = (ids.copy(), still, psteps)
         return out, quiet | released, pinned
 
-    def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None,
-                      img_p: np.ndarray | None = None) -> None:
-        """Make ``img`` the keyframe: every current track is anchored at its position now.
-        With ``img_p`` (the processing-resolution image) each track's template (a patch of it
-        around the track, for :meth:`_reacquire`) is cut out too; a held track keeps the one
-        of the keyframe before."""
+    def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None) -> None:
+        """Make ``img`` the keyframe: every current track is anchored at its position now (a
+        pinned track, :meth:`_still_tracks`, not on a keyframe that shows its occluder)."""
         q = self.queries
         order = np.argsort(q.ids, kind="stable")
         ids = q.ids[order].copy()
-        # a held (occluded) track is not anchored on a keyframe that shows its occluder
-        ok = self._motion_state(ids)[3] == 0
-        kf = {"img": img, "t": t_ns, "c": centroid, "steps": 0,
-              "flow": np.zeros((self.field_size[1], self.field_size[0], 2), np.float32),
-              "ids": ids, "ok": ok,
-              "xy": (q.xy[order] / self._scale).astype(np.float32)}
-        if img_p is not None and self.hold_occluded:
-            r = _PATCH // 2
-            pad = np.pad(img_p, r, mode="edge")
-            kp = q.xy[order] * self._proc_scale
-            xi = np.clip(np.rint(kp[:, 0]).astype(np.int64), 0, img_p.shape[1] - 1)
-            yi = np.clip(np.rint(kp[:, 1]).astype(np.int64), 0, img_p.shape[0] - 1)
-            win = np.lib.stride_tricks.sliding_window_view(pad, (_PATCH, _PATCH))
-            patch = win[yi, xi].copy()
-            tlag = np.full(ids.size, 0.0 if centroid is None else t_ns - centroid, np.float64)
-            has = ok.copy()
-            old = self._kf
-            if old is not None and "patch" in old and (~ok).any():
-                o_ids = old["ids"]
-                pos = np.minimum(np.searchsorted(o_ids, ids), max(o_ids.size - 1, 0))
-                keep = ~ok & (o_ids.size > 0)
-                if o_ids.size:
-                    keep &= (o_ids[pos] == ids) & old["has"][pos]
-                patch[keep] = old["patch"][pos[keep]]
-                tlag[keep] = old["lag"][pos[keep]]
-                has |= keep
-            kf["patch"], kf["has"], kf["lag"] = patch, has, tlag
-        self._kf = kf
-
-    def _reacquire(self, ids: np.ndarray, new_xy: np.ndarray, released: np.ndarray,
-                   img_p: np.ndarray, lag: float, rate: np.ndarray) -> np.ndarray:
-        """Tracks just released from a hold (their occluder has passed): matched back onto
-        their template (the patch around them in the last keyframe before the occlusion) in
-        the current image, within ``_REACQUIRE`` processing pixels of the predicted position
-        (normalised cross-correlation, sub-pixel peak); a track whose best match is weak
-        (correlation < 0.5) keeps its predicted position. An image shows its events at their
-        mean time, ``lag`` ns before its output here: a match is moved by the track's
-        displacement per ns (``rate``, (N, 2) sensor px) over the difference of this lag and
-        its template's. A loop over the released tracks (a few per output), not over events
-        or pixels."""
-        kf = self._kf
-        if kf is None or "patch" not in kf or not released.any():
-            return new_xy
-        kids = kf["ids"]
-        pos = np.minimum(np.searchsorted(kids, ids), max(kids.size - 1, 0))
-        out = new_xy.copy()
-        r, s = _PATCH // 2, _REACQUIRE
-        h, w = img_p.shape
-        for j in np.flatnonzero(released):
-            if not kids.size or kids[pos[j]] != ids[j] or not kf["has"][pos[j]]:
-                continue
-            cx, cy = new_xy[j] * self._proc_scale
-            x0, y0 = int(round(cx)) - r - s, int(round(cy)) - r - s
-            if x0 < 0 or y0 < 0 or x0 + _PATCH + 2 * s > w or y0 + _PATCH + 2 * s > h:
-                continue
-            area = img_p[y0:y0 + _PATCH + 2 * s, x0:x0 + _PATCH + 2 * s]
-            tpl = kf["patch"][pos[j]]
-            if int(tpl.max()) == int(tpl.min()) or int(area.max()) == int(area.min()):
-                continue  # nothing to match
-            score = cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED)
-            _, best, _, (bx, by) = cv2.minMaxLoc(score)
-            if best < 0.5:
-                continue
-            sub = []
-            for v, m, lo, hi in ((bx, score[by], 0, score.shape[1] - 1),
-                                 (by, score[:, bx], 0, score.shape[0] - 1)):
-                d = 0.0
-                if lo < v < hi:
-                    a_, b_, c_ = float(m[v - 1]), float(m[v]), float(m[v + 1])
-                    den = a_ - 2 * b_ + c_
-                    d = 0.5 * (a_ - c_) / den if den < 0 else 0.0
-                sub.append(v + float(np.clip(d, -0.5, 0.5)))
-            px = np.array([x0 + r + sub[0], y0 + r + sub[1]], np.float32)
-            out[j] = px / self._proc_scale + rate[j] * np.float32(lag - kf["lag"][pos[j]])
-        return out
+        ok = np.ones(ids.size, bool)
+        st = self._pin
+        if st is not None and st[0].size and ids.size:
+            pos = np.minimum(np.searchsorted(st[0], ids), st[0].size - 1)
+            ok &= ~((st[0][pos] == ids) & (st[2][pos] > 0))
+        self._kf = {"img": img, "t": t_ns, "c": centroid, "steps": 0,
+                    "flow": np.zeros((self.field_size[1], self.field_size[0], 2), np.float32),
+                    "ids": ids, "ok": ok,
+                    "xy": (q.xy[order] / self._scale).astype(np.float32)}
 
     def _anchor(self, ids: np.ndarray, new_xy: np.ndarray, move: np.ndarray, step_flow: np.ndarray,
                 img: np.ndarray, t_ns: int, centroid: float | None,
@@ -1261,9 +1075,8 @@ class ClassicalEstimator(Estimator):
         match). The keyframe DIS runs at every ``anchor_every``-th step after the keyframe and
         at the last one before the next (by default every 4th: twice per keyframe; the tracks
         in between are chained from their last anchored positions); the other steps only
-        compose the chained flow, its initial value. A ``held`` track (:meth:`_hold`: occluded,
-        moved by its own velocity) is not anchored while held but keeps its anchor: once its
-        occluder has passed, the keyframe (from before the occlusion) re-acquires it.
+        compose the chained flow, its initial value. A ``held`` track (:meth:`_still_tracks`:
+        quiet or pinned) is not anchored at this step but keeps its anchor.
         Positions in ``new_xy`` are sensor pixels, flows in field pixels."""
         kf = self._kf
         # the first step after the keyframe composes with its zero flow: that is the step flow
