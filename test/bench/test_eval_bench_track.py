@@ -116,3 +116,14 @@ def test_cpu_model_reads_proc_cpuinfo(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "open", lambda f, *a,
                         **k: real_open(fake if f == "/proc/cpuinfo" else f, *a, **k))
     assert bench.cpu_model() == "Example CPU 9000 @ 3.0GHz"
+
+
+def test_speed_scales_the_scene_motion():
+    # --speed: the preset's motions scaled (make_scene's speed), so a faster held-out cell
+    slow = bt.simulate_case("ego_only", 64, 48, 5, 0.1, 30.0, 0.05)
+    fast = bt.simulate_case("ego_only", 64, 48, 5, 0.1, 30.0, 0.05, speed=3.0)
+    assert fast["speed"] == 3.0 and slow["speed"] == 1.0
+    t0, t1 = int(slow["times"][0]), int(slow["times"][1])
+    f1 = np.linalg.norm(slow["gt"].flow(t0, t1), axis=-1).mean()
+    f3 = np.linalg.norm(fast["gt"].flow(t0, t1), axis=-1).mean()
+    assert f1 > 0.05 and f3 == pytest.approx(3.0 * f1, rel=0.15)

@@ -89,14 +89,15 @@ def feed_packets(buf, ev: np.ndarray, pos: int, t: int, chunk_ns: int) -> int:
 
 
 def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, rate: float,
-                  warmup: float, rgb: bool = False) -> dict:
+                  warmup: float, rgb: bool = False, speed: float = 1.0) -> dict:
     """Simulate one scene once; returns events, ground truth and the output times (and with
     ``rgb`` the ``(n, h, w, 3)`` uint8 RGB frames rendered at the output times, for the
-    ``frames`` reference)."""
+    ``frames`` reference). ``speed`` scales every motion of the preset (``make_scene``)."""
     from teto_ros.sim import make_scene, simulate
 
     t0 = time.perf_counter()
-    scene = make_scene(scene_name, width=w, height=h, seed=seed)
+    overrides = {} if float(speed) == 1.0 else {"speed": float(speed)}
+    scene = make_scene(scene_name, width=w, height=h, seed=seed, **overrides)
     res = simulate(scene, warmup + duration, render_frames=False)
     sim_s = time.perf_counter() - t0
     gt = res.gt
@@ -107,8 +108,8 @@ def simulate_case(scene_name: str, w: int, h: int, seed: int, duration: float, r
     times = times[times <= base + int((warmup + duration) * 1e9)]
     if times.size < 3:
         raise TrackBenchError(f"--duration {duration} s at {rate} Hz gives fewer than 3 outputs")
-    case = {"scene": scene_name, "w": w, "h": h, "seed": seed, "events": res.events, "gt": gt,
-            "times": times,
+    case = {"scene": scene_name, "w": w, "h": h, "seed": seed, "speed": float(speed),
+            "events": res.events, "gt": gt, "times": times,
             "sim_s": sim_s, "span_s": warmup + duration}
     if rgb:
         from teto_ros.sim.render import Renderer
@@ -351,8 +352,8 @@ def run(args) -> int:
     except ValueError as exc:
         raise TrackBenchError(str(exc)) from None
     cfg = _parse_opts(args.opt)
-    if args.duration <= 0 or args.rate <= 0:
-        raise TrackBenchError("--duration and --rate must be positive")
+    if args.duration <= 0 or args.rate <= 0 or not args.speed > 0:
+        raise TrackBenchError("--duration, --rate and --speed must be positive")
     variants = [cfg]
     for text in args.variant or []:
         try:
@@ -376,7 +377,8 @@ def run(args) -> int:
     for w, h in sizes:
         for seed in seeds:
             case = simulate_case(args.scene, w, h, seed, args.duration, args.rate, args.warmup,
-                                 rgb=any(b in RGB_REFERENCES for b, _ in runs))
+                                 rgb=any(b in RGB_REFERENCES for b, _ in runs),
+                                 speed=args.speed)
             for b, v in runs:
                 results.append(evaluate(b, v, case, args.n_events, args.bins, args.queries,
                                         args.moving_queries))
@@ -387,6 +389,7 @@ def run(args) -> int:
         "backend": args.backend,
         "compare": compare,
         "seeds": seeds,
+        "scene_speed": args.speed,
         "backend_options": cfg,
         "rate_hz": args.rate,
         "duration_s": args.duration,
@@ -496,6 +499,9 @@ def register(subparsers) -> None:
                         "teacher on frames rendered at the output times, a reference")
     p.add_argument("--seeds", metavar="S1,S2",
                    help="comma-separated scene seeds (one simulation each; overrides --seed)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="scale on every motion of the scene preset (make_scene's speed; "
+                        "default 1)")
     p.add_argument("--moving-queries", type=int, default=32,
                    help="queries on moving objects per query frame")
     p.add_argument("--sweep", choices=("quick", "full"),

@@ -9,8 +9,18 @@ The sample's ``gt`` holds the exact flow from frame 0 and visibility; the ``synt
 teacher (:class:`SyntheticTeacher`) returns them. Same ``Sample`` / batch layout as
 ``teto_ros.train.data`` (the interface shared with the corpus path).
 
-Not a substitute for the simulator corpus: no event noise, no occlusion reasoning beyond
-the square's footprint.
+``stacks="brightness"`` (the default, the first diagnostic runs) is *not* the runtime
+representation: its bins are disjoint spans, oldest first, of dense brightness change.
+``stacks="events"`` renders the clip finely in time, turns it into events with the project's
+simulator (:class:`teto_ros.sim.esim.EventGenerator`, log-intensity threshold crossings) and
+builds each frame's stack from the newest ``N`` events before it with
+:func:`teto_ros.events.stack.exp_stack` -- the function the corpus loader and the live
+pipeline use (nested suffixes, channel 0 the newest, integer polarity sums). ``N`` is drawn
+per sample as ``events_per_px`` (a range) times the crop area, as the runtime's ``N``
+relative to the sensor area.
+
+Not a substitute for the simulator corpus: no occlusion reasoning beyond the square's
+footprint.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -77,6 +88,12 @@ class SyntheticDataset(torch.utils.data.Dataset):
         bins: stack bins B.
         max_speed: largest speed in pixels per frame.
         seed: base seed.
+        stacks: ``"brightness"`` (dense signed brightness change, not the runtime
+            representation) or ``"events"`` (simulated events -> ``exp_stack``; module doc).
+        events_per_px: ``(lo, hi)``: stack size ``N`` = uniform(lo, hi) x crop area
+            (``"events"`` only).
+        substeps: renders per frame interval for the event simulation.
+        history: frame intervals simulated before frame 0 (so its stack is full).
     """
 
     def __init__(
@@ -87,6 +104,10 @@ class SyntheticDataset(torch.utils.data.Dataset):
         bins: int = 10,
         max_speed: float = 3.0,
         seed: int = 0,
+        stacks: str = "brightness",
+        events_per_px=(0.2, 1.0),
+        substeps: int = 8,
+        history: float = 2.0,
     ) -> None:
         self.length = int(length)
         self.T = int(T)
@@ -94,6 +115,17 @@ class SyntheticDataset(torch.utils.data.Dataset):
         self.bins = int(bins)
         self.max_speed = float(max_speed)
         self.seed = int(seed)
+        if stacks not in ("brightness", "events"):
+            raise ValueError(f"SyntheticDataset: stacks must be 'brightness' or 'events', got "
+                             f"{stacks!r}")
+        self.stacks = stacks
+        lo, hi = (float(v) for v in events_per_px)
+        if not 0 < lo <= hi or int(substeps) < 1 or float(history) < 0:
+            raise ValueError(f"SyntheticDataset: bad event options (events_per_px "
+                             f"{events_per_px}, substeps {substeps}, history {history})")
+        self.events_per_px = (lo, hi)
+        self.substeps = int(substeps)
+        self.history = float(history)
         if self.length < 1 or self.T < 2 or self.bins < 1 or min(self.crop_hw) < 16:
             raise ValueError(
                 f"SyntheticDataset: bad sizes (length {length}, T {T}, crop {crop_hw}, "
@@ -139,12 +171,17 @@ class SyntheticDataset(torch.utils.data.Dataset):
             ]
             return torch.where(inside, tex, img), inside
 
-        imgs, inside = render(times)
-        imgs = imgs.reshape(T, B + 1, h, w)
-        stacks = (imgs[:, 1:] - imgs[:, :-1]) * 10.0  # T, B, h, w: signed brightness change
-        frames = imgs[:, -1]
+        if self.stacks == "events":
+            frames, inside = render(t)
+            stacks = self._event_stacks(render, gen)
+            mask0 = inside[0]
+        else:
+            imgs, inside = render(times)
+            imgs = imgs.reshape(T, B + 1, h, w)
+            stacks = (imgs[:, 1:] - imgs[:, :-1]) * 10.0  # T, B, h, w: signed brightness change
+            frames = imgs[:, -1]
+            mask0 = inside.reshape(T, B + 1, h, w)[0, -1]
         rgb = (frames[:, None].expand(T, 3, h, w) * 255.0).contiguous()
-        mask0 = inside.reshape(T, B + 1, h, w)[0, -1]
         flow = v_bg.view(1, 2, 1, 1) * t.view(T, 1, 1, 1) * torch.ones(T, 2, h, w)
         flow = torch.where(mask0[None, None], v_ob.view(1, 2, 1, 1) * t.view(T, 1, 1, 1), flow)
         # a background pixel is hidden where the square covers its tracked position
@@ -175,6 +212,37 @@ class SyntheticDataset(torch.utils.data.Dataset):
             gt={"flow": flow, "vis": vis},
             meta=meta,
         )
+
+    def _event_stacks(self, render, gen: torch.Generator) -> torch.Tensor:
+        """(T, B, h, w) ``exp_stack`` stacks of simulated events at the frame times 0..T-1."""
+        from teto_ros.events.stack import exp_stack
+        from teto_ros.events.types import make_events
+        from teto_ros.sim.esim import EventGenerator, SimConfig
+
+        h, w = self.crop_hw
+        lo, hi = self.events_per_px
+        n = max(self.bins, int(round((lo + (hi - lo) * float(torch.rand(1, generator=gen)))
+                                     * h * w)))
+        rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+        fps = 30.0  # frame intervals -> seconds for the simulator (refractory period, noise)
+        steps = int(math.ceil(self.history * self.substeps)) + (self.T - 1) * self.substeps
+        taus = torch.linspace(-steps / self.substeps + self.T - 1, self.T - 1, steps + 1)
+        imgs, _ = render(taus)
+        logs = torch.log(0.1 + 0.9 * imgs).numpy().astype(np.float64)
+        esim = EventGenerator(h, w, SimConfig(refractory_s=0.0, noise_rate_hz=0.0), rng)
+        esim.reset(logs[0], float(taus[0]) / fps)
+        parts = [esim.step(logs[k], float(taus[k]) / fps) for k in range(1, steps + 1)]
+        idx = np.concatenate([p[0] for p in parts])
+        pol = np.concatenate([p[1] for p in parts])
+        tt = np.concatenate([p[2] for p in parts]) * fps  # frame units again
+        t_ns = np.round((tt - float(taus[0])) * 1e7).astype(np.int64)
+        ev = make_events(idx % w, idx // w, pol, t_ns)
+        out = np.empty((self.T, self.bins, h, w), np.float32)
+        for k in range(self.T):
+            t_k = int(round((k - float(taus[0])) * 1e7))
+            m = int(np.searchsorted(t_ns, t_k, side="right"))
+            out[k] = exp_stack(ev[max(0, m - n):m], w, h, n=n, bins=self.bins).transpose(2, 0, 1)
+        return torch.from_numpy(out)
 
 
 def collate_synthetic(samples: list) -> dict:
