@@ -41,11 +41,12 @@ def test_event_stacks_have_the_runtime_layout():
     assert np.array_equal(s.gt["flow"].numpy(), ref.gt["flow"].numpy())
 
 
-@pytest.mark.parametrize("i", [0, 1, 2])
-def test_event_stacks_move_with_the_texture(i):
+@pytest.mark.parametrize("texture,i", [("smooth", 0), ("smooth", 1), ("smooth", 2), ("sim", 0),
+                                       ("sim", 1)])
+def test_event_stacks_move_with_the_texture(texture, i):
     # the stack at frame 1 is the stack at frame 0 shifted by the background velocity
     ds = SyntheticDataset(length=4, T=2, crop_hw=(96, 96), bins=10, max_speed=4.0, seed=11,
-                          stacks="events", events_per_px=(0.6, 0.6))
+                          stacks="events", events_per_px=(0.6, 0.6), texture=texture)
     s = ds[i]
     st = s.stacks.numpy()
     dx, dy = _shift_peak(st[0, -1], st[1, -1])
@@ -58,3 +59,5 @@ def test_bad_stack_kind_is_refused():
         SyntheticDataset(stacks="frames")
     with pytest.raises(ValueError, match="events_per_px"):
         SyntheticDataset(stacks="events", events_per_px=(0.0, 1.0))
+    with pytest.raises(ValueError, match="texture must be"):
+        SyntheticDataset(texture="photo")

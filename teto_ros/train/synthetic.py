@@ -94,6 +94,11 @@ class SyntheticDataset(torch.utils.data.Dataset):
             (``"events"`` only).
         substeps: renders per frame interval for the event simulation.
         history: frame intervals simulated before frame 0 (so its stack is full).
+        texture: ``"smooth"`` (summed noise octaves) or ``"sim"`` (the simulator's scene
+            textures, :func:`teto_ros.sim.textures.make_texture`: a kind among mixed / noise /
+            blobs / checker and a cell of ``texture_cell`` px drawn per sample; hard edges as
+            in the bench scenes).
+        texture_cell: ``(lo, hi)`` cell size range in px for ``texture="sim"``.
     """
 
     def __init__(
@@ -108,6 +113,8 @@ class SyntheticDataset(torch.utils.data.Dataset):
         events_per_px=(0.2, 1.0),
         substeps: int = 8,
         history: float = 2.0,
+        texture: str = "smooth",
+        texture_cell=(4.0, 16.0),
     ) -> None:
         self.length = int(length)
         self.T = int(T)
@@ -124,6 +131,13 @@ class SyntheticDataset(torch.utils.data.Dataset):
             raise ValueError(f"SyntheticDataset: bad event options (events_per_px "
                              f"{events_per_px}, substeps {substeps}, history {history})")
         self.events_per_px = (lo, hi)
+        if texture not in ("smooth", "sim"):
+            raise ValueError(f"SyntheticDataset: texture must be 'smooth' or 'sim', got "
+                             f"{texture!r}")
+        c_lo, c_hi = (float(v) for v in texture_cell)
+        if not 0 < c_lo <= c_hi:
+            raise ValueError(f"SyntheticDataset: bad texture_cell {texture_cell}")
+        self.texture, self.texture_cell = texture, (c_lo, c_hi)
         self.substeps = int(substeps)
         self.history = float(history)
         if self.length < 1 or self.T < 2 or self.bins < 1 or min(self.crop_hw) < 16:
@@ -146,7 +160,7 @@ class SyntheticDataset(torch.utils.data.Dataset):
         side = max(8, min(h, w) // 4)
         x0 = int(torch.randint(0, w - side, (1,), generator=gen))
         y0 = int(torch.randint(0, h - side, (1,), generator=gen))
-        bg = _texture(h, w, gen)
+        bg = self._sim_texture(h, w, gen) if self.texture == "sim" else _texture(h, w, gen)
         ob = 1.0 - _texture(side, side, gen)
         # times of the frames and of the stack bin edges (B spans doubling into the past)
         t = torch.arange(T, dtype=torch.float32)
@@ -212,6 +226,18 @@ class SyntheticDataset(torch.utils.data.Dataset):
             gt={"flow": flow, "vis": vis},
             meta=meta,
         )
+
+    def _sim_texture(self, h: int, w: int, gen: torch.Generator) -> torch.Tensor:
+        """(1, 1, h, w) luminance of a simulator texture (kind and cell drawn from ``gen``)."""
+        from teto_ros.sim.textures import make_texture
+
+        kinds = ("mixed", "noise", "blobs", "checker")
+        kind = kinds[int(torch.randint(0, len(kinds), (1,), generator=gen))]
+        lo, hi = self.texture_cell
+        cell = lo + (hi - lo) * float(torch.rand(1, generator=gen))
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
+        _, lum = make_texture({"kind": kind, "seed": seed, "cell": cell}, h, w)
+        return torch.from_numpy(lum)[None, None]
 
     def _event_stacks(self, render, gen: torch.Generator) -> torch.Tensor:
         """(T, B, h, w) ``exp_stack`` stacks of simulated events at the frame times 0..T-1."""
