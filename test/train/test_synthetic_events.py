@@ -61,3 +61,18 @@ def test_bad_stack_kind_is_refused():
         SyntheticDataset(stacks="events", events_per_px=(0.0, 1.0))
     with pytest.raises(ValueError, match="texture must be"):
         SyntheticDataset(texture="photo")
+    with pytest.raises(ValueError, match="contrast must be"):
+        SyntheticDataset(contrast=(0.5, 1.5))
+
+
+def test_contrast_scales_the_texture_about_its_mean():
+    # the same clips at full and at 0.2 contrast: same motion, luminance spread x 0.2
+    kw = dict(length=4, T=2, crop_hw=(64, 64), bins=10, max_speed=3.0, seed=4, stacks="events",
+              events_per_px=(0.3, 0.3), texture="sim")
+    full = SyntheticDataset(**kw)
+    faint = SyntheticDataset(**kw, contrast=(0.2, 0.2))
+    for i in range(2):
+        a, b = full[i], faint[i]
+        assert np.array_equal(a.gt["flow"].numpy(), b.gt["flow"].numpy())
+        rgb_a, rgb_b = a.rgb.numpy(), b.rgb.numpy()
+        assert rgb_b.std() == pytest.approx(0.2 * rgb_a.std(), rel=0.1)

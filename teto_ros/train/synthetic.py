@@ -99,6 +99,9 @@ class SyntheticDataset(torch.utils.data.Dataset):
             blobs / checker and a cell of ``texture_cell`` px drawn per sample; hard edges as
             in the bench scenes).
         texture_cell: ``(lo, hi)`` cell size range in px for ``texture="sim"``.
+        contrast: ``(lo, hi)``: the background's and the square's luminance are scaled about
+            their mean by a factor drawn in this range (low contrast: few, scattered events,
+            as the fine background textures of the bench scenes give).
     """
 
     def __init__(
@@ -115,6 +118,7 @@ class SyntheticDataset(torch.utils.data.Dataset):
         history: float = 2.0,
         texture: str = "smooth",
         texture_cell=(4.0, 16.0),
+        contrast=(1.0, 1.0),
     ) -> None:
         self.length = int(length)
         self.T = int(T)
@@ -138,6 +142,11 @@ class SyntheticDataset(torch.utils.data.Dataset):
         if not 0 < c_lo <= c_hi:
             raise ValueError(f"SyntheticDataset: bad texture_cell {texture_cell}")
         self.texture, self.texture_cell = texture, (c_lo, c_hi)
+        k_lo, k_hi = (float(v) for v in contrast)
+        if not 0 < k_lo <= k_hi <= 1:
+            raise ValueError(f"SyntheticDataset: contrast must be a range in (0, 1], got "
+                             f"{contrast}")
+        self.contrast = (k_lo, k_hi)
         self.substeps = int(substeps)
         self.history = float(history)
         if self.length < 1 or self.T < 2 or self.bins < 1 or min(self.crop_hw) < 16:
@@ -161,7 +170,13 @@ class SyntheticDataset(torch.utils.data.Dataset):
         x0 = int(torch.randint(0, w - side, (1,), generator=gen))
         y0 = int(torch.randint(0, h - side, (1,), generator=gen))
         bg = self._sim_texture(h, w, gen) if self.texture == "sim" else _texture(h, w, gen)
-        ob = 1.0 - _texture(side, side, gen)
+        ob = (self._sim_texture(side, side, gen) if self.texture == "sim"
+              else 1.0 - _texture(side, side, gen))
+        if self.contrast != (1.0, 1.0):
+            k_lo, k_hi = self.contrast
+            for img in (bg, ob):
+                k = k_lo + (k_hi - k_lo) * float(torch.rand(1, generator=gen))
+                img.copy_(img.mean() + k * (img - img.mean()))
         # times of the frames and of the stack bin edges (B spans doubling into the past)
         t = torch.arange(T, dtype=torch.float32)
         spans = 0.5 ** torch.arange(B, 0, -1, dtype=torch.float32)  # fractions of a frame
