@@ -252,3 +252,28 @@ def test_bad_event_in_a_fresh_rebuild_resets(monkeypatch):
         win = ev[end - n : end]
         np.testing.assert_array_equal(st(win, end=end),
                                       _numpy_rebuild(monkeypatch, win, w, h, n, bins))
+
+
+def test_other_record_layouts_and_negative_coordinates(monkeypatch):
+    """The kernels read the event records: another field order and wider signed fields give
+    the same stacks on both paths; a negative coordinate raises on both (no write outside)."""
+    rng = np.random.default_rng(14)
+    w, h, n, bins = 20, 12, 400, 6
+    ev = _stream(rng, 6000, w, h)
+    dt = np.dtype([("t", "<i8"), ("polarity", "?"), ("y", "<i4"), ("x", "<i4")])
+    other = np.empty(ev.shape[0], dtype=dt)
+    for f in ("t", "polarity", "y", "x"):
+        other[f] = ev[f]
+    st = ExpStacker(w, h, n=n, bins=bins)
+    ends = (400, 450, 500, 550, 1000, 1050, 1100)  # rebuilt at 400, 450, 1000, 1050
+    for end in ends:
+        win = other[end - n : end]
+        np.testing.assert_array_equal(
+            st(win, end=end), _numpy_rebuild(monkeypatch, ev[end - n : end], w, h, n, bins))
+    assert st.fresh_rebuilds == 4
+    for step in (10, 3 * n):  # ring_update, then rebuild_sum
+        bad = other[: 1100 + step].copy()
+        bad["x"][-2] = -1
+        with pytest.raises(RepresentationError, match="outside the 20x12 sensor"):
+            st(bad[-n:], end=1100 + step)
+    assert st.fresh_rebuilds == 4  # the bad rebuild was not counted

@@ -507,11 +507,12 @@ class ExpStacker:
             so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
             leave, enter = _ring_runs(so, sn, k, self._count, m)
             new = ev[count_new - m:]
-            bad = kernels["ring_update"](new["x"], new["y"], new["polarity"], self.width,
-                                         self.height, self._ring, self._iend, k, leave, enter,
-                                         self.bins, self._flat)
+            bad = kernels["ring_update"](new, self.width, self.height, self._ring, self._iend, k,
+                                         leave, enter, self.bins, self._flat)
             if bad >= 0:
                 pixel_index(ev, self.width, self.height, what)  # raises, naming the event
+                raise RepresentationError(f"{what}: event {count_new - m + bad} is outside the "
+                                          f"{self.width}x{self.height} sensor")
             self._m = -1  # the output's pixels are no longer the listed ones
         self._iend += k
         self._count = count_new
@@ -525,15 +526,16 @@ class ExpStacker:
         g_new, g_old = self._gens()
         if self._touched is None or self._touched.shape[0] < ev.shape[0]:
             self._touched = np.zeros(self.n, dtype=np.int64)
-        bad = kernels["rebuild_sum"](ev["x"], ev["y"], ev["polarity"], self.width, self.height,
-                                     sizes, self._flat, self._mark, g_new, g_old,
-                                     self._touched, self._m, self._ring, self._iend,
-                                     self._count, self._iend + k, write_ring, self._res)
+        bad = kernels["rebuild_sum"](ev, self.width, self.height, sizes, self._flat, self._mark,
+                                     g_new, g_old, self._touched, self._m, self._ring,
+                                     self._iend, self._count, self._iend + k, write_ring,
+                                     self._res)
         if bad >= 0:  # a partial stack: reset to empty, then raise naming the event
             self._out.fill(0.0)
             self._ring, self._count, self._end, self._m = None, 0, None, -1
             pixel_index(ev, self.width, self.height, what)
-            raise RepresentationError(f"{what}: event {bad} is outside the sensor")  # not reached
+            raise RepresentationError(  # a negative coordinate (pixel_index checks the maxima)
+                f"{what}: event {bad} is outside the {self.width}x{self.height} sensor")
         self._m = int(self._res[0])
         self._ring_ok = write_ring
         self.fresh_rebuilds += 1

@@ -174,26 +174,28 @@ def _build():
     ahead = 24  # events between a line's prefetch and its update (16-64 measured alike)
 
     @njit(cache=True, nogil=True)
-    def ring_update(x, y, pol, width, height, ring, old_end, k, leave, enter, bins, out):
+    def ring_update(ev, width, height, ring, old_end, k, leave, enter, bins, out):
         """Move a sum-mode stack (flat ``out``) from one window of a stream to a later one.
 
         The old window's events end at stream position ``old_end`` (their codes
         ``pix * 2 + ON`` in ``ring``, stream index ``i`` at slot ``i % len(ring)``); the new
-        window ends ``k`` events later and ``x, y, pol`` are its newest ``m`` events (oldest
-        first), those that enter it. ``leave`` rows ``(r0, r1, co, cn)``: the old events of
-        newest-first rank ``r0 <= r < r1`` leave channels ``co..cn-1``; ``enter`` rows
-        ``(r0, r1, c)`` (covering ranks ``0..m-1`` in order): the new events of those ranks
-        enter channels ``c..bins-1`` (see ``stack._ring_runs``). Returns -1, or the index of the
-        first new event outside the sensor (then nothing was changed).
+        window ends ``k`` events later and the records ``ev`` (fields ``x``, ``y``, ``polarity``)
+        are its newest ``m`` events (oldest first), those that enter it. ``leave`` rows
+        ``(r0, r1, co, cn)``: the old events of newest-first rank ``r0 <= r < r1`` leave
+        channels ``co..cn-1``; ``enter`` rows ``(r0, r1, c)`` (covering ranks ``0..m-1`` in
+        order): the new events of those ranks enter channels ``c..bins-1`` (see
+        ``stack._ring_runs``). Returns -1, or the index of the first new event outside the
+        sensor (then nothing was changed).
 
         The updates are scattered over the 37 MB output (1280x720x10): each pixel's lines are
         prefetched ``ahead`` events early, which overlaps the memory waits (about 1.5-2x
         faster, docs/benchmarks.md); runs of equal channels keep the per-event work small.
         """
         cap = ring.shape[0]
-        m = x.shape[0]
+        m = ev.shape[0]
         for i in range(m):
-            if x[i] >= width or y[i] >= height:
+            e = ev[i]
+            if e.x >= width or e.y >= height or e.x < 0 or e.y < 0:
                 return i
         one = np.float32(1.0)
         u1 = np.uint64(1)
@@ -231,11 +233,13 @@ def _build():
             for r in range(r0, r1):
                 i = np.uint64(m - 1 - r)
                 if i >= uahead:
-                    pb = (np.uint64(y[i - uahead]) * uw + np.uint64(x[i - uahead])) * ub
+                    ea = ev[i - uahead]
+                    pb = (np.uint64(ea.y) * uw + np.uint64(ea.x)) * ub
                     prefetchw(out, pb + uc)
                     prefetchw(out, pb + ub - u1)
-                pix = np.uint64(y[i]) * uw + np.uint64(x[i])
-                on = np.uint64(1 if pol[i] else 0)
+                e = ev[i]
+                pix = np.uint64(e.y) * uw + np.uint64(e.x)
+                on = np.uint64(1 if e.polarity else 0)
                 ring[np.uint64(s)] = pix * np.uint64(2) + on
                 base = pix * ub
                 v = one if on else -one
@@ -250,10 +254,12 @@ def _build():
     far = 64  # rebuild_sum: events (or listed pixels) between a prefetch and its use
 
     @njit(cache=True, nogil=True)
-    def rebuild_sum(x, y, pol, width, height, sizes, out, mark, g_new, g_old, touched, m_old,
+    def rebuild_sum(ev, width, height, sizes, out, mark, g_new, g_old, touched, m_old,
                     ring, old_end, n_old, new_end, write_ring, res):
-        """Replace the sum-mode stack in ``out`` (flat) by the stack of ``x, y, pol`` (the whole
-        window, oldest first, ``sizes`` its stack sizes), in one pass over the events.
+        """Replace the sum-mode stack in ``out`` (flat) by the stack of the event records ``ev``
+        (fields ``x``, ``y``, ``polarity``; the whole window, oldest first, ``sizes`` its stack
+        sizes), in one pass over the events. (Reading the records, one base and a constant
+        record size, costs fewer instructions than three strided field views.)
 
         1. Clear what the previous stack wrote: the ``m_old`` distinct pixels listed in
            ``touched``, or, when ``m_old < 0`` (no valid list, e.g. after ``ring_update``), the
@@ -273,7 +279,7 @@ def _build():
         length), or the index of the first event outside the sensor: then ``out`` holds a
         partial stack and the caller must reset it.
         """
-        count = x.shape[0]
+        count = ev.shape[0]
         bins = sizes.shape[0]
         cap = ring.shape[0]
         # indices are unsigned (u64) in the loops: numba then skips its negative-index
@@ -321,20 +327,21 @@ def _build():
             for i in range(lo, hi):
                 j = i + ufar
                 if j < ucount:
-                    pj = np.uint64(y[j]) * uw + np.uint64(x[j])
+                    pj = np.uint64(ev[j].y) * uw + np.uint64(ev[j].x)
                     prefetchw(out, pj * ub + uc)
                     prefetchw(out, pj * ub + ub - one)
                     prefetchw(mark, pj)
-                xi = np.int64(x[i])
-                yi = np.int64(y[i])
-                if xi >= width or yi >= height:
+                e = ev[i]
+                xi = np.int64(e.x)
+                yi = np.int64(e.y)
+                if xi >= width or yi >= height or xi < 0 or yi < 0:
                     res[0] = m
                     return np.int64(i)
                 pix = np.uint64(yi) * uw + np.uint64(xi)
                 touched[np.uint64(m)] = np.int64(pix)
                 m += 1 if mark[pix] != gn else 0
                 mark[pix] = gn
-                on = np.uint64(pol[i] != 0)
+                on = np.uint64(e.polarity != 0)
                 if write_ring:
                     ring[np.uint64(ws)] = pix * np.uint64(2) + on
                     ws = ws + 1 if ws + 1 < cap else 0
