@@ -17,8 +17,8 @@ RATE_HZ = 30.0
 PERIOD_NS = int(round(1e9 / RATE_HZ))
 
 
-def _dots_events(rate: float, duration: float, seed: int = 0) -> np.ndarray:
-    """Events of 2000 dots (start positions in a field larger than the frame) moving at V."""
+def _dots_events(rate: float, duration: float, seed: int = 0, v=V) -> np.ndarray:
+    """Events of 2000 dots (start positions in a field larger than the frame) moving at ``v``."""
     rng = np.random.default_rng(seed)
     n_dots = 2000
     p0 = rng.uniform([-40, -30], [W + 10, H + 10], size=(n_dots, 2))
@@ -26,7 +26,7 @@ def _dots_events(rate: float, duration: float, seed: int = 0) -> np.ndarray:
     t = np.sort(rng.uniform(0.0, duration, n))
     k = rng.integers(0, n_dots, n)
     jitter = rng.normal(0.0, 0.35, size=(n, 2))  # a dot covers about one pixel
-    xy = np.rint(p0[k] + V[None] * t[:, None] + jitter)
+    xy = np.rint(p0[k] + np.asarray(v)[None] * t[:, None] + jitter)
     keep = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
     ev = np.zeros(int(keep.sum()), EVENT_DTYPE)
     ev["x"], ev["y"] = xy[keep, 0], xy[keep, 1]
@@ -236,3 +236,66 @@ def test_sub_steps_wait_for_fast_motion_and_dense_events():
     assert np.array_equal(a, b)
     c, _, _ = _run(ev, 6, substeps=2, substep_px=0.0)  # always (the stream is dense enough)
     assert not np.array_equal(a, c)
+
+
+def _slow_sim(contrast: float, duration: float = 1.0):
+    """The project simulator's events of a textured background drifting at 20 px/s (0.67 px
+    per 30 Hz output; the sweep's slow20 at 160x120, finer texture), and its ground truth."""
+    from teto_ros.sim import SimConfig, make_sweep_scene, simulate
+
+    scene = make_sweep_scene(W, H, seed=0, speed=20.0, texture_cell=14.0)
+    cfg = SimConfig(contrast_on=contrast, contrast_off=contrast).validate()
+    res = simulate(scene, duration, config=cfg, render_frames=False)
+    return res.events, res.gt
+
+
+def _sim_gain(ev, gt, skip: int = 6, **opts) -> float:
+    """The sweep's gain (least-squares slope of predicted on true flow, all pixels) over the
+    outputs after the first ``skip`` (the speed that sets the baseline is learnt there)."""
+    est = get_backend("classical", max_queries=0, **opts)
+    est.reset(W, H)
+    need = int(est.events_needed(300_000, 10))
+    base = int(gt.sensor_t0_ns)
+    times = base + PERIOD_NS * np.arange(3, int((ev["t"][-1] - base) / PERIOD_NS), dtype=np.int64)
+    num = den = 0.0
+    for k, t in enumerate(times):
+        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-need:]
+        out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+        if k > skip:
+            g = gt.flow(int(times[k - 1]), int(t)).astype(np.float64)
+            num += float((out.flow * g).sum())
+            den += float((g * g).sum())
+    return num / den
+
+
+@pytest.mark.parametrize("contrast", [0.1, 0.04, pytest.param(0.015, marks=pytest.mark.slow)])
+def test_slow_motion_flow_magnitude_is_right_at_every_event_rate(contrast):
+    # the sweep's slow20 (gain 1.116): a pixel fires again only after a further contrast step,
+    # so the event images of two adjacent windows are anti-correlated pixel by pixel and DIS
+    # over-estimates sub-pixel displacements between them (rendered frames: gain 1.01); a
+    # baseline of baseline_px (3.5 px) of the last speed, kept images of earlier outputs, is
+    # unbiased. contrast 0.1 / 0.04 / 0.015: 0.13 / 0.56 / 0.98 M events/s here (measured
+    # gains without the long baseline: 1.19 / 1.10 / 1.08)
+    ev, gt = _slow_sim(contrast)
+    assert 0.97 <= _sim_gain(ev, gt) <= 1.03
+    assert _sim_gain(ev, gt, baseline_px=0.0) > 1.05
+
+
+def test_long_baselines_wait_for_slow_motion():
+    # the dots at 3 px per output: never a speed-driven baseline (baseline_px 3.5 px), the
+    # flow is exactly that of baseline_px 0; at 0.67 px per output it is used, and the dots
+    # (events at random times, no anti-correlation) keep an unbiased, better flow
+    ev = _dots_events(1e6, 0.45)
+    a, _, _ = _run(ev, 8)
+    b, _, _ = _run(ev, 8, baseline_px=0.0)
+    assert np.array_equal(a, b)
+    slow = V / 5
+    ev = _dots_events(1e6, 0.6, v=slow)
+    err = {}
+    for bpx in (3.5, 0.0):
+        flows, _, _ = _run(ev, 14, baseline_px=bpx)
+        f = flows[6:, 16:-16, 16:-16].reshape(-1, 2).astype(np.float64)
+        g = slow / RATE_HZ
+        assert 0.95 <= float((f @ g).sum() / (len(f) * (g @ g))) <= 1.05
+        err[bpx] = float(np.abs(f - g).mean())
+    assert err[3.5] < 0.5 * err[0.0]

@@ -55,6 +55,7 @@ spans straddle one output period (from the event times passed as ``step(..., eve
 
 from __future__ import annotations
 
+import collections
 import inspect
 
 import cv2
@@ -392,6 +393,9 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
     if not 1 <= int(substeps) <= 8 or float(substep_px) < 0:
         raise BackendOptionError("classical: need 1 <= substeps <= 8 and substep_px >= 0, got "
                                  f"{substeps}, {substep_px}")
+    if float(o["baseline_px"]) < 0:
+        raise BackendOptionError(f"classical: need baseline_px >= 0 (0: off), got "
+                                 f"{o['baseline_px']}")
     field_down = o["field_down"]
     finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
     if field_down is not None and (int(field_down) not in (1, 2, 4)
@@ -464,6 +468,7 @@ class ClassicalEstimator(Estimator):
         still_sigma: float = 0.5,
         substeps: int | None = None,
         substep_px: float = 8.0,
+        baseline_px: float = 3.5,
         field_down: int | None = None,
         anchor_every: int | None = None,
         preset: str = "live",
@@ -481,7 +486,7 @@ class ClassicalEstimator(Estimator):
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
             still_support=still_support,
             fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
-            substeps=substeps, substep_px=substep_px))
+            substeps=substeps, substep_px=substep_px, baseline_px=baseline_px))
         self.preset = preset
         refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
         anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
@@ -523,6 +528,7 @@ class ClassicalEstimator(Estimator):
         self.still_share = float(still_share)
         self.still_sigma = float(still_sigma)
         self.substep_px = float(substep_px)
+        self.baseline_px = float(baseline_px)
         finest = cv2.DISOpticalFlow_create(_PRESETS[dis_preset]).getFinestScale()
         # None: the DIS preset's own flow resolution (4 for ultrafast / fast, 2 for medium)
         self.field_down = min(4, 2 ** finest) if field_down is None else int(field_down)
@@ -560,6 +566,14 @@ class ClassicalEstimator(Estimator):
         self._prev = None
         # the last step's 99th percentile of |flow - its median| (processing px): substeps
         self._fast = 0.0
+        # the last step's speed (processing px per output): the larger of the bulk's (median
+        # flow) and the fastest part's lead over it (99th percentile); 0 = unknown
+        self._speed = 0.0
+        self._m_slow = 1  # the baseline (output periods) the speed asked for last step
+        # the last images of whole output periods: (output time, periods, field image, mean
+        # event time, processing-resolution image), for the long baselines of _period_window
+        self._hist = collections.deque(maxlen=self.max_baseline + 1)
+        self._win_periods = 0  # periods of this step's image (0: not kept)
         self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
         self._c_prev = None  # event-time centroid of the previous image (ns)
@@ -753,19 +767,22 @@ class ClassicalEstimator(Estimator):
         with timer("image"):
             if self.window == "period" and events is not None and len(events):
                 n_cap = n_stack if stack is None else int(len(events))
-                recent, older = self._period_window(events, n_cap, t_ns)
-                subs = self._substep_windows(events, n_cap, t_ns) if older is None else []
+                recent, older, ref = self._period_window(events, n_cap, t_ns)
+                subs = (self._substep_windows(events, n_cap, t_ns)
+                        if older is None and ref is None else [])
                 if subs:
                     recent = subs[-1]
+                    self._win_periods = 0  # not an image of whole periods: not kept
                 centroid = t_ns + float(np.mean(recent["t"] - np.int64(t_ns)))
                 self.last_bins = ()
                 m_ = mode if stack is None else "sum"
                 img = self._planes.image(recent, len(recent), 1, m_, (0,), self.proc_size,
                                          self.blur_sigma)
                 if older is not None:
-                    ref = (self._planes.image(older, len(older), 1, m_, (0,), self.proc_size,
-                                              self.blur_sigma),
-                           t_ns + float(np.mean(older["t"] - np.int64(t_ns))))
+                    ref_p = self._planes.image(older, len(older), 1, m_, (0,), self.proc_size,
+                                               self.blur_sigma)
+                    ref = (self._field(ref_p), t_ns + float(np.mean(older["t"] - np.int64(t_ns))),
+                           ref_p)
                 mids = [self._field(self._planes.image(w, len(w), 1, m_, (0,), self.proc_size,
                                                        self.blur_sigma)) for w in subs[:-1]]
             else:
@@ -782,8 +799,8 @@ class ClassicalEstimator(Estimator):
             img = self._field(img)
             prev_p = self._prev_p  # the earlier image at the processing resolution
             if ref is not None:
-                prev_p = ref[0]
-                ref = (self._field(ref[0]), ref[1])
+                prev_p = ref[2]
+                ref = (ref[0], ref[1])
         pw, ph = self.field_size
         first = self._prev is None
         prev_img, c_prev = (self._prev, self._c_prev) if ref is None else ref
@@ -846,6 +863,8 @@ class ClassicalEstimator(Estimator):
         fb_flow = flow_p
         flow_s = self._shift_field(flow_p, alpha) if alpha else flow_p
         flow_p = flow_s * np.float32(gain) if gain != 1.0 else flow_s
+        if self.baseline_px > 0 and not first:
+            self._speed = self._speed_of(flow_p)
         q = self.queries
         n = len(q)
         with timer("tracks"):
@@ -938,6 +957,8 @@ class ClassicalEstimator(Estimator):
         self._prev_p = seed_img
         self._t_prev = t_ns
         self._c_prev = centroid
+        if self._win_periods:  # kept for a later step's long baseline (_period_window)
+            self._hist.append((t_ns, self._win_periods, img, centroid, seed_img))
         return MotionOutput(
             t_ns=t_ns, flow=flow, flow_ref=flow_ref, t_ref_ns=int(self.t_ref_ns),
             tracks=q.trackset(),
@@ -1126,7 +1147,9 @@ class ClassicalEstimator(Estimator):
 
     def _period_window(self, events: np.ndarray, n_cap: int, t_ns: int):
         """The events of the image and, for a sparse stream, of the earlier image to compare it
-        with: ``(recent, older or None)``.
+        with: ``(recent, older, ref)``: ``older`` the earlier window's events or ``ref`` its
+        (field image, mean event time, processing-resolution image) kept from an earlier step,
+        or both None.
 
         Normally the events since the previous output (one output period: consecutive images
         share no event, so nothing pulls the flow towards zero), at least
@@ -1139,24 +1162,57 @@ class ClassicalEstimator(Estimator):
         cap = self.window_max_events
         cap = max(1, int(n_cap) >> 2) if cap is None else cap
         total = int(events.shape[0])
+        self._win_periods = 0
         if self._t_prev is None:
-            return events[total - max(1, min(cap, total)):], None
+            return events[total - max(1, min(cap, total)):], None, None
         t = events["t"]
         count = total - int(np.searchsorted(t, self._t_prev, side="right"))
         fill = self.sparse_fill * self.proc_size[0] * self.proc_size[1]
-        if self.max_baseline > 1 and count < fill:
-            m = int(min(self.max_baseline, np.ceil(fill / max(count, 1))))
+        # m: periods per window (a sparse stream's images need that many); base: periods
+        # between the two windows' ends
+        m = int(min(self.max_baseline, np.ceil(fill / max(count, 1)))) if count < fill else 1
+        base = m
+        if self.baseline_px > 0 and self._speed > 0:
+            # slow motion: a baseline of about baseline_px; it grows by one period per output
+            # (an object that starts moving is not lost to a long baseline) and drops at once
+            want = int(min(self.max_baseline, self.baseline_px / self._speed))
+            self._m_slow = max(1, min(want, self._m_slow + 1))
+            base = max(m, self._m_slow)
+        if self.max_baseline > 1 and base > 1:
             period = t_ns - self._t_prev
             lo = int(np.searchsorted(t, t_ns - m * period, side="right"))
-            lo2 = int(np.searchsorted(t, t_ns - 2 * m * period, side="right"))
-            recent = events[max(lo, total - cap):]
-            older = events[max(lo2, lo - cap):lo]
+            hi2 = int(np.searchsorted(t, t_ns - base * period, side="right"))
+            lo2 = int(np.searchsorted(t, t_ns - (base + m) * period, side="right"))
+            lo = max(lo, total - cap)
+            if m == 1:  # a dense stream's window: at least window_min_events
+                lo = max(0, min(lo, total - self.window_min_events))
+            recent = events[lo:]
+            if len(recent):
+                self._win_periods = m
+                # the image of the window ending base periods ago, if an earlier step made it
+                # (at any event rate; the events read need not reach back that far)
+                for t_o, k, im, c, im_p in reversed(self._hist):
+                    if k == m and abs(t_o - (t_ns - base * period)) <= period // 4:
+                        return recent, None, (im, c, im_p)
+            older = events[max(lo2, hi2 - cap):hi2]
             # an empty recent window (no event in the last m periods) has no mean time: the
             # newest events below, as for a dense stream
             if len(recent) and len(older) >= max(1, len(recent) // 2):
-                return recent, older
+                return recent, older, None
         count = min(max(count, self.window_min_events), cap, total)
-        return events[total - max(count, 1):], None
+        self._win_periods = 1
+        return events[total - max(count, 1):], None, None
+
+    def _speed_of(self, flow_p: np.ndarray) -> float:
+        """The speed a baseline must suit (processing px per output): the larger of the
+        bulk's (|median flow|: the camera's) and the fastest part's lead over it (99th
+        percentile of |flow - median|: independently moving objects)."""
+        f = flow_p[::3, ::3].reshape(-1, 2)  # every 9th field pixel is plenty
+        n = f.shape[0]
+        med = np.partition(f, n // 2, axis=0)[n // 2]  # (np.median / percentile: 10x slower)
+        k = (99 * (n - 1)) // 100
+        lead = float(np.partition(np.abs(f - med).max(axis=1), k)[k])
+        return max(float(np.hypot(med[0], med[1])), lead) * self.field_down
 
     def _substep_windows(self, events: np.ndarray, n_cap: int, t_ns: int) -> list:
         """The events of ``substeps`` evenly spaced sub-periods of the output period (each at
