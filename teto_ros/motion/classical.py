@@ -7,6 +7,9 @@ Per step (see docs/motion.md for the measurements behind every choice):
    ``window_max_events``, default N/4): consecutive images share no event, whatever the event
    rate. A sparse stream (an output period holding fewer than ``sparse_fill`` x the processing
    pixels events) compares two disjoint windows of m <= ``max_baseline`` periods each instead.
+   Slow motion (below ``baseline_px`` / 2 processing px per output) is measured over about
+   ``baseline_px``: the image is compared with one kept from several outputs earlier (DIS
+   over-estimates the sub-pixel displacements of adjacent windows' event images).
    (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
    exponential event stack, e.g. ``(-3,)`` the most recent N/4 events, span 250 ms at
    0.3 M events/s; consecutive images then share most of their events, which pulls the flow
