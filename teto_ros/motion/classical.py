@@ -589,7 +589,7 @@ class ClassicalEstimator(Estimator):
         self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
-        self._pin = None  # (ids, still steps, pinned steps) of the tracks (_still_tracks)
+        self._pin = None  # (ids, still steps, pinned steps, moved) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
 
     def _make_dis(self, preset: str):
@@ -998,12 +998,13 @@ class ClassicalEstimator(Estimator):
           processing-pixel box): a point that moves shows events where it was and where it
           is, so this is the flow DIS's coarse levels or a few noise events left; the track
           stays where it is, visible.
-        - *pinned*: a track that has stood still for 2 steps or more and whose flow now moves
-          it by more than 1 px into events, while the previous image had events around it or
-          where its new content comes from (at ``x - flow``), is being covered by something
-          moving (an occluder): it stays where it is and is reported occluded until its box
-          has no events in the current image (the occluder has passed; at most
-          ``_PIN_MAX`` outputs), then it is visible again where it was.
+        - *pinned*: a track that has never moved by more than 2 px in one output (an object's
+          track that stalls is not a background point), has stood still for 2 steps or more
+          and whose flow now moves it by more than 1 px into events, while the previous image
+          had events around it or where its new content comes from (at ``x - flow``), is
+          being covered by something moving (an occluder): it stays where it is and is
+          reported occluded until its box has no events in the current image (the occluder
+          has passed; at most ``_PIN_MAX`` outputs), then it is visible again where it was.
         - *starts*: events appear around a track that had none while its flow is still below
           1 px and nothing moves by more than 3 px within ``_NEAR`` px of it (nothing came
           from elsewhere: the point itself starts to move, an object at rest): it no longer
@@ -1026,11 +1027,12 @@ class ClassicalEstimator(Estimator):
         """
         n = int(ids.size)
         still, psteps = np.zeros(n, np.int32), np.zeros(n, np.int32)
+        moved = np.zeros(n, bool)
         st = self._pin
         if st is not None and st[0].size and n:
             pos = np.minimum(np.searchsorted(st[0], ids), st[0].size - 1)
             m_ = st[0][pos] == ids
-            still[m_], psteps[m_] = st[1][pos[m_]], st[2][pos[m_]]
+            still[m_], psteps[m_], moved[m_] = st[1][pos[m_]], st[2][pos[m_]], st[3][pos[m_]]
         ph, pw = cur_p.shape
         k = np.array([pw / self.field_size[0], ph / self.field_size[1]], np.float32)
         p = xy * self._proc_scale
@@ -1047,13 +1049,15 @@ class ClassicalEstimator(Estimator):
         was = psteps > 0
         fresh = ~was & goes_to & (np.linalg.norm(m, axis=1) > 1.0)
         # something moving came over a point that stood still: an occluder
-        arrive = fresh & (still >= 2) & (was_at | upstream)
+        arrive = fresh & ~moved & (still >= 2) & (was_at | upstream)
         quiet = ~arrive & (~was_at | ~goes_to)
         pinned = (was & covered & (psteps < _PIN_MAX)) | arrive
         released = was & ~pinned
         stop = quiet | pinned | released
         out = np.where(stop[:, None], np.float32(0.0), move).astype(np.float32)
-        still = np.where(np.linalg.norm(out * k, axis=1) < 0.5, still + 1, 0).astype(np.int32)
+        step_px = np.linalg.norm(out * k, axis=1)
+        still = np.where(step_px < 0.5, still + 1, 0).astype(np.int32)
+        moved |= step_px > 2.0
         # events appear around a track that had none, and the flow brings nothing from
         # elsewhere (DIS has no motion yet from an image without events there): the point
         # itself starts to move; it no longer counts as standing still
@@ -1065,7 +1069,7 @@ class ClassicalEstimator(Estimator):
             lit &= _sample(near[..., None], xy_p)[:, 0] * float(k.max()) <= 3.0
         still[lit] = 0
         psteps = np.where(pinned, psteps + 1, 0).astype(np.int32)
-        self._pin = (ids.copy(), still, psteps)
+        self._pin = (ids.copy(), still, psteps, moved)
         return out, quiet | released, pinned
 
     def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None) -> None:
