@@ -25,6 +25,7 @@ Averaging (:func:`average`): ``per_sample`` (every frame counts once) or ``per_s
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -440,11 +441,16 @@ def fid_from_stats(mu1, sigma1, mu2, sigma2) -> float:
 
     mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
     s1, s2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
-    with np.errstate(all="ignore"):
+    # a singular product (few samples against many features) is expected and handled below;
+    # the result equals pytorch-fid's, so only its LinAlgWarning on stderr is silenced
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", linalg.LinAlgWarning)
         covmean = linalg.sqrtm(s1 @ s2)
     if not np.isfinite(covmean).all():  # singular product: offset the diagonals (pytorch-fid)
         off = np.eye(s1.shape[0]) * 1e-6
-        covmean = linalg.sqrtm((s1 + off) @ (s2 + off))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", linalg.LinAlgWarning)
+            covmean = linalg.sqrtm((s1 + off) @ (s2 + off))
     covmean = np.real(covmean)
     d = mu1 - mu2
     return float(d @ d + np.trace(s1) + np.trace(s2) - 2.0 * np.trace(covmean))
