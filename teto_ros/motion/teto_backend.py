@@ -62,6 +62,25 @@ _QUERY_KEYS = ("max_queries", "seeding", "min_distance", "min_confidence", "pati
                "reseed_every")
 
 
+_CHW_ROWS = 4  # rows per band of channels_first (docs/benchmarks.md, "Design measurements")
+
+
+def channels_first(stack: np.ndarray) -> np.ndarray:
+    """The ``(H, W, C)`` ``stack`` as a C-contiguous ``(C, H, W)`` array (a copy), equal to
+    ``np.ascontiguousarray(stack.transpose(2, 0, 1))``.
+
+    Copied in bands of a few rows: each band's source and destination stay in cache, where one
+    strided transpose of a 1280x720x10 float32 stack (37 MB) misses it on almost every write.
+    """
+    if stack.ndim != 3:
+        raise ValueError(f"channels_first: need an (H, W, C) array, got shape {stack.shape}")
+    h, w, c = stack.shape
+    out = np.empty((c, h, w), stack.dtype)
+    for y in range(0, h, _CHW_ROWS):
+        out[:, y:y + _CHW_ROWS] = stack[y:y + _CHW_ROWS].transpose(2, 0, 1)
+    return out
+
+
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     return cv2.remap(np.ascontiguousarray(img, np.float32), mx, my, interpolation=cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
@@ -301,7 +320,7 @@ class TetoEstimator(Estimator):
             stack = cv2.resize(stack, (self.proc_w, self.proc_h), interpolation=cv2.INTER_AREA)
             if stack.ndim == 2:
                 stack = stack[:, :, None]
-        return torch.from_numpy(np.ascontiguousarray(stack.transpose(2, 0, 1)))
+        return torch.from_numpy(channels_first(stack))
 
     # ------------------------------------------------------------------ step
     def step(self, stack: np.ndarray, t_ns: int, events: np.ndarray | None = None,
