@@ -292,6 +292,15 @@ def _finish_image(acc: np.ndarray, blur_sigma: float) -> np.ndarray:
     return acc.astype(np.uint8)
 
 
+def _match(known: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of ``ids`` sits in the sorted track ids ``known``: ``(pos, found)``, ``pos``
+    valid only where ``found`` (per-track state kept across steps)."""
+    if not known.size:
+        return np.zeros(ids.size, np.int64), np.zeros(ids.size, bool)
+    pos = np.minimum(np.searchsorted(known, ids), known.size - 1)
+    return pos, known[pos] == ids
+
+
 def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of an (h, w, C) field at (N, 2) float positions (border clamped)."""
     if xy.shape[0] == 0:
@@ -1029,9 +1038,8 @@ class ClassicalEstimator(Estimator):
         still, psteps = np.zeros(n, np.int32), np.zeros(n, np.int32)
         moved = np.zeros(n, bool)
         st = self._pin
-        if st is not None and st[0].size and n:
-            pos = np.minimum(np.searchsorted(st[0], ids), st[0].size - 1)
-            m_ = st[0][pos] == ids
+        if st is not None:
+            pos, m_ = _match(st[0], ids)
             still[m_], psteps[m_], moved[m_] = st[1][pos[m_]], st[2][pos[m_]], st[3][pos[m_]]
         ph, pw = cur_p.shape
         k = np.array([pw / self.field_size[0], ph / self.field_size[1]], np.float32)
@@ -1080,9 +1088,9 @@ class ClassicalEstimator(Estimator):
         ids = q.ids[order].copy()
         ok = np.ones(ids.size, bool)
         st = self._pin
-        if st is not None and st[0].size and ids.size:
-            pos = np.minimum(np.searchsorted(st[0], ids), st[0].size - 1)
-            ok &= ~((st[0][pos] == ids) & (st[2][pos] > 0))
+        if st is not None:
+            pos, found = _match(st[0], ids)
+            ok[found] = st[2][pos[found]] <= 0  # not while pinned (_still_tracks)
         self._kf = {"img": img, "t": t_ns, "c": centroid, "steps": 0,
                     "flow": np.zeros((self.field_size[1], self.field_size[0], 2), np.float32),
                     "ids": ids, "ok": ok,
@@ -1132,8 +1140,8 @@ class ClassicalEstimator(Estimator):
         kids = kf["ids"]
         if not kids.size:
             return new_xy
-        pos = np.minimum(np.searchsorted(kids, ids), kids.size - 1)
-        has = (kids[pos] == ids) & kf["ok"][pos]
+        pos, has = _match(kids, ids)
+        has &= kf["ok"][pos]
         if held is not None:
             has &= ~held
         if not has.any():
