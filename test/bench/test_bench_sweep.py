@@ -66,6 +66,42 @@ def test_score_baselines_by_hand():
     assert s["zero_motion"]["delta_avg"] == pytest.approx((2 * 4 / 5 + 3 / 5) / 3)
 
 
+def test_query_classes_by_hand():
+    # four background points of a 30x30 frame moving 1 px per output along x: one always
+    # visible, one covered at output 1, one leaving the frame at output 2 (not covered), and
+    # one that is on a moving object at the query time
+    class _GT:
+        def tracks(self, xy0, t0, times):
+            k = np.arange(len(times))
+            xy = xy0[:, None, :] + np.stack([k, 0 * k], axis=1)[None]
+            vis = np.ones((len(xy0), len(times)), bool)
+            vis[1, 1] = False  # covered, inside the frame
+            vis[2, 2] = False  # outside the frame (x = 29.5)
+            return xy.astype(np.float32), vis
+
+    xy0 = np.array([[5.0, 5.0], [10.0, 10.0], [27.5, 20.0], [15.0, 15.0]])
+    cls = sweep.query_classes(_GT(), xy0, 0, np.array([0, 1, 2]),
+                              np.array([False, False, False, True]), 30, 30)
+    assert set(cls) == set(sweep.QUERY_CLASSES)
+    assert cls["background"].tolist() == [True, False, True, False]
+    assert cls["background_covered"].tolist() == [False, True, False, False]
+    assert cls["object"].tolist() == [False, False, False, True]
+
+
+def test_evaluate_cell_splits_the_grid_queries_by_class(tmp_path):
+    # objects swinging over a moving background: every class has queries; they add up
+    case = sweep.simulate_cell("ego150_occluders600", 96, 72, 0, 0.3, 0.05, 30.0, tmp_path)
+    out = sweep.evaluate_cell(case, "classical", [{}], 300_000, 10, 16, 4, peer=False)
+    o = out["ours"][0]
+    cls = o["tap_classes"]
+    assert set(cls) == set(sweep.QUERY_CLASSES)
+    n = sum(c["n_queries"] for c in cls.values() if c)
+    assert n == 2 * (5 * 3 + 4)  # two query frames: a 5 x 3 grid (16 asked) + 4 on objects
+    assert cls["object"]["n_queries"] >= 2 * 4
+    vis = sum(c["tap"]["n_visible"] for c in cls.values() if c)
+    assert vis == o["tap"]["tap"]["n_visible"]
+
+
 def test_evaluate_cell_reports_every_metric(tmp_path):
     case = sweep.simulate_cell("ego150", 96, 72, 0, 0.3, 0.05, 30.0, tmp_path)
     out = sweep.evaluate_cell(case, "classical", [{}, {"window": "bins"}], 300_000, 10, 16, 0,
@@ -77,6 +113,10 @@ def test_evaluate_cell_reports_every_metric(tmp_path):
         assert 0 < o["gain"] < 2 and o["zero_flow_epe"] > 0
         assert set(o["tap"]) == {"tap", "always_visible_oa", "zero_motion"}
         assert 0 <= o["tap"]["tap"]["delta_avg"] <= 1
+        # no moving objects: every grid query is background, never covered, scored as the grid
+        cls = o["tap_classes"]
+        assert cls["object"] is None and cls["background_covered"] is None
+        assert cls["background"]["tap"]["delta_avg"] == pytest.approx(o["tap"]["tap"]["delta_avg"])
     assert out["n_outputs"] == 10 and "peer" not in out
 
 

@@ -354,6 +354,37 @@ def score(gt, xy0: np.ndarray, t_query: int, times: np.ndarray, pred_xy, pred_vi
     }
 
 
+#: the grid queries' classes of ``tap_classes`` (:func:`query_classes`)
+QUERY_CLASSES = ("background", "background_covered", "object")
+
+
+def query_classes(gt, xy0: np.ndarray, t_query: int, times: np.ndarray, on_moving: np.ndarray,
+                  width: int, height: int) -> dict:
+    """Which part of a cell each query stands for (where its TAP score is lost, issue 12):
+    ``object`` (on an independently moving object at the query time), ``background_covered``
+    (on the background and covered by an object at some later output while inside the frame)
+    and ``background`` (on the background, never covered; it may leave the frame).
+
+    Args:
+        gt: the cell's ground truth (``tracks(xy0, t0, times)``).
+        xy0: the queries (Q, 2).
+        t_query: their time (ns).
+        times: the output times scored (ns), ``times[0]`` = the query time.
+        on_moving: (Q,) bool, the query lies on a moving object at ``t_query``.
+        width: the frame's width (px).
+        height: the frame's height (px).
+
+    Returns:
+        ``{class: (Q,) bool}`` for each of :data:`QUERY_CLASSES` (disjoint, covering all).
+    """
+    gxy, gvis = gt.tracks(np.asarray(xy0, np.float32), int(t_query), np.asarray(times, np.int64))
+    x, y = gxy[..., 0], gxy[..., 1]
+    inside = (x >= -0.5) & (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
+    covered = (inside & ~gvis).any(axis=1)
+    obj = np.asarray(on_moving, bool).reshape(-1)
+    return {"background": ~obj & ~covered, "background_covered": ~obj & covered, "object": obj}
+
+
 def _mean_scores(scores: list[dict]) -> dict | None:
     from teto_ros.eval.tap import tap_metrics_mean
 
@@ -432,6 +463,7 @@ def evaluate_cell(
         sets = [(k, xy0) for k, xy0, _ in grid_sets] + peer_sets
         r = run_ours(case, backend, cfg, sets, n_events, bins)
         grid_scores, mov_scores, peer_scores = [], [], []
+        class_scores = {c: [] for c in QUERY_CLASSES}
         for i, (k, xy0) in enumerate(sets):
             if i not in r["tracks"]:
                 continue
@@ -444,6 +476,12 @@ def evaluate_cell(
                     mov_scores.append(
                         score(gt, xy0[on_mov], int(times[k]), times[k:], pxy[on_mov], pvis[on_mov])
                     )
+                classes = query_classes(gt, xy0, int(times[k]), times[k:], on_mov, w, h)
+                for c, sel in classes.items():
+                    if sel.any():
+                        class_scores[c].append(
+                            (int(sel.sum()),
+                             score(gt, xy0[sel], int(times[k]), times[k:], pxy[sel], pvis[sel])))
             else:
                 peer_scores.append(s)
         out["ours"].append(
@@ -458,6 +496,12 @@ def evaluate_cell(
                 "tap": _mean_scores(grid_scores),
                 "tap_moving": _mean_scores(mov_scores),
                 "tap_peer_queries": _mean_scores(peer_scores),
+                # the grid queries by class (query_classes): where the cell's delta_avg is lost
+                "tap_classes": {
+                    c: None if not v else {"n_queries": sum(n for n, _ in v),
+                                           **_mean_scores([sc for _, sc in v])}
+                    for c, v in class_scores.items()
+                },
                 "step_ms_median": r["step_ms_median"],
                 "step_ms_p95": r["step_ms_p95"],
             }
