@@ -175,7 +175,7 @@ def test_cli_two_step_smoke_run_with_validation_and_plot(tmp_path, capsys):
         ({"optim": {"lr": "fast"}}, "optim.lr must be a number"),
         ({"optim": {"schedule": "step"}}, "optim.schedule must be one of"),
         ({"train": {"steps": 0}}, "train.steps must be >= 1"),
-        ({"data": {"kind": "bags"}}, "data.kind must be 'corpus' or 'synthetic'"),
+        ({"data": {"kind": "bags"}}, "data.kind must be 'corpus', 'synthetic' or 'scenes'"),
         ({"model": {"widht": 3}}, "unknown model key"),
         ({"model": {"encoder": "resnet"}}, "encoder must be one of"),
         ({"train": {"precision": "bf16"}}, "bf16 needs CUDA"),

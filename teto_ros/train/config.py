@@ -174,7 +174,8 @@ def validate_config(cfg: dict, where: str = "config") -> dict:
     _num(cfg, "val", "grid_step", where, lo=1, integer=True)
     if not isinstance(cfg["data"].get("kind"), str):
         raise ConfigError(
-            f"{where}: data.kind must be 'corpus' or 'synthetic', got {cfg['data'].get('kind')!r}"
+            f"{where}: data.kind must be 'corpus', 'synthetic' or 'scenes', got "
+            f"{cfg['data'].get('kind')!r}"
         )
     if not isinstance(cfg["teacher"].get("name"), str):
         raise ConfigError(

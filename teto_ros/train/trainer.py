@@ -171,7 +171,7 @@ def _layout_of(mcfg) -> dict:
 
 
 def build_dataset(sec: dict, where: str = "data"):
-    """The dataset of a ``data`` / ``val`` section (``kind``: corpus or synthetic).
+    """The dataset of a ``data`` / ``val`` section (``kind``: corpus, synthetic or scenes).
 
     Args:
         sec: the section; every key but ``kind`` (and the val-only keys) goes to the
@@ -190,6 +190,14 @@ def build_dataset(sec: dict, where: str = "data"):
             return SyntheticDataset(**kw), collate_synthetic
         except TypeError as exc:
             raise ConfigError(f"{where}: bad synthetic dataset option ({exc})") from exc
+    if kind == "scenes":
+        from teto_ros.train.scenes import SceneClipDataset
+        from teto_ros.train.synthetic import collate_synthetic
+
+        try:
+            return SceneClipDataset(**kw), collate_synthetic
+        except TypeError as exc:
+            raise ConfigError(f"{where}: bad scenes dataset option ({exc})") from exc
     if kind == "corpus":
         from teto_ros.train.data import CorpusDataset, collate_samples
 
@@ -205,7 +213,7 @@ def build_dataset(sec: dict, where: str = "data"):
             return CorpusDataset(**kw), collate_samples
         except TypeError as exc:
             raise ConfigError(f"{where}: bad corpus dataset option ({exc})") from exc
-    raise ConfigError(f"{where}.kind must be 'corpus' or 'synthetic', got {kind!r}")
+    raise ConfigError(f"{where}.kind must be 'corpus', 'synthetic' or 'scenes', got {kind!r}")
 
 
 def build_teacher(sec: dict):
@@ -438,7 +446,8 @@ class Trainer:
         if cfg["val"].get("kind"):
             vds, vcol = build_dataset(cfg["val"], "val")
             truth = build_teacher(
-                {"name": "synthetic" if cfg["val"]["kind"] == "synthetic" else "oracle"}
+                {"name": "synthetic" if cfg["val"]["kind"] in ("synthetic", "scenes")
+                 else "oracle"}
             )
             self.val = (vds, vcol, truth)
         # 2. optimisation

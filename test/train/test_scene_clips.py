@@ -1,0 +1,106 @@
+"""Bench-like training clips (``kind: scenes``, ``teto_ros.train.scenes``)."""
+
+import numpy as np
+import pytest
+
+from teto_ros.train.scenes import SEED_BASE, SceneClipDataset
+
+
+def _small(**kw):
+    args = dict(length=8, T=3, crop_hw=(32, 40), bins=4, n_events=256, speed_range=(2.0, 3.0),
+                seed=5)
+    args.update(kw)
+    return SceneClipDataset(**args)
+
+
+def test_clip_is_the_bench_stacks_and_the_exact_motion():
+    from teto_ros.events.buffer import EventBuffer
+    from teto_ros.events.stack import ExpStacker
+    from teto_ros.sim import make_scene, simulate
+
+    ds = _small()
+    s = ds[2]
+    prm = s.meta
+    assert prm["scene_seed"] >= SEED_BASE  # never a bench test / selection seed
+    assert 2.0 <= prm["overrides"]["speed"] <= 3.0
+    assert s.stacks.shape == (3, 4, 32, 40) and s.gt["flow"].shape == (3, 2, 32, 40)
+    # the times are the output times at 30 Hz
+    assert np.array_equal(s.times_ns.numpy(), np.array([0, 33333333, 66666666]))
+    # rebuild the case as teto bench track does: buffer + ExpStacker at the output times
+    scene = make_scene(prm["preset"], width=40, height=32, seed=prm["scene_seed"],
+                       **prm["overrides"])
+    res = simulate(scene, prm["warmup_s"] + 2 / 30 + 1e-3, render_frames=False)
+    t0 = int(res.gt.sensor_t0_ns) + int(round(prm["warmup_s"] * 1e9))
+    buf = EventBuffer(capacity=10**6)
+    buf.append(res.events)
+    stacker = ExpStacker(40, 32, n=256, bins=4)
+    for k, dt in enumerate((0, 33333333, 66666666)):
+        want = np.array(stacker(buf.window_before(t0 + dt, 256))).transpose(2, 0, 1)
+        assert np.array_equal(s.stacks[k].numpy(), want)
+        flow = res.gt.flow(t0, t0 + dt).transpose(2, 0, 1)
+        vis = s.gt["vis"][k].numpy() > 0.5
+        assert np.allclose(s.gt["flow"][k].numpy()[:, vis], flow[:, vis], atol=1e-3)
+    assert np.abs(s.gt["flow"][0].numpy()).max() < 1e-4  # frame 0: the query frame
+    # the mean motion over two outputs is what speed 2-3 gives at 40 px wide (~0.1-0.2 px/frame
+    # per unit speed), i.e. not zero
+    assert float(np.linalg.norm(s.gt["flow"][2].numpy(), axis=0).mean()) > 0.1
+
+
+def test_cache_round_trip_and_determinism(tmp_path):
+    fresh = _small()[1]
+    ds = _small(cache_dir=str(tmp_path))
+    first = ds[1]  # generated and written
+    files = list(tmp_path.rglob("*.npz"))
+    assert len(files) == 1
+    again = ds[1]  # read back
+    for a in (first, again):
+        assert np.array_equal(a.stacks.numpy(), fresh.stacks.numpy())
+        assert np.array_equal(a.gt["flow"].numpy(), fresh.gt["flow"].numpy())
+        assert np.array_equal(a.gt["vis"].numpy(), fresh.gt["vis"].numpy())
+        assert np.array_equal(a.object_mask.numpy(), fresh.object_mask.numpy())
+
+
+def test_speeds_presets_and_refusals():
+    ds = _small(length=400, speed_range=(0.7, 4.5), preset_weights=(0.8, 0.1, 0.1))
+    prm = [ds.params(i) for i in range(400)]
+    sp = np.array([p["overrides"]["speed"] for p in prm])
+    assert sp.min() >= 0.7 and sp.max() <= 4.5
+    assert 0.25 < np.mean(sp > 2.0) < 0.65  # log-uniform: ~47 % above 2
+    share = np.mean([p["preset"] == "ego_objects" for p in prm])
+    assert 0.7 < share < 0.9
+    assert all(p["preset"] == "ego_only" or 1 <= p["overrides"]["n_objects"] <= 4 for p in prm)
+    with pytest.raises(ValueError, match="speed_range"):
+        _small(speed_range=(0.0, 1.0))
+    with pytest.raises(ValueError, match="preset_weights"):
+        _small(preset_weights=(1.0, 0.0))
+    with pytest.raises(IndexError):
+        _small()[8]
+
+
+def test_prefix_padding_is_what_the_live_tracker_computes():
+    """Frame L-1 of the training forward over a padded clip == the streaming output at L-1."""
+    import torch
+    from support.train import TINY_MODEL
+
+    from teto_ros.models.inference import StreamingTracker
+    from teto_ros.models.teto import TETO, TETOConfig
+
+    full = _small(T=7, bins=4, n_events=256, crop_hw=(32, 48))
+    ds = _small(T=7, bins=4, n_events=256, crop_hw=(32, 48), prefix_range=(3, 7))
+    lens = [ds.params(i)["prefix"] for i in range(8)]
+    assert min(lens) >= 3 and max(lens) <= 7 and len(set(lens)) > 1
+    i = next(k for k, n in enumerate(lens) if n < 6)  # window 1 padded, window 2 all padding
+    L, s, ref = lens[i], ds[i], full[i]
+    for key, a, b in (("stacks", s.stacks, ref.stacks), ("flow", s.gt["flow"], ref.gt["flow"]),
+                      ("vis", s.gt["vis"], ref.gt["vis"])):
+        assert torch.equal(a[:L], b[:L]), key
+        assert all(torch.equal(a[j], b[L - 1]) for j in range(L, 7)), key
+    torch.manual_seed(0)
+    model = TETO(TETOConfig(**{**TINY_MODEL, "input_size": (32, 48)})).eval()  # S 4, stride 2
+    for n in (L, 6, 7):  # 6, 7: the last window starts at 2 resp. 4 and is initialised
+        x = torch.cat([ref.stacks[:n], ref.stacks[n - 1:n].expand(7 - n, -1, -1, -1)])
+        stream = StreamingTracker(model, iters=1)
+        with torch.no_grad():
+            fl, _ = model(x[None], iters=1)
+            outs = [stream.push(x[k]) for k in range(n)]
+        assert torch.allclose(fl[0, n - 1], outs[-1][0], atol=1e-4), n
