@@ -221,8 +221,9 @@ def test_a_still_background_gets_no_flow_from_a_fast_object():
 def test_a_fast_object_in_a_dense_stream_is_followed_by_sub_steps():
     # 40 px per output (1200 px/s at 30 Hz, a quarter of the frame) at 5 M events/s: over the
     # whole period DIS loses the object (gain 0.45); two sub-periods of 20 px each, composed,
-    # follow it (the sweep's objects1500: gain 0.80 -> 0.94)
-    gain = {k: _object_run(5e6, 1200.0, substeps=k)[0] for k in (2, 1)}
+    # follow it (the sweep's objects1500: gain 0.80 -> 0.94); without the fast prior, which
+    # starts DIS from the last flow instead (prior_px, test_fast_motion_flow_magnitude_is_right)
+    gain = {k: _object_run(5e6, 1200.0, substeps=k, prior_px=0.0)[0] for k in (2, 1)}
     assert gain[1] < 0.6
     assert 0.8 <= gain[2] <= 1.05
 
@@ -299,3 +300,76 @@ def test_long_baselines_wait_for_slow_motion():
         assert 0.95 <= float((f @ g).sum() / (len(f) * (g @ g))) <= 1.05
         err[bpx] = float(np.abs(f - g).mean())
     assert err[3.5] < 0.5 * err[0.0]
+
+
+def _fast_dots(rate: float, v=(1200.0, 600.0), w: int = 320, h: int = 240,
+               duration: float = 0.4, seed: int = 0) -> np.ndarray:
+    """Events of dots crossing a ``w`` x ``h`` frame at ``v`` px/s (the dots start where they
+    cross the frame during ``duration``); ``rate``: events per second inside the frame."""
+    rng = np.random.default_rng(seed)
+    v = np.asarray(v)
+    lo, hi = -v * duration - 10, np.array([w + 10, h + 10])
+    share = w * h / float(np.prod(hi - lo))  # of the dots' area inside the frame
+    n_dots = int(w * h / 20 / share)
+    p0 = rng.uniform(lo, hi, size=(n_dots, 2))
+    n = int(rate * duration / share)
+    t = np.sort(rng.uniform(0.0, duration, n))
+    k = rng.integers(0, n_dots, n)
+    xy = np.rint(p0[k] + v[None] * t[:, None] + rng.normal(0.0, 0.35, size=(n, 2)))
+    keep = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    ev = np.zeros(int(keep.sum()), EVENT_DTYPE)
+    ev["x"], ev["y"] = xy[keep, 0], xy[keep, 1]
+    ev["polarity"] = rng.integers(0, 2, ev.size)
+    ev["t"] = (t[keep] * 1e9).astype(np.int64)
+    return ev
+
+
+def _fast_flows(ev: np.ndarray, n_outputs: int = 10, w: int = 320, h: int = 240, **opts):
+    est = get_backend("classical", max_queries=0, **opts)
+    est.reset(w, h)
+    flows = []
+    for k in range(n_outputs):
+        t = PERIOD_NS * (3 + k)
+        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
+        out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+        flows.append(out.flow)
+    return np.stack(flows[1:])
+
+
+def _fast_gain(flows: np.ndarray, v=(1200.0, 600.0), skip: int = 1) -> float:
+    """The gain over the inner pixels of the flows after the first ``skip``."""
+    f = flows[skip:, 32:-32, 32:-32].reshape(-1, 2).astype(np.float64)
+    g = np.asarray(v) / RATE_HZ
+    return float((f @ g).sum() / (len(f) * (g @ g)))
+
+
+@pytest.mark.parametrize("v", [(1200.0, 600.0), (1500.0, 750.0)])
+def test_fast_motion_flow_magnitude_is_right(v):
+    # 45 / 56 px per output (30 Hz) on a 320x240 frame at 3 M events/s: from zero DIS finds
+    # only a few px of its coarsest level (gain 0.01 here; the sweep's ego1500, 50 px per
+    # output: 0.56); started from the last output's flow (prior_px; the stream's first flow
+    # from a phase-correlation shift) it is right from the first flow on. (Scored after the
+    # first flow: the stream's first image spans all the events before it, so its mean time
+    # does not describe it.)
+    ev = _fast_dots(3e6, v=v)
+    on, off = _fast_flows(ev), _fast_flows(ev, prior_px=0.0)
+    assert 0.97 <= _fast_gain(on, v=v) <= 1.03
+    assert _fast_gain(off, v=v) < 0.5
+
+
+def test_a_wrong_fast_prior_does_not_perpetuate_itself():
+    # 45 px per output at 0.3 M events/s: streaks of a few events per dot, which no flow maps
+    # onto each other; a prior that the images do not bear out (_PRIOR_FIT) is dropped, so the
+    # flow stays near the zero-start DIS's instead of locking onto a wrong one (gain -0.5
+    # before that check)
+    ev = _fast_dots(0.3e6)
+    assert abs(_fast_gain(_fast_flows(ev))) < 0.3
+
+
+def test_fast_priors_wait_for_fast_motion():
+    # the dots at 3 px per output (below prior_px 8): DIS starts from zero, the flow is exactly
+    # that of prior_px 0; a stream whose first flow is slow never takes the phase correlation's
+    ev = _dots_events(1e6, 0.45)
+    a, _, _ = _run(ev, 8)
+    b, _, _ = _run(ev, 8, prior_px=0.0)
+    assert np.array_equal(a, b)

@@ -84,6 +84,7 @@ _PRESETS = {
 }
 
 _PIN_MAX = 45  # outputs a still camera's covered track is pinned at most (_still_tracks)
+_PRIOR_FIT = 0.8  # a fast prior's flow must fit its images this well (_fast_prior)
 _NEAR = 16  # processing px around a still track where an arriving occluder moves (_still_tracks)
 
 #: ``preset`` option: the values of the options it sets, unless they are given explicitly.
@@ -405,6 +406,8 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
     if not 1 <= int(substeps) <= 8 or float(substep_px) < 0:
         raise BackendOptionError("classical: need 1 <= substeps <= 8 and substep_px >= 0, got "
                                  f"{substeps}, {substep_px}")
+    if float(o["prior_px"]) < 0:
+        raise BackendOptionError(f"classical: need prior_px >= 0 (0: off), got {o['prior_px']}")
     if float(o["baseline_px"]) < 0:
         raise BackendOptionError(f"classical: need baseline_px >= 0 (0: off), got "
                                  f"{o['baseline_px']}")
@@ -472,6 +475,7 @@ class ClassicalEstimator(Estimator):
         anchor_steps: int = 8,
         anchor_tol: float = 2.0,
         flow_prior: bool = False,
+        prior_px: float = 30.0,
         fill_down: int = 8,
         fill_sigma: float = 2.0,
         fill_level: float = 0.3,
@@ -498,7 +502,8 @@ class ClassicalEstimator(Estimator):
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
             still_support=still_support,
             fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
-            substeps=substeps, substep_px=substep_px, baseline_px=baseline_px))
+            substeps=substeps, substep_px=substep_px, baseline_px=baseline_px,
+            prior_px=prior_px))
         self.preset = preset
         refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
         anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
@@ -530,6 +535,7 @@ class ClassicalEstimator(Estimator):
         self.anchor_every = int(anchor_every)
         self.anchor_tol = float(anchor_tol)
         self.flow_prior = bool(flow_prior)
+        self.prior_px = float(prior_px)
         self.fill_down = int(fill_down)
         self.fill_sigma = float(fill_sigma)
         self.fill_level = float(fill_level)
@@ -575,6 +581,11 @@ class ClassicalEstimator(Estimator):
             self.fb_size = (fw, fh)
             lv = 2 + int(round(np.log2(1.0 / self.fb_scale))) - int(round(np.log2(d)))
             self._dis_b.setFinestScale(max(0, lv))
+        # the backward DIS started from the negated forward flow after a fast prior (its own
+        # instance, as self._dis_p)
+        self._dis_bp = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._dis_bp.setFinestScale(self._dis_b.getFinestScale())
+        self._prior_used = False  # this step's forward DIS started from a fast prior
         self._prev = None
         # the last step's 99th percentile of |flow - its median| (processing px): substeps
         self._fast = 0.0
@@ -591,12 +602,16 @@ class ClassicalEstimator(Estimator):
         self._c_prev = None  # event-time centroid of the previous image (ns)
         self._kf = None  # the keyframe tracks are re-anchored against (see _anchor)
         self._dis_kf = self._make_dis(self.dis_preset)
+        # DIS started from an initial flow (_direct_flow): its own instance, as OpenCV's DIS
+        # keeps an initial flow it was given for later calls without one
+        self._dis_p = self._make_dis(self.dis_preset)
         self._flow_ref_p = None
         self.t_ref_ns = None
         self._planes = PlaneMaker(self.width, self.height)
         gx, gy = np.meshgrid(np.arange(fw, dtype=np.float32), np.arange(fh, dtype=np.float32))
         self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
+        self._last_pair = None  # (image, image, raw DIS flow) of the last step (_fast_prior)
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
         self._pin = None  # (ids, still steps, pinned steps, moved) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
@@ -695,6 +710,86 @@ class ClassicalEstimator(Estimator):
             return None
         f = self._shift_field(f, alpha) if alpha else f
         return f * np.float32((c1 - c0) / s0)
+
+    def _fast_prior(self, a: np.ndarray, b: np.ndarray, c0: float | None,
+                    c1: float | None) -> np.ndarray | None:
+        """The initial flow of DIS for fast motion (``prior_px``), or None (start from zero).
+
+        DIS finds a displacement from zero only up to a few pixels of its coarsest level
+        (40x30 at 640x480): at 50 px per output the sweep's ego1500 got gain 0.56, most of its
+        flow aliased to a neighbouring texture cell. When the last output moved by at least
+        ``prior_px`` processing px (:meth:`_speed_of`), DIS starts from the last output's
+        flow carried forward (:meth:`_carry_forward`) and scaled to the span ``c1 - c0`` of
+        the images' mean event times (motion keeps its velocity over one output); before the
+        first flow of a stream (speed unknown) from the global translation that phase
+        correlation finds between ``a`` and ``b``, when that is at least ``prior_px``."""
+        if self.prior_px <= 0 or c0 is None or c1 is None or c1 <= c0:
+            return None
+        if self._speed == 0.0 and self._last_raw is None:
+            # the stream's first flow (or the first after a still view): a global translation
+            win = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+            (dx, dy), _ = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), win)
+            if np.hypot(dx, dy) * self.field_down < self.prior_px:
+                return None
+            init = np.empty((a.shape[0], a.shape[1], 2), np.float32)
+            init[..., 0], init[..., 1] = dx, dy
+            return init
+        if self._speed < self.prior_px or self._last_raw is None:
+            return None
+        last = self._last_pair  # the last flow must map its images well (no self-locking)
+        if last is None or self._fit(*last) > _PRIOR_FIT:
+            return None
+        f, a0, a1 = self._last_raw
+        alpha = (c0 - a0) / (a1 - a0)
+        if not 0.0 <= alpha <= 2.0:
+            return None
+        f = self._carry_forward(f, alpha) if alpha else f
+        return f * np.float32((c1 - c0) / (a1 - a0))
+
+    def _carry_forward(self, flow_p: np.ndarray, alpha: float) -> np.ndarray:
+        """``flow_p`` moved along itself by ``alpha`` of its displacement, as a forward splat:
+        each field pixel's flow lands on the nearest pixel of ``x + alpha flow_p(x)``, the
+        fastest one where several land, :meth:`_shift_field` elsewhere. Unlike the fixed
+        point of :meth:`_shift_field`, this carries a small object moving by more than its
+        size to where it went (the sweep's objects1500: gain 0.939 -> 0.959 as the prior)."""
+        fh, fw = flow_p.shape[:2]
+        tgt = self._grid + np.float32(alpha) * flow_p
+        tx = np.rint(tgt[..., 0]).astype(np.int64).ravel()
+        ty = np.rint(tgt[..., 1]).astype(np.int64).ravel()
+        src = np.flatnonzero((tx >= 0) & (tx < fw) & (ty >= 0) & (ty < fh))
+        flat = flow_p.reshape(-1, 2)
+        order = src[np.argsort(-np.hypot(flat[src, 0], flat[src, 1]), kind="stable")]
+        dst, first = np.unique(ty[order] * fw + tx[order], return_index=True)  # the fastest
+        out = self._shift_field(flow_p, alpha).reshape(-1, 2)
+        out[dst] = flat[order[first]]
+        return out.reshape(fh, fw, 2)
+
+    def _direct_flow(self, a: np.ndarray, b: np.ndarray, c0: float | None,
+                     c1: float | None) -> np.ndarray:
+        """DIS flow ``a -> b`` over the whole output period (images at mean event times
+        ``c0 -> c1``), started from :meth:`_flow_prior` (``flow_prior``) or
+        :meth:`_fast_prior`, with the flat-region fill."""
+        init = self._flow_prior(c0, c1) if self.flow_prior else self._fast_prior(a, b, c0, c1)
+        self._prior_used = init is not None and not self.flow_prior
+        if init is None:
+            flow = self._dis.calc(a, b, None)
+        else:  # an instance of its own: DIS reuses a given initial flow in later calls
+            flow = self._dis_p.calc(a, b, init)
+            if not self.flow_prior and self._fit(a, b, flow) > _PRIOR_FIT:
+                # the images do not bear it out (a wrong prior would perpetuate itself)
+                flow = self._dis.calc(a, b, None)
+                self._prior_used = False
+        self._last_pair = (a, b, flow)
+        return self._fill_flat(flow, a) if self.fill_down else flow
+
+    def _fit(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> float:
+        """How well ``flow`` maps image ``a`` onto ``b``: mean |b(x + flow(x)) - a(x)| over
+        mean |b(x) - a(x)| (below 1: better than no motion)."""
+        warped = cv2.remap(b, self._grid + flow, None, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        still = float(cv2.absdiff(a, b).mean())
+        self.last_fit = float(cv2.absdiff(warped, a).mean()) / max(still, 1e-6)
+        return self.last_fit
 
     def _shift_field(self, flow_p: np.ndarray, alpha: float) -> np.ndarray:
         """The displacement field ``flow_p`` (indexed by positions x at the earlier image's
@@ -824,6 +919,8 @@ class ClassicalEstimator(Estimator):
                     # fast motion in a dense stream: the flow over shorter sub-periods, each a
                     # few pixels, composed (DIS loses fast, small objects over a whole period)
                     chain = [prev_img] + mids + [img]
+                    self._last_pair = None  # (_fast_prior: no prior after a composed flow)
+                    self._prior_used = False
                     flow_p = None
                     for a, b in zip(chain[:-1], chain[1:]):
                         f = self._dis.calc(a, b, None)
@@ -840,9 +937,7 @@ class ClassicalEstimator(Estimator):
                         prev_img, img, direct)
                     flow_p = np.where(better[..., None], flow_p, direct)
                 else:
-                    flow_p = self._dis.calc(prev_img, img, self._flow_prior(c_prev, centroid))
-                    if self.fill_down:
-                        flow_p = self._fill_flat(flow_p, prev_img)
+                    flow_p = self._direct_flow(prev_img, img, c_prev, centroid)
             if self.substeps > 1:  # how much faster than the bulk (camera) the fastest move
                 dev = np.abs(flow_p - np.median(flow_p.reshape(-1, 2), axis=0)).max(axis=2)
                 self._fast = float(np.percentile(dev, 99)) * self.field_down
@@ -867,15 +962,15 @@ class ClassicalEstimator(Estimator):
             alpha = (self._t_prev - c_prev) / (centroid - c_prev)
             alpha = alpha if 0.0 < alpha <= 2.0 else 0.0
         self.last_time_shift = alpha
-        if self.flow_prior and not first and centroid is not None and c_prev is not None \
-                and centroid > c_prev:
+        if (self.flow_prior or self.prior_px > 0) and not first and centroid is not None \
+                and c_prev is not None and centroid > c_prev:
             self._last_raw = (flow_p, c_prev, centroid)
         else:
             self._last_raw = None
         fb_flow = flow_p
         flow_s = self._shift_field(flow_p, alpha) if alpha else flow_p
         flow_p = flow_s * np.float32(gain) if gain != 1.0 else flow_s
-        if self.baseline_px > 0 and not first:
+        if (self.baseline_px > 0 or self.prior_px > 0) and not first:
             self._speed = self._speed_of(flow_p)
         q = self.queries
         n = len(q)
@@ -919,7 +1014,13 @@ class ClassicalEstimator(Estimator):
                         # from it (negated, at the current image's positions), or it loses the
                         # fast objects the forward flow followed and flags them occluded
                         init_b = -self._shift_field(fb_flow, 1.0)
-                    back = self._dis_b.calc(b, a, init_b)
+                    if init_b is None and self._prior_used and self.field_down != 1:
+                        # the forward DIS started from a fast prior: the backward one from its
+                        # negation at the current image's positions (from zero it loses the
+                        # fast motion and flags the tracks occluded)
+                        back = self._dis_bp.calc(b, a, -self._carry_forward(fb_flow, 1.0))
+                    else:
+                        back = self._dis_b.calc(b, a, init_b)
                     ramp = self._still_ramp(b)  # as the forward flow: still background, 0
                     if ramp is not None:
                         back *= ramp[..., None]
