@@ -586,6 +586,7 @@ class ClassicalEstimator(Estimator):
         self._dis_bp = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis_bp.setFinestScale(self._dis_b.getFinestScale())
         self._prior_used = False  # this step's forward DIS started from a fast prior
+        self._carried = None  # (flow, alpha, _carry_forward's result) of the last call
         self._prev = None
         # the last step's 99th percentile of |flow - its median| (processing px): substeps
         self._fast = 0.0
@@ -752,17 +753,29 @@ class ClassicalEstimator(Estimator):
         fastest one where several land, :meth:`_shift_field` elsewhere. Unlike the fixed
         point of :meth:`_shift_field`, this carries a small object moving by more than its
         size to where it went (the sweep's objects1500: gain 0.939 -> 0.959 as the prior)."""
+        memo = self._carried
+        if memo is not None and memo[0] is flow_p and memo[1] == alpha:
+            return memo[2]  # the backward DIS's start of the last step is the next prior
         fh, fw = flow_p.shape[:2]
+        n = fh * fw
         tgt = self._grid + np.float32(alpha) * flow_p
         tx = np.rint(tgt[..., 0]).astype(np.int64).ravel()
         ty = np.rint(tgt[..., 1]).astype(np.int64).ravel()
         src = np.flatnonzero((tx >= 0) & (tx < fw) & (ty >= 0) & (ty < fh))
         flat = flow_p.reshape(-1, 2)
-        order = src[np.argsort(-np.hypot(flat[src, 0], flat[src, 1]), kind="stable")]
-        dst, first = np.unique(ty[order] * fw + tx[order], return_index=True)  # the fastest
+        # one sort of (target, speed in 1/16 px, source) keys: the fastest source of each
+        # target comes last in its run
+        bits = max(1, int(n - 1).bit_length())
+        speed = np.minimum(np.hypot(flat[src, 0], flat[src, 1]) * 16.0, 65535.0)
+        key = np.sort(((ty[src] * fw + tx[src]) << (16 + bits))
+                      | (speed.astype(np.int64) << bits) | src)
+        dst = key >> (16 + bits)
+        last = np.append(dst[1:] != dst[:-1], True)
         out = self._shift_field(flow_p, alpha).reshape(-1, 2)
-        out[dst] = flat[order[first]]
-        return out.reshape(fh, fw, 2)
+        out[dst[last]] = flat[key[last] & ((1 << bits) - 1)]
+        out = out.reshape(fh, fw, 2)
+        self._carried = (flow_p, alpha, out)
+        return out
 
     def _direct_flow(self, a: np.ndarray, b: np.ndarray, c0: float | None,
                      c1: float | None) -> np.ndarray:
