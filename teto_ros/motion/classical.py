@@ -49,7 +49,9 @@ Per step (see docs/motion.md for the measurements behind every choice):
    exp(-(e / fb_sigma)^2 / 2), and a track is visible while e < ``fb_thresh`` + 0.1 |f|
    and it is inside the image. With a still camera (step 2's test) a track moves only where
    the events show motion, and one that something moving covers stays where it is, reported
-   occluded, until it has passed (``still_pin``). Dead seeded tracks are re-seeded by the
+   occluded, until it has passed (``still_pin``); with a moving camera a track that followed
+   the background's affine motion keeps it while the flow at it turns away (an occluder
+   coming over it, ``bg_hold``). Dead seeded tracks are re-seeded by the
    :class:`~teto_ros.motion.queries.QueryManager`.
 
 ``bins="auto"`` (with ``window="bins"``) chooses, per step, the two nested stacks whose time
@@ -83,6 +85,7 @@ _PRESETS = {
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
 
+_BG_FIT_PX = (8.0, 4.0, 2.0, 1.0)  # processing px: _fit_affine's inlier tolerances (bg_hold)
 _PIN_MAX = 45  # outputs a still camera's covered track is pinned at most (_still_tracks)
 _PRIOR_FIT = 0.8  # a fast prior's flow must fit its images this well (_fast_prior)
 _NEAR = 16  # processing px around a still track where an arriving occluder moves (_still_tracks)
@@ -331,6 +334,31 @@ def _support(ii: np.ndarray, pts: np.ndarray, r: int = 5) -> np.ndarray:
     return s / area
 
 
+def _fit_affine(flow: np.ndarray, step: int = 2, tol: tuple = (2.0, 1.0, 0.5),
+                share_tol: float | None = None) -> tuple[np.ndarray, float]:
+    """The dominant (background) motion of a displacement field ``flow`` (h, w, 2) as a 2x3
+    affine map of the positions (x, y, 1) -> displacement: least squares over every
+    ``step``-th pixel within ``tol[0]`` px of the median displacement, refitted to the pixels
+    within each next tolerance of the last fit. ``(A, share)``: the map and the share of the
+    sampled pixels within ``share_tol`` (default ``tol[-1]``) of it (0 when too few pixels
+    fit)."""
+    f = flow[::step, ::step].reshape(-1, 2).astype(np.float64)
+    h, w = flow.shape[:2]
+    ys, xs = np.mgrid[0:h:step, 0:w:step]
+    X = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1)
+    A = np.zeros((2, 3))
+    A[:, 2] = np.median(f, axis=0)
+    pred = X @ A.T
+    for t in tol:
+        inl = np.linalg.norm(f - pred, axis=1) < t
+        if inl.sum() < 12:
+            return A.astype(np.float32), 0.0
+        A = np.linalg.lstsq(X[inl], f[inl], rcond=None)[0].T
+        pred = X @ A.T
+    share = float(np.mean(np.linalg.norm(f - pred, axis=1) < (share_tol or tol[-1])))
+    return A.astype(np.float32), share
+
+
 def _check_values(o: dict) -> tuple[str, tuple, bool]:
     """The value rules of the classical options (their names and types: the base check).
 
@@ -408,6 +436,11 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
                                  f"{substeps}, {substep_px}")
     if float(o["prior_px"]) < 0:
         raise BackendOptionError(f"classical: need prior_px >= 0 (0: off), got {o['prior_px']}")
+    if (int(o["bg_steps"]) < 0 or float(o["bg_tol"]) <= 0 or float(o["bg_depart"]) <= 0
+            or not 0 <= float(o["bg_share"]) <= 1):
+        raise BackendOptionError(
+            "classical: need bg_steps >= 0, bg_tol > 0, bg_depart > 0 and 0 <= bg_share <= 1, got "
+            f"{o['bg_steps']}, {o['bg_tol']}, {o['bg_depart']}, {o['bg_share']}")
     if float(o["baseline_px"]) < 0:
         raise BackendOptionError(f"classical: need baseline_px >= 0 (0: off), got "
                                  f"{o['baseline_px']}")
@@ -490,6 +523,11 @@ class ClassicalEstimator(Estimator):
         preset: str = "live",
         still_pin: bool = True,
         still_support: float = 0.3,
+        bg_hold: bool = True,
+        bg_steps: int = 1,
+        bg_tol: float = 1.5,
+        bg_depart: float = 2.0,
+        bg_share: float = 0.3,
         **unknown,
     ) -> None:
         if unknown:
@@ -503,7 +541,8 @@ class ClassicalEstimator(Estimator):
             still_support=still_support,
             fill_floor=fill_floor, still_share=still_share, still_sigma=still_sigma,
             substeps=substeps, substep_px=substep_px, baseline_px=baseline_px,
-            prior_px=prior_px))
+            prior_px=prior_px, bg_steps=bg_steps, bg_tol=bg_tol, bg_depart=bg_depart,
+            bg_share=bg_share))
         self.preset = preset
         refine_iters = SETTINGS[preset]["refine_iters"] if refine_iters is None else refine_iters
         anchor_every = SETTINGS[preset]["anchor_every"] if anchor_every is None else anchor_every
@@ -541,6 +580,11 @@ class ClassicalEstimator(Estimator):
         self.fill_level = float(fill_level)
         self.still_pin = bool(still_pin)
         self.still_support = float(still_support)
+        self.bg_hold = bool(bg_hold)
+        self.bg_steps = int(bg_steps)
+        self.bg_tol = float(bg_tol)
+        self.bg_depart = float(bg_depart)
+        self.bg_share = float(bg_share)
         self.fill_floor = float(fill_floor)
         self.substeps = int(substeps)
         self.still_share = float(still_share)
@@ -616,6 +660,7 @@ class ClassicalEstimator(Estimator):
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
         self._pin = None  # (ids, still steps, pinned steps, moved) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
+        self._bg = None  # (ids, outputs each agreed with the background, held) (bg_hold)
 
     def _make_dis(self, preset: str):
         """A DIS instance of ``preset`` with ``refine_iters`` and the finest scale that gives
@@ -999,16 +1044,21 @@ class ClassicalEstimator(Estimator):
                     frac = (t_ns - q.t_query_ns[late]) / max(1, t_ns - self._t_prev)
                     share[late] = np.clip(frac, 0.0, 1.0)
                     move[late] *= share[late][:, None]
-                quiet = pinned = np.zeros(n, bool)
-                if (self.still_pin and prev_p is not None
-                        and self._still_ramp(prev_img) is not None):
+                quiet = pinned = bg_held = np.zeros(n, bool)
+                still_view = ((self.still_pin or self.bg_hold) and prev_p is not None
+                              and self._still_ramp(prev_img) is not None)
+                if self.still_pin and still_view:
                     move, quiet, pinned = self._still_tracks(q.ids, q.xy, xy_p, move, flow_s,
                                                              prev_p, seed_img)
+                elif self.bg_hold and ref is None and not still_view:
+                    d_bg, bg_held = self._background_tracks(q.ids, xy_p, d_p, flow_s)
+                    bg_held &= ~late  # a query given after the previous output has no history
+                    move = np.where(bg_held[:, None], d_bg * np.float32(gain), move)
                 new_xy = q.xy + move * np.array([self._sx, self._sy], np.float32)
                 if self._kf is not None:  # (timed as part of "tracks")
                     step_flow = fb_flow if ref is None else flow_p  # one output interval
                     new_xy = self._anchor(q.ids, new_xy, move, step_flow, img, t_ns, centroid,
-                                          quiet | pinned)
+                                          quiet | pinned | bg_held)
                 if self.fb_check:
                     fbw, fbh = self.fb_size
                     small = self._fb_small  # (image, its fb_size version) of the last step
@@ -1193,6 +1243,54 @@ class ClassicalEstimator(Estimator):
         psteps = np.where(pinned, psteps + 1, 0).astype(np.int32)
         self._pin = (ids.copy(), still, psteps, moved)
         return out, quiet | released, pinned
+
+    def _background_tracks(self, ids: np.ndarray, xy_p: np.ndarray, d_img: np.ndarray,
+                           field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A moving camera's background tracks keep the background's motion where the flow at
+        them turns away from it: an occluder coming over them (or DIS spreading its flow
+        next to it) would carry them away (``bg_hold``).
+
+        The background's motion is an affine map of the positions fitted robustly to the
+        step's flow (:func:`_fit_affine`; used when at least ``bg_share`` of the field fits
+        it). A track whose displacement agreed with the map (within ``bg_tol`` processing px)
+        at each of its last ``bg_steps`` outputs counts as background; when the flow at it
+        departs from the map by more than ``bg_depart`` processing px, it moves by the map
+        instead (and is not re-anchored at that output: the keyframe flow there is the
+        occluder's too), until the flow at it agrees with the map again. Its visibility stays
+        the forward-backward check's: a track that the flow had lost to the background may
+        be held too, and must not be reported occluded for it (the removed occlusion hold's
+        failure, docs/benchmarks.md).
+
+        Args:
+            ids: the tracks (sorted).
+            xy_p: their positions at the previous output (field px, (N, 2)).
+            d_img: the flow's image displacement at them (field px, (N, 2)).
+            field: the step's image displacement field (field px) they were sampled from.
+
+        Returns:
+            ``(d_img, held)``: the image displacements to apply (field px) and the tracks
+            moved by the map.
+        """
+        n = int(ids.size)
+        A, share = _fit_affine(field, tol=tuple(t / self.field_down for t in _BG_FIT_PX),
+                               share_tol=self.bg_tol / self.field_down)
+        model = np.concatenate([xy_p, np.ones((n, 1), np.float32)], axis=1) @ A.T
+        dev = np.linalg.norm(d_img - model, axis=1) * np.float32(self.field_down)
+        agree = np.zeros(n, np.int32)
+        was = np.zeros(n, bool)
+        st = self._bg
+        if st is not None:
+            pos, found = _match(st[0], ids)
+            agree[found], was[found] = st[1][pos[found]], st[2][pos[found]]
+        # held from a departure above bg_depart until the flow agrees again (below bg_tol)
+        held = (share >= self.bg_share) & (agree >= self.bg_steps) & (
+            (dev > self.bg_depart) | (was & (dev >= self.bg_tol)))
+        out = np.where(held[:, None], model, d_img).astype(np.float32)
+        # agreeing adds to the count, any other step starts it again (a slow object's track
+        # must not count as background, docs/benchmarks.md); a held track keeps its count
+        agree = np.where(held, agree, np.where(dev < self.bg_tol, agree + 1, 0))
+        self._bg = (ids.copy(), np.minimum(agree, 1_000).astype(np.int32), held.copy())
+        return out, held
 
     def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None) -> None:
         """Make ``img`` the keyframe: every current track is anchored at its position now (a
