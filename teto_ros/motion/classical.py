@@ -660,7 +660,8 @@ class ClassicalEstimator(Estimator):
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
         self._pin = None  # (ids, still steps, pinned steps, moved) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
-        self._bg = None  # (ids, outputs each agreed with the background, held) (bg_hold)
+        # (ids, outputs each agreed with the background, held, moved on its own) (bg_hold)
+        self._bg = None
 
     def _make_dis(self, preset: str):
         """A DIS instance of ``preset`` with ``refine_iters`` and the finest scale that gives
@@ -1256,7 +1257,9 @@ class ClassicalEstimator(Estimator):
         at each of its last ``bg_steps`` outputs counts as background; when the flow at it
         departs from the map by more than ``bg_depart`` processing px, it moves by the map
         instead (and is not re-anchored at that output: the keyframe flow there is the
-        occluder's too), until the flow at it agrees with the map again. Its visibility stays
+        occluder's too), until the flow at it agrees with the map again. A track that has
+        departed from the map while not held (it moved on its own: an object's) is never held
+        afterwards. Its visibility stays
         the forward-backward check's: a track that the flow had lost to the background may
         be held too, and must not be reported occluded for it (the removed occlusion hold's
         failure, docs/benchmarks.md).
@@ -1278,18 +1281,24 @@ class ClassicalEstimator(Estimator):
         dev = np.linalg.norm(d_img - model, axis=1) * np.float32(self.field_down)
         agree = np.zeros(n, np.int32)
         was = np.zeros(n, bool)
+        own = np.zeros(n, bool)
         st = self._bg
         if st is not None:
             pos, found = _match(st[0], ids)
             agree[found], was[found] = st[1][pos[found]], st[2][pos[found]]
+            own[found] = st[3][pos[found]]
         # held from a departure above bg_depart until the flow agrees again (below bg_tol)
         held = (share >= self.bg_share) & (agree >= self.bg_steps) & (
             (dev > self.bg_depart) | (was & (dev >= self.bg_tol)))
+        # a track that has moved on its own (an object's, even one the flow has since lost to
+        # the background) is never held: holding it cost the object tracks
+        held &= ~own
+        own |= ~held & (dev > self.bg_depart) & (share >= self.bg_share)
         out = np.where(held[:, None], model, d_img).astype(np.float32)
         # agreeing adds to the count, any other step starts it again (a slow object's track
         # must not count as background, docs/benchmarks.md); a held track keeps its count
         agree = np.where(held, agree, np.where(dev < self.bg_tol, agree + 1, 0))
-        self._bg = (ids.copy(), np.minimum(agree, 1_000).astype(np.int32), held.copy())
+        self._bg = (ids.copy(), np.minimum(agree, 1_000).astype(np.int32), held.copy(), own)
         return out, held
 
     def _set_keyframe(self, img: np.ndarray, t_ns: int, centroid: float | None) -> None:
