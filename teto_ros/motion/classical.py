@@ -338,25 +338,41 @@ def _fit_affine(flow: np.ndarray, step: int = 2, tol: tuple = (2.0, 1.0, 0.5),
                 share_tol: float | None = None) -> tuple[np.ndarray, float]:
     """The dominant (background) motion of a displacement field ``flow`` (h, w, 2) as a 2x3
     affine map of the positions (x, y, 1) -> displacement: least squares over every
-    ``step``-th pixel within ``tol[0]`` px of the median displacement, refitted to the pixels
-    within each next tolerance of the last fit. ``(A, share)``: the map and the share of the
-    sampled pixels within ``share_tol`` (default ``tol[-1]``) of it (0 when too few pixels
-    fit)."""
-    f = flow[::step, ::step].reshape(-1, 2).astype(np.float64)
+    ``step``-th pixel within ``tol[0]`` px of the median
+    displacement, refitted to the pixels within each next tolerance of the last fit.
+    ``(A, share)``: the map and the share of the sampled pixels within ``share_tol`` (default
+    ``tol[-1]``) of it (0 when too few pixels fit). (Sums instead of matrix products: a
+    3x3 system needs no BLAS call, which costs more than the fit on a busy machine.)"""
     h, w = flow.shape[:2]
+    f = flow[::step, ::step].reshape(-1, 2).astype(np.float64)
     ys, xs = np.mgrid[0:h:step, 0:w:step]
-    X = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1)
+    x, y = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
+    n = f.shape[0]
+    k = n // 2
     A = np.zeros((2, 3))
-    A[:, 2] = np.median(f, axis=0)
-    pred = X @ A.T
+    A[:, 2] = np.partition(f, k, axis=0)[k]  # the median (np.median: several times slower)
+    u, v = f[:, 0] - A[0, 2], f[:, 1] - A[1, 2]
     for t in tol:
-        inl = np.linalg.norm(f - pred, axis=1) < t
-        if inl.sum() < 12:
+        inl = u * u + v * v < t * t
+        m = int(inl.sum())
+        if m < 12:
             return A.astype(np.float32), 0.0
-        A = np.linalg.lstsq(X[inl], f[inl], rcond=None)[0].T
-        pred = X @ A.T
-    share = float(np.mean(np.linalg.norm(f - pred, axis=1) < (share_tol or tol[-1])))
-    return A.astype(np.float32), share
+        xi, yi, fu, fv = x[inl], y[inl], f[inl, 0], f[inl, 1]
+        sx, sy = xi.sum(), yi.sum()
+        M = np.array([[(xi * xi).sum(), (xi * yi).sum(), sx],
+                      [(xi * yi).sum(), (yi * yi).sum(), sy],
+                      [sx, sy, float(m)]])
+        b = np.array([[(xi * fu).sum(), (xi * fv).sum()],
+                      [(yi * fu).sum(), (yi * fv).sum()],
+                      [fu.sum(), fv.sum()]])
+        try:
+            A = np.linalg.solve(M, b).T
+        except np.linalg.LinAlgError:  # all inliers on one line
+            return A.astype(np.float32), 0.0
+        u = f[:, 0] - (A[0, 0] * x + A[0, 1] * y + A[0, 2])
+        v = f[:, 1] - (A[1, 0] * x + A[1, 1] * y + A[1, 2])
+    st = tol[-1] if share_tol is None else share_tol
+    return A.astype(np.float32), float(np.mean(u * u + v * v < st * st))
 
 
 def _check_values(o: dict) -> tuple[str, tuple, bool]:
