@@ -373,3 +373,38 @@ def test_fast_priors_wait_for_fast_motion():
     a, _, _ = _run(ev, 8)
     b, _, _ = _run(ev, 8, prior_px=0.0)
     assert np.array_equal(a, b)
+
+
+class _InitSpy:
+    """Wraps a DIS instance and counts its calls with and without an initial flow."""
+
+    def __init__(self, dis):
+        self.dis, self.given, self.zero = dis, 0, 0
+
+    def calc(self, a, b, init):
+        if init is None:
+            self.zero += 1
+        else:
+            self.given += 1
+        return self.dis.calc(a, b, init)
+
+
+def test_the_backward_dis_from_zero_is_never_given_an_initial_flow():
+    # OpenCV's DIS (4.13) starts every later call without an initial flow from its last result
+    # once it has been given one: the sub-steps' backward flow, started from the negated
+    # forward flow, must run on its own instance, or the backward flow of every later output
+    # without sub-steps starts from a stale flow (the accurate preset did until the sixth
+    # session)
+    ev, left = _object_events(5e6, 0.75, 1200.0)
+    est = get_backend("classical", max_queries=0, substeps=2, prior_px=0.0)
+    est.reset(W, H)
+    zero = est._dis_b = _InitSpy(est._dis_b)
+    given = est._dis_bp = _InitSpy(est._dis_bp)
+    xs = np.arange(8.0, W - 8.0, 12.0)
+    est.add_queries(np.stack([xs, np.full_like(xs, H / 2)], axis=1), t_ns=3 * PERIOD_NS)
+    for k in range(20):
+        t = PERIOD_NS * (3 + k)
+        window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-300_000:]
+        est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+    assert given.given > 0 and given.zero == 0  # sub-stepped outputs ran (fast object)
+    assert zero.given == 0 and zero.zero > 0  # outputs without sub-steps: DIS from zero

@@ -641,8 +641,8 @@ class ClassicalEstimator(Estimator):
             self.fb_size = (fw, fh)
             lv = 2 + int(round(np.log2(1.0 / self.fb_scale))) - int(round(np.log2(d)))
             self._dis_b.setFinestScale(max(0, lv))
-        # the backward DIS started from the negated forward flow after a fast prior (its own
-        # instance, as self._dis_p)
+        # the backward DIS started from an initial flow (the negated forward flow after a fast
+        # prior or sub-steps): its own instance, as self._dis_p
         self._dis_bp = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
         self._dis_bp.setFinestScale(self._dis_b.getFinestScale())
         self._prior_used = False  # this step's forward DIS started from a fast prior
@@ -1098,9 +1098,13 @@ class ClassicalEstimator(Estimator):
                         # the forward DIS started from a fast prior: the backward one from its
                         # negation at the current image's positions (from zero it loses the
                         # fast motion and flags the tracks occluded)
-                        back = self._dis_bp.calc(b, a, -self._carry_forward(fb_flow, 1.0))
-                    else:
-                        back = self._dis_b.calc(b, a, init_b)
+                        init_b = -self._carry_forward(fb_flow, 1.0)
+                    # an initial flow goes to the instance that is always given one: OpenCV's
+                    # DIS starts every later call without one from its last result once it has
+                    # been given one (the backward flow of the outputs without sub-steps must
+                    # start from zero; _dis_b is never given one)
+                    dis_b = self._dis_b if init_b is None else self._dis_bp
+                    back = dis_b.calc(b, a, init_b)
                     ramp = self._still_ramp(b)  # as the forward flow: still background, 0
                     if ramp is not None:
                         back *= ramp[..., None]
