@@ -672,7 +672,7 @@ class ClassicalEstimator(Estimator):
         gx, gy = np.meshgrid(np.arange(fw, dtype=np.float32), np.arange(fh, dtype=np.float32))
         self._grid = np.dstack([gx, gy])  # (fh, fw, 2) pixel coordinates, for _shift_field
         self._last_raw = None  # (DIS flow, its images' mean event times) of the last step
-        self._last_pair = None  # (image, image, raw DIS flow) of the last step (_fast_prior)
+        self._last_pair = None  # (image, image, flow after the fill): _fast_prior
         self._prev_p = None  # the previous processing-resolution image (_still_tracks)
         self._pin = None  # (ids, still steps, pinned steps, moved) of the tracks (_still_tracks)
         self._prev_ii = None  # (image, integral image of its events) (_still_tracks)
@@ -727,13 +727,16 @@ class ClassicalEstimator(Estimator):
             flow_p *= ramp[..., None]
         return flow_p
 
-    def _residual(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
-        """How badly ``flow`` maps image ``a`` onto ``b``: |b(x + flow(x)) - a(x)| averaged
-        over 5x5 field pixels."""
+    def _warp_error(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """|b(x + flow(x)) - a(x)| per field pixel (in the images' dtype)."""
         warped = cv2.remap(b, self._grid + flow, None, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
-        err = cv2.absdiff(warped, a).astype(np.float32)
-        return cv2.blur(err, (5, 5))
+        return cv2.absdiff(warped, a)
+
+    def _residual(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """How badly ``flow`` maps image ``a`` onto ``b``: :meth:`_warp_error` averaged
+        over 5x5 field pixels."""
+        return cv2.blur(self._warp_error(a, b, flow).astype(np.float32), (5, 5))
 
     def _still_ramp(self, img: np.ndarray, ws: np.ndarray | None = None) -> np.ndarray | None:
         """A still camera: most of the view has no events (its neighbourhood's event weight,
@@ -854,17 +857,16 @@ class ClassicalEstimator(Estimator):
                 # the images do not bear it out (a wrong prior would perpetuate itself)
                 flow = self._dis.calc(a, b, None)
                 self._prior_used = False
-        self._last_pair = (a, b, flow)
-        return self._fill_flat(flow, a) if self.fill_down else flow
+        if self.fill_down:
+            flow = self._fill_flat(flow, a)
+        self._last_pair = (a, b, flow)  # the flow as returned (the fill works in place)
+        return flow
 
     def _fit(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> float:
         """How well ``flow`` maps image ``a`` onto ``b``: mean |b(x + flow(x)) - a(x)| over
         mean |b(x) - a(x)| (below 1: better than no motion)."""
-        warped = cv2.remap(b, self._grid + flow, None, cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
         still = float(cv2.absdiff(a, b).mean())
-        self.last_fit = float(cv2.absdiff(warped, a).mean()) / max(still, 1e-6)
-        return self.last_fit
+        return float(self._warp_error(a, b, flow).mean()) / max(still, 1e-6)
 
     def _shift_field(self, flow_p: np.ndarray, alpha: float) -> np.ndarray:
         """The displacement field ``flow_p`` (indexed by positions x at the earlier image's
