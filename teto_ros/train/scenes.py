@@ -30,12 +30,12 @@ sample is the same as a fresh one, so runs resume exactly whether or not the cac
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from teto_ros.io.atomic import atomic_file
 from teto_ros.train.synthetic import SyntheticSample
 
 __all__ = ["SceneClipDataset", "clip_params"]
@@ -194,12 +194,10 @@ class SceneClipDataset(torch.utils.data.Dataset):
             return d
         d = self.generate(i)
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-            np.savez_compressed(tmp, stacks=d["stacks"].astype(np.int16), flow=d["flow"],
-                                vis=d["vis"].astype(np.uint8), mask0=d["mask0"],
-                                times_ns=d["times_ns"])
-            os.replace(tmp, path)
+            with atomic_file(path) as f:
+                np.savez_compressed(f, stacks=d["stacks"].astype(np.int16), flow=d["flow"],
+                                    vis=d["vis"].astype(np.uint8), mask0=d["mask0"],
+                                    times_ns=d["times_ns"])
         return d
 
     def __getitem__(self, i: int) -> SyntheticSample:
