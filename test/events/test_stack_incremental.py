@@ -277,3 +277,75 @@ def test_other_record_layouts_and_negative_coordinates(monkeypatch):
         with pytest.raises(RepresentationError, match="outside the 20x12 sensor"):
             st(bad[-n:], end=1100 + step)
     assert st.fresh_rebuilds == 4  # the bad rebuild was not counted
+
+
+def test_rate_changes_at_a_fixed_output_rate(monkeypatch):
+    """Outputs at fixed times on a stream whose rate jumps (0, ~0.02 n, ~0.5 n and > n events
+    per output, back and forth, with empty stretches): the window is every event before the
+    output time (growth phase, empty windows, steps that replace every bin), as the pipeline
+    takes it from its buffer; each output equals the numpy rebuild and the kernel rebuild,
+    and both incremental paths run."""
+    rng = np.random.default_rng(15)
+    w, h, n, bins = 48, 32, 2048, 10
+    per_output = [0, 0, 40, 1000, 1000, 3000, 0, 40, 40, 2500, 1100, 1000, 30, 0, 5000, 900]
+    per_output = per_output * 3
+    times = np.arange(len(per_output) + 1) * 1000
+    t = np.concatenate([np.sort(rng.integers(times[i], times[i + 1], c))
+                        for i, c in enumerate(per_output)])
+    ev = make_events(rng.integers(0, w, t.size), rng.integers(0, h, t.size),
+                     (rng.random(t.size) < 0.6).astype(np.uint8), t)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    ends = np.searchsorted(ev["t"], times[1:], side="left")  # the events before each time
+    for end in ends:
+        win = ev[max(0, end - n) : end]
+        got = st(win, end=int(end))
+        want = _numpy_rebuild(monkeypatch, win, w, h, n, bins)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got, exp_stack(win, w, h, n=n, bins=bins))
+        if win.shape[0] == 0:
+            assert not got.any()
+    assert st.rebuilds == 0
+    assert 0 < st.fresh_rebuilds < len(ends) - 10  # both rebuild_sum and ring_update ran
+
+
+def test_output_contract_read_only_view_of_one_buffer():
+    """What a consumer receives: a read-only float32 (H, W, B) C-contiguous view of the
+    stacker's own buffer, the same memory at every call (valid until the next call; copy
+    to keep), which the next call updates in place; the buffer starts on a 2 MiB boundary
+    when it is large (huge pages, see ``huge_page_zeros``)."""
+    rng = np.random.default_rng(16)
+    w, h, n, bins = 320, 240, 4000, 10  # 3 MB output: below the huge-page size class
+    ev = _stream(rng, 3 * n, w, h)
+    st = ExpStacker(w, h, n=n, bins=bins)
+    a = st(ev[:n], end=n)
+    kept = a.copy()
+    b = st(ev[n // 2 : n + n // 2], end=n + n // 2)
+    assert a.dtype == np.float32 and a.shape == (h, w, bins) and a.flags.c_contiguous
+    assert not a.flags.writeable and not b.flags.writeable
+    assert np.shares_memory(a, b)
+    np.testing.assert_array_equal(a, b)  # a is the live buffer, updated by the second call
+    assert not np.array_equal(kept, b)
+    np.testing.assert_array_equal(kept, exp_stack(ev[:n], w, h, n=n, bins=bins))
+    with pytest.raises(ValueError):
+        a[0, 0, 0] = 1.0
+    big = ExpStacker(1280, 720, n=16, bins=10)
+    out = big(ev[:16], end=16)
+    assert out.__array_interface__["data"][0] % (2 << 20) == 0
+
+
+def test_huge_page_zeros():
+    """Zeroed, the dtype and shape asked for, C-contiguous and writable; large arrays start
+    on a 2 MiB boundary and do not overlap; small ones are plain arrays."""
+    from teto_ros.events.stack import huge_page_zeros
+
+    a = huge_page_zeros((720, 1280, 10), np.float32)
+    b = huge_page_zeros((5 << 20,), np.uint8)
+    assert a.shape == (720, 1280, 10) and a.dtype == np.float32 and a.flags.c_contiguous
+    assert a.flags.writeable and not a.any() and not b.any()
+    assert a.__array_interface__["data"][0] % (2 << 20) == 0
+    assert b.__array_interface__["data"][0] % (2 << 20) == 0
+    a[-1, -1, -1] = 3.0
+    b[:] = 7
+    assert a[-1, -1, -1] == 3.0 and a.sum() == 3.0 and not np.shares_memory(a, b)
+    small = huge_page_zeros((3, 4), np.int16)
+    assert small.shape == (3, 4) and small.dtype == np.int16 and not small.any()

@@ -32,6 +32,31 @@ from teto_ros.bench.io import synthetic_stream
 LIMIT_MS = 5.0  # foundation issue: the 10-bin stack within 5 ms per output
 
 
+def huge_page_kb(a: np.ndarray) -> int | None:
+    """KiB of ``a``'s memory mappings backed by transparent huge pages (Linux
+    ``/proc/self/smaps`` ``AnonHugePages``; None where unreadable).
+
+    The stack's scattered updates are TLB-bound without huge pages (docs/benchmarks.md),
+    so every rate reports it for each output array.
+    """
+    lo_a = a.__array_interface__["data"][0]
+    hi_a = lo_a + a.nbytes
+    try:
+        with open("/proc/self/smaps") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    total, inside = 0, False
+    for line in lines:
+        head = line.split(None, 1)[0]
+        if "-" in head and not head.endswith(":"):
+            lo, hi = (int(v, 16) for v in head.split("-"))
+            inside = lo < hi_a and hi > lo_a
+        elif inside and head == "AnonHugePages:":
+            total += int(line.split()[1])
+    return total
+
+
 def _one_rate(args, rate: float, w: int, h: int) -> dict:
     from teto_ros.events.stack import ExpStacker, exp_stack
 
@@ -88,6 +113,9 @@ def _one_rate(args, rate: float, w: int, h: int) -> dict:
         # outputs the incremental stacker served by rebuilding (most of the window was new)
         "incremental_fresh_rebuilds": int(incr.fresh_rebuilds),
         "loadavg_1min": {"before": load0, "after": load1},
+        "output_kb": out.nbytes // 1024,
+        "huge_page_kb": {"full": huge_page_kb(out), "rebuild": huge_page_kb(rebuild._out),
+                         "incremental": huge_page_kb(incr._out)},
     }
     for name in names:
         res[name] = ms_stats(cpu[name])

@@ -168,6 +168,35 @@ _ZEROS: dict = {}
 _LOCAL = threading.local()
 
 
+_HUGE = 2 << 20  # a transparent huge page on x86-64 Linux
+
+
+def huge_page_zeros(shape, dtype=np.float32) -> np.ndarray:
+    """A zeroed C-contiguous array whose memory starts on a 2 MiB boundary and is advised
+    for transparent huge pages (``madvise(MADV_HUGEPAGE)``; Linux; ignored elsewhere).
+
+    For the large stack outputs: their updates are scattered over tens of MB, and with
+    4 KiB pages most of them miss the TLB (about 30 % more time, docs/benchmarks.md). numpy
+    advises only the 2 MiB-aligned interior of an allocation, and whether a region gets huge
+    pages is decided when it is first touched; this array is aligned and advised as a whole.
+    Smaller arrays (< 4 MiB) are plain ``np.zeros``.
+    """
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < 2 * _HUGE:
+        return np.zeros(shape, dtype=dtype)
+    raw = np.zeros(nbytes + 2 * _HUGE, dtype=np.uint8)
+    off = (-raw.ctypes.data) % _HUGE
+    a = raw[off:off + nbytes]
+    try:  # MADV_HUGEPAGE = 14 on Linux
+        libc = ctypes.CDLL(None, use_errno=True)
+        size = (nbytes + _HUGE - 1) // _HUGE * _HUGE
+        libc.madvise(ctypes.c_void_p(a.ctypes.data), ctypes.c_size_t(size), ctypes.c_int(14))
+    except (OSError, AttributeError):  # pragma: no cover - no libc symbol table (not Linux)
+        pass
+    return a.view(dtype).reshape(shape)
+
+
 def _scratch(n: int, dtype) -> np.ndarray:
     """A per-thread reusable uninitialised array (avoids fresh-page faults on every call)."""
     cache = getattr(_LOCAL, "cache", None)
@@ -380,11 +409,12 @@ class ExpStacker:
         self.width, self.height, self.n, self.bins = _check_params(
             "ExpStacker", width, height, n, bins, mode)
         self.mode = mode
-        self._out = np.zeros((self.height, self.width, self.bins), dtype=np.float32)
+        self._out = huge_page_zeros((self.height, self.width, self.bins), np.float32)
         self._flat = self._out.reshape(-1)
         self._written: np.ndarray | None = None
         self._kstate = None  # numba rebuild path state (touched pixels of the previous call)
         self._ring: np.ndarray | None = None  # incremental path: codes pix * 2 + ON
+        self._codes: np.ndarray | None = None  # ring_update's scratch: the new events' codes
         self._count = 0  # events in the ring's window
         self._iend = 0  # internal stream position after the ring's newest event
         self._end: int | None = None  # the caller's position of that event (None: not a stream)
@@ -507,8 +537,10 @@ class ExpStacker:
             so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
             leave, enter = _ring_runs(so, sn, k, self._count, m)
             new = ev[count_new - m:]
+            if self._codes is None or self._codes.shape[0] < m:
+                self._codes = np.empty(self.n, dtype=self._ring.dtype)
             bad = kernels["ring_update"](new, self.width, self.height, self._ring, self._iend, k,
-                                         leave, enter, self.bins, self._flat)
+                                         leave, enter, self.bins, self._flat, self._codes)
             if bad >= 0:
                 pixel_index(ev, self.width, self.height, what)  # raises, naming the event
                 raise RepresentationError(f"{what}: event {count_new - m + bad} is outside the "

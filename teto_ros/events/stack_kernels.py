@@ -171,10 +171,10 @@ def _build():
             out[p] = acc * k
 
     prefetchw = _prefetch_intrinsic()
-    ahead = 24  # events between a line's prefetch and its update (16-64 measured alike)
+    ahead = 64  # events between a line's prefetch and its update (docs/benchmarks.md)
 
     @njit(cache=True, nogil=True)
-    def ring_update(ev, width, height, ring, old_end, k, leave, enter, bins, out):
+    def ring_update(ev, width, height, ring, old_end, k, leave, enter, bins, out, codes):
         """Move a sum-mode stack (flat ``out``) from one window of a stream to a later one.
 
         The old window's events end at stream position ``old_end`` (their codes
@@ -184,70 +184,78 @@ def _build():
         ``(r0, r1, co, cn)``: the old events of newest-first rank ``r0 <= r < r1`` leave
         channels ``co..cn-1``; ``enter`` rows ``(r0, r1, c)`` (covering ranks ``0..m-1`` in
         order): the new events of those ranks enter channels ``c..bins-1`` (see
-        ``stack._ring_runs``). Returns -1, or the index of the first new event outside the
-        sensor (then nothing was changed).
+        ``stack._ring_runs``). ``codes`` (same dtype as ``ring``, at least ``m`` long) is
+        scratch. Returns -1, or the index of the first new event outside the sensor (then
+        nothing was changed).
 
-        The updates are scattered over the 37 MB output (1280x720x10): each pixel's lines are
-        prefetched ``ahead`` events early, which overlaps the memory waits (about 1.5-2x
-        faster, docs/benchmarks.md); runs of equal channels keep the per-event work small.
+        One pass over ``ev`` checks the bounds and writes the new events' codes into
+        ``codes``, so that the leaving and the entering loops are alike: read a code, update
+        one run of channels (one or two channels, the common cases, without an inner loop).
+        The updates are scattered over the 37 MB output (1280x720x10): each pixel's line is
+        prefetched ``ahead`` events early, which overlaps the memory waits
+        (docs/benchmarks.md).
         """
         cap = ring.shape[0]
         m = ev.shape[0]
-        for i in range(m):
+        uw = np.uint64(width)
+        u1 = np.uint64(1)
+        for i in range(m):  # bounds and codes, before anything changes
             e = ev[i]
             if e.x >= width or e.y >= height or e.x < 0 or e.y < 0:
                 return i
-        one = np.float32(1.0)
-        u1 = np.uint64(1)
+            codes[i] = (np.uint64(e.y) * uw + np.uint64(e.x)) * np.uint64(2) + np.uint64(
+                e.polarity != 0)
         ub = np.uint64(bins)
-        uw = np.uint64(width)
         uahead = np.uint64(ahead)
         # unsigned (u64) indices in the loops: numba then skips its negative-index wraparound
         for q in range(leave.shape[0]):
             r0, r1, co, cn = leave[q, 0], leave[q, 1], leave[q, 2], leave[q, 3]
-            uco, ucn = np.uint64(co), np.uint64(cn)
+            uco = np.uint64(co)
+            nch = cn - co
             s = (old_end - 1 - r0) % cap  # slots run down from s (wrapping below 0)
             left = r1 - r0
             while left > 0:
                 piece = min(left, s + 1)
-                for t in range(piece):
-                    j = np.uint64(s - t)
+                us = np.uint64(s)
+                for t in range(np.uint64(piece)):
+                    j = us - t
                     if j >= uahead:
-                        pb = (np.uint64(ring[j - uahead]) >> u1) * ub
-                        prefetchw(out, pb + uco)
-                        prefetchw(out, pb + ucn - u1)
+                        prefetchw(out, (np.uint64(ring[j - uahead]) >> u1) * ub + uco)
                     code = np.uint64(ring[j])
-                    base = (code >> u1) * ub
+                    p = (code >> u1) * ub + uco
                     v = np.float32(np.int64(code & u1) * 2 - 1)
-                    if cn - co == 1:
-                        out[base + uco] -= v
+                    if nch == 1:
+                        out[p] -= v
+                    elif nch == 2:
+                        out[p] -= v
+                        out[p + u1] -= v
                     else:
-                        for c in range(uco, ucn):
-                            out[base + c] -= v
+                        for c in range(np.uint64(nch)):
+                            out[p + c] -= v
                 left -= piece
                 s = cap - 1
         s = (old_end + k - 1) % cap  # slot of the newest new event
+        um = np.uint64(m)
         for q in range(enter.shape[0]):
             r0, r1, c = enter[q, 0], enter[q, 1], enter[q, 2]
             uc = np.uint64(c)
-            for r in range(r0, r1):
-                i = np.uint64(m - 1 - r)
+            nch = bins - c
+            for r in range(np.uint64(r0), np.uint64(r1)):
+                i = um - u1 - r
                 if i >= uahead:
-                    ea = ev[i - uahead]
-                    pb = (np.uint64(ea.y) * uw + np.uint64(ea.x)) * ub
-                    prefetchw(out, pb + uc)
-                    prefetchw(out, pb + ub - u1)
-                e = ev[i]
-                pix = np.uint64(e.y) * uw + np.uint64(e.x)
-                on = np.uint64(1 if e.polarity else 0)
-                ring[np.uint64(s)] = pix * np.uint64(2) + on
-                base = pix * ub
-                v = one if on else -one
-                if c == bins - 1:
-                    out[base + uc] += v
+                    prefetchw(out, (np.uint64(codes[i - uahead]) >> u1) * ub + uc)
+                code = np.uint64(codes[i])
+                ring[np.uint64(s)] = code
+                p = (code >> u1) * ub + uc
+                v = np.float32(np.int64(code & u1) * 2 - 1)
+                if nch == 1:
+                    out[p] += v
+                elif nch == 2:
+                    out[p] += v
+                    out[p + u1] += v
                 else:
-                    for j in range(uc, ub):
-                        out[base + j] += v
+                    for cc in range(np.uint64(nch)):
+                        out[p + cc] += v
                 s = s - 1 if s > 0 else cap - 1
         return -1
 
