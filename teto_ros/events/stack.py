@@ -414,7 +414,7 @@ class ExpStacker:
         self._written: np.ndarray | None = None
         self._kstate = None  # numba rebuild path state (touched pixels of the previous call)
         self._ring: np.ndarray | None = None  # incremental path: codes pix * 2 + ON
-        self._codes: np.ndarray | None = None  # ring_update's scratch: the new events' codes
+        self._codes: np.ndarray | None = None  # the kernels' scratch: the new events' codes
         self._count = 0  # events in the ring's window
         self._iend = 0  # internal stream position after the ring's newest event
         self._end: int | None = None  # the caller's position of that event (None: not a stream)
@@ -558,11 +558,13 @@ class ExpStacker:
         g_new, g_old = self._gens()
         if self._touched is None or self._touched.shape[0] < ev.shape[0]:
             self._touched = np.zeros(self.n, dtype=np.int64)
+        if self._codes is None or self._codes.shape[0] < ev.shape[0]:
+            self._codes = np.empty(self.n, dtype=self._ring.dtype)
         bad = kernels["rebuild_sum"](ev, self.width, self.height, sizes, self._flat, self._mark,
                                      g_new, g_old, self._touched, self._m, self._ring,
                                      self._iend, self._count, self._iend + k, write_ring,
-                                     self._res)
-        if bad >= 0:  # a partial stack: reset to empty, then raise naming the event
+                                     self._res, self._codes)
+        if bad >= 0:  # nothing changed; reset to empty all the same, then raise naming it
             self._out.fill(0.0)
             self._ring, self._count, self._end, self._m = None, 0, None, -1
             pixel_index(ev, self.width, self.height, what)

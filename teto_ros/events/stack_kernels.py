@@ -263,20 +263,24 @@ def _build():
 
     @njit(cache=True, nogil=True)
     def rebuild_sum(ev, width, height, sizes, out, mark, g_new, g_old, touched, m_old,
-                    ring, old_end, n_old, new_end, write_ring, res):
+                    ring, old_end, n_old, new_end, write_ring, res, codes):
         """Replace the sum-mode stack in ``out`` (flat) by the stack of the event records ``ev``
         (fields ``x``, ``y``, ``polarity``; the whole window, oldest first, ``sizes`` its stack
-        sizes), in one pass over the events. (Reading the records, one base and a constant
-        record size, costs fewer instructions than three strided field views.)
+        sizes).
 
+        0. One pass over the records checks the bounds and writes each event's code
+           ``pix * 2 + ON`` into ``codes`` (scratch, the ring's dtype, at least ``count``
+           long): the loops below then read one code per event (fewer instructions than the
+           record fields, for the event and for its prefetch).
         1. Clear what the previous stack wrote: the ``m_old`` distinct pixels listed in
            ``touched``, or, when ``m_old < 0`` (no valid list, e.g. after ``ring_update``), the
            pixels of the old window's ``n_old`` codes in ``ring`` (ending at stream position
            ``old_end``; each pixel once, deduplicated with marks equal to ``g_old``).
         2. Add every event to the channels of its stacks (``c..B-1``, the expanded form, so no
-           prefix pass), list each distinct pixel once in ``touched`` (a pixel is new while its
-           ``mark`` differs from ``g_new``: branch-free, and no reset pass afterwards), and, when
-           ``write_ring``, store the codes ``pix * 2 + ON`` at the slots of stream positions
+           prefix pass; one- and two-channel runs without an inner loop) and list each
+           distinct pixel once in ``touched`` (a pixel is new while its ``mark`` differs from
+           ``g_new``: branch-free, and no reset pass afterwards).
+        3. When ``write_ring``, copy the codes to the slots of stream positions
            ``new_end - count .. new_end - 1`` (only needed when the next call may be
            incremental).
 
@@ -284,8 +288,8 @@ def _build():
         them and zeroes ``mark`` when they run out). The lines of the 37 MB output
         (1280x720x10) that the events and the lists will touch are prefetched ``far`` entries
         early. Returns -1 with ``res[0]`` = the number of distinct pixels (the new list
-        length), or the index of the first event outside the sensor: then ``out`` holds a
-        partial stack and the caller must reset it.
+        length), or the index of the first event outside the sensor: then nothing was
+        changed.
         """
         count = ev.shape[0]
         bins = sizes.shape[0]
@@ -296,6 +300,13 @@ def _build():
         uw = np.uint64(width)
         one = np.uint64(1)
         ufar = np.uint64(far)
+        for i in range(count):  # bounds and codes, before anything changes
+            e = ev[i]
+            if e.x >= width or e.y >= height or e.x < 0 or e.y < 0:
+                res[0] = 0
+                return np.int64(i)
+            codes[i] = (np.uint64(e.y) * uw + np.uint64(e.x)) * np.uint64(2) + np.uint64(
+                e.polarity != 0)
         if m_old >= 0:
             um = np.uint64(m_old)
             for q in range(um):
@@ -325,38 +336,38 @@ def _build():
                         out[base + c] = 0.0
         gn = np.uint8(g_new)
         m = 0
-        write_ring = write_ring and cap > 0
-        ws = (new_end - count) % cap if write_ring else 0
         ucount = np.uint64(count)
         for c in range(bins - 1, -1, -1):  # segment c: newest-first ranks [sizes[c-1], sizes[c])
             lo = np.uint64(count - sizes[c])
             hi = np.uint64(count - (sizes[c - 1] if c > 0 else 0))
             uc = np.uint64(c)
+            nch = bins - c
             for i in range(lo, hi):
                 j = i + ufar
                 if j < ucount:
-                    pj = np.uint64(ev[j].y) * uw + np.uint64(ev[j].x)
+                    pj = np.uint64(codes[j]) >> one
                     prefetchw(out, pj * ub + uc)
-                    prefetchw(out, pj * ub + ub - one)
                     prefetchw(mark, pj)
-                e = ev[i]
-                xi = np.int64(e.x)
-                yi = np.int64(e.y)
-                if xi >= width or yi >= height or xi < 0 or yi < 0:
-                    res[0] = m
-                    return np.int64(i)
-                pix = np.uint64(yi) * uw + np.uint64(xi)
+                code = np.uint64(codes[i])
+                pix = code >> one
                 touched[np.uint64(m)] = np.int64(pix)
                 m += 1 if mark[pix] != gn else 0
                 mark[pix] = gn
-                on = np.uint64(e.polarity != 0)
-                if write_ring:
-                    ring[np.uint64(ws)] = pix * np.uint64(2) + on
-                    ws = ws + 1 if ws + 1 < cap else 0
-                v = np.float32(np.int64(on) * 2 - 1)
-                base = pix * ub
-                for cc in range(uc, ub):
-                    out[base + cc] += v
+                v = np.float32(np.int64(code & one) * 2 - 1)
+                p = pix * ub + uc
+                if nch == 1:
+                    out[p] += v
+                elif nch == 2:
+                    out[p] += v
+                    out[p + one] += v
+                else:
+                    for cc in range(np.uint64(nch)):
+                        out[p + cc] += v
+        if write_ring and cap > 0:
+            ws = (new_end - count) % cap
+            for i in range(count):
+                ring[ws] = codes[i]
+                ws = ws + 1 if ws + 1 < cap else 0
         res[0] = m
         return -1
 
