@@ -234,7 +234,6 @@ def _build():
                             out[p + c] -= v
                 left -= piece
                 s = cap - 1
-        s = (old_end + k - 1) % cap  # slot of the newest new event
         um = np.uint64(m)
         for q in range(enter.shape[0]):
             r0, r1, c = enter[q, 0], enter[q, 1], enter[q, 2]
@@ -245,7 +244,6 @@ def _build():
                 if i >= uahead:
                     prefetchw(out, (np.uint64(codes[i - uahead]) >> u1) * ub + uc)
                 code = np.uint64(codes[i])
-                ring[np.uint64(s)] = code
                 p = (code >> u1) * ub + uc
                 v = np.float32(np.int64(code & u1) * 2 - 1)
                 if nch == 1:
@@ -256,7 +254,10 @@ def _build():
                 else:
                     for cc in range(np.uint64(nch)):
                         out[p + cc] += v
-                s = s - 1 if s > 0 else cap - 1
+        s = (old_end + k - m) % cap  # the new events' slots, oldest first (after the leaving)
+        for i in range(m):
+            ring[s] = codes[i]
+            s = s + 1 if s + 1 < cap else 0
         return -1
 
     far = 64  # rebuild_sum: events (or listed pixels) between a prefetch and its use
