@@ -170,6 +170,19 @@ def _build():
                 scratch[p, j] = 0
             out[p] = acc * k
 
+    @njit(cache=True, nogil=True, inline="always")
+    def add_run(out, p, nch, v):
+        """``out[p : p + nch] += v`` (``p`` unsigned); one and two channels, the common runs,
+        without a loop."""
+        if nch == 1:
+            out[p] += v
+        elif nch == 2:
+            out[p] += v
+            out[p + np.uint64(1)] += v
+        else:
+            for c in range(np.uint64(nch)):
+                out[p + c] += v
+
     prefetchw = _prefetch_intrinsic()
     ahead = 64  # events between a line's prefetch and its update (docs/benchmarks.md)
 
@@ -222,16 +235,9 @@ def _build():
                     if j >= uahead:
                         prefetchw(out, (np.uint64(ring[j - uahead]) >> u1) * ub + uco)
                     code = np.uint64(ring[j])
-                    p = (code >> u1) * ub + uco
-                    v = np.float32(np.int64(code & u1) * 2 - 1)
-                    if nch == 1:
-                        out[p] -= v
-                    elif nch == 2:
-                        out[p] -= v
-                        out[p + u1] -= v
-                    else:
-                        for c in range(np.uint64(nch)):
-                            out[p + c] -= v
+                    # minus the polarity (x + (-v) is x - v exactly)
+                    add_run(out, (code >> u1) * ub + uco, nch,
+                            np.float32(1 - np.int64(code & u1) * 2))
                 left -= piece
                 s = cap - 1
         um = np.uint64(m)
@@ -244,16 +250,7 @@ def _build():
                 if i >= uahead:
                     prefetchw(out, (np.uint64(codes[i - uahead]) >> u1) * ub + uc)
                 code = np.uint64(codes[i])
-                p = (code >> u1) * ub + uc
-                v = np.float32(np.int64(code & u1) * 2 - 1)
-                if nch == 1:
-                    out[p] += v
-                elif nch == 2:
-                    out[p] += v
-                    out[p + u1] += v
-                else:
-                    for cc in range(np.uint64(nch)):
-                        out[p + cc] += v
+                add_run(out, (code >> u1) * ub + uc, nch, np.float32(np.int64(code & u1) * 2 - 1))
         s = (old_end + k - m) % cap  # the new events' slots, oldest first (after the leaving)
         for i in range(m):
             ring[s] = codes[i]
@@ -354,16 +351,7 @@ def _build():
                 touched[np.uint64(m)] = np.int64(pix)
                 m += 1 if mark[pix] != gn else 0
                 mark[pix] = gn
-                v = np.float32(np.int64(code & one) * 2 - 1)
-                p = pix * ub + uc
-                if nch == 1:
-                    out[p] += v
-                elif nch == 2:
-                    out[p] += v
-                    out[p + one] += v
-                else:
-                    for cc in range(np.uint64(nch)):
-                        out[p + cc] += v
+                add_run(out, pix * ub + uc, nch, np.float32(np.int64(code & one) * 2 - 1))
         if write_ring and cap > 0:
             ws = (new_end - count) % cap
             for i in range(count):
