@@ -35,6 +35,7 @@ is the newest event of that pixel overall whenever the suffix contains one.
 from __future__ import annotations
 
 import ctypes
+import sys
 import threading
 
 import numpy as np
@@ -179,6 +180,8 @@ def huge_page_zeros(shape, dtype=np.float32) -> np.ndarray:
     4 KiB pages most of them miss the TLB (about 30 % more time, docs/benchmarks.md). numpy
     advises only the 2 MiB-aligned interior of an allocation, and whether a region gets huge
     pages is decided when it is first touched; this array is aligned and advised as a whole.
+    The kernel may still back parts with 4 KiB pages (``teto bench stack`` reports how much
+    was huge: ``huge_page_kb``).
     Smaller arrays (< 4 MiB) are plain ``np.zeros``.
     """
     dtype = np.dtype(dtype)
@@ -188,12 +191,13 @@ def huge_page_zeros(shape, dtype=np.float32) -> np.ndarray:
     raw = np.zeros(nbytes + 2 * _HUGE, dtype=np.uint8)
     off = (-raw.ctypes.data) % _HUGE
     a = raw[off:off + nbytes]
-    try:  # MADV_HUGEPAGE = 14 on Linux
-        libc = ctypes.CDLL(None, use_errno=True)
-        size = (nbytes + _HUGE - 1) // _HUGE * _HUGE
-        libc.madvise(ctypes.c_void_p(a.ctypes.data), ctypes.c_size_t(size), ctypes.c_int(14))
-    except (OSError, AttributeError):  # pragma: no cover - no libc symbol table (not Linux)
-        pass
+    if sys.platform.startswith("linux"):  # the advice number is Linux's (MADV_HUGEPAGE = 14)
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            size = (nbytes + _HUGE - 1) // _HUGE * _HUGE  # within raw: off + size <= its end
+            libc.madvise(ctypes.c_void_p(a.ctypes.data), ctypes.c_size_t(size), ctypes.c_int(14))
+        except (OSError, AttributeError):  # pragma: no cover - no libc symbol table
+            pass
     return a.view(dtype).reshape(shape)
 
 
