@@ -419,6 +419,7 @@ class ExpStacker:
         self._kstate = None  # numba rebuild path state (touched pixels of the previous call)
         self._ring: np.ndarray | None = None  # incremental path: codes pix * 2 + ON
         self._codes: np.ndarray | None = None  # the kernels' scratch: the new events' codes
+        self._full_sizes: np.ndarray | None = None  # stack sizes of a window of n events
         self._count = 0  # events in the ring's window
         self._iend = 0  # internal stream position after the ring's newest event
         self._end: int | None = None  # the caller's position of that event (None: not a stream)
@@ -504,6 +505,14 @@ class ExpStacker:
             return True  # nothing of the old window is left in the new one
         return self._code(ev[ev.shape[0] - 1 - k]) == self._last_code  # the old newest event
 
+    def _sizes(self, count: int) -> np.ndarray:
+        """``stack_sizes`` of a window of ``count`` events, int64 (a full window's is kept)."""
+        if count >= self.n:
+            if self._full_sizes is None:
+                self._full_sizes = np.asarray(stack_sizes(self.n, self.bins), np.int64)
+            return self._full_sizes
+        return np.asarray(stack_sizes(self.n, self.bins, count), np.int64)
+
     def _code(self, e) -> int:
         return (int(e["y"]) * self.width + int(e["x"])) * 2 + (1 if e["polarity"] else 0)
 
@@ -531,20 +540,19 @@ class ExpStacker:
         rebuild = k is None
         if rebuild:  # every old event leaves (k >= count_new), all given ones enter
             k = max(count_new, 1)
-        sn = np.asarray(stack_sizes(self.n, self.bins, count_new), np.int64)
+        sn = self._sizes(count_new)
         many = k >= self.rebuild_share * self.n
         if rebuild or many or not self._ring_ok:
             # fill the ring only where the next call may be incremental
             self._fresh_rebuild(kernels, ev, sn, k, end is not None and not many, what)
         else:
             m = min(k, count_new)
-            so = np.asarray(stack_sizes(self.n, self.bins, self._count), np.int64)
-            leave, enter = _ring_runs(so, sn, k, self._count, m)
+            so = self._sizes(self._count)
             new = ev[count_new - m:]
             if self._codes is None or self._codes.shape[0] < m:
                 self._codes = np.empty(self.n, dtype=self._ring.dtype)
             bad = kernels["ring_update"](new, self.width, self.height, self._ring, self._iend, k,
-                                         leave, enter, self.bins, self._flat, self._codes)
+                                         so, sn, self._count, self.bins, self._flat, self._codes)
             if bad >= 0:
                 pixel_index(ev, self.width, self.height, what)  # raises, naming the event
                 raise RepresentationError(f"{what}: event {count_new - m + bad} is outside the "
@@ -577,29 +585,6 @@ class ExpStacker:
         self._m = int(self._res[0])
         self._ring_ok = write_ring
         self.fresh_rebuilds += 1
-
-
-def _ring_runs(so: np.ndarray, sn: np.ndarray, k: int, count_old: int, m: int
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """The runs of ``ring_update``: ``k`` events arrive, the old window of ``count_old`` events
-    had sizes ``so``, the new one has ``sn`` and takes the newest ``m`` new events.
-
-    An old event of newest-first rank ``r`` is in channels ``c`` with ``so[c] > r`` before and
-    ``sn[c] > r + k`` after: it leaves ``co..cn-1`` with ``co = #(so <= r)``,
-    ``cn = #(sn <= r + k)``, which are constant between the breakpoints ``so[c]`` and
-    ``sn[c] - k``; only runs with ``co < cn`` are kept. A new event of rank ``r`` enters
-    ``c..B-1`` with ``c = #(sn <= r)``.
-    """
-    cuts = np.unique(np.clip(np.concatenate([[0, count_old], so, sn - k]), 0, count_old))
-    r0, r1 = cuts[:-1], cuts[1:]
-    co = np.searchsorted(so, r0, side="right")
-    cn = np.searchsorted(sn, r0 + k, side="right")
-    keep = co < cn
-    leave = np.stack([r0[keep], r1[keep], co[keep], cn[keep]], axis=1).astype(np.int64)
-    cuts = np.unique(np.clip(np.concatenate([[0, m], sn]), 0, m))
-    r0, r1 = cuts[:-1], cuts[1:]
-    enter = np.stack([r0, r1, np.searchsorted(sn, r0, side="right")], axis=1).astype(np.int64)
-    return np.ascontiguousarray(leave), np.ascontiguousarray(enter)
 
 
 def exp_stack_torch(events: np.ndarray, width: int, height: int, n: int = 300_000,

@@ -187,26 +187,50 @@ def _build():
     ahead = 64  # events between a line's prefetch and its update (docs/benchmarks.md)
 
     @njit(cache=True, nogil=True)
-    def ring_update(ev, width, height, ring, old_end, k, leave, enter, bins, out, codes):
+    def sorted_cuts(cuts, lo, hi):
+        """``cuts`` clipped to ``[lo, hi]``, sorted, repeats dropped: the first entries of
+        ``cuts`` (in place); returns how many."""
+        for i in range(cuts.shape[0]):
+            cuts[i] = min(max(cuts[i], lo), hi)
+        cuts.sort()
+        n = 0
+        for i in range(cuts.shape[0]):
+            if n == 0 or cuts[i] != cuts[n - 1]:
+                cuts[n] = cuts[i]
+                n += 1
+        return n
+
+    @njit(cache=True, nogil=True)
+    def count_le(sizes, r):
+        """How many of ``sizes`` are ``<= r`` (``np.searchsorted(sizes, r, "right")``)."""
+        c = 0
+        for i in range(sizes.shape[0]):
+            c += 1 if sizes[i] <= r else 0
+        return c
+
+    @njit(cache=True, nogil=True)
+    def ring_update(ev, width, height, ring, old_end, k, so, sn, count_old, bins, out, codes):
         """Move a sum-mode stack (flat ``out``) from one window of a stream to a later one.
 
-        The old window's events end at stream position ``old_end`` (their codes
-        ``pix * 2 + ON`` in ``ring``, stream index ``i`` at slot ``i % len(ring)``); the new
-        window ends ``k`` events later and the records ``ev`` (fields ``x``, ``y``, ``polarity``)
-        are its newest ``m`` events (oldest first), those that enter it. ``leave`` rows
-        ``(r0, r1, co, cn)``: the old events of newest-first rank ``r0 <= r < r1`` leave
-        channels ``co..cn-1``; ``enter`` rows ``(r0, r1, c)`` (covering ranks ``0..m-1`` in
-        order): the new events of those ranks enter channels ``c..bins-1`` (see
-        ``stack._ring_runs``). ``codes`` (same dtype as ``ring``, at least ``m`` long) is
-        scratch. Returns -1, or the index of the first new event outside the sensor (then
-        nothing was changed).
+        The old window's ``count_old`` events end at stream position ``old_end`` (their codes
+        ``pix * 2 + ON`` in ``ring``, stream index ``i`` at slot ``i % len(ring)``; stack
+        sizes ``so``); the new window ends ``k`` events later (sizes ``sn``) and the records
+        ``ev`` (fields ``x``, ``y``, ``polarity``) are its newest ``m`` events (oldest first),
+        those that enter it. An old event of newest-first rank ``r`` is in channels ``c`` with
+        ``so[c] > r`` before and ``sn[c] > r + k`` after: it leaves ``co..cn-1`` with
+        ``co = #(so <= r)``, ``cn = #(sn <= r + k)``, which are constant between the
+        breakpoints ``so[c]`` and ``sn[c] - k`` (runs; only those with ``co < cn`` change
+        anything). A new event of rank ``r`` enters ``c..B-1`` with ``c = #(sn <= r)``.
+        ``codes`` (same dtype as ``ring``, at least ``m`` long) is scratch. Returns -1, or the
+        index of the first new event outside the sensor (then nothing was changed).
 
         One pass over ``ev`` checks the bounds and writes the new events' codes into
         ``codes``, so that the leaving and the entering loops are alike: read a code, update
         one run of channels (one or two channels, the common cases, without an inner loop).
         The updates are scattered over the 37 MB output (1280x720x10): each pixel's line is
         prefetched ``ahead`` events early, which overlaps the memory waits
-        (docs/benchmarks.md).
+        (docs/benchmarks.md). The runs are found here, not in Python (tens of numpy calls on
+        a cache the updates have just evicted cost about 0.35 ms per call).
         """
         cap = ring.shape[0]
         m = ev.shape[0]
@@ -220,9 +244,18 @@ def _build():
                 e.polarity != 0)
         ub = np.uint64(bins)
         uahead = np.uint64(ahead)
+        cuts = np.empty(2 * bins + 2, np.int64)
+        cuts[0], cuts[1] = 0, count_old
+        for c in range(bins):
+            cuts[2 + 2 * c] = so[c]
+            cuts[3 + 2 * c] = sn[c] - k
+        nc = sorted_cuts(cuts, 0, count_old)
         # unsigned (u64) indices in the loops: numba then skips its negative-index wraparound
-        for q in range(leave.shape[0]):
-            r0, r1, co, cn = leave[q, 0], leave[q, 1], leave[q, 2], leave[q, 3]
+        for q in range(nc - 1):
+            r0, r1 = cuts[q], cuts[q + 1]
+            co, cn = count_le(so, r0), count_le(sn, r0 + k)
+            if co >= cn:
+                continue
             uco = np.uint64(co)
             nch = cn - co
             s = (old_end - 1 - r0) % cap  # slots run down from s (wrapping below 0)
@@ -241,8 +274,13 @@ def _build():
                 left -= piece
                 s = cap - 1
         um = np.uint64(m)
-        for q in range(enter.shape[0]):
-            r0, r1, c = enter[q, 0], enter[q, 1], enter[q, 2]
+        cuts = np.empty(bins + 2, np.int64)
+        cuts[0], cuts[1] = 0, m
+        cuts[2:] = sn
+        nc = sorted_cuts(cuts, 0, m)
+        for q in range(nc - 1):
+            r0, r1 = cuts[q], cuts[q + 1]
+            c = count_le(sn, r0)
             uc = np.uint64(c)
             nch = bins - c
             for r in range(np.uint64(r0), np.uint64(r1)):
