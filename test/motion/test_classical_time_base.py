@@ -239,15 +239,20 @@ def test_sub_steps_wait_for_fast_motion_and_dense_events():
     assert not np.array_equal(a, c)
 
 
-def _slow_sim(contrast: float, duration: float = 1.0):
-    """The project simulator's events of a textured background drifting at 20 px/s (0.67 px
-    per 30 Hz output; the sweep's slow20 at 160x120, finer texture), and its ground truth."""
+def _sim(speed: float, cell: float, contrast: float, duration: float = 1.0):
+    """The project simulator's events of a textured background drifting at ``speed`` px/s
+    (``cell`` px texture features, contrast threshold ``contrast``), and its ground truth."""
     from teto_ros.sim import SimConfig, make_sweep_scene, simulate
 
-    scene = make_sweep_scene(W, H, seed=0, speed=20.0, texture_cell=14.0)
+    scene = make_sweep_scene(W, H, seed=0, speed=speed, texture_cell=cell)
     cfg = SimConfig(contrast_on=contrast, contrast_off=contrast).validate()
     res = simulate(scene, duration, config=cfg, render_frames=False)
     return res.events, res.gt
+
+
+def _slow_sim(contrast: float, duration: float = 1.0):
+    """20 px/s (0.67 px per 30 Hz output; the sweep's slow20 at 160x120, finer texture)."""
+    return _sim(20.0, 14.0, contrast, duration)
 
 
 def _sim_gain(ev, gt, skip: int = 6, **opts) -> float:
@@ -280,6 +285,17 @@ def test_slow_motion_flow_magnitude_is_right_at_every_event_rate(contrast):
     ev, gt = _slow_sim(contrast)
     assert 0.97 <= _sim_gain(ev, gt) <= 1.03
     assert _sim_gain(ev, gt, baseline_px=0.0) > 1.05
+
+
+@pytest.mark.parametrize("speed, contrast", [(80.0, 0.35), (60.0, 0.3)])
+def test_sparse_coarse_texture_flow_magnitude_is_right(speed, contrast):
+    # the sweep's ego80_sparse (gain 0.964) at 160x120: a sparse stream (two 2-period windows)
+    # of a coarse texture, whose event images are thin, speckled edges; DIS matched them short
+    # (measured gains without the sparse blur and fill: 0.954 / 0.941); blurred to sparse_blur
+    # and filled from the strong edges over a wider reach, the flow is unbiased
+    ev, gt = _sim(speed, 24.0, contrast)
+    assert 0.97 <= _sim_gain(ev, gt) <= 1.03
+    assert _sim_gain(ev, gt, sparse_blur=0, sparse_fill_sigma=0, sparse_fill_power=1) < 0.96
 
 
 def test_long_baselines_wait_for_slow_motion():

@@ -9,7 +9,10 @@ Per step (see docs/motion.md for the measurements behind every choice):
    pixels events) compares two disjoint windows of m <= ``max_baseline`` periods each instead.
    Slow motion (below ``baseline_px`` / 2 processing px per output) is measured over about
    ``baseline_px``: the image is compared with one kept from several outputs earlier (DIS
-   over-estimates the sub-pixel displacements of adjacent windows' event images).
+   over-estimates the sub-pixel displacements of adjacent windows' event images). A sparse
+   stream's pair of images of one motion is blurred to ``sparse_blur`` for the flow and filled
+   from its strong edges (``sparse_fill_sigma``, ``sparse_fill_power``): DIS matched the thin,
+   speckled edges of a coarse texture short.
    (Fixed-count images, ``window="bins"`` or any explicit ``bins``: some ``bins`` of the
    exponential event stack, e.g. ``(-3,)`` the most recent N/4 events, span 250 ms at
    0.3 M events/s; consecutive images then share most of their events, which pulls the flow
@@ -87,6 +90,7 @@ _PRESETS = {
 
 _BG_FIT_PX = (8.0, 4.0, 2.0, 1.0)  # processing px: _fit_affine's inlier tolerances (bg_hold)
 _PIN_MAX = 45  # outputs a still camera's covered track is pinned at most (_still_tracks)
+_SPARSE_LEAD = 1.5  # a sparse stream's flow is smoothed while its lead is at most this x bulk
 _PRIOR_FIT = 0.8  # a fast prior's flow must fit its images this well (_fast_prior)
 _NEAR = 16  # processing px around a still track where an arriving occluder moves (_still_tracks)
 
@@ -423,6 +427,11 @@ def _check_values(o: dict) -> tuple[str, tuple, bool]:
     if float(sparse_fill) < 0 or int(max_baseline) < 1:
         raise BackendOptionError("classical: need sparse_fill >= 0 and max_baseline >= 1, got "
                                  f"{sparse_fill}, {max_baseline}")
+    sb, ss, sp = o["sparse_blur"], o["sparse_fill_sigma"], o["sparse_fill_power"]
+    if float(sb) < 0 or float(ss) < 0 or float(sp) < 1:
+        raise BackendOptionError(
+            "classical: need sparse_blur >= 0, sparse_fill_sigma >= 0 (0 for either: off) and "
+            f"sparse_fill_power >= 1 (1: off), got {sb}, {ss}, {sp}")
     preset = o.get("preset", "live")
     if preset not in SETTINGS:
         raise BackendOptionError(f"classical: preset must be one of {sorted(SETTINGS)}, got "
@@ -520,6 +529,9 @@ class ClassicalEstimator(Estimator):
         window_min_events: int = 2_000,
         sparse_fill: float = 0.1,
         max_baseline: int = 6,
+        sparse_blur: float = 2.5,
+        sparse_fill_sigma: float = 6.0,
+        sparse_fill_power: float = 3.0,
         time_correction: bool = True,
         anchor_steps: int = 8,
         anchor_tol: float = 2.0,
@@ -551,7 +563,9 @@ class ClassicalEstimator(Estimator):
         window, bins, self.auto_bins = _check_values(dict(
             bins=bins, window=window, dis_preset=dis_preset, max_proc_width=max_proc_width,
             window_max_events=window_max_events, window_min_events=window_min_events,
-            sparse_fill=sparse_fill, max_baseline=max_baseline, anchor_steps=anchor_steps,
+            sparse_fill=sparse_fill, max_baseline=max_baseline, sparse_blur=sparse_blur,
+            sparse_fill_sigma=sparse_fill_sigma, sparse_fill_power=sparse_fill_power,
+            anchor_steps=anchor_steps,
             anchor_tol=anchor_tol, anchor_every=anchor_every, fill_down=fill_down,
             fill_sigma=fill_sigma, fill_level=fill_level, field_down=field_down, preset=preset,
             still_support=still_support,
@@ -585,6 +599,9 @@ class ClassicalEstimator(Estimator):
         self.window_min_events = int(window_min_events)
         self.time_correction = bool(time_correction)
         self.sparse_fill = float(sparse_fill)
+        self.sparse_blur = float(sparse_blur)
+        self.sparse_fill_sigma = float(sparse_fill_sigma)
+        self.sparse_fill_power = float(sparse_fill_power)
         self.max_baseline = int(max_baseline)
         self.anchor_steps = int(anchor_steps)
         self.anchor_every = int(anchor_every)
@@ -658,6 +675,10 @@ class ClassicalEstimator(Estimator):
         # event time, processing-resolution image), for the long baselines of _period_window
         self._hist = collections.deque(maxlen=self.max_baseline + 1)
         self._win_periods = 0  # periods of this step's image (0: not kept)
+        self._sparse = False  # this step's images are a sparse stream's (sparse_blur)
+        # the last flow's bulk speed (|median|) and its fastest part's lead over it (99th
+        # percentile of |flow - median|), processing px per output (_speed_of)
+        self._bulk = self._lead = 0.0
         self._fb_small = None  # (image, downscaled to fb_size) for the next step's check
         self._t_prev = None
         self._c_prev = None  # event-time centroid of the previous image (ns)
@@ -705,24 +726,34 @@ class ClassicalEstimator(Estimator):
         of whatever its coarse levels left there (the patchy background): blend the flow
         there with its event-weighted average over the neighbourhood (normalised
         convolution at 1/``fill_down`` resolution, Gaussian ``fill_sigma`` coarse pixels),
-        keeping DIS's own flow where the image is at least ``fill_level`` of full scale."""
+        keeping DIS's own flow where the image is at least ``fill_level`` of full scale. For a
+        sparse stream's pair (``self._sparse``) the weights are (img / 255) **
+        ``sparse_fill_power`` and the Gaussian ``sparse_fill_sigma``."""
         ph, pw = img.shape
         # 1/fill_down of the processing resolution (img is at the field resolution)
         size = (max(4, self.proc_size[0] // self.fill_down),
                 max(4, self.proc_size[1] // self.fill_down))
         wt = img.astype(np.float32)
-        ws = cv2.GaussianBlur(cv2.resize(wt, size, interpolation=cv2.INTER_AREA), (0, 0),
-                              self.fill_sigma)
-        fs = cv2.resize(flow_p * wt[..., None], size, interpolation=cv2.INTER_AREA)
-        fs = cv2.GaussianBlur(fs, (0, 0), self.fill_sigma)
-        fs /= np.maximum(ws, np.float32(1e-3))[..., None]
+        sigma, conf, floor = self.fill_sigma, wt, np.float32(1e-3)
+        if self._sparse and self.sparse_fill_power > 1:
+            # a sparse stream's weak, speckled parts match to short flows: weight the strong
+            # edges more (confidence (img / 255) ** sparse_fill_power), over a wider reach
+            conf = np.power(wt * np.float32(1.0 / 255.0), np.float32(self.sparse_fill_power))
+            floor = np.float32(1e-9)
+        if self._sparse and self.sparse_fill_sigma > 0:
+            sigma = self.sparse_fill_sigma
+        ws = cv2.GaussianBlur(cv2.resize(conf, size, interpolation=cv2.INTER_AREA), (0, 0),
+                              sigma)
+        fs = cv2.resize(flow_p * conf[..., None], size, interpolation=cv2.INTER_AREA)
+        fs = cv2.GaussianBlur(fs, (0, 0), sigma)
+        fs /= np.maximum(ws, floor)[..., None]
         smooth = cv2.resize(fs, (pw, ph), interpolation=cv2.INTER_LINEAR)
         lam = np.minimum(wt, np.float32(255.0 * self.fill_level))
         lam *= np.float32(1.0 / (255.0 * self.fill_level))
         flow_p -= smooth  # flow_p is DIS's fresh output (not kept elsewhere): in place
         flow_p *= lam[..., None]
         flow_p += smooth
-        ramp = self._still_ramp(img, ws)
+        ramp = self._still_ramp(img, ws if conf is wt and sigma == self.fill_sigma else None)
         if ramp is not None:
             flow_p *= ramp[..., None]
         return flow_p
@@ -946,6 +977,7 @@ class ClassicalEstimator(Estimator):
             nbins = stack.shape[2]
         timer = Timer()
         centroid = None
+        self._sparse = False  # this step's images are a sparse stream's (sparse_blur)
         mids = []  # the images inside the output period (substeps)
         ref = None  # (image, centroid) of the earlier window of a long baseline (sparse streams)
         with timer("image"):
@@ -960,6 +992,13 @@ class ClassicalEstimator(Estimator):
                 centroid = t_ns + float(np.mean(recent["t"] - np.int64(t_ns)))
                 self.last_bins = ()
                 m_ = mode if stack is None else "sum"
+                # a sparse stream's multi-period windows, while the last flow was one motion
+                # (no part led its bulk by more than _SPARSE_LEAD x the bulk's speed): the
+                # blur and the wide fill of sparse_blur / sparse_fill_* assume a smooth field;
+                # an object's flow would be spread over the background (bags/sample: its
+                # background's EPE 1.1 -> 1.9 px at its sparse outputs)
+                self._sparse = (self._win_periods > 1 and self._bulk > 0
+                                and self._lead <= _SPARSE_LEAD * self._bulk)
                 img = self._planes.image(recent, len(recent), 1, m_, (0,), self.proc_size,
                                          self.blur_sigma)
                 if older is not None:
@@ -1013,6 +1052,14 @@ class ClassicalEstimator(Estimator):
                     better = self._residual(prev_img, img, flow_p) < self._residual(
                         prev_img, img, direct)
                     flow_p = np.where(better[..., None], flow_p, direct)
+                elif self._sparse and self.sparse_blur > self.blur_sigma:
+                    # a sparse stream's thin, speckled edges: DIS matched them short (the
+                    # sweep's ego80_sparse, gain 0.964); both images blurred to sparse_blur
+                    # processing px for the flow only (the kept images stay as they are)
+                    sig = np.sqrt(self.sparse_blur ** 2 - self.blur_sigma ** 2) / self.field_down
+                    flow_p = self._direct_flow(cv2.GaussianBlur(prev_img, (0, 0), sig),
+                                               cv2.GaussianBlur(img, (0, 0), sig),
+                                               c_prev, centroid)
                 else:
                     flow_p = self._direct_flow(prev_img, img, c_prev, centroid)
             if self.substeps > 1:  # how much faster than the bulk (camera) the fastest move
@@ -1470,6 +1517,8 @@ class ClassicalEstimator(Estimator):
         med = np.partition(f, n // 2, axis=0)[n // 2]  # (np.median / percentile: 10x slower)
         k = (99 * (n - 1)) // 100
         lead = float(np.partition(np.abs(f - med).max(axis=1), k)[k])
+        self._lead = lead * self.field_down
+        self._bulk = float(np.hypot(med[0], med[1])) * self.field_down
         return max(float(np.hypot(med[0], med[1])), lead) * self.field_down
 
     def _substep_windows(self, events: np.ndarray, n_cap: int, t_ns: int) -> list:
