@@ -298,6 +298,32 @@ def test_sparse_coarse_texture_flow_magnitude_is_right(speed, contrast):
     assert _sim_gain(ev, gt, sparse_blur=0, sparse_fill_sigma=0, sparse_fill_power=1) < 0.96
 
 
+def test_sparse_keyframe_flow_keeps_tracks_from_drifting():
+    # slow, sparse, coarse texture (0.01 M ev/s here): the keyframe flow that re-anchors the
+    # tracks is made as the step flow (blurred images, the sparse fill); from DIS's raw flow the
+    # anchored tracks drifted (the sweep's slow20: median error after 2 s 1.7 -> 0.7 px)
+    ev, gt = _sim(20.0, 24.0, 0.35, duration=2.0)
+    gx, gy = np.meshgrid(np.linspace(20, W - 20, 6), np.linspace(20, H - 20, 5))
+    q = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
+    base = int(gt.sensor_t0_ns)
+    times = base + PERIOD_NS * np.arange(3, int((ev["t"][-1] - base) / PERIOD_NS), dtype=np.int64)
+    err = {}
+    for fill in (True, False):
+        est = get_backend("classical", max_queries=0, sparse_kf_fill=fill)
+        est.reset(W, H)
+        need = int(est.events_needed(300_000, 10))
+        for k, t in enumerate(times):
+            if k == 3:  # once the speed that sets the baseline is known
+                ids = est.add_queries(q, t_ns=int(t))
+            window = ev[: int(np.searchsorted(ev["t"], t, side="right"))][-need:]
+            out = est.step(None, int(t), events=window, stack_spec=(300_000, 10, "sum"))
+        truth, vis = gt.tracks(q, int(times[3]), times[-1:])
+        e = np.linalg.norm(out.tracks.xy[out.tracks.index_of(ids)] - truth[:, -1], axis=1)
+        err[fill] = float(np.median(e[vis[:, -1]]))
+    assert err[True] < 1.6  # (measured 1.2)
+    assert err[False] > 2.5  # (measured 3.3)
+
+
 def test_long_baselines_wait_for_slow_motion():
     # the dots at 3 px per output: never a speed-driven baseline (baseline_px 3.5 px), the
     # flow is exactly that of baseline_px 0; at 0.67 px per output it is used, and the dots

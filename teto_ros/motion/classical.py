@@ -532,6 +532,7 @@ class ClassicalEstimator(Estimator):
         sparse_blur: float = 2.5,
         sparse_fill_sigma: float = 6.0,
         sparse_fill_power: float = 3.0,
+        sparse_kf_fill: bool = True,
         time_correction: bool = True,
         anchor_steps: int = 8,
         anchor_tol: float = 2.0,
@@ -602,6 +603,7 @@ class ClassicalEstimator(Estimator):
         self.sparse_blur = float(sparse_blur)
         self.sparse_fill_sigma = float(sparse_fill_sigma)
         self.sparse_fill_power = float(sparse_fill_power)
+        self.sparse_kf_fill = bool(sparse_kf_fill)
         self.max_baseline = int(max_baseline)
         self.anchor_steps = int(anchor_steps)
         self.anchor_every = int(anchor_every)
@@ -757,6 +759,12 @@ class ClassicalEstimator(Estimator):
         if ramp is not None:
             flow_p *= ramp[..., None]
         return flow_p
+
+    def _sparse_pair(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Field images ``a``, ``b`` (made with ``blur_sigma``) blurred to ``sparse_blur``
+        processing px, for a sparse stream's flow."""
+        sig = np.sqrt(self.sparse_blur ** 2 - self.blur_sigma ** 2) / self.field_down
+        return cv2.GaussianBlur(a, (0, 0), sig), cv2.GaussianBlur(b, (0, 0), sig)
 
     def _warp_error(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
         """|b(x + flow(x)) - a(x)| per field pixel (in the images' dtype)."""
@@ -1056,10 +1064,8 @@ class ClassicalEstimator(Estimator):
                     # a sparse stream's thin, speckled edges: DIS matched them short (the
                     # sweep's ego80_sparse, gain 0.964); both images blurred to sparse_blur
                     # processing px for the flow only (the kept images stay as they are)
-                    sig = np.sqrt(self.sparse_blur ** 2 - self.blur_sigma ** 2) / self.field_down
-                    flow_p = self._direct_flow(cv2.GaussianBlur(prev_img, (0, 0), sig),
-                                               cv2.GaussianBlur(img, (0, 0), sig),
-                                               c_prev, centroid)
+                    flow_p = self._direct_flow(*self._sparse_pair(prev_img, img), c_prev,
+                                               centroid)
                 else:
                     flow_p = self._direct_flow(prev_img, img, c_prev, centroid)
             if self.substeps > 1:  # how much faster than the bulk (camera) the fastest move
@@ -1402,7 +1408,9 @@ class ClassicalEstimator(Estimator):
         at the last one before the next (by default every 4th: twice per keyframe; the tracks
         in between are chained from their last anchored positions); the other steps only
         compose the chained flow, its initial value. A ``held`` track (:meth:`_still_tracks`:
-        quiet or pinned) is not anchored at this step but keeps its anchor.
+        quiet or pinned) is not anchored at this step but keeps its anchor. A sparse stream's
+        pair of one motion (``self._sparse``, ``sparse_kf_fill``) gets the step flow's blur
+        and fill here too.
         Positions in ``new_xy`` are sensor pixels, flows in field pixels."""
         kf = self._kf
         # the first step after the keyframe composes with its zero flow: that is the step flow
@@ -1415,7 +1423,17 @@ class ClassicalEstimator(Estimator):
         if kf["steps"] % self.anchor_every and kf["steps"] < self.anchor_steps:
             kf["flow"] = init  # chained only: the keyframe DIS runs every anchor_every-th step
             return new_xy
-        kf["flow"] = self._dis_kf.calc(kf["img"], img, init)
+        a, b = kf["img"], img
+        sparse = self._sparse and self.sparse_kf_fill
+        if sparse and self.sparse_blur > self.blur_sigma:
+            a, b = self._sparse_pair(a, b)
+        kf["flow"] = self._dis_kf.calc(a, b, init)
+        if sparse and self.fill_down:
+            # a sparse stream's keyframe flow is made as its step flow (blurred images, the
+            # sparse fill): DIS's raw flow on its flat, speckled parts moved the anchored
+            # tracks (full slow20: median error after 2 s 1.7 -> 0.7 px; 0.9 px without
+            # re-anchoring)
+            kf["flow"] = self._fill_flat(kf["flow"], a)
         scale = 1.0
         if (self.time_correction and centroid is not None and kf["c"] is not None
                 and centroid > kf["c"]):
