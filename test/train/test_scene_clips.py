@@ -60,6 +60,17 @@ def test_cache_round_trip_and_determinism(tmp_path):
         assert np.array_equal(a.object_mask.numpy(), fresh.object_mask.numpy())
 
 
+def test_cache_folder_depends_on_every_clip_parameter(tmp_path):
+    base = _small(cache_dir=str(tmp_path))._cache_path(3)
+    assert base.parent.name == "s5_T3_40x32_B4_N256_r30_v2-3"  # defaults: the readable name
+    others = {_small(cache_dir=str(tmp_path), **kw)._cache_path(3).parent
+              for kw in ({"preset_weights": (0.0, 1.0, 0.0)}, {"objects_range": (2, 2)},
+                         {"cell_range": (8.0, 12.0)}, {"warmup_range": (0.1, 0.1)})}
+    assert len(others) == 4 and base.parent not in others
+    # prefix_range is applied after the cache (the stored clip is the whole one)
+    assert _small(cache_dir=str(tmp_path), prefix_range=(2, 3))._cache_path(3) == base
+
+
 def test_speeds_presets_and_refusals():
     ds = _small(length=400, speed_range=(0.7, 4.5), preset_weights=(0.8, 0.1, 0.1))
     prm = [ds.params(i) for i in range(400)]

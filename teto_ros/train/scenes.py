@@ -29,6 +29,8 @@ sample is the same as a fresh one, so runs resume exactly whether or not the cac
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from pathlib import Path
 
@@ -42,6 +44,10 @@ __all__ = ["SceneClipDataset", "clip_params"]
 
 PRESETS = ("ego_objects", "ego_only", "objects_only")
 BACKGROUNDS = ("mixed", "noise", "blobs", "checker")
+# the clip parameters the cache folder's readable name leaves out, at their defaults (a cache
+# made with other values goes to a folder named with their hash)
+_DEFAULT_EXTRA = {"preset_weights": [0.8, 0.1, 0.1], "objects_range": [1, 4],
+                  "cell_range": [16.0, 40.0], "warmup_range": [0.08, 0.3]}
 SEED_BASE = 50_000_000  # scene seeds SEED_BASE + ..., far from the bench's 101-104 / 201-203
 
 
@@ -146,6 +152,12 @@ class SceneClipDataset(torch.utils.data.Dataset):
         h, w = self.crop_hw
         tag = (f"s{self.seed}_T{self.T}_{w}x{h}_B{self.bins}_N{self.n_events}_r{self.rate_hz:g}"
                f"_v{self.speed_range[0]:g}-{self.speed_range[1]:g}")
+        extra = {"preset_weights": list(self.preset_weights),
+                 "objects_range": list(self.objects_range),
+                 "cell_range": list(self.cell_range), "warmup_range": list(self.warmup_range)}
+        if extra != _DEFAULT_EXTRA:  # every other clip parameter changes the folder too
+            key = json.dumps(extra, sort_keys=True).encode()
+            tag += "_" + hashlib.sha256(key).hexdigest()[:10]
         return self.cache_dir / tag / f"{int(i):07d}.npz"
 
     def generate(self, i: int) -> dict:
