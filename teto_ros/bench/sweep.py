@@ -459,6 +459,9 @@ def evaluate_cell(
                 **{k: p[k] for k in ("step_ms_median", "step_ms_p95", "label_lag_ms_median")},
             }
     out["ours"] = []
+    # the grid queries' classes depend on the cell only: computed once for every variant
+    grid_classes = [query_classes(gt, xy0, int(times[k]), times[k:], on_mov, w, h)
+                    for k, xy0, on_mov in grid_sets]
     for cfg in variants:
         sets = [(k, xy0) for k, xy0, _ in grid_sets] + peer_sets
         r = run_ours(case, backend, cfg, sets, n_events, bins)
@@ -476,8 +479,7 @@ def evaluate_cell(
                     mov_scores.append(
                         score(gt, xy0[on_mov], int(times[k]), times[k:], pxy[on_mov], pvis[on_mov])
                     )
-                classes = query_classes(gt, xy0, int(times[k]), times[k:], on_mov, w, h)
-                for c, sel in classes.items():
+                for c, sel in grid_classes[i].items():
                     if sel.any():
                         class_scores[c].append(
                             (int(sel.sum()),
