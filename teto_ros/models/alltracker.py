@@ -76,6 +76,10 @@ class AllTracker(nn.Module):
             (``fnet``, the tiny layout).
         no_split: the encoder gives ``dim`` channels used as both flow and context
             features (the tiny layout) instead of ``2 * dim`` split in two.
+        stride: feature stride (8; 4 with the basic encoder).
+        match_radius: 0 (the published layouts) or R >= 1: a window that starts from zero
+            motion starts instead from the local matching flow (:meth:`match_flow`, the
+            soft-argmax of the level-0 correlation over a (2R+1)^2 window; no parameters).
     """
 
     def __init__(
@@ -90,8 +94,12 @@ class AllTracker(nn.Module):
         encoder: str = "convnext",
         no_split: bool = False,
         stride: int = 8,
+        match_radius: int = 0,
     ) -> None:
         super().__init__()
+        if int(match_radius) < 0:
+            raise ValueError(f"AllTracker: match_radius must be >= 0, got {match_radius}")
+        self.match_radius = int(match_radius)
         if encoder not in ENCODERS:
             raise ValueError(f"AllTracker: encoder must be one of {ENCODERS}, got {encoder!r}")
         if stride not in STRIDES or (stride != 8 and encoder != "basic"):
@@ -187,13 +195,49 @@ class AllTracker(nn.Module):
         up = torch.sum(m * up, dim=2)  # n, c, s, s, h, w
         return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, s * h, s * w).to(data.dtype)
 
+    def match_flow(self, corr_fn: CorrPyramid) -> torch.Tensor:
+        """Local matching flow (N, 2, h, w) at 1/stride: for every anchor cell, the softmax-
+        weighted mean displacement over the (2R+1)^2 target cells around it (R =
+        ``match_radius``; cells outside the map take no weight), from the level-0 all-pairs
+        correlation of ``corr_fn``. Uninformative features give a flat softmax and so ~zero
+        motion (the published start); features whose correlation peaks at the true
+        displacement give it. Differentiable in the features, so that the flow loss on it
+        trains the encoder to match from the first step (GMFlow's global matching, kept
+        local here so that a flat softmax does not pull towards the image centre).
+        """
+        n, h, w = corr_fn.shape
+        r = self.match_radius
+        corr0 = corr_fn.pyramid[0].reshape(n, h * w, h * w)
+        dev = corr0.device
+        d = torch.arange(-r, r + 1, device=dev)
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        dy, dx = dy.reshape(-1), dx.reshape(-1)  # K offsets
+        ys, xs = torch.meshgrid(torch.arange(h, device=dev), torch.arange(w, device=dev),
+                                indexing="ij")
+        ty = ys.reshape(-1, 1) + dy  # hw, K
+        tx = xs.reshape(-1, 1) + dx
+        valid = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+        idx = (ty.clamp(0, h - 1) * w + tx.clamp(0, w - 1))
+        c = torch.gather(corr0, 2, idx[None].expand(n, -1, -1))  # n, hw, K
+        c = c.float().masked_fill(~valid[None], float("-inf"))
+        p = torch.softmax(c, dim=-1)
+        fx = (p * dx.to(p.dtype)).sum(-1)
+        fy = (p * dy.to(p.dtype)).sum(-1)
+        return torch.stack([fx, fy], dim=1).reshape(n, 2, h, w)
+
     def forward_window(self, fmap_anchor, fmaps2, visconfs8, flows8, iters: int = 4,
-                       keep_all: bool = False):
+                       keep_all: bool = False, match: bool = False):
         """One window: anchor features (B, C, h, w) vs window features (B, S, C, h, w).
 
         ``flows8`` / ``visconfs8`` (B*S, 2, h, w) initialise the 1/8 estimates. Returns
         (flow_predictions, visconf_predictions (logits) at padded full resolution, one per
         iteration if ``keep_all`` else only the last, flows8, visconfs8).
+
+        ``match`` (the caller's zero-motion start; used when ``match_radius`` > 0): the
+        1/8 flow starts from :meth:`match_flow` instead of ``flows8``, and with ``keep_all``
+        the predictions start with that matching flow (bilinearly upsampled; its
+        visibility / confidence entry is the start's, ``visconfs8`` upsampled), so that the
+        losses' iteration decay supervises it as iteration 0.
         """
         B, S, C, h, w = fmaps2.shape
         dtype = fmaps2.dtype
@@ -212,6 +256,14 @@ class AllTracker(nn.Module):
         visconfs8 = visconfs8.reshape(B * S, 2, h, w)
         flows8 = flows8.reshape(B * S, 2, h, w)
         flow_preds, visconf_preds = [], []
+        if match and self.match_radius > 0:
+            flows8 = self.match_flow(corr_fn).to(dtype)
+            if keep_all:
+                st = self.stride
+                flow_preds.append(st * F.interpolate(flows8, scale_factor=st, mode="bilinear",
+                                                     align_corners=False))
+                visconf_preds.append(F.interpolate(visconfs8, scale_factor=st, mode="bilinear",
+                                                   align_corners=False))
         for it in range(iters):
             flows8 = flows8.detach()
             coords2 = (coords1 + flows8).detach()
@@ -264,7 +316,7 @@ class AllTracker(nn.Module):
         if T == 2:
             zeros = torch.zeros((B, 2, h, w), dtype=dtype, device=dev)
             fp, vp, _, _ = self.forward_window(anchor, fmaps[:, 1:2], zeros, zeros, iters,
-                                               keep_all)
+                                               keep_all, match=True)
             flows = padder.unpad(fp[-1]).reshape(B, 1, 2, H, W)
             vis = padder.unpad(torch.sigmoid(vp[-1])).reshape(B, 1, 2, H, W)
             zero_flow = torch.zeros_like(flows)
@@ -288,7 +340,7 @@ class AllTracker(nn.Module):
             else:
                 flows8, visconfs8 = self.shift_init(flows8, visconfs8, stride)
             fp, vp, f8, v8 = self.forward_window(anchor, fmaps[:, ind : ind + S], visconfs8,
-                                                 flows8, iters, keep_all)
+                                                 flows8, iters, keep_all, match=ii == 0)
             flows8 = f8.reshape(B, S, 2, h, w)
             visconfs8 = v8.reshape(B, S, 2, h, w)
             if keep_all:

@@ -232,7 +232,8 @@ class StreamingTracker:
         if T == 2:
             zeros = torch.zeros((1, 2, h, w), dtype=dtype, device=dev)
             fmaps2 = self.frames[-1][:, None]
-            fp, vp, _, _ = core.forward_window(self.anchor, fmaps2, zeros, zeros, self.iters)
+            fp, vp, _, _ = core.forward_window(self.anchor, fmaps2, zeros, zeros, self.iters,
+                                               match=True)
             return self._out(fp[-1][0], vp[-1][0])
         ind = window_starts(T, S, self.stride)[-1]
         # drop features older than the current window
@@ -250,7 +251,8 @@ class StreamingTracker:
             if self.committed_start != ind - self.stride:
                 raise RuntimeError("StreamingTracker: internal error, previous window missing")
             flows8, visconfs8 = core.shift_init(*self.committed, self.stride)
-        fp, vp, f8, v8 = core.forward_window(self.anchor, fmaps2, visconfs8, flows8, self.iters)
+        fp, vp, f8, v8 = core.forward_window(self.anchor, fmaps2, visconfs8, flows8, self.iters,
+                                             match=ind == 0)
         if T == ind + S:  # the window is complete: its estimates initialise the next one
             self.committed = (f8.reshape(1, S, 2, h, w), v8.reshape(1, S, 2, h, w))
             self.committed_start = ind

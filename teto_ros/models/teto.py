@@ -15,10 +15,12 @@ State-dict keys: ``concentration.*`` and ``tracker.*`` (the AllTracker layout).
 
 Tracker layout fields of the config (defaults = the published ``Net(16)``): ``encoder``
 (``"convnext"`` or ``"basic"``), ``no_split``, ``dim``, ``hdim``, ``num_blocks``,
-``corr_levels``, ``corr_radius``; ``encoder="basic", no_split=True`` is the AllTracker-tiny
-layout (``alltracker_tiny.pth``), and narrower widths / fewer blocks / fewer iterations
-give the CPU-trainable students (``config/train/tiny_cpu.yaml``). A checkpoint header
-carries all of them, so the backend builds whatever variant was trained.
+``corr_levels``, ``corr_radius``, ``match_radius`` (0: the published start from zero
+motion; R: start from local matching, :meth:`AllTracker.match_flow`);
+``encoder="basic", no_split=True`` is the AllTracker-tiny layout (``alltracker_tiny.pth``),
+and narrower widths / fewer blocks / fewer iterations give the CPU-trainable students
+(``config/train/tiny_cpu.yaml``). A checkpoint header carries all of them,
+so the backend builds whatever variant was trained.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ class TETOConfig:
     corr_levels: int = 5
     corr_radius: int = 4
     stride: int = 8  # feature stride (4: finer correlation, basic encoder only)
+    match_radius: int = 0  # > 0: zero-motion starts come from local matching (no weights)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -70,7 +73,8 @@ class TETOConfig:
         self.seqlen = int(self.seqlen)
         self.iters = int(self.iters)
         self.base_channels = int(self.base_channels)
-        for name in ("dim", "hdim", "num_blocks", "corr_levels", "corr_radius", "stride"):
+        for name in ("dim", "hdim", "num_blocks", "corr_levels", "corr_radius", "stride",
+                     "match_radius"):
             setattr(self, name, int(getattr(self, name)))
         self.no_split = bool(self.no_split)
         if self.encoder not in ENCODERS:
@@ -91,6 +95,10 @@ class TETOConfig:
             raise ModelConfigError(
                 "TETOConfig.stride must be 8, or 4 with encoder 'basic', got "
                 f"{self.stride} with {self.encoder!r}"
+            )
+        if self.match_radius < 0:
+            raise ModelConfigError(
+                f"TETOConfig.match_radius must be >= 0, got {self.match_radius}"
             )
         if self.base_channels < 1:
             raise ModelConfigError(
@@ -113,7 +121,7 @@ class TETOConfig:
             "seqlen": self.seqlen, "corr_levels": self.corr_levels,
             "corr_radius": self.corr_radius, "num_blocks": self.num_blocks, "dim": self.dim,
             "hdim": self.hdim, "encoder": self.encoder, "no_split": self.no_split,
-            "stride": self.stride,
+            "stride": self.stride, "match_radius": self.match_radius,
         }
 
     def to_dict(self) -> dict:

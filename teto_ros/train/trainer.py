@@ -142,12 +142,15 @@ def build_model(cfg: dict):
             f"{cfg.get('_path', 'config')}: give init.alltracker or init.checkpoint, not both"
         )
     if init.get("checkpoint"):
+        # match_radius has no weights: a checkpoint of any radius initialises the model's
+        expect = {k: v for k, v in _layout_of(mcfg).items() if k != "match_radius"}
         try:
-            model = load_teto_checkpoint(init["checkpoint"], expect=_layout_of(mcfg))
+            model = load_teto_checkpoint(init["checkpoint"], expect=expect)
         except CheckpointError as exc:
             raise TrainStateError(
                 f"init.checkpoint does not fit the model section: {exc}"
             ) from exc
+        model.config.match_radius = model.tracker.match_radius = mcfg.match_radius
         return model, {"init": "teto_checkpoint", "path": str(init["checkpoint"])}
     model = TETO(mcfg)
     if init.get("alltracker"):
