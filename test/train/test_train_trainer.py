@@ -94,6 +94,21 @@ def test_exact_resume(tmp_path):
     assert state["step"] == 4 and "optimizer" in state and "rng" in state
 
 
+def test_resume_of_a_state_saved_before_a_layout_field_existed(tmp_path):
+    """A layout field added later (match_radius) reads as its default in an older state;
+    a real difference is still refused, naming the key."""
+    Trainer(load_train_config(_config(tmp_path, "old")), device="cpu", max_steps=1).run()
+    rp = tmp_path / "old_out" / "resume.pt"
+    st = torch.load(rp, weights_only=True)
+    del st["model_config"]["match_radius"]
+    torch.save(st, rp)
+    assert Trainer(load_train_config(_config(tmp_path, "old")), resume=True,
+                   device="cpu").step == 1
+    with pytest.raises(TrainStateError, match="keys: match_radius"):
+        Trainer(load_train_config(_config(tmp_path, "old", model={"match_radius": 2})),
+                resume=True, device="cpu")
+
+
 def test_lr_schedule():
     lam = make_lr_lambda({"warmup_steps": 2, "schedule": "cosine", "min_lr_ratio": 0.1}, 12)
     assert [lam(0), lam(1)] == [0.5, 1.0]

@@ -681,11 +681,16 @@ class Trainer:
                 f"{rp}: unsupported training-state version {st.get('version')!r}"
             )
         want = _layout_of(self.model.config)
-        if st.get("model_config") != want:
+        saved = st.get("model_config")
+        if isinstance(saved, dict):  # layout fields added since the state was saved: defaults
+            from teto_ros.models.teto import TETOConfig
+
+            saved = {**_layout_of(TETOConfig()), **saved}
+        if saved != want:
             diff = sorted(
                 k
-                for k in set(want) | set(st.get("model_config") or {})
-                if (st.get("model_config") or {}).get(k) != want.get(k)
+                for k in set(want) | set(saved or {})
+                if (saved or {}).get(k) != want.get(k)
             )
             raise TrainStateError(
                 f"{rp}: the saved run's model differs from the config's model section "
