@@ -762,7 +762,10 @@ class ClassicalEstimator(Estimator):
 
     def _sparse_pair(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Field images ``a``, ``b`` (made with ``blur_sigma``) blurred to ``sparse_blur``
-        processing px, for a sparse stream's flow."""
+        processing px, for a sparse stream's flow (as they are where ``sparse_blur`` is not
+        above ``blur_sigma``)."""
+        if self.sparse_blur <= self.blur_sigma:
+            return a, b
         sig = np.sqrt(self.sparse_blur ** 2 - self.blur_sigma ** 2) / self.field_down
         return cv2.GaussianBlur(a, (0, 0), sig), cv2.GaussianBlur(b, (0, 0), sig)
 
@@ -1060,7 +1063,7 @@ class ClassicalEstimator(Estimator):
                     better = self._residual(prev_img, img, flow_p) < self._residual(
                         prev_img, img, direct)
                     flow_p = np.where(better[..., None], flow_p, direct)
-                elif self._sparse and self.sparse_blur > self.blur_sigma:
+                elif self._sparse:
                     # a sparse stream's thin, speckled edges: DIS matched them short (the
                     # sweep's ego80_sparse, gain 0.964); both images blurred to sparse_blur
                     # processing px for the flow only (the kept images stay as they are)
@@ -1425,7 +1428,7 @@ class ClassicalEstimator(Estimator):
             return new_xy
         a, b = kf["img"], img
         sparse = self._sparse and self.sparse_kf_fill
-        if sparse and self.sparse_blur > self.blur_sigma:
+        if sparse:
             a, b = self._sparse_pair(a, b)
         kf["flow"] = self._dis_kf.calc(a, b, init)
         if sparse and self.fill_down:
