@@ -44,8 +44,10 @@ __all__ = ["SceneClipDataset", "clip_params"]
 
 PRESETS = ("ego_objects", "ego_only", "objects_only")
 BACKGROUNDS = ("mixed", "noise", "blobs", "checker")
-# the clip parameters the cache folder's readable name leaves out, at their defaults (a cache
-# made with other values goes to a folder named with their hash)
+# the clip parameters the cache folder's readable name leaves out, at the values the caches
+# with that readable name were made with (the constructor's defaults in 2026-12; a cache made
+# with other values goes to a folder named with their hash). Kept literal, not read from the
+# constructor: if its defaults change, their caches must not reuse the old folders.
 _DEFAULT_EXTRA = {"preset_weights": [0.8, 0.1, 0.1], "objects_range": [1, 4],
                   "cell_range": [16.0, 40.0], "warmup_range": [0.08, 0.3]}
 SEED_BASE = 50_000_000  # scene seeds SEED_BASE + ..., far from the bench's 101-104 / 201-203

@@ -142,7 +142,8 @@ def build_model(cfg: dict):
             f"{cfg.get('_path', 'config')}: give init.alltracker or init.checkpoint, not both"
         )
     if init.get("checkpoint"):
-        # match_radius has no weights: a checkpoint of any radius initialises the model's
+        # match_radius has no weights: a checkpoint of any radius initialises the model, which
+        # then takes the config's radius
         expect = {k: v for k, v in _layout_of(mcfg).items() if k != "match_radius"}
         try:
             model = load_teto_checkpoint(init["checkpoint"], expect=expect)
