@@ -115,3 +115,44 @@ def test_prefix_padding_is_what_the_live_tracker_computes():
             fl, _ = model(x[None], iters=1)
             outs = [stream.push(x[k]) for k in range(n)]
         assert torch.allclose(fl[0, n - 1], outs[-1][0], atol=1e-4), n
+
+
+def test_rgb_frames_are_the_bench_renders_and_teach_the_motion(tmp_path):
+    """``rgb: true`` renders each output's frame as the bench renders its RGB references, is
+    padded like the stacks, leaves the cache unchanged, and the ``frames`` teacher on it
+    recovers the exact motion far better than zero motion."""
+    import torch
+
+    from teto_ros.sim import make_scene, simulate
+    from teto_ros.sim.render import Renderer
+    from teto_ros.train.teachers import make_teacher
+    from teto_ros.train.synthetic import collate_synthetic
+
+    kw = dict(length=4, T=6, crop_hw=(64, 80), bins=4, n_events=512, speed_range=(2.0, 2.0),
+              preset_weights=(0, 1, 0), seed=3, cache_dir=str(tmp_path))
+    plain = SceneClipDataset(**kw)[0]
+    ds = SceneClipDataset(rgb=True, **kw)
+    s = ds[0]  # read back from the cache plain wrote
+    assert len(list(tmp_path.rglob("*.npz"))) == 1
+    assert np.array_equal(s.stacks.numpy(), plain.stacks.numpy())
+    assert not plain.rgb.any() and s.rgb.shape == (6, 3, 64, 80) and s.rgb.dtype == torch.float32
+    prm = s.meta
+    scene = make_scene(prm["preset"], width=80, height=64, seed=prm["scene_seed"],
+                       **prm["overrides"])
+    res = simulate(scene, prm["warmup_s"] + 5 / 30 + 1e-3, render_frames=False)
+    t0 = int(res.gt.sensor_t0_ns) + int(round(prm["warmup_s"] * 1e9))
+    ren = Renderer(scene)
+    for k in range(6):
+        want = ren.render_rgb8(res.gt.tau(t0 + s.times_ns[k].item()))
+        assert np.array_equal(s.rgb[k].permute(1, 2, 0).numpy(), want.astype(np.float32))
+    out = make_teacher({"name": "frames"})(collate_synthetic([s]))
+    flow = out.flow[0, -1].numpy()  # (2, H, W) from frame 0 to frame 5
+    gt, vis = s.gt["flow"][-1].numpy(), s.gt["vis"][-1].numpy() > 0.5
+    epe = np.linalg.norm(flow - gt, axis=0)[vis].mean()
+    zero = np.linalg.norm(gt, axis=0)[vis].mean()
+    assert zero > 1.0 and epe < 0.3 * zero, (epe, zero)
+    # padding: a prefix of L frames repeats frame L-1's image too
+    ds_p = SceneClipDataset(rgb=True, prefix_range=(3, 3), **kw)
+    p = ds_p[0]
+    assert torch.equal(p.rgb[3], p.rgb[2]) and torch.equal(p.rgb[5], p.rgb[2])
+    assert torch.equal(p.rgb[2], SceneClipDataset(rgb=True, **{**kw, "cache_dir": None})[0].rgb[2])

@@ -99,13 +99,17 @@ class SceneClipDataset(torch.utils.data.Dataset):
             (L uniform in the range) and repeat frame L-1 up to T (module doc).
         seed: base seed.
         cache_dir: optional folder of cached samples.
+        rgb: also render each frame's RGB image at its output time (``sample.rgb``, for the
+            RGB teachers such as ``frames``). Rendering is a function of the clip parameters,
+            so it is done on load and never cached; the cached stacks and targets are the same
+            with or without it.
     """
 
     def __init__(self, length: int = 100_000, T: int = 8, crop_hw=(128, 160), bins: int = 10,
                  n_events: int = 4096, rate_hz: float = 30.0, speed_range=(0.7, 4.5),
                  preset_weights=(0.8, 0.1, 0.1), objects_range=(1, 4), cell_range=(16.0, 40.0),
                  warmup_range=(0.08, 0.3), prefix_range=None, seed: int = 0,
-                 cache_dir: str | None = None) -> None:
+                 cache_dir: str | None = None, rgb: bool = False) -> None:
         self.length, self.T, self.bins = int(length), int(T), int(bins)
         self.crop_hw = (int(crop_hw[0]), int(crop_hw[1]))
         self.n_events, self.rate_hz, self.seed = int(n_events), float(rate_hz), int(seed)
@@ -138,6 +142,7 @@ class SceneClipDataset(torch.utils.data.Dataset):
             prefix_range = (p_lo, p_hi)
         self.prefix_range = prefix_range
         self.cache_dir = Path(cache_dir) if cache_dir else None
+        self.rgb = bool(rgb)
 
     def __len__(self) -> int:
         return self.length
@@ -162,16 +167,36 @@ class SceneClipDataset(torch.utils.data.Dataset):
             tag += "_" + hashlib.sha256(key).hexdigest()[:10]
         return self.cache_dir / tag / f"{int(i):07d}.npz"
 
+    def _scene(self, prm: dict):
+        from teto_ros.sim import make_scene
+
+        h, w = self.crop_hw
+        return make_scene(prm["preset"], width=w, height=h, seed=prm["scene_seed"],
+                          **prm["overrides"])
+
+    def _taus(self, prm: dict) -> np.ndarray:
+        """Scene times (s) of the T outputs: :meth:`generate`'s ``times`` minus the sensor's
+        ``sensor_t0_ns``, i.e. ``GroundTruth.tau`` of each output time."""
+        period = int(round(1e9 / self.rate_hz))
+        return (int(round(prm["warmup_s"] * 1e9)) + period * np.arange(self.T)) * 1e-9
+
+    def render(self, i: int) -> np.ndarray:
+        """The ``(T, H, W, 3)`` uint8 RGB frames of sample ``i`` at its output times (what the
+        bench renders for its RGB references: ``Renderer.render_rgb8(gt.tau(t))``)."""
+        from teto_ros.sim.render import Renderer
+
+        ren = Renderer(self._scene(self.params(i)))
+        return np.stack([ren.render_rgb8(float(tau)) for tau in self._taus(self.params(i))])
+
     def generate(self, i: int) -> dict:
         """Simulate sample ``i``: ``stacks`` (T, B, H, W) float32, ``flow`` (T, 2, H, W),
         ``vis`` (T, H, W), ``mask0`` (H, W) bool, ``times_ns`` (T,) and ``params``."""
         from teto_ros.events.stack import exp_stack
-        from teto_ros.sim import make_scene, simulate
+        from teto_ros.sim import simulate
 
         prm = self.params(i)
         h, w = self.crop_hw
-        scene = make_scene(prm["preset"], width=w, height=h, seed=prm["scene_seed"],
-                           **prm["overrides"])
+        scene = self._scene(prm)
         period = int(round(1e9 / self.rate_hz))
         span = prm["warmup_s"] + (self.T - 1) * period / 1e9
         res = simulate(scene, span + 1e-3, render_frames=False)
@@ -219,12 +244,18 @@ class SceneClipDataset(torch.utils.data.Dataset):
             raise IndexError(f"SceneClipDataset: index {i} out of range [0, {self.length})")
         d = self._load(int(i))
         h, w = self.crop_hw
+        keys = ("stacks", "flow", "vis")
+        if self.rgb:
+            d["rgb"] = self.render(int(i))
+            keys += ("rgb",)
         L = d["params"].get("prefix", self.T)
         if L < self.T:  # the runtime's padded window: frame L-1 repeated
-            for key in ("stacks", "flow", "vis"):
+            for key in keys:
                 d[key] = np.concatenate([d[key][:L], np.repeat(d[key][L - 1:L], self.T - L, 0)])
+        rgb = (torch.from_numpy(d["rgb"]).permute(0, 3, 1, 2).float() if self.rgb
+               else torch.zeros(self.T, 3, h, w))  # the exact-flow teacher needs no frames
         return SyntheticSample(
-            rgb=torch.zeros(self.T, 3, h, w),  # the exact-flow teacher needs no frames
+            rgb=rgb,
             stacks=torch.from_numpy(d["stacks"]),
             times_ns=torch.from_numpy(np.asarray(d["times_ns"], np.int64)),
             object_mask=torch.from_numpy(np.asarray(d["mask0"], bool)),
