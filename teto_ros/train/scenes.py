@@ -185,8 +185,9 @@ class SceneClipDataset(torch.utils.data.Dataset):
         bench renders for its RGB references: ``Renderer.render_rgb8(gt.tau(t))``)."""
         from teto_ros.sim.render import Renderer
 
-        ren = Renderer(self._scene(self.params(i)))
-        return np.stack([ren.render_rgb8(float(tau)) for tau in self._taus(self.params(i))])
+        prm = self.params(i)
+        ren = Renderer(self._scene(prm))
+        return np.stack([ren.render_rgb8(float(tau)) for tau in self._taus(prm)])
 
     def generate(self, i: int) -> dict:
         """Simulate sample ``i``: ``stacks`` (T, B, H, W) float32, ``flow`` (T, 2, H, W),
