@@ -1532,7 +1532,8 @@ class ClassicalEstimator(Estimator):
     def _speed_of(self, flow_p: np.ndarray) -> float:
         """The speed a baseline must suit (processing px per output): the larger of the
         bulk's (|median flow|: the camera's) and the fastest part's lead over it (99th
-        percentile of |flow - median|: independently moving objects)."""
+        percentile of |flow - median|: independently moving objects). Both are kept as
+        ``_bulk`` and ``_lead`` (processing px) for the next step's sparse gate."""
         f = flow_p[::3, ::3].reshape(-1, 2)  # every 9th field pixel is plenty
         n = f.shape[0]
         med = np.partition(f, n // 2, axis=0)[n // 2]  # (np.median / percentile: 10x slower)
@@ -1540,7 +1541,7 @@ class ClassicalEstimator(Estimator):
         lead = float(np.partition(np.abs(f - med).max(axis=1), k)[k])
         self._lead = lead * self.field_down
         self._bulk = float(np.hypot(med[0], med[1])) * self.field_down
-        return max(float(np.hypot(med[0], med[1])), lead) * self.field_down
+        return max(self._bulk, self._lead)
 
     def _substep_windows(self, events: np.ndarray, n_cap: int, t_ns: int) -> list:
         """The events of ``substeps`` evenly spaced sub-periods of the output period (each at
