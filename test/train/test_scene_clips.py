@@ -13,10 +13,20 @@ def _small(**kw):
     return SceneClipDataset(**args)
 
 
+def _bench_sim(prm: dict, w: int, h: int, frames: int):
+    """A clip's scene simulated independently of the dataset, as the bench simulates its
+    cases: (scene, simulation result, sensor time of output 0) for ``frames`` 30 Hz outputs."""
+    from teto_ros.sim import make_scene, simulate
+
+    scene = make_scene(prm["preset"], width=w, height=h, seed=prm["scene_seed"],
+                       **prm["overrides"])
+    res = simulate(scene, prm["warmup_s"] + (frames - 1) / 30 + 1e-3, render_frames=False)
+    return scene, res, int(res.gt.sensor_t0_ns) + int(round(prm["warmup_s"] * 1e9))
+
+
 def test_clip_is_the_bench_stacks_and_the_exact_motion():
     from teto_ros.events.buffer import EventBuffer
     from teto_ros.events.stack import ExpStacker
-    from teto_ros.sim import make_scene, simulate
 
     ds = _small()
     s = ds[2]
@@ -27,10 +37,7 @@ def test_clip_is_the_bench_stacks_and_the_exact_motion():
     # the times are the output times at 30 Hz
     assert np.array_equal(s.times_ns.numpy(), np.array([0, 33333333, 66666666]))
     # rebuild the case as teto bench track does: buffer + ExpStacker at the output times
-    scene = make_scene(prm["preset"], width=40, height=32, seed=prm["scene_seed"],
-                       **prm["overrides"])
-    res = simulate(scene, prm["warmup_s"] + 2 / 30 + 1e-3, render_frames=False)
-    t0 = int(res.gt.sensor_t0_ns) + int(round(prm["warmup_s"] * 1e9))
+    _, res, t0 = _bench_sim(prm, 40, 32, 3)
     buf = EventBuffer(capacity=10**6)
     buf.append(res.events)
     stacker = ExpStacker(40, 32, n=256, bins=4)
@@ -123,7 +130,6 @@ def test_rgb_frames_are_the_bench_renders_and_teach_the_motion(tmp_path):
     recovers the exact motion far better than zero motion."""
     import torch
 
-    from teto_ros.sim import make_scene, simulate
     from teto_ros.sim.render import Renderer
     from teto_ros.train.teachers import make_teacher
     from teto_ros.train.synthetic import collate_synthetic
@@ -136,11 +142,7 @@ def test_rgb_frames_are_the_bench_renders_and_teach_the_motion(tmp_path):
     assert len(list(tmp_path.rglob("*.npz"))) == 1
     assert np.array_equal(s.stacks.numpy(), plain.stacks.numpy())
     assert not plain.rgb.any() and s.rgb.shape == (6, 3, 64, 80) and s.rgb.dtype == torch.float32
-    prm = s.meta
-    scene = make_scene(prm["preset"], width=80, height=64, seed=prm["scene_seed"],
-                       **prm["overrides"])
-    res = simulate(scene, prm["warmup_s"] + 5 / 30 + 1e-3, render_frames=False)
-    t0 = int(res.gt.sensor_t0_ns) + int(round(prm["warmup_s"] * 1e9))
+    scene, res, t0 = _bench_sim(s.meta, 80, 64, 6)
     ren = Renderer(scene)
     for k in range(6):
         want = ren.render_rgb8(res.gt.tau(t0 + s.times_ns[k].item()))
