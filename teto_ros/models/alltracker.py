@@ -195,18 +195,13 @@ class AllTracker(nn.Module):
         up = torch.sum(m * up, dim=2)  # n, c, s, s, h, w
         return up.permute(0, 1, 4, 2, 5, 3).reshape(n, c, s * h, s * w).to(data.dtype)
 
-    def match_flow(self, corr_fn: CorrPyramid) -> torch.Tensor:
-        """Local matching flow (N, 2, h, w) at 1/stride: for every anchor cell, the softmax-
-        weighted mean displacement over the (2R+1)^2 target cells around it (R =
-        ``match_radius``; cells outside the map take no weight), from the level-0 all-pairs
-        correlation of ``corr_fn``. Uninformative features give a flat softmax and so ~zero
-        motion (the published start); features whose correlation peaks at the true
-        displacement give it. Differentiable in the features, so that the flow loss on it
-        trains the encoder to match from the first step (GMFlow's global matching, kept
-        local here so that a flat softmax does not pull towards the image centre).
-        """
+    def match_logits(self, corr_fn: CorrPyramid, radius: int | None = None):
+        """The level-0 correlation of every anchor cell with the (2R+1)^2 target cells around
+        it: (logits (N, h*w, K), dx (K,), dy (K,)) with R = ``radius`` (default
+        ``match_radius``) and K = (2R+1)^2 offsets; offsets that leave the map are -inf.
+        A softmax over the last axis is the matching distribution of :meth:`match_flow`."""
         n, h, w = corr_fn.shape
-        r = self.match_radius
+        r = self.match_radius if radius is None else int(radius)
         corr0 = corr_fn.pyramid[0].reshape(n, h * w, h * w)
         dev = corr0.device
         d = torch.arange(-r, r + 1, device=dev)
@@ -219,7 +214,21 @@ class AllTracker(nn.Module):
         valid = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
         idx = (ty.clamp(0, h - 1) * w + tx.clamp(0, w - 1))
         c = torch.gather(corr0, 2, idx[None].expand(n, -1, -1))  # n, hw, K
-        c = c.float().masked_fill(~valid[None], float("-inf"))
+        return c.float().masked_fill(~valid[None], float("-inf")), dx, dy
+
+    def match_flow(self, corr_fn: CorrPyramid, radius: int | None = None) -> torch.Tensor:
+        """Local matching flow (N, 2, h, w) at 1/stride: for every anchor cell, the softmax-
+        weighted mean displacement over the (2R+1)^2 target cells around it (R =
+        ``radius``, default ``match_radius``; cells outside the map take no weight), from the
+        level-0 all-pairs correlation of ``corr_fn`` (:meth:`match_logits`). Uninformative
+        features give a flat softmax and so ~zero motion (the published start); features
+        whose correlation peaks at the true displacement give it. Differentiable in the
+        features, so that the flow loss on it trains the encoder to match from the first step
+        (GMFlow's global matching, kept local here so that a flat softmax does not pull
+        towards the image centre).
+        """
+        n, h, w = corr_fn.shape
+        c, dx, dy = self.match_logits(corr_fn, radius)
         p = torch.softmax(c, dim=-1)
         fx = (p * dx.to(p.dtype)).sum(-1)
         fy = (p * dy.to(p.dtype)).sum(-1)
