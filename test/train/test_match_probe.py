@@ -141,3 +141,8 @@ def test_command_line_runs_on_simulated_clips_and_logs_json(tmp_path, capsys):
     assert recs[0]["input"] == "stacks" and recs[0]["n_events"] == 512
     assert all(r["zero"] == recs[0]["zero"] > 0 for r in recs)  # the same clip each time
     assert capsys.readouterr().out.count("match_epe") == 3
+    cached = sorted(str(p) for p in (tmp_path / "cache").rglob("*.npz"))
+    assert len(cached) >= 2  # the training clips drawn (of 0, 1) and val clip 0
+    assert main([str(tmp_path / "c.yaml"), str(ck), "--steps", "1", "--batch", "1",
+                 "--cached-only", "--eval-ids", "0"]) == 0
+    assert sorted(str(p) for p in (tmp_path / "cache").rglob("*.npz")) == cached  # none new

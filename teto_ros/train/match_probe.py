@@ -230,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--train-clips", type=int, default=2000,
                     help="draw training clips from indices 0..K-1 of the data section")
+    ap.add_argument("--cached-only", action="store_true",
+                    help="draw training clips only among those already in the data cache")
     ap.add_argument("--eval-ids", default="0,1,2,3,4,5,91,182,200,272,363,400",
                     help="indices of the val section's clips to evaluate on")
     ap.add_argument("--eval-every", type=int, default=50)
@@ -253,6 +255,13 @@ def main(argv: list[str] | None = None) -> int:
     tr, va = _dataset(cfg["data"], a.n_events, rgb), _dataset(cfg["val"], a.n_events, rgb)
     evals = [va[int(i)] for i in a.eval_ids.split(",") if i.strip()]
     rng = np.random.default_rng(a.seed)
+    pool = np.arange(min(a.train_clips, len(tr)))
+    if a.cached_only:
+        folder = tr._cache_path(0).parent if tr.cache_dir is not None else None
+        pool = np.array(sorted(int(p.stem) for p in folder.glob("*.npz")) if folder
+                        and folder.is_dir() else [], dtype=np.int64)
+        if not len(pool):
+            raise SystemExit(f"match probe: --cached-only, but no cached clips in {folder}")
     out = Path(a.out) if a.out else None
 
     def emit(rec):
@@ -266,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
           "stride": a.stride, "radius": a.radius})
     t0 = time.perf_counter()
     for step in range(1, a.steps + 1):
-        idx = rng.integers(0, min(a.train_clips, len(tr)), size=a.batch)
+        idx = pool[rng.integers(0, len(pool), size=a.batch)]
         ce = probe.step([tr[int(i)] for i in idx])
         if step % a.eval_every == 0 or step == a.steps:
             emit({"step": step, "ce": ce, **probe.evaluate(evals),
