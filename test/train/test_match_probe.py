@@ -143,6 +143,8 @@ def test_command_line_runs_on_simulated_clips_and_logs_json(tmp_path, capsys):
     assert capsys.readouterr().out.count("match_epe") == 3
     cached = sorted(str(p) for p in (tmp_path / "cache").rglob("*.npz"))
     assert len(cached) >= 2  # the training clips drawn (of 0, 1) and val clip 0
+    (Path(cached[0]).parent / ".0000007.123.tmp.npz").write_bytes(b"")  # an interrupted write
     assert main([str(tmp_path / "c.yaml"), str(ck), "--steps", "1", "--batch", "1",
                  "--cached-only", "--eval-ids", "0"]) == 0
-    assert sorted(str(p) for p in (tmp_path / "cache").rglob("*.npz")) == cached  # none new
+    now = sorted(str(p) for p in (tmp_path / "cache").rglob("[0-9]*.npz"))
+    assert now == cached  # no clip simulated anew, the temporary file not read

@@ -258,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     pool = np.arange(min(a.train_clips, len(tr)))
     if a.cached_only:
         folder = tr._cache_path(0).parent if tr.cache_dir is not None else None
-        pool = np.array(sorted(int(p.stem) for p in folder.glob("*.npz")) if folder
+        # finished clips only: an interrupted write leaves a hidden temporary file
+        pool = np.array(sorted(int(p.stem) for p in folder.glob("[0-9]*.npz")) if folder
                         and folder.is_dir() else [], dtype=np.int64)
         if not len(pool):
             raise SystemExit(f"match probe: --cached-only, but no cached clips in {folder}")
