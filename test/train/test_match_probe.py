@@ -11,7 +11,7 @@ from support.train import TINY_MODEL
 
 from teto_ros.models.alltracker import AllTracker
 from teto_ros.models.alltracker_blocks import CorrPyramid
-from teto_ros.models.checkpoint import save_teto_checkpoint
+from teto_ros.models.checkpoint import load_teto_checkpoint, save_teto_checkpoint
 from teto_ros.models.teto import TETO, TETOConfig
 from teto_ros.train.match_probe import (
     MatchProbe,
@@ -145,6 +145,12 @@ def test_command_line_runs_on_simulated_clips_and_logs_json(tmp_path, capsys):
     assert len(cached) >= 2  # the training clips drawn (of 0, 1) and val clip 0
     (Path(cached[0]).parent / ".0000007.123.tmp.npz").write_bytes(b"")  # an interrupted write
     assert main([str(tmp_path / "c.yaml"), str(ck), "--steps", "1", "--batch", "1",
-                 "--cached-only", "--eval-ids", "0"]) == 0
+                 "--cached-only", "--eval-ids", "0", "--save", str(tmp_path / "m.pt")]) == 0
+    saved = load_teto_checkpoint(tmp_path / "m.pt")
+    assert saved.config.match_radius == 3 and saved.config.extra["match_probe"]["steps"] == 1
+    start = TETO(TETOConfig(**cfg["model"]))
+    start.load_state_dict(torch.load(ck, weights_only=True)["model"])
+    moved = {k for k, v in saved.state_dict().items() if not torch.equal(v, start.state_dict()[k])}
+    assert moved and all(k.startswith(("concentration.", "tracker.fnet.")) for k in moved)
     now = sorted(str(p) for p in (tmp_path / "cache").rglob("[0-9]*.npz"))
     assert now == cached  # no clip simulated anew, the temporary file not read

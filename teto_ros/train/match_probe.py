@@ -239,8 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache-dir", default=None, help="clip cache (default: the config's)")
     ap.add_argument("--out", default=None, help="JSON-lines log to append to")
+    ap.add_argument("--save", default=None,
+                    help="after each evaluation, write the probed student as a TETO checkpoint "
+                         "with model.match_radius = --radius (the init of "
+                         "config/train/matchpre_cpu.yaml; a later probe can start from it)")
     a = ap.parse_args(argv)
-    from teto_ros.models.checkpoint import load_teto_checkpoint
+    if a.save and a.stride != 8:
+        ap.error("--save needs the checkpoint's own stride (8)")
+    from teto_ros.models.checkpoint import load_teto_checkpoint, save_teto_checkpoint
     from teto_ros.train.config import load_train_config
 
     torch.set_num_threads(a.threads)
@@ -271,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
         if out is not None:
             with out.open("a") as f:
                 f.write(line + "\n")
+        if a.save and rec["step"] > 0:
+            model.config.match_radius = model.tracker.match_radius = a.radius
+            save_teto_checkpoint(a.save, model, extra={"match_probe": {
+                "init": str(a.checkpoint), "input": a.input, "n_events": tr.n_events,
+                "steps": rec["step"], "seed": a.seed, "lr": a.lr, "match_epe": rec["match_epe"],
+                "zero": rec["zero"]}})
 
     emit({"step": 0, **probe.evaluate(evals), "input": a.input, "n_events": tr.n_events,
           "stride": a.stride, "radius": a.radius})
