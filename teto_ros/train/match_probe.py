@@ -143,7 +143,7 @@ class MatchProbe:
         C, h, w = f.shape[1:]
         corr = CorrPyramid(f[:1].expand(T - 1, C, h, w), f[1:], 1, 1)
         logits, dx, dy = self.model.tracker.match_logits(corr, self.radius)
-        return logits, dx, dy, padder, (h, w)
+        return logits, dx, dy, padder, corr
 
     def loss(self, sample) -> torch.Tensor | None:
         """The cross-entropy of one clip (frame 0 against frames 1..T-1); None where no
@@ -163,10 +163,8 @@ class MatchProbe:
         self.model.eval()
         e_m, e_z = [], []
         for s in samples:
-            logits, dx, dy, padder, (h, w) = self._clip(s)
-            p = torch.softmax(logits, -1)
-            fl = torch.stack([(p * dx.float()).sum(-1), (p * dy.float()).sum(-1)], 1)
-            fl = fl.reshape(-1, 2, h, w) * self.stride
+            _, _, _, padder, corr = self._clip(s)
+            fl = self.model.tracker.match_flow(corr, self.radius) * self.stride
             up = padder.unpad(F.interpolate(fl, scale_factor=self.stride, mode="bilinear",
                                             align_corners=False))
             gt, vis = _truth(s)
