@@ -198,19 +198,17 @@ def _truth(sample) -> tuple[torch.Tensor, torch.Tensor]:
     return sample.gt["flow"][1:].float(), sample.gt["vis"][1:].float()
 
 
-def _dataset(sec: dict, n_events: int | None, rgb: bool):
-    """The config section's clips, whole (no prefix padding: every frame is a real frame)."""
-    import inspect
-
-    from teto_ros.train.scenes import SceneClipDataset
+def _dataset(sec: dict, n_events: int | None, rgb: bool, where: str):
+    """The config section's clips (the trainer's :func:`build_dataset`), whole: no prefix
+    padding, so every frame is a real frame."""
+    from teto_ros.train.trainer import build_dataset
 
     if sec.get("kind") != "scenes":
         raise ValueError(f"match probe: needs kind: scenes clips, got {sec.get('kind')!r}")
-    names = set(inspect.signature(SceneClipDataset).parameters) - {"prefix_range", "rgb"}
-    kw = {k: v for k, v in sec.items() if k in names}
+    sec = {**sec, "prefix_range": None, "rgb": rgb}
     if n_events:
-        kw["n_events"] = int(n_events)
-    return SceneClipDataset(**kw, rgb=rgb)
+        sec["n_events"] = int(n_events)
+    return build_dataset(sec, where)[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -256,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     rgb = a.input == "rgb"
     if a.cache_dir:
         cfg["data"]["cache_dir"] = cfg["val"]["cache_dir"] = a.cache_dir
-    tr, va = _dataset(cfg["data"], a.n_events, rgb), _dataset(cfg["val"], a.n_events, rgb)
+    tr = _dataset(cfg["data"], a.n_events, rgb, "data")
+    va = _dataset(cfg["val"], a.n_events, rgb, "val")
     evals = [va[int(i)] for i in a.eval_ids.split(",") if i.strip()]
     rng = np.random.default_rng(a.seed)
     pool = np.arange(min(a.train_clips, len(tr)))
