@@ -251,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     model = load_teto_checkpoint(a.checkpoint)
     model.train()
     probe = MatchProbe(model, a.input, a.radius, a.stride, a.lr)
+    if a.save:  # the saved student starts its zero-motion windows from this matching
+        model.config.match_radius = model.tracker.match_radius = a.radius
     rgb = a.input == "rgb"
     if a.cache_dir:
         cfg["data"]["cache_dir"] = cfg["val"]["cache_dir"] = a.cache_dir
@@ -275,7 +277,6 @@ def main(argv: list[str] | None = None) -> int:
             with out.open("a") as f:
                 f.write(line + "\n")
         if a.save and rec["step"] > 0:
-            model.config.match_radius = model.tracker.match_radius = a.radius
             save_teto_checkpoint(a.save, model, extra={"match_probe": {
                 "init": str(a.checkpoint), "input": a.input, "n_events": tr.n_events,
                 "steps": rec["step"], "seed": a.seed, "lr": a.lr, "match_epe": rec["match_epe"],
